@@ -1,0 +1,3 @@
+from etpo.cli import entry
+
+entry()

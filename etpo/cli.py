@@ -1,0 +1,89 @@
+"""The ``etpo`` command: a dispatcher that imports only the subcommand it runs.
+
+Each subcommand module provides ``add_arguments(parser)`` and ``run(args) -> int``. Every
+:class:`~shared.errors.EtpoError` (bad file, bad flag value, infeasible design) becomes one line
+on stderr and exit code 2; argparse usage errors are folded into one line as well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+from shared.errors import EtpoError
+
+__all__ = ["COMMANDS", "OneLineParser", "main"]
+
+#: command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "design": ("design_tool.cli_design", "design a certified observer gain (LMI or LP)"),
+    "check": ("design_tool.cli_check", "certify a gain computed elsewhere"),
+    "sweep": ("design_tool.cli_sweep", "design over a range of alpha and tabulate the results"),
+    "simulate": ("design_tool.cli_simulate", "run sensor and observer in one process, no network"),
+    "reproduce": ("design_tool.reproduce", "regenerate the paper's tables and figures"),
+    "sensor": ("sensor_service.cli", "run the sensor service (plant + event law, publishes samples)"),
+    "observer": ("observer_service.cli", "run the observer service (subscribes, publishes estimates)"),
+    "router": ("shared.router", "run a Zenoh router (zenoh-python, router mode)"),
+    "demo": ("etpo.demo", "router + sensor + observer as three processes on loopback"),
+    "bench": ("etpo.bench", "packet, latency and throughput benchmarks"),
+}
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are a single line and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _top_parser() -> OneLineParser:
+    lines = "\n".join(f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items())
+    p = OneLineParser(
+        prog="etpo",
+        description="Event-triggered positive observers.",
+        epilog=f"commands:\n{lines}\n\nRun `etpo COMMAND --help` for a command's options.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--version", action="store_true", help="print the version and exit")
+    p.add_argument("command", nargs="?", choices=list(COMMANDS), metavar="COMMAND")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] not in COMMANDS:
+        top = _top_parser()
+        ns = top.parse_args(args[:1])
+        if ns.version:
+            from etpo import __version__
+
+            print(f"etpo {__version__}")
+            return 0
+        top.print_help()
+        return 0 if not args else 2
+    name, rest = args[0], args[1:]
+    module_name, help_ = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = OneLineParser(prog=f"etpo {name}", description=getattr(module, "DESCRIPTION", help_))
+    module.add_arguments(parser)
+    ns = parser.parse_args(rest)
+    try:
+        return int(module.run(ns) or 0)
+    except EtpoError as exc:
+        print(f"etpo {name}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"etpo {name}: interrupted", file=sys.stderr)
+        return 130
+
+
+def entry() -> NoReturn:
+    """Console-script entry point."""
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,236 @@
+"""Design files: everything the sensor and the observer need to run, and its content hash.
+
+A design file is TOML written by ``etpo design -o DESIGN.toml``::
+
+    [design]
+    id = "3f2a..."              # content hash (see :attr:`Design.design_id`), checked on load
+    method = "lmi"              # or "lp"
+    objective = "decay"         # or "feasible"
+    L = [[0.9], [0.0]]          # n rows of r gains
+    [design.certificate]        # the independent checks and their numbers (informative)
+    [event_law]
+    alpha = 0.3
+    beta = 1.5
+    rule = "positive"           # or "paper" (the literal law, see docs/event_law.md)
+    abs_threshold = 0.0         # optional absolute band term (noise guard)
+    min_inter_event = 0.0       # optional minimum inter-event time in seconds
+    [plant]                     # the matrix model, resolved (a three-tank file is linearised)
+    [scenario]                  # x0, xhat0, xlow0, horizon, input
+
+The design id hashes the plant matrices, the gain and the event law: two services that hold
+designs with different ids would disagree about what a sample means, so they refuse to talk.
+Scenario values (initial conditions, horizon) are not part of the id: they differ per run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from shared.errors import DesignError, InputError
+from shared.model import PositiveSystem, as_matrix
+from shared.plant_file import Scenario, parse_plant, read_toml
+
+__all__ = ["RULES", "Design", "EventLawConfig", "load_design", "save_design"]
+
+#: Event-law variants: "positive" also fires when y_i would exceed beta*y_i(t_k) (keeps eps >= 0);
+#: "paper" is the paper's literal law, which fires only on the lower edge.
+RULES = ("positive", "paper")
+
+
+@dataclass(frozen=True)
+class EventLawConfig:
+    """Parameters of the event law.
+
+    Parameters
+    ----------
+    alpha : float
+        Threshold parameter, ``alpha > 0``. The lower edge of the band is ``y_k / (1 + alpha)``.
+    beta : float
+        Weight, ``beta > 1``. The upper edge of the band is ``beta * y_k``.
+    rule : {"positive", "paper"}
+    abs_threshold : float
+        ``delta >= 0``: widens the band by ``delta`` on both sides (noise and near-zero guard).
+    min_inter_event : float
+        ``tau_min >= 0`` seconds: no event fires sooner than this after the previous one.
+    """
+
+    alpha: float
+    beta: float
+    rule: str = "positive"
+    abs_threshold: float = 0.0
+    min_inter_event: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("alpha", "beta", "abs_threshold", "min_inter_event"):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or isinstance(v, bool) or not np.isfinite(v):
+                raise InputError(f"{name} must be a finite number, got {v!r}")
+        if self.alpha <= 0:
+            raise InputError(f"alpha must be > 0, got {self.alpha}")
+        if self.beta <= 1:
+            raise InputError(f"beta must be > 1, got {self.beta}")
+        if self.rule not in RULES:
+            raise InputError(f"rule must be one of {', '.join(RULES)}, got {self.rule!r}")
+        if self.abs_threshold < 0:
+            raise InputError(f"abs_threshold must be >= 0, got {self.abs_threshold}")
+        if self.min_inter_event < 0:
+            raise InputError(f"min_inter_event must be >= 0, got {self.min_inter_event}")
+
+    @property
+    def gamma(self) -> float:
+        """The paper's threshold coefficient ``alpha*beta + beta - 1``."""
+        return self.alpha * self.beta + self.beta - 1.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "alpha": float(self.alpha),
+            "beta": float(self.beta),
+            "rule": self.rule,
+            "abs_threshold": float(self.abs_threshold),
+            "min_inter_event": float(self.min_inter_event),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> EventLawConfig:
+        unknown = set(d) - {"alpha", "beta", "rule", "abs_threshold", "min_inter_event"}
+        if unknown:
+            raise InputError(f"unknown event_law key(s): {', '.join(sorted(unknown))}")
+        if "alpha" not in d or "beta" not in d:
+            raise InputError("event_law needs alpha and beta")
+        return cls(**d)
+
+
+@dataclass(frozen=True, eq=False)
+class Design:
+    """A certified observer design plus the scenario it was made for.
+
+    Attributes
+    ----------
+    system : PositiveSystem
+    scenario : Scenario
+    law : EventLawConfig
+    L : (n, r) ndarray
+        Observer gain, ``L >= 0``.
+    method, objective : str
+        How the gain was obtained (``"lmi"``/``"lp"``/``"external"``; ``"feasible"``/``"decay"``).
+    certificate : dict
+        The independent checks (see ``design_tool.certificate``), kept for the record.
+    """
+
+    system: PositiveSystem
+    scenario: Scenario
+    law: EventLawConfig
+    L: np.ndarray
+    method: str = "external"
+    objective: str = "feasible"
+    certificate: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n, r = self.system.n, self.system.r
+        L = np.asarray(self.L, dtype=float)
+        if L.ndim != 2 and L.size == n * r:
+            L = L.reshape(n, r)  # a flat gain list for a single-output plant
+        object.__setattr__(self, "L", as_matrix(L, "L", rows=n, cols=r))
+
+    @property
+    def design_id(self) -> str:
+        """First 16 hex digits of the SHA-256 of the plant, gain and event law (canonical JSON)."""
+        sysd = self.system.to_dict()
+        payload = {
+            "A": sysd["A"],
+            "B": sysd["B"],
+            "C": sysd["C"],
+            "L": self.L.tolist(),
+            "law": self.law.to_dict(),
+        }
+        blob = json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def with_law(self, **changes: Any) -> Design:
+        """A copy with event-law fields changed (``rule=``, ``abs_threshold=`` ...)."""
+        return replace(self, law=replace(self.law, **changes))
+
+    def with_scenario(self, scenario: Scenario) -> Design:
+        return replace(self, scenario=scenario)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "design": {
+                "id": self.design_id,
+                "method": self.method,
+                "objective": self.objective,
+                "L": self.L.tolist(),
+                "certificate": _tomlable(self.certificate),
+            },
+            "event_law": self.law.to_dict(),
+            "plant": self.system.to_dict(),
+            "scenario": self.scenario.to_dict(),
+        }
+
+
+def save_design(design: Design, path: str | Path) -> None:
+    """Write ``design`` as TOML (atomically: a crash never leaves half a file)."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    try:
+        tmp.write_text(tomli_w.dumps(design.to_dict()))
+        tmp.replace(p)
+    except OSError as exc:
+        raise InputError(f"cannot write design file {str(p)!r}: {exc.strerror}") from None
+
+
+def load_design(path: str | Path) -> Design:
+    """Read a design file, rebuild and re-validate everything, and check its id."""
+    raw = read_toml(path, "design file")
+    src = str(path)
+    for table in ("design", "event_law", "plant"):
+        if table not in raw:
+            hint = " (is this a plant file? make a design with `etpo design`)" if "plant" in raw else ""
+            raise DesignError(f"{src}: not a design file, no [{table}] table{hint}")
+    pf = parse_plant({"plant": raw["plant"], "scenario": raw.get("scenario", {})}, src, warn=False)
+    d = raw["design"]
+    if "L" not in d:
+        raise DesignError(f"{src}: [design] has no gain L")
+    L = as_matrix(d["L"], "L", rows=pf.system.n, cols=pf.system.r)
+    law = EventLawConfig.from_dict(dict(raw["event_law"]))
+    design = Design(
+        pf.system,
+        pf.scenario,
+        law,
+        L,
+        str(d.get("method", "external")),
+        str(d.get("objective", "feasible")),
+        dict(d.get("certificate", {})),
+    )
+    stored = d.get("id")
+    if stored is not None and stored != design.design_id:
+        raise DesignError(
+            f"{src}: design id {stored} does not match its content ({design.design_id}); the file was edited "
+            "after it was made: run `etpo design` again"
+        )
+    return design
+
+
+def _tomlable(obj: Any) -> Any:
+    """TOML has no null: drop None values, convert numpy scalars and arrays."""
+    if isinstance(obj, dict):
+        return {str(k): _tomlable(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, list | tuple):
+        return [_tomlable(v) for v in obj if v is not None]
+    if isinstance(obj, np.ndarray):
+        return _tomlable(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    return obj
+

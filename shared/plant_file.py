@@ -1,0 +1,219 @@
+"""Plant and scenario files (TOML).
+
+A plant file holds a ``[plant]`` table and optionally a ``[scenario]`` table::
+
+    [plant]
+    name = "academic"
+    A = [[-1.0, 3.0], [0.0, -1.0]]
+    C = [[1.0, 0.0]]
+    # B = [[...]], state_names, output_names, input_names, *_units: optional
+
+    [scenario]
+    x0 = [1.2, 1.8]        # true initial state (sensor side)
+    xhat0 = [2.0, 2.5]     # initial upper estimate (observer side), must dominate x0
+    horizon = 10.0         # seconds of plant time
+    # input: piecewise-constant u, {times = [t0, t1, ...], values = [[u(t0)], [u(t1)], ...]}
+
+Instead of matrices, ``model = "three_tank"`` with a ``[three_tank]`` table of physical
+parameters builds the paper's Example 2 by linearisation (:mod:`shared.three_tank`).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.errors import InputError, ModelError
+from shared.model import PositiveSystem
+from shared.three_tank import TankParameters, linearise
+
+__all__ = ["InputSchedule", "PlantFile", "Scenario", "load_plant_file", "parse_plant", "parse_vector", "read_toml"]
+
+
+@dataclass(frozen=True)
+class InputSchedule:
+    """A piecewise-constant known input: ``u(t) = values[k]`` for ``times[k] <= t < times[k+1]``.
+
+    An autonomous plant has ``m = 0`` columns; before ``times[0]`` the first value holds.
+    """
+
+    times: np.ndarray
+    values: np.ndarray
+
+    @classmethod
+    def constant(cls, value: Any, m: int) -> InputSchedule:
+        v = np.asarray(value, dtype=float).reshape(1, m) if m else np.zeros((1, 0))
+        return cls(np.array([0.0]), v)
+
+    @classmethod
+    def parse(cls, raw: Any, m: int) -> InputSchedule:
+        if raw is None:
+            return cls.constant(np.zeros(m), m)
+        if m == 0:
+            raise InputError("scenario.input is given but the plant has no inputs (B is absent)")
+        if not isinstance(raw, dict):
+            return cls.constant(parse_vector(raw, "scenario.input", m), m)
+        times = np.asarray(raw.get("times", [0.0]), dtype=float).ravel()
+        vals = np.asarray(raw.get("values", []), dtype=float)
+        vals = vals.reshape(len(times), -1) if vals.size == len(times) * m else vals
+        if vals.shape != (len(times), m):
+            raise InputError(f"scenario.input.values must be {len(times)} rows of {m} numbers, got shape {vals.shape}")
+        if len(times) == 0 or np.any(np.diff(times) <= 0) or not np.all(np.isfinite(times)):
+            raise InputError("scenario.input.times must be finite and strictly increasing")
+        if not np.all(np.isfinite(vals)) or np.any(vals < 0):
+            raise InputError("scenario.input.values must be finite and non-negative (a positive system's input)")
+        return cls(times, vals)
+
+    @property
+    def m(self) -> int:
+        return int(self.values.shape[1])
+
+    def at(self, t: float) -> np.ndarray:
+        """``u(t)``."""
+        k = int(np.searchsorted(self.times, t, side="right")) - 1
+        return self.values[max(k, 0)]
+
+    def switch_times(self, t0: float, t1: float) -> list[float]:
+        """Instants in ``(t0, t1)`` where ``u`` changes: propagation splits its steps there."""
+        return [float(t) for t in self.times if t0 < t < t1]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"times": self.times.tolist(), "values": self.values.tolist()}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Initial conditions, horizon and known input of one run."""
+
+    x0: np.ndarray
+    xhat0: np.ndarray
+    xlow0: np.ndarray
+    horizon: float
+    input: InputSchedule
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "x0": self.x0.tolist(),
+            "xhat0": self.xhat0.tolist(),
+            "xlow0": self.xlow0.tolist(),
+            "horizon": self.horizon,
+            "input": self.input.to_dict(),
+        }
+
+    @classmethod
+    def parse(cls, raw: dict[str, Any], system: PositiveSystem, default_input: Any | None = None) -> Scenario:
+        n = system.n
+        x0 = parse_vector(raw.get("x0", np.ones(n)), "scenario.x0", n, nonneg=True)
+        xhat0 = parse_vector(raw.get("xhat0", np.maximum(x0, 0) * 2 + 1e-3), "scenario.xhat0", n, nonneg=True)
+        xlow0 = parse_vector(raw.get("xlow0", np.zeros(n)), "scenario.xlow0", n, nonneg=True)
+        horizon = raw.get("horizon", 10.0)
+        if not isinstance(horizon, int | float) or not np.isfinite(horizon) or horizon <= 0:
+            raise InputError(f"scenario.horizon must be a positive number of seconds, got {horizon!r}")
+        raw_input = raw.get("input", default_input)
+        sched = InputSchedule.parse(raw_input, system.m)
+        return cls(x0, xhat0, xlow0, float(horizon), sched)
+
+    def with_overrides(
+        self, *, x0: Any = None, xhat0: Any = None, horizon: float | None = None
+    ) -> Scenario:
+        """A copy with command-line overrides applied and validated."""
+        n = len(self.x0)
+        new_x0 = self.x0 if x0 is None else parse_vector(x0, "--x0", n, nonneg=True)
+        new_xhat0 = self.xhat0 if xhat0 is None else parse_vector(xhat0, "--xhat0", n, nonneg=True)
+        new_h = self.horizon
+        if horizon is not None:
+            if not np.isfinite(horizon) or horizon <= 0:
+                raise InputError(f"--horizon must be a positive number of seconds, got {horizon}")
+            new_h = float(horizon)
+        return Scenario(new_x0, new_xhat0, self.xlow0, new_h, self.input)
+
+
+@dataclass(frozen=True)
+class PlantFile:
+    """A loaded plant file: the validated system, its scenario, and where it came from."""
+
+    system: PositiveSystem
+    scenario: Scenario
+    source: str
+    tank: TankParameters | None = None
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+
+def read_toml(path: str | Path, what: str = "file") -> dict[str, Any]:
+    """Parse a TOML file or raise :class:`InputError` with the file name and the reason."""
+    p = Path(path)
+    try:
+        text = p.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{what} {str(p)!r} does not exist") from None
+    except IsADirectoryError:
+        raise InputError(f"{what} {str(p)!r} is a directory, not a file") from None
+    except OSError as exc:
+        raise InputError(f"cannot read {what} {str(p)!r}: {exc.strerror}") from None
+    try:
+        return tomllib.loads(text.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise InputError(f"{what} {str(p)!r} is not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{what} {str(p)!r} is not valid TOML: {exc}") from None
+
+
+def parse_plant(raw: dict[str, Any], source: str = "<memory>", *, warn: bool = True) -> PlantFile:
+    """Build a :class:`PlantFile` from a parsed TOML document."""
+    if "plant" not in raw or not isinstance(raw["plant"], dict):
+        raise InputError(f"{source}: no [plant] table")
+    plant = dict(raw["plant"])
+    model = plant.get("model", "matrix")
+    tank: TankParameters | None = None
+    default_input: Any = None
+    if model == "three_tank":
+        if "three_tank" not in raw:
+            raise InputError(f"{source}: model = 'three_tank' needs a [three_tank] table of physical parameters")
+        tank = TankParameters.from_table(raw["three_tank"])
+        A, B, u0 = linearise(tank)
+        plant.setdefault("C", [[0.0, 1.0, 0.0]])
+        plant.setdefault("state_names", ["H1", "H2", "H3"])
+        plant.setdefault("state_units", ["m", "m", "m"])
+        plant.setdefault("input_names", ["u"])
+        plant.setdefault("input_units", ["m^3/s"])
+        plant.setdefault("output_units", ["m"])
+        plant["A"], plant["B"] = A.tolist(), B.tolist()
+        default_input = [u0]
+    elif model != "matrix":
+        raise InputError(f"{source}: unknown plant.model {model!r} (use 'matrix' or 'three_tank')")
+    plant.setdefault("name", Path(source).stem if source != "<memory>" else "plant")
+    try:
+        system = PositiveSystem.from_dict(plant, warn=warn)
+    except ModelError as exc:
+        raise ModelError(f"{source}: {exc}") from None
+    scenario = Scenario.parse(dict(raw.get("scenario", {})), system, default_input)
+    return PlantFile(system, scenario, source, tank, raw)
+
+
+def load_plant_file(path: str | Path, *, warn: bool = True) -> PlantFile:
+    """Read and validate a plant file."""
+    return parse_plant(read_toml(path, "plant file"), str(path), warn=warn)
+
+
+def parse_vector(value: Any, name: str, n: int, *, nonneg: bool = False) -> np.ndarray:
+    if isinstance(value, str):
+        try:
+            value = [float(s) for s in value.replace(";", ",").split(",") if s.strip()]
+        except ValueError:
+            raise InputError(f"{name} must be {n} comma-separated numbers, got {value!r}") from None
+    try:
+        v = np.asarray(value, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a list of {n} numbers, got {value!r}") from None
+    if v.size != n:
+        raise InputError(f"{name} must have {n} entries, got {v.size}")
+    if not np.all(np.isfinite(v)):
+        raise InputError(f"{name} must be finite, got {v.tolist()}")
+    if nonneg and np.any(v < 0):
+        raise InputError(f"{name} must be non-negative (a positive system's state), got {v.tolist()}")
+    return v
+
