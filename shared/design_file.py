@@ -233,4 +233,3 @@ def _tomlable(obj: Any) -> Any:
     if isinstance(obj, np.floating):
         return float(obj)
     return obj
-

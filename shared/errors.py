@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["EtpoError", "InputError", "ModelError", "DesignError"]
+__all__ = ["DesignError", "EtpoError", "InputError", "ModelError"]
 
 
 class EtpoError(Exception):

@@ -117,9 +117,7 @@ class Scenario:
         sched = InputSchedule.parse(raw_input, system.m)
         return cls(x0, xhat0, xlow0, float(horizon), sched)
 
-    def with_overrides(
-        self, *, x0: Any = None, xhat0: Any = None, horizon: float | None = None
-    ) -> Scenario:
+    def with_overrides(self, *, x0: Any = None, xhat0: Any = None, horizon: float | None = None) -> Scenario:
         """A copy with command-line overrides applied and validated."""
         n = len(self.x0)
         new_x0 = self.x0 if x0 is None else parse_vector(x0, "--x0", n, nonneg=True)
@@ -216,4 +214,3 @@ def parse_vector(value: Any, name: str, n: int, *, nonneg: bool = False) -> np.n
     if nonneg and np.any(v < 0):
         raise InputError(f"{name} must be non-negative (a positive system's state), got {v.tolist()}")
     return v
-

@@ -114,7 +114,7 @@ class TankParameters:
             v = getattr(self, name)
             if v <= 0 or (top is not None and v > top):
                 raise ModelError(f"three_tank.{name} = {v} m is outside the tank (0, {top or 'inf'}] m")
-        if self.R < self.H3max:
+        if self.H3max > self.R:
             raise ModelError(f"three_tank.R = {self.R} m must be at least H3max = {self.H3max} m")
 
     @property
@@ -141,7 +141,9 @@ def nonlinear_rhs(p: TankParameters, H: np.ndarray, Q: float) -> np.ndarray:
     return np.array([Q - q[0], q[0] - q[1], q[1] - q[2]]) / beta
 
 
-def numerical_jacobian(p: TankParameters, H: np.ndarray, Q: float, rel_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+def numerical_jacobian(
+    p: TankParameters, H: np.ndarray, Q: float, rel_step: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray]:
     """Central-difference ``(df/dH, df/dQ)``: the independent check of :func:`linearise`."""
     H = np.asarray(H, dtype=float)
     J = np.zeros((3, 3))
