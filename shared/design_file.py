@@ -16,6 +16,7 @@ A design file is TOML written by ``etpo design -o DESIGN.toml``::
     min_inter_event = 0.0       # optional minimum inter-event time in seconds
     [plant]                     # the matrix model, resolved (a three-tank file is linearised)
     [scenario]                  # x0, xhat0, xlow0, horizon, input
+    [physical.three_tank]       # optional: the physical parameters a three-tank plant came from
 
 The design id hashes the plant matrices, the gain and the event law: two services that hold
 designs with different ids would disagree about what a sample means, so they refuse to talk.
@@ -122,6 +123,9 @@ class Design:
         How the gain was obtained (``"lmi"``/``"lp"``/``"external"``; ``"feasible"``/``"decay"``).
     certificate : dict
         The independent checks (see ``design_tool.certificate``), kept for the record.
+    physical : dict
+        Physical parameters the plant was derived from (``{"three_tank": {...}}`` in the
+        paper's units), so a sensor can run the nonlinear plant; not part of the design id.
     """
 
     system: PositiveSystem
@@ -131,6 +135,7 @@ class Design:
     method: str = "external"
     objective: str = "feasible"
     certificate: dict[str, Any] = field(default_factory=dict)
+    physical: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n, r = self.system.n, self.system.r
@@ -172,6 +177,7 @@ class Design:
             "event_law": self.law.to_dict(),
             "plant": self.system.to_dict(),
             "scenario": self.scenario.to_dict(),
+            **({"physical": _tomlable(self.physical)} if self.physical else {}),
         }
 
 
@@ -208,6 +214,7 @@ def load_design(path: str | Path) -> Design:
         str(d.get("method", "external")),
         str(d.get("objective", "feasible")),
         dict(d.get("certificate", {})),
+        dict(raw.get("physical", {})),
     )
     stored = d.get("id")
     if stored is not None and stored != design.design_id:

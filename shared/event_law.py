@@ -1,0 +1,131 @@
+"""The event law: when the sensor transmits, and what the observer may assume in between.
+
+The paper's law (its eqs. 2-5) keeps the weighted sampling error
+``eps(t) = beta y(t_k) - y(t)`` below ``(alpha beta + beta - 1) y(t)`` componentwise. Solving
+that inequality for ``y``
+
+.. math::
+
+    \\beta y_i(t_k) - y_i(t) \\le (\\alpha\\beta + \\beta - 1) y_i(t)
+    \\iff y_i(t) \\ge \\frac{y_i(t_k)}{1 + \\alpha},
+
+shows it only bounds ``y`` from **below**. The observer's upper estimate, however, rests on
+``eps(t) >= 0``, i.e. ``y_i(t) <= beta y_i(t_k)``, which the paper assumes ("a sufficiently large
+beta") and never enforces. etpo's default rule ``"positive"`` fires on either edge of the band
+
+.. math::
+
+    \\underline{y}_i = \\frac{y_i(t_k)}{1 + \\alpha} - \\delta, \\qquad
+    \\overline{y}_i = \\beta\\, y_i(t_k) + \\delta,
+
+so ``lower <= x <= upper`` holds by construction. ``rule = "paper"`` drops the upper edge (the
+literal law). ``delta`` (``abs_threshold``, default 0) widens the band so that outputs at or
+near zero, or noisy ones, cannot cause an event storm; the observer is driven by the same
+widened edges, so the bracket still holds, but the estimates converge only to a neighbourhood
+of size ``O(delta)`` of the truth. ``tau_min`` (``min_inter_event``) forbids events closer than
+``tau_min``; if the output leaves the band during that dead time the next event carries reason
+``LATE`` and the observer stops calling its estimate guaranteed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.design_file import EventLawConfig
+
+__all__ = [
+    "REASON_NAMES",
+    "TRIGGER_DEADBAND",
+    "TRIGGER_INITIAL",
+    "TRIGGER_LATE",
+    "TRIGGER_LOWER",
+    "TRIGGER_PERIODIC",
+    "TRIGGER_UPPER",
+    "Event",
+    "band",
+    "drive_values",
+    "violation",
+]
+
+TRIGGER_INITIAL = 0
+TRIGGER_LOWER = 1
+TRIGGER_UPPER = 2
+TRIGGER_PERIODIC = 3
+TRIGGER_DEADBAND = 4
+TRIGGER_LATE = 5
+
+REASON_NAMES: dict[int, str] = {
+    TRIGGER_INITIAL: "initial",
+    TRIGGER_LOWER: "lower",
+    TRIGGER_UPPER: "upper",
+    TRIGGER_PERIODIC: "periodic",
+    TRIGGER_DEADBAND: "deadband",
+    TRIGGER_LATE: "late",
+}
+
+
+@dataclass(frozen=True)
+class Event:
+    """One transmission of the sensor.
+
+    Attributes
+    ----------
+    seq : int
+        Sequence number, 0 for the initial transmission at ``t0``.
+    t : float
+        Plant time ``t_k`` in seconds.
+    y : (r,) ndarray
+        The transmitted output ``y(t_k)``.
+    reason : int
+        ``TRIGGER_*`` code: which rule made the sensor send.
+    output : int
+        Index of the output that crossed its band edge, ``-1`` when none did (initial, periodic).
+    """
+
+    seq: int
+    t: float
+    y: np.ndarray
+    reason: int
+    output: int = -1
+
+    @property
+    def reason_name(self) -> str:
+        return REASON_NAMES.get(self.reason, f"reason-{self.reason}")
+
+
+def band(law: EventLawConfig, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Edges ``(lo, hi)`` of the interval the law keeps ``y`` in after sending ``y_k``.
+
+    ``hi`` is ``+inf`` under the paper's literal rule, which has no upper edge.
+    """
+    y_k = np.asarray(y_k, dtype=float)
+    lo = y_k / (1.0 + law.alpha) - law.abs_threshold
+    hi = law.beta * y_k + law.abs_threshold if law.rule == "positive" else np.full_like(y_k, np.inf)
+    return lo, hi
+
+
+def drive_values(law: EventLawConfig, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Held outputs ``(y_up, y_lo)`` that drive the upper and lower observers.
+
+    ``y_up = beta y_k + delta`` is the paper's ``beta y(t_k)`` (plus the guard); ``y_lo`` is the
+    lower band edge, clipped at 0 because ``y >= 0`` is known anyway.
+    """
+    y_k = np.asarray(y_k, dtype=float)
+    return law.beta * y_k + law.abs_threshold, np.maximum(y_k / (1.0 + law.alpha) - law.abs_threshold, 0.0)
+
+
+def violation(y: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[int, int] | None:
+    """``(reason, output)`` if ``y`` is outside ``[lo, hi]``, else ``None``.
+
+    The output furthest outside its band (relative to the band's width) is named, so the
+    reason is deterministic when several cross at once.
+    """
+    below = lo - y
+    above = y - hi
+    worst = np.maximum(below, above)
+    i = int(np.argmax(worst))
+    if worst[i] <= 0:
+        return None
+    return (TRIGGER_LOWER if below[i] >= above[i] else TRIGGER_UPPER), i

@@ -1,0 +1,134 @@
+"""Every Zenoh key expression etpo uses, in one place.
+
+One plant owns four keys under ``etpo/<plant-id>/``::
+
+    etpo/<plant-id>/y               output samples (sensor -> observer), AdvancedPublisher with cache
+    etpo/<plant-id>/sensor/status   sensor session start/end (sensor -> observer), cached, 1 sample
+    etpo/<plant-id>/sensor/alive    liveliness token held by the sensor while it runs
+    etpo/<plant-id>/estimate        the observer's estimate (observer -> anyone)
+
+A plant id is exactly one key chunk, so the plant a key belongs to is always the second chunk
+and a one-chunk wildcard (``etpo/*/y``) selects plants without ever matching a status,
+liveliness or estimate key. Several observers split a fleet by pattern (``etpo/line1-$*/y``).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import zenoh
+
+from shared.errors import InputError
+
+__all__ = [
+    "PLANT_ID_RE",
+    "PREFIX",
+    "PlantKeys",
+    "plant_id_from_key",
+    "validate_plant_id",
+]
+
+PREFIX = "etpo"
+
+#: A plant id: 1-64 characters, letters, digits, ``_ . -``, starting with a letter or digit.
+#: Key-expression syntax (``/ * $ ? #``) is excluded so an id is always one literal chunk.
+PLANT_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+
+_SAMPLE_SUFFIX = "y"
+_STATUS_SUFFIX = "sensor/status"
+_ALIVE_SUFFIX = "sensor/alive"
+_ESTIMATE_SUFFIX = "estimate"
+
+
+def validate_plant_id(plant_id: str, what: str = "plant id") -> str:
+    """Return ``plant_id`` if it is a valid plant id, else raise :class:`InputError`."""
+    if not isinstance(plant_id, str) or not PLANT_ID_RE.fullmatch(plant_id):
+        raise InputError(
+            f"invalid {what} {plant_id!r}: use 1-64 letters, digits, '_', '.', '-' "
+            "(starting with a letter or digit; no '/', '*', '$', '?', '#')"
+        )
+    return plant_id
+
+
+def _validate_chunk_pattern(chunk: str, source: str) -> str:
+    """A one-chunk plant pattern: a plant id, ``*``, or a chunk with ``$*`` sub-chunk wildcards."""
+    if chunk == "*":
+        return chunk
+    literal = chunk.replace("$*", "")
+    if "/" in chunk or "**" in chunk or (literal and not re.fullmatch(r"[A-Za-z0-9_.-]*", literal)):
+        raise InputError(
+            f"invalid plant pattern {source!r}: the plant part must be one chunk, such as '*', "
+            "'tank-$*' or a plant id (use 'etpo/*/y' to follow every plant)"
+        )
+    try:
+        zenoh.KeyExpr(f"{PREFIX}/{chunk}/{_SAMPLE_SUFFIX}")
+    except zenoh.ZError:
+        raise InputError(f"invalid plant pattern {source!r}: not a valid Zenoh key expression") from None
+    return chunk
+
+
+@dataclass(frozen=True)
+class PlantKeys:
+    """The key expressions of one plant, or of every plant matching a one-chunk pattern.
+
+    Attributes
+    ----------
+    plant : str
+        A plant id (``for_plant``) or a one-chunk pattern such as ``*`` (``for_pattern``).
+    """
+
+    plant: str
+
+    @classmethod
+    def for_plant(cls, plant_id: str) -> PlantKeys:
+        """Keys of the plant ``plant_id`` (validated)."""
+        return cls(validate_plant_id(plant_id))
+
+    @classmethod
+    def for_pattern(cls, pattern: str) -> PlantKeys:
+        """Keys of every plant whose sample key matches ``pattern`` (``etpo/<chunk>/y``).
+
+        Raises
+        ------
+        InputError
+            If ``pattern`` is not of the form ``etpo/<one chunk>/y``.
+        """
+        parts = pattern.split("/")
+        if len(parts) != 3 or parts[0] != PREFIX or parts[2] != _SAMPLE_SUFFIX:
+            raise InputError(
+                f"invalid plant pattern {pattern!r}: expected {PREFIX}/<plant-pattern>/{_SAMPLE_SUFFIX}, "
+                f"e.g. '{PREFIX}/*/{_SAMPLE_SUFFIX}'"
+            )
+        return cls(_validate_chunk_pattern(parts[1], pattern))
+
+    @property
+    def is_pattern(self) -> bool:
+        return PLANT_ID_RE.fullmatch(self.plant) is None
+
+    def _key(self, suffix: str) -> str:
+        return f"{PREFIX}/{self.plant}/{suffix}"
+
+    @property
+    def samples(self) -> str:
+        return self._key(_SAMPLE_SUFFIX)
+
+    @property
+    def status(self) -> str:
+        return self._key(_STATUS_SUFFIX)
+
+    @property
+    def alive(self) -> str:
+        return self._key(_ALIVE_SUFFIX)
+
+    @property
+    def estimate(self) -> str:
+        return self._key(_ESTIMATE_SUFFIX)
+
+
+def plant_id_from_key(key: str) -> str | None:
+    """The plant id of a concrete etpo key (``etpo/<id>/...``), or ``None`` if it is not one."""
+    parts = str(key).split("/", 2)
+    if len(parts) < 3 or parts[0] != PREFIX or not PLANT_ID_RE.fullmatch(parts[1]):
+        return None
+    return parts[1]

@@ -1,0 +1,124 @@
+"""Exact propagation of ``zdot = F z + g`` with a constant forcing ``g``.
+
+Over a step of length ``s``
+
+.. math::
+
+    z(s) = \\Phi(s) z(0) + \\Gamma(s) g, \\qquad
+    \\Phi(s) = e^{F s}, \\quad \\Gamma(s) = \\int_0^s e^{F \\tau} d\\tau,
+
+and both blocks come from one matrix exponential of the augmented matrix
+``[[F, I], [0, 0]]`` (Van Loan), so no quadrature or Euler step is involved. The plant (``F = A``,
+``g = B u``) and the observer (``F = A - L C``, ``g = B u + L y_drive``) share this code.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+from scipy.linalg import expm
+
+__all__ = ["AffineFlow"]
+
+#: Systems up to this many states march dense grids with cached powers of the step matrix.
+_POWER_STACK_MAX_N = 16
+_POWER_STACK_LEN = 4096
+
+
+class AffineFlow:
+    """Transition matrices of ``zdot = F z + g`` with an LRU cache keyed by the step length.
+
+    Steps repeat (a fixed publish rate, a fixed scan grid), so the cache turns most calls
+    into a lookup.
+
+    Parameters
+    ----------
+    F : (n, n) array_like
+    cache_size : int
+        Number of distinct step lengths kept.
+    """
+
+    def __init__(self, F: np.ndarray, cache_size: int = 64) -> None:
+        self.F = np.array(F, dtype=float)
+        n = self.F.shape[0]
+        self._aug = np.zeros((2 * n, 2 * n))
+        self._aug[:n, :n] = self.F
+        self._aug[:n, n:] = np.eye(n)
+        self._cache: OrderedDict[float, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._cache_size = cache_size
+        self._powers_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    @property
+    def n(self) -> int:
+        return int(self.F.shape[0])
+
+    def matrices(self, s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi(s), Gamma(s))`` for ``s >= 0``."""
+        if s < 0:
+            raise ValueError(f"cannot propagate backwards in time (step {s})")
+        hit = self._cache.get(s)
+        if hit is not None:
+            self._cache.move_to_end(s)
+            return hit
+        n = self.n
+        E = expm(self._aug * s)
+        out = (E[:n, :n].copy(), E[:n, n:].copy())
+        self._cache[s] = out
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return out
+
+    def propagate(self, z: np.ndarray, s: float, g: np.ndarray) -> np.ndarray:
+        """``z(s)`` from ``z(0) = z`` under the constant forcing ``g``."""
+        if s == 0:
+            return np.array(z, dtype=float)
+        Phi, Gamma = self.matrices(s)
+        return Phi @ z + Gamma @ g
+
+    def march(self, z: np.ndarray, h: float, k: int, g: np.ndarray) -> np.ndarray:
+        """States at offsets ``0, h, ..., k h`` as a ``(k + 1, n)`` array.
+
+        Dense traces reuse one step ``(Phi(h), Gamma(h))``: ``z_j = Phi^j z + (sum_{i<j} Phi^i) Gamma g``.
+        For small systems both stacks are cached per ``h``, so a batch of points is two tensor
+        products instead of a Python loop of matrix-vector products.
+        """
+        z = np.asarray(z, dtype=float)
+        out = np.empty((k + 1, self.n))
+        if k == 0:
+            out[0] = z
+            return out
+        if self.n <= _POWER_STACK_MAX_N:
+            powers, sums = self._powers(h)
+            drift = self.matrices(h)[1] @ g
+            done = 0
+            out[0] = z
+            while done < k:
+                m = min(_POWER_STACK_LEN - 1, k - done)
+                out[done + 1 : done + m + 1] = powers[1 : m + 1] @ out[done] + sums[1 : m + 1] @ drift
+                done += m
+            return out
+        Phi, Gamma = self.matrices(h)
+        drift = Gamma @ g
+        out[0] = z
+        for j in range(k):
+            out[j + 1] = Phi @ out[j] + drift
+        return out
+
+    def _powers(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """Stacks ``Phi(h)^j`` and ``sum_{i<j} Phi(h)^i`` for ``j < _POWER_STACK_LEN`` (cached per ``h``)."""
+        hit = self._powers_cache.get(h)
+        if hit is not None:
+            return hit
+        Phi, _ = self.matrices(h)
+        n = self.n
+        powers = np.empty((_POWER_STACK_LEN, n, n))
+        sums = np.empty((_POWER_STACK_LEN, n, n))
+        powers[0], sums[0] = np.eye(n), np.zeros((n, n))
+        for j in range(1, _POWER_STACK_LEN):
+            powers[j] = powers[j - 1] @ Phi
+            sums[j] = sums[j - 1] + powers[j - 1]
+        if len(self._powers_cache) >= 8:
+            self._powers_cache.pop(next(iter(self._powers_cache)))
+        self._powers_cache[h] = (powers, sums)
+        return powers, sums

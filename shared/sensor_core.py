@@ -1,0 +1,395 @@
+"""The sensor's transmissions in plant time: plant simulation plus a sampling policy.
+
+:class:`SampleSource` is the single implementation of "when does the sensor send, and what":
+``etpo simulate`` iterates it in-process, the sensor service iterates it and publishes each
+event over Zenoh, and the benchmarks iterate it for every policy. Results are in plant time,
+so they do not depend on how fast anyone consumes them.
+
+Policies
+--------
+``event``
+    The event law of :mod:`shared.event_law` (``design.law``).
+``periodic``
+    Every ``period`` seconds (the paper's baseline).
+``deadband``
+    Send-on-delta: whenever ``|y_i - y_i(t_k)| > deadband`` for some ``i``.
+
+Monitors (for ``event`` and ``deadband``)
+-----------------------------------------
+``exact``
+    Event times are roots of the band margins on the plant's exact (linear) or
+    tightly-integrated (nonlinear) trajectory: a scan at a step well below the fastest time
+    constant, a cubic-Hermite test for a margin dipping below zero between scan points, then
+    Brent's method to 1e-12 s. Counts are the mathematical ones.
+``sampled``
+    The law is checked at ``t = j h`` (default ``h = 1 ms``), as a real sensor does, optionally
+    on noisy measurements ``y + N(0, noise_std^2)`` clipped at 0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+
+from shared.design_file import Design
+from shared.errors import InputError
+from shared.event_law import (
+    TRIGGER_DEADBAND,
+    TRIGGER_INITIAL,
+    TRIGGER_LATE,
+    TRIGGER_LOWER,
+    TRIGGER_PERIODIC,
+    TRIGGER_UPPER,
+    Event,
+    band,
+    violation,
+)
+from shared.plant_sim import LinearPlant, NonlinearTankPlant, Plant, Segment
+from shared.three_tank import TankParameters, linearise
+
+__all__ = ["POLICIES", "SampleSource", "ZenoError"]
+
+POLICIES = ("event", "periodic", "deadband")
+MONITORS = ("exact", "sampled")
+
+#: Scan points examined per batch while looking for the next event.
+_CHUNK = 256
+#: Check instants examined per batch by the sampled monitor (vectorised).
+_SAMPLED_CHUNK = 8192
+#: Scan step of the exact monitor, in units of the fastest time constant 1/||A||.
+_SCAN_FRACTION = 0.02
+
+
+class ZenoError(InputError):
+    """More events than ``max_events``: the law is firing without bound (a degenerate band)."""
+
+
+@dataclass
+class _Piece:
+    t0: float
+    t1: float
+    seg: Segment
+
+
+class SampleSource:
+    """Iterate the sensor's transmissions (:class:`~shared.event_law.Event`) in plant-time order.
+
+    Parameters
+    ----------
+    design : Design
+        Plant, event law and scenario.
+    policy : {"event", "periodic", "deadband"}
+    period : float
+        Period of the ``periodic`` policy in seconds.
+    deadband : float
+        Threshold of the ``deadband`` policy, in output units.
+    monitor : {"exact", "sampled"}
+    h : float
+        Check interval of the ``sampled`` monitor in seconds.
+    plant : {"linear", "nonlinear"}
+        ``nonlinear`` runs the three-tank model the design's plant was linearised from.
+    noise_std : float
+        Standard deviation of additive measurement noise (``sampled`` monitor only).
+    seed : int
+        Seed of the noise generator.
+    x0, horizon : optional
+        Overrides of the scenario's initial state and horizon.
+    max_events : int
+        Guard against a degenerate law firing without bound (raises :class:`ZenoError`).
+
+    Notes
+    -----
+    The first event (``seq = 0``, reason ``initial``) is the transmission at ``t = 0`` that
+    the paper takes as ``t_0``; it is not counted as a triggered event.
+    """
+
+    def __init__(
+        self,
+        design: Design,
+        *,
+        policy: str = "event",
+        period: float = 1.0,
+        deadband: float = 0.0,
+        monitor: str = "exact",
+        h: float = 1e-3,
+        plant: str = "linear",
+        noise_std: float = 0.0,
+        seed: int = 0,
+        x0: np.ndarray | None = None,
+        horizon: float | None = None,
+        max_events: int = 1_000_000,
+    ) -> None:
+        if policy not in POLICIES:
+            raise InputError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+        if monitor not in MONITORS:
+            raise InputError(f"monitor must be one of {', '.join(MONITORS)}, got {monitor!r}")
+        for name, v, strict in (
+            ("period", period, True),
+            ("h", h, True),
+            ("noise_std", noise_std, False),
+            ("deadband", deadband, False),
+        ):
+            if not np.isfinite(v) or v < 0 or (strict and v == 0):
+                raise InputError(f"{name} must be {'positive' if strict else 'non-negative'}, got {v}")
+        if policy == "deadband" and deadband <= 0:
+            raise InputError("the deadband policy needs a positive --deadband")
+        if noise_std > 0 and monitor == "exact":
+            raise InputError("measurement noise needs monitor = 'sampled' (exact event times are for noiseless plants)")
+        self.design = design
+        self.policy = policy
+        self.period = float(period)
+        self.deadband = float(deadband)
+        self.monitor = monitor
+        self.h = float(h)
+        self.noise_std = float(noise_std)
+        self.max_events = int(max_events)
+        self.scenario = design.scenario.with_overrides(x0=x0, horizon=horizon)
+        self.horizon = self.scenario.horizon
+        self.plant: Plant = self._make_plant(plant)
+        self._rng = np.random.default_rng(seed)
+        self._last_measured = np.zeros(design.system.r)
+        self.C = design.system.C
+        self._pieces = self._build_pieces()
+        scale = self.plant.rate_scale()
+        self._scan = min(_SCAN_FRACTION / scale, self.horizon / 50.0)
+
+    # -- plant ----------------------------------------------------------------------------
+    def _make_plant(self, kind: str) -> Plant:
+        sysm = self.design.system
+        if kind == "linear":
+            return LinearPlant(sysm.dense_A(), sysm.B, self.scenario.input)
+        if kind == "nonlinear":
+            table = self.design.physical.get("three_tank")
+            if table is None:
+                raise InputError("the nonlinear plant needs a design made from a three-tank plant file")
+            params = TankParameters.from_table(table)
+            _, _, u0 = linearise(params)
+            return NonlinearTankPlant(params, self.scenario.input, u0)
+        raise InputError(f"plant must be 'linear' or 'nonlinear', got {kind!r}")
+
+    def _build_pieces(self) -> list[_Piece]:
+        cuts = [0.0, *self.scenario.input.switch_times(0.0, self.horizon), self.horizon]
+        pieces: list[_Piece] = []
+        x = self.scenario.x0
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+            seg = self.plant.segment(a, x, b)
+            pieces.append(_Piece(a, b, seg))
+            x = seg.x(b)
+        return pieces
+
+    def _piece(self, t: float) -> _Piece:
+        for p in self._pieces:
+            if t <= p.t1:
+                return p
+        return self._pieces[-1]
+
+    def state_at(self, t: float) -> np.ndarray:
+        """True state ``x(t)`` for ``0 <= t <= horizon``."""
+        return self._piece(t).seg.x(t)
+
+    def output_at(self, t: float) -> np.ndarray:
+        """Noiseless output ``y(t) = C x(t)``."""
+        return self.C @ self.state_at(t)
+
+    def trajectory(self, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(ts, X, Y)`` on the uniform grid ``0, h, 2h, ... <= horizon`` (exact per piece)."""
+        ts_all, xs = [], []
+        for p in self._pieces:
+            j0 = int(np.ceil(p.t0 / h - 1e-9))
+            j1 = int(np.floor(p.t1 / h + 1e-9))
+            if p is not self._pieces[-1]:
+                j1 = min(j1, int(np.ceil(p.t1 / h - 1e-9)) - 1)
+            if j1 < j0:
+                continue
+            ts_all.append(h * np.arange(j0, j1 + 1))
+            xs.append(p.seg.states(j0 * h, h, j1 - j0))
+        ts = np.concatenate(ts_all)
+        X = np.vstack(xs)
+        return ts, X, X @ self.C.T
+
+    @property
+    def final_state(self) -> np.ndarray:
+        return self.state_at(self.horizon)
+
+    # -- events ---------------------------------------------------------------------------
+    def __iter__(self) -> Iterator[Event]:
+        y0 = self._measure(self.state_at(0.0))
+        yield Event(0, 0.0, y0, TRIGGER_INITIAL, -1)
+        if self.policy == "periodic":
+            k = int(np.floor(self.horizon / self.period + 1e-9))
+            for j in range(1, k + 1):
+                t = j * self.period
+                yield Event(j, t, self._measure(self.state_at(t)), TRIGGER_PERIODIC, -1)
+            return
+        t_k, y_k, seq = 0.0, y0, 0
+        tau = self.design.law.min_inter_event if self.policy == "event" else 0.0
+        while True:
+            lo, hi = self._band(y_k)
+            found = None
+            if tau > 0:
+                t_free = min(t_k + tau, self.horizon)
+                if self.monitor == "sampled":  # a sampled sensor can only send at its check instants
+                    t_free = min(np.ceil(t_free / self.h - 1e-9) * self.h, self.horizon)
+                early = self._first_violation(t_k, t_free, lo, hi)
+                if early is not None:
+                    found = (t_free, TRIGGER_LATE, early[1])
+                t_search = t_free
+            else:
+                t_search = t_k
+            if found is None:
+                found = self._first_violation(t_search, self.horizon, lo, hi, strict_after=True)
+            if found is None:
+                return
+            t_e, reason, idx = found
+            if self.policy == "deadband" and reason != TRIGGER_LATE:
+                reason = TRIGGER_DEADBAND
+            seq += 1
+            if seq > self.max_events:
+                raise ZenoError(
+                    f"more than {self.max_events} events before t = {t_e:.6g} s: the event law is firing without "
+                    "bound (an output at zero with abs_threshold = 0?); set --abs-threshold or --min-inter-event"
+                )
+            fresh = self.monitor == "exact" or reason == TRIGGER_LATE
+            y_e = self._measure(self.state_at(t_e)) if fresh else self._last_measured
+            yield Event(seq, float(t_e), y_e, reason, idx)
+            t_k, y_k = t_e, y_e
+
+    def _band(self, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.policy == "deadband":
+            return y_k - self.deadband, y_k + self.deadband
+        return band(self.design.law, y_k)
+
+    def _measure(self, x: np.ndarray) -> np.ndarray:
+        y = self.C @ x
+        if self.noise_std > 0:
+            y = np.maximum(y + self.noise_std * self._rng.standard_normal(y.shape), 0.0)
+        return y
+
+    def _first_violation(
+        self, t_from: float, t_to: float, lo: np.ndarray, hi: np.ndarray, *, strict_after: bool = False
+    ) -> tuple[float, int, int] | None:
+        """First time in ``(t_from, t_to]`` where ``y`` leaves ``[lo, hi]``, with reason and output."""
+        if t_to <= t_from:
+            return None
+        if self.monitor == "sampled":
+            return self._first_violation_sampled(t_from, t_to, lo, hi)
+        # A degenerate band (y_k = 0, no absolute term) is left immediately; starting the search a
+        # hair after t_k turns the mathematical accumulation of events at t_k into a finite,
+        # geometric sequence instead of an infinite loop.
+        t_start = t_from + (1e-9 * max(1.0, abs(t_from)) if strict_after else 0.0)
+        for p in self._pieces:
+            if p.t1 < t_start or p.t0 >= t_to:
+                continue
+            hit = self._scan_piece(p.seg, max(p.t0, t_start), min(p.t1, t_to), lo, hi)
+            if hit is not None:
+                return hit
+        return None
+
+    def _scan_piece(
+        self, seg: Segment, a: float, b: float, lo: np.ndarray, hi: np.ndarray
+    ) -> tuple[float, int, int] | None:
+        C = self.C
+        finite_hi = np.isfinite(hi)
+
+        def margins(Y: np.ndarray) -> np.ndarray:
+            # Columns: y_i - lo_i for every output, then hi_i - y_i for outputs with an upper edge.
+            return np.hstack([Y - lo, (hi - Y)[:, finite_hi]])
+
+        def margin_at(t: float, col: int) -> float:
+            return float(margins((C @ seg.x(t))[None, :])[0, col])
+
+        first = margins((C @ seg.x(a))[None, :])[0]
+        if np.any(first < 0):
+            col = int(np.argmin(first))
+            return a, *self._classify(col, finite_hi)
+        h = self._scan
+        t0 = a
+        while t0 < b:
+            k = max(1, min(_CHUNK, int(np.ceil((b - t0) / h))))
+            X = seg.states(t0, h, k)
+            ts = t0 + h * np.arange(k + 1)
+            if ts[-1] > b:  # the last scan point is the interval's end, not beyond it
+                ts[-1] = b
+                X[-1] = seg.x(b)
+            Y = X @ C.T
+            M = margins(Y)
+            dM = np.hstack([seg.derivs(X) @ C.T, -(seg.derivs(X) @ C.T)[:, finite_hi]])
+            for j in range(k):
+                dt = ts[j + 1] - ts[j]
+                neg = np.flatnonzero(M[j + 1] < 0)
+                if neg.size == 0:
+                    neg, ends = _hermite_dips(M[j], M[j + 1], dM[j], dM[j + 1], dt, ts[j], margin_at)
+                    if neg.size == 0:
+                        continue
+                else:
+                    ends = {int(c): ts[j + 1] for c in neg}
+                roots = [
+                    (brentq(margin_at, ts[j], ends[int(c)], args=(int(c),), xtol=1e-13, rtol=1e-15), int(c))
+                    for c in neg
+                ]
+                t_root, col = min(roots)
+                return float(t_root), *self._classify(col, finite_hi)
+            t0 = float(ts[-1])
+        return None
+
+    def _classify(self, col: int, finite_hi: np.ndarray) -> tuple[int, int]:
+        r = self.C.shape[0]
+        if col < r:
+            return TRIGGER_LOWER, col
+        return TRIGGER_UPPER, int(np.flatnonzero(finite_hi)[col - r])
+
+    def _first_violation_sampled(
+        self, t_from: float, t_to: float, lo: np.ndarray, hi: np.ndarray
+    ) -> tuple[float, int, int] | None:
+        h = self.h
+        j = int(np.floor(t_from / h + 1e-9)) + 1
+        j_end = int(np.floor(t_to / h + 1e-9))
+        while j <= j_end:
+            k = min(_SAMPLED_CHUNK, j_end - j)
+            t0 = j * h
+            p = self._piece(t0)
+            # Stay inside one input piece per batch: states() is exact only within it.
+            k = min(k, max(0, int(np.floor(p.t1 / h + 1e-9)) - j))
+            X = p.seg.states(t0, h, k)
+            Y = X @ self.C.T
+            if self.noise_std > 0:
+                Y = np.maximum(Y + self.noise_std * self._rng.standard_normal(Y.shape), 0.0)
+            outside = np.flatnonzero(np.any((lo > Y) | (hi < Y), axis=1))
+            if outside.size:
+                i = int(outside[0])
+                reason, idx = violation(Y[i], lo, hi) or (TRIGGER_LOWER, 0)
+                self._last_measured = Y[i].copy()
+                return (j + i) * h, reason, idx
+            j += k + 1
+        return None
+
+
+def _hermite_basis() -> tuple[np.ndarray, ...]:
+    s = np.linspace(0.0, 1.0, 17)[1:-1, None]
+    return s, 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+
+
+_HERMITE = _hermite_basis()
+
+
+def _hermite_dips(
+    m0: np.ndarray, m1: np.ndarray, d0: np.ndarray, d1: np.ndarray, dt: float, t0: float, margin_at
+) -> tuple[np.ndarray, dict[int, float]]:
+    """Margins positive at both scan points that a cubic Hermite fit says dip below zero.
+
+    Returns the columns whose true margin is negative at the fit's minimum, and that point
+    (so Brent's method gets a bracket ``[t0, t_min]``).
+    """
+    s, h00, h10, h01, h11 = _HERMITE
+    P = h00 * m0 + h10 * dt * d0 + h01 * m1 + h11 * dt * d1
+    suspect = np.flatnonzero(P.min(axis=0) < 0)
+    cols, ends = [], {}
+    for c in suspect:
+        t_min = t0 + float(s[int(np.argmin(P[:, c])), 0]) * dt
+        if margin_at(t_min, int(c)) < 0:
+            cols.append(int(c))
+            ends[int(c)] = t_min
+    return np.array(cols, dtype=int), ends

@@ -1,0 +1,367 @@
+"""The msgpack wire format of etpo, version 1 (field tables and sizes in docs/protocol.md).
+
+Every message is a msgpack array whose first element is the protocol version, so a reader can
+reject a message from another version before looking at anything else. Fields are positional:
+names would triple the size of the output sample, and the sample is what the event law saves.
+
+Three messages:
+
+- :func:`encode_sample` -- one transmission of the sensor (key ``etpo/<id>/y``)::
+
+      [version, design_id(8 bytes), session, seq, t, [y_1..y_r], reason, output]
+
+- :func:`encode_sensor_status` -- the sensor's session start and end (``etpo/<id>/sensor/status``)::
+
+      [version, design_id, session, state, last_seq, t, horizon, speed, wall0]
+
+- :func:`encode_estimate` -- the observer's estimate (``etpo/<id>/estimate``)::
+
+      [version, design_id, session, seq, t, status, [upper], [lower], [midpoint]]
+
+``t`` and every vector entry are float64 (msgpack ``float 64``); integers use msgpack's
+smallest encoding. The decoders validate everything and raise :class:`WireError` with a
+reason code from :data:`WIRE_REASONS`; they never raise anything else on any input bytes.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from shared.event_law import REASON_NAMES, Event
+
+__all__ = [
+    "DESIGN",
+    "GARBAGE",
+    "LENGTH",
+    "NEGATIVE",
+    "NONFINITE",
+    "OVERSIZE",
+    "PROTOCOL_VERSION",
+    "SHAPE",
+    "TRIGGER",
+    "VERSION",
+    "WIRE_REASONS",
+    "EstimateMessage",
+    "EstimateStatus",
+    "SensorState",
+    "SensorStatus",
+    "WireError",
+    "WireSample",
+    "decode_estimate",
+    "decode_sample",
+    "decode_sensor_status",
+    "design_id_bytes",
+    "encode_estimate",
+    "encode_sample",
+    "encode_sensor_status",
+    "max_sample_size",
+]
+
+PROTOCOL_VERSION = 1
+
+# Rejection reasons of the decoders, in the order they are checked.
+OVERSIZE = "oversize"  #: longer than any valid message of this design could be (not unpacked)
+GARBAGE = "garbage"  #: not msgpack, or not a msgpack array
+VERSION = "version"  #: first element is not PROTOCOL_VERSION
+SHAPE = "shape"  #: wrong number of fields, or a field of the wrong type or range
+DESIGN = "design"  #: design id differs from the receiver's design
+LENGTH = "length"  #: a vector has the wrong number of entries for the design
+NONFINITE = "nonfinite"  #: a time or vector entry is NaN or infinite
+NEGATIVE = "negative"  #: a time or vector entry is negative (outputs of a positive system are >= 0)
+TRIGGER = "trigger"  #: unknown trigger reason, or output index outside the design's outputs
+
+WIRE_REASONS: tuple[str, ...] = (OVERSIZE, GARBAGE, VERSION, SHAPE, DESIGN, LENGTH, NONFINITE, NEGATIVE, TRIGGER)
+
+_SESSION_MAX = 2**32 - 1
+_SEQ_MAX = 2**63 - 1
+_DESIGN_ID_BYTES = 8
+#: Fixed part of any message (header, version, design id, integers, scalars) is below this.
+_OVERHEAD = 96
+#: msgpack float64: 1 marker byte + 8 bytes.
+_FLOAT_BYTES = 9
+
+
+class WireError(ValueError):
+    """A message that fails validation; ``reason`` is one of :data:`WIRE_REASONS`."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+class SensorState(enum.IntEnum):
+    """State carried by a sensor status message."""
+
+    START = 0  #: a sensor session began; samples with this session id follow
+    END = 1  #: the session reached its horizon; ``last_seq`` was the final sample
+
+
+class EstimateStatus(enum.IntEnum):
+    """What an estimate can be trusted for (the first that applies, in this order, wins)."""
+
+    WAITING = 0  #: no sample applied yet
+    GAP = 1  #: sequence numbers are missing; waiting for their recovery, not guaranteed
+    STALE = 2  #: the sensor vanished without ending its session; not guaranteed past the last sample
+    UNGUARANTEED = 3  #: a sample was lost for good or arrived late: lower <= x <= upper is not proven
+    ENDED = 4  #: the sensor ended its session; the estimate at the horizon is final and guaranteed
+    GUARANTEED = 5  #: every sample so far applied in order: lower <= x <= upper holds
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+
+@dataclass(frozen=True)
+class WireSample:
+    """A decoded output sample: the sensor session it belongs to and the event itself."""
+
+    session: int
+    event: Event
+
+
+@dataclass(frozen=True)
+class SensorStatus:
+    """A decoded sensor status message.
+
+    Attributes
+    ----------
+    session : int
+    state : SensorState
+    last_seq : int
+        Sequence number of the last sample sent so far (``-1`` before the first).
+    t : float
+        Plant time of the message: 0 at START, the horizon reached at END.
+    horizon : float
+        Plant-time horizon of the session.
+    speed : float
+        Plant seconds per wall second, ``0`` for as fast as possible.
+    wall0 : float
+        Wall-clock time (Unix seconds) at which plant time 0 began; meaningful only if ``speed > 0``.
+    """
+
+    session: int
+    state: SensorState
+    last_seq: int
+    t: float
+    horizon: float
+    speed: float
+    wall0: float
+
+
+@dataclass(frozen=True)
+class EstimateMessage:
+    """A decoded estimate: the bracket ``lower <= x(t) <= upper`` and what it is worth."""
+
+    session: int
+    seq: int
+    t: float
+    status: EstimateStatus
+    upper: np.ndarray
+    lower: np.ndarray
+    midpoint: np.ndarray
+
+
+def design_id_bytes(design_id: str) -> bytes:
+    """The 8 raw bytes of a 16-hex-digit design id (its wire form)."""
+    try:
+        raw = bytes.fromhex(design_id)
+    except (ValueError, TypeError):
+        raw = b""
+    if len(raw) != _DESIGN_ID_BYTES:
+        raise ValueError(f"a design id is {2 * _DESIGN_ID_BYTES} hex digits, got {design_id!r}")
+    return raw
+
+
+def _floats(v: Any) -> list[float]:
+    return [float(x) for x in np.asarray(v, dtype=float).ravel()]
+
+
+def _pack(fields: list[Any]) -> bytes:
+    return msgpack.packb(fields, use_bin_type=True)
+
+
+def encode_sample(design_id: str, session: int, event: Event) -> bytes:
+    """Encode one sensor transmission (``event.y`` as float64)."""
+    return _pack(
+        [
+            PROTOCOL_VERSION,
+            design_id_bytes(design_id),
+            int(session),
+            int(event.seq),
+            float(event.t),
+            _floats(event.y),
+            int(event.reason),
+            int(event.output),
+        ]
+    )
+
+
+def encode_sensor_status(design_id: str, status: SensorStatus) -> bytes:
+    """Encode a sensor status (START or END of a session)."""
+    return _pack(
+        [
+            PROTOCOL_VERSION,
+            design_id_bytes(design_id),
+            int(status.session),
+            int(status.state),
+            int(status.last_seq),
+            float(status.t),
+            float(status.horizon),
+            float(status.speed),
+            float(status.wall0),
+        ]
+    )
+
+
+def encode_estimate(design_id: str, msg: EstimateMessage) -> bytes:
+    """Encode an estimate of the observer."""
+    return _pack(
+        [
+            PROTOCOL_VERSION,
+            design_id_bytes(design_id),
+            int(msg.session),
+            int(msg.seq),
+            float(msg.t),
+            int(msg.status),
+            _floats(msg.upper),
+            _floats(msg.lower),
+            _floats(msg.midpoint),
+        ]
+    )
+
+
+def max_sample_size(n_outputs: int) -> int:
+    """An upper bound on the encoded size of a valid sample with ``n_outputs`` outputs."""
+    return _OVERHEAD + _FLOAT_BYTES * n_outputs
+
+
+# --- decoding -------------------------------------------------------------------------------------
+
+
+def _unpack(data: bytes | bytearray | memoryview, limit: int, n_fields: int, what: str) -> list[Any]:
+    if len(data) > limit:
+        raise WireError(OVERSIZE, f"{what} of {len(data)} bytes exceeds the {limit}-byte limit")
+    try:
+        # Limits bound the work an adversarial payload can cause (it is at most `limit` bytes anyway).
+        obj = msgpack.unpackb(
+            bytes(data), raw=False, use_list=True, strict_map_key=True, max_bin_len=limit, max_str_len=limit
+        )
+    except (ValueError, msgpack.UnpackException) as exc:
+        raise WireError(GARBAGE, f"{what} is not msgpack ({type(exc).__name__})") from None
+    if not isinstance(obj, list) or not obj:
+        raise WireError(GARBAGE, f"{what} is not a msgpack array")
+    if not _is_int(obj[0]) or obj[0] != PROTOCOL_VERSION:
+        raise WireError(VERSION, f"{what} has protocol version {obj[0]!r}, expected {PROTOCOL_VERSION}")
+    if len(obj) != n_fields:
+        raise WireError(SHAPE, f"{what} has {len(obj)} fields, expected {n_fields}")
+    return obj
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _int_field(v: Any, name: str, lo: int, hi: int) -> int:
+    if not _is_int(v) or not lo <= v <= hi:
+        raise WireError(SHAPE, f"{name} must be an integer in [{lo}, {hi}], got {v!r}")
+    return v
+
+
+def _float_field(v: Any, name: str) -> float:
+    if not isinstance(v, float):
+        raise WireError(SHAPE, f"{name} must be a float64, got {type(v).__name__}")
+    return v
+
+
+def _check_design(v: Any, expected: bytes | None) -> None:
+    if not isinstance(v, bytes) or len(v) != _DESIGN_ID_BYTES:
+        raise WireError(SHAPE, f"design id must be {_DESIGN_ID_BYTES} bytes")
+    if expected is not None and v != expected:
+        raise WireError(DESIGN, f"design id {v.hex()} differs from this design's {expected.hex()}")
+
+
+def _vector(v: Any, name: str, n: int | None) -> list[float]:
+    if not isinstance(v, list) or not all(isinstance(x, float) for x in v):
+        raise WireError(SHAPE, f"{name} must be an array of float64")
+    if n is not None and len(v) != n:
+        raise WireError(LENGTH, f"{name} has {len(v)} entries, expected {n}")
+    return v
+
+
+def _finite_nonneg(values: Sequence[float], name: str) -> None:
+    if not all(math.isfinite(x) for x in values):
+        raise WireError(NONFINITE, f"{name} is not finite")
+    if any(x < 0 for x in values):
+        raise WireError(NEGATIVE, f"{name} is negative")
+
+
+def _expected_id(design_id: str | None) -> bytes | None:
+    return None if design_id is None else design_id_bytes(design_id)
+
+
+def decode_sample(data: bytes | bytearray | memoryview, *, design_id: str, n_outputs: int) -> WireSample:
+    """Decode and validate one output sample for the design ``design_id`` with ``n_outputs`` outputs.
+
+    Raises
+    ------
+    WireError
+        With ``reason`` one of :data:`WIRE_REASONS`, checked in that order.
+    """
+    f = _unpack(data, max_sample_size(n_outputs), 8, "sample")
+    _check_design(f[1], _expected_id(design_id))
+    session = _int_field(f[2], "session", 0, _SESSION_MAX)
+    seq = _int_field(f[3], "seq", 0, _SEQ_MAX)
+    t = _float_field(f[4], "t")
+    y = _vector(f[5], "y", n_outputs)
+    reason = _int_field(f[6], "reason", -(2**31), 2**31)
+    output = _int_field(f[7], "output", -(2**31), 2**31)
+    _finite_nonneg([t], "t")
+    _finite_nonneg(y, "y")
+    if reason not in REASON_NAMES:
+        raise WireError(TRIGGER, f"unknown trigger reason {reason}")
+    if not -1 <= output < n_outputs:
+        raise WireError(TRIGGER, f"output index {output} outside [-1, {n_outputs})")
+    return WireSample(session, Event(seq, t, np.array(y, dtype=float), reason, output))
+
+
+def decode_sensor_status(data: bytes | bytearray | memoryview, *, design_id: str | None = None) -> SensorStatus:
+    """Decode and validate a sensor status message (``design_id=None`` accepts any design)."""
+    f = _unpack(data, _OVERHEAD, 9, "sensor status")
+    _check_design(f[1], _expected_id(design_id))
+    session = _int_field(f[2], "session", 0, _SESSION_MAX)
+    state = _int_field(f[3], "state", 0, max(SensorState))
+    last_seq = _int_field(f[4], "last_seq", -1, _SEQ_MAX)
+    t, horizon, speed, wall0 = (
+        _float_field(f[i], name) for i, name in ((5, "t"), (6, "horizon"), (7, "speed"), (8, "wall0"))
+    )
+    _finite_nonneg([t, horizon, speed, wall0], "sensor status times")
+    return SensorStatus(session, SensorState(state), last_seq, t, horizon, speed, wall0)
+
+
+def decode_estimate(
+    data: bytes | bytearray | memoryview, *, design_id: str | None = None, n_states: int | None = None
+) -> EstimateMessage:
+    """Decode and validate an estimate (``None`` for ``design_id``/``n_states`` accepts any)."""
+    limit = 1 << 24 if n_states is None else _OVERHEAD + 3 * (_FLOAT_BYTES * n_states + 5)
+    f = _unpack(data, limit, 9, "estimate")
+    _check_design(f[1], _expected_id(design_id))
+    session = _int_field(f[2], "session", 0, _SESSION_MAX)
+    seq = _int_field(f[3], "seq", -1, _SEQ_MAX)
+    t = _float_field(f[4], "t")
+    status = _int_field(f[5], "status", 0, max(EstimateStatus))
+    upper = _vector(f[6], "upper", n_states)
+    lower = _vector(f[7], "lower", len(upper))
+    mid = _vector(f[8], "midpoint", len(upper))
+    _finite_nonneg([t], "t")
+    # Bounds are finite but not checked for sign: round-off may leave a lower bound at -1e-17.
+    if not all(math.isfinite(x) for x in (*upper, *lower, *mid)):
+        raise WireError(NONFINITE, "estimate vector is not finite")
+    return EstimateMessage(session, seq, t, EstimateStatus(status), np.array(upper), np.array(lower), np.array(mid))
