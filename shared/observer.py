@@ -18,6 +18,7 @@ Both are non-negative because ``A - L C`` is Metzler and every forcing term is `
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,7 +101,7 @@ class BracketObserver:
         z = self._z.copy()
         n = self.n
         cuts = [self.t, *self.inputs.switch_times(self.t, t), t]
-        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        for a, b in itertools.pairwise(cuts):
             g_up, g_lo = self._forcing(a)
             z[:n] = self.flow.propagate(z[:n], b - a, g_up)
             z[n:] = self.flow.propagate(z[n:], b - a, g_lo)

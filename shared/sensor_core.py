@@ -28,6 +28,7 @@ Monitors (for ``event`` and ``deadband``)
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -174,7 +175,7 @@ class SampleSource:
         cuts = [0.0, *self.scenario.input.switch_times(0.0, self.horizon), self.horizon]
         pieces: list[_Piece] = []
         x = self.scenario.x0
-        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        for a, b in itertools.pairwise(cuts):
             seg = self.plant.segment(a, x, b)
             pieces.append(_Piece(a, b, seg))
             x = seg.x(b)
