@@ -96,13 +96,15 @@ class Scenario:
     input: InputSchedule
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "x0": self.x0.tolist(),
             "xhat0": self.xhat0.tolist(),
             "xlow0": self.xlow0.tolist(),
             "horizon": self.horizon,
-            "input": self.input.to_dict(),
         }
+        if self.input.m:  # an autonomous plant has no input; writing an empty one would not load back
+            out["input"] = self.input.to_dict()
+        return out
 
     @classmethod
     def parse(cls, raw: dict[str, Any], system: PositiveSystem, default_input: Any | None = None) -> Scenario:

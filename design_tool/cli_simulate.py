@@ -1,0 +1,138 @@
+"""``etpo simulate DESIGN.toml``: sensor and observer of a design in one process, no network.
+
+Prints a short report (or, with ``--json``, one JSON object) of the run made by
+:func:`design_tool.simulation.simulate`: the triggered events (the transmission at ``t0`` not
+counted), the minimum inter-event time next to Theorem 2's bound, the bracket margins
+``min(upper - x)`` and ``min(x - lower)`` and whether the theory guarantees them, and the
+point-estimate error. ``--rule``, ``--abs-threshold`` and ``--min-inter-event`` override the
+design's event law for this run only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from typing import Any
+
+from design_tool.simulation import SimulationResult, simulate
+from shared.design_file import RULES, load_design
+from shared.sensor_core import MONITORS, POLICIES
+
+__all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
+
+DESCRIPTION = (
+    "Run the sensor (event law) and the bracket observer of DESIGN.toml in one process, without a network, "
+    "and report events, inter-event times, bracket margins and errors."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("design", help="design file written by `etpo design` or `etpo check`")
+    p.add_argument("--horizon", type=float, metavar="T", help="seconds of plant time (default: the design's scenario)")
+    p.add_argument("--x0", metavar="X", help="true initial state, comma-separated (default: the scenario's)")
+    p.add_argument("--xhat0", metavar="X", help="initial upper estimate, comma-separated (default: the scenario's)")
+    p.add_argument("--rule", choices=RULES, help="event-law rule: positive (default law) or paper (the literal law)")
+    p.add_argument("--abs-threshold", type=float, metavar="D", help="absolute band term delta (noise/zero guard)")
+    p.add_argument("--min-inter-event", type=float, metavar="T", help="minimum inter-event time in seconds")
+    p.add_argument("--policy", choices=POLICIES, default="event", help="when the sensor sends (default: event)")
+    p.add_argument("--period", type=float, default=1.0, metavar="P", help="period of --policy periodic [s]")
+    p.add_argument("--deadband", type=float, default=0.0, metavar="D", help="threshold of --policy deadband")
+    p.add_argument("--monitor", choices=MONITORS, default="exact", help="exact event times or checks every --h s")
+    p.add_argument("--h", type=float, default=1e-3, metavar="H", help="check interval of --monitor sampled [s]")
+    p.add_argument("--plant", choices=("linear", "nonlinear"), default="linear", help="plant simulator")
+    p.add_argument("--noise", type=float, default=0.0, metavar="STD", help="measurement noise std (sampled monitor)")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the noise")
+    p.add_argument("--grid", type=float, metavar="DT", help="step of the dense trace [s] (default horizon/2000)")
+    p.add_argument("--max-events", type=int, default=100_000, metavar="N", help="stop a run with more events")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    p.add_argument("--plot", metavar="FILE.png", help="write states, estimates and inter-event times to FILE.png")
+
+
+def run(args: argparse.Namespace) -> int:
+    from design_tool.plots import check_figure_path
+
+    plot_path = check_figure_path(args.plot) if args.plot else None
+    design = load_design(args.design)
+    overrides: dict[str, Any] = {}
+    if args.rule is not None:
+        overrides["rule"] = args.rule
+    if args.abs_threshold is not None:
+        overrides["abs_threshold"] = args.abs_threshold
+    if args.min_inter_event is not None:
+        overrides["min_inter_event"] = args.min_inter_event
+    if overrides:
+        design = design.with_law(**overrides)
+    result = simulate(
+        design,
+        policy=args.policy,
+        monitor=args.monitor,
+        h=args.h,
+        period=args.period,
+        deadband=args.deadband,
+        plant=args.plant,
+        noise_std=args.noise,
+        seed=args.seed,
+        x0=args.x0,
+        xhat0=args.xhat0,
+        horizon=args.horizon,
+        grid=args.grid,
+        max_events=args.max_events,
+    )
+    if plot_path is not None:
+        from design_tool.plots import save_figure, simulation_figure
+
+        save_figure(simulation_figure(result), plot_path)
+    if args.json:
+        print(json.dumps(_finite(result.summary()), indent=None))
+    else:
+        print(format_report(result))
+        if plot_path is not None:
+            print(f"plot written to {plot_path}")
+    return 0
+
+
+def format_report(result: SimulationResult) -> str:
+    """The human-readable report of one run."""
+    m, s, d = result.metrics, result.settings, result.design
+    law = d.law
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(m.reasons.items()) if k != "initial") or "none"
+    guards = []
+    if law.abs_threshold > 0:
+        guards.append(f"abs_threshold {law.abs_threshold:g}")
+    if law.min_inter_event > 0:
+        guards.append(f"min_inter_event {law.min_inter_event:g} s")
+    lines = [
+        f"design {d.design_id}: plant {d.system.name!r}, alpha {law.alpha:g}, beta {law.beta:g}, rule {law.rule}"
+        + (f", {', '.join(guards)}" if guards else ""),
+        f"run: policy {s.policy}, monitor {s.monitor}"
+        + (f" (h = {s.h:g} s)" if s.monitor == "sampled" else "")
+        + f", plant {s.plant}, horizon {s.horizon:g} s"
+        + (f", noise std {s.noise_std:g} (seed {s.seed})" if s.noise_std > 0 else ""),
+        f"events:   {m.events} triggered ({m.transmissions} transmissions with t0); by reason: {reasons}",
+    ]
+    if m.min_inter_event_time is not None:
+        bound = f" (Theorem 2 bound {m.zeno_bound:.6g} s)" if m.zeno_bound is not None else ""
+        lines.append(f"min IET:  {m.min_inter_event_time:.6g} s{bound}")
+    status = "held" if m.bracket_held else "BROKEN"
+    lines.append(
+        f"bracket:  {status}, min(upper - x) = {m.min_upper_margin:.3e}, min(x - lower) = {m.min_lower_margin:.3e}"
+        + ("  [guaranteed]" if m.guaranteed else "  [not guaranteed]")
+    )
+    lines.extend(f"  - {note}" for note in m.guarantee_notes)
+    lines.append(
+        f"midpoint error: final {m.final_error:.3e}, max {m.max_error:.3e}, IAE {m.iae:.3e}; "
+        f"final bracket width {m.final_width:.3e}"
+    )
+    return "\n".join(lines)
+
+
+def _finite(obj: Any) -> Any:
+    """JSON has no inf or NaN: such values become null."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

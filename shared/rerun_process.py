@@ -1,0 +1,180 @@
+"""Rerun viewer and server processes started from etpo (the ``rerun`` binary of rerun-sdk).
+
+Three kinds, all the same binary with different flags:
+
+* a native viewer (``--rerun spawn``): ``rerun --port P``, needs a display;
+* a headless web viewer (``--rerun serve``): ``rerun --serve-web --bind B --port P
+  --web-viewer-port W``, which is also a gRPC server on ``P`` that SDKs log to;
+* a headless gRPC server that writes what it receives to a file:
+  ``rerun --serve-grpc --bind B --port P --save FILE.rrd`` (one recording from many processes).
+
+The venv's ``rerun`` script is a Python wrapper that does not forward signals, so the real
+binary inside the ``rerun_cli`` package is started and stopped by PID. The CLI binds to
+``0.0.0.0`` unless told otherwise; every function here binds to loopback by default.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import quote
+
+from shared.errors import InputError
+
+__all__ = [
+    "LOOPBACK",
+    "RerunProcess",
+    "grpc_url",
+    "port_open",
+    "rerun_executable",
+    "start_grpc_server",
+    "start_native_viewer",
+    "start_web_viewer",
+    "web_viewer_url",
+]
+
+LOOPBACK = "127.0.0.1"
+_WILDCARDS = ("0.0.0.0", "::", "")
+
+
+def rerun_executable() -> str:
+    """Path of the ``rerun`` binary shipped with rerun-sdk (else the first one on ``PATH``)."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).with_name("rerun")
+        if exe.is_file() and os.access(exe, os.X_OK):
+            return str(exe)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if found is None:
+        raise InputError("the rerun binary was not found (install rerun-sdk in this environment)")
+    return found
+
+
+def _reachable_host(bind: str) -> str:
+    """The address a local client uses to reach a server bound to ``bind``."""
+    return LOOPBACK if bind in _WILDCARDS else bind
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
+
+
+def grpc_url(host: str, port: int) -> str:
+    """``rerun+http://HOST:PORT/proxy``, the URL SDKs and viewers connect to."""
+    return f"rerun+http://{_url_host(host)}:{port}/proxy"
+
+
+def web_viewer_url(host: str, web_port: int, grpc_port: int) -> str:
+    """Browser URL of a web viewer that opens the gRPC stream on ``grpc_port`` of ``host``."""
+    return f"http://{_url_host(host)}:{web_port}/?url={quote(grpc_url(host, grpc_port), safe='')}"
+
+
+def port_open(host: str, port: int, timeout: float = 0.5) -> bool:
+    """Whether something accepts TCP connections on ``host:port`` (a probe, nothing is sent)."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+@dataclass
+class RerunProcess:
+    """A ``rerun`` process started by etpo.
+
+    Attributes
+    ----------
+    popen : subprocess.Popen
+    grpc_url : str
+        Where SDKs log to and native viewers connect (``rerun+http://host:port/proxy``).
+    web_url : str or None
+        The browser URL, for a web viewer.
+    """
+
+    popen: subprocess.Popen[bytes]
+    grpc_url: str
+    web_url: str | None = None
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def stop(self, timeout: float = 5.0) -> int | None:
+        """SIGTERM, then SIGKILL after ``timeout`` seconds; returns the exit code.
+
+        A ``--save`` server writes each message as it arrives, so the file is complete up to
+        the last message received; it has no footer (readers fall back to a full scan).
+        """
+        if self.popen.poll() is None:
+            self.popen.terminate()
+            try:
+                self.popen.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(timeout=timeout)
+        return self.popen.returncode
+
+
+def _start(args: list[str], *, host: str, port: int, detach: bool, timeout: float) -> subprocess.Popen[bytes]:
+    """Start ``rerun ARGS`` and wait until it listens on ``host:port``.
+
+    Raises :class:`InputError` naming the reason if it exits first or does not listen in time.
+    ``detach`` puts it in its own session: it outlives this process and ignores a Ctrl-C meant
+    for it, like the viewer ``rr.spawn`` starts.
+    """
+    env = dict(os.environ, RERUN_APP_ONLY="true")  # skips the first-run analytics banner
+    popen = subprocess.Popen(
+        [rerun_executable(), *args],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+        start_new_session=detach,
+    )
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if popen.poll() is not None:
+            raise InputError(f"`rerun {' '.join(args)}` exited with code {popen.returncode} before listening")
+        if port_open(host, port, timeout=0.2):
+            return popen
+        time.sleep(0.05)
+    popen.kill()
+    popen.wait(timeout=5.0)
+    raise InputError(f"`rerun {' '.join(args)}` did not listen on {host}:{port} within {timeout:g} s")
+
+
+def start_grpc_server(
+    port: int, *, bind: str = LOOPBACK, save: str | Path | None = None, detach: bool = False, timeout: float = 10.0
+) -> RerunProcess:
+    """A headless gRPC server; with ``save`` it streams everything it receives to that file."""
+    args = ["--serve-grpc", "--bind", bind, "--port", str(port)]
+    if save is not None:
+        args += ["--save", str(save)]
+    host = _reachable_host(bind)
+    return RerunProcess(_start(args, host=host, port=port, detach=detach, timeout=timeout), grpc_url(host, port))
+
+
+def start_web_viewer(
+    port: int, web_port: int, *, bind: str = LOOPBACK, detach: bool = True, timeout: float = 10.0
+) -> RerunProcess:
+    """A headless web viewer over HTTP on ``web_port`` with its gRPC server on ``port``."""
+    args = ["--serve-web", "--bind", bind, "--port", str(port), "--web-viewer-port", str(web_port)]
+    host = _reachable_host(bind)
+    popen = _start(args, host=host, port=port, detach=detach, timeout=timeout)
+    shown = socket.gethostname() if bind in _WILDCARDS else bind
+    return RerunProcess(popen, grpc_url(host, port), web_viewer_url(shown, web_port, port))
+
+
+def start_native_viewer(port: int, *, detach: bool = True, timeout: float = 15.0) -> RerunProcess:
+    """A native viewer window listening on loopback ``port`` (needs a display)."""
+    args = ["--bind", LOOPBACK, "--port", str(port), "--memory-limit", "75%", "--expect-data-soon"]
+    popen = _start(args, host=LOOPBACK, port=port, detach=detach, timeout=timeout)
+    return RerunProcess(popen, grpc_url(LOOPBACK, port))

@@ -1,0 +1,114 @@
+"""Start a service process, wait for its ready line, and always stop it (tests only)."""
+
+from __future__ import annotations
+
+import os
+import queue
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+
+__all__ = ["ServiceProcess", "etpo_command", "free_port"]
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free on ``host`` a moment ago."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def etpo_command(*args: str) -> list[str]:
+    """``python -m etpo ARGS`` with this interpreter, so the tested checkout is what runs."""
+    return [sys.executable, "-m", "etpo", *args]
+
+
+class ServiceProcess:
+    """A child process whose combined output is collected by a reader thread.
+
+    Parameters
+    ----------
+    cmd : sequence of str
+        The command line.
+    name : str
+        Used in failure messages.
+    env : dict, optional
+        Extra environment variables.
+    """
+
+    def __init__(self, cmd: Sequence[str], name: str, env: dict[str, str] | None = None) -> None:
+        self.name = name
+        self.cmd = list(cmd)
+        self.lines: list[str] = []
+        self._queue: queue.Queue[str | None] = queue.Queue()
+        self.proc = subprocess.Popen(
+            self.cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env={**os.environ, **(env or {})},
+            start_new_session=True,
+        )
+        self._reader = threading.Thread(target=self._read, name=f"{name}-output", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+            self._queue.put(line)
+        self._queue.put(None)
+
+    @property
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait_for_line(self, pattern: str, timeout: float) -> re.Match[str]:
+        """Wait until an output line matches ``pattern``; fail with the output so far if not."""
+        regex = re.compile(pattern)
+        for line in self.lines:
+            if m := regex.search(line):
+                return m
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                line = self._queue.get(timeout=left)
+            except queue.Empty:
+                break
+            if line is None:
+                raise AssertionError(f"{self.name} exited ({self.proc.wait()}) before {pattern!r}:\n{self.output}")
+            if m := regex.search(line):
+                return m
+        raise AssertionError(f"{self.name}: no line matching {pattern!r} within {timeout} s:\n{self.output}")
+
+    def wait(self, timeout: float) -> int:
+        """Wait for a normal exit; fail (after killing it) if it takes longer than ``timeout``."""
+        try:
+            rc = self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(f"{self.name} did not finish within {timeout} s:\n{self.output}") from None
+        self._reader.join(timeout=5)
+        return rc
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGTERM, then SIGKILL after ``timeout``; returns the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self._reader.join(timeout=5)
+        return int(self.proc.returncode)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)

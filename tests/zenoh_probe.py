@@ -1,0 +1,112 @@
+"""A raw Zenoh publisher or subscriber process for network tests (no etpo services involved).
+
+    python tests/zenoh_probe.py pub -e ENDPOINT --key K --count N --interval S
+    python tests/zenoh_probe.py sub -e ENDPOINT --key K --count N --timeout S
+
+``pub`` is an AdvancedPublisher with a cache of every sample and miss detection, as the sensor
+uses; it publishes ``N`` 8-byte sequence numbers with reliable, blocking publication (a
+subscriber that joins late gets the first ones from the cache), then keeps the session open for
+``--linger`` seconds so late recoveries are answered. ``sub`` is an AdvancedSubscriber with history and heartbeat
+recovery; it prints ``ready`` once declared, then one JSON line when ``N`` samples arrived or
+``--timeout`` passed: ``{"received": [...], "missed": M}``. Both are clients of one router.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import struct
+import sys
+import threading
+import time
+
+import zenoh
+from zenoh import ext
+
+__all__ = ["main"]
+
+
+def _config(endpoint: str) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def _pub(args: argparse.Namespace) -> int:
+    session = zenoh.open(_config(args.connect))
+    pub = ext.declare_advanced_publisher(
+        session,
+        args.key,
+        cache=ext.CacheConfig(max_samples=args.count),
+        sample_miss_detection=ext.MissDetectionConfig(heartbeat=0.5),
+        publisher_detection=True,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+    try:
+        for i in range(args.count):
+            pub.put(struct.pack("<Q", i))
+            time.sleep(args.interval)
+        print("published", args.count, flush=True)
+        time.sleep(args.linger)
+    finally:
+        pub.undeclare()
+        session.close()
+    return 0
+
+
+def _sub(args: argparse.Namespace) -> int:
+    session = zenoh.open(_config(args.connect))
+    received: list[int] = []
+    missed = [0]
+    lock = threading.Lock()
+    done = threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        (seq,) = struct.unpack("<Q", sample.payload.to_bytes())
+        with lock:
+            received.append(seq)
+            if len(received) >= args.count:
+                done.set()
+
+    def on_miss(miss: ext.Miss) -> None:
+        with lock:
+            missed[0] += miss.nb
+
+    sub = ext.declare_advanced_subscriber(
+        session,
+        args.key,
+        on_sample,
+        history=ext.HistoryConfig(detect_late_publishers=True),
+        recovery=ext.RecoveryConfig(heartbeat=True),
+    )
+    listener = sub.sample_miss_listener(on_miss)
+    try:
+        print("ready", flush=True)
+        done.wait(args.timeout)
+        with lock:
+            print(json.dumps({"received": received, "missed": missed[0]}), flush=True)
+    finally:
+        listener.undeclare()
+        sub.undeclare()
+        session.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("role", choices=("pub", "sub"))
+    p.add_argument("-e", "--connect", required=True)
+    p.add_argument("--key", required=True)
+    p.add_argument("--count", type=int, required=True)
+    p.add_argument("--interval", type=float, default=0.01)
+    p.add_argument("--linger", type=float, default=3.0)
+    p.add_argument("--timeout", type=float, default=30.0)
+    args = p.parse_args(argv)
+    return _pub(args) if args.role == "pub" else _sub(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
