@@ -47,6 +47,7 @@ class AffineFlow:
         self._aug[:n, n:] = np.eye(n)
         self._cache: OrderedDict[float, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._cache_size = cache_size
+        self._modal = _modal_form(self.F, self._expm_blocks)
         self._powers_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
@@ -61,13 +62,20 @@ class AffineFlow:
         if hit is not None:
             self._cache.move_to_end(s)
             return hit
-        n = self.n
-        E = expm(self._aug * s)
-        out = (E[:n, :n].copy(), E[:n, n:].copy())
+        out = self._modal_blocks(s) if self._modal is not None else self._expm_blocks(s)
         self._cache[s] = out
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
         return out
+
+    def _expm_blocks(self, s: float) -> tuple[np.ndarray, np.ndarray]:
+        n = self.n
+        E = expm(self._aug * s)
+        return E[:n, :n].copy(), E[:n, n:].copy()
+
+    def _modal_blocks(self, s: float) -> tuple[np.ndarray, np.ndarray]:
+        lam, V, Vinv = self._modal  # type: ignore[misc]
+        return _modal_eval(lam, V, Vinv, s)
 
     def propagate(self, z: np.ndarray, s: float, g: np.ndarray) -> np.ndarray:
         """``z(s)`` from ``z(0) = z`` under the constant forcing ``g``."""
@@ -122,3 +130,38 @@ class AffineFlow:
             self._powers_cache.pop(next(iter(self._powers_cache)))
         self._powers_cache[h] = (powers, sums)
         return powers, sums
+
+
+def _modal_eval(lam: np.ndarray, V: np.ndarray, Vinv: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
+    ls = lam * s
+    small = np.abs(lam) < 1e-12
+    # (e^{lambda s} - 1) / lambda without cancellation; s itself for a zero eigenvalue.
+    phi = np.where(small, s, np.expm1(ls) / np.where(small, 1.0, lam))
+    Phi = (V * np.exp(ls)) @ Vinv
+    Gamma = (V * phi) @ Vinv
+    return Phi.real.copy(), Gamma.real.copy()
+
+
+def _modal_form(F: np.ndarray, reference) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Eigen-decomposition of ``F`` if it reproduces the matrix exponential to 1e-12, else None.
+
+    A per-sample matrix exponential costs tens of microseconds; the modal form turns an
+    arbitrary step into two small products, which is what lets one observer process keep up
+    with many plants. Defective or ill-conditioned ``F`` falls back to ``expm``, and so does any
+    ``F`` for which the check below fails, so exactness never depends on the shortcut.
+    """
+    n = F.shape[0]
+    if n > 64 or not np.all(np.isfinite(F)):
+        return None
+    lam, V = np.linalg.eig(F)
+    if np.linalg.cond(V) > 1e6:
+        return None
+    Vinv = np.linalg.inv(V)
+    rate = max(float(np.max(np.abs(lam))), 1e-9)
+    for s in (0.01 / rate, 1.0 / rate, 5.0 / rate):
+        Phi, Gamma = _modal_eval(lam, V, Vinv, s)
+        Phi_ref, Gamma_ref = reference(s)
+        scale = 1.0 + np.abs(Phi_ref).max() + np.abs(Gamma_ref).max()
+        if max(np.abs(Phi - Phi_ref).max(), np.abs(Gamma - Gamma_ref).max()) > 1e-12 * scale:
+            return None
+    return lam, V, Vinv
