@@ -21,9 +21,9 @@ RUN apt-get update \
 WORKDIR /opt/etpo
 # .dockerignore keeps out generated keys, virtual environments, caches and run outputs.
 COPY . .
-RUN pip install . \
-    # The real rerun binary (the `rerun` script is a Python wrapper that does not forward signals).
-    && ln -s "$(python -c 'import pathlib, rerun_cli; print(pathlib.Path(rerun_cli.__file__).with_name("rerun"))')" \
+RUN pip install .
+# The real rerun binary (the `rerun` script is a Python wrapper that does not forward signals).
+RUN ln -s "$(python -c 'import pathlib, rerun_cli; print(pathlib.Path(rerun_cli.__file__).with_name("rerun"))')" \
         /usr/local/bin/rerun-viewer \
     && useradd --uid 10001 --user-group --no-create-home --home-dir /nonexistent etpo
 

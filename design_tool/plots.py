@@ -8,6 +8,7 @@ through the Agg canvas.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -130,18 +131,19 @@ def bound_figure(
     alphas: np.ndarray,
     bounds: np.ndarray,
     *,
-    marked: Sequence[tuple[float, float, str]] = (),
+    series: Sequence[tuple[str, Sequence[float], Sequence[float], str]] = (),
     title: str = "Minimum positive bound on the inter-event time",
 ) -> Figure:
-    """Theorem 2's ``F(alpha)`` against ``alpha``, with optional marked points ``(alpha, value, label)``."""
+    """Theorem 2's ``F(alpha)`` against ``alpha``, plus point series ``(label, alphas, values, marker)``."""
     fig = Figure(figsize=(6.0, 3.6))
     ax = fig.subplots()
     ax.plot(alphas, bounds, color="tab:orange", lw=1.5, label=r"$F(\alpha) = \alpha / ((\alpha + 1)\,\|A\|_2)$")
-    for a, v, label in marked:
-        ax.plot([a], [v], "o", ms=5, label=label)
+    for label, xs, ys, marker in series:
+        ax.plot(xs, ys, marker, ms=6, ls="none", label=label)
     ax.set_xlabel(r"$\alpha$")
-    ax.set_ylabel("IET bound [s]")
+    ax.set_ylabel("inter-event time [s]")
     ax.set_title(title, fontsize=9)
+    ax.set_ylim(bottom=0)
     ax.grid(True, lw=0.3)
     ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
@@ -164,5 +166,5 @@ def packets_figure(labels: Sequence[str], counts: Sequence[int], *, title: str) 
 
 
 def _tex(result: SimulationResult, i: int) -> str:
-    name = result.design.system.state_names[i]
-    return name if not name[-1:].isdigit() else f"{name.rstrip('0123456789')}_{{{name[len(name.rstrip('0123456789')):]}}}"
+    """``H1`` -> ``H_{1}`` for mathtext labels."""
+    return re.sub(r"^(.*?)(\d+)$", r"\1_{\2}", result.design.system.state_names[i])

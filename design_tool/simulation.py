@@ -333,10 +333,8 @@ def simulate(
         est = observer.estimate()
         ev_up[k], ev_lo[k], ev_x[k] = est.upper, est.lower, source.state_at(ev.t)
         j0 = int(np.ceil(ev.t / step - 1e-9))
-        if k + 1 < len(events):
-            j1 = int(np.ceil(events[k + 1].t / step - 1e-9)) - 1  # grid points before the next event
-        else:
-            j1 = N - 1
+        # Grid points from this event up to (not including) the next one belong to this interval.
+        j1 = int(np.ceil(events[k + 1].t / step - 1e-9)) - 1 if k + 1 < len(events) else N - 1
         j1 = min(j1, N - 1)
         if j1 < j0:
             continue
@@ -348,7 +346,7 @@ def simulate(
             for j in range(j0 + m, j1 + 1):
                 e = observer.estimate(j * step)
                 U[j], Lo[j] = e.upper, e.lower
-    end = observer.estimate(T)
+    end = observer.estimate(max(T, observer.t))  # the last grid point may exceed T by round-off
     x_end = source.final_state
 
     mid = 0.5 * (U + Lo)
@@ -398,4 +396,3 @@ def simulate(
         xlow0=tuple(float(v) for v in scenario.xlow0),
     )
     return SimulationResult(design, settings, events, ts, X, Y, U, Lo, mid, metrics)
-

@@ -102,17 +102,21 @@ class RerunProcess:
     popen: subprocess.Popen[bytes]
     grpc_url: str
     web_url: str | None = None
+    save: Path | None = None
 
     @property
     def pid(self) -> int:
         return self.popen.pid
 
-    def stop(self, timeout: float = 5.0) -> int | None:
+    def stop(self, timeout: float = 5.0, settle: float = 0.3) -> int | None:
         """SIGTERM, then SIGKILL after ``timeout`` seconds; returns the exit code.
 
-        A ``--save`` server writes each message as it arrives, so the file is complete up to
-        the last message received; it has no footer (readers fall back to a full scan).
+        A ``--save`` server writes messages as they arrive: it is stopped once its file has not
+        grown for ``settle`` seconds (at most ``timeout``), so what the clients flushed is in it.
+        The file has no footer (readers fall back to a full scan).
         """
+        if self.save is not None and self.popen.poll() is None:
+            _wait_until_stable(self.save, settle, timeout)
         if self.popen.poll() is None:
             self.popen.terminate()
             try:
@@ -121,6 +125,18 @@ class RerunProcess:
                 self.popen.kill()
                 self.popen.wait(timeout=timeout)
         return self.popen.returncode
+
+
+def _wait_until_stable(path: Path, settle: float, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    size, since = -1, time.monotonic()
+    while time.monotonic() < deadline:
+        now_size = path.stat().st_size if path.exists() else -1
+        if now_size != size:
+            size, since = now_size, time.monotonic()
+        elif time.monotonic() - since >= settle:
+            return
+        time.sleep(0.05)
 
 
 def _start(args: list[str], *, host: str, port: int, detach: bool, timeout: float) -> subprocess.Popen[bytes]:
@@ -159,7 +175,8 @@ def start_grpc_server(
     if save is not None:
         args += ["--save", str(save)]
     host = _reachable_host(bind)
-    return RerunProcess(_start(args, host=host, port=port, detach=detach, timeout=timeout), grpc_url(host, port))
+    popen = _start(args, host=host, port=port, detach=detach, timeout=timeout)
+    return RerunProcess(popen, grpc_url(host, port), save=None if save is None else Path(save))
 
 
 def start_web_viewer(

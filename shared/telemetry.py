@@ -32,6 +32,7 @@ full, the viewer cannot be reached, or a flush fails, data is dropped and one li
 from __future__ import annotations
 
 import argparse
+import atexit
 import ipaddress
 import os
 import queue
@@ -248,21 +249,41 @@ def recording_id_for(run_id: str) -> str:
 
 
 def _import_rerun() -> Any:
-    """Import rerun with its connection-error logging muted (the filter is read at import)."""
-    if "rerun_bindings" in sys.modules:
-        import rerun
+    """Import rerun with its connection-error logging muted and its exit hook time-bounded.
 
-        return rerun
+    Rerun's log filter is read at import. Its ``atexit`` hook flushes every sink without a time
+    limit, which never returns when a gRPC peer accepts the connection and then stops reading;
+    it is replaced by the same hook run for at most :data:`_EXIT_FLUSH_S` seconds (one second
+    once some telemetry is degraded: its data is lost anyway).
+    """
+    first = "rerun_bindings" not in sys.modules
     previous = os.environ.get("RUST_LOG")
-    if previous is None:
+    if first and previous is None:
         os.environ["RUST_LOG"] = _RERUN_LOG_FILTER
     try:
         import rerun
     finally:
-        if previous is None:
+        if first and previous is None:
             # Zenoh and others read RUST_LOG later; only Rerun's filter should change.
             os.environ.pop("RUST_LOG", None)
+    global _exit_hook_installed
+    if not _exit_hook_installed:
+        rerun.unregister_shutdown()
+        atexit.register(_bounded_rerun_shutdown, rerun.rerun_shutdown)
+        _exit_hook_installed = True
     return rerun
+
+
+_EXIT_FLUSH_S = 5.0
+_DEGRADED_WAIT_S = 1.0
+_exit_hook_installed = False
+_any_degraded = threading.Event()
+
+
+def _bounded_rerun_shutdown(shutdown: Any) -> None:
+    worker = threading.Thread(target=shutdown, name="rerun-shutdown", daemon=True)
+    worker.start()
+    worker.join(_DEGRADED_WAIT_S if _any_degraded.is_set() else _EXIT_FLUSH_S)
 
 
 def _times(t: Any) -> np.ndarray:
@@ -431,6 +452,7 @@ class Telemetry:
             if self._degraded_reason is not None:
                 return
             self._degraded_reason = reason
+        _any_degraded.set()
         print(
             f"telemetry degraded: {reason} (the {self.role} keeps running; telemetry data is dropped)",
             file=sys.stderr,
@@ -490,7 +512,12 @@ class Telemetry:
             return
         self._closed = True
         self._closing.set()
-        self._thread.join(timeout)
+        deadline = time.monotonic() + timeout
+        while self._thread.is_alive() and time.monotonic() < deadline:
+            self._thread.join(0.05)
+            if self.degraded:
+                # The data is lost anyway: do not keep the caller waiting long for a dead peer.
+                deadline = min(deadline, time.monotonic() + _DEGRADED_WAIT_S)
         if self._thread.is_alive():
             self._degrade(f"could not finish sending within {timeout:g} s; the recording may miss its end")
 

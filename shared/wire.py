@@ -12,7 +12,7 @@ Three messages:
 
 - :func:`encode_sensor_status` -- the sensor's session start and end (``etpo/<id>/sensor/status``)::
 
-      [version, design_id, session, state, last_seq, t, horizon, speed, wall0]
+      [version, design_id, session, state, last_seq, t, horizon, speed, wall0, certified]
 
 - :func:`encode_estimate` -- the observer's estimate (``etpo/<id>/estimate``)::
 
@@ -101,7 +101,8 @@ class SensorState(enum.IntEnum):
     """State carried by a sensor status message."""
 
     START = 0  #: a sensor session began; samples with this session id follow
-    END = 1  #: the session reached its horizon; ``last_seq`` was the final sample
+    END = 1  #: the session reached its horizon ``t``; ``last_seq`` was the final sample
+    STOP = 2  #: the session was stopped (SIGINT/SIGTERM) at plant time ``t``; ``last_seq`` was the final sample
 
 
 class EstimateStatus(enum.IntEnum):
@@ -145,6 +146,10 @@ class SensorStatus:
         Plant seconds per wall second, ``0`` for as fast as possible.
     wall0 : float
         Wall-clock time (Unix seconds) at which plant time 0 began; meaningful only if ``speed > 0``.
+    certified : bool
+        The sensor's settings keep the band the observer assumes (event policy, positive rule,
+        exact monitor, noiseless linear plant, valid gain, ``xlow0 <= x0 <= xhat0``), so a
+        complete stream guarantees ``lower <= x <= upper``.
     """
 
     session: int
@@ -154,6 +159,7 @@ class SensorStatus:
     horizon: float
     speed: float
     wall0: float
+    certified: bool
 
 
 @dataclass(frozen=True)
@@ -217,6 +223,7 @@ def encode_sensor_status(design_id: str, status: SensorStatus) -> bytes:
             float(status.horizon),
             float(status.speed),
             float(status.wall0),
+            bool(status.certified),
         ]
     )
 
@@ -334,7 +341,7 @@ def decode_sample(data: bytes | bytearray | memoryview, *, design_id: str, n_out
 
 def decode_sensor_status(data: bytes | bytearray | memoryview, *, design_id: str | None = None) -> SensorStatus:
     """Decode and validate a sensor status message (``design_id=None`` accepts any design)."""
-    f = _unpack(data, _OVERHEAD, 9, "sensor status")
+    f = _unpack(data, _OVERHEAD, 10, "sensor status")
     _check_design(f[1], _expected_id(design_id))
     session = _int_field(f[2], "session", 0, _SESSION_MAX)
     state = _int_field(f[3], "state", 0, max(SensorState))
@@ -342,8 +349,10 @@ def decode_sensor_status(data: bytes | bytearray | memoryview, *, design_id: str
     t, horizon, speed, wall0 = (
         _float_field(f[i], name) for i, name in ((5, "t"), (6, "horizon"), (7, "speed"), (8, "wall0"))
     )
+    if not isinstance(f[9], bool):
+        raise WireError(SHAPE, f"certified must be a boolean, got {f[9]!r}")
     _finite_nonneg([t, horizon, speed, wall0], "sensor status times")
-    return SensorStatus(session, SensorState(state), last_seq, t, horizon, speed, wall0)
+    return SensorStatus(session, SensorState(state), last_seq, t, horizon, speed, wall0, f[9])
 
 
 def decode_estimate(

@@ -92,8 +92,18 @@ def design_of(
 
 
 @st.composite
-def positive_designs(draw, *, rule: str = "positive", with_input: bool = False):
-    """Random Metzler Hurwitz plant, ``C >= 0``, ``x0 >= 0``, certified gain, law parameters."""
+def positive_designs(
+    draw,
+    *,
+    rule: str = "positive",
+    with_input: bool = False,
+    gains: tuple[float, ...] = (0.0, 0.3, 0.9),
+    betas: tuple[float, ...] = (1.1, 1.5, 3.0),
+):
+    """Random Metzler Hurwitz plant, ``C >= 0``, ``x0 >= 0``, certified gain, law parameters.
+
+    ``gains`` are the fractions of the largest Metzler-preserving gain to draw from (0 is ``L = 0``).
+    """
     seed = draw(st.integers(0, 2**32 - 1))
     rng = np.random.default_rng(seed)
     n = draw(st.integers(1, 4))
@@ -106,10 +116,10 @@ def positive_designs(draw, *, rule: str = "positive", with_input: bool = False):
     x0 = rng.uniform(0.0, 2.0, n) * (rng.uniform(size=n) < 0.85)
     if not (C @ x0).all():
         x0 = x0 + 0.1  # keep every output positive at t0 (an output at 0 is the Zeno case, tested apart)
-    frac = draw(st.sampled_from([0.0, 0.3, 0.9]))
+    frac = draw(st.sampled_from(gains))
     L = simple_certified_gain(A, C, frac)
     alpha = draw(st.sampled_from([0.1, 0.3, 0.5, 1.0, 2.0]))
-    beta = draw(st.sampled_from([1.1, 1.5, 3.0]))
+    beta = draw(st.sampled_from(betas))
     B, inputs = None, None
     if with_input:
         B = rng.uniform(0.0, 1.0, (n, 1))

@@ -4,6 +4,8 @@ without the guards."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy.linalg import expm
@@ -71,7 +73,7 @@ class _BruteForce:
         cuts = [0.0, *self.inputs.switch_times(0.0, self.T), self.T]
         self.starts = []
         x = design.scenario.x0.astype(float)
-        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        for a, b in itertools.pairwise(cuts):
             self.starts.append((a, x))
             x = self._from(a, x, b)
         self.cuts = cuts
@@ -145,7 +147,9 @@ def _random_design(seed: int, rule: str) -> Design:
     return design_of(A, C, np.zeros((n, r)), x0, B=B, inputs=inputs, alpha=0.2, beta=1.3, rule=rule, horizon=4.0)
 
 
-@pytest.mark.parametrize(("seed", "rule"), [(0, "positive"), (7, "positive"), (10, "positive"), (3, "paper"), (14, "paper")])
+@pytest.mark.parametrize(
+    ("seed", "rule"), [(0, "positive"), (7, "positive"), (10, "positive"), (3, "paper"), (14, "paper")]
+)
 def test_exact_event_times_match_a_dense_scan(seed: int, rule: str) -> None:
     design = _random_design(seed, rule)
     got = _exact_events(design)

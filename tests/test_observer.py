@@ -3,16 +3,18 @@ defining equations, with known piecewise-constant inputs and held samples."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
+from sim_helpers import random_metzler_hurwitz
 
 from shared.design_file import Design, EventLawConfig
 from shared.event_law import drive_values
 from shared.model import PositiveSystem
 from shared.observer import BracketObserver
 from shared.plant_file import InputSchedule, Scenario
-from sim_helpers import random_metzler_hurwitz
 
 
 def _random_case(seed: int):
@@ -27,7 +29,9 @@ def _random_case(seed: int):
     times = np.array([0.0, 0.7, 1.9, 3.1])
     inputs = InputSchedule(times, rng.uniform(0, 2, (4, m))) if m else InputSchedule.constant([], 0)
     scen = Scenario(np.ones(n), rng.uniform(1, 3, n), rng.uniform(0, 0.5, n), 5.0, inputs)
-    law = EventLawConfig(float(rng.uniform(0.1, 2)), float(rng.uniform(1.1, 3)), abs_threshold=float(rng.uniform(0, 0.1)))
+    law = EventLawConfig(
+        float(rng.uniform(0.1, 2)), float(rng.uniform(1.1, 3)), abs_threshold=float(rng.uniform(0, 0.1))
+    )
     # Propagation does not need a certified gain: any L tests the arithmetic.
     design = Design(sysm, scen, law, L=rng.uniform(0, 1.5, (n, r)))
     # Sample times deliberately straddle the input switches (0.7, 1.9, 3.1).
@@ -60,7 +64,7 @@ def _reference(design: Design, samples, t_query: np.ndarray) -> tuple[np.ndarray
     cuts = sorted({0.0, *[t for t, _ in samples], *design.scenario.input.times.tolist(), float(t_query.max())})
     z = np.concatenate([design.scenario.xhat0, design.scenario.xlow0])
     out = np.empty((len(t_query), 2 * sysm.n))
-    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+    for a, b in itertools.pairwise(cuts):
         sel = (t_query >= a) & (t_query <= b)
         sol = solve_ivp(rhs, (a, b), z, method="DOP853", rtol=1e-13, atol=1e-15, dense_output=True)
         assert sol.success, sol.message

@@ -353,3 +353,41 @@ def test_acl_lets_only_the_sensor_publish_samples_and_only_the_observer_estimate
             entity.undeclare()
         for session in (sensor, observer, watcher):
             session.close()
+
+
+def test_peer_to_peer_over_mutual_tls_without_a_router(pki: dict[str, Path]) -> None:
+    """The sensor listens as a peer, the observer connects to it: both prove their identity."""
+    port = free_port()
+    zdir = pki["ca"] / "zenoh"
+    listener = client_config(zdir / "sensor.json5", "tls/127.0.0.1:1", mode="peer", **overrides(connect__endpoints=[]))
+    # What `etpo sensor --cfg sensor.json5 -m peer -l tls/127.0.0.1:PORT` does.
+    listener.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+    sensor = zenoh.open(listener)
+    try:
+        endpoint = f"tls/127.0.0.1:{port}"
+        # A peer whose certificate is from another CA is refused by the sensor.
+        assert_refused(
+            client_config(
+                pki["other"] / "zenoh" / "observer.json5",
+                endpoint,
+                mode="peer",
+                **overrides(
+                    transport__link__tls__root_ca_certificate=str(pki["ca"] / "ca.pem"),
+                    connect__exit_on_failure={"peer": True},
+                ),
+            )
+        )
+        observer = zenoh.open(client_config(zdir / "observer.json5", endpoint, mode="peer"))
+        try:
+            got = Collector()
+            subscriber = observer.declare_subscriber(PLANT.samples, got)
+            deadline = time.monotonic() + 5
+            while not got.items and time.monotonic() < deadline:
+                sensor.put(PLANT.samples, b"peer sample")
+                time.sleep(0.1)
+            subscriber.undeclare()
+            assert b"peer sample" in got.payloads()
+        finally:
+            observer.close()
+    finally:
+        sensor.close()

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, find, given, settings
+from hypothesis import HealthCheck, Phase, find, given, settings
 from sim_helpers import PAPER_L2, example1, positive_designs, three_tank
 
 from design_tool.simulation import simulate, zeno_bound
@@ -84,7 +84,10 @@ def test_literal_law_loses_the_bracket_on_some_random_plant() -> None:
         tight = design.with_scenario(design.scenario.with_overrides(xhat0=design.scenario.x0))
         return simulate(tight, grid=tight.scenario.horizon / 400).metrics.min_upper_margin < -1e-6
 
-    found = find(positive_designs(rule="paper"), broken, settings=settings(max_examples=200, deadline=None))
+    # Generation only: the first counterexample is enough, shrinking it would cost minutes.
+    search = settings(max_examples=100, deadline=None, phases=[Phase.generate], database=None, derandomize=True)
+    # L = 0 cannot fail (no output injection), so search among non-zero gains and small beta.
+    found = find(positive_designs(rule="paper", gains=(0.5, 0.9), betas=(1.1, 1.5)), broken, settings=search)
     assert broken(found)
 
 
@@ -170,3 +173,13 @@ def test_event_storm_is_stopped() -> None:
 def test_bad_input_is_an_input_error(kwargs: dict, message: str) -> None:
     with pytest.raises(InputError, match=message):
         simulate(example1(0.3), **kwargs)
+
+
+def test_event_in_the_last_grid_interval_with_a_rounded_up_grid() -> None:
+    """Regression: 400 * (T / 400) > T by one ulp and the 6th event falls after the last grid point
+    but one; the observer must not be advanced past T and then asked for T."""
+    T = 3.8030232696162427
+    assert 400 * (T / 400) > T
+    r = simulate(example1(0.3), horizon=T, grid=T / 400)
+    assert r.metrics.events == 6 and r.metrics.event_times[-1] > 399 * (T / 400)
+    assert r.metrics.bracket_held

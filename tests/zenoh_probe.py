@@ -8,7 +8,9 @@ uses; it publishes ``N`` 8-byte sequence numbers with reliable, blocking publica
 subscriber that joins late gets the first ones from the cache), then keeps the session open for
 ``--linger`` seconds so late recoveries are answered. ``sub`` is an AdvancedSubscriber with history and heartbeat
 recovery; it prints ``ready`` once declared, then one JSON line when ``N`` samples arrived or
-``--timeout`` passed: ``{"received": [...], "missed": M}``. Both are clients of one router.
+``--timeout`` passed: ``{"received": [...], "missed": M, "token": ["alive", "gone", ...]}``
+(the publisher's liveliness token as seen by the subscriber, with ``--token KEY`` on both).
+Both are clients of one router.
 """
 
 from __future__ import annotations
@@ -26,16 +28,19 @@ from zenoh import ext
 __all__ = ["main"]
 
 
-def _config(endpoint: str) -> zenoh.Config:
+def _config(endpoint: str, lease_ms: int | None = None) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if lease_ms is not None:
+        # The router drops this session when nothing arrives for lease_ms (default 10 s).
+        conf.insert_json5("transport/link/tx/lease", str(lease_ms))
     return conf
 
 
 def _pub(args: argparse.Namespace) -> int:
-    session = zenoh.open(_config(args.connect))
+    session = zenoh.open(_config(args.connect, args.lease_ms))
     pub = ext.declare_advanced_publisher(
         session,
         args.key,
@@ -45,6 +50,7 @@ def _pub(args: argparse.Namespace) -> int:
         congestion_control=zenoh.CongestionControl.BLOCK,
         reliability=zenoh.Reliability.RELIABLE,
     )
+    token = session.liveliness().declare_token(args.token) if args.token else None
     try:
         for i in range(args.count):
             pub.put(struct.pack("<Q", i))
@@ -52,6 +58,8 @@ def _pub(args: argparse.Namespace) -> int:
         print("published", args.count, flush=True)
         time.sleep(args.linger)
     finally:
+        if token is not None:
+            token.undeclare()
         pub.undeclare()
         session.close()
     return 0
@@ -83,12 +91,21 @@ def _sub(args: argparse.Namespace) -> int:
         recovery=ext.RecoveryConfig(heartbeat=True),
     )
     listener = sub.sample_miss_listener(on_miss)
+    token_events: list[str] = []
+
+    def on_token(sample: zenoh.Sample) -> None:
+        with lock:
+            token_events.append("alive" if sample.kind == zenoh.SampleKind.PUT else "gone")
+
+    watch = session.liveliness().declare_subscriber(args.token, on_token, history=True) if args.token else None
     try:
         print("ready", flush=True)
         done.wait(args.timeout)
         with lock:
-            print(json.dumps({"received": received, "missed": missed[0]}), flush=True)
+            print(json.dumps({"received": received, "missed": missed[0], "token": token_events}), flush=True)
     finally:
+        if watch is not None:
+            watch.undeclare()
         listener.undeclare()
         sub.undeclare()
         session.close()
@@ -104,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--interval", type=float, default=0.01)
     p.add_argument("--linger", type=float, default=3.0)
     p.add_argument("--timeout", type=float, default=30.0)
+    p.add_argument("--lease-ms", type=int, default=None)
+    p.add_argument("--token", default=None, help="pub: hold this liveliness token; sub: report its changes")
     args = p.parse_args(argv)
     return _pub(args) if args.role == "pub" else _sub(args)
 

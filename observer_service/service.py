@@ -1,0 +1,228 @@
+"""The observer service: subscribe to samples, keep a bracket observer per plant, publish estimates.
+
+Zenoh callbacks only copy the payload and enqueue it (with its arrival time); the main loop
+does all the work, so a slow computation never stalls the network. Subscriptions:
+
+- samples: ``zenoh.ext`` AdvancedSubscriber with history (``detect_late_publishers``: an
+  observer that starts or restarts late receives the sensor's cache) and recovery (heartbeats:
+  a lost sample is fetched from the cache);
+- sensor status: AdvancedSubscriber with history, so a late observer learns the session's
+  START or END;
+- liveliness of the sensors (``history=True``: tokens already alive are reported).
+
+Each plant id gets its own :class:`~observer_service.state.PlantState` on first contact, so one
+process serves one plant (``--plant-id``) or every plant matching a pattern (``--plants``).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections import Counter
+from typing import Any
+
+import zenoh
+from zenoh import ext
+
+from observer_service.state import PlantState
+from observer_service.validation import KEY, RejectLog
+from shared.design_file import Design
+from shared.keys import PlantKeys, plant_id_from_key
+from shared.shutdown import StopFlag
+from shared.telemetry import NullTelemetry, Telemetry
+from shared.wire import EstimateMessage, encode_estimate
+
+__all__ = ["ObserverService"]
+
+log = logging.getLogger("etpo.observer")
+
+_SAMPLE, _STATUS, _ALIVE, _MISS = range(4)
+#: Longest the main loop sleeps without looking at timers (gap timeouts, real-time grid).
+_TICK = 0.02
+#: Items handled between two ticks, so a flood cannot starve the timers.
+_BATCH = 1000
+
+
+class ObserverService:
+    """Observe every plant that ``keys`` selects.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        Open session; the caller closes it after :meth:`run`.
+    design : Design
+        Design of the plants (every plant followed by one process shares it).
+    keys : PlantKeys
+        One plant (``PlantKeys.for_plant``) or a pattern (``PlantKeys.for_pattern``).
+    publish_rate : float
+        Grid estimates per plant second (0: only on samples and status changes).
+    gap_timeout : float
+        Wall seconds before missing samples are declared lost.
+    telemetry : Telemetry or NullTelemetry
+        A dashboard shows one plant: pass NullTelemetry when ``keys`` is a pattern.
+    stop : StopFlag
+    until_end : bool
+        Return once every plant seen has ended its session (or its sensor vanished).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        design: Design,
+        keys: PlantKeys,
+        *,
+        publish_rate: float,
+        gap_timeout: float,
+        telemetry: Telemetry | NullTelemetry,
+        stop: StopFlag,
+        until_end: bool = False,
+    ) -> None:
+        self.session = session
+        self.design = design
+        self.keys = keys
+        self.publish_rate = publish_rate
+        self.gap_timeout = gap_timeout
+        self.telemetry = telemetry
+        self.stop = stop
+        self.until_end = until_end
+        self.plants: dict[str, PlantState] = {}
+        self.unrouted: Counter[str] = Counter()
+        self.zenoh_misses = 0
+        self._queue: queue.SimpleQueue[tuple[int, str, Any, float]] = queue.SimpleQueue()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._rejects = RejectLog(log)
+        self._started = 0.0
+
+    # -- callbacks (Zenoh threads): copy and enqueue, nothing else ---------------------------
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._queue.put((_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time()))
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        self._queue.put((_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time()))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        self._queue.put((_ALIVE, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time()))
+
+    def _on_miss(self, miss: ext.Miss) -> None:
+        self._queue.put((_MISS, "", miss.nb, time.time()))
+
+    # -- main loop --------------------------------------------------------------------------
+    def _plant(self, key: str, create: bool = True) -> PlantState | None:
+        pid = plant_id_from_key(key)
+        if pid is None:
+            return None
+        state = self.plants.get(pid)
+        if state is None and create:
+            state = PlantState(pid, self.design, publish_rate=self.publish_rate, gap_timeout=self.gap_timeout)
+            self.plants[pid] = state
+            log.info("now following plant %s", pid)
+        return state
+
+    def _handle(self, item: tuple[int, str, Any, float]) -> None:
+        kind, key, data, now = item
+        if kind == _MISS:
+            self.zenoh_misses += int(data)
+            log.warning("zenoh reports %d missed sample(s); waiting for recovery from the sensor's cache", data)
+            return
+        state = self._plant(key)
+        if state is None:
+            self.unrouted[KEY] += 1
+            self._rejects.note(KEY, key, "the key names no valid plant id")
+            return
+        if kind == _SAMPLE:
+            verdict, out = state.on_sample(data, now)
+            if verdict.reason is not None:
+                self._rejects.note(verdict.reason, key, verdict.detail)
+            for ev in verdict.released:
+                accepted = state.counts["accepted"]
+                self.telemetry.received(ev, accepted, sum(state.counts.values()) - accepted)
+        elif kind == _STATUS:
+            out = state.on_status(data, now)
+        else:
+            out = state.on_alive(bool(data))
+            log.info("sensor of %s %s", state.plant_id, "is alive" if data else "disappeared")
+        self._publish(state, out)
+
+    def _publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
+        if not messages:
+            return
+        pub = self._publishers.get(state.plant_id)
+        if pub is None:
+            # DROP: an estimate is superseded by the next one; a slow consumer must not stall the observer.
+            pub = self.session.declare_publisher(
+                PlantKeys.for_plant(state.plant_id).estimate,
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._publishers[state.plant_id] = pub
+        for m in messages:
+            pub.put(encode_estimate(state.design_id, m))
+            self.telemetry.estimate(m.t, m.upper, m.lower, m.midpoint)
+            self.telemetry.status(m.t, m.status.label)
+
+    def _done(self) -> bool:
+        return bool(self.plants) and all(p.finalized or p.alive is False for p in self.plants.values())
+
+    def run(self) -> dict[str, Any]:
+        """Serve until stopped (or, with ``until_end``, until every plant's session is over)."""
+        k = self.keys
+        self._started = time.monotonic()
+        history = ext.HistoryConfig(detect_late_publishers=True)
+        samples = ext.declare_advanced_subscriber(
+            self.session, k.samples, self._on_sample, history=history, recovery=ext.RecoveryConfig(heartbeat=True)
+        )
+        misses = samples.sample_miss_listener(self._on_miss)
+        status = ext.declare_advanced_subscriber(
+            self.session, k.status, self._on_status, history=ext.HistoryConfig(detect_late_publishers=True)
+        )
+        alive = self.session.liveliness().declare_subscriber(k.alive, self._on_alive, history=True)
+        log.info(
+            "following %s (design %s), estimates on %s, %g grid estimates per plant second",
+            k.samples,
+            self.design.design_id,
+            k.estimate,
+            self.publish_rate,
+        )
+        try:
+            while not self.stop.is_set():
+                try:
+                    item = self._queue.get(timeout=_TICK)
+                except queue.Empty:
+                    item = None
+                handled = 0
+                while item is not None and handled < _BATCH:
+                    self._handle(item)
+                    handled += 1
+                    try:
+                        item = self._queue.get_nowait()
+                    except queue.Empty:
+                        item = None
+                if item is not None:
+                    self._handle(item)
+                now = time.time()
+                for state in self.plants.values():
+                    self._publish(state, state.tick(now))
+                if self.until_end and self._done():
+                    break
+        finally:
+            # Advanced subscribers before the session (closing with them declared can hang).
+            misses.undeclare()
+            samples.undeclare()
+            status.undeclare()
+            alive.undeclare()
+            for pub in self._publishers.values():
+                pub.undeclare()
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        """Everything the observer saw, per plant (written as JSON by ``--summary``)."""
+        return {
+            "role": "observer",
+            "design_id": self.design.design_id,
+            "following": self.keys.samples,
+            "plants": {pid: st.summary() for pid, st in sorted(self.plants.items())},
+            "unrouted": dict(self.unrouted),
+            "zenoh_misses": self.zenoh_misses,
+            "wall_seconds": time.monotonic() - self._started,
+        }

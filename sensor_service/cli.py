@@ -1,0 +1,113 @@
+"""``etpo sensor DESIGN.toml``: the sensor service's command line (also ``python -m sensor_service``)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from sensor_service.service import SensorRun
+from shared.design_file import load_design
+from shared.errors import InputError
+from shared.keys import validate_plant_id
+from shared.sensor_core import MONITORS, POLICIES, SampleSource
+from shared.service_cli import (
+    PLANT_ID_HELP,
+    add_service_arguments,
+    check_summary_path,
+    default_plant_id,
+    resolve_run_id,
+    setup_logging,
+    write_summary,
+)
+from shared.shutdown import StopFlag
+from shared.telemetry import telemetry_from_args
+from shared.zenoh_session import config_from_args, open_session
+
+__all__ = ["DESCRIPTION", "add_arguments", "run"]
+
+DESCRIPTION = (
+    "Run the plant of DESIGN.toml and its event law, and publish each transmission over Zenoh "
+    "(reliable, cached for late observers) on etpo/<plant-id>/y."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_service_arguments(p)
+    p.add_argument("--plant-id", metavar="ID", help=PLANT_ID_HELP)
+    g = p.add_argument_group("sensor")
+    g.add_argument("--policy", choices=POLICIES, default="event", help="when to transmit (default: event)")
+    g.add_argument(
+        "--period", type=float, default=1.0, metavar="P", help="period of --policy periodic and of the baseline [s]"
+    )
+    g.add_argument("--deadband", type=float, default=0.0, metavar="D", help="threshold of --policy deadband")
+    g.add_argument("--monitor", choices=MONITORS, default="exact", help="exact event times or checks every --h s")
+    g.add_argument("--h", type=float, default=1e-3, metavar="H", help="check interval of --monitor sampled [s]")
+    g.add_argument("--plant", choices=("linear", "nonlinear"), default="linear", help="plant simulator")
+    g.add_argument(
+        "--speed", type=float, default=1.0, metavar="S", help="plant seconds per wall second; 0 = as fast as possible"
+    )
+    g.add_argument("--horizon", type=float, metavar="T", help="plant seconds to run (default: the design's scenario)")
+    g.add_argument("--x0", metavar="X", help="true initial state, comma-separated (default: the scenario's)")
+    g.add_argument(
+        "--linger",
+        type=float,
+        default=1.0,
+        metavar="SEC",
+        help="wall seconds to keep serving the cache after the end (default 1)",
+    )
+    g.add_argument(
+        "--cache", type=int, default=10_000, metavar="N", help="samples kept for late observers (default 10000)"
+    )
+
+
+def _non_negative(value: float, flag: str) -> float:
+    if not math.isfinite(value) or value < 0:
+        raise InputError(f"{flag} must be a finite number >= 0, got {value}")
+    return value
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging("sensor")
+    speed = _non_negative(args.speed, "--speed")
+    linger = _non_negative(args.linger, "--linger")
+    if args.cache < 1:
+        raise InputError(f"--cache must be at least 1, got {args.cache}")
+    summary_path = check_summary_path(args.summary)
+    design = load_design(args.design)
+    plant_id = validate_plant_id(args.plant_id) if args.plant_id else default_plant_id(design.system.name)
+    design = design.with_scenario(design.scenario.with_overrides(x0=args.x0, horizon=args.horizon))
+    source = SampleSource(
+        design,
+        policy=args.policy,
+        period=args.period,
+        deadband=args.deadband,
+        monitor=args.monitor,
+        h=args.h,
+        plant=args.plant,
+    )
+    run_id = resolve_run_id(args.run_id)
+    conf = config_from_args(args)
+    with StopFlag() as stop, telemetry_from_args(args, role="sensor", run_id=run_id, design=design) as telemetry:
+        session = open_session(conf, "sensor's Zenoh session")
+        try:
+            sensor = SensorRun(
+                session,
+                design,
+                plant_id=plant_id,
+                source=source,
+                speed=speed,
+                period=args.period,
+                linger=linger,
+                cache=args.cache,
+                telemetry=telemetry,
+                stop=stop,
+                plant=args.plant,
+            )
+            summary = sensor.run()
+        finally:
+            session.close()
+    data = summary.to_dict()
+    data["run_id"] = run_id
+    write_summary(summary_path, data)
+    print(summary.report(), flush=True)
+    return 0

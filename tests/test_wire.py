@@ -1,0 +1,194 @@
+"""The wire format: exact round trips, the documented sizes, and one reason per malformation."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from shared.event_law import TRIGGER_LATE, TRIGGER_LOWER, TRIGGER_UPPER, Event
+from shared.wire import (
+    DESIGN,
+    GARBAGE,
+    LENGTH,
+    NEGATIVE,
+    NONFINITE,
+    OVERSIZE,
+    PROTOCOL_VERSION,
+    SHAPE,
+    TRIGGER,
+    VERSION,
+    EstimateMessage,
+    EstimateStatus,
+    SensorState,
+    SensorStatus,
+    WireError,
+    decode_estimate,
+    decode_sample,
+    decode_sensor_status,
+    design_id_bytes,
+    encode_estimate,
+    encode_sample,
+    encode_sensor_status,
+    max_sample_size,
+)
+
+DID = "f5c715ffed5f71da"
+OTHER = "0123456789abcdef"
+SESSION = 0x9ABCDEF0
+
+
+def _event(seq: int = 3, t: float = 1.25, y=(0.5,), reason: int = TRIGGER_LOWER, output: int = 0) -> Event:
+    return Event(seq, t, np.array(y, dtype=float), reason, output)
+
+
+def _fields(**changes) -> list:
+    """The fields of a valid r = 1 sample, with some replaced."""
+    f = {
+        "version": PROTOCOL_VERSION,
+        "design": design_id_bytes(DID),
+        "session": SESSION,
+        "seq": 3,
+        "t": 1.25,
+        "y": [0.5],
+        "reason": TRIGGER_LOWER,
+        "output": 0,
+    }
+    f.update(changes)
+    return list(f.values())
+
+
+def _decode(payload: bytes, r: int = 1):
+    return decode_sample(payload, design_id=DID, n_outputs=r)
+
+
+@pytest.mark.parametrize("r", [1, 2, 3, 7])
+def test_sample_round_trip_is_exact(r: int) -> None:
+    y = np.random.default_rng(r).uniform(0, 10, r)
+    ev = Event(41, 3.141592653589793, y, TRIGGER_UPPER, r - 1)
+    ws = _decode(encode_sample(DID, SESSION, ev), r)
+    assert ws.session == SESSION
+    assert (ws.event.seq, ws.event.t, ws.event.reason, ws.event.output) == (41, ev.t, TRIGGER_UPPER, r - 1)
+    assert ws.event.y.dtype == np.float64
+    assert np.array_equal(ws.event.y, y)  # float64 on the wire: bit-exact
+
+
+@pytest.mark.parametrize(
+    ("r", "seq", "size"),
+    [(1, 0, 39), (1, 127, 39), (1, 128, 40), (1, 65535, 41), (1, 65536, 43), (3, 0, 57), (3, 200, 58)],
+)
+def test_sample_sizes_are_the_documented_ones(r: int, seq: int, size: int) -> None:
+    # docs/protocol.md: 30 + 9 r bytes for seq < 128, +1 / +2 / +4 for larger sequence numbers.
+    payload = encode_sample(DID, SESSION, _event(seq=seq, y=np.ones(r)))
+    assert len(payload) == size
+    assert len(payload) <= max_sample_size(r)
+
+
+def test_status_and_estimate_round_trip_and_sizes() -> None:
+    st_in = SensorStatus(SESSION, SensorState.END, 26, 10.0, 10.0, 2.5, 1.7e9, True)
+    payload = encode_sensor_status(DID, st_in)
+    assert len(payload) == 56
+    assert decode_sensor_status(payload, design_id=DID) == st_in
+    est = EstimateMessage(SESSION, 26, 10.0, EstimateStatus.ENDED, np.array([1.0, 2.0]), np.zeros(2), np.ones(2))
+    payload = encode_estimate(DID, est)
+    assert len(payload) == 85
+    back = decode_estimate(payload, design_id=DID, n_states=2)
+    assert (back.session, back.seq, back.t, back.status) == (SESSION, 26, 10.0, EstimateStatus.ENDED)
+    assert np.array_equal(back.upper, est.upper) and np.array_equal(back.midpoint, est.midpoint)
+
+
+def _reason(payload: bytes, r: int = 1) -> str:
+    with pytest.raises(WireError) as info:
+        _decode(payload, r)
+    return info.value.reason
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b"", GARBAGE),
+        (b"\xc1", GARBAGE),  # the one byte msgpack never uses
+        (b"\x93\x01", GARBAGE),  # truncated array
+        (msgpack.packb({"seq": 1}), GARBAGE),
+        (msgpack.packb(7), GARBAGE),
+        (msgpack.packb(_fields()) + b"\x00", GARBAGE),  # trailing bytes
+        (msgpack.packb(_fields(version=2), use_bin_type=True), VERSION),
+        (msgpack.packb(_fields(version="1"), use_bin_type=True), VERSION),
+        (msgpack.packb(_fields()[:-1], use_bin_type=True), SHAPE),
+        (msgpack.packb([*_fields(), 0], use_bin_type=True), SHAPE),
+        (msgpack.packb(_fields(seq="3"), use_bin_type=True), SHAPE),
+        (msgpack.packb(_fields(seq=True), use_bin_type=True), SHAPE),
+        (msgpack.packb(_fields(seq=-1), use_bin_type=True), SHAPE),
+        (msgpack.packb(_fields(t=1), use_bin_type=True), SHAPE),  # t must be float64
+        (msgpack.packb(_fields(y=0.5), use_bin_type=True), SHAPE),
+        (msgpack.packb(_fields(session=2**32), use_bin_type=True), SHAPE),
+        (msgpack.packb(_fields(design=b"short"), use_bin_type=True), SHAPE),
+        (msgpack.packb(_fields(design=design_id_bytes(OTHER)), use_bin_type=True), DESIGN),
+        (msgpack.packb(_fields(y=[0.5, 0.5]), use_bin_type=True), LENGTH),
+        (msgpack.packb(_fields(y=[]), use_bin_type=True), LENGTH),
+        (msgpack.packb(_fields(t=math.nan), use_bin_type=True), NONFINITE),
+        (msgpack.packb(_fields(y=[math.inf]), use_bin_type=True), NONFINITE),
+        (msgpack.packb(_fields(y=[-1e-12]), use_bin_type=True), NEGATIVE),
+        (msgpack.packb(_fields(t=-0.5), use_bin_type=True), NEGATIVE),
+        (msgpack.packb(_fields(reason=99), use_bin_type=True), TRIGGER),
+        (msgpack.packb(_fields(output=1), use_bin_type=True), TRIGGER),
+        (msgpack.packb(_fields(output=-2), use_bin_type=True), TRIGGER),
+        (b"\x00" * (max_sample_size(1) + 1), OVERSIZE),
+    ],
+)
+def test_each_malformation_has_its_reason(payload: bytes, reason: str) -> None:
+    assert _reason(payload) == reason
+
+
+def test_a_valid_late_event_decodes() -> None:
+    ws = _decode(encode_sample(DID, SESSION, _event(reason=TRIGGER_LATE)))
+    assert ws.event.reason == TRIGGER_LATE
+
+
+def test_status_rejections() -> None:
+    good = encode_sensor_status(DID, SensorStatus(SESSION, SensorState.START, -1, 0.0, 10.0, 1.0, 1.7e9, True))
+    with pytest.raises(WireError) as info:
+        decode_sensor_status(good, design_id=OTHER)
+    assert info.value.reason == DESIGN
+    fields = msgpack.unpackb(good)
+    fields[9] = 1  # certified must be a real boolean
+    with pytest.raises(WireError) as info:
+        decode_sensor_status(msgpack.packb(fields, use_bin_type=True))
+    assert info.value.reason == SHAPE
+    fields[9], fields[3] = True, 7  # unknown state
+    with pytest.raises(WireError) as info:
+        decode_sensor_status(msgpack.packb(fields, use_bin_type=True))
+    assert info.value.reason == SHAPE
+
+
+def test_encoding_a_bad_design_id_is_a_programming_error() -> None:
+    with pytest.raises(ValueError, match="16 hex digits"):
+        encode_sample("xyz", SESSION, _event())
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=120))
+def test_random_bytes_only_ever_raise_wire_error(data: bytes) -> None:
+    try:
+        _decode(data)
+    except WireError as exc:
+        assert exc.reason in {OVERSIZE, GARBAGE, VERSION, SHAPE, DESIGN, LENGTH, NONFINITE, NEGATIVE, TRIGGER}
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 38), st.integers(0, 255))
+def test_single_byte_corruption_of_a_valid_sample_is_caught_or_harmless(pos: int, value: int) -> None:
+    payload = bytearray(encode_sample(DID, SESSION, _event()))
+    payload[pos] = value
+    try:
+        ws = _decode(bytes(payload))
+    except WireError:
+        return
+    # What still decodes is a well-formed sample of this design: nothing invalid gets through.
+    assert ws.event.t >= 0 and math.isfinite(ws.event.t)
+    assert np.all(np.isfinite(ws.event.y)) and np.all(ws.event.y >= 0)
+    assert ws.event.y.shape == (1,)
