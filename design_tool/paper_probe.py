@@ -57,7 +57,7 @@ def _trigger(law: EventLawConfig, rule: str) -> Callable[[np.ndarray, np.ndarray
     def fires_band(Y: np.ndarray, y_k: np.ndarray) -> np.ndarray:
         # The band's edges are the paper's inequality solved for y, valid for either sign of y.
         lo, hi = band(lw, y_k)
-        return np.any((Y < lo) | (Y > hi), axis=1)
+        return np.any((lo > Y) | (hi < Y), axis=1)
 
     return fires_band
 
@@ -86,7 +86,7 @@ def count_sampled_events(Y: np.ndarray, law: EventLawConfig, rule: str) -> int:
 
 
 def _outputs(F: np.ndarray, g: np.ndarray, z0: np.ndarray, C: np.ndarray, h: float, horizon: float) -> np.ndarray:
-    k = int(round(horizon / h))
+    k = round(horizon / h)
     return AffineFlow(F).march(z0, h, k, g) @ C.T
 
 

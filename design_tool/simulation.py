@@ -328,24 +328,20 @@ def simulate(
     U = np.empty((N, n))
     Lo = np.empty((N, n))
     ev_up, ev_lo, ev_x = np.empty((len(events), n)), np.empty((len(events), n)), np.empty((len(events), n))
+    switches = design.scenario.input
     for k, ev in enumerate(events):
         observer.apply(ev.t, ev.y)
         est = observer.estimate()
         ev_up[k], ev_lo[k], ev_x[k] = est.upper, est.lower, source.state_at(ev.t)
-        j0 = int(np.ceil(ev.t / step - 1e-9))
-        # Grid points from this event up to (not including) the next one belong to this interval.
-        j1 = int(np.ceil(events[k + 1].t / step - 1e-9)) - 1 if k + 1 < len(events) else N - 1
-        j1 = min(j1, N - 1)
-        if j1 < j0:
-            continue
-        observer.advance(max(j0 * step, observer.t))
-        _, Ug, Lg = observer.estimates_on_grid(j1 * step, step)
-        m = min(len(Ug), j1 - j0 + 1)
-        U[j0 : j0 + m], Lo[j0 : j0 + m] = Ug[:m], Lg[:m]
-        if m < j1 - j0 + 1:  # float rounding of the grid length: fill the rest point by point
-            for j in range(j0 + m, j1 + 1):
-                e = observer.estimate(j * step)
-                U[j], Lo[j] = e.upper, e.lower
+        # Grid points from this event up to (not including) the next one belong to this interval;
+        # input switches split it further so that every piece is one cached-power march.
+        t_next = events[k + 1].t if k + 1 < len(events) else T
+        j1 = int(np.ceil(t_next / step - 1e-9)) - 1 if k + 1 < len(events) else N - 1
+        starts = [int(np.ceil(t / step - 1e-9)) for t in (ev.t, *switches.switch_times(ev.t, t_next))]
+        ends = [j - 1 for j in starts[1:]] + [min(j1, N - 1)]
+        for ja, jb in zip(starts, ends, strict=True):
+            if jb >= ja:
+                _fill_grid(observer, U, Lo, ja, jb, step)
     end = observer.estimate(max(T, observer.t))  # the last grid point may exceed T by round-off
     x_end = source.final_state
 
@@ -396,3 +392,18 @@ def simulate(
         xlow0=tuple(float(v) for v in scenario.xlow0),
     )
     return SimulationResult(design, settings, events, ts, X, Y, U, Lo, mid, metrics)
+
+
+def _fill_grid(observer: BracketObserver, U: np.ndarray, Lo: np.ndarray, ja: int, jb: int, step: float) -> None:
+    """Estimates at grid points ``ja..jb`` (all before the next event) into ``U`` and ``Lo``.
+
+    Advancing the observer inside an inter-event interval is harmless: its held drive does not
+    change until the next sample is applied.
+    """
+    observer.advance(max(ja * step, observer.t))
+    _, Ug, Lg = observer.estimates_on_grid(jb * step, step)
+    m = min(len(Ug), jb - ja + 1)
+    U[ja : ja + m], Lo[ja : ja + m] = Ug[:m], Lg[:m]
+    for j in range(ja + m, jb + 1):  # float rounding of the grid length: fill the rest point by point
+        e = observer.estimate(max(j * step, observer.t))
+        U[j], Lo[j] = e.upper, e.lower

@@ -127,19 +127,24 @@ def _rerun_args(args: argparse.Namespace, run_dir: Path, role: str) -> list[str]
 
 
 def _bracket(design: Design, estimates: list[EstimateMessage]) -> tuple[bool, float, int]:
-    """``(held, min margin, count)`` of ``lower <= x(t) <= upper`` over the estimates."""
-    if not estimates:
+    """``(held, min margin, count)`` of ``lower <= x(t) <= upper`` over the estimates.
+
+    Per time the last estimate counts: a real-time estimate that a late sample overtook is
+    published again, corrected (see :mod:`observer_service.state`).
+    """
+    latest = {m.t: m for m in estimates}
+    if not latest:
         return False, math.nan, 0
     truth = SampleSource(design)
     worst = math.inf
     held = True
-    for m in estimates:
+    for m in latest.values():
         x = truth.state_at(min(m.t, truth.horizon))
         tol = _BRACKET_RTOL * max(1.0, float(np.max(np.abs(x))))
         margin = float(min(np.min(m.upper - x), np.min(x - m.lower)))
         worst = min(worst, margin)
         held = held and margin >= -tol
-    return held, worst, len(estimates)
+    return held, worst, len(latest)
 
 
 def _read_json(path: Path, who: str) -> dict[str, Any]:
@@ -174,8 +179,8 @@ def _report(
         rel = err / max(float(np.linalg.norm(x_T)), 1e-300)
         lines.append(f"  estimation error at T     |midpoint - x| = {err:.3e} (relative {rel:.3e})")
     lines.append(
-        f"  lower <= x <= upper       {'held' if held else 'BROKEN'} at all {count} published estimates "
-        f"(min margin {margin:.3e})"
+        f"  lower <= x <= upper       {'held' if held else 'BROKEN'} at all {count} estimate times "
+        f"(min margin {margin:.3e}; {plant.get('overtaken', 0)} late samples made the grid re-publish)"
     )
     why = ", ".join(plant.get("not_guaranteed_because", [])) or sensor.get("not_certified_because") or []
     status = plant.get("status", "none")

@@ -12,13 +12,18 @@ Estimates are produced
   before ``t_k`` are produced just before sample ``k`` is applied, so at ``--speed 0`` the grid
   is filled in order as samples arrive; at a finite speed the START message's clock mapping
   ``t = (wall - wall0) * speed`` also produces the grid points whose time has passed, lagging
-  :data:`REALTIME_LAG` wall seconds behind so that a sample in flight is not overtaken;
+  :data:`REALTIME_LAG` wall seconds behind so that a sample in flight is rarely overtaken.
+  Such real-time grid estimates assume that no sample is on its way; when one arrives for a
+  time the grid has already passed (a slow link, a late sensor), the grid points after it are
+  computed and published again with the sample applied, and ``overtaken`` counts the event.
+  The last estimate published for a time is the right one;
 - whenever the status changes (gap, stale, ...), at the observer's current time;
 - once at the end of the session (END or STOP), at its final time, with status ``ended``.
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -43,7 +48,7 @@ from shared.wire import (
 __all__ = ["REALTIME_LAG", "PlantState", "Verdict"]
 
 #: Wall seconds the real-time grid stays behind the sensor's clock.
-REALTIME_LAG = 0.05
+REALTIME_LAG = 0.1
 #: Trigger reasons whose sample does not certify that y stayed in the band until then: the
 #: periodic and deadband policies do not keep the event law's band, and LATE means y left it
 #: during the minimum inter-event time.
@@ -101,6 +106,7 @@ class PlantState:
         self.status_rejected: Counter[str] = Counter()
         self.sessions = 0
         self.estimates_published = 0
+        self.overtaken = 0
         self._retired: set[int] = set()
         self._s: _Session | None = None
         self._last_status: EstimateStatus | None = None
@@ -236,6 +242,10 @@ class PlantState:
         for ev in released:
             out.extend(self._grid(s, ev.t, inclusive=False))
             s.observer.apply(ev.t, ev.y)
+            if self.grid_step is not None and (s.next_grid - 1) * self.grid_step > ev.t:
+                # The real-time grid ran past this sample: publish those points again, corrected.
+                self.overtaken += 1
+                s.next_grid = math.floor(ev.t / self.grid_step) + 1
             s.applied_seq = ev.seq
             if ev.reason in _UNCERTIFIED_REASONS and ev.reason_name not in s.uncertified:
                 s.uncertified.append(ev.reason_name)
@@ -283,6 +293,7 @@ class PlantState:
             "gaps": 0 if s is None else s.stream.gaps,
             "not_guaranteed_because": [] if s is None else list(s.uncertified),
             "estimates_published": self.estimates_published,
+            "overtaken": self.overtaken,
             "final": None
             if est is None
             else {

@@ -20,9 +20,12 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import secrets
+import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -32,20 +35,24 @@ from zenoh import ext
 
 from design_tool.simulation import bracket_guarantee
 from shared.design_file import Design
-from shared.event_law import REASON_NAMES, band
+from shared.event_law import REASON_NAMES, Event, band
 from shared.keys import PlantKeys
 from shared.sensor_core import SampleSource
 from shared.shutdown import StopFlag
 from shared.telemetry import NullTelemetry, Telemetry
 from shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
 
-__all__ = ["HEARTBEAT_PERIOD", "SensorRun", "SensorSummary", "periodic_count"]
+__all__ = ["HEARTBEAT_PERIOD", "Lookahead", "SensorRun", "SensorSummary", "periodic_count"]
 
 log = logging.getLogger("etpo.sensor")
 
 #: Sporadic heartbeat of the sample publisher [s]: sent only when a sample went out in the last
 #: period, so a silent event-based sensor costs no heartbeat traffic.
 HEARTBEAT_PERIOD = 0.5
+#: Events computed ahead of their publication time, and how long the sensor waits at start for
+#: the lookahead to fill (so the first events are not late at high speeds).
+_LOOKAHEAD = 256
+_PRIME_SECONDS = 1.0
 #: Finest step of the truth trace sent to telemetry [s]; coarser for very long horizons.
 _TRUTH_STEP = 1e-3
 _TRUTH_MAX_POINTS = 500_000
@@ -108,6 +115,60 @@ class SensorSummary:
                 f"  saving               {self.saving_percent:.1f} %",
             ]
         )
+
+
+class Lookahead:
+    """Iterate ``events`` computed by a background thread, up to ``depth`` ahead of the consumer.
+
+    The event law's root finding takes milliseconds per event; computing ahead while the
+    publisher waits for the wall clock keeps publications on time at high speeds. An exception
+    raised by the source is re-raised in the consumer.
+    """
+
+    def __init__(self, events: Iterator[Event] | Any, depth: int = _LOOKAHEAD) -> None:
+        self._queue: queue.Queue[Event | BaseException | None] = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(iter(events),), name="sensor-lookahead", daemon=True)
+        self._thread.start()
+
+    def _run(self, events: Iterator[Event]) -> None:
+        item: Event | BaseException | None
+        try:
+            for item in events:
+                if not self._put(item):
+                    return
+            item = None
+        except Exception as exc:  # handed to the consumer, who reports it
+            item = exc
+        self._put(item)
+
+    def _put(self, item: Event | BaseException | None) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def prime(self, timeout: float) -> None:
+        """Wait until the lookahead is full, the source is exhausted, or ``timeout`` passes."""
+        deadline = time.monotonic() + timeout
+        while not self._queue.full() and self._thread.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def __iter__(self) -> Iterator[Event]:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
 
 
 class SensorRun:
@@ -252,7 +313,9 @@ class SensorRun:
         )
         token = self.session.liveliness().declare_token(self.keys.alive)
         started = time.monotonic()
+        events = Lookahead(self.source)
         try:
+            events.prime(_PRIME_SECONDS)
             self._wall0, self._mono0 = time.time(), time.monotonic()
             self._put_status(status, SensorState.START, 0.0)
             log.info(
@@ -265,7 +328,7 @@ class SensorRun:
                 s.horizon,
                 self.speed,
             )
-            completed = self._publish_events(samples)
+            completed = self._publish_events(samples, events)
             if completed and self._wait_until(self.source.horizon):
                 s.last_t, s.ended = self.source.horizon, "ended"
                 self._put_status(status, SensorState.END, s.last_t)
@@ -277,6 +340,7 @@ class SensorRun:
             if s.ended == "ended":
                 self.stop.wait(self.linger)
         finally:
+            events.close()
             s.wall_seconds = time.monotonic() - started
             token.undeclare()
             status.undeclare()
@@ -284,11 +348,11 @@ class SensorRun:
         s.by_reason = dict(self._reasons)
         return s
 
-    def _publish_events(self, pub: Any) -> bool:
+    def _publish_events(self, pub: Any, events: Lookahead) -> bool:
         """Publish every event when due; ``False`` if stopped before the last one."""
         s = self.summary
         law = self.design.law
-        for ev in self.source:
+        for ev in events:
             if not self._wait_until(ev.t):
                 return False
             self._send_truth_until(ev.t)

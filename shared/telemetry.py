@@ -53,7 +53,14 @@ from shared.design_file import Design
 from shared.errors import InputError
 from shared.event_law import Event
 from shared.rerun_process import LOOPBACK, grpc_url, port_open, start_native_viewer, start_web_viewer
-from shared.telemetry_layout import TIMELINE, EntityPaths, build_blueprint, entity_paths, series_styles
+from shared.telemetry_layout import (
+    TIMELINE,
+    WARNING_STATUSES,
+    EntityPaths,
+    build_blueprint,
+    entity_paths,
+    series_styles,
+)
 
 __all__ = [
     "APPLICATION_ID",
@@ -316,6 +323,9 @@ class NullTelemetry:
     def event(self, ev: Event, periodic_equivalent: int) -> None:
         pass
 
+    def finish(self, t: float, periodic_equivalent: int) -> None:
+        pass
+
     def estimate(self, t: Any, upper: Any, lower: Any, mid: Any) -> None:
         pass
 
@@ -426,6 +436,7 @@ class Telemetry:
         self._sent = 0
         self._last_event_t: float | None = None
         self._status: str | None = None
+        self._last_band: tuple[np.ndarray, np.ndarray] | None = None
         self._styles: dict[str, Any] = {}
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{role}", daemon=True)
         self._thread.start()
@@ -477,7 +488,10 @@ class Telemetry:
     def band(self, t: Any, lo: Any, hi: Any) -> None:
         """Sensor: band edges (k, r) in force from each time ``t`` (k,) on; ``inf`` edges are skipped."""
         tt = _times(t)
-        self._put(("band", tt, _rows(lo, tt.size, self._r, "lo"), _rows(hi, tt.size, self._r, "hi")))
+        lo_rows, hi_rows = _rows(lo, tt.size, self._r, "lo"), _rows(hi, tt.size, self._r, "hi")
+        if tt.size:
+            self._last_band = (lo_rows[-1], hi_rows[-1])
+        self._put(("band", tt, lo_rows, hi_rows))
 
     def event(self, ev: Event, periodic_equivalent: int) -> None:
         """Sensor: one transmission, and how many samples a periodic sensor would have sent by ``ev.t``."""
@@ -487,6 +501,18 @@ class Telemetry:
         y = _rows(ev.y, 1, self._r, "ev.y")[0]
         item = ("event", float(ev.t), y, ev.reason_name, int(ev.output), int(ev.seq), inter, self._sent)
         self._put((*item, int(periodic_equivalent)))
+
+    def finish(self, t: float, periodic_equivalent: int) -> None:
+        """Sensor: the run ended at plant time ``t``; held values (band, packet counts) are drawn to ``t``.
+
+        A step plot ends at its last point: without this the band and the counts stop at the last
+        event instead of the horizon.
+        """
+        tt = np.array([float(t)])
+        if self._last_band is not None:
+            lo, hi = self._last_band
+            self._put(("band", tt, lo[None, :], hi[None, :]))
+        self._put(("counts", float(t), self._sent, int(periodic_equivalent)))
 
     def estimate(self, t: Any, upper: Any, lower: Any, mid: Any) -> None:
         """Observer: upper, lower and midpoint estimates (k, n) at plant times ``t`` (k,) or a scalar."""
@@ -500,7 +526,7 @@ class Telemetry:
         self._put(("received", float(ev.t), y, int(accepted), int(rejected)))
 
     def status(self, t: float, status: str) -> None:
-        """Observer: the estimate's status (``guaranteed``, ``gap``, ``stale``); logged when it changes."""
+        """Observer: the estimate's status (``guaranteed``, ``gap``, ``stale``, ...); logged when it changes."""
         if status == self._status:
             return
         previous, self._status = self._status, status
@@ -664,6 +690,11 @@ class Telemetry:
                 on = f" on {names[output]}" if 0 <= output < len(names) else ""
                 values = ", ".join(f"{v:.6g}" for v in y)
                 cols.text(p.event_log, t, f"sample #{seq} at t={t:.6g} s: {reason}{on}, y=[{values}]", "INFO")
+            elif kind == "counts":
+                _, t, sent, periodic = item
+                tt = np.array([t])
+                cols.scalar(p.sent, tt, np.array([float(sent)]))
+                cols.scalar(p.periodic, tt, np.array([float(periodic)]))
             elif kind == "estimate":
                 _, t, upper, lower, mid = item
                 for i in range(self._n):
@@ -680,7 +711,7 @@ class Telemetry:
             elif kind == "status":
                 _, t, status, previous = item
                 cols.state(p.status, t, status)
-                level = "INFO" if status == "guaranteed" else "WARN"
+                level = "WARN" if status in WARNING_STATUSES else "INFO"
                 cols.text(p.observer_log, t, f"status {previous or 'start'} -> {status} at t={t:.6g} s", level)
         return cols
 

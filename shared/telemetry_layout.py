@@ -17,7 +17,7 @@ The one mapping from quantities to Rerun entity paths (``docs/dashboard.md`` lis
     /observer/received/<output>      y_j(t_k) as received           observer marker
     /observer/count/accepted         samples accepted so far        observer step
     /observer/count/rejected         messages rejected so far       observer step
-    /observer/status                 guaranteed / gap / stale       observer state change
+    /observer/status                 waiting / guaranteed / gap ... observer state change
     /observer/log                    status changes as text         observer text log
 
 Names come from the plant's ``state_names`` / ``output_names``, escaped as entity-path parts.
@@ -36,13 +36,30 @@ import numpy as np
 from shared.design_file import Design
 from shared.model import PositiveSystem
 
-__all__ = ["STATUS_COLORS", "TIMELINE", "EntityPaths", "build_blueprint", "entity_paths", "series_styles"]
+__all__ = [
+    "STATUS_COLORS",
+    "TIMELINE",
+    "WARNING_STATUSES",
+    "EntityPaths",
+    "build_blueprint",
+    "entity_paths",
+    "series_styles",
+]
 
 #: The timeline every series is logged on (plant time, a duration in seconds).
 TIMELINE = "plant_time"
 
-#: Observer status -> colour in the state timeline (RGBA).
-STATUS_COLORS: dict[str, int] = {"guaranteed": 0x54A24BFF, "gap": 0xF58518FF, "stale": 0xE45756FF}
+#: Observer status (``shared.wire`` labels) -> colour in the state timeline (RGBA).
+STATUS_COLORS: dict[str, int] = {
+    "waiting": 0x9D9D9DFF,
+    "guaranteed": 0x54A24BFF,
+    "gap": 0xF58518FF,
+    "stale": 0xE45756FF,
+    "unguaranteed": 0xEECA3BFF,
+    "ended": 0x4C78A8FF,
+}
+#: Statuses under which ``lower <= x <= upper`` is not proven (logged as warnings).
+WARNING_STATUSES = frozenset({"gap", "stale", "unguaranteed"})
 
 _TRUTH = 0xE0E0E0FF
 _UPPER = 0xE45756FF
@@ -151,29 +168,31 @@ def build_blueprint(paths: EntityPaths, design: Design) -> Any:
     def unit(u: str) -> str:
         return f" [{u}]" if u else ""
 
+    # The whole run on the x axis (the viewer's default is a window around the time cursor).
+    whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+
+    def series(name: str, contents: list[str]) -> Any:
+        return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=rrb.TimeAxis(view_range=whole))
+
     states = [
-        rrb.TimeSeriesView(
-            name=f"{s}{unit(system.state_units[i])}: true, upper, lower, midpoint",
-            origin="/",
-            contents=[paths.truth_x[i], paths.upper[i], paths.lower[i], paths.mid[i]],
+        series(
+            f"{s}{unit(system.state_units[i])}: true, upper, lower, midpoint",
+            [paths.truth_x[i], paths.upper[i], paths.lower[i], paths.mid[i]],
         )
         for i, s in enumerate(system.state_names)
     ]
     outputs = [
-        rrb.TimeSeriesView(
-            name=f"{s}{unit(system.output_units[j])}: output, band, events",
-            origin="/",
-            contents=[paths.truth_y[j], paths.band_lo[j], paths.band_hi[j], paths.event_y[j], paths.received_y[j]],
+        series(
+            f"{s}{unit(system.output_units[j])}: output, band, events",
+            [paths.truth_y[j], paths.band_lo[j], paths.band_hi[j], paths.event_y[j], paths.received_y[j]],
         )
         for j, s in enumerate(system.output_names)
     ]
-    inter = rrb.TimeSeriesView(name="inter-event time [s]", origin="/", contents=[paths.inter_event])
-    packets = rrb.TimeSeriesView(
-        name="packets: event-based vs periodic",
-        origin="/",
-        contents=[paths.sent, paths.periodic, paths.accepted, paths.rejected],
+    inter = series("inter-event time [s]", [paths.inter_event])
+    packets = series("packets: event-based vs periodic", [paths.sent, paths.periodic, paths.accepted, paths.rejected])
+    status = rrb.StateTimelineView(
+        name="observer status", origin="/", contents=[paths.status], time_view=rrb.TimeAxis(view_range=whole)
     )
-    status = rrb.StateTimelineView(name="observer status", origin="/", contents=[paths.status])
     log = rrb.TextLogView(name="events and status", origin="/", contents=[paths.event_log, paths.observer_log])
     return rrb.Blueprint(
         rrb.Vertical(
@@ -183,5 +202,7 @@ def build_blueprint(paths: EntityPaths, design: Design) -> Any:
             rrb.Horizontal(status, log),
             row_shares=[3.0, 2.0, 1.5, 1.0],
         ),
-        collapse_panels=True,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline=TIMELINE),
     )

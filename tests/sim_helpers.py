@@ -124,8 +124,10 @@ def positive_designs(
     if with_input:
         B = rng.uniform(0.0, 1.0, (n, 1))
         inputs = InputSchedule(np.array([0.0, 1.3, 2.9]), rng.uniform(0.0, 1.0, (3, 1)))
-    slowest = -spectral_abscissa(A - L @ C)
-    horizon = float(min(12.0 / slowest, 40.0))
+    # Long enough for both the observer error (A - L C) and the output (A, which sets the drive
+    # error eps) to decay by e^-12; the diagonal margins keep both rates above 0.2.
+    slowest = min(-spectral_abscissa(A - L @ C), -spectral_abscissa(A))
+    horizon = float(min(12.0 / slowest, 60.0))
     return design_of(
         A, C, L, x0, B=B, inputs=inputs, alpha=alpha, beta=beta, rule=rule, horizon=horizon, xhat0=1.3 * x0 + 0.5
     )

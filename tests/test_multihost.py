@@ -14,15 +14,20 @@ AdvancedPublisher cache and AdvancedSubscriber recovery as the services); the se
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import sys
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from netlab import NetLab, netns_unavailable_reason, remove_stale
+from netlab import Counters, NetLab, netns_unavailable_reason, remove_stale
 from service_procs import ServiceProcess, etpo_command
+from sim_helpers import example1
+
+from shared.design_file import save_design
 
 _REASON = netns_unavailable_reason()
 pytestmark = [
@@ -222,3 +227,199 @@ def test_raw_link_cut_and_restored_loses_nothing(
     expected_token = ["alive"] if lease_ms is None else ["alive", "gone", "alive"]
     assert report["token"] == expected_token
     print(f"\nraw cut 3 s, lease {lease_ms or 10000} ms: token {report['token']}, all samples in {elapsed:.2f} s")
+
+
+# --- the services ------------------------------------------------------------------------------
+
+SPEED = 2.0  # plant seconds per wall second: the 10 s scenario takes 5 s, long enough to cut into
+PERIOD = 0.1  # the periodic baseline's period [plant s]
+#: How long the router waits for the sensor before it drops the session (default 10 s), for the
+#: cut only: a cut of 3 s then outlasts it, so the observer sees the sensor vanish and come back.
+#: (Under random drop a short lease would be outlasted by TCP's retransmission back-off.)
+SENSOR_LEASE_JSON5 = "{transport: {link: {tx: {lease: 1000, keep_alive: 4}}}}"
+
+
+@dataclass
+class ServiceRun:
+    """One sensor session measured on the sensor link, with what the observer reported."""
+
+    plant_id: str
+    sensor: dict
+    observer: dict
+    link: Counters
+    changes: list
+    dropped: int
+
+    @property
+    def plant(self) -> dict:
+        return self.observer["plants"][self.plant_id]
+
+
+class ServiceLab:
+    """The lab with a router running, to run sensor sessions through it one after the other."""
+
+    def __init__(self, lab: NetLab, tmp: Path) -> None:
+        self.lab = lab
+        self.tmp = tmp
+        self.design = tmp / "academic.design.toml"
+        save_design(example1(0.3), self.design)
+        self.sensor_cfg = tmp / "sensor-lease.json5"
+        self.sensor_cfg.write_text(SENSOR_LEASE_JSON5)
+        self.procs: list[ServiceProcess] = []
+        self._runs = 0
+        self.spawn("router", etpo_command("router", "-l", f"tcp/0.0.0.0:{ROUTER_PORT}"), "router").wait_for_line(
+            "listening on", timeout=30
+        )
+
+    def spawn(self, host: str, cmd: list[str], name: str) -> ServiceProcess:
+        proc = ServiceProcess([*self.lab.exec_prefix(host), *cmd], name)
+        self.procs.append(proc)
+        return proc
+
+    def run(
+        self,
+        *,
+        policy: str = "event",
+        fault: str | None = None,
+    ) -> ServiceRun:
+        """Observer, estimate watcher, then the sensor; ``fault`` is drop, delay or cut."""
+        lab = self.lab
+        self._runs += 1
+        pid = f"lab-{self._runs}-{policy}-{fault or 'none'}"
+        observer_ep = f"tcp/{lab.ROUTER_FOR_OBSERVER}:{ROUTER_PORT}"
+        sensor_ep = f"tcp/{lab.ROUTER_FOR_SENSOR}:{ROUTER_PORT}"
+        if fault == "delay":
+            sensor_ep = start_delay_proxy(lab, self.spawn, delay_ms=200)
+        summaries = {role: self.tmp / f"{pid}-{role}.json" for role in ("sensor", "observer")}
+        # No --until-end: after a cut the observer must stay to see the sensor come back.
+        observer = self.spawn(
+            "observer",
+            etpo_command(
+                "observer", str(self.design), "--plant-id", pid, "-m", "client", "-e", observer_ep,
+                "--summary", str(summaries["observer"]),
+            ),
+            "observer",
+        )  # fmt: skip
+        watcher = self.spawn(
+            "observer",
+            [sys.executable, PROBE, "estimates", "-e", observer_ep, "--key", f"etpo/{pid}/estimate", "--count", "0",
+             "--timeout", "90"],
+            "estimate watcher",
+        )  # fmt: skip
+        observer.wait_for_line("following ", timeout=60)
+        watcher.wait_for_line("^ready", timeout=30)
+        before = lab.counters("sensor")
+        try:
+            if fault == "drop":
+                lab.drop_random(5)
+            sensor = self.spawn(
+                "sensor",
+                etpo_command(
+                    "sensor", str(self.design), "--plant-id", pid, "--policy", policy, "--period", str(PERIOD),
+                    "--speed", str(SPEED), "-m", "client", "-e", sensor_ep, "--summary", str(summaries["sensor"]),
+                    *(["--cfg", str(self.sensor_cfg)] if fault == "cut" else []),
+                ),
+                "sensor",
+            )  # fmt: skip
+            if fault == "cut":
+                sensor.wait_for_line("publishing ", timeout=60)
+                time.sleep(1.0)
+                lab.set_link(False)
+                time.sleep(3.0)
+                lab.set_link(True)
+            assert sensor.wait(timeout=120) == 0, sensor.output
+            link = lab.counters("sensor") - before
+            changes = json.loads(watcher.wait_for_line(r"^\{", timeout=60).string)["changes"]
+        finally:
+            dropped = lab.dropped_packets()
+            lab.clear_drop()
+            lab.set_link(True)
+        assert observer.stop() == 0, observer.output
+        return ServiceRun(
+            pid,
+            json.loads(summaries["sensor"].read_text()),
+            json.loads(summaries["observer"].read_text()),
+            link,
+            changes,
+            dropped,
+        )
+
+    def close(self) -> None:
+        for proc in reversed(self.procs):
+            proc.stop(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def services(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceLab]:
+    remove_stale()
+    with NetLab() as net:
+        lab = ServiceLab(net, tmp_path_factory.mktemp("multihost"))
+        try:
+            yield lab
+        finally:
+            lab.close()
+
+
+@pytest.fixture(scope="module")
+def undisturbed(services: ServiceLab) -> ServiceRun:
+    return services.run(policy="event")
+
+
+def assert_complete(run: ServiceRun) -> None:
+    """Every sample the sensor sent was applied, in order, and the session ended guaranteed."""
+    plant = run.plant
+    assert plant["received"] == {"accepted": run.sensor["samples_sent"]}, plant
+    assert plant["lost"] == 0 and plant["status"] == "ended", plant
+    assert run.changes[-1][2] == "ended", run.changes
+
+
+def test_event_based_puts_fewer_bytes_on_the_sensor_link_than_periodic(
+    services: ServiceLab, undisturbed: ServiceRun
+) -> None:
+    periodic = services.run(policy="periodic")
+    event = undisturbed
+    for run in (event, periodic):
+        assert run.plant["received"] == {"accepted": run.sensor["samples_sent"]}
+    n_event, n_periodic = event.sensor["samples_sent"], periodic.sensor["samples_sent"]
+    assert n_periodic == round(10.0 / PERIOD) + 1
+    assert n_event < n_periodic
+    assert event.link.tx_bytes < periodic.link.tx_bytes
+    assert event.link.tx_packets < periodic.link.tx_packets
+    # What one more sample costs on the wire: its payload plus Zenoh, TCP, IP and Ethernet framing.
+    payload = event.sensor["payload_bytes"] / n_event
+    per_sample = (periodic.link.tx_bytes - event.link.tx_bytes) / (n_periodic - n_event)
+    assert payload < per_sample < payload + 200, (payload, per_sample)
+    rows = {
+        "event": {"samples": n_event, **vars(event.link)},
+        f"periodic {PERIOD:g} s": {"samples": n_periodic, **vars(periodic.link)},
+        "per_sample_tx_bytes": per_sample,
+        "payload_bytes_per_sample": payload,
+        "offloads_disabled": services.lab.offloads_disabled,
+    }
+    print("\nsensor link, 10 s academic scenario:\n" + json.dumps(rows, indent=2))
+    if report := os.environ.get("ETPO_MULTIHOST_REPORT"):
+        Path(report).write_text(json.dumps(rows, indent=2) + "\n")
+
+
+@pytest.mark.parametrize("fault", ["drop", "delay", "cut"])
+def test_after_a_fault_on_the_sensor_link_the_estimate_equals_the_undisturbed_one(
+    services: ServiceLab, undisturbed: ServiceRun, fault: str
+) -> None:
+    if fault == "drop" and shutil.which("nft") is None:
+        pytest.skip("nft (nftables) is not installed")
+    assert_complete(undisturbed)
+    run = services.run(fault=fault)
+    statuses = [label for _, _, label in run.changes]
+    print(f"\n{fault}: observer status changes {run.changes}; link {run.link}; dropped {run.dropped}")
+    assert_complete(run)
+    assert run.plant["final"] == undisturbed.plant["final"]
+    if fault == "drop":
+        assert run.dropped > 0
+    if fault == "cut":
+        # The sensor vanished past its lease (stale), came back and was caught up (guaranteed).
+        assert "stale" in statuses, statuses
+        after = statuses[statuses.index("stale") :]
+        assert "guaranteed" in after, statuses
+    else:
+        # TCP hides drop and delay: late samples, never a vanished sensor.
+        assert "stale" not in statuses, statuses

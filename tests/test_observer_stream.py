@@ -217,3 +217,23 @@ def test_samples_of_another_design_are_counted_and_dropped(design, events) -> No
     plant = PlantState("p", design, publish_rate=0.0, gap_timeout=1.0)
     v, _ = plant.on_sample(encode_sample("0123456789abcdef", SID, events[0]), 0.0)
     assert v.reason == DESIGN and plant.counts[DESIGN] == 1 and plant.status == EstimateStatus.WAITING
+
+
+def test_a_sample_that_the_real_time_grid_overtook_gets_the_grid_republished(design, events) -> None:
+    plant = PlantState("p", design, publish_rate=10.0, gap_timeout=1.0)
+    plant.on_alive(True)
+    st = SensorStatus(SID, SensorState.START, -1, 0.0, design.scenario.horizon, 1.0, 1000.0, True)
+    plant.on_status(encode_sensor_status(design.design_id, st), 1000.0)
+    msgs = _feed(plant, design, events[:3], now=1000.0)
+    late = events[3]
+    # The wall clock says plant time is 0.5 s past the next sample, which has not arrived yet.
+    msgs += plant.tick(1000.0 + late.t + 0.5 + 0.1)
+    assert max(m.t for m in msgs) > late.t
+    msgs += _feed(plant, design, [late], now=1000.0 + late.t + 0.7)
+    msgs += plant.tick(1000.0 + late.t + 0.7)
+    assert plant.overtaken == 1
+    latest = {m.t: m for m in msgs}  # the last estimate published for each time is the valid one
+    for t, m in latest.items():
+        ref = _offline(design, [e for e in events[:4] if e.t <= t], t)
+        np.testing.assert_allclose(m.upper, ref.upper, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(m.lower, ref.lower, rtol=1e-12, atol=1e-15)

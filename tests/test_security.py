@@ -374,6 +374,7 @@ def test_peer_to_peer_over_mutual_tls_without_a_router(pki: dict[str, Path]) -> 
                 **overrides(
                     transport__link__tls__root_ca_certificate=str(pki["ca"] / "ca.pem"),
                     connect__exit_on_failure={"peer": True},
+                    connect__timeout_ms={"peer": 3000},
                 ),
             )
         )

@@ -156,7 +156,7 @@ def test_demo_stops_every_process_on_sigterm(tmp_path: Path) -> None:
         _, err = demo.communicate(timeout=30)
         assert demo.returncode == 130
         assert "interrupted; every process stopped" in err
-        gone, alive = psutil.wait_procs(children, timeout=5)
+        _, alive = psutil.wait_procs(children, timeout=5)
         assert not alive, f"orphans left behind: {alive}"
     finally:
         if demo.poll() is None:
@@ -169,9 +169,7 @@ def test_demo_stops_every_process_on_sigterm(tmp_path: Path) -> None:
 def test_late_observers_recover_the_missed_samples(procs, router: str, design: Design, design_path: str, tmp_path):
     count, ref = _offline(design)
     early = _observer(procs, "early", router, design_path, tmp_path / "early.json", "--until-end")
-    sensor = _sensor(
-        procs, "sensor", router, design_path, tmp_path / "s.json", "--speed", "4", "--linger", "8"
-    )
+    sensor = _sensor(procs, "sensor", router, design_path, tmp_path / "s.json", "--speed", "4", "--linger", "8")
     sensor.wait_for_line("publishing", 30)
     time.sleep(1.0)  # mid-run: about a third of the samples are out
     mid = _observer(procs, "mid", router, design_path, tmp_path / "mid.json", "--until-end")
@@ -185,6 +183,7 @@ def test_late_observers_recover_the_missed_samples(procs, router: str, design: D
         _assert_matches_offline(plant, count, ref)
         finals.append(plant["final"])
     assert finals[0] == finals[1] == finals[2]  # bit-identical, not just close
+    assert sensor.wait(30) == 0
     assert _load(tmp_path / "s.json")["samples_sent"] == count
 
 
@@ -345,4 +344,3 @@ def test_the_installed_command_reports_an_unreachable_router_in_one_line(design_
     )
     assert res.returncode == 2
     assert res.stderr.count("\n") == 1 and "Unable to connect" in res.stderr and "Traceback" not in res.stderr
-

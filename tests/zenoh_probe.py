@@ -1,7 +1,8 @@
-"""A raw Zenoh publisher or subscriber process for network tests (no etpo services involved).
+"""A raw Zenoh publisher, subscriber or estimate watcher process for network tests.
 
     python tests/zenoh_probe.py pub -e ENDPOINT --key K --count N --interval S
     python tests/zenoh_probe.py sub -e ENDPOINT --key K --count N --timeout S
+    python tests/zenoh_probe.py estimates -e ENDPOINT --key etpo/ID/estimate --count 0 --timeout S
 
 ``pub`` is an AdvancedPublisher with a cache of every sample and miss detection, as the sensor
 uses; it publishes ``N`` 8-byte sequence numbers with reliable, blocking publication (a
@@ -10,20 +11,26 @@ subscriber that joins late gets the first ones from the cache), then keeps the s
 recovery; it prints ``ready`` once declared, then one JSON line when ``N`` samples arrived or
 ``--timeout`` passed: ``{"received": [...], "missed": M, "token": ["alive", "gone", ...]}``
 (the publisher's liveliness token as seen by the subscriber, with ``--token KEY`` on both).
-Both are clients of one router.
+``estimates`` follows an observer's estimates and prints, once the observer says ``ended`` (or
+at ``--timeout``, or on SIGTERM), ``{"changes": [[wall_s, plant_t, status], ...]}``: each change of status.
+All are clients of one router.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import struct
 import sys
 import threading
 import time
 
+import msgpack
 import zenoh
 from zenoh import ext
+
+from shared.wire import EstimateStatus
 
 __all__ = ["main"]
 
@@ -112,9 +119,43 @@ def _sub(args: argparse.Namespace) -> int:
     return 0
 
 
+def _estimates(args: argparse.Namespace) -> int:
+    """Print the observer's status changes on ``args.key`` until it reports ``ended``."""
+    session = zenoh.open(_config(args.connect))
+    start = time.monotonic()
+    changes: list[list] = []
+    lock = threading.Lock()
+    done = threading.Event()
+
+    def on_estimate(sample: zenoh.Sample) -> None:
+        try:
+            fields = msgpack.unpackb(sample.payload.to_bytes())
+            label = EstimateStatus(fields[5]).label
+            t = float(fields[4])
+        except (ValueError, TypeError, IndexError, msgpack.UnpackException):
+            return
+        with lock:
+            if not changes or changes[-1][2] != label:
+                changes.append([round(time.monotonic() - start, 3), t, label])
+            if label == "ended":
+                done.set()
+
+    sub = session.declare_subscriber(args.key, on_estimate)
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    try:
+        print("ready", flush=True)
+        done.wait(args.timeout)
+        with lock:
+            print(json.dumps({"changes": changes}), flush=True)
+    finally:
+        sub.undeclare()
+        session.close()
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("role", choices=("pub", "sub"))
+    p.add_argument("role", choices=("pub", "sub", "estimates"))
     p.add_argument("-e", "--connect", required=True)
     p.add_argument("--key", required=True)
     p.add_argument("--count", type=int, required=True)
@@ -124,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lease-ms", type=int, default=None)
     p.add_argument("--token", default=None, help="pub: hold this liveliness token; sub: report its changes")
     args = p.parse_args(argv)
-    return _pub(args) if args.role == "pub" else _sub(args)
+    return {"pub": _pub, "sub": _sub, "estimates": _estimates}[args.role](args)
 
 
 if __name__ == "__main__":
