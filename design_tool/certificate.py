@@ -16,11 +16,13 @@ event-based positive observer needs, each with an explicit tolerance (:class:`To
     below ``-sigma - tol.hurwitz``. Larger plants (sparse): a linear copositive Lyapunov function
     ``q > 0`` with ``q^T (A - L C) <= -(sigma + tol.hurwitz) q^T`` entrywise, checked by one sparse
     product; for a Metzler matrix such a ``q`` exists if and only if it is Hurwitz, and
-    ``q = -(A - L C)^{-T} 1`` is one (refined by inverse iteration).
+    ``q = -(A - L C)^{-T} 1`` is one (found by a positivity-preserving Jacobi iteration, or a
+    sparse LU when that is slow). The decay rate is then tightened towards the ARPACK estimate
+    of the spectral abscissa, again only through copositive vectors that pass the product check.
 ``lmi``
     only when ``P`` and ``Q`` are given: both diagonal with positive entries, ``W = Q L``, and the
     largest eigenvalue of Theorem 1's ``2n x 2n`` matrix (with ``2 sigma Q`` added to its error
-    block) is below ``-tol.lmi``. ``None`` when no ``P, Q`` were given (LP designs).
+    block) is below ``-tol.lmi`` times the largest entry of ``P, Q``. ``None`` when no ``P, Q`` were given (LP designs).
 
 Nothing reported by a solver enters the verdict: only ``A, C, L`` (and ``P, Q, W, q``) do.
 """
@@ -66,7 +68,8 @@ class Tolerances:
     hurwitz : float
         Required margin: spectral abscissa of ``A - L C + sigma I`` ``< -hurwitz``.
     lmi : float
-        Largest eigenvalue of the Theorem 1 matrix ``< -lmi``.
+        Largest eigenvalue of the Theorem 1 matrix ``< -lmi * max(P, Q)``: the matrix is
+        homogeneous in ``(P, Q, W)``, so the margin is relative to the largest diagonal entry.
     definite : float
         Diagonal entries of ``P`` and ``Q`` must exceed ``definite * max(entry)``.
     consistency : float
@@ -114,8 +117,11 @@ class Certificate:
         ``max(0, max_i -(A - L C)_ii)``.
     zeno_bound : float or None
         Theorem 2's ``alpha / ((alpha + 1) ||A||_2)`` (``None`` without an event law).
-    norm_A : float
+    plant_norm : float
         ``||A||_2``.
+    lmi_source : str or None
+        ``"given"`` (P, Q passed in), ``"constructed"`` (closed form, see
+        :mod:`design_tool.lyapunov`) or ``None`` (not checked).
     tolerances : Tolerances
     """
 
@@ -129,7 +135,8 @@ class Certificate:
     lmi_max_eig: float | None
     lam: float
     zeno_bound: float | None
-    norm_A: float
+    plant_norm: float
+    lmi_source: str | None = None
     tolerances: Tolerances = field(default=DEFAULT_TOLERANCES)
 
     def as_dict(self) -> dict[str, Any]:
@@ -145,7 +152,8 @@ class Certificate:
             "lmi_max_eig": self.lmi_max_eig,
             "lambda": self.lam,
             "zeno_bound": self.zeno_bound,
-            "norm_A": self.norm_A,
+            "norm_A": self.plant_norm,
+            "lmi_source": self.lmi_source,
             "tolerances": asdict(self.tolerances),
         }
 
@@ -191,34 +199,66 @@ def theorem1_matrix(
     return np.block([[X, Y], [Y.T, Z]])
 
 
-def copositive_vector(M: Matrix, iterations: int = 50, rtol: float = 1e-9) -> np.ndarray | None:
-    """A ``q > 0`` with ``q^T M < 0`` for a Metzler Hurwitz ``M``, close to its left Perron vector.
+def copositive_vector(M: Matrix, *, iterations: int = 2000, use_lu: bool = True) -> np.ndarray | None:
+    """A ``q > 0`` with ``q^T M < 0`` (so a proof that the Metzler ``M`` is Hurwitz), or ``None``.
 
-    Starts from ``q = -M^{-T} 1`` (positive exactly when the Metzler ``M`` is Hurwitz, since then
-    ``-M^{-1} >= 0`` is nonsingular) and runs inverse iteration ``q <- -M^{-T} q``, which keeps
-    ``q > 0`` and tightens the Collatz-Wielandt bracket
-    ``min_j r_j <= -abscissa(M) <= max_j r_j``, ``r_j = -(q^T M)_j / q_j``.
-    Returns ``None`` when ``M`` is singular or a non-positive entry appears (not Hurwitz).
+    Solves ``M^T q = -1``, whose solution is positive exactly when the Metzler ``M`` is Hurwitz
+    (then ``-M^{-1} >= 0`` is nonsingular). First by the Jacobi iteration of the regular
+    splitting ``M = D + N`` (``D`` diagonal, ``N >= 0``),
+
+    .. math::  q_{k+1} = (-D)^{-1} (1 + N^T q_k), \\qquad q_0 = (-D)^{-1} 1,
+
+    which increases monotonically to the solution when ``M`` is Hurwitz and keeps every iterate
+    positive, at the cost of one sparse product per step; then, if ``iterations`` were not
+    enough, by a sparse LU factorisation (``use_lu``). Only the caller's check of ``q^T M < 0``
+    turns the vector into a certificate.
     """
+    Ms = sp.csr_array(M, dtype=float)
+    d = Ms.diagonal()
+    if np.any(d >= 0):
+        return None  # a Metzler matrix with a non-negative diagonal entry is not Hurwitz
+    NT = sp.csr_array((Ms - sp.diags_array(d)).T)
+    inv = 1.0 / (-d)
+    q = inv.copy()
+    MT = sp.csr_array(Ms.T)
+    for k in range(iterations):
+        nxt = inv * (1.0 + NT @ q)
+        if not np.all(np.isfinite(nxt)):
+            break
+        q = nxt
+        if k % 10 == 9 and np.max(MT @ q) < 0:
+            return q / np.max(q)
+    if np.all(np.isfinite(q)) and np.max(MT @ q) < 0:
+        return q / np.max(q)
+    if not use_lu:
+        return None
     from scipy.sparse.linalg import splu
 
-    Ms = sp.csc_array(M, dtype=float)
     try:
-        lu = splu(sp.csc_array(Ms.T))
+        q = -splu(sp.csc_array(MT)).solve(np.ones(Ms.shape[0]))
     except RuntimeError:  # exactly singular
         return None
-    q = -lu.solve(np.ones(Ms.shape[0]))
-    for _ in range(iterations):
-        if not np.all(np.isfinite(q)) or np.min(q) <= 0:
-            return None
-        q = q / np.max(q)
-        r = -(Ms.T @ q) / q
-        if np.max(r) - np.min(r) <= rtol * max(abs(float(np.min(r))), 1e-300):
-            break
-        q = -lu.solve(q)
     if not np.all(np.isfinite(q)) or np.min(q) <= 0:
         return None
     return q / np.max(q)
+
+
+def _tight_decay(M: Matrix, estimate: float, known: float) -> float:
+    """Improve a proven decay rate ``known`` towards the eigenvalue ``estimate``.
+
+    Tries ``sigma = estimate (1 - f)`` for decreasing ``f``: a copositive vector of
+    ``M + sigma I`` proves every rate up to its own Collatz-Wielandt value. Jacobi only (cheap);
+    returns ``known`` when no step succeeds.
+    """
+    n = M.shape[0]
+    for f in (1e-4, 1e-3, 1e-2, 1e-1, 0.5):
+        sigma = estimate * (1.0 - f)
+        if sigma <= known:
+            break
+        q = copositive_vector(sp.csr_array(M) + sigma * sp.identity(n, format="csr"), use_lu=False)
+        if q is not None:
+            return max(known, _copositive_rate(M, q))
+    return known
 
 
 def _copositive_rate(M: Matrix, q: np.ndarray) -> float:
@@ -228,6 +268,17 @@ def _copositive_rate(M: Matrix, q: np.ndarray) -> float:
         return -np.inf
     qm = (M.T @ q) if sp.issparse(M) else np.asarray(M).T @ q
     return float(np.min(-qm / q))
+
+
+def _eigs_decay(M: Matrix) -> float | None:
+    """``-abscissa(M)`` estimated by ARPACK (a target for :func:`_tight_decay`, not a proof)."""
+    from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigs
+
+    try:
+        vals = eigs(sp.csr_array(M, dtype=float), k=1, which="LR", return_eigenvectors=False, tol=1e-8)
+    except (ArpackError, ArpackNoConvergence):
+        return None
+    return float(-np.max(vals.real))
 
 
 def _diagonal(D: Any, name: str, n: int) -> np.ndarray:
@@ -256,6 +307,7 @@ def certify(
     W: Any | None = None,
     q: Any | None = None,
     sigma: float = 0.0,
+    construct: bool = False,
     tol: Tolerances = DEFAULT_TOLERANCES,
 ) -> Certificate:
     """Certify the observer gain ``L`` for ``system`` (and the event law ``law``).
@@ -275,6 +327,11 @@ def certify(
         A copositive vector to try first on large plants (the LP design's).
     sigma : float
         Decay rate to certify (``A - L C + sigma I`` Hurwitz, shifted LMI).
+    construct : bool
+        Without ``P, Q`` but with ``law``: build them in closed form
+        (:func:`design_tool.lyapunov.theorem1_certificate`) and check the LMI with them. When
+        ``A`` is not Hurwitz no ``P`` exists and the LMI check fails; when ``A - L C`` is not
+        Metzler Hurwitz the construction does not apply and the LMI stays unchecked.
     tol : Tolerances
 
     Returns
@@ -301,7 +358,7 @@ def certify(
     failures: list[str] = []
     checks: dict[str, bool | None] = {}
 
-    neg = np.argwhere(L_ < -tol.gain)
+    neg = np.argwhere(-tol.gain > L_)
     checks["nonnegative_gain"] = not neg.size
     if neg.size:
         i, j = min(map(tuple, neg), key=lambda ij: L_[ij])
@@ -323,20 +380,23 @@ def certify(
         method = "eigenvalues"
         checks["hurwitz"] = abscissa + sigma < -tol.hurwitz
         if not checks["hurwitz"]:
-            failures.append(
-                f"{shifted} is not Hurwitz: spectral abscissa of A - L C is {abscissa:.6g}, "
-                f"not below {-sigma - tol.hurwitz:.6g}"
-            )
+            limit = f"-{sigma:.6g} - {tol.hurwitz:g}" if sigma else f"-{tol.hurwitz:g}"
+            failures.append(f"{shifted} is not Hurwitz: spectral abscissa of A - L C is {abscissa:.6g}, not below {limit}")
     else:
         method = "copositive"
         rate = -np.inf
+        estimate: float | None = None
         if checks["metzler"]:
             if q is not None:
                 rate = _copositive_rate(M, q)
             if rate <= sigma + tol.hurwitz:
-                found = copositive_vector(M)
+                shifted_M = sp.csr_array(M) + sigma * sp.identity(n, format="csr")
+                found = copositive_vector(shifted_M)
                 if found is not None:
                     rate = max(rate, _copositive_rate(M, found))
+            estimate = _eigs_decay(M)
+            if estimate is not None and np.isfinite(rate) and rate > 0:
+                rate = _tight_decay(M, estimate, rate)
         decay = float(rate) if np.isfinite(rate) else None
         abscissa = -decay if decay is not None else None
         checks["hurwitz"] = bool(checks["metzler"] and rate > sigma + tol.hurwitz)
@@ -354,8 +414,22 @@ def certify(
     zeno = law.alpha / ((law.alpha + 1.0) * norm_A) if law is not None and norm_A > 0 else None
 
     lmi_eig: float | None = None
+    source: str | None = "given" if P is not None else None
+    if P is None and construct and law is not None and n <= DENSE_LIMIT:
+        from design_tool.lyapunov import diagonal_lyapunov, theorem1_certificate
+
+        built = theorem1_certificate(A, C, L_, law.gamma, sigma)
+        if built is not None:
+            P, Q = built
+            source = "constructed"
+        elif diagonal_lyapunov(A) is None:
+            checks["lmi"] = False
+            failures.append(
+                "the Theorem 1 LMI has no solution: A is not Hurwitz, so no diagonal P > 0 makes "
+                "P A + A^T P negative definite"
+            )
     if P is None:
-        checks["lmi"] = None
+        checks.setdefault("lmi", None)
     elif gamma is None:
         raise ModelError("the LMI check needs the event law (alpha and beta)")
     else:
@@ -376,9 +450,13 @@ def certify(
             lmi_ok = False
         T = theorem1_matrix(A, C, gamma, p, qd, W_, sigma)
         lmi_eig = float(np.max(np.linalg.eigvalsh(0.5 * (T + T.T))))
-        if lmi_eig >= -tol.lmi:
+        margin = tol.lmi * max(float(np.max(p)), float(np.max(qd)))
+        if lmi_eig >= -margin:
             what = "Theorem 1 LMI" if sigma == 0 else f"Theorem 1 LMI shifted by sigma = {sigma:.6g}"
-            failures.append(f"the {what} is not negative definite: largest eigenvalue {lmi_eig:.6g} >= -{tol.lmi:g}")
+            failures.append(
+                f"the {what} is not negative definite: largest eigenvalue {lmi_eig:.6g} >= -{margin:.3g} "
+                f"({tol.lmi:g} x the largest entry of P, Q)"
+            )
             lmi_ok = False
         checks["lmi"] = lmi_ok
 
@@ -396,6 +474,7 @@ def certify(
         lmi_max_eig=lmi_eig,
         lam=lam,
         zeno_bound=zeno,
-        norm_A=norm_A,
+        plant_norm=norm_A,
+        lmi_source=source if checks["lmi"] is not None else None,
         tolerances=tol,
     )

@@ -12,21 +12,21 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from design_tool.certificate import Certificate, certify
+from design_tool.design import DesignResult, design_gain, make_design
 from design_tool.paper_probe import ProbeRow, three_tank_probe
-from design_tool.simulation import SimulationResult, simulate, zeno_bound
+from design_tool.simulation import SimulationResult, simulate
 from shared.design_file import Design, EventLawConfig
 from shared.errors import InputError
 from shared.event_law import drive_values
-from shared.model import metzler_violations
 from shared.plant_file import PlantFile, load_plant_file
 
-__all__ = ["DESCRIPTION", "add_arguments", "reproduce", "run"]
+__all__ = ["DESCRIPTION", "add_arguments", "reproduce", "run", "steady_bias"]
 
 DESCRIPTION = (
     "Regenerate the paper's Table 1, the figures of Examples 1 and 2 (PNG) and a Markdown report "
@@ -78,28 +78,17 @@ def run(args: argparse.Namespace) -> int:
 # -- computation --------------------------------------------------------------------------------
 
 
-def _design_gain(pf: PlantFile, law: EventLawConfig) -> tuple[Design, dict[str, Any]]:
-    """etpo's certified gain for ``law`` from the design tool, as a runnable design."""
-    from design_tool.design import design_gain, make_design
-
-    result = design_gain(pf.system, law, method="lmi", objective="decay")
-    return make_design(pf, law, result), {"method": "lmi", "objective": "decay"}
+#: How etpo's gains are designed for the report: Theorem 1 solved as the paper does (a feasible point).
+ETPO_METHOD, ETPO_OBJECTIVE = "lmi", "feasible"
 
 
-def lambda_min(design: Design) -> float:
-    """Smallest ``lambda`` of Theorem 1's ``A - L C + lambda I >= 0``: ``max_i -(A - L C)_ii`` (needs Metzler)."""
-    M = design.system.dense_A() - design.L @ design.system.C
-    return float(max(0.0, -np.min(np.diag(M))))
-
-
-def lmi_max_eig(
-    A: np.ndarray, C: np.ndarray, P: np.ndarray, Q: np.ndarray, L: np.ndarray, law: EventLawConfig
-) -> float:
-    """Largest eigenvalue of Theorem 1's LMI matrix for given ``P, Q`` and ``W = Q L`` (< 0: satisfied)."""
-    W = Q @ L
-    off = law.gamma * C.T @ W.T
-    M = np.block([[P @ A + A.T @ P, off], [off.T, Q @ A + A.T @ Q - W @ C - C.T @ W.T]])
-    return float(np.max(np.linalg.eigvalsh(0.5 * (M + M.T))))
+def _design_gain(pf: PlantFile, law: EventLawConfig, objective: str = ETPO_OBJECTIVE) -> tuple[Design, DesignResult]:
+    """etpo's certified gain for ``law`` (design tool), as a runnable design with the physical table."""
+    result = design_gain(pf.system, law, method=ETPO_METHOD, objective=objective)
+    design = make_design(pf, law, result)
+    if pf.tank is not None and "three_tank" in pf.raw:  # lets the sensor run the nonlinear plant
+        design = replace(design, physical={"three_tank": dict(pf.raw["three_tank"])})
+    return design, result
 
 
 def steady_bias(result: SimulationResult) -> tuple[np.ndarray, np.ndarray]:
@@ -131,60 +120,55 @@ class _Table1Row:
     paper_lambda: float
     paper_events: int
     paper_bound: float
-    bound: float
     events: int
     events_literal: int
     min_iet: float
     min_iet_literal: float
-    paper_lmi_eig: float
+    paper_cert: Certificate
     paper_gain: SimulationResult
     etpo_gain: SimulationResult
-    etpo_gain_matrix: np.ndarray
-    etpo_lambda: float
+    etpo: DesignResult
 
 
 @dataclass
 class _Example2:
     design: Design
+    etpo_result: DesignResult
     etpo: SimulationResult
     etpo_sampled: SimulationResult
     nonlinear: SimulationResult
     paper_gain: SimulationResult
     periodic: SimulationResult
-    paper_gain_violations: list[tuple[int, int, float]]
-    probe: list[ProbeRow]
-    gain_info: dict[str, Any] = field(default_factory=dict)
+    paper_cert: Certificate
+    decay: SimulationResult
+    probe: list[ProbeRow] = field(default_factory=list)
 
 
-def _example1(progress: Callable[[str], None]) -> tuple[PlantFile, list[_Table1Row], SimulationResult, dict]:
+def _example1(progress: Callable[[str], None]) -> tuple[PlantFile, list[_Table1Row], SimulationResult]:
     pf = load_plant_file(EXAMPLES / "academic.toml")
-    A, C = pf.system.dense_A(), pf.system.C
     rows = []
-    info: dict[str, Any] = {}
     for alpha, lam, events, bound in PAPER_TABLE1:
         progress(f"Example 1, alpha = {alpha}")
         law = EventLawConfig(alpha, PAPER_BETA)
         paper = Design(pf.system, pf.scenario, law, L=PAPER_L1)
         r = simulate(paper)
         lit = simulate(paper.with_law(rule="paper"))
-        etpo_design, info = _design_gain(pf, law)
-        e = simulate(etpo_design)
+        etpo_design, etpo = _design_gain(pf, law)
         rows.append(
             _Table1Row(
                 alpha=alpha,
                 paper_lambda=lam,
                 paper_events=events,
                 paper_bound=bound,
-                bound=zeno_bound(paper),
                 events=r.metrics.events,
                 events_literal=lit.metrics.events,
                 min_iet=float(r.metrics.min_inter_event_time or np.nan),
                 min_iet_literal=float(lit.metrics.min_inter_event_time or np.nan),
-                paper_lmi_eig=lmi_max_eig(A, C, PAPER_P1, PAPER_Q1, PAPER_L1, law),
+                # The paper prints P and Q for alpha = 0.3; certify them against every row's alpha.
+                paper_cert=certify(pf.system, PAPER_L1, law, P=PAPER_P1, Q=PAPER_Q1),
                 paper_gain=r,
-                etpo_gain=e,
-                etpo_gain_matrix=etpo_design.L,
-                etpo_lambda=lambda_min(etpo_design),
+                etpo_gain=simulate(etpo_design),
+                etpo=etpo,
             )
         )
     progress("Example 1, the literal law's counterexample")
@@ -192,30 +176,30 @@ def _example1(progress: Callable[[str], None]) -> tuple[PlantFile, list[_Table1R
         Design(pf.system, pf.scenario, EventLawConfig(0.3, PAPER_BETA, rule="paper"), L=PAPER_L1),
         xhat0=pf.scenario.x0,
     )
-    return pf, rows, counter, info
+    return pf, rows, counter
 
 
 def _example2(progress: Callable[[str], None]) -> _Example2:
     pf = load_plant_file(EXAMPLES / "three_tank.toml", warn=False)
+    if pf.tank is None:
+        raise InputError("examples/three_tank.toml is not a three-tank model")
     law = EventLawConfig(PAPER_EX2_ALPHA, PAPER_BETA)
     progress("Example 2, designing etpo's gain")
-    design, info = _design_gain(pf, law)
+    design, result = _design_gain(pf, law)
     progress("Example 2, simulations (linear, sampled, nonlinear, paper's gain, periodic)")
     paper = Design(pf.system, pf.scenario, law, L=PAPER_L2, physical=design.physical)
     ex = _Example2(
         design=design,
+        etpo_result=result,
         etpo=simulate(design),
         etpo_sampled=simulate(design, monitor="sampled", h=1e-3),
         nonlinear=simulate(design, plant="nonlinear"),
         paper_gain=simulate(paper),
         periodic=simulate(design, policy="periodic", period=1.0),
-        paper_gain_violations=metzler_violations(pf.system.dense_A() - PAPER_L2 @ pf.system.C),
-        probe=[],
-        gain_info=info,
+        paper_cert=certify(pf.system, PAPER_L2, law),
+        decay=simulate(_design_gain(pf, law, "decay")[0]),
     )
     progress("Example 2, probing the settings the paper leaves open (coordinates, feedback, check interval)")
-    if pf.tank is None:
-        raise InputError("examples/three_tank.toml is not a three-tank model")
     ex.probe = three_tank_probe(
         pf.tank, pf.system.C, law, x0=pf.scenario.x0, horizon=pf.scenario.horizon, steps=PROBE_STEPS
     )
@@ -284,15 +268,16 @@ def _fmt(v: float, digits: int = 4) -> str:
 
 
 def _vec(L: np.ndarray) -> str:
-    return "[" + ", ".join(f"{v:.4g}" for v in np.asarray(L).ravel()) + "]^T"
+    # Round-off residues print as 0, not as "-0".
+    return "[" + ", ".join(f"{(v if abs(v) > 1e-15 else 0.0):.4g}" for v in np.asarray(L).ravel()) + "]^T"
 
 
 def _report(
-    pf1: PlantFile, rows: list[_Table1Row], counter: SimulationResult, ex2: _Example2, figs: dict[str, str], info1: dict
+    pf1: PlantFile, rows: list[_Table1Row], counter: SimulationResult, ex2: _Example2, figs: dict[str, str]
 ) -> str:
     sc1 = pf1.scenario
     A1 = pf1.system.dense_A()
-    lam_paper = lambda_min(rows[0].paper_gain.design)
+    lam_paper = rows[0].paper_cert.lam
     lines: list[str] = []
     add = lines.append
     add("# Reproduction of the paper's examples")
@@ -337,7 +322,8 @@ def _report(
     for r in rows:
         add(
             f"| {r.alpha:g} | {r.paper_lambda:.4f} | {r.paper_events} | **{r.events}** | {r.events_literal} | "
-            f"{r.paper_bound:.4f} | {r.bound:.4f} | {_fmt(r.min_iet)} s | {_fmt(r.min_iet_literal)} s |"
+            f"{r.paper_bound:.4f} | {r.paper_gain.metrics.zeno_bound:.4f} | {_fmt(r.min_iet)} s | "
+            f"{_fmt(r.min_iet_literal)} s |"
         )
     match = all(r.events == r.paper_events for r in rows)
     add("")
@@ -358,14 +344,18 @@ def _report(
         "for the paper's gain; the paper's values are what its solver returned. The paper prints P, Q and L only "
         "for alpha = 0.3. Checked here, that P, Q, W = Q L satisfy Theorem 1's LMI at alpha = 0.3 only (largest "
         "eigenvalue "
-        + ", ".join(f"{r.paper_lmi_eig:+.4f} at alpha = {r.alpha:g}" for r in rows)
+        + ", ".join(f"{r.paper_cert.lmi_max_eig:+.4f} at alpha = {r.alpha:g}" for r in rows)
         + "), so the other rows used gains the paper does not give. They do not change the event counts."
     )
     add("")
     add(
-        f"With etpo's designed gain (`design_gain(..., method={info1.get('method')!r}, "
-        f"objective={info1.get('objective')!r})`, one design per alpha) against the paper's gain; both brackets "
-        "are guaranteed and held:"
+        f"With etpo's designed gain (`design_gain(system, law, method={ETPO_METHOD!r}, "
+        f"objective={ETPO_OBJECTIVE!r})`, one design per alpha) against the paper's gain; "
+        + (
+            "every bracket is guaranteed and held:"
+            if all(m.guaranteed and m.bracket_held for r in rows for m in (r.paper_gain.metrics, r.etpo_gain.metrics))
+            else "NOT every bracket is guaranteed and held (see the margins):"
+        )
     )
     add("")
     add(
@@ -375,7 +365,7 @@ def _report(
     for r in rows:
         for label, res, L, lam in (
             ("paper", r.paper_gain, PAPER_L1, lam_paper),
-            ("etpo", r.etpo_gain, r.etpo_gain_matrix, r.etpo_lambda),
+            ("etpo", r.etpo_gain, r.etpo.L, r.etpo.lam),
         ):
             m = res.metrics
             add(
@@ -420,13 +410,13 @@ def _report(
     )
     add("## Example 2: three tanks")
     add("")
-    v = e.paper_gain_violations
     add(
-        f"- **The paper's gain fails the paper's Theorem 1.** L = {_vec(PAPER_L2)} makes A - L C non-Metzler: "
-        + ", ".join(f"entry [{i},{j}] = {val:.4g}" for i, j, val in v)
-        + ". Theorem 1's condition Q A - W C + lambda Q >= 0 needs every off-diagonal entry of A - L C to be >= 0, "
+        f"- **The paper's gain fails the paper's Theorem 1.** For L = {_vec(PAPER_L2)} the certificate "
+        f"(`design_tool.certificate.certify`) reports: {'; '.join(e.paper_cert.failures) or 'no failure'}. "
+        "Theorem 1's condition Q A - W C + lambda Q >= 0 needs every off-diagonal entry of A - L C to be >= 0, "
         "and lambda only shifts the diagonal, so no lambda satisfies it. etpo runs Example 2 with its own "
-        f"certified gain L = {_vec(e.design.L)}."
+        f"certified gain L = {_vec(e.design.L)} ({ETPO_METHOD}, objective {ETPO_OBJECTIVE}: certified decay rate "
+        f"{e.etpo_result.decay_rate:.4g} 1/s, the slowest mode of A, which the output cannot speed up)."
     )
     add(
         f"- Packets: the event law sends **{m.events}** times in 400 s (exact monitor; {ms.events} with the sampled "
@@ -450,7 +440,11 @@ def _report(
         + f". Measured at 400 s: final bracket width {m.final_width:.3e} m (etpo), {mp.final_width:.3e} m (paper). "
         "The paper's Theorem 1 proves convergence for x -> 0 only; its claim that the levels are estimated needs "
         "deviation coordinates, which are not a positive system here (h(0) = H(0) - H0 < 0). The bracket stays "
-        "exact and guaranteed; a larger L tightens it faster but settles wider."
+        "exact and guaranteed; a larger L tightens it faster but settles wider. The design tool's "
+        f"`--objective decay` returns L = {_vec(e.decay.design.L)} here (the decay rate is capped by the H3 mode, "
+        "which the output does not see: every admissible gain reaches the same rate and the tool returns the "
+        "smallest); that gain settles tightest: "
+        f"final width {e.decay.metrics.final_width:.3e} m, final error {e.decay.metrics.final_error:.3e} m."
     )
     add(
         f"- Nonlinear plant (the model the linearisation came from): min(upper - x) = {mn.min_upper_margin:.3e} m, "
@@ -537,11 +531,11 @@ def reproduce(out: Path, *, dpi: int = 100, progress: Callable[[str], None] | No
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"cannot create output directory {str(out)!r}: {exc.strerror}") from None
-    pf1, rows, counter, info1 = _example1(say)
+    pf1, rows, counter = _example1(say)
     ex2 = _example2(say)
     say("figures")
     figs = _figures(out, rows, counter, ex2, dpi)
     path = out / REPORT_NAME
-    path.write_text(_report(pf1, rows, counter, ex2, figs, info1))
+    path.write_text(_report(pf1, rows, counter, ex2, figs))
     say(f"wrote {path} and {len(figs)} figures under {out / IMG_DIR}")
     return path

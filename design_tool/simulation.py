@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from design_tool.certificate import matrix_two_norm
 from shared.design_file import Design
 from shared.errors import InputError
 from shared.event_law import REASON_NAMES, TRIGGER_INITIAL, TRIGGER_LATE, Event
@@ -41,6 +42,7 @@ __all__ = [
     "SimulationResult",
     "SimulationSettings",
     "bracket_guarantee",
+    "event_columns",
     "simulate",
     "zeno_bound",
 ]
@@ -218,7 +220,7 @@ class SimulationResult:
 def zeno_bound(design: Design) -> float:
     """Theorem 2's lower bound on the inter-event time, ``alpha / ((alpha + 1) ||A||_2)``."""
     a = design.law.alpha
-    return float(a / ((a + 1.0) * np.linalg.norm(design.system.dense_A(), 2)))
+    return float(a / ((a + 1.0) * matrix_two_norm(design.system.A)))
 
 
 def bracket_guarantee(design: Design, *, policy: str, monitor: str, plant: str, noise_std: float) -> list[str]:
@@ -256,6 +258,19 @@ def bracket_guarantee(design: Design, *, policy: str, monitor: str, plant: str, 
     if np.any(sc.xlow0 > sc.x0):
         notes.append("xlow0 exceeds x0: the lower estimate starts above the state")
     return notes
+
+
+def event_columns(design: Design) -> dict[str, Any]:
+    """Extra columns for ``etpo sweep`` (``sweep_rows(..., extra=event_columns)``): one exact run of the
+    design's own scenario -- triggered events, minimum inter-event time, whether the bracket held,
+    and the final point-estimate error."""
+    m = simulate(design).metrics
+    return {
+        "events": m.events,
+        "min_iet": m.min_inter_event_time,
+        "bracket_held": m.bracket_held,
+        "final_error": m.final_error,
+    }
 
 
 def simulate(

@@ -26,7 +26,15 @@ import scipy.sparse as sp
 
 from shared.model import Matrix
 
-__all__ = ["GainStructure", "decay_upper_bound", "gain_caps", "gain_structure", "polish_gain", "time_scale"]
+__all__ = [
+    "GainStructure",
+    "decay_upper_bound",
+    "gain_caps",
+    "gain_structure",
+    "offdiag_values",
+    "polish_gain",
+    "time_scale",
+]
 
 
 @dataclass(frozen=True)
@@ -138,7 +146,7 @@ def gain_structure(A: Matrix, C: np.ndarray) -> GainStructure:
     return GainStructure(n, r, rows_a, cols_a, (uniq // n).astype(np.int64), (uniq % n).astype(np.int64), G)
 
 
-def _offdiag_values(A: Matrix, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+def offdiag_values(A: Matrix, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """``A[i, j]`` elementwise, for dense or sparse ``A``."""
     if not sp.issparse(A):
         return np.asarray(A)[i, j]
@@ -161,7 +169,7 @@ def gain_caps(A: Matrix, C: np.ndarray, s: GainStructure) -> np.ndarray:
     caps = np.full(s.size, np.inf)
     if s.G.nnz:
         G = sp.coo_array(s.G)
-        a = _offdiag_values(A, s.pair_i[G.row], s.pair_j[G.row])
+        a = offdiag_values(A, s.pair_i[G.row], s.pair_j[G.row])
         np.minimum.at(caps, G.col, a / G.data)
     return caps
 
@@ -187,13 +195,16 @@ def polish_gain(A: Matrix, C: np.ndarray, L: np.ndarray, s: GainStructure) -> np
     """Project a solver's gain onto the admissible set: free entries only, ``L >= 0``, ``A - L C`` Metzler.
 
     Solvers meet ``L >= 0`` and the Metzler constraints only to their tolerance (``-1e-10`` where
-    the exact value is ``0``). Clipping negatives and then shrinking each row of ``L`` by the
-    largest factor in ``[0, 1]`` that restores ``A_ij - (L C)_ij >= 0`` changes ``L`` by that
-    tolerance only; the certificate is computed afterwards on the polished gain.
+    the exact value is ``0``). Zeroing entries below ``1e-9 max(1, max L)`` and then shrinking
+    each row of ``L`` by the largest factor in ``[0, 1]`` that restores ``A_ij - (L C)_ij >= 0``
+    changes ``L`` by that tolerance only; the certificate is computed afterwards on the polished
+    gain.
     """
     vals = np.maximum(np.asarray(L, dtype=float)[s.rows, s.cols], 0.0)
+    if vals.size:
+        vals[vals < 1e-9 * max(1.0, float(np.max(vals)))] = 0.0  # solver noise around an exact zero
     if s.G.nnz:
-        a = _offdiag_values(A, s.pair_i, s.pair_j)
+        a = offdiag_values(A, s.pair_i, s.pair_j)
         lc = s.G @ vals  # (L C)_ij at each constrained pair
         with np.errstate(divide="ignore", invalid="ignore"):
             factor = np.where(lc > a, np.maximum(a, 0.0) / lc, 1.0)

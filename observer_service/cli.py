@@ -18,9 +18,8 @@ from shared.service_cli import (
     setup_logging,
     write_summary,
 )
-from shared.shutdown import StopFlag
-from shared.telemetry import NullTelemetry, telemetry_from_args
-from shared.zenoh_session import config_from_args, open_session
+from shared.telemetry import telemetry_from_args
+from shared.zenoh_session import config_from_args, service_session
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
 
@@ -93,24 +92,23 @@ def run(args: argparse.Namespace) -> int:
         keys = PlantKeys.for_plant(args.plant_id or default_plant_id(design.system.name))
     run_id = resolve_run_id(args.run_id)
     conf = config_from_args(args)
-    with StopFlag() as stop, telemetry_from_args(args, role="observer", run_id=run_id, design=design) as telemetry:
-        if keys.is_pattern and not isinstance(telemetry, NullTelemetry):
-            raise InputError("--rerun shows one plant: use it with --plant-id, not --plants")
-        session = open_session(conf, "observer's Zenoh session")
-        try:
-            service = ObserverService(
-                session,
-                design,
-                keys,
-                publish_rate=rate,
-                gap_timeout=gap_timeout,
-                telemetry=telemetry,
-                stop=stop,
-                until_end=args.until_end,
-            )
-            summary = service.run()
-        finally:
-            session.close()
+    if keys.is_pattern and args.rerun and args.rerun[0] != "off":
+        raise InputError("--rerun shows one plant: use it with --plant-id, not --plants")
+    with (
+        telemetry_from_args(args, role="observer", run_id=run_id, design=design) as telemetry,
+        service_session(conf, "observer's Zenoh session") as (session, stop),
+    ):
+        service = ObserverService(
+            session,
+            design,
+            keys,
+            publish_rate=rate,
+            gap_timeout=gap_timeout,
+            telemetry=telemetry,
+            stop=stop,
+            until_end=args.until_end,
+        )
+        summary = service.run()
     summary["run_id"] = run_id
     write_summary(summary_path, summary)
     print(format_report(summary), flush=True)

@@ -19,9 +19,8 @@ from shared.service_cli import (
     setup_logging,
     write_summary,
 )
-from shared.shutdown import StopFlag
 from shared.telemetry import telemetry_from_args
-from shared.zenoh_session import config_from_args, open_session
+from shared.zenoh_session import config_from_args, service_session
 
 __all__ = ["DESCRIPTION", "add_arguments", "run"]
 
@@ -87,25 +86,24 @@ def run(args: argparse.Namespace) -> int:
     )
     run_id = resolve_run_id(args.run_id)
     conf = config_from_args(args)
-    with StopFlag() as stop, telemetry_from_args(args, role="sensor", run_id=run_id, design=design) as telemetry:
-        session = open_session(conf, "sensor's Zenoh session")
-        try:
-            sensor = SensorRun(
-                session,
-                design,
-                plant_id=plant_id,
-                source=source,
-                speed=speed,
-                period=args.period,
-                linger=linger,
-                cache=args.cache,
-                telemetry=telemetry,
-                stop=stop,
-                plant=args.plant,
-            )
-            summary = sensor.run()
-        finally:
-            session.close()
+    with (
+        telemetry_from_args(args, role="sensor", run_id=run_id, design=design) as telemetry,
+        service_session(conf, "sensor's Zenoh session") as (session, stop),
+    ):
+        sensor = SensorRun(
+            session,
+            design,
+            plant_id=plant_id,
+            source=source,
+            speed=speed,
+            period=args.period,
+            linger=linger,
+            cache=args.cache,
+            telemetry=telemetry,
+            stop=stop,
+            plant=args.plant,
+        )
+        summary = sensor.run()
     data = summary.to_dict()
     data["run_id"] = run_id
     write_summary(summary_path, data)

@@ -204,10 +204,13 @@ class PositiveSystem:
         C_ = as_matrix(C, "C", cols=n)
         if C_.shape[0] == 0:
             raise ModelError("C must have at least one output row")
-        B_ = np.zeros((n, 0)) if B is None else as_matrix(B, "B", rows=n)
-        if B is not None and np.ndim(B) == 1 and n > 1:
-            # A 1-D B lists one input's column, not a row.
-            B_ = as_matrix(np.reshape(np.asarray(B, dtype=float), (-1, 1)), "B", rows=n)
+        if B is None:
+            B_ = np.zeros((n, 0))
+        elif np.ndim(B) == 1 and n > 1:
+            # A 1-D B lists one input's column, not a row (reshaped before validation, which reads 1-D as a row).
+            B_ = as_matrix(np.reshape(np.asarray(B, dtype=object), (-1, 1)), "B", rows=n)
+        else:
+            B_ = as_matrix(B, "B", rows=n)
         bad = metzler_violations(A_)
         if bad:
             i, j, v = bad[0]

@@ -160,7 +160,12 @@ def _start(args: list[str], *, host: str, port: int, detach: bool, timeout: floa
         if popen.poll() is not None:
             raise InputError(f"`rerun {' '.join(args)}` exited with code {popen.returncode} before listening")
         if port_open(host, port, timeout=0.2):
-            return popen
+            # Someone else may hold the port and this process be about to fail on it: a short
+            # grace period tells the two apart.
+            time.sleep(0.2)
+            if popen.poll() is None:
+                return popen
+            raise InputError(f"`rerun {' '.join(args)}` exited with code {popen.returncode} (port {port} taken)")
         time.sleep(0.05)
     popen.kill()
     popen.wait(timeout=5.0)

@@ -11,8 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.shutdown import StopFlag
-from shared.zenoh_session import add_zenoh_arguments, config_from_args, open_session
+from shared.zenoh_session import add_zenoh_arguments, config_from_args, service_session
 
 __all__ = ["DESCRIPTION", "add_arguments", "run"]
 
@@ -25,13 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     conf = config_from_args(args, mode="router")
-    with StopFlag() as stop:
-        session = open_session(conf, "router")
-        try:
-            listen = conf.get_json("listen/endpoints")
-            print(f"etpo router: {session.zid()} listening on {listen}", flush=True)
-            stop.wait()
-        finally:
-            session.close()
+    with service_session(conf, "router") as (session, stop):
+        listen = conf.get_json("listen/endpoints")
+        print(f"etpo router: {session.zid()} listening on {listen}", flush=True)
+        stop.wait()
     print("etpo router: stopped", file=sys.stderr, flush=True)
     return 0

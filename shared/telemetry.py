@@ -40,7 +40,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -52,7 +52,14 @@ import numpy as np
 from shared.design_file import Design
 from shared.errors import InputError
 from shared.event_law import Event
-from shared.rerun_process import LOOPBACK, grpc_url, port_open, start_native_viewer, start_web_viewer
+from shared.rerun_process import (
+    LOOPBACK,
+    RerunProcess,
+    grpc_url,
+    port_open,
+    start_native_viewer,
+    start_web_viewer,
+)
 from shared.telemetry_layout import (
     TIMELINE,
     WARNING_STATUSES,
@@ -153,10 +160,10 @@ def _normalise_url(text: str) -> str:
     if parts.scheme not in ("rerun", "rerun+http", "rerun+https"):
         raise InputError(f"--rerun connect: URL scheme must be rerun+http or rerun+https, got {text!r}")
     try:
-        port = parts.port
-    except ValueError:
-        port = None
-    if not parts.hostname or port is None:
+        url_port = parts.port
+    except ValueError:  # out of range or not a number
+        url_port = None
+    if not parts.hostname or url_port is None:
         raise InputError(
             f"--rerun connect: URL needs a host and a port, e.g. rerun+http://127.0.0.1:9876/proxy, got {text!r}"
         )
@@ -189,7 +196,7 @@ def parse_rerun_target(
             raise InputError(f"--rerun off takes no argument, got {args[0]!r}{extra_hint}")
         return RerunTarget("off", bind=bind, web_port=wport)
     if mode in ("spawn", "serve"):
-        if len(args) > 1:
+        if len(args) > 1 or (args and not args[0].isdigit()):
             raise InputError(f"--rerun {mode} takes at most a PORT, got {' '.join(args)!r}{extra_hint}")
         port = _port(args[0], f"--rerun {mode} PORT") if args else DEFAULT_GRPC_PORT
         if mode == "serve" and port == wport:
@@ -261,7 +268,7 @@ def _import_rerun() -> Any:
     Rerun's log filter is read at import. Its ``atexit`` hook flushes every sink without a time
     limit, which never returns when a gRPC peer accepts the connection and then stops reading;
     it is replaced by the same hook run for at most :data:`_EXIT_FLUSH_S` seconds (one second
-    once some telemetry is degraded: its data is lost anyway).
+    once a sink was lost: its data is dropped anyway).
     """
     first = "rerun_bindings" not in sys.modules
     previous = os.environ.get("RUST_LOG")
@@ -284,13 +291,13 @@ def _import_rerun() -> Any:
 _EXIT_FLUSH_S = 5.0
 _DEGRADED_WAIT_S = 1.0
 _exit_hook_installed = False
-_any_degraded = threading.Event()
+_any_sink_lost = threading.Event()
 
 
 def _bounded_rerun_shutdown(shutdown: Any) -> None:
     worker = threading.Thread(target=shutdown, name="rerun-shutdown", daemon=True)
     worker.start()
-    worker.join(_DEGRADED_WAIT_S if _any_degraded.is_set() else _EXIT_FLUSH_S)
+    worker.join(_DEGRADED_WAIT_S if _any_sink_lost.is_set() else _EXIT_FLUSH_S)
 
 
 def _times(t: Any) -> np.ndarray:
@@ -431,6 +438,7 @@ class Telemetry:
         self._degraded_reason: str | None = None
         self._dropped = 0
         self._closing = threading.Event()
+        self._sink_down = threading.Event()
         self._closed = False
         # Derived on the caller's side so they stay exact even when the queue drops rows.
         self._sent = 0
@@ -463,12 +471,17 @@ class Telemetry:
             if self._degraded_reason is not None:
                 return
             self._degraded_reason = reason
-        _any_degraded.set()
         print(
             f"telemetry degraded: {reason} (the {self.role} keeps running; telemetry data is dropped)",
             file=sys.stderr,
             flush=True,
         )
+
+    def _sink_lost(self, reason: str) -> None:
+        """The viewer is unreachable, could not start, or stopped accepting data."""
+        self._sink_down.set()
+        _any_sink_lost.set()
+        self._degrade(reason)
 
     def _put(self, item: tuple[Any, ...]) -> None:
         if self._closed:
@@ -541,7 +554,7 @@ class Telemetry:
         deadline = time.monotonic() + timeout
         while self._thread.is_alive() and time.monotonic() < deadline:
             self._thread.join(0.05)
-            if self.degraded:
+            if self._sink_down.is_set():
                 # The data is lost anyway: do not keep the caller waiting long for a dead peer.
                 deadline = min(deadline, time.monotonic() + _DEGRADED_WAIT_S)
         if self._thread.is_alive():
@@ -562,7 +575,7 @@ class Telemetry:
         try:
             rec = self._open()
         except Exception as exc:  # a broken sink must never take the service down
-            self._degrade(f"cannot start Rerun ({_first_line(exc)})")
+            self._sink_lost(f"cannot start Rerun ({_first_line(exc)})")
         styled: set[str] = set()
         live = rec is not None
         last_flush = time.monotonic()
@@ -603,9 +616,10 @@ class Telemetry:
     def _flush(self, rec: Any) -> bool:
         try:
             rec.flush(timeout_sec=self._flush_timeout)
+            self._sink_down.clear()
             return True
         except Exception as exc:
-            self._degrade(f"the viewer is slow or gone ({_first_line(exc)})")
+            self._sink_lost(f"the viewer is slow or gone ({_first_line(exc)})")
             return False
 
     def _open(self) -> Any:
@@ -622,44 +636,55 @@ class Telemetry:
             parts = urlsplit(t.url)
             host, port = parts.hostname or LOOPBACK, parts.port or DEFAULT_GRPC_PORT
             if not port_open(host, port, timeout=1.0):
-                self._degrade(f"no Rerun viewer or server answers at {t.url}")
+                self._sink_lost(f"no Rerun viewer or server answers at {t.url}")
                 return None
             rec.connect_grpc(t.url, default_blueprint=blueprint)
         elif t.mode == "spawn":
             if sys.platform.startswith("linux") and not (
                 os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
             ):
-                self._degrade("--rerun spawn needs a display (DISPLAY is unset); use --rerun serve or save FILE.rrd")
+                self._sink_lost("--rerun spawn needs a display (DISPLAY is unset); use --rerun serve or save FILE.rrd")
                 return None
-            if not port_open(LOOPBACK, t.port):
-                try:
-                    start_native_viewer(t.port)
-                except InputError as exc:
-                    self._degrade(f"the viewer did not start: {exc}")
-                    return None
+            if not self._ensure_viewer(LOOPBACK, t.port, lambda: start_native_viewer(t.port), "viewer"):
+                return None
             rec.connect_grpc(grpc_url(LOOPBACK, t.port), default_blueprint=blueprint)
         elif t.mode == "serve":
             host = LOOPBACK if t.bind in ("0.0.0.0", "::") else t.bind
-            if port_open(host, t.port):
-                print(f"rerun: joining the viewer already serving gRPC on {host}:{t.port}", file=sys.stderr, flush=True)
-            else:
-                try:
-                    proc = start_web_viewer(t.port, t.web_port, bind=t.bind)
-                except InputError as exc:
-                    if not port_open(host, t.port):  # another process of the run may have won the race
-                        self._degrade(f"the web viewer did not start: {exc}")
-                        return None
-                else:
-                    print(
-                        f"rerun: web viewer at {proc.web_url} (pid {proc.pid}, keeps serving after this "
-                        f"process; stop it with `kill {proc.pid}`)",
-                        file=sys.stderr,
-                        flush=True,
-                    )
+            if not self._ensure_viewer(
+                host, t.port, lambda: start_web_viewer(t.port, t.web_port, bind=t.bind), "web viewer"
+            ):
+                return None
             rec.connect_grpc(grpc_url(host, t.port), default_blueprint=blueprint)
         rec.send_recording_name(f"etpo {self.run_id}")
         rec.send_property("etpo", rr.AnyValues(run_id=self.run_id, design_id=self._design.design_id))
         return rec
+
+    def _ensure_viewer(self, host: str, port: int, start: Callable[[], RerunProcess], what: str) -> bool:
+        """Whether a viewer listens on ``host:port``, after starting one with ``start`` if none did.
+
+        The other process of a run may be starting one at the same moment: if ours fails to
+        start but the port answers, the other one won the race and this process joins it.
+        """
+        joined = f"rerun: joining the {what} already listening on {host}:{port}"
+        if port_open(host, port):
+            print(joined, file=sys.stderr, flush=True)
+            return True
+        try:
+            proc = start()
+        except InputError as exc:
+            if port_open(host, port):
+                print(joined, file=sys.stderr, flush=True)
+                return True
+            self._sink_lost(f"the {what} did not start: {exc}")
+            return False
+        where = f"at {proc.web_url}" if proc.web_url else f"on {host}:{port}"
+        print(
+            f"rerun: {what} {where} (pid {proc.pid}; it keeps running after this process, stop it with "
+            f"`kill {proc.pid}`)",
+            file=sys.stderr,
+            flush=True,
+        )
+        return True
 
     def _encode(self, items: list[tuple[Any, ...]]) -> _Columns:
         p = self._paths

@@ -18,6 +18,7 @@ import subprocess
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,13 +26,17 @@ from shared.errors import InputError
 from shared.rerun_process import rerun_executable
 from shared.telemetry_layout import TIMELINE
 
+if TYPE_CHECKING:
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
 __all__ = ["list_recordings", "merge_recordings", "read_recording"]
 
 #: Data components read back, by archetype: the first one an entity has is its values.
 _VALUE_COMPONENTS = ("Scalars:scalars", "TextLog:text", "StateChange:state")
 
 
-def _reader(path: str | Path) -> object:
+def _reader(path: str | Path) -> RrdReader:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"no recording file {str(p)!r}")
@@ -48,7 +53,7 @@ def _reader(path: str | Path) -> object:
 
 def list_recordings(path: str | Path) -> list[tuple[str, str]]:
     """``(application_id, recording_id)`` of every recording (not blueprint) in the file."""
-    return [(e.application_id, e.recording_id) for e in _reader(path).recordings()]  # type: ignore[attr-defined]
+    return [(e.application_id, e.recording_id) for e in _reader(path).recordings()]
 
 
 def read_recording(
@@ -77,16 +82,16 @@ def read_recording(
         If the file is missing or unreadable, or holds several recordings and none was chosen.
     """
     reader = _reader(path)
-    stores = reader.recordings()  # type: ignore[attr-defined]
+    stores = reader.recordings()
     if recording_id is not None:
         stores = [s for s in stores if s.recording_id == recording_id]
     if len(stores) != 1:
-        ids = ", ".join(s.recording_id for s in reader.recordings()) or "none"  # type: ignore[attr-defined]
+        ids = ", ".join(s.recording_id for s in reader.recordings()) or "none"
         raise InputError(f"{path}: expected one recording{' ' + recording_id if recording_id else ''}, found: {ids}")
     parts: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        chunks = reader.stream(store=stores[0]).to_chunks()  # type: ignore[attr-defined]
+        chunks = reader.stream(store=stores[0]).to_chunks()
     for chunk in chunks:
         if chunk.is_static or timeline not in chunk.timeline_names:
             continue
@@ -97,7 +102,7 @@ def read_recording(
             continue
         times = batch.column(timeline).cast("int64").to_numpy(zero_copy_only=False)
         column = batch.column(component)
-        # One value per row is how the dashboard logs; a row with none (cleared) is skipped.
+        # The dashboard logs one value per row; a row with none (a clear) or several is skipped.
         lengths = column.value_lengths().fill_null(0).to_numpy(zero_copy_only=False)
         keep = lengths == 1
         flat = column.flatten()
@@ -123,9 +128,9 @@ def read_recording(
     return out
 
 
-def _row_ids(batch: object) -> np.ndarray:
+def _row_ids(batch: pa.RecordBatch) -> np.ndarray:
     """The chunk's row ids as (nanoseconds, counter) pairs of unsigned 64-bit integers."""
-    col = batch.column("rerun.controls.RowId")  # type: ignore[attr-defined]
+    col = batch.column("rerun.controls.RowId")
     col = getattr(col, "storage", col)  # the TUID extension type wraps fixed-size binary
     raw = np.frombuffer(col.buffers()[1], dtype=np.uint8)[col.offset * 16 : (col.offset + len(col)) * 16]
     return raw.view(">u8").reshape(-1, 2)

@@ -24,12 +24,15 @@ from __future__ import annotations
 import argparse
 import json
 import re
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from shared.errors import InputError
+from shared.shutdown import StopFlag
 
 __all__ = [
     "DEFAULT_PEER_LISTEN",
@@ -38,6 +41,7 @@ __all__ = [
     "add_zenoh_arguments",
     "config_from_args",
     "open_session",
+    "service_session",
     "zenoh_error_text",
 ]
 
@@ -140,7 +144,10 @@ def config_from_args(args: argparse.Namespace, *, mode: str | None = None) -> ze
     listen = [_check_endpoint(e, "--listen") for e in args.listen]
     if connect:
         _insert(conf, "connect/endpoints", connect)
-        _insert(conf, "connect/exit_on_failure", {"router": True, "peer": True, "client": True})
+        every_mode = {"router": True, "peer": True, "client": True}
+        _insert(conf, "connect/exit_on_failure", every_mode)
+        # One attempt: Zenoh's peer default retries forever, and open() cannot be interrupted.
+        _insert(conf, "connect/timeout_ms", {"router": 0, "peer": 0, "client": 0})
     if listen:
         _insert(conf, "listen/endpoints", listen)
     elif not args.cfg:
@@ -158,3 +165,19 @@ def open_session(conf: zenoh.Config, what: str = "zenoh session") -> zenoh.Sessi
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         raise InputError(f"cannot open the {what}: {zenoh_error_text(exc)}") from None
+
+
+@contextmanager
+def service_session(conf: zenoh.Config, what: str) -> Iterator[tuple[zenoh.Session, StopFlag]]:
+    """Open a session, then catch SIGINT/SIGTERM in a :class:`StopFlag`; always close the session.
+
+    The handlers are installed only once the session is open: ``zenoh.open`` runs in native
+    code, where a Python handler would not run until it returns, so a signal during a slow
+    open must keep its default effect (end the process).
+    """
+    session = open_session(conf, what)
+    try:
+        with StopFlag() as stop:
+            yield session, stop
+    finally:
+        session.close()

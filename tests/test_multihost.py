@@ -28,6 +28,7 @@ from service_procs import ServiceProcess, etpo_command
 from sim_helpers import example1
 
 from shared.design_file import save_design
+from shared.secure import secure_configs
 
 _REASON = netns_unavailable_reason()
 pytestmark = [
@@ -41,6 +42,7 @@ PROBE = str(TESTS / "zenoh_probe.py")
 PROXY = str(TESTS / "delay_proxy.py")
 ROUTER_PORT = 7447
 PROXY_PORT = 7448
+SECURE_PORT = 7449
 
 
 @pytest.fixture
@@ -107,7 +109,7 @@ def run_raw(
     spawn: Callable[..., ServiceProcess],
     *,
     sensor_endpoint: str | None = None,
-    during: Callable[[], None] | None = None,
+    during: Callable[[ServiceProcess], None] | None = None,
     lease_ms: int | None = None,
 ) -> tuple[dict, float]:
     """Publish RAW_COUNT samples sensor -> router -> observer; returns the subscriber's report."""
@@ -155,7 +157,7 @@ def run_raw(
         "publisher",
     )
     if during is not None:
-        during()
+        during(pub)
     report = json.loads(sub.wait_for_line(r"^\{", timeout=90).string)
     elapsed = time.monotonic() - start
     assert sub.wait(timeout=20) == 0, sub.output
@@ -215,8 +217,9 @@ def test_raw_link_cut_and_restored_loses_nothing(
     subscriber recovers what it missed from the publisher's cache."""
     start_router(lab, spawn)
 
-    def cut() -> None:
-        time.sleep(0.5)
+    def cut(publisher: ServiceProcess) -> None:
+        publisher.wait_for_line("^publishing", timeout=30)
+        time.sleep(0.3)
         lab.set_link(False)
         time.sleep(3.0)
         lab.set_link(True)
@@ -248,6 +251,7 @@ class ServiceRun:
     observer: dict
     link: Counters
     changes: list
+    last: list
     dropped: int
 
     @property
@@ -267,6 +271,7 @@ class ServiceLab:
         self.sensor_cfg.write_text(SENSOR_LEASE_JSON5)
         self.procs: list[ServiceProcess] = []
         self._runs = 0
+        self._secure: dict[str, Path] | None = None
         self.spawn("router", etpo_command("router", "-l", f"tcp/0.0.0.0:{ROUTER_PORT}"), "router").wait_for_line(
             "listening on", timeout=30
         )
@@ -276,18 +281,38 @@ class ServiceLab:
         self.procs.append(proc)
         return proc
 
+    def secure_files(self) -> dict[str, Path]:
+        """The shipped secure configurations (dev CA with the router host's addresses), and a
+        second router on the router host that uses them (TLS, user/password, access control)."""
+        if self._secure is None:
+            sans = [f"IP:{self.lab.ROUTER_FOR_SENSOR}", f"IP:{self.lab.ROUTER_FOR_OBSERVER}"]
+            self._secure = secure_configs(self.tmp / "pki", level="secure", sans=sans)
+            cmd = etpo_command("router", "--cfg", str(self._secure["router"]), "-l", f"tls/0.0.0.0:{SECURE_PORT}")
+            self.spawn("router", cmd, "secure router").wait_for_line("listening on", timeout=30)
+        return self._secure
+
     def run(
         self,
         *,
         policy: str = "event",
         fault: str | None = None,
+        secure: bool = False,
     ) -> ServiceRun:
-        """Observer, estimate watcher, then the sensor; ``fault`` is drop, delay or cut."""
+        """Observer, estimate watcher, then the sensor; ``fault`` is drop, delay or cut;
+        ``secure`` goes through the TLS + user/password + access-control router."""
         lab = self.lab
         self._runs += 1
-        pid = f"lab-{self._runs}-{policy}-{fault or 'none'}"
+        pid = f"lab-{self._runs}-{policy}-{fault or 'none'}{'-tls' if secure else ''}"
         observer_ep = f"tcp/{lab.ROUTER_FOR_OBSERVER}:{ROUTER_PORT}"
         sensor_ep = f"tcp/{lab.ROUTER_FOR_SENSOR}:{ROUTER_PORT}"
+        observer_cfg: list[str] = []
+        sensor_cfg = ["--cfg", str(self.sensor_cfg)] if fault == "cut" else []
+        if secure:
+            files = self.secure_files()
+            observer_ep = f"tls/{lab.ROUTER_FOR_OBSERVER}:{SECURE_PORT}"
+            sensor_ep = f"tls/{lab.ROUTER_FOR_SENSOR}:{SECURE_PORT}"
+            observer_cfg = ["--cfg", str(files["observer"])]
+            sensor_cfg = ["--cfg", str(files["sensor"])]
         if fault == "delay":
             sensor_ep = start_delay_proxy(lab, self.spawn, delay_ms=200)
         summaries = {role: self.tmp / f"{pid}-{role}.json" for role in ("sensor", "observer")}
@@ -295,15 +320,15 @@ class ServiceLab:
         observer = self.spawn(
             "observer",
             etpo_command(
-                "observer", str(self.design), "--plant-id", pid, "-m", "client", "-e", observer_ep,
+                "observer", str(self.design), "--plant-id", pid, *observer_cfg, "-m", "client", "-e", observer_ep,
                 "--summary", str(summaries["observer"]),
             ),
             "observer",
         )  # fmt: skip
         watcher = self.spawn(
             "observer",
-            [sys.executable, PROBE, "estimates", "-e", observer_ep, "--key", f"etpo/{pid}/estimate", "--count", "0",
-             "--timeout", "90"],
+            [sys.executable, PROBE, "estimates", *observer_cfg, "-e", observer_ep, "--key", f"etpo/{pid}/estimate",
+             "--count", "0", "--until-t", "10", "--timeout", "90"],
             "estimate watcher",
         )  # fmt: skip
         observer.wait_for_line("following ", timeout=60)
@@ -316,8 +341,8 @@ class ServiceLab:
                 "sensor",
                 etpo_command(
                     "sensor", str(self.design), "--plant-id", pid, "--policy", policy, "--period", str(PERIOD),
-                    "--speed", str(SPEED), "-m", "client", "-e", sensor_ep, "--summary", str(summaries["sensor"]),
-                    *(["--cfg", str(self.sensor_cfg)] if fault == "cut" else []),
+                    "--speed", str(SPEED), *sensor_cfg, "-m", "client", "-e", sensor_ep,
+                    "--summary", str(summaries["sensor"]),
                 ),
                 "sensor",
             )  # fmt: skip
@@ -329,7 +354,7 @@ class ServiceLab:
                 lab.set_link(True)
             assert sensor.wait(timeout=120) == 0, sensor.output
             link = lab.counters("sensor") - before
-            changes = json.loads(watcher.wait_for_line(r"^\{", timeout=60).string)["changes"]
+            watched = json.loads(watcher.wait_for_line(r"^\{", timeout=60).string)
         finally:
             dropped = lab.dropped_packets()
             lab.clear_drop()
@@ -340,7 +365,8 @@ class ServiceLab:
             json.loads(summaries["sensor"].read_text()),
             json.loads(summaries["observer"].read_text()),
             link,
-            changes,
+            watched["changes"],
+            watched["last"],
             dropped,
         )
 
@@ -370,7 +396,7 @@ def assert_complete(run: ServiceRun) -> None:
     plant = run.plant
     assert plant["received"] == {"accepted": run.sensor["samples_sent"]}, plant
     assert plant["lost"] == 0 and plant["status"] == "ended", plant
-    assert run.changes[-1][2] == "ended", run.changes
+    assert run.last[1:] == [10.0, "ended"], (run.last, run.changes)
 
 
 def test_event_based_puts_fewer_bytes_on_the_sensor_link_than_periodic(
@@ -423,3 +449,14 @@ def test_after_a_fault_on_the_sensor_link_the_estimate_equals_the_undisturbed_on
     else:
         # TCP hides drop and delay: late samples, never a vanished sensor.
         assert "stale" not in statuses, statuses
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed (needed for the test CA)")
+def test_secured_across_hosts_the_estimate_equals_the_plain_one(services: ServiceLab, undisturbed: ServiceRun) -> None:
+    """TLS, user/password and access control (the shipped router-secure and client configs)."""
+    run = services.run(secure=True)
+    assert_complete(run)
+    assert run.plant["final"] == undisturbed.plant["final"]
+    n = run.sensor["samples_sent"]
+    assert n == undisturbed.sensor["samples_sent"]
+    print(f"\nsecure: {n} samples, link {run.link} (plain: {undisturbed.link})")

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from sim_helpers import PAPER_L2, example1, three_tank
 
+from design_tool.certificate import certify
 from design_tool.paper_probe import count_sampled_events, three_tank_probe
-from design_tool.reproduce import PAPER_L1, PAPER_P1, PAPER_Q1, lambda_min, lmi_max_eig, steady_bias
+from design_tool.reproduce import PAPER_L1, PAPER_P1, PAPER_Q1, steady_bias
 from design_tool.simulation import simulate
 from shared.design_file import EventLawConfig
 from shared.plant_file import load_plant_file
@@ -16,12 +17,12 @@ from shared.sensor_core import SampleSource
 
 
 def test_papers_lmi_solution_holds_at_alpha_03_only() -> None:
+    """The paper's printed P, Q, L (for alpha = 0.3) fail Theorem 1 at Table 1's other alphas."""
     d = example1(0.3)
-    A, C = d.system.dense_A(), d.system.C
-    eigs = {a: lmi_max_eig(A, C, PAPER_P1, PAPER_Q1, PAPER_L1, EventLawConfig(a, 1.5)) for a in (0.3, 0.5, 0.9, 1.0)}
-    assert eigs[0.3] == pytest.approx(-0.0332, abs=1e-4)
-    assert all(eigs[a] > 0.03 for a in (0.5, 0.9, 1.0))
-    assert lambda_min(d) == pytest.approx(1.9037)
+    certs = {a: certify(d.system, PAPER_L1, EventLawConfig(a, 1.5), P=PAPER_P1, Q=PAPER_Q1) for a in (0.3, 0.5, 0.9, 1)}
+    assert certs[0.3].ok and certs[0.3].lmi_max_eig == pytest.approx(-0.0332, abs=1e-4)
+    assert all(not certs[a].ok and certs[a].lmi_max_eig > 0.03 for a in (0.5, 0.9, 1))
+    assert certs[0.3].lam == pytest.approx(1.9037)
 
 
 def test_steady_bias_predicts_the_settled_bracket() -> None:
@@ -61,3 +62,24 @@ def test_count_sampled_events_rules() -> None:
     assert count_sampled_events(Y, law, "paper") == 1
     neg = -np.ones((10, 1))
     assert count_sampled_events(neg, law, "paper") == 9  # a negative sample violates its own band at once
+
+
+def test_etpo_reproduce_writes_report_and_figures(tmp_path, capsys) -> None:
+    from etpo.cli import main
+
+    assert main(["reproduce", "--out", str(tmp_path)]) == 0
+    out, err = capsys.readouterr()
+    report = tmp_path / "paper_reproduction.md"
+    assert out.strip() == str(report) and "etpo reproduce: Example 1" in err
+    text = report.read_text()
+    for row in (
+        "| 0.3 | 2.6341 | 26 | **26** | 23 |",
+        "| 0.5 | 2.8364 | 17 | **17** | 15 |",
+        "| 1 | 2.5153 | 10 | **10** | 8 |",
+    ):
+        assert row in text
+    assert "A - L C is not Metzler: entry [0,1] = -0.0176" in text and "No combination gives 85" in text
+    pngs = sorted((tmp_path / "img" / "reproduction").glob("*.png"))
+    assert len(pngs) == 8 and all(10_000 < p.stat().st_size < 250_000 for p in pngs)
+    for link in [line for line in text.splitlines() if line.startswith("![")]:
+        assert (tmp_path / link[link.rindex("(") + 1 : -1]).is_file()

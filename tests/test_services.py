@@ -315,6 +315,7 @@ def test_two_plants_on_one_router_do_not_mix(procs, router: str, design: Design,
     [
         (["sensor", "{design}", "-m", "client", "-e", "tcp/127.0.0.1:{port}"], "cannot open the sensor's Zenoh"),
         (["observer", "{design}", "-m", "client", "-e", "tcp/127.0.0.1:{port}"], "cannot open the observer's Zenoh"),
+        (["observer", "{design}", "-e", "tcp/127.0.0.1:{port}"], "cannot open the observer's Zenoh"),  # peer mode
         (["observer", "{design}", "-e", "nonsense"], "is not an endpoint"),
         (["sensor", "/no/such/design.toml"], "does not exist"),
         (["observer", "/no/such/design.toml"], "does not exist"),

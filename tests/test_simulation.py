@@ -183,3 +183,14 @@ def test_event_in_the_last_grid_interval_with_a_rounded_up_grid() -> None:
     r = simulate(example1(0.3), horizon=T, grid=T / 400)
     assert r.metrics.events == 6 and r.metrics.event_times[-1] > 399 * (T / 400)
     assert r.metrics.bracket_held
+
+
+def test_event_columns_for_the_sweep() -> None:
+    from design_tool.cli_sweep import sweep_rows
+    from design_tool.simulation import event_columns
+    from shared.plant_file import load_plant_file
+
+    pf = load_plant_file("examples/academic.toml")
+    rows = sweep_rows(pf, [0.3, 1.0], 1.5, "lmi", "feasible", extra=event_columns)
+    assert [r["events"] for r in rows] == [26, 10]
+    assert all(r["bracket_held"] and r["min_iet"] > r["zeno_bound"] for r in rows)

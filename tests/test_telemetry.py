@@ -21,7 +21,7 @@ import pytest
 
 from shared.errors import InputError
 from shared.event_law import Event
-from shared.rerun_process import port_open, start_grpc_server
+from shared.rerun_process import start_grpc_server
 from shared.telemetry import (
     NullTelemetry,
     Telemetry,
@@ -332,7 +332,8 @@ def test_rerun_flag_values(values: list[str] | None, mode: str, detail: object) 
         (["save"], "takes a FILE.rrd, got none"),
         (["save", "out.txt"], "must end in .rrd"),
         (["save", "a.rrd", "b.rrd"], "put --rerun after the positional arguments"),
-        (["spawn", "design.toml"], "port number"),
+        (["spawn", "design.toml"], "takes at most a PORT, got 'design.toml' (put --rerun after the positional"),
+        (["spawn", "70000"], "port number 1-65535"),
         (["serve", "1", "2"], "at most a PORT"),
         (["off", "x"], "takes no argument"),
     ],
@@ -409,38 +410,31 @@ def test_read_recording_refuses_missing_and_foreign_files(tmp_path: Path) -> Non
 
 
 @pytest.mark.network
-def test_serve_starts_one_loopback_web_viewer_and_the_second_process_joins(
-    capfd: pytest.CaptureFixture[str],
-) -> None:
+def test_serve_from_two_processes_at_once_starts_one_loopback_web_viewer(capfd: pytest.CaptureFixture[str]) -> None:
+    """Sensor and observer both say ``serve`` at the same moment: one starts it, the other joins."""
     grpc_port, web_port = free_port(), free_port()
     target = parse_rerun_target(["serve", str(grpc_port)], web_port=web_port)
     design = academic_design()
-    first = open_telemetry(target, role="sensor", run_id="serve", design=design)
-    pid = None
+    tels = [open_telemetry(target, role=role, run_id="serve", design=design) for role in ("sensor", "observer")]
+    pids: list[int] = []
     try:
-        deadline = time.monotonic() + 20
-        while not port_open("127.0.0.1", web_port) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        second = open_telemetry(target, role="observer", run_id="serve", design=design)
-        _hammer(first, 5)
-        _hammer(second, 5)
-        first.close()
-        second.close()
+        for tel in tels:
+            _hammer(tel, 5)
+        for tel in tels:
+            tel.close()
         err = capfd.readouterr().err
+        started = [line for line in err.splitlines() if line.startswith("rerun: web viewer at")]
+        pids = [int(line.split("(pid ")[1].split(";")[0]) for line in started]
         assert "telemetry degraded" not in err, err
-        web_line = next(line for line in err.splitlines() if line.startswith("rerun: web viewer at"))
-        pid = int(web_line.split("(pid ")[1].split(",")[0])
-        assert "joining the viewer already serving" in err
+        assert len(started) == 1 and err.count("joining the web viewer already listening") == 1, err
         with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5) as resp:
             assert resp.status == 200 and b"<html" in resp.read(4096).lower()
         listening = subprocess.run(["ss", "-ltnH"], capture_output=True, text=True).stdout
         for port in (grpc_port, web_port):
-            binds = {
-                ln.split()[3].rsplit(":", 1)[0] for ln in listening.splitlines() if ln.split()[3].endswith(f":{port}")
-            }
-            assert binds == {"127.0.0.1"}, (port, binds)
+            local = [ln.split()[3] for ln in listening.splitlines()]
+            assert {a.rsplit(":", 1)[0] for a in local if a.endswith(f":{port}")} == {"127.0.0.1"}, (port, local)
     finally:
-        if pid is not None:
+        for pid in pids:
             subprocess.run(["kill", str(pid)], check=False)
 
 

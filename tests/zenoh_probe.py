@@ -2,18 +2,24 @@
 
     python tests/zenoh_probe.py pub -e ENDPOINT --key K --count N --interval S
     python tests/zenoh_probe.py sub -e ENDPOINT --key K --count N --timeout S
-    python tests/zenoh_probe.py estimates -e ENDPOINT --key etpo/ID/estimate --count 0 --timeout S
+    python tests/zenoh_probe.py estimates -e ENDPOINT --key etpo/ID/estimate --count 0 --until-t T
 
 ``pub`` is an AdvancedPublisher with a cache of every sample and miss detection, as the sensor
-uses; it publishes ``N`` 8-byte sequence numbers with reliable, blocking publication (a
-subscriber that joins late gets the first ones from the cache), then keeps the session open for
-``--linger`` seconds so late recoveries are answered. ``sub`` is an AdvancedSubscriber with history and heartbeat
-recovery; it prints ``ready`` once declared, then one JSON line when ``N`` samples arrived or
-``--timeout`` passed: ``{"received": [...], "missed": M, "token": ["alive", "gone", ...]}``
-(the publisher's liveliness token as seen by the subscriber, with ``--token KEY`` on both).
-``estimates`` follows an observer's estimates and prints, once the observer says ``ended`` (or
-at ``--timeout``, or on SIGTERM), ``{"changes": [[wall_s, plant_t, status], ...]}``: each change of status.
-All are clients of one router.
+uses; it prints ``publishing``, publishes ``N`` 8-byte sequence numbers with reliable, blocking
+publication (a subscriber that joins late gets the first ones from the cache), then keeps the
+session open for ``--linger`` seconds so late recoveries are answered.
+
+``sub`` is an AdvancedSubscriber with history and heartbeat recovery; it prints ``ready`` once
+declared, then one JSON line when ``N`` samples arrived or ``--timeout`` passed:
+``{"received": [...], "missed": M, "token": ["alive", "gone", ...]}`` (the publisher's
+liveliness token as the subscriber saw it, with ``--token KEY`` on both).
+
+``estimates`` follows an observer's estimates; once the observer says ``ended``, or its estimate
+reaches plant time ``--until-t`` without a guarantee to wait for (or at ``--timeout``, or on
+SIGTERM), it prints ``{"changes": [[wall_s, plant_t, status], ...], "last": [...]}``: each
+change of status, and the last estimate.
+
+All are clients of one router (``-e``), configured by ``--cfg FILE.json5`` if given (TLS).
 """
 
 from __future__ import annotations
@@ -35,8 +41,8 @@ from shared.wire import EstimateStatus
 __all__ = ["main"]
 
 
-def _config(endpoint: str, lease_ms: int | None = None) -> zenoh.Config:
-    conf = zenoh.Config()
+def _config(endpoint: str, lease_ms: int | None = None, cfg: str | None = None) -> zenoh.Config:
+    conf = zenoh.Config.from_file(cfg) if cfg else zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -47,7 +53,7 @@ def _config(endpoint: str, lease_ms: int | None = None) -> zenoh.Config:
 
 
 def _pub(args: argparse.Namespace) -> int:
-    session = zenoh.open(_config(args.connect, args.lease_ms))
+    session = zenoh.open(_config(args.connect, args.lease_ms, args.cfg))
     pub = ext.declare_advanced_publisher(
         session,
         args.key,
@@ -59,6 +65,7 @@ def _pub(args: argparse.Namespace) -> int:
     )
     token = session.liveliness().declare_token(args.token) if args.token else None
     try:
+        print("publishing", flush=True)
         for i in range(args.count):
             pub.put(struct.pack("<Q", i))
             time.sleep(args.interval)
@@ -73,7 +80,7 @@ def _pub(args: argparse.Namespace) -> int:
 
 
 def _sub(args: argparse.Namespace) -> int:
-    session = zenoh.open(_config(args.connect))
+    session = zenoh.open(_config(args.connect, cfg=args.cfg))
     received: list[int] = []
     missed = [0]
     lock = threading.Lock()
@@ -120,10 +127,11 @@ def _sub(args: argparse.Namespace) -> int:
 
 
 def _estimates(args: argparse.Namespace) -> int:
-    """Print the observer's status changes on ``args.key`` until it reports ``ended``."""
-    session = zenoh.open(_config(args.connect))
+    """Print the observer's status changes on ``args.key`` once its estimate is final."""
+    session = zenoh.open(_config(args.connect, cfg=args.cfg))
     start = time.monotonic()
     changes: list[list] = []
+    last: list = []
     lock = threading.Lock()
     done = threading.Event()
 
@@ -135,9 +143,12 @@ def _estimates(args: argparse.Namespace) -> int:
         except (ValueError, TypeError, IndexError, msgpack.UnpackException):
             return
         with lock:
+            last[:] = [round(time.monotonic() - start, 3), t, label]
             if not changes or changes[-1][2] != label:
-                changes.append([round(time.monotonic() - start, 3), t, label])
-            if label == "ended":
+                changes.append(list(last))
+            # Final: the sensor ended its session, or the horizon is reached without a guarantee
+            # to wait for (a guaranteed estimate at the horizon still awaits the sensor's end).
+            if label == "ended" or (args.until_t is not None and t >= args.until_t and label != "guaranteed"):
                 done.set()
 
     sub = session.declare_subscriber(args.key, on_estimate)
@@ -146,7 +157,7 @@ def _estimates(args: argparse.Namespace) -> int:
         print("ready", flush=True)
         done.wait(args.timeout)
         with lock:
-            print(json.dumps({"changes": changes}), flush=True)
+            print(json.dumps({"changes": changes, "last": last}), flush=True)
     finally:
         sub.undeclare()
         session.close()
@@ -163,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--linger", type=float, default=3.0)
     p.add_argument("--timeout", type=float, default=30.0)
     p.add_argument("--lease-ms", type=int, default=None)
+    p.add_argument("--cfg", default=None, help="base Zenoh configuration (JSON5), e.g. a TLS client's")
+    p.add_argument("--until-t", type=float, default=None, help="estimates: also stop at plant time T")
     p.add_argument("--token", default=None, help="pub: hold this liveliness token; sub: report its changes")
     args = p.parse_args(argv)
     return {"pub": _pub, "sub": _sub, "estimates": _estimates}[args.role](args)

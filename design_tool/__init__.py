@@ -1,0 +1,11 @@
+"""Gain design for event-based positive observers: ``etpo design``, ``etpo check``, ``etpo sweep``.
+
+The pure math lives in :mod:`design_tool.structure` (admissible gain entries),
+:mod:`design_tool.certificate` (the independent numpy check), :mod:`design_tool.lyapunov`
+(closed-form diagonal Lyapunov matrices), :mod:`design_tool.lmi` (Theorem 1, cvxpy),
+:mod:`design_tool.lp` (copositive LP, HiGHS) and :mod:`design_tool.design` (solve, polish,
+certify, maximise decay). The ``cli_*`` modules are the commands. Import the submodules
+directly: this package imports nothing heavy on its own.
+"""
+
+__all__: list[str] = []

@@ -1,0 +1,7 @@
+"""``python -m design_tool`` is ``etpo design``."""
+
+import sys
+
+from etpo.cli import main
+
+sys.exit(main(["design", *sys.argv[1:]]))
