@@ -161,10 +161,24 @@ class Certificate:
 def matrix_two_norm(A: Matrix) -> float:
     """``||A||_2``, the largest singular value (sparse: one ``svds`` triplet)."""
     if sp.issparse(A) and A.shape[0] > DENSE_LIMIT:
-        from scipy.sparse.linalg import svds
+        from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, svds
 
-        s = svds(sp.csr_array(A, dtype=float), k=1, return_singular_vectors=False, tol=1e-10, rng=0)
-        return float(s[0])
+        As = sp.csr_array(A, dtype=float)
+        try:
+            return float(svds(As, k=1, return_singular_vectors=False, tol=1e-10, rng=0)[0])
+        except (ArpackError, ArpackNoConvergence):
+            # ARPACK fails on matrices with one repeated singular value (a scaled identity):
+            # power iteration on A^T A converges at once there.
+            x = np.ones(As.shape[1]) / np.sqrt(As.shape[1])
+            sigma = 0.0
+            for _ in range(1000):
+                y = As.T @ (As @ x)
+                new = float(np.sqrt(np.linalg.norm(y)))
+                x = y / max(np.linalg.norm(y), 1e-300)
+                if abs(new - sigma) <= 1e-12 * max(new, 1e-300):
+                    break
+                sigma = new
+            return new
     dense = A.toarray() if sp.issparse(A) else np.asarray(A, dtype=float)
     return float(np.linalg.norm(dense, 2))
 
@@ -243,22 +257,48 @@ def copositive_vector(M: Matrix, *, iterations: int = 2000, use_lu: bool = True)
     return q / np.max(q)
 
 
-def _tight_decay(M: Matrix, estimate: float, known: float) -> float:
-    """Improve a proven decay rate ``known`` towards the eigenvalue ``estimate``.
+def _tight_decay(M: Matrix, known_q: np.ndarray | None, known: float) -> float:
+    """Improve a proven decay rate ``known`` towards ``-abscissa(M)``, proving every step.
 
-    Tries ``sigma = estimate (1 - f)`` for decreasing ``f``: a copositive vector of
-    ``M + sigma I`` proves every rate up to its own Collatz-Wielandt value. Jacobi only (cheap);
-    returns ``known`` when no step succeeds.
+    Candidates for a copositive vector: the left Perron vector ``v`` from ARPACK (exact for an
+    irreducible ``M``), ``v`` lifted by small multiples of ``known_q`` (a reducible ``M`` has
+    zeros in ``v``), and Jacobi solutions of ``q^T (M + s I) = -1^T`` for ``s`` just below the
+    ARPACK estimate. Each candidate only counts through its Collatz-Wielandt value
+    ``min_j -(q^T M)_j / q_j``, which is a proof whatever the candidate's accuracy.
     """
+    found = _perron(M)
+    if found is None:
+        return known
+    estimate, v = found
+    best = max(known, _copositive_rate(M, v))
+    if known_q is not None:
+        kq = np.asarray(known_q, dtype=float) / max(float(np.max(known_q)), 1e-300)
+        for eps in (1e-8, 1e-5, 1e-2):
+            best = max(best, _copositive_rate(M, v + eps * kq))
     n = M.shape[0]
-    for f in (1e-4, 1e-3, 1e-2, 1e-1, 0.5):
-        sigma = estimate * (1.0 - f)
-        if sigma <= known:
+    for f in (1e-4, 1e-3, 1e-2, 1e-1):
+        shift = estimate * (1.0 - f)
+        if shift <= best:
             break
-        q = copositive_vector(sp.csr_array(M) + sigma * sp.identity(n, format="csr"), use_lu=False)
+        q = copositive_vector(sp.csr_array(M) + shift * sp.identity(n, format="csr"), iterations=500, use_lu=False)
         if q is not None:
-            return max(known, _copositive_rate(M, q))
-    return known
+            best = max(best, _copositive_rate(M, q))
+            break
+    return best
+
+
+def _perron(M: Matrix) -> tuple[float, np.ndarray] | None:
+    """ARPACK's ``(-abscissa(M), |left Perron vector|)`` (a target, not a proof), or ``None``."""
+    from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigs
+
+    try:
+        vals, vecs = eigs(sp.csr_array(M, dtype=float).T, k=1, which="LR", tol=1e-10, maxiter=5000)
+    except (ArpackError, ArpackNoConvergence):
+        return None
+    v = np.abs(vecs[:, 0].real)
+    if not np.all(np.isfinite(v)) or np.max(v) <= 0:
+        return None
+    return float(-vals[0].real), v / np.max(v)
 
 
 def _copositive_rate(M: Matrix, q: np.ndarray) -> float:
@@ -268,17 +308,6 @@ def _copositive_rate(M: Matrix, q: np.ndarray) -> float:
         return -np.inf
     qm = (M.T @ q) if sp.issparse(M) else np.asarray(M).T @ q
     return float(np.min(-qm / q))
-
-
-def _eigs_decay(M: Matrix) -> float | None:
-    """``-abscissa(M)`` estimated by ARPACK (a target for :func:`_tight_decay`, not a proof)."""
-    from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigs
-
-    try:
-        vals = eigs(sp.csr_array(M, dtype=float), k=1, which="LR", return_eigenvectors=False, tol=1e-8)
-    except (ArpackError, ArpackNoConvergence):
-        return None
-    return float(-np.max(vals.real))
 
 
 def _diagonal(D: Any, name: str, n: int) -> np.ndarray:
@@ -381,11 +410,12 @@ def certify(
         checks["hurwitz"] = abscissa + sigma < -tol.hurwitz
         if not checks["hurwitz"]:
             limit = f"-{sigma:.6g} - {tol.hurwitz:g}" if sigma else f"-{tol.hurwitz:g}"
-            failures.append(f"{shifted} is not Hurwitz: spectral abscissa of A - L C is {abscissa:.6g}, not below {limit}")
+            failures.append(
+                f"{shifted} is not Hurwitz: spectral abscissa of A - L C is {abscissa:.6g}, not below {limit}"
+            )
     else:
         method = "copositive"
         rate = -np.inf
-        estimate: float | None = None
         if checks["metzler"]:
             if q is not None:
                 rate = _copositive_rate(M, q)
@@ -394,9 +424,8 @@ def certify(
                 found = copositive_vector(shifted_M)
                 if found is not None:
                     rate = max(rate, _copositive_rate(M, found))
-            estimate = _eigs_decay(M)
-            if estimate is not None and np.isfinite(rate) and rate > 0:
-                rate = _tight_decay(M, estimate, rate)
+            if np.isfinite(rate) and rate > 0:
+                rate = _tight_decay(M, q, rate)
         decay = float(rate) if np.isfinite(rate) else None
         abscissa = -decay if decay is not None else None
         checks["hurwitz"] = bool(checks["metzler"] and rate > sigma + tol.hurwitz)

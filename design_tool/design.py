@@ -9,15 +9,17 @@ Objectives
 ``feasible``
     One solve of the paper's conditions (LMI) or of the copositive LP at ``sigma = 0``.
 ``decay``
-    The smallest gain (``sum(W)``) among those with the largest ``sigma`` for which the conditions hold with ``A - L C + sigma I`` in place of
-    ``A - L C``. For fixed ``sigma`` both problems are convex; the set of feasible ``sigma`` is an
-    interval ``[0, sigma*)`` (feasibility at ``sigma`` implies it at every smaller one), so
-    ``sigma*`` is found by bisection. Every solve that passes the certificate at its ``sigma``
-    proves more: the certified decay rate ``d`` of its gain (``-abscissa(A - L C)``), and every
-    ``sigma < d`` is feasible with that gain, so the lower end jumps to ``d``. The search stops
-    when the bracket is below ``rtol`` of its upper end. The upper end starts at the structural
-    bound :func:`design_tool.structure.decay_upper_bound` (or ``max_decay`` when the bound is
-    infinite, i.e. the gain can speed up every state without limit).
+    The largest ``sigma`` for which the conditions hold with ``A - L C + sigma I`` in place of
+    ``A - L C``, and a small gain that reaches it. For fixed ``sigma`` both problems are convex;
+    the feasible ``sigma`` form an interval ``[0, sigma*)`` (feasibility at ``sigma`` implies it
+    at every smaller one), so ``sigma*`` is found by bisection. Every solve that passes the
+    certificate at its ``sigma`` proves more: the certified decay rate ``d`` of its gain
+    (``-abscissa(A - L C)``), and every ``sigma < d`` is feasible with that gain, so the lower
+    end jumps to ``d``. The search stops when the bracket is below ``rtol`` of its upper end,
+    which starts at the structural bound :func:`design_tool.structure.decay_upper_bound` (or
+    ``max_decay`` when the bound is infinite: the gain can speed up every state without limit).
+    Each step minimises a reweighted ``sum(W)`` (``sum(L)`` to first order); a last solve at
+    ``(1 - rtol)`` of the best rate trades that slack for a smaller gain.
 """
 
 from __future__ import annotations
@@ -139,9 +141,9 @@ class _Candidate:
     cert: Certificate
 
 
-def _plant_check(system: PositiveSystem, law: EventLawConfig, tol: Tolerances) -> Certificate:
-    """Certificate of ``L = 0``: tells whether ``A`` is Hurwitz (Theorem 1 needs it)."""
-    cert = certify(system, np.zeros((system.n, system.r)), law, tol=tol)
+def _plant_check(system: PositiveSystem, law: EventLawConfig) -> Certificate:
+    """Certificate of ``L = 0`` (default margins): tells whether ``A`` is Hurwitz (Theorem 1 needs it)."""
+    cert = certify(system, np.zeros((system.n, system.r)), law)
     if not cert.checks["hurwitz"]:
         shown = "unknown" if cert.spectral_abscissa is None else f"{cert.spectral_abscissa:.6g}"
         raise DesignError(
@@ -208,13 +210,20 @@ def design_gain(
         from design_tool.lp import LpProblem as Problem
     t0 = time.perf_counter()
     A, C = system.A, system.C
-    _plant_check(system, law, tol)
+    _plant_check(system, law)
     structure = gain_structure(A, C)
     problem: Any = Problem(A, C, law.gamma, structure, solver) if method == "lmi" else Problem(A, C, structure)
     solves = 0
     last: dict[str, Any] = {}
 
     def attempt(sigma: float, weights: np.ndarray | None) -> _Candidate | None:
+        found = attempt_once(sigma, weights)
+        if found is None and weights is not None:
+            # The gain objective only picks a point; a failure may be numerical, so ask for any point.
+            found = attempt_once(sigma, None)
+        return found
+
+    def attempt_once(sigma: float, weights: np.ndarray | None) -> _Candidate | None:
         nonlocal solves
         step = problem.solve(sigma, gain_weights=weights)
         solves += 1
@@ -288,10 +297,12 @@ def _gain_weights(c: _Candidate, structure: Any) -> np.ndarray:
 
     The objective in ``W = Q L`` is linear, ``sum(L)`` is not; reweighting by the last solution
     (iteratively reweighted, as in l1 minimisation) steers the solver to the small-gain vertex.
-    Clipped to ``[1, 1e6]`` to keep the problem well scaled.
+    Clipped to a dynamic range of ``1e4`` and scaled to ``max = 1``: interior-point solvers
+    misreport infeasibility when the objective dwarfs the constraints.
     """
     q = np.asarray(c.step.Q, dtype=float)
-    return np.clip(1.0 / np.maximum(q[structure.rows], 1e-300), 1.0, 1e6)
+    w = np.clip(float(np.max(q)) / np.maximum(q[structure.rows], 1e-300), 1.0, 1e4)
+    return w / np.max(w) if w.size else w
 
 
 def _rate(c: _Candidate) -> float:

@@ -27,6 +27,7 @@ the three tanks (rates about 1e-2 / s) well conditioned for the solver.
 from __future__ import annotations
 
 import time
+import warnings
 
 import cvxpy as cp
 import numpy as np
@@ -129,7 +130,10 @@ class LmiProblem:
         opts: dict = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iters": 20000} if self.solver == "SCS" else {}
         t0 = time.perf_counter()
         try:
-            problem.solve(solver=self.solver, warm_start=True, **opts)
+            with warnings.catch_warnings():
+                # "Solution may be inaccurate": the status says so and the certificate decides.
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+                problem.solve(solver=self.solver, warm_start=True, **opts)
             status = str(problem.status)
         except cp.error.SolverError as exc:
             status = f"solver error: {exc}"

@@ -340,8 +340,8 @@ def simulate(
 
     ts, X, Y = source.trajectory(step)
     N, n = X.shape
-    U = np.empty((N, n))
-    Lo = np.empty((N, n))
+    U = np.full((N, n), np.nan)
+    Lo = np.full((N, n), np.nan)
     ev_up, ev_lo, ev_x = np.empty((len(events), n)), np.empty((len(events), n)), np.empty((len(events), n))
     switches = design.scenario.input
     for k, ev in enumerate(events):
@@ -357,6 +357,8 @@ def simulate(
         for ja, jb in zip(starts, ends, strict=True):
             if jb >= ja:
                 _fill_grid(observer, U, Lo, ja, jb, step)
+    if np.isnan(U).any() or np.isnan(Lo).any():  # every grid point belongs to exactly one interval
+        raise RuntimeError("internal error: the dense grid was not covered by the inter-event intervals")
     end = observer.estimate(max(T, observer.t))  # the last grid point may exceed T by round-off
     x_end = source.final_state
 

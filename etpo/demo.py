@@ -33,7 +33,7 @@ import zenoh
 from etpo.processes import Child, ChildError, etpo_argv, free_port
 from shared.design_file import Design, EventLawConfig, save_design
 from shared.errors import InputError
-from shared.keys import PlantKeys
+from shared.keys import PlantKeys, validate_plant_id
 from shared.plant_file import load_plant_file
 from shared.sensor_core import SampleSource
 from shared.shutdown import StopFlag
@@ -182,7 +182,8 @@ def _report(
         f"  lower <= x <= upper       {'held' if held else 'BROKEN'} at all {count} estimate times "
         f"(min margin {margin:.3e}; {plant.get('overtaken', 0)} late samples made the grid re-publish)"
     )
-    why = ", ".join(plant.get("not_guaranteed_because", [])) or sensor.get("not_certified_because") or []
+    reasons = [r for r in plant.get("not_guaranteed_because", []) if r != "sensor not certified"]
+    why = "; ".join([*sensor.get("not_certified_because", []), *reasons])
     status = plant.get("status", "none")
     lines.append(f"  observer status           {status}" + (f" (not guaranteed: {why})" if why else ""))
     return "\n".join(lines), ok and held
@@ -196,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--speed must be a finite number >= 0, got {args.speed}")
     target = parse_rerun_target(args.rerun, bind=args.rerun_bind, web_port=args.rerun_web_port)
     run_id = args.run_id or f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+    validate_plant_id(run_id, "run id")  # it names a directory: the same one-chunk rule
     run_dir = Path(args.runs_dir) / run_id
     try:
         run_dir.mkdir(parents=True, exist_ok=False)

@@ -53,6 +53,8 @@ REALTIME_LAG = 0.1
 #: periodic and deadband policies do not keep the event law's band, and LATE means y left it
 #: during the minimum inter-event time.
 _UNCERTIFIED_REASONS = frozenset({TRIGGER_PERIODIC, TRIGGER_DEADBAND, TRIGGER_LATE})
+#: Listed in ``not_guaranteed_because`` when the sensor's status says its settings are not certified.
+_NOT_CERTIFIED = "sensor not certified"
 
 
 @dataclass(frozen=True)
@@ -184,8 +186,8 @@ class PlantState:
         elif st.session != s.id:
             self.status_rejected[SESSION] += 1
             return []
-        if not st.certified and "sensor settings" not in s.uncertified:
-            s.uncertified.append("sensor settings")
+        if not st.certified and _NOT_CERTIFIED not in s.uncertified:
+            s.uncertified.append(_NOT_CERTIFIED)
         if st.state == SensorState.START:
             s.start = st
         else:

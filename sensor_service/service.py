@@ -167,6 +167,7 @@ class Lookahead:
             yield item
 
     def close(self) -> None:
+        """Stop computing ahead (idempotent)."""
         self._stop.set()
         self._thread.join(timeout=5)
 
@@ -243,6 +244,7 @@ class SensorRun:
         self._mono0 = 0.0
         self._truth: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._truth_sent = 0
+        self._unsent_t = math.inf  # time of the event that was waiting when the run was stopped
 
     # -- clock ------------------------------------------------------------------------------
     def _plant_now(self) -> float:
@@ -329,11 +331,13 @@ class SensorRun:
                 self.speed,
             )
             completed = self._publish_events(samples, events)
+            events.close()  # the source is the main thread's alone from here on
             if completed and self._wait_until(self.source.horizon):
                 s.last_t, s.ended = self.source.horizon, "ended"
                 self._put_status(status, SensorState.END, s.last_t)
             else:
-                s.last_t, s.ended = max(self._plant_now(), s.last_t), "stopped"
+                # Up to where silence still means "no event": never past the event that went unsent.
+                s.last_t, s.ended = max(min(self._plant_now(), self._unsent_t), s.last_t), "stopped"
                 self._put_status(status, SensorState.STOP, s.last_t)
             self._send_truth_until(s.last_t)
             s.final_state = [float(v) for v in self.source.state_at(s.last_t)]
@@ -354,6 +358,7 @@ class SensorRun:
         law = self.design.law
         for ev in events:
             if not self._wait_until(ev.t):
+                self._unsent_t = ev.t
                 return False
             self._send_truth_until(ev.t)
             payload = encode_sample(s.design_id, self.session_id, ev)

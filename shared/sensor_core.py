@@ -277,10 +277,10 @@ class SampleSource:
             return None
         if self.monitor == "sampled":
             return self._first_violation_sampled(t_from, t_to, lo, hi)
-        # A degenerate band (y_k = 0, no absolute term) is left immediately; starting the search a
-        # hair after t_k turns the mathematical accumulation of events at t_k into a finite,
-        # geometric sequence instead of an infinite loop.
-        t_start = t_from + (1e-9 * max(1.0, abs(t_from)) if strict_after else 0.0)
+        # A degenerate band (y_k = 0, no absolute term) is left immediately. Starting the search a
+        # hair after t_k (1e-12 s, or a few ulps of t_k late in long runs) turns the mathematical
+        # accumulation of events at t_k into a finite, geometric sequence instead of an infinite loop.
+        t_start = t_from + (max(1e-12, 1e-14 * abs(t_from)) if strict_after else 0.0)
         for p in self._pieces:
             if p.t1 < t_start or p.t0 >= t_to:
                 continue

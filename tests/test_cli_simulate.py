@@ -156,3 +156,14 @@ def test_console_entry_point(ex1_file: Path) -> None:
         check=False,
     )
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+
+
+def test_autonomous_design_file_round_trips(ex1_file: Path) -> None:
+    """Regression: Scenario.to_dict wrote an empty input table for an autonomous plant (m = 0), which
+    load_design then rejected ("scenario.input is given but the plant has no inputs")."""
+    from shared.design_file import load_design
+
+    raw = tomllib.loads(ex1_file.read_text())
+    assert "input" not in raw["scenario"]
+    d = load_design(ex1_file)
+    assert d.system.m == 0 and d.design_id == example1(0.3).design_id

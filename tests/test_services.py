@@ -209,8 +209,8 @@ def test_killing_the_sensor_marks_the_estimate_stale_within_2_s(procs, router: s
         while guaranteed < 5:
             assert time.monotonic() < deadline, f"no guaranteed estimates:\n{observer.output}\n{sensor.output}"
             guaranteed += next_status(30)[1] == EstimateStatus.GUARANTEED
-        sensor.kill()
         killed = time.monotonic()
+        sensor.kill()
         while True:
             t, status = next_status(5)
             if status == EstimateStatus.STALE:
@@ -222,6 +222,27 @@ def test_killing_the_sensor_marks_the_estimate_stale_within_2_s(procs, router: s
         session.close()
     plant = _load(tmp_path / "o.json")["plants"]["academic"]
     assert (plant["status"], plant["sensor_alive"], plant["guaranteed"]) == ("stale", False, False)
+
+
+def test_a_sensor_stopped_by_sigterm_ends_its_session_cleanly(procs, router: str, design, design_path, tmp_path):
+    observer = _observer(procs, "observer", router, design_path, tmp_path / "o.json", "--until-end")
+    sensor = _sensor(procs, "sensor", router, design_path, tmp_path / "s.json", "--speed", "2")
+    sensor.wait_for_line("publishing", 30)
+    time.sleep(1.5)
+    assert sensor.stop() == 0
+    assert observer.wait(30) == 0
+    sent = _load(tmp_path / "s.json")
+    assert sent["ended"] == "stopped" and 0 < sent["last_t"] < design.scenario.horizon
+    plant = _load(tmp_path / "o.json")["plants"]["academic"]
+    assert (plant["status"], plant["received"]["accepted"]) == ("ended", sent["samples_sent"])
+    # The final estimate is the offline one at the time the sensor stopped watching.
+    events = [ev for ev in SampleSource(design) if ev.seq <= sent["last_seq"]]
+    ref = BracketObserver(design)
+    for ev in events:
+        ref.apply(ev.t, ev.y)
+    est = ref.estimate(sent["last_t"])
+    assert plant["final"]["t"] == sent["last_t"]
+    np.testing.assert_allclose(plant["final"]["upper"], est.upper, rtol=0, atol=FINAL_TOL)
 
 
 # -- malformed messages --------------------------------------------------------------------------

@@ -26,9 +26,8 @@ def tank() -> TankParameters:
 
 
 def test_table2_is_converted_to_si_units(tank: TankParameters) -> None:
-    assert tank.a == pytest.approx(0.25) and tank.w == pytest.approx(0.035) and tank.R == pytest.approx(0.364)
-    assert tank.H2max == pytest.approx(0.35) and tank.H10 == pytest.approx(0.1425)
-    assert tank.C1 == pytest.approx(1.0057e-4) and tank.Q0 == pytest.approx(3.7958e-5)
+    got = (tank.a, tank.w, tank.R, tank.H2max, tank.H10, tank.C1, tank.Q0)
+    assert got == pytest.approx((0.25, 0.035, 0.364, 0.35, 0.1425, 1.0057e-4, 3.7958e-5))
     beta = tank.cross_sections(tank.H0)
     assert beta[0] == pytest.approx(0.25 * 0.035)
     assert beta[1] == pytest.approx(0.035 * (0.10 + 0.348 * 0.1007 / 0.35))
@@ -94,7 +93,7 @@ def test_the_paper_three_tank_gain_breaks_the_metzler_condition() -> None:
     assert cert.failures[0].startswith("A - L C is not Metzler: entry [0,1] = -0.0176")
 
 
-def test_geometry_units_can_be_overridden(tmp_path: Path) -> None:
+def test_geometry_units_can_be_overridden() -> None:
     raw = read_toml(EXAMPLE)
     table = dict(raw["three_tank"])
     table["a"] = 0.25
