@@ -17,12 +17,13 @@ event-based positive observer needs, each with an explicit tolerance (:class:`To
     ``q > 0`` with ``q^T (A - L C) <= -(sigma + tol.hurwitz) q^T`` entrywise, checked by one sparse
     product; for a Metzler matrix such a ``q`` exists if and only if it is Hurwitz, and
     ``q = -(A - L C)^{-T} 1`` is one (found by a positivity-preserving Jacobi iteration, or a
-    sparse LU when that is slow). The decay rate is then tightened towards the ARPACK estimate
-    of the spectral abscissa, again only through copositive vectors that pass the product check.
+    sparse LU when that is slow). The decay rate is then tightened by bisection inside the
+    Collatz-Wielandt bracket, again only through copositive vectors that pass the product check.
 ``lmi``
     only when ``P`` and ``Q`` are given: both diagonal with positive entries, ``W = Q L``, and the
     largest eigenvalue of Theorem 1's ``2n x 2n`` matrix (with ``2 sigma Q`` added to its error
-    block) is below ``-tol.lmi`` times the largest entry of ``P, Q``. ``None`` when no ``P, Q`` were given (LP designs).
+    block) is below ``-tol.lmi`` times the largest entry of ``P, Q``. ``None`` when no ``P, Q``
+    were given (LP designs).
 
 Nothing reported by a solver enters the verdict: only ``A, C, L`` (and ``P, Q, W, q``) do.
 """
@@ -257,48 +258,45 @@ def copositive_vector(M: Matrix, *, iterations: int = 2000, use_lu: bool = True)
     return q / np.max(q)
 
 
-def _tight_decay(M: Matrix, known_q: np.ndarray | None, known: float) -> float:
-    """Improve a proven decay rate ``known`` towards ``-abscissa(M)``, proving every step.
+def _tight_decay(M: Matrix, known_q: np.ndarray | None, known: float, steps: int = 8) -> float:
+    """Improve a proven decay rate ``known`` of the Metzler ``M`` towards ``-abscissa(M)``.
 
-    Candidates for a copositive vector: the left Perron vector ``v`` from ARPACK (exact for an
-    irreducible ``M``), ``v`` lifted by small multiples of ``known_q`` (a reducible ``M`` has
-    zeros in ``v``), and Jacobi solutions of ``q^T (M + s I) = -1^T`` for ``s`` just below the
-    ARPACK estimate. Each candidate only counts through its Collatz-Wielandt value
-    ``min_j -(q^T M)_j / q_j``, which is a proof whatever the candidate's accuracy.
+    For any ``q > 0`` the Collatz-Wielandt values ``r_j = -(q^T M)_j / q_j`` bracket the rate,
+    ``min_j r_j <= -abscissa(M) <= max_j r_j``. Candidates are Jacobi solutions of
+    ``q^T (M + s I) = -1^T`` for ``s`` bisected inside the bracket (a success proves at least
+    ``s``; a failure within the iteration budget lowers the trial point). Only the lower
+    Collatz-Wielandt value of a positive candidate is ever reported, so every step is a proof.
+    It can stay conservative where Jacobi mixes slowly (long weakly damped chains: within 2 %
+    on the 600-state chain of the tests); ARPACK is not used, it stalls on clustered spectra.
     """
-    found = _perron(M)
-    if found is None:
-        return known
-    estimate, v = found
-    best = max(known, _copositive_rate(M, v))
+    lo = known
+    hi = float(np.min(-M.diagonal()))  # abscissa >= max_i M_ii for a Metzler matrix
     if known_q is not None:
-        kq = np.asarray(known_q, dtype=float) / max(float(np.max(known_q)), 1e-300)
-        for eps in (1e-8, 1e-5, 1e-2):
-            best = max(best, _copositive_rate(M, v + eps * kq))
+        lo = max(lo, _copositive_rate(M, known_q))
+        hi = min(hi, _copositive_upper(M, known_q))
     n = M.shape[0]
-    for f in (1e-4, 1e-3, 1e-2, 1e-1):
-        shift = estimate * (1.0 - f)
-        if shift <= best:
+    eye = sp.identity(n, format="csr")
+    Ms = sp.csr_array(M)
+    for _ in range(steps):
+        if hi - lo <= 1e-6 * max(abs(hi), 1e-300):
             break
-        q = copositive_vector(sp.csr_array(M) + shift * sp.identity(n, format="csr"), iterations=500, use_lu=False)
-        if q is not None:
-            best = max(best, _copositive_rate(M, q))
-            break
-    return best
+        trial = lo + 0.5 * (hi - lo)
+        q = copositive_vector(Ms + trial * eye, iterations=1000, use_lu=False)
+        if q is None:
+            hi = trial  # no proof found at this rate (not a proof of the opposite)
+            continue
+        lo = max(lo, _copositive_rate(M, q))
+        hi = min(hi, _copositive_upper(M, q))
+    return lo
 
 
-def _perron(M: Matrix) -> tuple[float, np.ndarray] | None:
-    """ARPACK's ``(-abscissa(M), |left Perron vector|)`` (a target, not a proof), or ``None``."""
-    from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigs
-
-    try:
-        vals, vecs = eigs(sp.csr_array(M, dtype=float).T, k=1, which="LR", tol=1e-10, maxiter=5000)
-    except (ArpackError, ArpackNoConvergence):
-        return None
-    v = np.abs(vecs[:, 0].real)
-    if not np.all(np.isfinite(v)) or np.max(v) <= 0:
-        return None
-    return float(-vals[0].real), v / np.max(v)
+def _copositive_upper(M: Matrix, q: np.ndarray) -> float:
+    """``max_j -(q^T M)_j / q_j``: an upper bound of the decay rate of a Metzler ``M`` (``inf`` if invalid)."""
+    q = np.asarray(q, dtype=float).ravel()
+    if q.size != M.shape[0] or not np.all(np.isfinite(q)) or np.min(q) <= 0:
+        return np.inf
+    qm = (M.T @ q) if sp.issparse(M) else np.asarray(M).T @ q
+    return float(np.max(-qm / q))
 
 
 def _copositive_rate(M: Matrix, q: np.ndarray) -> float:

@@ -42,6 +42,8 @@ _SAMPLE, _STATUS, _ALIVE, _MISS = range(4)
 _TICK = 0.02
 #: Items handled between two ticks, so a flood cannot starve the timers.
 _BATCH = 1000
+#: With ``until_end``, wall seconds a vanished sensor's END or STOP may still be on its way.
+_GONE_GRACE = 0.5
 
 
 class ObserverService:
@@ -93,6 +95,7 @@ class ObserverService:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._rejects = RejectLog(log)
         self._started = 0.0
+        self._gone_at: dict[str, float] = {}
 
     # -- callbacks (Zenoh threads): copy and enqueue, nothing else ---------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -108,12 +111,13 @@ class ObserverService:
         self._queue.put((_MISS, "", miss.nb, time.time()))
 
     # -- main loop --------------------------------------------------------------------------
-    def _plant(self, key: str, create: bool = True) -> PlantState | None:
+    def _plant(self, key: str) -> PlantState | None:
+        """The state of the plant ``key`` belongs to (made on first contact), ``None`` if no plant."""
         pid = plant_id_from_key(key)
         if pid is None:
             return None
         state = self.plants.get(pid)
-        if state is None and create:
+        if state is None:
             state = PlantState(pid, self.design, publish_rate=self.publish_rate, gap_timeout=self.gap_timeout)
             self.plants[pid] = state
             log.info("now following plant %s", pid)
@@ -141,6 +145,10 @@ class ObserverService:
             out = state.on_status(data, now)
         else:
             out = state.on_alive(bool(data))
+            if data:
+                self._gone_at.pop(state.plant_id, None)
+            else:
+                self._gone_at[state.plant_id] = now
             log.info("sensor of %s %s", state.plant_id, "is alive" if data else "disappeared")
         self._publish(state, out)
 
@@ -161,8 +169,12 @@ class ObserverService:
             self.telemetry.estimate(m.t, m.upper, m.lower, m.midpoint)
             self.telemetry.status(m.t, m.status.label)
 
-    def _done(self) -> bool:
-        return bool(self.plants) and all(p.finalized or p.alive is False for p in self.plants.values())
+    def _done(self, now: float) -> bool:
+        def over(p: PlantState) -> bool:
+            gone = self._gone_at.get(p.plant_id)
+            return p.finalized or (p.alive is False and gone is not None and now - gone >= _GONE_GRACE)
+
+        return bool(self.plants) and all(over(p) for p in self.plants.values())
 
     def run(self) -> dict[str, Any]:
         """Serve until stopped (or, with ``until_end``, until every plant's session is over)."""
@@ -203,7 +215,7 @@ class ObserverService:
                 now = time.time()
                 for state in self.plants.values():
                     self._publish(state, state.tick(now))
-                if self.until_end and self._done():
+                if self.until_end and self._done(now):
                     break
         finally:
             # Advanced subscribers before the session (closing with them declared can hang).

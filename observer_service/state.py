@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from observer_service.validation import SESSION, SampleStream, StreamError
+from observer_service.validation import HORIZON, SESSION, SampleStream, StreamError
 from shared.design_file import Design
 from shared.event_law import TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_PERIODIC, Event
 from shared.observer import BracketObserver, Estimate
@@ -129,6 +129,9 @@ class PlantState:
             return self._new_session(ws.session)
         if ws.session != s.id:
             raise StreamError(SESSION, f"session {ws.session:08x} is not the current one ({s.id:08x})")
+        announced = s.start or s.end
+        if announced is not None and ws.event.t > announced.horizon:
+            raise StreamError(HORIZON, f"t = {ws.event.t:.9g} s is after the session's horizon {announced.horizon:g} s")
         return s
 
     @property

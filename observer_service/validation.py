@@ -9,6 +9,7 @@ relative to what came before:
 ``late``       a sequence number given up as lost (it arrived after its gap timed out)
 ``backwards``  plant time going back relative to a neighbouring sequence number
 ``session``    a session id that was replaced (or never announced and not starting at 0)
+``horizon``    a time after the session's announced horizon
 ``key``        a key expression that names no plant (counted by the service)
 
 Sequence numbers make loss visible: a jump opens a *gap*; later samples wait in a buffer
@@ -30,6 +31,7 @@ from shared.wire import WIRE_REASONS, WireError
 __all__ = [
     "BACKWARDS",
     "DUPLICATE",
+    "HORIZON",
     "KEY",
     "LATE",
     "REJECT_REASONS",
@@ -43,10 +45,11 @@ DUPLICATE = "duplicate"
 LATE = "late"
 BACKWARDS = "backwards"
 SESSION = "session"
+HORIZON = "horizon"
 KEY = "key"
 
 #: Every reason a sample can be rejected for, wire-level first.
-REJECT_REASONS: tuple[str, ...] = (*WIRE_REASONS, DUPLICATE, LATE, BACKWARDS, SESSION, KEY)
+REJECT_REASONS: tuple[str, ...] = (*WIRE_REASONS, SESSION, HORIZON, DUPLICATE, LATE, BACKWARDS, KEY)
 
 #: Samples that may wait in a gap's buffer; beyond it the gap is given up at once, so a flood
 #: of far-future sequence numbers cannot grow memory without bound.

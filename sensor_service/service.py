@@ -53,6 +53,8 @@ HEARTBEAT_PERIOD = 0.5
 #: the lookahead to fill (so the first events are not late at high speeds).
 _LOOKAHEAD = 256
 _PRIME_SECONDS = 1.0
+#: Wall seconds between the last status message and undeclaring everything.
+_DRAIN_SECONDS = 0.2
 #: Finest step of the truth trace sent to telemetry [s]; coarser for very long horizons.
 _TRUTH_STEP = 1e-3
 _TRUTH_MAX_POINTS = 500_000
@@ -343,6 +345,9 @@ class SensorRun:
             s.final_state = [float(v) for v in self.source.state_at(s.last_t)]
             if s.ended == "ended":
                 self.stop.wait(self.linger)
+            # Zenoh has no flush: closing right after a put can lose it in flight, and the token
+            # must go only after END/STOP, or an observer would call the session stale.
+            time.sleep(_DRAIN_SECONDS)
         finally:
             events.close()
             s.wall_seconds = time.monotonic() - started

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import uuid
 from pathlib import Path
@@ -69,10 +70,21 @@ def write_summary(path: Path | None, data: dict[str, Any]) -> None:
         return
     tmp = path.with_name(path.name + ".tmp")
     try:
-        tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+        tmp.write_text(json.dumps(_finite(data), indent=2, allow_nan=False) + "\n")
         tmp.replace(path)
     except OSError as exc:
         raise InputError(f"cannot write summary {str(path)!r}: {exc.strerror}") from None
+
+
+def _finite(obj: Any) -> Any:
+    """JSON has no NaN or infinity: such floats become ``null``."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def resolve_run_id(run_id: str | None) -> str:

@@ -284,6 +284,7 @@ def test_malformed_payloads_are_counted_by_reason_and_the_stream_survives(
             "backwards": fields(t=0.0),  # a future seq stamped before the last applied sample
             "duplicate": real[1],  # an exact replay
             "session": fields(s=sid ^ 1, seq=5),  # a session nobody announced
+            "horizon": fields(t=1e300),  # far beyond the horizon START announced
         }
         for payload in bad.values():
             attacker.put(payload)
