@@ -161,7 +161,7 @@ def design_gain(
     method: str = "lmi",
     objective: str = "feasible",
     max_decay: float | None = None,
-    rtol: float = 1e-3,
+    rtol: float | None = None,
     solver: str | None = None,
     tol: Tolerances = DEFAULT_TOLERANCES,
     progress: Callable[[str], None] | None = None,
@@ -178,8 +178,10 @@ def design_gain(
     max_decay : float, optional
         Upper end of the decay search when the structure does not bound it (default
         :data:`DEFAULT_DECAY_CAP` ``* max_i |A_ii|``); also caps a finite bound.
-    rtol : float
-        Relative width of the final decay bracket.
+    rtol : float, optional
+        Relative width of the final decay bracket: default 1e-3 for the LP and 1e-2 for the LMI,
+        whose solvers lose accuracy as ``sigma`` nears its supremum (the Lyapunov matrices
+        become ill-conditioned there).
     solver : str, optional
         SDP solver for ``lmi`` (``"CLARABEL"`` or ``"SCS"``); default by size.
     tol : Tolerances
@@ -201,6 +203,8 @@ def design_gain(
         raise InputError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
     if max_decay is not None and not (np.isfinite(max_decay) and max_decay > 0):
         raise InputError(f"max_decay must be a positive number, got {max_decay}")
+    if rtol is None:
+        rtol = 1e-2 if method == "lmi" else 1e-3
     if not 0 < rtol < 1:
         raise InputError(f"rtol must lie in (0, 1), got {rtol}")
     # Imported here: cvxpy takes a second to import and the LP path does not need it.
@@ -210,7 +214,7 @@ def design_gain(
         from design_tool.lp import LpProblem as Problem
     t0 = time.perf_counter()
     A, C = system.A, system.C
-    _plant_check(system, law)
+    plant = _plant_check(system, law)
     structure = gain_structure(A, C)
     problem: Any = Problem(A, C, law.gamma, structure, solver) if method == "lmi" else Problem(A, C, structure)
     solves = 0
@@ -245,31 +249,16 @@ def design_gain(
             return None
         return _Candidate(step, L, W, cert)
 
-    decay = objective == "decay"
-    best = attempt(0.0, np.ones(structure.size) if decay else None)
+    notes: list[str] = []
+    if objective == "feasible":
+        best = attempt(0.0, None)
+    else:
+        best, note = _maximise_decay(system, structure, plant, max_decay, rtol, attempt)
+        notes.extend([note] if note else [])
+        if best is None:  # no step passed: fall back to the paper's problem
+            best = attempt(0.0, None)
     if best is None:
         raise DesignError(f"{method} design failed ({problem.label}): {last.get('why', 'no solution')}")
-    notes: list[str] = []
-    if objective == "decay":
-        bound = decay_upper_bound(A, C, structure)
-        cap = max_decay if max_decay is not None else DEFAULT_DECAY_CAP * time_scale(A)
-        hi = min(bound, cap)
-        lo = _rate(best)
-        while solves < _MAX_STEPS and hi - lo > rtol * hi:
-            mid = 0.5 * (lo + hi)
-            cand = attempt(mid, _gain_weights(best, structure))
-            if cand is None:
-                hi = mid
-            else:
-                best = cand
-                lo = max(mid, min(_rate(cand), hi))
-        # The bracket is closed; spend up to rtol of the rate on a smaller gain (reweighted once more).
-        target = max(best.step.sigma, min(_rate(best), hi) * (1.0 - rtol))
-        if target > 0 and structure.size:
-            cand = attempt(target, _gain_weights(best, structure))
-            if cand is not None and np.sum(cand.L) < np.sum(best.L):
-                best = cand
-        notes.extend(_decay_notes(system, structure, bound, cap, _rate(best), rtol))
     cert = best.cert
     return DesignResult(
         method=method,
@@ -290,6 +279,47 @@ def design_gain(
         certificate=cert,
         notes=tuple(notes),
     )
+
+
+def _maximise_decay(
+    system: PositiveSystem,
+    structure: Any,
+    plant: Certificate,
+    max_decay: float | None,
+    rtol: float,
+    attempt: Callable[[float, np.ndarray | None], _Candidate | None],
+) -> tuple[_Candidate | None, str | None]:
+    """Bisection on ``sigma`` (see the module docstring); ``None`` when no solve passed.
+
+    ``L = 0`` is admissible, so the plant's own certified rate starts the bracket without a solve.
+    """
+    A, C = system.A, system.C
+    bound = decay_upper_bound(A, C, structure)
+    cap = max_decay if max_decay is not None else DEFAULT_DECAY_CAP * time_scale(A)
+    hi = min(bound, cap)
+    lo = float(plant.decay_rate or 0.0)
+    best: _Candidate | None = None
+    for _ in range(_MAX_STEPS):
+        if hi - lo <= rtol * hi:
+            break
+        mid = 0.5 * (lo + hi)
+        # No weights before the first candidate: sum(W) is not sum(L) until some q is known.
+        cand = attempt(mid, None if best is None else _gain_weights(best, structure))
+        if cand is None:
+            hi = mid
+        else:
+            best = cand
+            lo = max(mid, min(_rate(cand), hi))
+    # The bracket is closed: spend up to rtol of the rate on a smaller gain (reweighted once more).
+    target = max(best.step.sigma if best else 0.0, min(lo, hi) * (1.0 - rtol))
+    if best is None:
+        best = attempt(target, None)
+    if best is not None and np.sum(best.L) > 0:
+        cand = attempt(target, _gain_weights(best, structure))
+        if cand is not None and np.sum(cand.L) < np.sum(best.L):
+            best = cand
+    note = _decay_note(system, structure, bound, cap, _rate(best), rtol) if best is not None else None
+    return best, note
 
 
 def _gain_weights(c: _Candidate, structure: Any) -> np.ndarray:
@@ -314,27 +344,26 @@ def _say(progress: Callable[[str], None] | None, msg: str) -> None:
         progress(msg)
 
 
-def _decay_notes(
+def _decay_note(
     system: PositiveSystem, structure: Any, bound: float, cap: float, rate: float, rtol: float
-) -> list[str]:
+) -> str | None:
     """Explain what stopped the decay search, when it stopped at a known limit."""
-    notes = []
     if bound <= cap and rate >= bound * (1 - 10 * rtol):
         diag = system.A.diagonal() if hasattr(system.A, "diagonal") else np.diag(system.A)
         own = np.zeros(system.n, dtype=bool)
         own[structure.rows[np.asarray(system.C)[structure.cols, structure.rows] > 0]] = True
         slow = [i for i in range(system.n) if not own[i] and np.isclose(-diag[i], bound)]
         who = ", ".join(system.state_names[i] for i in slow[:5]) or "the slowest state"
-        notes.append(
+        return (
             f"decay rate {rate:.6g} is at the structural limit {bound:.6g}: {who} decays at its own rate "
             "whatever the gain (no gain entry reaches it without making A - L C non-Metzler)"
         )
-    elif bound > cap and rate >= cap * (1 - 10 * rtol):
-        notes.append(
+    if bound > cap and rate >= cap * (1 - 10 * rtol):
+        return (
             f"decay rate reached the cap max_decay = {cap:.6g}: the gain can speed up every state without "
             "bound, so the search stops there (raise --max-decay for a faster, higher-gain observer)"
         )
-    return notes
+    return None
 
 
 def make_design(plant_file: PlantFile, law: EventLawConfig, result: DesignResult) -> Design:

@@ -127,7 +127,7 @@ class LmiProblem:
             self._weights.value = np.asarray(gain_weights, dtype=float)
             problem = self._min_gain
         self._sigma.value = sigma / self.scale
-        opts: dict = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iters": 20000} if self.solver == "SCS" else {}
+        opts: dict = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iters": 5000} if self.solver == "SCS" else {}
         t0 = time.perf_counter()
         try:
             with warnings.catch_warnings():

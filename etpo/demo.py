@@ -59,7 +59,7 @@ _BRACKET_RTOL = 1e-9
 
 @dataclass(frozen=True)
 class DemoExample:
-    """A plant file and the paper's event law and gain for it."""
+    """A plant file, the paper's event law for it, and the paper's published gain."""
 
     plant_file: str
     law: EventLawConfig
@@ -71,13 +71,23 @@ EXAMPLES: dict[str, DemoExample] = {
     "academic": DemoExample("academic.toml", EventLawConfig(alpha=0.3, beta=1.5), ((0.9037,), (0.0,))),
     "three-tank": DemoExample("three_tank.toml", EventLawConfig(alpha=0.5, beta=1.5), ((0.0176,), (0.0104,), (0.0,))),
 }
+GAINS = ("designed", "paper")
 
 
-def example_design(name: str) -> Design:
-    """The design the demo runs for example ``name``."""
+def example_design(name: str, gain: str = "designed") -> Design:
+    """The design the demo runs for example ``name``.
+
+    ``gain="designed"`` solves Theorem 1 with etpo's design tool and certifies the result;
+    ``gain="paper"`` uses the paper's published gain as it is (for Example 2 it fails the
+    Metzler condition, so the observer reports its estimate as not guaranteed).
+    """
     ex = EXAMPLES[name]
     pf = load_plant_file(_EXAMPLES_DIR / ex.plant_file, warn=False)
-    return Design(pf.system, pf.scenario, ex.law, np.array(ex.L), method="paper")
+    if gain == "paper":
+        return Design(pf.system, pf.scenario, ex.law, np.array(ex.L), method="paper")
+    from design_tool.design import design_gain, make_design
+
+    return make_design(pf, ex.law, design_gain(pf.system, ex.law, method="lmi", objective="feasible"))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -90,9 +100,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help=f"plant seconds per wall second (default: horizon / {_DEFAULT_WALL:g}, a {_DEFAULT_WALL:g} s run; "
         "0 = as fast as possible)",
     )
+    p.add_argument(
+        "--gain",
+        choices=GAINS,
+        default="designed",
+        help="observer gain: designed and certified by etpo (default) or the paper's published one",
+    )
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="TLS on every link, user/password authentication and access control (a dev CA is made in the run dir)",
+    )
     p.add_argument("--run-id", metavar="ID", help="run id (default: random); files go to runs/<run-id>/")
     p.add_argument("--runs-dir", default="runs", metavar="DIR", help="parent directory of the run's files")
     add_rerun_arguments(p)
+    p.epilog = (
+        "Without --rerun the demo records both processes into one file, runs/<run-id>.rrd; --rerun off disables it."
+    )
 
 
 class _EstimateLog:
@@ -114,12 +138,11 @@ class _EstimateLog:
         return out
 
 
-def _client_args(endpoint: str) -> list[str]:
-    return ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
+def _client_args(endpoint: str, cfg: Path | None = None) -> list[str]:
+    return [*(["--cfg", str(cfg)] if cfg else []), "-m", "client", "-e", endpoint, "--no-multicast-scouting"]
 
 
-def _rerun_args(args: argparse.Namespace, run_dir: Path, role: str) -> list[str]:
-    values = list(args.rerun or ["off"])
+def _rerun_args(args: argparse.Namespace, values: list[str], run_dir: Path, role: str) -> list[str]:
     if values[0] == "save":
         return ["--rerun", "save", str(run_dir / f"{role}.rrd")]
     extra = ["--rerun-bind", args.rerun_bind, "--rerun-web-port", str(args.rerun_web_port)]
@@ -190,14 +213,15 @@ def _report(
 
 
 def run(args: argparse.Namespace) -> int:
-    design = example_design(args.example)
-    horizon = design.scenario.horizon
-    speed = horizon / _DEFAULT_WALL if args.speed is None else float(args.speed)
-    if not math.isfinite(speed) or speed < 0:
+    if args.speed is not None and (not math.isfinite(args.speed) or args.speed < 0):
         raise InputError(f"--speed must be a finite number >= 0, got {args.speed}")
-    target = parse_rerun_target(args.rerun, bind=args.rerun_bind, web_port=args.rerun_web_port)
     run_id = args.run_id or f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
     validate_plant_id(run_id, "run id")  # it names a directory: the same one-chunk rule
+    rerun_values = list(args.rerun or ["save", str(Path(args.runs_dir) / f"{run_id}.rrd")])
+    target = parse_rerun_target(rerun_values, bind=args.rerun_bind, web_port=args.rerun_web_port)
+    design = example_design(args.example, args.gain)
+    horizon = design.scenario.horizon
+    speed = horizon / _DEFAULT_WALL if args.speed is None else float(args.speed)
     run_dir = Path(args.runs_dir) / run_id
     try:
         run_dir.mkdir(parents=True, exist_ok=False)
@@ -207,7 +231,12 @@ def run(args: argparse.Namespace) -> int:
     save_design(design, design_path)
     pid = PlantKeys.for_plant(design.system.name)
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg: dict[str, Path | None] = {"router": None, "sensor": None, "observer": None}
+    if args.secure:
+        from shared.secure import secure_configs
+
+        cfg.update(secure_configs(run_dir / "pki", plant=design.system.name))
+    endpoint = f"{'tls' if args.secure else 'tcp'}/127.0.0.1:{port}"
     common = ["--run-id", run_id]
     children: list[Child] = []
     started = time.monotonic()
@@ -217,7 +246,13 @@ def run(args: argparse.Namespace) -> int:
         try:
             router = Child(
                 "router",
-                etpo_argv("router", "-l", endpoint, "--no-multicast-scouting"),
+                etpo_argv(
+                    "router",
+                    *(["--cfg", str(cfg["router"])] if cfg["router"] else []),
+                    "-l",
+                    endpoint,
+                    "--no-multicast-scouting",
+                ),
                 run_dir / "router.log",
             )
             children.append(router)
@@ -228,20 +263,25 @@ def run(args: argparse.Namespace) -> int:
                 etpo_argv(
                     "observer",
                     str(design_path),
-                    *_client_args(endpoint),
+                    *_client_args(endpoint, cfg["observer"]),
                     *common,
                     "--until-end",
                     "--summary",
                     str(run_dir / "observer.json"),
-                    *_rerun_args(args, run_dir, "observer"),
+                    *_rerun_args(args, rerun_values, run_dir, "observer"),
                 ),
                 run_dir / "observer.log",
             )
             children.append(observer)
             if observer.wait_for_line(r"following ", _READY_TIMEOUT, stop) is None:
                 return _interrupted(children)
+            # Any authenticated user may read estimates; the observer's credentials serve the demo.
             flags = argparse.Namespace(
-                mode="client", connect=[endpoint], listen=[], cfg=None, no_multicast_scouting=True
+                mode="client",
+                connect=[endpoint],
+                listen=[],
+                cfg=str(cfg["observer"]) if cfg["observer"] else None,
+                no_multicast_scouting=True,
             )
             session = open_session(config_from_args(flags), "demo's Zenoh session")
             sub = session.declare_subscriber(pid.estimate, estimates)
@@ -250,13 +290,13 @@ def run(args: argparse.Namespace) -> int:
                 etpo_argv(
                     "sensor",
                     str(design_path),
-                    *_client_args(endpoint),
+                    *_client_args(endpoint, cfg["sensor"]),
                     *common,
                     "--speed",
                     repr(speed),
                     "--summary",
                     str(run_dir / "sensor.json"),
-                    *_rerun_args(args, run_dir, "sensor"),
+                    *_rerun_args(args, rerun_values, run_dir, "sensor"),
                 ),
                 run_dir / "sensor.log",
             )
