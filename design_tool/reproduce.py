@@ -299,7 +299,7 @@ def _report(
     )
     add(f"| Initial lower estimate | xlow0 = {sc1.xlow0.tolist()} | 0 |")
     add("| Event law | default rule `positive` (fires on both band edges, see below) | same |")
-    add("| Monitor | exact event times (root finding, 1e-9 s) | exact; sampled (h = 1 ms) also reported |")
+    add("| Monitor | exact event times (root finding, 1e-12 s) | exact; sampled (h = 1 ms) also reported |")
     add(
         "| Coordinates / input | autonomous | absolute levels H (a positive system) with the constant inflow "
         "that holds the linear model at H0; the paper's feedback u = -K h is not applied (A - B K is not Metzler) |"

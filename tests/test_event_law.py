@@ -253,15 +253,16 @@ def test_upper_edge_can_fire_faster_than_theorem2_bound() -> None:
 
 def test_output_at_zero_without_guards_is_a_finite_geometric_cascade() -> None:
     """Mathematically, y(0) = 0 makes the band [0, 0] and events accumulate at t0 (Zeno). The exact
-    monitor starts each search 1e-9 s after t_k, which turns that into a finite cascade whose
-    inter-event times grow geometrically (y grows linearly from 0, each event multiplies y_k by beta)."""
+    monitor starts each search 1e-12 s after t_k, which turns that into a finite cascade whose
+    inter-event times grow geometrically (y grows linearly from 0, each event multiplies y_k by beta):
+    about log(0.36 s / 1e-12 s) / log(1.5) = 65 upper events before y turns."""
     design = example1(0.3)
     design = design.with_scenario(design.scenario.with_overrides(x0=[0.0, 1.8]))
     events = list(SampleSource(design))
     upper = [e for e in events if e.reason == TRIGGER_UPPER]
-    assert 40 <= len(upper) <= 60
+    assert 55 <= len(upper) <= 75
     iet = np.diff([e.t for e in upper[:20]])
-    assert iet[0] < 1e-8
+    assert iet[0] < 1e-11
     np.testing.assert_allclose(iet[5:] / iet[4:-1], 1.5, rtol=0.05)
 
 
