@@ -3,9 +3,10 @@
 The pure math lives in :mod:`design_tool.structure` (admissible gain entries),
 :mod:`design_tool.certificate` (the independent numpy check), :mod:`design_tool.lyapunov`
 (closed-form diagonal Lyapunov matrices), :mod:`design_tool.lmi` (Theorem 1, cvxpy),
-:mod:`design_tool.lp` (copositive LP, HiGHS) and :mod:`design_tool.design` (solve, polish,
-certify, maximise decay). The ``cli_*`` modules are the commands. Import the submodules
-directly: this package imports nothing heavy on its own.
+:mod:`design_tool.lp` (copositive LP, HiGHS), :mod:`design_tool.steps` (one solver call's result)
+and :mod:`design_tool.design` (solve, polish, certify, maximise decay). The commands are
+``cli_design``, ``cli_check`` and ``cli_sweep`` with helpers in ``cli_common``; see
+``docs/design.md``. Import the submodules directly: this package imports nothing heavy itself.
 """
 
 __all__: list[str] = []

@@ -14,6 +14,7 @@ from typing import Any
 
 from design_tool.cli_common import add_law_arguments, dump_json, load_plant, parse_float_list, plant_warnings
 from design_tool.design import METHODS, OBJECTIVES, design_gain, make_design
+from design_tool.simulation import event_columns
 from shared.design_file import Design, EventLawConfig
 from shared.errors import DesignError, InputError
 from shared.plant_file import PlantFile
@@ -138,6 +139,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--objective", choices=OBJECTIVES, default="feasible")
     p.add_argument("--max-decay", type=float, default=None, metavar="SIGMA", help="cap of the decay search, 1/s")
     p.add_argument("--json", action="store_true", help="print one JSON object {plant, method, objective, rows}")
+    p.add_argument(
+        "--no-simulate",
+        action="store_true",
+        help="skip the exact simulation of each design's scenario (the events, min_iet, bracket columns)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -158,6 +164,7 @@ def run(args: argparse.Namespace) -> int:
         min_inter_event=args.min_inter_event,
         max_decay=args.max_decay,
         progress=progress,
+        extra=None if args.no_simulate else event_columns,
     )
     failed = [r for r in rows if not r["feasible"]]
     if len(failed) == len(rows):

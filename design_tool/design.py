@@ -386,4 +386,8 @@ def make_design(plant_file: PlantFile, law: EventLawConfig, result: DesignResult
     if plant_file.system.n <= 400:
         record["P"] = None if result.P is None else result.P.tolist()
         record["Q"] = result.Q.tolist()
-    return Design(plant_file.system, plant_file.scenario, law, result.L, result.method, result.objective, record)
+    # The physical parameters travel with the design so a sensor can run the nonlinear plant.
+    physical = {"three_tank": dict(plant_file.raw["three_tank"])} if plant_file.tank is not None else {}
+    return Design(
+        plant_file.system, plant_file.scenario, law, result.L, result.method, result.objective, record, physical
+    )

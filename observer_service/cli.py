@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 
-from observer_service.service import ObserverService
+from observer_service.checkpoint import check_checkpoint_path
+from observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
 from shared.design_file import load_design
 from shared.errors import InputError
 from shared.keys import PlantKeys
@@ -58,6 +59,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="exit once every plant followed has ended its session (or its sensor vanished)",
     )
+    g.add_argument(
+        "--max-plants",
+        type=int,
+        default=DEFAULT_MAX_PLANTS,
+        metavar="N",
+        help=f"follow at most N plants; messages of more are counted under 'capacity' (default {DEFAULT_MAX_PLANTS})",
+    )
+    g.add_argument(
+        "--checkpoint",
+        metavar="FILE.json",
+        help="save every plant's state to FILE (atomically) and restore it from there at start",
+    )
+    g.add_argument(
+        "--checkpoint-every",
+        type=float,
+        default=1.0,
+        metavar="SEC",
+        help="wall seconds between checkpoint writes while something changes (default 1)",
+    )
 
 
 def _positive_or_zero(value: float, flag: str) -> float:
@@ -84,7 +104,11 @@ def run(args: argparse.Namespace) -> int:
     setup_logging("observer")
     rate = _positive_or_zero(args.publish_rate, "--publish-rate")
     gap_timeout = _positive_or_zero(args.gap_timeout, "--gap-timeout")
+    every = _positive_or_zero(args.checkpoint_every, "--checkpoint-every")
+    if args.max_plants < 1:
+        raise InputError(f"--max-plants must be at least 1, got {args.max_plants}")
     summary_path = check_summary_path(args.summary)
+    checkpoint = check_checkpoint_path(args.checkpoint)
     design = load_design(args.design)
     if args.plants:
         keys = PlantKeys.for_pattern(args.plants)
@@ -107,6 +131,9 @@ def run(args: argparse.Namespace) -> int:
             telemetry=telemetry,
             stop=stop,
             until_end=args.until_end,
+            max_plants=args.max_plants,
+            checkpoint=checkpoint,
+            checkpoint_every=every,
         )
         summary = service.run()
     summary["run_id"] = run_id

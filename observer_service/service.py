@@ -8,10 +8,22 @@ does all the work, so a slow computation never stalls the network. Subscriptions
   a lost sample is fetched from the cache);
 - sensor status: AdvancedSubscriber with history, so a late observer learns the session's
   START or END;
-- liveliness of the sensors (``history=True``: tokens already alive are reported).
+- sensor status: AdvancedSubscriber with history, so a late observer learns the session's
+  START or END, and recovery, so a status lost in flight (a router restart) comes back;
+- the per-session liveliness tokens of the sensors (``history=True``: tokens already alive are
+  reported), so the observer knows which session's sensor is alive.
 
 Each plant id gets its own :class:`~observer_service.state.PlantState` on first contact, so one
-process serves one plant (``--plant-id``) or every plant matching a pattern (``--plants``).
+process serves one plant (``--plant-id``) or every plant matching a pattern (``--plants``), up
+to ``max_plants``: messages of further plants are counted under ``capacity`` and dropped, so a
+flood of invented plant ids cannot grow memory without bound.
+
+Zenoh's miss detection reports samples lost for good per publisher; the observer maps each
+publisher to its plant from the samples' source and gives that plant's gap up at once.
+
+With a checkpoint file the observer saves every plant's state every ``checkpoint_every`` wall
+seconds (and when it stops) and restores it when it starts, so a restarted observer continues
+exactly where it was even when the sensor's cache no longer holds the early samples.
 """
 
 from __future__ import annotations
@@ -20,20 +32,22 @@ import logging
 import queue
 import time
 from collections import Counter
+from pathlib import Path
 from typing import Any
 
 import zenoh
 from zenoh import ext
 
+from observer_service.checkpoint import load_checkpoint, save_checkpoint
 from observer_service.state import PlantState
 from observer_service.validation import KEY, RejectLog
 from shared.design_file import Design
-from shared.keys import PlantKeys, plant_id_from_key
+from shared.keys import PlantKeys, plant_id_from_key, session_from_alive_key
 from shared.shutdown import StopFlag
 from shared.telemetry import NullTelemetry, Telemetry
 from shared.wire import EstimateMessage, encode_estimate
 
-__all__ = ["ObserverService"]
+__all__ = ["CAPACITY", "DEFAULT_MAX_PLANTS", "ObserverService"]
 
 log = logging.getLogger("etpo.observer")
 
@@ -44,6 +58,11 @@ _TICK = 0.02
 _BATCH = 1000
 #: With ``until_end``, wall seconds a vanished sensor's END or STOP may still be on its way.
 _GONE_GRACE = 0.5
+#: Messages of a plant beyond ``max_plants`` are counted under this reason and dropped.
+CAPACITY = "capacity"
+DEFAULT_MAX_PLANTS = 10_000
+#: Publishers remembered for mapping Zenoh's miss reports to plants (a sensor restart adds one).
+_SOURCES_MAX = 4 * DEFAULT_MAX_PLANTS
 
 
 class ObserverService:
@@ -66,6 +85,12 @@ class ObserverService:
     stop : StopFlag
     until_end : bool
         Return once every plant seen has ended its session (or its sensor vanished).
+    max_plants : int
+        Plants followed at most; messages of further plants are counted under ``capacity``.
+    checkpoint : Path, optional
+        Checkpoint file: restored at start if it exists, written every ``checkpoint_every``
+        wall seconds while something changed, and at the end.
+    checkpoint_every : float
     """
 
     def __init__(
@@ -79,6 +104,9 @@ class ObserverService:
         telemetry: Telemetry | NullTelemetry,
         stop: StopFlag,
         until_end: bool = False,
+        max_plants: int = DEFAULT_MAX_PLANTS,
+        checkpoint: Path | None = None,
+        checkpoint_every: float = 1.0,
     ) -> None:
         self.session = session
         self.design = design
@@ -88,69 +116,114 @@ class ObserverService:
         self.telemetry = telemetry
         self.stop = stop
         self.until_end = until_end
+        self.max_plants = int(max_plants)
+        self.checkpoint = checkpoint
+        self.checkpoint_every = float(checkpoint_every)
+        self.checkpoints_written = 0
+        self.checkpoint_errors = 0
         self.plants: dict[str, PlantState] = {}
+        self.restored: list[str] = []
+        if checkpoint is not None:
+            self.plants = load_checkpoint(
+                checkpoint, design, keys, publish_rate=publish_rate, gap_timeout=gap_timeout, now=time.time()
+            )
+            self.restored = sorted(self.plants)
         self.unrouted: Counter[str] = Counter()
         self.zenoh_misses = 0
-        self._queue: queue.SimpleQueue[tuple[int, str, Any, float]] = queue.SimpleQueue()
+        self.unmapped_misses = 0
+        self._queue: queue.SimpleQueue[tuple[int, str, Any, float, Any]] = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._sources: dict[tuple[str, int], str] = {}
         self._rejects = RejectLog(log)
         self._started = 0.0
-        self._gone_at: dict[str, float] = {}
+        self._changed = False
 
     # -- callbacks (Zenoh threads): copy and enqueue, nothing else ---------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._queue.put((_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time()))
+        self._queue.put((_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time(), sample.source_info))
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        self._queue.put((_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time()))
+        self._queue.put((_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time(), None))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        self._queue.put((_ALIVE, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time()))
+        self._queue.put((_ALIVE, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time(), None))
 
     def _on_miss(self, miss: ext.Miss) -> None:
-        self._queue.put((_MISS, "", miss.nb, time.time()))
+        self._queue.put((_MISS, "", miss.nb, time.time(), miss.source))
 
     # -- main loop --------------------------------------------------------------------------
     def _plant(self, key: str) -> PlantState | None:
-        """The state of the plant ``key`` belongs to (made on first contact), ``None`` if no plant."""
+        """The state of the plant ``key`` belongs to (made on first contact), ``None`` if refused."""
         pid = plant_id_from_key(key)
         if pid is None:
+            self.unrouted[KEY] += 1
+            self._rejects.note(KEY, key, "the key names no valid plant id")
             return None
         state = self.plants.get(pid)
         if state is None:
+            if len(self.plants) >= self.max_plants:
+                self.unrouted[CAPACITY] += 1
+                self._rejects.note(CAPACITY, key, f"already following {self.max_plants} plants (--max-plants)")
+                return None
             state = PlantState(pid, self.design, publish_rate=self.publish_rate, gap_timeout=self.gap_timeout)
             self.plants[pid] = state
             log.info("now following plant %s", pid)
         return state
 
-    def _handle(self, item: tuple[int, str, Any, float]) -> None:
-        kind, key, data, now = item
+    def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
+        kind, key, data, now, source = item
+        self._changed = True
         if kind == _MISS:
-            self.zenoh_misses += int(data)
-            log.warning("zenoh reports %d missed sample(s); waiting for recovery from the sensor's cache", data)
+            self._handle_miss(int(data), now, source)
             return
+        if kind == _ALIVE:
+            session = session_from_alive_key(key)
+            if session is None:
+                self.unrouted[KEY] += 1
+                self._rejects.note(KEY, key, "not a per-session liveliness key")
+                return
         state = self._plant(key)
         if state is None:
-            self.unrouted[KEY] += 1
-            self._rejects.note(KEY, key, "the key names no valid plant id")
             return
         if kind == _SAMPLE:
             verdict, out = state.on_sample(data, now)
             if verdict.reason is not None:
                 self._rejects.note(verdict.reason, key, verdict.detail)
+            elif source is not None and source.source_id is not None:
+                sid = (str(source.source_id.zid), int(source.source_id.eid))
+                if sid not in self._sources:
+                    self._sources[sid] = state.plant_id
+                    if len(self._sources) > _SOURCES_MAX:
+                        del self._sources[next(iter(self._sources))]
             for ev in verdict.released:
                 accepted = state.counts["accepted"]
                 self.telemetry.received(ev, accepted, sum(state.counts.values()) - accepted)
         elif kind == _STATUS:
             out = state.on_status(data, now)
         else:
-            out = state.on_alive(bool(data))
-            if data:
-                self._gone_at.pop(state.plant_id, None)
-            else:
-                self._gone_at[state.plant_id] = now
-            log.info("sensor of %s %s", state.plant_id, "is alive" if data else "disappeared")
+            current = session == state.session_id
+            out = state.on_alive(bool(data), session, now)
+            log.info(
+                "sensor of %s (session %08x%s) %s",
+                state.plant_id,
+                session,
+                "" if current else ", not the one followed",
+                "is alive" if data else "disappeared",
+            )
         self._publish(state, out)
+
+    def _handle_miss(self, count: int, now: float, source: Any) -> None:
+        self.zenoh_misses += count
+        pid = None if source is None else self._sources.get((str(source.zid), int(source.eid)))
+        state = None if pid is None else self.plants.get(pid)
+        if state is None:
+            self.unmapped_misses += count
+            log.warning("zenoh reports %d sample(s) lost for good from a publisher of no known plant", count)
+            return
+        log.warning(
+            "zenoh reports %d sample(s) of %s lost for good (no longer in the sensor's cache)", count, state.plant_id
+        )
+        self._publish(state, state.on_miss(count, now))
 
     def _publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
         if not messages:
@@ -171,10 +244,24 @@ class ObserverService:
 
     def _done(self, now: float) -> bool:
         def over(p: PlantState) -> bool:
-            gone = self._gone_at.get(p.plant_id)
-            return p.finalized or (p.alive is False and gone is not None and now - gone >= _GONE_GRACE)
+            gone = p.gone_at
+            return p.finalized or (gone is not None and now - gone >= _GONE_GRACE)
 
         return bool(self.plants) and all(over(p) for p in self.plants.values())
+
+    def _save(self) -> None:
+        if self.checkpoint is None:
+            return
+        try:
+            save_checkpoint(self.checkpoint, self.design, self.plants)
+        except OSError as exc:
+            # A full disk must not stop the observer: it keeps observing, without a checkpoint.
+            self.checkpoint_errors += 1
+            if self.checkpoint_errors == 1:
+                log.warning("cannot write checkpoint %s: %s (further failures counted)", self.checkpoint, exc.strerror)
+            return
+        self.checkpoints_written += 1
+        self._changed = False
 
     def run(self) -> dict[str, Any]:
         """Serve until stopped (or, with ``until_end``, until every plant's session is over)."""
@@ -186,9 +273,15 @@ class ObserverService:
         )
         misses = samples.sample_miss_listener(self._on_miss)
         status = ext.declare_advanced_subscriber(
-            self.session, k.status, self._on_status, history=ext.HistoryConfig(detect_late_publishers=True)
+            self.session,
+            k.status,
+            self._on_status,
+            history=ext.HistoryConfig(detect_late_publishers=True),
+            recovery=ext.RecoveryConfig(heartbeat=True),
         )
-        alive = self.session.liveliness().declare_subscriber(k.alive, self._on_alive, history=True)
+        alive = self.session.liveliness().declare_subscriber(k.alive_sessions, self._on_alive, history=True)
+        if self.restored:
+            log.info("restored %d plant(s) from checkpoint %s", len(self.restored), self.checkpoint)
         log.info(
             "following %s (design %s), estimates on %s, %g grid estimates per plant second",
             k.samples,
@@ -196,6 +289,7 @@ class ObserverService:
             k.estimate,
             self.publish_rate,
         )
+        next_save = time.monotonic() + self.checkpoint_every
         try:
             while not self.stop.is_set():
                 try:
@@ -215,8 +309,12 @@ class ObserverService:
                 now = time.time()
                 for state in self.plants.values():
                     self._publish(state, state.tick(now))
+                if self._changed and time.monotonic() >= next_save:
+                    self._save()
+                    next_save = time.monotonic() + self.checkpoint_every
                 if self.until_end and self._done(now):
                     break
+            self._save()
         finally:
             # Advanced subscribers before the session (closing with them declared can hang).
             misses.undeclare()
@@ -235,6 +333,11 @@ class ObserverService:
             "following": self.keys.samples,
             "plants": {pid: st.summary() for pid, st in sorted(self.plants.items())},
             "unrouted": dict(self.unrouted),
+            "max_plants": self.max_plants,
             "zenoh_misses": self.zenoh_misses,
+            "unmapped_misses": self.unmapped_misses,
+            "restored_plants": self.restored,
+            "checkpoints_written": self.checkpoints_written,
+            "checkpoint_errors": self.checkpoint_errors,
             "wall_seconds": time.monotonic() - self._started,
         }

@@ -19,13 +19,30 @@ Estimates are produced
   The last estimate published for a time is the right one;
 - whenever the status changes (gap, stale, ...), at the observer's current time;
 - once at the end of the session (END or STOP), at its final time, with status ``ended``.
+
+Sessions. Every sample and status names its sensor session; one ``PlantState`` follows one
+session at a time and never mixes two: the observer, the sequence numbers, the grid and the
+liveliness all belong to the session (:class:`_Session`) and are replaced with it. A new
+session replaces the current one only
+
+- on first contact (no session yet),
+- on its START (a sensor sends START before its first sample; START is cached, so a late
+  observer gets it too), or any status when the current session has applied nothing,
+- on its ``seq = 0`` sample once the current session is over: ended, or its sensor gone.
+
+A ``seq = 0`` sample of an unannounced session while the current one is live is refused
+(``session``). Each switch is logged and kept in :attr:`PlantState.switches`; replacing a
+session whose sensor was still alive is logged as a warning (two sensors on one plant id, or
+forged messages: restricting who may publish is the access control's job, see
+``deploy/zenoh/router-secure.json5``). Samples and status of replaced sessions are refused.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -45,7 +62,9 @@ from shared.wire import (
     decode_sensor_status,
 )
 
-__all__ = ["REALTIME_LAG", "PlantState", "Verdict"]
+__all__ = ["REALTIME_LAG", "SWITCH_LOG_SIZE", "PlantState", "SessionSwitch", "Verdict"]
+
+log = logging.getLogger("etpo.observer")
 
 #: Wall seconds the real-time grid stays behind the sensor's clock.
 REALTIME_LAG = 0.1
@@ -55,6 +74,14 @@ REALTIME_LAG = 0.1
 _UNCERTIFIED_REASONS = frozenset({TRIGGER_PERIODIC, TRIGGER_DEADBAND, TRIGGER_LATE})
 #: Listed in ``not_guaranteed_because`` when the sensor's status says its settings are not certified.
 _NOT_CERTIFIED = "sensor not certified"
+#: Session switches kept in :attr:`PlantState.switches` (the count covers all of them).
+SWITCH_LOG_SIZE = 16
+#: Replaced session ids remembered (their late messages are refused) and liveliness reports
+#: kept for sessions that are not (yet) the current one.
+_RETIRED_MAX = 64
+_ALIVE_OTHER_MAX = 16
+#: Version of :meth:`PlantState.snapshot`'s layout.
+SNAPSHOT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -64,6 +91,37 @@ class Verdict:
     released: tuple[Event, ...] = ()
     reason: str | None = None
     detail: str = ""
+
+
+@dataclass(frozen=True)
+class SessionSwitch:
+    """One replacement of the sensor session an observer follows.
+
+    Attributes
+    ----------
+    old, new : int or None
+        Session ids (``old`` is ``None`` on first contact).
+    why : str
+        ``"first contact"``, ``"start"`` (the new session's START), ``"status"`` (a status of
+        the new session while the old one had applied nothing) or ``"seq 0"`` (its first
+        sample, once the old session was over).
+    wall : float
+        Wall time of the switch.
+    old_applied : int
+        Samples the old session had applied.
+    old_status : str
+        The old session's status just before the switch.
+    old_live : bool
+        The old session's sensor was still alive and had not ended (a warning).
+    """
+
+    old: int | None
+    new: int
+    why: str
+    wall: float
+    old_applied: int = 0
+    old_status: str = "waiting"
+    old_live: bool = False
 
 
 @dataclass
@@ -80,6 +138,10 @@ class _Session:
     next_grid: int = 0
     finalized: bool = False
     final: Estimate | None = None
+    #: The session's liveliness token: present (True), gone (False), not heard of (None).
+    alive: bool | None = None
+    gone_at: float | None = None
+    vanished: int = 0
 
 
 class PlantState:
@@ -103,32 +165,80 @@ class PlantState:
         self.r = design.system.r
         self.grid_step = 1.0 / publish_rate if publish_rate > 0 else None
         self.gap_timeout = gap_timeout
-        self.alive: bool | None = None
         self.counts: Counter[str] = Counter()
         self.status_rejected: Counter[str] = Counter()
         self.sessions = 0
+        self.switches: list[SessionSwitch] = []
         self.estimates_published = 0
         self.overtaken = 0
-        self._retired: set[int] = set()
+        self.zenoh_missed = 0
+        self._retired: dict[int, None] = {}  # insertion-ordered set, oldest first
+        self._alive_other: dict[int, bool] = {}
+        self._alive_default: bool | None = None
         self._s: _Session | None = None
         self._last_status: EstimateStatus | None = None
 
     # -- sessions ---------------------------------------------------------------------------
-    def _new_session(self, session: int) -> _Session:
-        if self._s is not None:
-            self._retired.add(self._s.id)
+    def _is_over(self, s: _Session) -> bool:
+        """The session will send nothing more: it ended, or its sensor is gone."""
+        return s.finalized or s.end is not None or s.alive is False
+
+    def _new_session(self, session: int, why: str, now: float) -> _Session:
+        old = self._s
+        record = SessionSwitch(None, session, why, now)
+        if old is not None:
+            self._retired[old.id] = None
+            while len(self._retired) > _RETIRED_MAX:
+                del self._retired[next(iter(self._retired))]
+            record = SessionSwitch(
+                old.id,
+                session,
+                why,
+                now,
+                old_applied=old.observer.samples_applied,
+                old_status=self.status.label,
+                old_live=old.alive is True and not self._is_over(old),
+            )
         self._s = _Session(session, BracketObserver(self.design), SampleStream(self.gap_timeout))
+        self._s.alive = self._alive_other.pop(session, self._alive_default)
         self.sessions += 1
+        self.switches.append(record)
+        del self.switches[:-SWITCH_LOG_SIZE]
+        self._log_switch(record)
         return self._s
 
-    def _session_for_sample(self, ws: WireSample) -> _Session:
+    def _log_switch(self, r: SessionSwitch) -> None:
+        if r.old is None:
+            log.info("plant %s: following sensor session %08x (%s)", self.plant_id, r.new, r.why)
+            return
+        text = (
+            f"plant {self.plant_id}: sensor session {r.old:08x} ({r.old_applied} samples applied, "
+            f"{r.old_status}) replaced by {r.new:08x} ({r.why})"
+        )
+        if r.old_live:
+            log.warning(
+                "%s while its sensor was still alive: two sensors publish this plant id, or someone "
+                "forged its messages (restrict publishing with the access control)",
+                text,
+            )
+        else:
+            log.info("%s", text)
+
+    def _session_for_sample(self, ws: WireSample, now: float) -> _Session:
         s = self._s
         if ws.session in self._retired:
             raise StreamError(SESSION, f"session {ws.session:08x} was replaced by a newer one")
-        if s is None or (ws.session != s.id and ws.event.seq == 0):
-            return self._new_session(ws.session)
+        if s is None:
+            return self._new_session(ws.session, "first contact", now)
         if ws.session != s.id:
-            raise StreamError(SESSION, f"session {ws.session:08x} is not the current one ({s.id:08x})")
+            if ws.event.seq != 0:
+                raise StreamError(SESSION, f"session {ws.session:08x} is not the current one ({s.id:08x})")
+            if not (self._is_over(s) or s.observer.samples_applied == 0):
+                raise StreamError(
+                    SESSION,
+                    f"seq 0 of unannounced session {ws.session:08x} while session {s.id:08x} is live",
+                )
+            return self._new_session(ws.session, "seq 0", now)
         announced = s.start or s.end
         if announced is not None and ws.event.t > announced.horizon:
             raise StreamError(HORIZON, f"t = {ws.event.t:.9g} s is after the session's horizon {announced.horizon:g} s")
@@ -137,6 +247,16 @@ class PlantState:
     @property
     def session_id(self) -> int | None:
         return None if self._s is None else self._s.id
+
+    @property
+    def alive(self) -> bool | None:
+        """The current session's sensor: alive, gone, or not heard of (``None``)."""
+        return self._alive_default if self._s is None else self._s.alive
+
+    @property
+    def gone_at(self) -> float | None:
+        """Wall time the current session's sensor went (``None`` if it did not)."""
+        return None if self._s is None or self._s.alive is not False else self._s.gone_at
 
     @property
     def finalized(self) -> bool:
@@ -150,7 +270,7 @@ class PlantState:
             return EstimateStatus.WAITING
         if s.stream.gap_open:
             return EstimateStatus.GAP
-        if self.alive is False and not s.finalized:
+        if s.alive is False and not s.finalized:
             return EstimateStatus.STALE
         if s.uncertified or s.stream.lost or (s.start is None and s.end is None):
             return EstimateStatus.UNGUARANTEED
@@ -161,12 +281,14 @@ class PlantState:
         """Decode, validate and apply one sample payload that arrived at wall time ``now``."""
         try:
             ws = decode_sample(payload, design_id=self.design_id, n_outputs=self.r)
-            s = self._session_for_sample(ws)
+            s = self._session_for_sample(ws, now)
+            replays = s.stream.replayed
             released = s.stream.offer(ws.event, now)
         except WireError as exc:
             self.counts[exc.reason] += 1
             return Verdict(reason=exc.reason, detail=exc.detail), self._status_change()
-        self.counts["accepted"] += 1
+        if s.stream.replayed == replays:
+            self.counts["accepted"] += 1
         out = self._apply(s, released)
         return Verdict(tuple(released)), out
 
@@ -180,28 +302,53 @@ class PlantState:
             self.status_rejected[exc.reason] += 1
             return []
         s = self._s
-        if (
-            s is None
-            or (st.session != s.id and st.state == SensorState.START)
-            or (st.session != s.id and s.observer.samples_applied == 0)
-        ):
-            s = self._new_session(st.session)
+        if s is None:
+            s = self._new_session(st.session, "first contact", now)
         elif st.session != s.id:
-            self.status_rejected[SESSION] += 1
-            return []
+            if st.state == SensorState.START:
+                s = self._new_session(st.session, "start", now)
+            elif s.observer.samples_applied == 0:
+                s = self._new_session(st.session, "status", now)
+            else:
+                self.status_rejected[SESSION] += 1
+                return []
         if not st.certified and _NOT_CERTIFIED not in s.uncertified:
             s.uncertified.append(_NOT_CERTIFIED)
+        released: list[Event] = []
         if st.state == SensorState.START:
             s.start = st
         else:
             s.end = st
-            s.stream.expect_last(st.last_seq, now)
-        return self._finish(s, [])
+            released = s.stream.expect_last(st.last_seq, now)
+        return self._finish(s, self._apply_only(s, released))
 
-    def on_alive(self, alive: bool) -> list[EstimateMessage]:
-        """The sensor's liveliness token appeared (``True``) or disappeared."""
-        self.alive = alive
+    def on_alive(self, alive: bool, session: int | None = None, now: float = 0.0) -> list[EstimateMessage]:
+        """A sensor's liveliness token appeared (``True``) or disappeared.
+
+        ``session`` names the session whose token it is (the per-session token); ``None`` means
+        the current session (or the next one, if there is none yet).
+        """
+        s = self._s
+        if session is None:
+            self._alive_default = alive
+        if s is not None and (session is None or session == s.id):
+            if s.alive is not False and not alive:
+                s.gone_at = now
+                s.vanished += 1
+            s.alive = alive
+        elif session is not None and session not in self._retired:
+            self._alive_other[session] = alive
+            while len(self._alive_other) > _ALIVE_OTHER_MAX:
+                del self._alive_other[next(iter(self._alive_other))]
         return self._status_change()
+
+    def on_miss(self, count: int, now: float) -> list[EstimateMessage]:
+        """Zenoh reports ``count`` samples of this plant's publisher lost for good."""
+        self.zenoh_missed += count
+        s = self._s
+        if s is None:
+            return []
+        return self._apply(s, s.stream.zenoh_miss(count, now))
 
     def tick(self, now: float) -> list[EstimateMessage]:
         """Time passed: give up timed-out gaps, publish the real-time grid, finish the session."""
@@ -215,7 +362,7 @@ class PlantState:
             and st.speed > 0
             and not s.finalized
             and not s.stream.gap_open
-            and self.alive is not False
+            and s.alive is not False
             and s.observer.samples_applied
         ):
             t_clock = min((now - st.wall0 - REALTIME_LAG) * st.speed, st.horizon)
@@ -243,6 +390,9 @@ class PlantState:
         return out
 
     def _apply(self, s: _Session, released: list[Event]) -> list[EstimateMessage]:
+        return self._finish(s, self._apply_only(s, released))
+
+    def _apply_only(self, s: _Session, released: list[Event]) -> list[EstimateMessage]:
         out: list[EstimateMessage] = []
         for ev in released:
             out.extend(self._grid(s, ev.t, inclusive=False))
@@ -255,7 +405,7 @@ class PlantState:
             if ev.reason in _UNCERTIFIED_REASONS and ev.reason_name not in s.uncertified:
                 s.uncertified.append(ev.reason_name)
             out.append(self._message(s, s.observer.estimate()))
-        return self._finish(s, out)
+        return out
 
     def _finish(self, s: _Session, out: list[EstimateMessage]) -> list[EstimateMessage]:
         end = s.end
@@ -299,6 +449,12 @@ class PlantState:
             "not_guaranteed_because": [] if s is None else list(s.uncertified),
             "estimates_published": self.estimates_published,
             "overtaken": self.overtaken,
+            "replayed": 0 if s is None else s.stream.replayed,
+            "zenoh_missed": self.zenoh_missed,
+            "sensor_vanished": 0 if s is None else s.vanished,
+            "gap_seconds": 0.0 if s is None else s.stream.gap_seconds,
+            "gap_log": [] if s is None else [g.to_dict() for g in s.stream.gap_log],
+            "switches": [asdict(w) for w in self.switches],
             "final": None
             if est is None
             else {
@@ -309,6 +465,136 @@ class PlantState:
             },
         }
 
+    # -- checkpoints ------------------------------------------------------------------------
+    def snapshot(self) -> dict[str, Any]:
+        """Everything needed to continue after a restart, as JSON-able data (see :meth:`restore`).
+
+        Liveliness is left out on purpose: a restarted observer learns it afresh from Zenoh.
+        """
+        s = self._s
+        session = None
+        if s is not None:
+            obs = s.observer
+            est = obs.estimate()
+            session = {
+                "id": s.id,
+                "start": None if s.start is None else _status_dict(s.start),
+                "end": None if s.end is None else _status_dict(s.end),
+                "uncertified": list(s.uncertified),
+                "applied_seq": s.applied_seq,
+                "grid_step": self.grid_step,
+                "next_grid": s.next_grid,
+                "finalized": s.finalized,
+                "final": None if s.final is None else _estimate_dict(s.final),
+                "vanished": s.vanished,
+                "stream": s.stream.snapshot(),
+                "observer": {
+                    "t": obs.t,
+                    "upper": _floats(est.upper),
+                    "lower": _floats(est.lower),
+                    "y_held": _floats(obs.y_held),
+                    "samples_applied": obs.samples_applied,
+                },
+            }
+        return {
+            "version": SNAPSHOT_VERSION,
+            "plant_id": self.plant_id,
+            "design_id": self.design_id,
+            "counts": dict(self.counts),
+            "status_rejected": dict(self.status_rejected),
+            "sessions": self.sessions,
+            "switches": [asdict(w) for w in self.switches],
+            "estimates_published": self.estimates_published,
+            "overtaken": self.overtaken,
+            "zenoh_missed": self.zenoh_missed,
+            "retired": list(self._retired),
+            "session": session,
+        }
+
+    @classmethod
+    def restore(
+        cls, data: dict[str, Any], design: Design, *, publish_rate: float, gap_timeout: float, now: float
+    ) -> PlantState:
+        """The plant state of :meth:`snapshot`, continuing exactly where it stopped.
+
+        The bracket observer is rebuilt at its last time from its upper and lower estimates and
+        the held sample (propagating over zero time is the identity, so the state is bit-exact).
+
+        Raises
+        ------
+        KeyError, TypeError, ValueError
+            If ``data`` is not a snapshot of this layout and design (the caller reports it).
+        """
+        if data["version"] != SNAPSHOT_VERSION:
+            raise ValueError(f"snapshot layout {data['version']!r}, expected {SNAPSHOT_VERSION}")
+        if data["design_id"] != design.design_id:
+            raise ValueError(f"snapshot of design {data['design_id']}, not {design.design_id}")
+        p = cls(str(data["plant_id"]), design, publish_rate=publish_rate, gap_timeout=gap_timeout)
+        p.counts = Counter({str(k): int(v) for k, v in data["counts"].items()})
+        p.status_rejected = Counter({str(k): int(v) for k, v in data["status_rejected"].items()})
+        p.sessions = int(data["sessions"])
+        p.switches = [SessionSwitch(**w) for w in data["switches"]]
+        p.estimates_published = int(data["estimates_published"])
+        p.overtaken = int(data["overtaken"])
+        p.zenoh_missed = int(data["zenoh_missed"])
+        p._retired = dict.fromkeys(int(v) for v in data["retired"])
+        d = data["session"]
+        if d is not None:
+            o = d["observer"]
+            n = design.system.n
+            obs = BracketObserver(design, xhat0=_vector(o["upper"], n), xlow0=_vector(o["lower"], n), t0=float(o["t"]))
+            if int(o["samples_applied"]) > 0:
+                obs.apply(obs.t, _vector(o["y_held"], design.system.r))
+                obs.samples_applied = int(o["samples_applied"])
+            ses = _Session(int(d["id"]), obs, SampleStream.restore(d["stream"], now))
+            ses.start = None if d["start"] is None else _status(d["start"])
+            ses.end = None if d["end"] is None else _status(d["end"])
+            ses.uncertified = [str(v) for v in d["uncertified"]]
+            ses.applied_seq = int(d["applied_seq"])
+            ses.finalized = bool(d["finalized"])
+            ses.final = None if d["final"] is None else _estimate(d["final"], n)
+            ses.vanished = int(d["vanished"])
+            ses.next_grid = int(d["next_grid"])
+            if p.grid_step is not None and d["grid_step"] != p.grid_step:
+                ses.next_grid = math.floor(obs.t / p.grid_step) + 1
+            ses.stream.gap_timeout = gap_timeout
+            p._s = ses
+        return p
+
 
 def _floats(v: np.ndarray) -> list[float]:
     return [float(x) for x in v]
+
+
+def _vector(v: Any, n: int) -> np.ndarray:
+    a = np.array(v, dtype=float)
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"expected {n} finite numbers, got {v!r}")
+    return a
+
+
+def _status_dict(st: SensorStatus) -> dict[str, Any]:
+    d = asdict(st)
+    d["state"] = int(st.state)
+    return d
+
+
+def _status(d: dict[str, Any]) -> SensorStatus:
+    return SensorStatus(
+        int(d["session"]),
+        SensorState(int(d["state"])),
+        int(d["last_seq"]),
+        float(d["t"]),
+        float(d["horizon"]),
+        float(d["speed"]),
+        float(d["wall0"]),
+        bool(d["certified"]),
+    )
+
+
+def _estimate_dict(e: Estimate) -> dict[str, Any]:
+    return {"t": float(e.t), "upper": _floats(e.upper), "lower": _floats(e.lower), "midpoint": _floats(e.midpoint)}
+
+
+def _estimate(d: dict[str, Any], n: int) -> Estimate:
+    return Estimate(float(d["t"]), _vector(d["upper"], n), _vector(d["lower"], n), _vector(d["midpoint"], n))

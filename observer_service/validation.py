@@ -16,14 +16,25 @@ Sequence numbers make loss visible: a jump opens a *gap*; later samples wait in 
 until the missing ones arrive (Zenoh's recovery from the sensor's cache usually fills it) and
 are then released in order. A gap still open after ``gap_timeout`` seconds is given up: the
 missing numbers are counted as lost, the waiting samples are released, and the estimate is no
-longer guaranteed for the rest of that sensor session.
+longer guaranteed for the rest of that sensor session. When Zenoh itself reports the samples
+missing for good (its miss detection: they are no longer in the sensor's cache), the gap is
+given up at once instead of after the timeout. Every gap is kept in a short log
+(:class:`GapRecord`): when it opened and closed, which samples it covered, whether they came back.
+
+A stream restored from a checkpoint remembers where it was: samples below that point, which
+the sensor's cache sends again after a restart, are *replays* -- counted, not applied, and not
+a rejection.
 """
 
 from __future__ import annotations
 
 import bisect
 import logging
-from dataclasses import dataclass, field
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
 
 from shared.event_law import Event
 from shared.wire import WIRE_REASONS, WireError
@@ -31,11 +42,13 @@ from shared.wire import WIRE_REASONS, WireError
 __all__ = [
     "BACKWARDS",
     "DUPLICATE",
+    "GAP_LOG_SIZE",
     "HORIZON",
     "KEY",
     "LATE",
     "REJECT_REASONS",
     "SESSION",
+    "GapRecord",
     "RejectLog",
     "SampleStream",
     "StreamError",
@@ -54,6 +67,61 @@ REJECT_REASONS: tuple[str, ...] = (*WIRE_REASONS, SESSION, HORIZON, DUPLICATE, L
 #: Samples that may wait in a gap's buffer; beyond it the gap is given up at once, so a flood
 #: of far-future sequence numbers cannot grow memory without bound.
 MAX_PENDING = 10_000
+#: Gaps kept in a stream's log (the oldest are dropped; the totals count them all).
+GAP_LOG_SIZE = 64
+
+
+@dataclass
+class GapRecord:
+    """One gap in the sequence numbers of a session.
+
+    Attributes
+    ----------
+    first : int
+        First missing sequence number.
+    missing : int
+        Sequence numbers missing when the gap opened (at least 1; more may join while it is open).
+    t_before : float
+        Plant time of the last sample released before the gap (``-inf`` if none): the estimate
+        published until the gap opened assumed that nothing happened after it.
+    opened, closed : float
+        Wall times the gap was noticed and closed (``nan`` while open).
+    recovered : bool or None
+        ``True`` if every missing sample arrived, ``False`` if some were given up, ``None`` while open.
+    lost : int
+        Sequence numbers given up when the gap closed.
+    """
+
+    first: int
+    missing: int
+    t_before: float
+    opened: float
+    closed: float = math.nan
+    recovered: bool | None = None
+    lost: int = 0
+
+    @property
+    def seconds(self) -> float:
+        """Wall seconds the gap was open (``nan`` while open)."""
+        return self.closed - self.opened
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able (non-finite times become ``None``), with ``seconds``; read by :meth:`from_dict`."""
+        d = asdict(self)
+        d["seconds"] = self.seconds
+        return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> GapRecord:
+        return cls(
+            first=_int(d["first"]),
+            missing=_int(d["missing"]),
+            t_before=float("-inf") if d["t_before"] is None else float(d["t_before"]),
+            opened=float(d["opened"]),
+            closed=math.nan if d["closed"] is None else float(d["closed"]),
+            recovered=None if d["recovered"] is None else bool(d["recovered"]),
+            lost=_int(d["lost"]),
+        )
 
 
 class StreamError(WireError):
@@ -105,6 +173,13 @@ class SampleStream:
     gap_since: float | None = None
     expected_last: int | None = None
     _skipped: list[tuple[int, int]] = field(default_factory=list)
+    #: Sequence numbers below this were applied before a restart (see :meth:`restore`).
+    restored_below: int = 0
+    replayed: int = 0
+    gap_log: list[GapRecord] = field(default_factory=list)
+    gap_seconds: float = 0.0
+    zenoh_missed: int = 0
+    _miss_reported: bool = False
 
     @property
     def gap_open(self) -> bool:
@@ -130,8 +205,23 @@ class SampleStream:
         if self.gap_since is None:
             self.gap_since = now
             self.gaps += 1
+            if self._order:
+                first_present = self._order[0]
+            elif self.expected_last is not None:
+                first_present = self.expected_last + 1
+            else:
+                first_present = self.next_seq + 1
+            self.gap_log.append(GapRecord(self.next_seq, first_present - self.next_seq, self.last_t, now))
+            del self.gap_log[:-GAP_LOG_SIZE]
 
-    def _drain(self, out: list[Event]) -> None:
+    def _close_gap(self, now: float, lost: int) -> None:
+        if self.gap_since is not None and self.gap_log:
+            rec = self.gap_log[-1]
+            rec.closed, rec.recovered, rec.lost = now, lost == 0, lost
+            self.gap_seconds += now - self.gap_since
+        self.gap_since = None
+
+    def _drain(self, out: list[Event], now: float) -> None:
         while self.next_seq in self.pending:
             ev = self.pending.pop(self.next_seq)
             del self._order[0]
@@ -140,7 +230,7 @@ class SampleStream:
             self.next_seq += 1
         tail_missing = self.expected_last is not None and self.next_seq <= self.expected_last
         if not self.pending and not tail_missing:
-            self.gap_since = None
+            self._close_gap(now, 0)
 
     def offer(self, ev: Event, now: float) -> list[Event]:
         """Take one decoded sample; return the samples now released in order (maybe none).
@@ -151,8 +241,12 @@ class SampleStream:
             For a duplicate, a late (given-up) sample or one whose time is out of order.
         """
         if ev.seq < self.next_seq:
-            reason = LATE if self._was_skipped(ev.seq) else DUPLICATE
-            raise StreamError(reason, f"seq {ev.seq} < next expected {self.next_seq}")
+            if self._was_skipped(ev.seq):
+                raise StreamError(LATE, f"seq {ev.seq} was given up as lost before it arrived")
+            if ev.seq < self.restored_below:
+                self.replayed += 1  # the sensor's cache sending again what the checkpoint holds
+                return []
+            raise StreamError(DUPLICATE, f"seq {ev.seq} < next expected {self.next_seq}")
         if ev.seq in self.pending:
             raise StreamError(DUPLICATE, f"seq {ev.seq} is already waiting in the gap buffer")
         if self.expected_last is not None and ev.seq > self.expected_last:
@@ -164,24 +258,41 @@ class SampleStream:
         bisect.insort(self._order, ev.seq)
         out: list[Event] = []
         if ev.seq == self.next_seq:
-            self._drain(out)
+            self._drain(out, now)
         else:
             self._open_gap(now)
-            if len(self.pending) > MAX_PENDING:
+            if len(self.pending) > MAX_PENDING or self._miss_reported:
                 out.extend(self.give_up(now, force=True))
         return out
 
-    def expect_last(self, last_seq: int, now: float) -> None:
-        """The sensor announced its final sequence number; a missing tail opens a gap."""
+    def expect_last(self, last_seq: int, now: float) -> list[Event]:
+        """The sensor announced its final sequence number; a missing tail opens a gap.
+
+        Returns the samples released if Zenoh already reported the tail lost (usually none).
+        """
         self.expected_last = last_seq
         if self.next_seq <= last_seq:
             self._open_gap(now)
+            if self._miss_reported:
+                return self.give_up(now, force=True)
+        return []
+
+    def zenoh_miss(self, count: int, now: float) -> list[Event]:
+        """Zenoh reports ``count`` samples of this stream lost for good: give the gap up now.
+
+        If the jump has not been seen yet (the report can come first), the next gap is given
+        up as soon as it opens. Returns the samples released.
+        """
+        self.zenoh_missed += count
+        self._miss_reported = True
+        return self.give_up(now, force=True) if self.gap_open else []
 
     def give_up(self, now: float, *, force: bool = False) -> list[Event]:
         """After ``gap_timeout`` (or ``force``), declare the missing samples lost; return those released."""
         if self.gap_since is None or (not force and now - self.gap_since < self.gap_timeout):
             return []
         out: list[Event] = []
+        lost_before = self.lost
         while True:
             if self.pending:
                 first = self._order[0]
@@ -193,6 +304,60 @@ class SampleStream:
                 self._skipped.append((self.next_seq, first))
                 self.lost += first - self.next_seq
                 self.next_seq = first
-            self._drain(out)
-        self.gap_since = None
+            self._drain(out, now)
+        self._close_gap(now, self.lost - lost_before)
+        self._miss_reported = False
         return out
+
+    # -- checkpoints --------------------------------------------------------------------------
+    def snapshot(self) -> dict[str, Any]:
+        """The stream as JSON-able data (waiting samples included); see :meth:`restore`."""
+        return {
+            "gap_timeout": self.gap_timeout,
+            "next_seq": self.next_seq,
+            "last_t": self.last_t if math.isfinite(self.last_t) else None,
+            "lost": self.lost,
+            "gaps": self.gaps,
+            "expected_last": self.expected_last,
+            "skipped": [list(r) for r in self._skipped],
+            "pending": [[e.seq, e.t, [float(v) for v in e.y], e.reason, e.output] for e in self.pending.values()],
+            "gap_seconds": self.gap_seconds,
+            "gap_log": [r.to_dict() for r in self.gap_log],
+            "replayed": self.replayed,
+            "zenoh_missed": self.zenoh_missed,
+        }
+
+    @classmethod
+    def restore(cls, data: dict[str, Any], now: float) -> SampleStream:
+        """The stream of :meth:`snapshot`; an open gap's timer restarts at ``now``.
+
+        Raises
+        ------
+        KeyError, TypeError, ValueError
+            If ``data`` is not what :meth:`snapshot` writes (the caller reports it).
+        """
+        s = cls(float(data["gap_timeout"]))
+        s.next_seq = s.restored_below = _int(data["next_seq"])
+        s.last_t = float("-inf") if data["last_t"] is None else float(data["last_t"])
+        s.lost, s.gaps = _int(data["lost"]), _int(data["gaps"])
+        s.expected_last = None if data["expected_last"] is None else _int(data["expected_last"])
+        s._skipped = [(_int(a), _int(b)) for a, b in data["skipped"]]
+        for seq, t, y, reason, output in data["pending"]:
+            ev = Event(_int(seq), float(t), np.array(y, dtype=float), _int(reason), _int(output))
+            s.pending[ev.seq] = ev
+        s._order = sorted(s.pending)
+        s.gap_seconds = float(data["gap_seconds"])
+        s.gap_log = [GapRecord.from_dict(r) for r in data["gap_log"]]
+        s.replayed, s.zenoh_missed = _int(data["replayed"]), _int(data["zenoh_missed"])
+        tail_missing = s.expected_last is not None and s.next_seq <= s.expected_last
+        if s.pending or tail_missing:
+            s.gap_since = now
+            if s.gap_log and s.gap_log[-1].recovered is None:
+                s.gap_log[-1].opened = now
+        return s
+
+
+def _int(v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise TypeError(f"expected an integer, got {v!r}")
+    return v

@@ -1,11 +1,13 @@
-"""The sensor service: run the plant and its sampling policy, publish each transmission.
+"""The sensor service: run the plants and their sampling policy, publish each transmission.
 
-One :class:`SensorRun` publishes one plant on an open Zenoh session:
+One :class:`SensorRun` publishes one plant, or many (``etpo sensor --plants N``), on an open
+Zenoh session. For every plant it
 
 1. declares the sample publisher (``zenoh.ext`` AdvancedPublisher, reliable, congestion
    control BLOCK so nothing is dropped silently, a cache of the session's samples for
    observers that join late, sporadic heartbeats so a lost *last* sample is detected), the
-   status publisher (cache of 1) and the liveliness token;
+   status publisher (cache of 1) and the liveliness tokens (the plant's, and the session's:
+   ``etpo/<id>/sensor/alive/<session>``, which tells an observer *which* session is alive);
 2. publishes START, then each :class:`~shared.event_law.Event` of the
    :class:`~shared.sensor_core.SampleSource` when its plant time is due on the wall clock
    (``wall = start + t / speed``; ``speed = 0`` publishes as fast as the link takes them);
@@ -13,11 +15,14 @@ One :class:`SensorRun` publishes one plant on an open Zenoh session:
    cache for ``linger`` seconds, then undeclares everything.
 
 The transmissions are computed in plant time by the SampleSource alone, so what is sent does
-not depend on the speed; only when it is sent does.
+not depend on the speed; only when it is sent does. Several plants share one clock: their
+events are merged in plant-time order (:func:`merged_events`) and computed ahead by one
+background thread, so a thousand plants cost one thread, not a thousand.
 """
 
 from __future__ import annotations
 
+import heapq
 import logging
 import math
 import queue
@@ -25,7 +30,7 @@ import secrets
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -42,7 +47,16 @@ from shared.shutdown import StopFlag
 from shared.telemetry import NullTelemetry, Telemetry
 from shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
 
-__all__ = ["HEARTBEAT_PERIOD", "Lookahead", "SensorRun", "SensorSummary", "periodic_count"]
+__all__ = [
+    "HEARTBEAT_PERIOD",
+    "Lookahead",
+    "PlantSpec",
+    "SensorRun",
+    "SensorSummary",
+    "fleet_summary",
+    "merged_events",
+    "periodic_count",
+]
 
 log = logging.getLogger("etpo.sensor")
 
@@ -58,6 +72,26 @@ _DRAIN_SECONDS = 0.2
 #: Finest step of the truth trace sent to telemetry [s]; coarser for very long horizons.
 _TRUTH_STEP = 1e-3
 _TRUTH_MAX_POINTS = 500_000
+
+
+def new_session_id() -> int:
+    """A random sensor session id; top bit set, so it is always a 5-byte msgpack uint32 and every
+    sample of a design has the same size."""
+    return secrets.randbits(31) | (1 << 31)
+
+
+def merged_events(sources: Sequence[Iterable[Event]]) -> Iterator[tuple[int, Event]]:
+    """``(plant index, event)`` of every source, in plant-time order (ties: lower index first).
+
+    Lazy: one event per source is computed ahead of the merge.
+    """
+
+    def tagged(k: int, src: Iterable[Event]) -> Iterator[tuple[float, int, Event]]:
+        for ev in src:
+            yield ev.t, k, ev
+
+    for _, k, ev in heapq.merge(*(tagged(k, src) for k, src in enumerate(sources))):
+        yield k, ev
 
 
 def periodic_count(horizon: float, period: float, t: float | None = None) -> int:
@@ -174,8 +208,96 @@ class Lookahead:
         self._thread.join(timeout=5)
 
 
+@dataclass(frozen=True)
+class PlantSpec:
+    """One plant a sensor process publishes: its id and its plant + policy."""
+
+    plant_id: str
+    source: SampleSource
+
+
+class _Channel:
+    """One plant's publishers, liveliness tokens and summary."""
+
+    def __init__(self, run: SensorRun, spec: PlantSpec, notes: list[str]) -> None:
+        self.keys = PlantKeys.for_plant(spec.plant_id)
+        self.source = spec.source
+        self.session_id = new_session_id()
+        self.design_id = run.design.design_id
+        self.summary = SensorSummary(
+            plant_id=spec.plant_id,
+            design_id=self.design_id,
+            session=self.session_id,
+            policy=spec.source.policy,
+            horizon=spec.source.horizon,
+            speed=run.speed,
+            period=run.period,
+            certified=not notes,
+            periodic_equivalent=periodic_count(spec.source.horizon, run.period),
+            not_certified_because=list(notes),
+        )
+        self.reasons: Counter[str] = Counter()
+        self._entities: list[Any] = []
+        self._samples: Any = None
+        self._status: Any = None
+
+    def declare(self, session: zenoh.Session, cache: int) -> None:
+        # Miss detection on both publishers: it numbers the samples (the alternative, HLC
+        # timestamps, would add ~24 bytes to every message) and lets a subscriber recover a lost
+        # last sample from the heartbeat.
+        common = {
+            "congestion_control": zenoh.CongestionControl.BLOCK,
+            "reliability": zenoh.Reliability.RELIABLE,
+            "sample_miss_detection": ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_PERIOD),
+            "publisher_detection": True,
+        }
+        self._samples = ext.declare_advanced_publisher(
+            session, self.keys.samples, cache=ext.CacheConfig(max_samples=cache), **common
+        )
+        self._entities.append(self._samples)
+        self._status = ext.declare_advanced_publisher(
+            session, self.keys.status, cache=ext.CacheConfig(max_samples=1), **common
+        )
+        self._entities.append(self._status)
+        liveliness = session.liveliness()
+        self._entities.append(liveliness.declare_token(self.keys.alive))
+        self._entities.append(liveliness.declare_token(self.keys.alive_session(self.session_id)))
+
+    def put_status(self, state: SensorState, t: float, wall0: float) -> None:
+        s = self.summary
+        status = SensorStatus(
+            session=self.session_id,
+            state=state,
+            last_seq=s.last_seq,
+            t=float(t),
+            horizon=self.source.horizon,
+            speed=s.speed,
+            wall0=wall0,
+            certified=s.certified,
+        )
+        payload = encode_sensor_status(self.design_id, status)
+        self._status.put(payload)
+        s.status_messages += 1
+        s.status_bytes += len(payload)
+
+    def publish(self, ev: Event) -> None:
+        s = self.summary
+        payload = encode_sample(self.design_id, self.session_id, ev)
+        self._samples.put(payload)
+        s.samples_sent += 1
+        s.payload_bytes += len(payload)
+        s.last_seq, s.last_t = ev.seq, ev.t
+        self.reasons[REASON_NAMES.get(ev.reason, str(ev.reason))] += 1
+
+    def undeclare(self) -> None:
+        """Tokens first (an observer must see END before the sensor goes), then the publishers."""
+        for entity in reversed(self._entities):
+            entity.undeclare()
+        self._entities.clear()
+
+
 class SensorRun:
-    """Publish the transmissions of one plant on ``session``.
+    """Publish the transmissions of one plant, or of several, on ``session``.
 
     Parameters
     ----------
@@ -183,9 +305,11 @@ class SensorRun:
         Open session; the caller closes it after :meth:`run`.
     design : Design
         The design; its scenario must already carry the run's overrides (x0, horizon).
-    plant_id : str
-    source : SampleSource
-        The plant and its policy (built from ``design``).
+    plant_id : str, optional
+    source : SampleSource, optional
+        The plant and its policy (built from ``design``), for one plant.
+    plants : sequence of PlantSpec, optional
+        Several plants of ``design`` instead (ids and sources; the sources share the horizon).
     speed : float
         Plant seconds per wall second; 0 = as fast as possible.
     period : float
@@ -193,11 +317,12 @@ class SensorRun:
     linger : float
         Wall seconds to keep the cache and the token after END (late joiners, in-flight tail).
     cache : int
-        Samples kept by the publisher cache (the history a late observer can recover).
+        Samples kept by each publisher cache (the history a late observer can recover).
     telemetry : Telemetry or NullTelemetry
+        A dashboard shows one plant: pass NullTelemetry with several.
     stop : StopFlag
     plant : str
-        ``"linear"`` or ``"nonlinear"``, as given to the source (for the guarantee).
+        ``"linear"`` or ``"nonlinear"``, as given to the sources (for the guarantee).
     """
 
     def __init__(
@@ -205,8 +330,9 @@ class SensorRun:
         session: zenoh.Session,
         design: Design,
         *,
-        plant_id: str,
-        source: SampleSource,
+        plant_id: str | None = None,
+        source: SampleSource | None = None,
+        plants: Sequence[PlantSpec] = (),
         speed: float,
         period: float,
         linger: float,
@@ -215,45 +341,63 @@ class SensorRun:
         stop: StopFlag,
         plant: str = "linear",
     ) -> None:
+        specs = list(plants)
+        if plant_id is not None and source is not None:
+            specs.insert(0, PlantSpec(plant_id, source))
+        if not specs:
+            raise ValueError("SensorRun needs plant_id and source, or plants")
+        if len({p.source.horizon for p in specs}) != 1:
+            raise ValueError("the plants of one sensor process share their horizon")
         self.session = session
         self.design = design
-        self.keys = PlantKeys.for_plant(plant_id)
-        self.source = source
         self.speed = float(speed)
+        self.period = float(period)
         self.linger = float(linger)
         self.cache = int(cache)
         self.telemetry = telemetry
         self.stop = stop
-        # Top bit set: always a 5-byte msgpack uint32, so every sample of a design has the same size.
-        self.session_id = secrets.randbits(31) | (1 << 31)
+        self.horizon = specs[0].source.horizon
+        first = specs[0].source
         notes = bracket_guarantee(
-            design, policy=source.policy, monitor=source.monitor, plant=plant, noise_std=source.noise_std
+            design, policy=first.policy, monitor=first.monitor, plant=plant, noise_std=first.noise_std
         )
-        self.summary = SensorSummary(
-            plant_id=plant_id,
-            design_id=design.design_id,
-            session=self.session_id,
-            policy=source.policy,
-            horizon=source.horizon,
-            speed=self.speed,
-            period=float(period),
-            certified=not notes,
-            periodic_equivalent=periodic_count(source.horizon, period),
-            not_certified_because=notes,
-        )
-        self._reasons: Counter[str] = Counter()
+        self.channels = [_Channel(self, spec, notes) for spec in specs]
         self._wall0 = 0.0
         self._mono0 = 0.0
+        self._last_t = 0.0
+        self._max_lag = 0.0
         self._truth: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._truth_sent = 0
         self._unsent_t = math.inf  # time of the event that was waiting when the run was stopped
+
+    # -- compatibility: the single-plant view ------------------------------------------------
+    @property
+    def summary(self) -> SensorSummary:
+        """The first (or only) plant's summary."""
+        return self.channels[0].summary
+
+    @property
+    def session_id(self) -> int:
+        return self.channels[0].session_id
+
+    @property
+    def keys(self) -> PlantKeys:
+        return self.channels[0].keys
+
+    @property
+    def source(self) -> SampleSource:
+        return self.channels[0].source
+
+    @property
+    def summaries(self) -> list[SensorSummary]:
+        return [c.summary for c in self.channels]
 
     # -- clock ------------------------------------------------------------------------------
     def _plant_now(self) -> float:
         """Plant time reached on the wall clock (the last event's time at speed 0)."""
         if self.speed == 0:
-            return self.summary.last_t
-        return min((time.monotonic() - self._mono0) * self.speed, self.source.horizon)
+            return self._last_t
+        return min((time.monotonic() - self._mono0) * self.speed, self.horizon)
 
     def _wait_until(self, t: float) -> bool:
         """Sleep until plant time ``t`` is due; ``False`` if stopped meanwhile."""
@@ -261,10 +405,10 @@ class SensorRun:
             delay = self._mono0 + t / self.speed - time.monotonic()
             if delay > 0 and self.stop.wait(delay):
                 return False
-            self.summary.max_lag_s = max(self.summary.max_lag_s, -delay)
+            self._max_lag = max(self._max_lag, -delay)
         return not self.stop.is_set()
 
-    # -- telemetry --------------------------------------------------------------------------
+    # -- telemetry (one plant) --------------------------------------------------------------
     def _send_truth_until(self, t: float) -> None:
         if self._truth is None:
             return
@@ -276,104 +420,104 @@ class SensorRun:
             self._truth_sent = j
 
     # -- publishing -------------------------------------------------------------------------
-    def _status(self, state: SensorState, t: float) -> SensorStatus:
-        return SensorStatus(
-            session=self.session_id,
-            state=state,
-            last_seq=self.summary.last_seq,
-            t=float(t),
-            horizon=self.source.horizon,
-            speed=self.speed,
-            wall0=self._wall0,
-            certified=self.summary.certified,
-        )
-
-    def _put_status(self, pub: Any, state: SensorState, t: float) -> None:
-        payload = encode_sensor_status(self.design.design_id, self._status(state, t))
-        pub.put(payload)
-        self.summary.status_messages += 1
-        self.summary.status_bytes += len(payload)
-
     def run(self) -> SensorSummary:
-        """Publish the whole session (or until stopped); returns the summary."""
-        s = self.summary
+        """Publish the whole session (or until stopped); returns the first plant's summary
+        (all of them are in :attr:`summaries`)."""
         if not isinstance(self.telemetry, NullTelemetry):
-            T = self.source.horizon
-            self._truth = self.source.trajectory(max(_TRUTH_STEP, T / _TRUTH_MAX_POINTS))
-        # Miss detection on both publishers: it numbers the samples (the alternative, HLC
-        # timestamps, would add ~24 bytes to every message) and lets a subscriber recover a lost
-        # last sample from the heartbeat.
-        common = {
-            "congestion_control": zenoh.CongestionControl.BLOCK,
-            "reliability": zenoh.Reliability.RELIABLE,
-            "sample_miss_detection": ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_PERIOD),
-            "publisher_detection": True,
-        }
-        samples = ext.declare_advanced_publisher(
-            self.session, self.keys.samples, cache=ext.CacheConfig(max_samples=self.cache), **common
-        )
-        status = ext.declare_advanced_publisher(
-            self.session, self.keys.status, cache=ext.CacheConfig(max_samples=1), **common
-        )
-        token = self.session.liveliness().declare_token(self.keys.alive)
+            self._truth = self.source.trajectory(max(_TRUTH_STEP, self.horizon / _TRUTH_MAX_POINTS))
         started = time.monotonic()
-        events = Lookahead(self.source)
+        declared: list[_Channel] = []
+        sources = [c.source for c in self.channels]
+        events = Lookahead(merged_events(sources) if len(sources) > 1 else ((0, ev) for ev in sources[0]))
         try:
+            for c in self.channels:
+                c.declare(self.session, self.cache)
+                declared.append(c)
             events.prime(_PRIME_SECONDS)
             self._wall0, self._mono0 = time.time(), time.monotonic()
-            self._put_status(status, SensorState.START, 0.0)
+            for c in self.channels:
+                c.put_status(SensorState.START, 0.0, self._wall0)
+            first = self.channels[0].summary
             log.info(
                 "publishing %s on %s (design %s, session %08x, policy %s, horizon %g s, speed %g)",
-                s.plant_id,
-                self.keys.samples,
-                s.design_id,
+                first.plant_id if len(self.channels) == 1 else f"{len(self.channels)} plants",
+                self.keys.samples if len(self.channels) == 1 else f"etpo/{first.plant_id}/y ...",
+                first.design_id,
                 self.session_id,
-                s.policy,
-                s.horizon,
+                first.policy,
+                self.horizon,
                 self.speed,
             )
-            completed = self._publish_events(samples, events)
-            events.close()  # the source is the main thread's alone from here on
-            if completed and self._wait_until(self.source.horizon):
-                s.last_t, s.ended = self.source.horizon, "ended"
-                self._put_status(status, SensorState.END, s.last_t)
+            completed = self._publish_events(events)
+            events.close()  # the sources are the main thread's alone from here on
+            if completed and self._wait_until(self.horizon):
+                self._end(SensorState.END, self.horizon, "ended")
             else:
-                # Up to where silence still means "no event": never past the event that went unsent.
-                s.last_t, s.ended = max(min(self._plant_now(), self._unsent_t), s.last_t), "stopped"
-                self._put_status(status, SensorState.STOP, s.last_t)
-            self._send_truth_until(s.last_t)
-            s.final_state = [float(v) for v in self.source.state_at(s.last_t)]
-            if s.ended == "ended":
+                # Up to where silence still means "no event": never past the event that went unsent
+                # (events are merged in time order, so no plant had an unsent event before it).
+                self._end(SensorState.STOP, min(self._plant_now(), self._unsent_t), "stopped")
+            if self.summary.ended == "ended":
                 self.stop.wait(self.linger)
-            # Zenoh has no flush: closing right after a put can lose it in flight, and the token
+            # Zenoh has no flush: closing right after a put can lose it in flight, and the tokens
             # must go only after END/STOP, or an observer would call the session stale.
             time.sleep(_DRAIN_SECONDS)
         finally:
             events.close()
-            s.wall_seconds = time.monotonic() - started
-            token.undeclare()
-            status.undeclare()
-            samples.undeclare()
-        s.by_reason = dict(self._reasons)
-        return s
+            wall = time.monotonic() - started
+            for c in reversed(declared):
+                c.undeclare()
+            for c in self.channels:
+                c.summary.wall_seconds = wall
+                c.summary.max_lag_s = self._max_lag
+                c.summary.by_reason = dict(c.reasons)
+        return self.summary
 
-    def _publish_events(self, pub: Any, events: Lookahead) -> bool:
+    def _end(self, state: SensorState, t_stop: float, ended: str) -> None:
+        for c in self.channels:
+            s = c.summary
+            s.last_t, s.ended = (self.horizon if state == SensorState.END else max(t_stop, s.last_t)), ended
+            c.put_status(state, s.last_t, self._wall0)
+            s.final_state = [float(v) for v in c.source.state_at(s.last_t)]
+        self._send_truth_until(self.summary.last_t)
+
+    def _publish_events(self, events: Lookahead) -> bool:
         """Publish every event when due; ``False`` if stopped before the last one."""
-        s = self.summary
         law = self.design.law
-        for ev in events:
+        single = len(self.channels) == 1
+        for k, ev in events:
             if not self._wait_until(ev.t):
                 self._unsent_t = ev.t
                 return False
-            self._send_truth_until(ev.t)
-            payload = encode_sample(s.design_id, self.session_id, ev)
-            pub.put(payload)
-            s.samples_sent += 1
-            s.payload_bytes += len(payload)
-            s.last_seq, s.last_t = ev.seq, ev.t
-            self._reasons[REASON_NAMES.get(ev.reason, str(ev.reason))] += 1
-            if self.source.policy == "event":
-                lo, hi = band(law, ev.y)
-                self.telemetry.band(ev.t, lo, hi)
-            self.telemetry.event(ev, periodic_count(self.source.horizon, s.period, ev.t))
+            c = self.channels[k]
+            if single:
+                self._send_truth_until(ev.t)
+            c.publish(ev)
+            self._last_t = ev.t
+            if single:
+                if c.source.policy == "event":
+                    lo, hi = band(law, ev.y)
+                    self.telemetry.band(ev.t, lo, hi)
+                self.telemetry.event(ev, periodic_count(self.horizon, self.period, ev.t))
         return True
+
+
+def fleet_summary(summaries: Sequence[SensorSummary]) -> dict[str, Any]:
+    """The JSON summary of a sensor process with several plants: totals, and each plant's."""
+    sent = sum(s.samples_sent for s in summaries)
+    periodic = sum(s.periodic_equivalent for s in summaries)
+    payload = sum(s.payload_bytes for s in summaries)
+    return {
+        "role": "sensor",
+        "plant_count": len(summaries),
+        "samples_sent": sent,
+        "payload_bytes": payload,
+        "status_messages": sum(s.status_messages for s in summaries),
+        "status_bytes": sum(s.status_bytes for s in summaries),
+        "periodic_equivalent": periodic,
+        "saving_percent": 100.0 * (1.0 - sent / periodic) if periodic else 0.0,
+        "bytes_per_sample": payload / sent if sent else 0.0,
+        "ended": sorted({s.ended for s in summaries}),
+        "max_lag_s": max((s.max_lag_s for s in summaries), default=0.0),
+        "wall_seconds": max((s.wall_seconds for s in summaries), default=0.0),
+        "plants": {s.plant_id: s.to_dict() for s in summaries},
+    }

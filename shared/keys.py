@@ -1,11 +1,17 @@
 """Every Zenoh key expression etpo uses, in one place.
 
-One plant owns four keys under ``etpo/<plant-id>/``::
+One plant owns these keys under ``etpo/<plant-id>/``::
 
-    etpo/<plant-id>/y               output samples (sensor -> observer), AdvancedPublisher with cache
-    etpo/<plant-id>/sensor/status   sensor session start/end (sensor -> observer), cached, 1 sample
-    etpo/<plant-id>/sensor/alive    liveliness token held by the sensor while it runs
-    etpo/<plant-id>/estimate        the observer's estimate (observer -> anyone)
+    etpo/<plant-id>/y                         output samples (sensor -> observer), AdvancedPublisher with cache
+    etpo/<plant-id>/sensor/status             sensor session start/end (sensor -> observer), cached, 1 sample
+    etpo/<plant-id>/sensor/alive              liveliness token held by the sensor while it runs
+    etpo/<plant-id>/sensor/alive/<session>    the same, per sensor session (8 hex digits)
+    etpo/<plant-id>/estimate                  the observer's estimate (observer -> anyone)
+
+Zenoh merges tokens on one key (it reports the key gone only when the last holder is), so the
+plain token says "some sensor of this plant runs"; the per-session token tells the observer
+*which* session is alive, so a restarted sensor never makes its dead predecessor look alive,
+and a session that reconnects after a router restart is recognised as the same one.
 
 A plant id is exactly one key chunk, so the plant a key belongs to is always the second chunk
 and a one-chunk wildcard (``etpo/*/y``) selects plants without ever matching a status,
@@ -26,6 +32,7 @@ __all__ = [
     "PREFIX",
     "PlantKeys",
     "plant_id_from_key",
+    "session_from_alive_key",
     "validate_plant_id",
 ]
 
@@ -121,6 +128,15 @@ class PlantKeys:
     def alive(self) -> str:
         return self._key(_ALIVE_SUFFIX)
 
+    def alive_session(self, session: int) -> str:
+        """The liveliness token of one sensor session (a plant id only, not a pattern)."""
+        return self._key(f"{_ALIVE_SUFFIX}/{session:08x}")
+
+    @property
+    def alive_sessions(self) -> str:
+        """The per-session liveliness tokens of the plant(s), ``etpo/<plant>/sensor/alive/*``."""
+        return self._key(f"{_ALIVE_SUFFIX}/*")
+
     @property
     def estimate(self) -> str:
         return self._key(_ESTIMATE_SUFFIX)
@@ -132,3 +148,14 @@ def plant_id_from_key(key: str) -> str | None:
     if len(parts) < 3 or parts[0] != PREFIX or not PLANT_ID_RE.fullmatch(parts[1]):
         return None
     return parts[1]
+
+
+_SESSION_CHUNK = re.compile(r"[0-9a-f]{8}")
+
+
+def session_from_alive_key(key: str) -> int | None:
+    """The session id of a per-session liveliness key (``etpo/<id>/sensor/alive/<8 hex>``), else ``None``."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or "/".join(parts[2:4]) != _ALIVE_SUFFIX or not _SESSION_CHUNK.fullmatch(parts[4]):
+        return None
+    return int(parts[4], 16)

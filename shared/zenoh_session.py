@@ -7,6 +7,7 @@ The flags follow the zenoh-python examples::
     -l/--listen ENDPOINT       (repeatable)
     --cfg FILE.json5           a full Zenoh configuration; the flags above override it
     --no-multicast-scouting    do not look for peers and routers by UDP multicast
+    --lease SEC                Zenoh lease of this process's links (default 10 s)
 
 Choices made here (each overridable with the flags or ``--cfg``):
 
@@ -14,6 +15,11 @@ Choices made here (each overridable with the flags or ``--cfg``):
   sensor that silently waits for a router that was mistyped would look like a sensor with
   nothing to say. (Zenoh's default does this only for clients.) Once open, Zenoh reconnects by
   itself if the link drops.
+- ``--lease`` matters on the side whose death must be noticed: a *frozen* process (stopped,
+  hung, its host cut off) keeps its sockets open, so its peers notice only when nothing has
+  arrived for the lease (``transport/link/tx/lease``; the keep-alive is sent 4 times per lease).
+  A *killed* process's sockets close at once and its liveliness tokens go within milliseconds,
+  whatever the lease. A sensor run with ``--lease 1`` is marked stale about 1 s after it froze.
 - A peer or router started without ``-l`` listens on loopback only (``tcp/127.0.0.1:0`` for
   a peer, ``tcp/127.0.0.1:7447`` for the router), never on every interface by surprise. Pass
   ``-l tcp/0.0.0.0:7447`` to accept other hosts.
@@ -23,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -48,6 +55,11 @@ __all__ = [
 MODES = ("peer", "client")
 DEFAULT_PEER_LISTEN = "tcp/127.0.0.1:0"
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+
+#: Bounds of ``--lease`` [s]: below 0.1 s a loaded machine misses keep-alives and drops healthy links.
+_LEASE_MIN, _LEASE_MAX = 0.1, 3600.0
+#: Keep-alive messages per lease (Zenoh's default): one lost keep-alive does not end the link.
+_KEEP_ALIVES_PER_LEASE = 4
 
 # Zenoh appends the Rust source location (" at /root/.cargo/.../x.rs:447.") to its messages.
 _RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
@@ -92,6 +104,13 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, router: bool = False
         "--no-multicast-scouting",
         action="store_true",
         help="disable discovery of peers and routers by UDP multicast",
+    )
+    g.add_argument(
+        "--lease",
+        type=float,
+        default=None,
+        metavar="SEC",
+        help="Zenoh link lease: peers declare this process gone after SEC silent seconds (default 10)",
     )
 
 
@@ -156,6 +175,12 @@ def config_from_args(args: argparse.Namespace, *, mode: str | None = None) -> ze
         _insert(conf, "listen/endpoints", {"router": [default], "peer": [default]})
     if args.no_multicast_scouting:
         _insert(conf, "scouting/multicast/enabled", False)
+    lease = getattr(args, "lease", None)
+    if lease is not None:
+        if not math.isfinite(lease) or not _LEASE_MIN <= lease <= _LEASE_MAX:
+            raise InputError(f"--lease must be between {_LEASE_MIN:g} and {_LEASE_MAX:g} seconds, got {lease}")
+        _insert(conf, "transport/link/tx/lease", round(lease * 1000))
+        _insert(conf, "transport/link/tx/keep_alive", _KEEP_ALIVES_PER_LEASE)
     return conf
 
 

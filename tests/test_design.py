@@ -322,7 +322,7 @@ def metzler_hurwitz_plants(draw: st.DrawFn) -> tuple[PositiveSystem, EventLawCon
     return PositiveSystem(A, C, warn=False), EventLawConfig(alpha, beta)
 
 
-_RANDOM = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+_RANDOM = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 @_RANDOM
@@ -336,12 +336,16 @@ def test_every_design_on_random_plants_passes_the_certificate_and_lp_finds_one_w
     assert _recertify(system, law, lp)
 
 
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(metzler_hurwitz_plants())
 def test_lmi_and_lp_reach_the_same_best_decay_rate(case) -> None:
     system, law = case
     lmi = design_gain(system, law, method="lmi", objective="decay")
     lp = design_gain(system, law, method="lp", objective="decay")
     assert _recertify(system, law, lmi) and _recertify(system, law, lp)
-    # Both problems are feasible at sigma iff some admissible L makes A - L C + sigma I Metzler Hurwitz.
-    assert lp.decay_rate == pytest.approx(lmi.decay_rate, rel=5e-3)
+    # Both problems are feasible at sigma iff some admissible L makes A - L C + sigma I Metzler Hurwitz,
+    # so they share the supremum; each stops within its bracket (LP 1e-3, LMI 1e-2 relative).
+    if any("cap" in n for n in (*lmi.notes, *lp.notes)):
+        return  # every state can be sped up: both stop at the cap (possibly past it), nothing to compare
+    assert lp.decay_rate >= lmi.decay_rate * (1 - 2e-3)
+    assert lmi.decay_rate >= lp.decay_rate * (1 - 2e-2)

@@ -76,8 +76,28 @@ class Accuracy:
 
 
 def _truth(design: Design, ts: np.ndarray) -> np.ndarray:
+    """True states at ``ts``: grid-aligned times from one exact march, the others one by one.
+
+    Estimate streams are mostly a uniform grid plus the sample times. ``state_at`` costs a matrix
+    exponential per call (every step is new); the march over the grid reuses one step. The grid
+    step is the most frequent spacing of ``ts``; a time within ``1e-10 max(T, 1)`` of a grid point
+    takes that point's state (the state moves by ``|x'| 1e-10`` in that time).
+    """
     source = SampleSource(design)
-    return np.array([source.state_at(min(float(t), source.horizon)) for t in ts])
+    T = source.horizon
+    ts = np.minimum(np.asarray(ts, dtype=float), T)
+    out = np.empty((len(ts), design.system.n))
+    on_grid = np.zeros(len(ts), dtype=bool)
+    spacings, counts = np.unique(np.round(np.diff(ts), 12), return_counts=True)
+    if spacings.size and spacings[np.argmax(counts)] > 0:
+        step = float(spacings[np.argmax(counts)])
+        grid_t, grid_x, _ = source.trajectory(step)
+        j = np.rint(ts / step).astype(int)
+        on_grid = (j < len(grid_t)) & (np.abs(j * step - ts) <= 1e-10 * max(T, 1.0))
+        out[on_grid] = grid_x[j[on_grid]]
+    for i in np.flatnonzero(~on_grid):
+        out[i] = source.state_at(float(ts[i]))
+    return out
 
 
 def point_accuracy(design: Design, ts: np.ndarray, estimates: np.ndarray) -> Accuracy:

@@ -29,6 +29,7 @@ import math
 import os
 import re
 import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -58,6 +59,8 @@ ROUTER_PORT = 7447
 GRID_POINTS = 2000
 _READY = 60.0
 _ENDED = 60.0
+#: Seconds an observer may take to stop cleanly (undeclare, close, write its summary).
+_STOP = 30.0
 
 Progress = Callable[[str], None]
 
@@ -132,10 +135,6 @@ def plan_case(case: Case) -> CasePlan:
     return CasePlan(case, n, tuning, tuple(policy_runs(budget_period(case.horizon, n), tuning.deadband)))
 
 
-def _plant_id(case: Case, run: PolicyRun) -> str:
-    return f"{case.name}-{'p' if run.rule == 'paper' else 'd'}-{run.tag}"
-
-
 def _design_of(case: Case, run: PolicyRun) -> Design:
     return case.literal if run.rule == "paper" else case.design
 
@@ -191,116 +190,177 @@ class _Lab:
         self.net.close()
 
 
-def _sensor_args(lab: _Lab, design_path: Path, plant_id: str, run: PolicyRun, speed: float, linger: float,
-                 summary: Path) -> list[str]:  # fmt: skip
-    return [
-        "-m", "etpo.benchmarks.prewarm", "sensor", str(design_path), "--plant-id", plant_id,
-        "--policy", run.policy, "--period", repr(run.period), "--deadband", repr(run.deadband),
-        "--speed", repr(speed), "--linger", repr(linger), *lab.client("sensor"), "--summary", str(summary),
-    ]  # fmt: skip
-
-
 @dataclass
-class _Pending:
+class _Session:
+    """One sensor process of the benchmark, started early (warm) and measured when its turn comes."""
+
+    plan: CasePlan
     run: PolicyRun
     result: RunResult
     child: Child
     summary: Path
-    linger: float
+    idle: bool
 
 
-def _measure_run(lab: _Lab, p: _Pending, settings: PacketSettings, idle: dict[str, Any] | None) -> None:
-    """Release the warm sensor and read the link counters around its session (and the idle rate)."""
-    lab.ready(p.child, r"^warm")
+class _CaseObservers:
+    """The two observers of a case (default and literal design), started ahead of the case's turn."""
+
+    def __init__(self, lab: _Lab, plan: CasePlan) -> None:
+        case = plan.case
+        self.work = lab.workdir / case.name
+        self.work.mkdir(exist_ok=True)
+        self.paths = {"positive": self.work / "design.toml", "paper": self.work / "design-literal.toml"}
+        save_design(case.design, self.paths["positive"])
+        save_design(case.literal, self.paths["paper"])
+        rate = GRID_POINTS / case.horizon
+        self.children: dict[str, Child] = {}
+        for rule, tag in _RULE_TAGS:
+            self.children[rule] = lab.spawn(
+                f"{case.name}-observer-{tag}",
+                "observer",
+                ["-m", "etpo", "observer", str(self.paths[rule]), "--plants", f"etpo/{case.name}-{tag}-$*/y",
+                 "--publish-rate", repr(rate), *lab.client("observer"),
+                 "--summary", str(self.work / f"observer-{tag}.json")],
+            )  # fmt: skip
+
+    def wait_ready(self, lab: _Lab) -> None:
+        for child in self.children.values():
+            lab.ready(child, r"following ")
+
+    def finish(self, results: list[RunResult]) -> None:
+        """Stop both observers and copy what they saw of each run into ``results``."""
+        for child in self.children.values():
+            child.proc.send_signal(signal.SIGTERM)
+        for rule, tag in _RULE_TAGS:
+            child = self.children[rule]
+            try:
+                child.proc.wait(timeout=_STOP)
+            except subprocess.TimeoutExpired:
+                child.stop()  # a second SIGTERM ends a stuck shutdown (shared.shutdown)
+            path = self.work / f"observer-{tag}.json"
+            if not path.is_file():
+                raise ChildError(f"{child.name} wrote no summary (exit code {child.proc.returncode}): {child.tail()}")
+            summary = json.loads(path.read_text())
+            for r in results:
+                plant = summary["plants"].get(r.plant_id)
+                if r.rule == rule and plant is not None:
+                    r.samples_received = int(plant["received"].get("accepted", 0))
+                    r.lost = int(plant["lost"])
+                    r.observer_status = str(plant["status"])
+
+
+_RULE_TAGS = (("positive", "d"), ("paper", "p"))
+
+
+def _start_session(lab: _Lab, obs: _CaseObservers, plan: CasePlan, run: PolicyRun, settings: PacketSettings,
+                   idle: bool) -> _Session:  # fmt: skip
+    case = plan.case
+    pid = f"{case.name}-{'p' if run.rule == 'paper' else 'd'}-{run.tag}"
+    speed = case.horizon / settings.wall
+    # The idle session lingers through the idle window (it is cut short with SIGTERM after it).
+    linger = settings.linger + (settings.idle_seconds + 30.0 if idle else 0.0)
+    summary = obs.work / f"{pid}.sensor.json"
+    args = [
+        "-m", "etpo.benchmarks.prewarm", "sensor", str(obs.paths[run.rule]), "--plant-id", pid,
+        "--policy", run.policy, "--period", repr(run.period), "--deadband", repr(run.deadband),
+        "--speed", repr(speed), "--linger", repr(linger), *lab.client("sensor"), "--summary", str(summary),
+    ]  # fmt: skip
+    child = lab.spawn(f"{pid}-sensor", "sensor", args)
+    result = RunResult(case.name, run.tag, run.label, run.policy, run.rule, run.period, run.deadband, pid, speed)
+    return _Session(plan, run, result, child, summary, idle)
+
+
+def _measure(lab: _Lab, s: _Session, settings: PacketSettings) -> dict[str, float]:
+    """Release the warm sensor and read the link counters around its session.
+
+    For the idle session, the counters over ``idle_seconds`` of its linger (connected, silent,
+    after the heartbeat that follows the last sample) are the result; it is then stopped.
+    """
+    lab.ready(s.child, r"^warm")
     before = lab.net.counters("sensor")
     started = time.monotonic()
-    os.kill(p.child.pid, signal.SIGUSR1)
-    budget = settings.wall + p.linger + 60.0
-    if idle is not None:
-        # The observer has applied the END; the sensor lingers, connected and silent.
-        lab.ready(lab.recorder, rf"^ended {re.escape(p.result.plant_id)}$", _ENDED + settings.wall)
-        time.sleep(1.5)  # past the sporadic heartbeat that follows the last sample
+    os.kill(s.child.pid, signal.SIGUSR1)
+    idle: dict[str, float] = {}
+    if s.idle:
+        lab.ready(lab.recorder, rf"^ended {re.escape(s.result.plant_id)}$", _ENDED + settings.wall)
+        time.sleep(1.5)  # past the sporadic heartbeat (0.5 s) that follows the last sample
         a = lab.net.counters("sensor")
         time.sleep(settings.idle_seconds)
-        b = lab.net.counters("sensor")
-        d = b - a
-        idle.update(
-            seconds=settings.idle_seconds,
-            tx_bytes_per_s=d.tx_bytes / settings.idle_seconds,
-            rx_bytes_per_s=d.rx_bytes / settings.idle_seconds,
-            tx_packets_per_s=d.tx_packets / settings.idle_seconds,
-            rx_packets_per_s=d.rx_packets / settings.idle_seconds,
-            bytes_per_s=d.bytes / settings.idle_seconds,
-        )
-    rc = p.child.wait(budget, lab.stop)
+        d = lab.net.counters("sensor") - a
+        w = settings.idle_seconds
+        idle = {
+            "seconds": w,
+            "tx_bytes_per_s": d.tx_bytes / w,
+            "rx_bytes_per_s": d.rx_bytes / w,
+            "tx_packets_per_s": d.tx_packets / w,
+            "rx_packets_per_s": d.rx_packets / w,
+            "bytes_per_s": d.bytes / w,
+        }
+        s.child.stop()
+    budget = settings.wall + settings.linger + 60.0
+    rc = s.child.wait(budget, lab.stop)
     if lab.stop.is_set():
         raise KeyboardInterrupt
     if rc is None:
-        raise ChildError(f"sensor {p.result.plant_id} did not finish within {budget:g} s: {p.child.tail()}")
+        raise ChildError(f"sensor {s.result.plant_id} did not finish within {budget:g} s: {s.child.tail()}")
     if rc != 0:
-        raise ChildError(f"sensor {p.result.plant_id} failed with exit code {rc}: {p.child.tail()}")
-    p.result.wire = lab.net.counters("sensor") - before
-    p.result.wall_seconds = time.monotonic() - started
-    summary = json.loads(p.summary.read_text())
-    p.result.samples_sent = int(summary["samples_sent"])
-    p.result.payload_bytes = int(summary["payload_bytes"])
-    p.result.status_bytes = int(summary["status_bytes"])
+        raise ChildError(f"sensor {s.result.plant_id} failed with exit code {rc}: {s.child.tail()}")
+    s.result.wire = lab.net.counters("sensor") - before
+    s.result.wall_seconds = time.monotonic() - started
+    summary = json.loads(s.summary.read_text())
+    s.result.samples_sent = int(summary["samples_sent"])
+    s.result.payload_bytes = int(summary["payload_bytes"])
+    s.result.status_bytes = int(summary["status_bytes"])
+    return idle
 
 
-def _run_case(
-    lab: _Lab, plan: CasePlan, settings: PacketSettings, measure_idle: bool, idle: dict[str, Any]
-) -> list[RunResult]:
-    case = plan.case
-    work = lab.workdir / case.name
-    work.mkdir(exist_ok=True)
-    speed = case.horizon / settings.wall
-    paths = {"positive": work / "design.toml", "paper": work / "design-literal.toml"}
-    save_design(case.design, paths["positive"])
-    save_design(case.literal, paths["paper"])
-    rate = GRID_POINTS / case.horizon
-    observers = {}
-    for rule, tag in (("positive", "d"), ("paper", "p")):
-        observers[rule] = lab.spawn(
-            f"{case.name}-observer-{tag}",
-            "observer",
-            ["-m", "etpo", "observer", str(paths[rule]), "--plants", f"etpo/{case.name}-{tag}-$*/y",
-             "--publish-rate", repr(rate), *lab.client("observer"),
-             "--summary", str(work / f"observer-{tag}.json")],
-        )  # fmt: skip
-    for child in observers.values():
-        lab.ready(child, r"following ")
+#: The extra session whose linger gives the idle overhead (not a row of any table).
+IDLE_RUN = PolicyRun("idle", "idle overhead", "event")
 
-    def prepare(i: int) -> _Pending:
-        run = plan.runs[i]
-        pid = _plant_id(case, run)
-        linger = settings.linger + (settings.idle_seconds + 4.0 if measure_idle and i == 0 else 0.0)
-        summary = work / f"{pid}.sensor.json"
-        child = lab.spawn(
-            f"{pid}-sensor", "sensor", _sensor_args(lab, paths[run.rule], pid, run, speed, linger, summary)
-        )
-        result = RunResult(case.name, run.tag, run.label, run.policy, run.rule, run.period, run.deadband, pid, speed)
-        return _Pending(run, result, child, summary, linger)
 
-    results = []
-    nxt = prepare(0)
-    for i in range(len(plan.runs)):
+def _run_all(lab: _Lab, plans: list[CasePlan], settings: PacketSettings) -> tuple[list[list[RunResult]], dict]:
+    """Every session of every plan, one after the other; the next one is always started (warm) early."""
+    order = [(k, IDLE_RUN) for k in range(min(1, len(plans)))]
+    order += [(k, run) for k, plan in enumerate(plans) for run in plan.runs]
+    observers: dict[int, _CaseObservers] = {}
+    results: list[list[RunResult]] = [[] for _ in plans]
+    idle: dict[str, float] = {}
+    ready: set[int] = set()
+
+    def observers_of(k: int) -> _CaseObservers:
+        if k not in observers:
+            observers[k] = _CaseObservers(lab, plans[k])
+        return observers[k]
+
+    def start(i: int) -> _Session:
+        k, run = order[i]
+        return _start_session(lab, observers_of(k), plans[k], run, settings, run is IDLE_RUN)
+
+    nxt = start(0)
+    for i in range(len(order)):
         cur = nxt
-        if i + 1 < len(plan.runs):
-            nxt = prepare(i + 1)  # imports overlap with this run
-        lab.progress(f"  {cur.result.plant_id}: {cur.run.label} at speed {speed:g}")
-        _measure_run(lab, cur, settings, idle if measure_idle and i == 0 else None)
-        results.append(cur.result)
-        cur.child.stop()
-    for rule, tag in (("positive", "d"), ("paper", "p")):
-        observers[rule].stop()
-        summary = json.loads((work / f"observer-{tag}.json").read_text())
-        for r in results:
-            plant = summary["plants"].get(r.plant_id)
-            if r.rule == rule and plant is not None:
-                r.samples_received = int(plant["received"].get("accepted", 0))
-                r.lost = int(plant["lost"])
-                r.observer_status = str(plant["status"])
-    return results
+        k = order[i][0]
+        if k + 1 < len(plans):
+            observers_of(k + 1)  # the next case's observers start while this case runs
+        if k not in ready:
+            lab.progress(
+                f"{plans[k].case.title}: {len(plans[k].runs)} sensor sessions (budget {plans[k].budget} samples)"
+            )
+            observers[k].wait_ready(lab)
+            ready.add(k)
+        if i + 1 < len(order):
+            nxt = start(i + 1)
+        if cur.idle:
+            lab.progress(f"  idle overhead: a {settings.idle_seconds:g} s window of a lingering sensor")
+        else:
+            lab.progress(f"  {cur.result.plant_id}: {cur.run.label} at speed {cur.result.speed:g}")
+        idle = _measure(lab, cur, settings) or idle
+        if not cur.idle:
+            results[k].append(cur.result)
+        last_of_case = i + 1 == len(order) or order[i + 1][0] != k
+        if last_of_case:
+            observers.pop(k).finish(results[k])
+    return results, idle
 
 
 def _evaluate(plan: CasePlan, results: list[RunResult], recording: dict[str, list[bytes]]) -> None:
@@ -352,7 +412,6 @@ def run_packets(
     if workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="etpo-bench-")
         workdir = Path(tmp.name)
-    idle: dict[str, Any] = {}
     all_results: list[tuple[CasePlan, list[RunResult]]] = []
     try:
         with StopFlag() as stop:
@@ -360,9 +419,8 @@ def run_packets(
             lab = _Lab(workdir, progress, stop)
             try:
                 offloads = lab.net.offloads_disabled
-                for k, plan in enumerate(plans):
-                    progress(f"{plan.case.title}: {len(plan.runs)} sensor sessions (budget {plan.budget} samples)")
-                    all_results.append((plan, _run_case(lab, plan, settings, k == 0, idle)))
+                per_plan, idle = _run_all(lab, plans, settings)
+                all_results = list(zip(plans, per_plan, strict=True))
                 lab.recorder.stop()
                 recording = load_recording(lab.recording)
             finally:

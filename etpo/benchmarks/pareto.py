@@ -37,7 +37,7 @@ CURVES = {
     "deadband": "send-on-delta (deadband swept)",
 }
 _ALPHAS_FULL = (0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0, 4.0, 8.0)
-_ALPHAS_QUICK = (0.05, 0.3, 1.0, 4.0)
+_ALPHAS_QUICK = (0.3, 4.0)
 _MAX_TRANSMISSIONS = 5000
 
 
@@ -67,7 +67,7 @@ def _point(design: Design, curve: str, knob: float, **kw: Any) -> ParetoPoint:
 def sweep(design: Design, *, quick: bool) -> list[ParetoPoint]:
     """Offline points of every curve of :data:`CURVES` for ``design`` (its gain and scenario)."""
     T = design.scenario.horizon
-    counts = (3, 10, 30, 100) if quick else (2, 3, 5, 10, 20, 50, 100, 200, 500, 1000)
+    counts = (3, 30) if quick else (2, 3, 5, 10, 20, 50, 100, 200, 500, 1000)
     points = []
     for a in _ALPHAS_QUICK if quick else _ALPHAS_FULL:
         for curve, rule in (("event", "positive"), ("event-literal", "paper")):
@@ -79,7 +79,7 @@ def sweep(design: Design, *, quick: bool) -> list[ParetoPoint]:
         points.append(_point(design, "periodic", T / k, policy="periodic", period=T / k))
     _, _, Y = SampleSource(design).trajectory(T / 2000)
     y_range = float(np.max(np.abs(Y - Y[0])))
-    for f in (0.5, 0.1, 0.03, 0.01) if quick else (0.8, 0.5, 0.3, 0.1, 0.05, 0.03, 0.01, 0.005, 0.003):
+    for f in (0.5, 0.1) if quick else (0.8, 0.5, 0.3, 0.1, 0.05, 0.03, 0.01, 0.005, 0.003):
         d = f * y_range
         try:
             points.append(_point(design, "deadband", d, policy="deadband", deadband=d))

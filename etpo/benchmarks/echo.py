@@ -1,0 +1,63 @@
+"""A raw Zenoh echo process: the floor the latency benchmark compares the observer with.
+
+    python -m etpo.benchmarks.echo -e ENDPOINT
+
+Two echoes, both Zenoh clients of the same router as the observer:
+
+- ``bench/ping/callback`` -> ``bench/pong/callback``: the payload is published again from inside
+  the subscriber callback (zenoh-python's ``z_pong`` pattern): the stack's floor;
+- ``bench/ping/thread`` -> ``bench/pong/thread``: the callback only enqueues the payload and the main
+  thread publishes it, which is how the observer service must work (no blocking work in
+  callbacks): the floor plus one thread hand-off.
+
+Prints ``ready`` once both are declared; runs until SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import sys
+
+from shared.shutdown import StopFlag
+from shared.zenoh_session import config_from_args, open_session
+
+__all__ = ["PING", "PONG", "main"]
+
+#: Key prefixes: ``PING + mode`` is echoed on ``PONG + mode`` (mode ``callback`` or ``thread``).
+PING = "bench/ping/"
+PONG = "bench/pong/"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("-e", "--connect", required=True, help="router endpoint")
+    args = p.parse_args(argv)
+    flags = argparse.Namespace(mode="client", connect=[args.connect], listen=[], cfg=None, no_multicast_scouting=True)
+    session = open_session(config_from_args(flags), "echo's Zenoh session")
+    handoff: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    try:
+        with StopFlag() as stop:
+            pong_cb = session.declare_publisher(PONG + "callback")
+            pong_th = session.declare_publisher(PONG + "thread")
+            subs = [
+                session.declare_subscriber(PING + "callback", lambda s: pong_cb.put(s.payload.to_bytes())),
+                session.declare_subscriber(PING + "thread", lambda s: handoff.put(s.payload.to_bytes())),
+            ]
+            print("ready", flush=True)
+            while not stop.is_set():
+                try:
+                    pong_th.put(handoff.get(timeout=0.02))
+                except queue.Empty:
+                    continue
+            for sub in subs:
+                sub.undeclare()
+            pong_cb.undeclare()
+            pong_th.undeclare()
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

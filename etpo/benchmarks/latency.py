@@ -1,0 +1,256 @@
+"""``etpo bench latency``: from the sensor's publish to the observer's updated estimate.
+
+Processes on loopback: ``etpo router``, ``etpo observer`` (one plant, ``--publish-rate 0``: one
+estimate per sample) and the raw echo (:mod:`etpo.benchmarks.echo`), all Zenoh clients of the
+router. This process is the sensor: it publishes a sample exactly as the sensor service does
+(:mod:`etpo.benchmarks.feed`) and waits for the observer's estimate that applied it, before the
+next one. Latency is the time from just before ``put`` to the arrival of that estimate in this
+process's callback (``time.perf_counter_ns``), so a measurement is a round trip:
+
+    sample -> router -> observer (decode, validate, propagate, encode) -> router -> here.
+
+The floor is a raw ping-pong over the same router with a payload of the same size, in the same
+run, interleaved with the observer's measurements in rounds (so slow phases of a shared machine
+hit all paths alike): echoed from the echo's Zenoh callback (the stack itself), and echoed from
+its main thread after a queue hand-off (what any service that does its work outside Zenoh's
+threads pays). The observer's added latency is ``etpo - floor`` per percentile.
+
+Also reported: the observer's per-sample compute alone, measured in this process on the same
+sample stream (:class:`observer_service.state.PlantState` plus the estimate's encoding), which
+tells how much of the added latency is computation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zenoh
+
+from etpo.benchmarks.cases import make_case
+from etpo.benchmarks.echo import PING, PONG
+from etpo.benchmarks.feed import (
+    declare_sensor_entities,
+    encode_events,
+    new_session_id,
+    status_payload,
+    synthetic_events,
+)
+from etpo.benchmarks.stats import percentiles
+from etpo.processes import Child, ChildError, etpo_argv, free_port
+from observer_service.state import PlantState
+from shared.design_file import Design, save_design
+from shared.shutdown import StopFlag
+from shared.wire import SensorState, encode_estimate
+from shared.zenoh_session import config_from_args, open_session
+
+__all__ = ["compute_cost_us", "run_latency"]
+
+PLANT = "bench-latency"
+_ROUNDS = 10
+_WARMUP = 50
+_TIMEOUT = 2.0
+_SEQ_FIELD = 3
+
+Progress = Callable[[str], None]
+
+
+class _Waiter:
+    """Arrival time of the reply a ping waits for (set in a Zenoh callback, read by the main thread)."""
+
+    def __init__(self, ident: Callable[[bytes], int]) -> None:
+        self._ident = ident
+        self._want = -1
+        self._arrived = 0
+        self._event = threading.Event()
+
+    def expect(self, ident: int) -> None:
+        self._want = ident
+        self._event.clear()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        now = time.perf_counter_ns()
+        try:
+            ident = self._ident(sample.payload.to_bytes())
+        except (ValueError, TypeError, IndexError, msgpack.UnpackException):
+            return
+        if ident == self._want:
+            self._arrived = now
+            self._event.set()
+
+    def wait(self, timeout: float) -> int | None:
+        return self._arrived if self._event.wait(timeout) else None
+
+
+def _estimate_seq(data: bytes) -> int:
+    return int(msgpack.unpackb(data)[_SEQ_FIELD])
+
+
+def _ping_id(data: bytes) -> int:
+    return int.from_bytes(data[:8], "little")
+
+
+def compute_cost_us(design: Design, payloads: list[bytes]) -> list[float]:
+    """Per-sample cost [us] of the observer's work on ``payloads``: ``PlantState.on_sample`` + encoding."""
+    state = PlantState(PLANT, design, publish_rate=0.0, gap_timeout=30.0)
+    out = []
+    for p in payloads:
+        t0 = time.perf_counter_ns()
+        _, messages = state.on_sample(p, 0.0)
+        for m in messages:
+            encode_estimate(state.design_id, m)
+        out.append((time.perf_counter_ns() - t0) / 1e3)
+    return out
+
+
+def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None) -> dict[str, Any]:
+    """Measure the three paths ``samples`` times each (plus warm-up) and return the report."""
+    case = make_case("three_tank", 0.5)
+    design = case.design
+    tmp = None
+    if workdir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="etpo-bench-latency-")
+        workdir = Path(tmp.name)
+    design_path = workdir / "design.toml"
+    save_design(design, design_path)
+    total = samples + _WARMUP
+    events = synthetic_events(design, total + 1)
+    session_id = new_session_id()
+    payloads = encode_events(design, session_id, events)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
+    children: list[Child] = []
+    lat: dict[str, list[float]] = {"callback": [], "thread": [], "etpo": []}
+    try:
+        with StopFlag() as stop:
+
+            def child(name: str, argv: list[str], ready: str) -> Child:
+                c = Child(name, argv, workdir / f"{name}.log")
+                children.append(c)
+                if c.wait_for_line(ready, 60.0, stop) is None:
+                    raise KeyboardInterrupt
+                return c
+
+            progress("starting router, observer and raw echo on loopback")
+            child("router", etpo_argv("router", "-l", endpoint, "--no-multicast-scouting"), "listening on")
+            child(
+                "observer",
+                etpo_argv("observer", str(design_path), "--plant-id", PLANT, "--publish-rate", "0",
+                          "--gap-timeout", "30", *client),
+                "following ",
+            )  # fmt: skip
+            child("echo", [sys.executable, "-m", "etpo.benchmarks.echo", "-e", endpoint], "^ready")
+            flags = argparse.Namespace(
+                mode="client", connect=[endpoint], listen=[], cfg=None, no_multicast_scouting=True
+            )
+            session = open_session(config_from_args(flags), "latency driver's Zenoh session")
+            try:
+                lat = _measure(session, design, session_id, payloads, samples, progress, stop)
+            finally:
+                session.close()
+    finally:
+        for c in reversed(children):
+            c.stop()
+        if tmp is not None:
+            tmp.cleanup()
+    progress("measuring the observer's per-sample compute in this process")
+    compute = percentiles(compute_cost_us(design, payloads))
+    stats = {k: percentiles(v) for k, v in lat.items()}
+    labels = {
+        "callback": "raw Zenoh ping-pong, echo in the callback (floor)",
+        "thread": "raw Zenoh ping-pong, echo after a thread hand-off",
+        "etpo": "etpo: sample publish -> observer's estimate",
+    }
+    paths = [{"path": k, "label": labels[k], **stats[k].to_dict()} for k in ("callback", "thread", "etpo")]
+    floor, handoff, etpo = stats["callback"], stats["thread"], stats["etpo"]
+    added = {q: getattr(etpo, q) - getattr(floor, q) for q in ("p50", "p90", "p99")}
+    lines = [
+        f"etpo adds {added['p50']:.0f} us at p50 ({added['p90']:.0f} at p90, {added['p99']:.0f} at p99) to the raw "
+        f"round trip; ratio etpo / floor at p50 = {etpo.p50 / floor.p50:.2f} (target: under 100 us added at p50: "
+        f"{'met' if added['p50'] < 100 else 'NOT met'}).",
+        f"Of that, the thread hand-off alone costs {handoff.p50 - floor.p50:.0f} us at p50, and the observer's "
+        f"per-sample compute (decode, validate, propagate, encode; measured in one process) {compute.p50:.0f} us "
+        f"at p50 ({compute.p90:.0f} at p90).",
+    ]
+    out: dict[str, Any] = {
+        "design_id": design.design_id,
+        "plant": case.title,
+        "samples": samples,
+        "paths": paths,
+        "added_us": added,
+        "ratio_p50": etpo.p50 / floor.p50,
+        "observer_compute_us": compute.to_dict(),
+        "target_added_p50_us": 100.0,
+        "target_met": added["p50"] < 100,
+        "overhead_lines": lines,
+    }
+    return out
+
+
+def _measure(
+    session: zenoh.Session,
+    design: Design,
+    session_id: int,
+    payloads: list[bytes],
+    samples: int,
+    progress: Progress,
+    stop: StopFlag,
+) -> dict[str, list[float]]:
+    ents = declare_sensor_entities(session, PLANT, cache=len(payloads))
+    waiters = {"callback": _Waiter(_ping_id), "thread": _Waiter(_ping_id), "etpo": _Waiter(_estimate_seq)}
+    pubs = {m: session.declare_publisher(PING + m) for m in ("callback", "thread")}
+    subs = [session.declare_subscriber(PONG + m, waiters[m]) for m in ("callback", "thread")]
+    subs.append(session.declare_subscriber(f"etpo/{PLANT}/estimate", waiters["etpo"]))
+    size = len(payloads[0])
+    lat: dict[str, list[float]] = {k: [] for k in waiters}
+    next_seq = 0
+    counter = 0
+    try:
+        time.sleep(1.0)  # declarations reach the router and the observer's history query completes
+        ents.status.put(status_payload(design, session_id, SensorState.START, -1, 0.0, 1e9))
+
+        def once(path: str) -> float:
+            nonlocal next_seq, counter
+            w = waiters[path]
+            if path == "etpo":
+                ident, data, pub = next_seq, payloads[next_seq], ents.samples
+                next_seq += 1
+            else:
+                counter += 1
+                ident, data, pub = counter, counter.to_bytes(8, "little") + bytes(size - 8), pubs[path]
+            w.expect(ident)
+            t0 = time.perf_counter_ns()
+            pub.put(data)
+            t1 = w.wait(_TIMEOUT)
+            if t1 is None:
+                raise ChildError(f"no reply on the {path} path within {_TIMEOUT:g} s (message {ident})")
+            return (t1 - t0) / 1e3
+
+        for path in lat:
+            for _ in range(_WARMUP):
+                once(path)
+        per_round = max(1, samples // _ROUNDS)
+        done = 0
+        while done < samples and not stop.is_set():
+            n = min(per_round, samples - done)
+            for path in lat:
+                lat[path].extend(once(path) for _ in range(n))
+            done += n
+            progress(f"  {done}/{samples} round trips per path")
+        if stop.is_set():
+            raise KeyboardInterrupt
+    finally:
+        for s in subs:
+            s.undeclare()
+        for p in pubs.values():
+            p.undeclare()
+        ents.undeclare()
+    return lat

@@ -1,0 +1,254 @@
+"""The observer's batched fast path decodes, propagates and publishes what the service does.
+
+Equivalence is checked against the service itself (:class:`ObserverService` fed the same queue
+items): same estimates (times, sequence numbers, statuses exactly; vectors to 1e-12 relative),
+same counters and summaries, for in-order streams of several plants, gaps, duplicates, garbage,
+new sessions and a real-time grid, whatever the batch boundaries.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from etpo.benchmarks.feed import encode_events, status_payload, synthetic_events
+from observer_service.fast_path import (
+    BatchedObserverService,
+    EstimateBatchEncoder,
+    SampleBatchDecoder,
+    propagate_runs,
+)
+from observer_service.service import ObserverService
+from shared.design_file import Design
+from shared.event_law import TRIGGER_PERIODIC, Event
+from shared.keys import PlantKeys
+from shared.propagation import AffineFlow
+from shared.shutdown import StopFlag
+from shared.telemetry import NullTelemetry
+from shared.wire import (
+    EstimateMessage,
+    EstimateStatus,
+    SensorState,
+    WireError,
+    decode_estimate,
+    decode_sample,
+    encode_estimate,
+    encode_sample,
+)
+from sim_helpers import example1, three_tank
+
+_SAMPLE, _STATUS, _ALIVE = 0, 1, 2
+SESSION = 0x80000001
+
+
+class _Pub:
+    def __init__(self, log: list[bytes]) -> None:
+        self.log = log
+
+    def put(self, payload: bytes) -> None:
+        self.log.append(bytes(payload))
+
+    def undeclare(self) -> None:
+        pass
+
+
+class _Session:
+    """Stands in for a Zenoh session: the services only declare estimate publishers on it here."""
+
+    def __init__(self) -> None:
+        self.published: dict[str, list[bytes]] = {}
+
+    def declare_publisher(self, key: str, **_: Any) -> _Pub:
+        return _Pub(self.published.setdefault(key, []))
+
+
+def _service(cls: type, design: Design, publish_rate: float = 0.0) -> tuple[Any, _Session]:
+    session = _Session()
+    svc = cls(
+        session,
+        design,
+        PlantKeys.for_pattern("etpo/*/y"),
+        publish_rate=publish_rate,
+        gap_timeout=30.0,
+        telemetry=NullTelemetry(),
+        stop=StopFlag(),
+    )
+    return svc, session
+
+
+def _tank() -> Design:
+    return three_tank(L=[[0.0], [0.01152072], [0.0070921]])
+
+
+def _items(design: Design, plants: int, count: int, seed: int) -> list[tuple[int, str, Any, float]]:
+    """START, interleaved samples of every plant, END; each plant's stream from its own seed."""
+    items: list[tuple[int, str, Any, float]] = []
+    streams = []
+    for p in range(plants):
+        evs = synthetic_events(design, count, seed=seed + p)
+        streams.append(encode_events(design, SESSION + p, evs))
+        items.append((_STATUS, f"etpo/p{p}/sensor/status", status_payload(design, SESSION + p, SensorState.START,
+                      -1, 0.0, 1e9), 0.0))  # fmt: skip
+        items.append((_ALIVE, f"etpo/p{p}/sensor/alive", True, 0.0))
+    for k in range(count):
+        for p in range(plants):
+            items.append((_SAMPLE, f"etpo/p{p}/y", streams[p][k], 0.0))
+    for p in range(plants):
+        end = status_payload(design, SESSION + p, SensorState.END, count - 1, 1e9, 1e9)
+        items.append((_STATUS, f"etpo/p{p}/sensor/status", end, 0.0))
+    return items
+
+
+def _run(cls: type, design: Design, items: list, cuts: set[int], publish_rate: float = 0.0) -> tuple[Any, _Session]:
+    svc, session = _service(cls, design, publish_rate)
+    for i, item in enumerate(items):
+        svc._handle(item)
+        if i in cuts and hasattr(svc, "_flush"):
+            svc._flush()
+    if hasattr(svc, "_flush"):
+        svc._flush()
+    return svc, session
+
+
+def _assert_same(design: Design, a: _Session, b: _Session) -> None:
+    assert a.published.keys() == b.published.keys()
+    for key, msgs in a.published.items():
+        other = b.published[key]
+        assert len(msgs) == len(other), key
+        for x, y in zip(msgs, other, strict=True):
+            mx = decode_estimate(x, design_id=design.design_id, n_states=design.system.n)
+            my = decode_estimate(y, design_id=design.design_id, n_states=design.system.n)
+            assert (mx.session, mx.seq, mx.t, mx.status) == (my.session, my.seq, my.t, my.status)
+            for u, v in ((mx.upper, my.upper), (mx.lower, my.lower), (mx.midpoint, my.midpoint)):
+                np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-15)
+
+
+def _summaries_equal(slow: ObserverService, fast: BatchedObserverService) -> None:
+    a, b = slow.summary(), fast.summary()
+    for s in (a, b):
+        s.pop("wall_seconds")
+    for plant in a["plants"].values():
+        plant.pop("final")
+    for plant in b["plants"].values():
+        plant.pop("final")
+    assert a == b
+
+
+@pytest.mark.parametrize("plants", [1, 5])
+def test_in_order_streams_take_the_fast_path_and_publish_what_the_service_publishes(plants: int) -> None:
+    design = _tank()
+    items = _items(design, plants, 200, seed=3)
+    cuts = set(range(0, len(items), 37))
+    slow, s_pub = _run(ObserverService, design, items, set())
+    fast, f_pub = _run(BatchedObserverService, design, items, cuts)
+    assert fast.fast
+    _assert_same(design, s_pub, f_pub)
+    _summaries_equal(slow, fast)
+    # Everything after each plant's first sample was hot.
+    assert fast.fast_samples == plants * 199 and fast.slow_samples == plants
+    for plant in fast.summary()["plants"].values():
+        assert plant["status"] == "ended" and plant["applied"] == 200
+
+
+def test_gaps_duplicates_garbage_and_a_new_session_fall_back_in_order() -> None:
+    design = example1(0.3)
+    items = _items(design, 3, 60, seed=11)
+    samples = [i for i, it in enumerate(items) if it[0] == _SAMPLE]
+    # Swap two samples of plant 0 (a gap that the next one fills), duplicate one, add garbage and
+    # a sample from another design, and a sample of a new session replacing plant 2's.
+    a, b = samples[30], samples[33]
+    items[a], items[b] = items[b], items[a]
+    items.insert(samples[40], items[samples[20]])
+    items.insert(samples[45], (_SAMPLE, "etpo/p1/y", b"\x93\x01\x02", 0.0))
+    foreign = encode_sample("0123456789abcdef", SESSION + 1, Event(7, 1.0, np.array([0.1]), TRIGGER_PERIODIC))
+    items.insert(samples[50], (_SAMPLE, "etpo/p1/y", foreign, 0.0))
+    fresh = encode_events(design, SESSION + 99, synthetic_events(design, 10, seed=5))
+    at = samples[55]
+    for k, payload in enumerate(fresh):
+        items.insert(at + k, (_SAMPLE, "etpo/p2/y", payload, 0.0))
+    rng = np.random.default_rng(0)
+    for trial in range(3):
+        cuts = set(rng.choice(len(items), size=20 * trial + 1, replace=False).tolist())
+        slow, s_pub = _run(ObserverService, design, items, set())
+        fast, f_pub = _run(BatchedObserverService, design, items, cuts)
+        _assert_same(design, s_pub, f_pub)
+        _summaries_equal(slow, fast)
+        assert fast.slow_samples > 0 and fast.fast_samples > 0
+    rejected = fast.summary()["plants"]["p1"]["received"]
+    assert rejected["garbage"] == 1 and rejected["design"] == 1
+
+
+def test_a_real_time_grid_is_published_exactly_as_the_service_does() -> None:
+    design = example1(0.3)
+    items = _items(design, 2, 80, seed=2)
+    slow, s_pub = _run(ObserverService, design, items, set(), publish_rate=3.0)
+    fast, f_pub = _run(BatchedObserverService, design, items, set(range(0, len(items), 9)), publish_rate=3.0)
+    _assert_same(design, s_pub, f_pub)
+    _summaries_equal(slow, fast)
+
+
+def test_decoder_accepts_only_what_decode_sample_accepts_with_the_same_values() -> None:
+    design = _tank()
+    events = synthetic_events(design, 70_000)
+    payloads = encode_events(design, SESSION, events)
+    dec = SampleBatchDecoder(design.design_id, 1)
+    picks = [*range(0, 200), *range(60_000, 60_050), *range(65_530, 65_545)]  # every sequence-number form
+    out = dec.decode([payloads[i] for i in picks])
+    assert out.ok.all()
+    rng = np.random.default_rng(7)
+    mutated = []
+    for _ in range(5000):
+        b = bytearray(payloads[int(rng.integers(0, 200))])
+        for _ in range(int(rng.integers(1, 3))):
+            b[int(rng.integers(0, len(b)))] = int(rng.integers(0, 256))
+        mutated.append(bytes(b))
+    out_m = dec.decode(mutated)
+    assert 0 < out_m.ok.sum() < len(mutated)
+    for batch, res in ((picks, out), (range(len(mutated)), out_m)):
+        for j, i in enumerate(batch):
+            data = payloads[i] if res is out else mutated[i]
+            if not res.ok[j]:
+                continue
+            ws = decode_sample(data, design_id=design.design_id, n_outputs=1)  # raises if the fast path was wrong
+            assert (ws.session, ws.event.seq, ws.event.t, ws.event.reason, ws.event.output) == (
+                res.session[j], res.seq[j], res.t[j], res.reason[j], res.output[j]
+            )
+            assert np.array_equal(ws.event.y, res.y[j])
+    with pytest.raises(WireError):
+        decode_sample(b"\x93\x01\x02", design_id=design.design_id, n_outputs=1)
+    assert not dec.decode([b"\x93\x01\x02"]).ok[0]
+
+
+def test_estimate_encoder_is_byte_identical_to_encode_estimate() -> None:
+    design = _tank()
+    enc = EstimateBatchEncoder(design.design_id, 3)
+    seq = np.array([0, 5, 127, 128, 255, 256, 65_535, 65_536, 2**32 - 1, 2**32, 2**40])
+    rng = np.random.default_rng(1)
+    t = rng.uniform(0, 100, len(seq))
+    up, lo = rng.uniform(0, 1, (len(seq), 3)), rng.uniform(0, 1, (len(seq), 3))
+    got = enc.encode(SESSION, seq, t, int(EstimateStatus.GUARANTEED), up, lo)
+    for k in range(len(seq)):
+        msg = EstimateMessage(SESSION, int(seq[k]), float(t[k]), EstimateStatus.GUARANTEED, up[k], lo[k],
+                              0.5 * (up[k] + lo[k]))  # fmt: skip
+        assert got[k] == encode_estimate(design.design_id, msg)
+
+
+def test_batched_propagation_equals_the_sequential_exact_flow() -> None:
+    design = _tank()
+    flow = AffineFlow(design.system.dense_A() - design.L @ design.system.C)
+    rng = np.random.default_rng(4)
+    P, K, n = 6, 40, 3
+    z0, g0 = rng.uniform(0, 1, (P, n, 2)), rng.uniform(0, 1e-4, (P, n, 2))
+    steps = rng.uniform(0, 10, P * K)
+    steps[[3, 50]] = 0.0  # empty steps copy the state
+    forcing = rng.uniform(0, 1e-4, (P * K, n, 2))
+    Z = propagate_runs(flow._modal, z0, g0, np.arange(P) * K, steps, forcing)
+    for p in range(P):
+        z, g = z0[p].copy(), g0[p]
+        for k in range(K):
+            i = p * K + k
+            z = np.stack([flow.propagate(z[:, c], steps[i], g[:, c]) for c in range(2)], axis=1)
+            g = forcing[i]
+            np.testing.assert_allclose(Z[i], z, rtol=1e-12, atol=1e-300)
