@@ -13,7 +13,7 @@ that arrive together are handled together:
    encoding, a malformed message) goes to the service's own path, which decides and counts it.
 2. A sample is *hot* when it is the next sequence number of the plant's current session, in
    time order, with no gap, no grid point due before it, no status change it could cause (see
-   :meth:`BatchedObserverService._flush`), and the known input is constant. Hot samples of every
+   :meth:`BatchedObserverService._hot_run`), and the known input is constant. Hot samples of every
    plant are propagated at once by :func:`propagate_runs`; the others go through
    :meth:`ObserverService._handle` in arrival order, after the hot ones of the same plant.
 3. :class:`EstimateBatchEncoder` writes the estimate messages of all hot samples with one
@@ -37,8 +37,6 @@ operations differs, so estimates may differ from the service's in the last bits.
 
 from __future__ import annotations
 
-import queue
-import time
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -46,16 +44,13 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from zenoh import ext
 
-from observer_service.service import ObserverService, log
+from observer_service.service import _SOURCES_MAX, ObserverService
 from observer_service.state import _UNCERTIFIED_REASONS, PlantState
-from shared.design_file import Design
 from shared.event_law import REASON_NAMES, drive_values
-from shared.keys import PlantKeys
+from shared.keys import PlantKeys, plant_id_from_key
 from shared.propagation import AffineFlow
-from shared.shutdown import StopFlag
-from shared.telemetry import NullTelemetry, Telemetry
+from shared.telemetry import NullTelemetry
 from shared.wire import PROTOCOL_VERSION, design_id_bytes
 
 __all__ = [
@@ -67,7 +62,6 @@ __all__ = [
 ]
 
 _SAMPLE, _STATUS, _ALIVE, _MISS = range(4)  # queue item kinds of ObserverService
-_TICK = 0.02
 #: Samples decoded and propagated together at most (bounds the latency a batch adds).
 MAX_BATCH = 4096
 _SEQ_MAX = 2**63 - 1
@@ -193,43 +187,52 @@ class EstimateBatchEncoder:
             self._dtypes[extra] = np.dtype(fields)
 
     @staticmethod
-    def seq_form(seq: int) -> int:
-        """Extra bytes of ``seq`` over a positive fixint in msgpack's smallest encoding."""
-        return 0 if seq < 0x80 else 1 if seq < 0x100 else 2 if seq < 0x10000 else 4 if seq < 0x100000000 else 8
+    def seq_forms(seq: np.ndarray) -> np.ndarray:
+        """Extra bytes of each ``seq`` over a positive fixint, in msgpack's smallest encoding."""
+        s = np.asarray(seq, dtype=np.int64)
+        return np.select([s < 0x80, s < 0x100, s < 0x10000, s < 0x100000000], [0, 1, 2, 4], 8)
 
     def encode(
-        self, session: int, seq: np.ndarray, t: np.ndarray, status: int, upper: np.ndarray, lower: np.ndarray
+        self,
+        session: np.ndarray,
+        seq: np.ndarray,
+        t: np.ndarray,
+        status: np.ndarray,
+        upper: np.ndarray,
+        lower: np.ndarray,
     ) -> list[bytes]:
-        """One message per row; ``session`` must be a uint32 needing 4 bytes (``>= 2**16``)."""
+        """One message per row (every ``session`` a uint32 needing 4 bytes: ``>= 2**16``)."""
         mid = 0.5 * (upper + lower)
-        forms = np.array([self.seq_form(int(s)) for s in (seq[0], seq[-1])])
         out: list[bytes] = [b""] * len(seq)
-        if forms[0] == forms[1]:
-            groups = {int(forms[0]): np.arange(len(seq))}
-        else:
-            f = np.array([self.seq_form(int(s)) for s in seq])
-            groups = {int(k): np.flatnonzero(f == k) for k in np.unique(f)}
+        forms = self.seq_forms(seq)
+        first = int(forms[0]) if len(forms) else 0
+        groups = (
+            {first: None} if np.all(forms == first) else {int(k): np.flatnonzero(forms == k) for k in np.unique(forms)}
+        )
         for extra, idx in groups.items():
+            rows = slice(None) if idx is None else idx
+            count = len(seq) if idx is None else len(idx)
             dt = self._dtypes[extra]
-            a = np.zeros(len(idx), dtype=dt)
+            a = np.zeros(count, dtype=dt)
             a["head"] = (0x99, PROTOCOL_VERSION, _BIN8, 8)
             a["design"] = np.frombuffer(self.design, dtype=np.uint8)
             a["session_marker"] = _UINT32
-            a["session"] = session
+            a["session"] = session[rows]
             marker, _ = _SEQ_FORMS[extra]
             if marker is not None:
                 a["seq_marker"] = marker
-            a["seq"] = seq[idx]
+            a["seq"] = seq[rows]
             a["t_marker"] = _FLOAT64
-            a["t"] = t[idx]
-            a["status"] = status
+            a["t"] = t[rows]
+            a["status"] = status[rows]
             for name, v in (("upper", upper), ("lower", lower), ("mid", mid)):
                 a[f"{name}_head"] = 0x90 | self.n
                 a[name]["marker"] = _FLOAT64
-                a[name]["value"] = v[idx]
+                a[name]["value"] = v[rows]
             blob = a.tobytes()
             size = dt.itemsize
-            for j, i in enumerate(idx):
+            targets = range(count) if idx is None else idx.tolist()
+            for j, i in enumerate(targets):
                 out[i] = blob[j * size : (j + 1) * size]
         return out
 
@@ -300,57 +303,51 @@ class _Run:
     """Hot samples of one plant in the current batch, and the plant's state they continue."""
 
     state: PlantState
+    observer: Any
+    uncertified: list[str]
     session: int
     next_seq: int
     last_t: float
-    grid_next: float
+    t_max: float
     items: list[int] = field(default_factory=list)
 
 
 class BatchedObserverService(ObserverService):
     """:class:`~observer_service.service.ObserverService` with the batched fast path.
 
-    Same constructor, flags, subscriptions, messages and summary. Samples drained from the queue
-    together are handled by :meth:`_flush`; every other item first flushes the samples before it,
-    then goes through the service's own :meth:`_handle`. The fast path is off (the class behaves
-    exactly like its base) when telemetry is enabled (the dashboard wants every message), when the
-    known input is not constant, or when ``A - L C`` has no validated modal form.
+    Same constructor, flags, subscriptions, messages and summary. Sample items are collected by
+    :meth:`_handle` and handled together by :meth:`_flush` when the queue is empty (the service's
+    loop is about to run its timers) or :data:`MAX_BATCH` are waiting; any other item first
+    flushes the samples before it, so every plant's items keep their order. The fast path is off
+    (the class behaves exactly like its base) when telemetry is enabled (the dashboard wants every
+    message), when the known input is not constant, or when ``A - L C`` has no validated modal form.
+
+    Under overload (the base loop stops draining after its own batch of items to run the timers)
+    up to :data:`MAX_BATCH` samples may still wait while the timers run; a real-time grid point
+    computed then is published again, corrected, when they are applied (``overtaken``).
     """
 
-    def __init__(
-        self,
-        session: zenoh.Session,
-        design: Design,
-        keys: Any,
-        *,
-        publish_rate: float,
-        gap_timeout: float,
-        telemetry: Telemetry | NullTelemetry,
-        stop: StopFlag,
-        until_end: bool = False,
-    ) -> None:
-        super().__init__(
-            session, design, keys, publish_rate=publish_rate, gap_timeout=gap_timeout, telemetry=telemetry,
-            stop=stop, until_end=until_end,
-        )  # fmt: skip
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        design = self.design
         sysm = design.system
         modal = AffineFlow(sysm.dense_A() - design.L @ sysm.C)._modal
         constant_input = len(design.scenario.input.times) == 1
-        self.fast = isinstance(telemetry, NullTelemetry) and constant_input and modal is not None
+        self.fast = isinstance(self.telemetry, NullTelemetry) and constant_input and modal is not None
         self._modal = modal
         self._decoder = SampleBatchDecoder(design.design_id, sysm.r)
         self._encoder = EstimateBatchEncoder(design.design_id, sysm.n)
-        bu = sysm.B @ design.scenario.input.at(0.0) if sysm.B.shape[1] else np.zeros(sysm.n)
-        self._bu = bu
-        self._pending: list[tuple[int, str, Any, float]] = []
+        self._bu = sysm.B @ design.scenario.input.at(0.0) if sysm.B.shape[1] else np.zeros(sysm.n)
+        self._pending: list[tuple[int, str, Any, float, Any]] = []
+        self._pids: dict[str, str | None] = {}
         self.fast_samples = 0
         self.slow_samples = 0
 
     # -- batching ---------------------------------------------------------------------------
-    def _handle(self, item: tuple[int, str, Any, float]) -> None:
+    def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
         if self.fast and item[0] == _SAMPLE:
             self._pending.append(item)
-            if len(self._pending) >= MAX_BATCH:
+            if len(self._pending) >= MAX_BATCH or self._queue.empty():
                 self._flush()
             return
         self._flush()
@@ -358,7 +355,10 @@ class BatchedObserverService(ObserverService):
 
     def _hot_run(self, key: str) -> _Run | None:
         """The plant's state if its next samples may take the fast path, else None."""
-        state = self._plant(key, create=False)
+        pid = self._pids.get(key)
+        if pid is None and key not in self._pids:
+            pid = self._pids[key] = plant_id_from_key(key)
+        state = None if pid is None else self.plants.get(pid)
         if state is None:
             return None
         s = state._s
@@ -373,97 +373,116 @@ class BatchedObserverService(ObserverService):
             or state._last_status != state.status
         ):
             return None
-        grid_next = np.inf if state.grid_step is None else s.next_grid * state.grid_step
-        if state.grid_step is not None and (s.next_grid - 1) * state.grid_step > s.observer.t:
-            return None
-        return _Run(state, s.id, s.stream.next_seq, max(s.stream.last_t, s.observer.t), grid_next)
+        t_max = np.inf if s.start is None else s.start.horizon
+        if state.grid_step is not None:
+            if (s.next_grid - 1) * state.grid_step > s.observer.t:
+                return None
+            t_max = min(t_max, s.next_grid * state.grid_step)  # no grid point may fall before a hot sample
+        obs = s.observer
+        return _Run(state, obs, s.uncertified, s.id, s.stream.next_seq, max(s.stream.last_t, obs.t), t_max)
 
     def _flush(self) -> None:
-        """Handle the pending samples: hot ones of every plant together, the rest one by one."""
+        """Handle the pending samples: hot ones of every plant together, the rest one by one.
+
+        A sample that is not hot is handled at once by the service's path, after the hot samples
+        of its plant collected so far (so each plant's samples keep their order); the plant's
+        next samples may be hot again.
+        """
         items, self._pending = self._pending, []
         if not items:
             return
         dec = self._decoder.decode([it[2] for it in items])
+        # Python scalars: element access on numpy arrays costs ~100 ns each.
+        ok, sessions, seqs = dec.ok.tolist(), dec.session.tolist(), dec.seq.tolist()
+        times, reasons = dec.t.tolist(), dec.reason.tolist()
         runs: dict[str, _Run | None] = {}
-        slow: list[int] = []
-        for i, (_, key, _, _) in enumerate(items):
+        for i, item in enumerate(items):
+            key = item[1]
             run = runs[key] if key in runs else runs.setdefault(key, self._hot_run(key))
-            t = float(dec.t[i])
-            hot = (
+            t = times[i]
+            if (
                 run is not None
-                and dec.ok[i]
-                and dec.session[i] == run.session
-                and dec.seq[i] == run.next_seq
-                and run.last_t <= t <= run.grid_next
-                and not (int(dec.reason[i]) in _UNCERTIFIED_REASONS
-                         and REASON_NAMES[int(dec.reason[i])] not in run.state._s.uncertified)  # type: ignore[union-attr]
-            )  # fmt: skip
-            if not hot:
-                # This sample and every later one of the plant keep their order on the slow path.
-                runs[key] = None
-                slow.append(i)
+                and ok[i]
+                and sessions[i] == run.session
+                and seqs[i] == run.next_seq
+                and run.last_t <= t <= run.t_max
+                and not (reasons[i] in _UNCERTIFIED_REASONS and REASON_NAMES[reasons[i]] not in run.uncertified)
+            ):
+                run.items.append(i)
+                run.next_seq += 1
+                run.last_t = t
                 continue
-            run.items.append(i)  # type: ignore[union-attr]
-            run.next_seq += 1  # type: ignore[union-attr]
-            run.last_t = t  # type: ignore[union-attr]
-        hot_runs = [r for r in runs.values() if r is not None and r.items]
-        if hot_runs:
-            self._apply_hot(hot_runs, dec)
-        for i in slow:
+            if run is not None and run.items:
+                self._apply_hot([run], dec, items)
             self.slow_samples += 1
-            super()._handle(items[i])
+            super()._handle(item)
+            runs[key] = self._hot_run(key)
+        hot = [r for r in runs.values() if r is not None and r.items]
+        if hot:
+            self._apply_hot(hot, dec, items)
 
-    def _apply_hot(self, runs: list[_Run], dec: DecodedBatch) -> None:
-        law = self.design.law
+    def _remember_source(self, state: PlantState, source: Any) -> None:
+        """Map the sample's publisher to its plant, as the service does for an accepted sample."""
+        if source is None or source.source_id is None:
+            return
+        sid = (str(source.source_id.zid), int(source.source_id.eid))
+        if sid not in self._sources:
+            self._sources[sid] = state.plant_id
+            if len(self._sources) > _SOURCES_MAX:
+                del self._sources[next(iter(self._sources))]
+
+    def _apply_hot(self, runs: list[_Run], dec: DecodedBatch, items: list[tuple[int, str, Any, float, Any]]) -> None:
+        """Propagate, hold, encode and publish the hot samples of ``runs``; update each plant's state."""
+        self._changed = True
         L = self.design.L
         n = self.design.system.n
-        order = np.concatenate([np.asarray(r.items) for r in runs])
+        observers = [r.observer for r in runs]
         lengths = np.array([len(r.items) for r in runs])
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        ends = np.cumsum(lengths)
+        starts = ends - lengths
+        order = np.fromiter((i for r in runs for i in r.items), dtype=np.int64, count=int(ends[-1]))
         t = dec.t[order]
         Y = dec.y[order]
         prev_t = np.empty_like(t)
         prev_t[1:] = t[:-1]
-        prev_t[starts] = [r.state._s.observer.t for r in runs]  # type: ignore[union-attr]
-        up, lo = drive_values(law, Y)
-        # Forcing after each sample, columns (upper, lower): B u + L y_drive.
+        prev_t[starts] = [o.t for o in observers]
+        up, lo = drive_values(self.design.law, Y)
+        # Forcing held after each sample, columns (upper, lower): B u + L y_drive; before the
+        # first, the drives the observers hold (BracketObserver._forcing with a constant input).
         forcing = np.stack([up @ L.T, lo @ L.T], axis=2) + self._bu[None, :, None]
-        z0 = np.empty((len(runs), n, 2))
-        g0 = np.empty((len(runs), n, 2))
-        for j, r in enumerate(runs):
-            obs = r.state._s.observer  # type: ignore[union-attr]
-            z0[j, :, 0], z0[j, :, 1] = obs._z[:n], obs._z[n:]
-            g0[j, :, 0], g0[j, :, 1] = obs._forcing(obs.t)
+        held_up = np.array([o._drive_up for o in observers])
+        held_lo = np.array([o._drive_lo for o in observers])
+        g0 = np.stack([held_up @ L.T, held_lo @ L.T], axis=2) + self._bu[None, :, None]
+        z_now = np.array([o._z for o in observers])
+        z0 = np.stack([z_now[:, :n], z_now[:, n:]], axis=2)
         Z = propagate_runs(self._modal, z0, g0, starts, t - prev_t, forcing)  # type: ignore[arg-type]
+        upper, lower = Z[:, :, 0], Z[:, :, 1]
+        zcat = np.concatenate([upper, lower], axis=1)
         seq = dec.seq[order]
+        session = np.repeat([r.session for r in runs], lengths)
+        status = np.repeat([int(r.state._last_status) for r in runs], lengths)  # type: ignore[arg-type]
+        messages = self._encoder.encode(session, seq, t, status, upper, lower)
+        last = (ends - 1).tolist()
+        t_last = t[ends - 1].tolist()
+        seq_last = seq[ends - 1].tolist()
         for j, r in enumerate(runs):
-            a, b = starts[j], starts[j] + lengths[j]
-            st, s = r.state, r.state._s
-            obs = s.observer  # type: ignore[union-attr]
-            k = b - a
-            last = b - 1
-            obs._z = np.concatenate([Z[last, :, 0], Z[last, :, 1]])
-            obs.t = float(t[last])
-            obs.y_held = Y[last].copy()
-            obs._drive_up, obs._drive_lo = up[last].copy(), lo[last].copy()
+            st, obs, k, e = r.state, observers[j], int(lengths[j]), last[j]
+            s = st._s
+            obs._z = zcat[e].copy()
+            obs.t = t_last[j]
+            obs.y_held = Y[e].copy()
+            obs._drive_up, obs._drive_lo = up[e].copy(), lo[e].copy()
             obs.samples_applied += k
             s.stream.next_seq += k  # type: ignore[union-attr]
-            s.stream.last_t = float(t[last])  # type: ignore[union-attr]
-            s.applied_seq = int(seq[last])  # type: ignore[union-attr]
+            s.stream.last_t = t_last[j]  # type: ignore[union-attr]
+            s.applied_seq = seq_last[j]  # type: ignore[union-attr]
             st.counts["accepted"] += k
             st.estimates_published += k
-            messages = self._encoder.encode(
-                s.id,
-                seq[a:b],
-                t[a:b],
-                int(st._last_status),
-                Z[a:b, :, 0],
-                Z[a:b, :, 1],  # type: ignore[union-attr, arg-type]
-            )
+            self._remember_source(st, items[r.items[0]][4])
             pub = self._estimate_publisher(st)
-            for m in messages:
+            for m in messages[e - k + 1 : e + 1]:
                 pub.put(m)
-            self.fast_samples += k
+        self.fast_samples += int(ends[-1])
 
     def _estimate_publisher(self, state: PlantState) -> zenoh.Publisher:
         pub = self._publishers.get(state.plant_id)
@@ -476,60 +495,7 @@ class BatchedObserverService(ObserverService):
             self._publishers[state.plant_id] = pub
         return pub
 
-    # -- main loop --------------------------------------------------------------------------
-    def run(self) -> dict[str, Any]:
-        """:meth:`ObserverService.run` with one change: the queue is drained in batches and flushed
-        before the timers run (marked below); subscriptions and shutdown are the same."""
-        if not self.fast:
-            return super().run()
-        k = self.keys
-        self._started = time.monotonic()
-        history = ext.HistoryConfig(detect_late_publishers=True)
-        samples = ext.declare_advanced_subscriber(
-            self.session, k.samples, self._on_sample, history=history, recovery=ext.RecoveryConfig(heartbeat=True)
-        )
-        misses = samples.sample_miss_listener(self._on_miss)
-        status = ext.declare_advanced_subscriber(
-            self.session, k.status, self._on_status, history=ext.HistoryConfig(detect_late_publishers=True)
-        )
-        alive = self.session.liveliness().declare_subscriber(k.alive, self._on_alive, history=True)
-        log.info(
-            "following %s (design %s), estimates on %s, %g grid estimates per plant second (batched fast path)",
-            k.samples,
-            self.design.design_id,
-            k.estimate,
-            self.publish_rate,
-        )
-        try:
-            while not self.stop.is_set():
-                try:
-                    item = self._queue.get(timeout=_TICK)
-                except queue.Empty:
-                    item = None
-                # Changed: drain what is queued (up to MAX_BATCH), then flush the batch.
-                handled = 0
-                while item is not None:
-                    self._handle(item)
-                    handled += 1
-                    if handled >= MAX_BATCH:
-                        break
-                    try:
-                        item = self._queue.get_nowait()
-                    except queue.Empty:
-                        item = None
-                self._flush()
-                now = time.time()
-                for state in self.plants.values():
-                    self._publish(state, state.tick(now))
-                if self.until_end and self._done():
-                    break
-        finally:
-            misses.undeclare()
-            samples.undeclare()
-            status.undeclare()
-            alive.undeclare()
-            for pub in self._publishers.values():
-                pub.undeclare()
-        out = self.summary()
-        out["fast_path"] = {"fast_samples": self.fast_samples, "slow_samples": self.slow_samples}
+    def summary(self) -> dict[str, Any]:
+        out = super().summary()
+        out["fast_path"] = {"enabled": self.fast, "fast_samples": self.fast_samples, "slow_samples": self.slow_samples}
         return out

@@ -51,7 +51,9 @@ __all__ = ["CAPACITY", "DEFAULT_MAX_PLANTS", "ObserverService"]
 
 log = logging.getLogger("etpo.observer")
 
-_SAMPLE, _STATUS, _ALIVE, _MISS = range(4)
+_SAMPLE, _STATUS, _ALIVE, _MISS, _PROGRESS = range(5)
+#: Wall seconds a progress query waits for the sensor's reply.
+_PROGRESS_TIMEOUT = 2.0
 #: Longest the main loop sleeps without looking at timers (gap timeouts, real-time grid).
 _TICK = 0.02
 #: Items handled between two ticks, so a flood cannot starve the timers.
@@ -121,6 +123,9 @@ class ObserverService:
         self.checkpoint_every = float(checkpoint_every)
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
+        self.internal_errors = 0
+        self.progress_queries = 0
+        self.progress_replies = 0
         self.plants: dict[str, PlantState] = {}
         self.restored: list[str] = []
         if checkpoint is not None:
@@ -150,6 +155,10 @@ class ObserverService:
 
     def _on_miss(self, miss: ext.Miss) -> None:
         self._queue.put((_MISS, "", miss.nb, time.time(), miss.source))
+
+    def _on_progress(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            self._queue.put((_PROGRESS, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time(), None))
 
     # -- main loop --------------------------------------------------------------------------
     def _plant(self, key: str) -> PlantState | None:
@@ -198,8 +207,10 @@ class ObserverService:
             for ev in verdict.released:
                 accepted = state.counts["accepted"]
                 self.telemetry.received(ev, accepted, sum(state.counts.values()) - accepted)
-        elif kind == _STATUS:
+        elif kind in (_STATUS, _PROGRESS):
             out = state.on_status(data, now)
+            if kind == _PROGRESS:
+                self.progress_replies += 1
         else:
             current = session == state.session_id
             out = state.on_alive(bool(data), session, now)
@@ -211,6 +222,25 @@ class ObserverService:
                 "is alive" if data else "disappeared",
             )
         self._publish(state, out)
+
+    def _ask_progress(self, state: PlantState, now: float) -> None:
+        """Ask a reconnected sensor what it has sent; the reply arrives as a status message."""
+        state.progress_asked(now)
+        self.progress_queries += 1
+        try:
+            self.session.get(PlantKeys.for_plant(state.plant_id).progress, self._on_progress, timeout=_PROGRESS_TIMEOUT)
+        except zenoh.ZError as exc:  # the session is closing, or the router is gone again: retried later
+            log.info("cannot ask the progress of %s: %s", state.plant_id, exc)
+
+    def _handle_safely(self, item: tuple[int, str, Any, float, Any]) -> None:
+        """:meth:`_handle`, and a last line of defence: a bug met by one message is logged with
+        its traceback once and counted, and the observer goes on with the next message."""
+        try:
+            self._handle(item)
+        except Exception:
+            self.internal_errors += 1
+            if self.internal_errors == 1:
+                log.exception("internal error on a message for %s (further ones counted)", item[1])
 
     def _handle_miss(self, count: int, now: float, source: Any) -> None:
         self.zenoh_misses += count
@@ -298,17 +328,19 @@ class ObserverService:
                     item = None
                 handled = 0
                 while item is not None and handled < _BATCH:
-                    self._handle(item)
+                    self._handle_safely(item)
                     handled += 1
                     try:
                         item = self._queue.get_nowait()
                     except queue.Empty:
                         item = None
                 if item is not None:
-                    self._handle(item)
+                    self._handle_safely(item)
                 now = time.time()
                 for state in self.plants.values():
                     self._publish(state, state.tick(now))
+                    if state.progress_query_due(now):
+                        self._ask_progress(state, now)
                 if self._changed and time.monotonic() >= next_save:
                     self._save()
                     next_save = time.monotonic() + self.checkpoint_every
@@ -339,5 +371,8 @@ class ObserverService:
             "restored_plants": self.restored,
             "checkpoints_written": self.checkpoints_written,
             "checkpoint_errors": self.checkpoint_errors,
+            "internal_errors": self.internal_errors,
+            "progress_queries": self.progress_queries,
+            "progress_replies": self.progress_replies,
             "wall_seconds": time.monotonic() - self._started,
         }

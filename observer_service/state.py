@@ -30,11 +30,20 @@ session replaces the current one only
   observer gets it too), or any status when the current session has applied nothing,
 - on its ``seq = 0`` sample once the current session is over: ended, or its sensor gone.
 
-A ``seq = 0`` sample of an unannounced session while the current one is live is refused
-(``session``). Each switch is logged and kept in :attr:`PlantState.switches`; replacing a
-session whose sensor was still alive is logged as a warning (two sensors on one plant id, or
-forged messages: restricting who may publish is the access control's job, see
-``deploy/zenoh/router-secure.json5``). Samples and status of replaced sessions are refused.
+A sample of an unannounced session while the current one is live is refused (``session``)
+but held (at most :data:`PARKED_MAX`): if that session's START follows -- it travels on
+another key and can be overtaken -- the held samples are taken back and applied. Each switch
+is logged and kept in :attr:`PlantState.switches`; replacing a session whose sensor was still
+alive is logged as a warning (two sensors on one plant id, or forged messages: restricting who
+may publish is the access control's job, see ``deploy/zenoh/router-secure.json5``). Samples
+and status of replaced sessions are refused.
+
+Reconnections. When the current session's sensor vanishes (its per-session token goes: a
+router restart, a cut link) and comes back, the samples it sent meanwhile may be sitting in
+its cache, not yet recovered: silence no longer means "nothing happened". The status stays
+``gap`` until the sensor's progress reply (``RUNNING`` with its last sequence number, asked
+by the service on ``etpo/<id>/sensor/progress``) shows what is missing, or an in-order sample
+arrives; the missing samples then close the gap as they are recovered (or are lost).
 """
 
 from __future__ import annotations
@@ -62,7 +71,16 @@ from shared.wire import (
     decode_sensor_status,
 )
 
-__all__ = ["REALTIME_LAG", "SWITCH_LOG_SIZE", "PlantState", "SessionSwitch", "Verdict"]
+__all__ = [
+    "PARKED_MAX",
+    "PROGRESS_RETRY",
+    "REALTIME_LAG",
+    "SNAPSHOT_VERSION",
+    "SWITCH_LOG_SIZE",
+    "PlantState",
+    "SessionSwitch",
+    "Verdict",
+]
 
 log = logging.getLogger("etpo.observer")
 
@@ -80,6 +98,11 @@ SWITCH_LOG_SIZE = 16
 #: kept for sessions that are not (yet) the current one.
 _RETIRED_MAX = 64
 _ALIVE_OTHER_MAX = 16
+#: Samples of not-yet-announced sessions held for their START (all such sessions together): a
+#: restarted sensor's first samples can overtake its START (they travel on another key).
+PARKED_MAX = 256
+#: Wall seconds between progress queries while a reconnected sensor has not answered.
+PROGRESS_RETRY = 1.0
 #: Version of :meth:`PlantState.snapshot`'s layout.
 SNAPSHOT_VERSION = 1
 
@@ -142,6 +165,10 @@ class _Session:
     alive: bool | None = None
     gone_at: float | None = None
     vanished: int = 0
+    #: The sensor came back after vanishing: what it sent meanwhile is unknown until its
+    #: progress reply (or an in-order sample) says; wall time the progress was last asked.
+    resync: bool = False
+    progress_asked: float | None = None
 
 
 class PlantState:
@@ -175,13 +202,20 @@ class PlantState:
         self._retired: dict[int, None] = {}  # insertion-ordered set, oldest first
         self._alive_other: dict[int, bool] = {}
         self._alive_default: bool | None = None
+        self._parked: dict[int, list[Event]] = {}
+        self._parked_count = 0
+        self.unparked = 0
+        self._backlog: list[Event] = []
         self._s: _Session | None = None
         self._last_status: EstimateStatus | None = None
 
     # -- sessions ---------------------------------------------------------------------------
+    def _is_finished(self, s: _Session) -> bool:
+        return s.finalized or s.end is not None
+
     def _is_over(self, s: _Session) -> bool:
         """The session will send nothing more: it ended, or its sensor is gone."""
-        return s.finalized or s.end is not None or s.alive is False
+        return self._is_finished(s) or s.alive is False
 
     def _new_session(self, session: int, why: str, now: float) -> _Session:
         old = self._s
@@ -199,13 +233,43 @@ class PlantState:
                 old_status=self.status.label,
                 old_live=old.alive is True and not self._is_over(old),
             )
-        self._s = _Session(session, BracketObserver(self.design), SampleStream(self.gap_timeout))
-        self._s.alive = self._alive_other.pop(session, self._alive_default)
+        new = self._s = _Session(session, BracketObserver(self.design), SampleStream(self.gap_timeout))
+        new.alive = self._alive_other.pop(session, self._alive_default)
         self.sessions += 1
         self.switches.append(record)
         del self.switches[:-SWITCH_LOG_SIZE]
         self._log_switch(record)
-        return self._s
+        self._unpark(new, now)
+        return new
+
+    def _park(self, ws: WireSample) -> None:
+        if self._parked_count < PARKED_MAX:
+            self._parked.setdefault(ws.session, []).append(ws.event)
+            self._parked_count += 1
+
+    def _unpark(self, s: _Session, now: float) -> None:
+        """Take back the samples of ``s`` refused before it was announced (into the backlog)."""
+        held = self._parked.pop(s.id, [])
+        self._parked_count -= len(held)
+        for ev in sorted(held, key=lambda e: e.seq):
+            try:
+                self._backlog.extend(s.stream.offer(ev, now))
+            except StreamError:
+                continue  # a duplicate among them: it stays counted as refused
+            self.counts[SESSION] -= 1
+            self.counts["accepted"] += 1
+            self.unparked += 1
+        if held:
+            log.info(
+                "plant %s: took back %d sample(s) of session %08x that came before it was announced",
+                self.plant_id,
+                len(held),
+                s.id,
+            )
+
+    def _take_backlog(self) -> list[Event]:
+        out, self._backlog = self._backlog, []
+        return out
 
     def _log_switch(self, r: SessionSwitch) -> None:
         if r.old is None:
@@ -231,14 +295,12 @@ class PlantState:
         if s is None:
             return self._new_session(ws.session, "first contact", now)
         if ws.session != s.id:
-            if ws.event.seq != 0:
-                raise StreamError(SESSION, f"session {ws.session:08x} is not the current one ({s.id:08x})")
-            if not (self._is_over(s) or s.observer.samples_applied == 0):
-                raise StreamError(
-                    SESSION,
-                    f"seq 0 of unannounced session {ws.session:08x} while session {s.id:08x} is live",
-                )
-            return self._new_session(ws.session, "seq 0", now)
+            if ws.event.seq == 0 and (self._is_over(s) or s.observer.samples_applied == 0):
+                return self._new_session(ws.session, "seq 0", now)
+            self._park(ws)
+            raise StreamError(
+                SESSION, f"sample of unannounced session {ws.session:08x} while session {s.id:08x} is live"
+            )
         announced = s.start or s.end
         if announced is not None and ws.event.t > announced.horizon:
             raise StreamError(HORIZON, f"t = {ws.event.t:.9g} s is after the session's horizon {announced.horizon:g} s")
@@ -268,7 +330,7 @@ class PlantState:
         s = self._s
         if s is None or s.observer.samples_applied == 0:
             return EstimateStatus.WAITING
-        if s.stream.gap_open:
+        if s.stream.gap_open or s.resync:
             return EstimateStatus.GAP
         if s.alive is False and not s.finalized:
             return EstimateStatus.STALE
@@ -286,7 +348,13 @@ class PlantState:
             released = s.stream.offer(ws.event, now)
         except WireError as exc:
             self.counts[exc.reason] += 1
-            return Verdict(reason=exc.reason, detail=exc.detail), self._status_change()
+            s = self._s
+            backlog = self._take_backlog()
+            out = self._status_change() if s is None or not backlog else self._apply(s, backlog)
+            return Verdict(tuple(backlog), reason=exc.reason, detail=exc.detail), out
+        released = self._take_backlog() + released
+        if s.resync and released and not s.stream.gap_open:
+            s.resync = False  # an in-order sample: nothing before it is missing
         if s.stream.replayed == replays:
             self.counts["accepted"] += 1
         out = self._apply(s, released)
@@ -314,12 +382,16 @@ class PlantState:
                 return []
         if not st.certified and _NOT_CERTIFIED not in s.uncertified:
             s.uncertified.append(_NOT_CERTIFIED)
-        released: list[Event] = []
+        released = self._take_backlog()
         if st.state == SensorState.START:
             s.start = st
+        elif st.state == SensorState.RUNNING:
+            released += s.stream.expect_at_least(st.last_seq, now)
+            s.resync = False
         else:
             s.end = st
-            released = s.stream.expect_last(st.last_seq, now)
+            released += s.stream.expect_last(st.last_seq, now)
+            s.resync = False
         return self._finish(s, self._apply_only(s, released))
 
     def on_alive(self, alive: bool, session: int | None = None, now: float = 0.0) -> list[EstimateMessage]:
@@ -335,12 +407,29 @@ class PlantState:
             if s.alive is not False and not alive:
                 s.gone_at = now
                 s.vanished += 1
+            elif s.alive is False and alive and not self._is_finished(s):
+                s.resync, s.progress_asked = True, None
             s.alive = alive
         elif session is not None and session not in self._retired:
             self._alive_other[session] = alive
             while len(self._alive_other) > _ALIVE_OTHER_MAX:
                 del self._alive_other[next(iter(self._alive_other))]
         return self._status_change()
+
+    def progress_query_due(self, now: float) -> bool:
+        """A reconnected sensor's progress should be asked now (the service asks, then calls
+        :meth:`progress_asked`; the reply comes back through :meth:`on_status`)."""
+        s = self._s
+        return (
+            s is not None
+            and s.resync
+            and s.alive is True
+            and (s.progress_asked is None or now - s.progress_asked >= PROGRESS_RETRY)
+        )
+
+    def progress_asked(self, now: float) -> None:
+        if self._s is not None:
+            self._s.progress_asked = now
 
     def on_miss(self, count: int, now: float) -> list[EstimateMessage]:
         """Zenoh reports ``count`` samples of this plant's publisher lost for good."""
@@ -362,6 +451,7 @@ class PlantState:
             and st.speed > 0
             and not s.finalized
             and not s.stream.gap_open
+            and not s.resync
             and s.alive is not False
             and s.observer.samples_applied
         ):
@@ -450,6 +540,7 @@ class PlantState:
             "estimates_published": self.estimates_published,
             "overtaken": self.overtaken,
             "replayed": 0 if s is None else s.stream.replayed,
+            "unparked": self.unparked,
             "zenoh_missed": self.zenoh_missed,
             "sensor_vanished": 0 if s is None else s.vanished,
             "gap_seconds": 0.0 if s is None else s.stream.gap_seconds,
@@ -487,6 +578,7 @@ class PlantState:
                 "finalized": s.finalized,
                 "final": None if s.final is None else _estimate_dict(s.final),
                 "vanished": s.vanished,
+                "resync": s.resync,
                 "stream": s.stream.snapshot(),
                 "observer": {
                     "t": obs.t,
@@ -554,6 +646,8 @@ class PlantState:
             ses.finalized = bool(d["finalized"])
             ses.final = None if d["final"] is None else _estimate(d["final"], n)
             ses.vanished = int(d["vanished"])
+            # What the sensor sent after the checkpoint is unknown until it says (or a sample shows).
+            ses.resync = not (ses.finalized or ses.end is not None)
             ses.next_grid = int(d["next_grid"])
             if p.grid_step is not None and d["grid_step"] != p.grid_step:
                 ses.next_grid = math.floor(obs.t / p.grid_step) + 1

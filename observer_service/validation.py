@@ -172,6 +172,8 @@ class SampleStream:
     _order: list[int] = field(default_factory=list)  # sorted keys of `pending`
     gap_since: float | None = None
     expected_last: int | None = None
+    #: Highest sequence number the sensor said it had sent (progress replies): not final.
+    known_last: int = -1
     _skipped: list[tuple[int, int]] = field(default_factory=list)
     #: Sequence numbers below this were applied before a restart (see :meth:`restore`).
     restored_below: int = 0
@@ -180,6 +182,8 @@ class SampleStream:
     gap_seconds: float = 0.0
     zenoh_missed: int = 0
     _miss_reported: bool = False
+    _lost_at_open: int = 0
+    _restored_pending: set[int] = field(default_factory=set)
 
     @property
     def gap_open(self) -> bool:
@@ -207,17 +211,20 @@ class SampleStream:
             self.gaps += 1
             if self._order:
                 first_present = self._order[0]
-            elif self.expected_last is not None:
-                first_present = self.expected_last + 1
+            elif self._tail_missing():
+                first_present = self._tail_target() + 1
             else:
                 first_present = self.next_seq + 1
             self.gap_log.append(GapRecord(self.next_seq, first_present - self.next_seq, self.last_t, now))
             del self.gap_log[:-GAP_LOG_SIZE]
+            self._lost_at_open = self.lost
 
-    def _close_gap(self, now: float, lost: int) -> None:
-        if self.gap_since is not None and self.gap_log:
-            rec = self.gap_log[-1]
-            rec.closed, rec.recovered, rec.lost = now, lost == 0, lost
+    def _close_gap(self, now: float) -> None:
+        if self.gap_since is not None:
+            lost = self.lost - self._lost_at_open
+            if self.gap_log:
+                rec = self.gap_log[-1]
+                rec.closed, rec.recovered, rec.lost = now, lost == 0, lost
             self.gap_seconds += now - self.gap_since
         self.gap_since = None
 
@@ -228,9 +235,8 @@ class SampleStream:
             out.append(ev)
             self.last_t = ev.t
             self.next_seq += 1
-        tail_missing = self.expected_last is not None and self.next_seq <= self.expected_last
-        if not self.pending and not tail_missing:
-            self._close_gap(now, 0)
+        if not self.pending and not self._tail_missing():
+            self._close_gap(now)
 
     def offer(self, ev: Event, now: float) -> list[Event]:
         """Take one decoded sample; return the samples now released in order (maybe none).
@@ -243,11 +249,17 @@ class SampleStream:
         if ev.seq < self.next_seq:
             if self._was_skipped(ev.seq):
                 raise StreamError(LATE, f"seq {ev.seq} was given up as lost before it arrived")
-            if ev.seq < self.restored_below:
-                self.replayed += 1  # the sensor's cache sending again what the checkpoint holds
+            if ev.seq < self.restored_below or ev.seq in self._restored_pending:
+                # The sensor's cache sending again what the checkpoint holds.
+                self._restored_pending.discard(ev.seq)
+                self.replayed += 1
                 return []
             raise StreamError(DUPLICATE, f"seq {ev.seq} < next expected {self.next_seq}")
         if ev.seq in self.pending:
+            if ev.seq in self._restored_pending:
+                self._restored_pending.discard(ev.seq)
+                self.replayed += 1
+                return []
             raise StreamError(DUPLICATE, f"seq {ev.seq} is already waiting in the gap buffer")
         if self.expected_last is not None and ev.seq > self.expected_last:
             raise StreamError(
@@ -277,6 +289,26 @@ class SampleStream:
                 return self.give_up(now, force=True)
         return []
 
+    def expect_at_least(self, last_seq: int, now: float) -> list[Event]:
+        """The sensor says it has sent up to ``last_seq`` so far (a progress reply): samples up to
+        there that have not arrived are missing, and open a gap until they are recovered.
+
+        Returns the samples released if Zenoh already reported them lost (usually none).
+        """
+        self.known_last = max(self.known_last, last_seq)
+        if self.next_seq <= last_seq:
+            self._open_gap(now)
+            if self._miss_reported:
+                return self.give_up(now, force=True)
+        return []
+
+    def _tail_target(self) -> int:
+        return self.known_last if self.expected_last is None else max(self.expected_last, self.known_last)
+
+    def _tail_missing(self) -> bool:
+        """Samples the sensor said it sent, after the last one that arrived, are still missing."""
+        return self.next_seq <= self._tail_target()
+
     def zenoh_miss(self, count: int, now: float) -> list[Event]:
         """Zenoh reports ``count`` samples of this stream lost for good: give the gap up now.
 
@@ -292,12 +324,11 @@ class SampleStream:
         if self.gap_since is None or (not force and now - self.gap_since < self.gap_timeout):
             return []
         out: list[Event] = []
-        lost_before = self.lost
         while True:
             if self.pending:
                 first = self._order[0]
-            elif self.expected_last is not None and self.next_seq <= self.expected_last:
-                first = self.expected_last + 1
+            elif self._tail_missing():
+                first = self._tail_target() + 1
             else:
                 break
             if first > self.next_seq:
@@ -305,7 +336,7 @@ class SampleStream:
                 self.lost += first - self.next_seq
                 self.next_seq = first
             self._drain(out, now)
-        self._close_gap(now, self.lost - lost_before)
+        self._close_gap(now)
         self._miss_reported = False
         return out
 
@@ -319,6 +350,7 @@ class SampleStream:
             "lost": self.lost,
             "gaps": self.gaps,
             "expected_last": self.expected_last,
+            "known_last": self.known_last,
             "skipped": [list(r) for r in self._skipped],
             "pending": [[e.seq, e.t, [float(v) for v in e.y], e.reason, e.output] for e in self.pending.values()],
             "gap_seconds": self.gap_seconds,
@@ -346,12 +378,14 @@ class SampleStream:
             ev = Event(_int(seq), float(t), np.array(y, dtype=float), _int(reason), _int(output))
             s.pending[ev.seq] = ev
         s._order = sorted(s.pending)
+        s._restored_pending = set(s.pending)
         s.gap_seconds = float(data["gap_seconds"])
         s.gap_log = [GapRecord.from_dict(r) for r in data["gap_log"]]
         s.replayed, s.zenoh_missed = _int(data["replayed"]), _int(data["zenoh_missed"])
-        tail_missing = s.expected_last is not None and s.next_seq <= s.expected_last
-        if s.pending or tail_missing:
+        s.known_last = _int(data["known_last"])
+        if s.pending or s._tail_missing():
             s.gap_since = now
+            s._lost_at_open = s.lost
             if s.gap_log and s.gap_log[-1].recovered is None:
                 s.gap_log[-1].opened = now
         return s

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import math
 
-from sensor_service.service import SensorRun
+import numpy as np
+
+from sensor_service.service import PlantSpec, SensorRun, fleet_summary
 from shared.design_file import load_design
 from shared.errors import InputError
 from shared.keys import validate_plant_id
@@ -22,7 +24,7 @@ from shared.service_cli import (
 from shared.telemetry import telemetry_from_args
 from shared.zenoh_session import config_from_args, service_session
 
-__all__ = ["DESCRIPTION", "add_arguments", "run"]
+__all__ = ["DESCRIPTION", "add_arguments", "fleet_ids", "fleet_x0", "run"]
 
 DESCRIPTION = (
     "Run the plant of DESIGN.toml and its event law, and publish each transmission over Zenoh "
@@ -30,9 +32,37 @@ DESCRIPTION = (
 )
 
 
+def fleet_ids(base: str, n: int) -> list[str]:
+    """The plant ids of ``--plants N``: ``BASE-0`` ... ``BASE-<N-1>`` (one key chunk each)."""
+    return [validate_plant_id(f"{base}-{k}") for k in range(n)]
+
+
+def fleet_x0(x0: np.ndarray, k: int, n: int, spread: float) -> np.ndarray:
+    """Initial state of plant ``k`` of ``n``: ``x0 (1 - spread k / (n - 1))``.
+
+    Scaling down keeps ``0 <= x0_k <= x0``, so a certified scenario (``xlow0 = 0``,
+    ``x0 <= xhat0``) stays certified for every plant, and the plants differ from each other.
+    """
+    return np.asarray(x0, dtype=float) * (1.0 - spread * k / max(n - 1, 1))
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_service_arguments(p)
     p.add_argument("--plant-id", metavar="ID", help=PLANT_ID_HELP)
+    p.add_argument(
+        "--plants",
+        type=int,
+        default=None,
+        metavar="N",
+        help="host N plants of the design in this process, ids ID-0 ... ID-<N-1> (default: one plant, ID)",
+    )
+    p.add_argument(
+        "--x0-spread",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="with --plants: plant k starts at x0 (1 - S k / (N - 1)), 0 <= S <= 1 (default 0: all alike)",
+    )
     g = p.add_argument_group("sensor")
     g.add_argument("--policy", choices=POLICIES, default="event", help="when to transmit (default: event)")
     g.add_argument(
@@ -75,15 +105,34 @@ def run(args: argparse.Namespace) -> int:
     design = load_design(args.design)
     plant_id = validate_plant_id(args.plant_id) if args.plant_id else default_plant_id(design.system.name)
     design = design.with_scenario(design.scenario.with_overrides(x0=args.x0, horizon=args.horizon))
-    source = SampleSource(
-        design,
-        policy=args.policy,
-        period=args.period,
-        deadband=args.deadband,
-        monitor=args.monitor,
-        h=args.h,
-        plant=args.plant,
-    )
+    fleet = args.plants is not None
+    if fleet:
+        if args.plants < 1:
+            raise InputError(f"--plants must be at least 1, got {args.plants}")
+        if args.rerun and args.rerun[0] != "off":
+            raise InputError("--rerun shows one plant: use it without --plants")
+    spread = args.x0_spread
+    if not math.isfinite(spread) or not 0.0 <= spread <= 1.0:
+        raise InputError(f"--x0-spread must be between 0 and 1, got {spread}")
+    if spread and not fleet:
+        raise InputError("--x0-spread needs --plants")
+    options = {
+        "policy": args.policy,
+        "period": args.period,
+        "deadband": args.deadband,
+        "monitor": args.monitor,
+        "h": args.h,
+        "plant": args.plant,
+    }
+    if fleet:
+        x0 = design.scenario.x0
+        ids = fleet_ids(plant_id, args.plants)
+        plants = [
+            PlantSpec(pid, SampleSource(design, x0=fleet_x0(x0, k, len(ids), spread), **options))
+            for k, pid in enumerate(ids)
+        ]
+    else:
+        plants = [PlantSpec(plant_id, SampleSource(design, **options))]
     run_id = resolve_run_id(args.run_id)
     conf = config_from_args(args)
     with (
@@ -93,8 +142,7 @@ def run(args: argparse.Namespace) -> int:
         sensor = SensorRun(
             session,
             design,
-            plant_id=plant_id,
-            source=source,
+            plants=plants,
             speed=speed,
             period=args.period,
             linger=linger,
@@ -104,8 +152,16 @@ def run(args: argparse.Namespace) -> int:
             plant=args.plant,
         )
         summary = sensor.run()
-    data = summary.to_dict()
+    data = fleet_summary(sensor.summaries) if fleet else summary.to_dict()
     data["run_id"] = run_id
     write_summary(summary_path, data)
-    print(summary.report(), flush=True)
+    if fleet:
+        print(
+            f"sensor: {data['plant_count']} plants {'/'.join(data['ended'])}; {data['samples_sent']} samples sent "
+            f"({data['payload_bytes']} bytes), periodic equivalent {data['periodic_equivalent']}, "
+            f"saving {data['saving_percent']:.1f} %, max lag {data['max_lag_s']:.3f} s",
+            flush=True,
+        )
+    else:
+        print(summary.report(), flush=True)
     return 0

@@ -116,6 +116,7 @@ class SensorSummary:
     payload_bytes: int = 0
     status_messages: int = 0
     status_bytes: int = 0
+    progress_replies: int = 0
     last_seq: int = -1
     last_t: float = 0.0
     periodic_equivalent: int = 0
@@ -237,6 +238,8 @@ class _Channel:
             not_certified_because=list(notes),
         )
         self.reasons: Counter[str] = Counter()
+        self.wall0 = 0.0
+        self.ended_as: SensorState | None = None
         self._entities: list[Any] = []
         self._samples: Any = None
         self._status: Any = None
@@ -259,11 +262,12 @@ class _Channel:
             session, self.keys.status, cache=ext.CacheConfig(max_samples=1), **common
         )
         self._entities.append(self._status)
+        self._entities.append(session.declare_queryable(self.keys.progress, self._answer_progress))
         liveliness = session.liveliness()
         self._entities.append(liveliness.declare_token(self.keys.alive))
         self._entities.append(liveliness.declare_token(self.keys.alive_session(self.session_id)))
 
-    def put_status(self, state: SensorState, t: float, wall0: float) -> None:
+    def _encode_status(self, state: SensorState, t: float) -> bytes:
         s = self.summary
         status = SensorStatus(
             session=self.session_id,
@@ -272,13 +276,23 @@ class _Channel:
             t=float(t),
             horizon=self.source.horizon,
             speed=s.speed,
-            wall0=wall0,
+            wall0=self.wall0,
             certified=s.certified,
         )
-        payload = encode_sensor_status(self.design_id, status)
+        return encode_sensor_status(self.design_id, status)
+
+    def put_status(self, state: SensorState, t: float) -> None:
+        payload = self._encode_status(state, t)
         self._status.put(payload)
-        s.status_messages += 1
-        s.status_bytes += len(payload)
+        self.summary.status_messages += 1
+        self.summary.status_bytes += len(payload)
+        self.ended_as = state if state != SensorState.START else None
+
+    def _answer_progress(self, query: zenoh.Query) -> None:
+        """Zenoh thread: what this session has sent so far (asked by an observer that reconnected)."""
+        state = self.ended_as or SensorState.RUNNING
+        query.reply(self.keys.progress, self._encode_status(state, self.summary.last_t))
+        self.summary.progress_replies += 1
 
     def publish(self, ev: Event) -> None:
         s = self.summary
@@ -436,7 +450,8 @@ class SensorRun:
             events.prime(_PRIME_SECONDS)
             self._wall0, self._mono0 = time.time(), time.monotonic()
             for c in self.channels:
-                c.put_status(SensorState.START, 0.0, self._wall0)
+                c.wall0 = self._wall0
+                c.put_status(SensorState.START, 0.0)
             first = self.channels[0].summary
             log.info(
                 "publishing %s on %s (design %s, session %08x, policy %s, horizon %g s, speed %g)",
@@ -476,7 +491,7 @@ class SensorRun:
         for c in self.channels:
             s = c.summary
             s.last_t, s.ended = (self.horizon if state == SensorState.END else max(t_stop, s.last_t)), ended
-            c.put_status(state, s.last_t, self._wall0)
+            c.put_status(state, s.last_t)
             s.final_state = [float(v) for v in c.source.state_at(s.last_t)]
         self._send_truth_until(self.summary.last_t)
 

@@ -6,6 +6,7 @@ One plant owns these keys under ``etpo/<plant-id>/``::
     etpo/<plant-id>/sensor/status             sensor session start/end (sensor -> observer), cached, 1 sample
     etpo/<plant-id>/sensor/alive              liveliness token held by the sensor while it runs
     etpo/<plant-id>/sensor/alive/<session>    the same, per sensor session (8 hex digits)
+    etpo/<plant-id>/sensor/progress           queryable: the sensor's session and last sequence number
     etpo/<plant-id>/estimate                  the observer's estimate (observer -> anyone)
 
 Zenoh merges tokens on one key (it reports the key gone only when the last holder is), so the
@@ -45,6 +46,7 @@ PLANT_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _SAMPLE_SUFFIX = "y"
 _STATUS_SUFFIX = "sensor/status"
 _ALIVE_SUFFIX = "sensor/alive"
+_PROGRESS_SUFFIX = "sensor/progress"
 _ESTIMATE_SUFFIX = "estimate"
 
 
@@ -136,6 +138,11 @@ class PlantKeys:
     def alive_sessions(self) -> str:
         """The per-session liveliness tokens of the plant(s), ``etpo/<plant>/sensor/alive/*``."""
         return self._key(f"{_ALIVE_SUFFIX}/*")
+
+    @property
+    def progress(self) -> str:
+        """The sensor's progress queryable (what it has sent so far), asked after a reconnection."""
+        return self._key(_PROGRESS_SUFFIX)
 
     @property
     def estimate(self) -> str:

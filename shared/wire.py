@@ -10,7 +10,8 @@ Three messages:
 
       [version, design_id(8 bytes), session, seq, t, [y_1..y_r], reason, output]
 
-- :func:`encode_sensor_status` -- the sensor's session start and end (``etpo/<id>/sensor/status``)::
+- :func:`encode_sensor_status` -- the sensor's session start and end (``etpo/<id>/sensor/status``),
+  and its progress (``RUNNING``, the reply to a query on ``etpo/<id>/sensor/progress``)::
 
       [version, design_id, session, state, last_seq, t, horizon, speed, wall0, certified]
 
@@ -103,6 +104,7 @@ class SensorState(enum.IntEnum):
     START = 0  #: a sensor session began; samples with this session id follow
     END = 1  #: the session reached its horizon ``t``; ``last_seq`` was the final sample
     STOP = 2  #: the session was stopped (SIGINT/SIGTERM) at plant time ``t``; ``last_seq`` was the final sample
+    RUNNING = 3  #: reply to a progress query: the session runs, ``last_seq`` sent so far, ``t`` its time
 
 
 class EstimateStatus(enum.IntEnum):

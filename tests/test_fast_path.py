@@ -8,10 +8,13 @@ new sessions and a real-time grid, whatever the batch boundaries.
 
 from __future__ import annotations
 
+import itertools
+import queue
 from typing import Any
 
 import numpy as np
 import pytest
+from sim_helpers import example1, three_tank
 
 from etpo.benchmarks.feed import encode_events, status_payload, synthetic_events
 from observer_service.fast_path import (
@@ -37,7 +40,6 @@ from shared.wire import (
     encode_estimate,
     encode_sample,
 )
-from sim_helpers import example1, three_tank
 
 _SAMPLE, _STATUS, _ALIVE = 0, 1, 2
 SESSION = 0x80000001
@@ -82,33 +84,38 @@ def _tank() -> Design:
     return three_tank(L=[[0.0], [0.01152072], [0.0070921]])
 
 
-def _items(design: Design, plants: int, count: int, seed: int) -> list[tuple[int, str, Any, float]]:
-    """START, interleaved samples of every plant, END; each plant's stream from its own seed."""
-    items: list[tuple[int, str, Any, float]] = []
-    streams = []
+def _items(design: Design, plants: int, count: int, seed: int) -> list[tuple[int, str, Any, float, Any]]:
+    """START, interleaved samples of every plant, END at the horizon (as a sensor sends them)."""
+    items: list[tuple[int, str, Any, float, Any]] = []
+    streams = [synthetic_events(design, count, seed=seed + p) for p in range(plants)]
+    horizon = max(ev[-1].t for ev in streams) + 1.0
     for p in range(plants):
-        evs = synthetic_events(design, count, seed=seed + p)
-        streams.append(encode_events(design, SESSION + p, evs))
-        items.append((_STATUS, f"etpo/p{p}/sensor/status", status_payload(design, SESSION + p, SensorState.START,
-                      -1, 0.0, 1e9), 0.0))  # fmt: skip
-        items.append((_ALIVE, f"etpo/p{p}/sensor/alive", True, 0.0))
+        start = status_payload(design, SESSION + p, SensorState.START, -1, 0.0, horizon)
+        items.append((_STATUS, f"etpo/p{p}/sensor/status", start, 0.0, None))
+        items.append((_ALIVE, PlantKeys.for_plant(f"p{p}").alive_session(SESSION + p), True, 0.0, None))
+    payloads = [encode_events(design, SESSION + p, evs) for p, evs in enumerate(streams)]
     for k in range(count):
         for p in range(plants):
-            items.append((_SAMPLE, f"etpo/p{p}/y", streams[p][k], 0.0))
+            items.append((_SAMPLE, f"etpo/p{p}/y", payloads[p][k], 0.0, None))
     for p in range(plants):
-        end = status_payload(design, SESSION + p, SensorState.END, count - 1, 1e9, 1e9)
-        items.append((_STATUS, f"etpo/p{p}/sensor/status", end, 0.0))
+        end = status_payload(design, SESSION + p, SensorState.END, count - 1, horizon, horizon)
+        items.append((_STATUS, f"etpo/p{p}/sensor/status", end, 0.0, None))
     return items
 
 
 def _run(cls: type, design: Design, items: list, cuts: set[int], publish_rate: float = 0.0) -> tuple[Any, _Session]:
+    """Feed ``items`` as the service's loop does: queued in chunks (split at ``cuts``), then drained."""
     svc, session = _service(cls, design, publish_rate)
-    for i, item in enumerate(items):
-        svc._handle(item)
-        if i in cuts and hasattr(svc, "_flush"):
-            svc._flush()
-    if hasattr(svc, "_flush"):
-        svc._flush()
+    bounds = [0, *sorted(c for c in cuts if 0 < c < len(items)), len(items)]
+    for a, b in itertools.pairwise(bounds):
+        for item in items[a:b]:
+            svc._queue.put(item)
+        while True:
+            try:
+                item = svc._queue.get_nowait()
+            except queue.Empty:
+                break
+            svc._handle(item)
     return svc, session
 
 
@@ -127,6 +134,7 @@ def _assert_same(design: Design, a: _Session, b: _Session) -> None:
 
 def _summaries_equal(slow: ObserverService, fast: BatchedObserverService) -> None:
     a, b = slow.summary(), fast.summary()
+    assert b.pop("fast_path")["enabled"]
     for s in (a, b):
         s.pop("wall_seconds")
     for plant in a["plants"].values():
@@ -161,13 +169,13 @@ def test_gaps_duplicates_garbage_and_a_new_session_fall_back_in_order() -> None:
     a, b = samples[30], samples[33]
     items[a], items[b] = items[b], items[a]
     items.insert(samples[40], items[samples[20]])
-    items.insert(samples[45], (_SAMPLE, "etpo/p1/y", b"\x93\x01\x02", 0.0))
+    items.insert(samples[45], (_SAMPLE, "etpo/p1/y", b"\x93\x01\x02", 0.0, None))
     foreign = encode_sample("0123456789abcdef", SESSION + 1, Event(7, 1.0, np.array([0.1]), TRIGGER_PERIODIC))
-    items.insert(samples[50], (_SAMPLE, "etpo/p1/y", foreign, 0.0))
+    items.insert(samples[50], (_SAMPLE, "etpo/p1/y", foreign, 0.0, None))
     fresh = encode_events(design, SESSION + 99, synthetic_events(design, 10, seed=5))
     at = samples[55]
     for k, payload in enumerate(fresh):
-        items.insert(at + k, (_SAMPLE, "etpo/p2/y", payload, 0.0))
+        items.insert(at + k, (_SAMPLE, "etpo/p2/y", payload, 0.0, None))
     rng = np.random.default_rng(0)
     for trial in range(3):
         cuts = set(rng.choice(len(items), size=20 * trial + 1, replace=False).tolist())
@@ -187,6 +195,7 @@ def test_a_real_time_grid_is_published_exactly_as_the_service_does() -> None:
     fast, f_pub = _run(BatchedObserverService, design, items, set(range(0, len(items), 9)), publish_rate=3.0)
     _assert_same(design, s_pub, f_pub)
     _summaries_equal(slow, fast)
+    assert fast.fast_samples > 0 and fast.slow_samples > 0  # samples with a grid point before them are slow
 
 
 def test_decoder_accepts_only_what_decode_sample_accepts_with_the_same_values() -> None:
@@ -213,7 +222,11 @@ def test_decoder_accepts_only_what_decode_sample_accepts_with_the_same_values() 
                 continue
             ws = decode_sample(data, design_id=design.design_id, n_outputs=1)  # raises if the fast path was wrong
             assert (ws.session, ws.event.seq, ws.event.t, ws.event.reason, ws.event.output) == (
-                res.session[j], res.seq[j], res.t[j], res.reason[j], res.output[j]
+                res.session[j],
+                res.seq[j],
+                res.t[j],
+                res.reason[j],
+                res.output[j],
             )
             assert np.array_equal(ws.event.y, res.y[j])
     with pytest.raises(WireError):
@@ -228,7 +241,8 @@ def test_estimate_encoder_is_byte_identical_to_encode_estimate() -> None:
     rng = np.random.default_rng(1)
     t = rng.uniform(0, 100, len(seq))
     up, lo = rng.uniform(0, 1, (len(seq), 3)), rng.uniform(0, 1, (len(seq), 3))
-    got = enc.encode(SESSION, seq, t, int(EstimateStatus.GUARANTEED), up, lo)
+    k = len(seq)
+    got = enc.encode(np.full(k, SESSION), seq, t, np.full(k, int(EstimateStatus.GUARANTEED)), up, lo)
     for k in range(len(seq)):
         msg = EstimateMessage(SESSION, int(seq[k]), float(t[k]), EstimateStatus.GUARANTEED, up[k], lo[k],
                               0.5 * (up[k] + lo[k]))  # fmt: skip

@@ -1,9 +1,9 @@
 """Publishing samples the way the sensor service does, for the latency and throughput drivers.
 
 :func:`declare_sensor_entities` declares, for one plant, exactly what
-:meth:`sensor_service.service.SensorRun.run` declares (same keys, same QoS: reliable, congestion
+:meth:`sensor_service.service.SensorRun.run` declares (``_Channel.declare``: same keys, same QoS: reliable, congestion
 control BLOCK, miss detection with the sporadic heartbeat, publisher detection, a sample cache and
-a status cache of 1, the liveliness token), so the observer cannot tell the driver from a sensor.
+a status cache of 1, the plant's and the session's liveliness tokens), so the observer cannot tell the driver from a sensor.
 :func:`synthetic_events` makes a long, valid sample stream: outputs of the design's plant at
 irregular times (so every propagation step of the observer is a new one, as with an event
 law), encoded as the sensor encodes them.
@@ -11,7 +11,6 @@ law), encoded as the sensor encodes them.
 
 from __future__ import annotations
 
-import secrets
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,7 +18,7 @@ import numpy as np
 import zenoh
 from zenoh import ext
 
-from sensor_service.service import HEARTBEAT_PERIOD
+from sensor_service.service import HEARTBEAT_PERIOD, new_session_id
 from shared.design_file import Design
 from shared.event_law import TRIGGER_LOWER, TRIGGER_UPPER, Event
 from shared.keys import PlantKeys
@@ -36,27 +35,24 @@ __all__ = [
 ]
 
 
-def new_session_id() -> int:
-    """A sensor session id as the sensor makes it (top bit set: always 5 bytes on the wire)."""
-    return secrets.randbits(31) | (1 << 31)
-
-
 @dataclass
 class SensorEntities:
     """The publishers and token of one plant; :meth:`undeclare` before closing the session."""
 
     samples: Any
     status: Any
-    token: Any
+    tokens: list[Any]
 
     def undeclare(self) -> None:
-        self.token.undeclare()
+        """Tokens first (an observer must see END before the sensor goes), then the publishers."""
+        for token in self.tokens:
+            token.undeclare()
         self.status.undeclare()
         self.samples.undeclare()
 
 
-def declare_sensor_entities(session: zenoh.Session, plant_id: str, *, cache: int) -> SensorEntities:
-    """Declare the sample and status publishers and the liveliness token of ``plant_id``."""
+def declare_sensor_entities(session: zenoh.Session, plant_id: str, session_id: int, *, cache: int) -> SensorEntities:
+    """Declare the sample and status publishers and the liveliness tokens of ``plant_id``."""
     keys = PlantKeys.for_plant(plant_id)
     common = {
         "congestion_control": zenoh.CongestionControl.BLOCK,
@@ -66,8 +62,9 @@ def declare_sensor_entities(session: zenoh.Session, plant_id: str, *, cache: int
     }
     samples = ext.declare_advanced_publisher(session, keys.samples, cache=ext.CacheConfig(max_samples=cache), **common)
     status = ext.declare_advanced_publisher(session, keys.status, cache=ext.CacheConfig(max_samples=1), **common)
-    token = session.liveliness().declare_token(keys.alive)
-    return SensorEntities(samples, status, token)
+    liveliness = session.liveliness()
+    tokens = [liveliness.declare_token(keys.alive_session(session_id)), liveliness.declare_token(keys.alive)]
+    return SensorEntities(samples, status, tokens)
 
 
 def status_payload(

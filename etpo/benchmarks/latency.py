@@ -204,7 +204,7 @@ def _measure(
     progress: Progress,
     stop: StopFlag,
 ) -> dict[str, list[float]]:
-    ents = declare_sensor_entities(session, PLANT, cache=len(payloads))
+    ents = declare_sensor_entities(session, PLANT, session_id, cache=len(payloads))
     waiters = {"callback": _Waiter(_ping_id), "thread": _Waiter(_ping_id), "etpo": _Waiter(_estimate_seq)}
     pubs = {m: session.declare_publisher(PING + m) for m in ("callback", "thread")}
     subs = [session.declare_subscriber(PONG + m, waiters[m]) for m in ("callback", "thread")]
