@@ -89,8 +89,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     la.add_argument("--samples", type=_count, metavar="N", help="round trips per path (default 3000, quick 300)")
 
     th = sub.add_parser("throughput", parents=[common], help="samples per second through one observer process")
-    th.add_argument("--plants", type=_counts, metavar="N,N,...", help="plant counts (default 1,10,100,1000)")
-    th.add_argument("--samples", type=_count, metavar="N", help="samples per measurement (default 200000, quick 20000)")
+    th.add_argument(
+        "--plants", type=_counts, metavar="N,N,...", help="plant counts (default 1,3,10,100,1000; quick 1,3,10,100)"
+    )
+    th.add_argument(
+        "--samples",
+        type=_count,
+        metavar="N",
+        help="samples per measurement of the fast path (default 200000, quick 20000); the service, about 15 times "
+        "slower, gets a fifth of them",
+    )
     th.add_argument(
         "--observer",
         choices=("service", "fast", "both"),
@@ -165,7 +173,7 @@ def _latency(args: argparse.Namespace, report: dict[str, Any]) -> str:
 def _throughput(args: argparse.Namespace, report: dict[str, Any]) -> str:
     from etpo.benchmarks import tables, throughput
 
-    plants = args.plants or ([1, 10, 100] if args.quick else [1, 10, 100, 1000])
+    plants = args.plants or ([1, 3, 10, 100] if args.quick else [1, 3, 10, 100, 1000])
     samples = args.samples or (20_000 if args.quick else 200_000)
     variants = ["service", "fast"] if args.observer == "both" else [args.observer]
     report.update(

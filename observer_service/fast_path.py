@@ -27,12 +27,12 @@ Propagation. Between samples both observers of a plant follow ``z' = F z + g`` w
     z_k = \\Phi(s_k) z_{k-1} + \\Gamma(s_k) g_{k-1}, \\qquad s_k = t_k - t_{k-1},
 
 with ``Phi, Gamma`` from the modal form ``F = V diag(lambda) V^{-1}`` that
-:class:`~shared.propagation.AffineFlow` validated against ``expm`` to 1e-12. All ``Phi(s_k),
-Gamma(s_k)`` are evaluated in one vectorised expression; the recurrence, an affine map per step,
-is composed by a parallel prefix scan (``log2`` of the batch size in vectorised matrix products),
-restarted at each plant's first sample by a zero transition. The result equals the service's
-sequential propagation up to round-off (tested to 1e-12 relative): the order of floating-point
-operations differs, so estimates may differ from the service's in the last bits.
+:class:`~shared.propagation.AffineFlow` validated against ``expm`` to 1e-12. In modal coordinates
+the steps are diagonal; all of them are evaluated in one vectorised expression and the
+recurrence is composed by a parallel prefix scan (``log2`` of the batch size in elementwise
+operations), restarted at each plant's first sample (:func:`propagate_runs`). The result equals
+the service's sequential propagation up to round-off (tested to 1e-12 relative): the order of
+floating-point operations differs, so estimates may differ from the service's in the last bits.
 """
 
 from __future__ import annotations
@@ -65,7 +65,12 @@ _SAMPLE, _STATUS, _ALIVE, _MISS = range(4)  # queue item kinds of ObserverServic
 #: Samples decoded and propagated together at most (bounds the latency a batch adds).
 MAX_BATCH = 4096
 _SEQ_MAX = 2**63 - 1
-_VALID_REASONS = np.array(sorted(REASON_NAMES), dtype=np.int64)
+#: Trigger reasons are the codes 0 .. _MAX_REASON (checked below), so validity is one comparison.
+_MAX_REASON = max(REASON_NAMES)
+assert sorted(REASON_NAMES) == list(range(_MAX_REASON + 1))
+#: Below this many samples a batch goes through the service's own path: the vectorised one has a
+#: fixed cost of about 0.5 ms (measured), the service about 0.19 ms per sample.
+SMALL_BATCH = 4
 
 # msgpack markers of the canonical encoding (msgpack-python, use_bin_type=True).
 _BIN8, _FLOAT64, _UINT8, _UINT16, _UINT32, _UINT64 = 0xC4, 0xCB, 0xCC, 0xCD, 0xCE, 0xCF
@@ -149,7 +154,7 @@ class SampleBatchDecoder:
             y = a["y"]["value"].astype(float)
             ok &= np.isfinite(t) & (t >= 0) & np.all(np.isfinite(y) & (y >= 0), axis=1)
             reason = a["reason"].astype(np.int64)
-            ok &= np.isin(reason, _VALID_REASONS)
+            ok &= reason <= _MAX_REASON
             output = a["output"].astype(np.int64)
             output = np.where(output == 0xFF, -1, output)  # negative fixint -1
             ok &= output < r
@@ -187,10 +192,9 @@ class EstimateBatchEncoder:
             self._dtypes[extra] = np.dtype(fields)
 
     @staticmethod
-    def seq_forms(seq: np.ndarray) -> np.ndarray:
-        """Extra bytes of each ``seq`` over a positive fixint, in msgpack's smallest encoding."""
-        s = np.asarray(seq, dtype=np.int64)
-        return np.select([s < 0x80, s < 0x100, s < 0x10000, s < 0x100000000], [0, 1, 2, 4], 8)
+    def seq_form(seq: int) -> int:
+        """Extra bytes of ``seq`` over a positive fixint, in msgpack's smallest encoding."""
+        return 0 if seq < 0x80 else 1 if seq < 0x100 else 2 if seq < 0x10000 else 4 if seq < 0x100000000 else 8
 
     def encode(
         self,
@@ -204,11 +208,13 @@ class EstimateBatchEncoder:
         """One message per row (every ``session`` a uint32 needing 4 bytes: ``>= 2**16``)."""
         mid = 0.5 * (upper + lower)
         out: list[bytes] = [b""] * len(seq)
-        forms = self.seq_forms(seq)
-        first = int(forms[0]) if len(forms) else 0
-        groups = (
-            {first: None} if np.all(forms == first) else {int(k): np.flatnonzero(forms == k) for k in np.unique(forms)}
-        )
+        lo, hi = (self.seq_form(int(seq.min())), self.seq_form(int(seq.max()))) if len(seq) else (0, 0)
+        groups: dict[int, np.ndarray | None]
+        if lo == hi:  # the form grows with seq: one form for the whole batch
+            groups = {lo: None}
+        else:
+            forms = np.array([self.seq_form(int(v)) for v in seq])
+            groups = {int(k): np.flatnonzero(forms == k) for k in np.unique(forms)}
         for extra, idx in groups.items():
             rows = slice(None) if idx is None else idx
             count = len(seq) if idx is None else len(idx)
@@ -237,19 +243,6 @@ class EstimateBatchEncoder:
         return out
 
 
-def _modal_matrices(lam: np.ndarray, V: np.ndarray, Vinv: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``Phi(s_k), Gamma(s_k)`` for every ``s_k`` (the formula of ``shared.propagation._modal_eval``)."""
-    ls = lam[None, :] * s[:, None]
-    small = np.abs(lam) < 1e-12
-    phi = np.where(small[None, :], s[:, None], np.expm1(ls) / np.where(small, 1.0, lam)[None, :])
-    Phi = np.einsum("ij,kj,jl->kil", V, np.exp(ls), Vinv).real
-    Gamma = np.einsum("ij,kj,jl->kil", V, phi, Vinv).real
-    zero = s == 0  # the service copies the state for an empty step
-    Phi[zero] = np.eye(V.shape[0])
-    Gamma[zero] = 0.0
-    return Phi, Gamma
-
-
 def propagate_runs(
     modal: tuple[np.ndarray, np.ndarray, np.ndarray],
     z0: np.ndarray,
@@ -259,6 +252,13 @@ def propagate_runs(
     forcing: np.ndarray,
 ) -> np.ndarray:
     """States after each sample of several runs of ``z' = F z + g`` with piecewise-constant ``g``.
+
+    In modal coordinates ``w = V^{-1} z`` a step is diagonal,
+    ``w_k = e^{lambda s_k} w_{k-1} + phi(s_k) V^{-1} g_{k-1}`` with ``phi(s) = (e^{lambda s} - 1) / lambda``
+    (``s`` for ``lambda = 0``), the same formula :class:`~shared.propagation.AffineFlow` evaluates.
+    The recurrence is composed by an inclusive prefix scan of the maps ``w -> a w + c``
+    (Hillis-Steele doubling: ``log2 M`` elementwise steps), restarted at each run's first sample
+    by ``a = 0``.
 
     Parameters
     ----------
@@ -280,22 +280,23 @@ def propagate_runs(
         ``z_k`` for every sample.
     """
     lam, V, Vinv = modal
-    Phi, Gamma = _modal_matrices(lam, V, Vinv, steps)
-    M = len(steps)
+    ls = lam[None, :] * steps[:, None]
+    small = np.abs(lam) < 1e-12
+    phi = np.where(small[None, :], steps[:, None], np.expm1(ls) / np.where(small, 1.0, lam)[None, :])
+    a = np.exp(ls)
     prev_g = np.empty_like(forcing)
     prev_g[1:] = forcing[:-1]
     prev_g[starts] = g0
-    c = Gamma @ prev_g
-    A = Phi.copy()
-    c[starts] += Phi[starts] @ z0
-    A[starts] = 0.0  # a run's first sample does not depend on the previous run's states
-    d = 1
+    c = phi[:, :, None] * np.einsum("ij,mjc->mic", Vinv, prev_g)
+    c[starts] += a[starts][:, :, None] * np.einsum("ij,pjc->pic", Vinv, z0)
+    a[starts] = 0.0  # a run's first sample does not depend on the previous run's states
+    a = a[:, :, None]
+    d, M = 1, len(steps)
     while d < M:
-        # Inclusive scan of the affine maps x -> A_k x + c_k (Hillis-Steele doubling).
-        c[d:] = A[d:] @ c[:-d] + c[d:]
-        A[d:] = A[d:] @ A[:-d]
+        c[d:] = a[d:] * c[:-d] + c[d:]
+        a[d:] = a[d:] * a[:-d]
         d *= 2
-    return c
+    return np.einsum("ij,mjc->mic", V, c).real
 
 
 @dataclass
@@ -389,7 +390,10 @@ class BatchedObserverService(ObserverService):
         next samples may be hot again.
         """
         items, self._pending = self._pending, []
-        if not items:
+        if len(items) < SMALL_BATCH:
+            for item in items:
+                self.slow_samples += 1
+                super()._handle(item)
             return
         dec = self._decoder.decode([it[2] for it in items])
         # Python scalars: element access on numpy arrays costs ~100 ns each.

@@ -101,6 +101,8 @@ _ALIVE_OTHER_MAX = 16
 #: Samples of not-yet-announced sessions held for their START (all such sessions together): a
 #: restarted sensor's first samples can overtake its START (they travel on another key).
 PARKED_MAX = 256
+#: Sensor absences kept per session (the count covers all of them).
+_OUTAGE_LOG_SIZE = 16
 #: Wall seconds between progress queries while a reconnected sensor has not answered.
 PROGRESS_RETRY = 1.0
 #: Version of :meth:`PlantState.snapshot`'s layout.
@@ -169,6 +171,8 @@ class _Session:
     #: progress reply (or an in-order sample) says; wall time the progress was last asked.
     resync: bool = False
     progress_asked: float | None = None
+    #: ``[gone, back]`` wall times of the sensor's absences (``back`` is ``None`` while gone).
+    outages: list[list[float | None]] = field(default_factory=list)
 
 
 class PlantState:
@@ -407,8 +411,13 @@ class PlantState:
             if s.alive is not False and not alive:
                 s.gone_at = now
                 s.vanished += 1
-            elif s.alive is False and alive and not self._is_finished(s):
-                s.resync, s.progress_asked = True, None
+                s.outages.append([now, None])
+                del s.outages[:-_OUTAGE_LOG_SIZE]
+            elif s.alive is False and alive:
+                if s.outages and s.outages[-1][1] is None:
+                    s.outages[-1][1] = now
+                if not self._is_finished(s):
+                    s.resync, s.progress_asked = True, None
             s.alive = alive
         elif session is not None and session not in self._retired:
             self._alive_other[session] = alive
@@ -543,6 +552,7 @@ class PlantState:
             "unparked": self.unparked,
             "zenoh_missed": self.zenoh_missed,
             "sensor_vanished": 0 if s is None else s.vanished,
+            "outages": [] if s is None else [list(o) for o in s.outages],
             "gap_seconds": 0.0 if s is None else s.stream.gap_seconds,
             "gap_log": [] if s is None else [g.to_dict() for g in s.stream.gap_log],
             "switches": [asdict(w) for w in self.switches],
@@ -578,6 +588,7 @@ class PlantState:
                 "finalized": s.finalized,
                 "final": None if s.final is None else _estimate_dict(s.final),
                 "vanished": s.vanished,
+                "outages": [list(o) for o in s.outages],
                 "resync": s.resync,
                 "stream": s.stream.snapshot(),
                 "observer": {
@@ -646,6 +657,7 @@ class PlantState:
             ses.finalized = bool(d["finalized"])
             ses.final = None if d["final"] is None else _estimate(d["final"], n)
             ses.vanished = int(d["vanished"])
+            ses.outages = [[float(a), None if b is None else float(b)] for a, b in d["outages"]]
             # What the sensor sent after the checkpoint is unknown until it says (or a sample shows).
             ses.resync = not (ses.finalized or ses.end is not None)
             ses.next_grid = int(d["next_grid"])

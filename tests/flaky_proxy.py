@@ -5,8 +5,10 @@ down for a while (tests only).
                                 [--seed N] [--max-seconds S]
 
 The link is up for a random time in ``[MIN, MAX]`` seconds (seeded), then every proxied
-connection is reset (``SO_LINGER`` 0: an RST, what a failing link or NAT looks like to TCP) and
-new connections are refused for ``--down`` seconds; then it is up again. Whatever was in flight
+connection is torn down at once (shut down, then closed with ``SO_LINGER`` 0, what a failing
+NAT, firewall or peer restart looks like to TCP) and new connections are refused for ``--down``
+seconds; then it is up again. (A *silent* failure -- packets vanish, nothing is torn down --
+is detected only after the Zenoh lease: see the frozen-sensor test.) Whatever was in flight
 on a reset connection is lost, and a Zenoh client behind it loses its session and reconnects:
 the loopback stand-in for a lossy link on which TCP alone cannot hide the loss.
 
@@ -42,8 +44,13 @@ def _pump(src: socket.socket, dst: socket.socket) -> None:
 
 
 def _reset(s: socket.socket) -> None:
+    # shutdown() first: close() alone does not end a connection that another thread is blocked
+    # reading (the kernel keeps it open until that read returns), so no peer would notice.
     with contextlib.suppress(OSError):
         s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+    with contextlib.suppress(OSError):
+        s.shutdown(socket.SHUT_RDWR)
+    with contextlib.suppress(OSError):
         s.close()
 
 

@@ -235,10 +235,13 @@ def test_a_checkpoint_restores_the_state_bit_exactly(design, events, cut: int, t
         path, design, PlantKeys.for_plant("p"), publish_rate=10.0, gap_timeout=1.0, now=50.0
     )["p"]
     before, after = json.loads(json.dumps(part.snapshot())), restored.snapshot()
-    # Identical, but for the open gap's timer, which restarts with the process.
+    # Identical, but for the open gap's timer, which restarts with the process, and for the
+    # resynchronisation: what the sensor sent after the checkpoint is unknown until it says.
     assert after["session"]["stream"]["gap_log"][-1]["opened"] == 50.0
+    assert (before["session"]["resync"], after["session"]["resync"]) == (False, True)
     for snap in (before, after):
         del snap["session"]["stream"]["gap_log"][-1]["opened"]
+        del snap["session"]["resync"]
     assert after == before
     assert restored.status == (EstimateStatus.GAP if cut else EstimateStatus.WAITING)
     # The sensor's cache sends everything again after the restart.
@@ -322,3 +325,43 @@ def test_a_pattern_observer_follows_at_most_max_plants(design, events) -> None:
     svc._handle((0, "etpo/plant-1/y", _sample(design, A, events[1]), 0.0, None))
     assert svc.plants["plant-1"].counts["accepted"] == 2
     assert svc.summary()["unrouted"] == {CAPACITY: 7}
+
+
+# -- reconnections ------------------------------------------------------------------------------
+
+
+def _progress(design, sid: int, last_seq: int, t: float) -> bytes:
+    st_ = SensorStatus(sid, SensorState.RUNNING, last_seq, t, design.scenario.horizon, 0.0, 0.0, True)
+    return encode_sensor_status(design.design_id, st_)
+
+
+def test_a_sensor_that_comes_back_is_not_trusted_until_its_progress_is_known(design, events) -> None:
+    plant = PlantState("p", design, publish_rate=0.0, gap_timeout=5.0)
+    plant.on_alive(True, A)
+    plant.on_status(_status(design, SensorState.START, A), 0.0)
+    _feed(plant, design, events[:5], A)
+    plant.on_alive(False, A, now=1.0)  # the router restarts: the token goes ...
+    assert plant.status == EstimateStatus.STALE and not plant.progress_query_due(1.0)
+    plant.on_alive(True, A, now=2.0)  # ... and comes back: did the sensor send anything meanwhile?
+    assert plant.status == EstimateStatus.GAP
+    assert plant.progress_query_due(2.0)
+    plant.progress_asked(2.0)
+    assert not plant.progress_query_due(2.5) and plant.progress_query_due(2.0 + 1.0)
+    # It did: samples 5..7 went while the router was down; they are recovered from its cache.
+    plant.on_status(_progress(design, A, 7, events[7].t), 2.1)
+    assert plant.status == EstimateStatus.GAP
+    _feed(plant, design, events[5:8], A, now=2.2)
+    assert plant.status == EstimateStatus.GUARANTEED
+    (gap,) = plant.summary()["gap_log"]
+    assert (gap["first"], gap["missing"], gap["recovered"]) == (5, 3, True)
+    # Next outage: nothing was sent meanwhile; the progress reply says so at once.
+    plant.on_alive(False, A, now=3.0)
+    plant.on_alive(True, A, now=3.5)
+    plant.on_status(_progress(design, A, 7, events[7].t), 3.6)
+    assert plant.status == EstimateStatus.GUARANTEED and len(plant.summary()["gap_log"]) == 1
+    # And an in-order sample proves the same without a reply.
+    plant.on_alive(False, A, now=4.0)
+    plant.on_alive(True, A, now=4.5)
+    _feed(plant, design, events[8:9], A, now=4.6)
+    assert plant.status == EstimateStatus.GUARANTEED
+    assert plant.summary()["sensor_vanished"] == 3

@@ -8,7 +8,10 @@ Two echoes, both Zenoh clients of the same router as the observer:
   the subscriber callback (zenoh-python's ``z_pong`` pattern): the stack's floor;
 - ``bench/ping/thread`` -> ``bench/pong/thread``: the callback only enqueues the payload and the main
   thread publishes it, which is how the observer service must work (no blocking work in
-  callbacks): the floor plus one thread hand-off.
+  callbacks): the floor plus one thread hand-off;
+- ``bench/ping/advanced`` -> ``bench/pong/advanced``: as ``thread``, but received by a ``zenoh.ext``
+  AdvancedSubscriber with the observer's history and recovery settings (the driver publishes it
+  with the sensor's AdvancedPublisher settings): etpo's transport without the observer's work.
 
 Prints ``ready`` once both are declared; runs until SIGINT/SIGTERM.
 """
@@ -18,6 +21,8 @@ from __future__ import annotations
 import argparse
 import queue
 import sys
+
+from zenoh import ext
 
 from shared.shutdown import StopFlag
 from shared.zenoh_session import config_from_args, open_session
@@ -35,25 +40,34 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     flags = argparse.Namespace(mode="client", connect=[args.connect], listen=[], cfg=None, no_multicast_scouting=True)
     session = open_session(config_from_args(flags), "echo's Zenoh session")
-    handoff: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    handoff: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
     try:
         with StopFlag() as stop:
             pong_cb = session.declare_publisher(PONG + "callback")
-            pong_th = session.declare_publisher(PONG + "thread")
+            pongs = {m: session.declare_publisher(PONG + m) for m in ("thread", "advanced")}
             subs = [
                 session.declare_subscriber(PING + "callback", lambda s: pong_cb.put(s.payload.to_bytes())),
-                session.declare_subscriber(PING + "thread", lambda s: handoff.put(s.payload.to_bytes())),
+                session.declare_subscriber(PING + "thread", lambda s: handoff.put(("thread", s.payload.to_bytes()))),
+                ext.declare_advanced_subscriber(
+                    session,
+                    PING + "advanced",
+                    lambda s: handoff.put(("advanced", s.payload.to_bytes())),
+                    history=ext.HistoryConfig(detect_late_publishers=True),
+                    recovery=ext.RecoveryConfig(heartbeat=True),
+                ),
             ]
             print("ready", flush=True)
             while not stop.is_set():
                 try:
-                    pong_th.put(handoff.get(timeout=0.02))
+                    mode, payload = handoff.get(timeout=0.02)
                 except queue.Empty:
                     continue
+                pongs[mode].put(payload)
             for sub in subs:
-                sub.undeclare()
+                sub.undeclare()  # the advanced subscriber before the session closes
             pong_cb.undeclare()
-            pong_th.undeclare()
+            for pub in pongs.values():
+                pub.undeclare()
     finally:
         session.close()
     return 0

@@ -1,12 +1,12 @@
 """Publishing samples the way the sensor service does, for the latency and throughput drivers.
 
-:func:`declare_sensor_entities` declares, for one plant, exactly what
-:meth:`sensor_service.service.SensorRun.run` declares (``_Channel.declare``: same keys, same QoS: reliable, congestion
-control BLOCK, miss detection with the sporadic heartbeat, publisher detection, a sample cache and
-a status cache of 1, the plant's and the session's liveliness tokens), so the observer cannot tell the driver from a sensor.
-:func:`synthetic_events` makes a long, valid sample stream: outputs of the design's plant at
-irregular times (so every propagation step of the observer is a new one, as with an event
-law), encoded as the sensor encodes them.
+:func:`declare_sensor_entities` declares, for one plant, exactly what the sensor service declares
+(``sensor_service.service._Channel.declare``: same keys, same QoS: reliable, congestion control
+BLOCK, miss detection with the sporadic heartbeat, publisher detection, a sample cache and a status
+cache of 1, the plant's and the session's liveliness tokens), so the observer cannot tell the
+driver from a sensor. :func:`synthetic_events` makes a long, valid sample stream: outputs of the
+design's plant at irregular times (so every propagation step of the observer is a new one, as with
+an event law), encoded as the sensor encodes them.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ __all__ = [
     "declare_sensor_entities",
     "encode_events",
     "new_session_id",
+    "sensor_like_publisher",
     "status_payload",
     "synthetic_events",
 ]
@@ -51,17 +52,25 @@ class SensorEntities:
         self.samples.undeclare()
 
 
-def declare_sensor_entities(session: zenoh.Session, plant_id: str, session_id: int, *, cache: int) -> SensorEntities:
-    """Declare the sample and status publishers and the liveliness tokens of ``plant_id``."""
-    keys = PlantKeys.for_plant(plant_id)
-    common = {
+def _common_qos() -> dict[str, Any]:
+    return {
         "congestion_control": zenoh.CongestionControl.BLOCK,
         "reliability": zenoh.Reliability.RELIABLE,
         "sample_miss_detection": ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_PERIOD),
         "publisher_detection": True,
     }
-    samples = ext.declare_advanced_publisher(session, keys.samples, cache=ext.CacheConfig(max_samples=cache), **common)
-    status = ext.declare_advanced_publisher(session, keys.status, cache=ext.CacheConfig(max_samples=1), **common)
+
+
+def sensor_like_publisher(session: zenoh.Session, key: str, *, cache: int) -> Any:
+    """An AdvancedPublisher on ``key`` with the sensor's sample-publisher settings."""
+    return ext.declare_advanced_publisher(session, key, cache=ext.CacheConfig(max_samples=cache), **_common_qos())
+
+
+def declare_sensor_entities(session: zenoh.Session, plant_id: str, session_id: int, *, cache: int) -> SensorEntities:
+    """Declare the sample and status publishers and the liveliness tokens of ``plant_id``."""
+    keys = PlantKeys.for_plant(plant_id)
+    samples = sensor_like_publisher(session, keys.samples, cache=cache)
+    status = ext.declare_advanced_publisher(session, keys.status, cache=ext.CacheConfig(max_samples=1), **_common_qos())
     liveliness = session.liveliness()
     tokens = [liveliness.declare_token(keys.alive_session(session_id)), liveliness.declare_token(keys.alive)]
     return SensorEntities(samples, status, tokens)

@@ -23,6 +23,8 @@ tells how much of the added latency is computation.
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 import tempfile
 import threading
@@ -40,6 +42,7 @@ from etpo.benchmarks.feed import (
     declare_sensor_entities,
     encode_events,
     new_session_id,
+    sensor_like_publisher,
     status_payload,
     synthetic_events,
 )
@@ -54,6 +57,7 @@ from shared.zenoh_session import config_from_args, open_session
 __all__ = ["compute_cost_us", "run_latency"]
 
 PLANT = "bench-latency"
+PLANT_FAST = "bench-latency-fast"
 _ROUNDS = 10
 _WARMUP = 50
 _TIMEOUT = 2.0
@@ -128,7 +132,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
     endpoint = f"tcp/127.0.0.1:{port}"
     client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
     children: list[Child] = []
-    lat: dict[str, list[float]] = {"callback": [], "thread": [], "etpo": []}
+    lat: dict[str, list[float]] = {}
     try:
         with StopFlag() as stop:
 
@@ -141,12 +145,17 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
 
             progress("starting router, observer and raw echo on loopback")
             child("router", etpo_argv("router", "-l", endpoint, "--no-multicast-scouting"), "listening on")
-            child(
-                "observer",
-                etpo_argv("observer", str(design_path), "--plant-id", PLANT, "--publish-rate", "0",
-                          "--gap-timeout", "30", *client),
-                "following ",
-            )  # fmt: skip
+            for plant, fast in ((PLANT, False), (PLANT_FAST, True)):
+                pre = [sys.executable, "-m", "etpo.benchmarks.prewarm", *(["--fast-observer"] if fast else [])]
+                obs = child(
+                    f"observer-{plant}",
+                    [*pre, "observer", str(design_path), "--plant-id", plant, "--publish-rate", "0",
+                     "--gap-timeout", "30", *client],
+                    "^warm",
+                )  # fmt: skip
+                os.kill(obs.pid, signal.SIGUSR1)
+                if obs.wait_for_line("following ", 60.0, stop) is None:
+                    raise KeyboardInterrupt
             child("echo", [sys.executable, "-m", "etpo.benchmarks.echo", "-e", endpoint], "^ready")
             flags = argparse.Namespace(
                 mode="client", connect=[endpoint], listen=[], cfg=None, no_multicast_scouting=True
@@ -167,18 +176,26 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
     labels = {
         "callback": "raw Zenoh ping-pong, echo in the callback (floor)",
         "thread": "raw Zenoh ping-pong, echo after a thread hand-off",
+        "advanced": "as above, over the sensor's AdvancedPublisher and the observer's AdvancedSubscriber",
         "etpo": "etpo: sample publish -> observer's estimate",
+        "fast": "etpo with the batched fast path (observer_service.fast_path)",
     }
-    paths = [{"path": k, "label": labels[k], **stats[k].to_dict()} for k in ("callback", "thread", "etpo")]
-    floor, handoff, etpo = stats["callback"], stats["thread"], stats["etpo"]
+    order = ("callback", "thread", "advanced", "etpo", "fast")
+    paths = [{"path": k, "label": labels[k], **stats[k].to_dict()} for k in order]
+    floor, handoff, adv = stats["callback"], stats["thread"], stats["advanced"]
+    etpo, fast = stats["etpo"], stats["fast"]
     added = {q: getattr(etpo, q) - getattr(floor, q) for q in ("p50", "p90", "p99")}
+    added_fast = {q: getattr(fast, q) - getattr(floor, q) for q in ("p50", "p90", "p99")}
     lines = [
         f"etpo adds {added['p50']:.0f} us at p50 ({added['p90']:.0f} at p90, {added['p99']:.0f} at p99) to the raw "
         f"round trip; ratio etpo / floor at p50 = {etpo.p50 / floor.p50:.2f} (target: under 100 us added at p50: "
         f"{'met' if added['p50'] < 100 else 'NOT met'}).",
-        f"Of that, the thread hand-off alone costs {handoff.p50 - floor.p50:.0f} us at p50, and the observer's "
-        f"per-sample compute (decode, validate, propagate, encode; measured in one process) {compute.p50:.0f} us "
-        f"at p50 ({compute.p90:.0f} at p90).",
+        f"Of that, at p50: the thread hand-off {handoff.p50 - floor.p50:.0f} us, the advanced publisher and "
+        f"subscriber {adv.p50 - handoff.p50:.0f} us more, the observer itself {etpo.p50 - adv.p50:.0f} us, of which "
+        f"its per-sample compute (decode, validate, propagate, encode; measured alone in one process) is "
+        f"{compute.p50:.0f} us ({compute.p90:.0f} at p90).",
+        f"With the batched fast path the observer adds {added_fast['p50']:.0f} us at p50 ({added_fast['p90']:.0f} at "
+        f"p90, {added_fast['p99']:.0f} at p99): target {'met' if added_fast['p50'] < 100 else 'NOT met'}.",
     ]
     out: dict[str, Any] = {
         "design_id": design.design_id,
@@ -186,10 +203,12 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "samples": samples,
         "paths": paths,
         "added_us": added,
+        "added_fast_us": added_fast,
         "ratio_p50": etpo.p50 / floor.p50,
         "observer_compute_us": compute.to_dict(),
         "target_added_p50_us": 100.0,
         "target_met": added["p50"] < 100,
+        "target_met_fast": added_fast["p50"] < 100,
         "overhead_lines": lines,
     }
     return out
@@ -204,25 +223,38 @@ def _measure(
     progress: Progress,
     stop: StopFlag,
 ) -> dict[str, list[float]]:
-    ents = declare_sensor_entities(session, PLANT, session_id, cache=len(payloads))
-    waiters = {"callback": _Waiter(_ping_id), "thread": _Waiter(_ping_id), "etpo": _Waiter(_estimate_seq)}
+    ents = {
+        "etpo": declare_sensor_entities(session, PLANT, session_id, cache=len(payloads)),
+        "fast": declare_sensor_entities(session, PLANT_FAST, session_id, cache=len(payloads)),
+    }
+    waiters = {
+        "callback": _Waiter(_ping_id),
+        "thread": _Waiter(_ping_id),
+        "advanced": _Waiter(_ping_id),
+        "etpo": _Waiter(_estimate_seq),
+        "fast": _Waiter(_estimate_seq),
+    }
     pubs = {m: session.declare_publisher(PING + m) for m in ("callback", "thread")}
-    subs = [session.declare_subscriber(PONG + m, waiters[m]) for m in ("callback", "thread")]
+    pubs["advanced"] = sensor_like_publisher(session, PING + "advanced", cache=len(payloads))
+    subs = [session.declare_subscriber(PONG + m, waiters[m]) for m in ("callback", "thread", "advanced")]
     subs.append(session.declare_subscriber(f"etpo/{PLANT}/estimate", waiters["etpo"]))
+    subs.append(session.declare_subscriber(f"etpo/{PLANT_FAST}/estimate", waiters["fast"]))
     size = len(payloads[0])
     lat: dict[str, list[float]] = {k: [] for k in waiters}
-    next_seq = 0
+    next_seq = {"etpo": 0, "fast": 0}
     counter = 0
     try:
         time.sleep(1.0)  # declarations reach the router and the observer's history query completes
-        ents.status.put(status_payload(design, session_id, SensorState.START, -1, 0.0, 1e9))
+        for e in ents.values():
+            e.status.put(status_payload(design, session_id, SensorState.START, -1, 0.0, 1e9))
 
         def once(path: str) -> float:
             nonlocal next_seq, counter
             w = waiters[path]
-            if path == "etpo":
-                ident, data, pub = next_seq, payloads[next_seq], ents.samples
-                next_seq += 1
+            if path in ents:
+                ident = next_seq[path]
+                data, pub = payloads[ident], ents[path].samples
+                next_seq[path] += 1
             else:
                 counter += 1
                 ident, data, pub = counter, counter.to_bytes(8, "little") + bytes(size - 8), pubs[path]
@@ -252,5 +284,6 @@ def _measure(
             s.undeclare()
         for p in pubs.values():
             p.undeclare()
-        ents.undeclare()
+        for e in ents.values():
+            e.undeclare()
     return lat
