@@ -46,7 +46,7 @@ sys.path.insert(0, str(ROOT))
 from design_tool.design import design_gain, make_design  # noqa: E402
 from etpo.benchmarks.machine import command_line, machine_info  # noqa: E402
 from etpo.processes import Child, etpo_argv, free_port  # noqa: E402
-from sensor_service.cli import fleet_ids, fleet_x0  # noqa: E402
+from sensor_service.fleet import fleet_ids, fleet_x0  # noqa: E402
 from shared.design_file import Design, EventLawConfig, load_design, save_design  # noqa: E402
 from shared.observer import BracketObserver  # noqa: E402
 from shared.plant_file import InputSchedule, load_plant_file  # noqa: E402
@@ -103,10 +103,11 @@ class _Sampler:
         row: dict[str, Any] = {"t": round(elapsed, 2)}
         for name, p in self._procs.items():
             try:
-                cpu = p.cpu_times()
-                row[name] = (p.memory_info().rss / 2**20, cpu.user + cpu.system)
+                cpu, rss = p.cpu_times(), p.memory_info().rss
             except psutil.Error:
-                row[name] = None
+                rss = 0
+            # An exited child (a zombie until it is reaped) reports 0: no sample.
+            row[name] = (rss / 2**20, cpu.user + cpu.system) if rss else None
         self.rows.append(row)
 
     def memory(self, warmup_until: float) -> dict[str, dict[str, float]]:

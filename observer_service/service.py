@@ -320,6 +320,7 @@ class ObserverService:
             self.publish_rate,
         )
         next_save = time.monotonic() + self.checkpoint_every
+        next_tick = 0.0
         try:
             while not self.stop.is_set():
                 try:
@@ -337,10 +338,14 @@ class ObserverService:
                 if item is not None:
                     self._handle_safely(item)
                 now = time.time()
-                for state in self.plants.values():
-                    self._publish(state, state.tick(now))
-                    if state.progress_query_due(now):
-                        self._ask_progress(state, now)
+                # Timers at most every _TICK, however fast messages arrive: ticking every plant
+                # after every message would cost (messages/s x plants) calls.
+                if time.monotonic() >= next_tick:
+                    next_tick = time.monotonic() + _TICK
+                    for state in self.plants.values():
+                        self._publish(state, state.tick(now))
+                        if state.progress_query_due(now):
+                            self._ask_progress(state, now)
                 if self._changed and time.monotonic() >= next_save:
                     self._save()
                     next_save = time.monotonic() + self.checkpoint_every

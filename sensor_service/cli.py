@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-import numpy as np
-
+from sensor_service.fleet import fleet_specs
 from sensor_service.service import PlantSpec, SensorRun, fleet_summary
 from shared.design_file import load_design
 from shared.errors import InputError
@@ -24,26 +23,12 @@ from shared.service_cli import (
 from shared.telemetry import telemetry_from_args
 from shared.zenoh_session import config_from_args, service_session
 
-__all__ = ["DESCRIPTION", "add_arguments", "fleet_ids", "fleet_x0", "run"]
+__all__ = ["DESCRIPTION", "add_arguments", "run"]
 
 DESCRIPTION = (
     "Run the plant of DESIGN.toml and its event law, and publish each transmission over Zenoh "
     "(reliable, cached for late observers) on etpo/<plant-id>/y."
 )
-
-
-def fleet_ids(base: str, n: int) -> list[str]:
-    """The plant ids of ``--plants N``: ``BASE-0`` ... ``BASE-<N-1>`` (one key chunk each)."""
-    return [validate_plant_id(f"{base}-{k}") for k in range(n)]
-
-
-def fleet_x0(x0: np.ndarray, k: int, n: int, spread: float) -> np.ndarray:
-    """Initial state of plant ``k`` of ``n``: ``x0 (1 - spread k / (n - 1))``.
-
-    Scaling down keeps ``0 <= x0_k <= x0``, so a certified scenario (``xlow0 = 0``,
-    ``x0 <= xhat0``) stays certified for every plant, and the plants differ from each other.
-    """
-    return np.asarray(x0, dtype=float) * (1.0 - spread * k / max(n - 1, 1))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -125,12 +110,7 @@ def run(args: argparse.Namespace) -> int:
         "plant": args.plant,
     }
     if fleet:
-        x0 = design.scenario.x0
-        ids = fleet_ids(plant_id, args.plants)
-        plants = [
-            PlantSpec(pid, SampleSource(design, x0=fleet_x0(x0, k, len(ids), spread), **options))
-            for k, pid in enumerate(ids)
-        ]
+        plants = fleet_specs(design, plant_id, args.plants, spread, **options)
     else:
         plants = [PlantSpec(plant_id, SampleSource(design, **options))]
     run_id = resolve_run_id(args.run_id)

@@ -11,9 +11,10 @@ Steady state only: the generator first creates every plant (START and first samp
 observer builds each plant's state then), and the measurement starts when it is released.
 Throughput is ``samples / (t_last - t_start)``: ``t_start`` is when the generator began the steady
 stream, ``t_last`` the router's timestamp (HLC, wall clock) on the last estimate of the steady
-stream; every sample must have produced its estimate. The observer's CPU (user + system, from
-``/proc``) over the same window gives the CPU per sample; memory is its resident set before the
-stream and at its peak (``VmHWM``, which includes any backlog queued in the observer).
+stream; every sample must have produced its estimate. The observer's CPU (user + system: from
+``/proc`` when the stream starts, from ``wait4`` when it exits after the last END) gives the CPU
+per sample; memory is its resident set before the stream and its peak (``ru_maxrss``, which
+includes any backlog queued in the observer).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import msgpack
 import zenoh
 
 from etpo.benchmarks.cases import make_case
-from etpo.benchmarks.stats import process_usage
+from etpo.benchmarks.stats import ProcessUsage, process_usage
 from etpo.processes import Child, ChildError, etpo_argv, free_port
 from shared.design_file import save_design
 from shared.shutdown import StopFlag
@@ -59,6 +60,20 @@ def _wait(cond: Callable[[], bool], timeout: float, stop: StopFlag, what: str) -
             raise KeyboardInterrupt
         if time.monotonic() > deadline:
             raise ChildError(f"{what} within {timeout:g} s")
+
+
+def _wait_exit(child: Child, stop: StopFlag, what: str, timeout: float = 600.0) -> ProcessUsage:
+    """Reap ``child`` with ``wait4``: its exact CPU time and peak resident set at exit."""
+    deadline = time.monotonic() + timeout
+    while True:
+        pid, status, ru = os.wait4(child.pid, os.WNOHANG)
+        if pid:
+            child.proc.returncode = os.waitstatus_to_exitcode(status)
+            return ProcessUsage(ru.ru_utime + ru.ru_stime, 0, ru.ru_maxrss * 1024)
+        if stop.wait(0.05):
+            raise KeyboardInterrupt
+        if time.monotonic() > deadline:
+            raise ChildError(what)
 
 
 def _one(
@@ -113,17 +128,7 @@ def _one(
         if m is None:
             raise KeyboardInterrupt
         report = json.loads(m.group(0))
-        last_usage = before
-        deadline = time.monotonic() + 600.0
-        while observer.proc.poll() is None:
-            try:
-                last_usage = process_usage(observer.pid)
-            except OSError:
-                break
-            if stop.wait(0.1):
-                raise KeyboardInterrupt
-            if time.monotonic() > deadline:
-                raise ChildError(f"the {variant} observer did not finish {plants} plants within 600 s")
+        usage = _wait_exit(observer, stop, f"the {variant} observer did not finish {plants} plants within 600 s")
         if observer.proc.returncode != 0:
             raise ChildError(f"the {variant} observer failed ({observer.proc.returncode}): {observer.tail()}")
         t_last, steady, ended = _read_estimates(sub)
@@ -137,7 +142,7 @@ def _one(
     accepted = sum(p["received"].get("accepted", 0) for p in summary["plants"].values())
     window = t_last - report["t_start"]
     n = report["samples"]
-    cpu = last_usage.cpu_seconds - before.cpu_seconds
+    cpu = usage.cpu_seconds - before.cpu_seconds
     return {
         "observer": variant,
         "plants": plants,
@@ -152,7 +157,7 @@ def _one(
         "cpu_us_per_sample": 1e6 * cpu / n,
         "cpu_share": cpu / window if window > 0 else math.nan,
         "rss_before_bytes": before.rss_bytes,
-        "peak_rss_bytes": last_usage.peak_rss_bytes,
+        "peak_rss_bytes": usage.peak_rss_bytes,
         # The observer finished within 5 % of the time the generator took to send: it kept up.
         "generator_limited": window < 1.05 * (report["t_sent"] - report["t_start"]),
         "fast_path": summary.get("fast_path"),
