@@ -20,7 +20,7 @@ from shared.service_cli import (
     write_summary,
 )
 from shared.telemetry import telemetry_from_args
-from shared.zenoh_session import config_from_args, service_session
+from shared.zenoh_session import ShutdownGuard, config_from_args, service_session
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
 
@@ -118,6 +118,12 @@ def run(args: argparse.Namespace) -> int:
     conf = config_from_args(args)
     if keys.is_pattern and args.rerun and args.rerun[0] != "off":
         raise InputError("--rerun shows one plant: use it with --plant-id, not --plants")
+    guard = ShutdownGuard("etpo observer")
+
+    def finish(summary: dict) -> None:
+        write_summary(summary_path, {**summary, "run_id": run_id})
+        guard.arm()
+
     with (
         telemetry_from_args(args, role="observer", run_id=run_id, design=design) as telemetry,
         service_session(conf, "observer's Zenoh session") as (session, stop),
@@ -134,8 +140,10 @@ def run(args: argparse.Namespace) -> int:
             max_plants=args.max_plants,
             checkpoint=checkpoint,
             checkpoint_every=every,
+            on_finish=finish,
         )
         summary = service.run()
+    guard.disarm()
     summary["run_id"] = run_id
     write_summary(summary_path, summary)
     print(format_report(summary), flush=True)

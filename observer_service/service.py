@@ -32,6 +32,7 @@ import logging
 import queue
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -93,6 +94,8 @@ class ObserverService:
         Checkpoint file: restored at start if it exists, written every ``checkpoint_every``
         wall seconds while something changed, and at the end.
     checkpoint_every : float
+    on_finish : callable, optional
+        Called with the summary when the main loop ends, before anything is undeclared.
     """
 
     def __init__(
@@ -109,6 +112,7 @@ class ObserverService:
         max_plants: int = DEFAULT_MAX_PLANTS,
         checkpoint: Path | None = None,
         checkpoint_every: float = 1.0,
+        on_finish: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         self.session = session
         self.design = design
@@ -121,6 +125,7 @@ class ObserverService:
         self.max_plants = int(max_plants)
         self.checkpoint = checkpoint
         self.checkpoint_every = float(checkpoint_every)
+        self.on_finish = on_finish
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
         self.internal_errors = 0
@@ -352,6 +357,9 @@ class ObserverService:
                 if self.until_end and self._done(now):
                     break
             self._save()
+            if self.on_finish is not None:
+                # Before undeclaring: the summary is safe even if the shutdown then gets stuck.
+                self.on_finish(self.summary())
         finally:
             # Advanced subscribers before the session (closing with them declared can hang).
             misses.undeclare()

@@ -92,6 +92,8 @@ REALTIME_LAG = 0.1
 _UNCERTIFIED_REASONS = frozenset({TRIGGER_PERIODIC, TRIGGER_DEADBAND, TRIGGER_LATE})
 #: Listed in ``not_guaranteed_because`` when the sensor's status says its settings are not certified.
 _NOT_CERTIFIED = "sensor not certified"
+#: Listed in ``not_guaranteed_because`` when the propagated bracket stopped being finite.
+_NONFINITE = "non-finite estimate"
 #: Session switches kept in :attr:`PlantState.switches` (the count covers all of them).
 SWITCH_LOG_SIZE = 16
 #: Replaced session ids remembered (their late messages are refused) and liveliness reports
@@ -503,7 +505,13 @@ class PlantState:
             s.applied_seq = ev.seq
             if ev.reason in _UNCERTIFIED_REASONS and ev.reason_name not in s.uncertified:
                 s.uncertified.append(ev.reason_name)
-            out.append(self._message(s, s.observer.estimate()))
+            est = s.observer.estimate()
+            # Checked after every step: a bound that overflowed is no bound.
+            if _NONFINITE not in s.uncertified and not (
+                np.all(np.isfinite(est.upper)) and np.all(np.isfinite(est.lower))
+            ):
+                s.uncertified.append(_NONFINITE)
+            out.append(self._message(s, est))
         return out
 
     def _finish(self, s: _Session, out: list[EstimateMessage]) -> list[EstimateMessage]:

@@ -30,7 +30,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import re
+import sys
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -45,6 +48,7 @@ __all__ = [
     "DEFAULT_PEER_LISTEN",
     "DEFAULT_ROUTER_LISTEN",
     "MODES",
+    "ShutdownGuard",
     "add_zenoh_arguments",
     "config_from_args",
     "open_session",
@@ -206,3 +210,36 @@ def service_session(conf: zenoh.Config, what: str) -> Iterator[tuple[zenoh.Sessi
             yield session, stop
     finally:
         session.close()
+
+
+class ShutdownGuard:
+    """Ends the process if a clean shutdown gets stuck: undeclaring Zenoh entities and closing a
+    session can block (rarely, inside Zenoh), and a service must never hang on exit.
+
+    :meth:`arm` when the service starts shutting down (after its summary is written);
+    :meth:`disarm` once the session is closed. If ``grace`` seconds pass in between, one line
+    goes to stderr and the process exits with ``code``.
+    """
+
+    def __init__(self, what: str, grace: float = 5.0, code: int = 1) -> None:
+        self.what, self.grace, self.code = what, grace, code
+        self._timer: threading.Timer | None = None
+
+    def arm(self) -> None:
+        if self._timer is None:
+            self._timer = threading.Timer(self.grace, self._expire)
+            self._timer.daemon = True
+            self._timer.start()
+
+    def disarm(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+
+    def _expire(self) -> None:
+        print(
+            f"{self.what}: closing the Zenoh session is stuck after {self.grace:g} s; exiting without it",
+            file=sys.stderr,
+            flush=True,
+        )
+        os._exit(self.code)

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 import zenoh
 from fault_lab import GUARANTEED, Lab, Offline, offline, prewarmed, release, status_changes
+from service_procs import free_port
 from sim_helpers import example1
 
 from shared.design_file import Design, save_design
@@ -234,7 +235,7 @@ def test_observer_sigkill_then_restart_ends_as_the_uninterrupted_one(lab: Lab, d
         f"\nobserver SIGKILL after 30 samples, restarted 0.5 s later: with checkpoint replayed "
         f"{ck_run['replayed']}, applied the rest, "
         f"final diff to the uninterrupted observer {_final_diff(ck_run, ref):.1e}; without: lost {lossy['lost']} "
-        f"of {n} (cache 25), status {lossy['status']}"
+        f"of {n} (cache 25), status {lossy['status']}, final diff {_final_diff(lossy, ref):.1e}"
     )
 
 
@@ -283,7 +284,8 @@ def test_router_sigkill_and_restart_on_the_same_port_both_services_reconnect(lab
     print(
         f"\nrouter SIGKILL 1.5 s: sensors marked gone {gone - killed:.3f} s after, back {returned - up:.3f} s after "
         f"the restart, estimates guaranteed again {back - up:.3f} s after it ({len(superseded)} superseded); "
-        f"default cache lost 0 of {ok['received']['accepted']}; cache 2 lost {lossy['lost']} of {n_small}"
+        f"default cache lost 0 of {ok['received']['accepted']}; cache 2 lost {lossy['lost']} of {n_small}, "
+        f"final diff {_final_diff(lossy, ref):.1e}, status {lossy['status']}"
     )
 
 
@@ -298,7 +300,7 @@ def test_a_flaky_link_loses_nothing_the_cache_holds_and_flags_every_unproven_est
     recovered; with a cache of 2 the losses are detected and counted exactly. While the link is
     down or samples are missing, no estimate is published as guaranteed."""
     d = _design_path(lab)
-    proxy_port = lab.port + 1 if lab.port < 65000 else lab.port - 1
+    proxy_port = free_port()
     proxy = lab.spawn(
         [sys.executable, str(TESTS / "flaky_proxy.py"), "--listen", f"127.0.0.1:{proxy_port}",
          "--target", f"127.0.0.1:{lab.port}", "--every", "1.2:2.0", "--down", "0.4", "--seed", "3"],
@@ -346,7 +348,8 @@ def test_a_flaky_link_loses_nothing_the_cache_holds_and_flags_every_unproven_est
         f"\nflaky link: {len(cuts)} cuts of 0.4 s; default cache lost 0 of {ok['received']['accepted']} "
         f"(vanished {ok['sensor_vanished']}x, {unproven:.2f} s flagged, back to guaranteed {min(delays):.2f}-"
         f"{max(delays):.2f} s after each repair, {checked} guaranteed estimates checked); cache 2 lost "
-        f"{lossy['lost']} of {n_small}, zenoh reported {lossy['zenoh_missed']}"
+        f"{lossy['lost']} of {n_small}, zenoh reported {lossy['zenoh_missed']}, "
+        f"final diff {_final_diff(lossy, ref):.1e}"
     )
 
 

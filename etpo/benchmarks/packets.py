@@ -227,8 +227,12 @@ class _CaseObservers:
         for child in self.children.values():
             lab.ready(child, r"following ")
 
-    def finish(self, results: list[RunResult]) -> None:
-        """Stop both observers and copy what they saw of each run into ``results``."""
+    def finish(self, results: list[RunResult], progress: Progress) -> None:
+        """Stop both observers and copy what they saw of each run into ``results``.
+
+        An observer that does not stop within :data:`_STOP` seconds is killed; its runs then take
+        the samples received from the estimates it published (one per applied sample, numbered).
+        """
         for child in self.children.values():
             child.proc.send_signal(signal.SIGTERM)
         for rule, tag in _RULE_TAGS:
@@ -238,17 +242,24 @@ class _CaseObservers:
             except subprocess.TimeoutExpired:
                 child.stop()  # a second SIGTERM ends a stuck shutdown (shared.shutdown)
             path = self.work / f"observer-{tag}.json"
+            mine = [r for r in results if r.rule == rule]
             if not path.is_file():
-                raise ChildError(f"{child.name} wrote no summary (exit code {child.proc.returncode}): {child.tail()}")
+                progress(f"  warning: {child.name} did not stop cleanly within {_STOP:g} s (exit code "
+                         f"{child.proc.returncode}); its counts come from its estimates")  # fmt: skip
+                for r in mine:
+                    r.samples_received, r.observer_status = _FROM_ESTIMATES, "observer killed at stop"
+                continue
             summary = json.loads(path.read_text())
-            for r in results:
+            for r in mine:
                 plant = summary["plants"].get(r.plant_id)
-                if r.rule == rule and plant is not None:
+                if plant is not None:
                     r.samples_received = int(plant["received"].get("accepted", 0))
                     r.lost = int(plant["lost"])
                     r.observer_status = str(plant["status"])
 
 
+#: ``samples_received`` placeholder: count the applied samples in the recorded estimates instead.
+_FROM_ESTIMATES = -1
 _RULE_TAGS = (("positive", "d"), ("paper", "p"))
 
 
@@ -359,7 +370,7 @@ def _run_all(lab: _Lab, plans: list[CasePlan], settings: PacketSettings) -> tupl
             results[k].append(cur.result)
         last_of_case = i + 1 == len(order) or order[i + 1][0] != k
         if last_of_case:
-            observers.pop(k).finish(results[k])
+            observers.pop(k).finish(results[k], lab.progress)
     return results, idle
 
 
@@ -377,6 +388,9 @@ def _evaluate(plan: CasePlan, results: list[RunResult], recording: dict[str, lis
             except WireError:
                 continue
         res.estimates = len(messages)
+        if res.samples_received == _FROM_ESTIMATES:
+            res.samples_received = len({m.seq for m in messages if m.seq >= 0})
+            res.lost = res.samples_sent - res.samples_received
         if messages:
             res.accuracy = stream_accuracy(design, messages)
         kw = {"policy": run.policy, "period": run.period, "deadband": run.deadband}
