@@ -67,7 +67,8 @@ MAX_BATCH = 4096
 _SEQ_MAX = 2**63 - 1
 #: Trigger reasons are the codes 0 .. _MAX_REASON (checked below), so validity is one comparison.
 _MAX_REASON = max(REASON_NAMES)
-assert sorted(REASON_NAMES) == list(range(_MAX_REASON + 1))
+if sorted(REASON_NAMES) != list(range(_MAX_REASON + 1)):
+    raise RuntimeError("trigger reason codes are no longer 0..N: SampleBatchDecoder's check must change")
 #: Below this many samples a batch goes through the service's own path: the vectorised one has a
 #: fixed cost of about 0.5 ms (measured), the service about 0.19 ms per sample.
 SMALL_BATCH = 4
@@ -120,7 +121,8 @@ class SampleBatchDecoder:
             fields += [("y", [("marker", "u1"), ("value", ">f8")], (self.r,)), ("reason", "u1"), ("output", "u1")]
             dt = np.dtype(fields)
             self._dtypes[dt.itemsize] = (extra, dt)
-            assert dt.itemsize == base + 1 + extra, (dt.itemsize, base, extra)
+            if dt.itemsize != base + 1 + extra:  # the layout of shared.wire.encode_sample
+                raise RuntimeError(f"sample layout of {dt.itemsize} bytes, expected {base + 1 + extra}")
 
     def decode(self, payloads: Sequence[bytes]) -> DecodedBatch:
         m, r = len(payloads), self.r

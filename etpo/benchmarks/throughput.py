@@ -13,7 +13,7 @@ Throughput is ``samples / (t_last - t_start)``: ``t_start`` is when the generato
 stream, ``t_last`` the router's timestamp (HLC, wall clock) on the last estimate of the steady
 stream; every sample must have produced its estimate. The observer's CPU (user + system: from
 ``/proc`` when the stream starts, from ``wait4`` when it exits after the last END) gives the CPU
-per sample; memory is its resident set before the stream and its peak (``ru_maxrss``, which
+per sample; memory is its resident set before the stream and its peak (``VmHWM``, which
 includes any backlog queued in the observer).
 """
 
@@ -63,13 +63,22 @@ def _wait(cond: Callable[[], bool], timeout: float, stop: StopFlag, what: str) -
 
 
 def _wait_exit(child: Child, stop: StopFlag, what: str, timeout: float = 600.0) -> ProcessUsage:
-    """Reap ``child`` with ``wait4``: its exact CPU time and peak resident set at exit."""
+    """Reap ``child`` with ``wait4``: its exact CPU time at exit, and its peak resident set.
+
+    The peak is ``VmHWM`` polled from ``/proc`` while it runs: ``ru_maxrss`` would include the
+    resident set this (forking) process had when it started the child.
+    """
     deadline = time.monotonic() + timeout
+    peak = 0
     while True:
+        try:
+            peak = max(peak, process_usage(child.pid).peak_rss_bytes)
+        except OSError:
+            pass
         pid, status, ru = os.wait4(child.pid, os.WNOHANG)
         if pid:
             child.proc.returncode = os.waitstatus_to_exitcode(status)
-            return ProcessUsage(ru.ru_utime + ru.ru_stime, 0, ru.ru_maxrss * 1024)
+            return ProcessUsage(ru.ru_utime + ru.ru_stime, 0, peak)
         if stop.wait(0.05):
             raise KeyboardInterrupt
         if time.monotonic() > deadline:
