@@ -11,6 +11,8 @@ that arrive together are handled together:
    per length and validates every field with array comparisons. It accepts a payload only if
    :func:`~shared.wire.decode_sample` accepts it with the same values; anything else (another
    encoding, a malformed message) goes to the service's own path, which decides and counts it.
+   Its checks mirror ``decode_sample``'s: a rule added there must be added here
+   (``tests/test_fast_path.py`` fuzzes both and fails otherwise).
 2. A sample is *hot* when it is the next sequence number of the plant's current session, in
    time order, with no gap, no grid point due before it, no status change it could cause (see
    :meth:`BatchedObserverService._hot_run`), and the known input is constant. Hot samples of every
@@ -51,7 +53,7 @@ from shared.event_law import REASON_NAMES, drive_values
 from shared.keys import PlantKeys, plant_id_from_key
 from shared.propagation import AffineFlow
 from shared.telemetry import NullTelemetry
-from shared.wire import PROTOCOL_VERSION, design_id_bytes
+from shared.wire import MAX_MAGNITUDE, PROTOCOL_VERSION, design_id_bytes
 
 __all__ = [
     "BatchedObserverService",
@@ -155,6 +157,7 @@ class SampleBatchDecoder:
             t = a["t"].astype(float)
             y = a["y"]["value"].astype(float)
             ok &= np.isfinite(t) & (t >= 0) & np.all(np.isfinite(y) & (y >= 0), axis=1)
+            ok &= (t <= MAX_MAGNITUDE) & np.all(y <= MAX_MAGNITUDE, axis=1)
             reason = a["reason"].astype(np.int64)
             ok &= reason <= _MAX_REASON
             output = a["output"].astype(np.int64)

@@ -67,6 +67,11 @@ HEARTBEAT_PERIOD = 0.5
 #: the lookahead to fill (so the first events are not late at high speeds).
 _LOOKAHEAD = 256
 _PRIME_SECONDS = 1.0
+#: With several plants: events computed ahead per plant, and priming time per plant [s]. Plants
+#: of one design often fire together (a common input step): the lookahead must hold such a
+#: burst, or the events after the first 256 are computed late, while they are due.
+_LOOKAHEAD_PER_PLANT = 4
+_PRIME_PER_PLANT = 0.005
 #: Wall seconds between the last status message and undeclaring everything.
 _DRAIN_SECONDS = 0.2
 #: Finest step of the truth trace sent to telemetry [s]; coarser for very long horizons.
@@ -442,12 +447,16 @@ class SensorRun:
         started = time.monotonic()
         declared: list[_Channel] = []
         sources = [c.source for c in self.channels]
-        events = Lookahead(merged_events(sources) if len(sources) > 1 else ((0, ev) for ev in sources[0]))
+        n = len(sources)
+        events = Lookahead(
+            merged_events(sources) if n > 1 else ((0, ev) for ev in sources[0]),
+            depth=max(_LOOKAHEAD, _LOOKAHEAD_PER_PLANT * n),
+        )
         try:
             for c in self.channels:
                 c.declare(self.session, self.cache)
                 declared.append(c)
-            events.prime(_PRIME_SECONDS)
+            events.prime(max(_PRIME_SECONDS, _PRIME_PER_PLANT * n))
             self._wall0, self._mono0 = time.time(), time.monotonic()
             for c in self.channels:
                 c.wall0 = self._wall0

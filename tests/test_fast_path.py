@@ -229,9 +229,12 @@ def test_decoder_accepts_only_what_decode_sample_accepts_with_the_same_values() 
                 res.output[j],
             )
             assert np.array_equal(ws.event.y, res.y[j])
-    with pytest.raises(WireError):
-        decode_sample(b"\x93\x01\x02", design_id=design.design_id, n_outputs=1)
-    assert not dec.decode([b"\x93\x01\x02"]).ok[0]
+    # Well-formed but refused by decode_sample's rules (garbage, a huge output): refused here too.
+    huge = encode_sample(design.design_id, SESSION, Event(3, 1.0, np.array([1e200]), TRIGGER_PERIODIC))
+    for bad in (b"\x93\x01\x02", huge):
+        with pytest.raises(WireError):
+            decode_sample(bad, design_id=design.design_id, n_outputs=1)
+        assert not dec.decode([bad]).ok[0]
 
 
 def test_estimate_encoder_is_byte_identical_to_encode_estimate() -> None:

@@ -20,6 +20,7 @@ includes any backlog queued in the observer).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -71,10 +72,8 @@ def _wait_exit(child: Child, stop: StopFlag, what: str, timeout: float = 600.0) 
     deadline = time.monotonic() + timeout
     peak = 0
     while True:
-        try:
+        with contextlib.suppress(OSError):  # gone between the poll and the read: wait4 reaps it next
             peak = max(peak, process_usage(child.pid).peak_rss_bytes)
-        except OSError:
-            pass
         pid, status, ru = os.wait4(child.pid, os.WNOHANG)
         if pid:
             child.proc.returncode = os.waitstatus_to_exitcode(status)
