@@ -503,6 +503,9 @@ class SensorRun:
             c.put_status(state, s.last_t)
             s.final_state = [float(v) for v in c.source.state_at(s.last_t)]
         self._send_truth_until(self.summary.last_t)
+        # Held series (band, packet counters) are step plots that end at their last point: extend
+        # them to where the run stopped, or the dashboard shows them ending at the last event.
+        self.telemetry.finish(self.summary.last_t, periodic_count(self.horizon, self.period, self.summary.last_t))
 
     def _publish_events(self, events: Lookahead) -> bool:
         """Publish every event when due; ``False`` if stopped before the last one."""
