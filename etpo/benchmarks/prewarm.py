@@ -35,9 +35,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     importlib.import_module(COMMANDS[args[0]][0])
     if fast:
-        from observer_service.fast_path import BatchedObserverService
-
         import observer_service.cli as observer_cli
+        from observer_service.fast_path import BatchedObserverService
 
         observer_cli.ObserverService = BatchedObserverService  # type: ignore[misc]
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGUSR1})
