@@ -129,6 +129,7 @@ class SensorSummary:
     final_state: list[float] = field(default_factory=list)
     ended: str = "running"
     max_lag_s: float = 0.0
+    max_lag_at_t: float = 0.0
     wall_seconds: float = 0.0
     not_certified_because: list[str] = field(default_factory=list)
 
@@ -385,6 +386,7 @@ class SensorRun:
         self._mono0 = 0.0
         self._last_t = 0.0
         self._max_lag = 0.0
+        self._max_lag_t = 0.0
         self._truth: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._truth_sent = 0
         self._unsent_t = math.inf  # time of the event that was waiting when the run was stopped
@@ -424,7 +426,8 @@ class SensorRun:
             delay = self._mono0 + t / self.speed - time.monotonic()
             if delay > 0 and self.stop.wait(delay):
                 return False
-            self._max_lag = max(self._max_lag, -delay)
+            if -delay > self._max_lag:
+                self._max_lag, self._max_lag_t = -delay, t
         return not self.stop.is_set()
 
     # -- telemetry (one plant) --------------------------------------------------------------
@@ -493,6 +496,7 @@ class SensorRun:
             for c in self.channels:
                 c.summary.wall_seconds = wall
                 c.summary.max_lag_s = self._max_lag
+                c.summary.max_lag_at_t = self._max_lag_t
                 c.summary.by_reason = dict(c.reasons)
         return self.summary
 

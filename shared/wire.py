@@ -78,7 +78,7 @@ DESIGN = "design"  #: design id differs from the receiver's design
 LENGTH = "length"  #: a vector has the wrong number of entries for the design
 NONFINITE = "nonfinite"  #: a time or vector entry is NaN or infinite
 NEGATIVE = "negative"  #: a time or vector entry is negative (outputs of a positive system are >= 0)
-RANGE = "range"  #: a sample's time or output is above MAX_MAGNITUDE (the observer's arithmetic would overflow)
+RANGE = "range"  #: an output is above MAX_MAGNITUDE (the observer's arithmetic would overflow)
 TRIGGER = "trigger"  #: unknown trigger reason, or output index outside the design's outputs
 
 WIRE_REASONS: tuple[str, ...] = (
@@ -93,8 +93,9 @@ WIRE_REASONS: tuple[str, ...] = (
     RANGE,
     TRIGGER,
 )
-#: Largest time or output a sample may carry: far beyond any physical plant, and small enough
-#: that ``beta y L`` and the observer's propagation stay finite in float64.
+#: Largest output a sample may carry: far beyond any physical plant, and small enough that
+#: ``beta y L`` and the observer's propagation stay finite in float64. (Times need no bound:
+#: the session's horizon bounds them, and a stable flow over a huge time only decays.)
 MAX_MAGNITUDE = 1e100
 
 _SESSION_MAX = 2**32 - 1
@@ -351,8 +352,8 @@ def decode_sample(data: bytes | bytearray | memoryview, *, design_id: str, n_out
     output = _int_field(f[7], "output", -(2**31), 2**31)
     _finite_nonneg([t], "t")
     _finite_nonneg(y, "y")
-    if t > MAX_MAGNITUDE or any(v > MAX_MAGNITUDE for v in y):
-        raise WireError(RANGE, f"t or y above {MAX_MAGNITUDE:g}")
+    if any(v > MAX_MAGNITUDE for v in y):
+        raise WireError(RANGE, f"y above {MAX_MAGNITUDE:g}")
     if reason not in REASON_NAMES:
         raise WireError(TRIGGER, f"unknown trigger reason {reason}")
     if not -1 <= output < n_outputs:

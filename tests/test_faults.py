@@ -131,9 +131,11 @@ def test_sensor_sigkill_then_restart_is_stale_within_2s_and_resyncs_without_mixi
     # Switch: explicit, logged, the dead session was stale (not live) when it was replaced.
     (a, b) = plant["switches"]
     assert (a["why"], a["new"]) == ("first contact", s1_id)
-    replaced = (b["old"], b["new"], b["why"], b["old_status"], b["old_live"])
-    assert replaced == (s1_id, s2["session"], "start", "stale", False)
-    assert "replaced by" in obs.output and f"{s2['session']:08x} (start)" in obs.output
+    # START and the first sample travel on different keys: whichever comes first switches (seq 0
+    # may, because the old session's sensor is gone).
+    replaced = (b["old"], b["new"], b["old_status"], b["old_live"])
+    assert replaced == (s1_id, s2["session"], "stale", False) and b["why"] in ("start", "seq 0")
+    assert f"replaced by {s2['session']:08x} ({b['why']})" in obs.output
     # No mixing: counts add up, the second session ends exactly as offline, and every estimate
     # of the second session equals the offline observer that saw only that session's samples.
     assert plant["received"] == {"accepted": sent_by_first + s2["samples_sent"]}
