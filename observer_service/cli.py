@@ -118,23 +118,16 @@ def run(args: argparse.Namespace) -> int:
     conf = config_from_args(args)
     if keys.is_pattern and args.rerun and args.rerun[0] != "off":
         raise InputError("--rerun shows one plant: use it with --plant-id, not --plants")
-    service: ObserverService | None = None
+    guard = ShutdownGuard("etpo observer")
 
     def finish(summary: dict) -> None:
         write_summary(summary_path, {**summary, "run_id": run_id})
         guard.arm()
 
-    def last_resort() -> None:  # the shutdown is stuck: keep what was observed
-        if service is not None:
-            write_summary(summary_path, {**service.summary(), "run_id": run_id, "shutdown": "stuck"})
-
-    guard = ShutdownGuard("etpo observer", on_expire=last_resort)
-
     with (
         telemetry_from_args(args, role="observer", run_id=run_id, design=design) as telemetry,
         service_session(conf, "observer's Zenoh session") as (session, stop),
     ):
-        guard.arm_on(stop)
         service = ObserverService(
             session,
             design,

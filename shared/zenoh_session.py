@@ -34,7 +34,7 @@ import os
 import re
 import sys
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -216,50 +216,27 @@ class ShutdownGuard:
     """Ends the process if a clean shutdown gets stuck: undeclaring Zenoh entities and closing a
     session can block (rarely, inside Zenoh), and a service must never hang on exit.
 
-    :meth:`arm` when the service starts shutting down (:meth:`arm_on` arms it when a stop flag
-    is set, from a watcher thread, so a main loop stuck in a Zenoh call is covered too);
-    :meth:`disarm` once the session is closed. If ``grace`` seconds pass in between,
-    ``on_expire`` runs (best effort: e.g. write the summary), one line goes to stderr and the
-    process exits with ``code``.
+    :meth:`arm` when the service starts shutting down (after its summary is written);
+    :meth:`disarm` once the session is closed. If ``grace`` seconds pass in between, one line
+    goes to stderr and the process exits with ``code``.
     """
 
-    def __init__(
-        self, what: str, grace: float = 5.0, code: int = 1, on_expire: Callable[[], None] | None = None
-    ) -> None:
-        self.what, self.grace, self.code, self.on_expire = what, grace, code, on_expire
+    def __init__(self, what: str, grace: float = 5.0, code: int = 1) -> None:
+        self.what, self.grace, self.code = what, grace, code
         self._timer: threading.Timer | None = None
-        self._lock = threading.Lock()
-        self._disarmed = False
-
-    def arm_on(self, stop: StopFlag) -> None:
-        """Arm as soon as ``stop`` is set (a daemon thread waits for it)."""
-
-        def watch() -> None:
-            stop.wait()
-            self.arm()
-
-        threading.Thread(target=watch, name="shutdown-guard", daemon=True).start()
 
     def arm(self) -> None:
-        with self._lock:
-            if self._timer is None and not self._disarmed:
-                self._timer = threading.Timer(self.grace, self._expire)
-                self._timer.daemon = True
-                self._timer.start()
+        if self._timer is None:
+            self._timer = threading.Timer(self.grace, self._expire)
+            self._timer.daemon = True
+            self._timer.start()
 
     def disarm(self) -> None:
-        with self._lock:
-            self._disarmed = True
-            if self._timer is not None:
-                self._timer.cancel()
-                self._timer = None
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
 
     def _expire(self) -> None:
-        if self.on_expire is not None:
-            try:
-                self.on_expire()
-            except Exception as exc:  # the exit below must happen whatever went wrong here
-                print(f"{self.what}: {exc}", file=sys.stderr, flush=True)
         print(
             f"{self.what}: closing the Zenoh session is stuck after {self.grace:g} s; exiting without it",
             file=sys.stderr,

@@ -33,10 +33,6 @@ from shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sample
 pytestmark = [pytest.mark.network]
 
 TOL = 1e-9
-#: Wall seconds a sample may be on its way (or late from a busy sensor) before an estimate that
-#: ignores it counts as unproven: loopback takes under a millisecond, the rest is this loaded
-#: 2-core machine running the whole suite.
-IN_FLIGHT = 0.5
 TESTS = Path(__file__).resolve().parent
 
 
@@ -83,7 +79,7 @@ def _unproven(m, ref: Offline, speed: float, lag_s: float) -> bool:
 
 
 def _assert_guarantees_sound(
-    ests, ref: Offline, speed: float, session: int, lag_s: float, *, latest_only: bool = False
+    ests, ref: Offline, speed: float, session: int, lag_s: float = 0.3, *, latest_only: bool = False
 ) -> tuple[int, list[float]]:
     """Every estimate published as guaranteed accounts for every sample older than ``lag_s``
     wall seconds (what may still be in flight), and equals the offline observer's at its time.
@@ -149,7 +145,7 @@ def test_sensor_sigkill_then_restart_is_stale_within_2s_and_resyncs_without_mixi
     ests = lab.recorder.estimates_of("k1", design)
     switch_wall = next(w for w, m in ests if m.session == s2["session"])
     assert all(m.session == s2["session"] for w, m in ests if w > switch_wall)
-    checked, _ = _assert_guarantees_sound(ests, ref, 4.0, s2["session"], IN_FLIGHT)
+    checked, _ = _assert_guarantees_sound(ests, ref, 4.0, s2["session"])
     resynced = next(w for w, m in ests if m.session == s2["session"] and m.status == EstimateStatus.GUARANTEED)
     first_sample = next(w for w, sid, _ in sessions if sid == s2["session"])
     print(
@@ -186,8 +182,8 @@ def test_a_frozen_sensor_is_stale_after_its_lease_and_recovers_when_it_thaws(lab
     # Until the lease runs out a frozen sensor looks like a quiet one: the real-time estimates of
     # that window were published as guaranteed, and were superseded once the samples came.
     ests = lab.recorder.estimates_of("k2", design)
-    checked, superseded = _assert_guarantees_sound(ests, ref, 2.0, sent["session"], IN_FLIGHT, latest_only=True)
-    assert all(frozen - IN_FLIGHT <= w <= stale for w in superseded), (frozen, stale, superseded)
+    checked, superseded = _assert_guarantees_sound(ests, ref, 2.0, sent["session"], latest_only=True)
+    assert all(frozen <= w <= stale for w in superseded), (frozen, stale, superseded)
     print(
         f"\nsensor SIGSTOP, lease 1 s: stale after {stale - frozen:.3f} s; after SIGCONT guaranteed again in "
         f"{back - thawed:.3f} s; {checked} guaranteed estimates checked, {len(superseded)} real-time ones of the "
@@ -286,7 +282,7 @@ def test_router_sigkill_and_restart_on_the_same_port_both_services_reconnect(lab
     (gone, returned), *_ = ok["outages"]
     assert killed <= gone < killed + 1.0 and up <= returned < up + 5.0
     _, superseded = _assert_guarantees_sound(
-        lab.recorder.estimates_of("r-big", design), ref, 1.5, lab.summary("big")["session"], IN_FLIGHT, latest_only=True
+        lab.recorder.estimates_of("r-big", design), ref, 1.5, lab.summary("big")["session"], latest_only=True
     )
     print(
         f"\nrouter SIGKILL 1.5 s: sensors marked gone {gone - killed:.3f} s after, back {returned - up:.3f} s after "
@@ -338,7 +334,7 @@ def test_a_flaky_link_loses_nothing_the_cache_holds_and_flags_every_unproven_est
     assert (ok["status"], ok["lost"]) == ("ended", 0)
     _assert_final(ok, ref)
     ok_ests = lab.recorder.estimates_of("l-big", design)
-    checked, _ = _assert_guarantees_sound(ok_ests, ref, 1.0, lab.summary("big")["session"], IN_FLIGHT)
+    checked, _ = _assert_guarantees_sound(ok_ests, ref, 1.0, lab.summary("big")["session"])
     n_small = lab.summary("small")["samples_sent"]
     assert lossy["lost"] > 0 and lossy["lost"] == n_small - lossy["received"]["accepted"]
     # After the first permanent loss nothing is guaranteed again in that session.
