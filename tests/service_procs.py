@@ -6,26 +6,18 @@ import os
 import queue
 import re
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Sequence
 
+from etpo.processes import etpo_argv, free_port
+
 __all__ = ["ServiceProcess", "etpo_command", "free_port"]
 
 
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free on ``host`` a moment ago."""
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
-def etpo_command(*args: str) -> list[str]:
-    """``python -m etpo ARGS`` with this interpreter, so the tested checkout is what runs."""
-    return [sys.executable, "-m", "etpo", *args]
+# One implementation of "a free port" and "run etpo with this interpreter", shared with the demo.
+etpo_command = etpo_argv
 
 
 class ServiceProcess:
