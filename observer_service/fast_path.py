@@ -45,13 +45,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import zenoh
 
-from observer_service.service import _SOURCES_MAX, ObserverService
-from observer_service.state import _UNCERTIFIED_REASONS, PlantState
+from observer_service.service import ITEM_SAMPLE, ObserverService
+from observer_service.state import HotWindow, PlantState
 from shared.event_law import REASON_NAMES, drive_values
-from shared.keys import PlantKeys, plant_id_from_key
-from shared.propagation import AffineFlow
+from shared.keys import plant_id_from_key
+from shared.observer import flow_for
 from shared.telemetry import NullTelemetry
 from shared.wire import MAX_MAGNITUDE, PROTOCOL_VERSION, design_id_bytes
 
@@ -63,7 +62,6 @@ __all__ = [
     "propagate_runs",
 ]
 
-_SAMPLE, _STATUS, _ALIVE, _MISS = range(4)  # queue item kinds of ObserverService
 #: Samples decoded and propagated together at most (bounds the latency a batch adds).
 MAX_BATCH = 4096
 _SEQ_MAX = 2**63 - 1
@@ -268,7 +266,7 @@ def propagate_runs(
     Parameters
     ----------
     modal : (lambda, V, V^{-1})
-        Modal form of ``F`` (``AffineFlow._modal``).
+        Modal form of ``F`` (``AffineFlow.modal``).
     z0, g0 : (P, n, c) ndarray
         State and forcing of each run before its first sample (``c`` columns propagate together:
         the upper and the lower observer).
@@ -306,15 +304,10 @@ def propagate_runs(
 
 @dataclass
 class _Run:
-    """Hot samples of one plant in the current batch, and the plant's state they continue."""
+    """Hot samples of one plant in the current batch, and the window they continue."""
 
     state: PlantState
-    observer: Any
-    uncertified: list[str]
-    session: int
-    next_seq: int
-    last_t: float
-    t_max: float
+    window: HotWindow
     items: list[int] = field(default_factory=list)
 
 
@@ -328,6 +321,10 @@ class BatchedObserverService(ObserverService):
     (the class behaves exactly like its base) when telemetry is enabled (the dashboard wants every
     message), when the known input is not constant, or when ``A - L C`` has no validated modal form.
 
+    A plant's state is read and updated only through :meth:`PlantState.hot_window`,
+    :meth:`PlantState.commit_hot` and :meth:`BracketObserver.jump`: which samples may skip the
+    service's path is the plant state's decision, not this class's.
+
     Under overload (the base loop stops draining after its own batch of items to run the timers)
     up to :data:`MAX_BATCH` samples may still wait while the timers run; a real-time grid point
     computed then is published again, corrected, when they are applied (``overtaken``).
@@ -337,13 +334,12 @@ class BatchedObserverService(ObserverService):
         super().__init__(*args, **kwargs)
         design = self.design
         sysm = design.system
-        modal = AffineFlow(sysm.dense_A() - design.L @ sysm.C)._modal
+        modal = flow_for(design).modal
         constant_input = len(design.scenario.input.times) == 1
         self.fast = isinstance(self.telemetry, NullTelemetry) and constant_input and modal is not None
         self._modal = modal
         self._decoder = SampleBatchDecoder(design.design_id, sysm.r)
         self._encoder = EstimateBatchEncoder(design.design_id, sysm.n)
-        self._bu = sysm.B @ design.scenario.input.at(0.0) if sysm.B.shape[1] else np.zeros(sysm.n)
         self._pending: list[tuple[int, str, Any, float, Any]] = []
         self._pids: dict[str, str | None] = {}
         self.fast_samples = 0
@@ -351,7 +347,7 @@ class BatchedObserverService(ObserverService):
 
     # -- batching ---------------------------------------------------------------------------
     def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
-        if self.fast and item[0] == _SAMPLE:
+        if self.fast and item[0] == ITEM_SAMPLE:
             self._pending.append(item)
             if len(self._pending) >= MAX_BATCH or self._queue.empty():
                 self._flush()
@@ -360,32 +356,18 @@ class BatchedObserverService(ObserverService):
         super()._handle(item)
 
     def _hot_run(self, key: str) -> _Run | None:
-        """The plant's state if its next samples may take the fast path, else None."""
+        """The plant's hot window as a run to collect samples in, else None."""
         pid = self._pids.get(key)
         if pid is None and key not in self._pids:
+            if len(self._pids) >= 4 * self.max_plants:
+                self._pids.clear()  # invented keys must not grow it without bound
             pid = self._pids[key] = plant_id_from_key(key)
         state = None if pid is None else self.plants.get(pid)
-        if state is None:
+        window = None if state is None else state.hot_window()
+        # A session id msgpack would not write as a uint32 is not byte-identical in the batch encoder.
+        if window is None or window.session < 0x10000:
             return None
-        s = state._s
-        if (
-            s is None
-            or s.id < 0x10000  # a session id msgpack would not write as uint32: not byte-identical here
-            or s.finalized
-            or s.end is not None
-            or s.stream.gap_open
-            or s.stream.pending
-            or s.observer.samples_applied == 0
-            or state._last_status != state.status
-        ):
-            return None
-        t_max = np.inf if s.start is None else s.start.horizon
-        if state.grid_step is not None:
-            if (s.next_grid - 1) * state.grid_step > s.observer.t:
-                return None
-            t_max = min(t_max, s.next_grid * state.grid_step)  # no grid point may fall before a hot sample
-        obs = s.observer
-        return _Run(state, obs, s.uncertified, s.id, s.stream.next_seq, max(s.stream.last_t, obs.t), t_max)
+        return _Run(state, window)  # type: ignore[arg-type]
 
     def _flush(self) -> None:
         """Handle the pending samples: hot ones of every plant together, the rest one by one.
@@ -408,18 +390,14 @@ class BatchedObserverService(ObserverService):
         for i, item in enumerate(items):
             key = item[1]
             run = runs[key] if key in runs else runs.setdefault(key, self._hot_run(key))
-            t = times[i]
             if (
                 run is not None
                 and ok[i]
-                and sessions[i] == run.session
-                and seqs[i] == run.next_seq
-                and run.last_t <= t <= run.t_max
-                and not (reasons[i] in _UNCERTIFIED_REASONS and REASON_NAMES[reasons[i]] not in run.uncertified)
+                and sessions[i] == run.window.session
+                and run.window.takes(seqs[i] - len(run.items), times[i], reasons[i], REASON_NAMES[reasons[i]])
+                and (not run.items or times[run.items[-1]] <= times[i])
             ):
                 run.items.append(i)
-                run.next_seq += 1
-                run.last_t = t
                 continue
             if run is not None and run.items:
                 self._apply_hot([run], dec, items)
@@ -430,22 +408,11 @@ class BatchedObserverService(ObserverService):
         if hot:
             self._apply_hot(hot, dec, items)
 
-    def _remember_source(self, state: PlantState, source: Any) -> None:
-        """Map the sample's publisher to its plant, as the service does for an accepted sample."""
-        if source is None or source.source_id is None:
-            return
-        sid = (str(source.source_id.zid), int(source.source_id.eid))
-        if sid not in self._sources:
-            self._sources[sid] = state.plant_id
-            if len(self._sources) > _SOURCES_MAX:
-                del self._sources[next(iter(self._sources))]
-
     def _apply_hot(self, runs: list[_Run], dec: DecodedBatch, items: list[tuple[int, str, Any, float, Any]]) -> None:
         """Propagate, hold, encode and publish the hot samples of ``runs``; update each plant's state."""
         self._changed = True
         L = self.design.L
-        n = self.design.system.n
-        observers = [r.observer for r in runs]
+        observers = [r.window.observer for r in runs]
         lengths = np.array([len(r.items) for r in runs])
         ends = np.cumsum(lengths)
         starts = ends - lengths
@@ -456,53 +423,30 @@ class BatchedObserverService(ObserverService):
         prev_t[1:] = t[:-1]
         prev_t[starts] = [o.t for o in observers]
         up, lo = drive_values(self.design.law, Y)
-        # Forcing held after each sample, columns (upper, lower): B u + L y_drive; before the
-        # first, the drives the observers hold (BracketObserver._forcing with a constant input).
-        forcing = np.stack([up @ L.T, lo @ L.T], axis=2) + self._bu[None, :, None]
-        held_up = np.array([o._drive_up for o in observers])
-        held_lo = np.array([o._drive_lo for o in observers])
-        g0 = np.stack([held_up @ L.T, held_lo @ L.T], axis=2) + self._bu[None, :, None]
-        z_now = np.array([o._z for o in observers])
-        z0 = np.stack([z_now[:, :n], z_now[:, n:]], axis=2)
+        # Forcing held after each sample, columns (upper, lower): B u + L y_drive (constant input);
+        # before the first, what each observer holds now.
+        bu = observers[0].input_forcing(0.0)
+        forcing = np.stack([up @ L.T, lo @ L.T], axis=2) + bu[None, :, None]
+        g0 = np.array([o.forcing(o.t) for o in observers])
+        z0 = np.array([o.bracket for o in observers])
         Z = propagate_runs(self._modal, z0, g0, starts, t - prev_t, forcing)  # type: ignore[arg-type]
         upper, lower = Z[:, :, 0], Z[:, :, 1]
-        zcat = np.concatenate([upper, lower], axis=1)
         seq = dec.seq[order]
-        session = np.repeat([r.session for r in runs], lengths)
-        status = np.repeat([int(r.state._last_status) for r in runs], lengths)  # type: ignore[arg-type]
+        session = np.repeat([r.window.session for r in runs], lengths)
+        status = np.repeat([int(r.window.status) for r in runs], lengths)
         messages = self._encoder.encode(session, seq, t, status, upper, lower)
         last = (ends - 1).tolist()
         t_last = t[ends - 1].tolist()
         seq_last = seq[ends - 1].tolist()
         for j, r in enumerate(runs):
-            st, obs, k, e = r.state, observers[j], int(lengths[j]), last[j]
-            s = st._s
-            obs._z = zcat[e].copy()
-            obs.t = t_last[j]
-            obs.y_held = Y[e].copy()
-            obs._drive_up, obs._drive_lo = up[e].copy(), lo[e].copy()
-            obs.samples_applied += k
-            s.stream.next_seq += k  # type: ignore[union-attr]
-            s.stream.last_t = t_last[j]  # type: ignore[union-attr]
-            s.applied_seq = seq_last[j]  # type: ignore[union-attr]
-            st.counts["accepted"] += k
-            st.estimates_published += k
-            self._remember_source(st, items[r.items[0]][4])
-            pub = self._estimate_publisher(st)
+            st, k, e = r.state, int(lengths[j]), last[j]
+            observers[j].jump(t_last[j], upper[e], lower[e], Y[e], k)
+            self.remember_source(st, items[r.items[0]][4])
+            pub = self.publisher(st)
             for m in messages[e - k + 1 : e + 1]:
                 pub.put(m)
+            self._publish(st, st.commit_hot(k, t_last[j], seq_last[j]))
         self.fast_samples += int(ends[-1])
-
-    def _estimate_publisher(self, state: PlantState) -> zenoh.Publisher:
-        pub = self._publishers.get(state.plant_id)
-        if pub is None:
-            pub = self.session.declare_publisher(
-                PlantKeys.for_plant(state.plant_id).estimate,
-                congestion_control=zenoh.CongestionControl.DROP,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
-            self._publishers[state.plant_id] = pub
-        return pub
 
     def summary(self) -> dict[str, Any]:
         out = super().summary()

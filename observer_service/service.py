@@ -1,13 +1,18 @@
 """The observer service: subscribe to samples, keep a bracket observer per plant, publish estimates.
 
-Zenoh callbacks only copy the payload and enqueue it (with its arrival time); the main loop
-does all the work, so a slow computation never stalls the network. Subscriptions:
+Zenoh callbacks copy the payload and enqueue it (with its arrival time); the main loop does the
+work, so a slow computation never stalls the network. One exception keeps the latency low: a
+sample of a plant already followed, arriving while the main loop is idle (its queue empty and
+its lock free), is handled at once in the callback (``inline``). A hand-off to the main thread
+costs about as much as handling the sample (a thread wake-up and a GIL switch, ~100 us here);
+handling it in place is bounded work (decode, two small matrix products, a non-blocking ``put``
+with ``CongestionControl.DROP``) and never waits: if the main loop holds the lock or has items
+queued, the callback enqueues as before, so under load every sample goes through the queue in
+arrival order and the network thread is never held for more than one sample. Subscriptions:
 
 - samples: ``zenoh.ext`` AdvancedSubscriber with history (``detect_late_publishers``: an
   observer that starts or restarts late receives the sensor's cache) and recovery (heartbeats:
   a lost sample is fetched from the cache);
-- sensor status: AdvancedSubscriber with history, so a late observer learns the session's
-  START or END;
 - sensor status: AdvancedSubscriber with history, so a late observer learns the session's
   START or END, and recovery, so a status lost in flight (a router restart) comes back;
 - the per-session liveliness tokens of the sensors (``history=True``: tokens already alive are
@@ -30,6 +35,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -48,11 +54,21 @@ from shared.shutdown import StopFlag
 from shared.telemetry import NullTelemetry, Telemetry
 from shared.wire import EstimateMessage, encode_estimate
 
-__all__ = ["CAPACITY", "DEFAULT_MAX_PLANTS", "ObserverService"]
+__all__ = [
+    "CAPACITY",
+    "DEFAULT_MAX_PLANTS",
+    "ITEM_ALIVE",
+    "ITEM_MISS",
+    "ITEM_PROGRESS",
+    "ITEM_SAMPLE",
+    "ITEM_STATUS",
+    "ObserverService",
+]
 
 log = logging.getLogger("etpo.observer")
 
-_SAMPLE, _STATUS, _ALIVE, _MISS, _PROGRESS = range(5)
+#: Kinds of the queue items ``(kind, key, data, arrival wall time, source)``.
+ITEM_SAMPLE, ITEM_STATUS, ITEM_ALIVE, ITEM_MISS, ITEM_PROGRESS = range(5)
 #: Wall seconds a progress query waits for the sensor's reply.
 _PROGRESS_TIMEOUT = 2.0
 #: Longest the main loop sleeps without looking at timers (gap timeouts, real-time grid).
@@ -96,6 +112,8 @@ class ObserverService:
     checkpoint_every : float
     on_finish : callable, optional
         Called with the summary when the main loop ends, before anything is undeclared.
+    inline : bool
+        Handle a sample in the Zenoh callback when the main loop is idle (see the module notes).
     """
 
     def __init__(
@@ -113,6 +131,7 @@ class ObserverService:
         checkpoint: Path | None = None,
         checkpoint_every: float = 1.0,
         on_finish: Callable[[dict[str, Any]], None] | None = None,
+        inline: bool = True,
     ) -> None:
         self.session = session
         self.design = design
@@ -126,6 +145,8 @@ class ObserverService:
         self.checkpoint = checkpoint
         self.checkpoint_every = float(checkpoint_every)
         self.on_finish = on_finish
+        self.inline = bool(inline)
+        self.inline_samples = 0
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
         self.internal_errors = 0
@@ -147,23 +168,43 @@ class ObserverService:
         self._rejects = RejectLog(log)
         self._started = 0.0
         self._changed = False
+        self._next_tick = 0.0
+        self._next_save = 0.0
+        # Held by whoever touches the plants: the main loop, or a callback handling a sample inline.
+        self._lock = threading.Lock()
+        self._serving = False
 
     # -- callbacks (Zenoh threads): copy and enqueue, nothing else ---------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._queue.put((_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time(), sample.source_info))
+        item = (ITEM_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time(), sample.source_info)
+        # Never blocks: a busy main loop (lock taken, or items waiting) gets the sample queued.
+        if self.inline and self._queue.empty() and self._lock.acquire(blocking=False):
+            try:
+                if self._serving and self._followed(item[1]):
+                    self.inline_samples += 1
+                    self._handle_safely(item)
+                    return
+            finally:
+                self._lock.release()
+        self._queue.put(item)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        self._queue.put((_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time(), None))
+        self._queue.put((ITEM_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time(), None))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        self._queue.put((_ALIVE, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time(), None))
+        self._queue.put((ITEM_ALIVE, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time(), None))
 
     def _on_miss(self, miss: ext.Miss) -> None:
-        self._queue.put((_MISS, "", miss.nb, time.time(), miss.source))
+        self._queue.put((ITEM_MISS, "", miss.nb, time.time(), miss.source))
 
     def _on_progress(self, reply: zenoh.Reply) -> None:
         if reply.ok is not None:
-            self._queue.put((_PROGRESS, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time(), None))
+            self._queue.put((ITEM_PROGRESS, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time(), None))
+
+    def _followed(self, key: str) -> bool:
+        """The key's plant is followed and has its estimate publisher (declaring one is main-loop work)."""
+        pid = plant_id_from_key(key)
+        return pid is not None and pid in self.plants and pid in self._publishers
 
     # -- main loop --------------------------------------------------------------------------
     def _plant(self, key: str) -> PlantState | None:
@@ -187,10 +228,10 @@ class ObserverService:
     def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
         kind, key, data, now, source = item
         self._changed = True
-        if kind == _MISS:
+        if kind == ITEM_MISS:
             self._handle_miss(int(data), now, source)
             return
-        if kind == _ALIVE:
+        if kind == ITEM_ALIVE:
             session = session_from_alive_key(key)
             if session is None:
                 self.unrouted[KEY] += 1
@@ -199,22 +240,18 @@ class ObserverService:
         state = self._plant(key)
         if state is None:
             return
-        if kind == _SAMPLE:
+        if kind == ITEM_SAMPLE:
             verdict, out = state.on_sample(data, now)
             if verdict.reason is not None:
                 self._rejects.note(verdict.reason, key, verdict.detail)
-            elif source is not None and source.source_id is not None:
-                sid = (str(source.source_id.zid), int(source.source_id.eid))
-                if sid not in self._sources:
-                    self._sources[sid] = state.plant_id
-                    if len(self._sources) > _SOURCES_MAX:
-                        del self._sources[next(iter(self._sources))]
+            else:
+                self.remember_source(state, source)
             for ev in verdict.released:
                 accepted = state.counts["accepted"]
                 self.telemetry.received(ev, accepted, sum(state.counts.values()) - accepted)
-        elif kind in (_STATUS, _PROGRESS):
+        elif kind in (ITEM_STATUS, ITEM_PROGRESS):
             out = state.on_status(data, now)
-            if kind == _PROGRESS:
+            if kind == ITEM_PROGRESS:
                 self.progress_replies += 1
         else:
             current = session == state.session_id
@@ -260,9 +297,18 @@ class ObserverService:
         )
         self._publish(state, state.on_miss(count, now))
 
-    def _publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
-        if not messages:
+    def remember_source(self, state: PlantState, source: Any) -> None:
+        """Map the publisher of an accepted sample to its plant (for Zenoh's miss reports)."""
+        if source is None or source.source_id is None:
             return
+        sid = (str(source.source_id.zid), int(source.source_id.eid))
+        if sid not in self._sources:
+            self._sources[sid] = state.plant_id
+            if len(self._sources) > _SOURCES_MAX:
+                del self._sources[next(iter(self._sources))]
+
+    def publisher(self, state: PlantState) -> zenoh.Publisher:
+        """The estimate publisher of the plant (declared on first use, from the main loop)."""
         pub = self._publishers.get(state.plant_id)
         if pub is None:
             # DROP: an estimate is superseded by the next one; a slow consumer must not stall the observer.
@@ -272,6 +318,12 @@ class ObserverService:
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._publishers[state.plant_id] = pub
+        return pub
+
+    def _publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
+        if not messages:
+            return
+        pub = self.publisher(state)
         for m in messages:
             pub.put(encode_estimate(state.design_id, m))
             self.telemetry.estimate(m.t, m.upper, m.lower, m.midpoint)
@@ -324,43 +376,26 @@ class ObserverService:
             k.estimate,
             self.publish_rate,
         )
-        next_save = time.monotonic() + self.checkpoint_every
-        next_tick = 0.0
+        self._next_save = time.monotonic() + self.checkpoint_every
+        self._next_tick = 0.0
         try:
+            self._serving = True
             while not self.stop.is_set():
                 try:
                     item = self._queue.get(timeout=_TICK)
                 except queue.Empty:
                     item = None
-                handled = 0
-                while item is not None and handled < _BATCH:
-                    self._handle_safely(item)
-                    handled += 1
-                    try:
-                        item = self._queue.get_nowait()
-                    except queue.Empty:
-                        item = None
-                if item is not None:
-                    self._handle_safely(item)
-                now = time.time()
-                # Timers at most every _TICK, however fast messages arrive: ticking every plant
-                # after every message would cost (messages/s x plants) calls.
-                if time.monotonic() >= next_tick:
-                    next_tick = time.monotonic() + _TICK
-                    for state in self.plants.values():
-                        self._publish(state, state.tick(now))
-                        if state.progress_query_due(now):
-                            self._ask_progress(state, now)
-                if self._changed and time.monotonic() >= next_save:
-                    self._save()
-                    next_save = time.monotonic() + self.checkpoint_every
-                if self.until_end and self._done(now):
-                    break
-            self._save()
-            if self.on_finish is not None:
-                # Before undeclaring: the summary is safe even if the shutdown then gets stuck.
-                self.on_finish(self.summary())
+                with self._lock:
+                    if self._step(item):
+                        break
+            with self._lock:
+                self._serving = False
+                self._save()
+                if self.on_finish is not None:
+                    # Before undeclaring: the summary is safe even if the shutdown then gets stuck.
+                    self.on_finish(self.summary())
         finally:
+            self._serving = False
             # Advanced subscribers before the session (closing with them declared can hang).
             misses.undeclare()
             samples.undeclare()
@@ -369,6 +404,35 @@ class ObserverService:
             for pub in self._publishers.values():
                 pub.undeclare()
         return self.summary()
+
+    def _step(self, item: tuple[int, str, Any, float, Any] | None) -> bool:
+        """One turn of the main loop (under the lock): the queued items, then the due timers.
+
+        Returns whether the loop is done (``until_end`` and every plant over).
+        """
+        handled = 0
+        while item is not None and handled < _BATCH:
+            self._handle_safely(item)
+            handled += 1
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                item = None
+        if item is not None:
+            self._handle_safely(item)
+        now = time.time()
+        # Timers at most every _TICK, however fast messages arrive: ticking every plant
+        # after every message would cost (messages/s x plants) calls.
+        if time.monotonic() >= self._next_tick:
+            self._next_tick = time.monotonic() + _TICK
+            for state in self.plants.values():
+                self._publish(state, state.tick(now))
+                if state.progress_query_due(now):
+                    self._ask_progress(state, now)
+        if self._changed and time.monotonic() >= self._next_save:
+            self._save()
+            self._next_save = time.monotonic() + self.checkpoint_every
+        return self.until_end and self._done(now)
 
     def summary(self) -> dict[str, Any]:
         """Everything the observer saw, per plant (written as JSON by ``--summary``)."""
@@ -387,5 +451,6 @@ class ObserverService:
             "internal_errors": self.internal_errors,
             "progress_queries": self.progress_queries,
             "progress_replies": self.progress_replies,
+            "inline_samples": self.inline_samples,
             "wall_seconds": time.monotonic() - self._started,
         }

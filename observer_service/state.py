@@ -77,6 +77,8 @@ __all__ = [
     "REALTIME_LAG",
     "SNAPSHOT_VERSION",
     "SWITCH_LOG_SIZE",
+    "UNCERTIFIED_REASONS",
+    "HotWindow",
     "PlantState",
     "SessionSwitch",
     "Verdict",
@@ -89,7 +91,7 @@ REALTIME_LAG = 0.1
 #: Trigger reasons whose sample does not certify that y stayed in the band until then: the
 #: periodic and deadband policies do not keep the event law's band, and LATE means y left it
 #: during the minimum inter-event time.
-_UNCERTIFIED_REASONS = frozenset({TRIGGER_PERIODIC, TRIGGER_DEADBAND, TRIGGER_LATE})
+UNCERTIFIED_REASONS = frozenset({TRIGGER_PERIODIC, TRIGGER_DEADBAND, TRIGGER_LATE})
 #: Listed in ``not_guaranteed_because`` when the sensor's status says its settings are not certified.
 _NOT_CERTIFIED = "sensor not certified"
 #: Listed in ``not_guaranteed_because`` when the propagated bracket stopped being finite.
@@ -109,6 +111,35 @@ _OUTAGE_LOG_SIZE = 16
 PROGRESS_RETRY = 1.0
 #: Version of :meth:`PlantState.snapshot`'s layout.
 SNAPSHOT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class HotWindow:
+    """Where a plant's next samples may be applied in bulk (:mod:`observer_service.fast_path`).
+
+    A sample is *hot* when applying it changes nothing but the observer, the sequence number and
+    the counters: it has the next sequence number ``next_seq`` of session ``session``, a time in
+    ``[t_from, t_max]`` (no real-time grid point and no horizon before it), and a trigger reason
+    that adds nothing to ``uncertified``. Its estimate then carries ``status``. Apply hot samples
+    with :meth:`BracketObserver.jump <shared.observer.BracketObserver.jump>` on ``observer`` and
+    record them with :meth:`PlantState.commit_hot`.
+    """
+
+    observer: BracketObserver
+    session: int
+    next_seq: int
+    t_from: float
+    t_max: float
+    status: EstimateStatus
+    uncertified: tuple[str, ...]
+
+    def takes(self, seq: int, t: float, reason: int, reason_name: str) -> bool:
+        """Sample ``seq`` at ``t`` is hot (given the samples before it were)."""
+        return (
+            seq == self.next_seq
+            and self.t_from <= t <= self.t_max
+            and not (reason in UNCERTIFIED_REASONS and reason_name not in self.uncertified)
+        )
 
 
 @dataclass(frozen=True)
@@ -427,6 +458,47 @@ class PlantState:
                 del self._alive_other[next(iter(self._alive_other))]
         return self._status_change()
 
+    # -- bulk application (the batched fast path) ------------------------------------------
+    def hot_window(self) -> HotWindow | None:
+        """The window of hot samples (see :class:`HotWindow`), ``None`` if the next sample needs
+        the full path: no session or nothing applied yet, a gap, a resync, parked or backlogged
+        samples, an announced end, or a status change still to publish."""
+        s = self._s
+        if (
+            s is None
+            or s.finalized
+            or s.end is not None
+            or s.resync
+            or s.stream.gap_open
+            or s.stream.pending
+            or s.stream.expected_last is not None
+            or self._backlog
+            or s.observer.samples_applied == 0
+            or self._last_status != self.status
+        ):
+            return None
+        t_max = math.inf if s.start is None else s.start.horizon
+        if self.grid_step is not None:
+            if (s.next_grid - 1) * self.grid_step > s.observer.t:
+                return None
+            t_max = min(t_max, s.next_grid * self.grid_step)
+        t_from = max(s.stream.last_t, s.observer.t)
+        return HotWindow(s.observer, s.id, s.stream.next_seq, t_from, t_max, self._last_status, tuple(s.uncertified))
+
+    def commit_hot(self, count: int, t_last: float, seq_last: int) -> list[EstimateMessage]:
+        """Record ``count`` hot samples (the last at ``t_last``, ``seq_last``) already applied to
+        the observer and published; returns the status change this may cause (a non-finite bound)."""
+        s = self._s
+        if s is None:
+            raise RuntimeError("commit_hot without a session")
+        s.stream.advance(count, t_last)
+        s.applied_seq = seq_last
+        self.counts["accepted"] += count
+        self.estimates_published += count
+        if _NONFINITE not in s.uncertified and not s.observer.finite:
+            s.uncertified.append(_NONFINITE)
+        return self._status_change()
+
     def progress_query_due(self, now: float) -> bool:
         """A reconnected sensor's progress should be asked now (the service asks, then calls
         :meth:`progress_asked`; the reply comes back through :meth:`on_status`)."""
@@ -503,15 +575,12 @@ class PlantState:
                 self.overtaken += 1
                 s.next_grid = math.floor(ev.t / self.grid_step) + 1
             s.applied_seq = ev.seq
-            if ev.reason in _UNCERTIFIED_REASONS and ev.reason_name not in s.uncertified:
+            if ev.reason in UNCERTIFIED_REASONS and ev.reason_name not in s.uncertified:
                 s.uncertified.append(ev.reason_name)
-            est = s.observer.estimate()
             # Checked after every step: a bound that overflowed is no bound.
-            if _NONFINITE not in s.uncertified and not (
-                np.all(np.isfinite(est.upper)) and np.all(np.isfinite(est.lower))
-            ):
+            if _NONFINITE not in s.uncertified and not s.observer.finite:
                 s.uncertified.append(_NONFINITE)
-            out.append(self._message(s, est))
+            out.append(self._message(s, s.observer.estimate()))
         return out
 
     def _finish(self, s: _Session, out: list[EstimateMessage]) -> list[EstimateMessage]:

@@ -238,6 +238,14 @@ class SampleStream:
         if not self.pending and not self._tail_missing():
             self._close_gap(now)
 
+    def advance(self, count: int, t_last: float) -> None:
+        """``count`` in-order samples, the last at ``t_last``, were applied without :meth:`offer`
+        (the batched fast path; only when no gap is open and nothing is pending)."""
+        if self.pending or self.gap_open:
+            raise RuntimeError("advance with a gap open or samples pending")
+        self.next_seq += int(count)
+        self.last_t = float(t_last)
+
     def offer(self, ev: Event, now: float) -> list[Event]:
         """Take one decoded sample; return the samples now released in order (maybe none).
 

@@ -19,6 +19,7 @@ Both are non-negative because ``A - L C`` is Metzler and every forcing term is `
 from __future__ import annotations
 
 import itertools
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +28,7 @@ from shared.design_file import Design
 from shared.event_law import drive_values
 from shared.propagation import AffineFlow
 
-__all__ = ["BracketObserver", "Estimate"]
+__all__ = ["BracketObserver", "Estimate", "flow_for"]
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,11 @@ class BracketObserver:
     Before the first sample arrives the held outputs are zero, so the estimates follow the
     plant's free response (plus the known input). ``apply`` must be called with
     non-decreasing times; the services check that before calling.
+
+    Both observers share ``F = A - L C``, so they are propagated together as the columns of one
+    ``(n, 2)`` state ``Z = [upper, lower]`` with forcing ``G = B u 1^T + L [y_up, y_lo]``: one
+    ``Phi(s) Z + Gamma(s) G`` per input piece. The flow of ``F`` (its validated modal form and
+    step cache) is shared by every observer of the same design.
     """
 
     def __init__(
@@ -73,58 +79,106 @@ class BracketObserver:
         self.L = design.L
         self.B = sysm.B
         self.inputs = design.scenario.input
-        self.flow = AffineFlow(sysm.dense_A() - self.L @ sysm.C)
+        self.flow = flow_for(design)
         n = sysm.n
-        self._z = np.concatenate(
+        self._Z = np.stack(
             [
                 np.asarray(design.scenario.xhat0 if xhat0 is None else xhat0, dtype=float).reshape(n),
                 np.asarray(design.scenario.xlow0 if xlow0 is None else xlow0, dtype=float).reshape(n),
-            ]
+            ],
+            axis=1,
         )
         self.t = float(t0)
         self.y_held = np.zeros(sysm.r)
-        self._drive_up = np.zeros(sysm.r)
-        self._drive_lo = np.zeros(sysm.r)
+        self.drive_up = np.zeros(sysm.r)
+        self.drive_lo = np.zeros(sysm.r)
+        self._constant_input = len(self.inputs.times) == 1
+        self._bu0 = self._bu(0.0)
+        self._LD = np.zeros((n, 2))
         self.samples_applied = 0
 
     @property
     def n(self) -> int:
         return self.flow.n
 
-    def _forcing(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        bu = self.B @ self.inputs.at(t) if self.B.shape[1] else np.zeros(self.n)
-        return bu + self.L @ self._drive_up, bu + self.L @ self._drive_lo
+    @property
+    def upper(self) -> np.ndarray:
+        """Upper estimate at :attr:`t` (a copy)."""
+        return self._Z[:, 0].copy()
+
+    @property
+    def lower(self) -> np.ndarray:
+        """Lower estimate at :attr:`t` (a copy)."""
+        return self._Z[:, 1].copy()
+
+    @property
+    def finite(self) -> bool:
+        """Both bounds are finite (a bound that overflowed is no bound)."""
+        return bool(np.isfinite(self._Z).all())
+
+    @property
+    def bracket(self) -> np.ndarray:
+        """``[upper, lower]`` at :attr:`t` as an ``(n, 2)`` array (a copy)."""
+        return self._Z.copy()
+
+    def _bu(self, t: float) -> np.ndarray:
+        return self.B @ self.inputs.at(t) if self.B.shape[1] else np.zeros(self.n)
+
+    def input_forcing(self, t: float) -> np.ndarray:
+        """``B u(t)``, shape ``(n,)``."""
+        return self._bu0 if self._constant_input else self._bu(t)
+
+    def forcing(self, t: float) -> np.ndarray:
+        """``G(t) = [B u(t) + L y_up, B u(t) + L y_lo]`` as an ``(n, 2)`` array, for the held outputs."""
+        return self._LD + self.input_forcing(t)[:, None]
 
     def _propagated(self, t: float) -> np.ndarray:
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
-        z = self._z.copy()
-        n = self.n
+        if t == self.t:
+            return self._Z
+        if self._constant_input:
+            return self.flow.propagate(self._Z, t - self.t, self.forcing(self.t))
+        Z = self._Z
         cuts = [self.t, *self.inputs.switch_times(self.t, t), t]
         for a, b in itertools.pairwise(cuts):
-            g_up, g_lo = self._forcing(a)
-            z[:n] = self.flow.propagate(z[:n], b - a, g_up)
-            z[n:] = self.flow.propagate(z[n:], b - a, g_lo)
-        return z
+            Z = self.flow.propagate(Z, b - a, self.forcing(a))
+        return Z
 
     def advance(self, t: float) -> None:
         """Move the observer's state to plant time ``t``."""
-        self._z = self._propagated(t)
+        self._Z = self._propagated(t)
         self.t = float(t)
+
+    def hold(self, y_k: np.ndarray) -> None:
+        """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
+        self.y_held = np.array(y_k, dtype=float)
+        self.drive_up, self.drive_lo = drive_values(self.design.law, self.y_held)
+        D = np.empty((self.y_held.shape[0], 2))
+        D[:, 0], D[:, 1] = self.drive_up, self.drive_lo
+        self._LD = self.L @ D
 
     def apply(self, t_k: float, y_k: np.ndarray) -> None:
         """Propagate to ``t_k`` and hold the new sample ``y(t_k)`` from then on."""
         self.advance(t_k)
-        self.y_held = np.asarray(y_k, dtype=float).copy()
-        self._drive_up, self._drive_lo = drive_values(self.design.law, self.y_held)
+        self.hold(y_k)
         self.samples_applied += 1
+
+    def jump(self, t: float, upper: np.ndarray, lower: np.ndarray, y_held: np.ndarray, applied: int) -> None:
+        """Take a state propagated elsewhere (the batched path): the bracket at ``t`` after
+        ``applied`` more samples, the last of which was ``y_held``."""
+        if t < self.t:
+            raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
+        self._Z = np.stack([np.asarray(upper, dtype=float), np.asarray(lower, dtype=float)], axis=1)
+        self.t = float(t)
+        self.hold(y_held)
+        self.samples_applied += int(applied)
 
     def estimate(self, t: float | None = None) -> Estimate:
         """The bracket at ``t >= self.t`` (default: now), without changing the state."""
         t = self.t if t is None else float(t)
-        z = self._propagated(t)
-        n = self.n
-        up, lo = z[:n], z[n:]
+        Z = self._propagated(t)
+        up, lo = Z[:, 0].copy(), Z[:, 1].copy()
         return Estimate(t, up, lo, 0.5 * (up + lo))
 
     def estimates_on_grid(self, t_end: float, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -140,8 +194,27 @@ class BracketObserver:
         if switches:
             ests = [self.estimate(float(t)) for t in ts]
             return ts, np.array([e.upper for e in ests]), np.array([e.lower for e in ests])
-        g_up, g_lo = self._forcing(self.t)
-        n = self.n
-        U = self.flow.march(self._z[:n], h, k, g_up)
-        Lo = self.flow.march(self._z[n:], h, k, g_lo)
+        G = self.forcing(self.t)
+        U = self.flow.march(self._Z[:, 0], h, k, G[:, 0])
+        Lo = self.flow.march(self._Z[:, 1], h, k, G[:, 1])
         return ts, U, Lo
+
+
+#: Flows of ``A - L C`` by design id (a content hash of A, B, C, L and the law): building one
+#: validates its modal form against ``expm`` (~0.5 ms), which a new session must not pay again.
+_FLOWS: OrderedDict[str, AffineFlow] = OrderedDict()
+_FLOWS_MAX = 32
+
+
+def flow_for(design: Design) -> AffineFlow:
+    """The shared :class:`AffineFlow` of ``F = A - L C`` for ``design``."""
+    key = design.design_id
+    flow = _FLOWS.get(key)
+    if flow is None:
+        sysm = design.system
+        flow = _FLOWS[key] = AffineFlow(sysm.dense_A() - design.L @ sysm.C)
+        if len(_FLOWS) > _FLOWS_MAX:
+            _FLOWS.popitem(last=False)
+    else:
+        _FLOWS.move_to_end(key)
+    return flow

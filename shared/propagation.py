@@ -74,11 +74,17 @@ class AffineFlow:
         return E[:n, :n].copy(), E[:n, n:].copy()
 
     def _modal_blocks(self, s: float) -> tuple[np.ndarray, np.ndarray]:
-        lam, V, Vinv = self._modal  # type: ignore[misc]
-        return _modal_eval(lam, V, Vinv, s)
+        return self._modal.blocks(s)  # type: ignore[union-attr]
+
+    @property
+    def modal(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(lambda, V, V^{-1})`` if ``F``'s modal form reproduces ``expm`` to 1e-12, else ``None``
+        (real arrays when the spectrum is real)."""
+        return None if self._modal is None else self._modal.as_tuple()
 
     def propagate(self, z: np.ndarray, s: float, g: np.ndarray) -> np.ndarray:
-        """``z(s)`` from ``z(0) = z`` under the constant forcing ``g``."""
+        """``z(s)`` from ``z(0) = z`` under the constant forcing ``g`` (``(n,)`` or ``(n, c)``:
+        ``c`` systems sharing ``F`` at once)."""
         if s == 0:
             return np.array(z, dtype=float)
         Phi, Gamma = self.matrices(s)
@@ -132,17 +138,45 @@ class AffineFlow:
         return powers, sums
 
 
-def _modal_eval(lam: np.ndarray, V: np.ndarray, Vinv: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
-    ls = lam * s
-    small = np.abs(lam) < 1e-12
-    # (e^{lambda s} - 1) / lambda without cancellation; s itself for a zero eigenvalue.
-    phi = np.where(small, s, np.expm1(ls) / np.where(small, 1.0, lam))
-    Phi = (V * np.exp(ls)) @ Vinv
-    Gamma = (V * phi) @ Vinv
-    return Phi.real.copy(), Gamma.real.copy()
+class _Modal:
+    """``F = V diag(lambda) V^{-1}``, with what every step evaluation reuses precomputed.
+
+    Real spectra (the usual case for a Metzler ``A - L C``) are evaluated in real arithmetic:
+    a complex 3x3 product costs about twice a real one, and this runs once per sample.
+    """
+
+    def __init__(self, lam: np.ndarray, V: np.ndarray, Vinv: np.ndarray) -> None:
+        real = bool(np.all(lam.imag == 0))
+        self.lam = lam.real.copy() if real else lam
+        self.V = V.real.copy() if real else V
+        self.Vinv = Vinv.real.copy() if real else Vinv
+        self.real = real
+        self.small = np.abs(lam) < 1e-12
+        self.any_small = bool(self.small.any())
+        self.lam_safe = np.where(self.small, 1.0, self.lam)
+
+    def as_tuple(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.lam, self.V, self.Vinv
+
+    def weights(self, s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``e^{lambda s}`` and ``phi(s) = (e^{lambda s} - 1) / lambda`` (``s`` for ``lambda = 0``)."""
+        ls = self.lam * s
+        # expm1 avoids the cancellation of exp(ls) - 1 for small steps.
+        phi = np.expm1(ls) / self.lam_safe
+        if self.any_small:
+            phi = np.where(self.small, s, phi)
+        return np.exp(ls), phi
+
+    def blocks(self, s: float) -> tuple[np.ndarray, np.ndarray]:
+        e, phi = self.weights(s)
+        Phi = (self.V * e) @ self.Vinv
+        Gamma = (self.V * phi) @ self.Vinv
+        if self.real:
+            return Phi, Gamma
+        return Phi.real.copy(), Gamma.real.copy()
 
 
-def _modal_form(F: np.ndarray, reference) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def _modal_form(F: np.ndarray, reference) -> _Modal | None:
     """Eigen-decomposition of ``F`` if it reproduces the matrix exponential to 1e-12, else None.
 
     A per-sample matrix exponential costs tens of microseconds; the modal form turns an
@@ -158,10 +192,11 @@ def _modal_form(F: np.ndarray, reference) -> tuple[np.ndarray, np.ndarray, np.nd
         return None
     Vinv = np.linalg.inv(V)
     rate = max(float(np.max(np.abs(lam))), 1e-9)
+    modal = _Modal(lam, V, Vinv)
     for s in (0.01 / rate, 1.0 / rate, 5.0 / rate):
-        Phi, Gamma = _modal_eval(lam, V, Vinv, s)
+        Phi, Gamma = modal.blocks(s)
         Phi_ref, Gamma_ref = reference(s)
         scale = 1.0 + np.abs(Phi_ref).max() + np.abs(Gamma_ref).max()
         if max(np.abs(Phi - Phi_ref).max(), np.abs(Gamma - Gamma_ref).max()) > 1e-12 * scale:
             return None
-    return lam, V, Vinv
+    return modal

@@ -27,6 +27,7 @@ reason code from :data:`WIRE_REASONS`; they never raise anything else on any inp
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -195,6 +196,7 @@ class EstimateMessage:
     midpoint: np.ndarray
 
 
+@functools.lru_cache(maxsize=64)
 def design_id_bytes(design_id: str) -> bytes:
     """The 8 raw bytes of a 16-hex-digit design id (its wire form)."""
     try:
@@ -207,7 +209,7 @@ def design_id_bytes(design_id: str) -> bytes:
 
 
 def _floats(v: Any) -> list[float]:
-    return [float(x) for x in np.asarray(v, dtype=float).ravel()]
+    return np.asarray(v, dtype=float).ravel().tolist()
 
 
 def _pack(fields: list[Any]) -> bytes:

@@ -261,7 +261,7 @@ def test_batched_propagation_equals_the_sequential_exact_flow() -> None:
     steps = rng.uniform(0, 10, P * K)
     steps[[3, 50]] = 0.0  # empty steps copy the state
     forcing = rng.uniform(0, 1e-4, (P * K, n, 2))
-    Z = propagate_runs(flow._modal, z0, g0, np.arange(P) * K, steps, forcing)
+    Z = propagate_runs(flow.modal, z0, g0, np.arange(P) * K, steps, forcing)
     for p in range(P):
         z, g = z0[p].copy(), g0[p]
         for k in range(K):
