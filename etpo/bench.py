@@ -96,14 +96,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--samples",
         type=_count,
         metavar="N",
-        help="samples per measurement of the fast path (default 200000, quick 20000); the service, about 15 times "
-        "slower, gets a fifth of them",
+        help="samples per measurement of the batched engine (default 200000, quick 20000); the sequential one, "
+        "many times slower, gets a fifth of them",
     )
     th.add_argument(
         "--observer",
-        choices=("service", "fast", "both"),
+        choices=("sequential", "batched", "both"),
         default="both",
-        help="observer implementation: the service as it is, the batched fast path, or both (default)",
+        help="observer engine (etpo observer --engine): sequential, batched, or both (default)",
     )
 
 
@@ -175,7 +175,7 @@ def _throughput(args: argparse.Namespace, report: dict[str, Any]) -> str:
 
     plants = args.plants or ([1, 3, 10, 100] if args.quick else [1, 3, 10, 100, 1000])
     samples = args.samples or (20_000 if args.quick else 200_000)
-    variants = ["service", "fast"] if args.observer == "both" else [args.observer]
+    variants = ["sequential", "batched"] if args.observer == "both" else [args.observer]
     report.update(
         throughput.run_throughput(
             plants=plants, samples=samples, variants=variants, progress=_progress, workdir=_workdir(args)

@@ -6,6 +6,7 @@ import argparse
 import math
 
 from observer_service.checkpoint import check_checkpoint_path
+from observer_service.fast_path import BatchedObserverService
 from observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
 from shared.design_file import load_design
 from shared.errors import InputError
@@ -19,8 +20,9 @@ from shared.service_cli import (
     setup_logging,
     write_summary,
 )
+from shared.shutdown import ShutdownGuard
 from shared.telemetry import telemetry_from_args
-from shared.zenoh_session import ShutdownGuard, config_from_args, service_session
+from shared.zenoh_session import config_from_args, service_session
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
 
@@ -28,6 +30,10 @@ DESCRIPTION = (
     "Subscribe to the samples of one plant (or of every plant matching a pattern), validate every message, "
     "propagate the upper and lower estimates exactly and publish them on etpo/<plant-id>/estimate."
 )
+
+
+#: ``--engine``: both take the same arguments and publish the same messages (to round-off).
+ENGINES: dict[str, type[ObserverService]] = {"batched": BatchedObserverService, "sequential": ObserverService}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -78,6 +84,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="SEC",
         help="wall seconds between checkpoint writes while something changes (default 1)",
     )
+    g.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="batched",
+        help="batched (default): samples that arrive together are decoded, propagated and encoded "
+        "together (observer_service/fast_path.py); sequential: one at a time (the reference path)",
+    )
+    g.add_argument(
+        "--no-inline",
+        dest="inline",
+        action="store_false",
+        help="never handle a sample in Zenoh's callback, even when idle (costs a thread hand-off per sample)",
+    )
 
 
 def _positive_or_zero(value: float, flag: str) -> float:
@@ -121,14 +140,16 @@ def run(args: argparse.Namespace) -> int:
     guard = ShutdownGuard("etpo observer")
 
     def finish(summary: dict) -> None:
+        # The summary is safe first; from here the shutdown has its grace even without a signal (--until-end).
         write_summary(summary_path, {**summary, "run_id": run_id})
-        guard.arm()
+        guard.arm("undeclaring the Zenoh subscriptions")
 
     with (
+        guard,
         telemetry_from_args(args, role="observer", run_id=run_id, design=design) as telemetry,
-        service_session(conf, "observer's Zenoh session") as (session, stop),
+        service_session(conf, "observer's Zenoh session", guard) as (session, stop),
     ):
-        service = ObserverService(
+        service = ENGINES[args.engine](
             session,
             design,
             keys,
@@ -141,9 +162,9 @@ def run(args: argparse.Namespace) -> int:
             checkpoint=checkpoint,
             checkpoint_every=every,
             on_finish=finish,
+            inline=args.inline,
         )
         summary = service.run()
-    guard.disarm()
     summary["run_id"] = run_id
     write_summary(summary_path, summary)
     print(format_report(summary), flush=True)

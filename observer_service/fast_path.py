@@ -49,10 +49,17 @@ import numpy as np
 from observer_service.service import ITEM_SAMPLE, ObserverService
 from observer_service.state import HotWindow, PlantState
 from shared.event_law import REASON_NAMES, drive_values
-from shared.keys import plant_id_from_key
 from shared.observer import flow_for
 from shared.telemetry import NullTelemetry
-from shared.wire import MAX_MAGNITUDE, PROTOCOL_VERSION, design_id_bytes
+from shared.wire import (
+    MAX_MAGNITUDE,
+    PROTOCOL_VERSION,
+    EstimateMessage,
+    WireError,
+    decode_sample,
+    design_id_bytes,
+    encode_estimate,
+)
 
 __all__ = [
     "BatchedObserverService",
@@ -69,8 +76,8 @@ _SEQ_MAX = 2**63 - 1
 _MAX_REASON = max(REASON_NAMES)
 if sorted(REASON_NAMES) != list(range(_MAX_REASON + 1)):
     raise RuntimeError("trigger reason codes are no longer 0..N: SampleBatchDecoder's check must change")
-#: Below this many samples a batch goes through the service's own path: the vectorised one has a
-#: fixed cost of about 0.5 ms (measured), the service about 0.19 ms per sample.
+#: Below this many samples a batch is handled sample by sample (:meth:`BatchedObserverService._handle_single`):
+#: the vectorised path has a fixed cost of about 0.5 ms (measured).
 SMALL_BATCH = 4
 
 # msgpack markers of the canonical encoding (msgpack-python, use_bin_type=True).
@@ -341,8 +348,10 @@ class BatchedObserverService(ObserverService):
         self._decoder = SampleBatchDecoder(design.design_id, sysm.r)
         self._encoder = EstimateBatchEncoder(design.design_id, sysm.n)
         self._pending: list[tuple[int, str, Any, float, Any]] = []
-        self._pids: dict[str, str | None] = {}
+        self.design_id = design.design_id
+        self._r = sysm.r
         self.fast_samples = 0
+        self.single_samples = 0
         self.slow_samples = 0
 
     # -- batching ---------------------------------------------------------------------------
@@ -357,11 +366,7 @@ class BatchedObserverService(ObserverService):
 
     def _hot_run(self, key: str) -> _Run | None:
         """The plant's hot window as a run to collect samples in, else None."""
-        pid = self._pids.get(key)
-        if pid is None and key not in self._pids:
-            if len(self._pids) >= 4 * self.max_plants:
-                self._pids.clear()  # invented keys must not grow it without bound
-            pid = self._pids[key] = plant_id_from_key(key)
+        pid = self.plant_id_of(key)
         state = None if pid is None else self.plants.get(pid)
         window = None if state is None else state.hot_window()
         # A session id msgpack would not write as a uint32 is not byte-identical in the batch encoder.
@@ -379,8 +384,7 @@ class BatchedObserverService(ObserverService):
         items, self._pending = self._pending, []
         if len(items) < SMALL_BATCH:
             for item in items:
-                self.slow_samples += 1
-                super()._handle(item)
+                self._handle_single(item)
             return
         dec = self._decoder.decode([it[2] for it in items])
         # Python scalars: element access on numpy arrays costs ~100 ns each.
@@ -407,6 +411,39 @@ class BatchedObserverService(ObserverService):
         hot = [r for r in runs.values() if r is not None and r.items]
         if hot:
             self._apply_hot(hot, dec, items)
+
+    def _handle_single(self, item: tuple[int, str, Any, float, Any]) -> None:
+        """One sample on its own (a quiet stream: the latency case).
+
+        If it is hot it is applied with the reference code -- :func:`~shared.wire.decode_sample`,
+        :meth:`BracketObserver.apply`, :func:`~shared.wire.encode_estimate` -- and only the plant
+        state's bookkeeping (session, stream, verdict) is skipped, which is what ``hot`` means;
+        otherwise it takes the service's full path. Hot samples do not map their publisher to the
+        plant (for Zenoh's miss reports): the session's first sample, which is never hot, did.
+        """
+        run = self._hot_run(item[1])
+        if run is not None:
+            try:
+                ws = decode_sample(item[2], design_id=self.design_id, n_outputs=self._r)
+            except WireError:
+                ws = None  # the service's path counts the rejection
+            ev = None if ws is None else ws.event
+            win = run.window
+            if ev is not None and ws.session == win.session and win.takes(ev.seq, ev.t, ev.reason, ev.reason_name):
+                self._changed = True
+                st, obs = run.state, win.observer
+                # The bracket at t_k does not depend on y(t_k) (it only drives what follows), so
+                # the estimate goes out first and holding the sample happens after the put.
+                obs.advance(ev.t)
+                est = obs.estimate()
+                msg = EstimateMessage(win.session, ev.seq, ev.t, win.status, est.upper, est.lower, est.midpoint)
+                self.publisher(st).put(encode_estimate(self.design_id, msg))
+                obs.apply(ev.t, ev.y)
+                self._publish(st, st.commit_hot(1, ev.t, ev.seq))
+                self.single_samples += 1
+                return
+        self.slow_samples += 1
+        super()._handle(item)
 
     def _apply_hot(self, runs: list[_Run], dec: DecodedBatch, items: list[tuple[int, str, Any, float, Any]]) -> None:
         """Propagate, hold, encode and publish the hot samples of ``runs``; update each plant's state."""
@@ -441,7 +478,6 @@ class BatchedObserverService(ObserverService):
         for j, r in enumerate(runs):
             st, k, e = r.state, int(lengths[j]), last[j]
             observers[j].jump(t_last[j], upper[e], lower[e], Y[e], k)
-            self.remember_source(st, items[r.items[0]][4])
             pub = self.publisher(st)
             for m in messages[e - k + 1 : e + 1]:
                 pub.put(m)
@@ -450,5 +486,10 @@ class BatchedObserverService(ObserverService):
 
     def summary(self) -> dict[str, Any]:
         out = super().summary()
-        out["fast_path"] = {"enabled": self.fast, "fast_samples": self.fast_samples, "slow_samples": self.slow_samples}
+        out["fast_path"] = {
+            "enabled": self.fast,
+            "fast_samples": self.fast_samples,
+            "single_samples": self.single_samples,
+            "slow_samples": self.slow_samples,
+        }
         return out

@@ -3,7 +3,8 @@
 Zenoh callbacks copy the payload and enqueue it (with its arrival time); the main loop does the
 work, so a slow computation never stalls the network. One exception keeps the latency low: a
 sample of a plant already followed, arriving while the main loop is idle (its queue empty and
-its lock free), is handled at once in the callback (``inline``). A hand-off to the main thread
+its lock free, the previous sample not within :data:`INLINE_MIN_GAP`), is handled at once in
+the callback (``inline``). A hand-off to the main thread
 costs about as much as handling the sample (a thread wake-up and a GIL switch, ~100 us here);
 handling it in place is bounded work (decode, two small matrix products, a non-blocking ``put``
 with ``CongestionControl.DROP``) and never waits: if the main loop holds the lock or has items
@@ -77,6 +78,9 @@ _TICK = 0.02
 _BATCH = 1000
 #: With ``until_end``, wall seconds a vanished sensor's END or STOP may still be on its way.
 _GONE_GRACE = 0.5
+#: A sample is handled inline only if the previous one arrived at least this long ago (seconds): a
+#: denser stream (over ~4,000 samples/s) is left to the main loop, which batches it.
+INLINE_MIN_GAP = 250e-6
 #: Messages of a plant beyond ``max_plants`` are counted under this reason and dropped.
 CAPACITY = "capacity"
 DEFAULT_MAX_PLANTS = 10_000
@@ -165,6 +169,7 @@ class ObserverService:
         self._queue: queue.SimpleQueue[tuple[int, str, Any, float, Any]] = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._sources: dict[tuple[str, int], str] = {}
+        self._pids: dict[str, str | None] = {}
         self._rejects = RejectLog(log)
         self._started = 0.0
         self._changed = False
@@ -173,12 +178,16 @@ class ObserverService:
         # Held by whoever touches the plants: the main loop, or a callback handling a sample inline.
         self._lock = threading.Lock()
         self._serving = False
+        self._last_arrival = 0.0
 
     # -- callbacks (Zenoh threads): copy and enqueue, nothing else ---------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
         item = (ITEM_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time(), sample.source_info)
-        # Never blocks: a busy main loop (lock taken, or items waiting) gets the sample queued.
-        if self.inline and self._queue.empty() and self._lock.acquire(blocking=False):
+        now = time.perf_counter()
+        gap, self._last_arrival = now - self._last_arrival, now
+        # Never blocks: a busy main loop (lock taken, or items waiting) gets the sample queued, and
+        # so does a dense stream, which the main loop handles faster in batches.
+        if self.inline and gap > INLINE_MIN_GAP and self._queue.empty() and self._lock.acquire(blocking=False):
             try:
                 if self._serving and self._followed(item[1]):
                     self.inline_samples += 1
@@ -203,13 +212,22 @@ class ObserverService:
 
     def _followed(self, key: str) -> bool:
         """The key's plant is followed and has its estimate publisher (declaring one is main-loop work)."""
-        pid = plant_id_from_key(key)
+        pid = self.plant_id_of(key)
         return pid is not None and pid in self.plants and pid in self._publishers
+
+    def plant_id_of(self, key: str) -> str | None:
+        """:func:`~shared.keys.plant_id_from_key`, remembered (every sample asks; the parse is a regex)."""
+        pid = self._pids.get(key)
+        if pid is None and key not in self._pids:
+            if len(self._pids) >= 4 * self.max_plants:
+                self._pids.clear()  # invented keys must not grow it without bound
+            pid = self._pids[key] = plant_id_from_key(key)
+        return pid
 
     # -- main loop --------------------------------------------------------------------------
     def _plant(self, key: str) -> PlantState | None:
         """The state of the plant ``key`` belongs to (made on first contact), ``None`` if refused."""
-        pid = plant_id_from_key(key)
+        pid = self.plant_id_of(key)
         if pid is None:
             self.unrouted[KEY] += 1
             self._rejects.note(KEY, key, "the key names no valid plant id")

@@ -336,6 +336,33 @@ def _expected_id(design_id: str | None) -> bytes | None:
     return None if design_id is None else design_id_bytes(design_id)
 
 
+def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int) -> bool:
+    """All of :func:`decode_sample`'s checks at once, for the usual case of a valid sample.
+
+    ``True`` implies that every check below it passes (exact types, as msgpack returns them);
+    ``False`` only sends the sample through the checks one by one, which name the problem. One
+    expression instead of a dozen calls: this runs for every sample an observer receives.
+    """
+    _, design, session, seq, t, y, reason, output = f
+    return (
+        type(design) is bytes
+        and (design == expected if expected is not None else len(design) == _DESIGN_ID_BYTES)
+        and type(session) is int
+        and 0 <= session <= _SESSION_MAX
+        and type(seq) is int
+        and 0 <= seq <= _SEQ_MAX
+        and type(t) is float
+        and 0.0 <= t < math.inf  # NaN fails every comparison
+        and type(y) is list
+        and len(y) == n
+        and all(type(v) is float and 0.0 <= v <= MAX_MAGNITUDE for v in y)
+        and type(reason) is int
+        and reason in REASON_NAMES
+        and type(output) is int
+        and -1 <= output < n
+    )
+
+
 def decode_sample(data: bytes | bytearray | memoryview, *, design_id: str, n_outputs: int) -> WireSample:
     """Decode and validate one output sample for the design ``design_id`` with ``n_outputs`` outputs.
 
@@ -345,7 +372,11 @@ def decode_sample(data: bytes | bytearray | memoryview, *, design_id: str, n_out
         With ``reason`` one of :data:`WIRE_REASONS`, checked in that order.
     """
     f = _unpack(data, max_sample_size(n_outputs), 8, "sample")
-    _check_design(f[1], _expected_id(design_id))
+    expected = _expected_id(design_id)
+    if _plainly_valid_sample(f, expected, n_outputs):
+        return WireSample(f[2], Event(f[3], f[4], np.array(f[5], dtype=float), f[6], f[7]))
+    # Something is off: the checks one by one, to name the first problem.
+    _check_design(f[1], expected)
     session = _int_field(f[2], "session", 0, _SESSION_MAX)
     seq = _int_field(f[3], "seq", 0, _SEQ_MAX)
     t = _float_field(f[4], "t")

@@ -28,12 +28,10 @@ Choices made here (each overridable with the flags or ``--cfg``):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
-import os
 import re
-import sys
-import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -42,13 +40,12 @@ from typing import Any
 import zenoh
 
 from shared.errors import InputError
-from shared.shutdown import StopFlag
+from shared.shutdown import ShutdownGuard, StopFlag
 
 __all__ = [
     "DEFAULT_PEER_LISTEN",
     "DEFAULT_ROUTER_LISTEN",
     "MODES",
-    "ShutdownGuard",
     "add_zenoh_arguments",
     "config_from_args",
     "open_session",
@@ -197,49 +194,26 @@ def open_session(conf: zenoh.Config, what: str = "zenoh session") -> zenoh.Sessi
 
 
 @contextmanager
-def service_session(conf: zenoh.Config, what: str) -> Iterator[tuple[zenoh.Session, StopFlag]]:
+def service_session(
+    conf: zenoh.Config, what: str, guard: ShutdownGuard | None = None
+) -> Iterator[tuple[zenoh.Session, StopFlag]]:
     """Open a session, then catch SIGINT/SIGTERM in a :class:`StopFlag`; always close the session.
 
     The handlers are installed only once the session is open: ``zenoh.open`` runs in native
     code, where a Python handler would not run until it returns, so a signal during a slow
     open must keep its default effect (end the process).
+
+    Everything from the open to the end of the close runs under ``guard``
+    (:class:`~shared.shutdown.ShutdownGuard`): after the first signal the process has its grace
+    to stop cleanly, even if a Zenoh call never returns. A caller that passes its own guard has
+    entered it (to cover more than the session); without one, a guard named ``what`` is used.
     """
-    session = open_session(conf, what)
-    try:
-        with StopFlag() as stop:
-            yield session, stop
-    finally:
-        session.close()
-
-
-class ShutdownGuard:
-    """Ends the process if a clean shutdown gets stuck: undeclaring Zenoh entities and closing a
-    session can block (rarely, inside Zenoh), and a service must never hang on exit.
-
-    :meth:`arm` when the service starts shutting down (after its summary is written);
-    :meth:`disarm` once the session is closed. If ``grace`` seconds pass in between, one line
-    goes to stderr and the process exits with ``code``.
-    """
-
-    def __init__(self, what: str, grace: float = 5.0, code: int = 1) -> None:
-        self.what, self.grace, self.code = what, grace, code
-        self._timer: threading.Timer | None = None
-
-    def arm(self) -> None:
-        if self._timer is None:
-            self._timer = threading.Timer(self.grace, self._expire)
-            self._timer.daemon = True
-            self._timer.start()
-
-    def disarm(self) -> None:
-        if self._timer is not None:
-            self._timer.cancel()
-            self._timer = None
-
-    def _expire(self) -> None:
-        print(
-            f"{self.what}: closing the Zenoh session is stuck after {self.grace:g} s; exiting without it",
-            file=sys.stderr,
-            flush=True,
-        )
-        os._exit(self.code)
+    g = ShutdownGuard(what) if guard is None else guard
+    with g if guard is None else contextlib.nullcontext():
+        session = open_session(conf, what)
+        try:
+            with StopFlag() as stop:
+                yield session, stop
+        finally:
+            g.phase = "closing the Zenoh session"
+            session.close()

@@ -109,7 +109,7 @@ def test_a_pareto_plot_per_example(packets) -> None:
 def test_latency_quick_reports_every_path() -> None:
     report = _json("latency", "--quick", "--samples", "60")
     paths = {p["path"]: p for p in report["paths"]}
-    assert set(paths) == {"callback", "thread", "advanced", "etpo", "fast"}
+    assert set(paths) == {"callback", "thread", "advanced", "etpo", "queued"}
     for p in paths.values():
         assert p["count"] == 60
         assert 0 < p["min"] <= p["p50"] <= p["p90"] <= p["p99"] <= p["max"]
@@ -119,14 +119,14 @@ def test_latency_quick_reports_every_path() -> None:
 def test_throughput_quick_processes_every_sample_of_every_plant() -> None:
     report = _json("throughput", "--quick", "--plants", "1,10", "--samples", "3000")
     assert {(r["observer"], r["plants"]) for r in report["rows"]} == {
-        (v, n) for v in ("service", "fast") for n in (1, 10)
+        (v, n) for v in ("sequential", "batched") for n in (1, 10)
     }
     for r in report["rows"]:
         assert r["accepted"] == r["samples"] == r["estimates"], r
         assert r["ended"] == r["plants"]
         assert r["samples_per_s"] > 0 and r["cpu_us_per_sample"] > 0
         assert r["peak_rss_bytes"] >= r["rss_before_bytes"] > 0
-        if r["observer"] == "fast":
+        if r["observer"] == "batched":
             assert r["fast_path"]["enabled"] and r["fast_path"]["fast_samples"] > 0
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -47,15 +48,22 @@ def test_two_sensor_processes_of_three_plants_and_observers_split_by_key_express
     try:
         line1 = lab.observer("line1", path, "--plants", "etpo/line1-$*/y", "--until-end")
         line2 = lab.observer("line2", path, "--plants", "etpo/line2-$*/y", "--until-end")
-        every = lab.observer("every", path, "--plants", "etpo/*/y", "--until-end")
+        # Not --until-end: it would stop as soon as the plants it has seen so far are over, which
+        # may be before the second sensor's first sample arrives.
+        every = lab.observer("every", path, "--plants", "etpo/*/y")
         sensors = [
             lab.sensor(
                 f"s-{base}", path, "--plant-id", base, "--plants", "3", "--x0-spread", str(SPREAD), "--speed", "0"
             )
             for base in ("line1", "line2")
         ]
-        for p in (*sensors, line1, line2, every):
+        for p in (*sensors, line1, line2):
             assert p.wait(60) == 0, p.output
+        for k in range(3):  # the plants come in any order; each is logged once
+            for base in ("line1", "line2"):
+                every.wait_for_line(f"now following plant {base}-{k}", 30)
+        time.sleep(1.0)  # the sensors have exited: their END messages are at most in flight
+        assert every.stop() == 0, every.output
     finally:
         lab.close()
     shards = {name: lab.summary(name)["plants"] for name in ("line1", "line2")}

@@ -57,7 +57,10 @@ from shared.zenoh_session import config_from_args, open_session
 __all__ = ["compute_cost_us", "run_latency"]
 
 PLANT = "bench-latency"
-PLANT_FAST = "bench-latency-fast"
+PLANT_BEFORE = "bench-latency-queued"
+#: The two observers measured: the default, and every sample through the queue one at a time
+#: (what the service did before it handled samples inline: the "before" of the comparison).
+_OBSERVERS = ((PLANT, ()), (PLANT_BEFORE, ("--engine", "sequential", "--no-inline")))
 _ROUNDS = 10
 _WARMUP = 50
 _TIMEOUT = 2.0
@@ -145,12 +148,12 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
 
             progress("starting router, observer and raw echo on loopback")
             child("router", etpo_argv("router", "-l", endpoint, "--no-multicast-scouting"), "listening on")
-            for plant, fast in ((PLANT, False), (PLANT_FAST, True)):
-                pre = [sys.executable, "-m", "etpo.benchmarks.prewarm", *(["--fast-observer"] if fast else [])]
+            for plant, flags in _OBSERVERS:
+                pre = [sys.executable, "-m", "etpo.benchmarks.prewarm"]
                 obs = child(
                     f"observer-{plant}",
                     [*pre, "observer", str(design_path), "--plant-id", plant, "--publish-rate", "0",
-                     "--gap-timeout", "30", *client],
+                     "--gap-timeout", "30", *flags, *client],
                     "^warm",
                 )  # fmt: skip
                 os.kill(obs.pid, signal.SIGUSR1)
@@ -177,25 +180,26 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "callback": "raw Zenoh ping-pong, echo in the callback (floor)",
         "thread": "raw Zenoh ping-pong, echo after a thread hand-off",
         "advanced": "as above, over the sensor's AdvancedPublisher and the observer's AdvancedSubscriber",
-        "etpo": "etpo: sample publish -> observer's estimate",
-        "fast": "etpo with the batched fast path (observer_service.fast_path)",
+        "etpo": "etpo: sample publish -> observer's estimate (default: inline when idle)",
+        "queued": "etpo --engine sequential --no-inline (every sample handed to the main thread)",
     }
-    order = ("callback", "thread", "advanced", "etpo", "fast")
+    order = ("callback", "thread", "advanced", "etpo", "queued")
     paths = [{"path": k, "label": labels[k], **stats[k].to_dict()} for k in order]
     floor, handoff, adv = stats["callback"], stats["thread"], stats["advanced"]
-    etpo, fast = stats["etpo"], stats["fast"]
+    etpo, queued = stats["etpo"], stats["queued"]
     added = {q: getattr(etpo, q) - getattr(floor, q) for q in ("p50", "p90", "p99")}
-    added_fast = {q: getattr(fast, q) - getattr(floor, q) for q in ("p50", "p90", "p99")}
+    added_queued = {q: getattr(queued, q) - getattr(floor, q) for q in ("p50", "p90", "p99")}
     lines = [
         f"etpo adds {added['p50']:.0f} us at p50 ({added['p90']:.0f} at p90, {added['p99']:.0f} at p99) to the raw "
         f"round trip; ratio etpo / floor at p50 = {etpo.p50 / floor.p50:.2f} (target: under 100 us added at p50: "
         f"{'met' if added['p50'] < 100 else 'NOT met'}).",
-        f"Of that, at p50: the thread hand-off {handoff.p50 - floor.p50:.0f} us, the advanced publisher and "
-        f"subscriber {adv.p50 - handoff.p50:.0f} us more, the observer itself {etpo.p50 - adv.p50:.0f} us, of which "
-        f"its per-sample compute (decode, validate, propagate, encode; measured alone in one process) is "
+        f"For comparison, at p50: a raw thread hand-off costs {handoff.p50 - floor.p50:.0f} us over the floor; the "
+        f"advanced publisher and subscriber (with a hand-off) {adv.p50 - floor.p50:.0f} us; the observer's "
+        f"per-sample compute alone (decode, validate, propagate, encode; measured in one process) is "
         f"{compute.p50:.0f} us ({compute.p90:.0f} at p90).",
-        f"With the batched fast path the observer adds {added_fast['p50']:.0f} us at p50 ({added_fast['p90']:.0f} at "
-        f"p90, {added_fast['p99']:.0f} at p99): target {'met' if added_fast['p50'] < 100 else 'NOT met'}.",
+        f"Every sample handed to the main thread (--engine sequential --no-inline, the path before inline "
+        f"handling): {added_queued['p50']:.0f} us added at p50 ({added_queued['p90']:.0f} at p90, "
+        f"{added_queued['p99']:.0f} at p99).",
     ]
     out: dict[str, Any] = {
         "design_id": design.design_id,
@@ -203,12 +207,11 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "samples": samples,
         "paths": paths,
         "added_us": added,
-        "added_fast_us": added_fast,
+        "added_queued_us": added_queued,
         "ratio_p50": etpo.p50 / floor.p50,
         "observer_compute_us": compute.to_dict(),
         "target_added_p50_us": 100.0,
         "target_met": added["p50"] < 100,
-        "target_met_fast": added_fast["p50"] < 100,
         "overhead_lines": lines,
     }
     return out
@@ -225,23 +228,23 @@ def _measure(
 ) -> dict[str, list[float]]:
     ents = {
         "etpo": declare_sensor_entities(session, PLANT, session_id, cache=len(payloads)),
-        "fast": declare_sensor_entities(session, PLANT_FAST, session_id, cache=len(payloads)),
+        "queued": declare_sensor_entities(session, PLANT_BEFORE, session_id, cache=len(payloads)),
     }
     waiters = {
         "callback": _Waiter(_ping_id),
         "thread": _Waiter(_ping_id),
         "advanced": _Waiter(_ping_id),
         "etpo": _Waiter(_estimate_seq),
-        "fast": _Waiter(_estimate_seq),
+        "queued": _Waiter(_estimate_seq),
     }
     pubs = {m: session.declare_publisher(PING + m) for m in ("callback", "thread")}
     pubs["advanced"] = sensor_like_publisher(session, PING + "advanced", cache=len(payloads))
     subs = [session.declare_subscriber(PONG + m, waiters[m]) for m in ("callback", "thread", "advanced")]
     subs.append(session.declare_subscriber(f"etpo/{PLANT}/estimate", waiters["etpo"]))
-    subs.append(session.declare_subscriber(f"etpo/{PLANT_FAST}/estimate", waiters["fast"]))
+    subs.append(session.declare_subscriber(f"etpo/{PLANT_BEFORE}/estimate", waiters["queued"]))
     size = len(payloads[0])
     lat: dict[str, list[float]] = {k: [] for k in waiters}
-    next_seq = {"etpo": 0, "fast": 0}
+    next_seq = {"etpo": 0, "queued": 0}
     counter = 0
     try:
         time.sleep(1.0)  # declarations reach the router and the observer's history query completes

@@ -1,16 +1,12 @@
 """Start an ``etpo`` command with its imports done, and let it run only when told to.
 
-    python -m etpo.benchmarks.prewarm [--fast-observer] COMMAND ARGS...
+    python -m etpo.benchmarks.prewarm COMMAND ARGS...
 
 The process imports the command's module (numpy, scipy, zenoh: a second or more of CPU), prints
 ``warm``, then waits for SIGUSR1 before it runs ``etpo COMMAND ARGS``. The benchmark starts the
 next sensor while the current one runs and releases it when the previous measurement is done,
 so a process's start-up is never inside a measurement window and never delays one. Before the
 signal the process has no Zenoh session and sends nothing.
-
-``--fast-observer`` makes ``etpo observer`` run :class:`observer_service.fast_path.BatchedObserverService`
-instead of :class:`observer_service.service.ObserverService` (same flags, same behaviour): the
-throughput benchmark's "after" measurement, until the service itself adopts the fast path.
 """
 
 from __future__ import annotations
@@ -24,9 +20,6 @@ __all__ = ["main"]
 
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
-    fast = bool(args) and args[0] == "--fast-observer"
-    if fast:
-        args = args[1:]
     from etpo.cli import COMMANDS
     from etpo.cli import main as etpo_main
 
@@ -34,11 +27,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"prewarm: expected an etpo command ({', '.join(COMMANDS)}), got {args[:1]}", file=sys.stderr)
         return 2
     importlib.import_module(COMMANDS[args[0]][0])
-    if fast:
-        import observer_service.cli as observer_cli
-        from observer_service.fast_path import BatchedObserverService
-
-        observer_cli.ObserverService = BatchedObserverService  # type: ignore[misc]
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGUSR1})
     print("warm", flush=True)
     signal.sigwait({signal.SIGUSR1})

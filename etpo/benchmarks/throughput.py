@@ -1,9 +1,9 @@
 """``etpo bench throughput``: samples per second through one observer process, for N plants.
 
 Processes on loopback: ``etpo router``; one observer (``etpo observer --plants 'etpo/tp-$*/y'
---publish-rate 0 --until-end``: one estimate per sample, the per-sample work alone), either the
-service as it is or with the batched fast path (:mod:`observer_service.fast_path`, started through
-:mod:`etpo.benchmarks.prewarm`); one load generator (:mod:`etpo.benchmarks.loadgen`) hosting the
+--publish-rate 0 --until-end``: one estimate per sample, the per-sample work alone) with either
+engine: ``--engine sequential`` (one sample at a time, the reference path) or ``--engine batched``
+(the default, :mod:`observer_service.fast_path`); one load generator (:mod:`etpo.benchmarks.loadgen`) hosting the
 N plants' sensors. This process subscribes to every estimate (a Rust-side FIFO: no Python per
 message while measuring) and reads them afterwards.
 
@@ -48,8 +48,10 @@ __all__ = ["run_throughput"]
 PREFIX = "tp"
 _SEQ, _STATUS = 3, 5
 _READY = 120.0
-#: The service handles about 15 times fewer samples per second: it is measured on this share.
-SERVICE_SHARE = 5
+#: The sequential engine handles many times fewer samples per second: it is measured on this share.
+SEQUENTIAL_SHARE = 5
+#: ``--observer`` choices: the observer's ``--engine``.
+ENGINES = ("sequential", "batched")
 
 Progress = Callable[[str], None]
 
@@ -103,11 +105,12 @@ def _one(
     session = None
     try:
         start("router", etpo_argv("router", "-l", endpoint, "--no-multicast-scouting"), "listening on")
-        pre = [sys.executable, "-m", "etpo.benchmarks.prewarm", *(["--fast-observer"] if variant == "fast" else [])]
+        pre = [sys.executable, "-m", "etpo.benchmarks.prewarm"]
         observer = start(
             "observer",
-            [*pre, "observer", str(design_path), "--plants", f"etpo/{PREFIX}-$*/y", "--publish-rate", "0",
-             "--gap-timeout", "60", "--until-end", "--summary", str(workdir / f"{tag}-observer.json"), *client],
+            [*pre, "observer", str(design_path), "--engine", variant, "--plants", f"etpo/{PREFIX}-$*/y",
+             "--publish-rate", "0", "--gap-timeout", "60", "--until-end",
+             "--summary", str(workdir / f"{tag}-observer.json"), *client],
             "^warm",
         )  # fmt: skip
         os.kill(observer.pid, signal.SIGUSR1)
@@ -207,7 +210,7 @@ def run_throughput(
         with StopFlag() as stop:
             for n in plants:
                 for variant in variants:
-                    count = samples if variant == "fast" else max(samples // SERVICE_SHARE, 2 * n)
+                    count = samples if variant == "batched" else max(samples // SEQUENTIAL_SHARE, 2 * n)
                     progress(f"{variant} observer, {n} plant(s), {count} samples")
                     row = _one(workdir, design_path, n, count, variant, progress, stop)
                     progress(
