@@ -63,6 +63,7 @@ __all__ = [
     "ITEM_PROGRESS",
     "ITEM_SAMPLE",
     "ITEM_STATUS",
+    "QUEUE_MAX",
     "ObserverService",
 ]
 
@@ -78,6 +79,8 @@ _TICK = 0.02
 _BATCH = 1000
 #: With ``until_end``, wall seconds a vanished sensor's END or STOP may still be on its way.
 _GONE_GRACE = 0.5
+#: Items the main loop's queue holds at most before the callbacks wait (about 300 bytes each).
+QUEUE_MAX = 65_536
 #: A sample is handled inline only if the previous one arrived at least this long ago (seconds): a
 #: denser stream (over ~4,000 samples/s) is left to the main loop, which batches it.
 INLINE_MIN_GAP = 250e-6
@@ -151,6 +154,7 @@ class ObserverService:
         self.on_finish = on_finish
         self.inline = bool(inline)
         self.inline_samples = 0
+        self.backpressure_waits = 0
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
         self.internal_errors = 0
@@ -195,20 +199,34 @@ class ObserverService:
                     return
             finally:
                 self._lock.release()
-        self._queue.put(item)
+        self._enqueue(item)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        self._queue.put((ITEM_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time(), None))
+        self._enqueue((ITEM_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time(), None))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        self._queue.put((ITEM_ALIVE, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time(), None))
+        self._enqueue((ITEM_ALIVE, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time(), None))
 
     def _on_miss(self, miss: ext.Miss) -> None:
-        self._queue.put((ITEM_MISS, "", miss.nb, time.time(), miss.source))
+        self._enqueue((ITEM_MISS, "", miss.nb, time.time(), miss.source))
 
     def _on_progress(self, reply: zenoh.Reply) -> None:
         if reply.ok is not None:
-            self._queue.put((ITEM_PROGRESS, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time(), None))
+            self._enqueue((ITEM_PROGRESS, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time(), None))
+
+    def _enqueue(self, item: tuple[int, str, Any, float, Any]) -> None:
+        """Queue an item for the main loop; with :data:`QUEUE_MAX` waiting, wait for room first.
+
+        Backpressure, not loss: a dropped sample would be a gap the sensor's cache can no longer
+        fill (Zenoh delivered it), while a callback that waits holds up Zenoh's receive path, so
+        the router and then the sensors' publishers (``CongestionControl.BLOCK``) slow down. This
+        happens only when the main loop falls that far behind; ``backpressure_waits`` counts it.
+        """
+        if self._queue.qsize() >= QUEUE_MAX:
+            self.backpressure_waits += 1
+            while self._queue.qsize() >= QUEUE_MAX and self._serving and not self.stop.is_set():
+                time.sleep(0.001)
+        self._queue.put(item)
 
     def _followed(self, key: str) -> bool:
         """The key's plant is followed and has its estimate publisher (declaring one is main-loop work)."""
@@ -470,5 +488,7 @@ class ObserverService:
             "progress_queries": self.progress_queries,
             "progress_replies": self.progress_replies,
             "inline_samples": self.inline_samples,
+            "backpressure_waits": self.backpressure_waits,
+            "queue_max": QUEUE_MAX,
             "wall_seconds": time.monotonic() - self._started,
         }

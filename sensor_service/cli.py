@@ -20,6 +20,7 @@ from shared.service_cli import (
     setup_logging,
     write_summary,
 )
+from shared.shutdown import ShutdownGuard
 from shared.telemetry import telemetry_from_args
 from shared.zenoh_session import config_from_args, service_session
 
@@ -115,9 +116,11 @@ def run(args: argparse.Namespace) -> int:
         plants = [PlantSpec(plant_id, SampleSource(design, **options))]
     run_id = resolve_run_id(args.run_id)
     conf = config_from_args(args)
+    guard = ShutdownGuard("etpo sensor")
     with (
+        guard,
         telemetry_from_args(args, role="sensor", run_id=run_id, design=design) as telemetry,
-        service_session(conf, "sensor's Zenoh session") as (session, stop),
+        service_session(conf, "sensor's Zenoh session", guard) as (session, stop),
     ):
         sensor = SensorRun(
             session,
@@ -132,9 +135,11 @@ def run(args: argparse.Namespace) -> int:
             plant=args.plant,
         )
         summary = sensor.run()
-    data = fleet_summary(sensor.summaries) if fleet else summary.to_dict()
-    data["run_id"] = run_id
-    write_summary(summary_path, data)
+        data = fleet_summary(sensor.summaries) if fleet else summary.to_dict()
+        data["run_id"] = run_id
+        # Before the session closes: the summary is safe even if closing gets stuck.
+        write_summary(summary_path, data)
+        guard.arm("closing the Zenoh session")
     if fleet:
         print(
             f"sensor: {data['plant_count']} plants {'/'.join(data['ended'])}; {data['samples_sent']} samples sent "

@@ -193,8 +193,9 @@ class ShutdownGuard:
                     deadline, reason = time.monotonic() + self.grace, name
                     # If this thread cannot run at the deadline (the GIL held by a stuck native
                     # call), faulthandler's own C thread dumps every stack and exits 1 a second later.
-                    faulthandler.dump_traceback_later(self.grace + 1.0, exit=True)
-                    self._backstop = True
+                    with contextlib.suppress(ValueError, OSError, AttributeError):  # no usable stderr
+                        faulthandler.dump_traceback_later(self.grace + 1.0, exit=True)
+                        self._backstop = True
                 elif number != _ARM:
                     self._expire(f"{name} received again after {reason}")
 

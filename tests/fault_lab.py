@@ -193,10 +193,16 @@ class Lab:
         p.wait_for_line("following ", 30)
         return p
 
-    def sensor(self, name: str, design: Path, *args: str, endpoint: str | None = None) -> ServiceProcess:
-        return self.etpo(
-            name, "sensor", str(design), *self.client(endpoint), "--summary", str(self.summary_path(name)), *args
-        )
+    def sensor(
+        self, name: str, design: Path, *args: str, endpoint: str | None = None, warm: bool = False
+    ) -> ServiceProcess:
+        """``etpo sensor``; with ``warm`` it is :func:`prewarmed` and waits for :func:`release`."""
+        argv = ["sensor", str(design), *self.client(endpoint), "--summary", str(self.summary_path(name)), *args]
+        if not warm:
+            return self.etpo(name, *argv)
+        p = prewarmed(argv, name)
+        self.procs.append(p)
+        return p
 
     def summary_path(self, name: str) -> Path:
         return self.tmp / f"{name}.json"

@@ -5,15 +5,21 @@ from __future__ import annotations
 import os
 import queue
 import re
+import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from etpo.processes import etpo_argv, free_port
 
-__all__ = ["ServiceProcess", "etpo_command", "free_port"]
+__all__ = ["STACKS_AFTER", "ServiceProcess", "etpo_command", "free_port"]
+
+#: Seconds after SIGTERM from which a process that has not exited counts as stuck (see :meth:`ServiceProcess.stop`).
+STACKS_AFTER = 3.0
 
 
 # One implementation of "a free port" and "run etpo with this interpreter", shared with the demo.
@@ -89,15 +95,38 @@ class ServiceProcess:
         return rc
 
     def stop(self, timeout: float = 10.0) -> int:
-        """SIGTERM, then SIGKILL after ``timeout``; returns the exit code."""
+        """SIGTERM, then SIGKILL after ``timeout``; returns the exit code.
+
+        A process still running :data:`STACKS_AFTER` seconds after the SIGTERM (a clean stop
+        takes ~0.2 s; the services' guard ends a stuck one after 5 s) has its stacks added to
+        :attr:`output`, so a failure shows where it was stuck.
+        """
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
-                self.proc.wait(timeout=timeout)
+                self.proc.wait(timeout=min(STACKS_AFTER, timeout))
             except subprocess.TimeoutExpired:
-                self.kill()
+                self.lines.append(self.stacks())
+                try:
+                    self.proc.wait(timeout=max(0.0, timeout - STACKS_AFTER))
+                except subprocess.TimeoutExpired:
+                    self.kill()
         self._reader.join(timeout=5)
         return int(self.proc.returncode)
+
+    def stacks(self) -> str:
+        """The native and Python stacks of every thread of the (stuck) process, from py-spy when it
+        is installed beside this interpreter, so a failure says where the process hung."""
+        spy = shutil.which("py-spy", path=str(Path(sys.executable).parent)) or shutil.which("py-spy")
+        if spy is None:
+            return f"{self.name}: stuck (install py-spy for its stacks)"
+        try:
+            out = subprocess.run(
+                [spy, "dump", "--native", "--pid", str(self.proc.pid)], capture_output=True, text=True, timeout=30
+            )
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            return f"{self.name}: stuck; py-spy failed: {exc}"
+        return f"{self.name}: stuck; stacks by py-spy:\n{out.stdout}{out.stderr}"
 
     def kill(self) -> None:
         if self.proc.poll() is None:

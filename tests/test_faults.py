@@ -11,7 +11,6 @@ plant second after t = 2 s), so that a fault of a second always hits samples in 
 from __future__ import annotations
 
 import itertools
-import os
 import random
 import signal
 import sys
@@ -295,11 +294,6 @@ def test_router_sigkill_and_restart_on_the_same_port_both_services_reconnect(lab
 # -- lossy link -----------------------------------------------------------------------------------
 
 
-@pytest.mark.skipif(
-    os.environ.get("ETPO_RUN_FLAKY") != "1",
-    reason="known intermittent failure, not fixed yet: after repeated link cuts the observer sometimes does not "
-    "exit on SIGTERM (seen 1 run in 3 under CI load); run with ETPO_RUN_FLAKY=1",
-)
 def test_a_flaky_link_loses_nothing_the_cache_holds_and_flags_every_unproven_estimate(
     lab: Lab, design, ref
 ) -> None:
@@ -309,22 +303,29 @@ def test_a_flaky_link_loses_nothing_the_cache_holds_and_flags_every_unproven_est
     down or samples are missing, no estimate is published as guaranteed."""
     d = _design_path(lab)
     proxy_port = free_port()
+    via = f"tcp/127.0.0.1:{proxy_port}"
+    obs = lab.observer("observer", d, "--plants", "etpo/l-$*/y")
+    # Imports done before the proxy starts: a sensor must open its session before the first cut
+    # (1.2 s after the proxy is up), and an import under load can take longer than that.
+    big = lab.sensor("big", d, "--plant-id", "l-big", "--speed", "1", "--linger", "3", endpoint=via, warm=True)
+    small = lab.sensor(
+        "small", d, "--plant-id", "l-small", "--speed", "1", "--cache", "2", "--linger", "3", endpoint=via, warm=True
+    )
     proxy = lab.spawn(
         [sys.executable, str(TESTS / "flaky_proxy.py"), "--listen", f"127.0.0.1:{proxy_port}",
          "--target", f"127.0.0.1:{lab.port}", "--every", "1.2:2.0", "--down", "0.4", "--seed", "3"],
         "flaky proxy",
     )  # fmt: skip
     proxy.wait_for_line("listening on", 15)
-    via = f"tcp/127.0.0.1:{proxy_port}"
-    obs = lab.observer("observer", d, "--plants", "etpo/l-$*/y")
-    big = lab.sensor("big", d, "--plant-id", "l-big", "--speed", "1", "--linger", "3", endpoint=via)
-    small = lab.sensor(
-        "small", d, "--plant-id", "l-small", "--speed", "1", "--cache", "2", "--linger", "3", endpoint=via
-    )
+    release(big)
+    release(small)
     assert big.wait(90) == 0, big.output
     assert small.wait(90) == 0, small.output
     time.sleep(0.5)
+    t_stop = time.monotonic()
+    # A stuck shutdown would end with EXIT_STUCK and the guard's line (plus py-spy stacks) in the output.
     assert obs.stop() == 0, obs.output
+    stop_s = time.monotonic() - t_stop
     cuts = [float(line.split()[-1]) for line in proxy.lines if " cut at " in line]
     ups = [float(line.split()[-1]) for line in proxy.lines if " up at " in line]
     plants = lab.summary("observer")["plants"]
@@ -357,7 +358,7 @@ def test_a_flaky_link_loses_nothing_the_cache_holds_and_flags_every_unproven_est
         f"(vanished {ok['sensor_vanished']}x, {unproven:.2f} s flagged, back to guaranteed {min(delays):.2f}-"
         f"{max(delays):.2f} s after each repair, {checked} guaranteed estimates checked); cache 2 lost "
         f"{lossy['lost']} of {n_small}, zenoh reported {lossy['zenoh_missed']}, "
-        f"final diff {_final_diff(lossy, ref):.1e}"
+        f"final diff {_final_diff(lossy, ref):.1e}; observer stopped {stop_s:.2f} s after SIGTERM"
     )
 
 
