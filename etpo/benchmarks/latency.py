@@ -23,6 +23,7 @@ tells how much of the added latency is computation.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
@@ -153,7 +154,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
                 obs = child(
                     f"observer-{plant}",
                     [*pre, "observer", str(design_path), "--plant-id", plant, "--publish-rate", "0",
-                     "--gap-timeout", "30", *flags, *client],
+                     "--gap-timeout", "30", "--summary", str(workdir / f"observer-{plant}.json"), *flags, *client],
                     "^warm",
                 )  # fmt: skip
                 os.kill(obs.pid, signal.SIGUSR1)
@@ -171,6 +172,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
     finally:
         for c in reversed(children):
             c.stop()
+        paths_taken = {plant: _paths_taken(workdir / f"observer-{plant}.json") for plant, _ in _OBSERVERS}
         if tmp is not None:
             tmp.cleanup()
     progress("measuring the observer's per-sample compute in this process")
@@ -213,8 +215,19 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "target_added_p50_us": 100.0,
         "target_met": added["p50"] < 100,
         "overhead_lines": lines,
+        # How the default observer handled the samples (inline, one by one, batched, full path).
+        "observer_paths": paths_taken,
     }
     return out
+
+
+def _paths_taken(summary: Path) -> dict[str, Any] | None:
+    """The counters in an observer's summary that say which path its samples took."""
+    try:
+        data = json.loads(summary.read_text())
+    except (OSError, ValueError):
+        return None
+    return {"inline_samples": data.get("inline_samples"), **(data.get("fast_path") or {})}
 
 
 def _measure(
