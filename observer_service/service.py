@@ -34,7 +34,9 @@ exactly where it was even when the sensor's cache no longer holds the early samp
 
 from __future__ import annotations
 
+import heapq
 import logging
+import math
 import queue
 import threading
 import time
@@ -174,6 +176,10 @@ class ObserverService:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._sources: dict[tuple[str, int], str] = {}
         self._pids: dict[str, str | None] = {}
+        # Timers: a heap of (wall time, plant id) with the latest due time per plant; an entry
+        # that no longer matches its plant's due time is stale and skipped when popped.
+        self._timers: list[tuple[float, str]] = []
+        self._due: dict[str, float] = {}
         self._rejects = RejectLog(log)
         self._started = 0.0
         self._changed = False
@@ -356,7 +362,32 @@ class ObserverService:
             self._publishers[state.plant_id] = pub
         return pub
 
+    def _schedule(self, state: PlantState) -> None:
+        """Put the plant's next tick on the timer heap (after anything that may have moved it)."""
+        pid = state.plant_id
+        due = state.tick_due()
+        if self._due.get(pid) == due:
+            return
+        self._due[pid] = due
+        if due < math.inf:
+            heapq.heappush(self._timers, (due, pid))
+            if len(self._timers) > 4 * len(self.plants) + 1024:
+                # Stale entries pile up only under constant rescheduling: rebuild from the truth.
+                self._timers = [(d, p) for p, d in self._due.items() if d < math.inf]
+                heapq.heapify(self._timers)
+
+    def _due_plants(self, now: float) -> list[PlantState]:
+        """The plants whose tick is due at wall time ``now``, taken off the heap."""
+        out = []
+        while self._timers and self._timers[0][0] <= now:
+            due, pid = heapq.heappop(self._timers)
+            if self._due.get(pid) == due:
+                del self._due[pid]
+                out.append(self.plants[pid])
+        return out
+
     def _publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
+        self._schedule(state)
         if not messages:
             return
         pub = self.publisher(state)
@@ -405,6 +436,8 @@ class ObserverService:
         alive = self.session.liveliness().declare_subscriber(k.alive_sessions, self._on_alive, history=True)
         if self.restored:
             log.info("restored %d plant(s) from checkpoint %s", len(self.restored), self.checkpoint)
+            for state in self.plants.values():
+                self._schedule(state)
         log.info(
             "following %s (design %s), estimates on %s, %g grid estimates per plant second",
             k.samples,
@@ -457,14 +490,15 @@ class ObserverService:
         if item is not None:
             self._handle_safely(item)
         now = time.time()
-        # Timers at most every _TICK, however fast messages arrive: ticking every plant
-        # after every message would cost (messages/s x plants) calls.
+        # Timers at most every _TICK, however fast messages arrive, and only for the plants whose
+        # time has come: sweeping every plant at 50 Hz was half of a 1,000-plant observer's CPU.
         if time.monotonic() >= self._next_tick:
             self._next_tick = time.monotonic() + _TICK
-            for state in self.plants.values():
+            for state in self._due_plants(now):
                 self._publish(state, state.tick(now))
                 if state.progress_query_due(now):
                     self._ask_progress(state, now)
+                    self._schedule(state)
         if self._changed and time.monotonic() >= self._next_save:
             self._save()
             self._next_save = time.monotonic() + self.checkpoint_every

@@ -499,6 +499,38 @@ class PlantState:
             s.uncertified.append(_NONFINITE)
         return self._status_change()
 
+    def tick_due(self) -> float:
+        """Wall time (``time.time()``) from which :meth:`tick` may have something to do: a gap to
+        give up, a progress query to repeat, a real-time grid point to publish, a status change to
+        announce; ``inf`` if nothing until the next message. The service ticks a plant only then.
+        """
+        s = self._s
+        if s is None:
+            return math.inf
+        if self.status != self._last_status:
+            return -math.inf
+        due = math.inf
+        if s.stream.gap_since is not None:
+            due = s.stream.gap_since + s.stream.gap_timeout
+        if s.resync and s.alive is True:
+            due = min(due, -math.inf if s.progress_asked is None else s.progress_asked + PROGRESS_RETRY)
+        st = s.start
+        if (
+            st is not None
+            and st.speed > 0
+            and self.grid_step is not None
+            and not s.finalized
+            and not s.stream.gap_open
+            and not s.resync
+            and s.alive is not False
+            and s.observer.samples_applied
+        ):
+            g = s.next_grid * self.grid_step
+            if g <= st.horizon:
+                # tick publishes g once its clock (now - wall0 - REALTIME_LAG) * speed reaches it.
+                due = min(due, st.wall0 + REALTIME_LAG + g / st.speed)
+        return due
+
     def progress_query_due(self, now: float) -> bool:
         """A reconnected sensor's progress should be asked now (the service asks, then calls
         :meth:`progress_asked`; the reply comes back through :meth:`on_status`)."""
