@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-from typing import Any
 
 from design_tool.simulation import SimulationResult, simulate
+from shared.cli_values import json_safe, source_options
 from shared.design_file import RULES, load_design
 from shared.sensor_core import MONITORS, POLICIES
 
@@ -25,6 +24,9 @@ DESCRIPTION = (
     "Run the sensor (event law) and the bracket observer of DESIGN.toml in one process, without a network, "
     "and report events, inter-event times, bracket margins and errors."
 )
+
+#: Flags that override the design's event law for one run (argparse ``dest`` = ``EventLawConfig`` field).
+_LAW_FLAGS = ("rule", "abs_threshold", "min_inter_event")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -54,23 +56,12 @@ def run(args: argparse.Namespace) -> int:
 
     plot_path = check_figure_path(args.plot) if args.plot else None
     design = load_design(args.design)
-    overrides: dict[str, Any] = {}
-    if args.rule is not None:
-        overrides["rule"] = args.rule
-    if args.abs_threshold is not None:
-        overrides["abs_threshold"] = args.abs_threshold
-    if args.min_inter_event is not None:
-        overrides["min_inter_event"] = args.min_inter_event
+    overrides = {k: getattr(args, k) for k in _LAW_FLAGS if getattr(args, k) is not None}
     if overrides:
         design = design.with_law(**overrides)
     result = simulate(
         design,
-        policy=args.policy,
-        monitor=args.monitor,
-        h=args.h,
-        period=args.period,
-        deadband=args.deadband,
-        plant=args.plant,
+        **source_options(args),
         noise_std=args.noise,
         seed=args.seed,
         x0=args.x0,
@@ -84,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
 
         save_figure(simulation_figure(result), plot_path)
     if args.json:
-        print(json.dumps(_finite(result.summary()), indent=None))
+        print(json.dumps(json_safe(result.summary()), indent=None))
     else:
         print(format_report(result))
         if plot_path is not None:
@@ -125,14 +116,3 @@ def format_report(result: SimulationResult) -> str:
         f"final bracket width {m.final_width:.3e}"
     )
     return "\n".join(lines)
-
-
-def _finite(obj: Any) -> Any:
-    """JSON has no inf or NaN: such values become null."""
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj

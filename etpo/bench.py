@@ -1,8 +1,9 @@
 """``etpo bench packets|latency|throughput``: benchmarks on the real transport, with honest baselines.
 
 - ``packets``: per sampling policy, samples sent and received, payload bytes, bytes on the wire
-  measured on the sensor's link (network namespaces), idle overhead, estimation error and bracket
-  violations; Pareto plots of error against samples (:mod:`etpo.benchmarks.packets`).
+  measured on the sensor's link (network namespaces; without root, TCP payload bytes through a
+  loopback relay, ``--wire``), idle overhead, estimation error and bracket violations; Pareto plots
+  of error against samples (:mod:`etpo.benchmarks.packets`).
 - ``latency``: sensor publish to the observer's estimate, next to a raw Zenoh ping-pong through the
   same router (:mod:`etpo.benchmarks.latency`).
 - ``throughput``: many plants through one sensor-side process and one observer process
@@ -84,6 +85,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--plot-dir", default="runs/bench", metavar="DIR", help="where the Pareto PNGs go (default runs/bench)"
     )
     pk.add_argument("--no-plot", action="store_true", help="skip the offline sweeps and the Pareto plots")
+    pk.add_argument(
+        "--wire",
+        # packets.WIRE_MODES, spelled out: importing that module here would load numpy for every etpo command.
+        choices=("auto", "netns", "loopback"),
+        default="auto",
+        help="how bytes are counted: veth counters in network namespaces (netns, needs root), TCP payload "
+        "through a loopback relay (loopback, no root), or netns when available (auto, default)",
+    )
 
     la = sub.add_parser("latency", parents=[common], help="publish-to-estimate latency against a raw ping-pong")
     la.add_argument("--samples", type=_count, metavar="N", help="round trips per path (default 3000, quick 300)")
@@ -140,7 +149,10 @@ def _packets(args: argparse.Namespace, report: dict[str, Any]) -> str:
     plans = [packets.plan_case(c) for c in make_cases(args.quick)]
     report.update(
         packets.run_packets(
-            plans, packets.PacketSettings(wall=wall, idle_seconds=idle), progress=_progress, workdir=_workdir(args)
+            plans,
+            packets.PacketSettings(wall=wall, idle_seconds=idle, wire=args.wire),
+            progress=_progress,
+            workdir=_workdir(args),
         )
     )
     report["pareto"] = {}

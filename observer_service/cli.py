@@ -3,26 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import math
 
 from observer_service.checkpoint import check_checkpoint_path
 from observer_service.fast_path import BatchedObserverService
 from observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
+from shared import service_cli
 from shared.design_file import load_design
-from shared.errors import InputError
 from shared.keys import PlantKeys
-from shared.service_cli import (
-    PLANT_ID_HELP,
-    add_service_arguments,
-    check_summary_path,
-    default_plant_id,
-    resolve_run_id,
-    setup_logging,
-    write_summary,
-)
-from shared.shutdown import ShutdownGuard
-from shared.telemetry import telemetry_from_args
-from shared.zenoh_session import config_from_args, service_session
+from shared.zenoh_session import config_from_args
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
 
@@ -37,9 +25,9 @@ ENGINES: dict[str, type[ObserverService]] = {"batched": BatchedObserverService, 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_service_arguments(p)
+    service_cli.add_service_arguments(p)
     which = p.add_mutually_exclusive_group()
-    which.add_argument("--plant-id", metavar="ID", help=PLANT_ID_HELP)
+    which.add_argument("--plant-id", metavar="ID", help=service_cli.PLANT_ID_HELP)
     which.add_argument(
         "--plants",
         metavar="PATTERN",
@@ -99,12 +87,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _positive_or_zero(value: float, flag: str) -> float:
-    if not math.isfinite(value) or value < 0:
-        raise InputError(f"{flag} must be a finite number >= 0, got {value}")
-    return value
-
-
 def format_report(summary: dict) -> str:
     """A few lines per plant for the terminal."""
     lines = []
@@ -120,52 +102,43 @@ def format_report(summary: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging("observer")
-    rate = _positive_or_zero(args.publish_rate, "--publish-rate")
-    gap_timeout = _positive_or_zero(args.gap_timeout, "--gap-timeout")
-    every = _positive_or_zero(args.checkpoint_every, "--checkpoint-every")
-    if args.max_plants < 1:
-        raise InputError(f"--max-plants must be at least 1, got {args.max_plants}")
-    summary_path = check_summary_path(args.summary)
+    service_cli.setup_logging("observer")
+    rate = service_cli.non_negative(args.publish_rate, "--publish-rate")
+    gap_timeout = service_cli.non_negative(args.gap_timeout, "--gap-timeout")
+    every = service_cli.non_negative(args.checkpoint_every, "--checkpoint-every")
+    max_plants = service_cli.at_least_one(args.max_plants, "--max-plants")
+    summary_path = service_cli.check_summary_path(args.summary)
     checkpoint = check_checkpoint_path(args.checkpoint)
     design = load_design(args.design)
     if args.plants:
         keys = PlantKeys.for_pattern(args.plants)
     else:
-        keys = PlantKeys.for_plant(args.plant_id or default_plant_id(design.system.name))
-    run_id = resolve_run_id(args.run_id)
+        keys = PlantKeys.for_plant(service_cli.resolve_plant_id(args.plant_id, design))
+    run_id = service_cli.resolve_run_id(args.run_id)
     conf = config_from_args(args)
-    if keys.is_pattern and args.rerun and args.rerun[0] != "off":
-        raise InputError("--rerun shows one plant: use it with --plant-id, not --plants")
-    guard = ShutdownGuard("etpo observer")
+    service_cli.check_rerun_one_plant(args, keys.is_pattern, "use it with --plant-id, not --plants")
+    with service_cli.open_service(args, "observer", design, run_id=run_id, conf=conf, summary_path=summary_path) as svc:
 
-    def finish(summary: dict) -> None:
-        # The summary is safe first; from here the shutdown has its grace even without a signal (--until-end).
-        write_summary(summary_path, {**summary, "run_id": run_id})
-        guard.arm("undeclaring the Zenoh subscriptions")
+        def finish(summary: dict) -> None:
+            # The summary is safe first; from here the shutdown has its grace even without a signal (--until-end).
+            svc.save_summary(summary, then="undeclaring the Zenoh subscriptions")
 
-    with (
-        guard,
-        telemetry_from_args(args, role="observer", run_id=run_id, design=design) as telemetry,
-        service_session(conf, "observer's Zenoh session", guard) as (session, stop),
-    ):
         service = ENGINES[args.engine](
-            session,
+            svc.session,
             design,
             keys,
             publish_rate=rate,
             gap_timeout=gap_timeout,
-            telemetry=telemetry,
-            stop=stop,
+            telemetry=svc.telemetry,
+            stop=svc.stop,
             until_end=args.until_end,
-            max_plants=args.max_plants,
+            max_plants=max_plants,
             checkpoint=checkpoint,
             checkpoint_every=every,
             on_finish=finish,
             inline=args.inline,
         )
         summary = service.run()
-    summary["run_id"] = run_id
-    write_summary(summary_path, summary)
+    svc.save_summary(summary)
     print(format_report(summary), flush=True)
     return 0

@@ -189,12 +189,14 @@ class ObserverService:
         self._lock = threading.Lock()
         self._serving = False
         self._last_arrival = 0.0
+        self._last_sample = 0.0
 
     # -- callbacks (Zenoh threads): copy and enqueue, nothing else ---------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
         item = (ITEM_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time(), sample.source_info)
         now = time.perf_counter()
         gap, self._last_arrival = now - self._last_arrival, now
+        self._last_sample = time.monotonic()
         # Never blocks: a busy main loop (lock taken, or items waiting) gets the sample queued, and
         # so does a dense stream, which the main loop handles faster in batches.
         if self.inline and gap > INLINE_MIN_GAP and self._queue.empty() and self._lock.acquire(blocking=False):
@@ -397,11 +399,24 @@ class ObserverService:
             self.telemetry.status(m.t, m.status.label)
 
     def _done(self, now: float) -> bool:
-        def over(p: PlantState) -> bool:
-            gone = p.gone_at
-            return p.finalized or (gone is not None and now - gone >= _GONE_GRACE)
+        """Every plant ended, or its sensor is gone and nothing has come in for a while.
 
-        return bool(self.plants) and all(over(p) for p in self.plants.values())
+        A vanished sensor's samples can still be on their way long after its token went:
+        Zenoh sends the token's undeclaration ahead of queued data (control traffic has priority),
+        so under a backlog the observer learns of the departure first. It stops only once no
+        sample has arrived for :data:`_GONE_GRACE` and its queue is empty.
+        """
+        gone_any = False
+        for p in self.plants.values():
+            if p.finalized:
+                continue
+            gone = p.gone_at
+            if gone is None or now - gone < _GONE_GRACE:
+                return False
+            gone_any = True
+        if not self.plants:
+            return False
+        return not gone_any or (self._queue.empty() and time.monotonic() - self._last_sample >= _GONE_GRACE)
 
     def _save(self) -> None:
         if self.checkpoint is None:

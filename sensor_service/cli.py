@@ -7,22 +7,12 @@ import math
 
 from sensor_service.fleet import fleet_specs
 from sensor_service.service import PlantSpec, SensorRun, fleet_summary
+from shared import service_cli
+from shared.cli_values import source_options
 from shared.design_file import load_design
 from shared.errors import InputError
-from shared.keys import validate_plant_id
 from shared.sensor_core import MONITORS, POLICIES, SampleSource
-from shared.service_cli import (
-    PLANT_ID_HELP,
-    add_service_arguments,
-    check_summary_path,
-    default_plant_id,
-    resolve_run_id,
-    setup_logging,
-    write_summary,
-)
-from shared.shutdown import ShutdownGuard
-from shared.telemetry import telemetry_from_args
-from shared.zenoh_session import config_from_args, service_session
+from shared.zenoh_session import config_from_args
 
 __all__ = ["DESCRIPTION", "add_arguments", "run"]
 
@@ -33,8 +23,8 @@ DESCRIPTION = (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_service_arguments(p)
-    p.add_argument("--plant-id", metavar="ID", help=PLANT_ID_HELP)
+    service_cli.add_service_arguments(p)
+    p.add_argument("--plant-id", metavar="ID", help=service_cli.PLANT_ID_HELP)
     p.add_argument(
         "--plants",
         type=int,
@@ -75,71 +65,48 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _non_negative(value: float, flag: str) -> float:
-    if not math.isfinite(value) or value < 0:
-        raise InputError(f"{flag} must be a finite number >= 0, got {value}")
-    return value
-
-
 def run(args: argparse.Namespace) -> int:
-    setup_logging("sensor")
-    speed = _non_negative(args.speed, "--speed")
-    linger = _non_negative(args.linger, "--linger")
-    if args.cache < 1:
-        raise InputError(f"--cache must be at least 1, got {args.cache}")
-    summary_path = check_summary_path(args.summary)
+    service_cli.setup_logging("sensor")
+    speed = service_cli.non_negative(args.speed, "--speed")
+    linger = service_cli.non_negative(args.linger, "--linger")
+    cache = service_cli.at_least_one(args.cache, "--cache")
+    summary_path = service_cli.check_summary_path(args.summary)
     design = load_design(args.design)
-    plant_id = validate_plant_id(args.plant_id) if args.plant_id else default_plant_id(design.system.name)
+    plant_id = service_cli.resolve_plant_id(args.plant_id, design)
     design = design.with_scenario(design.scenario.with_overrides(x0=args.x0, horizon=args.horizon))
     fleet = args.plants is not None
     if fleet:
-        if args.plants < 1:
-            raise InputError(f"--plants must be at least 1, got {args.plants}")
-        if args.rerun and args.rerun[0] != "off":
-            raise InputError("--rerun shows one plant: use it without --plants")
+        service_cli.at_least_one(args.plants, "--plants")
+    service_cli.check_rerun_one_plant(args, fleet, "use it without --plants")
     spread = args.x0_spread
     if not math.isfinite(spread) or not 0.0 <= spread <= 1.0:
         raise InputError(f"--x0-spread must be between 0 and 1, got {spread}")
     if spread and not fleet:
         raise InputError("--x0-spread needs --plants")
-    options = {
-        "policy": args.policy,
-        "period": args.period,
-        "deadband": args.deadband,
-        "monitor": args.monitor,
-        "h": args.h,
-        "plant": args.plant,
-    }
+    options = source_options(args)
     if fleet:
         plants = fleet_specs(design, plant_id, args.plants, spread, **options)
     else:
         plants = [PlantSpec(plant_id, SampleSource(design, **options))]
-    run_id = resolve_run_id(args.run_id)
+    run_id = service_cli.resolve_run_id(args.run_id)
     conf = config_from_args(args)
-    guard = ShutdownGuard("etpo sensor")
-    with (
-        guard,
-        telemetry_from_args(args, role="sensor", run_id=run_id, design=design) as telemetry,
-        service_session(conf, "sensor's Zenoh session", guard) as (session, stop),
-    ):
+    with service_cli.open_service(args, "sensor", design, run_id=run_id, conf=conf, summary_path=summary_path) as svc:
         sensor = SensorRun(
-            session,
+            svc.session,
             design,
             plants=plants,
             speed=speed,
             period=args.period,
             linger=linger,
-            cache=args.cache,
-            telemetry=telemetry,
-            stop=stop,
+            cache=cache,
+            telemetry=svc.telemetry,
+            stop=svc.stop,
             plant=args.plant,
         )
         summary = sensor.run()
         data = fleet_summary(sensor.summaries) if fleet else summary.to_dict()
-        data["run_id"] = run_id
         # Before the session closes: the summary is safe even if closing gets stuck.
-        write_summary(summary_path, data)
-        guard.arm("closing the Zenoh session")
+        svc.save_summary(data, then="closing the Zenoh session")
     if fleet:
         print(
             f"sensor: {data['plant_count']} plants {'/'.join(data['ended'])}; {data['samples_sent']} samples sent "

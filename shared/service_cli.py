@@ -1,4 +1,5 @@
-"""Command-line pieces both services share: design and plant id, run id, summary file, logging."""
+"""Command-line pieces both services share: design and plant id, run id, flag checks, summary file,
+logging, and the guarded Zenoh session with telemetry that every service runs in."""
 
 from __future__ import annotations
 
@@ -8,22 +9,36 @@ import logging
 import math
 import sys
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import zenoh
+
+from shared.cli_values import json_safe
+from shared.design_file import Design
 from shared.errors import InputError
 from shared.keys import validate_plant_id
-from shared.telemetry import add_rerun_arguments
-from shared.zenoh_session import add_zenoh_arguments
+from shared.shutdown import ShutdownGuard, StopFlag
+from shared.telemetry import NullTelemetry, Telemetry, add_rerun_arguments, telemetry_from_args
+from shared.zenoh_session import add_zenoh_arguments, service_session
 
 #: Help of ``--plant-id`` (both services).
 PLANT_ID_HELP = "plant id in the key expressions etpo/<ID>/... (default: the design's plant name)"
 
 __all__ = [
     "PLANT_ID_HELP",
+    "ServiceRun",
     "add_service_arguments",
+    "at_least_one",
+    "check_rerun_one_plant",
     "check_summary_path",
     "default_plant_id",
+    "non_negative",
+    "open_service",
+    "resolve_plant_id",
     "resolve_run_id",
     "setup_logging",
     "write_summary",
@@ -52,6 +67,31 @@ def default_plant_id(name: str) -> str:
         raise InputError(f"the design's plant name {name!r} is not a valid plant id; pass --plant-id") from None
 
 
+def resolve_plant_id(plant_id: str | None, design: Design) -> str:
+    """The validated ``--plant-id``, or (not given or empty) :func:`default_plant_id` of the design."""
+    return validate_plant_id(plant_id) if plant_id else default_plant_id(design.system.name)
+
+
+def non_negative(value: float, flag: str) -> float:
+    """``value`` if it is a finite number ``>= 0``, else an :class:`InputError` naming ``flag``."""
+    if not math.isfinite(value) or value < 0:
+        raise InputError(f"{flag} must be a finite number >= 0, got {value}")
+    return value
+
+
+def at_least_one(value: int, flag: str) -> int:
+    """``value`` if it is ``>= 1``, else an :class:`InputError` naming ``flag``."""
+    if value < 1:
+        raise InputError(f"{flag} must be at least 1, got {value}")
+    return value
+
+
+def check_rerun_one_plant(args: argparse.Namespace, many: bool, hint: str) -> None:
+    """Refuse ``--rerun`` (other than ``off``) when the process serves ``many`` plants; ``hint`` says what to do."""
+    if many and args.rerun and args.rerun[0] != "off":
+        raise InputError(f"--rerun shows one plant: {hint}")
+
+
 def check_summary_path(path: str | None) -> Path | None:
     """Fail before the run, not after it, if the summary cannot be written."""
     if path is None:
@@ -70,21 +110,10 @@ def write_summary(path: Path | None, data: dict[str, Any]) -> None:
         return
     tmp = path.with_name(path.name + ".tmp")
     try:
-        tmp.write_text(json.dumps(_finite(data), indent=2, allow_nan=False) + "\n")
+        tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
         tmp.replace(path)
     except OSError as exc:
         raise InputError(f"cannot write summary {str(path)!r}: {exc.strerror}") from None
-
-
-def _finite(obj: Any) -> Any:
-    """JSON has no NaN or infinity: such floats become ``null``."""
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def resolve_run_id(run_id: str | None) -> str:
@@ -94,3 +123,52 @@ def resolve_run_id(run_id: str | None) -> str:
     if not run_id.strip():
         raise InputError("--run-id must not be empty")
     return run_id
+
+
+@dataclass
+class ServiceRun:
+    """What a service's main block gets from :func:`open_service`."""
+
+    session: zenoh.Session
+    stop: StopFlag
+    telemetry: Telemetry | NullTelemetry
+    guard: ShutdownGuard
+    run_id: str
+    summary_path: Path | None
+
+    def save_summary(self, data: dict[str, Any], then: str | None = None) -> None:
+        """Write ``data`` with ``run_id`` to the summary file (if any); then, with ``then``, arm the guard.
+
+        ``then`` names the shutdown phase that follows (e.g. ``"closing the Zenoh session"``). The
+        summary goes first so that it is safe even if that phase gets stuck and the guard ends
+        the process.
+        """
+        write_summary(self.summary_path, {**data, "run_id": self.run_id})
+        if then is not None:
+            self.guard.arm(then)
+
+
+@contextmanager
+def open_service(
+    args: argparse.Namespace,
+    role: str,
+    design: Design,
+    *,
+    run_id: str,
+    conf: zenoh.Config,
+    summary_path: Path | None,
+) -> Iterator[ServiceRun]:
+    """Run a service's main block under a :class:`ShutdownGuard` ``"etpo ROLE"``, with its telemetry
+    (:func:`~shared.telemetry.telemetry_from_args`) and its Zenoh session
+    (:func:`~shared.zenoh_session.service_session`, ``"ROLE's Zenoh session"``).
+
+    The guard is entered first, so it also covers starting and stopping the telemetry; everything
+    is closed in reverse order on the way out.
+    """
+    guard = ShutdownGuard(f"etpo {role}")
+    with (
+        guard,
+        telemetry_from_args(args, role=role, run_id=run_id, design=design) as telemetry,
+        service_session(conf, f"{role}'s Zenoh session", guard) as (session, stop),
+    ):
+        yield ServiceRun(session, stop, telemetry, guard, run_id, summary_path)

@@ -1,21 +1,27 @@
 """``etpo bench --quick``: the benchmarks run end to end and produce sane numbers (no timing thresholds).
 
 The packet benchmark is the expensive one (about a minute: network namespaces, a dozen sensor
-sessions); it runs once for the module and every check reads its report.
+sessions); it runs once for the module and every check reads its report. Its loopback variant
+(no root: a counting TCP relay, :mod:`etpo.benchmarks.tcp_meter`) runs once more, without plots.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import socket
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from etpo.benchmarks import packets as packets_module
 from etpo.benchmarks.netlab import netns_unavailable_reason
+from etpo.benchmarks.tcp_meter import CountingRelay, LoopbackLab
+from shared.errors import InputError
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
@@ -43,7 +49,7 @@ def packets(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], P
     if _NETNS is not None:
         pytest.skip(f"bytes on the wire need network namespaces: {_NETNS}")
     plots = tmp_path_factory.mktemp("plots")
-    return _json("packets", "--quick", "--idle", "3", "--plot-dir", str(plots)), plots
+    return _json("packets", "--quick", "--wire", "netns", "--idle", "3", "--plot-dir", str(plots)), plots
 
 
 def _rows(report: dict[str, Any], example: str) -> dict[str, dict[str, Any]]:
@@ -106,6 +112,85 @@ def test_a_pareto_plot_per_example(packets) -> None:
         assert curves == {"event", "event-literal", "periodic", "deadband"}
 
 
+def test_packets_without_namespaces_count_tcp_payload_through_a_loopback_relay(tmp_path: Path) -> None:
+    md = tmp_path / "packets.md"
+    # --idle 3: a silent session sends a keep-alive every lease / 4 = 2.5 s.
+    report = _json("packets", "--quick", "--wire", "loopback", "--idle", "3", "--no-plot", "--report", str(md))
+    assert report["wire_mode"] == "loopback" and report["wire_counts"] == "chunks"
+    assert "relay" in report["wire_method"] and "no IP/TCP headers" in report["wire_method"]
+    assert {c["example"] for c in report["cases"]} == {"academic", "three_tank"}
+    for case in report["cases"]:
+        for r in case["rows"]:
+            assert r["samples_sent"] > 0, r["plant_id"]
+            assert r["samples_received"] == r["samples_sent"] and r["lost"] == 0, r["plant_id"]
+            wire = r["wire"]
+            # Every payload byte crosses the relay, inside Zenoh's framing; the router answers too.
+            assert wire["bytes"] > r["payload_bytes"], r["plant_id"]
+            assert wire["tx_bytes"] > r["payload_bytes"] + r["status_bytes"], r["plant_id"]
+            assert wire["rx_bytes"] > 0 and wire["rx_packets"] > 0, r["plant_id"]
+    idle = report["idle"]
+    assert idle["seconds"] == 3 and idle["bytes_per_s"] > 0
+    text = md.read_text()
+    assert "relay chunks" in text and "wire packets" not in text and "on the wire" not in text
+
+
+def _upstream(reply: bytes) -> tuple[socket.socket, threading.Thread]:
+    """A one-connection server that reads until EOF, then answers ``reply`` and closes."""
+    server = socket.create_server(("127.0.0.1", 0))
+    server.settimeout(10)
+
+    def serve() -> None:
+        conn, _ = server.accept()
+        with conn:
+            conn.settimeout(10)
+            while conn.recv(4096):
+                pass
+            conn.sendall(reply)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    return server, thread
+
+
+def test_counting_relay_counts_every_payload_byte_both_ways_and_closes_its_threads() -> None:
+    server, served = _upstream(b"r" * 3000)
+    before = threading.active_count()
+    with server, CountingRelay(server.getsockname()[:2], max_connections=1) as relay:
+        client = socket.create_connection(relay.address, timeout=10)
+        extra = socket.create_connection(relay.address, timeout=10)  # over max_connections: closed at once
+        client.sendall(b"t" * 70000)  # more than one read of the relay
+        client.shutdown(socket.SHUT_WR)
+        got = b""
+        while chunk := client.recv(65536):
+            got += chunk
+        assert got == b"r" * 3000
+        assert extra.recv(1) == b""
+        c = relay.counters()
+        assert (c.tx_bytes, c.rx_bytes) == (70000, 3000)
+        assert 2 <= c.tx_packets <= 70000 and 1 <= c.rx_packets <= 3000
+        assert relay.accepted == 1 and relay.refused == 1
+        client.close()
+        extra.close()
+    served.join(10)
+    assert threading.active_count() <= before  # acceptor and pumps joined
+    relay.close()  # idempotent
+
+
+def test_auto_falls_back_to_the_loopback_relay_and_netns_says_why_not(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(packets_module, "netns_unavailable_reason", lambda: "network namespaces need root")
+    said: list[str] = []
+    lab = packets_module._open_wire("auto", said.append)
+    try:
+        assert isinstance(lab, LoopbackLab)
+        assert lab.endpoint("sensor") != lab.endpoint("observer")
+        assert lab.endpoint("observer") in lab.router_listen and lab.endpoint("sensor") not in lab.router_listen
+    finally:
+        lab.close()
+    assert any("need root" in s for s in said)
+    with pytest.raises(InputError, match="need root"):
+        packets_module._open_wire("netns", said.append)
+
+
 def test_latency_quick_reports_every_path() -> None:
     report = _json("latency", "--quick", "--samples", "60")
     paths = {p["path"]: p for p in report["paths"]}
@@ -128,6 +213,7 @@ def test_throughput_quick_processes_every_sample_of_every_plant() -> None:
     }
     for r in report["rows"]:
         assert r["accepted"] == r["samples"] == r["estimates"], r
+        assert r["complete"]
         assert r["ended"] == r["plants"]
         assert r["samples_per_s"] > 0 and r["cpu_us_per_sample"] > 0
         assert r["peak_rss_bytes"] >= r["rss_before_bytes"] > 0
@@ -137,7 +223,13 @@ def test_throughput_quick_processes_every_sample_of_every_plant() -> None:
 
 @pytest.mark.parametrize(
     "args",
-    [("packets", "--wall", "-1"), ("throughput", "--plants", "0"), ("latency", "--samples", "x"), ("nosuch",)],
+    [
+        ("packets", "--wall", "-1"),
+        ("packets", "--wire", "nosuch"),
+        ("throughput", "--plants", "0"),
+        ("latency", "--samples", "x"),
+        ("nosuch",),
+    ],
 )
 def test_bad_flags_are_one_line_and_exit_code_2(args: tuple[str, ...]) -> None:
     proc = _bench(*args, timeout=60)

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from stream_helpers import design_fixture, events_fixture, offline_estimate, sample_message, status_message
 
-from etpo.demo import example_design
 from observer_service.state import PlantState
 from observer_service.validation import BACKWARDS, DUPLICATE, LATE, MAX_PENDING, SESSION, SampleStream
 from shared.event_law import TRIGGER_LATE, TRIGGER_LOWER, Event
-from shared.observer import BracketObserver
-from shared.sensor_core import SampleSource
 from shared.wire import (
     DESIGN,
     EstimateStatus,
@@ -22,38 +20,22 @@ from shared.wire import (
 
 SID = 0x80000001
 NEW_SID = 0x80000002
-
-
-@pytest.fixture(scope="module")
-def design():
-    return example_design("academic")
-
-
-@pytest.fixture(scope="module")
-def events(design) -> list[Event]:
-    return list(SampleSource(design))
+#: The module-scoped fixtures ``design`` and ``events``: pytest collects them from this module's names.
+SHARED_FIXTURES = (design_fixture, events_fixture)
 
 
 def _ev(seq: int, t: float) -> Event:
     return Event(seq, t, np.array([1.0]), TRIGGER_LOWER, 0)
 
 
-def _offline(design, events: list[Event], t_end: float):
-    obs = BracketObserver(design)
-    for ev in events:
-        obs.apply(ev.t, ev.y)
-    return obs.estimate(t_end)
-
-
 def _status(design, state: SensorState, last_seq: int = -1, t: float = 0.0, *, sid: int = SID, certified=True):
-    st = SensorStatus(sid, state, last_seq, t, design.scenario.horizon, 0.0, 0.0, certified)
-    return encode_sensor_status(design.design_id, st)
+    return status_message(design, state, sid, last_seq, t, certified=certified)
 
 
 def _feed(plant: PlantState, design, events: list[Event], sid: int = SID, now: float = 0.0) -> list:
     out = []
     for ev in events:
-        verdict, msgs = plant.on_sample(encode_sample(design.design_id, sid, ev), now)
+        verdict, msgs = plant.on_sample(sample_message(design, sid, ev), now)
         assert verdict.reason is None, verdict
         out.extend(msgs)
     return out
@@ -137,7 +119,7 @@ def test_the_final_estimate_equals_the_offline_observer(design, events) -> None:
     T = design.scenario.horizon
     msgs += plant.on_status(_status(design, SensorState.END, events[-1].seq, T), 0.0)
     assert plant.status == EstimateStatus.ENDED and plant.finalized
-    ref = _offline(design, events, T)
+    ref = offline_estimate(design, events, T)
     final = msgs[-1]
     assert final.t == T and final.status == EstimateStatus.ENDED
     np.testing.assert_allclose(final.upper, ref.upper, rtol=1e-12, atol=1e-15)
@@ -149,7 +131,7 @@ def test_the_final_estimate_equals_the_offline_observer(design, events) -> None:
     assert all(j in grid for j in range(int(10 * T)))
     # Grid estimates match the offline observer at their times (the held sample is the right one).
     for m in msgs[::17]:
-        ref_t = _offline(design, [e for e in events if e.t <= m.t], m.t)
+        ref_t = offline_estimate(design, [e for e in events if e.t <= m.t], m.t)
         np.testing.assert_allclose(m.upper, ref_t.upper, rtol=1e-12, atol=1e-15)
 
 
@@ -158,13 +140,13 @@ def test_reordered_and_duplicated_delivery_gives_the_same_result(design, events)
     plant.on_status(_status(design, SensorState.START), 0.0)
     order = [events[0], *events[1:][::-1]]  # everything after seq 0 arrives backwards
     for ev in order:
-        plant.on_sample(encode_sample(design.design_id, SID, ev), 0.0)
-    v, _ = plant.on_sample(encode_sample(design.design_id, SID, events[3]), 0.0)
+        plant.on_sample(sample_message(design, SID, ev), 0.0)
+    v, _ = plant.on_sample(sample_message(design, SID, events[3]), 0.0)
     assert v.reason == DUPLICATE
     assert plant.counts["accepted"] == len(events) and plant.counts[DUPLICATE] == 1
     T = events[-1].t
     plant.on_status(_status(design, SensorState.END, events[-1].seq, T), 0.0)
-    ref = _offline(design, events, T)
+    ref = offline_estimate(design, events, T)
     np.testing.assert_allclose(plant.summary()["final"]["upper"], ref.upper, rtol=1e-12)
     assert plant.status == EstimateStatus.ENDED
 
@@ -207,7 +189,7 @@ def test_a_new_session_resets_and_the_old_one_is_refused(design, events) -> None
     _feed(plant, design, events[:5])
     plant.on_status(_status(design, SensorState.START, sid=NEW_SID), 1.0)
     assert plant.session_id == NEW_SID and plant.status == EstimateStatus.WAITING
-    v, _ = plant.on_sample(encode_sample(design.design_id, SID, events[5]), 1.0)
+    v, _ = plant.on_sample(sample_message(design, SID, events[5]), 1.0)
     assert v.reason == SESSION
     _feed(plant, design, events[:2], sid=NEW_SID)
     assert plant.summary()["applied"] == 2 and plant.sessions == 2
@@ -234,6 +216,6 @@ def test_a_sample_that_the_real_time_grid_overtook_gets_the_grid_republished(des
     assert plant.overtaken == 1
     latest = {m.t: m for m in msgs}  # the last estimate published for each time is the valid one
     for t, m in latest.items():
-        ref = _offline(design, [e for e in events[:4] if e.t <= t], t)
+        ref = offline_estimate(design, [e for e in events[:4] if e.t <= t], t)
         np.testing.assert_allclose(m.upper, ref.upper, rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(m.lower, ref.lower, rtol=1e-12, atol=1e-15)

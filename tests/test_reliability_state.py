@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from stream_helpers import design_fixture, events_fixture, offline_estimate, sample_message, status_message
 
-from etpo.demo import example_design
 from observer_service.checkpoint import load_checkpoint, save_checkpoint
 from observer_service.service import CAPACITY, ObserverService
 from observer_service.state import PARKED_MAX, PlantState
@@ -25,54 +25,28 @@ from observer_service.validation import DUPLICATE, SESSION, SampleStream
 from shared.errors import InputError
 from shared.event_law import TRIGGER_LOWER, Event
 from shared.keys import PlantKeys
-from shared.observer import BracketObserver
-from shared.sensor_core import SampleSource
 from shared.shutdown import StopFlag
 from shared.telemetry import NullTelemetry
-from shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sample, encode_sensor_status
+from shared.wire import EstimateStatus, SensorState
 
 A = 0x80000001
 B = 0x80000002
-
-
-@pytest.fixture(scope="module")
-def design():
-    return example_design("academic")
-
-
-@pytest.fixture(scope="module")
-def events(design) -> list[Event]:
-    return list(SampleSource(design))
-
-
-def _status(design, state: SensorState, sid: int, last_seq: int = -1, t: float = 0.0) -> bytes:
-    st_ = SensorStatus(sid, state, last_seq, t, design.scenario.horizon, 0.0, 0.0, True)
-    return encode_sensor_status(design.design_id, st_)
-
-
-def _sample(design, sid: int, ev: Event) -> bytes:
-    return encode_sample(design.design_id, sid, ev)
+#: The module-scoped fixtures ``design`` and ``events``: pytest collects them from this module's names.
+SHARED_FIXTURES = (design_fixture, events_fixture)
 
 
 def _feed(plant: PlantState, design, evs, sid: int, now: float = 0.0) -> list:
     verdicts = []
     for ev in evs:
-        v, _ = plant.on_sample(_sample(design, sid, ev), now)
+        v, _ = plant.on_sample(sample_message(design, sid, ev), now)
         verdicts.append(v.reason)
     return verdicts
 
 
-def _offline(design, evs, t_end: float):
-    obs = BracketObserver(design)
-    for ev in evs:
-        obs.apply(ev.t, ev.y)
-    return obs.estimate(t_end)
-
-
 def _run(design, events, plant: PlantState, sid: int = A) -> None:
-    plant.on_status(_status(design, SensorState.START, sid), 0.0)
+    plant.on_status(status_message(design, SensorState.START, sid), 0.0)
     _feed(plant, design, events, sid)
-    plant.on_status(_status(design, SensorState.END, sid, events[-1].seq, design.scenario.horizon), 0.0)
+    plant.on_status(status_message(design, SensorState.END, sid, events[-1].seq, design.scenario.horizon), 0.0)
 
 
 # -- sessions ---------------------------------------------------------------------------------
@@ -81,14 +55,14 @@ def _run(design, events, plant: PlantState, sid: int = A) -> None:
 def test_a_start_switches_sessions_explicitly_and_the_old_one_never_mixes_in(design, events, caplog) -> None:
     plant = PlantState("p", design, publish_rate=0.0, gap_timeout=1.0)
     plant.on_alive(True, A)
-    plant.on_status(_status(design, SensorState.START, A), 0.0)
+    plant.on_status(status_message(design, SensorState.START, A), 0.0)
     _feed(plant, design, events[:6], A)
     plant.on_alive(False, A, now=5.0)  # the sensor was killed
     assert plant.status == EstimateStatus.STALE
     with caplog.at_level(logging.INFO, logger="etpo.observer"):
         plant.on_alive(True, B, now=6.0)  # the restarted sensor's token comes first ...
         assert plant.status == EstimateStatus.STALE  # ... and does not make session A look alive
-        plant.on_status(_status(design, SensorState.START, B), 6.1)
+        plant.on_status(status_message(design, SensorState.START, B), 6.1)
     assert plant.session_id == B and plant.status == EstimateStatus.WAITING
     switch = plant.switches[-1]
     assert (switch.old, switch.new, switch.why, switch.old_applied, switch.old_live) == (A, B, "start", 6, False)
@@ -97,10 +71,10 @@ def test_a_start_switches_sessions_explicitly_and_the_old_one_never_mixes_in(des
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
     # Late messages of the dead session are refused, samples and status alike.
     assert _feed(plant, design, events[6:8], A) == [SESSION, SESSION]
-    plant.on_status(_status(design, SensorState.END, A, 26, 10.0), 7.0)
+    plant.on_status(status_message(design, SensorState.END, A, 26, 10.0), 7.0)
     assert plant.status_rejected[SESSION] == 1
     _run(design, events, plant, B)
-    ref = _offline(design, events, design.scenario.horizon)
+    ref = offline_estimate(design, events, design.scenario.horizon)
     final = plant.summary()["final"]
     assert final["upper"] == list(ref.upper) and final["lower"] == list(ref.lower)  # bit-identical
     assert plant.status == EstimateStatus.ENDED and plant.summary()["applied"] == len(events)
@@ -109,10 +83,10 @@ def test_a_start_switches_sessions_explicitly_and_the_old_one_never_mixes_in(des
 def test_replacing_a_live_session_is_a_warning(design, events, caplog) -> None:
     plant = PlantState("p", design, publish_rate=0.0, gap_timeout=1.0)
     plant.on_alive(True, A)
-    plant.on_status(_status(design, SensorState.START, A), 0.0)
+    plant.on_status(status_message(design, SensorState.START, A), 0.0)
     _feed(plant, design, events[:3], A)
     with caplog.at_level(logging.WARNING, logger="etpo.observer"):
-        plant.on_status(_status(design, SensorState.START, B), 1.0)
+        plant.on_status(status_message(design, SensorState.START, B), 1.0)
     assert plant.switches[-1].old_live
     assert "while its sensor was still alive" in caplog.text and "access control" in caplog.text
 
@@ -120,7 +94,7 @@ def test_replacing_a_live_session_is_a_warning(design, events, caplog) -> None:
 def test_a_seq_0_sample_cannot_take_over_a_live_session(design, events) -> None:
     plant = PlantState("p", design, publish_rate=0.0, gap_timeout=1.0)
     plant.on_alive(True, A)
-    plant.on_status(_status(design, SensorState.START, A), 0.0)
+    plant.on_status(status_message(design, SensorState.START, A), 0.0)
     _feed(plant, design, events[:3], A)
     assert _feed(plant, design, events[:1], B) == [SESSION]  # a forged or stray seq 0
     assert plant.session_id == A and plant.counts[SESSION] == 1
@@ -135,25 +109,25 @@ def test_a_seq_0_sample_cannot_take_over_a_live_session(design, events) -> None:
 def test_samples_that_overtake_their_start_are_taken_back(design, events) -> None:
     plant = PlantState("p", design, publish_rate=0.0, gap_timeout=1.0)
     plant.on_alive(True, A)
-    plant.on_status(_status(design, SensorState.START, A), 0.0)
+    plant.on_status(status_message(design, SensorState.START, A), 0.0)
     _feed(plant, design, events[:3], A)
     # Session B's first samples arrive before its START (they travel on another key).
     assert _feed(plant, design, events[:4], B) == [SESSION] * 4
     assert plant.counts[SESSION] == 4
-    plant.on_status(_status(design, SensorState.START, B), 1.0)
+    plant.on_status(status_message(design, SensorState.START, B), 1.0)
     assert plant.counts[SESSION] == 0 and plant.unparked == 4
     assert _feed(plant, design, events[4:], B) == [None] * (len(events) - 4)
-    plant.on_status(_status(design, SensorState.END, B, events[-1].seq, 10.0), 2.0)
+    plant.on_status(status_message(design, SensorState.END, B, events[-1].seq, 10.0), 2.0)
     assert plant.status == EstimateStatus.ENDED and plant.summary()["lost"] == 0
     assert plant.counts["accepted"] == 3 + len(events)
 
 
 def test_samples_held_for_an_unannounced_session_are_bounded(design, events) -> None:
     plant = PlantState("p", design, publish_rate=0.0, gap_timeout=1.0)
-    plant.on_status(_status(design, SensorState.START, A), 0.0)
+    plant.on_status(status_message(design, SensorState.START, A), 0.0)
     _feed(plant, design, events[:1], A)
     for k in range(PARKED_MAX + 50):
-        plant.on_sample(_sample(design, 0x90000000 + k, events[1]), 0.0)
+        plant.on_sample(sample_message(design, 0x90000000 + k, events[1]), 0.0)
     assert plant._parked_count == PARKED_MAX
     assert plant.counts[SESSION] == PARKED_MAX + 50
 
@@ -171,15 +145,15 @@ def test_any_reordering_with_duplicates_is_applied_once_in_order(design, events,
     for idx, pos in zip(dups, positions, strict=True):
         delivery.insert(pos, idx)
     plant = PlantState("p", design, publish_rate=0.0, gap_timeout=1e9)
-    plant.on_status(_status(design, SensorState.START, A), 0.0)
+    plant.on_status(status_message(design, SensorState.START, A), 0.0)
     applied: list[int] = []
     for i in delivery:
-        v, _ = plant.on_sample(_sample(design, A, events[i]), 0.0)
+        v, _ = plant.on_sample(sample_message(design, A, events[i]), 0.0)
         applied.extend(ev.seq for ev in v.released)
-    plant.on_status(_status(design, SensorState.END, A, events[-1].seq, 10.0), 0.0)
+    plant.on_status(status_message(design, SensorState.END, A, events[-1].seq, 10.0), 0.0)
     assert applied == list(range(len(events)))
     assert plant.counts["accepted"] == len(events) and plant.counts[DUPLICATE] == len(dups)
-    ref = _offline(design, events, 10.0)
+    ref = offline_estimate(design, events, 10.0)
     final = plant.summary()["final"]
     assert final["upper"] == list(ref.upper) and final["lower"] == list(ref.lower)
     assert plant.status == EstimateStatus.ENDED
@@ -226,7 +200,7 @@ def test_a_checkpoint_restores_the_state_bit_exactly(design, events, cut: int, t
     whole = PlantState("p", design, publish_rate=10.0, gap_timeout=1.0)
     _run(design, events, whole)
     part = PlantState("p", design, publish_rate=10.0, gap_timeout=1.0)
-    part.on_status(_status(design, SensorState.START, A), 0.0)
+    part.on_status(status_message(design, SensorState.START, A), 0.0)
     _feed(part, design, events[:cut], A)
     _feed(part, design, events[cut + 2 : cut + 4], A)  # a gap is open at the checkpoint
     path = tmp_path / "ck.json"
@@ -246,7 +220,7 @@ def test_a_checkpoint_restores_the_state_bit_exactly(design, events, cut: int, t
     assert restored.status == (EstimateStatus.GAP if cut else EstimateStatus.WAITING)
     # The sensor's cache sends everything again after the restart.
     verdicts = _feed(restored, design, events, A, now=50.5)
-    restored.on_status(_status(design, SensorState.END, A, events[-1].seq, 10.0), 50.5)
+    restored.on_status(status_message(design, SensorState.END, A, events[-1].seq, 10.0), 50.5)
     assert set(verdicts[:cut]) <= {None}
     assert restored.summary()["replayed"] == cut + 2  # the two that waited in the gap buffer too
     a, b = whole.summary(), restored.summary()
@@ -316,13 +290,13 @@ def test_a_pattern_observer_follows_at_most_max_plants(design, events) -> None:
         stop=StopFlag(),
         max_plants=3,
     )
-    payload = _sample(design, A, events[0])
+    payload = sample_message(design, A, events[0])
     for k in range(10):
         svc._handle((0, f"etpo/plant-{k}/y", payload, 0.0, None))
     assert sorted(svc.plants) == ["plant-0", "plant-1", "plant-2"]
     assert svc.unrouted[CAPACITY] == 7
     # Plants already followed keep working.
-    svc._handle((0, "etpo/plant-1/y", _sample(design, A, events[1]), 0.0, None))
+    svc._handle((0, "etpo/plant-1/y", sample_message(design, A, events[1]), 0.0, None))
     assert svc.plants["plant-1"].counts["accepted"] == 2
     assert svc.summary()["unrouted"] == {CAPACITY: 7}
 
@@ -331,14 +305,13 @@ def test_a_pattern_observer_follows_at_most_max_plants(design, events) -> None:
 
 
 def _progress(design, sid: int, last_seq: int, t: float) -> bytes:
-    st_ = SensorStatus(sid, SensorState.RUNNING, last_seq, t, design.scenario.horizon, 0.0, 0.0, True)
-    return encode_sensor_status(design.design_id, st_)
+    return status_message(design, SensorState.RUNNING, sid, last_seq, t)
 
 
 def test_a_sensor_that_comes_back_is_not_trusted_until_its_progress_is_known(design, events) -> None:
     plant = PlantState("p", design, publish_rate=0.0, gap_timeout=5.0)
     plant.on_alive(True, A)
-    plant.on_status(_status(design, SensorState.START, A), 0.0)
+    plant.on_status(status_message(design, SensorState.START, A), 0.0)
     _feed(plant, design, events[:5], A)
     plant.on_alive(False, A, now=1.0)  # the router restarts: the token goes ...
     assert plant.status == EstimateStatus.STALE and not plant.progress_query_due(1.0)

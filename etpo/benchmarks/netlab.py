@@ -110,6 +110,12 @@ class NetLab:
     SENSOR = "198.18.1.2"
     ROUTER_FOR_OBSERVER = "198.18.2.1"
     OBSERVER = "198.18.2.2"
+    #: The router's port on both of its addresses (each namespace has its own port space).
+    ROUTER_PORT = 7447
+    #: What ``etpo bench packets`` reports of this lab (the interface it shares with
+    #: :class:`etpo.benchmarks.tcp_meter.LoopbackLab`): counters of the sensor link, in packets.
+    wire_mode = "netns"
+    count_unit = "packets"
 
     def __init__(self) -> None:
         tag = f"{os.getpid()}-{next(_serial)}"
@@ -151,6 +157,25 @@ class NetLab:
                 ok &= self.exec_check(ns, ["ethtool", "-K", dev, "tso", "off", "gso", "off", "gro", "off"])
             self.offloads_disabled = ok
         self.wait_reachable()
+
+    @property
+    def wire_method(self) -> str:
+        """What :meth:`counters` measures, for reports."""
+        return "veth interface counters in network namespaces (sensor host's link, tx + rx)" + (
+            "; TSO/GSO/GRO off" if self.offloads_disabled else "; offloads could not be disabled"
+        )
+
+    @property
+    def router_listen(self) -> tuple[str, ...]:
+        """Endpoints a router on the router host listens on: one per link."""
+        return tuple(f"tcp/{a}:{self.ROUTER_PORT}" for a in (self.ROUTER_FOR_SENSOR, self.ROUTER_FOR_OBSERVER))
+
+    def endpoint(self, host: str) -> str:
+        """The router endpoint a client on ``host`` (sensor or observer) connects to."""
+        addresses = {"sensor": self.ROUTER_FOR_SENSOR, "observer": self.ROUTER_FOR_OBSERVER}
+        if host not in addresses:
+            raise ValueError(f"no client endpoint for host {host!r} (expected 'sensor' or 'observer')")
+        return f"tcp/{addresses[host]}:{self.ROUTER_PORT}"
 
     # --- running things inside ---------------------------------------------------------------
 

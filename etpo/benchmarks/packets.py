@@ -8,6 +8,13 @@ byte the sensor exchanges crosses its veth link, whose interface counters
 bytes and packets on the wire -- Zenoh's framing, TCP/IP and Ethernet headers, acknowledgements,
 session set-up and keep-alives included.
 
+Without namespaces (not root, no iproute2; or ``PacketSettings.wire = "loopback"``) the same three
+hosts run on 127.0.0.1 (:class:`~etpo.benchmarks.tcp_meter.LoopbackLab`) and the sensor connects
+through an in-process counting relay: bytes at the TCP payload level (Zenoh's framing, handshake
+and keep-alives, no IP/TCP headers or acknowledgements) and recv() chunks instead of packets. Both
+labs share one small interface (:class:`WireLab`), so one code path runs either; the report's
+``wire_mode``, ``wire_method`` and ``wire_counts`` say which one measured.
+
 For every case and policy (:mod:`etpo.benchmarks.cases`) one sensor session runs the scenario at
 ``speed = horizon / wall`` plant seconds per wall second; the counters are read just before the
 sensor process is released (it was started earlier and waits with its imports done, see
@@ -36,7 +43,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from design_tool.simulation import simulate
 from etpo.benchmarks.accuracy import Accuracy, point_accuracy, stream_accuracy, zoh_luenberger
@@ -45,6 +52,7 @@ from etpo.benchmarks.cases import Case, PolicyRun, policy_runs
 from etpo.benchmarks.netlab import Counters, NetLab, netns_unavailable_reason, remove_stale
 from etpo.benchmarks.recorder import load_recording
 from etpo.benchmarks.stats import fit_line
+from etpo.benchmarks.tcp_meter import LoopbackLab
 from etpo.processes import Child, ChildError
 from shared.design_file import Design, save_design
 from shared.errors import InputError
@@ -52,9 +60,10 @@ from shared.sensor_core import SampleSource
 from shared.shutdown import StopFlag
 from shared.wire import WireError, decode_estimate
 
-__all__ = ["CasePlan", "PacketSettings", "RunResult", "plan_case", "run_packets"]
+__all__ = ["WIRE_MODES", "CasePlan", "PacketSettings", "RunResult", "WireLab", "plan_case", "run_packets"]
 
-ROUTER_PORT = 7447
+#: ``PacketSettings.wire``: namespaces if they can be used, else loopback; or either one, forced.
+WIRE_MODES = ("auto", "netns", "loopback")
 #: Dense-grid points per horizon of the observer's published estimates (as simulate()'s default grid).
 GRID_POINTS = 2000
 _READY = 60.0
@@ -63,6 +72,45 @@ _ENDED = 60.0
 _STOP = 30.0
 
 Progress = Callable[[str], None]
+
+
+class WireLab(Protocol):
+    """What the benchmark needs of a lab: where the hosts run and connect, and the sensor's counters.
+
+    Implemented by :class:`~etpo.benchmarks.netlab.NetLab` (veth counters, packets) and
+    :class:`~etpo.benchmarks.tcp_meter.LoopbackLab` (relay counters, recv() chunks).
+    """
+
+    #: ``"netns"`` or ``"loopback"``.
+    wire_mode: str
+    #: What the ``*_packets`` fields of :meth:`counters` count: ``"packets"`` or ``"chunks"``.
+    count_unit: str
+
+    @property
+    def wire_method(self) -> str:
+        """One line for the report: what the counters measure."""
+        ...
+
+    @property
+    def router_listen(self) -> tuple[str, ...]:
+        """Endpoints the router listens on."""
+        ...
+
+    def endpoint(self, host: str) -> str:
+        """The router endpoint a client on ``host`` connects to."""
+        ...
+
+    def exec_prefix(self, host: str) -> list[str]:
+        """Prefix of a command that runs it on ``host``."""
+        ...
+
+    def counters(self, host: str = "sensor") -> Counters:
+        """Cumulative counters of the sensor's traffic (tx: sent by the sensor)."""
+        ...
+
+    def close(self) -> None:
+        """Release everything the lab holds (idempotent)."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -77,11 +125,16 @@ class PacketSettings:
         Window of the idle-overhead measurement.
     linger : float
         Seconds a sensor keeps its session after its last sample (``etpo sensor --linger``).
+    wire : str
+        How bytes are counted (:data:`WIRE_MODES`): ``"netns"`` (veth counters in network
+        namespaces, root), ``"loopback"`` (a counting TCP relay on 127.0.0.1, no root) or
+        ``"auto"`` (namespaces when available, else loopback).
     """
 
     wall: float
     idle_seconds: float
     linger: float = 0.5
+    wire: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -139,24 +192,46 @@ def _design_of(case: Case, run: PolicyRun) -> Design:
     return case.literal if run.rule == "paper" else case.design
 
 
-class _Lab:
-    """The namespaces with a router and the estimate recorder running; every child stopped on close."""
+def _open_wire(mode: str, progress: Progress) -> WireLab:
+    """The lab for ``mode`` (:data:`WIRE_MODES`); ``auto`` falls back to loopback and says why.
 
-    def __init__(self, workdir: Path, progress: Progress, stop: StopFlag) -> None:
+    Raises
+    ------
+    InputError
+        If ``mode`` is unknown, or is ``"netns"`` and namespaces are not available.
+    """
+    if mode not in WIRE_MODES:
+        raise InputError(f"wire mode {mode!r}: expected one of {', '.join(WIRE_MODES)}")
+    reason = None if mode == "loopback" else netns_unavailable_reason()
+    if mode == "netns" and reason is not None:
+        raise InputError(f"--wire netns: network namespaces are not available: {reason}")
+    if mode == "loopback" or reason is not None:
+        if reason is not None:
+            progress(f"no network namespaces ({reason}): counting TCP payload through a loopback relay instead")
+        progress("starting the loopback lab (relay, router, recorder)")
+        return LoopbackLab()
+    progress("starting the network-namespace lab (router, recorder)")
+    remove_stale()
+    return NetLab()
+
+
+class _Lab:
+    """A wire lab with a router and the estimate recorder running; every child and the lab closed on close.
+
+    Takes ownership of ``net`` (closed by :meth:`close`, also when start-up fails).
+    """
+
+    def __init__(self, net: WireLab, workdir: Path, progress: Progress, stop: StopFlag) -> None:
+        self.net = net
         self.workdir = workdir
         self.progress = progress
         self.stop = stop
         self.children: list[Child] = []
-        remove_stale()
-        self.net = NetLab()
         try:
-            self.sensor_ep = f"tcp/{NetLab.ROUTER_FOR_SENSOR}:{ROUTER_PORT}"
-            self.observer_ep = f"tcp/{NetLab.ROUTER_FOR_OBSERVER}:{ROUTER_PORT}"
-            router = self.spawn(
-                "router",
-                "router",
-                ["-m", "etpo", "router", "-l", self.sensor_ep, "-l", self.observer_ep, "--no-multicast-scouting"],
-            )
+            self.sensor_ep = net.endpoint("sensor")
+            self.observer_ep = net.endpoint("observer")
+            listen = [a for ep in net.router_listen for a in ("-l", ep)]
+            router = self.spawn("router", "router", ["-m", "etpo", "router", *listen, "--no-multicast-scouting"])
             self.ready(router, r"listening on")
             self.recording = workdir / "estimates.msgpack"
             self.recorder = self.spawn(
@@ -412,16 +487,17 @@ def run_packets(
 ) -> dict[str, Any]:
     """Run every plan's policies over the lab and return the report (JSON-serialisable).
 
+    The lab is chosen by ``settings.wire`` (see :class:`PacketSettings`); the report's
+    ``wire_mode``, ``wire_method`` and ``wire_counts`` (``"packets"`` or ``"chunks"``: what the
+    ``*_packets`` fields of every ``wire`` and of ``idle`` count) say which one measured.
+
     Raises
     ------
     InputError
-        If network namespaces are not available (bytes on the wire cannot be measured).
+        If ``settings.wire`` is unknown, or is ``"netns"`` and namespaces are not available.
     ChildError
         If a process fails or does not get ready.
     """
-    reason = netns_unavailable_reason()
-    if reason is not None:
-        raise InputError(f"bytes on the wire are measured in network namespaces: {reason}")
     tmp = None
     if workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="etpo-bench-")
@@ -429,10 +505,10 @@ def run_packets(
     all_results: list[tuple[CasePlan, list[RunResult]]] = []
     try:
         with StopFlag() as stop:
-            progress("starting the network-namespace lab (router, recorder)")
-            lab = _Lab(workdir, progress, stop)
+            lab = _Lab(_open_wire(settings.wire, progress), workdir, progress, stop)
             try:
-                offloads = lab.net.offloads_disabled
+                wire = {"wire_mode": lab.net.wire_mode, "wire_method": lab.net.wire_method,
+                        "wire_counts": lab.net.count_unit}  # fmt: skip
                 per_plan, idle = _run_all(lab, plans, settings)
                 all_results = list(zip(plans, per_plan, strict=True))
                 lab.recorder.stop()
@@ -466,8 +542,7 @@ def run_packets(
             }
         )
     return {
-        "wire_method": "veth interface counters in network namespaces (sensor host's link, tx + rx)"
-        + ("; TSO/GSO/GRO off" if offloads else "; offloads could not be disabled"),
+        **wire,
         "settings": asdict(settings),
         "idle": idle,
         "cases": cases,

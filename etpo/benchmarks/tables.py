@@ -29,19 +29,45 @@ def machine_text(report: dict[str, Any]) -> str:
     )
 
 
+#: Per ``wire_mode``: what the bytes are, the byte and count columns and units, what idle traffic is.
+#: A relay sees TCP payload and recv() chunks, not packets: its words must not say "on the wire".
+_WIRE_WORDS = {
+    "netns": {
+        "what": "Bytes on the wire",
+        "bytes": "wire B (tx+rx)",
+        "count": "wire packets",
+        "unit": "packets",
+        "idle": "Zenoh keep-alives and their TCP acknowledgements",
+        "fit": "Wire bytes",
+    },
+    "loopback": {
+        "what": "Bytes through the relay",
+        "bytes": "relay B (tx+rx)",
+        "count": "relay chunks",
+        "unit": "recv() chunks",
+        "idle": "Zenoh keep-alives (TCP payload only: no headers, no acknowledgements)",
+        "fit": "Relay bytes",
+    },
+}
+
+
 def packets_text(report: dict[str, Any]) -> str:
-    """Per case: one row per policy, the wire fit, and the idle overhead once."""
-    out = [machine_text(report), "", f"Bytes on the wire: {report['wire_method']}."]
+    """Per case: one row per policy, the wire fit, and the idle overhead once.
+
+    The byte and count columns are named after ``report["wire_mode"]`` (netns when absent, as in
+    reports written before the loopback relay existed).
+    """
+    words = _WIRE_WORDS[report.get("wire_mode", "netns")]
+    out = [machine_text(report), "", f"{words['what']}: {report['wire_method']}."]
     idle = report.get("idle") or {}
     if idle:
         out.append(
             f"Idle overhead of a connected sensor that sends nothing ({idle['seconds']:g} s window): "
             f"{idle['tx_bytes_per_s']:.1f} B/s sent and {idle['rx_bytes_per_s']:.1f} B/s received "
-            f"({idle['tx_packets_per_s']:.2f} + {idle['rx_packets_per_s']:.2f} packets/s): Zenoh keep-alives and "
-            "their TCP acknowledgements."
+            f"({idle['tx_packets_per_s']:.2f} + {idle['rx_packets_per_s']:.2f} {words['unit']}/s): {words['idle']}."
         )
     header = [
-        "policy", "sent", "received", "payload B", "wire B (tx+rx)", "wire packets",
+        "policy", "sent", "received", "payload B", words["bytes"], words["count"],
         "IAE", "max error", "IAE, ZOH", "max error, ZOH", "bracket violations", "offline IAE",
     ]  # fmt: skip
     for case in report["cases"]:
@@ -69,7 +95,7 @@ def packets_text(report: dict[str, Any]) -> str:
         fit = case.get("wire_fit")
         if fit:
             out.append(
-                f"\nWire bytes = {fit['intercept']:.0f} B per session + {fit['slope']:.1f} B per sample "
+                f"\n{words['fit']} = {fit['intercept']:.0f} B per session + {fit['slope']:.1f} B per sample "
                 f"(least squares over the {fit['points']} sessions, R^2 = {fit['r2']:.4f})."
             )
     if report.get("pareto"):
@@ -80,35 +106,37 @@ def packets_text(report: dict[str, Any]) -> str:
 
 def latency_text(report: dict[str, Any]) -> str:
     """Latency percentiles per path and the observer's added overhead."""
-    out = [machine_text(report), ""]
     header = ["path", "samples", "p50 [us]", "p90 [us]", "p99 [us]", "mean [us]", "max [us]"]
     rows = [
         [p["label"], p["count"], f"{p['p50']:.0f}", f"{p['p90']:.0f}", f"{p['p99']:.0f}", f"{p['mean']:.0f}",
          f"{p['max']:.0f}"]
         for p in report["paths"]
     ]  # fmt: skip
-    out.append(markdown_table(header, rows))
-    for line in report.get("overhead_lines", []):
-        out.append(f"\n{line}")
-    return "\n".join(out)
+    return _one_table_text(report, header, rows, report.get("overhead_lines", []))
 
 
 def throughput_text(report: dict[str, Any]) -> str:
     """Samples per second, CPU per sample and memory per number of plants and observer variant."""
-    out = [machine_text(report), ""]
     header = [
         "observer", "plants", "samples", "accepted", "samples/s", "observer CPU [us/sample]",
-        "observer CPU share", "peak RSS [MB]", "RSS before load [MB]", "generator-limited",
+        "observer CPU share", "peak RSS [MB]", "RSS before load [MB]", "generator-limited", "complete",
     ]  # fmt: skip
     rows = [
         [
             r["observer"], r["plants"], r["samples"], r["accepted"], f"{r['samples_per_s']:.0f}",
             f"{r['cpu_us_per_sample']:.1f}", f"{r['cpu_share']:.2f}", f"{r['peak_rss_bytes'] / 1e6:.0f}",
             f"{r['rss_before_bytes'] / 1e6:.0f}", "yes" if r["generator_limited"] else "no",
+            "yes" if r.get("complete", True) else "NO",
         ]
         for r in report["rows"]
     ]  # fmt: skip
-    out.append(markdown_table(header, rows))
-    for line in report.get("notes", []):
-        out.append(f"\n{line}")
+    return _one_table_text(report, header, rows, report.get("notes", []))
+
+
+def _one_table_text(
+    report: dict[str, Any], header: Sequence[str], rows: Sequence[Sequence[Any]], notes: Sequence[str]
+) -> str:
+    """The machine paragraph, one table, then each of ``notes`` as a paragraph of its own."""
+    out = [machine_text(report), "", markdown_table(header, rows)]
+    out += [f"\n{line}" for line in notes]
     return "\n".join(out)

@@ -172,6 +172,8 @@ def _one(
         # The observer finished within 5 % of the time the generator took to send: it kept up.
         "generator_limited": window < 1.05 * (report["t_sent"] - report["t_start"]),
         "fast_path": summary.get("fast_path"),
+        # Every sample applied and every plant ended; otherwise samples_per_s is not a throughput.
+        "complete": accepted - plants == n and ended == plants,
     }
 
 
@@ -229,4 +231,12 @@ def run_throughput(
         + ", ".join(f"{r['observer']} {r['samples_per_s']:.0f}/s at {r['plants']} plant(s)" for r in target)
         + ".",
     ]
+    broken = [r for r in rows if not r["complete"]]
+    if broken:
+        notes.append(
+            "INCOMPLETE rows (not a throughput: fewer samples applied than sent, or plants not ended): "
+            + ", ".join(f"{r['observer']} at {r['plants']} plants ({r['accepted']} of {r['samples']})" for r in broken)
+            + ". Under a flood far beyond the observer's rate the router can drop the generator's session "
+            "(docs/benchmarks.md)."
+        )
     return {"design_id": case.design.design_id, "rows": rows, "notes": notes}
