@@ -33,7 +33,7 @@ from shared.design_file import Design
 from shared.errors import InputError
 from shared.event_law import REASON_NAMES, TRIGGER_INITIAL, TRIGGER_LATE, Event
 from shared.model import metzler_violations
-from shared.observer import BracketObserver
+from shared.observer import BracketObserver, bracket_tolerance
 from shared.sensor_core import SampleSource
 
 __all__ = [
@@ -49,8 +49,6 @@ __all__ = [
 
 #: The dense trace has this many intervals over the horizon unless ``grid`` is given.
 DEFAULT_GRID_POINTS = 2000
-#: Relative round-off allowance of ``bracket_held`` (margins are differences of O(|x|) numbers).
-_BRACKET_RTOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -367,8 +365,7 @@ def simulate(
     ev_err = np.linalg.norm(0.5 * (ev_up + ev_lo) - ev_x, axis=1)
     up_margin = min(float(np.min(U - X)), float(np.min(ev_up - ev_x)), float(np.min(end.upper - x_end)))
     lo_margin = min(float(np.min(X - Lo)), float(np.min(ev_x - ev_lo)), float(np.min(x_end - end.lower)))
-    scale = max(1.0, float(np.max(np.abs(X))), float(np.max(np.abs(U))))
-    tol = _BRACKET_RTOL * scale
+    tol = float(bracket_tolerance(np.stack([X, U])))
 
     times = np.array([e.t for e in events])
     triggered = [e for e in events if e.reason != TRIGGER_INITIAL]

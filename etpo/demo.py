@@ -34,6 +34,7 @@ from etpo.processes import Child, ChildError, etpo_argv, free_port
 from shared.design_file import Design, EventLawConfig, save_design
 from shared.errors import InputError
 from shared.keys import PlantKeys, validate_plant_id
+from shared.observer import bracket_tolerance
 from shared.plant_file import load_plant_file
 from shared.sensor_core import SampleSource
 from shared.shutdown import StopFlag
@@ -53,8 +54,6 @@ _EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
 #: Wall seconds a demo run lasts at the default speed (horizon / speed).
 _DEFAULT_WALL = 10.0
 _READY_TIMEOUT = 30.0
-#: Relative round-off allowance of the bracket check (differences of O(|x|) numbers).
-_BRACKET_RTOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -163,7 +162,7 @@ def _bracket(design: Design, estimates: list[EstimateMessage]) -> tuple[bool, fl
     held = True
     for m in latest.values():
         x = truth.state_at(min(m.t, truth.horizon))
-        tol = _BRACKET_RTOL * max(1.0, float(np.max(np.abs(x))))
+        tol = float(bracket_tolerance(x))
         margin = float(min(np.min(m.upper - x), np.min(x - m.lower)))
         worst = min(worst, margin)
         held = held and margin >= -tol

@@ -28,7 +28,18 @@ from shared.design_file import Design
 from shared.event_law import drive_values
 from shared.propagation import AffineFlow
 
-__all__ = ["BracketObserver", "Estimate", "flow_for"]
+__all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance", "flow_for"]
+
+
+#: Relative round-off allowance of a bracket check: the margins ``upper - x`` and ``x - lower`` are
+#: differences of numbers of the size of ``x``.
+BRACKET_RTOL = 1e-9
+
+
+def bracket_tolerance(x: np.ndarray, axis: int | None = None) -> np.ndarray:
+    """``BRACKET_RTOL * max(1, max |x|)`` (over ``axis``): how far outside ``[lower, upper]``
+    round-off may put a state before a check calls the bracket broken."""
+    return BRACKET_RTOL * np.maximum(1.0, np.abs(np.asarray(x, dtype=float)).max(axis=axis))
 
 
 @dataclass(frozen=True)

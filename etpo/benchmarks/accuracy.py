@@ -36,13 +36,12 @@ import numpy as np
 
 from shared.design_file import Design
 from shared.event_law import Event
+from shared.observer import bracket_tolerance
 from shared.propagation import AffineFlow
 from shared.sensor_core import SampleSource
 from shared.wire import EstimateMessage
 
 __all__ = ["Accuracy", "point_accuracy", "stream_accuracy", "zoh_luenberger"]
-
-_BRACKET_RTOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -129,7 +128,7 @@ def stream_accuracy(design: Design, messages: Sequence[EstimateMessage]) -> Accu
     X = _truth(design, ts)
     err = np.linalg.norm(mid - X, axis=1)
     margin = np.minimum(up - X, X - lo).min(axis=1)
-    tol = _BRACKET_RTOL * np.maximum(1.0, np.abs(X).max(axis=1))
+    tol = bracket_tolerance(X, axis=1)
     iae = float(np.trapezoid(err, ts)) if len(ts) > 1 else 0.0
     return Accuracy(
         iae,
