@@ -31,6 +31,7 @@ import argparse
 import contextlib
 import json
 import math
+import os
 import re
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -186,7 +187,13 @@ def config_from_args(args: argparse.Namespace, *, mode: str | None = None) -> ze
 
 
 def open_session(conf: zenoh.Config, what: str = "zenoh session") -> zenoh.Session:
-    """Open a Zenoh session; failure (unreachable endpoint, port in use) becomes :class:`InputError`."""
+    """Open a Zenoh session; failure (unreachable endpoint, port in use) becomes :class:`InputError`.
+
+    With ``RUST_LOG`` set (e.g. ``RUST_LOG=zenoh=info``), Zenoh's own log goes to stderr: the
+    way to see why a link closed or a lease expired.
+    """
+    if os.environ.get("RUST_LOG"):
+        zenoh.try_init_log_from_env()
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:

@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--prefix", default="tp")
     p.add_argument("--plants", type=int, required=True)
     p.add_argument("--samples", type=int, required=True, help="samples in all, over all plants (first ones included)")
+    p.add_argument("--cfg", help="Zenoh configuration file (JSON5)")
     args = p.parse_args(argv)
     design = load_design(args.design)
     per_plant = max(2, args.samples // args.plants)
@@ -53,7 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     events = [synthetic_events(design, per_plant, seed=k) for k in range(args.plants)]
     streams = [encode_events(design, sid, evs) for sid, evs in zip(sessions, events, strict=True)]
     horizon = max(evs[-1].t for evs in events) + 1.0
-    flags = argparse.Namespace(mode="client", connect=[args.connect], listen=[], cfg=None, no_multicast_scouting=True)
+    flags = argparse.Namespace(
+        mode="client", connect=[args.connect], listen=[], cfg=args.cfg, no_multicast_scouting=True
+    )
     session = open_session(config_from_args(flags), "load generator's Zenoh session")
     entities = []
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGUSR1})

@@ -55,6 +55,12 @@ ENGINES = ("sequential", "batched")
 
 Progress = Callable[[str], None]
 
+#: Zenoh closes a transport when a message sent with congestion control BLOCK cannot be queued
+#: for ``wait_before_close`` (5 s by default): a flood that keeps the router's queue towards a
+#: slower observer full for that long would drop the observer's (and then the generator's)
+#: session. The benchmark floods on purpose, so router, observer and generator wait 10 minutes.
+FLOOD_CONFIG = "{transport: {link: {tx: {queue: {congestion_control: {block: {wait_before_close: 600000000}}}}}}}\n"
+
 
 def _wait(cond: Callable[[], bool], timeout: float, stop: StopFlag, what: str) -> None:
     deadline = time.monotonic() + timeout
@@ -103,14 +109,17 @@ def _one(
         return c
 
     session = None
+    cfg = workdir / "zenoh-flood.json5"
+    cfg.write_text(FLOOD_CONFIG)
     try:
-        start("router", etpo_argv("router", "-l", endpoint, "--no-multicast-scouting"), "listening on")
+        start("router", etpo_argv("router", "-l", endpoint, "--no-multicast-scouting", "--cfg", str(cfg)),
+              "listening on")
         pre = [sys.executable, "-m", "etpo.benchmarks.prewarm"]
         observer = start(
             "observer",
             [*pre, "observer", str(design_path), "--engine", variant, "--plants", f"etpo/{PREFIX}-$*/y",
              "--publish-rate", "0", "--gap-timeout", "60", "--until-end",
-             "--summary", str(workdir / f"{tag}-observer.json"), *client],
+             "--summary", str(workdir / f"{tag}-observer.json"), "--cfg", str(cfg), *client],
             "^warm",
         )  # fmt: skip
         os.kill(observer.pid, signal.SIGUSR1)
@@ -122,7 +131,7 @@ def _one(
         gen = start(
             "loadgen",
             [sys.executable, "-m", "etpo.benchmarks.loadgen", "-e", endpoint, "--design", str(design_path),
-             "--prefix", PREFIX, "--plants", str(plants), "--samples", str(samples)],
+             "--prefix", PREFIX, "--plants", str(plants), "--samples", str(samples), "--cfg", str(cfg)],
             "^warm",
         )  # fmt: skip
         # Every plant exists in the observer (its first sample applied) before the clock starts.
