@@ -1,0 +1,205 @@
+"""The observer service's scheduling without a network: timers on a heap, inline handling, the
+bounded queue and ``--until-end`` with a vanished sensor.
+
+A stand-in session records the estimates the service publishes; everything else is the service's
+own code, driven the way its Zenoh callbacks and main loop drive it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+from stream_helpers import design_fixture, events_fixture, sample_message, status_message
+
+import observer_service.service as service_module
+from observer_service.fast_path import BatchedObserverService
+from observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
+from observer_service.state import REALTIME_LAG, PlantState
+from shared.event_law import Event
+from shared.keys import PlantKeys
+from shared.shutdown import StopFlag
+from shared.telemetry import NullTelemetry
+from shared.wire import SensorState, SensorStatus, encode_sensor_status
+
+SID = 0x80000001
+SHARED_FIXTURES = (design_fixture, events_fixture)
+
+
+@dataclass
+class _Publisher:
+    sent: list[bytes]
+
+    def put(self, payload: bytes) -> None:
+        self.sent.append(payload)
+
+    def undeclare(self) -> None:
+        pass
+
+
+@dataclass
+class _Session:
+    """What the service asks of a Zenoh session outside :meth:`ObserverService.run`."""
+
+    sent: dict[str, list[bytes]] = field(default_factory=dict)
+
+    def declare_publisher(self, key: str, **_: Any) -> _Publisher:
+        return _Publisher(self.sent.setdefault(key, []))
+
+
+@dataclass
+class _Sample:
+    """The fields of a ``zenoh.Sample`` the callbacks read."""
+
+    key_expr: str
+    data: bytes
+    source_info: Any = None
+
+    @property
+    def payload(self) -> _Sample:
+        return self
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+def _service(design, cls: type[ObserverService] = ObserverService, **kw: Any) -> ObserverService:
+    svc = cls(
+        _Session(),  # type: ignore[arg-type]
+        design,
+        PlantKeys.for_pattern("etpo/*/y"),
+        publish_rate=kw.pop("publish_rate", 0.0),
+        gap_timeout=kw.pop("gap_timeout", 1.0),
+        telemetry=NullTelemetry(),
+        stop=StopFlag(),
+        **kw,
+    )
+    svc._serving = True  # what run() sets once its subscriptions are declared
+    return svc
+
+
+def _start(design, speed: float = 0.0, wall0: float = 0.0) -> bytes:
+    st = SensorStatus(SID, SensorState.START, -1, 0.0, design.scenario.horizon, speed, wall0, True)
+    return encode_sensor_status(design.design_id, st)
+
+
+def _drain(svc: ObserverService) -> None:
+    while not svc._queue.empty():
+        svc._step(svc._queue.get_nowait())
+
+
+# -- PlantState.tick_due ------------------------------------------------------------------------
+
+
+def test_a_plant_needs_no_tick_until_something_is_due(design, events: list[Event]) -> None:
+    p = PlantState("a", design, publish_rate=10.0, gap_timeout=2.0)
+    assert p.tick_due() == np.inf
+    p.on_status(status_message(design, SensorState.START, SID), 0.0)
+    for ev in events[:3]:
+        p.on_sample(sample_message(design, SID, ev), 5.0)
+    assert p.tick_due() == np.inf  # speed 0: no real-time grid, no gap
+
+
+def test_a_gap_is_due_when_its_timeout_ends_and_not_before(design, events: list[Event]) -> None:
+    p = PlantState("a", design, publish_rate=0.0, gap_timeout=2.0)
+    p.on_status(status_message(design, SensorState.START, SID), 0.0)
+    p.on_sample(sample_message(design, SID, events[0]), 100.0)
+    p.on_sample(sample_message(design, SID, events[2]), 100.5)  # events[1] missing
+    assert p.tick_due() == pytest.approx(102.5)
+    p.tick(102.4)
+    assert p.summary()["lost"] == 0 and p.tick_due() == pytest.approx(102.5)
+    p.tick(102.5)
+    assert p.summary()["lost"] == 1 and p.tick_due() == np.inf
+
+
+def test_the_real_time_grid_is_due_at_each_point_mapped_to_wall_time(design, events: list[Event]) -> None:
+    wall0, rate = 1000.0, 4.0
+    p = PlantState("a", design, publish_rate=rate, gap_timeout=2.0)
+    p.on_status(_start(design, speed=1.0, wall0=wall0), wall0)
+    p.on_sample(sample_message(design, SID, events[0]), wall0)
+    # grid point j (plant time j / rate) is due once the sensor's clock, REALTIME_LAG behind, reaches it
+    for j in range(3):
+        due = p.tick_due()
+        assert due == pytest.approx(wall0 + REALTIME_LAG + j / rate)
+        assert p.tick(due - 1e-3) == []
+        assert [m.t for m in p.tick(due)] == pytest.approx([j / rate])
+
+
+# -- the service's timer heap -------------------------------------------------------------------
+
+
+def test_only_the_plants_whose_timer_is_due_are_ticked(design, events: list[Event]) -> None:
+    svc = _service(design, gap_timeout=2.0)
+    now = time.time()
+    start = status_message(design, SensorState.START, SID)
+    for pid in ("quiet", "gappy"):
+        svc._handle((ITEM_STATUS, f"etpo/{pid}/sensor/status", start, now, None))
+    svc._handle((ITEM_SAMPLE, "etpo/quiet/y", sample_message(design, SID, events[0]), now, None))
+    svc._handle((ITEM_SAMPLE, "etpo/gappy/y", sample_message(design, SID, events[0]), now, None))
+    svc._handle((ITEM_SAMPLE, "etpo/gappy/y", sample_message(design, SID, events[2]), now, None))
+    assert svc._due_plants(now + 1.0) == []
+    due = svc._due_plants(now + 2.5)
+    assert [p.plant_id for p in due] == ["gappy"]
+    assert svc._due_plants(now + 2.6) == []  # taken off the heap until rescheduled
+    svc._publish(due[0], due[0].tick(now + 2.5))
+    assert svc.plants["gappy"].summary()["lost"] == 1 and svc.plants["quiet"].summary()["lost"] == 0
+
+
+# -- inline handling ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", [ObserverService, BatchedObserverService])
+def test_a_quiet_stream_is_handled_in_the_callback_and_a_busy_loop_gets_it_queued(
+    design, events: list[Event], cls: type[ObserverService]
+) -> None:
+    svc = _service(design, cls)
+    svc._on_status(_Sample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
+    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[0])))
+    _drain(svc)  # first contact: the main loop makes the plant and its publisher
+    time.sleep(2 * service_module.INLINE_MIN_GAP)
+    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[1])))
+    assert svc.inline_samples == 1 and svc._queue.empty()
+    assert svc.plants["a"].summary()["applied"] == 2
+    with svc._lock:  # the main loop is busy: the callback must not wait for it
+        time.sleep(2 * service_module.INLINE_MIN_GAP)
+        svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[2])))
+    assert svc.inline_samples == 1 and svc._queue.qsize() == 1
+    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[3])))  # queue not empty
+    assert svc._queue.qsize() == 2
+    _drain(svc)
+    assert svc.plants["a"].summary()["applied"] == 4
+    assert len(svc.session.sent["etpo/a/estimate"]) >= 4  # type: ignore[attr-defined]
+
+
+def test_the_queue_pushes_back_when_full_and_loses_nothing(design, monkeypatch) -> None:
+    monkeypatch.setattr(service_module, "QUEUE_MAX", 3)
+    svc = _service(design, inline=False)
+    for k in range(3):
+        svc._enqueue((ITEM_ALIVE, f"etpo/p{k}/sensor/alive", True, 0.0, None))
+    waiter = threading.Thread(target=svc._enqueue, args=((ITEM_ALIVE, "etpo/p3/sensor/alive", True, 0.0, None),))
+    waiter.start()
+    time.sleep(0.1)
+    assert waiter.is_alive() and svc.backpressure_waits == 1 and svc._queue.qsize() == 3
+    svc._queue.get_nowait()  # the main loop takes one
+    waiter.join(timeout=2.0)
+    assert not waiter.is_alive() and svc._queue.qsize() == 3
+
+
+# -- --until-end with a vanished sensor -----------------------------------------------------------
+
+
+def test_until_end_waits_for_a_vanished_sensors_samples_still_arriving(design, events: list[Event]) -> None:
+    svc = _service(design, until_end=True)
+    now = time.time()
+    svc._handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(design, SensorState.START, SID), now, None))
+    svc._handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[0]), now, None))
+    svc._handle((ITEM_ALIVE, f"etpo/a/sensor/alive/{SID:08x}", False, now - 5.0, None))
+    assert svc.plants["a"].gone_at is not None
+    svc._last_sample = time.monotonic()  # a sample of it arrived just now
+    assert not svc._done(now)
+    svc._last_sample = time.monotonic() - 2 * service_module._GONE_GRACE
+    assert svc._done(now)
