@@ -355,6 +355,12 @@ class BatchedObserverService(ObserverService):
         self.slow_samples = 0
 
     # -- batching ---------------------------------------------------------------------------
+    def _flush_held(self) -> None:
+        # Pending samples never outlive a turn of the main loop: the lock is released after it,
+        # and a sample handled inline then must not overtake them.
+        if self._pending:
+            self._flush()
+
     def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
         if self.fast and item[0] == ITEM_SAMPLE:
             self._pending.append(item)
@@ -418,8 +424,7 @@ class BatchedObserverService(ObserverService):
         If it is hot it is applied with the reference code -- :func:`~shared.wire.decode_sample`,
         :meth:`BracketObserver.apply`, :func:`~shared.wire.encode_estimate` -- and only the plant
         state's bookkeeping (session, stream, verdict) is skipped, which is what ``hot`` means;
-        otherwise it takes the service's full path. Hot samples do not map their publisher to the
-        plant (for Zenoh's miss reports): the session's first sample, which is never hot, did.
+        otherwise it takes the service's full path.
         """
         run = self._hot_run(item[1])
         if run is not None:
@@ -436,12 +441,17 @@ class BatchedObserverService(ObserverService):
                 # the estimate goes out first and holding the sample happens after the put.
                 obs.advance(ev.t)
                 est = obs.estimate()
-                msg = EstimateMessage(win.session, ev.seq, ev.t, win.status, est.upper, est.lower, est.midpoint)
-                self.publisher(st).put(encode_estimate(self.design_id, msg))
-                obs.apply(ev.t, ev.y)
-                self._publish(st, st.commit_hot(1, ev.t, ev.seq))
-                self.single_samples += 1
-                return
+                if np.isfinite(est.upper).all() and np.isfinite(est.lower).all():
+                    msg = EstimateMessage(win.session, ev.seq, ev.t, win.status, est.upper, est.lower, est.midpoint)
+                    try:
+                        self.publisher(st).put(encode_estimate(self.design_id, msg))
+                    finally:  # the sample is applied even if the put failed (a closing session)
+                        obs.apply(ev.t, ev.y)
+                        self.remember_source(st, item[4])
+                        self._publish(st, st.commit_hot(1, ev.t, ev.seq))
+                    self.single_samples += 1
+                    return
+                # A bound overflowed: the full path labels it (advancing again to t_k is a no-op).
         self.slow_samples += 1
         super()._handle(item)
 
@@ -467,6 +477,13 @@ class BatchedObserverService(ObserverService):
         g0 = np.array([o.forcing(o.t) for o in observers])
         z0 = np.array([o.bracket for o in observers])
         Z = propagate_runs(self._modal, z0, g0, starts, t - prev_t, forcing)  # type: ignore[arg-type]
+        if not np.isfinite(Z).all():
+            # A bound overflowed: the full path labels the estimate (rare; order is kept per plant).
+            for r in runs:
+                for i in r.items:
+                    self.slow_samples += 1
+                    ObserverService._handle(self, items[i])
+            return
         upper, lower = Z[:, :, 0], Z[:, :, 1]
         seq = dec.seq[order]
         session = np.repeat([r.window.session for r in runs], lengths)
@@ -478,10 +495,13 @@ class BatchedObserverService(ObserverService):
         for j, r in enumerate(runs):
             st, k, e = r.state, int(lengths[j]), last[j]
             observers[j].jump(t_last[j], upper[e], lower[e], Y[e], k)
+            self.remember_source(st, items[r.items[-1]][4])
+            # Recorded before the puts: a put that fails (a closing session) leaves the state whole.
+            follow = st.commit_hot(k, t_last[j], seq_last[j])
             pub = self.publisher(st)
             for m in messages[e - k + 1 : e + 1]:
                 pub.put(m)
-            self._publish(st, st.commit_hot(k, t_last[j], seq_last[j]))
+            self._publish(st, follow)
         self.fast_samples += int(ends[-1])
 
     def summary(self) -> dict[str, Any]:

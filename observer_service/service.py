@@ -172,7 +172,9 @@ class ObserverService:
         self.unrouted: Counter[str] = Counter()
         self.zenoh_misses = 0
         self.unmapped_misses = 0
-        self._queue: queue.SimpleQueue[tuple[int, str, Any, float, Any]] = queue.SimpleQueue()
+        # queue.Queue, not SimpleQueue: its count of unfinished items (taken but not yet handled)
+        # is what tells a callback that nothing older is on its way to the main loop.
+        self._queue: queue.Queue[tuple[int, str, Any, float, Any]] = queue.Queue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._sources: dict[tuple[str, int], str] = {}
         self._pids: dict[str, str | None] = {}
@@ -196,13 +198,18 @@ class ObserverService:
         item = (ITEM_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time(), sample.source_info)
         now = time.perf_counter()
         gap, self._last_arrival = now - self._last_arrival, now
-        self._last_sample = time.monotonic()
-        # Never blocks: a busy main loop (lock taken, or items waiting) gets the sample queued, and
-        # so does a dense stream, which the main loop handles faster in batches.
-        if self.inline and gap > INLINE_MIN_GAP and self._queue.empty() and self._lock.acquire(blocking=False):
+        # Never blocks: a busy main loop (lock taken, or items queued or being handled) gets the
+        # sample queued, and so does a dense stream, which the main loop handles faster in batches.
+        if (
+            self.inline
+            and gap > INLINE_MIN_GAP
+            and self._queue.unfinished_tasks == 0
+            and self._lock.acquire(blocking=False)
+        ):
             try:
                 if self._serving and self._followed(item[1]):
                     self.inline_samples += 1
+                    self._last_sample = time.monotonic()
                     self._handle_safely(item)
                     return
             finally:
@@ -317,6 +324,18 @@ class ObserverService:
             self.session.get(PlantKeys.for_plant(state.plant_id).progress, self._on_progress, timeout=_PROGRESS_TIMEOUT)
         except zenoh.ZError as exc:  # the session is closing, or the router is gone again: retried later
             log.info("cannot ask the progress of %s: %s", state.plant_id, exc)
+
+    def _handle_queued(self, item: tuple[int, str, Any, float, Any]) -> None:
+        """An item taken off the queue: handled, then marked done (inline handling waits for that)."""
+        try:
+            if item[0] == ITEM_SAMPLE and self.plant_id_of(item[1]) in self.plants:
+                self._last_sample = time.monotonic()
+            self._handle_safely(item)
+        finally:
+            self._queue.task_done()
+
+    def _flush_held(self) -> None:
+        """Handle anything taken off the queue but held back (the batched engine's pending samples)."""
 
     def _handle_safely(self, item: tuple[int, str, Any, float, Any]) -> None:
         """:meth:`_handle`, and a last line of defence: a bug met by one message is logged with
@@ -474,6 +493,7 @@ class ObserverService:
                         break
             with self._lock:
                 self._serving = False
+                self._flush_held()
                 self._save()
                 if self.on_finish is not None:
                     # Before undeclaring: the summary is safe even if the shutdown then gets stuck.
@@ -495,15 +515,16 @@ class ObserverService:
         Returns whether the loop is done (``until_end`` and every plant over).
         """
         handled = 0
-        while item is not None and handled < _BATCH:
-            self._handle_safely(item)
+        while item is not None:
+            self._handle_queued(item)
             handled += 1
+            if handled > _BATCH:
+                break
             try:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 item = None
-        if item is not None:
-            self._handle_safely(item)
+        self._flush_held()
         now = time.time()
         # Timers at most every _TICK, however fast messages arrive, and only for the plants whose
         # time has come: sweeping every plant at 50 Hz was half of a 1,000-plant observer's CPU.

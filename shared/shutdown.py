@@ -170,6 +170,7 @@ class ShutdownGuard:
     def _watch(self, r: int) -> None:
         deadline: float | None = None
         reason = ""
+        signals = 0  # real signals seen: only a second one means "stop now" (arm() is not a signal)
         poll = select.poll()
         poll.register(r, select.POLLIN)
         while True:
@@ -189,6 +190,8 @@ class ShutdownGuard:
                 if number != _ARM and number not in _SIGNALS:
                     continue
                 name = "arm()" if number == _ARM else signal.Signals(number).name
+                if number != _ARM:
+                    signals += 1
                 if deadline is None:
                     deadline, reason = time.monotonic() + self.grace, name
                     # If this thread cannot run at the deadline (the GIL held by a stuck native
@@ -196,15 +199,18 @@ class ShutdownGuard:
                     with contextlib.suppress(ValueError, OSError, AttributeError):  # no usable stderr
                         faulthandler.dump_traceback_later(self.grace + 1.0, exit=True)
                         self._backstop = True
-                elif number != _ARM:
+                elif number != _ARM and signals >= 2:
                     self._expire(f"{name} received again after {reason}")
 
     def _expire(self, why: str) -> None:
         line = f"{self.what}: {why} ({self.phase}; main thread at {_main_thread_at()}); exiting uncleanly\n"
         with contextlib.suppress(OSError, ValueError):
             # Never block here: a main thread stuck writing to a full stderr pipe must not keep us alive.
-            os.set_blocking(2, False)
-            os.write(2, line.encode(errors="replace"))
+            fd = os.open("/proc/self/fd/2", os.O_WRONLY | os.O_NONBLOCK | os.O_APPEND)
+            try:
+                os.write(fd, line.encode(errors="replace"))
+            finally:
+                os.close(fd)
         os._exit(self.code)
 
 

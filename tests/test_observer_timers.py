@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 from stream_helpers import design_fixture, events_fixture, sample_message, status_message
@@ -20,11 +21,11 @@ import observer_service.service as service_module
 from observer_service.fast_path import BatchedObserverService
 from observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
 from observer_service.state import REALTIME_LAG, PlantState
-from shared.event_law import Event
+from shared.event_law import TRIGGER_LOWER, Event
 from shared.keys import PlantKeys
 from shared.shutdown import StopFlag
 from shared.telemetry import NullTelemetry
-from shared.wire import SensorState, SensorStatus, encode_sensor_status
+from shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sensor_status
 
 SID = 0x80000001
 SHARED_FIXTURES = (design_fixture, events_fixture)
@@ -203,3 +204,60 @@ def test_until_end_waits_for_a_vanished_sensors_samples_still_arriving(design, e
     assert not svc._done(now)
     svc._last_sample = time.monotonic() - 2 * service_module._GONE_GRACE
     assert svc._done(now)
+
+
+def test_a_sample_taken_by_the_main_loop_is_never_overtaken_by_an_inline_one(design, events: list[Event]) -> None:
+    """Between the main loop's ``get`` and its handling, the queue is empty and the lock free: the
+    next sample must still wait its turn (else a gap that never was is published)."""
+    svc = _service(design)
+    svc._on_status(_Sample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
+    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[0])))
+    _drain(svc)
+    time.sleep(2 * service_module.INLINE_MIN_GAP)
+    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[1])))
+    assert svc.inline_samples == 1
+    svc._enqueue((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[2]), time.time(), None))
+    taken = svc._queue.get_nowait()  # the main loop has it, not yet handled
+    time.sleep(2 * service_module.INLINE_MIN_GAP)
+    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[3])))
+    assert svc._queue.qsize() == 1  # queued behind the taken one, not handled inline
+    svc._step(taken)
+    assert svc.plants["a"].summary()["gaps"] == 0 and svc.plants["a"].summary()["applied"] == 4
+
+
+@dataclass
+class _SourceId:
+    zid: str
+    eid: int
+
+
+@dataclass
+class _Source:
+    source_id: _SourceId
+
+
+def test_hot_samples_map_their_publisher_for_zenohs_miss_reports(design, events: list[Event]) -> None:
+    svc = _service(design, BatchedObserverService)
+    svc._handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(design, SensorState.START, SID), 0.0, None))
+    svc._handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[0]), 0.0, None))
+    assert svc._sources == {}
+    svc._handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[1]), 0.0, _Source(_SourceId("z1", 7))))
+    assert svc.single_samples == 1  # type: ignore[attr-defined]
+    assert svc._sources == {("z1", 7): "a"}
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning", "ignore:overflow:RuntimeWarning")
+@pytest.mark.parametrize("cls", [ObserverService, BatchedObserverService])
+def test_an_overflowing_bound_is_never_published_as_guaranteed(design, cls: type[ObserverService]) -> None:
+    """A gain and an output so large that ``L y`` overflows: every engine labels that estimate."""
+    big = replace(design, L=design.L * 1e280)
+    svc = _service(big, cls)
+    svc._handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(big, SensorState.START, SID), 0.0, None))
+    for seq, (t, y) in enumerate([(0.0, 1.0), (0.1, 1e100), (0.2, 1.0), (0.3, 1.0)]):
+        ev = Event(seq, t, np.array([y]), TRIGGER_LOWER, 0)
+        svc._handle((ITEM_SAMPLE, "etpo/a/y", sample_message(big, SID, ev), 0.0, None))
+    fields = [msgpack.unpackb(m) for m in svc.session.sent["etpo/a/estimate"]]  # type: ignore[attr-defined]
+    for f in fields:
+        finite = np.isfinite(f[6]).all() and np.isfinite(f[7]).all()
+        assert finite or f[5] != EstimateStatus.GUARANTEED, f
+    assert any(not np.isfinite(f[6]).all() for f in fields)  # the overflow did happen

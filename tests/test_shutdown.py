@@ -130,6 +130,19 @@ def test_a_second_signal_ends_a_stuck_process_at_once() -> None:
     assert "SIGTERM received again after SIGINT" in err[0], err
 
 
+def test_one_signal_during_an_armed_shutdown_does_not_cut_it_short() -> None:
+    """A supervisor's single SIGTERM while a finished service undeclares (armed) is not "again":
+    the grace that arm() started runs on, and only its end (or a second signal) ends the process."""
+    p = _stuck_child("native", arm=True)
+    t0 = time.monotonic()
+    time.sleep(0.2)
+    p.send_signal(signal.SIGTERM)
+    rc, elapsed, err = _end(p, t0, GRACE + EXIT_SLACK)
+    assert (rc, len(err)) == (EXIT_STUCK, 1), (rc, err)
+    assert elapsed >= GRACE - 0.1, elapsed
+    assert "still running 1 s after arm()" in err[0], err
+
+
 def test_a_shutdown_stuck_without_any_signal_ends_after_the_grace() -> None:
     """``arm()`` (an observer run with ``--until-end`` that finished by itself) starts the same grace."""
     p = _stuck_child("native", arm=True)
