@@ -172,9 +172,11 @@ class ObserverService:
         self.unrouted: Counter[str] = Counter()
         self.zenoh_misses = 0
         self.unmapped_misses = 0
-        # queue.Queue, not SimpleQueue: its count of unfinished items (taken but not yet handled)
-        # is what tells a callback that nothing older is on its way to the main loop.
-        self._queue: queue.Queue[tuple[int, str, Any, float, Any]] = queue.Queue()
+        # The main loop takes items off the queue only while it holds the lock, and waits for them
+        # on ``_wake``: so "queue empty and lock free" means no older item is on its way (a
+        # callback may then handle a sample inline without overtaking one).
+        self._queue: queue.SimpleQueue[tuple[int, str, Any, float, Any]] = queue.SimpleQueue()
+        self._wake = threading.Event()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._sources: dict[tuple[str, int], str] = {}
         self._pids: dict[str, str | None] = {}
@@ -203,7 +205,7 @@ class ObserverService:
         if (
             self.inline
             and gap > INLINE_MIN_GAP
-            and self._queue.unfinished_tasks == 0
+            and self._queue.empty()
             and self._lock.acquire(blocking=False)
         ):
             try:
@@ -212,6 +214,7 @@ class ObserverService:
                     self._last_sample = time.monotonic()
                     self._handle_safely(item)
                     return
+                # Not inline: a plant not followed yet (its publisher is main-loop work).
             finally:
                 self._lock.release()
         self._enqueue(item)
@@ -241,7 +244,11 @@ class ObserverService:
             self.backpressure_waits += 1
             while self._queue.qsize() >= QUEUE_MAX and self._serving and not self.stop.is_set():
                 time.sleep(0.001)
+        if item[0] == ITEM_SAMPLE and self.plant_id_of(item[1]) in self.plants:
+            self._last_sample = time.monotonic()
         self._queue.put(item)
+        if not self._wake.is_set():
+            self._wake.set()
 
     def _followed(self, key: str) -> bool:
         """The key's plant is followed and has its estimate publisher (declaring one is main-loop work)."""
@@ -324,15 +331,6 @@ class ObserverService:
             self.session.get(PlantKeys.for_plant(state.plant_id).progress, self._on_progress, timeout=_PROGRESS_TIMEOUT)
         except zenoh.ZError as exc:  # the session is closing, or the router is gone again: retried later
             log.info("cannot ask the progress of %s: %s", state.plant_id, exc)
-
-    def _handle_queued(self, item: tuple[int, str, Any, float, Any]) -> None:
-        """An item taken off the queue: handled, then marked done (inline handling waits for that)."""
-        try:
-            if item[0] == ITEM_SAMPLE and self.plant_id_of(item[1]) in self.plants:
-                self._last_sample = time.monotonic()
-            self._handle_safely(item)
-        finally:
-            self._queue.task_done()
 
     def _flush_held(self) -> None:
         """Handle anything taken off the queue but held back (the batched engine's pending samples)."""
@@ -484,12 +482,10 @@ class ObserverService:
         try:
             self._serving = True
             while not self.stop.is_set():
-                try:
-                    item = self._queue.get(timeout=_TICK)
-                except queue.Empty:
-                    item = None
+                self._wake.wait(_TICK)
+                self._wake.clear()  # before draining: an item put after this sets it again
                 with self._lock:
-                    if self._step(item):
+                    if self._step():
                         break
             with self._lock:
                 self._serving = False
@@ -509,21 +505,19 @@ class ObserverService:
                 pub.undeclare()
         return self.summary()
 
-    def _step(self, item: tuple[int, str, Any, float, Any] | None) -> bool:
+    def _step(self) -> bool:
         """One turn of the main loop (under the lock): the queued items, then the due timers.
 
         Returns whether the loop is done (``until_end`` and every plant over).
         """
-        handled = 0
-        while item is not None:
-            self._handle_queued(item)
-            handled += 1
-            if handled > _BATCH:
-                break
+        for _ in range(_BATCH):
             try:
                 item = self._queue.get_nowait()
             except queue.Empty:
-                item = None
+                break
+            self._handle_safely(item)
+        else:
+            self._wake.set()  # items left: the next turn must not wait
         self._flush_held()
         now = time.time()
         # Timers at most every _TICK, however fast messages arrive, and only for the plants whose

@@ -90,7 +90,8 @@ def _start(design, speed: float = 0.0, wall0: float = 0.0) -> bytes:
 
 def _drain(svc: ObserverService) -> None:
     while not svc._queue.empty():
-        svc._step(svc._queue.get_nowait())
+        with svc._lock:
+            svc._step()
 
 
 # -- PlantState.tick_due ------------------------------------------------------------------------
@@ -206,9 +207,9 @@ def test_until_end_waits_for_a_vanished_sensors_samples_still_arriving(design, e
     assert svc._done(now)
 
 
-def test_a_sample_taken_by_the_main_loop_is_never_overtaken_by_an_inline_one(design, events: list[Event]) -> None:
-    """Between the main loop's ``get`` and its handling, the queue is empty and the lock free: the
-    next sample must still wait its turn (else a gap that never was is published)."""
+def test_a_queued_sample_is_never_overtaken_by_an_inline_one(design, events: list[Event]) -> None:
+    """A sample waiting for the main loop (queued, the loop not awake yet, its lock free): the
+    next sample must wait its turn too, else a gap that never was is published."""
     svc = _service(design)
     svc._on_status(_Sample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
     svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[0])))
@@ -217,11 +218,11 @@ def test_a_sample_taken_by_the_main_loop_is_never_overtaken_by_an_inline_one(des
     svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[1])))
     assert svc.inline_samples == 1
     svc._enqueue((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[2]), time.time(), None))
-    taken = svc._queue.get_nowait()  # the main loop has it, not yet handled
     time.sleep(2 * service_module.INLINE_MIN_GAP)
     svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[3])))
-    assert svc._queue.qsize() == 1  # queued behind the taken one, not handled inline
-    svc._step(taken)
+    assert svc.inline_samples == 1 and svc._queue.qsize() == 2  # queued behind it, not handled inline
+    assert svc._wake.is_set()  # and the main loop is woken for them
+    _drain(svc)
     assert svc.plants["a"].summary()["gaps"] == 0 and svc.plants["a"].summary()["applied"] == 4
 
 
