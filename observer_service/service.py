@@ -195,26 +195,33 @@ class ObserverService:
         self._last_arrival = 0.0
         self._last_sample = 0.0
 
-    # -- callbacks (Zenoh threads): copy and enqueue, nothing else ---------------------------
+    # -- callbacks (Zenoh threads): copy and enqueue (or handle a sample inline, see above) ----
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        item = (ITEM_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time(), sample.source_info)
+        key = str(sample.key_expr)
+        item = (ITEM_SAMPLE, key, sample.payload.to_bytes(), time.time(), sample.source_info)
         now = time.perf_counter()
         gap, self._last_arrival = now - self._last_arrival, now
-        # Never blocks: a busy main loop (lock taken, or items queued or being handled) gets the
-        # sample queued, and so does a dense stream, which the main loop handles faster in batches.
+        # Read-only lookups (the main loop fills both on first contact): a plant not followed
+        # yet, or without its estimate publisher, is main-loop work.
+        pid = self._pids.get(key)
+        if pid is None or pid not in self.plants:
+            self._enqueue(item)
+            return
+        self._last_sample = time.monotonic()
+        # Never blocks: a busy main loop (lock taken, or items queued) gets the sample queued, and
+        # so does a dense stream, which the main loop handles faster in batches.
         if (
             self.inline
             and gap > INLINE_MIN_GAP
+            and pid in self._publishers
             and self._queue.empty()
             and self._lock.acquire(blocking=False)
         ):
             try:
-                if self._serving and self._followed(item[1]):
+                if self._serving:
                     self.inline_samples += 1
-                    self._last_sample = time.monotonic()
                     self._handle_safely(item)
                     return
-                # Not inline: a plant not followed yet (its publisher is main-loop work).
             finally:
                 self._lock.release()
         self._enqueue(item)
@@ -244,16 +251,9 @@ class ObserverService:
             self.backpressure_waits += 1
             while self._queue.qsize() >= QUEUE_MAX and self._serving and not self.stop.is_set():
                 time.sleep(0.001)
-        if item[0] == ITEM_SAMPLE and self.plant_id_of(item[1]) in self.plants:
-            self._last_sample = time.monotonic()
         self._queue.put(item)
         if not self._wake.is_set():
             self._wake.set()
-
-    def _followed(self, key: str) -> bool:
-        """The key's plant is followed and has its estimate publisher (declaring one is main-loop work)."""
-        pid = self.plant_id_of(key)
-        return pid is not None and pid in self.plants and pid in self._publishers
 
     def plant_id_of(self, key: str) -> str | None:
         """:func:`~shared.keys.plant_id_from_key`, remembered (every sample asks; the parse is a regex)."""

@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -89,31 +90,33 @@ class Recorder:
 
         return cb
 
-    def estimates_of(self, plant: str, design: Design) -> list[tuple[float, EstimateMessage]]:
-        key = f"etpo/{plant}/estimate"
+    def _decoded(self, seen: list, key: str, decode: Callable[[bytes], Any]) -> list[tuple[float, Any]]:
+        """``(wall, decode(payload))`` of what was seen on ``key``; payloads that do not decode are skipped."""
         with self._lock:
-            items = [(w, p) for w, k, p in self.estimates if k == key]
+            items = [(w, p) for w, k, p in seen if k == key]
         out = []
         for w, p in items:
             try:
-                out.append((w, decode_estimate(p, design_id=design.design_id, n_states=design.system.n)))
+                out.append((w, decode(p)))
             except WireError:
                 continue
         return out
 
+    def estimates_of(self, plant: str, design: Design) -> list[tuple[float, EstimateMessage]]:
+        return self._decoded(
+            self.estimates,
+            f"etpo/{plant}/estimate",
+            lambda p: decode_estimate(p, design_id=design.design_id, n_states=design.system.n),
+        )
+
     def sample_sessions(self, plant: str, design: Design) -> list[tuple[float, int, int]]:
         """``(wall, session, seq)`` of the samples seen on the plant's key."""
-        key = f"etpo/{plant}/y"
-        with self._lock:
-            items = [(w, p) for w, k, p in self.samples if k == key]
-        out = []
-        for w, p in items:
-            try:
-                ws = decode_sample(p, design_id=design.design_id, n_outputs=design.system.r)
-            except WireError:
-                continue
-            out.append((w, ws.session, ws.event.seq))
-        return out
+        decoded = self._decoded(
+            self.samples,
+            f"etpo/{plant}/y",
+            lambda p: decode_sample(p, design_id=design.design_id, n_outputs=design.system.r),
+        )
+        return [(w, ws.session, ws.event.seq) for w, ws in decoded]
 
     def wait_for(self, plant: str, design: Design, pred: Callable[[EstimateMessage], bool], timeout: float) -> float:
         """Wall time of the first estimate of ``plant`` satisfying ``pred`` (waits for it)."""

@@ -11,7 +11,6 @@ keeps 100,000 payloads well under a minute.
 
 from __future__ import annotations
 
-import json
 import random
 import time
 from collections import Counter
@@ -20,16 +19,16 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
+from fault_lab import Lab
 from fuzzing import mutations, random_value, sample_fields
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from service_procs import ServiceProcess, etpo_command, free_port
+from stream_helpers import offline_estimate
 
 from etpo.demo import example_design
 from observer_service.state import PlantState
 from observer_service.validation import REJECT_REASONS
 from shared.design_file import save_design
-from shared.observer import BracketObserver
 from shared.sensor_core import SampleSource
 from shared.wire import (
     SensorState,
@@ -166,33 +165,12 @@ def test_thousands_of_bad_payloads_through_a_running_observer(design, tmp_path: 
     plants' keys. The observer survives, counts every one, and ends exactly as offline."""
     design_path = tmp_path / "academic.toml"
     save_design(design, design_path)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
-    procs: list[ServiceProcess] = []
-    session = None
+    lab = Lab(tmp_path, retry=False)
     try:
-        router = ServiceProcess(etpo_command("router", "-l", endpoint, "--no-multicast-scouting"), "router")
-        procs.append(router)
-        router.wait_for_line("listening on", 30)
-        observer = ServiceProcess(
-            etpo_command("observer", str(design_path), *client, "--plants", "etpo/*/y", "--max-plants", "4",
-                         "--summary", str(tmp_path / "o.json")),
-            "observer",
-        )  # fmt: skip
-        procs.append(observer)
-        observer.wait_for_line("following ", 30)
-        sensor = ServiceProcess(
-            etpo_command("sensor", str(design_path), *client, "--plant-id", "fz", "--speed", "2",
-                         "--summary", str(tmp_path / "s.json")),
-            "sensor",
-        )  # fmt: skip
-        procs.append(sensor)
+        observer = lab.observer("o", design_path, "--plants", "etpo/*/y", "--max-plants", "4")
+        sensor = lab.sensor("s", design_path, "--plant-id", "fz", "--speed", "2")
         sensor.wait_for_line("publishing", 30)
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        session = zenoh.open(conf)
+        session = lab.session
         rng = random.Random(4)
         did = design_id_bytes(design.design_id)
         foreign = [sample_fields(did, SID + 7, k, 0.3 * k, [1.0]) for k in range(4)]  # never the sensor's session
@@ -218,12 +196,9 @@ def test_thousands_of_bad_payloads_through_a_running_observer(design, tmp_path: 
         for pub in pubs.values():
             pub.undeclare()
     finally:
-        if session is not None:
-            session.close()
-        for p in reversed(procs):
-            p.stop()
-    summary = json.loads((tmp_path / "o.json").read_text())
-    real = json.loads((tmp_path / "s.json").read_text())
+        lab.close()
+    summary = lab.summary("o")
+    real = lab.summary("s")
     counted = sum(sum(p["received"].values()) for p in summary["plants"].values())
     counted += sum(summary["unrouted"].values())
     assert summary["internal_errors"] == 0
@@ -232,12 +207,8 @@ def test_thousands_of_bad_payloads_through_a_running_observer(design, tmp_path: 
     assert fz["received"]["accepted"] == real["samples_sent"]
     assert (fz["status"], fz["lost"]) == ("ended", 0)
     assert fz["session"] == real["session"] and fz["sessions"] == 1
-    events = list(SampleSource(design))
-    ref = BracketObserver(design)
-    for ev in events:
-        ref.apply(ev.t, ev.y)
-    ref.advance(design.scenario.horizon)
-    assert fz["final"]["upper"] == pytest.approx(list(ref.estimate().upper), abs=1e-9)
+    ref = offline_estimate(design, list(SampleSource(design)), design.scenario.horizon)
+    assert fz["final"]["upper"] == pytest.approx(list(ref.upper), abs=1e-9)
     # Four plant ids fit under --max-plants 4 (fz and three others); the fourth other is refused.
     assert len(summary["plants"]) == 4 and summary["unrouted"].get("capacity", 0) > 0
     assert summary["unrouted"].get("key", 0) == sent["etpo/-bad/y"]
