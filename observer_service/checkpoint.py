@@ -25,7 +25,7 @@ from shared.design_file import Design
 from shared.errors import InputError
 from shared.keys import PlantKeys
 
-__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "check_checkpoint_path", "load_checkpoint", "save_checkpoint"]
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "load_checkpoint", "save_checkpoint"]
 
 CHECKPOINT_FORMAT = "etpo-observer-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -52,18 +52,6 @@ def save_checkpoint(path: Path, design: Design, plants: dict[str, PlantState]) -
         tmp.replace(path)
     finally:
         tmp.unlink(missing_ok=True)
-
-
-def check_checkpoint_path(path: str | None) -> Path | None:
-    """Fail before the run if the checkpoint's directory does not exist."""
-    if path is None:
-        return None
-    p = Path(path)
-    if p.is_dir():
-        raise InputError(f"--checkpoint {path!r} is a directory")
-    if not p.parent.is_dir():
-        raise InputError(f"--checkpoint {path!r}: directory {str(p.parent)!r} does not exist")
-    return p
 
 
 def load_checkpoint(

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from observer_service.checkpoint import check_checkpoint_path
 from observer_service.fast_path import BatchedObserverService
 from observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
 from shared import service_cli
@@ -108,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     every = service_cli.non_negative(args.checkpoint_every, "--checkpoint-every")
     max_plants = service_cli.at_least_one(args.max_plants, "--max-plants")
     summary_path = service_cli.check_summary_path(args.summary)
-    checkpoint = check_checkpoint_path(args.checkpoint)
+    checkpoint = service_cli.check_output_path(args.checkpoint, "--checkpoint")
     design = load_design(args.design)
     if args.plants:
         keys = PlantKeys.for_pattern(args.plants)

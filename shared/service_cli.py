@@ -33,6 +33,7 @@ __all__ = [
     "ServiceRun",
     "add_service_arguments",
     "at_least_one",
+    "check_output_path",
     "check_rerun_one_plant",
     "check_summary_path",
     "default_plant_id",
@@ -92,16 +93,21 @@ def check_rerun_one_plant(args: argparse.Namespace, many: bool, hint: str) -> No
         raise InputError(f"--rerun shows one plant: {hint}")
 
 
-def check_summary_path(path: str | None) -> Path | None:
-    """Fail before the run, not after it, if the summary cannot be written."""
+def check_output_path(path: str | None, flag: str) -> Path | None:
+    """Fail before the run, not after it, if the file named by ``flag`` cannot be written there."""
     if path is None:
         return None
     p = Path(path)
     if p.is_dir():
-        raise InputError(f"--summary {path!r} is a directory")
+        raise InputError(f"{flag} {path!r} is a directory")
     if not p.parent.is_dir():
-        raise InputError(f"--summary {path!r}: directory {str(p.parent)!r} does not exist")
+        raise InputError(f"{flag} {path!r}: directory {str(p.parent)!r} does not exist")
     return p
+
+
+def check_summary_path(path: str | None) -> Path | None:
+    """:func:`check_output_path` for ``--summary``."""
+    return check_output_path(path, "--summary")
 
 
 def write_summary(path: Path | None, data: dict[str, Any]) -> None:
