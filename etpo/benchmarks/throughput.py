@@ -50,8 +50,6 @@ _SEQ, _STATUS = 3, 5
 _READY = 120.0
 #: The sequential engine handles many times fewer samples per second: it is measured on this share.
 SEQUENTIAL_SHARE = 5
-#: ``--observer`` choices: the observer's ``--engine``.
-ENGINES = ("sequential", "batched")
 
 Progress = Callable[[str], None]
 
