@@ -39,6 +39,7 @@ floating-point operations differs, so estimates may differ from the service's in
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -49,17 +50,15 @@ import numpy as np
 from observer_service.service import ITEM_SAMPLE, ObserverService
 from observer_service.state import HotWindow, PlantState
 from shared.event_law import REASON_NAMES, drive_values
-from shared.observer import flow_for
+from shared.modal_step import ModalBracket
+from shared.observer import BracketObserver, flow_for
 from shared.telemetry import NullTelemetry
 from shared.wire import (
     MAX_MAGNITUDE,
     PROTOCOL_VERSION,
-    EstimateMessage,
-    WireError,
-    decode_sample,
     design_id_bytes,
-    encode_estimate,
 )
+from shared.wire_hot import EstimateWriter, SampleReader
 
 __all__ = [
     "BatchedObserverService",
@@ -310,6 +309,26 @@ def propagate_runs(
 
 
 @dataclass
+class _Chain:
+    """A plant's single-sample chain: its observer's bracket as a modal chain, and the codec of
+    its session; current while the observer's ``version`` is the one recorded here."""
+
+    state: PlantState
+    observer: BracketObserver
+    version: int
+    session: int
+    bracket: ModalBracket
+    pub: Any
+    reader: SampleReader
+    writer: EstimateWriter
+    source_known: bool = False
+    #: The plant's hot window after the chain's last sample, valid while the service's ``epoch``
+    #: is ``epoch`` (no other item or tick ran since).
+    window: HotWindow | None = None
+    epoch: int = -1
+
+
+@dataclass
 class _Run:
     """Hot samples of one plant in the current batch, and the window they continue."""
 
@@ -348,10 +367,14 @@ class BatchedObserverService(ObserverService):
         self._decoder = SampleBatchDecoder(design.design_id, sysm.r)
         self._encoder = EstimateBatchEncoder(design.design_id, sysm.n)
         self._pending: list[tuple[int, str, Any, float, Any]] = []
+        # The single-sample path needs the canonical layouts (at most 15 outputs) and a modal chain.
+        self._bracket = ModalBracket.for_design(design) if self.fast and sysm.r <= 15 else None
+        self._chains: dict[str, _Chain] = {}
         self.design_id = design.design_id
         self._r = sysm.r
         self.fast_samples = 0
         self.single_samples = 0
+        self.express_samples = 0
         self.slow_samples = 0
 
     # -- batching ---------------------------------------------------------------------------
@@ -419,45 +442,96 @@ class BatchedObserverService(ObserverService):
             self._apply_hot(hot, dec, items)
 
     def _handle_single(self, item: tuple[int, str, Any, float, Any]) -> None:
-        """One sample on its own (a quiet stream: the latency case).
-
-        If it is hot it is applied with the reference code -- :func:`~shared.wire.decode_sample`,
-        :meth:`BracketObserver.apply`, :func:`~shared.wire.encode_estimate` -- and only the plant
-        state's bookkeeping (session, stream, verdict) is skipped, which is what ``hot`` means;
-        otherwise it takes the service's full path.
-        """
-        run = self._hot_run(item[1])
+        """One sample on its own (a quiet stream: the latency case): on the plant's chain if it
+        is hot (:meth:`_step_chain`), else the service's full path."""
+        run = self._hot_run(item[1]) if self._bracket is not None else None
         if run is not None:
-            try:
-                ws = decode_sample(item[2], design_id=self.design_id, n_outputs=self._r)
-            except WireError:
-                ws = None  # the service's path counts the rejection
-            ev = None if ws is None else ws.event
-            win = run.window
-            if ev is not None and ws.session == win.session and win.takes(ev.seq, ev.t, ev.reason, ev.reason_name):
-                self._changed = True
-                st, obs = run.state, win.observer
-                # The bracket at t_k does not depend on y(t_k) (it only drives what follows), so
-                # the estimate goes out first and holding the sample happens after the put.
-                obs.advance(ev.t)
-                est = obs.estimate()
-                if np.isfinite(est.upper).all() and np.isfinite(est.lower).all():
-                    msg = EstimateMessage(win.session, ev.seq, ev.t, win.status, est.upper, est.lower, est.midpoint)
-                    try:
-                        self.publisher(st).put(encode_estimate(self.design_id, msg))
-                    finally:  # the sample is applied even if the put failed (a closing session)
-                        obs.apply(ev.t, ev.y)
-                        self.remember_source(st, item[4])
-                        self._publish(st, st.commit_hot(1, ev.t, ev.seq))
-                    self.single_samples += 1
-                    return
-                # A bound overflowed: the full path labels it (advancing again to t_k is a no-op).
+            chain = self._chain(run)
+            chain.window = run.window
+            if self._step_chain(chain, item[2], item[4]):
+                return
         self.slow_samples += 1
         super()._handle(item)
+
+    def _express(self, pid: str, payload: bytes, sample: Any) -> bool:
+        # Nothing but express samples ran since the chain's window was computed (the epoch has
+        # not moved), so that window is still the plant state's own: no queue item, no lookup.
+        chain = self._chains.get(pid)
+        if chain is None or chain.epoch != self.epoch or chain.window is None:
+            return False
+        if not self._step_chain(chain, payload, sample.source_info):
+            return False
+        self.express_samples += 1
+        return True
+
+    def _chain(self, run: _Run) -> _Chain:
+        """The plant's chain, started again from its observer if anything else moved that."""
+        st, win = run.state, run.window
+        obs = win.observer
+        chain = self._chains.get(st.plant_id)
+        if (
+            chain is None
+            or chain.state is not st
+            or chain.observer is not obs
+            or chain.version != obs.version
+            or chain.session != win.session
+        ):
+            if len(self._chains) >= 2 * self.max_plants:
+                self._chains.clear()  # plants come and go: never more chains than a few sets of plants
+            bracket = self._bracket.fork()  # type: ignore[union-attr]
+            bracket.reset(obs)
+            n, r = self.design.system.n, self._r
+            chain = self._chains[st.plant_id] = _Chain(
+                st, obs, obs.version, win.session, bracket, self.publisher(st),
+                SampleReader(self.design_id, win.session, r), EstimateWriter(self.design_id, win.session, n),
+            )  # fmt: skip
+        return chain
+
+    def _step_chain(self, chain: _Chain, payload: bytes, source: Any) -> bool:
+        """Apply a hot sample on its plant's chain, estimate first; ``False`` (nothing done) if it
+        is not one.
+
+        The sample must be the next of the chain's session in the canonical layout
+        (:mod:`shared.wire_hot`) and inside the chain's window; it is stepped on the modal chain
+        (:mod:`shared.modal_step`) and its estimate published before anything else is done. The
+        observer, the chain, the plant state's bookkeeping and the next window follow the ``put``:
+        the bracket at ``t_k`` does not depend on ``y(t_k)``, which only drives what follows.
+        """
+        win = chain.window
+        if win is None:
+            return False
+        seq = win.next_seq
+        got = chain.reader.read(payload, seq)
+        if got is None:
+            return False  # not this session's next sample in the canonical layout
+        t, y, reason, _ = got
+        if not win.takes(seq, t, reason, REASON_NAMES[reason]):
+            return False
+        upper, lower, mid, w = chain.bracket.at(t)
+        # A bound that overflowed (or a sum that did: conservative) is labelled by the full path.
+        if not math.isfinite(sum(upper) + sum(lower)):
+            return False
+        self._changed = True
+        st, obs = chain.state, chain.observer
+        try:
+            chain.pub.put(chain.writer.write(seq, t, win.status, upper, lower, mid))
+        finally:  # the sample is applied even if the put failed (a closing session)
+            chain.window = None  # until the state below is whole again
+            obs.step_to(t, upper, lower, y)
+            chain.bracket.hold(t, w, y)
+            chain.version = obs.version
+            if not chain.source_known:  # one publisher per session: its mapping is made once
+                self.remember_source(st, source)
+                chain.source_known = source is not None
+            self._publish(st, st.commit_hot(1, t, seq))
+            self.single_samples += 1
+            chain.window, chain.epoch = st.hot_window(), self.epoch
+        return True
 
     def _apply_hot(self, runs: list[_Run], dec: DecodedBatch, items: list[tuple[int, str, Any, float, Any]]) -> None:
         """Propagate, hold, encode and publish the hot samples of ``runs``; update each plant's state."""
         self._changed = True
+        self.epoch += 1
         L = self.design.L
         observers = [r.window.observer for r in runs]
         lengths = np.array([len(r.items) for r in runs])
@@ -510,6 +584,7 @@ class BatchedObserverService(ObserverService):
             "enabled": self.fast,
             "fast_samples": self.fast_samples,
             "single_samples": self.single_samples,
+            "express_samples": self.express_samples,
             "slow_samples": self.slow_samples,
         }
         return out

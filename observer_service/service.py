@@ -187,6 +187,9 @@ class ObserverService:
         self._rejects = RejectLog(log)
         self._started = 0.0
         self._changed = False
+        #: Counts every change of plant state other than an express sample (:meth:`_express`):
+        #: an express path's view of a plant is current while this has not moved.
+        self.epoch = 0
         self._next_tick = 0.0
         self._next_save = 0.0
         # Held by whoever touches the plants: the main loop, or a callback handling a sample inline.
@@ -198,14 +201,14 @@ class ObserverService:
     # -- callbacks (Zenoh threads): copy and enqueue (or handle a sample inline, see above) ----
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        item = (ITEM_SAMPLE, key, sample.payload.to_bytes(), time.time(), sample.source_info)
+        payload = sample.payload.to_bytes()
         now = time.perf_counter()
         gap, self._last_arrival = now - self._last_arrival, now
         # Read-only lookups (the main loop fills both on first contact): a plant not followed
         # yet, or without its estimate publisher, is main-loop work.
         pid = self._pids.get(key)
         if pid is None or pid not in self.plants:
-            self._enqueue(item)
+            self._enqueue((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
             return
         self._last_sample = time.monotonic()
         # Never blocks: a busy main loop (lock taken, or items queued) gets the sample queued, and
@@ -220,11 +223,24 @@ class ObserverService:
             try:
                 if self._serving:
                     self.inline_samples += 1
-                    self._handle_safely(item)
+                    try:
+                        if self._express(pid, payload, sample):
+                            return
+                    except Exception:
+                        self.epoch += 1  # whatever the express path knew is suspect now
+                        self._internal_error(key)
+                        return
+                    self._handle_safely((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
                     return
             finally:
                 self._lock.release()
-        self._enqueue(item)
+        self._enqueue((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
+
+    def _express(self, pid: str, payload: bytes, sample: zenoh.Sample) -> bool:
+        """Handle a sample of plant ``pid`` inline without building a queue item, if this engine
+        can (called under the lock from Zenoh's callback); ``False``: nothing was done. The base
+        service has no such path."""
+        return False
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         self._enqueue((ITEM_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time(), None))
@@ -286,6 +302,7 @@ class ObserverService:
     def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
         kind, key, data, now, source = item
         self._changed = True
+        self.epoch += 1
         if kind == ITEM_MISS:
             self._handle_miss(int(data), now, source)
             return
@@ -341,9 +358,13 @@ class ObserverService:
         try:
             self._handle(item)
         except Exception:
-            self.internal_errors += 1
-            if self.internal_errors == 1:
-                log.exception("internal error on a message for %s (further ones counted)", item[1])
+            self._internal_error(item[1])
+
+    def _internal_error(self, key: str) -> None:
+        """Count a bug met by a message (in an ``except`` block); log the first with its traceback."""
+        self.internal_errors += 1
+        if self.internal_errors == 1:
+            log.exception("internal error on a message for %s (further ones counted)", key)
 
     def _handle_miss(self, count: int, now: float, source: Any) -> None:
         self.zenoh_misses += count
@@ -525,6 +546,7 @@ class ObserverService:
         if time.monotonic() >= self._next_tick:
             self._next_tick = time.monotonic() + _TICK
             for state in self._due_plants(now):
+                self.epoch += 1
                 self._publish(state, state.tick(now))
                 if state.progress_query_due(now):
                     self._ask_progress(state, now)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import itertools
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -92,7 +93,9 @@ class BracketObserver:
         self.inputs = design.scenario.input
         self.flow = flow_for(design)
         n = sysm.n
-        self._Z = np.stack(
+        # The state: bracket, held output and its drive values (read through the properties
+        # below, which first apply a step recorded by ``step_to``).
+        self._z = np.stack(
             [
                 np.asarray(design.scenario.xhat0 if xhat0 is None else xhat0, dtype=float).reshape(n),
                 np.asarray(design.scenario.xlow0 if xlow0 is None else xlow0, dtype=float).reshape(n),
@@ -100,17 +103,61 @@ class BracketObserver:
             axis=1,
         )
         self.t = float(t0)
-        self.y_held = np.zeros(sysm.r)
-        self.drive_up = np.zeros(sysm.r)
-        self.drive_lo = np.zeros(sysm.r)
+        self._y = np.zeros(sysm.r)
+        self._up = np.zeros(sysm.r)
+        self._lo = np.zeros(sysm.r)
         self._constant_input = len(self.inputs.times) == 1
         self._bu0 = self._bu(0.0)
-        self._LD = np.zeros((n, 2))
+        self._ld = np.zeros((n, 2))
+        self._later: tuple[list[float], list[float], tuple[float, ...]] | None = None
         self.samples_applied = 0
+        #: Bumped by every change of the state (time, bracket or held sample): a copy of the
+        #: state kept elsewhere (``shared.modal_step``) is current while this has not moved.
+        self.version = 0
 
     @property
     def n(self) -> int:
         return self.flow.n
+
+    def _settle(self) -> None:
+        """Turn a step recorded by :meth:`step_to` into the arrays (not a change: no version bump)."""
+        upper, lower, y = self._later  # type: ignore[misc]
+        self._later = None
+        self._z = np.array((upper, lower), dtype=float).T.copy()
+        self._hold(y)
+
+    @property
+    def _Z(self) -> np.ndarray:
+        if self._later is not None:
+            self._settle()
+        return self._z
+
+    @property
+    def _LD(self) -> np.ndarray:
+        if self._later is not None:
+            self._settle()
+        return self._ld
+
+    @property
+    def y_held(self) -> np.ndarray:
+        """The sample ``y(t_k)`` held since the last one applied (zeros before the first)."""
+        if self._later is not None:
+            self._settle()
+        return self._y
+
+    @property
+    def drive_up(self) -> np.ndarray:
+        """``y_up``: the held output that drives the upper observer (:func:`~shared.event_law.drive_values`)."""
+        if self._later is not None:
+            self._settle()
+        return self._up
+
+    @property
+    def drive_lo(self) -> np.ndarray:
+        """``y_lo``: the held output that drives the lower observer."""
+        if self._later is not None:
+            self._settle()
+        return self._lo
 
     @property
     def upper(self) -> np.ndarray:
@@ -125,7 +172,9 @@ class BracketObserver:
     @property
     def finite(self) -> bool:
         """Both bounds are finite (a bound that overflowed is no bound)."""
-        return bool(np.isfinite(self._Z).all())
+        if self._later is not None:
+            return True  # step_to takes finite bounds only
+        return bool(np.isfinite(self._z).all())
 
     @property
     def bracket(self) -> np.ndarray:
@@ -158,16 +207,24 @@ class BracketObserver:
 
     def advance(self, t: float) -> None:
         """Move the observer's state to plant time ``t``."""
-        self._Z = self._propagated(t)
-        self.t = float(t)
+        if t != self.t:
+            self._z = self._propagated(t)
+            self.t = float(t)
+            self.version += 1
 
     def hold(self, y_k: np.ndarray) -> None:
         """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
-        self.y_held = np.array(y_k, dtype=float)
-        self.drive_up, self.drive_lo = drive_values(self.design.law, self.y_held)
-        D = np.empty((self.y_held.shape[0], 2))
-        D[:, 0], D[:, 1] = self.drive_up, self.drive_lo
-        self._LD = self.L @ D
+        if self._later is not None:
+            self._settle()
+        self._hold(y_k)
+        self.version += 1
+
+    def _hold(self, y_k: Any) -> None:
+        self._y = np.array(y_k, dtype=float)
+        self._up, self._lo = drive_values(self.design.law, self._y)
+        D = np.empty((self._y.shape[0], 2))
+        D[:, 0], D[:, 1] = self._up, self._lo
+        self._ld = self.L @ D
 
     def apply(self, t_k: float, y_k: np.ndarray) -> None:
         """Propagate to ``t_k`` and hold the new sample ``y(t_k)`` from then on."""
@@ -180,10 +237,23 @@ class BracketObserver:
         ``applied`` more samples, the last of which was ``y_held``."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
-        self._Z = np.stack([np.asarray(upper, dtype=float), np.asarray(lower, dtype=float)], axis=1)
+        self._later = None
+        self._z = np.stack([np.asarray(upper, dtype=float), np.asarray(lower, dtype=float)], axis=1)
         self.t = float(t)
-        self.hold(y_held)
+        self.hold(y_held)  # bumps the version
         self.samples_applied += int(applied)
+
+    def step_to(self, t: float, upper: list[float], lower: list[float], y_held: tuple[float, ...]) -> None:
+        """:meth:`jump` for one sample whose finite bracket was computed elsewhere in plain floats
+        (``shared.modal_step``; ``upper`` and ``lower`` must be finite): recorded as it is, and
+        turned into arrays only when something reads the state. A chain of such steps costs no
+        array work at all."""
+        if t < self.t:
+            raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
+        self._later = (upper, lower, y_held)
+        self.t = float(t)
+        self.samples_applied += 1
+        self.version += 1
 
     def estimate(self, t: float | None = None) -> Estimate:
         """The bracket at ``t >= self.t`` (default: now), without changing the state."""

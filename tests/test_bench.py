@@ -158,13 +158,15 @@ def test_counting_relay_counts_every_payload_byte_both_ways_and_closes_its_threa
     with server, CountingRelay(server.getsockname()[:2], max_connections=1) as relay:
         client = socket.create_connection(relay.address, timeout=10)
         extra = socket.create_connection(relay.address, timeout=10)  # over max_connections: closed at once
+        # Checked while the first connection is surely live: once that one is done, a later
+        # connection would be relayed (to an upstream that serves one).
+        assert extra.recv(1) == b""
         client.sendall(b"t" * 70000)  # more than one read of the relay
         client.shutdown(socket.SHUT_WR)
         got = b""
         while chunk := client.recv(65536):
             got += chunk
         assert got == b"r" * 3000
-        assert extra.recv(1) == b""
         c = relay.counters()
         assert (c.tx_bytes, c.rx_bytes) == (70000, 3000)
         assert 2 <= c.tx_packets <= 70000 and 1 <= c.rx_packets <= 3000

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import itertools
 import queue
+import time
+import types
 from typing import Any
 
 import numpy as np
@@ -17,6 +19,8 @@ import pytest
 from sim_helpers import example1, three_tank
 
 from etpo.benchmarks.feed import encode_events, status_payload, synthetic_events
+from etpo.benchmarks.inproc import CallbackSample, RecordingSession
+from observer_service import service as service_module
 from observer_service.fast_path import (
     BatchedObserverService,
     EstimateBatchEncoder,
@@ -45,29 +49,8 @@ _SAMPLE, _STATUS, _ALIVE = 0, 1, 2
 SESSION = 0x80000001
 
 
-class _Pub:
-    def __init__(self, log: list[bytes]) -> None:
-        self.log = log
-
-    def put(self, payload: bytes) -> None:
-        self.log.append(bytes(payload))
-
-    def undeclare(self) -> None:
-        pass
-
-
-class _Session:
-    """Stands in for a Zenoh session: the services only declare estimate publishers on it here."""
-
-    def __init__(self) -> None:
-        self.published: dict[str, list[bytes]] = {}
-
-    def declare_publisher(self, key: str, **_: Any) -> _Pub:
-        return _Pub(self.published.setdefault(key, []))
-
-
-def _service(cls: type, design: Design, publish_rate: float = 0.0) -> tuple[Any, _Session]:
-    session = _Session()
+def _service(cls: type, design: Design, publish_rate: float = 0.0) -> tuple[Any, RecordingSession]:
+    session = RecordingSession()
     svc = cls(
         session,
         design,
@@ -103,7 +86,9 @@ def _items(design: Design, plants: int, count: int, seed: int) -> list[tuple[int
     return items
 
 
-def _run(cls: type, design: Design, items: list, cuts: set[int], publish_rate: float = 0.0) -> tuple[Any, _Session]:
+def _run(
+    cls: type, design: Design, items: list, cuts: set[int], publish_rate: float = 0.0
+) -> tuple[Any, RecordingSession]:
     """Feed ``items`` as the service's loop does: queued in chunks (split at ``cuts``), then drained."""
     svc, session = _service(cls, design, publish_rate)
     bounds = [0, *sorted(c for c in cuts if 0 < c < len(items)), len(items)]
@@ -119,10 +104,10 @@ def _run(cls: type, design: Design, items: list, cuts: set[int], publish_rate: f
     return svc, session
 
 
-def _assert_same(design: Design, a: _Session, b: _Session) -> None:
-    assert a.published.keys() == b.published.keys()
-    for key, msgs in a.published.items():
-        other = b.published[key]
+def _assert_same(design: Design, a: RecordingSession, b: RecordingSession) -> None:
+    assert a.sent.keys() == b.sent.keys()
+    for key, msgs in a.sent.items():
+        other = b.sent[key]
         assert len(msgs) == len(other), key
         for x, y in zip(msgs, other, strict=True):
             mx = decode_estimate(x, design_id=design.design_id, n_states=design.system.n)
@@ -269,3 +254,105 @@ def test_batched_propagation_equals_the_sequential_exact_flow() -> None:
             z = np.stack([flow.propagate(z[:, c], steps[i], g[:, c]) for c in range(2)], axis=1)
             g = forcing[i]
             np.testing.assert_allclose(Z[i], z, rtol=1e-12, atol=1e-300)
+
+
+@pytest.fixture
+def frozen_wall(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The callback stamps what it queues with ``time.time()``; the reference items carry 0."""
+    clock = types.SimpleNamespace(time=lambda: 0.0, perf_counter=time.perf_counter, monotonic=time.monotonic)
+    monkeypatch.setattr(service_module, "time", clock)
+
+
+def _run_callback(
+    design: Design, items: list, publish_rate: float = 0.0
+) -> tuple[BatchedObserverService, RecordingSession]:
+    """Samples through the Zenoh callback (inline: the express or single-sample path when hot),
+    everything else, and what the callback queues, through the main loop's handler."""
+    svc, session = _service(BatchedObserverService, design, publish_rate)
+    svc._serving = True
+
+    def drain() -> None:
+        while True:
+            try:
+                item = svc._queue.get_nowait()
+            except queue.Empty:
+                break
+            svc._handle_safely(item)
+        svc._flush_held()
+
+    for item in items:
+        if item[0] == _SAMPLE:
+            svc._last_arrival = -1.0  # as if the previous sample came long ago: inline if idle
+            svc._on_sample(CallbackSample(item[1], item[2]))  # type: ignore[arg-type]
+        else:
+            svc._handle_safely(item)
+        drain()
+    return svc, session
+
+
+def _summaries_equal_inline(slow: ObserverService, fast: BatchedObserverService) -> None:
+    a, b = slow.summary(), fast.summary()
+    b.pop("fast_path")
+    for s in (a, b):
+        s.pop("wall_seconds")
+        s.pop("inline_samples")
+    for plant in (*a["plants"].values(), *b["plants"].values()):
+        plant.pop("final")
+    assert a == b
+    assert fast.internal_errors == 0
+
+
+@pytest.mark.parametrize("plants", [1, 3])
+@pytest.mark.usefixtures("frozen_wall")
+def test_samples_in_the_callback_take_the_express_path_and_publish_what_the_service_publishes(plants: int) -> None:
+    design = _tank()
+    items = _items(design, plants, 150, seed=5)
+    slow, s_pub = _run(ObserverService, design, items, set())
+    fast, f_pub = _run_callback(design, items)
+    _assert_same(design, s_pub, f_pub)
+    _summaries_equal_inline(slow, fast)
+    # Per plant: the first sample takes the full path, the second starts its chain (single path),
+    # every later one is stepped on the chain straight from the callback.
+    assert fast.slow_samples == plants
+    assert fast.single_samples == plants * 149
+    assert fast.express_samples == plants * 148
+
+
+@pytest.mark.usefixtures("frozen_wall")
+def test_anything_the_main_loop_handles_in_between_restarts_the_chain() -> None:
+    """Gaps, duplicates, garbage, another design's sample, a new session, statuses: the express
+    path must never act on a plant state another item changed (the epoch moves)."""
+    design = example1(0.3)
+    items = _items(design, 3, 60, seed=11)
+    samples = [i for i, it in enumerate(items) if it[0] == _SAMPLE]
+    a, b = samples[30], samples[33]
+    items[a], items[b] = items[b], items[a]
+    items.insert(samples[40], items[samples[20]])
+    items.insert(samples[45], (_SAMPLE, "etpo/p1/y", b"\x93\x01\x02", 0.0, None))
+    foreign = encode_sample("0123456789abcdef", SESSION + 1, Event(7, 1.0, np.array([0.1]), TRIGGER_PERIODIC))
+    items.insert(samples[50], (_SAMPLE, "etpo/p1/y", foreign, 0.0, None))
+    fresh = encode_events(design, SESSION + 99, synthetic_events(design, 10, seed=5))
+    at = samples[55]
+    for k, payload in enumerate(fresh):
+        items.insert(at + k, (_SAMPLE, "etpo/p2/y", payload, 0.0, None))
+    # A status of plant 0 in the middle of its stream (a repeated START: handled by the main loop).
+    start = next(it for it in items if it[0] == _STATUS and it[1].startswith("etpo/p0/"))
+    items.insert(samples[25], start)
+    slow, s_pub = _run(ObserverService, design, items, set())
+    fast, f_pub = _run_callback(design, items)
+    _assert_same(design, s_pub, f_pub)
+    _summaries_equal_inline(slow, fast)
+    assert fast.express_samples > 0 and fast.slow_samples > 3
+    rejected = fast.summary()["plants"]["p1"]["received"]
+    assert rejected["garbage"] == 1 and rejected["design"] == 1
+
+
+@pytest.mark.usefixtures("frozen_wall")
+def test_the_express_path_with_a_real_time_grid_publishes_what_the_service_publishes() -> None:
+    design = example1(0.3)
+    items = _items(design, 2, 80, seed=2)
+    slow, s_pub = _run(ObserverService, design, items, set(), publish_rate=3.0)
+    fast, f_pub = _run_callback(design, items, publish_rate=3.0)
+    _assert_same(design, s_pub, f_pub)
+    _summaries_equal_inline(slow, fast)
+    assert fast.express_samples > 0 and fast.slow_samples > 2  # samples with a grid point before them are slow

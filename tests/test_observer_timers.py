@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import msgpack
@@ -18,6 +18,7 @@ import pytest
 from stream_helpers import design_fixture, events_fixture, sample_message, status_message
 
 import observer_service.service as service_module
+from etpo.benchmarks.inproc import CallbackSample, RecordingSession
 from observer_service.fast_path import BatchedObserverService
 from observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
 from observer_service.state import REALTIME_LAG, PlantState
@@ -31,46 +32,9 @@ SID = 0x80000001
 SHARED_FIXTURES = (design_fixture, events_fixture)
 
 
-@dataclass
-class _Publisher:
-    sent: list[bytes]
-
-    def put(self, payload: bytes) -> None:
-        self.sent.append(payload)
-
-    def undeclare(self) -> None:
-        pass
-
-
-@dataclass
-class _Session:
-    """What the service asks of a Zenoh session outside :meth:`ObserverService.run`."""
-
-    sent: dict[str, list[bytes]] = field(default_factory=dict)
-
-    def declare_publisher(self, key: str, **_: Any) -> _Publisher:
-        return _Publisher(self.sent.setdefault(key, []))
-
-
-@dataclass
-class _Sample:
-    """The fields of a ``zenoh.Sample`` the callbacks read."""
-
-    key_expr: str
-    data: bytes
-    source_info: Any = None
-
-    @property
-    def payload(self) -> _Sample:
-        return self
-
-    def to_bytes(self) -> bytes:
-        return self.data
-
-
 def _service(design, cls: type[ObserverService] = ObserverService, **kw: Any) -> ObserverService:
     svc = cls(
-        _Session(),  # type: ignore[arg-type]
+        RecordingSession(),  # type: ignore[arg-type]
         design,
         PlantKeys.for_pattern("etpo/*/y"),
         publish_rate=kw.pop("publish_rate", 0.0),
@@ -159,18 +123,18 @@ def test_a_quiet_stream_is_handled_in_the_callback_and_a_busy_loop_gets_it_queue
     design, events: list[Event], cls: type[ObserverService]
 ) -> None:
     svc = _service(design, cls)
-    svc._on_status(_Sample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
-    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[0])))
+    svc._on_status(CallbackSample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
+    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[0])))
     _drain(svc)  # first contact: the main loop makes the plant and its publisher
     time.sleep(2 * service_module.INLINE_MIN_GAP)
-    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[1])))
+    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[1])))
     assert svc.inline_samples == 1 and svc._queue.empty()
     assert svc.plants["a"].summary()["applied"] == 2
     with svc._lock:  # the main loop is busy: the callback must not wait for it
         time.sleep(2 * service_module.INLINE_MIN_GAP)
-        svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[2])))
+        svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[2])))
     assert svc.inline_samples == 1 and svc._queue.qsize() == 1
-    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[3])))  # queue not empty
+    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[3])))  # queue not empty
     assert svc._queue.qsize() == 2
     _drain(svc)
     assert svc.plants["a"].summary()["applied"] == 4
@@ -211,15 +175,15 @@ def test_a_queued_sample_is_never_overtaken_by_an_inline_one(design, events: lis
     """A sample waiting for the main loop (queued, the loop not awake yet, its lock free): the
     next sample must wait its turn too, else a gap that never was is published."""
     svc = _service(design)
-    svc._on_status(_Sample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
-    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[0])))
+    svc._on_status(CallbackSample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
+    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[0])))
     _drain(svc)
     time.sleep(2 * service_module.INLINE_MIN_GAP)
-    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[1])))
+    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[1])))
     assert svc.inline_samples == 1
     svc._enqueue((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[2]), time.time(), None))
     time.sleep(2 * service_module.INLINE_MIN_GAP)
-    svc._on_sample(_Sample("etpo/a/y", sample_message(design, SID, events[3])))
+    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[3])))
     assert svc.inline_samples == 1 and svc._queue.qsize() == 2  # queued behind it, not handled inline
     assert svc._wake.is_set()  # and the main loop is woken for them
     _drain(svc)

@@ -47,15 +47,20 @@ from etpo.benchmarks.feed import (
     status_payload,
     synthetic_events,
 )
+from etpo.benchmarks.inproc import CallbackSample, RecordingSession
 from etpo.benchmarks.stats import percentiles
 from etpo.processes import Child, ChildError, etpo_argv, free_port
+from observer_service.fast_path import BatchedObserverService
+from observer_service.service import ITEM_STATUS
 from observer_service.state import PlantState
 from shared.design_file import Design, save_design
+from shared.keys import PlantKeys
 from shared.shutdown import StopFlag
+from shared.telemetry import NullTelemetry
 from shared.wire import SensorState, encode_estimate
 from shared.zenoh_session import config_from_args, open_session
 
-__all__ = ["compute_cost_us", "run_latency"]
+__all__ = ["callback_cost_us", "compute_cost_us", "run_latency"]
 
 PLANT = "bench-latency"
 PLANT_BEFORE = "bench-latency-queued"
@@ -106,7 +111,7 @@ def _ping_id(data: bytes) -> int:
 
 
 def compute_cost_us(design: Design, payloads: list[bytes]) -> list[float]:
-    """Per-sample cost [us] of the observer's work on ``payloads``: ``PlantState.on_sample`` + encoding."""
+    """Per-sample cost [us] of the observer's full path on ``payloads``: ``PlantState.on_sample`` + encoding."""
     state = PlantState(PLANT, design, publish_rate=0.0, gap_timeout=30.0)
     out = []
     for p in payloads:
@@ -116,6 +121,41 @@ def compute_cost_us(design: Design, payloads: list[bytes]) -> list[float]:
             encode_estimate(state.design_id, m)
         out.append((time.perf_counter_ns() - t0) / 1e3)
     return out
+
+
+def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> tuple[list[float], list[float]]:
+    """Per-sample cost [us] of the default observer's Zenoh callback on a quiet stream, in one process.
+
+    A :class:`~observer_service.fast_path.BatchedObserverService` on a recording session (no
+    network) is handed ``payloads`` one by one through its callback, as an idle observer is.
+    Returns, per sample after the first two (which start the plant and its chain), the time from
+    the callback's entry to the estimate's ``put`` and to the callback's return.
+    """
+    keys = PlantKeys.for_plant(PLANT)
+    stamps: list[int] = []
+    svc = BatchedObserverService(
+        RecordingSession(stamps=stamps), design, PlantKeys.for_pattern(keys.samples), publish_rate=0.0,
+        gap_timeout=30.0, telemetry=NullTelemetry(), stop=StopFlag(),
+    )  # fmt: skip
+    svc._serving = True  # what run() sets once its subscriptions are declared
+    horizon = 1e9
+    for kind, data in ((ITEM_STATUS, status_payload(design, session_id, SensorState.START, -1, 0.0, horizon)),):
+        svc._handle_safely((kind, keys.status, data, time.time(), None))
+    to_put: list[float] = []
+    total: list[float] = []
+    for k, p in enumerate(payloads):
+        sample = CallbackSample(keys.samples, p)
+        svc._last_arrival = -1.0  # as if the previous sample came long ago (the latency case)
+        before = len(stamps)
+        t0 = time.perf_counter_ns()
+        svc._on_sample(sample)  # type: ignore[arg-type]
+        t1 = time.perf_counter_ns()
+        while not svc._queue.empty():  # the first sample: the plant is followed from the main loop
+            svc._handle_safely(svc._queue.get_nowait())
+        if k >= 2 and len(stamps) == before + 1:
+            to_put.append((stamps[-1] - t0) / 1e3)
+            total.append((t1 - t0) / 1e3)
+    return to_put, total
 
 
 def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None) -> dict[str, Any]:
@@ -177,6 +217,8 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
             tmp.cleanup()
     progress("measuring the observer's per-sample compute in this process")
     compute = percentiles(compute_cost_us(design, payloads))
+    to_put, callback_total = callback_cost_us(design, session_id, payloads)
+    cb_put, cb_total = percentiles(to_put), percentiles(callback_total)
     stats = {k: percentiles(v) for k, v in lat.items()}
     labels = {
         "callback": "raw Zenoh ping-pong, echo in the callback (floor)",
@@ -196,9 +238,11 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         f"round trip; ratio etpo / floor at p50 = {etpo.p50 / floor.p50:.2f} (target: under 100 us added at p50: "
         f"{'met' if added['p50'] < 100 else 'NOT met'}).",
         f"For comparison, at p50: a raw thread hand-off costs {handoff.p50 - floor.p50:.0f} us over the floor; the "
-        f"advanced publisher and subscriber (with a hand-off) {adv.p50 - floor.p50:.0f} us; the observer's "
-        f"per-sample compute alone (decode, validate, propagate, encode; measured in one process) is "
-        f"{compute.p50:.0f} us ({compute.p90:.0f} at p90).",
+        f"advanced publisher and subscriber (with a hand-off) {adv.p50 - floor.p50:.0f} us. The default observer's "
+        f"callback on a quiet stream, measured in one process without a network: {cb_put.p50:.0f} us from its "
+        f"entry to the estimate's put ({cb_put.p90:.0f} at p90), {cb_total.p50:.0f} us with the bookkeeping after "
+        f"the put; the full per-sample path (decode, validate, propagate, encode) alone: {compute.p50:.0f} us "
+        f"({compute.p90:.0f} at p90).",
         f"Every sample handed to the main thread (--engine sequential --no-inline, the path before inline "
         f"handling): {added_queued['p50']:.0f} us added at p50 ({added_queued['p90']:.0f} at p90, "
         f"{added_queued['p99']:.0f} at p99).",
@@ -212,6 +256,8 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "added_queued_us": added_queued,
         "ratio_p50": etpo.p50 / floor.p50,
         "observer_compute_us": compute.to_dict(),
+        "callback_to_put_us": cb_put.to_dict(),
+        "callback_total_us": cb_total.to_dict(),
         "target_added_p50_us": 100.0,
         "target_met": added["p50"] < 100,
         "overhead_lines": lines,

@@ -1,0 +1,62 @@
+"""An observer service without a network: what it asks of a Zenoh session and of a sample.
+
+The observer's per-sample work is measured (``etpo bench latency``) and tested against the
+reference path (``tests/test_fast_path.py``, ``tests/test_observer_timers.py``) in one process:
+the service is built on a :class:`RecordingSession`, whose estimate publishers keep what they
+would send, and its Zenoh callback is handed :class:`CallbackSample` objects.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["CallbackSample", "RecordingPublisher", "RecordingSession"]
+
+
+@dataclass
+class RecordingPublisher:
+    """Keeps every payload put; with ``stamps``, also the ``time.perf_counter_ns()`` of each put."""
+
+    sent: list[bytes]
+    stamps: list[int] | None = None
+
+    def put(self, payload: bytes) -> None:
+        if self.stamps is not None:
+            self.stamps.append(time.perf_counter_ns())
+        self.sent.append(bytes(payload))
+
+    def undeclare(self) -> None:
+        pass
+
+
+@dataclass
+class RecordingSession:
+    """What the observer service asks of a Zenoh session outside its ``run``: estimate publishers.
+
+    ``sent`` maps each key to the payloads put on it; ``stamps`` (if given) collects the put
+    times of every publisher.
+    """
+
+    sent: dict[str, list[bytes]] = field(default_factory=dict)
+    stamps: list[int] | None = None
+
+    def declare_publisher(self, key: str, **_: Any) -> RecordingPublisher:
+        return RecordingPublisher(self.sent.setdefault(key, []), self.stamps)
+
+
+@dataclass
+class CallbackSample:
+    """The fields of a ``zenoh.Sample`` the observer's callbacks read."""
+
+    key_expr: str
+    data: bytes
+    source_info: Any = None
+
+    @property
+    def payload(self) -> CallbackSample:
+        return self
+
+    def to_bytes(self) -> bytes:
+        return self.data
