@@ -56,6 +56,7 @@ from shared.telemetry import NullTelemetry
 from shared.wire import (
     MAX_MAGNITUDE,
     PROTOCOL_VERSION,
+    SEQ_MAX,
     design_id_bytes,
 )
 from shared.wire_hot import EstimateWriter, SampleReader
@@ -65,12 +66,12 @@ __all__ = [
     "DecodedBatch",
     "EstimateBatchEncoder",
     "SampleBatchDecoder",
+    "modal_scan",
     "propagate_runs",
 ]
 
 #: Samples decoded and propagated together at most (bounds the latency a batch adds).
 MAX_BATCH = 4096
-_SEQ_MAX = 2**63 - 1
 #: Trigger reasons are the codes 0 .. _MAX_REASON (checked below), so validity is one comparison.
 _MAX_REASON = max(REASON_NAMES)
 if sorted(REASON_NAMES) != list(range(_MAX_REASON + 1)):
@@ -157,7 +158,7 @@ class SampleBatchDecoder:
                 ok &= a["seq_marker"] == marker
                 # Only the smallest form is canonical (msgpack packs 200 as uint8, not uint16).
                 lower = {1: 0x80, 2: 0x100, 4: 0x10000, 8: 0x100000000}[extra]
-                ok &= (seq >= lower) & (seq <= _SEQ_MAX)
+                ok &= (seq >= lower) & (seq <= SEQ_MAX)
             t = a["t"].astype(float)
             y = a["y"]["value"].astype(float)
             ok &= np.isfinite(t) & (t >= 0) & np.all(np.isfinite(y) & (y >= 0), axis=1)
@@ -289,15 +290,32 @@ def propagate_runs(
         ``z_k`` for every sample.
     """
     lam, V, Vinv = modal
+    W = modal_scan(lam, _modal_in(Vinv, z0), _modal_in(Vinv, g0), starts, steps, _modal_in(Vinv, forcing))
+    return _modal_in(V, W).real
+
+
+def _modal_in(M: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``M @ X[k]`` for every ``k`` of a ``(K, n, c)`` stack."""
+    return np.einsum("ij,mjc->mic", M, X)
+
+
+def modal_scan(
+    lam: np.ndarray, w0: np.ndarray, c0: np.ndarray, starts: np.ndarray, steps: np.ndarray, cforcing: np.ndarray
+) -> np.ndarray:
+    """:func:`propagate_runs` in modal coordinates: ``w = V^{-1} z``, ``c = V^{-1} g``.
+
+    ``w0, c0`` are ``(P, n, c)``, ``cforcing`` is ``(M, n, c)``; returns the modal states
+    ``w_k`` after every sample, ``(M, n, c)``.
+    """
     ls = lam[None, :] * steps[:, None]
     small = np.abs(lam) < 1e-12
     phi = np.where(small[None, :], steps[:, None], np.expm1(ls) / np.where(small, 1.0, lam)[None, :])
     a = np.exp(ls)
-    prev_g = np.empty_like(forcing)
-    prev_g[1:] = forcing[:-1]
-    prev_g[starts] = g0
-    c = phi[:, :, None] * np.einsum("ij,mjc->mic", Vinv, prev_g)
-    c[starts] += a[starts][:, :, None] * np.einsum("ij,pjc->pic", Vinv, z0)
+    prev_c = np.empty_like(cforcing)
+    prev_c[1:] = cforcing[:-1]
+    prev_c[starts] = c0
+    c = phi[:, :, None] * prev_c
+    c[starts] += a[starts][:, :, None] * w0
     a[starts] = 0.0  # a run's first sample does not depend on the previous run's states
     a = a[:, :, None]
     d, M = 1, len(steps)
@@ -305,7 +323,7 @@ def propagate_runs(
         c[d:] = a[d:] * c[:-d] + c[d:]
         a[d:] = a[d:] * a[:-d]
         d *= 2
-    return np.einsum("ij,mjc->mic", V, c).real
+    return c
 
 
 @dataclass
@@ -321,7 +339,8 @@ class _Chain:
     pub: Any
     reader: SampleReader
     writer: EstimateWriter
-    source_known: bool = False
+    #: The publisher this chain's samples came from, as mapped by ``remember_source``.
+    source: tuple[str, int] | None = None
     #: The plant's hot window after the chain's last sample, valid while the service's ``epoch``
     #: is ``epoch`` (no other item or tick ran since).
     window: HotWindow | None = None
@@ -348,8 +367,17 @@ class BatchedObserverService(ObserverService):
     message), when the known input is not constant, or when ``A - L C`` has no validated modal form.
 
     A plant's state is read and updated only through :meth:`PlantState.hot_window`,
-    :meth:`PlantState.commit_hot` and :meth:`BracketObserver.jump`: which samples may skip the
+    :meth:`PlantState.commit_hot` and :meth:`BracketObserver.step_to`: which samples may skip the
     service's path is the plant state's decision, not this class's.
+
+    Each hot plant keeps a chain (:class:`_Chain`): its bracket in modal coordinates
+    (:class:`~shared.modal_step.ModalBracket`) and the codec of its session. Batches start from
+    and continue the chains; a lone sample is stepped on it (:meth:`_handle_single`), straight
+    from Zenoh's callback when nothing else ran since its plant's previous sample
+    (:meth:`_express`). Designs with more than 15 states or outputs have no chain (the canonical
+    layouts are msgpack fixarrays): their lone samples take the service's full path. Counters:
+    ``fast_samples`` (batched), ``single_samples`` (on a chain, of which ``express_samples`` in
+    the callback), ``slow_samples`` (the service's path).
 
     Under overload (the base loop stops draining after its own batch of items to run the timers)
     up to :data:`MAX_BATCH` samples may still wait while the timers run; a real-time grid point
@@ -382,7 +410,11 @@ class BatchedObserverService(ObserverService):
         # Pending samples never outlive a turn of the main loop: the lock is released after it,
         # and a sample handled inline then must not overtake them.
         if self._pending:
-            self._flush()
+            try:
+                self._flush()
+            except Exception:  # a bug must not stop the main loop (it runs outside _handle_safely)
+                self.epoch += 1
+                self._internal_error("a batch of samples")
 
     def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
         if self.fast and item[0] == ITEM_SAMPLE:
@@ -413,7 +445,11 @@ class BatchedObserverService(ObserverService):
         items, self._pending = self._pending, []
         if len(items) < SMALL_BATCH:
             for item in items:
-                self._handle_single(item)
+                try:
+                    self._handle_single(item)
+                except Exception:  # the next samples must still be handled
+                    self.epoch += 1
+                    self._internal_error(item[1])
             return
         dec = self._decoder.decode([it[2] for it in items])
         # Python scalars: element access on numpy arrays costs ~100 ns each.
@@ -476,8 +512,7 @@ class BatchedObserverService(ObserverService):
             or chain.version != obs.version
             or chain.session != win.session
         ):
-            if len(self._chains) >= 2 * self.max_plants:
-                self._chains.clear()  # plants come and go: never more chains than a few sets of plants
+            # One chain per plant: as bounded as the plants (``max_plants``; never removed).
             bracket = self._bracket.fork()  # type: ignore[union-attr]
             bracket.reset(obs)
             n, r = self.design.system.n, self._r
@@ -507,7 +542,11 @@ class BatchedObserverService(ObserverService):
         t, y, reason, _ = got
         if not win.takes(seq, t, reason, REASON_NAMES[reason]):
             return False
-        upper, lower, mid, w = chain.bracket.at(t)
+        try:
+            upper, lower, mid, w = chain.bracket.at(t)
+        except (OverflowError, ValueError):
+            # math.exp overflows (an unstable A - L C, or an absurd t) where numpy gives inf.
+            return False
         # A bound that overflowed (or a sum that did: conservative) is labelled by the full path.
         if not math.isfinite(sum(upper) + sum(lower)):
             return False
@@ -517,26 +556,36 @@ class BatchedObserverService(ObserverService):
             chain.pub.put(chain.writer.write(seq, t, win.status, upper, lower, mid))
         finally:  # the sample is applied even if the put failed (a closing session)
             chain.window = None  # until the state below is whole again
+            # The observer and the stream take the sample together, before anything that might fail.
             obs.step_to(t, upper, lower, y)
+            follow = st.commit_hot(1, t, seq)
             chain.bracket.hold(t, w, y)
             chain.version = obs.version
-            if not chain.source_known:  # one publisher per session: its mapping is made once
-                self.remember_source(st, source)
-                chain.source_known = source is not None
-            self._publish(st, st.commit_hot(1, t, seq))
+            # The publisher's mapping (for Zenoh's miss reports), made again if it was evicted.
+            if chain.source is None or self._sources.get(chain.source) != st.plant_id:
+                chain.source = self.remember_source(st, source)
+            self._publish(st, follow)
             self.single_samples += 1
             chain.window, chain.epoch = st.hot_window(), self.epoch
         return True
 
     def _apply_hot(self, runs: list[_Run], dec: DecodedBatch, items: list[tuple[int, str, Any, float, Any]]) -> None:
-        """Propagate, hold, encode and publish the hot samples of ``runs``; update each plant's state."""
+        """Propagate, hold, encode and publish the hot samples of ``runs``; update each plant's state.
+
+        The runs start from their plants' chains (:meth:`_chain`: modal states kept from the last
+        batch or sample, or rebuilt from the observer if anything else moved it) and leave them
+        at their last sample; the observers take the result lazily (``step_to``). So a plant that
+        stays hot costs no array work of its own between batches.
+        """
         self._changed = True
         self.epoch += 1
         L = self.design.L
+        lam, V, Vinv = self._modal  # type: ignore[misc]
         observers = [r.window.observer for r in runs]
         lengths = np.array([len(r.items) for r in runs])
         ends = np.cumsum(lengths)
         starts = ends - lengths
+        P, n = len(runs), self.design.system.n
         order = np.fromiter((i for r in runs for i in r.items), dtype=np.int64, count=int(ends[-1]))
         t = dec.t[order]
         Y = dec.y[order]
@@ -544,13 +593,20 @@ class BatchedObserverService(ObserverService):
         prev_t[1:] = t[:-1]
         prev_t[starts] = [o.t for o in observers]
         up, lo = drive_values(self.design.law, Y)
-        # Forcing held after each sample, columns (upper, lower): B u + L y_drive (constant input);
-        # before the first, what each observer holds now.
+        # Forcing held after each sample, columns (upper, lower): B u + L y_drive (constant input),
+        # in modal coordinates; before the first, what each chain (or observer) holds now.
         bu = observers[0].input_forcing(0.0)
-        forcing = np.stack([up @ L.T, lo @ L.T], axis=2) + bu[None, :, None]
-        g0 = np.array([o.forcing(o.t) for o in observers])
-        z0 = np.array([o.bracket for o in observers])
-        Z = propagate_runs(self._modal, z0, g0, starts, t - prev_t, forcing)  # type: ignore[arg-type]
+        CF = _modal_in(Vinv, np.stack([up @ L.T, lo @ L.T], axis=2) + bu[None, :, None])
+        chains = [self._chain(r) for r in runs] if self._bracket is not None else None
+        if chains is not None:
+            S = np.array([c.bracket.state[1:] for c in chains])  # (P, 4n): wu, wl, cu, cl
+            W0 = S[:, : 2 * n].reshape(P, 2, n).transpose(0, 2, 1)
+            C0 = S[:, 2 * n :].reshape(P, 2, n).transpose(0, 2, 1)
+        else:
+            W0 = _modal_in(Vinv, np.array([o.bracket for o in observers]))
+            C0 = _modal_in(Vinv, np.array([o.forcing(o.t) for o in observers]))
+        W = modal_scan(lam, W0, C0, starts, t - prev_t, CF)
+        Z = _modal_in(V, W).real
         if not np.isfinite(Z).all():
             # A bound overflowed: the full path labels the estimate (rare; order is kept per plant).
             for r in runs:
@@ -563,12 +619,23 @@ class BatchedObserverService(ObserverService):
         session = np.repeat([r.window.session for r in runs], lengths)
         status = np.repeat([int(r.window.status) for r in runs], lengths)
         messages = self._encoder.encode(session, seq, t, status, upper, lower)
-        last = (ends - 1).tolist()
-        t_last = t[ends - 1].tolist()
-        seq_last = seq[ends - 1].tolist()
+        e_idx = ends - 1
+        last = e_idx.tolist()
+        t_last, seq_last = t[e_idx].tolist(), seq[e_idx].tolist()
+        u_last, l_last, y_last = upper[e_idx].tolist(), lower[e_idx].tolist(), Y[e_idx].tolist()
+        if chains is not None:
+            # Each chain's state after its run: (t, wu, wl, cu, cl), from the last sample's rows.
+            rows = np.concatenate(
+                [W[e_idx].transpose(0, 2, 1).reshape(P, 2 * n), CF[e_idx].transpose(0, 2, 1).reshape(P, 2 * n)], axis=1
+            ).tolist()
         for j, r in enumerate(runs):
             st, k, e = r.state, int(lengths[j]), last[j]
-            observers[j].jump(t_last[j], upper[e], lower[e], Y[e], k)
+            obs = observers[j]
+            obs.step_to(t_last[j], u_last[j], l_last[j], tuple(y_last[j]), k)
+            if chains is not None:
+                chain = chains[j]
+                chain.bracket.state = (t_last[j], *rows[j])
+                chain.version, chain.window = obs.version, None
             self.remember_source(st, items[r.items[-1]][4])
             # Recorded before the puts: a put that fails (a closing session) leaves the state whole.
             follow = st.commit_hot(k, t_last[j], seq_last[j])

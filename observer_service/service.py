@@ -187,8 +187,9 @@ class ObserverService:
         self._rejects = RejectLog(log)
         self._started = 0.0
         self._changed = False
-        #: Counts every change of plant state other than an express sample (:meth:`_express`):
-        #: an express path's view of a plant is current while this has not moved.
+        #: Moved by every item the main loop handles and every timer tick: a chain that a sample
+        #: left current (the batched engine's express path) stays current while this has not
+        #: moved, because only the chain's own samples changed its plant since.
         self.epoch = 0
         self._next_tick = 0.0
         self._next_save = 0.0
@@ -238,8 +239,9 @@ class ObserverService:
 
     def _express(self, pid: str, payload: bytes, sample: zenoh.Sample) -> bool:
         """Handle a sample of plant ``pid`` inline without building a queue item, if this engine
-        can (called under the lock from Zenoh's callback); ``False``: nothing was done. The base
-        service has no such path."""
+        can (called under the lock from Zenoh's callback); ``False``: nothing was done, the sample
+        takes the usual path. An exception is counted as an internal error and drops the sample.
+        The base service has no such path."""
         return False
 
     def _on_status(self, sample: zenoh.Sample) -> None:
@@ -379,15 +381,17 @@ class ObserverService:
         )
         self._publish(state, state.on_miss(count, now))
 
-    def remember_source(self, state: PlantState, source: Any) -> None:
-        """Map the publisher of an accepted sample to its plant (for Zenoh's miss reports)."""
+    def remember_source(self, state: PlantState, source: Any) -> tuple[str, int] | None:
+        """Map the publisher of an accepted sample to its plant (for Zenoh's miss reports);
+        returns the publisher's id, ``None`` if the sample carries none."""
         if source is None or source.source_id is None:
-            return
+            return None
         sid = (str(source.source_id.zid), int(source.source_id.eid))
         if sid not in self._sources:
             self._sources[sid] = state.plant_id
             if len(self._sources) > _SOURCES_MAX:
                 del self._sources[next(iter(self._sources))]
+        return sid
 
     def publisher(self, state: PlantState) -> zenoh.Publisher:
         """The estimate publisher of the plant (declared on first use, from the main loop)."""

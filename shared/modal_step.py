@@ -167,6 +167,19 @@ class ModalBracket:
     def t(self) -> float:
         return float(self._state[0])
 
+    @property
+    def state(self) -> tuple[Any, ...]:
+        """``(t, wu, wl, cu, cl)`` flattened: the time, the modal bracket ``W = V^{-1} Z`` and the
+        modal forcing ``C = V^{-1} G`` it holds (columns upper, lower); set it to continue a chain
+        propagated elsewhere (the batched path)."""
+        return self._state
+
+    @state.setter
+    def state(self, value: tuple[Any, ...]) -> None:
+        if len(value) != 1 + 4 * self.n:
+            raise ValueError(f"a chain state has {1 + 4 * self.n} entries, got {len(value)}")
+        self._state = tuple(value)
+
     def reset(self, observer: BracketObserver) -> None:
         """Start the chain from ``observer``'s bracket and held forcing at its time."""
         W = self._Vinv @ observer.bracket

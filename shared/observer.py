@@ -173,7 +173,7 @@ class BracketObserver:
     def finite(self) -> bool:
         """Both bounds are finite (a bound that overflowed is no bound)."""
         if self._later is not None:
-            return True  # step_to takes finite bounds only
+            return True  # step_to's callers pass finite bounds only (its contract)
         return bool(np.isfinite(self._z).all())
 
     @property
@@ -209,8 +209,8 @@ class BracketObserver:
         """Move the observer's state to plant time ``t``."""
         if t != self.t:
             self._z = self._propagated(t)
-            self.t = float(t)
             self.version += 1
+        self.t = float(t)  # also for an equal t: -0.0 after 0.0 is published as given
 
     def hold(self, y_k: np.ndarray) -> None:
         """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
@@ -243,16 +243,17 @@ class BracketObserver:
         self.hold(y_held)  # bumps the version
         self.samples_applied += int(applied)
 
-    def step_to(self, t: float, upper: list[float], lower: list[float], y_held: tuple[float, ...]) -> None:
-        """:meth:`jump` for one sample whose finite bracket was computed elsewhere in plain floats
-        (``shared.modal_step``; ``upper`` and ``lower`` must be finite): recorded as it is, and
-        turned into arrays only when something reads the state. A chain of such steps costs no
-        array work at all."""
+    def step_to(
+        self, t: float, upper: list[float], lower: list[float], y_held: tuple[float, ...], applied: int = 1
+    ) -> None:
+        """:meth:`jump` with a finite bracket computed elsewhere in plain floats (the fast paths;
+        ``upper`` and ``lower`` must be finite): recorded as it is, and turned into arrays only
+        when something reads the state. A chain of such steps costs no array work at all."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         self._later = (upper, lower, y_held)
         self.t = float(t)
-        self.samples_applied += 1
+        self.samples_applied += int(applied)
         self.version += 1
 
     def estimate(self, t: float | None = None) -> Estimate:

@@ -48,6 +48,7 @@ __all__ = [
     "OVERSIZE",
     "PROTOCOL_VERSION",
     "RANGE",
+    "SEQ_MAX",
     "SHAPE",
     "TRIGGER",
     "VERSION",
@@ -100,7 +101,8 @@ WIRE_REASONS: tuple[str, ...] = (
 MAX_MAGNITUDE = 1e100
 
 _SESSION_MAX = 2**32 - 1
-_SEQ_MAX = 2**63 - 1
+#: The largest sequence number (a signed 64-bit integer on every platform).
+SEQ_MAX = 2**63 - 1
 _DESIGN_ID_BYTES = 8
 #: Fixed part of any message (header, version, design id, integers, scalars) is below this.
 _OVERHEAD = 96
@@ -350,7 +352,7 @@ def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int) -> bool:
         and type(session) is int
         and 0 <= session <= _SESSION_MAX
         and type(seq) is int
-        and 0 <= seq <= _SEQ_MAX
+        and 0 <= seq <= SEQ_MAX
         and type(t) is float
         and 0.0 <= t < math.inf  # NaN fails every comparison
         and type(y) is list
@@ -378,7 +380,7 @@ def decode_sample(data: bytes | bytearray | memoryview, *, design_id: str, n_out
     # Something is off: the checks one by one, to name the first problem.
     _check_design(f[1], expected)
     session = _int_field(f[2], "session", 0, _SESSION_MAX)
-    seq = _int_field(f[3], "seq", 0, _SEQ_MAX)
+    seq = _int_field(f[3], "seq", 0, SEQ_MAX)
     t = _float_field(f[4], "t")
     y = _vector(f[5], "y", n_outputs)
     reason = _int_field(f[6], "reason", -(2**31), 2**31)
@@ -400,7 +402,7 @@ def decode_sensor_status(data: bytes | bytearray | memoryview, *, design_id: str
     _check_design(f[1], _expected_id(design_id))
     session = _int_field(f[2], "session", 0, _SESSION_MAX)
     state = _int_field(f[3], "state", 0, max(SensorState))
-    last_seq = _int_field(f[4], "last_seq", -1, _SEQ_MAX)
+    last_seq = _int_field(f[4], "last_seq", -1, SEQ_MAX)
     t, horizon, speed, wall0 = (
         _float_field(f[i], name) for i, name in ((5, "t"), (6, "horizon"), (7, "speed"), (8, "wall0"))
     )
@@ -418,7 +420,7 @@ def decode_estimate(
     f = _unpack(data, limit, 9, "estimate")
     _check_design(f[1], _expected_id(design_id))
     session = _int_field(f[2], "session", 0, _SESSION_MAX)
-    seq = _int_field(f[3], "seq", -1, _SEQ_MAX)
+    seq = _int_field(f[3], "seq", -1, SEQ_MAX)
     t = _float_field(f[4], "t")
     status = _int_field(f[5], "status", 0, max(EstimateStatus))
     upper = _vector(f[6], "upper", n_states)

@@ -28,7 +28,7 @@ import math
 import struct
 
 from shared.event_law import REASON_NAMES
-from shared.wire import MAX_MAGNITUDE, PROTOCOL_VERSION, design_id_bytes
+from shared.wire import MAX_MAGNITUDE, PROTOCOL_VERSION, SEQ_MAX, design_id_bytes
 
 __all__ = ["EstimateWriter", "SampleReader", "int_bytes"]
 
@@ -79,6 +79,8 @@ class SampleReader:
 
     def read(self, data: bytes, seq: int) -> tuple[float, tuple[float, ...], int, int] | None:
         """``(t, y, reason, output)`` of sample ``seq`` of this session, or ``None`` (see the module)."""
+        if not 0 <= seq <= SEQ_MAX:
+            return None  # decode_sample's range (a gap given up at the top could ask for 2**63)
         if seq != self._seq:
             self._seq, self._seq_head = seq, self._head + int_bytes(seq)
         head = self._seq_head

@@ -14,6 +14,7 @@ import time
 import types
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 from sim_helpers import example1, three_tank
@@ -356,3 +357,74 @@ def test_the_express_path_with_a_real_time_grid_publishes_what_the_service_publi
     _assert_same(design, s_pub, f_pub)
     _summaries_equal_inline(slow, fast)
     assert fast.express_samples > 0 and fast.slow_samples > 2  # samples with a grid point before them are slow
+
+
+def _cyclic_design() -> Design:
+    """A Metzler ``A - L C`` with a complex pair of eigenvalues: the chains hold complex modal states."""
+    from sim_helpers import design_of
+
+    A = np.array([[-2.0, 0.0, 1.0], [1.0, -2.0, 0.0], [0.0, 1.0, -2.0]])
+    return design_of(A, np.array([[1.0, 0.0, 0.0]]), np.array([[0.5], [0.0], [0.0]]), np.array([1.0, 0.5, 0.2]))
+
+
+@pytest.mark.usefixtures("frozen_wall")
+def test_batches_single_samples_and_the_callback_hand_a_complex_chain_on() -> None:
+    """Batches of every size (chains continued by the batched scan), then the callback (express),
+    for a design whose modal coordinates are complex."""
+    design = _cyclic_design()
+    assert np.iscomplexobj(AffineFlow(design.system.dense_A() - design.L @ design.system.C).modal[0])  # type: ignore[index]
+    items = _items(design, 2, 120, seed=8)
+    slow, s_pub = _run(ObserverService, design, items, set())
+    cuts = {0, 5, 6, 7, 30, 31, 90, 91, 92, 93, 150}
+    fast, f_pub = _run(BatchedObserverService, design, items, cuts)
+    _assert_same(design, s_pub, f_pub)
+    _summaries_equal(slow, fast)
+    assert fast.fast_samples > 0 and fast.single_samples > 0
+    inline, i_pub = _run_callback(design, items)
+    _assert_same(design, s_pub, i_pub)
+    _summaries_equal_inline(slow, inline)
+    assert inline.express_samples > 200
+
+
+def _unstable_items(design: Design) -> list[tuple[int, str, Any, float, Any]]:
+    """START and four samples, the third after a step long enough for e^{0.5 s} to overflow."""
+    start = status_payload(design, SESSION, SensorState.START, -1, 0.0, 1e6)
+    out: list[tuple[int, str, Any, float, Any]] = [(_STATUS, "etpo/p0/sensor/status", start, 0.0, None)]
+    for seq, t in enumerate((0.0, 0.5, 2000.0, 2001.0)):
+        payload = encode_sample(design.design_id, SESSION, Event(seq, t, np.array([1.0]), TRIGGER_PERIODIC))
+        out.append((_SAMPLE, "etpo/p0/y", payload, 0.0, None))
+    return out
+
+
+@pytest.mark.usefixtures("frozen_wall")
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
+def test_a_bound_that_overflows_in_plain_floats_takes_the_full_path_and_is_labelled() -> None:
+    """An unstable ``A - L C`` (an external gain nothing certified): ``math.exp`` raises where
+    numpy gives inf; the sample must still be applied, and its estimate labelled, as the
+    reference does -- in the callback and at the end of a main-loop turn alike."""
+    from sim_helpers import design_of
+
+    design = design_of(np.array([[0.5, 0.0], [1.0, -1.0]]), np.array([[0.0, 1.0]]), np.zeros((2, 1)), np.ones(2))
+    items = _unstable_items(design)
+    slow, s_pub = _run(ObserverService, design, items, set())
+    assert slow.summary()["plants"]["p0"]["status"] == "unguaranteed"
+    for fast, f_pub in (_run_callback(design, items), _run(BatchedObserverService, design, items, {3, 4})):
+        assert fast.internal_errors == 0
+        # Statuses straight from the bytes: decode_estimate refuses the non-finite bound itself.
+        statuses = [msgpack.unpackb(m)[5] for m in f_pub.sent["etpo/p0/estimate"]]
+        assert statuses == [msgpack.unpackb(m)[5] for m in s_pub.sent["etpo/p0/estimate"]]
+        assert fast.summary()["plants"]["p0"]["applied"] == 4
+
+
+@pytest.mark.usefixtures("frozen_wall")
+def test_negative_zero_time_is_published_as_the_reference_publishes_it() -> None:
+    design = example1(0.3)
+    start = status_payload(design, SESSION, SensorState.START, -1, 0.0, 10.0)
+    items: list[tuple[int, str, Any, float, Any]] = [(_STATUS, "etpo/p0/sensor/status", start, 0.0, None)]
+    for seq, t in enumerate((0.0, 0.0, -0.0, -0.0)):
+        payload = encode_sample(design.design_id, SESSION, Event(seq, t, np.array([0.5]), TRIGGER_PERIODIC))
+        items.append((_SAMPLE, "etpo/p0/y", payload, 0.0, None))
+    _, s_pub = _run(ObserverService, design, items, set())
+    fast, f_pub = _run_callback(design, items)
+    assert fast.express_samples > 0
+    assert f_pub.sent == s_pub.sent  # byte for byte: no propagation happened (t does not move)

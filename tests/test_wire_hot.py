@@ -107,6 +107,15 @@ def test_values_decode_sample_refuses_are_refused(y: list[float], t: float) -> N
     assert SampleReader(DID, session, 2).read(data, seq) is None
 
 
+def test_a_sequence_number_beyond_decode_sample_s_range_is_refused() -> None:
+    """A gap given up at the top of the range asks for seq 2**63 next, which msgpack can write."""
+    session, seq = 77_777, 2**63
+    data = msgpack.packb([1, bytes.fromhex(DID), session, seq, 1.0, [0.5], 0, -1], use_bin_type=True)
+    with pytest.raises(WireError):
+        decode_sample(data, design_id=DID, n_outputs=1)
+    assert SampleReader(DID, session, 1).read(data, seq) is None
+
+
 def test_other_encodings_of_a_valid_sample_take_the_full_path() -> None:
     """float32 values, a non-canonical integer form and trailing bytes are not the canonical layout."""
     session, seq = 77_777, 12

@@ -57,7 +57,14 @@ Progress = Callable[[str], None]
 #: for ``wait_before_close`` (5 s by default): a flood that keeps the router's queue towards a
 #: slower observer full for that long would drop the observer's (and then the generator's)
 #: session. The benchmark floods on purpose, so router, observer and generator wait 10 minutes.
-FLOOD_CONFIG = "{transport: {link: {tx: {queue: {congestion_control: {block: {wait_before_close: 600000000}}}}}}}\n"
+#: Estimates are published with congestion control DROP: a put that finds the queue full for
+#: ``wait_before_drop`` (1 ms by default) is dropped, and a batch of 4,096 estimates can do that
+#: (2,783 of 2,999 arrived in one quick run). The benchmark checks that every sample's estimate
+#: arrives, so here a full queue holds the observer (and the router) up to 1 s instead.
+FLOOD_CONFIG = (
+    "{transport: {link: {tx: {queue: {congestion_control: "
+    "{block: {wait_before_close: 600000000}, drop: {wait_before_drop: 1000000}}}}}}}\n"
+)
 
 
 def _wait(cond: Callable[[], bool], timeout: float, stop: StopFlag, what: str) -> None:
