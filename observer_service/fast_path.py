@@ -16,7 +16,8 @@ that arrive together are handled together:
 2. A sample is *hot* when it is the next sequence number of the plant's current session, in
    time order, with no gap, no grid point due before it, no status change it could cause (see
    :meth:`BatchedObserverService._hot_run`), and the known input is constant. Hot samples of every
-   plant are propagated at once by :func:`propagate_runs`; the others go through
+   plant are propagated at once by :func:`modal_scan`, from and back to each plant's chain of
+   modal states (:class:`~shared.modal_step.ModalBracket`); the others go through
    :meth:`ObserverService._handle` in arrival order, after the hot ones of the same plant.
 3. :class:`EstimateBatchEncoder` writes the estimate messages of all hot samples with one
    structured array, byte-identical to :func:`~shared.wire.encode_estimate`.
@@ -32,7 +33,7 @@ with ``Phi, Gamma`` from the modal form ``F = V diag(lambda) V^{-1}`` that
 :class:`~shared.propagation.AffineFlow` validated against ``expm`` to 1e-12. In modal coordinates
 the steps are diagonal; all of them are evaluated in one vectorised expression and the
 recurrence is composed by a parallel prefix scan (``log2`` of the batch size in elementwise
-operations), restarted at each plant's first sample (:func:`propagate_runs`). The result equals
+operations), restarted at each plant's first sample (:func:`modal_scan`). The result equals
 the service's sequential propagation up to round-off (tested to 1e-12 relative): the order of
 floating-point operations differs, so estimates may differ from the service's in the last bits.
 """
@@ -67,7 +68,6 @@ __all__ = [
     "EstimateBatchEncoder",
     "SampleBatchDecoder",
     "modal_scan",
-    "propagate_runs",
 ]
 
 #: Samples decoded and propagated together at most (bounds the latency a batch adds).
@@ -253,47 +253,6 @@ class EstimateBatchEncoder:
         return out
 
 
-def propagate_runs(
-    modal: tuple[np.ndarray, np.ndarray, np.ndarray],
-    z0: np.ndarray,
-    g0: np.ndarray,
-    starts: np.ndarray,
-    steps: np.ndarray,
-    forcing: np.ndarray,
-) -> np.ndarray:
-    """States after each sample of several runs of ``z' = F z + g`` with piecewise-constant ``g``.
-
-    In modal coordinates ``w = V^{-1} z`` a step is diagonal,
-    ``w_k = e^{lambda s_k} w_{k-1} + phi(s_k) V^{-1} g_{k-1}`` with ``phi(s) = (e^{lambda s} - 1) / lambda``
-    (``s`` for ``lambda = 0``), the same formula :class:`~shared.propagation.AffineFlow` evaluates.
-    The recurrence is composed by an inclusive prefix scan of the maps ``w -> a w + c``
-    (Hillis-Steele doubling: ``log2 M`` elementwise steps), restarted at each run's first sample
-    by ``a = 0``.
-
-    Parameters
-    ----------
-    modal : (lambda, V, V^{-1})
-        Modal form of ``F`` (``AffineFlow.modal``).
-    z0, g0 : (P, n, c) ndarray
-        State and forcing of each run before its first sample (``c`` columns propagate together:
-        the upper and the lower observer).
-    starts : (P,) int ndarray
-        Index of each run's first sample in the flat arrays below; runs are contiguous, in order.
-    steps : (M,) ndarray
-        ``s_k = t_k - t_{k-1}`` of each sample (``t_{-1}`` is the run's current time).
-    forcing : (M, n, c) ndarray
-        The forcing held *after* each sample (used from the next sample on).
-
-    Returns
-    -------
-    (M, n, c) ndarray
-        ``z_k`` for every sample.
-    """
-    lam, V, Vinv = modal
-    W = modal_scan(lam, _modal_in(Vinv, z0), _modal_in(Vinv, g0), starts, steps, _modal_in(Vinv, forcing))
-    return _modal_in(V, W).real
-
-
 def _modal_in(M: np.ndarray, X: np.ndarray) -> np.ndarray:
     """``M @ X[k]`` for every ``k`` of a ``(K, n, c)`` stack."""
     return np.einsum("ij,mjc->mic", M, X)
@@ -302,10 +261,33 @@ def _modal_in(M: np.ndarray, X: np.ndarray) -> np.ndarray:
 def modal_scan(
     lam: np.ndarray, w0: np.ndarray, c0: np.ndarray, starts: np.ndarray, steps: np.ndarray, cforcing: np.ndarray
 ) -> np.ndarray:
-    """:func:`propagate_runs` in modal coordinates: ``w = V^{-1} z``, ``c = V^{-1} g``.
+    """Modal states after each sample of several runs of ``z' = F z + g`` with piecewise-constant ``g``.
 
-    ``w0, c0`` are ``(P, n, c)``, ``cforcing`` is ``(M, n, c)``; returns the modal states
-    ``w_k`` after every sample, ``(M, n, c)``.
+    In modal coordinates ``w = V^{-1} z``, ``c = V^{-1} g`` a step is diagonal,
+    ``w_k = e^{lambda s_k} w_{k-1} + phi(s_k) c_{k-1}`` with ``phi(s) = (e^{lambda s} - 1) / lambda``
+    (``s`` for ``lambda = 0``), the same formula :class:`~shared.propagation.AffineFlow` evaluates.
+    The recurrence is composed by an inclusive prefix scan of the maps ``w -> a w + c``
+    (Hillis-Steele doubling: ``log2 M`` elementwise steps), restarted at each run's first sample
+    by ``a = 0``. The states in the original coordinates are ``z_k = V w_k`` (real part).
+
+    Parameters
+    ----------
+    lam : (n,) ndarray
+        Eigenvalues of ``F`` (``AffineFlow.modal``).
+    w0, c0 : (P, n, c) ndarray
+        Modal state and forcing of each run before its first sample (``c`` columns propagate
+        together: the upper and the lower observer).
+    starts : (P,) int ndarray
+        Index of each run's first sample in the flat arrays below; runs are contiguous, in order.
+    steps : (M,) ndarray
+        ``s_k = t_k - t_{k-1}`` of each sample (``t_{-1}`` is the run's current time).
+    cforcing : (M, n, c) ndarray
+        The modal forcing held *after* each sample (used from the next sample on).
+
+    Returns
+    -------
+    (M, n, c) ndarray
+        ``w_k`` for every sample.
     """
     ls = lam[None, :] * steps[:, None]
     small = np.abs(lam) < 1e-12
@@ -364,7 +346,8 @@ class BatchedObserverService(ObserverService):
     loop is about to run its timers) or :data:`MAX_BATCH` are waiting; any other item first
     flushes the samples before it, so every plant's items keep their order. The fast path is off
     (the class behaves exactly like its base) when telemetry is enabled (the dashboard wants every
-    message), when the known input is not constant, or when ``A - L C`` has no validated modal form.
+    message), when the known input is not constant, when ``A - L C`` has no validated modal form,
+    or when the design has more than 15 states or outputs.
 
     A plant's state is read and updated only through :meth:`PlantState.hot_window`,
     :meth:`PlantState.commit_hot` and :meth:`BracketObserver.step_to`: which samples may skip the
@@ -374,8 +357,8 @@ class BatchedObserverService(ObserverService):
     (:class:`~shared.modal_step.ModalBracket`) and the codec of its session. Batches start from
     and continue the chains; a lone sample is stepped on it (:meth:`_handle_single`), straight
     from Zenoh's callback when nothing else ran since its plant's previous sample
-    (:meth:`_express`). Designs with more than 15 states or outputs have no chain (the canonical
-    layouts are msgpack fixarrays): their lone samples take the service's full path. Counters:
+    (:meth:`_express`). Designs with more than 15 states or outputs take the service's path
+    throughout (the canonical layouts are msgpack fixarrays). Counters:
     ``fast_samples`` (batched), ``single_samples`` (on a chain, of which ``express_samples`` in
     the callback), ``slow_samples`` (the service's path).
 
@@ -390,13 +373,15 @@ class BatchedObserverService(ObserverService):
         sysm = design.system
         modal = flow_for(design).modal
         constant_input = len(design.scenario.input.times) == 1
-        self.fast = isinstance(self.telemetry, NullTelemetry) and constant_input and modal is not None
+        # The canonical layouts the batch codec reads and writes are msgpack fixarrays (<= 15).
+        small = sysm.n <= 15 and sysm.r <= 15
+        self.fast = isinstance(self.telemetry, NullTelemetry) and constant_input and modal is not None and small
         self._modal = modal
         self._decoder = SampleBatchDecoder(design.design_id, sysm.r)
         self._encoder = EstimateBatchEncoder(design.design_id, sysm.n)
         self._pending: list[tuple[int, str, Any, float, Any]] = []
-        # The single-sample path needs the canonical layouts (at most 15 outputs) and a modal chain.
-        self._bracket = ModalBracket.for_design(design) if self.fast and sysm.r <= 15 else None
+        # The single-sample path needs a modal chain too.
+        self._bracket = ModalBracket.for_design(design) if self.fast else None
         self._chains: dict[str, _Chain] = {}
         self.design_id = design.design_id
         self._r = sysm.r
@@ -410,19 +395,25 @@ class BatchedObserverService(ObserverService):
         # Pending samples never outlive a turn of the main loop: the lock is released after it,
         # and a sample handled inline then must not overtake them.
         if self._pending:
-            try:
-                self._flush()
-            except Exception:  # a bug must not stop the main loop (it runs outside _handle_safely)
-                self.epoch += 1
-                self._internal_error("a batch of samples")
+            self._flush_safely()
+
+    def _flush_safely(self) -> None:
+        """:meth:`_flush`, and a bug in it is counted, not raised: the main loop (which flushes
+        outside ``_handle_safely``) and the item that triggered the flush go on."""
+        try:
+            self._flush()
+        except Exception:
+            self.epoch += 1
+            self._internal_error("a batch of samples")
 
     def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
         if self.fast and item[0] == ITEM_SAMPLE:
             self._pending.append(item)
             if len(self._pending) >= MAX_BATCH or self._queue.empty():
-                self._flush()
+                self._flush_safely()
             return
-        self._flush()
+        if self._pending:
+            self._flush_safely()
         super()._handle(item)
 
     def _hot_run(self, key: str) -> _Run | None:

@@ -121,7 +121,7 @@ class HotWindow:
     the counters: it has the next sequence number ``next_seq`` of session ``session``, a time in
     ``[t_from, t_max]`` (no real-time grid point and no horizon before it), and a trigger reason
     that adds nothing to ``uncertified``. Its estimate then carries ``status``. Apply hot samples
-    with :meth:`BracketObserver.jump <shared.observer.BracketObserver.jump>` on ``observer`` and
+    with :meth:`BracketObserver.step_to <shared.observer.BracketObserver.step_to>` on ``observer`` and
     record them with :meth:`PlantState.commit_hot`.
     """
 
@@ -475,6 +475,7 @@ class PlantState:
             or self._backlog
             or s.observer.samples_applied == 0
             or self._last_status != self.status
+            or _NONFINITE in s.uncertified  # a bound that overflowed stays so: the full path labels it
         ):
             return None
         t_max = math.inf if s.start is None else s.start.horizon

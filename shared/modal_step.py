@@ -20,7 +20,7 @@ With ``F = A - L C = V \\operatorname{diag}(\\lambda) V^{-1}`` (the modal form
 
 and holding a new sample ``y_k`` sets ``C = V^{-1} B u + (V^{-1} L) [y_{up}, y_{lo}]`` with the
 drive values of :func:`shared.event_law.drive_values`. This is the formula
-:func:`observer_service.fast_path.propagate_runs` evaluates for batches; the result equals
+:func:`observer_service.fast_path.modal_scan` evaluates for batches; the result equals
 :meth:`BracketObserver.advance <shared.observer.BracketObserver.advance>` up to round-off (the
 order of the operations differs; ``tests/test_modal_step.py`` checks 1e-12 relative).
 

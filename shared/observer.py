@@ -232,23 +232,13 @@ class BracketObserver:
         self.hold(y_k)
         self.samples_applied += 1
 
-    def jump(self, t: float, upper: np.ndarray, lower: np.ndarray, y_held: np.ndarray, applied: int) -> None:
-        """Take a state propagated elsewhere (the batched path): the bracket at ``t`` after
-        ``applied`` more samples, the last of which was ``y_held``."""
-        if t < self.t:
-            raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
-        self._later = None
-        self._z = np.stack([np.asarray(upper, dtype=float), np.asarray(lower, dtype=float)], axis=1)
-        self.t = float(t)
-        self.hold(y_held)  # bumps the version
-        self.samples_applied += int(applied)
-
     def step_to(
         self, t: float, upper: list[float], lower: list[float], y_held: tuple[float, ...], applied: int = 1
     ) -> None:
-        """:meth:`jump` with a finite bracket computed elsewhere in plain floats (the fast paths;
-        ``upper`` and ``lower`` must be finite): recorded as it is, and turned into arrays only
-        when something reads the state. A chain of such steps costs no array work at all."""
+        """Take a state propagated elsewhere (the fast paths): the bracket ``upper, lower`` at
+        ``t`` (finite, in plain floats) after ``applied`` more samples, the last of which was
+        ``y_held``. Recorded as it is, and turned into arrays only when something reads the
+        state: a chain of such steps costs no array work at all."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         self._later = (upper, lower, y_held)

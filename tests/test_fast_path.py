@@ -26,7 +26,7 @@ from observer_service.fast_path import (
     BatchedObserverService,
     EstimateBatchEncoder,
     SampleBatchDecoder,
-    propagate_runs,
+    modal_scan,
 )
 from observer_service.service import ObserverService
 from shared.design_file import Design
@@ -247,7 +247,9 @@ def test_batched_propagation_equals_the_sequential_exact_flow() -> None:
     steps = rng.uniform(0, 10, P * K)
     steps[[3, 50]] = 0.0  # empty steps copy the state
     forcing = rng.uniform(0, 1e-4, (P * K, n, 2))
-    Z = propagate_runs(flow.modal, z0, g0, np.arange(P) * K, steps, forcing)
+    lam, V, Vinv = flow.modal  # type: ignore[misc]
+    W = modal_scan(lam, Vinv @ z0, Vinv @ g0, np.arange(P) * K, steps, Vinv @ forcing)
+    Z = (V @ W).real
     for p in range(P):
         z, g = z0[p].copy(), g0[p]
         for k in range(K):
@@ -428,3 +430,44 @@ def test_negative_zero_time_is_published_as_the_reference_publishes_it() -> None
     fast, f_pub = _run_callback(design, items)
     assert fast.express_samples > 0
     assert f_pub.sent == s_pub.sent  # byte for byte: no propagation happened (t does not move)
+
+
+def test_a_design_beyond_the_fixarray_layouts_takes_the_service_s_path() -> None:
+    """16 states: the batch encoder's ``0x90 | n`` header would be a msgpack fixstr."""
+    from sim_helpers import design_of, random_metzler_hurwitz
+
+    rng = np.random.default_rng(16)
+    A = random_metzler_hurwitz(rng, 16)
+    C = np.zeros((1, 16))
+    C[0, 0] = 1.0
+    design = design_of(A, C, np.zeros((16, 1)), rng.uniform(0.1, 1.0, 16))
+    items = _items(design, 1, 30, seed=2)
+    _, s_pub = _run(ObserverService, design, items, set())
+    fast, f_pub = _run(BatchedObserverService, design, items, {10, 20})
+    assert not fast.fast
+    _assert_same(design, s_pub, f_pub)  # every estimate decodes, as the reference's
+
+
+def test_a_failing_batch_is_counted_and_the_item_that_flushed_it_is_still_handled() -> None:
+    design = _tank()
+    items = _items(design, 2, 30, seed=3)
+    svc, _ = _service(BatchedObserverService, design)
+    encode = svc._encoder.encode
+    calls = {"n": 0}
+
+    def flaky(*args: Any, **kwargs: Any) -> list[bytes]:
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("injected bug in the batch encoder")
+        return encode(*args, **kwargs)
+
+    svc._encoder.encode = flaky  # type: ignore[method-assign]
+    for item in items:  # everything queued at once, then drained as the main loop does
+        svc._queue.put(item)
+    while not svc._queue.empty():
+        svc._handle_safely(svc._queue.get_nowait())
+    svc._flush_held()
+    assert svc.internal_errors == 1
+    # The samples of the failed batch are lost (a gap), but the END statuses that followed were
+    # handled: without them the plants would still say "guaranteed".
+    assert {p["status"] for p in svc.summary()["plants"].values()} == {"gap"}

@@ -4,7 +4,7 @@ A chain of :meth:`ModalBracket.at` / :meth:`ModalBracket.hold` steps must give t
 :meth:`BracketObserver.apply` gives for the same samples (to 1e-12 relative: only the order of
 the floating-point operations differs), for real, complex and zero eigenvalues, a known input
 and a deadband, and :meth:`BracketObserver.step_to` must leave an observer that reads exactly
-like one that took the same steps with :meth:`BracketObserver.jump`.
+like the recorded step (and, to round-off, like one that applied the samples).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from sim_helpers import design_of, example1, positive_designs, three_tank
 
 from etpo.benchmarks.feed import synthetic_events
 from shared.design_file import Design
+from shared.event_law import drive_values
 from shared.modal_step import ModalBracket
 from shared.observer import BracketObserver, flow_for
 from shared.plant_file import InputSchedule
@@ -92,9 +93,11 @@ def test_a_varying_input_has_no_chain() -> None:
     assert ModalBracket.for_design(design) is None
 
 
-def test_step_to_reads_like_jump_and_moves_the_version() -> None:
+def test_step_to_reads_as_the_recorded_step_and_moves_the_version() -> None:
+    """After a chain of ``step_to``, reading the observer builds exactly the recorded bracket and
+    the held sample's drive values, and a reference propagated with ``apply`` agrees with it."""
     design = three_tank()
-    lazy, eager = BracketObserver(design), BracketObserver(design)
+    lazy, ref = BracketObserver(design), BracketObserver(design)
     chain = ModalBracket.for_design(design)
     assert chain is not None
     chain.reset(lazy)
@@ -104,21 +107,23 @@ def test_step_to_reads_like_jump_and_moves_the_version() -> None:
         before = lazy.version
         lazy.step_to(ev.t, upper, lower, y)
         assert lazy.version > before
-        eager.jump(ev.t, np.array(upper), np.array(lower), np.array(y), 1)
+        ref.apply(ev.t, ev.y)
         chain.hold(ev.t, w, y)
-    assert lazy.samples_applied == eager.samples_applied == 40
-    assert lazy.t == eager.t
+    assert lazy.samples_applied == ref.samples_applied == 40
+    assert lazy.t == ref.t
     assert lazy.finite
     version = lazy.version
     # Reading the state turns the recorded step into arrays without changing it.
-    np.testing.assert_array_equal(lazy.bracket, eager.bracket)
-    np.testing.assert_array_equal(lazy.y_held, eager.y_held)
-    np.testing.assert_array_equal(lazy.drive_up, eager.drive_up)
-    np.testing.assert_array_equal(lazy.drive_lo, eager.drive_lo)
-    np.testing.assert_array_equal(lazy.forcing(lazy.t), eager.forcing(eager.t))
+    np.testing.assert_array_equal(lazy.bracket, np.array([upper, lower]).T)
+    np.testing.assert_array_equal(lazy.y_held, np.array(y))
+    up, lo = drive_values(design.law, np.array(y))
+    np.testing.assert_array_equal(lazy.drive_up, up)
+    np.testing.assert_array_equal(lazy.drive_lo, lo)
     assert lazy.version == version
+    np.testing.assert_allclose(lazy.bracket, ref.bracket, rtol=1e-12)
+    np.testing.assert_allclose(lazy.forcing(lazy.t), ref.forcing(ref.t), rtol=1e-12)
     later = lazy.t + 3.0
-    np.testing.assert_array_equal(lazy.estimate(later).upper, eager.estimate(later).upper)
+    np.testing.assert_allclose(lazy.estimate(later).upper, ref.estimate(later).upper, rtol=1e-12)
     with pytest.raises(ValueError, match="backwards"):
         lazy.step_to(lazy.t - 1.0, upper, lower, y)
 
