@@ -59,6 +59,26 @@ class Estimate:
     midpoint: np.ndarray
 
 
+class _Settled:
+    """A :class:`BracketObserver` state attribute that first applies a step recorded by
+    :meth:`BracketObserver.step_to` (read-only; the observer writes the underlying ``name``)."""
+
+    def __init__(self, name: str, doc: str) -> None:
+        self.name = name
+        self.__doc__ = doc
+
+    def __get__(self, obj: BracketObserver | None, owner: type | None = None) -> Any:
+        if obj is None:
+            return self
+        if obj._later is not None:
+            obj._settle()
+        return getattr(obj, self.name)
+
+    def __set__(self, obj: BracketObserver, value: Any) -> None:
+        # An assignment would hide the pending step: the state changes only through the methods.
+        raise AttributeError(f"{self.name.lstrip('_')} is read-only (use apply, hold or step_to)")
+
+
 class BracketObserver:
     """Upper and lower event-based positive observers, propagated exactly.
 
@@ -126,38 +146,12 @@ class BracketObserver:
         self._z = np.array((upper, lower), dtype=float).T.copy()
         self._hold(y)
 
-    @property
-    def _Z(self) -> np.ndarray:
-        if self._later is not None:
-            self._settle()
-        return self._z
-
-    @property
-    def _LD(self) -> np.ndarray:
-        if self._later is not None:
-            self._settle()
-        return self._ld
-
-    @property
-    def y_held(self) -> np.ndarray:
-        """The sample ``y(t_k)`` held since the last one applied (zeros before the first)."""
-        if self._later is not None:
-            self._settle()
-        return self._y
-
-    @property
-    def drive_up(self) -> np.ndarray:
-        """``y_up``: the held output that drives the upper observer (:func:`~shared.event_law.drive_values`)."""
-        if self._later is not None:
-            self._settle()
-        return self._up
-
-    @property
-    def drive_lo(self) -> np.ndarray:
-        """``y_lo``: the held output that drives the lower observer."""
-        if self._later is not None:
-            self._settle()
-        return self._lo
+    # The state, read through _settle: a step recorded by step_to becomes arrays on first read.
+    _Z = _Settled("_z", "The bracket ``[upper, lower]`` as an ``(n, 2)`` array (not a copy).")
+    _LD = _Settled("_ld", "``L [y_up, y_lo]``, ``(n, 2)``: the held outputs' forcing.")
+    y_held = _Settled("_y", "The sample ``y(t_k)`` held since the last one applied (zeros before the first).")
+    drive_up = _Settled("_up", "``y_up``: the held output that drives the upper observer (``drive_values``).")
+    drive_lo = _Settled("_lo", "``y_lo``: the held output that drives the lower observer.")
 
     @property
     def upper(self) -> np.ndarray:

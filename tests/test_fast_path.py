@@ -146,12 +146,12 @@ def test_in_order_streams_take_the_fast_path_and_publish_what_the_service_publis
         assert plant["status"] == "ended" and plant["applied"] == 200
 
 
-def test_gaps_duplicates_garbage_and_a_new_session_fall_back_in_order() -> None:
-    design = example1(0.3)
+def _disturbed_items(design: Design) -> tuple[list[tuple[int, str, Any, float, Any]], list[int]]:
+    """Three plants' streams (and the indices of their samples before the changes below): two
+    samples of plant 0 swapped (a gap that the next one fills), one duplicated, garbage and a
+    sample of another design for plant 1, and a new session replacing plant 2's."""
     items = _items(design, 3, 60, seed=11)
     samples = [i for i, it in enumerate(items) if it[0] == _SAMPLE]
-    # Swap two samples of plant 0 (a gap that the next one fills), duplicate one, add garbage and
-    # a sample from another design, and a sample of a new session replacing plant 2's.
     a, b = samples[30], samples[33]
     items[a], items[b] = items[b], items[a]
     items.insert(samples[40], items[samples[20]])
@@ -162,6 +162,12 @@ def test_gaps_duplicates_garbage_and_a_new_session_fall_back_in_order() -> None:
     at = samples[55]
     for k, payload in enumerate(fresh):
         items.insert(at + k, (_SAMPLE, "etpo/p2/y", payload, 0.0, None))
+    return items, samples
+
+
+def test_gaps_duplicates_garbage_and_a_new_session_fall_back_in_order() -> None:
+    design = example1(0.3)
+    items, _ = _disturbed_items(design)
     rng = np.random.default_rng(0)
     for trial in range(3):
         cuts = set(rng.choice(len(items), size=20 * trial + 1, replace=False).tolist())
@@ -326,18 +332,7 @@ def test_anything_the_main_loop_handles_in_between_restarts_the_chain() -> None:
     """Gaps, duplicates, garbage, another design's sample, a new session, statuses: the express
     path must never act on a plant state another item changed (the epoch moves)."""
     design = example1(0.3)
-    items = _items(design, 3, 60, seed=11)
-    samples = [i for i, it in enumerate(items) if it[0] == _SAMPLE]
-    a, b = samples[30], samples[33]
-    items[a], items[b] = items[b], items[a]
-    items.insert(samples[40], items[samples[20]])
-    items.insert(samples[45], (_SAMPLE, "etpo/p1/y", b"\x93\x01\x02", 0.0, None))
-    foreign = encode_sample("0123456789abcdef", SESSION + 1, Event(7, 1.0, np.array([0.1]), TRIGGER_PERIODIC))
-    items.insert(samples[50], (_SAMPLE, "etpo/p1/y", foreign, 0.0, None))
-    fresh = encode_events(design, SESSION + 99, synthetic_events(design, 10, seed=5))
-    at = samples[55]
-    for k, payload in enumerate(fresh):
-        items.insert(at + k, (_SAMPLE, "etpo/p2/y", payload, 0.0, None))
+    items, samples = _disturbed_items(design)
     # A status of plant 0 in the middle of its stream (a repeated START: handled by the main loop).
     start = next(it for it in items if it[0] == _STATUS and it[1].startswith("etpo/p0/"))
     items.insert(samples[25], start)
