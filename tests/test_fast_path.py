@@ -180,7 +180,7 @@ def test_gaps_duplicates_garbage_and_a_new_session_fall_back_in_order() -> None:
     assert rejected["garbage"] == 1 and rejected["design"] == 1
 
 
-def test_a_real_time_grid_is_published_exactly_as_the_service_does() -> None:
+def test_a_grid_of_estimates_is_published_exactly_as_the_service_does() -> None:
     design = example1(0.3)
     items = _items(design, 2, 80, seed=2)
     slow, s_pub = _run(ObserverService, design, items, set(), publish_rate=3.0)
@@ -346,7 +346,7 @@ def test_anything_the_main_loop_handles_in_between_restarts_the_chain() -> None:
 
 
 @pytest.mark.usefixtures("frozen_wall")
-def test_the_express_path_with_a_real_time_grid_publishes_what_the_service_publishes() -> None:
+def test_the_express_path_with_a_grid_of_estimates_publishes_what_the_service_publishes() -> None:
     design = example1(0.3)
     items = _items(design, 2, 80, seed=2)
     slow, s_pub = _run(ObserverService, design, items, set(), publish_rate=3.0)
