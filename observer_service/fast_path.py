@@ -60,7 +60,7 @@ from shared.wire import (
     SEQ_MAX,
     design_id_bytes,
 )
-from shared.wire_hot import EstimateWriter, SampleReader
+from shared.wire_hot import EstimateWriter, SampleReader, int_bytes
 
 __all__ = [
     "BatchedObserverService",
@@ -204,7 +204,7 @@ class EstimateBatchEncoder:
     @staticmethod
     def seq_form(seq: int) -> int:
         """Extra bytes of ``seq`` over a positive fixint, in msgpack's smallest encoding."""
-        return 0 if seq < 0x80 else 1 if seq < 0x100 else 2 if seq < 0x10000 else 4 if seq < 0x100000000 else 8
+        return len(int_bytes(seq)) - 1
 
     def encode(
         self,
@@ -371,17 +371,16 @@ class BatchedObserverService(ObserverService):
         super().__init__(*args, **kwargs)
         design = self.design
         sysm = design.system
-        modal = flow_for(design).modal
-        constant_input = len(design.scenario.input.times) == 1
-        # The canonical layouts the batch codec reads and writes are msgpack fixarrays (<= 15).
+        # The chain's conditions (a validated modal form, a constant input) are the fast path's;
+        # the canonical layouts the batch codec reads and writes are msgpack fixarrays (<= 15).
         small = sysm.n <= 15 and sysm.r <= 15
-        self.fast = isinstance(self.telemetry, NullTelemetry) and constant_input and modal is not None and small
-        self._modal = modal
+        quiet = isinstance(self.telemetry, NullTelemetry)
+        self._bracket = ModalBracket.for_design(design) if quiet and small else None
+        self.fast = self._bracket is not None
+        self._modal = flow_for(design).modal
         self._decoder = SampleBatchDecoder(design.design_id, sysm.r)
         self._encoder = EstimateBatchEncoder(design.design_id, sysm.n)
         self._pending: list[tuple[int, str, Any, float, Any]] = []
-        # The single-sample path needs a modal chain too.
-        self._bracket = ModalBracket.for_design(design) if self.fast else None
         self._chains: dict[str, _Chain] = {}
         self.design_id = design.design_id
         self._r = sysm.r
@@ -403,7 +402,6 @@ class BatchedObserverService(ObserverService):
         try:
             self._flush()
         except Exception:
-            self.epoch += 1
             self._internal_error("a batch of samples")
 
     def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
@@ -439,7 +437,6 @@ class BatchedObserverService(ObserverService):
                 try:
                     self._handle_single(item)
                 except Exception:  # the next samples must still be handled
-                    self.epoch += 1
                     self._internal_error(item[1])
             return
         dec = self._decoder.decode([it[2] for it in items])
@@ -471,7 +468,7 @@ class BatchedObserverService(ObserverService):
     def _handle_single(self, item: tuple[int, str, Any, float, Any]) -> None:
         """One sample on its own (a quiet stream: the latency case): on the plant's chain if it
         is hot (:meth:`_step_chain`), else the service's full path."""
-        run = self._hot_run(item[1]) if self._bracket is not None else None
+        run = self._hot_run(item[1])
         if run is not None:
             chain = self._chain(run)
             chain.window = run.window
@@ -513,6 +510,12 @@ class BatchedObserverService(ObserverService):
             )  # fmt: skip
         return chain
 
+    def _map_source(self, chain: _Chain, source: Any) -> None:
+        """Map the chain's publisher to its plant (for Zenoh's miss reports) once, and again if
+        the bounded map evicted it: one dict lookup per sample instead of reading the source id."""
+        if chain.source is None or self._sources.get(chain.source) != chain.state.plant_id:
+            chain.source = self.remember_source(chain.state, source)
+
     def _step_chain(self, chain: _Chain, payload: bytes, source: Any) -> bool:
         """Apply a hot sample on its plant's chain, estimate first; ``False`` (nothing done) if it
         is not one.
@@ -552,9 +555,7 @@ class BatchedObserverService(ObserverService):
             follow = st.commit_hot(1, t, seq)
             chain.bracket.hold(t, w, y)
             chain.version = obs.version
-            # The publisher's mapping (for Zenoh's miss reports), made again if it was evicted.
-            if chain.source is None or self._sources.get(chain.source) != st.plant_id:
-                chain.source = self.remember_source(st, source)
+            self._map_source(chain, source)
             self._publish(st, follow)
             self.single_samples += 1
             chain.window, chain.epoch = st.hot_window(), self.epoch
@@ -588,14 +589,10 @@ class BatchedObserverService(ObserverService):
         # in modal coordinates; before the first, what each chain (or observer) holds now.
         bu = observers[0].input_forcing(0.0)
         CF = _modal_in(Vinv, np.stack([up @ L.T, lo @ L.T], axis=2) + bu[None, :, None])
-        chains = [self._chain(r) for r in runs] if self._bracket is not None else None
-        if chains is not None:
-            S = np.array([c.bracket.state[1:] for c in chains])  # (P, 4n): wu, wl, cu, cl
-            W0 = S[:, : 2 * n].reshape(P, 2, n).transpose(0, 2, 1)
-            C0 = S[:, 2 * n :].reshape(P, 2, n).transpose(0, 2, 1)
-        else:
-            W0 = _modal_in(Vinv, np.array([o.bracket for o in observers]))
-            C0 = _modal_in(Vinv, np.array([o.forcing(o.t) for o in observers]))
+        chains = [self._chain(r) for r in runs]
+        S = np.array([c.bracket.state[1:] for c in chains])  # (P, 4n): wu, wl, cu, cl
+        W0 = S[:, : 2 * n].reshape(P, 2, n).transpose(0, 2, 1)
+        C0 = S[:, 2 * n :].reshape(P, 2, n).transpose(0, 2, 1)
         W = modal_scan(lam, W0, C0, starts, t - prev_t, CF)
         Z = _modal_in(V, W).real
         if not np.isfinite(Z).all():
@@ -614,20 +611,18 @@ class BatchedObserverService(ObserverService):
         last = e_idx.tolist()
         t_last, seq_last = t[e_idx].tolist(), seq[e_idx].tolist()
         u_last, l_last, y_last = upper[e_idx].tolist(), lower[e_idx].tolist(), Y[e_idx].tolist()
-        if chains is not None:
-            # Each chain's state after its run: (t, wu, wl, cu, cl), from the last sample's rows.
-            rows = np.concatenate(
-                [W[e_idx].transpose(0, 2, 1).reshape(P, 2 * n), CF[e_idx].transpose(0, 2, 1).reshape(P, 2 * n)], axis=1
-            ).tolist()
+        # Each chain's state after its run: (t, wu, wl, cu, cl), from the last sample's rows.
+        rows = np.concatenate(
+            [W[e_idx].transpose(0, 2, 1).reshape(P, 2 * n), CF[e_idx].transpose(0, 2, 1).reshape(P, 2 * n)], axis=1
+        ).tolist()
         for j, r in enumerate(runs):
             st, k, e = r.state, int(lengths[j]), last[j]
             obs = observers[j]
             obs.step_to(t_last[j], u_last[j], l_last[j], tuple(y_last[j]), k)
-            if chains is not None:
-                chain = chains[j]
-                chain.bracket.state = (t_last[j], *rows[j])
-                chain.version, chain.window = obs.version, None
-            self.remember_source(st, items[r.items[-1]][4])
+            chain = chains[j]
+            chain.bracket.state = (t_last[j], *rows[j])
+            chain.version, chain.window = obs.version, None
+            self._map_source(chain, items[r.items[-1]][4])
             # Recorded before the puts: a put that fails (a closing session) leaves the state whole.
             follow = st.commit_hot(k, t_last[j], seq_last[j])
             pub = self.publisher(st)

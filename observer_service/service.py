@@ -208,34 +208,38 @@ class ObserverService:
         # Read-only lookups (the main loop fills both on first contact): a plant not followed
         # yet, or without its estimate publisher, is main-loop work.
         pid = self._pids.get(key)
-        if pid is None or pid not in self.plants:
-            self._enqueue((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
-            return
-        self._last_sample = time.monotonic()
-        # Never blocks: a busy main loop (lock taken, or items queued) gets the sample queued, and
-        # so does a dense stream, which the main loop handles faster in batches.
-        if (
-            self.inline
-            and gap > INLINE_MIN_GAP
-            and pid in self._publishers
-            and self._queue.empty()
-            and self._lock.acquire(blocking=False)
-        ):
-            try:
-                if self._serving:
-                    self.inline_samples += 1
-                    try:
-                        if self._express(pid, payload, sample):
-                            return
-                    except Exception:
-                        self.epoch += 1  # whatever the express path knew is suspect now
-                        self._internal_error(key)
-                        return
-                    self._handle_safely((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
-                    return
-            finally:
-                self._lock.release()
+        if pid is not None and pid in self.plants:
+            self._last_sample = time.monotonic()
+            # Never blocks: a busy main loop (lock taken, or items queued) gets the sample queued,
+            # and so does a dense stream, which the main loop handles faster in batches.
+            if (
+                self.inline
+                and gap > INLINE_MIN_GAP
+                and pid in self._publishers
+                and self._queue.empty()
+                and self._handle_inline(pid, key, payload, sample)
+            ):
+                return
         self._enqueue((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
+
+    def _handle_inline(self, pid: str, key: str, payload: bytes, sample: zenoh.Sample) -> bool:
+        """Handle the sample in the callback if the lock is free; ``False``: queue it instead."""
+        if not self._lock.acquire(blocking=False):
+            return False
+        try:
+            if not self._serving:
+                return False
+            self.inline_samples += 1
+            try:
+                if self._express(pid, payload, sample):
+                    return True
+            except Exception:
+                self._internal_error(key)  # the sample is dropped, and counted
+                return True
+            self._handle_safely((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
+            return True
+        finally:
+            self._lock.release()
 
     def _express(self, pid: str, payload: bytes, sample: zenoh.Sample) -> bool:
         """Handle a sample of plant ``pid`` inline without building a queue item, if this engine
@@ -363,7 +367,10 @@ class ObserverService:
             self._internal_error(item[1])
 
     def _internal_error(self, key: str) -> None:
-        """Count a bug met by a message (in an ``except`` block); log the first with its traceback."""
+        """Count a bug met by a message (in an ``except`` block); log the first with its traceback.
+
+        Moves the epoch: whatever a fast path knew of the plants' state is suspect after a bug."""
+        self.epoch += 1
         self.internal_errors += 1
         if self.internal_errors == 1:
             log.exception("internal error on a message for %s (further ones counted)", key)

@@ -125,8 +125,6 @@ class ModalBracket:
 
     Attributes
     ----------
-    t : float
-        Plant time of the chain's modal state.
     source : str
         The generated code (for reading and debugging).
     """
@@ -162,10 +160,6 @@ class ModalBracket:
     def fork(self) -> ModalBracket:
         """Another chain of the same design (sharing the generated code), with this one's state."""
         return copy.copy(self)
-
-    @property
-    def t(self) -> float:
-        return float(self._state[0])
 
     @property
     def state(self) -> tuple[Any, ...]:

@@ -113,8 +113,8 @@ class BracketObserver:
         self.inputs = design.scenario.input
         self.flow = flow_for(design)
         n = sysm.n
-        # The state: bracket, held output and its drive values (read through the properties
-        # below, which first apply a step recorded by ``step_to``).
+        # The state: bracket, held output and its drive values (read through the _Settled
+        # attributes below, which first apply a step recorded by ``step_to``).
         self._z = np.stack(
             [
                 np.asarray(design.scenario.xhat0 if xhat0 is None else xhat0, dtype=float).reshape(n),

@@ -96,13 +96,18 @@ def _run(
     for a, b in itertools.pairwise(bounds):
         for item in items[a:b]:
             svc._queue.put(item)
-        while True:
-            try:
-                item = svc._queue.get_nowait()
-            except queue.Empty:
-                break
-            svc._handle(item)
+        _drain(svc, svc._handle)
     return svc, session
+
+
+def _drain(svc: Any, handle: Any) -> None:
+    """Hand every queued item to ``handle``, as the main loop's turn does."""
+    while True:
+        try:
+            item = svc._queue.get_nowait()
+        except queue.Empty:
+            return
+        handle(item)
 
 
 def _assert_same(design: Design, a: RecordingSession, b: RecordingSession) -> None:
@@ -279,23 +284,14 @@ def _run_callback(
     everything else, and what the callback queues, through the main loop's handler."""
     svc, session = _service(BatchedObserverService, design, publish_rate)
     svc._serving = True
-
-    def drain() -> None:
-        while True:
-            try:
-                item = svc._queue.get_nowait()
-            except queue.Empty:
-                break
-            svc._handle_safely(item)
-        svc._flush_held()
-
     for item in items:
         if item[0] == _SAMPLE:
             svc._last_arrival = -1.0  # as if the previous sample came long ago: inline if idle
             svc._on_sample(CallbackSample(item[1], item[2]))  # type: ignore[arg-type]
         else:
             svc._handle_safely(item)
-        drain()
+        _drain(svc, svc._handle_safely)
+        svc._flush_held()
     return svc, session
 
 
@@ -459,8 +455,7 @@ def test_a_failing_batch_is_counted_and_the_item_that_flushed_it_is_still_handle
     svc._encoder.encode = flaky  # type: ignore[method-assign]
     for item in items:  # everything queued at once, then drained as the main loop does
         svc._queue.put(item)
-    while not svc._queue.empty():
-        svc._handle_safely(svc._queue.get_nowait())
+    _drain(svc, svc._handle_safely)
     svc._flush_held()
     assert svc.internal_errors == 1
     # The samples of the failed batch are lost (a gap), but the END statuses that followed were

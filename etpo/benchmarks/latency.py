@@ -138,9 +138,8 @@ def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> 
         gap_timeout=30.0, telemetry=NullTelemetry(), stop=StopFlag(),
     )  # fmt: skip
     svc._serving = True  # what run() sets once its subscriptions are declared
-    horizon = 1e9
-    for kind, data in ((ITEM_STATUS, status_payload(design, session_id, SensorState.START, -1, 0.0, horizon)),):
-        svc._handle_safely((kind, keys.status, data, time.time(), None))
+    start = status_payload(design, session_id, SensorState.START, -1, 0.0, 1e9)
+    svc._handle_safely((ITEM_STATUS, keys.status, start, time.time(), None))
     to_put: list[float] = []
     total: list[float] = []
     for k, p in enumerate(payloads):
