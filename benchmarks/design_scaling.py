@@ -3,7 +3,7 @@
 Plants are random sparse compartmental networks: each state has on average three outgoing
 flows of random size, its diagonal entry is minus its outflow minus a random leak (so ``A`` is
 Metzler and Hurwitz), and ``max(1, n / 20)`` single-state sensors are spread at random. The time
-is that of :func:`design_tool.design.design_gain`: structure, every solver call, polishing and
+is that of :func:`etpo.design_tool.design.design_gain`: structure, every solver call, polishing and
 the independent certificate (imports, a warm-up call and plant construction excluded).
 
 Target: the LP design of a 5000-state sparse plant in under 5 s on the 2-core machine.
@@ -31,10 +31,10 @@ import scipy.sparse as sp
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from design_tool.design import design_gain  # noqa: E402
-from shared.design_file import EventLawConfig  # noqa: E402
-from shared.errors import DesignError  # noqa: E402
-from shared.model import PositiveSystem  # noqa: E402
+from etpo.design_tool.design import design_gain  # noqa: E402
+from etpo.shared.design_file import EventLawConfig  # noqa: E402
+from etpo.shared.errors import DesignError  # noqa: E402
+from etpo.shared.model import PositiveSystem  # noqa: E402
 
 LMI_SIZES = [5, 10, 20, 50, 100, 200]
 LP_SIZES = [10, 100, 1000, 2000, 5000]

@@ -1,4 +1,4 @@
-"""Wall time of one offline run (:func:`design_tool.simulation.simulate`): sensor with exact event
+"""Wall time of one offline run (:func:`etpo.design_tool.simulation.simulate`): sensor with exact event
 times, exact bracket observer, dense traces and metrics.
 
 Targets: the paper's Example 1 over 10 s and the three-tank over 400 s, each under 1 s.
@@ -27,9 +27,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from design_tool.simulation import simulate  # noqa: E402
-from shared.design_file import Design, EventLawConfig  # noqa: E402
-from shared.plant_file import load_plant_file  # noqa: E402
+from etpo.design_tool.simulation import simulate  # noqa: E402
+from etpo.shared.design_file import Design, EventLawConfig  # noqa: E402
+from etpo.shared.plant_file import load_plant_file  # noqa: E402
 
 #: (label, plant file, alpha, gain, simulate() keyword arguments)
 CASES = [

@@ -43,15 +43,15 @@ import psutil
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from design_tool.design import design_gain, make_design  # noqa: E402
 from etpo.benchmarks.machine import command_line, machine_info  # noqa: E402
+from etpo.design_tool.design import design_gain, make_design  # noqa: E402
 from etpo.processes import Child, etpo_argv, free_port  # noqa: E402
-from sensor_service.fleet import fleet_ids, fleet_x0  # noqa: E402
-from shared.design_file import Design, EventLawConfig, load_design, save_design  # noqa: E402
-from shared.observer import BracketObserver  # noqa: E402
-from shared.plant_file import InputSchedule, load_plant_file  # noqa: E402
-from shared.sensor_core import SampleSource  # noqa: E402
-from shared.shutdown import StopFlag  # noqa: E402
+from etpo.sensor_service.fleet import fleet_ids, fleet_x0  # noqa: E402
+from etpo.shared.design_file import Design, EventLawConfig, load_design, save_design  # noqa: E402
+from etpo.shared.observer import BracketObserver  # noqa: E402
+from etpo.shared.plant_file import InputSchedule, load_plant_file  # noqa: E402
+from etpo.shared.sensor_core import SampleSource  # noqa: E402
+from etpo.shared.shutdown import StopFlag  # noqa: E402
 
 SPREAD = 0.9
 FINAL_TOL = 1e-9

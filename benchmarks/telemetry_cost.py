@@ -1,6 +1,6 @@
 """What live telemetry costs the control path: a 400 s three-tank run at 1 ms resolution.
 
-Logs, through :mod:`shared.telemetry` in ``save`` mode, what the sensor and the observer log in
+Logs, through :mod:`etpo.shared.telemetry` in ``save`` mode, what the sensor and the observer log in
 a dense run: the true state and output (400 001 rows x 3 + 1 series), and the upper, lower and
 midpoint estimates (400 001 rows x 9 series), in calls of ``--chunk`` rows, plus one event per
 ``--event-every`` seconds. Prints the time the caller spent inside the telemetry calls (the
@@ -25,10 +25,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from shared.design_file import Design, EventLawConfig  # noqa: E402
-from shared.event_law import TRIGGER_LOWER, Event  # noqa: E402
-from shared.plant_file import load_plant_file  # noqa: E402
-from shared.telemetry import Telemetry, parse_rerun_target  # noqa: E402
+from etpo.shared.design_file import Design, EventLawConfig  # noqa: E402
+from etpo.shared.event_law import TRIGGER_LOWER, Event  # noqa: E402
+from etpo.shared.plant_file import load_plant_file  # noqa: E402
+from etpo.shared.telemetry import Telemetry, parse_rerun_target  # noqa: E402
 
 
 def main() -> int:

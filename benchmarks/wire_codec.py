@@ -20,8 +20,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from shared.event_law import TRIGGER_LOWER, Event  # noqa: E402
-from shared.wire import decode_sample, encode_sample  # noqa: E402
+from etpo.shared.event_law import TRIGGER_LOWER, Event  # noqa: E402
+from etpo.shared.wire import decode_sample, encode_sample  # noqa: E402
 
 DESIGN_ID = "f5c715ffed5f71da"
 SESSION = 0x9ABCDEF0

@@ -36,9 +36,9 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from shared.design_file import EventLawConfig
-from shared.errors import ModelError
-from shared.model import Matrix, PositiveSystem, as_matrix, metzler_violations
+from etpo.shared.design_file import EventLawConfig
+from etpo.shared.errors import ModelError
+from etpo.shared.model import Matrix, PositiveSystem, as_matrix, metzler_violations
 
 __all__ = [
     "DEFAULT_TOLERANCES",
@@ -122,7 +122,7 @@ class Certificate:
         ``||A||_2``.
     lmi_source : str or None
         ``"given"`` (P, Q passed in), ``"constructed"`` (closed form, see
-        :mod:`design_tool.lyapunov`) or ``None`` (not checked).
+        :mod:`etpo.design_tool.lyapunov`) or ``None`` (not checked).
     tolerances : Tolerances
     """
 
@@ -356,7 +356,7 @@ def certify(
         Decay rate to certify (``A - L C + sigma I`` Hurwitz, shifted LMI).
     construct : bool
         Without ``P, Q`` but with ``law``: build them in closed form
-        (:func:`design_tool.lyapunov.theorem1_certificate`) and check the LMI with them. When
+        (:func:`etpo.design_tool.lyapunov.theorem1_certificate`) and check the LMI with them. When
         ``A`` is not Hurwitz no ``P`` exists and the LMI check fails; when ``A - L C`` is not
         Metzler Hurwitz the construction does not apply and the LMI stays unchecked.
     tol : Tolerances
@@ -443,7 +443,7 @@ def certify(
     lmi_eig: float | None = None
     source: str | None = "given" if P is not None else None
     if P is None and construct and law is not None and n <= DENSE_LIMIT:
-        from design_tool.lyapunov import diagonal_lyapunov, theorem1_certificate
+        from etpo.design_tool.lyapunov import diagonal_lyapunov, theorem1_certificate
 
         built = theorem1_certificate(A, C, L_, law.gamma, sigma)
         if built is not None:

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from design_tool.certificate import Certificate, certify
-from design_tool.cli_common import (
+from etpo.design_tool.certificate import Certificate, certify
+from etpo.design_tool.cli_common import (
     add_law_arguments,
     dump_json,
     format_gain,
@@ -23,10 +23,10 @@ from design_tool.cli_common import (
     parse_gain,
     plant_warnings,
 )
-from shared.design_file import EventLawConfig
-from shared.errors import InputError
-from shared.model import as_matrix
-from shared.plant_file import parse_vector
+from etpo.shared.design_file import EventLawConfig
+from etpo.shared.errors import InputError
+from etpo.shared.model import as_matrix
+from etpo.shared.plant_file import parse_vector
 
 __all__ = ["DESCRIPTION", "GainInput", "add_arguments", "read_gain_file", "run"]
 

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from shared.design_file import RULES, EventLawConfig
-from shared.errors import InputError
-from shared.plant_file import PlantFile, load_plant_file
+from etpo.shared.design_file import RULES, EventLawConfig
+from etpo.shared.errors import InputError
+from etpo.shared.plant_file import PlantFile, load_plant_file
 
 __all__ = [
     "add_law_arguments",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from design_tool.cli_common import (
+from etpo.design_tool.cli_common import (
     add_law_arguments,
     dump_json,
     format_gain,
@@ -13,10 +13,10 @@ from design_tool.cli_common import (
     load_plant,
     plant_warnings,
 )
-from design_tool.design import METHODS, OBJECTIVES, DesignResult, design_gain, make_design
-from shared.design_file import EventLawConfig, save_design
-from shared.errors import DesignError
-from shared.plant_file import PlantFile
+from etpo.design_tool.design import METHODS, OBJECTIVES, DesignResult, design_gain, make_design
+from etpo.shared.design_file import EventLawConfig, save_design
+from etpo.shared.errors import DesignError
+from etpo.shared.plant_file import PlantFile
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_result", "run"]
 

@@ -1,7 +1,7 @@
 """``etpo simulate DESIGN.toml``: sensor and observer of a design in one process, no network.
 
 Prints a short report (or, with ``--json``, one JSON object) of the run made by
-:func:`design_tool.simulation.simulate`: the triggered events (the transmission at ``t0`` not
+:func:`etpo.design_tool.simulation.simulate`: the triggered events (the transmission at ``t0`` not
 counted), the minimum inter-event time next to Theorem 2's bound, the bracket margins
 ``min(upper - x)`` and ``min(x - lower)`` and whether the theory guarantees them, and the
 point-estimate error. ``--rule``, ``--abs-threshold`` and ``--min-inter-event`` override the
@@ -13,10 +13,10 @@ from __future__ import annotations
 import argparse
 import json
 
-from design_tool.simulation import SimulationResult, simulate
-from shared.cli_values import json_safe, source_options
-from shared.design_file import RULES, load_design
-from shared.sensor_core import MONITORS, POLICIES
+from etpo.design_tool.simulation import SimulationResult, simulate
+from etpo.shared.cli_values import json_safe, source_options
+from etpo.shared.design_file import RULES, load_design
+from etpo.shared.sensor_core import MONITORS, POLICIES
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
 
@@ -52,7 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from design_tool.plots import check_figure_path
+    from etpo.design_tool.plots import check_figure_path
 
     plot_path = check_figure_path(args.plot) if args.plot else None
     design = load_design(args.design)
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         max_events=args.max_events,
     )
     if plot_path is not None:
-        from design_tool.plots import save_figure, simulation_figure
+        from etpo.design_tool.plots import save_figure, simulation_figure
 
         save_figure(simulation_figure(result), plot_path)
     if args.json:

@@ -12,12 +12,12 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from design_tool.cli_common import add_law_arguments, dump_json, load_plant, parse_float_list, plant_warnings
-from design_tool.design import METHODS, OBJECTIVES, design_gain, make_design
-from design_tool.simulation import event_columns
-from shared.design_file import Design, EventLawConfig
-from shared.errors import DesignError, InputError
-from shared.plant_file import PlantFile
+from etpo.design_tool.cli_common import add_law_arguments, dump_json, load_plant, parse_float_list, plant_warnings
+from etpo.design_tool.design import METHODS, OBJECTIVES, design_gain, make_design
+from etpo.design_tool.simulation import event_columns
+from etpo.shared.design_file import Design, EventLawConfig
+from etpo.shared.errors import DesignError, InputError
+from etpo.shared.plant_file import PlantFile
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_table", "run", "sweep_rows"]
 
@@ -44,7 +44,7 @@ def sweep_rows(
     """One row per ``alpha``: the certified design's numbers, plus ``extra(design)`` columns.
 
     Every ``alpha`` is validated (with ``beta``) before the first solve, so bad input fails fast
-    with :class:`~shared.errors.InputError`. A design that fails gives a row with
+    with :class:`~etpo.shared.errors.InputError`. A design that fails gives a row with
     ``feasible = False`` and ``error``; the others still run.
 
     Row keys: ``alpha, beta, feasible, lambda, zeno_bound, decay_rate, sigma, spectral_abscissa,

@@ -1,7 +1,7 @@
 """Design a certified observer gain: solve (LMI or LP), polish, certify, and optionally maximise decay.
 
-A result is returned only when :func:`design_tool.certificate.certify` passes on the polished
-gain; otherwise :class:`~shared.errors.DesignError` names the failing checks. A failed
+A result is returned only when :func:`etpo.design_tool.certificate.certify` passes on the polished
+gain; otherwise :class:`~etpo.shared.errors.DesignError` names the failing checks. A failed
 certificate is never a design.
 
 Objectives
@@ -16,7 +16,7 @@ Objectives
     certificate at its ``sigma`` proves more: the certified decay rate ``d`` of its gain
     (``-abscissa(A - L C)``), and every ``sigma < d`` is feasible with that gain, so the lower
     end jumps to ``d``. The search stops when the bracket is below ``rtol`` of its upper end,
-    which starts at the structural bound :func:`design_tool.structure.decay_upper_bound` (or
+    which starts at the structural bound :func:`etpo.design_tool.structure.decay_upper_bound` (or
     ``max_decay`` when the bound is infinite: the gain can speed up every state without limit).
     Each step minimises a reweighted ``sum(W)`` (``sum(L)`` to first order); a last solve at
     ``(1 - rtol)`` of the best rate trades that slack for a smaller gain.
@@ -31,13 +31,13 @@ from typing import Any
 
 import numpy as np
 
-from design_tool.certificate import DEFAULT_TOLERANCES, Certificate, Tolerances, certify
-from design_tool.steps import SolverStep
-from design_tool.structure import decay_upper_bound, gain_structure, polish_gain, time_scale
-from shared.design_file import Design, EventLawConfig
-from shared.errors import DesignError, InputError
-from shared.model import PositiveSystem
-from shared.plant_file import PlantFile
+from etpo.design_tool.certificate import DEFAULT_TOLERANCES, Certificate, Tolerances, certify
+from etpo.design_tool.steps import SolverStep
+from etpo.design_tool.structure import decay_upper_bound, gain_structure, polish_gain, time_scale
+from etpo.shared.design_file import Design, EventLawConfig
+from etpo.shared.errors import DesignError, InputError
+from etpo.shared.model import PositiveSystem
+from etpo.shared.plant_file import PlantFile
 
 __all__ = ["DEFAULT_DECAY_CAP", "METHODS", "OBJECTIVES", "DesignResult", "design_gain", "make_design"]
 
@@ -209,9 +209,9 @@ def design_gain(
         raise InputError(f"rtol must lie in (0, 1), got {rtol}")
     # Imported here: cvxpy takes a second to import and the LP path does not need it.
     if method == "lmi":
-        from design_tool.lmi import LmiProblem as Problem
+        from etpo.design_tool.lmi import LmiProblem as Problem
     else:
-        from design_tool.lp import LpProblem as Problem
+        from etpo.design_tool.lp import LpProblem as Problem
     t0 = time.perf_counter()
     A, C = system.A, system.C
     plant = _plant_check(system, law)

@@ -1,7 +1,7 @@
 """Theorem 1 of the paper as a semidefinite program (cvxpy).
 
 Unknowns: diagonal ``P = diag(p)``, ``Q = diag(q)``, and ``W = Q L >= 0`` restricted to the free
-entries of :func:`design_tool.structure.gain_structure` (the others are forced to zero by the
+entries of :func:`etpo.design_tool.structure.gain_structure` (the others are forced to zero by the
 Metzler condition). Constraints, with ``gamma = alpha beta + beta - 1``:
 
 .. math::
@@ -33,10 +33,10 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
-from design_tool.steps import SolverStep
-from design_tool.structure import GainStructure, offdiag_values, time_scale
-from shared.errors import DesignError
-from shared.model import Matrix
+from etpo.design_tool.steps import SolverStep
+from etpo.design_tool.structure import GainStructure, offdiag_values, time_scale
+from etpo.shared.errors import DesignError
+from etpo.shared.model import Matrix
 
 __all__ = ["CLARABEL_MAX_STATES", "LMI_MAX_STATES", "LmiProblem", "solver_label"]
 
@@ -119,7 +119,7 @@ class LmiProblem:
 
         With ``gain_weights`` (one per free entry) minimise ``sum_e weights_e W_e``; weights
         ``1 / q_i`` from a previous solution make this ``sum L`` to first order (see
-        :mod:`design_tool.design`). Without, return whatever feasible point the solver reaches
+        :mod:`etpo.design_tool.design`). Without, return whatever feasible point the solver reaches
         (the paper's feasibility problem).
         """
         problem = self._feasibility

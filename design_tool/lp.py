@@ -16,7 +16,7 @@ objective only picks one point of the feasible set: ``1^T q`` for the feasibilit
 weighted ``sum(W)`` with ``omega_e = 1 / q_i`` from the previous solve (so ``sum(L)`` to first
 order: a small gain that meets ``sigma``) for the decay design.
 
-Only the free gain entries are unknowns (:mod:`design_tool.structure`) and the constraint matrix is
+Only the free gain entries are unknowns (:mod:`etpo.design_tool.structure`) and the constraint matrix is
 assembled sparse, so a 5000-state sparse plant is an LP of about 5000 columns and 5000 rows.
 """
 
@@ -29,9 +29,9 @@ import scipy
 import scipy.sparse as sp
 from scipy.optimize import linprog
 
-from design_tool.steps import SolverStep
-from design_tool.structure import GainStructure, offdiag_values, time_scale
-from shared.model import Matrix
+from etpo.design_tool.steps import SolverStep
+from etpo.design_tool.structure import GainStructure, offdiag_values, time_scale
+from etpo.shared.model import Matrix
 
 __all__ = ["LP_METHOD", "LpProblem"]
 

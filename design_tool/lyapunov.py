@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 
-from shared.model import Matrix, metzler_violations
+from etpo.shared.model import Matrix, metzler_violations
 
 __all__ = ["diagonal_lyapunov", "theorem1_certificate"]
 

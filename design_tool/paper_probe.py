@@ -4,9 +4,9 @@ The paper states neither the coordinates (absolute levels ``H`` or deviations ``
 nor whether its plant runs under the feedback ``u = -K h`` it lists, nor how often its event
 generator checks the law. Some of these settings are not positive systems at all (deviations
 from the paper's initial levels are negative; ``A - B K`` is not Metzler), so
-:class:`~shared.sensor_core.SampleSource` rightly refuses them. This module counts the events
+:class:`~etpo.shared.sensor_core.SampleSource` rightly refuses them. This module counts the events
 of the law on such trajectories anyway -- checked every ``h`` seconds on the exact linear
-solution, with the law's band from :func:`shared.event_law.band` -- so that the reproduction
+solution, with the law's band from :func:`etpo.shared.event_law.band` -- so that the reproduction
 report can show what each setting gives.
 
 Three forms of the trigger are counted: ``paper`` (``eps_i > (alpha beta + beta - 1) y_i``),
@@ -21,10 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.design_file import EventLawConfig
-from shared.event_law import band
-from shared.propagation import AffineFlow
-from shared.three_tank import TankParameters, linearise
+from etpo.shared.design_file import EventLawConfig
+from etpo.shared.event_law import band
+from etpo.shared.propagation import AffineFlow
+from etpo.shared.three_tank import TankParameters, linearise
 
 __all__ = ["PROBE_RULES", "ProbeRow", "count_sampled_events", "three_tank_probe"]
 

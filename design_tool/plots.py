@@ -16,8 +16,8 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-from design_tool.simulation import SimulationResult
-from shared.errors import InputError
+from etpo.design_tool.simulation import SimulationResult
+from etpo.shared.errors import InputError
 
 __all__ = [
     "FIGURE_FORMATS",

@@ -2,7 +2,7 @@
 and a Markdown report of what matches, what does not, and every setting the paper leaves open.
 
 Everything is computed here from the example plant files, the paper's published numbers
-(constants below, quoted with their source) and :func:`design_tool.simulation.simulate`; the
+(constants below, quoted with their source) and :func:`etpo.design_tool.simulation.simulate`; the
 report is written to ``DIR/paper_reproduction.md`` and the figures to
 ``DIR/img/reproduction/*.png``, so ``etpo reproduce --out docs`` refreshes the committed copy.
 """
@@ -17,14 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from design_tool.certificate import Certificate, certify
-from design_tool.design import DesignResult, design_gain, make_design
-from design_tool.paper_probe import ProbeRow, three_tank_probe
-from design_tool.simulation import SimulationResult, simulate
-from shared.design_file import Design, EventLawConfig
-from shared.errors import InputError
-from shared.event_law import drive_values
-from shared.plant_file import PlantFile, load_plant_file
+from etpo.design_tool.certificate import Certificate, certify
+from etpo.design_tool.design import DesignResult, design_gain, make_design
+from etpo.design_tool.paper_probe import ProbeRow, three_tank_probe
+from etpo.design_tool.simulation import SimulationResult, simulate
+from etpo.resources import example_plant
+from etpo.shared.design_file import Design, EventLawConfig
+from etpo.shared.errors import InputError
+from etpo.shared.event_law import drive_values
+from etpo.shared.plant_file import PlantFile, load_plant_file
 
 __all__ = ["DESCRIPTION", "add_arguments", "reproduce", "run", "steady_bias"]
 
@@ -33,7 +34,7 @@ DESCRIPTION = (
     "comparing them with the paper."
 )
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+EXAMPLES = example_plant("academic.toml").parent
 IMG_DIR = "img/reproduction"
 REPORT_NAME = "paper_reproduction.md"
 
@@ -210,7 +211,7 @@ def _example2(progress: Callable[[str], None]) -> _Example2:
 
 
 def _figures(out: Path, rows: list[_Table1Row], counter: SimulationResult, ex2: _Example2, dpi: int) -> dict[str, str]:
-    from design_tool.plots import bound_figure, packets_figure, save_figure, simulation_figure
+    from etpo.design_tool.plots import bound_figure, packets_figure, save_figure, simulation_figure
 
     img = out / IMG_DIR
     img.mkdir(parents=True, exist_ok=True)
@@ -412,7 +413,7 @@ def _report(
     add("")
     add(
         f"- **The paper's gain fails the paper's Theorem 1.** For L = {_vec(PAPER_L2)} the certificate "
-        f"(`design_tool.certificate.certify`) reports: {'; '.join(e.paper_cert.failures) or 'no failure'}. "
+        f"(`etpo.design_tool.certificate.certify`) reports: {'; '.join(e.paper_cert.failures) or 'no failure'}. "
         "Theorem 1's condition Q A - W C + lambda Q >= 0 needs every off-diagonal entry of A - L C to be >= 0, "
         "and lambda only shifts the diagonal, so no lambda satisfies it. etpo runs Example 2 with its own "
         f"certified gain L = {_vec(e.design.L)} ({ETPO_METHOD}, objective {ETPO_OBJECTIVE}: certified decay rate "

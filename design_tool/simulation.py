@@ -1,5 +1,5 @@
-"""The offline runner: sensor (:class:`~shared.sensor_core.SampleSource`) and observer
-(:class:`~shared.observer.BracketObserver`) in one process, no network.
+"""The offline runner: sensor (:class:`~etpo.shared.sensor_core.SampleSource`) and observer
+(:class:`~etpo.shared.observer.BracketObserver`) in one process, no network.
 
 Every transmission ``(t_k, y(t_k))`` of the sensor is applied to the observer in plant-time
 order; between transmissions the observer is propagated exactly, so the traces on the dense
@@ -28,13 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from design_tool.certificate import matrix_two_norm
-from shared.design_file import Design
-from shared.errors import InputError
-from shared.event_law import REASON_NAMES, TRIGGER_INITIAL, TRIGGER_LATE, Event
-from shared.model import metzler_violations
-from shared.observer import BracketObserver, bracket_tolerance
-from shared.sensor_core import SampleSource
+from etpo.design_tool.certificate import matrix_two_norm
+from etpo.shared.design_file import Design
+from etpo.shared.errors import InputError
+from etpo.shared.event_law import REASON_NAMES, TRIGGER_INITIAL, TRIGGER_LATE, Event
+from etpo.shared.model import metzler_violations
+from etpo.shared.observer import BracketObserver, bracket_tolerance
+from etpo.shared.sensor_core import SampleSource
 
 __all__ = [
     "DEFAULT_GRID_POINTS",
@@ -294,7 +294,7 @@ def simulate(
     ----------
     design : Design
     policy, monitor, h, period, deadband, plant, noise_std, seed
-        Passed to :class:`~shared.sensor_core.SampleSource` (see there).
+        Passed to :class:`~etpo.shared.sensor_core.SampleSource` (see there).
     x0, xhat0 : array_like or str, optional
         Overrides of the true initial state and of the initial upper estimate.
     horizon : float, optional
@@ -302,7 +302,7 @@ def simulate(
     grid : float, optional
         Step of the dense trace in seconds (default ``horizon / 2000``).
     max_events : int
-        A run with more transmissions stops with :class:`~shared.sensor_core.ZenoError`.
+        A run with more transmissions stops with :class:`~etpo.shared.sensor_core.ZenoError`.
 
     Returns
     -------

@@ -13,7 +13,7 @@ __all__ = ["SolverStep"]
 class SolverStep:
     """One solve at a fixed ``sigma``, in the plant's own units (not time-scaled).
 
-    ``L``, ``W`` are raw solver output (before :func:`design_tool.structure.polish_gain`); ``P`` is
+    ``L``, ``W`` are raw solver output (before :func:`etpo.design_tool.structure.polish_gain`); ``P`` is
     ``None`` for the LP, whose ``Q`` holds the copositive vector ``q``. ``usable`` is the
     solver's own claim of success, which the design never trusts alone: it certifies the result.
     """

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from shared.model import Matrix
+from etpo.shared.model import Matrix
 
 __all__ = [
     "GainStructure",

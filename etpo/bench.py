@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from etpo.benchmarks.machine import command_line, machine_info
-from shared.errors import InputError
+from etpo.shared.errors import InputError
 
 __all__ = ["DESCRIPTION", "add_arguments", "run"]
 

@@ -1,7 +1,7 @@
 """The ``etpo`` command: a dispatcher that imports only the subcommand it runs.
 
 Each subcommand module provides ``add_arguments(parser)`` and ``run(args) -> int``. Every
-:class:`~shared.errors.EtpoError` (bad file, bad flag value, infeasible design) becomes one line
+:class:`~etpo.shared.errors.EtpoError` (bad file, bad flag value, infeasible design) becomes one line
 on stderr and exit code 2; argparse usage errors are folded into one line as well.
 """
 
@@ -14,20 +14,20 @@ import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
-from shared.errors import EtpoError
+from etpo.shared.errors import EtpoError
 
 __all__ = ["COMMANDS", "OneLineParser", "main"]
 
 #: command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "design": ("design_tool.cli_design", "design a certified observer gain (LMI or LP)"),
-    "check": ("design_tool.cli_check", "certify a gain computed elsewhere"),
-    "sweep": ("design_tool.cli_sweep", "design over a range of alpha and tabulate the results"),
-    "simulate": ("design_tool.cli_simulate", "run sensor and observer in one process, no network"),
-    "reproduce": ("design_tool.reproduce", "regenerate the paper's tables and figures"),
-    "sensor": ("sensor_service.cli", "run the sensor service (plant + event law, publishes samples)"),
-    "observer": ("observer_service.cli", "run the observer service (subscribes, publishes estimates)"),
-    "router": ("shared.router", "run a Zenoh router (zenoh-python, router mode)"),
+    "design": ("etpo.design_tool.cli_design", "design a certified observer gain (LMI or LP)"),
+    "check": ("etpo.design_tool.cli_check", "certify a gain computed elsewhere"),
+    "sweep": ("etpo.design_tool.cli_sweep", "design over a range of alpha and tabulate the results"),
+    "simulate": ("etpo.design_tool.cli_simulate", "run sensor and observer in one process, no network"),
+    "reproduce": ("etpo.design_tool.reproduce", "regenerate the paper's tables and figures"),
+    "sensor": ("etpo.sensor_service.cli", "run the sensor service (plant + event law, publishes samples)"),
+    "observer": ("etpo.observer_service.cli", "run the observer service (subscribes, publishes estimates)"),
+    "router": ("etpo.shared.router", "run a Zenoh router (zenoh-python, router mode)"),
     "demo": ("etpo.demo", "router + sensor + observer as three processes on loopback"),
     "bench": ("etpo.bench", "packet, latency and throughput benchmarks"),
 }

@@ -31,17 +31,18 @@ import numpy as np
 import zenoh
 
 from etpo.processes import Child, ChildError, etpo_argv, free_port
-from shared.design_file import Design, EventLawConfig, save_design
-from shared.errors import InputError
-from shared.keys import PlantKeys, validate_plant_id
-from shared.observer import bracket_tolerance
-from shared.plant_file import load_plant_file
-from shared.sensor_core import SampleSource
-from shared.shutdown import StopFlag
-from shared.telemetry import add_rerun_arguments, parse_rerun_target
-from shared.telemetry_read import merge_recordings
-from shared.wire import EstimateMessage, WireError, decode_estimate
-from shared.zenoh_session import config_from_args, open_session, zenoh_error_text
+from etpo.resources import example_plant
+from etpo.shared.design_file import Design, EventLawConfig, save_design
+from etpo.shared.errors import InputError
+from etpo.shared.keys import PlantKeys, validate_plant_id
+from etpo.shared.observer import bracket_tolerance
+from etpo.shared.plant_file import load_plant_file
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.telemetry import add_rerun_arguments, parse_rerun_target
+from etpo.shared.telemetry_read import merge_recordings
+from etpo.shared.wire import EstimateMessage, WireError, decode_estimate
+from etpo.shared.zenoh_session import config_from_args, open_session, zenoh_error_text
 
 __all__ = ["DESCRIPTION", "EXAMPLES", "DemoExample", "add_arguments", "example_design", "run"]
 
@@ -50,7 +51,7 @@ DESCRIPTION = (
     "bytes, the periodic baseline, the estimation error and whether the bracket held."
 )
 
-_EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
+_EXAMPLES_DIR = example_plant("academic.toml").parent
 #: Wall seconds a demo run lasts at the default speed (horizon / speed).
 _DEFAULT_WALL = 10.0
 _READY_TIMEOUT = 30.0
@@ -84,7 +85,7 @@ def example_design(name: str, gain: str = "designed") -> Design:
     pf = load_plant_file(_EXAMPLES_DIR / ex.plant_file, warn=False)
     if gain == "paper":
         return Design(pf.system, pf.scenario, ex.law, np.array(ex.L), method="paper")
-    from design_tool.design import design_gain, make_design
+    from etpo.design_tool.design import design_gain, make_design
 
     return make_design(pf, ex.law, design_gain(pf.system, ex.law, method="lmi", objective="feasible"))
 
@@ -152,7 +153,7 @@ def _bracket(design: Design, estimates: list[EstimateMessage]) -> tuple[bool, fl
     """``(held, min margin, count)`` of ``lower <= x(t) <= upper`` over the estimates.
 
     Per time the last estimate counts: a real-time estimate that a late sample overtook is
-    published again, corrected (see :mod:`observer_service.state`).
+    published again, corrected (see :mod:`etpo.observer_service.state`).
     """
     latest = {m.t: m for m in estimates}
     if not latest:
@@ -232,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
     port = free_port()
     cfg: dict[str, Path | None] = {"router": None, "sensor": None, "observer": None}
     if args.secure:
-        from shared.secure import secure_configs
+        from etpo.shared.secure import secure_configs
 
         cfg.update(secure_configs(run_dir / "pki", plant=design.system.name))
     endpoint = f"{'tls' if args.secure else 'tcp'}/127.0.0.1:{port}"

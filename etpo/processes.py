@@ -19,8 +19,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from shared.errors import EtpoError
-from shared.shutdown import StopFlag
+from etpo.shared.errors import EtpoError
+from etpo.shared.shutdown import StopFlag
 
 __all__ = ["Child", "ChildError", "etpo_argv", "free_port"]
 

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import zenoh
 
-from observer_service.state import PlantState
-from shared.design_file import Design
-from shared.errors import InputError
-from shared.keys import PlantKeys
+from etpo.observer_service.state import PlantState
+from etpo.shared.design_file import Design
+from etpo.shared.errors import InputError
+from etpo.shared.keys import PlantKeys
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "load_checkpoint", "save_checkpoint"]
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 
-from observer_service.fast_path import BatchedObserverService
-from observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
-from shared import service_cli
-from shared.design_file import load_design
-from shared.keys import PlantKeys
-from shared.zenoh_session import config_from_args
+from etpo.observer_service.fast_path import BatchedObserverService
+from etpo.observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
+from etpo.shared import service_cli
+from etpo.shared.design_file import load_design
+from etpo.shared.keys import PlantKeys
+from etpo.shared.zenoh_session import config_from_args
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
 

@@ -7,9 +7,9 @@ The service handles one payload at a time; about 180 us of Python per sample (me
 that arrive together are handled together:
 
 1. :class:`SampleBatchDecoder` reads the canonical msgpack layout of a sample
-   (:func:`shared.wire.encode_sample`: fixed offsets for each length) with one ``numpy.frombuffer``
+   (:func:`etpo.shared.wire.encode_sample`: fixed offsets for each length) with one ``numpy.frombuffer``
    per length and validates every field with array comparisons. It accepts a payload only if
-   :func:`~shared.wire.decode_sample` accepts it with the same values; anything else (another
+   :func:`~etpo.shared.wire.decode_sample` accepts it with the same values; anything else (another
    encoding, a malformed message) goes to the service's own path, which decides and counts it.
    Its checks mirror ``decode_sample``'s: a rule added there must be added here
    (``tests/test_fast_path.py`` fuzzes both and fails otherwise).
@@ -17,10 +17,10 @@ that arrive together are handled together:
    time order, with no gap, no grid point due before it, no status change it could cause (see
    :meth:`BatchedObserverService._hot_run`), and the known input is constant. Hot samples of every
    plant are propagated at once by :func:`modal_scan`, from and back to each plant's chain of
-   modal states (:class:`~shared.modal_step.ModalBracket`); the others go through
+   modal states (:class:`~etpo.shared.modal_step.ModalBracket`); the others go through
    :meth:`ObserverService._handle` in arrival order, after the hot ones of the same plant.
 3. :class:`EstimateBatchEncoder` writes the estimate messages of all hot samples with one
-   structured array, byte-identical to :func:`~shared.wire.encode_estimate`.
+   structured array, byte-identical to :func:`~etpo.shared.wire.encode_estimate`.
 
 Propagation. Between samples both observers of a plant follow ``z' = F z + g`` with
 ``F = A - L C`` and a forcing ``g`` held since the previous sample, so for the ``k``-th hot sample
@@ -30,7 +30,7 @@ Propagation. Between samples both observers of a plant follow ``z' = F z + g`` w
     z_k = \\Phi(s_k) z_{k-1} + \\Gamma(s_k) g_{k-1}, \\qquad s_k = t_k - t_{k-1},
 
 with ``Phi, Gamma`` from the modal form ``F = V diag(lambda) V^{-1}`` that
-:class:`~shared.propagation.AffineFlow` validated against ``expm`` to 1e-12. In modal coordinates
+:class:`~etpo.shared.propagation.AffineFlow` validated against ``expm`` to 1e-12. In modal coordinates
 the steps are diagonal; all of them are evaluated in one vectorised expression and the
 recurrence is composed by a parallel prefix scan (``log2`` of the batch size in elementwise
 operations), restarted at each plant's first sample (:func:`modal_scan`). The result equals
@@ -48,19 +48,19 @@ from typing import Any
 
 import numpy as np
 
-from observer_service.service import ITEM_SAMPLE, ObserverService
-from observer_service.state import HotWindow, PlantState
-from shared.event_law import REASON_NAMES, drive_values
-from shared.modal_step import ModalBracket
-from shared.observer import BracketObserver, flow_for
-from shared.telemetry import NullTelemetry
-from shared.wire import (
+from etpo.observer_service.service import ITEM_SAMPLE, ObserverService
+from etpo.observer_service.state import HotWindow, PlantState
+from etpo.shared.event_law import REASON_NAMES, drive_values
+from etpo.shared.modal_step import ModalBracket
+from etpo.shared.observer import BracketObserver, flow_for
+from etpo.shared.telemetry import NullTelemetry
+from etpo.shared.wire import (
     MAX_MAGNITUDE,
     PROTOCOL_VERSION,
     SEQ_MAX,
     design_id_bytes,
 )
-from shared.wire_hot import EstimateWriter, SampleReader, int_bytes
+from etpo.shared.wire_hot import EstimateWriter, SampleReader, int_bytes
 
 __all__ = [
     "BatchedObserverService",
@@ -180,7 +180,7 @@ class SampleBatchDecoder:
 
 
 class EstimateBatchEncoder:
-    """Estimate messages of many samples at once, byte-identical to :func:`shared.wire.encode_estimate`.
+    """Estimate messages of many samples at once, byte-identical to :func:`etpo.shared.wire.encode_estimate`.
 
     Parameters
     ----------
@@ -265,7 +265,7 @@ def modal_scan(
 
     In modal coordinates ``w = V^{-1} z``, ``c = V^{-1} g`` a step is diagonal,
     ``w_k = e^{lambda s_k} w_{k-1} + phi(s_k) c_{k-1}`` with ``phi(s) = (e^{lambda s} - 1) / lambda``
-    (``s`` for ``lambda = 0``), the same formula :class:`~shared.propagation.AffineFlow` evaluates.
+    (``s`` for ``lambda = 0``), the same formula :class:`~etpo.shared.propagation.AffineFlow` evaluates.
     The recurrence is composed by an inclusive prefix scan of the maps ``w -> a w + c``
     (Hillis-Steele doubling: ``log2 M`` elementwise steps), restarted at each run's first sample
     by ``a = 0``. The states in the original coordinates are ``z_k = V w_k`` (real part).
@@ -339,7 +339,7 @@ class _Run:
 
 
 class BatchedObserverService(ObserverService):
-    """:class:`~observer_service.service.ObserverService` with the batched fast path.
+    """:class:`~etpo.observer_service.service.ObserverService` with the batched fast path.
 
     Same constructor, flags, subscriptions, messages and summary. Sample items are collected by
     :meth:`_handle` and handled together by :meth:`_flush` when the queue is empty (the service's
@@ -354,7 +354,7 @@ class BatchedObserverService(ObserverService):
     service's path is the plant state's decision, not this class's.
 
     Each hot plant keeps a chain (:class:`_Chain`): its bracket in modal coordinates
-    (:class:`~shared.modal_step.ModalBracket`) and the codec of its session. Batches start from
+    (:class:`~etpo.shared.modal_step.ModalBracket`) and the codec of its session. Batches start from
     and continue the chains; a lone sample is stepped on it (:meth:`_handle_single`), straight
     from Zenoh's callback when nothing else ran since its plant's previous sample
     (:meth:`_express`). Designs with more than 15 states or outputs take the service's path
@@ -521,8 +521,8 @@ class BatchedObserverService(ObserverService):
         is not one.
 
         The sample must be the next of the chain's session in the canonical layout
-        (:mod:`shared.wire_hot`) and inside the chain's window; it is stepped on the modal chain
-        (:mod:`shared.modal_step`) and its estimate published before anything else is done. The
+        (:mod:`etpo.shared.wire_hot`) and inside the chain's window; it is stepped on the modal chain
+        (:mod:`etpo.shared.modal_step`) and its estimate published before anything else is done. The
         observer, the chain, the plant state's bookkeeping and the next window follow the ``put``:
         the bracket at ``t_k`` does not depend on ``y(t_k)``, which only drives what follows.
         """

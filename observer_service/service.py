@@ -19,7 +19,7 @@ arrival order and the network thread is never held for more than one sample. Sub
 - the per-session liveliness tokens of the sensors (``history=True``: tokens already alive are
   reported), so the observer knows which session's sensor is alive.
 
-Each plant id gets its own :class:`~observer_service.state.PlantState` on first contact, so one
+Each plant id gets its own :class:`~etpo.observer_service.state.PlantState` on first contact, so one
 process serves one plant (``--plant-id``) or every plant matching a pattern (``--plants``), up
 to ``max_plants``: messages of further plants are counted under ``capacity`` and dropped, so a
 flood of invented plant ids cannot grow memory without bound.
@@ -48,14 +48,14 @@ from typing import Any
 import zenoh
 from zenoh import ext
 
-from observer_service.checkpoint import load_checkpoint, save_checkpoint
-from observer_service.state import PlantState
-from observer_service.validation import KEY, RejectLog
-from shared.design_file import Design
-from shared.keys import PlantKeys, plant_id_from_key, session_from_alive_key
-from shared.shutdown import StopFlag
-from shared.telemetry import NullTelemetry, Telemetry
-from shared.wire import EstimateMessage, encode_estimate
+from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
+from etpo.observer_service.state import PlantState
+from etpo.observer_service.validation import KEY, RejectLog
+from etpo.shared.design_file import Design
+from etpo.shared.keys import PlantKeys, plant_id_from_key, session_from_alive_key
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.telemetry import NullTelemetry, Telemetry
+from etpo.shared.wire import EstimateMessage, encode_estimate
 
 __all__ = [
     "CAPACITY",
@@ -278,7 +278,7 @@ class ObserverService:
             self._wake.set()
 
     def plant_id_of(self, key: str) -> str | None:
-        """:func:`~shared.keys.plant_id_from_key`, remembered (every sample asks; the parse is a regex)."""
+        """:func:`~etpo.shared.keys.plant_id_from_key`, remembered (every sample asks; the parse is a regex)."""
         pid = self._pids.get(key)
         if pid is None and key not in self._pids:
             if len(self._pids) >= 4 * self.max_plants:

@@ -2,7 +2,7 @@
 
 :class:`PlantState` is pure (no Zenoh, no clock of its own): the service feeds it payloads,
 sensor status messages and liveliness changes with the wall time they arrived, and publishes
-the :class:`~shared.wire.EstimateMessage` values it returns. One observer process keeps one
+the :class:`~etpo.shared.wire.EstimateMessage` values it returns. One observer process keeps one
 ``PlantState`` per plant id it follows.
 
 Estimates are produced
@@ -56,11 +56,11 @@ from typing import Any
 
 import numpy as np
 
-from observer_service.validation import HORIZON, SESSION, SampleStream, StreamError
-from shared.design_file import Design
-from shared.event_law import TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_PERIODIC, Event
-from shared.observer import BracketObserver, Estimate
-from shared.wire import (
+from etpo.observer_service.validation import HORIZON, SESSION, SampleStream, StreamError
+from etpo.shared.design_file import Design
+from etpo.shared.event_law import TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_PERIODIC, Event
+from etpo.shared.observer import BracketObserver, Estimate
+from etpo.shared.wire import (
     EstimateMessage,
     EstimateStatus,
     SensorState,
@@ -115,13 +115,13 @@ SNAPSHOT_VERSION = 1
 
 @dataclass(frozen=True)
 class HotWindow:
-    """Where a plant's next samples may be applied in bulk (:mod:`observer_service.fast_path`).
+    """Where a plant's next samples may be applied in bulk (:mod:`etpo.observer_service.fast_path`).
 
     A sample is *hot* when applying it changes nothing but the observer, the sequence number and
     the counters: it has the next sequence number ``next_seq`` of session ``session``, a time in
     ``[t_from, t_max]`` (no real-time grid point and no horizon before it), and a trigger reason
     that adds nothing to ``uncertified``. Its estimate then carries ``status``. Apply hot samples
-    with :meth:`BracketObserver.step_to <shared.observer.BracketObserver.step_to>` on ``observer`` and
+    with :meth:`BracketObserver.step_to <etpo.shared.observer.BracketObserver.step_to>` on ``observer`` and
     record them with :meth:`PlantState.commit_hot`.
     """
 
@@ -363,7 +363,7 @@ class PlantState:
 
     @property
     def status(self) -> EstimateStatus:
-        """The estimate's status now (see :class:`~shared.wire.EstimateStatus` for the order)."""
+        """The estimate's status now (see :class:`~etpo.shared.wire.EstimateStatus` for the order)."""
         s = self._s
         if s is None or s.observer.samples_applied == 0:
             return EstimateStatus.WAITING

@@ -1,8 +1,8 @@
 """Validation of the sample stream: per-reason counters and the sequence-number logic.
 
 A message is rejected, counted under one reason and dropped; the observer never dies from one.
-The decoder (:func:`shared.wire.decode_sample`) rejects what is malformed on its own
-(:data:`shared.wire.WIRE_REASONS`); :class:`SampleStream` rejects what is malformed only
+The decoder (:func:`etpo.shared.wire.decode_sample`) rejects what is malformed on its own
+(:data:`etpo.shared.wire.WIRE_REASONS`); :class:`SampleStream` rejects what is malformed only
 relative to what came before:
 
 ``duplicate``  a sequence number already applied or already waiting
@@ -36,8 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from shared.event_law import Event
-from shared.wire import WIRE_REASONS, WireError
+from etpo.shared.event_law import Event
+from etpo.shared.wire import WIRE_REASONS, WireError
 
 __all__ = [
     "BACKWARDS",

@@ -20,7 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from shared.rerun_process import rerun_executable  # noqa: E402
+from etpo.shared.rerun_process import rerun_executable  # noqa: E402
 
 
 def _free_display() -> int:

@@ -5,14 +5,14 @@ from __future__ import annotations
 import argparse
 import math
 
-from sensor_service.fleet import fleet_specs
-from sensor_service.service import PlantSpec, SensorRun, fleet_summary
-from shared import service_cli
-from shared.cli_values import source_options
-from shared.design_file import load_design
-from shared.errors import InputError
-from shared.sensor_core import MONITORS, POLICIES, SampleSource
-from shared.zenoh_session import config_from_args
+from etpo.sensor_service.fleet import fleet_specs
+from etpo.sensor_service.service import PlantSpec, SensorRun, fleet_summary
+from etpo.shared import service_cli
+from etpo.shared.cli_values import source_options
+from etpo.shared.design_file import load_design
+from etpo.shared.errors import InputError
+from etpo.shared.sensor_core import MONITORS, POLICIES, SampleSource
+from etpo.shared.zenoh_session import config_from_args
 
 __all__ = ["DESCRIPTION", "add_arguments", "run"]
 

@@ -5,7 +5,7 @@ scenario's state down keeps ``0 <= x0_k <= x0``, so a certified scenario (``xlow
 ``x0 <= xhat0``) stays certified for every plant, and the plants differ from each other.
 
 The plants of one design share one linear plant simulator, and with it one cache of matrix
-exponentials and power stacks (``shared.propagation.AffineFlow``): the plants differ only in
+exponentials and power stacks (``etpo.shared.propagation.AffineFlow``): the plants differ only in
 their initial state, and the cache costs up to ~1 MB per distinct step, so a private one per
 plant made a 500-plant sensor use 430 MB instead of ~110 MB. Sharing changes no number: the
 cache holds what the same computation would give. The events are computed by one thread (the
@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from sensor_service.service import PlantSpec
-from shared.design_file import Design
-from shared.keys import validate_plant_id
-from shared.plant_sim import LinearPlant
-from shared.sensor_core import SampleSource
+from etpo.sensor_service.service import PlantSpec
+from etpo.shared.design_file import Design
+from etpo.shared.keys import validate_plant_id
+from etpo.shared.plant_sim import LinearPlant
+from etpo.shared.sensor_core import SampleSource
 
 __all__ = ["fleet_ids", "fleet_specs", "fleet_x0"]
 

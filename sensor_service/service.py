@@ -8,8 +8,8 @@ Zenoh session. For every plant it
    observers that join late, sporadic heartbeats so a lost *last* sample is detected), the
    status publisher (cache of 1) and the liveliness tokens (the plant's, and the session's:
    ``etpo/<id>/sensor/alive/<session>``, which tells an observer *which* session is alive);
-2. publishes START, then each :class:`~shared.event_law.Event` of the
-   :class:`~shared.sensor_core.SampleSource` when its plant time is due on the wall clock
+2. publishes START, then each :class:`~etpo.shared.event_law.Event` of the
+   :class:`~etpo.shared.sensor_core.SampleSource` when its plant time is due on the wall clock
    (``wall = start + t / speed``; ``speed = 0`` publishes as fast as the link takes them);
 3. publishes END once plant time reaches the horizon (STOP if interrupted), keeps serving its
    cache for ``linger`` seconds, then undeclares everything.
@@ -38,14 +38,14 @@ import numpy as np
 import zenoh
 from zenoh import ext
 
-from design_tool.simulation import bracket_guarantee
-from shared.design_file import Design
-from shared.event_law import REASON_NAMES, Event, band
-from shared.keys import PlantKeys
-from shared.sensor_core import SampleSource
-from shared.shutdown import StopFlag
-from shared.telemetry import NullTelemetry, Telemetry
-from shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
+from etpo.design_tool.simulation import bracket_guarantee
+from etpo.shared.design_file import Design
+from etpo.shared.event_law import REASON_NAMES, Event, band
+from etpo.shared.keys import PlantKeys
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.telemetry import NullTelemetry, Telemetry
+from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
 
 __all__ = [
     "HEARTBEAT_PERIOD",

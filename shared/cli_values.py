@@ -13,12 +13,12 @@ from typing import Any
 __all__ = ["SOURCE_FLAGS", "json_safe", "source_options"]
 
 #: Flags of ``etpo simulate`` and ``etpo sensor`` passed unchanged to
-#: :class:`~shared.sensor_core.SampleSource`: the argparse ``dest`` equals the keyword.
+#: :class:`~etpo.shared.sensor_core.SampleSource`: the argparse ``dest`` equals the keyword.
 SOURCE_FLAGS = ("policy", "period", "deadband", "monitor", "h", "plant")
 
 
 def source_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The :data:`SOURCE_FLAGS` of ``args`` as keyword arguments of :class:`~shared.sensor_core.SampleSource`."""
+    """The :data:`SOURCE_FLAGS` of ``args`` as keyword arguments of :class:`~etpo.shared.sensor_core.SampleSource`."""
     return {name: getattr(args, name) for name in SOURCE_FLAGS}
 
 

@@ -34,9 +34,9 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from shared.errors import DesignError, InputError
-from shared.model import PositiveSystem, as_matrix
-from shared.plant_file import Scenario, parse_plant, read_toml
+from etpo.shared.errors import DesignError, InputError
+from etpo.shared.model import PositiveSystem, as_matrix
+from etpo.shared.plant_file import Scenario, parse_plant, read_toml
 
 __all__ = ["RULES", "Design", "EventLawConfig", "load_design", "save_design"]
 
@@ -122,7 +122,7 @@ class Design:
     method, objective : str
         How the gain was obtained (``"lmi"``/``"lp"``/``"external"``; ``"feasible"``/``"decay"``).
     certificate : dict
-        The independent checks (see ``design_tool.certificate``), kept for the record.
+        The independent checks (see ``etpo.design_tool.certificate``), kept for the record.
     physical : dict
         Physical parameters the plant was derived from (``{"three_tank": {...}}`` in the
         paper's units), so a sensor can run the nonlinear plant; not part of the design id.

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.design_file import EventLawConfig
+from etpo.shared.design_file import EventLawConfig
 
 __all__ = [
     "REASON_NAMES",

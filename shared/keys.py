@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from shared.errors import InputError
+from etpo.shared.errors import InputError
 
 __all__ = [
     "PLANT_ID_RE",

@@ -1,12 +1,12 @@
 """One step of the bracket observer in modal coordinates, as straight-line Python for one design.
 
-The single-sample hot path of the observer service (``observer_service.fast_path``) spends its
+The single-sample hot path of the observer service (``etpo.observer_service.fast_path``) spends its
 time on per-call overhead, not on arithmetic: a ``3 x 3`` step through numpy is a dozen calls of
 about a microsecond each, and more when the caches are cold (one sample every few hundred
 microseconds). Here the same step is a few dozen float operations.
 
 With ``F = A - L C = V \\operatorname{diag}(\\lambda) V^{-1}`` (the modal form
-:class:`~shared.propagation.AffineFlow` validated against ``expm``), the bracket
+:class:`~etpo.shared.propagation.AffineFlow` validated against ``expm``), the bracket
 ``Z = [\\bar x, \\underline x]`` in modal coordinates ``W = V^{-1} Z`` under the held forcing
 ``G`` (``C = V^{-1} G``) evolves diagonally:
 
@@ -19,9 +19,9 @@ With ``F = A - L C = V \\operatorname{diag}(\\lambda) V^{-1}`` (the modal form
     Z(t_0 + s) = V\\, W(t_0 + s),
 
 and holding a new sample ``y_k`` sets ``C = V^{-1} B u + (V^{-1} L) [y_{up}, y_{lo}]`` with the
-drive values of :func:`shared.event_law.drive_values`. This is the formula
-:func:`observer_service.fast_path.modal_scan` evaluates for batches; the result equals
-:meth:`BracketObserver.advance <shared.observer.BracketObserver.advance>` up to round-off (the
+drive values of :func:`etpo.shared.event_law.drive_values`. This is the formula
+:func:`etpo.observer_service.fast_path.modal_scan` evaluates for batches; the result equals
+:meth:`BracketObserver.advance <etpo.shared.observer.BracketObserver.advance>` up to round-off (the
 order of the operations differs; ``tests/test_modal_step.py`` checks 1e-12 relative).
 
 Speed. For a given design the two functions are generated as unrolled Python with the design's
@@ -40,12 +40,12 @@ from typing import Any
 
 import numpy as np
 
-from shared.design_file import Design, EventLawConfig
-from shared.observer import BracketObserver, flow_for
+from etpo.shared.design_file import Design, EventLawConfig
+from etpo.shared.observer import BracketObserver, flow_for
 
 __all__ = ["ModalBracket"]
 
-#: An eigenvalue this small is treated as zero (``phi(s) = s``), as in ``shared.propagation``.
+#: An eigenvalue this small is treated as zero (``phi(s) = s``), as in ``etpo.shared.propagation``.
 _SMALL = 1e-12
 #: Generated code grows with ``n^2``; beyond this the service's numpy path is as fast.
 MAX_STATES = 15
@@ -98,7 +98,7 @@ def _at_source(lam: list[Any], V: list[list[Any]], cplx: bool) -> list[str]:
 
 def _hold_source(law: EventLawConfig, cbu: list[Any], VL: list[list[Any]]) -> list[str]:
     """``hold(t, w, y) -> st``: the chain at ``t`` holding ``y``, with the drive values exactly
-    as :func:`shared.event_law.drive_values` computes them."""
+    as :func:`etpo.shared.event_law.drive_values` computes them."""
     r = len(VL[0]) if VL else 0
     ys = [f"y{j}" for j in range(r)]
     out = ["def hold(t, w, y):", f"    ({''.join(v + ', ' for v in ys)}) = y"]
@@ -121,7 +121,7 @@ class ModalBracket:
         Its known input must be constant.
     lam, V, Vinv : ndarray
         The validated modal form of its ``A - L C`` (:attr:`AffineFlow.modal
-        <shared.propagation.AffineFlow.modal>`); see :meth:`for_design`.
+        <etpo.shared.propagation.AffineFlow.modal>`); see :meth:`for_design`.
 
     Attributes
     ----------
@@ -182,7 +182,7 @@ class ModalBracket:
 
     def at(self, t: float) -> tuple[list[float], list[float], list[float], tuple[Any, ...]]:
         """``(upper, lower, midpoint, w)`` at ``t >= self.t``: the bracket, its midpoint (as
-        :class:`~shared.observer.Estimate` computes it) and its modal coordinates ``w``.
+        :class:`~etpo.shared.observer.Estimate` computes it) and its modal coordinates ``w``.
 
         Does not move the chain (see :meth:`hold`).
         """

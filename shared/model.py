@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from shared.errors import ModelError
+from etpo.shared.errors import ModelError
 
 __all__ = [
     "PositiveSystem",

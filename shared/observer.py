@@ -7,7 +7,7 @@ Between events the paper's observer (its eq. 6, with the known input added) is
     \\dot{\\hat x} = (A - L C)\\, \\hat x + B u + L\\, \\beta y(t_k),
 
 a linear system with constant forcing on ``[t_k, t_{k+1})``, so it is propagated exactly by
-:class:`~shared.propagation.AffineFlow`. With ``e = \\hat x - x`` one gets
+:class:`~etpo.shared.propagation.AffineFlow`. With ``e = \\hat x - x`` one gets
 ``\\dot e = (A - L C) e + L (\\beta y(t_k) - y)``: if ``A - L C`` is Metzler, ``L >= 0``,
 ``e(0) >= 0`` and the law keeps ``y <= \\beta y(t_k)``, then ``e(t) >= 0`` -- ``\\hat x`` is an
 **upper** estimate. The same structure driven by the band's lower edge
@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from shared.design_file import Design
-from shared.event_law import drive_values
-from shared.propagation import AffineFlow
+from etpo.shared.design_file import Design
+from etpo.shared.event_law import drive_values
+from etpo.shared.propagation import AffineFlow
 
 __all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance", "flow_for"]
 
@@ -132,7 +132,7 @@ class BracketObserver:
         self._later: tuple[list[float], list[float], tuple[float, ...]] | None = None
         self.samples_applied = 0
         #: Bumped by every change of the state (time, bracket or held sample): a copy of the
-        #: state kept elsewhere (``shared.modal_step``) is current while this has not moved.
+        #: state kept elsewhere (``etpo.shared.modal_step``) is current while this has not moved.
         self.version = 0
 
     @property

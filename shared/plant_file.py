@@ -15,7 +15,7 @@ A plant file holds a ``[plant]`` table and optionally a ``[scenario]`` table::
     # input: piecewise-constant u, {times = [t0, t1, ...], values = [[u(t0)], [u(t1)], ...]}
 
 Instead of matrices, ``model = "three_tank"`` with a ``[three_tank]`` table of physical
-parameters builds the paper's Example 2 by linearisation (:mod:`shared.three_tank`).
+parameters builds the paper's Example 2 by linearisation (:mod:`etpo.shared.three_tank`).
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from shared.errors import InputError, ModelError
-from shared.model import PositiveSystem
-from shared.three_tank import TankParameters, linearise
+from etpo.shared.errors import InputError, ModelError
+from etpo.shared.model import PositiveSystem
+from etpo.shared.three_tank import TankParameters, linearise
 
 __all__ = ["InputSchedule", "PlantFile", "Scenario", "load_plant_file", "parse_plant", "parse_vector", "read_toml"]
 

@@ -13,9 +13,9 @@ from typing import Protocol
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from shared.plant_file import InputSchedule
-from shared.propagation import AffineFlow
-from shared.three_tank import TankParameters, linearise, nonlinear_rhs
+from etpo.shared.plant_file import InputSchedule
+from etpo.shared.propagation import AffineFlow
+from etpo.shared.three_tank import TankParameters, linearise, nonlinear_rhs
 
 __all__ = ["LinearPlant", "NonlinearTankPlant", "Plant", "Segment"]
 
@@ -125,7 +125,7 @@ class _OdeSegment:
 class NonlinearTankPlant:
     """The nonlinear three-tank model (square-root outflows, variable cross-sections).
 
-    The input of the linear model is ``u = Q - Q0 + u0`` (see :mod:`shared.three_tank`), so the
+    The input of the linear model is ``u = Q - Q0 + u0`` (see :mod:`etpo.shared.three_tank`), so the
     pump inflow applied to the nonlinear tanks is ``Q = u - u0 + Q0``. Integrated with DOP853
     at ``rtol = 1e-10``; the segment's dense output is what event times are found on.
     """

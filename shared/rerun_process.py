@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote
 
-from shared.errors import InputError
+from etpo.shared.errors import InputError
 
 __all__ = [
     "LOOPBACK",

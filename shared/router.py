@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.zenoh_session import add_zenoh_arguments, config_from_args, service_session
+from etpo.shared.zenoh_session import add_zenoh_arguments, config_from_args, service_session
 
 __all__ = ["DESCRIPTION", "add_arguments", "run"]
 

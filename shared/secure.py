@@ -31,7 +31,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
-from shared.errors import InputError
+from etpo.shared.errors import InputError
 
 __all__ = [
     "DEV_CA_SCRIPT_ENV",

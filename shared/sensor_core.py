@@ -8,7 +8,7 @@ so they do not depend on how fast anyone consumes them.
 Policies
 --------
 ``event``
-    The event law of :mod:`shared.event_law` (``design.law``).
+    The event law of :mod:`etpo.shared.event_law` (``design.law``).
 ``periodic``
     Every ``period`` seconds (the paper's baseline).
 ``deadband``
@@ -35,9 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 
-from shared.design_file import Design
-from shared.errors import InputError
-from shared.event_law import (
+from etpo.shared.design_file import Design
+from etpo.shared.errors import InputError
+from etpo.shared.event_law import (
     TRIGGER_DEADBAND,
     TRIGGER_INITIAL,
     TRIGGER_LATE,
@@ -48,8 +48,8 @@ from shared.event_law import (
     band,
     violation,
 )
-from shared.plant_sim import LinearPlant, NonlinearTankPlant, Plant, Segment
-from shared.three_tank import TankParameters, linearise
+from etpo.shared.plant_sim import LinearPlant, NonlinearTankPlant, Plant, Segment
+from etpo.shared.three_tank import TankParameters, linearise
 
 __all__ = ["POLICIES", "SampleSource", "ZenoError"]
 
@@ -76,7 +76,7 @@ class _Piece:
 
 
 class SampleSource:
-    """Iterate the sensor's transmissions (:class:`~shared.event_law.Event`) in plant-time order.
+    """Iterate the sensor's transmissions (:class:`~etpo.shared.event_law.Event`) in plant-time order.
 
     Parameters
     ----------

@@ -17,13 +17,13 @@ from typing import Any
 
 import zenoh
 
-from shared.cli_values import json_safe
-from shared.design_file import Design
-from shared.errors import InputError
-from shared.keys import validate_plant_id
-from shared.shutdown import ShutdownGuard, StopFlag
-from shared.telemetry import NullTelemetry, Telemetry, add_rerun_arguments, telemetry_from_args
-from shared.zenoh_session import add_zenoh_arguments, service_session
+from etpo.shared.cli_values import json_safe
+from etpo.shared.design_file import Design
+from etpo.shared.errors import InputError
+from etpo.shared.keys import validate_plant_id
+from etpo.shared.shutdown import ShutdownGuard, StopFlag
+from etpo.shared.telemetry import NullTelemetry, Telemetry, add_rerun_arguments, telemetry_from_args
+from etpo.shared.zenoh_session import add_zenoh_arguments, service_session
 
 #: Help of ``--plant-id`` (both services).
 PLANT_ID_HELP = "plant id in the key expressions etpo/<ID>/... (default: the design's plant name)"
@@ -165,8 +165,8 @@ def open_service(
     summary_path: Path | None,
 ) -> Iterator[ServiceRun]:
     """Run a service's main block under a :class:`ShutdownGuard` ``"etpo ROLE"``, with its telemetry
-    (:func:`~shared.telemetry.telemetry_from_args`) and its Zenoh session
-    (:func:`~shared.zenoh_session.service_session`, ``"ROLE's Zenoh session"``).
+    (:func:`~etpo.shared.telemetry.telemetry_from_args`) and its Zenoh session
+    (:func:`~etpo.shared.zenoh_session.service_session`, ``"ROLE's Zenoh session"``).
 
     The guard is entered first, so it also covers starting and stopping the telemetry; everything
     is closed in reverse order on the way out.

@@ -12,7 +12,7 @@ Both services take ``--rerun MODE [ARG]``:
     (``rerun+http://HOST:PORT/proxy``; ``HOST:PORT`` is accepted too).
 ``save FILE.rrd``
     write this process's data to ``FILE.rrd`` (merge the files of a run with
-    :func:`shared.telemetry_read.merge_recordings`).
+    :func:`etpo.shared.telemetry_read.merge_recordings`).
 ``serve [PORT]``
     start a headless web viewer (gRPC on ``PORT``, HTTP on ``--rerun-web-port``, default 9090),
     bound to ``--rerun-bind`` (default 127.0.0.1), unless one already listens there, and log to
@@ -49,10 +49,10 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from shared.design_file import Design
-from shared.errors import InputError
-from shared.event_law import Event
-from shared.rerun_process import (
+from etpo.shared.design_file import Design
+from etpo.shared.errors import InputError
+from etpo.shared.event_law import Event
+from etpo.shared.rerun_process import (
     LOOPBACK,
     RerunProcess,
     grpc_url,
@@ -60,7 +60,7 @@ from shared.rerun_process import (
     start_native_viewer,
     start_web_viewer,
 )
-from shared.telemetry_layout import (
+from etpo.shared.telemetry_layout import (
     TIMELINE,
     WARNING_STATUSES,
     EntityPaths,

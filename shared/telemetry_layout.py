@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from shared.design_file import Design
-from shared.model import PositiveSystem
+from etpo.shared.design_file import Design
+from etpo.shared.model import PositiveSystem
 
 __all__ = [
     "STATUS_COLORS",
@@ -49,7 +49,7 @@ __all__ = [
 #: The timeline every series is logged on (plant time, a duration in seconds).
 TIMELINE = "plant_time"
 
-#: Observer status (``shared.wire`` labels) -> colour in the state timeline (RGBA).
+#: Observer status (``etpo.shared.wire`` labels) -> colour in the state timeline (RGBA).
 STATUS_COLORS: dict[str, int] = {
     "waiting": 0x9D9D9DFF,
     "guaranteed": 0x54A24BFF,

@@ -7,7 +7,7 @@ that ``lower <= truth <= upper`` holds in what the user sees.
 Two ways give one recording for a run whose sensor and observer log from separate processes:
 both ``--rerun save`` to their own file and :func:`merge_recordings` joins them (what
 ``rerun rrd merge`` does), or both ``--rerun connect`` to one ``rerun --serve-grpc --save``
-server (:func:`shared.rerun_process.start_grpc_server`). Either way both processes used the
+server (:func:`etpo.shared.rerun_process.start_grpc_server`). Either way both processes used the
 same application and recording id, so the result holds a single recording.
 """
 
@@ -22,9 +22,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from shared.errors import InputError
-from shared.rerun_process import rerun_executable
-from shared.telemetry_layout import TIMELINE
+from etpo.shared.errors import InputError
+from etpo.shared.rerun_process import rerun_executable
+from etpo.shared.telemetry_layout import TIMELINE
 
 if TYPE_CHECKING:
     import pyarrow as pa

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.errors import ModelError
+from etpo.shared.errors import ModelError
 
 __all__ = ["TankParameters", "closed_loop_matrix", "linearise", "nonlinear_rhs", "numerical_jacobian"]
 

@@ -36,7 +36,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from shared.event_law import REASON_NAMES, Event
+from etpo.shared.event_law import REASON_NAMES, Event
 
 __all__ = [
     "DESIGN",

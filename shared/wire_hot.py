@@ -1,14 +1,14 @@
 """The wire format's canonical byte layout, read and written with one ``struct`` call each.
 
 For the observer's single-sample hot path: one plant, one sensor session, the next sequence
-number known in advance. msgpack-python writes a sample (:func:`shared.wire.encode_sample`) as
+number known in advance. msgpack-python writes a sample (:func:`etpo.shared.wire.encode_sample`) as
 
 .. code-block:: text
 
     0x98 | version | 0xc4 0x08 design(8) | session | seq | 0xcb t(8) | 0x90+r (0xcb y_i(8)) * r | reason | output
 
 (``session`` and ``seq`` in msgpack's smallest integer form, ``reason`` a positive fixint,
-``output`` a fixint, ``-1`` as ``0xff``), and an estimate (:func:`shared.wire.encode_estimate`) as
+``output`` a fixint, ``-1`` as ``0xff``), and an estimate (:func:`etpo.shared.wire.encode_estimate`) as
 
 .. code-block:: text
 
@@ -16,7 +16,7 @@ number known in advance. msgpack-python writes a sample (:func:`shared.wire.enco
 
 Everything up to ``seq`` is known before a sample arrives, so :meth:`SampleReader.read` is one
 bytes comparison and one ``struct.unpack_from``. It accepts a payload only when
-:func:`~shared.wire.decode_sample` accepts it with the same values (``tests/test_wire_hot.py``
+:func:`~etpo.shared.wire.decode_sample` accepts it with the same values (``tests/test_wire_hot.py``
 fuzzes both); anything else -- another session or sequence number, another encoding of the
 same values, a malformed message -- returns ``None`` and takes the service's full path, which
 decides and counts it. :meth:`EstimateWriter.write` is byte-identical to ``encode_estimate``.
@@ -27,8 +27,8 @@ from __future__ import annotations
 import math
 import struct
 
-from shared.event_law import REASON_NAMES
-from shared.wire import MAX_MAGNITUDE, PROTOCOL_VERSION, SEQ_MAX, design_id_bytes
+from etpo.shared.event_law import REASON_NAMES
+from etpo.shared.wire import MAX_MAGNITUDE, PROTOCOL_VERSION, SEQ_MAX, design_id_bytes
 
 __all__ = ["EstimateWriter", "SampleReader", "int_bytes"]
 
@@ -134,7 +134,7 @@ class EstimateWriter:
     def write(self, seq: int, t: float, status: int, upper: list[float], lower: list[float], mid: list[float]) -> bytes:
         """The estimate message of ``seq`` at ``t``: bracket ``[lower, upper]``, midpoint ``mid``.
 
-        ``status`` is an :class:`~shared.wire.EstimateStatus` (a positive fixint); the vectors
+        ``status`` is an :class:`~etpo.shared.wire.EstimateStatus` (a positive fixint); the vectors
         have ``n`` entries.
         """
         f, (su, sl, sm) = self._fields, self._slots

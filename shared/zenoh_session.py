@@ -40,8 +40,8 @@ from typing import Any
 
 import zenoh
 
-from shared.errors import InputError
-from shared.shutdown import ShutdownGuard, StopFlag
+from etpo.shared.errors import InputError
+from etpo.shared.shutdown import ShutdownGuard, StopFlag
 
 __all__ = [
     "DEFAULT_PEER_LISTEN",
@@ -211,7 +211,7 @@ def service_session(
     open must keep its default effect (end the process).
 
     Everything from the open to the end of the close runs under ``guard``
-    (:class:`~shared.shutdown.ShutdownGuard`): after the first signal the process has its grace
+    (:class:`~etpo.shared.shutdown.ShutdownGuard`): after the first signal the process has its grace
     to stop cleanly, even if a Zenoh call never returns. A caller that passes its own guard has
     entered it (to cover more than the session); without one, a guard named ``what`` is used.
     """

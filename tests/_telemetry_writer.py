@@ -2,7 +2,7 @@
 
 ``python tests/_telemetry_writer.py ROLE RUN_ID LOGGED.npz MODE [ARG]`` runs the academic example
 with the project's own plant simulation, event law and observer, logs what a service would log
-through :mod:`shared.telemetry`, and saves exactly what it logged to ``LOGGED.npz`` so a test can
+through :mod:`etpo.shared.telemetry`, and saves exactly what it logged to ``LOGGED.npz`` so a test can
 compare the recording with it. The observer recomputes the sensor's events (they are
 deterministic) instead of receiving them over Zenoh: only the telemetry is under test here.
 """
@@ -17,12 +17,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from shared.design_file import Design, EventLawConfig  # noqa: E402
-from shared.event_law import band  # noqa: E402
-from shared.observer import BracketObserver  # noqa: E402
-from shared.plant_file import load_plant_file  # noqa: E402
-from shared.sensor_core import SampleSource  # noqa: E402
-from shared.telemetry import open_telemetry, parse_rerun_target  # noqa: E402
+from etpo.shared.design_file import Design, EventLawConfig  # noqa: E402
+from etpo.shared.event_law import band  # noqa: E402
+from etpo.shared.observer import BracketObserver  # noqa: E402
+from etpo.shared.plant_file import load_plant_file  # noqa: E402
+from etpo.shared.sensor_core import SampleSource  # noqa: E402
+from etpo.shared.telemetry import open_telemetry, parse_rerun_target  # noqa: E402
 
 H = 1e-3  # dense-trace resolution (plant seconds)
 PERIOD = 0.1  # the periodic baseline the event count is compared with

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from sim_helpers import example1  # noqa: E402
 
 from etpo.cli import main as etpo_main  # noqa: E402
-from shared.design_file import save_design  # noqa: E402
+from etpo.shared.design_file import save_design  # noqa: E402
 
 __all__ = ["BEGIN", "CASES", "END", "BadFile", "markdown_table", "render", "run_case"]
 

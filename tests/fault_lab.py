@@ -17,12 +17,12 @@ import numpy as np
 import zenoh
 from service_procs import ServiceProcess, etpo_command, free_port
 
-from shared.design_file import Design
-from shared.event_law import Event
-from shared.observer import BracketObserver
-from shared.sensor_core import SampleSource
-from shared.wire import EstimateMessage, EstimateStatus, WireError, decode_estimate, decode_sample
-from shared.zenoh_session import config_from_args, open_session
+from etpo.shared.design_file import Design
+from etpo.shared.event_law import Event
+from etpo.shared.observer import BracketObserver
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.wire import EstimateMessage, EstimateStatus, WireError, decode_estimate, decode_sample
+from etpo.shared.zenoh_session import config_from_args, open_session
 
 __all__ = [
     "FAST_RETRY_JSON5",

@@ -45,7 +45,7 @@ def random_value(rng: random.Random, depth: int = 0) -> Any:
 
 
 def sample_fields(design_id: bytes, session: int, seq: int, t: float, y: list[float]) -> list[Any]:
-    """The fields of a valid version-1 sample (see :mod:`shared.wire`)."""
+    """The fields of a valid version-1 sample (see :mod:`etpo.shared.wire`)."""
     return [1, design_id, session, seq, t, list(y), 1, 0]
 
 

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 from hypothesis import strategies as st
 
-from shared.design_file import Design, EventLawConfig
-from shared.model import PositiveSystem, metzler_violations, spectral_abscissa
-from shared.plant_file import InputSchedule, Scenario, load_plant_file
+from etpo.resources import example_plant
+from etpo.shared.design_file import Design, EventLawConfig
+from etpo.shared.model import PositiveSystem, metzler_violations, spectral_abscissa
+from etpo.shared.plant_file import InputSchedule, Scenario, load_plant_file
 
 __all__ = [
     "EXAMPLES",
@@ -23,7 +22,7 @@ __all__ = [
     "three_tank",
 ]
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+EXAMPLES = example_plant("academic.toml").parent
 #: The paper's gains: Example 1 (alpha = 0.3, beta = 1.5) and Example 2 (alpha = 0.5, beta = 1.5).
 PAPER_L1 = [[0.9037], [0.0]]
 PAPER_L2 = [[0.0176], [0.0104], [0.0]]

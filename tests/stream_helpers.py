@@ -11,11 +11,11 @@ from __future__ import annotations
 import pytest
 
 from etpo.demo import example_design
-from shared.design_file import Design
-from shared.event_law import Event
-from shared.observer import BracketObserver, Estimate
-from shared.sensor_core import SampleSource
-from shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
+from etpo.shared.design_file import Design
+from etpo.shared.event_law import Event
+from etpo.shared.observer import BracketObserver, Estimate
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
 
 __all__ = ["design_fixture", "events_fixture", "offline_estimate", "sample_message", "status_message"]
 

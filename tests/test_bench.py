@@ -21,7 +21,7 @@ import pytest
 from etpo.benchmarks import packets as packets_module
 from etpo.benchmarks.netlab import netns_unavailable_reason
 from etpo.benchmarks.tcp_meter import CountingRelay, LoopbackLab
-from shared.errors import InputError
+from etpo.shared.errors import InputError
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from design_tool.cli_sweep import sweep_rows
 from etpo.cli import main
-from shared.design_file import load_design
-from shared.plant_file import load_plant_file
+from etpo.design_tool.cli_sweep import sweep_rows
+from etpo.shared.design_file import load_design
+from etpo.shared.plant_file import load_plant_file
 
 ROOT = Path(__file__).resolve().parents[1]
 ACADEMIC = str(ROOT / "examples" / "academic.toml")
@@ -71,7 +71,19 @@ def test_design_json_from_the_command_line() -> None:
 
 def test_python_m_design_tool_is_etpo_design() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "design_tool", ACADEMIC, "--alpha", "0.5", "--beta", "1.5", "--method", "lp", "--json"],
+        [
+            sys.executable,
+            "-m",
+            "etpo.design_tool",
+            ACADEMIC,
+            "--alpha",
+            "0.5",
+            "--beta",
+            "1.5",
+            "--method",
+            "lp",
+            "--json",
+        ],
         capture_output=True,
         text=True,
         timeout=120,

@@ -13,7 +13,7 @@ import tomli_w
 from sim_helpers import example1, three_tank
 
 from etpo.cli import main
-from shared.design_file import save_design
+from etpo.shared.design_file import save_design
 
 REQUIRED_KEYS = {
     "events",
@@ -161,7 +161,7 @@ def test_console_entry_point(ex1_file: Path) -> None:
 def test_autonomous_design_file_round_trips(ex1_file: Path) -> None:
     """Regression: Scenario.to_dict wrote an empty input table for an autonomous plant (m = 0), which
     load_design then rejected ("scenario.input is given but the plant has no inputs")."""
-    from shared.design_file import load_design
+    from etpo.shared.design_file import load_design
 
     raw = tomllib.loads(ex1_file.read_text())
     assert "input" not in raw["scenario"]

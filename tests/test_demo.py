@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from service_procs import etpo_command
 
-from shared.telemetry_read import read_recording
+from etpo.shared.telemetry_read import read_recording
 
 pytestmark = pytest.mark.network
 

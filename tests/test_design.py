@@ -10,14 +10,14 @@ import scipy.sparse as sp
 from hypothesis import HealthCheck, given, note, settings
 from hypothesis import strategies as st
 
-from design_tool.certificate import Tolerances, certify, copositive_vector, theorem1_matrix
-from design_tool.design import design_gain, make_design
-from design_tool.lmi import LmiProblem
-from design_tool.structure import decay_upper_bound, gain_structure, polish_gain
-from shared.design_file import EventLawConfig, load_design, save_design
-from shared.errors import DesignError, ModelError
-from shared.model import PositiveSystem
-from shared.plant_file import load_plant_file
+from etpo.design_tool.certificate import Tolerances, certify, copositive_vector, theorem1_matrix
+from etpo.design_tool.design import design_gain, make_design
+from etpo.design_tool.lmi import LmiProblem
+from etpo.design_tool.structure import decay_upper_bound, gain_structure, polish_gain
+from etpo.shared.design_file import EventLawConfig, load_design, save_design
+from etpo.shared.errors import DesignError, ModelError
+from etpo.shared.model import PositiveSystem
+from etpo.shared.plant_file import load_plant_file
 
 ROOT = Path(__file__).resolve().parents[1]
 A1 = np.array([[-1.0, 3.0], [0.0, -1.0]])

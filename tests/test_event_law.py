@@ -11,10 +11,10 @@ import pytest
 from scipy.linalg import expm
 from sim_helpers import design_of, example1, random_metzler_hurwitz
 
-from shared.design_file import Design, EventLawConfig
-from shared.event_law import TRIGGER_LATE, TRIGGER_LOWER, TRIGGER_UPPER, band, drive_values, violation
-from shared.plant_file import InputSchedule
-from shared.sensor_core import SampleSource, ZenoError
+from etpo.shared.design_file import Design, EventLawConfig
+from etpo.shared.event_law import TRIGGER_LATE, TRIGGER_LOWER, TRIGGER_UPPER, band, drive_values, violation
+from etpo.shared.plant_file import InputSchedule
+from etpo.shared.sensor_core import SampleSource, ZenoError
 
 # -- the band ---------------------------------------------------------------------------
 

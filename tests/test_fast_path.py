@@ -21,21 +21,21 @@ from sim_helpers import example1, three_tank
 
 from etpo.benchmarks.feed import encode_events, status_payload, synthetic_events
 from etpo.benchmarks.inproc import CallbackSample, RecordingSession
-from observer_service import service as service_module
-from observer_service.fast_path import (
+from etpo.observer_service import service as service_module
+from etpo.observer_service.fast_path import (
     BatchedObserverService,
     EstimateBatchEncoder,
     SampleBatchDecoder,
     modal_scan,
 )
-from observer_service.service import ObserverService
-from shared.design_file import Design
-from shared.event_law import TRIGGER_PERIODIC, Event
-from shared.keys import PlantKeys
-from shared.propagation import AffineFlow
-from shared.shutdown import StopFlag
-from shared.telemetry import NullTelemetry
-from shared.wire import (
+from etpo.observer_service.service import ObserverService
+from etpo.shared.design_file import Design
+from etpo.shared.event_law import TRIGGER_PERIODIC, Event
+from etpo.shared.keys import PlantKeys
+from etpo.shared.propagation import AffineFlow
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.telemetry import NullTelemetry
+from etpo.shared.wire import (
     EstimateMessage,
     EstimateStatus,
     SensorState,

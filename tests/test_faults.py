@@ -25,9 +25,9 @@ from fault_lab import GUARANTEED, Lab, Offline, offline, prewarmed, release, sta
 from service_procs import free_port
 from sim_helpers import example1
 
-from shared.design_file import Design, save_design
-from shared.keys import PlantKeys
-from shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sample, encode_sensor_status
+from etpo.shared.design_file import Design, save_design
+from etpo.shared.keys import PlantKeys
+from etpo.shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sample, encode_sensor_status
 
 pytestmark = [pytest.mark.network]
 

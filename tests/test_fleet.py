@@ -16,8 +16,8 @@ from service_procs import free_port
 
 from etpo.cli import main as etpo_main
 from etpo.demo import example_design
-from sensor_service.fleet import fleet_ids, fleet_specs, fleet_x0
-from shared.design_file import save_design
+from etpo.sensor_service.fleet import fleet_ids, fleet_specs, fleet_x0
+from etpo.shared.design_file import save_design
 
 ROOT = Path(__file__).resolve().parent.parent
 SPREAD = 0.5

@@ -26,11 +26,11 @@ from hypothesis import strategies as st
 from stream_helpers import offline_estimate
 
 from etpo.demo import example_design
-from observer_service.state import PlantState
-from observer_service.validation import REJECT_REASONS
-from shared.design_file import save_design
-from shared.sensor_core import SampleSource
-from shared.wire import (
+from etpo.observer_service.state import PlantState
+from etpo.observer_service.validation import REJECT_REASONS
+from etpo.shared.design_file import save_design
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.wire import (
     SensorState,
     SensorStatus,
     WireError,

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from shared.errors import InputError
-from shared.keys import PlantKeys, plant_id_from_key, validate_plant_id
+from etpo.shared.errors import InputError
+from etpo.shared.keys import PlantKeys, plant_id_from_key, validate_plant_id
 
 
 @pytest.mark.parametrize("pid", ["academic", "three_tank", "tank-1", "A.b_c-9", "x" * 64, "7"])

@@ -1,4 +1,4 @@
-"""The observer's single-sample chain (``shared.modal_step``) is the bracket observer, in floats.
+"""The observer's single-sample chain (``etpo.shared.modal_step``) is the bracket observer, in floats.
 
 A chain of :meth:`ModalBracket.at` / :meth:`ModalBracket.hold` steps must give the bracket that
 :meth:`BracketObserver.apply` gives for the same samples (to 1e-12 relative: only the order of
@@ -15,11 +15,11 @@ from hypothesis import given, settings
 from sim_helpers import design_of, example1, positive_designs, three_tank
 
 from etpo.benchmarks.feed import synthetic_events
-from shared.design_file import Design
-from shared.event_law import drive_values
-from shared.modal_step import ModalBracket
-from shared.observer import BracketObserver, flow_for
-from shared.plant_file import InputSchedule
+from etpo.shared.design_file import Design
+from etpo.shared.event_law import drive_values
+from etpo.shared.modal_step import ModalBracket
+from etpo.shared.observer import BracketObserver, flow_for
+from etpo.shared.plant_file import InputSchedule
 
 
 def _cyclic() -> Design:

@@ -1,4 +1,4 @@
-"""Positive-system validation and reports (shared.model) and plant files (shared.plant_file)."""
+"""Positive-system validation and reports (etpo.shared.model) and plant files (etpo.shared.plant_file)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from shared.errors import InputError, ModelError
-from shared.model import PositiveSystem, as_matrix, metzler_violations, spectral_abscissa
-from shared.plant_file import InputSchedule, load_plant_file, parse_plant, parse_vector
+from etpo.shared.errors import InputError, ModelError
+from etpo.shared.model import PositiveSystem, as_matrix, metzler_violations, spectral_abscissa
+from etpo.shared.plant_file import InputSchedule, load_plant_file, parse_plant, parse_vector
 
 ROOT = Path(__file__).resolve().parents[1]
 A1 = [[-1.0, 3.0], [0.0, -1.0]]

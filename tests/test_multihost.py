@@ -27,8 +27,8 @@ from netlab import Counters, NetLab, netns_unavailable_reason, remove_stale
 from service_procs import ServiceProcess, etpo_command
 from sim_helpers import example1
 
-from shared.design_file import save_design
-from shared.secure import secure_configs
+from etpo.shared.design_file import save_design
+from etpo.shared.secure import secure_configs
 
 _REASON = netns_unavailable_reason()
 pytestmark = [

@@ -10,11 +10,11 @@ import pytest
 from scipy.integrate import solve_ivp
 from sim_helpers import random_metzler_hurwitz
 
-from shared.design_file import Design, EventLawConfig
-from shared.event_law import drive_values
-from shared.model import PositiveSystem
-from shared.observer import BracketObserver
-from shared.plant_file import InputSchedule, Scenario
+from etpo.shared.design_file import Design, EventLawConfig
+from etpo.shared.event_law import drive_values
+from etpo.shared.model import PositiveSystem
+from etpo.shared.observer import BracketObserver
+from etpo.shared.plant_file import InputSchedule, Scenario
 
 
 def _random_case(seed: int):

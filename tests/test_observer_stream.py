@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from stream_helpers import design_fixture, events_fixture, offline_estimate, sample_message, status_message
 
-from observer_service.state import PlantState
-from observer_service.validation import BACKWARDS, DUPLICATE, LATE, MAX_PENDING, SESSION, SampleStream
-from shared.event_law import TRIGGER_LATE, TRIGGER_LOWER, Event
-from shared.wire import (
+from etpo.observer_service.state import PlantState
+from etpo.observer_service.validation import BACKWARDS, DUPLICATE, LATE, MAX_PENDING, SESSION, SampleStream
+from etpo.shared.event_law import TRIGGER_LATE, TRIGGER_LOWER, Event
+from etpo.shared.wire import (
     DESIGN,
     EstimateStatus,
     SensorState,

@@ -17,16 +17,16 @@ import numpy as np
 import pytest
 from stream_helpers import design_fixture, events_fixture, sample_message, status_message
 
-import observer_service.service as service_module
+import etpo.observer_service.service as service_module
 from etpo.benchmarks.inproc import CallbackSample, RecordingSession
-from observer_service.fast_path import BatchedObserverService
-from observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
-from observer_service.state import REALTIME_LAG, PlantState
-from shared.event_law import TRIGGER_LOWER, Event
-from shared.keys import PlantKeys
-from shared.shutdown import StopFlag
-from shared.telemetry import NullTelemetry
-from shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sensor_status
+from etpo.observer_service.fast_path import BatchedObserverService
+from etpo.observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
+from etpo.observer_service.state import REALTIME_LAG, PlantState
+from etpo.shared.event_law import TRIGGER_LOWER, Event
+from etpo.shared.keys import PlantKeys
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.telemetry import NullTelemetry
+from etpo.shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sensor_status
 
 SID = 0x80000001
 SHARED_FIXTURES = (design_fixture, events_fixture)

@@ -18,16 +18,16 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from stream_helpers import design_fixture, events_fixture, offline_estimate, sample_message, status_message
 
-from observer_service.checkpoint import load_checkpoint, save_checkpoint
-from observer_service.service import CAPACITY, ObserverService
-from observer_service.state import PARKED_MAX, PlantState
-from observer_service.validation import DUPLICATE, SESSION, SampleStream
-from shared.errors import InputError
-from shared.event_law import TRIGGER_LOWER, Event
-from shared.keys import PlantKeys
-from shared.shutdown import StopFlag
-from shared.telemetry import NullTelemetry
-from shared.wire import EstimateStatus, SensorState
+from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
+from etpo.observer_service.service import CAPACITY, ObserverService
+from etpo.observer_service.state import PARKED_MAX, PlantState
+from etpo.observer_service.validation import DUPLICATE, SESSION, SampleStream
+from etpo.shared.errors import InputError
+from etpo.shared.event_law import TRIGGER_LOWER, Event
+from etpo.shared.keys import PlantKeys
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.telemetry import NullTelemetry
+from etpo.shared.wire import EstimateStatus, SensorState
 
 A = 0x80000001
 B = 0x80000002

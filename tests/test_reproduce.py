@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from sim_helpers import PAPER_L2, example1, three_tank
 
-from design_tool.certificate import certify
-from design_tool.paper_probe import count_sampled_events, three_tank_probe
-from design_tool.reproduce import PAPER_L1, PAPER_P1, PAPER_Q1, steady_bias
-from design_tool.simulation import simulate
-from shared.design_file import EventLawConfig
-from shared.plant_file import load_plant_file
-from shared.sensor_core import SampleSource
+from etpo.design_tool.certificate import certify
+from etpo.design_tool.paper_probe import count_sampled_events, three_tank_probe
+from etpo.design_tool.reproduce import PAPER_L1, PAPER_P1, PAPER_Q1, steady_bias
+from etpo.design_tool.simulation import simulate
+from etpo.shared.design_file import EventLawConfig
+from etpo.shared.plant_file import load_plant_file
+from etpo.shared.sensor_core import SampleSource
 
 
 def test_papers_lmi_solution_holds_at_alpha_03_only() -> None:

@@ -21,9 +21,9 @@ import zenoh
 from service_procs import ServiceProcess, etpo_command, free_port
 from zenoh import ext
 
-from shared.errors import InputError
-from shared.keys import PlantKeys
-from shared.secure import LEVELS, make_dev_ca, secure_configs
+from etpo.shared.errors import InputError
+from etpo.shared.keys import PlantKeys
+from etpo.shared.secure import LEVELS, make_dev_ca, secure_configs
 
 pytestmark = [
     pytest.mark.network,

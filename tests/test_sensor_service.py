@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from etpo.demo import example_design
-from sensor_service.service import Lookahead, periodic_count
-from shared.errors import InputError
-from shared.event_law import TRIGGER_LOWER, Event
-from shared.sensor_core import SampleSource
+from etpo.sensor_service.service import Lookahead, periodic_count
+from etpo.shared.errors import InputError
+from etpo.shared.event_law import TRIGGER_LOWER, Event
+from etpo.shared.sensor_core import SampleSource
 
 
 def _events(n: int, fail: bool = False):

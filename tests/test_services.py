@@ -27,11 +27,11 @@ from service_procs import ServiceProcess, etpo_command, free_port
 
 from etpo.cli import main as etpo_main
 from etpo.demo import example_design
-from shared.design_file import Design, save_design
-from shared.observer import BracketObserver
-from shared.sensor_core import SampleSource
-from shared.wire import EstimateStatus, decode_estimate, decode_sample, design_id_bytes
-from shared.zenoh_session import config_from_args, open_session
+from etpo.shared.design_file import Design, save_design
+from etpo.shared.observer import BracketObserver
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.wire import EstimateStatus, decode_estimate, decode_sample, design_id_bytes
+from etpo.shared.zenoh_session import config_from_args, open_session
 
 pytestmark = [pytest.mark.network]
 
@@ -360,7 +360,16 @@ def test_bad_command_lines_are_one_line_and_exit_2(argv, message, design_path: s
 
 def test_the_installed_command_reports_an_unreachable_router_in_one_line(design_path: str) -> None:
     res = subprocess.run(
-        [sys.executable, "-m", "sensor_service", design_path, "-m", "client", "-e", f"tcp/127.0.0.1:{free_port()}"],
+        [
+            sys.executable,
+            "-m",
+            "etpo.sensor_service",
+            design_path,
+            "-m",
+            "client",
+            "-e",
+            f"tcp/127.0.0.1:{free_port()}",
+        ],
         capture_output=True,
         text=True,
         timeout=60,

@@ -1,10 +1,10 @@
 """SIGTERM always ends a service: cleanly (exit 0, summary written) when it can, and within the
-guard's grace, with one line on stderr and :data:`~shared.shutdown.EXIT_STUCK`, when its main
+guard's grace, with one line on stderr and :data:`~etpo.shared.shutdown.EXIT_STUCK`, when its main
 thread is stuck in native code and never looks at the stop flag again (issue 8).
 
 The stuck processes are small children that use the services' own machinery
-(:class:`~shared.shutdown.ShutdownGuard`, :class:`~shared.shutdown.StopFlag`,
-:func:`~shared.zenoh_session.service_session`) and then block in a call that does not return.
+(:class:`~etpo.shared.shutdown.ShutdownGuard`, :class:`~etpo.shared.shutdown.StopFlag`,
+:func:`~etpo.shared.zenoh_session.service_session`) and then block in a call that does not return.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import pytest
 from service_procs import ServiceProcess, etpo_command
 from sim_helpers import example1
 
-from shared.design_file import save_design
-from shared.shutdown import EXIT_STUCK
+from etpo.shared.design_file import save_design
+from etpo.shared.shutdown import EXIT_STUCK
 
 GRACE = 1.0
 #: Allowed beyond the grace for the exit itself (the brief's bound; measured: ~15 ms).
@@ -30,8 +30,8 @@ EXIT_SLACK = 1.0
 CHILD = r"""
 import argparse, os, signal, sys, threading
 
-from shared.shutdown import ShutdownGuard, StopFlag
-from shared.zenoh_session import config_from_args, service_session
+from etpo.shared.shutdown import ShutdownGuard, StopFlag
+from etpo.shared.zenoh_session import config_from_args, service_session
 
 
 def stuck_call(how):

@@ -8,9 +8,9 @@ import pytest
 from hypothesis import HealthCheck, Phase, find, given, settings
 from sim_helpers import PAPER_L2, example1, positive_designs, three_tank
 
-from design_tool.simulation import simulate, zeno_bound
-from shared.errors import InputError
-from shared.sensor_core import SampleSource, ZenoError
+from etpo.design_tool.simulation import simulate, zeno_bound
+from etpo.shared.errors import InputError
+from etpo.shared.sensor_core import SampleSource, ZenoError
 
 # -- the paper's Table 1 -------------------------------------------------------------------------
 
@@ -57,7 +57,7 @@ def test_default_law_brackets_the_state_and_the_error_decays(design) -> None:
     _check_bracket(result)
     # At every event time as well (the margins include them, check explicitly).
     source = SampleSource(design)
-    from shared.observer import BracketObserver
+    from etpo.shared.observer import BracketObserver
 
     obs = BracketObserver(design)
     for ev in result.events:
@@ -186,9 +186,9 @@ def test_event_in_the_last_grid_interval_with_a_rounded_up_grid() -> None:
 
 
 def test_event_columns_for_the_sweep() -> None:
-    from design_tool.cli_sweep import sweep_rows
-    from design_tool.simulation import event_columns
-    from shared.plant_file import load_plant_file
+    from etpo.design_tool.cli_sweep import sweep_rows
+    from etpo.design_tool.simulation import event_columns
+    from etpo.shared.plant_file import load_plant_file
 
     pf = load_plant_file("examples/academic.toml")
     rows = sweep_rows(pf, [0.3, 1.0], 1.5, "lmi", "feasible", extra=event_columns)

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared.errors import InputError
-from shared.event_law import Event
-from shared.rerun_process import start_grpc_server
-from shared.telemetry import (
+from etpo.shared.errors import InputError
+from etpo.shared.event_law import Event
+from etpo.shared.rerun_process import start_grpc_server
+from etpo.shared.telemetry import (
     NullTelemetry,
     Telemetry,
     add_rerun_arguments,
@@ -31,8 +31,8 @@ from shared.telemetry import (
     recording_id_for,
     telemetry_from_args,
 )
-from shared.telemetry_layout import entity_paths
-from shared.telemetry_read import list_recordings, merge_recordings, read_recording
+from etpo.shared.telemetry_layout import entity_paths
+from etpo.shared.telemetry_read import list_recordings, merge_recordings, read_recording
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _telemetry_writer import academic_design
@@ -197,8 +197,8 @@ import sys, time
 sys.path.insert(0, {tests!r}); sys.path.insert(0, {root!r})
 import numpy as np
 from _telemetry_writer import academic_design
-from shared.event_law import Event
-from shared.telemetry import open_telemetry, parse_rerun_target
+from etpo.shared.event_law import Event
+from etpo.shared.telemetry import open_telemetry, parse_rerun_target
 tel = open_telemetry(parse_rerun_target(["connect", "127.0.0.1:" + sys.argv[1]]), role="observer", run_id="bh",
                      design=academic_design(), flush_timeout=1.0)
 t = np.linspace(0, 1, 1000)

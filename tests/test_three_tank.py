@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from design_tool.certificate import certify
-from shared.design_file import EventLawConfig
-from shared.errors import ModelError
-from shared.model import metzler_violations
-from shared.plant_file import load_plant_file, parse_plant, read_toml
-from shared.three_tank import TankParameters, closed_loop_matrix, linearise, nonlinear_rhs, numerical_jacobian
+from etpo.design_tool.certificate import certify
+from etpo.shared.design_file import EventLawConfig
+from etpo.shared.errors import ModelError
+from etpo.shared.model import metzler_violations
+from etpo.shared.plant_file import load_plant_file, parse_plant, read_toml
+from etpo.shared.three_tank import TankParameters, closed_loop_matrix, linearise, nonlinear_rhs, numerical_jacobian
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "three_tank.toml"

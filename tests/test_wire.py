@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared.event_law import TRIGGER_LATE, TRIGGER_LOWER, TRIGGER_UPPER, Event
-from shared.wire import (
+from etpo.shared.event_law import TRIGGER_LATE, TRIGGER_LOWER, TRIGGER_UPPER, Event
+from etpo.shared.wire import (
     DESIGN,
     GARBAGE,
     LENGTH,

@@ -1,4 +1,4 @@
-"""The hot path's codec (``shared.wire_hot``) agrees with the wire format's reference functions.
+"""The hot path's codec (``etpo.shared.wire_hot``) agrees with the wire format's reference functions.
 
 :class:`SampleReader` may only accept what :func:`decode_sample` accepts, with the same values
 (a sample it let through wrongly would skip every check of the service), and must accept the
@@ -16,8 +16,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared.event_law import REASON_NAMES, Event
-from shared.wire import (
+from etpo.shared.event_law import REASON_NAMES, Event
+from etpo.shared.wire import (
     MAX_MAGNITUDE,
     EstimateMessage,
     EstimateStatus,
@@ -26,7 +26,7 @@ from shared.wire import (
     encode_estimate,
     encode_sample,
 )
-from shared.wire_hot import EstimateWriter, SampleReader, int_bytes
+from etpo.shared.wire_hot import EstimateWriter, SampleReader, int_bytes
 
 DID = "0123456789abcdef"
 #: Sequence numbers and session ids at every boundary of msgpack's integer forms.

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from shared.errors import InputError
-from shared.zenoh_session import add_zenoh_arguments, config_from_args, zenoh_error_text
+from etpo.shared.errors import InputError
+from etpo.shared.zenoh_session import add_zenoh_arguments, config_from_args, zenoh_error_text
 
 
 def _conf(argv: list[str], *, router: bool = False):

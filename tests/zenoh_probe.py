@@ -36,7 +36,7 @@ import msgpack
 import zenoh
 from zenoh import ext
 
-from shared.wire import EstimateStatus
+from etpo.shared.wire import EstimateStatus
 
 __all__ = ["main"]
 

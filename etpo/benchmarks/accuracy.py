@@ -10,7 +10,7 @@ it). Over the stream's times ``t_0 < t_1 < ... < t_M``
     e_{max} = \\max_j e(t_j),
 
 the trapezoid rule on the times the observer published (its grid plus every sample time), the
-same rule :func:`design_tool.simulation.simulate` applies to its dense grid. A *bracket
+same rule :func:`etpo.design_tool.simulation.simulate` applies to its dense grid. A *bracket
 violation* is a time where ``lower <= x <= upper`` fails by more than round-off
 (``1e-9 max(1, |x|_inf)``).
 
@@ -34,12 +34,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from shared.design_file import Design
-from shared.event_law import Event
-from shared.observer import bracket_tolerance
-from shared.propagation import AffineFlow
-from shared.sensor_core import SampleSource
-from shared.wire import EstimateMessage
+from etpo.shared.design_file import Design
+from etpo.shared.event_law import Event
+from etpo.shared.observer import bracket_tolerance
+from etpo.shared.propagation import AffineFlow
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.wire import EstimateMessage
 
 __all__ = ["Accuracy", "point_accuracy", "stream_accuracy", "zoh_luenberger"]
 
@@ -111,7 +111,7 @@ def stream_accuracy(design: Design, messages: Sequence[EstimateMessage]) -> Accu
     """Accuracy of the midpoints an observer published, and its bracket violations.
 
     Per plant time the last message counts: the observer publishes a real-time grid point again,
-    corrected, when a sample for an earlier time arrives after it (``observer_service.state``).
+    corrected, when a sample for an earlier time arrives after it (``etpo.observer_service.state``).
 
     Raises
     ------

@@ -4,7 +4,7 @@ Periodic: transmissions at ``0, P, 2P, ... <= T`` number ``floor(T / P) + 1``, s
 gives exactly ``N``.
 
 Send-on-delta (policy ``deadband``): the count ``N(d)`` of the exact sensor
-(:class:`~shared.sensor_core.SampleSource`, which the sensor service runs) is a non-increasing step
+(:class:`~etpo.shared.sensor_core.SampleSource`, which the sensor service runs) is a non-increasing step
 function of the deadband ``d``, but one exact count costs about a millisecond per event. The
 plateau ``{d : N(d) = N}`` is therefore located on a dense sampled trajectory first (a cheap,
 vectorised count), its geometric midpoint is taken -- the point furthest from both steps, where
@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.design_file import Design
-from shared.errors import InputError
-from shared.sensor_core import SampleSource
+from etpo.shared.design_file import Design
+from etpo.shared.errors import InputError
+from etpo.shared.sensor_core import SampleSource
 
 __all__ = ["DeadbandTuning", "budget_period", "deadband_count_on_grid", "exact_count", "tune_deadband"]
 

@@ -20,11 +20,11 @@ included):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
-from design_tool.design import design_gain, make_design
-from shared.design_file import Design, EventLawConfig
-from shared.plant_file import load_plant_file
+from etpo.design_tool.design import design_gain, make_design
+from etpo.resources import example_plant
+from etpo.shared.design_file import Design, EventLawConfig
+from etpo.shared.plant_file import load_plant_file
 
 __all__ = [
     "BETA",
@@ -37,7 +37,7 @@ __all__ = [
     "policy_runs",
 ]
 
-EXAMPLES_DIR = Path(__file__).resolve().parents[2] / "examples"
+EXAMPLES_DIR = example_plant("academic.toml").parent
 #: The paper's beta (both examples) and the alphas of its Table 1 and of Example 2.
 BETA = 1.5
 EXAMPLE1_ALPHAS = (0.3, 0.5, 0.9, 1.0)

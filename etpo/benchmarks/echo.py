@@ -24,8 +24,8 @@ import sys
 
 from zenoh import ext
 
-from shared.shutdown import StopFlag
-from shared.zenoh_session import config_from_args, open_session
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.zenoh_session import config_from_args, open_session
 
 __all__ = ["PING", "PONG", "main"]
 

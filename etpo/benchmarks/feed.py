@@ -1,7 +1,7 @@
 """Publishing samples the way the sensor service does, for the latency and throughput drivers.
 
 :func:`declare_sensor_entities` declares, for one plant, exactly what the sensor service declares
-(``sensor_service.service._Channel.declare``: same keys, same QoS: reliable, congestion control
+(``etpo.sensor_service.service._Channel.declare``: same keys, same QoS: reliable, congestion control
 BLOCK, miss detection with the sporadic heartbeat, publisher detection, a sample cache and a status
 cache of 1, the plant's and the session's liveliness tokens), so the observer cannot tell the
 driver from a sensor. :func:`synthetic_events` makes a long, valid sample stream: outputs of the
@@ -18,12 +18,12 @@ import numpy as np
 import zenoh
 from zenoh import ext
 
-from sensor_service.service import HEARTBEAT_PERIOD, new_session_id
-from shared.design_file import Design
-from shared.event_law import TRIGGER_LOWER, TRIGGER_UPPER, Event
-from shared.keys import PlantKeys
-from shared.sensor_core import SampleSource
-from shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
+from etpo.sensor_service.service import HEARTBEAT_PERIOD, new_session_id
+from etpo.shared.design_file import Design
+from etpo.shared.event_law import TRIGGER_LOWER, TRIGGER_UPPER, Event
+from etpo.shared.keys import PlantKeys
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
 
 __all__ = [
     "SensorEntities",

@@ -16,7 +16,7 @@ its main thread after a queue hand-off (what any service that does its work outs
 threads pays). The observer's added latency is ``etpo - floor`` per percentile.
 
 Also reported: the observer's per-sample compute alone, measured in this process on the same
-sample stream (:class:`observer_service.state.PlantState` plus the estimate's encoding), which
+sample stream (:class:`etpo.observer_service.state.PlantState` plus the estimate's encoding), which
 tells how much of the added latency is computation.
 """
 
@@ -49,16 +49,16 @@ from etpo.benchmarks.feed import (
 )
 from etpo.benchmarks.inproc import CallbackSample, RecordingSession
 from etpo.benchmarks.stats import percentiles
+from etpo.observer_service.fast_path import BatchedObserverService
+from etpo.observer_service.service import ITEM_STATUS
+from etpo.observer_service.state import PlantState
 from etpo.processes import Child, ChildError, etpo_argv, free_port
-from observer_service.fast_path import BatchedObserverService
-from observer_service.service import ITEM_STATUS
-from observer_service.state import PlantState
-from shared.design_file import Design, save_design
-from shared.keys import PlantKeys
-from shared.shutdown import StopFlag
-from shared.telemetry import NullTelemetry
-from shared.wire import SensorState, encode_estimate
-from shared.zenoh_session import config_from_args, open_session
+from etpo.shared.design_file import Design, save_design
+from etpo.shared.keys import PlantKeys
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.telemetry import NullTelemetry
+from etpo.shared.wire import SensorState, encode_estimate
+from etpo.shared.zenoh_session import config_from_args, open_session
 
 __all__ = ["callback_cost_us", "compute_cost_us", "run_latency"]
 
@@ -126,7 +126,7 @@ def compute_cost_us(design: Design, payloads: list[bytes]) -> list[float]:
 def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> tuple[list[float], list[float]]:
     """Per-sample cost [us] of the default observer's Zenoh callback on a quiet stream, in one process.
 
-    A :class:`~observer_service.fast_path.BatchedObserverService` on a recording session (no
+    A :class:`~etpo.observer_service.fast_path.BatchedObserverService` on a recording session (no
     network) is handed ``payloads`` one by one through its callback, as an idle observer is.
     Returns, per sample after the first two (which start the plant and its chain), the time from
     the callback's entry to the estimate's ``put`` and to the callback's return.

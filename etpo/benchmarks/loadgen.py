@@ -30,10 +30,10 @@ from etpo.benchmarks.feed import (
     status_payload,
     synthetic_events,
 )
-from shared.design_file import load_design
-from shared.shutdown import StopFlag
-from shared.wire import SensorState
-from shared.zenoh_session import config_from_args, open_session
+from etpo.shared.design_file import load_design
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.wire import SensorState
+from etpo.shared.zenoh_session import config_from_args, open_session
 
 __all__ = ["main"]
 

@@ -24,7 +24,7 @@ violations from every estimate it published (recorded on the observer host), aga
 state. The idle overhead (keep-alives of a connected sensor that sends nothing) is measured once,
 on a sensor lingering after its last sample.
 
-Offline cross-checks per run (pure, no network): :func:`design_tool.simulation.simulate` with the
+Offline cross-checks per run (pure, no network): :func:`etpo.design_tool.simulation.simulate` with the
 same settings (event counts and IAE must agree), and the zero-order-hold Luenberger estimate of the
 same transmissions (:func:`etpo.benchmarks.accuracy.zoh_luenberger`).
 """
@@ -45,7 +45,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from design_tool.simulation import simulate
 from etpo.benchmarks.accuracy import Accuracy, point_accuracy, stream_accuracy, zoh_luenberger
 from etpo.benchmarks.budget import DeadbandTuning, budget_period, tune_deadband
 from etpo.benchmarks.cases import Case, PolicyRun, policy_runs
@@ -53,12 +52,13 @@ from etpo.benchmarks.netlab import Counters, NetLab, netns_unavailable_reason, r
 from etpo.benchmarks.recorder import load_recording
 from etpo.benchmarks.stats import fit_line
 from etpo.benchmarks.tcp_meter import LoopbackLab
+from etpo.design_tool.simulation import simulate
 from etpo.processes import Child, ChildError
-from shared.design_file import Design, save_design
-from shared.errors import InputError
-from shared.sensor_core import SampleSource
-from shared.shutdown import StopFlag
-from shared.wire import WireError, decode_estimate
+from etpo.shared.design_file import Design, save_design
+from etpo.shared.errors import InputError
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.wire import WireError, decode_estimate
 
 __all__ = ["WIRE_MODES", "CasePlan", "PacketSettings", "RunResult", "WireLab", "plan_case", "run_packets"]
 
@@ -315,7 +315,7 @@ class _CaseObservers:
             try:
                 child.proc.wait(timeout=_STOP)
             except subprocess.TimeoutExpired:
-                child.stop()  # a second SIGTERM ends a stuck shutdown (shared.shutdown)
+                child.stop()  # a second SIGTERM ends a stuck shutdown (etpo.shared.shutdown)
             path = self.work / f"observer-{tag}.json"
             mine = [r for r in results if r.rule == rule]
             if not path.is_file():

@@ -3,7 +3,7 @@
 Each curve sweeps its policy's knob on one design (one plant, initial state and estimates, and
 one gain ``L``): ``alpha`` for the event law (both rules), the period for periodic sampling, the
 deadband for send-on-delta. Every point is one exact offline run
-(:func:`design_tool.simulation.simulate`, the code the services run), so the curves are the
+(:func:`etpo.design_tool.simulation.simulate`, the code the services run), so the curves are the
 mathematical trade-off; the networked measurements of the packet benchmark are drawn on top and
 must fall on them. Two error measures: the IAE of etpo's point estimate (the bracket's midpoint)
 and of the zero-order-hold Luenberger estimate of the same transmissions
@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from design_tool.simulation import simulate
 from etpo.benchmarks.accuracy import point_accuracy, zoh_luenberger
-from shared.design_file import Design
-from shared.errors import EtpoError
-from shared.sensor_core import SampleSource
+from etpo.design_tool.simulation import simulate
+from etpo.shared.design_file import Design
+from etpo.shared.errors import EtpoError
+from etpo.shared.sensor_core import SampleSource
 
 __all__ = ["CURVES", "ParetoPoint", "plot_pareto", "sweep"]
 

@@ -21,14 +21,14 @@ from pathlib import Path
 import msgpack
 import zenoh
 
-from shared.keys import plant_id_from_key
-from shared.shutdown import StopFlag
-from shared.wire import EstimateStatus
-from shared.zenoh_session import config_from_args, open_session
+from etpo.shared.keys import plant_id_from_key
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.wire import EstimateStatus
+from etpo.shared.zenoh_session import config_from_args, open_session
 
 __all__ = ["load_recording", "main"]
 
-#: Field index of the status in an estimate message (``shared.wire.encode_estimate``).
+#: Field index of the status in an estimate message (``etpo.shared.wire.encode_estimate``).
 _STATUS_FIELD = 5
 
 

@@ -3,7 +3,7 @@
 Processes on loopback: ``etpo router``; one observer (``etpo observer --plants 'etpo/tp-$*/y'
 --publish-rate 0 --until-end``: one estimate per sample, the per-sample work alone) with either
 engine: ``--engine sequential`` (one sample at a time, the reference path) or ``--engine batched``
-(the default, :mod:`observer_service.fast_path`); one load generator (:mod:`etpo.benchmarks.loadgen`) hosting the
+(the default, :mod:`etpo.observer_service.fast_path`); one load generator (:mod:`etpo.benchmarks.loadgen`) hosting the
 N plants' sensors. This process subscribes to every estimate (a Rust-side FIFO: no Python per
 message while measuring) and reads them afterwards.
 
@@ -38,10 +38,10 @@ import zenoh
 from etpo.benchmarks.cases import make_case
 from etpo.benchmarks.stats import ProcessUsage, process_usage
 from etpo.processes import Child, ChildError, etpo_argv, free_port
-from shared.design_file import save_design
-from shared.shutdown import StopFlag
-from shared.wire import EstimateStatus
-from shared.zenoh_session import config_from_args, open_session
+from etpo.shared.design_file import save_design
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.wire import EstimateStatus
+from etpo.shared.zenoh_session import config_from_args, open_session
 
 __all__ = ["run_throughput"]
 

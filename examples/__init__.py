@@ -1,0 +1,1 @@
+"""Example plant files, shipped as package data (read with ``etpo.resources``)."""
