@@ -8,10 +8,19 @@
   same router (:mod:`etpo.benchmarks.latency`).
 - ``throughput``: many plants through one sensor-side process and one observer process
   (:mod:`etpo.benchmarks.throughput`).
+- ``soak``: many plants for a long plant time through one router, checked plant by plant against
+  offline runs, with memory growth per process (:mod:`etpo.benchmarks.soak`).
+
+Offline, in this process (no transport):
+
+- ``design``: design time against plant size, LMI and LP (:mod:`etpo.benchmarks.design_scaling`).
+- ``simulate``: wall time of one offline simulation run (:mod:`etpo.benchmarks.simulate_speed`).
+- ``telemetry``: what dense Rerun logging costs the caller (:mod:`etpo.benchmarks.telemetry_cost`).
 
 Every subcommand prints a Markdown report on stdout (``--json``: the full report as JSON instead),
 progress on stderr, and with ``--report FILE.md`` also writes the Markdown to a file. ``--quick``
-is the smoke version CI runs (under a minute each).
+is the smoke version CI runs (under a minute each). The exit code is 1 when a benchmark's own
+checks fail (soak checks, simulation targets, uncertified designs, dropped telemetry).
 """
 
 from __future__ import annotations
@@ -31,7 +40,9 @@ __all__ = ["DESCRIPTION", "add_arguments", "run"]
 
 DESCRIPTION = (
     "Benchmarks on the real transport: packets and bytes on the wire per sampling policy (with accuracy), "
-    "publish-to-estimate latency against a raw Zenoh ping-pong, and observer throughput for many plants."
+    "publish-to-estimate latency against a raw Zenoh ping-pong, observer throughput for many plants and a "
+    "soak run checked plant by plant; offline: design time against plant size, simulation speed and the "
+    "cost of telemetry."
 )
 
 
@@ -66,8 +77,27 @@ def _counts(value: str) -> list[int]:
     return [_count(v) for v in value.split(",") if v.strip()]
 
 
+def _nonnegative(value: str) -> float:
+    try:
+        v = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from None
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value!r}")
+    return v
+
+
+def _objectives(value: str) -> list[str]:
+    # design_scaling.OBJECTIVES, spelled out: importing it here would load cvxpy for every etpo command.
+    names = [v.strip() for v in value.split(",") if v.strip()]
+    bad = [n for n in names if n not in ("feasible", "decay")]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"expected feasible, decay or feasible,decay, got {value!r}")
+    return names
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    sub = p.add_subparsers(dest="bench", required=True, metavar="{packets,latency,throughput}")
+    sub = p.add_subparsers(dest="bench", required=True, metavar="{" + ",".join(_RUNNERS) + "}")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--quick", action="store_true", help="the smoke version (under a minute)")
     common.add_argument("--json", action="store_true", help="print the full report as JSON instead of Markdown")
@@ -114,6 +144,51 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="both",
         help="observer engine (etpo observer --engine): sequential, batched, or both (default)",
     )
+    _add_soak(sub, common)
+    _add_offline(sub, common)
+
+
+def _add_soak(sub: Any, common: argparse.ArgumentParser) -> None:
+    so = sub.add_parser(
+        "soak", parents=[common], help="many plants for a long plant time, checked plant by plant (--workdir: logs)"
+    )
+    # The defaults are etpo.benchmarks.soak.SoakSettings' (full) and QUICK's (--quick); None means "the default".
+    so.add_argument("--plants", type=_count, metavar="N", help="plants in all (default 1000, quick 50)")
+    so.add_argument("--horizon", type=_positive, metavar="SEC", help="plant seconds (default 600, quick 60)")
+    so.add_argument(
+        "--speed", type=_nonnegative, metavar="X", help="plant seconds per wall second, 0: as fast as possible "
+        "(default 1, quick 0)"
+    )  # fmt: skip
+    so.add_argument("--sensors", type=_count, metavar="N", help="sensor processes, they split the plants (default 2)")
+    so.add_argument(
+        "--observers", type=_count, metavar="N", help="observer processes: 1, or one per sensor (default 2)"
+    )
+    so.add_argument("--publish-rate", type=_positive, metavar="HZ", help="observer grid estimates per plant second")
+    so.add_argument("--cache", type=_count, metavar="N", help="publisher cache per plant (default 200)")
+    so.add_argument("--sample-every", type=_positive, metavar="SEC", help="wall seconds between memory samples")
+    so.add_argument("--warmup", type=float, metavar="F", help="fraction of the run before memory growth counts")
+    so.add_argument("--rss-growth-mb", type=_positive, metavar="MB", help="allowed growth per process after warm-up")
+    so.add_argument("--jobs", type=_count, metavar="N", help="worker processes for the offline references (default 2)")
+
+
+def _add_offline(sub: Any, common: argparse.ArgumentParser) -> None:
+    de = sub.add_parser("design", parents=[common], help="design time against plant size, LMI and LP (offline)")
+    de.add_argument("--lmi", type=_counts, metavar="N,N,...", help="LMI sizes (default 5,10,20,50,100,200)")
+    de.add_argument("--lp", type=_counts, metavar="N,N,...", help="LP sizes (default 10,100,1000,2000,5000)")
+    de.add_argument(
+        "--objectives", type=_objectives, default=["feasible", "decay"], help="feasible,decay (default both)"
+    )
+
+    si = sub.add_parser("simulate", parents=[common], help="wall time of one offline simulation run")
+    si.add_argument(
+        "--repeat", type=_count, metavar="N", help="timed runs per case after the first (default 5, quick 1)"
+    )
+
+    te = sub.add_parser("telemetry", parents=[common], help="what dense Rerun logging costs the caller (offline)")
+    te.add_argument("--horizon", type=_positive, metavar="SEC", help="plant seconds (default 400, quick 40)")
+    te.add_argument("--h", type=_positive, default=1e-3, metavar="SEC", help="row spacing (default 0.001)")
+    te.add_argument("--chunk", type=_count, default=1000, metavar="N", help="rows per telemetry call (default 1000)")
+    te.add_argument("--event-every", type=_positive, default=5.0, metavar="SEC", help="plant seconds between events")
 
 
 def _emit(args: argparse.Namespace, report: dict[str, Any], text: str) -> None:
@@ -196,10 +271,63 @@ def _throughput(args: argparse.Namespace, report: dict[str, Any]) -> str:
     return tables.throughput_text(report)
 
 
+def _soak(args: argparse.Namespace, report: dict[str, Any]) -> str:
+    from dataclasses import fields, replace
+
+    from etpo.benchmarks import soak, tables
+
+    base = soak.QUICK if args.quick else soak.SoakSettings()
+    given = {f.name: getattr(args, f.name) for f in fields(base) if getattr(args, f.name) is not None}
+    settings = replace(base, **given)
+    out = _workdir(args) or Path(f"runs/soak-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    report.update(soak.run_soak(settings, out, progress=_progress))
+    return tables.soak_text(report)
+
+
+def _design(args: argparse.Namespace, report: dict[str, Any]) -> str:
+    from etpo.benchmarks import design_scaling as ds
+    from etpo.benchmarks import tables
+
+    lmi = args.lmi or ds.LMI_SIZES
+    lp = args.lp or ds.LP_SIZES
+    if args.quick:
+        lmi = [n for n in lmi if n <= ds.QUICK_LMI_MAX]
+        lp = [n for n in lp if n <= ds.QUICK_LP_MAX]
+    report.update(ds.run_design_scaling(lmi, lp, args.objectives, progress=_progress))
+    return tables.design_scaling_text(report)
+
+
+def _simulate(args: argparse.Namespace, report: dict[str, Any]) -> str:
+    from etpo.benchmarks import simulate_speed, tables
+
+    repeat = args.repeat or (1 if args.quick else 5)
+    report.update(simulate_speed.run_simulate_speed(repeat, progress=_progress))
+    return tables.simulate_speed_text(report)
+
+
+def _telemetry(args: argparse.Namespace, report: dict[str, Any]) -> str:
+    from etpo.benchmarks import tables, telemetry_cost
+
+    horizon = args.horizon or (40.0 if args.quick else 400.0)
+    report.update(telemetry_cost.run_telemetry_cost(horizon, args.h, args.chunk, args.event_every, _progress))
+    return tables.telemetry_cost_text(report)
+
+
+#: subcommand -> the function that runs it, fills the report and returns its Markdown.
+_RUNNERS = {
+    "packets": _packets,
+    "latency": _latency,
+    "throughput": _throughput,
+    "soak": _soak,
+    "design": _design,
+    "simulate": _simulate,
+    "telemetry": _telemetry,
+}
+
+
 def run(args: argparse.Namespace) -> int:
-    # Matrices here are at most 8 x 8: multi-threaded BLAS only adds contention (docs/benchmarks.md).
-    # Set before numpy is imported, so this process and every child it starts inherit it.
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    # BLAS threads are pinned once, on import of etpo (etpo/__init__.py); children inherit the environment.
     started = time.monotonic()
     report: dict[str, Any] = {
         "benchmark": args.bench,
@@ -207,8 +335,8 @@ def run(args: argparse.Namespace) -> int:
         "command": command_line(),
         "machine": machine_info(),
     }
-    text = {"packets": _packets, "latency": _latency, "throughput": _throughput}[args.bench](args, report)
+    text = _RUNNERS[args.bench](args, report)
     report["wall_seconds"] = time.monotonic() - started
     _emit(args, report, text)
     _progress(f"done in {report['wall_seconds']:.1f} s")
-    return 0
+    return 0 if report.get("ok", True) else 1

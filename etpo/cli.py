@@ -29,7 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "observer": ("etpo.observer_service.cli", "run the observer service (subscribes, publishes estimates)"),
     "router": ("etpo.shared.router", "run a Zenoh router (zenoh-python, router mode)"),
     "demo": ("etpo.demo", "router + sensor + observer as three processes on loopback"),
-    "bench": ("etpo.bench", "packet, latency and throughput benchmarks"),
+    "bench": ("etpo.bench", "benchmarks: packets, latency, throughput, soak, design, simulate, telemetry"),
+    "screenshot": ("etpo.screenshot", "render a dashboard recording to a PNG (needs Xvfb)"),
 }
 
 

@@ -5,7 +5,17 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["latency_text", "machine_text", "markdown_table", "packets_text", "throughput_text"]
+__all__ = [
+    "design_scaling_text",
+    "latency_text",
+    "machine_text",
+    "markdown_table",
+    "packets_text",
+    "simulate_speed_text",
+    "soak_text",
+    "telemetry_cost_text",
+    "throughput_text",
+]
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
@@ -140,3 +150,81 @@ def _one_table_text(
     out = [machine_text(report), "", markdown_table(header, rows)]
     out += [f"\n{line}" for line in notes]
     return "\n".join(out)
+
+
+def design_scaling_text(report: dict[str, Any]) -> str:
+    """One row per design (method, size, objective) and the verdict on the 5000-state LP target."""
+    law = report["law"]
+    header = [
+        "method", "n", "objective", "seconds", "solves", "solver", "status", "certified decay [1/s]", "Hurwitz check",
+    ]  # fmt: skip
+    rows = []
+    for r in report["rows"]:
+        head = [r["method"], r["n"], r["objective"], f"{r['seconds']:.2f}"]
+        if "error" in r:
+            rows.append([*head, "-", f"FAILED: {r['error']}", "-", "-", "-"])
+            continue
+        check = r["hurwitz"] if r["ok"] else f"FAILED ({r['hurwitz']})"
+        rows.append([*head, r["solves"], r["solver"], r["status"], f"{r['decay']:.4f}", check])
+    notes = [f"alpha = {law['alpha']:g}, beta = {law['beta']:g}."]
+    t = report["target"]
+    if t is not None:
+        verdict = "met" if t["met"] else "MISSED"
+        notes.append(
+            f"Target: lp n={t['n']} feasible design in {t['seconds']:.2f} s (< {t['limit_seconds']:g} s): {verdict}."
+        )
+    return _one_table_text(report, header, rows, notes)
+
+
+def simulate_speed_text(report: dict[str, Any]) -> str:
+    """Per case: events, the first run, the median and the fastest of the repeats, against the target."""
+    header = ["case", "events", "first run [s]", "median [s]", "min [s]", f"under {report['target_s']:g} s"]
+    rows = [
+        [r["case"], r["events"], f"{r['first_s']:.3f}", f"{r['median_s']:.3f}", f"{r['min_s']:.3f}",
+         "yes" if r["met"] else "MISSED"]
+        for r in report["rows"]
+    ]  # fmt: skip
+    notes = [f"Timed runs per case after the first: {report['repeat']}; slowest: {report['slowest_s']:.3f} s."]
+    return _one_table_text(report, header, rows, notes)
+
+
+def telemetry_cost_text(report: dict[str, Any]) -> str:
+    """Per role: time spent in the telemetry calls, time until on disk, throughput, file size, drops."""
+    header = [
+        "role", "series x rows", "calls", "caller [ms]", "per call [us]", "on disk after [s]", "M values/s",
+        "file [MiB]", "dropped",
+    ]  # fmt: skip
+    n = report["rows_logged"]
+    rows = [
+        [r["role"], f"{r['series']} x {n}", r["calls"], f"{r['caller_s'] * 1e3:.1f}", f"{r['us_per_call']:.1f}",
+         f"{r['on_disk_s']:.2f}", f"{r['values_per_s'] / 1e6:.2f}", f"{r['file_bytes'] / 2**20:.1f}", r["dropped"]]
+        for r in report["roles"]
+    ]  # fmt: skip
+    events = sum(r["events"] for r in report["roles"])
+    notes = [
+        f"Telemetry cost, {report['horizon']:g} s at h = {report['h']:g} s ({n} rows), {report['chunk']} rows per "
+        f"call, {events} events (one per {report['event_every']:g} s); save mode to a local .rrd file."
+    ]
+    return _one_table_text(report, header, rows, notes)
+
+
+def soak_text(report: dict[str, Any]) -> str:
+    """The soak's totals, memory per process and each check (the lines of docs/results/soak-*.txt)."""
+    r, c = report, report["config"]
+    spp = r["samples_per_plant"]
+    lines = [
+        f"soak: {c['plants']} plants x {c['horizon']:g} s plant time at speed {c['speed']:g}, {c['sensors']} sensor "
+        f"and {c['observers']} observer process(es), one router; run {r['run_wall_s']} s wall",
+        f"  samples sent     {r['samples_sent']} ({spp['min']}-{spp['max']} per plant, mean {spp['mean']}); "
+        f"periodic 1 s baseline {r['periodic_equivalent_1s']}; {r['payload_bytes']} payload bytes",
+        f"  estimates        {r['estimates_published']} published; sensor max lag {r['sensor_max_lag_s']:.3f} s",
+        f"  lost             {r['lost']}; worst |final - offline| {r['worst_final_diff']:.1e}",
+    ]
+    for name, m in r["memory"].items():
+        lines.append(
+            f"  {name:<15s}  rss {m['rss_start_mb']:.1f} -> {m['rss_after_warmup_mb']:.1f} (warm) -> "
+            f"{m['rss_end_mb']:.1f} MB (max {m['rss_max_mb']:.1f}, growth {m['growth_after_warmup_mb']:+.1f}), "
+            f"cpu {m['cpu_s']:.1f} s"
+        )
+    lines += [f"  [{'ok' if passed else 'FAIL'}] {name}" for name, passed in r["checks"].items()]
+    return machine_text(report) + "\n\n" + "\n".join(f"    {line}" for line in lines)
