@@ -74,8 +74,7 @@ class Child:
                 stderr=subprocess.STDOUT,
                 start_new_session=True,
                 preexec_fn=_die_with_parent,
-                # The services' matrices are tiny: threaded BLAS only adds contention (see benchmarks/).
-                env={**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")},
+                # No env=: the child inherits this environment, BLAS threads pinned (etpo/__init__.py).
             )
 
     @property

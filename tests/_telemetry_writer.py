@@ -10,19 +10,16 @@ deterministic) instead of receiving them over Zenoh: only the telemetry is under
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from etpo.shared.design_file import Design, EventLawConfig  # noqa: E402
-from etpo.shared.event_law import band  # noqa: E402
-from etpo.shared.observer import BracketObserver  # noqa: E402
-from etpo.shared.plant_file import load_plant_file  # noqa: E402
-from etpo.shared.sensor_core import SampleSource  # noqa: E402
-from etpo.shared.telemetry import open_telemetry, parse_rerun_target  # noqa: E402
+from etpo.resources import example_plant
+from etpo.shared.design_file import Design, EventLawConfig
+from etpo.shared.event_law import band
+from etpo.shared.observer import BracketObserver
+from etpo.shared.plant_file import load_plant_file
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.telemetry import open_telemetry, parse_rerun_target
 
 H = 1e-3  # dense-trace resolution (plant seconds)
 PERIOD = 0.1  # the periodic baseline the event count is compared with
@@ -31,7 +28,7 @@ CHUNK = 250  # truth rows per call, as a sensor streaming its trajectory would
 
 def academic_design() -> Design:
     """The paper's Example 1 with a gain that keeps ``A - L C`` Metzler (``L >= 0``)."""
-    pf = load_plant_file(ROOT / "examples" / "academic.toml")
+    pf = load_plant_file(example_plant("academic.toml"))
     return Design(pf.system, pf.scenario, EventLawConfig(alpha=0.3, beta=1.5), [[0.5], [0.0]])
 
 

@@ -15,7 +15,6 @@ import copy
 import io
 import math
 import os
-import sys
 import tempfile
 import tomllib
 from collections.abc import Callable
@@ -25,15 +24,13 @@ from typing import Any
 
 import tomli_w
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+# sim_helpers is found next to this file: Python puts a script's directory first on sys.path, and
+# pytest the tests' directory (conftest.py). etpo is the installed package.
+from sim_helpers import example1
 
-sys.path.insert(0, str(ROOT / "tests"))
-
-from sim_helpers import example1  # noqa: E402
-
-from etpo.cli import main as etpo_main  # noqa: E402
-from etpo.shared.design_file import save_design  # noqa: E402
+from etpo.cli import main as etpo_main
+from etpo.resources import example_plant
+from etpo.shared.design_file import save_design
 
 __all__ = ["BEGIN", "CASES", "END", "BadFile", "markdown_table", "render", "run_case"]
 
@@ -51,7 +48,7 @@ def _design_dict() -> dict[str, Any]:
 
 
 _DESIGN = _design_dict()
-_PLANT = (ROOT / "examples" / "academic.toml").read_text()
+_PLANT = example_plant("academic.toml").read_text()
 
 
 def _edit(text: str, old: str, new: str) -> str:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _telemetry_writer import academic_design  # next to this file (pytest puts tests/ on the path)
 
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import Event
@@ -33,9 +34,6 @@ from etpo.shared.telemetry import (
 )
 from etpo.shared.telemetry_layout import entity_paths
 from etpo.shared.telemetry_read import list_recordings, merge_recordings, read_recording
-
-sys.path.insert(0, str(Path(__file__).parent))
-from _telemetry_writer import academic_design
 
 WRITER = Path(__file__).with_name("_telemetry_writer.py")
 ROOT = Path(__file__).resolve().parents[1]
@@ -194,7 +192,6 @@ while True:
 
 _CLIENT = """
 import sys, time
-sys.path.insert(0, {tests!r}); sys.path.insert(0, {root!r})
 import numpy as np
 from _telemetry_writer import academic_design
 from etpo.shared.event_law import Event
@@ -218,9 +215,11 @@ def test_silent_peer_degrades_once_and_the_process_still_exits(tmp_path: Path) -
     try:
         assert peer.stdout is not None
         port = peer.stdout.readline().strip()
-        client = _CLIENT.format(tests=str(Path(__file__).parent), root=str(ROOT))
         t0 = time.monotonic()
-        res = subprocess.run([sys.executable, "-c", client, port], capture_output=True, text=True, timeout=60)
+        # cwd: `python -c` imports from the current directory, where _telemetry_writer.py is.
+        res = subprocess.run(
+            [sys.executable, "-c", _CLIENT, port], capture_output=True, text=True, timeout=60, cwd=Path(__file__).parent
+        )
         total = time.monotonic() - t0
     finally:
         peer.kill()

@@ -39,7 +39,7 @@ from etpo.shared.plant_file import InputSchedule, load_plant_file
 from etpo.shared.sensor_core import SampleSource
 from etpo.shared.shutdown import StopFlag
 
-__all__ = ["SPREAD", "SoakSettings", "offline_final", "run_soak", "soak_design"]
+__all__ = ["QUICK", "SPREAD", "SoakSettings", "offline_final", "run_soak", "soak_design"]
 
 SPREAD = 0.9
 #: The inflow steps every STEP seconds between HIGH and LOW times its nominal value.
@@ -97,8 +97,9 @@ class SoakSettings:
             raise InputError(f"--speed {self.speed:g}: must be >= 0 (0: as fast as possible)")
 
 
-#: The CI smoke run: 20 plants, 60 plant seconds as fast as possible, two sensors and two observers.
-QUICK = SoakSettings(plants=20, horizon=60.0, speed=0.0, sample_every=0.5)
+#: The CI smoke run (``--quick``): 50 plants, 60 plant seconds as fast as possible, two sensors and two
+#: observers, memory sampled every wall second, the offline references in one worker.
+QUICK = SoakSettings(plants=50, horizon=60.0, speed=0.0, sample_every=1.0, jobs=1)
 
 
 def soak_design(horizon: float) -> Design:
