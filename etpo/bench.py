@@ -191,12 +191,17 @@ def _add_offline(sub: Any, common: argparse.ArgumentParser) -> None:
     te.add_argument("--event-every", type=_positive, default=5.0, metavar="SEC", help="plant seconds between events")
 
 
-def _emit(args: argparse.Namespace, report: dict[str, Any], text: str) -> None:
+def _check_report(args: argparse.Namespace) -> None:
+    """Refuse a ``--report`` that cannot be written before the benchmark runs, not after."""
     if args.report:
         path = Path(args.report)
         if not path.parent.is_dir():
             raise InputError(f"--report {args.report!r}: directory {str(path.parent)!r} does not exist")
-        path.write_text(text + "\n")
+
+
+def _emit(args: argparse.Namespace, report: dict[str, Any], text: str) -> None:
+    if args.report:
+        Path(args.report).write_text(text + "\n")
     if args.json:
         print(json.dumps(report, indent=2, allow_nan=True))
     else:
@@ -328,6 +333,7 @@ _RUNNERS = {
 
 def run(args: argparse.Namespace) -> int:
     # BLAS threads are pinned once, on import of etpo (etpo/__init__.py); children inherit the environment.
+    _check_report(args)
     started = time.monotonic()
     report: dict[str, Any] = {
         "benchmark": args.bench,

@@ -1,11 +1,9 @@
-"""Many plants: one sensor process hosting several, observers sharing them by key expression,
-and a small soak run of ``benchmarks/soak.py`` (issue 8)."""
+"""Many plants: one sensor process hosting several, observers sharing them by key expression (issue 8).
+
+The small soak run (``etpo bench soak --quick``) is in test_soak.py."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -19,7 +17,6 @@ from etpo.demo import example_design
 from etpo.sensor_service.fleet import fleet_ids, fleet_specs, fleet_x0
 from etpo.shared.design_file import save_design
 
-ROOT = Path(__file__).resolve().parent.parent
 SPREAD = 0.5
 
 
@@ -89,24 +86,6 @@ def test_two_sensor_processes_of_three_plants_and_observers_split_by_key_express
             assert shards[base][pid]["final"] == both[pid]["final"]
     finals = {pid: tuple(p["final"]["upper"]) for pid, p in both.items()}
     assert len(set(finals.values())) == 3  # the spread makes the plants of a line differ (lines are alike)
-
-
-@pytest.mark.network
-def test_small_soak_run(tmp_path: Path) -> None:
-    """The CI version of the soak: 50 plants x 60 s of plant time at speed 0 (the full run's
-    numbers are in docs/reliability.md)."""
-    res = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "soak.py"), "--plants", "50", "--horizon", "60", "--speed", "0",
-         "--sample-every", "1", "--out", str(tmp_path / "soak"), "--jobs", "1"],
-        capture_output=True, text=True, timeout=240,
-    )  # fmt: skip
-    assert res.returncode == 0, res.stdout + res.stderr
-    report = json.loads((tmp_path / "soak" / "soak.json").read_text())
-    assert all(report["checks"].values()), report["checks"]
-    assert report["lost"] == 0 and report["worst_final_diff"] <= 1e-9
-    assert report["samples_sent"] > 50 * 30
-    assert set(report["memory"]) == {"router", "observer0", "observer1", "sensor0", "sensor1"}
-    print("\n" + res.stdout)
 
 
 @pytest.mark.parametrize(
