@@ -48,7 +48,7 @@ def run_simulate_speed(repeat: int, progress: Callable[[str], None]) -> dict[str
         ``repeat``, ``rows`` (``case``, ``events``, ``first_s``, ``median_s``, ``min_s``, ``met``),
         ``slowest_s`` (the worst first or median run), ``target_s`` and ``ok`` (every case met it).
     """
-    rows = []
+    rows: list[dict[str, Any]] = []
     for label, (plant_file, alpha, L), kwargs in CASES:
         design = _design(plant_file, alpha, L)
         t0 = time.perf_counter()
