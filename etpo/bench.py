@@ -98,10 +98,12 @@ def _objectives(value: str) -> list[str]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="bench", required=True, metavar="{" + ",".join(_RUNNERS) + "}")
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--quick", action="store_true", help="the smoke version (under a minute)")
-    common.add_argument("--json", action="store_true", help="print the full report as JSON instead of Markdown")
-    common.add_argument("--report", metavar="FILE.md", help="also write the Markdown report to FILE")
+    offline = argparse.ArgumentParser(add_help=False)
+    offline.add_argument("--quick", action="store_true", help="the smoke version (under a minute)")
+    offline.add_argument("--json", action="store_true", help="print the full report as JSON instead of Markdown")
+    offline.add_argument("--report", metavar="FILE.md", help="also write the Markdown report to FILE")
+    # The benchmarks that start processes also keep their logs; the offline ones start none.
+    common = argparse.ArgumentParser(add_help=False, parents=[offline])
     common.add_argument("--workdir", metavar="DIR", help="keep the processes' logs and files in DIR")
 
     pk = sub.add_parser("packets", parents=[common], help="samples, bytes on the wire and accuracy per policy")
@@ -145,7 +147,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="observer engine (etpo observer --engine): sequential, batched, or both (default)",
     )
     _add_soak(sub, common)
-    _add_offline(sub, common)
+    _add_offline(sub, offline)
 
 
 def _add_soak(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -171,20 +173,20 @@ def _add_soak(sub: Any, common: argparse.ArgumentParser) -> None:
     so.add_argument("--jobs", type=_count, metavar="N", help="worker processes for the offline references (default 2)")
 
 
-def _add_offline(sub: Any, common: argparse.ArgumentParser) -> None:
-    de = sub.add_parser("design", parents=[common], help="design time against plant size, LMI and LP (offline)")
+def _add_offline(sub: Any, offline: argparse.ArgumentParser) -> None:
+    de = sub.add_parser("design", parents=[offline], help="design time against plant size, LMI and LP (offline)")
     de.add_argument("--lmi", type=_counts, metavar="N,N,...", help="LMI sizes (default 5,10,20,50,100,200)")
     de.add_argument("--lp", type=_counts, metavar="N,N,...", help="LP sizes (default 10,100,1000,2000,5000)")
     de.add_argument(
         "--objectives", type=_objectives, default=["feasible", "decay"], help="feasible,decay (default both)"
     )
 
-    si = sub.add_parser("simulate", parents=[common], help="wall time of one offline simulation run")
+    si = sub.add_parser("simulate", parents=[offline], help="wall time of one offline simulation run")
     si.add_argument(
         "--repeat", type=_count, metavar="N", help="timed runs per case after the first (default 5, quick 1)"
     )
 
-    te = sub.add_parser("telemetry", parents=[common], help="what dense Rerun logging costs the caller (offline)")
+    te = sub.add_parser("telemetry", parents=[offline], help="what dense Rerun logging costs the caller (offline)")
     te.add_argument("--horizon", type=_positive, metavar="SEC", help="plant seconds (default 400, quick 40)")
     te.add_argument("--h", type=_positive, default=1e-3, metavar="SEC", help="row spacing (default 0.001)")
     te.add_argument("--chunk", type=_count, default=1000, metavar="N", help="rows per telemetry call (default 1000)")

@@ -15,6 +15,7 @@ from typing import Any
 import pytest
 
 from etpo.benchmarks import design_scaling, simulate_speed, tables, telemetry_cost
+from etpo.cli import main as etpo_main
 
 pytestmark = pytest.mark.slow
 
@@ -74,7 +75,9 @@ _MACHINE = {
 }  # fmt: skip
 
 
-def test_a_design_that_fails_is_a_failed_row_and_not_ok(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_design_that_fails_is_a_failed_row_not_ok_and_exit_1(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     from etpo.shared.errors import DesignError
 
     def infeasible(*args: Any, **kwargs: Any) -> Any:
@@ -85,6 +88,11 @@ def test_a_design_that_fails_is_a_failed_row_and_not_ok(monkeypatch: pytest.Monk
     assert report["rows"][0]["error"] == "infeasible" and report["ok"] is False
     text = tables.design_scaling_text(report | {"machine": _MACHINE, "command": "etpo bench design"})
     assert "| lmi | 5 | feasible |" in text and "FAILED: infeasible" in text
+    # The command exits 1 when a benchmark's own checks fail, 0 otherwise.
+    assert etpo_main(["bench", "design", "--lmi", "5", "--lp", "10", "--objectives", "feasible"]) == 1
+    assert "FAILED: infeasible" in capsys.readouterr().out
+    monkeypatch.undo()
+    assert etpo_main(["bench", "design", "--lmi", "5", "--lp", "10", "--objectives", "feasible"]) == 0
 
 
 def test_simulate_runs_every_case_with_the_events_of_the_paper_examples() -> None:
@@ -124,6 +132,7 @@ def test_telemetry_logs_every_row_of_both_roles_and_drops_nothing(tmp_path: Path
         (["telemetry", "--h", "-1"], "--h: expected a positive number"),
         (["telemetry", "--chunk", "many"], "--chunk: expected an integer"),
         (["simulate", "--report", "/no/such/dir/r.md"], "directory '/no/such/dir' does not exist"),
+        (["telemetry", "--workdir", "/tmp/x"], "unrecognized arguments: --workdir"),  # starts no process
     ],
 )
 def test_bad_offline_bench_flags_are_one_line_and_exit_2(args: list[str], message: str) -> None:
