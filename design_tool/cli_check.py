@@ -22,6 +22,7 @@ from etpo.design_tool.cli_common import (
     load_plant,
     parse_gain,
     plant_warnings,
+    warn_hazards,
 )
 from etpo.shared.design_file import EventLawConfig
 from etpo.shared.errors import InputError
@@ -151,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     n, r = pf.system.n, pf.system.r
     gain = GainInput(parse_gain(args.gain, n, r)) if args.gain is not None else read_gain_file(args.gain_file, n, r)
     law = _law(args, gain.law)
+    warn_hazards("check", pf.system, pf.scenario, law)
     if (args.P is None) != (args.Q is None):
         raise InputError("give both --P and --Q (or neither)")
     P, Q = gain.P, gain.Q

@@ -5,13 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from typing import Any
 
 import numpy as np
 
 from etpo.shared.design_file import RULES, EventLawConfig
 from etpo.shared.errors import InputError
-from etpo.shared.plant_file import PlantFile, load_plant_file
+from etpo.shared.model import PositiveSystem
+from etpo.shared.plant_file import PlantFile, Scenario, load_plant_file
+from etpo.shared.plant_hazards import hazard_warnings
 
 __all__ = [
     "add_law_arguments",
@@ -23,6 +26,7 @@ __all__ = [
     "parse_float_list",
     "parse_gain",
     "plant_warnings",
+    "warn_hazards",
 ]
 
 
@@ -62,6 +66,17 @@ def plant_warnings(pf: PlantFile) -> list[str]:
     stderr carries only errors (one line) and progress, so a script can rely on it.
     """
     return list(pf.system.report().warnings) if pf.system.n <= 400 else []
+
+
+def warn_hazards(command: str, system: PositiveSystem, scenario: Scenario, law: EventLawConfig | None) -> list[str]:
+    """Print each legal-but-dangerous finding once on stderr (``etpo CMD: warning: ...``) and return them.
+
+    These name a remedy (see :mod:`etpo.shared.plant_hazards`); the model's own findings stay in the report.
+    """
+    found = hazard_warnings(system, scenario, None if law is None else law.abs_threshold)
+    for line in found:
+        print(f"etpo {command}: warning: {line}", file=sys.stderr)
+    return found
 
 
 def parse_float_list(text: str, name: str) -> list[float]:

@@ -12,6 +12,7 @@ from etpo.design_tool.cli_common import (
     law_from_args,
     load_plant,
     plant_warnings,
+    warn_hazards,
 )
 from etpo.design_tool.design import METHODS, OBJECTIVES, DesignResult, design_gain, make_design
 from etpo.shared.design_file import EventLawConfig, save_design
@@ -75,6 +76,7 @@ def format_result(pf: PlantFile, law: EventLawConfig, r: DesignResult) -> str:
 def run(args: argparse.Namespace) -> int:
     pf = load_plant(args.plant)
     law = law_from_args(args)
+    warn_hazards("design", pf.system, pf.scenario, law)
     progress = (lambda msg: print(msg, file=sys.stderr)) if args.verbose else None
     try:
         result = design_gain(

@@ -6,6 +6,9 @@ counted), the minimum inter-event time next to Theorem 2's bound, the bracket ma
 ``min(upper - x)`` and ``min(x - lower)`` and whether the theory guarantees them, and the
 point-estimate error. ``--rule``, ``--abs-threshold`` and ``--min-inter-event`` override the
 design's event law for this run only.
+
+Exit status: 0 when the bracket held and the theory guarantees it, 1 when it broke or is not
+guaranteed (``guaranteed: false``), 2 bad input.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from etpo.design_tool.cli_common import warn_hazards
 from etpo.design_tool.simulation import SimulationResult, simulate
 from etpo.shared.cli_values import json_safe, source_options
 from etpo.shared.design_file import RULES, load_design
@@ -22,7 +26,8 @@ __all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
 
 DESCRIPTION = (
     "Run the sensor (event law) and the bracket observer of DESIGN.toml in one process, without a network, "
-    "and report events, inter-event times, bracket margins and errors."
+    "and report events, inter-event times, bracket margins and errors. "
+    "Exit 0 bracket held and guaranteed, 1 bracket broken or not guaranteed, 2 bad input."
 )
 
 #: Flags that override the design's event law for one run (argparse ``dest`` = ``EventLawConfig`` field).
@@ -59,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {k: getattr(args, k) for k in _LAW_FLAGS if getattr(args, k) is not None}
     if overrides:
         design = design.with_law(**overrides)
+    scenario = design.scenario.with_overrides(x0=args.x0, xhat0=args.xhat0, horizon=args.horizon)
+    warn_hazards("simulate", design.system, scenario, design.law)
     result = simulate(
         design,
         **source_options(args),
@@ -80,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         print(format_report(result))
         if plot_path is not None:
             print(f"plot written to {plot_path}")
-    return 0
+    return 0 if result.metrics.guaranteed and result.metrics.bracket_held else 1
 
 
 def format_report(result: SimulationResult) -> str:

@@ -18,6 +18,7 @@ A design file is TOML written by ``etpo design -o DESIGN.toml``::
     [scenario]                  # x0, xhat0, xlow0, horizon, input
     [physical.three_tank]       # optional: the physical parameters a three-tank plant came from
 
+Every key is declared in :mod:`etpo.shared.design_schema` (reference: docs/plant_file.md).
 The design id hashes the plant matrices, the gain and the event law: two services that hold
 designs with different ids would disagree about what a sample means, so they refuse to talk.
 Scenario values (initial conditions, horizon) are not part of the id: they differ per run.
@@ -34,9 +35,11 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from etpo.shared.design_schema import DesignDocument, EventLawTable
 from etpo.shared.errors import DesignError, InputError
 from etpo.shared.model import PositiveSystem, as_matrix
-from etpo.shared.plant_file import Scenario, parse_plant, read_toml
+from etpo.shared.plant_file import Scenario, build_system, read_toml
+from etpo.shared.schema_base import validate_document, with_path
 
 __all__ = ["RULES", "Design", "EventLawConfig", "load_design", "save_design"]
 
@@ -100,12 +103,16 @@ class EventLawConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EventLawConfig:
-        unknown = set(d) - {"alpha", "beta", "rule", "abs_threshold", "min_inter_event"}
-        if unknown:
-            raise InputError(f"unknown event_law key(s): {', '.join(sorted(unknown))}")
-        if "alpha" not in d or "beta" not in d:
-            raise InputError("event_law needs alpha and beta")
-        return cls(**d)
+        """The law of an ``[event_law]`` table (keys checked by :class:`EventLawTable`, ranges here)."""
+        return cls.from_table(validate_document(EventLawTable, d, at=("event_law",)))
+
+    @classmethod
+    def from_table(cls, table: EventLawTable) -> EventLawConfig:
+        """The law of a checked ``[event_law]`` table; a range error names ``event_law.<key>``."""
+        try:
+            return cls(**table.model_dump())
+        except InputError as exc:
+            raise InputError(with_path(str(exc), (), EventLawTable, ("event_law",))) from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,30 +200,28 @@ def save_design(design: Design, path: str | Path) -> None:
 
 
 def load_design(path: str | Path) -> Design:
-    """Read a design file, rebuild and re-validate everything, and check its id."""
+    """Read a design file, check it against :class:`DesignDocument`, rebuild everything, and check its id."""
     raw = read_toml(path, "design file")
     src = str(path)
     for table in ("design", "event_law", "plant"):
         if table not in raw:
             hint = " (is this a plant file? make a design with `etpo design`)" if "plant" in raw else ""
             raise DesignError(f"{src}: not a design file, no [{table}] table{hint}")
-    pf = parse_plant({"plant": raw["plant"], "scenario": raw.get("scenario", {})}, src, warn=False)
-    d = raw["design"]
-    if "L" not in d:
-        raise DesignError(f"{src}: [design] has no gain L")
-    L = as_matrix(d["L"], "L", rows=pf.system.n, cols=pf.system.r)
-    law = EventLawConfig.from_dict(dict(raw["event_law"]))
+    doc = validate_document(DesignDocument, raw, src)
+    if doc.plant.model != "matrix":
+        raise DesignError(f"{src}: a design file holds the resolved matrix model; remove plant.model")
+    system = build_system(doc.plant.model_dump(exclude_none=True), src, warn=False)
+    try:
+        scenario = Scenario.parse(doc.scenario, system)
+        L = as_matrix(doc.design.L, "design.L", rows=system.n, cols=system.r)
+        law = EventLawConfig.from_table(doc.event_law)
+    except InputError as exc:
+        raise type(exc)(f"{src}: {exc}") from None
+    physical = raw.get("physical", {})
     design = Design(
-        pf.system,
-        pf.scenario,
-        law,
-        L,
-        str(d.get("method", "external")),
-        str(d.get("objective", "feasible")),
-        dict(d.get("certificate", {})),
-        dict(raw.get("physical", {})),
+        system, scenario, law, L, doc.design.method, doc.design.objective, dict(doc.design.certificate), dict(physical)
     )
-    stored = d.get("id")
+    stored = doc.design.id
     if stored is not None and stored != design.design_id:
         raise DesignError(
             f"{src}: design id {stored} does not match its content ({design.design_id}); the file was edited "

@@ -16,6 +16,8 @@ A plant file holds a ``[plant]`` table and optionally a ``[scenario]`` table::
 
 Instead of matrices, ``model = "three_tank"`` with a ``[three_tank]`` table of physical
 parameters builds the paper's Example 2 by linearisation (:mod:`etpo.shared.three_tank`).
+Every key is declared in :mod:`etpo.shared.plant_schema` (reference: docs/plant_file.md); an
+unknown key or a value of the wrong kind is one line naming its path.
 """
 
 from __future__ import annotations
@@ -28,10 +30,22 @@ from typing import Any
 import numpy as np
 
 from etpo.shared.errors import InputError, ModelError
+from etpo.shared.keys import validate_plant_id
 from etpo.shared.model import PositiveSystem
+from etpo.shared.plant_schema import InputTable, PlantDocument, PlantTable, ScenarioTable
+from etpo.shared.schema_base import validate_document, with_path
 from etpo.shared.three_tank import TankParameters, linearise
 
-__all__ = ["InputSchedule", "PlantFile", "Scenario", "load_plant_file", "parse_plant", "parse_vector", "read_toml"]
+__all__ = [
+    "InputSchedule",
+    "PlantFile",
+    "Scenario",
+    "build_system",
+    "load_plant_file",
+    "parse_plant",
+    "parse_vector",
+    "read_toml",
+]
 
 
 @dataclass(frozen=True)
@@ -51,21 +65,16 @@ class InputSchedule:
 
     @classmethod
     def parse(cls, raw: Any, m: int) -> InputSchedule:
+        """The schedule of ``scenario.input`` (a number, a list of ``m`` numbers, or ``{times, values}``)."""
         if raw is None:
             return cls.constant(np.zeros(m), m)
         if m == 0:
             raise InputError("scenario.input is given but the plant has no inputs (B is absent)")
-        if not isinstance(raw, dict):
-            return cls.constant(parse_vector(raw, "scenario.input", m), m)
-        times = np.asarray(raw.get("times", [0.0]), dtype=float).ravel()
-        vals = np.asarray(raw.get("values", []), dtype=float)
-        vals = vals.reshape(len(times), -1) if vals.size == len(times) * m else vals
+        table = raw if isinstance(raw, InputTable) else validate_document(InputTable, raw, at=("scenario", "input"))
+        times = np.asarray(table.times, dtype=float)
+        vals = np.asarray(table.values, dtype=float)
         if vals.shape != (len(times), m):
             raise InputError(f"scenario.input.values must be {len(times)} rows of {m} numbers, got shape {vals.shape}")
-        if len(times) == 0 or np.any(np.diff(times) <= 0) or not np.all(np.isfinite(times)):
-            raise InputError("scenario.input.times must be finite and strictly increasing")
-        if not np.all(np.isfinite(vals)) or np.any(vals < 0):
-            raise InputError("scenario.input.values must be finite and non-negative (a positive system's input)")
         return cls(times, vals)
 
     @property
@@ -107,17 +116,36 @@ class Scenario:
         return out
 
     @classmethod
-    def parse(cls, raw: dict[str, Any], system: PositiveSystem, default_input: Any | None = None) -> Scenario:
+    def parse(
+        cls, raw: dict[str, Any] | ScenarioTable, system: PositiveSystem, default_input: Any | None = None
+    ) -> Scenario:
+        """The scenario of ``system`` from a ``[scenario]`` table: defaults filled in, then everything checked."""
+        table = raw if isinstance(raw, ScenarioTable) else validate_document(ScenarioTable, raw, at=("scenario",))
         n = system.n
-        x0 = parse_vector(raw.get("x0", np.ones(n)), "scenario.x0", n, nonneg=True)
-        xhat0 = parse_vector(raw.get("xhat0", np.maximum(x0, 0) * 2 + 1e-3), "scenario.xhat0", n, nonneg=True)
-        xlow0 = parse_vector(raw.get("xlow0", np.zeros(n)), "scenario.xlow0", n, nonneg=True)
-        horizon = raw.get("horizon", 10.0)
-        if not isinstance(horizon, int | float) or not np.isfinite(horizon) or horizon <= 0:
-            raise InputError(f"scenario.horizon must be a positive number of seconds, got {horizon!r}")
-        raw_input = raw.get("input", default_input)
-        sched = InputSchedule.parse(raw_input, system.m)
-        return cls(x0, xhat0, xlow0, float(horizon), sched)
+        x0 = parse_vector(np.ones(n) if table.x0 is None else table.x0, "scenario.x0", n, nonneg=True)
+        xhat0 = parse_vector(x0 * 2 + 1e-3 if table.xhat0 is None else table.xhat0, "scenario.xhat0", n, nonneg=True)
+        xlow0 = parse_vector(np.zeros(n) if table.xlow0 is None else table.xlow0, "scenario.xlow0", n, nonneg=True)
+        raw_input = table.input if table.input is not None else default_input
+        scenario = cls(x0, xhat0, xlow0, float(table.horizon), InputSchedule.parse(raw_input, system.m))
+        broken = scenario.start_violations()
+        if broken:
+            raise InputError(f"{broken[0]}; the bracket lower <= x <= upper would not hold from the start")
+        return scenario
+
+    def start_violations(self) -> list[str]:
+        """Why ``xlow0 <= x0 <= xhat0`` fails (empty when it holds), first offending entry named."""
+        found = []
+        for label, low, high, low_name, high_name in (
+            ("the upper estimate starts below the state", self.x0, self.xhat0, "x0", "xhat0"),
+            ("the lower estimate starts above the state", self.xlow0, self.x0, "xlow0", "x0"),
+        ):
+            bad = np.flatnonzero(high < low)
+            if bad.size:
+                i = int(bad[0])
+                found.append(
+                    f"scenario.{high_name}[{i}] = {high[i]:g} < scenario.{low_name}[{i}] = {low[i]:g}: {label}"
+                )
+        return found
 
     def with_overrides(self, *, x0: Any = None, xhat0: Any = None, horizon: float | None = None) -> Scenario:
         """A copy with command-line overrides applied and validated."""
@@ -163,35 +191,59 @@ def read_toml(path: str | Path, what: str = "file") -> dict[str, Any]:
 
 
 def parse_plant(raw: dict[str, Any], source: str = "<memory>", *, warn: bool = True) -> PlantFile:
-    """Build a :class:`PlantFile` from a parsed TOML document."""
-    if "plant" not in raw or not isinstance(raw["plant"], dict):
-        raise InputError(f"{source}: no [plant] table")
-    plant = dict(raw["plant"])
-    model = plant.get("model", "matrix")
+    """Build a :class:`PlantFile` from a parsed TOML document (checked against :class:`PlantDocument`)."""
+    doc = validate_document(PlantDocument, raw, source)
     tank: TankParameters | None = None
     default_input: Any = None
-    if model == "three_tank":
-        if "three_tank" not in raw:
-            raise InputError(f"{source}: model = 'three_tank' needs a [three_tank] table of physical parameters")
-        tank = TankParameters.from_table(raw["three_tank"])
+    plant = doc.plant.model_dump(exclude_none=True)
+    if doc.three_tank is not None:
+        try:
+            tank = TankParameters.from_table(doc.three_tank.table())
+        except ModelError as exc:
+            raise ModelError(f"{source}: {exc}") from None
         A, B, u0 = linearise(tank)
-        plant.setdefault("C", [[0.0, 1.0, 0.0]])
-        plant.setdefault("state_names", ["H1", "H2", "H3"])
-        plant.setdefault("state_units", ["m", "m", "m"])
-        plant.setdefault("input_names", ["u"])
-        plant.setdefault("input_units", ["m^3/s"])
-        plant.setdefault("output_units", ["m"])
+        for k, v in _TANK_DEFAULTS.items():
+            plant.setdefault(k, v)
         plant["A"], plant["B"] = A.tolist(), B.tolist()
         default_input = [u0]
-    elif model != "matrix":
-        raise InputError(f"{source}: unknown plant.model {model!r} (use 'matrix' or 'three_tank')")
-    plant.setdefault("name", Path(source).stem if source != "<memory>" else "plant")
+    system = build_system(plant, source, warn=warn)
     try:
-        system = PositiveSystem.from_dict(plant, warn=warn)
-    except ModelError as exc:
-        raise ModelError(f"{source}: {exc}") from None
-    scenario = Scenario.parse(dict(raw.get("scenario", {})), system, default_input)
+        scenario = Scenario.parse(doc.scenario, system, default_input)
+    except InputError as exc:
+        raise type(exc)(f"{source}: {exc}") from None
     return PlantFile(system, scenario, source, tank, raw)
+
+
+#: What a three-tank plant file may leave out: the paper measures the middle tank's level.
+_TANK_DEFAULTS: dict[str, Any] = {
+    "C": [[0.0, 1.0, 0.0]],
+    "state_names": ["H1", "H2", "H3"],
+    "state_units": ["m", "m", "m"],
+    "input_names": ["u"],
+    "input_units": ["m^3/s"],
+    "output_units": ["m"],
+}
+
+
+def build_system(plant: dict[str, Any], source: str, *, warn: bool = True) -> PositiveSystem:
+    """The :class:`PositiveSystem` of a checked ``[plant]`` table; its errors name ``plant.<key>``.
+
+    Without ``name`` the plant is named after the file, which must then be a valid plant id.
+    """
+    plant = {k: v for k, v in plant.items() if k != "model"}
+    if "name" not in plant:
+        stem = Path(source).stem if source != "<memory>" else "plant"
+        try:
+            plant["name"] = validate_plant_id(stem)
+        except InputError:
+            raise InputError(
+                f"{source}: plant.name is not given and the file name {stem!r} is not a valid plant id: "
+                'set plant.name (1-64 letters, digits, "_", ".", "-")'
+            ) from None
+    try:
+        return PositiveSystem.from_dict(plant, warn=warn)
+    except ModelError as exc:
+        raise ModelError(f"{source}: {with_path(str(exc), (), PlantTable, ('plant',))}") from None
 
 
 def load_plant_file(path: str | Path, *, warn: bool = True) -> PlantFile:

@@ -54,18 +54,18 @@ def test_json_report_has_the_documented_keys(ex1_file: Path, capsys) -> None:
 def test_rule_and_overrides_change_the_run(ex1_file: Path, capsys) -> None:
     code, out, _ = _run(capsys, str(ex1_file), "--json", "--rule", "paper", "--xhat0", "1.2,1.8")
     doc = json.loads(out)
-    assert code == 0 and doc["events"] == 23 and doc["min_upper_margin"] < -0.2 and doc["bracket_held"] is False
+    assert code == 1 and doc["events"] == 23 and doc["min_upper_margin"] < -0.2 and doc["bracket_held"] is False
     assert doc["event_law"]["rule"] == "paper" and doc["settings"]["xhat0"] == [1.2, 1.8]
     code, out, _ = _run(capsys, str(ex1_file), "--json", "--horizon", "5", "--monitor", "sampled", "--h", "0.01")
     doc = json.loads(out)
-    assert code == 0 and doc["settings"]["horizon"] == 5.0 and all(t <= 5.0 for t in doc["event_times"])
+    assert code == 1 and doc["settings"]["horizon"] == 5.0 and all(  # sampled: not guaranteedt <= 5.0 for t in doc["event_times"])
     assert all(abs(t / 0.01 - round(t / 0.01)) < 1e-6 for t in doc["event_times"])
 
 
 def test_guards_from_the_command_line(ex1_file: Path, capsys) -> None:
     code, out, _ = _run(capsys, str(ex1_file), "--json", "--x0", "0,1.8", "--min-inter-event", "0.05")
     doc = json.loads(out)
-    assert code == 0 and doc["min_inter_event_time"] >= 0.05 - 1e-12 and doc["reasons"]["late"] >= 1
+    assert code == 1 and doc["min_inter_event_time"] >= 0.05 - 1e-12 and doc["reasons"]["late"] >= 1
     assert doc["guaranteed"] is False
     code, out, _ = _run(capsys, str(ex1_file), "--json", "--x0", "0,1.8", "--abs-threshold", "1e-3")
     assert code == 0 and json.loads(out)["guaranteed"] is True
@@ -84,7 +84,7 @@ def test_nonlinear_three_tank_from_a_design_file(tmp_path: Path, capsys) -> None
     save_design(three_tank(L=[[0.001], [0.002], [0.0]]), p)
     code, out, _ = _run(capsys, str(p), "--json", "--plant", "nonlinear")
     doc = json.loads(out)
-    assert code == 0 and doc["events"] == 5
+    assert code == 1 and doc["events"] == 5  # not guaranteed on the nonlinear plant: exit 1
     assert any("nonlinear" in n for n in doc["guarantee_notes"])
 
 
@@ -109,13 +109,27 @@ def _swap_plant(src: Path, dst: Path, plant: dict) -> Path:
         (["--plant", "nonlinear"], "three-tank"),
         (["--plot", "/nonexistent-dir/x.png"], "does not exist"),
         (["--plot", "run.jpeg"], "must end in"),
-        (["--x0", "0,1.8", "--max-events", "20"], "firing without bound"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(ex1_file: Path, capsys, argv: list[str], message: str) -> None:
     code, out, err = _run(capsys, str(ex1_file), *argv)
     assert code == 2 and out == ""
     assert err.count("\n") == 1 and message in err and "Traceback" not in err
+
+
+def test_a_zeno_start_is_warned_once_then_the_storm_is_stopped(ex1_file: Path, capsys) -> None:
+    code, out, err = _run(capsys, str(ex1_file), "--x0", "0,1.8", "--max-events", "20")
+    lines = err.splitlines()
+    assert code == 2 and out == "" and len(lines) == 2 and "Traceback" not in err
+    assert lines[0].startswith("etpo simulate: warning: output y1 is 0 at the start") and "--abs-threshold" in lines[0]
+    assert "firing without bound" in lines[1]
+
+
+def test_exit_code_is_1_when_the_bracket_breaks_and_0_when_it_holds(ex1_file: Path, capsys) -> None:
+    code, out, err = _run(capsys, str(ex1_file), "--xhat0", "1.0,1.8")  # the upper estimate starts below x1
+    assert code == 1 and "bracket:  BROKEN" in out and "[not guaranteed]" in out and err == ""
+    code, out, err = _run(capsys, str(ex1_file))
+    assert code == 0 and "bracket:  held" in out and "[guaranteed]" in out and err == ""
 
 
 def test_design_file_from_another_plant(ex1_file: Path, tmp_path: Path, capsys) -> None:

@@ -202,7 +202,7 @@ def _write(tmp_path: Path, text: str, name: str = "p.toml") -> Path:
         ("[plant]\nA = [[-1.0, 3.0], [0.0, -1.0]]", "needs both 'A' and 'C'"),
         ("[plant]\nA = [[-1.0]]\nC = [[1.0]]\n[scenario]\nx0 = [1.0, 2.0]", "scenario.x0 must have 1 entries, got 2"),
         ("[plant]\nA = [[-1.0]]\nC = [[1.0]]\n[scenario]\nx0 = [-1.0]", "scenario.x0 must be non-negative"),
-        ("[plant]\nA = [[-1.0]]\nC = [[1.0]]\n[scenario]\nhorizon = -3", "scenario.horizon must be a positive number"),
+        ("[plant]\nA = [[-1.0]]\nC = [[1.0]]\n[scenario]\nhorizon = -3", "scenario.horizon must be a positive number, got -3"),
         ("[plant]\nA = [[-1.0]]\nC = [[1.0]]\n[scenario]\ninput = [1.0]", "the plant has no inputs"),
         (
             "[plant]\nA = [[-1.0]]\nC = [[1.0]]\nB = [[1.0]]\n[scenario]\n"
@@ -211,7 +211,7 @@ def _write(tmp_path: Path, text: str, name: str = "p.toml") -> Path:
         ),
         (
             "[plant]\nA = [[-1.0]]\nC = [[1.0]]\nB = [[1.0]]\n[scenario]\ninput = {times = [0.0], values = [-1.0]}",
-            "must be finite and non-negative",
+            "scenario.input.values must be non-negative, got -1.0",
         ),
     ],
 )
@@ -225,7 +225,7 @@ def test_malformed_plant_files_fail_with_one_clear_message(tmp_path: Path, text:
 
 def test_model_errors_name_the_file(tmp_path: Path) -> None:
     path = _write(tmp_path, "[plant]\nA = [[-1.0, -1.0], [0.0, -1.0]]\nC = [[1.0, 0.0]]", "bad_plant.toml")
-    with pytest.raises(ModelError, match=r"bad_plant\.toml: A is not Metzler"):
+    with pytest.raises(ModelError, match=r"bad_plant\.toml: plant\.A is not Metzler"):
         load_plant_file(path)
 
 
