@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from etpo.shared.plant_schema import Matrix, PlantTable, ScenarioTable, ThreeTankTable
+from etpo.shared.plant_schema import MATRIX_TEXT, Matrix, PlantTable, ScenarioTable, ThreeTankTable
 from etpo.shared.schema_base import FiniteFloat, NonNegFloat, StrictTable, key
 
 __all__ = ["DESIGN_TABLES", "DesignDocument", "DesignTable", "EventLawTable", "PhysicalTable"]
@@ -29,7 +29,9 @@ class DesignTable(StrictTable):
         "How the gain was obtained: `lmi`, `lp` or `external`", default="external", example='method = "lmi"'
     )
     objective: str = key("`feasible` or `decay`", default="feasible", example='objective = "decay"')
-    L: Matrix = key("Observer gain, n x r, >= 0 (a flat list for one output)", example="L = [[0.9], [0.0]]")
+    L: Matrix = key(
+        "Observer gain, n x r, >= 0 (a flat list for one output)", example="L = [[0.9], [0.0]]", type_text=MATRIX_TEXT
+    )
     certificate: dict[str, Any] = key(
         "The independent checks and their numbers, for the record (not read back)",
         default={},

@@ -22,6 +22,8 @@ __all__ = ["PLANT_TABLES", "InputTable", "PlantDocument", "PlantTable", "Scenari
 #: A matrix: a list of rows of numbers (a single row may be written flat). Shapes, finiteness and
 #: signs are checked by :class:`~etpo.shared.model.PositiveSystem`, not repeated here.
 Matrix = Any
+#: How the docs name a :data:`Matrix` key's type.
+MATRIX_TEXT = "matrix: list of rows of numbers"
 Names = list[str]
 
 _CM = "cm (unless `units` says otherwise)"
@@ -47,6 +49,7 @@ class PlantTable(StrictTable):
         unit="1/s",
         default=None,
         default_text="required (computed for three_tank)",
+        type_text=MATRIX_TEXT,
         example="A = [[-1.0, 3.0], [0.0, -1.0]]",
     )
     B: Matrix = key(
@@ -54,6 +57,7 @@ class PlantTable(StrictTable):
         unit="state unit / (input unit s)",
         default=None,
         default_text="no inputs (m = 0)",
+        type_text=MATRIX_TEXT,
         example="B = [[1.0], [0.0]]",
     )
     C: Matrix = key(
@@ -61,6 +65,7 @@ class PlantTable(StrictTable):
         unit="output unit / state unit",
         default=None,
         default_text="required (three_tank: `[[0.0, 1.0, 0.0]]`)",
+        type_text=MATRIX_TEXT,
         example="C = [[1.0, 0.0]]",
     )
     state_names: Names | None = key(
@@ -95,8 +100,8 @@ class PlantTable(StrictTable):
             given = [k for k in ("A", "B") if getattr(self, k) is not None]
             if given:
                 raise ValueError(
-                    f"{' and '.join(given)} of a three_tank model are computed from [three_tank]; remove "
-                    f"{', '.join('plant.' + k for k in given)}"
+                    f"a three_tank model computes {' and '.join(given)} from [three_tank]; remove "
+                    f"{' and '.join('plant.' + k for k in given)}"
                 )
         return self
 
@@ -177,6 +182,7 @@ class ScenarioTable(StrictTable):
         unit="input unit",
         default=None,
         default_text="zeros (three_tank: the inflow that holds the model at its operating point)",
+        type_text="number, list of m numbers, or table",
         example="input = {times = [0.0, 5.0], values = [[1.0], [0.0]]}",
     )
 
@@ -206,7 +212,9 @@ class ThreeTankTable(StrictTable):
     R: FiniteFloat = key("Radius of tank 3's circular section, >= H3max", unit=_CM, example="R = 36.4")
     H2max: FiniteFloat = key("Height of tank 2", unit=_CM, example="H2max = 35.0")
     H3max: FiniteFloat = key("Height of tank 3", unit=_CM, example="H3max = 35.0")
-    C1: FiniteFloat = key("Valve coefficient of tank 1 (`q1 = C1 H1^alpha1`)", unit="m^2.5/s", example="C1 = 1.0057e-4")
+    C1: FiniteFloat = key(
+        "Valve coefficient of tank 1, > 0 (outflow `q1 = C1 H1^alpha1`)", unit="m^2.5/s", example="C1 = 1.0057e-4"
+    )
     C2: FiniteFloat = key("Valve coefficient of tank 2, > 0", unit="m^2.5/s", example="C2 = 1.1963e-4")
     C3: FiniteFloat = key("Valve coefficient of tank 3, > 0", unit="m^2.5/s", example="C3 = 9.8008e-5")
     alpha1: FiniteFloat = key("Flow exponent of tank 1, in (0, 1]", example="alpha1 = 0.5")

@@ -51,6 +51,7 @@ def key(
     default: Any = ...,
     default_text: str | None = None,
     example: str | None = None,
+    type_text: str | None = None,
     **constraints: Any,
 ) -> Any:
     """A documented key: ``Field`` plus the unit, the default as prose and an example for the docs.
@@ -67,10 +68,12 @@ def key(
         The default as the docs should state it (for defaults computed from other keys).
     example : str, optional
         A TOML line showing the key in use.
+    type_text : str, optional
+        The type as the docs should state it (for keys whose checks run elsewhere, such as matrices).
     **constraints
         Passed to :func:`pydantic.Field` (``gt``, ``ge``, ``min_length`` ...).
     """
-    extra = {"unit": unit, "default_text": default_text, "example": example}
+    extra = {"unit": unit, "default_text": default_text, "example": example, "type_text": type_text}
     return Field(default, description=description, json_schema_extra=extra, **constraints)
 
 
@@ -98,7 +101,9 @@ def validate_document(model: type[Table], raw: Any, source: str = "", *, at: tup
 
 def one_line(exc: ValidationError, model: type[BaseModel], at: tuple[str, ...] = ()) -> str:
     """The first error of ``exc`` as one sentence naming its path (the others follow from fixing it)."""
-    err = exc.errors(include_url=False)[0]
+    errors = exc.errors(include_url=False)
+    # A misspelt key also makes the key it stands for "missing": report the misspelling.
+    err = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
     loc = tuple(err["loc"])
     kind = err["type"]
     value = err.get("input")
@@ -155,13 +160,11 @@ def _length_words(ctx: dict[str, Any]) -> str:
 
 
 def _dotted(loc: tuple[Any, ...]) -> str:
-    """``("scenario", "x0", 1)`` -> ``"scenario.x0"``: the path a user can find in the file."""
-    parts: list[str] = []
+    """``("scenario", "x0", 1)`` -> ``"scenario.x0[1]"``: the path a user can find in the file."""
+    out = ""
     for p in loc:
-        if not isinstance(p, str):
-            break
-        parts.append(p)
-    return ".".join(parts) or "the file"
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "the file"
 
 
 def with_path(message: str, loc: tuple[Any, ...], model: type[BaseModel], at: tuple[str, ...] = ()) -> str:
@@ -228,10 +231,12 @@ def _type_words(annotation: Any) -> str:
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_type_words(a) for a in args if a is not type(None))
     if origin is Literal:
-        return " or ".join(repr(a) for a in args)
+        return " or ".join(f'`"{a}"`' for a in args)
     if origin is list:
         inner = _type_words(args[0]) if args else "value"
-        return f"list of {inner}s" if not inner.startswith("list") else f"list of {inner.replace('list', 'row', 1)}"
+        return f"list of {inner.replace('list', 'rows', 1)}" if inner.startswith("list") else f"list of {inner}s"
+    if origin is dict:
+        return "table"
     return {float: "number", int: "integer", str: "text", bool: "boolean"}.get(annotation, str(annotation))
 
 
@@ -250,6 +255,7 @@ def markdown_table(model: type[BaseModel]) -> str:
             default = f"`{info.default!r}`".replace("'", '"')
         example = f"`{extra['example']}`" if extra.get("example") else ""
         unit = str(extra.get("unit") or "")
-        cells = [f"`{name}`", _type_words(info.annotation), unit, default, info.description or "", example]
+        kind = str(extra.get("type_text") or _type_words(info.annotation))
+        cells = [f"`{name}`", kind, unit, default, info.description or "", example]
         rows.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     return "\n".join(rows)

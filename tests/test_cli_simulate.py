@@ -58,7 +58,7 @@ def test_rule_and_overrides_change_the_run(ex1_file: Path, capsys) -> None:
     assert doc["event_law"]["rule"] == "paper" and doc["settings"]["xhat0"] == [1.2, 1.8]
     code, out, _ = _run(capsys, str(ex1_file), "--json", "--horizon", "5", "--monitor", "sampled", "--h", "0.01")
     doc = json.loads(out)
-    assert code == 1 and doc["settings"]["horizon"] == 5.0 and all(  # sampled: not guaranteedt <= 5.0 for t in doc["event_times"])
+    assert code == 1 and doc["settings"]["horizon"] == 5.0 and all(t <= 5.0 for t in doc["event_times"])  # sampled
     assert all(abs(t / 0.01 - round(t / 0.01)) < 1e-6 for t in doc["event_times"])
 
 
