@@ -94,8 +94,8 @@ class PlantTable(StrictTable):
 
     @model_validator(mode="after")
     def _matrices_match_model(self) -> PlantTable:
-        if self.model == "matrix" and (self.A is None or self.C is None):
-            raise ValueError("a matrix model needs both 'A' and 'C'")
+        """A three-tank model's ``A`` and ``B`` are computed (a matrix model without ``A`` or ``C`` is
+        refused by :meth:`PositiveSystem.from_dict <etpo.shared.model.PositiveSystem.from_dict>`)."""
         if self.model == "three_tank":
             given = [k for k in ("A", "B") if getattr(self, k) is not None]
             if given:

@@ -202,7 +202,10 @@ def _write(tmp_path: Path, text: str, name: str = "p.toml") -> Path:
         ("[plant]\nA = [[-1.0, 3.0], [0.0, -1.0]]", "needs both 'A' and 'C'"),
         ("[plant]\nA = [[-1.0]]\nC = [[1.0]]\n[scenario]\nx0 = [1.0, 2.0]", "scenario.x0 must have 1 entries, got 2"),
         ("[plant]\nA = [[-1.0]]\nC = [[1.0]]\n[scenario]\nx0 = [-1.0]", "scenario.x0[0] must be non-negative"),
-        ("[plant]\nA = [[-1.0]]\nC = [[1.0]]\n[scenario]\nhorizon = -3", "scenario.horizon must be a positive number, got -3"),
+        (
+            "[plant]\nA = [[-1.0]]\nC = [[1.0]]\n[scenario]\nhorizon = -3",
+            "scenario.horizon must be a positive number, got -3",
+        ),
         ("[plant]\nA = [[-1.0]]\nC = [[1.0]]\n[scenario]\ninput = [1.0]", "the plant has no inputs"),
         (
             "[plant]\nA = [[-1.0]]\nC = [[1.0]]\nB = [[1.0]]\n[scenario]\n"
