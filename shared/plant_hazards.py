@@ -81,8 +81,9 @@ def hazard_warnings(system: PositiveSystem, scenario: Scenario, abs_threshold: f
             scale = float(np.max(system.C @ scenario.xhat0)) or 1.0
             found.append(
                 f"output {names} is 0 at the start (C x0) and the event law has no abs_threshold: a Zeno cascade "
-                f"of events microseconds apart; use --abs-threshold {1e-3 * scale:.2g} (event_law.abs_threshold "
-                "in a design file), or start the state where the output is above 0"
+                "(events pile up at the start, down to 1e-12 s apart); use "
+                f"--abs-threshold {1e-3 * scale:.2g} (event_law.abs_threshold in a design file), or start the state "
+                "where the output is above 0"
             )
     if system.n > DENSE_REPORT_LIMIT:
         return found
