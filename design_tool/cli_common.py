@@ -63,7 +63,7 @@ def load_plant(path: str) -> PlantFile:
 def plant_warnings(pf: PlantFile) -> list[str]:
     """The model's findings (unobservable pair, unstable plant), shown in reports, not on stderr.
 
-    stderr carries only errors (one line) and progress, so a script can rely on it.
+    stderr carries errors (one line), progress, and the hazard warnings of :func:`warn_hazards`.
     """
     return list(pf.system.report().warnings) if pf.system.n <= 400 else []
 
@@ -117,7 +117,7 @@ def parse_gain(text: str, n: int, r: int, name: str = "--gain") -> np.ndarray:
 
 def format_gain(L: np.ndarray, state_names: tuple[str, ...], limit: int = 12) -> list[str]:
     """One line per state (at most ``limit``; zero rows of long gains are skipped)."""
-    rows = range(L.shape[0])
+    rows: range | list[int] = range(L.shape[0])
     if L.shape[0] > limit:
         rows = [i for i in rows if np.any(L[i] != 0)][:limit]
     width = max((len(state_names[i]) for i in rows), default=1)

@@ -14,7 +14,7 @@ import types
 import typing
 from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, JsonValue, ValidationError
 
 from etpo.shared.errors import InputError
 
@@ -73,7 +73,12 @@ def key(
     **constraints
         Passed to :func:`pydantic.Field` (``gt``, ``ge``, ``min_length`` ...).
     """
-    extra = {"unit": unit, "default_text": default_text, "example": example, "type_text": type_text}
+    extra: dict[str, JsonValue] = {
+        "unit": unit,
+        "default_text": default_text,
+        "example": example,
+        "type_text": type_text,
+    }
     return Field(default, description=description, json_schema_extra=extra, **constraints)
 
 
