@@ -96,9 +96,11 @@ def hazard_warnings(system: PositiveSystem, scenario: Scenario, abs_threshold: f
             if states
             else "(A, C) is not observable"
         )
-        pace = "never" if rate >= 0 else f"only with time constant {-1.0 / rate:.3g} s, longer than the horizon"
-        found.append(
-            f"{what}: its bracket shrinks {pace} ({scenario.horizon:g} s); measure it or a state it feeds "
-            "(add a row to C)"
+        pace = (
+            "never shrinks (its mode does not decay)"
+            if rate >= 0
+            else f"shrinks only with time constant {-1.0 / rate:.3g} s, longer than the horizon "
+            f"({scenario.horizon:g} s)"
         )
+        found.append(f"{what}: its bracket {pace}; measure it or a state it feeds (add a row to C)")
     return found

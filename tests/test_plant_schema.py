@@ -316,9 +316,14 @@ def test_a_numerically_unobservable_mode_warns_too() -> None:
     assert unseen_states(system) == []
     sc = Scenario(np.ones(3), 2 * np.ones(3), np.zeros(3), 10.0, Scenario.parse({}, system).input)
     (line,) = hazard_warnings(system, sc, abs_threshold=0.0)
-    assert line.startswith("(A, C) is not observable: its bracket shrinks only with time constant 100 s")
+    assert line.startswith("(A, C) is not observable: its bracket shrinks only with time constant 100 s, longer")
     fast = PositiveSystem([[-1, 0, 0], [0, -1, 0], [1, 1, -2]], [[0, 0, 1]], warn=False)
     assert hazard_warnings(fast, sc, abs_threshold=0.0) == []
+    # A mode that does not decay at all (an unseen pure store) never lets its bracket shrink.
+    store = PositiveSystem([[-1.0, 0.0], [0.0, 0.0]], [[1.0, 0.0]], warn=False)
+    sc2 = Scenario(np.ones(2), 2 * np.ones(2), np.zeros(2), 1e6, Scenario.parse({}, store).input)
+    (line,) = hazard_warnings(store, sc2, abs_threshold=0.0)
+    assert line.startswith("state x2 is seen by no output") and "never shrinks" in line
 
 
 @pytest.mark.parametrize("example", ["academic.toml", "three_tank.toml"])
