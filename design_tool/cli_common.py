@@ -5,13 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from typing import Any
 
 import numpy as np
 
 from etpo.shared.design_file import RULES, EventLawConfig
 from etpo.shared.errors import InputError
-from etpo.shared.plant_file import PlantFile, load_plant_file
+from etpo.shared.model import PositiveSystem
+from etpo.shared.plant_file import PlantFile, Scenario, load_plant_file
+from etpo.shared.plant_hazards import hazard_warnings
 
 __all__ = [
     "add_law_arguments",
@@ -23,6 +26,7 @@ __all__ = [
     "parse_float_list",
     "parse_gain",
     "plant_warnings",
+    "warn_hazards",
 ]
 
 
@@ -59,9 +63,20 @@ def load_plant(path: str) -> PlantFile:
 def plant_warnings(pf: PlantFile) -> list[str]:
     """The model's findings (unobservable pair, unstable plant), shown in reports, not on stderr.
 
-    stderr carries only errors (one line) and progress, so a script can rely on it.
+    stderr carries errors (one line), progress, and the hazard warnings of :func:`warn_hazards`.
     """
     return list(pf.system.report().warnings) if pf.system.n <= 400 else []
+
+
+def warn_hazards(command: str, system: PositiveSystem, scenario: Scenario, law: EventLawConfig | None) -> list[str]:
+    """Print each legal-but-dangerous finding once on stderr (``etpo CMD: warning: ...``) and return them.
+
+    These name a remedy (see :mod:`etpo.shared.plant_hazards`); the model's own findings stay in the report.
+    """
+    found = hazard_warnings(system, scenario, None if law is None else law.abs_threshold)
+    for line in found:
+        print(f"etpo {command}: warning: {line}", file=sys.stderr)
+    return found
 
 
 def parse_float_list(text: str, name: str) -> list[float]:
@@ -102,7 +117,7 @@ def parse_gain(text: str, n: int, r: int, name: str = "--gain") -> np.ndarray:
 
 def format_gain(L: np.ndarray, state_names: tuple[str, ...], limit: int = 12) -> list[str]:
     """One line per state (at most ``limit``; zero rows of long gains are skipped)."""
-    rows = range(L.shape[0])
+    rows: range | list[int] = range(L.shape[0])
     if L.shape[0] > limit:
         rows = [i for i in rows if np.any(L[i] != 0)][:limit]
     width = max((len(state_names[i]) for i in rows), default=1)
