@@ -140,6 +140,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-decay", type=float, default=None, metavar="SIGMA", help="cap of the decay search, 1/s")
     p.add_argument("--json", action="store_true", help="print one JSON object {plant, method, objective, rows}")
     p.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="write the Theorem 2 bound, decay rate and event count against alpha to FILE.png (.svg, .pdf too)",
+    )
+    p.add_argument(
         "--no-simulate",
         action="store_true",
         help="skip the exact simulation of each design's scenario (the events, min_iet, bracket columns)",
@@ -147,6 +152,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from etpo.design_tool.plots import check_figure_path
+
+    plot_path = check_figure_path(args.plot) if args.plot else None
     pf = load_plant(args.plant)
     alphas = parse_float_list(args.alpha, "--alpha")
 
@@ -169,6 +177,12 @@ def run(args: argparse.Namespace) -> int:
     failed = [r for r in rows if not r["feasible"]]
     if len(failed) == len(rows):
         raise DesignError(f"no alpha gave a design: {failed[0]['error']}")
+    if plot_path is not None:
+        from etpo.design_tool.plots import save_figure, sweep_figure
+
+        title = f"{pf.system.name}: beta = {args.beta:g}, {args.method} ({args.objective})"
+        save_figure(sweep_figure(rows, title=title), plot_path)
+        progress(f"plot written to {plot_path}")
     if args.json:
         dump_json(
             {

@@ -1,6 +1,7 @@
 """The ``etpo`` command: a dispatcher that imports only the subcommand it runs.
 
-Each subcommand module provides ``add_arguments(parser)`` and ``run(args) -> int``. Every
+Each subcommand module provides ``add_arguments(parser)`` and ``run(args) -> int``; ``--version``
+is added here to every subcommand's parser. Every
 :class:`~etpo.shared.errors.EtpoError` (bad file, bad flag value, infeasible design) becomes one line
 on stderr and exit code 2; argparse usage errors are folded into one line as well.
 """
@@ -30,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("etpo.shared.router", "run a Zenoh router (zenoh-python, router mode)"),
     "demo": ("etpo.demo", "router + sensor + observer as three processes on loopback"),
     "bench": ("etpo.bench", "packet, latency and throughput benchmarks"),
+    "listen": ("etpo.listen", "print live estimates as JSON lines or CSV, or write them to Parquet"),
 }
 
 
@@ -53,15 +55,19 @@ def _top_parser() -> OneLineParser:
     return p
 
 
+def _version_text() -> str:
+    from etpo import __version__
+
+    return f"etpo {__version__}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in COMMANDS:
         top = _top_parser()
         ns = top.parse_args(args[:1])
         if ns.version:
-            from etpo import __version__
-
-            print(f"etpo {__version__}")
+            print(_version_text())
             return 0
         top.print_help()
         return 0 if not args else 2
@@ -69,6 +75,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     module_name, help_ = COMMANDS[name]
     module = importlib.import_module(module_name)
     parser = OneLineParser(prog=f"etpo {name}", description=getattr(module, "DESCRIPTION", help_))
+    parser.add_argument("--version", action="version", version=_version_text(), help="print the version and exit")
     module.add_arguments(parser)
     ns = parser.parse_args(rest)
     try:

@@ -11,6 +11,13 @@ both services to finish, stops the router and prints the report:
 - whether ``lower <= x(t) <= upper`` held at every estimate the observer published, with the
   true state ``x(t)`` recomputed here from the same design and initial state.
 
+While it runs, stderr shows a progress line (plant time against the horizon and samples received,
+from those estimates: :mod:`etpo.demo_progress`), every warning or error line a child writes to
+its log, and the address and PID of the viewer ``--rerun spawn|serve`` starts; the report goes
+to stdout (``--json``: one object, :mod:`etpo.demo_report`). The demo starts that viewer itself
+(the services join it) and stops it when it exits, also on Ctrl-C or an error, unless
+``--keep-viewer``.
+
 SIGINT or SIGTERM stops the children in order (sensor, observer, router: each with SIGTERM,
 then SIGKILL after a timeout); a child never outlives the demo.
 """
@@ -25,21 +32,32 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 import zenoh
 
+from etpo.demo_progress import Progress, is_warning
+from etpo.demo_report import build_report, format_report, latest_per_time
+from etpo.log_tail import LogTail
 from etpo.processes import Child, ChildError, etpo_argv, free_port
 from etpo.resources import example_plant
+from etpo.shared.cli_values import json_safe
 from etpo.shared.design_file import Design, EventLawConfig, save_design
 from etpo.shared.errors import InputError
 from etpo.shared.keys import PlantKeys, validate_plant_id
-from etpo.shared.observer import bracket_tolerance
 from etpo.shared.plant_file import load_plant_file
+from etpo.shared.rerun_process import (
+    LOOPBACK,
+    RerunProcess,
+    port_open,
+    reachable_host,
+    start_native_viewer,
+    start_web_viewer,
+)
 from etpo.shared.sensor_core import SampleSource
 from etpo.shared.shutdown import StopFlag
-from etpo.shared.telemetry import add_rerun_arguments, parse_rerun_target
+from etpo.shared.telemetry import RerunTarget, add_rerun_arguments, parse_rerun_target
 from etpo.shared.telemetry_read import merge_recordings
 from etpo.shared.wire import EstimateMessage, WireError, decode_estimate
 from etpo.shared.zenoh_session import config_from_args, open_session, zenoh_error_text
@@ -55,6 +73,8 @@ _EXAMPLES_DIR = example_plant("academic.toml").parent
 #: Wall seconds a demo run lasts at the default speed (horizon / speed).
 _DEFAULT_WALL = 10.0
 _READY_TIMEOUT = 30.0
+#: Seconds between two looks at the children's logs and the estimates while the services run.
+_TICK = 0.1
 
 
 @dataclass(frozen=True)
@@ -113,29 +133,121 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--run-id", metavar="ID", help="run id (default: random); files go to runs/<run-id>/")
     p.add_argument("--runs-dir", default="runs", metavar="DIR", help="parent directory of the run's files")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object (progress stays on stderr)")
+    p.add_argument(
+        "--plot", metavar="FILE.png", help="write the true state, the bracket and the sample instants to FILE.png"
+    )
     add_rerun_arguments(p)
+    p.add_argument(
+        "--keep-viewer",
+        action="store_true",
+        help="leave the viewer that --rerun spawn|serve started running after the demo (default: stop it)",
+    )
     p.epilog = (
-        "Without --rerun the demo records both processes into one file, runs/<run-id>.rrd; --rerun off disables it."
+        "Without --rerun the demo records both processes into one file, runs/<run-id>.rrd; --rerun off disables it. "
+        "Progress, the services' warnings and the viewer's address go to stderr; the report to stdout."
     )
 
 
 class _EstimateLog:
-    """Collects the observer's estimates; the callback only appends the bytes."""
+    """Collects the observer's estimates; the callback (a Zenoh thread) only appends the bytes."""
 
-    def __init__(self) -> None:
+    def __init__(self, design: Design) -> None:
         self.payloads: list[bytes] = []
+        self.messages: list[EstimateMessage] = []
+        self._design = design
+        self._decoded = 0
 
     def __call__(self, sample: zenoh.Sample) -> None:
         self.payloads.append(sample.payload.to_bytes())
 
-    def decoded(self, design: Design) -> list[EstimateMessage]:
+    def decode_new(self) -> list[EstimateMessage]:
+        """Decode what arrived since the last call (malformed messages are skipped); also kept in ``messages``."""
+        new, self._decoded = self.payloads[self._decoded : len(self.payloads)], len(self.payloads)
         out = []
-        for p in list(self.payloads):
+        for p in new:
             try:
-                out.append(decode_estimate(p, design_id=design.design_id, n_states=design.system.n))
+                out.append(decode_estimate(p, design_id=self._design.design_id, n_states=self._design.system.n))
             except WireError:
                 continue
+        self.messages.extend(out)
         return out
+
+
+class _Console:
+    """The demo's stderr while it runs: the progress line and the children's warnings, in order."""
+
+    def __init__(self, progress: Progress, stream: TextIO = sys.stderr) -> None:
+        self.progress = progress
+        self.stream = stream
+        self.warnings: list[str] = []
+
+    def say(self, text: str) -> None:
+        """A line of its own (the in-place progress line, if any, is ended first)."""
+        self.stream.write(self.progress.clear() + text + "\n")
+        self.stream.flush()
+
+    def child_line(self, name: str, line: str) -> None:
+        if not is_warning(line):
+            return
+        shown = line if line.startswith("etpo ") else f"etpo {name}: {line}"
+        self.warnings.append(shown)
+        self.say(shown)
+
+    def tick(self, now: float, wall: float, *, force: bool = False) -> None:
+        if self.progress.due(now) or force:
+            self.stream.write(self.progress.render(wall))
+            self.stream.flush()
+
+    def done(self) -> None:
+        self.stream.write(self.progress.clear())
+        self.stream.flush()
+
+
+class _Watch:
+    """What the demo's loop looks at: the children's logs (warnings) and the estimates (progress)."""
+
+    def __init__(self, console: _Console, estimates: _EstimateLog, started: float) -> None:
+        self.console = console
+        self.estimates = estimates
+        self.started = started
+        self._tails: list[tuple[str, LogTail]] = []
+
+    def follow(self, child: Child) -> Child:
+        self._tails.append((child.name, LogTail(child.log_path)))
+        return child
+
+    def pump(self, *, final: bool = False) -> None:
+        for name, tail in self._tails:
+            for line in tail.flush() if final else tail.new_lines():
+                self.console.child_line(name, line)
+        for msg in self.estimates.decode_new():
+            self.console.progress.update(msg)
+        now = time.monotonic()
+        self.console.tick(now, now - self.started, force=final)
+
+    def wait(self, children: list[Child], budget: float, stop: StopFlag) -> bool:
+        """Wait until every child in ``children`` exited with 0; ``False`` if stopped first.
+
+        Raises
+        ------
+        ChildError
+            If one fails or ``budget`` seconds pass first.
+        """
+        deadline = time.monotonic() + budget
+        while True:
+            self.pump()
+            for child in children:
+                rc = child.proc.poll()
+                if rc not in (None, 0):
+                    raise ChildError(f"{child.name} failed with exit code {rc}: {child.tail()}")
+            if all(c.proc.poll() is not None for c in children):
+                return True
+            if time.monotonic() > deadline:
+                late = ", ".join(c.name for c in children if c.proc.poll() is None)
+                raise ChildError(f"{late} did not finish within {budget:g} s")
+            if stop.wait(_TICK):
+                return False
 
 
 def _client_args(endpoint: str, cfg: Path | None = None) -> list[str]:
@@ -149,27 +261,6 @@ def _rerun_args(args: argparse.Namespace, values: list[str], run_dir: Path, role
     return ["--rerun", *values, *extra]
 
 
-def _bracket(design: Design, estimates: list[EstimateMessage]) -> tuple[bool, float, int]:
-    """``(held, min margin, count)`` of ``lower <= x(t) <= upper`` over the estimates.
-
-    Per time the last estimate counts: a real-time estimate that a late sample overtook is
-    published again, corrected (see :mod:`etpo.observer_service.state`).
-    """
-    latest = {m.t: m for m in estimates}
-    if not latest:
-        return False, math.nan, 0
-    truth = SampleSource(design)
-    worst = math.inf
-    held = True
-    for m in latest.values():
-        x = truth.state_at(min(m.t, truth.horizon))
-        tol = float(bracket_tolerance(x))
-        margin = float(min(np.min(m.upper - x), np.min(x - m.lower)))
-        worst = min(worst, margin)
-        held = held and margin >= -tol
-    return held, worst, len(latest)
-
-
 def _read_json(path: Path, who: str) -> dict[str, Any]:
     try:
         return json.loads(path.read_text())
@@ -177,44 +268,63 @@ def _read_json(path: Path, who: str) -> dict[str, Any]:
         raise ChildError(f"the {who} wrote no summary ({exc})") from None
 
 
-def _report(
-    design: Design, example: str, speed: float, sensor: dict[str, Any], observer: dict[str, Any], estimates: list
-) -> tuple[str, bool]:
-    plant = observer["plants"].get(sensor["plant_id"], {})
-    sent = int(sensor["samples_sent"])
-    received = int(plant.get("received", {}).get("accepted", 0))
-    final = plant.get("final")
-    x_T = np.array(sensor["final_state"])
-    held, margin, count = _bracket(design, estimates)
-    lines = [
-        f"etpo demo: {example} (design {design.design_id}, alpha {design.law.alpha:g}, beta {design.law.beta:g}), "
-        f"horizon {sensor['horizon']:g} s at speed {speed:g}",
-        f"  samples sent / received   {sent} / {received}  ({'equal' if sent == received else 'DIFFERENT'})",
-        f"  payload bytes             {sensor['payload_bytes']} ({sensor['bytes_per_sample']:.1f} per sample); "
-        f"{sensor['status_messages']} status messages, {sensor['status_bytes']} bytes",
-        f"  periodic baseline         {sensor['periodic_equivalent']} samples (one every {sensor['period']:g} s)",
-        f"  saving                    {sensor['saving_percent']:.1f} %",
-    ]
-    ok = sent == received and final is not None and plant.get("ended", False)
-    if final is not None:
-        mid = np.array(final["midpoint"])
-        err = float(np.linalg.norm(mid - x_T))
-        rel = err / max(float(np.linalg.norm(x_T)), 1e-300)
-        lines.append(f"  estimation error at T     |midpoint - x| = {err:.3e} (relative {rel:.3e})")
-    lines.append(
-        f"  lower <= x <= upper       {'held' if held else 'BROKEN'} at all {count} estimate times "
-        f"(min margin {margin:.3e}; {plant.get('overtaken', 0)} late samples made the grid re-publish)"
+def _start_viewer(target: RerunTarget, console: _Console, *, keep: bool) -> RerunProcess | None:
+    """Start the viewer ``--rerun spawn|serve`` asks for, so the demo owns it (the services join it).
+
+    ``None`` for the other modes, when a viewer already listens on the port (someone else's: it
+    is left alone), or when it cannot start (then the services report telemetry as degraded).
+    """
+    if target.mode not in ("spawn", "serve"):
+        return None
+    what = "web viewer" if target.mode == "serve" else "native viewer"
+    host = reachable_host(target.bind) if target.mode == "serve" else LOOPBACK
+    if port_open(host, target.port):
+        console.say(f"etpo demo: rerun: logging to the viewer already listening on {host}:{target.port} (left running)")
+        return None
+    try:
+        if target.mode == "serve":
+            viewer = start_web_viewer(target.port, target.web_port, bind=target.bind)
+        else:
+            viewer = start_native_viewer(target.port)
+    except InputError as exc:
+        hint = " (is there a display? try --rerun serve)" if target.mode == "spawn" else ""
+        console.say(f"etpo demo: warning: the rerun {what} did not start: {exc}{hint}")
+        return None
+    where = viewer.web_url or f"{host}:{target.port}"
+    console.say(
+        f"etpo demo: rerun {what} at {where} (pid {viewer.pid}; "
+        f"{'kept after the demo' if keep else 'stopped when the demo ends, unless --keep-viewer'})"
     )
-    reasons = [r for r in plant.get("not_guaranteed_because", []) if r != "sensor not certified"]
-    why = "; ".join([*sensor.get("not_certified_because", []), *reasons])
-    status = plant.get("status", "none")
-    lines.append(f"  observer status           {status}" + (f" (not guaranteed: {why})" if why else ""))
-    return "\n".join(lines), ok and held
+    return viewer
+
+
+def _plot(design: Design, estimates: list[EstimateMessage], path: Path, title: str) -> Path:
+    """The demo's figure: true state, the published bracket and the sample instants."""
+    from etpo.design_tool.plots import demo_figure, save_figure
+
+    latest = latest_per_time(estimates)
+    if not latest:
+        raise ChildError("no estimates arrived, nothing to plot")
+    source = SampleSource(design)
+    t_x, X, _ = source.trajectory(source.horizon / 2000)
+    bracket = (
+        np.array([m.t for m in latest]),
+        np.vstack([m.lower for m in latest]),
+        np.vstack([m.upper for m in latest]),
+        np.vstack([m.midpoint for m in latest]),
+    )
+    samples = np.array([ev.t for ev in SampleSource(design)])
+    return save_figure(demo_figure(design, (t_x, X), bracket, samples, title=title), path)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.speed is not None and (not math.isfinite(args.speed) or args.speed < 0):
         raise InputError(f"--speed must be a finite number >= 0, got {args.speed}")
+    plot_path = None
+    if args.plot:
+        from etpo.design_tool.plots import check_figure_path
+
+        plot_path = check_figure_path(args.plot)
     run_id = args.run_id or f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
     validate_plant_id(run_id, "run id")  # it names a directory: the same one-chunk rule
     rerun_values = list(args.rerun or ["save", str(Path(args.runs_dir) / f"{run_id}.rrd")])
@@ -229,6 +339,83 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"cannot create the run directory {str(run_dir)!r}: {exc.strerror}") from None
     design_path = run_dir / "design.toml"
     save_design(design, design_path)
+    started = time.monotonic()
+    console = _Console(Progress(horizon, tty=sys.stderr.isatty()))
+    estimates = _EstimateLog(design)
+    viewer = _start_viewer(target, console, keep=args.keep_viewer)
+    try:
+        with StopFlag() as stop:
+            finished = _run_services(args, design, design_path, run_dir, speed, rerun_values, console, estimates, stop)
+    finally:
+        console.done()
+        viewer_info = _release_viewer(viewer, args.keep_viewer, target, console)
+    if not finished:
+        console.say("etpo demo: interrupted; every process stopped")
+        return 130
+    sensor_summary = _read_json(run_dir / "sensor.json", "sensor")
+    observer_summary = _read_json(run_dir / "observer.json", "observer")
+    report = build_report(design, args.example, speed, sensor_summary, observer_summary, estimates.messages)
+    recording = None
+    if target.mode == "save" and target.path is not None:
+        parts = [run_dir / f"{role}.rrd" for role in ("sensor", "observer")]
+        recording = merge_recordings([p for p in parts if p.is_file()], target.path)
+    if plot_path is not None:
+        title = f"etpo demo: {args.example} (design {design.design_id}), {report['samples_sent']} samples sent"
+        _plot(design, estimates.messages, plot_path, title)
+    report.update(
+        recording=None if recording is None else str(recording),
+        plot=None if plot_path is None else str(plot_path),
+        viewer=viewer_info,
+        warnings=console.warnings,
+        wall_seconds=round(time.monotonic() - started, 3),
+        run_dir=str(run_dir),
+    )
+    if args.json:
+        print(json.dumps(json_safe(report)))
+    else:
+        print(format_report(report))
+        if recording is not None:
+            print(f"  recording                 {recording} (open it with: rerun {recording})")
+        if plot_path is not None:
+            print(f"  plot                      {plot_path}")
+        if viewer_info is not None:
+            state = f"kept running: stop it with kill {viewer_info['pid']}" if viewer_info["kept"] else "stopped"
+            print(f"  viewer                    {viewer_info['url']} (pid {viewer_info['pid']}, {state})")
+        if console.warnings:
+            print(f"  warnings                  {len(console.warnings)} from the services (shown above)")
+        print(f"  wall time                 {report['wall_seconds']:.1f} s; files in {run_dir}/")
+    return 0 if report["ok"] else 1
+
+
+def _release_viewer(
+    viewer: RerunProcess | None, keep: bool, target: RerunTarget, console: _Console
+) -> dict[str, Any] | None:
+    """Stop the viewer the demo started (unless ``keep``); what the report says about it."""
+    if viewer is None:
+        return None
+    url = viewer.web_url or viewer.grpc_url
+    if keep:
+        console.say(f"etpo demo: the rerun viewer keeps running at {url}: stop it with kill {viewer.pid}")
+    else:
+        viewer.stop()
+    return {"mode": target.mode, "url": url, "pid": viewer.pid, "kept": keep}
+
+
+def _run_services(
+    args: argparse.Namespace,
+    design: Design,
+    design_path: Path,
+    run_dir: Path,
+    speed: float,
+    rerun_values: list[str],
+    console: _Console,
+    estimates: _EstimateLog,
+    stop: StopFlag,
+) -> bool:
+    """Router, observer, sensor; wait for both services to finish. ``False`` if interrupted.
+
+    Every child is stopped on the way out, in reverse order, whatever happens.
+    """
     pid = PlantKeys.for_plant(design.system.name)
     port = free_port()
     cfg: dict[str, Path | None] = {"router": None, "sensor": None, "observer": None}
@@ -237,101 +424,65 @@ def run(args: argparse.Namespace) -> int:
 
         cfg.update(secure_configs(run_dir / "pki", plant=design.system.name))
     endpoint = f"{'tls' if args.secure else 'tcp'}/127.0.0.1:{port}"
-    common = ["--run-id", run_id]
+    common = ["--run-id", run_dir.name]  # the run directory is named for the run id
     children: list[Child] = []
-    started = time.monotonic()
-    estimates = _EstimateLog()
+    watch = _Watch(console, estimates, time.monotonic())
     session = None
-    with StopFlag() as stop:
-        try:
-            router = Child(
-                "router",
-                etpo_argv(
-                    "router",
-                    *(["--cfg", str(cfg["router"])] if cfg["router"] else []),
-                    "-l",
-                    endpoint,
-                    "--no-multicast-scouting",
-                ),
-                run_dir / "router.log",
-            )
-            children.append(router)
-            if router.wait_for_line(r"listening on", _READY_TIMEOUT, stop) is None:
-                return _interrupted(children)
-            observer = Child(
-                "observer",
-                etpo_argv(
-                    "observer",
-                    str(design_path),
-                    *_client_args(endpoint, cfg["observer"]),
-                    *common,
-                    "--until-end",
-                    "--summary",
-                    str(run_dir / "observer.json"),
-                    *_rerun_args(args, rerun_values, run_dir, "observer"),
-                ),
-                run_dir / "observer.log",
-            )
-            children.append(observer)
-            if observer.wait_for_line(r"following ", _READY_TIMEOUT, stop) is None:
-                return _interrupted(children)
-            # Any authenticated user may read estimates; the observer's credentials serve the demo.
-            flags = argparse.Namespace(
-                mode="client",
-                connect=[endpoint],
-                listen=[],
-                cfg=str(cfg["observer"]) if cfg["observer"] else None,
-                no_multicast_scouting=True,
-            )
-            session = open_session(config_from_args(flags), "demo's Zenoh session")
-            sub = session.declare_subscriber(pid.estimate, estimates)
-            sensor = Child(
-                "sensor",
-                etpo_argv(
-                    "sensor",
-                    str(design_path),
-                    *_client_args(endpoint, cfg["sensor"]),
-                    *common,
-                    "--speed",
-                    repr(speed),
-                    "--summary",
-                    str(run_dir / "sensor.json"),
-                    *_rerun_args(args, rerun_values, run_dir, "sensor"),
-                ),
-                run_dir / "sensor.log",
-            )
-            children.append(sensor)
-            budget = (horizon / speed if speed > 0 else 0.0) + 60.0
-            for child in (sensor, observer):
-                rc = child.wait(budget, stop)
-                if stop.is_set():
-                    return _interrupted(children)
-                if rc is None:
-                    raise ChildError(f"{child.name} did not finish within {budget:g} s: {child.tail()}")
-                if rc != 0:
-                    raise ChildError(f"{child.name} failed with exit code {rc}: {child.tail()}")
-            sub.undeclare()
-        except zenoh.ZError as exc:
-            raise ChildError(f"demo: {zenoh_error_text(exc)}") from None
-        finally:
-            if session is not None:
-                session.close()
-            for child in reversed(children):
-                child.stop()
-    sensor_summary = _read_json(run_dir / "sensor.json", "sensor")
-    observer_summary = _read_json(run_dir / "observer.json", "observer")
-    text, ok = _report(design, args.example, speed, sensor_summary, observer_summary, estimates.decoded(design))
-    print(text)
-    if target.mode == "save" and target.path is not None:
-        parts = [run_dir / f"{role}.rrd" for role in ("sensor", "observer")]
-        merged = merge_recordings([p for p in parts if p.is_file()], target.path)
-        print(f"  recording                 {merged} (open it with: rerun {merged})")
-    print(f"  wall time                 {time.monotonic() - started:.1f} s; files in {run_dir}/")
-    return 0 if ok else 1
-
-
-def _interrupted(children: list[Child]) -> int:
-    for child in reversed(children):
-        child.stop()
-    print("etpo demo: interrupted; every process stopped", file=sys.stderr)
-    return 130
+    try:
+        router_cfg = ["--cfg", str(cfg["router"])] if cfg["router"] else []
+        router_argv = etpo_argv("router", *router_cfg, "-l", endpoint, "--no-multicast-scouting")
+        router = watch.follow(Child("router", router_argv, run_dir / "router.log"))
+        children.append(router)
+        if router.wait_for_line(r"listening on", _READY_TIMEOUT, stop) is None:
+            return False
+        observer_argv = etpo_argv(
+            "observer",
+            str(design_path),
+            *_client_args(endpoint, cfg["observer"]),
+            *common,
+            "--until-end",
+            "--summary",
+            str(run_dir / "observer.json"),
+            *_rerun_args(args, rerun_values, run_dir, "observer"),
+        )
+        observer = watch.follow(Child("observer", observer_argv, run_dir / "observer.log"))
+        children.append(observer)
+        if observer.wait_for_line(r"following ", _READY_TIMEOUT, stop) is None:
+            return False
+        # Any authenticated user may read estimates; the observer's credentials serve the demo.
+        flags = argparse.Namespace(
+            mode="client",
+            connect=[endpoint],
+            listen=[],
+            cfg=str(cfg["observer"]) if cfg["observer"] else None,
+            no_multicast_scouting=True,
+        )
+        session = open_session(config_from_args(flags), "demo's Zenoh session")
+        sub = session.declare_subscriber(pid.estimate, estimates)
+        sensor_argv = etpo_argv(
+            "sensor",
+            str(design_path),
+            *_client_args(endpoint, cfg["sensor"]),
+            *common,
+            "--speed",
+            repr(speed),
+            "--summary",
+            str(run_dir / "sensor.json"),
+            *_rerun_args(args, rerun_values, run_dir, "sensor"),
+        )
+        sensor = watch.follow(Child("sensor", sensor_argv, run_dir / "sensor.log"))
+        children.append(sensor)
+        horizon = design.scenario.horizon
+        budget = (horizon / speed if speed > 0 else 0.0) + 60.0
+        if not watch.wait([sensor, observer], budget, stop):
+            return False
+        sub.undeclare()
+        return True
+    except zenoh.ZError as exc:
+        raise ChildError(f"demo: {zenoh_error_text(exc)}") from None
+    finally:
+        if session is not None:
+            session.close()
+        for child in reversed(children):
+            child.stop()
+        watch.pump(final=True)

@@ -31,6 +31,7 @@ __all__ = [
     "RerunProcess",
     "grpc_url",
     "port_open",
+    "reachable_host",
     "rerun_executable",
     "start_grpc_server",
     "start_native_viewer",
@@ -58,7 +59,7 @@ def rerun_executable() -> str:
     return found
 
 
-def _reachable_host(bind: str) -> str:
+def reachable_host(bind: str) -> str:
     """The address a local client uses to reach a server bound to ``bind``."""
     return LOOPBACK if bind in _WILDCARDS else bind
 
@@ -179,7 +180,7 @@ def start_grpc_server(
     args = ["--serve-grpc", "--bind", bind, "--port", str(port)]
     if save is not None:
         args += ["--save", str(save)]
-    host = _reachable_host(bind)
+    host = reachable_host(bind)
     popen = _start(args, host=host, port=port, detach=detach, timeout=timeout)
     return RerunProcess(popen, grpc_url(host, port), save=None if save is None else Path(save))
 
@@ -189,7 +190,7 @@ def start_web_viewer(
 ) -> RerunProcess:
     """A headless web viewer over HTTP on ``web_port`` with its gRPC server on ``port``."""
     args = ["--serve-web", "--bind", bind, "--port", str(port), "--web-viewer-port", str(web_port)]
-    host = _reachable_host(bind)
+    host = reachable_host(bind)
     popen = _start(args, host=host, port=port, detach=detach, timeout=timeout)
     shown = socket.gethostname() if bind in _WILDCARDS else bind
     return RerunProcess(popen, grpc_url(host, port), web_viewer_url(shown, web_port, port))

@@ -55,9 +55,19 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
     add_rerun_arguments(p)
 
 
+def _level_prefix(record: logging.LogRecord) -> bool:
+    """Marks warnings and errors (``warning: ``, ``error: ``) so a reader such as ``etpo demo`` can pick them out."""
+    record.level_prefix = f"{record.levelname.lower()}: " if record.levelno >= logging.WARNING else ""
+    return True
+
+
 def setup_logging(role: str) -> None:
-    """One line per message on stderr, ``etpo ROLE: ...``."""
-    logging.basicConfig(level=logging.INFO, format=f"etpo {role}: %(message)s", stream=sys.stderr, force=True)
+    """One line per message on stderr, ``etpo ROLE: ...``; warnings read ``etpo ROLE: warning: ...``."""
+    logging.basicConfig(
+        level=logging.INFO, format=f"etpo {role}: %(level_prefix)s%(message)s", stream=sys.stderr, force=True
+    )
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(_level_prefix)
 
 
 def default_plant_id(name: str) -> str:

@@ -1,0 +1,156 @@
+"""The report of ``etpo demo``: one dict of numbers (``--json``) and its text form (pure, no I/O).
+
+:func:`build_report` reads the two services' summaries and the estimates the demo heard, and
+checks ``lower <= x(t) <= upper`` against the true state recomputed from the same design;
+:func:`format_report` renders the dict as the lines the demo prints. :data:`REPORT_KEYS` are the
+keys of the JSON object, which stay stable.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from etpo.shared.design_file import Design
+from etpo.shared.observer import bracket_tolerance
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.wire import EstimateMessage
+
+__all__ = ["REPORT_KEYS", "bracket_check", "build_report", "format_report", "latest_per_time"]
+
+#: Keys of the report, in this order (``etpo demo --json`` prints them all; absent values are null).
+REPORT_KEYS = (
+    "example",
+    "design_id",
+    "alpha",
+    "beta",
+    "horizon",
+    "speed",
+    "samples_sent",
+    "samples_received",
+    "payload_bytes",
+    "bytes_per_sample",
+    "status_messages",
+    "status_bytes",
+    "periodic_equivalent",
+    "period",
+    "saving_percent",
+    "estimation_error",
+    "relative_error",
+    "bracket_held",
+    "bracket_min_margin",
+    "estimate_times",
+    "overtaken",
+    "observer_status",
+    "not_guaranteed_because",
+    "ok",
+)
+
+
+def latest_per_time(estimates: list[EstimateMessage]) -> list[EstimateMessage]:
+    """The last estimate published for each plant time, sorted by time.
+
+    A real-time estimate that a late sample overtook is published again, corrected (see
+    :mod:`etpo.observer_service.state`): the later one counts.
+    """
+    latest = {m.t: m for m in estimates}
+    return [latest[t] for t in sorted(latest)]
+
+
+def bracket_check(design: Design, estimates: list[EstimateMessage]) -> tuple[bool, float, int]:
+    """``(held, min margin, count)`` of ``lower <= x(t) <= upper`` over the estimates (last per time)."""
+    latest = latest_per_time(estimates)
+    if not latest:
+        return False, math.nan, 0
+    truth = SampleSource(design)
+    worst = math.inf
+    held = True
+    for m in latest:
+        x = truth.state_at(min(m.t, truth.horizon))
+        tol = float(bracket_tolerance(x))
+        margin = float(min(np.min(m.upper - x), np.min(x - m.lower)))
+        worst = min(worst, margin)
+        held = held and margin >= -tol
+    return held, worst, len(latest)
+
+
+def build_report(
+    design: Design,
+    example: str,
+    speed: float,
+    sensor: dict[str, Any],
+    observer: dict[str, Any],
+    estimates: list[EstimateMessage],
+) -> dict[str, Any]:
+    """The demo's numbers from the sensor's and the observer's ``--summary`` files and the estimates.
+
+    ``ok`` is true when the counts are equal, the observer saw the session end with a final
+    estimate, and the bracket held at every estimate time.
+    """
+    plant = observer["plants"].get(sensor["plant_id"], {})
+    sent = int(sensor["samples_sent"])
+    received = int(plant.get("received", {}).get("accepted", 0))
+    final = plant.get("final")
+    held, margin, count = bracket_check(design, estimates)
+    err = rel = None
+    if final is not None:
+        x_T = np.array(sensor["final_state"], dtype=float)
+        err = float(np.linalg.norm(np.array(final["midpoint"], dtype=float) - x_T))
+        rel = err / max(float(np.linalg.norm(x_T)), 1e-300)
+    reasons = [r for r in plant.get("not_guaranteed_because", []) if r != "sensor not certified"]
+    report: dict[str, Any] = {
+        "example": example,
+        "design_id": design.design_id,
+        "alpha": float(design.law.alpha),
+        "beta": float(design.law.beta),
+        "horizon": float(sensor["horizon"]),
+        "speed": float(speed),
+        "samples_sent": sent,
+        "samples_received": received,
+        "payload_bytes": int(sensor["payload_bytes"]),
+        "bytes_per_sample": float(sensor["bytes_per_sample"]),
+        "status_messages": int(sensor["status_messages"]),
+        "status_bytes": int(sensor["status_bytes"]),
+        "periodic_equivalent": int(sensor["periodic_equivalent"]),
+        "period": float(sensor["period"]),
+        "saving_percent": float(sensor["saving_percent"]),
+        "estimation_error": err,
+        "relative_error": rel,
+        "bracket_held": held,
+        "bracket_min_margin": margin if math.isfinite(margin) else None,
+        "estimate_times": count,
+        "overtaken": int(plant.get("overtaken", 0)),
+        "observer_status": plant.get("status", "none"),
+        "not_guaranteed_because": [*sensor.get("not_certified_because", []), *reasons],
+        "ok": bool(sent == received and final is not None and plant.get("ended", False) and held),
+    }
+    return report
+
+
+def format_report(r: dict[str, Any]) -> str:
+    """The report as the demo prints it (one header line, then aligned ``name  value`` lines)."""
+    equal = "equal" if r["samples_sent"] == r["samples_received"] else "DIFFERENT"
+    lines = [
+        f"etpo demo: {r['example']} (design {r['design_id']}, alpha {r['alpha']:g}, beta {r['beta']:g}), "
+        f"horizon {r['horizon']:g} s at speed {r['speed']:g}",
+        f"  samples sent / received   {r['samples_sent']} / {r['samples_received']}  ({equal})",
+        f"  payload bytes             {r['payload_bytes']} ({r['bytes_per_sample']:.1f} per sample); "
+        f"{r['status_messages']} status messages, {r['status_bytes']} bytes",
+        f"  periodic baseline         {r['periodic_equivalent']} samples (one every {r['period']:g} s)",
+        f"  saving                    {r['saving_percent']:.1f} %",
+    ]
+    if r["estimation_error"] is not None:
+        lines.append(
+            f"  estimation error at T     |midpoint - x| = {r['estimation_error']:.3e} "
+            f"(relative {r['relative_error']:.3e})"
+        )
+    margin = math.nan if r["bracket_min_margin"] is None else r["bracket_min_margin"]
+    lines.append(
+        f"  lower <= x <= upper       {'held' if r['bracket_held'] else 'BROKEN'} at all {r['estimate_times']} "
+        f"estimate times (min margin {margin:.3e}; {r['overtaken']} late samples made the grid re-publish)"
+    )
+    why = "; ".join(r["not_guaranteed_because"])
+    lines.append(f"  observer status           {r['observer_status']}" + (f" (not guaranteed: {why})" if why else ""))
+    return "\n".join(lines)
