@@ -194,8 +194,8 @@ class _Console:
         self.warnings.append(shown)
         self.say(shown)
 
-    def tick(self, now: float, wall: float, *, force: bool = False) -> None:
-        if self.progress.due(now) or force:
+    def tick(self, now: float, wall: float, *, final: bool = False) -> None:
+        if self.progress.due(now, final=final):
             self.stream.write(self.progress.render(wall))
             self.stream.flush()
 
@@ -224,7 +224,7 @@ class _Watch:
         for msg in self.estimates.decode_new():
             self.console.progress.update(msg)
         now = time.monotonic()
-        self.console.tick(now, now - self.started, force=final)
+        self.console.tick(now, now - self.started, final=final)
 
     def wait(self, children: list[Child], budget: float, stop: StopFlag) -> bool:
         """Wait until every child in ``children`` exited with 0; ``False`` if stopped first.

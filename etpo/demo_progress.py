@@ -55,6 +55,7 @@ class Progress:
     estimates: int = 0
     _next: float = -math.inf
     _width: int = 0
+    _shown: tuple[float, int, str] | None = None
 
     @property
     def interval(self) -> float:
@@ -76,8 +77,16 @@ class Progress:
             f"{self.samples} samples received, status {self.status}, {wall:.1f} s wall"
         )
 
-    def due(self, now: float) -> bool:
-        """Whether a line is due at monotonic time ``now`` (then the next one is an interval later)."""
+    def _state(self) -> tuple[float, int, str]:
+        return (self.t, self.samples, self.status)
+
+    def due(self, now: float, *, final: bool = False) -> bool:
+        """Whether a line is due at monotonic time ``now`` (then the next one is an interval later).
+
+        ``final``: the run is over; a line is due if it would say something the last one did not.
+        """
+        if final:
+            return self._state() != self._shown
         if now < self._next:
             return False
         self._next = now + self.interval
@@ -86,6 +95,7 @@ class Progress:
     def render(self, wall: float) -> str:
         """The text to write: on a terminal ``\\r`` + the line padded over the previous one, else a line."""
         text = self.line(wall)
+        self._shown = self._state()
         if not self.tty:
             return text + "\n"
         pad = max(0, self._width - len(text))

@@ -18,7 +18,7 @@ from etpo.shared.observer import bracket_tolerance
 from etpo.shared.sensor_core import SampleSource
 from etpo.shared.wire import EstimateMessage
 
-__all__ = ["REPORT_KEYS", "bracket_check", "build_report", "format_report", "latest_per_time"]
+__all__ = ["REPORT_KEYS", "RUN_KEYS", "bracket_check", "build_report", "format_report", "latest_per_time"]
 
 #: Keys of the report, in this order (``etpo demo --json`` prints them all; absent values are null).
 REPORT_KEYS = (
@@ -47,6 +47,9 @@ REPORT_KEYS = (
     "not_guaranteed_because",
     "ok",
 )
+#: Keys ``etpo demo`` adds after the run: the merged recording, the plot, the viewer it started
+#: (``{mode, url, pid, kept}``), the warning lines the services wrote, wall seconds, the run directory.
+RUN_KEYS = ("recording", "plot", "viewer", "warnings", "wall_seconds", "run_dir")
 
 
 def latest_per_time(estimates: list[EstimateMessage]) -> list[EstimateMessage]:
