@@ -58,7 +58,10 @@ def test_the_services_mark_their_warnings_in_the_log_line(capsys: pytest.Capture
         err = capsys.readouterr().err.splitlines()
     finally:
         logging.basicConfig(force=True)
-    assert err == ["etpo observer: now following plant academic", "etpo observer: warning: zenoh reports 2 sample(s) lost"]
+    assert err == [
+        "etpo observer: now following plant academic",
+        "etpo observer: warning: zenoh reports 2 sample(s) lost",
+    ]
     assert [is_warning(line) for line in err] == [False, True]
 
 
@@ -67,9 +70,7 @@ def test_progress_counts_samples_and_time_from_the_estimates() -> None:
     assert "0 samples received, status waiting" in p.line(0.0)
     for m in (_est(2.0, 3), _est(4.5, 6), _est(4.0, 5, EstimateStatus.GAP)):  # the last one is older
         p.update(m)
-    assert p.line(3.21) == (
-        "etpo demo: plant t = 4.5 / 10 s (45 %), 7 samples received, status guaranteed, 3.2 s wall"
-    )
+    assert p.line(3.21) == ("etpo demo: plant t = 4.5 / 10 s (45 %), 7 samples received, status guaranteed, 3.2 s wall")
 
 
 def test_plain_progress_lines_come_every_few_seconds_and_end_once() -> None:

@@ -38,7 +38,13 @@ def test_a_row_carries_every_value_of_the_estimate() -> None:
     m = _msg()
     row = estimate_row("tank-1", m, ["a", "b"])
     assert list(row) == columns(["a", "b"])
-    assert (row["plant"], row["t"], row["status"], row["guaranteed"], row["seq"]) == ("tank-1", 1.25, "guaranteed", True, 4)
+    assert (row["plant"], row["t"], row["status"], row["guaranteed"], row["seq"]) == (
+        "tank-1",
+        1.25,
+        "guaranteed",
+        True,
+        4,
+    )
     assert (row["b_lower"], row["b_upper"], row["b_midpoint"]) == (m.lower[1], m.upper[1], m.midpoint[1])
     with pytest.raises(ValueError, match="3 states"):
         estimate_row("p", _msg(n=3), ["a", "b"])
