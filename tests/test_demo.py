@@ -1,15 +1,25 @@
-"""`etpo demo` as a user runs it: the default recording, the secure mode, the paper's gain."""
+"""`etpo demo` as a user runs it: the default recording, the secure mode, the paper's gain, what it
+shows while it runs (progress, the services' warnings), --json, --plot, and the viewer it starts."""
 
 from __future__ import annotations
 
 import json
+import os
+import re
+import signal
 import subprocess
+import threading
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
-from service_procs import etpo_command
+from service_procs import etpo_command, free_port
 
+from etpo.demo_report import REPORT_KEYS, RUN_KEYS
+from etpo.shared.rerun_process import port_open
 from etpo.shared.telemetry_read import read_recording
 
 pytestmark = pytest.mark.network
@@ -35,8 +45,15 @@ def test_the_demo_records_one_file_that_shows_the_whole_run(tmp_path: Path) -> N
     rrd = tmp_path / "rec.rrd"
     assert f"rerun {rrd}" in res.stdout  # the command to open it is printed
     data = read_recording(rrd)
-    for path in ("/plant/x/x1", "/plant/x/x2", "/plant/y/y1", "/events/y/y1", "/observer/upper/x1",
-                 "/observer/lower/x2", "/observer/mid/x1"):
+    for path in (
+        "/plant/x/x1",
+        "/plant/x/x2",
+        "/plant/y/y1",
+        "/events/y/y1",
+        "/observer/upper/x1",
+        "/observer/lower/x2",
+        "/observer/mid/x1",
+    ):
         assert path in data, f"{path} missing from the recording: {sorted(data)}"
     sent = _sent(tmp_path, "rec")
     assert len(data["/events/y/y1"][0]) == sent  # one marker per sample sent
@@ -65,3 +82,145 @@ def test_the_secure_demo_runs_end_to_end_with_the_same_counts(tmp_path: Path) ->
 def test_the_papers_three_tank_gain_is_reported_as_not_guaranteed(tmp_path: Path) -> None:
     res = _demo(tmp_path, "paper", "--example", "three-tank", "--gain", "paper", "--rerun", "off")
     assert "not guaranteed" in res.stdout and "Metzler" in res.stdout, res.stdout
+
+
+# -- what the demo shows while it runs, --json, --plot, the viewer it starts ---------------------------
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+PROGRESS = re.compile(r"^etpo demo: plant t = ([0-9.e+-]+) / 10 s \(\d+ %\), (\d+) samples received")
+
+
+@dataclass
+class TimedRun:
+    """A demo run with the arrival time (monotonic) of every stderr line."""
+
+    rc: int
+    stdout: str
+    stderr: list[tuple[float, str]]
+    ended: float
+    runs_dir: Path
+
+    def lines(self) -> list[str]:
+        return [line for _, line in self.stderr]
+
+
+def _timed_demo(tmp_path: Path, run_id: str, *extra: str, env: dict[str, str] | None = None, on_line=None) -> TimedRun:
+    proc = subprocess.Popen(
+        etpo_command("demo", "--runs-dir", str(tmp_path), "--run-id", run_id, *extra),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        start_new_session=True,
+    )
+    out: list[str] = []
+    reader = threading.Thread(target=lambda: out.append(proc.stdout.read()), daemon=True)
+    reader.start()
+    err: list[tuple[float, str]] = []
+    try:
+        for line in proc.stderr:
+            err.append((time.monotonic(), line.rstrip("\n")))
+            if on_line is not None:
+                on_line(proc, line)
+        rc = proc.wait(timeout=150)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    ended = time.monotonic()
+    reader.join(10)
+    return TimedRun(rc, "".join(out), err, ended, tmp_path)
+
+
+def _viewer_ports() -> list[str]:
+    grpc, web = free_port(), free_port()
+    return ["--rerun", "serve", str(grpc), "--rerun-web-port", str(web)]
+
+
+def _gone(pid: int, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if psutil.Process(pid).status() == psutil.STATUS_ZOMBIE:
+                return True
+        except psutil.NoSuchProcess:
+            return True
+        time.sleep(0.1)
+    return False
+
+
+@pytest.fixture(scope="module")
+def slow_run(tmp_path_factory: pytest.TempPathFactory) -> TimedRun:
+    """8 s of wall time, with --rerun spawn and no display: the services warn that telemetry is degraded."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    tmp = tmp_path_factory.mktemp("slow")
+    return _timed_demo(tmp, "slow", "--speed", "1.25", "--rerun", "spawn", str(free_port()), env=env)
+
+
+def test_progress_lines_appear_while_the_demo_runs(slow_run: TimedRun) -> None:
+    assert slow_run.rc == 0, slow_run.stdout + "\n".join(slow_run.lines())
+    progress = [(at, m) for at, line in slow_run.stderr if (m := PROGRESS.match(line))]
+    during = [(at, float(m.group(1))) for at, m in progress if 0 < float(m.group(1)) < 10]
+    assert during, f"no progress line in the middle of the run: {slow_run.lines()}"
+    assert during[0][0] < slow_run.ended - 2.0  # shown while it ran, not at the end
+    times = [float(m.group(1)) for _, m in progress]
+    assert times == sorted(times) and times[-1] == 10.0
+    assert int(progress[-1][1].group(2)) == _sent(slow_run.runs_dir, "slow")
+
+
+def test_the_services_warnings_are_shown_as_they_happen(slow_run: TimedRun) -> None:
+    warned = [(at, line) for at, line in slow_run.stderr if "telemetry degraded" in line]
+    assert {line.split(":")[0] for _, line in warned} == {"etpo observer", "etpo sensor"}, slow_run.lines()
+    assert all("needs a display" in line for _, line in warned)
+    assert warned[0][0] < slow_run.ended - 2.0
+    # The demo's own word on the viewer it could not start, and nothing but warnings from the children.
+    assert any(
+        line.startswith("etpo demo: warning: the rerun native viewer did not start") for line in slow_run.lines()
+    )
+    assert not any("following" in line or "publishing" in line for line in slow_run.lines())
+    assert "warnings                  2 from the services" in slow_run.stdout
+
+
+def test_json_report_plot_and_the_viewer_is_stopped_at_exit(tmp_path: Path) -> None:
+    png = tmp_path / "demo.png"
+    run = _timed_demo(tmp_path, "js", "--speed", "0", "--json", "--plot", str(png), *_viewer_ports())
+    assert run.rc == 0, run.stdout + "\n".join(run.lines())
+    report = json.loads(run.stdout)  # stdout is the one object; progress went to stderr
+    assert list(report) == [*REPORT_KEYS, *RUN_KEYS]
+    assert report["ok"] is True and report["samples_sent"] == report["samples_received"] == _sent(tmp_path, "js")
+    assert report["plot"] == str(png) and png.read_bytes()[:8] == PNG_MAGIC
+    viewer = report["viewer"]
+    assert viewer["mode"] == "serve" and viewer["kept"] is False and viewer["url"].startswith("http://127.0.0.1:")
+    assert f"pid {viewer['pid']}" in "\n".join(run.lines())  # shown when it started
+    assert _gone(viewer["pid"], timeout=1.0), "the viewer outlived the demo"
+
+
+def test_keep_viewer_leaves_it_running(tmp_path: Path) -> None:
+    run = _timed_demo(tmp_path, "keep", "--speed", "0", *_viewer_ports(), "--keep-viewer")
+    pid = None
+    try:
+        assert run.rc == 0, run.stdout + "\n".join(run.lines())
+        m = re.search(r"viewer +(\S+) \(pid (\d+), kept running: stop it with kill (\d+)\)", run.stdout)
+        assert m, run.stdout
+        pid = int(m.group(2))
+        assert not _gone(pid, timeout=1.0), "--keep-viewer did not keep the viewer"
+        assert port_open("127.0.0.1", int(m.group(1).split(":")[2].split("/")[0]))
+    finally:
+        if pid is not None and psutil.pid_exists(pid):
+            psutil.Process(pid).kill()
+    assert _gone(pid)
+
+
+def test_ctrl_c_stops_the_viewer_too(tmp_path: Path) -> None:
+    sent = []
+
+    def interrupt(proc: subprocess.Popen, line: str) -> None:
+        m = PROGRESS.match(line)
+        if m and float(m.group(1)) > 0 and not sent:
+            proc.send_signal(signal.SIGINT)
+            sent.append(True)
+
+    run = _timed_demo(tmp_path, "int", "--speed", "1", *_viewer_ports(), on_line=interrupt)
+    assert sent and run.rc == 130, run.stdout + "\n".join(run.lines())
+    (pid,) = {int(m.group(1)) for line in run.lines() if (m := re.search(r"web viewer at \S+ \(pid (\d+)", line))}
+    assert _gone(pid, timeout=1.0), "the viewer outlived an interrupted demo"
+    assert "interrupted; every process stopped" in run.lines()[-1]
