@@ -177,9 +177,9 @@ class _EstimateLog:
 class _Console:
     """The demo's stderr while it runs: the progress line and the children's warnings, in order."""
 
-    def __init__(self, progress: Progress, stream: TextIO = sys.stderr) -> None:
+    def __init__(self, progress: Progress, stream: TextIO | None = None) -> None:
         self.progress = progress
-        self.stream = stream
+        self.stream = sys.stderr if stream is None else stream
         self.warnings: list[str] = []
 
     def say(self, text: str) -> None:
@@ -342,13 +342,14 @@ def run(args: argparse.Namespace) -> int:
     started = time.monotonic()
     console = _Console(Progress(horizon, tty=sys.stderr.isatty()))
     estimates = _EstimateLog(design)
-    viewer = _start_viewer(target, console, keep=args.keep_viewer)
-    try:
-        with StopFlag() as stop:
+    # A Ctrl-C from here on only sets the flag: the viewer, once started, is always released.
+    with StopFlag() as stop:
+        viewer = _start_viewer(target, console, keep=args.keep_viewer)
+        try:
             finished = _run_services(args, design, design_path, run_dir, speed, rerun_values, console, estimates, stop)
-    finally:
-        console.done()
-        viewer_info = _release_viewer(viewer, args.keep_viewer, target, console)
+        finally:
+            console.done()
+            viewer_info = _release_viewer(viewer, args.keep_viewer, target, console)
     if not finished:
         console.say("etpo demo: interrupted; every process stopped")
         return 130
