@@ -10,6 +10,7 @@ import signal
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,7 +105,14 @@ class TimedRun:
         return [line for _, line in self.stderr]
 
 
-def _timed_demo(tmp_path: Path, run_id: str, *extra: str, env: dict[str, str] | None = None, on_line=None) -> TimedRun:
+def _timed_demo(
+    tmp_path: Path,
+    run_id: str,
+    *extra: str,
+    env: dict[str, str] | None = None,
+    on_line: Callable[[subprocess.Popen[str], str], None] | None = None,
+) -> TimedRun:
+    """Run the demo, timestamping each stderr line as it arrives (``on_line`` sees each one at once)."""
     proc = subprocess.Popen(
         etpo_command("demo", "--runs-dir", str(tmp_path), "--run-id", run_id, *extra),
         stdout=subprocess.PIPE,
@@ -213,7 +221,7 @@ def test_keep_viewer_leaves_it_running(tmp_path: Path) -> None:
 def test_ctrl_c_stops_the_viewer_too(tmp_path: Path) -> None:
     sent = []
 
-    def interrupt(proc: subprocess.Popen, line: str) -> None:
+    def interrupt(proc: subprocess.Popen[str], line: str) -> None:
         m = PROGRESS.match(line)
         if m and float(m.group(1)) > 0 and not sent:
             proc.send_signal(signal.SIGINT)
