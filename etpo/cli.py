@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("etpo.design_tool.reproduce", "regenerate the paper's tables and figures"),
     "sensor": ("etpo.sensor_service.cli", "run the sensor service (plant + event law, publishes samples)"),
     "observer": ("etpo.observer_service.cli", "run the observer service (subscribes, publishes estimates)"),
-    "router": ("etpo.shared.router", "run a Zenoh router (zenoh-python, router mode)"),
+    "router": ("etpo.router", "run a Zenoh router (zenoh-python, router mode)"),
     "demo": ("etpo.demo", "router + sensor + observer as three processes on loopback"),
     "bench": ("etpo.bench", "packet, latency and throughput benchmarks"),
 }

@@ -9,6 +9,7 @@ from etpo.observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
 from etpo.shared import service_cli
 from etpo.shared.design_file import load_design
 from etpo.shared.keys import PlantKeys
+from etpo.shared.logs import set_plant
 from etpo.shared.zenoh_session import config_from_args
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
@@ -101,7 +102,7 @@ def format_report(summary: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    service_cli.setup_logging("observer")
+    service_cli.setup_logging("observer", args)
     rate = service_cli.non_negative(args.publish_rate, "--publish-rate")
     gap_timeout = service_cli.non_negative(args.gap_timeout, "--gap-timeout")
     every = service_cli.non_negative(args.checkpoint_every, "--checkpoint-every")
@@ -113,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
         keys = PlantKeys.for_pattern(args.plants)
     else:
         keys = PlantKeys.for_plant(service_cli.resolve_plant_id(args.plant_id, design))
+    set_plant(keys.plant)
     run_id = service_cli.resolve_run_id(args.run_id)
     conf = config_from_args(args)
     service_cli.check_rerun_one_plant(args, keys.is_pattern, "use it with --plant-id, not --plants")

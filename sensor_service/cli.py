@@ -11,6 +11,7 @@ from etpo.shared import service_cli
 from etpo.shared.cli_values import source_options
 from etpo.shared.design_file import load_design
 from etpo.shared.errors import InputError
+from etpo.shared.logs import set_plant
 from etpo.shared.sensor_core import MONITORS, POLICIES, SampleSource
 from etpo.shared.zenoh_session import config_from_args
 
@@ -66,13 +67,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    service_cli.setup_logging("sensor")
+    service_cli.setup_logging("sensor", args)
     speed = service_cli.non_negative(args.speed, "--speed")
     linger = service_cli.non_negative(args.linger, "--linger")
     cache = service_cli.at_least_one(args.cache, "--cache")
     summary_path = service_cli.check_summary_path(args.summary)
     design = load_design(args.design)
     plant_id = service_cli.resolve_plant_id(args.plant_id, design)
+    set_plant(plant_id if args.plants is None else f"{plant_id}-*")
     design = design.with_scenario(design.scenario.with_overrides(x0=args.x0, horizon=args.horizon))
     fleet = args.plants is not None
     if fleet:

@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import math
-import sys
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -21,9 +19,11 @@ from etpo.shared.cli_values import json_safe
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.keys import validate_plant_id
+from etpo.shared.logs import add_log_arguments
+from etpo.shared.logs import setup_logging as _setup_logging
 from etpo.shared.shutdown import ShutdownGuard, StopFlag
 from etpo.shared.telemetry import NullTelemetry, Telemetry, add_rerun_arguments, telemetry_from_args
-from etpo.shared.zenoh_session import add_zenoh_arguments, service_session
+from etpo.shared.zenoh_session import add_zenoh_arguments, connect_retry_from_args, service_session
 
 #: Help of ``--plant-id`` (both services).
 PLANT_ID_HELP = "plant id in the key expressions etpo/<ID>/... (default: the design's plant name)"
@@ -47,17 +47,18 @@ __all__ = [
 
 
 def add_service_arguments(p: argparse.ArgumentParser) -> None:
-    """Flags both services share: the design, the run id, the summary, Zenoh and Rerun."""
+    """Flags both services share: the design, the run id, the summary, Zenoh, Rerun and the log."""
     p.add_argument("design", help="design file written by `etpo design`")
     p.add_argument("--run-id", metavar="ID", help="run id shared by the processes of one run (one Rerun recording)")
     p.add_argument("--summary", metavar="FILE.json", help="write the end-of-run summary as JSON to FILE")
     add_zenoh_arguments(p)
     add_rerun_arguments(p)
+    add_log_arguments(p)
 
 
-def setup_logging(role: str) -> None:
-    """One line per message on stderr, ``etpo ROLE: ...``."""
-    logging.basicConfig(level=logging.INFO, format=f"etpo {role}: %(message)s", stream=sys.stderr, force=True)
+def setup_logging(role: str, args: argparse.Namespace) -> None:
+    """The log of ``etpo ROLE`` on stderr as ``--log-level`` and ``--log-format`` say (:mod:`etpo.shared.logs`)."""
+    _setup_logging(role, args.log_level, args.log_format)
 
 
 def default_plant_id(name: str) -> str:
@@ -166,15 +167,17 @@ def open_service(
 ) -> Iterator[ServiceRun]:
     """Run a service's main block under a :class:`ShutdownGuard` ``"etpo ROLE"``, with its telemetry
     (:func:`~etpo.shared.telemetry.telemetry_from_args`) and its Zenoh session
-    (:func:`~etpo.shared.zenoh_session.service_session`, ``"ROLE's Zenoh session"``).
+    (:func:`~etpo.shared.zenoh_session.service_session`, ``"ROLE's Zenoh session"``, waiting
+    ``--connect-retry`` seconds for the router).
 
     The guard is entered first, so it also covers starting and stopping the telemetry; everything
     is closed in reverse order on the way out.
     """
+    retry = connect_retry_from_args(args)
     guard = ShutdownGuard(f"etpo {role}")
     with (
         guard,
         telemetry_from_args(args, role=role, run_id=run_id, design=design) as telemetry,
-        service_session(conf, f"{role}'s Zenoh session", guard) as (session, stop),
+        service_session(conf, f"{role}'s Zenoh session", guard, retry=retry) as (session, stop),
     ):
         yield ServiceRun(session, stop, telemetry, guard, run_id, summary_path)

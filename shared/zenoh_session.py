@@ -8,6 +8,7 @@ The flags follow the zenoh-python examples::
     --cfg FILE.json5           a full Zenoh configuration; the flags above override it
     --no-multicast-scouting    do not look for peers and routers by UDP multicast
     --lease SEC                Zenoh lease of this process's links (default 10 s)
+    --connect-retry SEC        keep trying to reach the -e endpoints for SEC seconds (default 30)
 
 Choices made here (each overridable with the flags or ``--cfg``):
 
@@ -15,6 +16,13 @@ Choices made here (each overridable with the flags or ``--cfg``):
   sensor that silently waits for a router that was mistyped would look like a sensor with
   nothing to say. (Zenoh's default does this only for clients.) Once open, Zenoh reconnects by
   itself if the link drops.
+- Boot order does not matter: for ``--connect-retry`` seconds (default 30; 0 = try once) a
+  failed open is tried again once a second, with one log line per attempt naming the endpoint
+  and the cause in plain words (:mod:`etpo.shared.connect_errors`); then it is one
+  :class:`InputError`. Causes that waiting cannot fix (a TLS certificate, a password, tcp/ to a
+  tls/ listener) end the wait at once. Zenoh's error names no cause, so it is learned from a
+  child process that repeats the open with Zenoh's log on (:mod:`etpo.shared.zenoh_probe`); the
+  raw texts are logged at ``--log-level debug``.
 - ``--lease`` matters on the side whose death must be noticed: a *frozen* process (stopped,
   hung, its host cut off) keeps its sockets open, so its peers notice only when nothing has
   arrived for the lease (``transport/link/tx/lease``; the keep-alive is sent 4 times per lease).
@@ -30,9 +38,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import math
 import os
 import re
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -40,15 +50,19 @@ from typing import Any
 
 import zenoh
 
+from etpo.shared.connect_errors import clean_zenoh_text, describe, explain
 from etpo.shared.errors import InputError
 from etpo.shared.shutdown import ShutdownGuard, StopFlag
+from etpo.shared.zenoh_probe import probe_open
 
 __all__ = [
+    "DEFAULT_CONNECT_RETRY",
     "DEFAULT_PEER_LISTEN",
     "DEFAULT_ROUTER_LISTEN",
     "MODES",
     "add_zenoh_arguments",
     "config_from_args",
+    "connect_retry_from_args",
     "open_session",
     "service_session",
     "zenoh_error_text",
@@ -58,19 +72,24 @@ MODES = ("peer", "client")
 DEFAULT_PEER_LISTEN = "tcp/127.0.0.1:0"
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
 
+#: ``--connect-retry`` [s]: long enough for a router booting beside the service on an edge device.
+DEFAULT_CONNECT_RETRY = 30.0
+#: Upper bound of ``--connect-retry`` [s] (a day); a supervisor restarting the service covers longer.
+_RETRY_MAX = 86400.0
+#: Seconds between two attempts to open (and between two "waiting for" lines).
+_RETRY_PERIOD = 1.0
+
+log = logging.getLogger("etpo.zenoh")
+
 #: Bounds of ``--lease`` [s]: below 0.1 s a loaded machine misses keep-alives and drops healthy links.
 _LEASE_MIN, _LEASE_MAX = 0.1, 3600.0
 #: Keep-alive messages per lease (Zenoh's default): one lost keep-alive does not end the link.
 _KEEP_ALIVES_PER_LEASE = 4
 
-# Zenoh appends the Rust source location (" at /root/.cargo/.../x.rs:447.") to its messages.
-_RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
-
 
 def zenoh_error_text(exc: BaseException) -> str:
     """A Zenoh error message on one line, without the Rust source location."""
-    text = _RUST_LOCATION.sub("", str(exc))
-    return " ".join(text.split()) or type(exc).__name__
+    return clean_zenoh_text(str(exc)) or type(exc).__name__
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, *, router: bool = False) -> None:
@@ -113,6 +132,14 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, router: bool = False
         default=None,
         metavar="SEC",
         help="Zenoh link lease: peers declare this process gone after SEC silent seconds (default 10)",
+    )
+    g.add_argument(
+        "--connect-retry",
+        type=float,
+        default=DEFAULT_CONNECT_RETRY,
+        metavar="SEC",
+        help=f"keep trying to reach the -e endpoints for SEC seconds, once a second, saying why on stderr "
+        f"(default {DEFAULT_CONNECT_RETRY:g}; 0 = try once)",
     )
 
 
@@ -186,29 +213,81 @@ def config_from_args(args: argparse.Namespace, *, mode: str | None = None) -> ze
     return conf
 
 
-def open_session(conf: zenoh.Config, what: str = "zenoh session") -> zenoh.Session:
-    """Open a Zenoh session; failure (unreachable endpoint, port in use) becomes :class:`InputError`.
+def connect_retry_from_args(args: argparse.Namespace) -> float:
+    """The validated ``--connect-retry`` [s] (``0`` when the parser has no such flag)."""
+    retry = getattr(args, "connect_retry", 0.0)
+    if not math.isfinite(retry) or not 0.0 <= retry <= _RETRY_MAX:
+        raise InputError(f"--connect-retry must be between 0 and {_RETRY_MAX:g} seconds, got {retry}")
+    return float(retry)
 
-    With ``RUST_LOG`` set (e.g. ``RUST_LOG=zenoh=info``), Zenoh's own log goes to stderr: the
-    way to see why a link closed or a lease expired.
+
+def _far_end(conf: zenoh.Config) -> str:
+    """What the connect endpoints are, for the messages: "router" (client and router mode), else "router or peer"."""
+    try:
+        mode = json.loads(conf.get_json("mode"))
+    except (zenoh.ZError, ValueError):
+        mode = None
+    return "router or peer" if mode == "peer" else "router"
+
+
+def open_session(conf: zenoh.Config, what: str = "zenoh session", *, retry: float = 0.0) -> zenoh.Session:
+    """Open a Zenoh session; for ``retry`` seconds, try again once a second while the endpoints are
+    not reachable (see the module docstring).
+
+    Every failed attempt of a wait logs one warning on ``etpo.zenoh``, e.g. ``waiting for the
+    router at tcp/127.0.0.1:7447: connection refused (nothing listens there yet) (3 s of 30 s)``.
+    With ``RUST_LOG`` set (e.g. ``RUST_LOG=zenoh=info``), Zenoh's own log goes to stderr: the way
+    to see why a link closed or a lease expired.
+
+    Raises
+    ------
+    InputError
+        One line in plain words: the cause per endpoint, and how long it waited, when the wait is
+        over or the cause is one waiting cannot fix; or Zenoh's text for other failures
+        (listening on an address in use, say).
     """
     if os.environ.get("RUST_LOG"):
         zenoh.try_init_log_from_env()
-    try:
-        return zenoh.open(conf)
-    except zenoh.ZError as exc:
-        raise InputError(f"cannot open the {what}: {zenoh_error_text(exc)}") from None
+    start = time.monotonic()
+    attempt = 0
+    rechecked = False
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            raw = zenoh_error_text(exc)
+        log.debug("%s: zenoh.open failed: %s", what, raw)
+        probe = probe_open(conf)
+        log.debug("%s: Zenoh's log of the same open in a child process: %s", what, probe.log.strip() or "(none)")
+        if probe.opened:
+            # The endpoints are reachable: either they came up a moment ago (try once more at once)
+            # or the failure is elsewhere, e.g. a listen address in use, which waiting does not fix.
+            if rechecked:
+                raise InputError(f"cannot open the {what}: {raw}")
+            rechecked = True
+            continue
+        failures = explain(probe.log)
+        reason = f"the {_far_end(conf)} {describe(failures)}" if failures else raw
+        attempt += 1
+        elapsed = time.monotonic() - start
+        permanent = bool(failures) and not any(f.transient for f in failures)
+        if permanent or attempt * _RETRY_PERIOD > retry:
+            waited = f" (gave up after {elapsed:.0f} s)" if retry > 0 and not permanent else ""
+            raise InputError(f"cannot open the {what}: {reason}{waited}")
+        log.warning("waiting for %s (%.0f s of %g s)", reason, elapsed, retry)
+        time.sleep(max(0.0, start + attempt * _RETRY_PERIOD - time.monotonic()))
 
 
 @contextmanager
 def service_session(
-    conf: zenoh.Config, what: str, guard: ShutdownGuard | None = None
+    conf: zenoh.Config, what: str, guard: ShutdownGuard | None = None, *, retry: float = 0.0
 ) -> Iterator[tuple[zenoh.Session, StopFlag]]:
-    """Open a session, then catch SIGINT/SIGTERM in a :class:`StopFlag`; always close the session.
+    """Open a session (:func:`open_session` with ``retry``), then catch SIGINT/SIGTERM in a
+    :class:`StopFlag`; always close the session.
 
     The handlers are installed only once the session is open: ``zenoh.open`` runs in native
     code, where a Python handler would not run until it returns, so a signal during a slow
-    open must keep its default effect (end the process).
+    open, or while waiting for the router, must keep its default effect (end the process).
 
     Everything from the open to the end of the close runs under ``guard``
     (:class:`~etpo.shared.shutdown.ShutdownGuard`): after the first signal the process has its grace
@@ -217,7 +296,7 @@ def service_session(
     """
     g = ShutdownGuard(what) if guard is None else guard
     with g if guard is None else contextlib.nullcontext():
-        session = open_session(conf, what)
+        session = open_session(conf, what, retry=retry)
         try:
             with StopFlag() as stop:
                 yield session, stop

@@ -1,0 +1,141 @@
+"""Why a Zenoh session could not connect, in plain words: a pure reading of Zenoh's error text.
+
+zenoh-python's ``ZError`` for a failed ``open`` says only ``Unable to connect to any of [...]``;
+the cause of each endpoint's failure is in Zenoh's own log line ``Unable to connect to ENDPOINT!
+CAUSE`` (see :mod:`etpo.shared.zenoh_probe`, which gets that line). :func:`explain` turns those
+lines into one :class:`ConnectFailure` per endpoint: refused, unreachable, name not found, no
+answer, TLS certificate problems (unknown CA, name mismatch, expired), authentication or protocol
+mismatch. Failures that time can fix (the router is not up yet, the network or DNS is still
+coming up) are *transient*: a service waits for them (``--connect-retry``); the others are
+configuration mistakes, reported at once.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+__all__ = ["ConnectFailure", "clean_zenoh_text", "describe", "explain"]
+
+# Zenoh appends the Rust source location (" at /root/.cargo/.../x.rs:447.") to its messages.
+_RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+# One endpoint's line; "Unable to connect to any of [...]!" is the summary of all of them.
+_ENDPOINT_LINE = re.compile(r"Unable to connect to (?!any of )(\S+?)! (.*)")
+_NAME = re.compile(r'not valid for name "([^"]*)"')
+_BAD_CERT = re.compile(r"invalid peer certificate: (\w+)")
+_ALERT = re.compile(r"received fatal alert: (\w+)")
+
+
+@dataclass(frozen=True)
+class ConnectFailure:
+    """Why one endpoint could not be connected.
+
+    Attributes
+    ----------
+    endpoint : str
+        As Zenoh names it, e.g. ``tcp/127.0.0.1:7447``.
+    kind : str
+        ``refused``, ``unreachable``, ``dns``, ``timeout``, ``reset``, ``tls``, ``auth``,
+        ``protocol`` or ``other``.
+    reason : str
+        Plain words for an operator, one line.
+    transient : bool
+        Whether waiting can fix it (the router or the network is not up yet).
+    """
+
+    endpoint: str
+    kind: str
+    reason: str
+    transient: bool
+
+
+def clean_zenoh_text(text: str) -> str:
+    """Zenoh's text on one line, without Rust source locations and terminal colours."""
+    return " ".join(_RUST_LOCATION.sub("", _ANSI.sub("", text)).split())
+
+
+# (substring of the cause, kind, reason, transient), first match wins; TLS and handshake problems
+# first, since their causes can quote a socket error too.
+_TRANSPORT: tuple[tuple[str, str, str, bool], ...] = (
+    ("Received a close message", "auth", "", False),  # reason chosen by _handshake_reason
+    ("early eof", "protocol", "the router closed the connection during the handshake "
+     "(does the endpoint's protocol, tcp/ or tls/, match the router's listener?)", False),
+    ("Connection refused", "refused", "connection refused", True),
+    ("No route to host", "unreachable", "no route to host", True),
+    ("Network is unreachable", "unreachable", "network unreachable", True),
+    ("failed to lookup address", "dns", "host name not found", True),
+    ("Temporary failure in name resolution", "dns", "host name not found (DNS not answering)", True),
+    ("deadline has elapsed", "timeout", "no answer (timed out: a firewall, or not a Zenoh endpoint?)", True),
+    ("timed out", "timeout", "no answer (timed out)", True),
+    ("Connection reset", "reset", "connection reset by the router", True),
+)  # fmt: skip
+
+_CERT_PROBLEMS = {
+    "UnknownIssuer": "the router's certificate is not signed by the CA in root_ca_certificate (unknown CA)",
+    "Expired": "the router's certificate has expired (or this device's clock is wrong)",
+    "NotValidYet": "the router's certificate is not valid yet (is this device's clock set?)",
+    "BadSignature": "the router's certificate has a bad signature",
+    "Revoked": "the router's certificate is revoked",
+    "InvalidPurpose": "the router's certificate is not meant for a TLS server",
+}
+_ALERTS = {
+    "UnknownCA": "the router does not trust this device's certificate (unknown CA; check connect_certificate)",
+    "CertificateExpired": "the router finds this device's certificate expired",
+    "CertificateRequired": "the router requires a client certificate (mTLS: set connect_certificate)",
+    "BadCertificate": "the router rejected this device's certificate",
+}
+
+
+def _tls_reason(cause: str) -> str | None:
+    if m := _NAME.search(cause):
+        name = m.group(1)
+        return f'the router\'s certificate is not valid for the name "{name}" (name mismatch; use a name in its SANs)'
+    if m := _BAD_CERT.search(cause):
+        return _CERT_PROBLEMS.get(m.group(1), f"the router's certificate is invalid ({m.group(1)})")
+    if m := _ALERT.search(cause):
+        return _ALERTS.get(m.group(1), f"the router ended it with the alert {m.group(1)}")
+    return None
+
+
+def _handshake_reason(cause: str) -> str:
+    if "OpenSyn" in cause:
+        return "authentication failed: the router rejected the user/password"
+    return "authentication failed: the router ended the handshake (does it expect a user/password not sent here?)"
+
+
+def _classify(endpoint: str, cause: str) -> ConnectFailure:
+    tls = _tls_reason(cause)
+    if tls is not None:
+        return ConnectFailure(endpoint, "tls", f"TLS handshake failed: {tls}", False)
+    for needle, kind, reason, transient in _TRANSPORT:
+        if needle in cause:
+            return ConnectFailure(endpoint, kind, reason or _handshake_reason(cause), transient)
+    return ConnectFailure(endpoint, "other", cause or "unknown error", True)
+
+
+def explain(log_text: str) -> list[ConnectFailure]:
+    """One :class:`ConnectFailure` per endpoint named in Zenoh's log of a failed open.
+
+    Parameters
+    ----------
+    log_text : str
+        Zenoh's log (any level, colours or not); only its ``Unable to connect to ENDPOINT! CAUSE``
+        lines are read, the last one per endpoint wins.
+
+    Returns
+    -------
+    list of ConnectFailure
+        In the order the endpoints first appear; empty if no such line is found.
+    """
+    found: dict[str, ConnectFailure] = {}
+    for line in _ANSI.sub("", log_text).splitlines():
+        m = _ENDPOINT_LINE.search(line)
+        if m:
+            found[m.group(1)] = _classify(m.group(1), clean_zenoh_text(m.group(2)))
+    return list(found.values())
+
+
+def describe(failures: list[ConnectFailure]) -> str:
+    """``at ENDPOINT: REASON`` (several joined by ``;``), or ``""`` for none."""
+    return "at " + "; ".join(f"{f.endpoint}: {f.reason}" for f in failures) if failures else ""

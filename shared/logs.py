@@ -1,0 +1,129 @@
+"""The services' log on stderr, configured in one place: ``--log-level`` and ``--log-format``.
+
+``text`` (the default) is one line per message, ``etpo ROLE: message``, for a terminal.
+``json`` is one JSON object per line, ``{"ts", "level", "service", "plant", "message"}`` (``ts`` in
+UTC, ISO 8601, milliseconds), for a fleet's log collector. Every etpo logger (``etpo.*``) goes
+through it; Zenoh's own log stays with ``RUST_LOG`` (Rust writes it to stderr directly).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from datetime import UTC, datetime
+from typing import TextIO
+
+__all__ = [
+    "LOG_FORMATS",
+    "LOG_LEVELS",
+    "JsonFormatter",
+    "add_log_arguments",
+    "set_plant",
+    "setup_logging",
+]
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+LOG_FORMATS = ("text", "json")
+
+#: The logger every etpo module's logger descends from (``etpo.sensor``, ``etpo.zenoh``, ...).
+_ROOT = "etpo"
+
+
+class _Context(logging.Filter):
+    """Stamps every record with the service and the plant it serves (a record's own ``plant`` wins)."""
+
+    def __init__(self, service: str) -> None:
+        super().__init__()
+        self.service = service
+        self.plant: str | None = None
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.service = self.service
+        if not hasattr(record, "plant"):
+            record.plant = self.plant
+        return True
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per record: ``ts``, ``level``, ``service``, ``plant``, ``message`` (and ``error``)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        entry = {
+            "ts": datetime.fromtimestamp(record.created, UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+            "level": record.levelname.lower(),
+            "service": getattr(record, "service", None),
+            "plant": getattr(record, "plant", None),
+            "message": record.getMessage(),
+        }
+        if record.exc_info:
+            entry["error"] = self.formatException(record.exc_info)
+        return json.dumps(entry, ensure_ascii=False, default=str)
+
+
+_context: _Context | None = None
+
+
+def add_log_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--log-level`` and ``--log-format`` to ``parser``."""
+    g = parser.add_argument_group("log")
+    g.add_argument(
+        "--log-level",
+        choices=LOG_LEVELS,
+        default="info",
+        help="least severe message written to stderr (default info; debug adds Zenoh's raw error texts)",
+    )
+    g.add_argument(
+        "--log-format",
+        choices=LOG_FORMATS,
+        default="text",
+        help="text: 'etpo ROLE: message' lines (default); json: one object per line with ts, level, service, "
+        "plant, message",
+    )
+
+
+def setup_logging(service: str, level: str = "info", fmt: str = "text", stream: TextIO | None = None) -> None:
+    """Send the ``etpo`` loggers at ``level`` and above to ``stream`` (stderr) in format ``fmt``.
+
+    Parameters
+    ----------
+    service : str
+        The role named in every line (``sensor``, ``observer``, ``router``).
+    level : {"debug", "info", "warning", "error"}
+    fmt : {"text", "json"}
+    stream : file, optional
+        Default: ``sys.stderr`` at the time of each write (so a redirected stderr is followed).
+
+    Calling it again replaces the previous configuration.
+    """
+    global _context
+    if level not in LOG_LEVELS or fmt not in LOG_FORMATS:
+        raise ValueError(f"unknown log level {level!r} or format {fmt!r}")
+    handler = logging.StreamHandler(stream) if stream is not None else _StderrHandler()
+    handler.setFormatter(JsonFormatter() if fmt == "json" else logging.Formatter(f"etpo {service}: %(message)s"))
+    _context = _Context(service)
+    handler.addFilter(_context)
+    root = logging.getLogger(_ROOT)
+    for old in list(root.handlers):
+        root.removeHandler(old)
+    root.addHandler(handler)
+    root.setLevel(level.upper())
+    root.propagate = False
+
+
+def set_plant(plant: str | None) -> None:
+    """Name the plant (id or pattern) in every following record of :func:`setup_logging`'s log."""
+    if _context is not None:
+        _context.plant = plant
+
+
+class _StderrHandler(logging.StreamHandler):
+    """A stream handler on whatever ``sys.stderr`` is when a record is written."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = sys.stderr
+        super().emit(record)
