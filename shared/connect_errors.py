@@ -75,7 +75,8 @@ _CERT_PROBLEMS = {
     "UnknownIssuer": "the router's certificate is not signed by the CA in root_ca_certificate (unknown CA)",
     "Expired": "the router's certificate has expired (or this device's clock is wrong)",
     "NotValidYet": "the router's certificate is not valid yet (is this device's clock set?)",
-    "BadSignature": "the router's certificate has a bad signature",
+    "BadSignature": "the router's certificate is not signed by the CA in root_ca_certificate "
+    "(bad signature: another CA of the same name?)",
     "Revoked": "the router's certificate is revoked",
     "InvalidPurpose": "the router's certificate is not meant for a TLS server",
 }

@@ -109,7 +109,6 @@ def setup_logging(service: str, level: str = "info", fmt: str = "text", stream: 
         root.removeHandler(old)
     root.addHandler(handler)
     root.setLevel(level.upper())
-    root.propagate = False
 
 
 def set_plant(plant: str | None) -> None:

@@ -331,13 +331,17 @@ def test_two_plants_on_one_router_do_not_mix(procs, router: str, design: Design,
 
 # -- bad command lines ---------------------------------------------------------------------------
 
+#: One attempt to connect: these tests check the message, not the wait (tests/test_boot_order.py does).
+_ONCE = ("--connect-retry", "0")
+
 
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["sensor", "{design}", "-m", "client", "-e", "tcp/127.0.0.1:{port}"], "cannot open the sensor's Zenoh"),
-        (["observer", "{design}", "-m", "client", "-e", "tcp/127.0.0.1:{port}"], "cannot open the observer's Zenoh"),
-        (["observer", "{design}", "-e", "tcp/127.0.0.1:{port}"], "cannot open the observer's Zenoh"),  # peer mode
+        (["sensor", "{design}", *_ONCE, "-m", "client", "-e", "tcp/127.0.0.1:{port}"], "cannot open the sensor's"),
+        (["observer", "{design}", *_ONCE, "-m", "client", "-e", "tcp/127.0.0.1:{port}"], "connection refused"),
+        (["observer", "{design}", *_ONCE, "-e", "tcp/127.0.0.1:{port}"], "cannot open the observer's Zenoh"),  # peer
+        (["sensor", "{design}", "--connect-retry", "nan"], "--connect-retry must be between 0 and"),
         (["observer", "{design}", "-e", "nonsense"], "is not an endpoint"),
         (["sensor", "/no/such/design.toml"], "does not exist"),
         (["observer", "/no/such/design.toml"], "does not exist"),
@@ -359,20 +363,14 @@ def test_bad_command_lines_are_one_line_and_exit_2(argv, message, design_path: s
 
 
 def test_the_installed_command_reports_an_unreachable_router_in_one_line(design_path: str) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "etpo.sensor_service",
-            design_path,
-            "-m",
-            "client",
-            "-e",
-            f"tcp/127.0.0.1:{free_port()}",
-        ],
+        [sys.executable, "-m", "etpo.sensor_service", design_path, "-m", "client", "-e", endpoint, *_ONCE],
         capture_output=True,
         text=True,
         timeout=60,
     )
     assert res.returncode == 2
-    assert res.stderr.count("\n") == 1 and "Unable to connect" in res.stderr and "Traceback" not in res.stderr
+    assert res.stderr == (
+        f"etpo sensor: error: cannot open the sensor's Zenoh session: the router at {endpoint}: connection refused\n"
+    )

@@ -4,12 +4,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import socket
+import time
 from pathlib import Path
 
 import pytest
+from service_procs import free_port
 
 from etpo.shared.errors import InputError
-from etpo.shared.zenoh_session import add_zenoh_arguments, config_from_args, zenoh_error_text
+from etpo.shared.zenoh_probe import probe_config
+from etpo.shared.zenoh_session import (
+    DEFAULT_CONNECT_RETRY,
+    add_zenoh_arguments,
+    config_from_args,
+    connect_retry_from_args,
+    open_session,
+    zenoh_error_text,
+)
 
 
 def _conf(argv: list[str], *, router: bool = False):
@@ -83,3 +95,53 @@ def test_an_invalid_cfg_file_is_one_line(tmp_path: Path) -> None:
 def test_zenoh_error_text_drops_the_rust_location() -> None:
     exc = RuntimeError("Unable to connect to any of [tcp/x]!  at /root/.cargo/git/x/orchestrator.rs:447.")
     assert zenoh_error_text(exc) == "Unable to connect to any of [tcp/x]!"
+
+
+def test_connect_retry_defaults_to_30_s_and_is_validated() -> None:
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p)
+    assert connect_retry_from_args(p.parse_args([])) == DEFAULT_CONNECT_RETRY == 30.0
+    assert connect_retry_from_args(p.parse_args(["--connect-retry", "0"])) == 0.0
+    for bad in ("-1", "nan", "inf", "100000"):
+        with pytest.raises(InputError, match="--connect-retry must be between 0 and 86400 seconds"):
+            connect_retry_from_args(p.parse_args(["--connect-retry", bad]))
+    # Callers that build their own Namespace (benchmarks, tests) try once.
+    assert connect_retry_from_args(argparse.Namespace()) == 0.0
+
+
+def test_the_probe_tries_each_endpoint_once_without_listening_scouting_or_the_services_id(tmp_path: Path) -> None:
+    cfg = tmp_path / "z.json5"
+    cfg.write_text('{id: "aabbccdd", mode: "peer", connect: {endpoints: ["tcp/127.0.0.1:1"], timeout_ms: -1}}')
+    probe = json.loads(probe_config(_conf(["--cfg", str(cfg), "-l", "tcp/127.0.0.1:7447"])))
+    assert probe["id"] is None and probe["mode"] == "peer"
+    assert probe["connect"]["endpoints"] == ["tcp/127.0.0.1:1"]
+    assert probe["connect"]["timeout_ms"] == {"router": 0, "peer": 0, "client": 0}
+    assert probe["connect"]["exit_on_failure"] == {"router": True, "peer": True, "client": True}
+    assert probe["listen"]["endpoints"] == [] and probe["scouting"]["multicast"]["enabled"] is False
+
+
+def test_a_failure_that_is_not_about_connecting_is_not_waited_for() -> None:
+    """A listen address in use: the probe (which does not listen) opens, so the error comes at once."""
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        conf = _conf(["-l", f"tcp/127.0.0.1:{busy.getsockname()[1]}", "--no-multicast-scouting"])
+        start = time.monotonic()
+        with pytest.raises(InputError, match=r"cannot open the test session: .*Address already in use") as info:
+            open_session(conf, "test session", retry=30.0)
+    assert time.monotonic() - start < 10 and ".rs:" not in str(info.value)
+
+
+def test_a_refused_endpoint_is_waited_for_then_reported_in_plain_words(caplog: pytest.LogCaptureFixture) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = _conf(["-m", "client", "-e", endpoint, "--no-multicast-scouting"])
+    start = time.monotonic()
+    with caplog.at_level(logging.WARNING, logger="etpo.zenoh"), pytest.raises(InputError) as info:
+        open_session(conf, "test session", retry=1.0)
+    assert 0.9 < time.monotonic() - start < 10
+    assert str(info.value) == (
+        f"cannot open the test session: the router at {endpoint}: connection refused (gave up after 1 s)"
+    )
+    assert [r.getMessage() for r in caplog.records] == [
+        f"waiting for the router at {endpoint}: connection refused (0 s of 1 s)"
+    ]

@@ -1,0 +1,256 @@
+"""Boot order on an edge device: services started before their router wait for it (``--connect-retry``),
+and every failure to connect is one plain line (real processes on loopback).
+
+The TLS and password cases use the development certificates of :func:`etpo.shared.secure.secure_configs`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+from service_procs import ServiceProcess, etpo_command, free_port
+
+from etpo.demo import example_design
+from etpo.shared.design_file import save_design
+from etpo.shared.secure import secure_configs
+
+pytestmark = [pytest.mark.network]
+
+needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the test certificates")
+
+
+@pytest.fixture(scope="module")
+def design_path(tmp_path_factory: pytest.TempPathFactory) -> str:
+    path = tmp_path_factory.mktemp("design") / "academic.toml"
+    save_design(example_design("academic"), path)
+    return str(path)
+
+
+@pytest.fixture
+def procs() -> Iterator[Callable[..., ServiceProcess]]:
+    """``start(name, *etpo_args)``; every process is stopped at teardown."""
+    started: list[ServiceProcess] = []
+
+    def start(name: str, *args: str) -> ServiceProcess:
+        p = ServiceProcess(etpo_command(*args), name)
+        started.append(p)
+        return p
+
+    yield start
+    for p in reversed(started):
+        p.stop(timeout=10)
+
+
+def _run(*args: str, timeout: float = 60) -> tuple[subprocess.CompletedProcess[str], float]:
+    """Run ``etpo ARGS`` to its end; the result and the wall seconds it took."""
+    start = time.monotonic()
+    res = subprocess.run(etpo_command(*args), capture_output=True, text=True, timeout=timeout)
+    return res, time.monotonic() - start
+
+
+def _assert_one_error_line(stderr: str, *words: str) -> str:
+    """The last stderr line is the error, in plain words; nothing else on stderr is an error."""
+    lines = stderr.strip().splitlines()
+    errors = [ln for ln in lines if ": error: " in ln]
+    assert errors == lines[-1:], stderr
+    for bad in ("Traceback", ".rs:", "Single(", "TransportLinkUnicast"):
+        assert bad not in stderr, stderr
+    for w in words:
+        assert w in lines[-1], stderr
+    return lines[-1]
+
+
+# -- waiting for the router ----------------------------------------------------------------------
+
+
+def test_sensor_and_observer_started_2_s_before_their_router_wait_and_then_run(procs, design_path, tmp_path):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting", "--connect-retry", "20"]
+    observer = procs("observer", "observer", design_path, *client, "--until-end", "--summary", str(tmp_path / "o.json"))
+    sensor = procs("sensor", "sensor", design_path, *client, "--speed", "0", "--summary", str(tmp_path / "s.json"))
+    waiting = rf"waiting for the router at {re.escape(endpoint)}: connection refused \((\d+) s of 20 s\)"
+    sensor.wait_for_line(waiting, 20)
+    waiting_since = time.monotonic()
+    observer.wait_for_line(waiting, 20)
+    time.sleep(max(0.0, waiting_since + 2.0 - time.monotonic()))
+    procs("router", "router", "-l", endpoint, "--no-multicast-scouting").wait_for_line("listening on", 30)
+    assert sensor.wait(60) == 0, sensor.output
+    assert observer.wait(60) == 0, observer.output
+    sent = json.loads((tmp_path / "s.json").read_text())["samples_sent"]
+    plant = json.loads((tmp_path / "o.json").read_text())["plants"]["academic"]
+    assert sent > 0 and plant["received"]["accepted"] == sent and plant["lost"] == 0
+    # About once a second while the router was away (2 s, plus the router's own start-up of ~1 s).
+    seconds = [int(m.group(1)) for m in map(re.compile(waiting).search, sensor.lines) if m]
+    assert 2 <= len(seconds) <= 8 and seconds == sorted(seconds), sensor.output
+
+
+def test_a_service_gives_up_after_connect_retry_with_exit_2_and_one_plain_line(design_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    res, took = _run("sensor", design_path, "-m", "client", "-e", endpoint, "--connect-retry", "2")
+    assert res.returncode == 2
+    last = _assert_one_error_line(res.stderr, "cannot open the sensor's Zenoh session")
+    assert last == (
+        f"etpo sensor: error: cannot open the sensor's Zenoh session: the router at {endpoint}: "
+        "connection refused (gave up after 2 s)"
+    )
+    waits = [ln for ln in res.stderr.splitlines() if "waiting for the router" in ln]
+    assert waits == [
+        f"etpo sensor: waiting for the router at {endpoint}: connection refused ({s} s of 2 s)" for s in (0, 1)
+    ]
+    assert 1.5 < took < 15
+
+
+def test_connect_retry_0_tries_once(design_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    res, took = _run("observer", design_path, "-m", "client", "-e", endpoint, "--connect-retry", "0")
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        f"etpo observer: error: cannot open the observer's Zenoh session: the router at {endpoint}: connection refused"
+    ]
+    assert took < 10
+
+
+def test_a_bad_connect_retry_is_one_line(design_path):
+    res, _ = _run("sensor", design_path, "--connect-retry", "-1")
+    assert res.returncode == 2
+    _assert_one_error_line(res.stderr, "--connect-retry must be between 0 and")
+
+
+def test_a_name_that_does_not_resolve_is_waited_for_and_named(design_path):
+    res, _ = _run("sensor", design_path, "-m", "client", "-e", "tcp/nosuchhost.invalid:7447", "--connect-retry", "1")
+    assert res.returncode == 2
+    _assert_one_error_line(res.stderr, "at tcp/nosuchhost.invalid:7447: host name not found (gave up after 1 s)")
+
+
+def test_a_router_joining_another_router_waits_for_it_too(procs):
+    peer = f"tcp/127.0.0.1:{free_port()}"
+    router = procs("router", "router", "-l", f"tcp/127.0.0.1:{free_port()}", "-e", peer, "--connect-retry", "20")
+    router.wait_for_line(rf"waiting for the router at {re.escape(peer)}: connection refused", 20)
+    procs("other", "router", "-l", peer, "--no-multicast-scouting").wait_for_line("listening on", 30)
+    router.wait_for_line("listening on", 20)
+
+
+# -- TLS and passwords: configuration mistakes end the wait at once ------------------------------
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, Path]]:
+    base = tmp_path_factory.mktemp("pki")
+    return {
+        "tls": secure_configs(base / "ca", level="tls"),
+        "secure": secure_configs(base / "ca", level="secure"),
+        "other": secure_configs(base / "other-ca", level="tls"),
+    }
+
+
+@pytest.fixture(scope="module")
+def secured_router(pki) -> Iterator[Callable[[str], str]]:
+    """``endpoint(level)``: a router of that level (``tls`` or ``secure``) running on a free TLS port."""
+    running: dict[str, tuple[ServiceProcess, str]] = {}
+
+    def endpoint(level: str) -> str:
+        if level not in running:
+            ep = f"tls/127.0.0.1:{free_port()}"
+            proc = ServiceProcess(etpo_command("router", "--cfg", str(pki[level]["router"]), "-l", ep), "router")
+            running[level] = (proc, ep)
+            proc.wait_for_line("listening on", 30)
+        return running[level][1]
+
+    yield endpoint
+    for proc, _ in running.values():
+        proc.stop()
+
+
+def _sensor_with(cfg: Path, endpoint: str, design_path: str) -> tuple[subprocess.CompletedProcess[str], float]:
+    return _run("sensor", design_path, "--cfg", str(cfg), "-e", endpoint, "--connect-retry", "30", "--speed", "0")
+
+
+@needs_openssl
+def test_the_right_certificates_connect(pki, secured_router, design_path):
+    """The counterpart of the failures below: the same router accepts its own CA's sensor."""
+    res, _ = _sensor_with(pki["tls"]["sensor"], secured_router("tls"), design_path)
+    assert res.returncode == 0, res.stderr
+
+
+@needs_openssl
+def test_a_router_certificate_of_another_ca_fails_at_once_naming_the_unknown_ca(pki, secured_router, design_path):
+    endpoint = secured_router("tls")
+    res, took = _sensor_with(pki["other"]["sensor"], endpoint, design_path)
+    assert res.returncode == 2
+    # "(unknown CA)", or "(bad signature: ...)" when both dev CAs were made in the same second (same name).
+    _assert_one_error_line(
+        res.stderr,
+        f"at {endpoint}: TLS handshake failed: the router's certificate is not signed by the CA in root_ca_certificate",
+    )
+    assert "waiting for" not in res.stderr and took < 15  # not the 30 s of --connect-retry
+
+
+@needs_openssl
+def test_a_wrong_password_fails_at_once_as_authentication_failed(pki, secured_router, design_path, tmp_path):
+    conf = zenoh.Config.from_file(str(pki["secure"]["sensor"]))
+    conf.insert_json5("transport/auth/usrpwd/password", json.dumps("not-the-password"))
+    wrong = tmp_path / "sensor-wrong-password.json5"
+    wrong.write_text(str(conf))
+    endpoint = secured_router("secure")
+    res, took = _sensor_with(wrong, endpoint, design_path)
+    assert res.returncode == 2
+    _assert_one_error_line(res.stderr, f"at {endpoint}: authentication failed: the router rejected the user/password")
+    assert "waiting for" not in res.stderr and took < 15
+    assert "not-the-password" not in res.stderr
+
+
+@needs_openssl
+def test_the_raw_zenoh_text_is_there_at_log_level_debug(pki, secured_router, design_path):
+    endpoint = secured_router("tls")
+    res, _ = _run("sensor", design_path, "--cfg", str(pki["other"]["sensor"]), "-e", endpoint, "--log-level", "debug")
+    assert res.returncode == 2
+    assert "Can not create a new TLS link" in res.stderr and "invalid peer certificate: " in res.stderr
+    assert "zenoh.open failed: Unable to connect to any of" in res.stderr
+
+
+# -- log flags in real processes -----------------------------------------------------------------
+
+
+def test_the_router_logs_json_lines(procs):
+    router = procs("router", "router", "-l", f"tcp/127.0.0.1:{free_port()}", "--log-format", "json")
+    router.wait_for_line("listening on", 30)
+    assert router.stop() == 0
+    records = [json.loads(line) for line in router.lines if line.strip()]
+    assert [r["message"].split(" ", 1)[1][:12] for r in records[:1]] == ["listening on"]
+    assert records[-1]["message"] == "stopped"
+    assert {r["service"] for r in records} == {"router"} and {r["level"] for r in records} == {"info"}
+
+
+def test_json_waiting_lines_name_the_service_and_plant_and_the_error_stays_one_line(design_path):
+    args = ["-m", "client", "-e", f"tcp/127.0.0.1:{free_port()}", "--connect-retry", "1", "--log-format", "json"]
+    res, _ = _run("sensor", design_path, *args, "--plant-id", "pump-7")
+    assert res.returncode == 2
+    *logs, last = res.stderr.strip().splitlines()
+    (record,) = [json.loads(line) for line in logs]
+    assert (record["service"], record["plant"], record["level"]) == ("sensor", "pump-7", "warning")
+    assert record["message"].startswith("waiting for the router at tcp/127.0.0.1:")
+    assert last.startswith("etpo sensor: error: cannot open the sensor's Zenoh session:")
+
+
+@pytest.mark.parametrize("flags", [["--log-level", "trace"], ["--log-format", "xml"]])
+def test_an_unknown_log_level_or_format_is_one_usage_line(flags: list[str]):
+    res, _ = _run("router", *flags)
+    assert res.returncode == 2
+    (line,) = res.stderr.strip().splitlines()
+    assert line.startswith("etpo router: error: argument --log-") and "invalid choice" in line
+
+
+def test_log_level_error_hides_the_waiting_lines_but_not_the_error(design_path):
+    args = ["-m", "client", "-e", f"tcp/127.0.0.1:{free_port()}", "--connect-retry", "1", "--log-level", "error"]
+    res, _ = _run("observer", design_path, *args)
+    assert res.returncode == 2
+    assert len(res.stderr.strip().splitlines()) == 1 and "connection refused (gave up after 1 s)" in res.stderr
