@@ -109,7 +109,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, router: bool = False
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; must be reachable at start)",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; waited for, see --connect-retry)",
     )
     default_listen = DEFAULT_ROUTER_LISTEN if router else DEFAULT_PEER_LISTEN
     g.add_argument(
