@@ -272,9 +272,9 @@ def open_session(conf: zenoh.Config, what: str = "zenoh session", *, retry: floa
         elapsed = time.monotonic() - start
         permanent = bool(failures) and not any(f.transient for f in failures)
         if permanent or attempt * _RETRY_PERIOD > retry:
-            waited = f" (gave up after {elapsed:.0f} s)" if retry > 0 and not permanent else ""
+            waited = f" (gave up after {int(elapsed)} s)" if retry > 0 and not permanent else ""
             raise InputError(f"cannot open the {what}: {reason}{waited}")
-        log.warning("waiting for %s (%.0f s of %g s)", reason, elapsed, retry)
+        log.warning("waiting for %s (%d s of %g s)", reason, int(elapsed), retry)
         time.sleep(max(0.0, start + attempt * _RETRY_PERIOD - time.monotonic()))
 
 

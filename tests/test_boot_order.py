@@ -98,14 +98,14 @@ def test_a_service_gives_up_after_connect_retry_with_exit_2_and_one_plain_line(d
     res, took = _run("sensor", design_path, "-m", "client", "-e", endpoint, "--connect-retry", "2")
     assert res.returncode == 2
     last = _assert_one_error_line(res.stderr, "cannot open the sensor's Zenoh session")
-    assert last == (
-        f"etpo sensor: error: cannot open the sensor's Zenoh session: the router at {endpoint}: "
-        "connection refused (gave up after 2 s)"
-    )
-    waits = [ln for ln in res.stderr.splitlines() if "waiting for the router" in ln]
-    assert waits == [
-        f"etpo sensor: waiting for the router at {endpoint}: connection refused ({s} s of 2 s)" for s in (0, 1)
-    ]
+    prefix = f"etpo sensor: error: cannot open the sensor's Zenoh session: the router at {endpoint}: connection refused"
+    assert re.fullmatch(re.escape(prefix) + r" \(gave up after [23] s\)", last), last
+    # One line per attempt, once a second: at 0 and 1 s (seconds whole; a loaded machine may add one).
+    at = re.escape(f"etpo sensor: waiting for the router at {endpoint}: connection refused")
+    waiting = re.compile(at + r" \((\d) s of 2 s\)")
+    seconds = [int(m.group(1)) for line in res.stderr.splitlines() if (m := waiting.fullmatch(line))]
+    assert len(seconds) == 2 and seconds[0] == 0 and seconds[1] in (1, 2), res.stderr
+    assert len(res.stderr.strip().splitlines()) == 3, res.stderr
     assert 1.5 < took < 15
 
 

@@ -142,6 +142,6 @@ def test_a_refused_endpoint_is_waited_for_then_reported_in_plain_words(caplog: p
     assert str(info.value) == (
         f"cannot open the test session: the router at {endpoint}: connection refused (gave up after 1 s)"
     )
-    assert [r.getMessage() for r in caplog.records] == [
-        f"waiting for the router at {endpoint}: connection refused (0 s of 1 s)"
-    ]
+    # Whole seconds since the first attempt: 0 unless the machine is very loaded.
+    (record,) = caplog.records
+    assert record.getMessage() == f"waiting for the router at {endpoint}: connection refused (0 s of 1 s)"
