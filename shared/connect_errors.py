@@ -23,7 +23,7 @@ _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 # One endpoint's line; "Unable to connect to any of [...]!" is the summary of all of them.
 _ENDPOINT_LINE = re.compile(r"Unable to connect to (?!any of )(\S+?)! (.*)")
 _NAME = re.compile(r'not valid for name "([^"]*)"')
-_BAD_CERT = re.compile(r"invalid peer certificate: (\w+)")
+_BAD_CERT = re.compile(r"invalid peer certificate: ([^:]+)")
 _ALERT = re.compile(r"received fatal alert: (\w+)")
 
 
@@ -55,36 +55,33 @@ def clean_zenoh_text(text: str) -> str:
     return " ".join(_RUST_LOCATION.sub("", _ANSI.sub("", text)).split())
 
 
-# (substring of the cause, kind, reason, transient), first match wins; TLS and handshake problems
-# first, since their causes can quote a socket error too.
+# (substring of the cause, kind, reason, transient), first match wins; each substring is one Zenoh
+# (or OS) text captured from a real failed open (tests/data/zenoh_connect_failures.json).
 _TRANSPORT: tuple[tuple[str, str, str, bool], ...] = (
-    ("Received a close message", "auth", "", False),  # reason chosen by _handshake_reason
     ("early eof", "protocol", "the router closed the connection during the handshake "
      "(does the endpoint's protocol, tcp/ or tls/, match the router's listener?)", False),
     ("Connection refused", "refused", "connection refused", True),
     ("No route to host", "unreachable", "no route to host", True),
     ("Network is unreachable", "unreachable", "network unreachable", True),
+    ("Temporary failure in name resolution", "dns", "host name not resolved (DNS not answering yet)", True),
     ("failed to lookup address", "dns", "host name not found", True),
-    ("Temporary failure in name resolution", "dns", "host name not found (DNS not answering)", True),
     ("deadline has elapsed", "timeout", "no answer (timed out: a firewall, or not a Zenoh endpoint?)", True),
-    ("timed out", "timeout", "no answer (timed out)", True),
-    ("Connection reset", "reset", "connection reset by the router", True),
+    ("Connection reset by peer", "reset", "connection reset by the router", True),
 )  # fmt: skip
 
-_CERT_PROBLEMS = {
-    "UnknownIssuer": "the router's certificate is not signed by the CA in root_ca_certificate (unknown CA)",
-    "Expired": "the router's certificate has expired (or this device's clock is wrong)",
-    "NotValidYet": "the router's certificate is not valid yet (is this device's clock set?)",
-    "BadSignature": "the router's certificate is not signed by the CA in root_ca_certificate "
-    "(bad signature: another CA of the same name?)",
-    "Revoked": "the router's certificate is revoked",
-    "InvalidPurpose": "the router's certificate is not meant for a TLS server",
-}
+# rustls' certificate errors, by the name or the words Zenoh quotes after "invalid peer certificate: ".
+_CERT_PROBLEMS: tuple[tuple[str, str], ...] = (
+    ("UnknownIssuer", "the router's certificate is not signed by the CA in root_ca_certificate (unknown CA)"),
+    ("BadSignature", "the router's certificate is not signed by the CA in root_ca_certificate "
+     "(bad signature: another CA of the same name?)"),
+    ("Expired", "the router's certificate has expired (or this device's clock is wrong)"),
+    ("certificate expired", "the router's certificate has expired (or this device's clock is wrong)"),
+    ("not valid yet", "the router's certificate is not valid yet (is this device's clock set?)"),
+)  # fmt: skip
+# TLS alerts the router sends when it rejects this device's certificate (mTLS).
 _ALERTS = {
     "UnknownCA": "the router does not trust this device's certificate (unknown CA; check connect_certificate)",
-    "CertificateExpired": "the router finds this device's certificate expired",
     "CertificateRequired": "the router requires a client certificate (mTLS: set connect_certificate)",
-    "BadCertificate": "the router rejected this device's certificate",
 }
 
 
@@ -93,25 +90,30 @@ def _tls_reason(cause: str) -> str | None:
         name = m.group(1)
         return f'the router\'s certificate is not valid for the name "{name}" (name mismatch; use a name in its SANs)'
     if m := _BAD_CERT.search(cause):
-        return _CERT_PROBLEMS.get(m.group(1), f"the router's certificate is invalid ({m.group(1)})")
+        problem = m.group(1)
+        return next(
+            (why for key, why in _CERT_PROBLEMS if key in problem), f"the router's certificate is invalid: {problem}"
+        )
     if m := _ALERT.search(cause):
         return _ALERTS.get(m.group(1), f"the router ended it with the alert {m.group(1)}")
     return None
-
-
-def _handshake_reason(cause: str) -> str:
-    if "OpenSyn" in cause:
-        return "authentication failed: the router rejected the user/password"
-    return "authentication failed: the router ended the handshake (does it expect a user/password not sent here?)"
 
 
 def _classify(endpoint: str, cause: str) -> ConnectFailure:
     tls = _tls_reason(cause)
     if tls is not None:
         return ConnectFailure(endpoint, "tls", f"TLS handshake failed: {tls}", False)
+    if "Received a close message" in cause:
+        # The router closed the Zenoh handshake: at OpenSyn it has checked the user/password.
+        if "OpenSyn" in cause:
+            return ConnectFailure(
+                endpoint, "auth", "authentication failed: the router rejected the user/password", False
+            )
+        why = "authentication failed: the router ended the handshake (does it expect a user/password not sent here?)"
+        return ConnectFailure(endpoint, "auth", why, False)
     for needle, kind, reason, transient in _TRANSPORT:
         if needle in cause:
-            return ConnectFailure(endpoint, kind, reason or _handshake_reason(cause), transient)
+            return ConnectFailure(endpoint, kind, reason, transient)
     return ConnectFailure(endpoint, "other", cause or "unknown error", True)
 
 

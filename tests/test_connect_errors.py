@@ -21,7 +21,11 @@ EXPECTED = {
     "dns": ("dns", "host name not found", True),
     "network_unreachable": ("unreachable", "network unreachable", True),
     "no_route_to_host": ("unreachable", "no route to host", True),
+    "dns_not_answering": ("dns", "host name not resolved (DNS not answering yet)", True),
     "silent": ("timeout", "no answer (timed out", True),
+    "reset": ("reset", "connection reset by the router", True),
+    "tls_not_valid_yet": ("tls", "the router's certificate is not valid yet (is this device's clock set?)", False),
+    "mtls_no_client_certificate": ("tls", "the router requires a client certificate (mTLS", False),
     "tls_unknown_ca": ("tls", "TLS handshake failed: the router's certificate is not signed by the CA", False),
     "tls_other_ca_of_the_same_name": ("tls", "not signed by the CA in root_ca_certificate (bad signature", False),
     "tls_name_mismatch": ("tls", 'not valid for the name "127.0.0.2" (name mismatch', False),
@@ -78,6 +82,19 @@ def test_an_unknown_cause_is_kept_in_zenohs_words_and_waited_for() -> None:
         "WARN zenoh::net::runtime::orchestrator: Unable to connect to quic/10.0.0.1:7447! something new  at /x/y.rs:9."
     )
     assert explain(line) == [ConnectFailure("quic/10.0.0.1:7447", "other", "something new", True)]
+
+
+@pytest.mark.parametrize(
+    ("real", "other", "reason"),
+    [
+        ("UnknownIssuer", "Revoked", "TLS handshake failed: the router's certificate is invalid: Revoked"),
+        ("fatal alert: UnknownCA", "fatal alert: DecryptError", "the router ended it with the alert DecryptError"),
+    ],
+)
+def test_certificate_problems_not_named_here_keep_rustls_name(real: str, other: str, reason: str) -> None:
+    case = "tls_unknown_ca" if real == "UnknownIssuer" else "mtls_client_cert_of_other_ca"
+    (failure,) = explain(CASES[case]["log"].replace(real, other))
+    assert failure.kind == "tls" and not failure.transient and reason in failure.reason
 
 
 def test_terminal_colours_are_ignored() -> None:
