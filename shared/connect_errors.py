@@ -6,8 +6,9 @@ CAUSE`` (see :mod:`etpo.shared.zenoh_probe`, which gets that line). :func:`expla
 lines into one :class:`ConnectFailure` per endpoint: refused, unreachable, name not found, no
 answer, TLS certificate problems (unknown CA, name mismatch, expired), authentication or protocol
 mismatch. Failures that time can fix (the router is not up yet, the network or DNS is still
-coming up) are *transient*: a service waits for them (``--connect-retry``); the others are
-configuration mistakes, reported at once.
+coming up, the clock of a device without a real-time clock is not set yet) are *transient*: a
+service waits for them (``--connect-retry``); the others are configuration mistakes, reported at
+once.
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ _CERT_PROBLEMS: tuple[tuple[str, str], ...] = (
      "(bad signature: another CA of the same name?)"),
     ("Expired", "the router's certificate has expired (or this device's clock is wrong)"),
     ("certificate expired", "the router's certificate has expired (or this device's clock is wrong)"),
-    ("not valid yet", "the router's certificate is not valid yet (is this device's clock set?)"),
+    ("not valid yet", "the router's certificate is not valid yet (is this device's clock set?)"),  # see _CLOCK
 )  # fmt: skip
 # TLS alerts the router sends when it rejects this device's certificate (mTLS).
 _ALERTS = {
@@ -85,15 +86,18 @@ _ALERTS = {
 }
 
 
+#: Waiting for the clock: a device without a real-time clock boots in the past until NTP sets it.
+_CLOCK = "not valid yet"
+
+
 def _tls_reason(cause: str) -> str | None:
     if m := _NAME.search(cause):
         name = m.group(1)
         return f'the router\'s certificate is not valid for the name "{name}" (name mismatch; use a name in its SANs)'
     if m := _BAD_CERT.search(cause):
         problem = m.group(1)
-        return next(
-            (why for key, why in _CERT_PROBLEMS if key in problem), f"the router's certificate is invalid: {problem}"
-        )
+        known = (why for key, why in _CERT_PROBLEMS if key in problem)
+        return next(known, f"the router's certificate is invalid: {problem}")
     if m := _ALERT.search(cause):
         return _ALERTS.get(m.group(1), f"the router ended it with the alert {m.group(1)}")
     return None
@@ -102,14 +106,13 @@ def _tls_reason(cause: str) -> str | None:
 def _classify(endpoint: str, cause: str) -> ConnectFailure:
     tls = _tls_reason(cause)
     if tls is not None:
-        return ConnectFailure(endpoint, "tls", f"TLS handshake failed: {tls}", False)
+        return ConnectFailure(endpoint, "tls", f"TLS handshake failed: {tls}", _CLOCK in tls)
     if "Received a close message" in cause:
         # The router closed the Zenoh handshake: at OpenSyn it has checked the user/password.
         if "OpenSyn" in cause:
-            return ConnectFailure(
-                endpoint, "auth", "authentication failed: the router rejected the user/password", False
-            )
-        why = "authentication failed: the router ended the handshake (does it expect a user/password not sent here?)"
+            why = "authentication failed: the router rejected the user/password"
+        else:
+            why = "authentication failed: the router ended the handshake (does it want a user/password not sent here?)"
         return ConnectFailure(endpoint, "auth", why, False)
     for needle, kind, reason, transient in _TRANSPORT:
         if needle in cause:

@@ -93,14 +93,14 @@ def setup_logging(service: str, level: str = "info", fmt: str = "text", stream: 
     level : {"debug", "info", "warning", "error"}
     fmt : {"text", "json"}
     stream : file, optional
-        Default: ``sys.stderr`` at the time of each write (so a redirected stderr is followed).
+        Default: ``sys.stderr`` at the time of the call.
 
     Calling it again replaces the previous configuration.
     """
     global _context
     if level not in LOG_LEVELS or fmt not in LOG_FORMATS:
         raise ValueError(f"unknown log level {level!r} or format {fmt!r}")
-    handler = logging.StreamHandler(stream) if stream is not None else _StderrHandler()
+    handler = logging.StreamHandler(sys.stderr if stream is None else stream)
     handler.setFormatter(JsonFormatter() if fmt == "json" else logging.Formatter(f"etpo {service}: %(message)s"))
     _context = _Context(service)
     handler.addFilter(_context)
@@ -115,14 +115,3 @@ def set_plant(plant: str | None) -> None:
     """Name the plant (id or pattern) in every following record of :func:`setup_logging`'s log."""
     if _context is not None:
         _context.plant = plant
-
-
-class _StderrHandler(logging.StreamHandler):
-    """A stream handler on whatever ``sys.stderr`` is when a record is written."""
-
-    def __init__(self) -> None:
-        super().__init__(sys.stderr)
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.stream = sys.stderr
-        super().emit(record)

@@ -24,7 +24,8 @@ EXPECTED = {
     "dns_not_answering": ("dns", "host name not resolved (DNS not answering yet)", True),
     "silent": ("timeout", "no answer (timed out", True),
     "reset": ("reset", "connection reset by the router", True),
-    "tls_not_valid_yet": ("tls", "the router's certificate is not valid yet (is this device's clock set?)", False),
+    # Waited for: a device without a real-time clock boots in the past until NTP sets its clock.
+    "tls_not_valid_yet": ("tls", "the router's certificate is not valid yet (is this device's clock set?)", True),
     "mtls_no_client_certificate": ("tls", "the router requires a client certificate (mTLS", False),
     "tls_unknown_ca": ("tls", "TLS handshake failed: the router's certificate is not signed by the CA", False),
     "tls_other_ca_of_the_same_name": ("tls", "not signed by the CA in root_ca_certificate (bad signature", False),
