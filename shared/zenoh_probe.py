@@ -55,14 +55,19 @@ def probe_config(conf: zenoh.Config) -> str:
 def probe_open(conf: zenoh.Config, timeout: float = _PROBE_TIMEOUT_S) -> ProbeResult:
     """Open ``conf`` once in a child process with Zenoh's connect log on; see the module docstring.
 
-    A child that cannot be run or does not finish in ``timeout`` gives ``ProbeResult(False, "")``:
-    the caller then has only zenoh's own error text.
+    A configuration that does not survive the copy, or a child that cannot be run or does not
+    finish in ``timeout``, gives ``ProbeResult(False, "")``: the caller then has only zenoh's own
+    error text.
     """
     env = {**os.environ, "RUST_LOG": PROBE_RUST_LOG, "NO_COLOR": "1"}
     try:
+        text = probe_config(conf)
+    except zenoh.ZError:
+        return ProbeResult(False, "")
+    try:
         proc = subprocess.run(
             [sys.executable, "-m", "etpo.shared.zenoh_probe"],
-            input=probe_config(conf),
+            input=text,
             capture_output=True,
             text=True,
             env=env,
