@@ -235,9 +235,9 @@ def open_session(conf: zenoh.Config, what: str = "zenoh session", *, retry: floa
     not reachable (see the module docstring).
 
     Every failed attempt of a wait logs one warning on ``etpo.zenoh``, e.g. ``waiting for the
-    router at tcp/127.0.0.1:7447: connection refused (nothing listens there yet) (3 s of 30 s)``.
-    With ``RUST_LOG`` set (e.g. ``RUST_LOG=zenoh=info``), Zenoh's own log goes to stderr: the way
-    to see why a link closed or a lease expired.
+    router at tcp/127.0.0.1:7447: connection refused (3 s of 30 s)``; at debug level, Zenoh's raw
+    texts too. With ``RUST_LOG`` set (e.g. ``RUST_LOG=zenoh=info``), Zenoh's own log goes to
+    stdout: the way to see why a link closed or a lease expired.
 
     Raises
     ------
