@@ -101,7 +101,7 @@ def test_a_service_gives_up_after_connect_retry_with_exit_2_and_one_plain_line(d
     prefix = f"etpo sensor: error: cannot open the sensor's Zenoh session: the router at {endpoint}: connection refused"
     assert re.fullmatch(re.escape(prefix) + r" \(gave up after [23] s\)", last), last
     # One line per attempt, once a second: at 0 and 1 s (seconds whole; a loaded machine may add one).
-    at = re.escape(f"etpo sensor: waiting for the router at {endpoint}: connection refused")
+    at = re.escape(f"etpo sensor: warning: waiting for the router at {endpoint}: connection refused")
     waiting = re.compile(at + r" \((\d) s of 2 s\)")
     seconds = [int(m.group(1)) for line in res.stderr.splitlines() if (m := waiting.fullmatch(line))]
     assert len(seconds) == 2 and seconds[0] == 0 and seconds[1] in (1, 2), res.stderr

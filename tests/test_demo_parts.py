@@ -12,7 +12,7 @@ from etpo.demo import example_design
 from etpo.demo_progress import PLAIN_INTERVAL, TTY_INTERVAL, Progress, is_warning
 from etpo.demo_report import REPORT_KEYS, build_report, format_report
 from etpo.log_tail import LogTail
-from etpo.shared import service_cli
+from etpo.shared import logs
 from etpo.shared.sensor_core import SampleSource
 from etpo.shared.wire import EstimateMessage, EstimateStatus
 
@@ -50,7 +50,7 @@ def test_ordinary_lines_are_not_warnings(line: str) -> None:
 
 
 def test_the_services_mark_their_warnings_in_the_log_line(capsys: pytest.CaptureFixture[str]) -> None:
-    service_cli.setup_logging("observer")
+    logs.setup_logging("observer", "info", "text")
     try:
         log = logging.getLogger("etpo.test")
         log.info("now following plant academic")

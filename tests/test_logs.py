@@ -35,9 +35,15 @@ def _emit_all(level: str, fmt: str) -> str:
 
 @pytest.mark.parametrize(
     ("level", "shown"),
-    [("debug", ["d 1", "i two", "w", "e"]), ("info", ["i two", "w", "e"]), ("warning", ["w", "e"]), ("error", ["e"])],
+    [
+        ("debug", ["d 1", "i two", "warning: w", "error: e"]),
+        ("info", ["i two", "warning: w", "error: e"]),
+        ("warning", ["warning: w", "error: e"]),
+        ("error", ["error: e"]),
+    ],
 )
 def test_the_log_level_filters(level: str, shown: list[str]) -> None:
+    # Warnings and errors carry their level, so ``etpo demo`` can forward them (etpo/demo_progress.py).
     lines = _emit_all(level, "text").splitlines()
     assert lines == [f"etpo sensor: {m}" for m in shown]
 
