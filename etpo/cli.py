@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "observer": ("etpo.observer_service.cli", "run the observer service (subscribes, publishes estimates)"),
     "router": ("etpo.shared.router", "run a Zenoh router (zenoh-python, router mode)"),
     "demo": ("etpo.demo", "router + sensor + observer as three processes on loopback"),
+    "dev-ca": ("etpo.shared.dev_ca", "make a development CA, certificates, passwords and secured Zenoh configs"),
     "bench": ("etpo.bench", "packet, latency and throughput benchmarks"),
 }
 

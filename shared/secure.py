@@ -1,10 +1,11 @@
-"""Development certificates and secured Zenoh configurations for one machine (``etpo demo --secure``).
+"""Development certificates and secured Zenoh configurations for one machine (``etpo dev-ca``, ``etpo demo --secure``).
 
-Everything is made by ``deploy/certs/make-dev-ca.sh`` (openssl): a development CA, a certificate
-per role, a user/password dictionary with random passwords, and the ``deploy/zenoh/*.json5``
-templates rendered with those paths and passwords. This module only runs that script and names
-the files of each security level, so the demo, the tests and a real deployment use the very
-same configurations:
+:func:`make_dev_ca` writes a development CA, a certificate per role (:mod:`etpo.shared.dev_certs`),
+a user/password dictionary with random passwords and the ``deploy/zenoh/*.json5`` templates
+rendered with those paths and passwords (:mod:`etpo.shared.zenoh_templates`); everything is
+Python (``cryptography``), so it works from an installed wheel. :func:`secure_configs` names the
+files of each security level, so the demo, the tests and a real deployment use the very same
+configurations:
 
 ========  ==========================  =============================================
 level     router                      sensor / observer
@@ -24,50 +25,50 @@ to be replaced with ``-l``/``-e`` (e.g. ``tls/127.0.0.1:PORT``; the certificates
 
 from __future__ import annotations
 
+import datetime as dt
 import os
-import shutil
-import subprocess
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
+from cryptography import x509
+
+from etpo.resources import zenoh_templates
+from etpo.shared.dev_certs import ROLES, build_ca, build_leaf, cert_pem, check_ca, key_pem, load_ca, new_key, role_sans
 from etpo.shared.errors import InputError
+from etpo.shared.keys import validate_plant_id
+from etpo.shared.zenoh_templates import USERS, format_usrpwd, new_password, parse_usrpwd, render_template
 
-__all__ = [
-    "DEV_CA_SCRIPT_ENV",
-    "LEVELS",
-    "ROLES",
-    "dev_ca_script",
-    "make_dev_ca",
-    "secure_configs",
-]
+__all__ = ["LEVELS", "ROLES", "make_dev_ca", "secure_configs"]
 
-#: Environment variable naming ``make-dev-ca.sh`` when etpo is installed without its source tree.
-DEV_CA_SCRIPT_ENV = "ETPO_DEV_CA_SCRIPT"
-ROLES = ("router", "sensor", "observer")
 LEVELS = ("tls", "mtls", "secure")
 Level = Literal["tls", "mtls", "secure"]
 
-_SCRIPT_TIMEOUT_S = 60.0
+_SECRET = 0o600
+_PUBLIC = 0o644
 
 
-def dev_ca_script() -> Path:
-    """The path of ``make-dev-ca.sh``: ``$ETPO_DEV_CA_SCRIPT``, else ``deploy/certs/`` of the source tree.
+def _write(path: Path, data: bytes, mode: int) -> None:
+    """Replace ``path`` atomically by ``data`` with exactly ``mode`` (never readable by others in between)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, _SECRET)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            os.fchmod(f.fileno(), mode)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
-    Raises
-    ------
-    InputError
-        If the script is not found (etpo installed from a wheel without the variable set).
-    """
-    named = os.environ.get(DEV_CA_SCRIPT_ENV)
-    script = Path(named) if named else Path(__file__).resolve().parents[1] / "deploy" / "certs" / "make-dev-ca.sh"
-    if not script.is_file():
-        where = f"${DEV_CA_SCRIPT_ENV}={named}" if named else str(script)
-        raise InputError(
-            f"the development CA script is missing ({where}): run from an etpo source tree or set "
-            f"{DEV_CA_SCRIPT_ENV} to deploy/certs/make-dev-ca.sh"
-        )
-    return script
+
+def _read(path: Path) -> bytes | None:
+    """``path``'s bytes, or None if it is missing or empty."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    return data or None
 
 
 def make_dev_ca(
@@ -77,40 +78,90 @@ def make_dev_ca(
     plant: str = "*",
     config_certs_dir: str | Path | None = None,
 ) -> Path:
-    """Run ``make-dev-ca.sh`` into ``directory`` and return it as an absolute path.
+    """Write the development CA, certificates, passwords and rendered configurations; return ``directory``.
+
+    ``directory`` receives ``ca.pem`` ``ca-key.pem`` (EC P-256, 825 days), ``router.pem``,
+    ``sensor.pem``, ``observer.pem`` with their ``*-key.pem`` (CN ``etpo-ROLE``, TLS server and
+    client auth), ``usrpwd.txt`` and ``zenoh/*.json5``. Keys, the dictionary and the rendered
+    configurations (which hold passwords) are mode 600, certificates 644. Each certificate has
+    the SANs ``DNS:localhost``, ``IP:127.0.0.1``, ``IP:::1``, ``DNS:ROLE``, ``DNS:etpo-ROLE`` and ``sans``.
+    An existing CA is reused (certificates can be added without handing out a new ``ca.pem``), and
+    so are the passwords (and any other users) in ``usrpwd.txt``; the leaves are issued anew.
 
     Parameters
     ----------
     directory : str or Path
-        Output directory (created). An existing CA there is reused.
+        Output directory (created).
     sans : sequence of str
         Extra subject alternative names (``IP:198.18.0.1``, ``DNS:host``) for every certificate.
     plant : str
         The plant id whose keys the access-control policy opens to the sensor and observer,
         or ``"*"`` for every plant.
     config_certs_dir : str or Path, optional
-        The certificate directory written into the configurations (default: ``directory``).
+        The certificate directory written into the configurations (default: ``directory`` as an
+        absolute path), e.g. ``/etc/etpo/certs`` where docker-compose mounts it.
+
+    Returns
+    -------
+    Path
+        ``directory``, absolute.
 
     Raises
     ------
     InputError
-        If openssl or the script is missing, or the script fails (its last line is reported).
+        For a bad SAN or plant id (before anything is written), an unusable existing CA, or a
+        directory that cannot be written.
     """
-    if shutil.which("openssl") is None:
-        raise InputError("openssl is not installed: it is needed to make the development certificates")
-    script = dev_ca_script()
+    if plant != "*":
+        validate_plant_id(plant)
+    names = {role: role_sans(role, sans) for role in ROLES}
+    templates = sorted(zenoh_templates().glob("*.json5"))
     out = Path(directory).resolve()
-    cmd = ["sh", str(script)]
-    if config_certs_dir is not None:
-        cmd += ["--config-certs-dir", str(config_certs_dir)]
-    cmd += ["--plant", plant, str(out), *sans]
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=_SCRIPT_TIMEOUT_S, check=False)
-    except subprocess.TimeoutExpired:
-        raise InputError(f"{script.name} did not finish within {_SCRIPT_TIMEOUT_S:.0f} s") from None
-    if proc.returncode != 0:
-        lines = (proc.stderr or proc.stdout).strip().splitlines()
-        raise InputError(f"{script.name} failed: {lines[-1] if lines else f'exit code {proc.returncode}'}")
+        return _write_dev_ca(out, names, templates, plant, str(out if config_certs_dir is None else config_certs_dir))
+    except OSError as exc:
+        raise InputError(f"cannot write the development CA to {out}: {exc.strerror or exc}") from None
+
+
+def _write_dev_ca(
+    out: Path, names: dict[str, list[x509.GeneralName]], templates: list[Path], plant: str, certs_dir: str
+) -> Path:
+    (out / "zenoh").mkdir(parents=True, exist_ok=True)
+    now = dt.datetime.now(dt.UTC).replace(microsecond=0)
+    ca_data, ca_key_data = _read(out / "ca.pem"), _read(out / "ca-key.pem")
+    if ca_data and ca_key_data:
+        ca_cert, ca_key = load_ca(ca_data, ca_key_data, str(out))
+        check_ca(ca_cert, ca_key, now, str(out))
+    elif ca_data or ca_key_data:
+        present, absent = ("ca.pem", "ca-key.pem") if ca_data else ("ca-key.pem", "ca.pem")
+        raise InputError(
+            f"{out} has {present} but no {absent}: restore it, or remove {present} to make a new CA "
+            "(a host that only checks certificates needs ca.pem, never this command)"
+        )
+    else:
+        ca_key = new_key()
+        ca_cert = build_ca(ca_key, now)
+        _write(out / "ca-key.pem", key_pem(ca_key), _SECRET)
+        _write(out / "ca.pem", cert_pem(ca_cert), _PUBLIC)
+    for role, role_names in names.items():
+        key = new_key()
+        _write(out / f"{role}-key.pem", key_pem(key), _SECRET)
+        _write(out / f"{role}.pem", cert_pem(build_leaf(role, key, ca_cert, ca_key, role_names, now)), _PUBLIC)
+
+    passwords = parse_usrpwd((_read(out / "usrpwd.txt") or b"").decode("utf-8", errors="replace"))
+    for user in USERS:
+        passwords.setdefault(user, new_password())
+    _write(out / "usrpwd.txt", format_usrpwd(passwords).encode(), _SECRET)
+
+    values = {
+        "ETPO_CERTS_DIR": certs_dir,
+        "ETPO_PLANT": plant,
+        "ETPO_SENSOR_PASSWORD": passwords["sensor"],
+        "ETPO_OBSERVER_PASSWORD": passwords["observer"],
+    }
+    for template in templates:
+        text = render_template(template.read_text(encoding="utf-8"), values, template.name)
+        _write(out / "zenoh" / template.name, text.encode("utf-8"), _SECRET)
     return out
 
 
@@ -154,5 +205,5 @@ def secure_configs(
     }
     missing = [str(p) for p in files.values() if not p.is_file()]
     if missing:
-        raise InputError(f"the development CA script did not write {', '.join(missing)}")
+        raise InputError(f"the development CA did not write {', '.join(missing)} (no such template shipped)")
     return files

@@ -1,16 +1,15 @@
 """TLS, mTLS, user/password and access control with the shipped configurations, on loopback.
 
-A development CA (and a second, unrelated one) is made with ``deploy/certs/make-dev-ca.sh``;
+A development CA (and a second, unrelated one) is made with :func:`make_dev_ca` (``etpo dev-ca``);
 ``etpo router --cfg deploy/zenoh/router-*.json5`` (rendered) runs as a separate process on a free
 port; the clients are real zenoh-python sessions opened from the rendered client configurations.
+The certificates themselves (chain, SANs, file modes, reuse, bad input) are checked without a
+network in test_dev_ca.py.
 """
 
 from __future__ import annotations
 
 import json
-import shutil
-import stat
-import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -21,17 +20,14 @@ import zenoh
 from service_procs import ServiceProcess, etpo_command, free_port
 from zenoh import ext
 
+from etpo.resources import zenoh_templates
 from etpo.shared.errors import InputError
 from etpo.shared.keys import PlantKeys
 from etpo.shared.secure import LEVELS, make_dev_ca, secure_configs
 
-pytestmark = [
-    pytest.mark.network,
-    pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed (needed for the test CA)"),
-]
+pytestmark = pytest.mark.network
 
-REPO = Path(__file__).resolve().parents[1]
-TEMPLATES = sorted((REPO / "deploy" / "zenoh").glob("*.json5"))
+TEMPLATES = sorted(zenoh_templates().glob("*.json5"))
 PLANT = PlantKeys.for_plant("tank-1")
 OTHER_PLANT = PlantKeys.for_plant("tank-2")
 
@@ -95,58 +91,7 @@ def start_router(pki: dict[str, Path]) -> Iterator[Callable[[str], int]]:
             assert rc == 0, f"router exited with {rc}:\n{proc.output}"
 
 
-# --- the script and the templates -------------------------------------------------------------
-
-
-def test_dev_ca_script_makes_verifiable_certificates_with_private_keys(pki: dict[str, Path]) -> None:
-    ca = pki["ca"]
-    for role in ("router", "sensor", "observer"):
-        cert, key = ca / f"{role}.pem", ca / f"{role}-key.pem"
-        subprocess.run(["openssl", "verify", "-CAfile", str(ca / "ca.pem"), str(cert)], check=True, capture_output=True)
-        assert stat.S_IMODE(key.stat().st_mode) == 0o600
-        text = subprocess.run(
-            ["openssl", "x509", "-in", str(cert), "-noout", "-subject", "-ext", "subjectAltName"],
-            check=True,
-            capture_output=True,
-            text=True,
-        ).stdout
-        assert f"CN = etpo-{role}" in text
-        for san in ("DNS:localhost", "IP Address:127.0.0.1", f"DNS:{role}"):
-            assert san in text
-    # The other CA's certificates do not verify against this one.
-    bad = subprocess.run(
-        ["openssl", "verify", "-CAfile", str(ca / "ca.pem"), str(pki["other"] / "sensor.pem")], capture_output=True
-    )
-    assert bad.returncode != 0
-    users = dict(line.split(":", 1) for line in (ca / "usrpwd.txt").read_text().splitlines())
-    assert set(users) == {"sensor", "observer"}
-    assert all(len(pw) == 32 for pw in users.values())
-    assert stat.S_IMODE((ca / "usrpwd.txt").stat().st_mode) == 0o600
-
-
-def test_dev_ca_script_reuses_the_ca_and_passwords_and_adds_sans(tmp_path: Path) -> None:
-    out = make_dev_ca(tmp_path / "ca")
-    ca_before, pw_before = (out / "ca.pem").read_bytes(), (out / "usrpwd.txt").read_text()
-    make_dev_ca(out, sans=["IP:198.18.0.1", "DNS:router.example.org"], plant="tank-1")
-    assert (out / "ca.pem").read_bytes() == ca_before
-    assert (out / "usrpwd.txt").read_text() == pw_before
-    text = subprocess.run(
-        ["openssl", "x509", "-in", str(out / "router.pem"), "-noout", "-ext", "subjectAltName"],
-        check=True,
-        capture_output=True,
-        text=True,
-    ).stdout
-    assert "IP Address:198.18.0.1" in text and "DNS:router.example.org" in text
-    assert '"etpo/tank-1/y"' in (out / "zenoh" / "router-secure.json5").read_text()
-
-
-@pytest.mark.parametrize(
-    ("kwargs", "message"),
-    [({"sans": ["198.18.0.1"]}, "must start with IP: or DNS:"), ({"plant": "a/b"}, "invalid plant id")],
-)
-def test_dev_ca_script_rejects_bad_arguments_in_one_line(tmp_path: Path, kwargs: dict, message: str) -> None:
-    with pytest.raises(InputError, match=message):
-        make_dev_ca(tmp_path / "ca", **kwargs)
+# --- the templates -----------------------------------------------------------------------------
 
 
 def test_every_shipped_template_renders_to_a_valid_tls_only_config(pki: dict[str, Path]) -> None:
