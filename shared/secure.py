@@ -115,7 +115,10 @@ def make_dev_ca(
     if plant != "*":
         validate_plant_id(plant)
     names = {role: role_sans(role, sans) for role in ROLES}
-    templates = sorted(zenoh_templates().glob("*.json5"))
+    try:
+        templates = sorted(zenoh_templates().glob("*.json5"))
+    except FileNotFoundError as exc:
+        raise InputError(str(exc)) from None
     out = Path(directory).resolve()
     try:
         return _write_dev_ca(out, names, templates, plant, str(out if config_certs_dir is None else config_certs_dir))
