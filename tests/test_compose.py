@@ -4,7 +4,10 @@ Compose v2 itself (the ``docker-compose`` binary of the PyPI package ``compose-g
 and resolves the file; the tests then check what users rely on: a pinned router image matching
 zenoh-python, ports on loopback unless ``ETPO_BIND`` says otherwise, read-only mounts of the
 design and certificate directories, configurations that exist, and service commands that the
-real ``etpo`` parsers accept.
+real ``etpo`` parsers accept. The Dockerfile is read statically: ``pip install .`` and no system
+packages, a default command (``etpo demo``) the real parser accepts, a writable working
+directory for the image's user, a rerun binary that exists, and a build context with every file
+the install needs and no secret.
 """
 
 from __future__ import annotations
@@ -17,9 +20,12 @@ import os
 import re
 import shlex
 import subprocess
+import sys
+import tomllib
 from pathlib import Path
 
 import pytest
+from packaging.specifiers import SpecifierSet
 
 from etpo.cli import COMMANDS, OneLineParser
 
@@ -168,13 +174,153 @@ def test_rerun_can_be_switched_off_by_environment() -> None:
     assert command[command.index("--rerun") :] == ["--rerun", "off"]
 
 
-def test_dockerfile_installs_the_project_like_the_tests() -> None:
-    text = DOCKERFILE.read_text()
-    assert re.search(r"^FROM python:3\.11-slim$", text, re.M)
-    runs = [shlex.split(line)[1:] for line in text.splitlines() if line.startswith("RUN pip ")]
-    assert runs == [["pip", "install", "."]], runs
-    # The image's Python satisfies the project's requires-python.
-    assert 'requires-python = ">=3.11"' in (REPO / "pyproject.toml").read_text()
-    # Keys and passwords never enter the build context.
-    ignore = (REPO / ".dockerignore").read_text().splitlines()
-    assert {"deploy/certs/*", "**/*-key.pem", "**/usrpwd.txt"} <= set(ignore)
+# --- the Dockerfile, read statically (no engine here) --------------------------------------------
+
+
+def dockerfile_instructions(text: str) -> list[tuple[str, str]]:
+    """``(INSTRUCTION, arguments)`` of a Dockerfile, continuation lines joined, comments dropped."""
+    out: list[tuple[str, str]] = []
+    pending = ""
+    for line in text.splitlines():
+        if not pending and (not line.strip() or line.lstrip().startswith("#")):
+            continue
+        pending += line.rstrip()
+        if pending.endswith("\\"):
+            pending = pending[:-1] + " "
+            continue
+        word, _, rest = pending.strip().partition(" ")
+        out.append((word.upper(), " ".join(rest.split())))
+        pending = ""
+    return out
+
+
+def _shell_steps(instructions: list[tuple[str, str]]) -> list[list[str]]:
+    """Every ``&&``-separated command of every RUN, as argv lists."""
+    return [shlex.split(step) for kind, args in instructions if kind == "RUN" for step in args.split(" && ")]
+
+
+def _last(instructions: list[tuple[str, str]], kind: str, before: int | None = None) -> str:
+    return [args for k, args in instructions[:before] if k == kind][-1]
+
+
+INSTRUCTIONS = dockerfile_instructions(DOCKERFILE.read_text())
+
+
+def test_the_dockerfile_parser_reads_continuations_and_skips_comments() -> None:
+    text = '# c\nFROM x\n\nRUN a \\\n    && b\nCMD ["demo"]\n'
+    assert dockerfile_instructions(text) == [("FROM", "x"), ("RUN", "a && b"), ("CMD", '["demo"]')]
+
+
+def test_dockerfile_installs_the_project_with_pip_install_dot_and_nothing_else() -> None:
+    assert INSTRUCTIONS[0] == ("FROM", "python:3.11-slim")
+    requires = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["requires-python"]
+    assert SpecifierSet(requires).contains("3.11")
+    steps = _shell_steps(INSTRUCTIONS)
+    assert [s for s in steps if s[0] == "pip"] == [["pip", "install", "."]]
+    # No system packages: the development CA is Python (etpo dev-ca), not openssl.
+    assert not [s for s in steps if s[0] in ("apt-get", "apt", "apk", "yum")], steps
+    assert "openssl" not in DOCKERFILE.read_text() and "make-dev-ca" not in DOCKERFILE.read_text()
+    # `pip install .` runs where the checkout was copied, and that copy is removed right after.
+    at = next(i for i, (k, a) in enumerate(INSTRUCTIONS) if k == "RUN" and a.startswith("pip install ."))
+    src = _last(INSTRUCTIONS, "WORKDIR", before=at)
+    assert _last(INSTRUCTIONS, "COPY", before=at) == ". ."
+    assert INSTRUCTIONS[at][1] == f"pip install . && rm -rf {src}"
+
+
+def test_the_image_runs_etpo_demo_as_the_compose_user_in_a_writable_directory() -> None:
+    scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    assert json.loads(_last(INSTRUCTIONS, "ENTRYPOINT")) == ["etpo"] and "etpo" in scripts
+    cmd = json.loads(_last(INSTRUCTIONS, "CMD"))
+    assert cmd[0] == "demo"
+    _parse_with_etpo(cmd)  # the real parser accepts the default command
+    user = _last(INSTRUCTIONS, "USER")
+    steps = _shell_steps(INSTRUCTIONS)
+    useradd = next(s for s in steps if s[0] == "useradd")
+    assert useradd[useradd.index("--uid") + 1] == user
+    # The demo writes runs/ in the working directory: it exists and belongs to that user, and it is
+    # where compose mounts the runs directory.
+    workdir = _last(INSTRUCTIONS, "WORKDIR")
+    assert ["mkdir", "-p", workdir] in steps and ["chown", f"{user}:{user}", workdir] in steps
+    services = resolved()["services"]
+    assert services["sensor"]["user"] == user
+    assert workdir in {m["target"] for m in services["sensor"]["volumes"]}
+
+
+def test_the_rerun_binary_the_dockerfile_links_exists_in_the_installed_rerun_sdk() -> None:
+    ln = next(s for s in _shell_steps(INSTRUCTIONS) if s[:2] == ["ln", "-s"])
+    link = ln[-1]
+    run = next(a for k, a in INSTRUCTIONS if k == "RUN" and a.startswith("ln -s "))
+    code = re.search(r"\$\(python -c '([^']+)'\)", run)
+    assert code, run
+    # Run the Dockerfile's own expression with this environment's Python (same pinned rerun-sdk).
+    path = subprocess.run(
+        [sys.executable, "-c", code.group(1)], capture_output=True, text=True, timeout=60, check=True
+    ).stdout.strip()
+    assert Path(path).is_file() and os.access(path, os.X_OK), path
+    assert resolved()["services"]["viewer"]["entrypoint"] == [Path(link).name]
+
+
+def dockerignore_excludes(patterns: list[str], path: str) -> bool:
+    """Whether a .dockerignore (``patterns``, in order, ``!`` re-including) keeps ``path`` out of the context.
+
+    Docker's rules: ``*`` and ``?`` stay within one path element, ``**`` spans any number, and a
+    pattern that matches a directory excludes everything under it.
+    """
+
+    def regex(pattern: str) -> re.Pattern[str]:
+        out, i = "", 0
+        while i < len(pattern):
+            if pattern.startswith("**/", i):
+                out, i = out + "(?:.*/)?", i + 3
+            elif pattern.startswith("**", i):
+                out, i = out + ".*", i + 2
+            else:
+                out += {"*": "[^/]*", "?": "[^/]"}.get(pattern[i], re.escape(pattern[i]))
+                i += 1
+        return re.compile(out)
+
+    parts = path.split("/")
+    excluded = False
+    for raw in patterns:
+        if not raw.strip() or raw.startswith("#"):
+            continue
+        negate = raw.startswith("!")
+        rx = regex(raw.lstrip("!").strip().strip("/"))
+        if any(rx.fullmatch("/".join(parts[:n])) for n in range(1, len(parts) + 1)):
+            excluded = not negate
+    return excluded
+
+
+def test_dockerignore_keeps_secrets_out_and_everything_the_build_needs_in() -> None:
+    patterns = (REPO / ".dockerignore").read_text().splitlines()
+    secrets = [
+        "deploy/certs/dev/ca-key.pem",
+        "deploy/certs/dev/usrpwd.txt",
+        "deploy/certs/dev/zenoh/sensor-secure.json5",  # holds a password
+        "elsewhere/router-key.pem",
+        "elsewhere/usrpwd.txt",
+        ".venv/bin/python",
+        "runs/demo-1/sensor.json",
+    ]
+    assert [p for p in secrets if not dockerignore_excludes(patterns, p)] == []
+    tool = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    needed = ["pyproject.toml", "README.md"]
+    needed += [
+        p.relative_to(REPO).as_posix()
+        for folder in tool["package-dir"].values()
+        for p in (REPO / folder).iterdir()
+        if p.suffix in (".py", ".toml", ".md") or p.name == "zenoh"
+    ]
+    needed += [p.relative_to(REPO).as_posix() for p in (REPO / "deploy" / "zenoh").glob("*.json5")]
+    assert len(needed) > 40
+    assert [p for p in needed if dockerignore_excludes(patterns, p)] == []
+
+
+def test_the_dockerignore_check_is_docker_s_semantics() -> None:
+    assert dockerignore_excludes(["deploy"], "deploy/zenoh/sensor.json5")
+    assert dockerignore_excludes(["**/*-key.pem"], "a/b/c-key.pem")
+    assert dockerignore_excludes(["**/*-key.pem"], "c-key.pem")
+    assert not dockerignore_excludes(["*.pem"], "a/c.pem")  # * does not cross /
+    assert not dockerignore_excludes(["deploy/certs/*", "!deploy/certs/keep.txt"], "deploy/certs/keep.txt")
+    assert dockerignore_excludes(["deploy/certs/*"], "deploy/certs/dev/ca.pem")
+    assert not dockerignore_excludes(["build"], "shared/build_helpers.py")
