@@ -11,6 +11,7 @@ from the wheel in a fresh virtual environment.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -19,8 +20,6 @@ import zipfile
 from pathlib import Path
 
 import pytest
-
-pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
 _TIMEOUT = 300
@@ -117,6 +116,7 @@ def foreign_env(installed: Path, tmp_path: Path) -> dict[str, str]:
     return env
 
 
+@pytest.mark.slow
 def test_the_wheel_holds_etpo_only_with_its_package_data(wheel: Path) -> None:
     with zipfile.ZipFile(wheel) as zf:
         names = zf.namelist()
@@ -141,6 +141,7 @@ def test_the_layout_check_catches_top_level_packages_and_missing_files() -> None
     assert any("sensor.json5" in p for p in problems)
 
 
+@pytest.mark.slow
 def test_design_runs_from_the_wheel_with_a_foreign_shared_package_on_the_path(
     installed: Path, foreign_env: dict[str, str], tmp_path: Path
 ) -> None:
@@ -177,6 +178,7 @@ def test_design_runs_from_the_wheel_with_a_foreign_shared_package_on_the_path(
     assert design["design"]["certificate"]["ok"] is True
 
 
+@pytest.mark.slow
 def test_dev_ca_runs_from_the_wheel_without_the_source_tree(
     installed: Path, foreign_env: dict[str, str], tmp_path: Path
 ) -> None:
@@ -194,3 +196,19 @@ def test_dev_ca_runs_from_the_wheel_without_the_source_tree(
     assert len(shipped) == 7
     assert {p.name for p in (tmp_path / "pki" / "zenoh").glob("*.json5")} == shipped
     assert (tmp_path / "pki" / "router-key.pem").is_file()
+
+
+def _sh_blocks(markdown: str) -> list[str]:
+    return re.findall(r"```sh\n(.*?)```", markdown, re.S)
+
+
+def test_readme_installs_like_a_user_and_its_test_command_is_the_one_ci_runs() -> None:
+    blocks = _sh_blocks((REPO / "README.md").read_text())
+    main_job, tests = blocks[0].strip(), blocks[1].strip()
+    assert main_job == "python3 -m venv .venv && .venv/bin/pip install . && .venv/bin/etpo demo"
+    assert tests == "python3 -m venv .venv && .venv/bin/pip install -e '.[dev]' && .venv/bin/pytest -q"
+    ci = (REPO / ".ci" / "run").read_text().splitlines()
+    marker = next(i for i, line in enumerate(ci) if line.startswith("# The README's test command"))
+    assert ci[marker + 1] == tests.rsplit(".venv/bin/", 1)[1]  # pytest -q
+    assert "pip install -q -e '.[dev]'" in ci and "python3 -m venv .ci/venv" in ci
+    assert ".ci/wheel" in ci[marker + 2 :]
