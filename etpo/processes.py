@@ -42,8 +42,13 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def etpo_argv(*args: str) -> list[str]:
-    """``python -m etpo ARGS`` with this interpreter (the same installation runs the children)."""
-    return [sys.executable, "-m", "etpo", *args]
+    """``python -P -m etpo ARGS`` with this interpreter (the same installation runs the children).
+
+    ``-P``: the working directory is not put on ``sys.path``, so run from a checkout the children
+    import the installed ``etpo`` as the parent does, not the checkout's ``etpo/`` folder (which
+    lacks ``etpo.shared``: the package-dir mapping exists only in an installation).
+    """
+    return [sys.executable, "-P", "-m", "etpo", *args]
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec

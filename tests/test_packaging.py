@@ -212,3 +212,27 @@ def test_readme_installs_like_a_user_and_its_test_command_is_the_one_ci_runs() -
     assert ci[marker + 1] == tests.rsplit(".venv/bin/", 1)[1]  # pytest -q
     assert "pip install -q -e '.[dev]'" in ci and "python3 -m venv .ci/venv" in ci
     assert ".ci/wheel" in ci[marker + 2 :]
+
+
+@pytest.mark.slow
+def test_children_import_the_installed_etpo_not_an_etpo_folder_in_the_working_directory(
+    installed: Path, tmp_path: Path
+) -> None:
+    """``etpo demo`` run from a checkout with a non-editable install (the README's main job) must work."""
+    (tmp_path / "etpo").mkdir()
+    (tmp_path / "etpo" / "__init__.py").write_text("raise ImportError('the etpo folder of the working directory')\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["PYTHONPATH"] = str(installed)
+    spawn = (
+        "import subprocess, sys; from etpo.processes import etpo_argv; "
+        "sys.exit(subprocess.run(etpo_argv('--version')).returncode)"
+    )
+    child = subprocess.run(
+        [sys.executable, "-P", "-c", spawn], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60
+    )
+    assert child.returncode == 0 and child.stdout.startswith("etpo "), child.stdout + child.stderr
+    # The break case: a plain `python -m etpo` from there gets the folder.
+    plain = subprocess.run(
+        [sys.executable, "-m", "etpo", "--version"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60
+    )
+    assert plain.returncode != 0 and "the etpo folder of the working directory" in plain.stderr
