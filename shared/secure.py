@@ -113,7 +113,10 @@ def make_dev_ca(
         directory that cannot be written.
     """
     if plant != "*":
-        validate_plant_id(plant)
+        try:
+            validate_plant_id(plant)
+        except InputError as exc:
+            raise InputError(f"{exc}, or * for every plant") from None
     names = {role: role_sans(role, sans) for role in ROLES}
     try:
         templates = sorted(zenoh_templates().glob("*.json5"))
@@ -123,12 +126,14 @@ def make_dev_ca(
     try:
         return _write_dev_ca(out, names, templates, plant, str(out if config_certs_dir is None else config_certs_dir))
     except OSError as exc:
-        raise InputError(f"cannot write the development CA to {out}: {exc.strerror or exc}") from None
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise InputError(f"cannot write the development CA to {out}: {exc.strerror or exc}{where}") from None
 
 
 def _write_dev_ca(
     out: Path, names: dict[str, list[x509.GeneralName]], templates: list[Path], plant: str, certs_dir: str
 ) -> Path:
+    """The writing half of :func:`make_dev_ca`, on validated arguments (``names``: each role's SANs)."""
     (out / "zenoh").mkdir(parents=True, exist_ok=True)
     now = dt.datetime.now(dt.UTC).replace(microsecond=0)
     ca_data, ca_key_data = _read(out / "ca.pem"), _read(out / "ca-key.pem")

@@ -279,6 +279,12 @@ def test_an_unusable_existing_ca_is_a_one_line_error(tmp_path: Path) -> None:
     assert (other / "ca.pem").read_bytes() == ca_before
 
 
+def test_an_outdir_that_is_a_file_is_a_one_line_error(tmp_path: Path) -> None:
+    (tmp_path / "taken").write_text("a file")
+    with pytest.raises(InputError, match=r"cannot write the development CA to .*taken: .*\(.*taken.*\)"):
+        make_dev_ca(tmp_path / "taken")
+
+
 def test_an_expired_ca_is_refused(tmp_path: Path) -> None:
     out = tmp_path / "ca"
     out.mkdir()
