@@ -30,7 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "observer": ("etpo.observer_service.cli", "run the observer service (subscribes, publishes estimates)"),
     "router": ("etpo.router", "run a Zenoh router (zenoh-python, router mode)"),
     "demo": ("etpo.demo", "router + sensor + observer as three processes on loopback"),
-    "dev-ca": ("etpo.shared.dev_ca", "make a development CA, certificates, passwords and secured Zenoh configs"),
+    "dev-ca": ("etpo.dev_ca", "make a development CA, certificates, passwords and secured Zenoh configs"),
     "bench": ("etpo.bench", "benchmarks: packets, latency, throughput, soak, design, simulate, telemetry"),
     "screenshot": ("etpo.screenshot", "render a dashboard recording to a PNG (needs Xvfb)"),
     "listen": ("etpo.listen", "print live estimates as JSON lines or CSV, or write them to Parquet"),

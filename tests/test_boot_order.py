@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 import subprocess
 import time
 from collections.abc import Callable, Iterator
@@ -24,7 +23,6 @@ from etpo.shared.secure import secure_configs
 
 pytestmark = [pytest.mark.network]
 
-needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the test certificates")
 
 
 @pytest.fixture(scope="module")
@@ -174,14 +172,12 @@ def _sensor_with(cfg: Path, endpoint: str, design_path: str) -> tuple[subprocess
     return _run("sensor", design_path, "--cfg", str(cfg), "-e", endpoint, "--connect-retry", "30", "--speed", "0")
 
 
-@needs_openssl
 def test_the_right_certificates_connect(pki, secured_router, design_path):
     """The counterpart of the failures below: the same router accepts its own CA's sensor."""
     res, _ = _sensor_with(pki["tls"]["sensor"], secured_router("tls"), design_path)
     assert res.returncode == 0, res.stderr
 
 
-@needs_openssl
 def test_a_router_certificate_of_another_ca_fails_at_once_naming_the_unknown_ca(pki, secured_router, design_path):
     endpoint = secured_router("tls")
     res, took = _sensor_with(pki["other"]["sensor"], endpoint, design_path)
@@ -194,7 +190,6 @@ def test_a_router_certificate_of_another_ca_fails_at_once_naming_the_unknown_ca(
     assert "waiting for" not in res.stderr and took < 15  # not the 30 s of --connect-retry
 
 
-@needs_openssl
 def test_a_wrong_password_fails_at_once_as_authentication_failed(pki, secured_router, design_path, tmp_path):
     conf = zenoh.Config.from_file(str(pki["secure"]["sensor"]))
     conf.insert_json5("transport/auth/usrpwd/password", json.dumps("not-the-password"))
@@ -208,7 +203,6 @@ def test_a_wrong_password_fails_at_once_as_authentication_failed(pki, secured_ro
     assert "not-the-password" not in res.stderr
 
 
-@needs_openssl
 def test_the_raw_zenoh_text_is_there_at_log_level_debug(pki, secured_router, design_path):
     endpoint = secured_router("tls")
     res, _ = _run("sensor", design_path, "--cfg", str(pki["other"]["sensor"]), "-e", endpoint, "--log-level", "debug")

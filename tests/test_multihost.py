@@ -451,7 +451,6 @@ def test_after_a_fault_on_the_sensor_link_the_estimate_equals_the_undisturbed_on
         assert "stale" not in statuses, statuses
 
 
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed (needed for the test CA)")
 def test_secured_across_hosts_the_estimate_equals_the_plain_one(services: ServiceLab, undisturbed: ServiceRun) -> None:
     """TLS, user/password and access control (the shipped router-secure and client configs)."""
     run = services.run(secure=True)

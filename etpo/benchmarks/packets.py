@@ -245,7 +245,7 @@ class _Lab:
             raise
 
     def spawn(self, name: str, host: str, python_args: list[str]) -> Child:
-        argv = [*self.net.exec_prefix(host), sys.executable, *python_args]
+        argv = [*self.net.exec_prefix(host), sys.executable, "-P", *python_args]
         child = Child(name, argv, self.workdir / f"{name}.log")
         self.children.append(child)
         return child
