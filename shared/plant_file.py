@@ -35,6 +35,7 @@ from etpo.shared.model import PositiveSystem
 from etpo.shared.plant_schema import InputTable, PlantDocument, PlantTable, ScenarioTable
 from etpo.shared.schema_base import validate_document, with_path
 from etpo.shared.three_tank import TankParameters, linearise
+from etpo.shared.uncertainty import Uncertainty
 
 __all__ = [
     "InputSchedule",
@@ -169,6 +170,8 @@ class PlantFile:
     source: str
     tank: TankParameters | None = None
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    #: The declared ``[uncertainty]``; ``None`` when the plant is exactly known and noise-free.
+    uncertainty: Uncertainty | None = None
 
 
 def read_toml(path: str | Path, what: str = "file") -> dict[str, Any]:
@@ -208,10 +211,28 @@ def parse_plant(raw: dict[str, Any], source: str = "<memory>", *, warn: bool = T
         default_input = [u0]
     system = build_system(plant, source, warn=warn)
     try:
-        scenario = Scenario.parse(doc.scenario, system, default_input)
+        uncertainty = None if doc.uncertainty is None else Uncertainty.declare(system, doc.uncertainty.table())
+        scenario_table = doc.scenario
+        if uncertainty is not None and uncertainty.x0_lo is not None and uncertainty.x0_hi is not None:
+            # A real plant's x0 is unknown: the prior box, not a guess, is where the bracket starts.
+            scenario_table = _start_from_box(scenario_table, uncertainty.x0_lo, uncertainty.x0_hi)
+        scenario = Scenario.parse(scenario_table, system, default_input)
     except InputError as exc:
         raise type(exc)(f"{source}: {exc}") from None
-    return PlantFile(system, scenario, source, tank, raw)
+    return PlantFile(system, scenario, source, tank, raw, uncertainty)
+
+
+def _start_from_box(table: ScenarioTable, lo: np.ndarray, hi: np.ndarray) -> ScenarioTable:
+    """The scenario started from the prior box; an explicit ``xlow0``/``xhat0`` must equal its corner."""
+    for name, corner, box_name in (("xlow0", lo, "x0_lo"), ("xhat0", hi, "x0_hi")):
+        given = getattr(table, name)
+        if given is not None and not np.array_equal(np.asarray(given, dtype=float), corner):
+            raise InputError(
+                f"scenario.{name} = {list(given)} differs from uncertainty.{box_name} = {corner.tolist()}: with a "
+                f"prior box the bracket starts at the box; remove scenario.{name}"
+            )
+    x0 = table.x0 if table.x0 is not None else ((lo + hi) / 2).tolist()
+    return table.model_copy(update={"xlow0": lo.tolist(), "xhat0": hi.tolist(), "x0": x0})
 
 
 #: What a three-tank plant file may leave out: the paper measures the middle tank's level.

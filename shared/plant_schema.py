@@ -17,7 +17,16 @@ from pydantic import field_validator, model_validator
 from etpo.shared.keys import validate_plant_id
 from etpo.shared.schema_base import FiniteFloat, NonNegFloat, StrictTable, key
 
-__all__ = ["PLANT_TABLES", "InputTable", "PlantDocument", "PlantTable", "ScenarioTable", "ThreeTankTable", "UnitsTable"]
+__all__ = [
+    "PLANT_TABLES",
+    "InputTable",
+    "PlantDocument",
+    "PlantTable",
+    "ScenarioTable",
+    "ThreeTankTable",
+    "UncertaintyTable",
+    "UnitsTable",
+]
 
 #: A matrix: a list of rows of numbers (a single row may be written flat). Shapes, finiteness and
 #: signs are checked by :class:`~etpo.shared.model.PositiveSystem`, not repeated here.
@@ -244,6 +253,119 @@ class ThreeTankTable(StrictTable):
         return self.model_dump(exclude_none=True)
 
 
+Bound = Any
+#: How the docs name a vector-or-scalar bound's type.
+BOUND_TEXT = "number (every entry) or list of numbers"
+
+
+class UncertaintyTable(StrictTable):
+    """``[uncertainty]``: what is known about the real plant (all optional; default: exactly known)."""
+
+    A_rel: NonNegFloat | None = key(
+        "Relative half-width of the model interval: `A -/+ A_rel |A|` (off-diagonal lower bound clipped at 0)",
+        default=None,
+        default_text="0",
+        example="A_rel = 0.05",
+    )
+    A_lo: Matrix = key(
+        "Elementwise lower bound of the true `A`, n x n, Metzler; wins over `A_rel`",
+        unit="1/s",
+        default=None,
+        default_text="`A` (or from `A_rel`)",
+        type_text=MATRIX_TEXT,
+        example="A_lo = [[-1.1, 2.8], [0.0, -1.1]]",
+    )
+    A_hi: Matrix = key(
+        "Elementwise upper bound of the true `A`, n x n, Metzler",
+        unit="1/s",
+        default=None,
+        default_text="`A` (or from `A_rel`)",
+        type_text=MATRIX_TEXT,
+        example="A_hi = [[-0.9, 3.2], [0.0, -0.9]]",
+    )
+    B_rel: NonNegFloat | None = key(
+        "Relative half-width of the input matrix: `B -/+ B_rel |B|` (lower bound clipped at 0)",
+        default=None,
+        default_text="0",
+        example="B_rel = 0.1",
+    )
+    B_lo: Matrix = key(
+        "Elementwise lower bound of the true `B`, n x m, >= 0",
+        default=None,
+        default_text="`B`",
+        type_text=MATRIX_TEXT,
+        example="B_lo = [[0.9], [0.0]]",
+    )
+    B_hi: Matrix = key(
+        "Elementwise upper bound of the true `B`, n x m",
+        default=None,
+        default_text="`B`",
+        type_text=MATRIX_TEXT,
+        example="B_hi = [[1.1], [0.0]]",
+    )
+    w_lo: Bound = key(
+        "Lower bound of the additive disturbance `w(t)` in `x' = A x + B u + w`",
+        unit="state unit / s",
+        default=None,
+        default_text="0",
+        type_text=BOUND_TEXT,
+        example="w_lo = [-0.01, 0.0]",
+    )
+    w_hi: Bound = key(
+        "Upper bound of the disturbance",
+        unit="state unit / s",
+        default=None,
+        default_text="0",
+        type_text=BOUND_TEXT,
+        example="w_hi = 0.01",
+    )
+    v_abs: Bound = key(
+        "Absolute noise bound per output: `|v| <= v_abs + v_rel |y|` for `y_meas = C x + v`",
+        unit="output unit",
+        default=None,
+        default_text="0",
+        type_text=BOUND_TEXT,
+        example="v_abs = 0.02",
+    )
+    v_rel: Bound = key(
+        "Relative noise bound per output", default=None, default_text="0", type_text=BOUND_TEXT, example="v_rel = 0.01"
+    )
+    y_min: Bound = key(
+        "Lower limit of the sensor's range per output; a reading at it proves only `y <= y_min`",
+        unit="output unit",
+        default=None,
+        default_text="no limit",
+        type_text=BOUND_TEXT,
+        example="y_min = 0.0",
+    )
+    y_max: Bound = key(
+        "Upper limit of the sensor's range per output; a reading at it proves only `y >= y_max`",
+        unit="output unit",
+        default=None,
+        default_text="no limit",
+        type_text=BOUND_TEXT,
+        example="y_max = 10.0",
+    )
+    x0_lo: list[NonNegFloat] | None = key(
+        "Prior box of the unknown initial state, lower corner (the bracket starts here; hashed into the design id)",
+        unit="state units",
+        default=None,
+        default_text="none (`scenario.xlow0` is the start)",
+        example="x0_lo = [0.0, 0.0]",
+    )
+    x0_hi: list[NonNegFloat] | None = key(
+        "Prior box, upper corner (for example the tanks' heights)",
+        unit="state units",
+        default=None,
+        default_text="none (`scenario.xhat0` is the start)",
+        example="x0_hi = [10.0, 10.0]",
+    )
+
+    def table(self) -> dict[str, Any]:
+        """The given keys, as :meth:`etpo.shared.uncertainty.Uncertainty.declare` reads them."""
+        return self.model_dump(exclude_none=True)
+
+
 class PlantDocument(StrictTable):
     """A whole plant file."""
 
@@ -254,6 +376,12 @@ class PlantDocument(StrictTable):
         default=None,
         default_text="none",
         example="[three_tank]",
+    )
+    uncertainty: UncertaintyTable | None = key(
+        "Model intervals, disturbance and noise bounds, sensor range and prior box of the real plant",
+        default=None,
+        default_text="none: the plant is exactly known and noise-free",
+        example="[uncertainty]",
     )
 
     @model_validator(mode="after")
@@ -272,4 +400,5 @@ PLANT_TABLES: tuple[tuple[str, type[StrictTable]], ...] = (
     ("scenario.input (table form)", InputTable),
     ("[three_tank]", ThreeTankTable),
     ("three_tank.units", UnitsTable),
+    ("[uncertainty]", UncertaintyTable),
 )
