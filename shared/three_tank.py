@@ -36,7 +36,14 @@ import numpy as np
 
 from etpo.shared.errors import ModelError
 
-__all__ = ["TankParameters", "closed_loop_matrix", "linearise", "nonlinear_rhs", "numerical_jacobian"]
+__all__ = [
+    "TankParameters",
+    "closed_loop_matrix",
+    "linearise",
+    "nonlinear_rhs",
+    "numerical_jacobian",
+    "sector_bounds",
+]
 
 _CM = 0.01
 
@@ -199,6 +206,48 @@ def linearise(p: TankParameters) -> tuple[np.ndarray, np.ndarray, float]:
     affine = f0 - A @ H0 - B[:, 0] * p.Q0
     u0 = float(p.Q0 + affine[0] / B[0, 0])
     return A, B, u0
+
+
+def sector_bounds(
+    p: TankParameters, H_lo: np.ndarray, H_hi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Metzler bounds of the nonlinear tanks on a level box: ``A_lo H + B Q <= f(H, Q) <= A_hi H + B Q``.
+
+    Each outflow is written ``q_i = s_i(H_i) H_i`` with ``s_i = C_i H_i^(alpha_i - 1)``, so
+    ``f(H, Q) = A(H) H + B Q`` with ``A(H)_ii = -s_i / beta_i(H_i)``,
+    ``A(H)_(i,i-1) = s_(i-1) / beta_i(H_i)`` and ``B = [1/beta_1, 0, 0]^T`` (the pump flow ``Q``
+    itself, not a shifted input). On ``H_lo <= H <= H_hi`` every ``s_i`` is non-increasing and
+    every cross-section non-decreasing in its level, so each entry of ``A(H)`` is monotone in
+    the levels it depends on and its extremes sit at the box's corners. Because ``H >= 0``,
+    ``A_lo <= A(H) <= A_hi`` gives ``A_lo H <= A(H) H <= A_hi H`` entry by entry: the comparison
+    systems an interval observer runs (``docs/design.md``).
+
+    Raises
+    ------
+    ModelError
+        If the box is empty, starts at a level <= 0 (the sector is unbounded there when
+        ``alpha < 1``), or leaves a tank.
+    """
+    lo = np.asarray(H_lo, dtype=float)
+    hi = np.asarray(H_hi, dtype=float)
+    if lo.shape != (3,) or hi.shape != (3,) or np.any(lo <= 0) or np.any(lo >= hi):
+        raise ModelError(f"the level box needs 0 < H_lo < H_hi for each tank, got {lo.tolist()} and {hi.tolist()}")
+    for i, top in ((1, p.H2max), (2, p.H3max)):
+        if hi[i] > top:
+            raise ModelError(f"the level box's H{i + 1} = {hi[i]:g} m is above the tank's height {top:g} m")
+    coeff = np.array([p.C1, p.C2, p.C3])
+    alphas = np.array([p.alpha1, p.alpha2, p.alpha3])
+    s_at_lo, s_at_hi = coeff * lo ** (alphas - 1), coeff * hi ** (alphas - 1)  # s_i is largest at lo
+    beta_lo, beta_hi = p.cross_sections(lo), p.cross_sections(hi)  # beta_i is smallest at lo
+    A_lo, A_hi = np.zeros((3, 3)), np.zeros((3, 3))
+    for i in range(3):
+        A_lo[i, i] = -s_at_lo[i] / beta_lo[i]
+        A_hi[i, i] = -s_at_hi[i] / beta_hi[i]
+        if i > 0:
+            A_lo[i, i - 1] = s_at_hi[i - 1] / beta_hi[i]
+            A_hi[i, i - 1] = s_at_lo[i - 1] / beta_lo[i]
+    B = np.array([[1.0 / beta_lo[0]], [0.0], [0.0]])
+    return A_lo, A_hi, B
 
 
 def closed_loop_matrix(p: TankParameters) -> np.ndarray:

@@ -127,3 +127,46 @@ def test_a_missing_parameter_is_named() -> None:
     del table["H30"]
     with pytest.raises(ModelError, match="missing 'H30'"):
         TankParameters.from_table(table)
+
+
+def _paper_tank() -> TankParameters:
+    from etpo.resources import example_plant
+    from etpo.shared.plant_file import load_plant_file
+
+    pf = load_plant_file(example_plant("three_tank.toml"), warn=False)
+    assert pf.tank is not None
+    return pf.tank
+
+
+def test_the_sector_bounds_enclose_the_nonlinear_tanks_on_the_level_box() -> None:
+    """The comparison argument's premise: A_lo H + B Q <= f(H, Q) <= A_hi H + B Q on the box."""
+    from etpo.shared.three_tank import sector_bounds
+
+    p = _paper_tank()
+    lo, hi = p.H0 * 0.5, np.minimum(p.H0 * 1.6, [1.0, p.H2max, p.H3max])
+    A_lo, A_hi, B = sector_bounds(p, lo, hi)
+    off = ~np.eye(3, dtype=bool)
+    assert np.all(A_lo <= A_hi) and np.all(A_lo[off] >= 0) and np.all(A_hi[off] >= 0)
+    rng = np.random.default_rng(7)
+    corners = np.array([[lo[i] if (k >> i) & 1 else hi[i] for i in range(3)] for k in range(8)])
+    for H in [*corners, *rng.uniform(lo, hi, size=(2000, 3))]:
+        Q = rng.uniform(0.0, 2 * p.Q0)
+        f = nonlinear_rhs(p, H, Q)
+        tol = 1e-12 * np.abs(f).max()
+        assert np.all(A_lo @ H + B[:, 0] * Q <= f + tol) and np.all(f <= A_hi @ H + B[:, 0] * Q + tol)
+
+
+def test_outside_the_level_box_the_sector_bounds_can_fail() -> None:
+    """The bound is only claimed on the box: below it the outflow's slope leaves the sector."""
+    from etpo.shared.three_tank import sector_bounds
+
+    p = _paper_tank()
+    lo, hi = p.H0 * 0.8, p.H0 * 1.2
+    A_lo, _, _ = sector_bounds(p, lo, hi)
+    H = p.H0 * 0.05  # far below the box: s_1 = C1 H1^(-1/2) is much larger than at lo
+    f = nonlinear_rhs(p, H, 0.0)
+    assert np.any(f < A_lo @ H - 1e-12)
+    with pytest.raises(ModelError, match="0 < H_lo < H_hi"):
+        sector_bounds(p, np.zeros(3), hi)
+    with pytest.raises(ModelError, match="above the tank's height"):
+        sector_bounds(p, lo, np.array([0.2, p.H2max * 2, 0.2]))
