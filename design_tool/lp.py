@@ -47,13 +47,18 @@ class LpProblem:
     A : (n, n) array or sparse
     C : (r, n) array
     structure : GainStructure
+    A_metzler : (n, n) array or sparse, optional
+        The matrix whose ``A - L C`` must be Metzler, when it differs from the one that must be
+        Hurwitz: for an interval model ``A_lo <= A <= A_hi`` pass ``A = A_hi`` and
+        ``A_metzler = A_lo`` (:mod:`etpo.design_tool.interval_certificate` says why these two decide).
     """
 
-    def __init__(self, A: Matrix, C: np.ndarray, structure: GainStructure) -> None:
+    def __init__(self, A: Matrix, C: np.ndarray, structure: GainStructure, A_metzler: Matrix | None = None) -> None:
         n = A.shape[0]
         self.n, self.r = n, C.shape[0]
         self.scale = time_scale(A)
         As = sp.csr_array(A, dtype=float) / self.scale
+        Am = As if A_metzler is None else sp.csr_array(A_metzler, dtype=float) / self.scale
         self.structure = structure
         self.label = f"HiGHS ({LP_METHOD}, scipy {scipy.__version__})"
         f = structure.size
@@ -66,7 +71,7 @@ class LpProblem:
         self._eye = sp.identity(n, format="csr")
         pairs = structure.G.shape[0]
         if pairs:
-            a = offdiag_values(As, structure.pair_i, structure.pair_j)
+            a = offdiag_values(Am, structure.pair_i, structure.pair_j)
             metz_q = sp.csr_array((-a, (np.arange(pairs), structure.pair_i)), shape=(pairs, n))
             self._metzler = sp.hstack([metz_q, structure.G], format="csr")
         else:

@@ -1,0 +1,83 @@
+"""A gain for an interval model ``A_lo <= A <= A_hi``: the copositive LP, compiled once, the certificate decides.
+
+The LP of :mod:`etpo.design_tool.lp` with its Metzler rows on ``A_lo`` and its Lyapunov rows on
+``A_hi`` (:mod:`etpo.design_tool.interval_certificate` shows these two matrices decide for the whole
+interval). ``objective="decay"`` bisects the certified decay rate of ``A_hi - L C``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from etpo.design_tool.interval_certificate import IntervalCertificate, certify_interval
+from etpo.design_tool.lp import LpProblem
+from etpo.design_tool.structure import gain_structure, polish_gain
+from etpo.shared.errors import DesignError, InputError
+
+__all__ = ["IntervalDesign", "design_interval_gain"]
+
+
+@dataclass(frozen=True)
+class IntervalDesign:
+    """A certified gain for the interval model, its decay rate and the certificate."""
+
+    L: np.ndarray
+    sigma: float
+    certificate: IntervalCertificate
+    solves: int
+
+
+def design_interval_gain(
+    A_lo: np.ndarray, A_hi: np.ndarray, C: np.ndarray, *, objective: str = "feasible", steps: int = 12
+) -> IntervalDesign:
+    """Design ``L >= 0`` with ``A_lo - L C`` Metzler and ``A_hi - L C`` Hurwitz (LP, HiGHS).
+
+    Raises
+    ------
+    InputError
+        For an unknown objective or an interval that is not ordered.
+    DesignError
+        When no solve passes :func:`~etpo.design_tool.interval_certificate.certify_interval`; the
+        message names the failed check (for example a non-Hurwitz ``A_hi``, which no output
+        injection through ``C`` can fix when the unstable part is unobserved).
+    """
+    if objective not in ("feasible", "decay"):
+        raise InputError(f"objective must be 'feasible' or 'decay', got {objective!r}")
+    A_lo, A_hi, C = (np.asarray(M, dtype=float) for M in (A_lo, A_hi, C))
+    if np.any(A_lo > A_hi):
+        i, j = (int(k) for k in np.argwhere(A_lo > A_hi)[0])
+        raise InputError(f"the interval is not ordered: A_lo[{i},{j}] = {A_lo[i, j]:g} > A_hi[{i},{j}]")
+    structure = gain_structure(A_lo, C)
+    problem = LpProblem(A_hi, C, structure, A_metzler=A_lo)
+    solves = 0
+    last = "no solve"
+
+    def attempt(sigma: float) -> IntervalDesign | None:
+        nonlocal solves, last
+        step = problem.solve(sigma)
+        solves += 1
+        if not step.usable or step.L is None:
+            last = f"LP status {step.status}"
+            return None
+        L = polish_gain(A_lo, C, step.L, structure)
+        cert = certify_interval(A_lo, A_hi, C, L, sigma=sigma)
+        if not cert.ok:
+            last = "; ".join(cert.failures)
+            return None
+        return IntervalDesign(L, sigma, cert, solves)
+
+    best = attempt(0.0)
+    if best is None:
+        raise DesignError(f"no gain for the interval model: {last}")
+    if objective == "decay":
+        lo, hi = 0.0, float(np.max(np.abs(np.diag(A_hi)))) * 10 + 1.0
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            found = attempt(mid)
+            if found is None:
+                hi = mid
+            else:
+                best, lo = found, mid
+    return IntervalDesign(best.L, best.sigma, best.certificate, solves)
