@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from etpo.observer_service.fast_path import BatchedObserverService
 from etpo.observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
 from etpo.shared import service_cli
 from etpo.shared.design_file import load_design
@@ -19,8 +18,8 @@ DESCRIPTION = (
 )
 
 
-#: ``--engine``: both take the same arguments and publish the same messages (to round-off).
-ENGINES: dict[str, type[ObserverService]] = {"batched": BatchedObserverService, "sequential": ObserverService}
+#: ``--engine``: with or without the batch engine; both publish the same messages (to round-off).
+ENGINES: dict[str, bool] = {"batched": True, "sequential": False}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -76,7 +75,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=ENGINES,
         default="batched",
         help="batched (default): samples that arrive together are decoded, propagated and encoded "
-        "together (observer_service/fast_path.py); sequential: one at a time (the reference path)",
+        "together (observer_service/batch.py); sequential: one at a time (the reference path)",
     )
     g.add_argument(
         "--no-inline",
@@ -122,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
             # The summary is safe first; from here the shutdown has its grace even without a signal (--until-end).
             svc.save_summary(summary, then="undeclaring the Zenoh subscriptions")
 
-        service = ENGINES[args.engine](
+        service = ObserverService(
             svc.session,
             design,
             keys,
@@ -136,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
             checkpoint_every=every,
             on_finish=finish,
             inline=args.inline,
+            batched=ENGINES[args.engine],
         )
         summary = service.run()
     svc.save_summary(summary)

@@ -1,7 +1,10 @@
 """The observer service: subscribe to samples, keep a bracket observer per plant, publish estimates.
 
 Zenoh callbacks copy the payload and enqueue it (with its arrival time); the main loop does the
-work, so a slow computation never stalls the network. One exception keeps the latency low: a
+work, so a slow computation never stalls the network. Samples are handled by the batch engine
+(:class:`~etpo.observer_service.batch.BatchEngine`, a collaborator: the samples of a turn of the
+loop together, a lone sample as a batch of one) where their plant allows it, and by the plant
+state's full path otherwise. One exception keeps the latency low: a
 sample of a plant already followed, arriving while the main loop is idle (its queue empty and
 its lock free, the previous sample not within :data:`INLINE_MIN_GAP`), is handled at once in
 the callback (``inline``). A hand-off to the main thread
@@ -48,6 +51,7 @@ from typing import Any
 import zenoh
 from zenoh import ext
 
+from etpo.observer_service.batch import MAX_BATCH, BatchEngine
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
 from etpo.observer_service.state import PlantState
 from etpo.observer_service.validation import KEY, RejectLog
@@ -123,6 +127,10 @@ class ObserverService:
         Called with the summary when the main loop ends, before anything is undeclared.
     inline : bool
         Handle a sample in the Zenoh callback when the main loop is idle (see the module notes).
+    batched : bool
+        Apply in-order samples with the batch engine (the default); ``False``: every sample takes
+        the full path (the reference the tests compare with). The engine is also off with
+        telemetry (the dashboard wants every sample) and for designs beyond its layouts.
     """
 
     def __init__(
@@ -141,6 +149,7 @@ class ObserverService:
         checkpoint_every: float = 1.0,
         on_finish: Callable[[dict[str, Any]], None] | None = None,
         inline: bool = True,
+        batched: bool = True,
     ) -> None:
         self.session = session
         self.design = design
@@ -155,6 +164,10 @@ class ObserverService:
         self.checkpoint_every = float(checkpoint_every)
         self.on_finish = on_finish
         self.inline = bool(inline)
+        quiet = isinstance(telemetry, NullTelemetry)
+        #: The batch engine (``None``: every sample takes the full path).
+        self.batch = BatchEngine.for_design(design) if batched and quiet else None
+        self._pending: list[tuple[int, str, Any, float, Any]] = []
         self.inline_samples = 0
         self.backpressure_waits = 0
         self.checkpoints_written = 0
@@ -187,10 +200,6 @@ class ObserverService:
         self._rejects = RejectLog(log)
         self._started = 0.0
         self._changed = False
-        #: Moved by every item the main loop handles and every timer tick: a chain that a sample
-        #: left current (the batched engine's express path) stays current while this has not
-        #: moved, because only the chain's own samples changed its plant since.
-        self.epoch = 0
         self._next_tick = 0.0
         self._next_save = 0.0
         # Held by whoever touches the plants: the main loop, or a callback handling a sample inline.
@@ -230,23 +239,10 @@ class ObserverService:
             if not self._serving:
                 return False
             self.inline_samples += 1
-            try:
-                if self._express(pid, payload, sample):
-                    return True
-            except Exception:
-                self._internal_error(key)  # the sample is dropped, and counted
-                return True
             self._handle_safely((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
             return True
         finally:
             self._lock.release()
-
-    def _express(self, pid: str, payload: bytes, sample: zenoh.Sample) -> bool:
-        """Handle a sample of plant ``pid`` inline without building a queue item, if this engine
-        can (called under the lock from Zenoh's callback); ``False``: nothing was done, the sample
-        takes the usual path. An exception is counted as an internal error and drops the sample.
-        The base service has no such path."""
-        return False
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         self._enqueue((ITEM_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time(), None))
@@ -306,9 +302,47 @@ class ObserverService:
         return state
 
     def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
+        """One queue item: a sample joins the batch (handled when the queue is empty or the batch
+        full), anything else first lets the batch before it be handled, so every plant's items
+        keep their order."""
+        if self.batch is not None and item[0] == ITEM_SAMPLE:
+            self._pending.append(item)
+            if len(self._pending) >= MAX_BATCH or self._queue.empty():
+                self._flush_batch()
+            return
+        self._flush_batch()
+        self._handle_item(item)
+
+    def _flush_batch(self) -> None:
+        """Hand the pending samples to the batch engine; a bug in it is counted, not raised (the
+        main loop, and the item that triggered the flush, go on). Pending samples never outlive
+        a turn of the main loop: a sample handled inline after it must not overtake them."""
+        if not self._pending:
+            return
+        items, self._pending = self._pending, []
+        self._changed = True
+        try:
+            self.batch.apply(items, self._followed, self._handle_item, self._send)  # type: ignore[union-attr]
+        except Exception:
+            self._internal_error("a batch of samples")
+
+    def _followed(self, key: str) -> PlantState | None:
+        """The plant ``key`` belongs to if it is already followed (else the full path makes it)."""
+        pid = self.plant_id_of(key)
+        return None if pid is None else self.plants.get(pid)
+
+    def _send(self, state: PlantState, payloads: list[bytes], follow: list[EstimateMessage], source: Any) -> None:
+        """Put estimates encoded elsewhere (the batch engine), then publish ``follow``."""
+        self.remember_source(state, source)
+        pub = self.publisher(state)
+        for p in payloads:
+            pub.put(p)
+        self._publish(state, follow)
+
+    def _handle_item(self, item: tuple[int, str, Any, float, Any]) -> None:
+        """The full path of one item."""
         kind, key, data, now, source = item
         self._changed = True
-        self.epoch += 1
         if kind == ITEM_MISS:
             self._handle_miss(int(data), now, source)
             return
@@ -355,9 +389,6 @@ class ObserverService:
         except zenoh.ZError as exc:  # the session is closing, or the router is gone again: retried later
             log.info("cannot ask the progress of %s: %s", state.plant_id, exc)
 
-    def _flush_held(self) -> None:
-        """Handle anything taken off the queue but held back (the batched engine's pending samples)."""
-
     def _handle_safely(self, item: tuple[int, str, Any, float, Any]) -> None:
         """:meth:`_handle`, and a last line of defence: a bug met by one message is logged with
         its traceback once and counted, and the observer goes on with the next message."""
@@ -367,10 +398,7 @@ class ObserverService:
             self._internal_error(item[1])
 
     def _internal_error(self, key: str) -> None:
-        """Count a bug met by a message (in an ``except`` block); log the first with its traceback.
-
-        Moves the epoch: whatever a fast path knew of the plants' state is suspect after a bug."""
-        self.epoch += 1
+        """Count a bug met by a message (in an ``except`` block); log the first with its traceback."""
         self.internal_errors += 1
         if self.internal_errors == 1:
             log.exception("internal error on a message for %s (further ones counted)", key)
@@ -521,7 +549,7 @@ class ObserverService:
                         break
             with self._lock:
                 self._serving = False
-                self._flush_held()
+                self._flush_batch()
                 self._save()
                 if self.on_finish is not None:
                     # Before undeclaring: the summary is safe even if the shutdown then gets stuck.
@@ -550,14 +578,13 @@ class ObserverService:
             self._handle_safely(item)
         else:
             self._wake.set()  # items left: the next turn must not wait
-        self._flush_held()
+        self._flush_batch()
         now = time.time()
         # Timers at most every _TICK, however fast messages arrive, and only for the plants whose
         # time has come: sweeping every plant at 50 Hz was half of a 1,000-plant observer's CPU.
         if time.monotonic() >= self._next_tick:
             self._next_tick = time.monotonic() + _TICK
             for state in self._due_plants(now):
-                self.epoch += 1
                 self._publish(state, state.tick(now))
                 if state.progress_query_due(now):
                     self._ask_progress(state, now)
@@ -585,6 +612,7 @@ class ObserverService:
             "progress_queries": self.progress_queries,
             "progress_replies": self.progress_replies,
             "inline_samples": self.inline_samples,
+            "batch": None if self.batch is None else self.batch.summary(),
             "backpressure_waits": self.backpressure_waits,
             "queue_max": QUEUE_MAX,
             "wall_seconds": time.monotonic() - self._started,

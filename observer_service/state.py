@@ -58,7 +58,7 @@ import numpy as np
 
 from etpo.observer_service.validation import HORIZON, SESSION, SampleStream, StreamError
 from etpo.shared.design_file import Design
-from etpo.shared.event_law import TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_PERIODIC, Event
+from etpo.shared.event_law import REASON_NAMES, TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_PERIODIC, Event
 from etpo.shared.observer import BracketObserver, Estimate
 from etpo.shared.wire import (
     EstimateMessage,
@@ -78,7 +78,7 @@ __all__ = [
     "SNAPSHOT_VERSION",
     "SWITCH_LOG_SIZE",
     "UNCERTIFIED_REASONS",
-    "HotWindow",
+    "InOrder",
     "PlantState",
     "SessionSwitch",
     "Verdict",
@@ -114,31 +114,35 @@ SNAPSHOT_VERSION = 1
 
 
 @dataclass(frozen=True)
-class HotWindow:
-    """Where a plant's next samples may be applied in bulk (:mod:`etpo.observer_service.fast_path`).
+class InOrder:
+    """Where a plant's next samples may be applied in bulk (:mod:`etpo.observer_service.batch`).
 
-    A sample is *hot* when applying it changes nothing but the observer, the sequence number and
-    the counters: it has the next sequence number ``next_seq`` of session ``session``, a time in
-    ``[t_from, t_max]`` (no real-time grid point and no horizon before it), and a trigger reason
-    that adds nothing to ``uncertified``. Its estimate then carries ``status``. Apply hot samples
-    with :meth:`BracketObserver.step_to <etpo.shared.observer.BracketObserver.step_to>` on ``observer`` and
-    record them with :meth:`PlantState.commit_hot`.
+    A sample may be applied in bulk when doing so changes nothing but the bracket, the sequence
+    number and the counters: it has the next sequence number ``next_seq`` of session ``session``,
+    a time in ``[t_from, t_max]`` (no real-time grid point and no horizon before it), and a
+    trigger reason that adds nothing to ``uncertified``. Its estimate then carries ``status``.
+    ``t``, ``z`` and ``g`` are the observer's time, bracket and held forcing, from which the
+    samples are propagated; hand the result to :meth:`PlantState.take_in_order` before anything
+    else touches the plant (a window is a view of the plant's state at one moment, not a copy
+    kept in step).
     """
 
-    observer: BracketObserver
     session: int
     next_seq: int
     t_from: float
     t_max: float
     status: EstimateStatus
     uncertified: tuple[str, ...]
+    t: float
+    z: np.ndarray
+    g: np.ndarray
 
-    def takes(self, seq: int, t: float, reason: int, reason_name: str) -> bool:
-        """Sample ``seq`` at ``t`` is hot (given the samples before it were)."""
+    def takes(self, seq: int, t: float, reason: int) -> bool:
+        """Sample ``seq`` at ``t`` may be applied in bulk (given the samples before it were)."""
         return (
             seq == self.next_seq
             and self.t_from <= t <= self.t_max
-            and not (reason in UNCERTIFIED_REASONS and reason_name not in self.uncertified)
+            and not (reason in UNCERTIFIED_REASONS and REASON_NAMES.get(reason) not in self.uncertified)
         )
 
 
@@ -458,11 +462,12 @@ class PlantState:
                 del self._alive_other[next(iter(self._alive_other))]
         return self._status_change()
 
-    # -- bulk application (the batched fast path) ------------------------------------------
-    def hot_window(self) -> HotWindow | None:
-        """The window of hot samples (see :class:`HotWindow`), ``None`` if the next sample needs
-        the full path: no session or nothing applied yet, a gap, a resync, parked or backlogged
-        samples, an announced end, or a status change still to publish."""
+    # -- bulk application (the batch engine) ------------------------------------------------
+    def in_order(self) -> InOrder | None:
+        """The window of samples that may be applied in bulk (see :class:`InOrder`), ``None`` if
+        the next sample needs the full path: no session or nothing applied yet, a gap, a resync,
+        parked or backlogged samples, an announced end, a status change still to publish, a
+        known input that switches, or a bound that overflowed."""
         s = self._s
         if (
             s is None
@@ -474,6 +479,7 @@ class PlantState:
             or s.stream.expected_last is not None
             or self._backlog
             or s.observer.samples_applied == 0
+            or not s.observer.constant_input
             or self._last_status != self.status
             or _NONFINITE in s.uncertified  # a bound that overflowed stays so: the full path labels it
         ):
@@ -483,15 +489,25 @@ class PlantState:
             if (s.next_grid - 1) * self.grid_step > s.observer.t:
                 return None
             t_max = min(t_max, s.next_grid * self.grid_step)
-        t_from = max(s.stream.last_t, s.observer.t)
-        return HotWindow(s.observer, s.id, s.stream.next_seq, t_from, t_max, self._last_status, tuple(s.uncertified))
+        obs = s.observer
+        t_from = max(s.stream.last_t, obs.t)
+        return InOrder(
+            s.id, s.stream.next_seq, t_from, t_max, self._last_status, tuple(s.uncertified), obs.t, obs.z,
+            obs.forcing(obs.t),
+        )  # fmt: skip
 
-    def commit_hot(self, count: int, t_last: float, seq_last: int) -> list[EstimateMessage]:
-        """Record ``count`` hot samples (the last at ``t_last``, ``seq_last``) already applied to
-        the observer and published; returns the status change this may cause (a non-finite bound)."""
+    def take_in_order(
+        self, window: InOrder, count: int, t_last: float, seq_last: int, z: np.ndarray, y: np.ndarray, kd: np.ndarray
+    ) -> list[EstimateMessage]:
+        """Record ``count`` samples of ``window`` applied in bulk, whose estimates the caller
+        publishes: the last, at ``t_last`` with ``seq_last``, left the bracket ``z``, held ``y``
+        and set the drive forcing ``kd`` (:meth:`BracketObserver.take
+        <etpo.shared.observer.BracketObserver.take>`). Returns the status change this may cause
+        (a non-finite bound)."""
         s = self._s
-        if s is None:
-            raise RuntimeError("commit_hot without a session")
+        if s is None or s.id != window.session or s.stream.next_seq != window.next_seq:
+            raise RuntimeError("take_in_order with a window the plant has moved past")
+        s.observer.take(t_last, z, y, kd, count)
         s.stream.advance(count, t_last)
         s.applied_seq = seq_last
         self.counts["accepted"] += count

@@ -7,7 +7,8 @@ Between events the paper's observer (its eq. 6, with the known input added) is
     \\dot{\\hat x} = (A - L C)\\, \\hat x + B u + L\\, \\beta y(t_k),
 
 a linear system with constant forcing on ``[t_k, t_{k+1})``, so it is propagated exactly by
-:class:`~etpo.shared.propagation.AffineFlow`. With ``e = \\hat x - x`` one gets
+:class:`~etpo.shared.propagation.BracketDynamics` (both observers as one system of ``2 n``
+states). With ``e = \\hat x - x`` one gets
 ``\\dot e = (A - L C) e + L (\\beta y(t_k) - y)``: if ``A - L C`` is Metzler, ``L >= 0``,
 ``e(0) >= 0`` and the law keeps ``y <= \\beta y(t_k)``, then ``e(t) >= 0`` -- ``\\hat x`` is an
 **upper** estimate. The same structure driven by the band's lower edge
@@ -21,15 +22,17 @@ from __future__ import annotations
 import itertools
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from etpo.shared.design_file import Design
 from etpo.shared.event_law import drive_values
-from etpo.shared.propagation import AffineFlow
+from etpo.shared.propagation import BracketDynamics
 
-__all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance", "flow_for"]
+if TYPE_CHECKING:
+    from etpo.shared.design_file import Design
+
+__all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance", "dynamics_for"]
 
 
 #: Relative round-off allowance of a bracket check: the margins ``upper - x`` and ``x - lower`` are
@@ -59,26 +62,6 @@ class Estimate:
     midpoint: np.ndarray
 
 
-class _Settled:
-    """A :class:`BracketObserver` state attribute that first applies a step recorded by
-    :meth:`BracketObserver.step_to` (read-only; the observer writes the underlying ``name``)."""
-
-    def __init__(self, name: str, doc: str) -> None:
-        self.name = name
-        self.__doc__ = doc
-
-    def __get__(self, obj: BracketObserver | None, owner: type | None = None) -> Any:
-        if obj is None:
-            return self
-        if obj._later is not None:
-            obj._settle()
-        return getattr(obj, self.name)
-
-    def __set__(self, obj: BracketObserver, value: Any) -> None:
-        # An assignment would hide the pending step: the state changes only through the methods.
-        raise AttributeError(f"{self.name.lstrip('_')} is read-only (use apply, hold or step_to)")
-
-
 class BracketObserver:
     """Upper and lower event-based positive observers, propagated exactly.
 
@@ -93,14 +76,11 @@ class BracketObserver:
 
     Notes
     -----
-    Before the first sample arrives the held outputs are zero, so the estimates follow the
-    plant's free response (plus the known input). ``apply`` must be called with
-    non-decreasing times; the services check that before calling.
-
-    Both observers share ``F = A - L C``, so they are propagated together as the columns of one
-    ``(n, 2)`` state ``Z = [upper, lower]`` with forcing ``G = B u 1^T + L [y_up, y_lo]``: one
-    ``Phi(s) Z + Gamma(s) G`` per input piece. The flow of ``F`` (its validated modal form and
-    step cache) is shared by every observer of the same design.
+    The state is one representation: the time :attr:`t`, the bracket ``z = [upper; lower]``
+    (``2 n`` floats), the held sample and the forcing it sets. Before the first sample arrives the
+    held outputs are zero, so the estimates follow the plant's free response (plus the known
+    input). ``apply`` must be called with non-decreasing times; the services check that before
+    calling. The dynamics (:func:`dynamics_for`) are shared by every observer of the same design.
     """
 
     def __init__(
@@ -108,117 +88,86 @@ class BracketObserver:
     ) -> None:
         sysm = design.system
         self.design = design
-        self.L = design.L
-        self.B = sysm.B
+        self.law = design.law
         self.inputs = design.scenario.input
-        self.flow = flow_for(design)
+        self.dynamics = dynamics_for(design)
         n = sysm.n
-        # The state: bracket, held output and its drive values (read through the _Settled
-        # attributes below, which first apply a step recorded by ``step_to``).
-        self._z = np.stack(
+        self._z = np.concatenate(
             [
                 np.asarray(design.scenario.xhat0 if xhat0 is None else xhat0, dtype=float).reshape(n),
                 np.asarray(design.scenario.xlow0 if xlow0 is None else xlow0, dtype=float).reshape(n),
-            ],
-            axis=1,
+            ]
         )
         self.t = float(t0)
         self._y = np.zeros(sysm.r)
-        self._up = np.zeros(sysm.r)
-        self._lo = np.zeros(sysm.r)
+        self._kd = np.zeros(2 * n)
         self._constant_input = len(self.inputs.times) == 1
-        self._bu0 = self._bu(0.0)
-        self._ld = np.zeros((n, 2))
-        self._later: tuple[list[float], list[float], tuple[float, ...]] | None = None
+        self._eu0 = self.dynamics.input_forcing(self.inputs.at(0.0))
         self.samples_applied = 0
-        #: Bumped by every change of the state (time, bracket or held sample): a copy of the
-        #: state kept elsewhere (``etpo.shared.modal_step``) is current while this has not moved.
-        self.version = 0
 
     @property
     def n(self) -> int:
-        return self.flow.n
+        return self.dynamics.n
 
-    def _settle(self) -> None:
-        """Turn a step recorded by :meth:`step_to` into the arrays (not a change: no version bump)."""
-        upper, lower, y = self._later  # type: ignore[misc]
-        self._later = None
-        self._z = np.array((upper, lower), dtype=float).T.copy()
-        self._hold(y)
-
-    # The state, read through _settle: a step recorded by step_to becomes arrays on first read.
-    _Z = _Settled("_z", "The bracket ``[upper, lower]`` as an ``(n, 2)`` array (not a copy).")
-    _LD = _Settled("_ld", "``L [y_up, y_lo]``, ``(n, 2)``: the held outputs' forcing.")
-    y_held = _Settled("_y", "The sample ``y(t_k)`` held since the last one applied (zeros before the first).")
-    drive_up = _Settled("_up", "``y_up``: the held output that drives the upper observer (``drive_values``).")
-    drive_lo = _Settled("_lo", "``y_lo``: the held output that drives the lower observer.")
+    @property
+    def constant_input(self) -> bool:
+        """The known input never switches: the held forcing is constant between samples."""
+        return self._constant_input
 
     @property
     def upper(self) -> np.ndarray:
         """Upper estimate at :attr:`t` (a copy)."""
-        return self._Z[:, 0].copy()
+        return self._z[: self.n].copy()
 
     @property
     def lower(self) -> np.ndarray:
         """Lower estimate at :attr:`t` (a copy)."""
-        return self._Z[:, 1].copy()
+        return self._z[self.n :].copy()
+
+    @property
+    def z(self) -> np.ndarray:
+        """The bracket ``[upper; lower]`` at :attr:`t`, ``(2 n,)`` (a copy)."""
+        return self._z.copy()
+
+    @property
+    def y_held(self) -> np.ndarray:
+        """The sample ``y(t_k)`` held since the last one applied (zeros before the first; a copy)."""
+        return self._y.copy()
 
     @property
     def finite(self) -> bool:
         """Both bounds are finite (a bound that overflowed is no bound)."""
-        if self._later is not None:
-            return True  # step_to's callers pass finite bounds only (its contract)
         return bool(np.isfinite(self._z).all())
 
-    @property
-    def bracket(self) -> np.ndarray:
-        """``[upper, lower]`` at :attr:`t` as an ``(n, 2)`` array (a copy)."""
-        return self._Z.copy()
-
-    def _bu(self, t: float) -> np.ndarray:
-        return self.B @ self.inputs.at(t) if self.B.shape[1] else np.zeros(self.n)
-
-    def input_forcing(self, t: float) -> np.ndarray:
-        """``B u(t)``, shape ``(n,)``."""
-        return self._bu0 if self._constant_input else self._bu(t)
-
     def forcing(self, t: float) -> np.ndarray:
-        """``G(t) = [B u(t) + L y_up, B u(t) + L y_lo]`` as an ``(n, 2)`` array, for the held outputs."""
-        return self._LD + self.input_forcing(t)[:, None]
+        """``g(t) = E u(t) + K d``, ``(2 n,)``, for the held band edges."""
+        eu = self._eu0 if self._constant_input else self.dynamics.input_forcing(self.inputs.at(t))
+        return eu + self._kd
 
     def _propagated(self, t: float) -> np.ndarray:
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         if t == self.t:
-            return self._Z
+            return self._z
         if self._constant_input:
-            return self.flow.propagate(self._Z, t - self.t, self.forcing(self.t))
-        Z = self._Z
+            return self.dynamics.step(self._z, t - self.t, self.forcing(self.t))
+        z = self._z
         cuts = [self.t, *self.inputs.switch_times(self.t, t), t]
         for a, b in itertools.pairwise(cuts):
-            Z = self.flow.propagate(Z, b - a, self.forcing(a))
-        return Z
+            z = self.dynamics.step(z, b - a, self.forcing(a))
+        return z
 
     def advance(self, t: float) -> None:
         """Move the observer's state to plant time ``t``."""
         if t != self.t:
             self._z = self._propagated(t)
-            self.version += 1
         self.t = float(t)  # also for an equal t: -0.0 after 0.0 is published as given
 
     def hold(self, y_k: np.ndarray) -> None:
         """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
-        if self._later is not None:
-            self._settle()
-        self._hold(y_k)
-        self.version += 1
-
-    def _hold(self, y_k: Any) -> None:
         self._y = np.array(y_k, dtype=float)
-        self._up, self._lo = drive_values(self.design.law, self._y)
-        D = np.empty((self._y.shape[0], 2))
-        D[:, 0], D[:, 1] = self._up, self._lo
-        self._ld = self.L @ D
+        up, lo = drive_values(self.law, self._y)
+        self._kd = self.dynamics.drive_forcing(up, lo)
 
     def apply(self, t_k: float, y_k: np.ndarray) -> None:
         """Propagate to ``t_k`` and hold the new sample ``y(t_k)`` from then on."""
@@ -226,25 +175,27 @@ class BracketObserver:
         self.hold(y_k)
         self.samples_applied += 1
 
-    def step_to(
-        self, t: float, upper: list[float], lower: list[float], y_held: tuple[float, ...], applied: int = 1
-    ) -> None:
-        """Take a state propagated elsewhere (the fast paths): the bracket ``upper, lower`` at
-        ``t`` (finite, in plain floats) after ``applied`` more samples, the last of which was
-        ``y_held``. Recorded as it is, and turned into arrays only when something reads the
-        state: a chain of such steps costs no array work at all."""
+    def take(self, t: float, z: np.ndarray, y_k: np.ndarray, kd: np.ndarray, count: int) -> None:
+        """Take the result of ``count`` samples applied in bulk with this observer's own
+        :attr:`dynamics` (its batch entry ``scan``; constant input only): the bracket ``z`` at
+        the last sample's time ``t``, that sample ``y_k`` and the drive forcing ``kd`` it set
+        (``dynamics.drive_forcing`` of its band edges)."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
-        self._later = (upper, lower, y_held)
+        if not self._constant_input:
+            raise ValueError("samples are applied in bulk only under a constant known input")
         self.t = float(t)
-        self.samples_applied += int(applied)
-        self.version += 1
+        self._z = z
+        self._y = y_k
+        self._kd = kd
+        self.samples_applied += int(count)
 
     def estimate(self, t: float | None = None) -> Estimate:
         """The bracket at ``t >= self.t`` (default: now), without changing the state."""
         t = self.t if t is None else float(t)
-        Z = self._propagated(t)
-        up, lo = Z[:, 0].copy(), Z[:, 1].copy()
+        z = self._propagated(t)
+        n = self.n
+        up, lo = z[:n].copy(), z[n:].copy()
         return Estimate(t, up, lo, 0.5 * (up + lo))
 
     def estimates_on_grid(self, t_end: float, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -252,35 +203,35 @@ class BracketObserver:
 
         Uses one cached ``(Phi(h), Gamma(h))`` per step (exact within an input piece).
         """
+        n = self.n
         if t_end < self.t:
-            return np.empty(0), np.empty((0, self.n)), np.empty((0, self.n))
+            return np.empty(0), np.empty((0, n)), np.empty((0, n))
         k = int(np.floor((t_end - self.t) / h + 1e-9))
         ts = self.t + h * np.arange(k + 1)
-        switches = self.inputs.switch_times(self.t, t_end)
-        if switches:
+        if self.inputs.switch_times(self.t, t_end):
             ests = [self.estimate(float(t)) for t in ts]
             return ts, np.array([e.upper for e in ests]), np.array([e.lower for e in ests])
-        G = self.forcing(self.t)
-        U = self.flow.march(self._Z[:, 0], h, k, G[:, 0])
-        Lo = self.flow.march(self._Z[:, 1], h, k, G[:, 1])
-        return ts, U, Lo
+        Z = self.dynamics.flow.march(self._z, h, k, self.forcing(self.t))
+        return ts, Z[:, :n], Z[:, n:]
 
 
-#: Flows of ``A - L C`` by design id (a content hash of A, B, C, L and the law): building one
-#: validates its modal form against ``expm`` (~0.5 ms), which a new session must not pay again.
-_FLOWS: OrderedDict[str, AffineFlow] = OrderedDict()
-_FLOWS_MAX = 32
+#: Dynamics by design id (a content hash of A, B, C, L and the law): building them validates the
+#: modal form against ``expm`` (~0.5 ms), which a new session must not pay again.
+_DYNAMICS: OrderedDict[str, BracketDynamics] = OrderedDict()
+_DYNAMICS_MAX = 32
 
 
-def flow_for(design: Design) -> AffineFlow:
-    """The shared :class:`AffineFlow` of ``F = A - L C`` for ``design``."""
+def dynamics_for(design: Design) -> BracketDynamics:
+    """The shared :class:`BracketDynamics` of ``design``'s observer pair: both halves run
+    ``F = A - L C`` with input gain ``B`` and drive gain ``L`` (the paper's observer)."""
     key = design.design_id
-    flow = _FLOWS.get(key)
-    if flow is None:
+    dyn = _DYNAMICS.get(key)
+    if dyn is None:
         sysm = design.system
-        flow = _FLOWS[key] = AffineFlow(sysm.dense_A() - design.L @ sysm.C)
-        if len(_FLOWS) > _FLOWS_MAX:
-            _FLOWS.popitem(last=False)
+        F = sysm.dense_A() - design.L @ sysm.C
+        dyn = _DYNAMICS[key] = BracketDynamics(F, F, sysm.B, sysm.B, design.L, design.L)
+        if len(_DYNAMICS) > _DYNAMICS_MAX:
+            _DYNAMICS.popitem(last=False)
     else:
-        _FLOWS.move_to_end(key)
-    return flow
+        _DYNAMICS.move_to_end(key)
+    return dyn

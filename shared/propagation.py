@@ -8,18 +8,25 @@ Over a step of length ``s``
     \\Phi(s) = e^{F s}, \\quad \\Gamma(s) = \\int_0^s e^{F \\tau} d\\tau,
 
 and both blocks come from one matrix exponential of the augmented matrix
-``[[F, I], [0, 0]]`` (Van Loan), so no quadrature or Euler step is involved. The plant (``F = A``,
-``g = B u``) and the observer (``F = A - L C``, ``g = B u + L y_drive``) share this code.
+``[[F, I], [0, 0]]`` (Van Loan), or from ``F``'s modal form when it reproduces that exponential,
+so no quadrature or Euler step is involved. The plant (``F = A``, ``g = B u``) and the observer's
+bracket (one system of ``2 n`` states, :class:`etpo.shared.observer.BracketObserver`) share this code.
+
+:meth:`AffineFlow.scan` is the one kernel that steps a system over held forcings: one step
+(:meth:`AffineFlow.step`), many steps of one run, or the runs of many systems sharing ``F`` at
+once (a batch of one is the same kernel).
 """
 
 from __future__ import annotations
 
+import itertools
 from collections import OrderedDict
+from typing import Any
 
 import numpy as np
 from scipy.linalg import expm
 
-__all__ = ["AffineFlow"]
+__all__ = ["AffineFlow", "block_sizes_of"]
 
 #: Systems up to this many states march dense grids with cached powers of the step matrix.
 _POWER_STACK_MAX_N = 16
@@ -39,7 +46,7 @@ class AffineFlow:
         Number of distinct step lengths kept.
     """
 
-    def __init__(self, F: np.ndarray, cache_size: int = 64) -> None:
+    def __init__(self, F: np.ndarray, cache_size: int = 64, blocks: tuple[int, ...] | None = None) -> None:
         self.F = np.array(F, dtype=float)
         n = self.F.shape[0]
         self._aug = np.zeros((2 * n, 2 * n))
@@ -47,7 +54,7 @@ class AffineFlow:
         self._aug[:n, n:] = np.eye(n)
         self._cache: OrderedDict[float, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._cache_size = cache_size
-        self._modal = _modal_form(self.F, self._expm_blocks)
+        self._modal = _modal_form(self.F, self._expm_blocks, block_sizes_of(self.F, blocks))
         self._powers_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
@@ -89,6 +96,92 @@ class AffineFlow:
             return np.array(z, dtype=float)
         Phi, Gamma = self.matrices(s)
         return Phi @ z + Gamma @ g
+
+    def step(self, z: np.ndarray, s: float, g: np.ndarray) -> np.ndarray:
+        """``z(s)`` from ``z(0) = z`` (``(N,)``) under the constant forcing ``g``: :meth:`scan` of one step."""
+        return self.scan(z[None, :], g[None, :], np.array([float(s)]))[0]
+
+    def scan(
+        self,
+        z0: np.ndarray,
+        g0: np.ndarray,
+        steps: np.ndarray,
+        g_after: np.ndarray | None = None,
+        starts: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """States after each step of several runs of ``z' = F z + g`` with piecewise-constant ``g``.
+
+        Run ``p`` starts at ``z0[p]`` holding ``g0[p]``; its ``k``-th step lasts ``steps[i]`` and
+        then holds ``g_after[i]`` (the forcing a sample sets, used from the next step on).
+
+        In modal coordinates ``w = V^{-1} z``, ``c = V^{-1} g`` a step is diagonal,
+        ``w_k = e^{lambda s_k} w_{k-1} + phi(s_k) c_{k-1}`` with ``phi(s) = (e^{lambda s} - 1) / lambda``
+        (``s`` for ``lambda = 0``); the recurrence of the maps ``w -> a w + c`` is composed by an
+        inclusive prefix scan (Hillis-Steele doubling, ``log2 M`` elementwise steps), restarted at
+        each run's first step. Without a validated modal form, the steps are taken one by one with
+        ``(Phi(s), Gamma(s))``.
+
+        Parameters
+        ----------
+        z0, g0 : (P, N) ndarray
+        steps : (M,) ndarray
+            Step lengths ``>= 0``; runs are contiguous, in order.
+        g_after : (M, N) ndarray, optional
+            Needed when a run has more than one step.
+        starts : (P,) int ndarray, optional
+            Index of each run's first step (default: one run, ``[0]``).
+
+        Returns
+        -------
+        (M, N) ndarray
+            The state after every step.
+        """
+        M = len(steps)
+        one_run = starts is None
+        first: Any = slice(0, 1) if one_run else starts
+        if (1 if one_run else len(starts)) < M and g_after is None:  # type: ignore[arg-type]
+            raise ValueError("a run of several steps needs the forcing held after each (g_after)")
+        if self._modal is None:
+            return self._scan_direct(z0, g0, steps, g_after, np.zeros(1, np.int64) if one_run else starts)
+        m = self._modal
+        ls = np.multiply.outer(steps, m.lam)
+        a = np.exp(ls)
+        phi = np.expm1(ls) / m.lam_safe
+        if m.any_small:
+            phi = np.where(m.small, steps[:, None], phi)
+        if M > 1:
+            prev = np.empty((M, self.n), dtype=m.V.dtype)
+            prev[1:] = g_after[:-1] @ m.VinvT  # type: ignore[index]
+            prev[first] = g0 @ m.VinvT
+            c = phi * prev
+        else:
+            c = phi * (g0 @ m.VinvT)
+        c[first] += a[first] * (z0 @ m.VinvT)
+        if M > 1:
+            a[first] = 0.0  # a run's first step does not depend on the previous run's states
+            d = 1
+            while d < M:
+                c[d:] = a[d:] * c[:-d] + c[d:]
+                a[d:] = a[d:] * a[:-d]
+                d *= 2
+        out = c @ m.VT
+        return out if m.real else out.real.copy()
+
+    def _scan_direct(
+        self, z0: np.ndarray, g0: np.ndarray, steps: np.ndarray, g_after: np.ndarray | None, starts: np.ndarray
+    ) -> np.ndarray:
+        out = np.empty((len(steps), self.n))
+        begin = set(starts.tolist())
+        run = -1
+        for i, s in enumerate(steps.tolist()):
+            if i in begin:
+                run += 1
+                z, g = z0[run], g0[run]
+            else:
+                z, g = out[i - 1], g_after[i - 1]  # type: ignore[index]
+            Phi, Gamma = self.matrices(s)
+            out[i] = Phi @ z + Gamma @ g
+        return out
 
     def march(self, z: np.ndarray, h: float, k: int, g: np.ndarray) -> np.ndarray:
         """States at offsets ``0, h, ..., k h`` as a ``(k + 1, n)`` array.
@@ -154,6 +247,9 @@ class _Modal:
         self.small = np.abs(lam) < 1e-12
         self.any_small = bool(self.small.any())
         self.lam_safe = np.where(self.small, 1.0, self.lam)
+        # Transposed copies: the scan multiplies row stacks, ``Z @ V^T``.
+        self.VT = self.V.T.copy()
+        self.VinvT = self.Vinv.T.copy()
 
     def as_tuple(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.lam, self.V, self.Vinv
@@ -176,7 +272,36 @@ class _Modal:
         return Phi.real.copy(), Gamma.real.copy()
 
 
-def _modal_form(F: np.ndarray, reference) -> _Modal | None:
+def block_sizes_of(F: np.ndarray, blocks: tuple[int, ...] | None) -> tuple[int, ...] | None:
+    """``blocks`` if ``F`` is block diagonal with these diagonal block sizes, else ``None``."""
+    if blocks is None or sum(blocks) != F.shape[0]:
+        return None
+    edges = np.cumsum((0, *blocks))
+    for a, b in itertools.pairwise(edges):
+        if np.any(F[a:b, :a]) or np.any(F[a:b, b:]):
+            return None
+    return blocks
+
+
+def _eig_blocks(F: np.ndarray, blocks: tuple[int, ...] | None) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues and eigenvectors of ``F``, block by block when it is block diagonal: the bracket's
+    ``blockdiag(A - L C, A - L C)`` repeats every eigenvalue, and the eigenvectors of a repeated
+    eigenvalue computed from the whole matrix can be nearly parallel."""
+    if blocks is None or len(blocks) == 1:
+        return np.linalg.eig(F)
+    parts = []
+    edges = np.cumsum((0, *blocks))
+    for a, b in itertools.pairwise(edges):
+        parts.append(np.linalg.eig(F[a:b, a:b]))
+    lam = np.concatenate([p[0] for p in parts])
+    cplx = any(np.iscomplexobj(p[0]) or np.iscomplexobj(p[1]) for p in parts)
+    V = np.zeros(F.shape, dtype=complex if cplx else float)
+    for (a, b), (_, Vb) in zip(itertools.pairwise(edges), parts, strict=True):
+        V[a:b, a:b] = Vb
+    return lam, V
+
+
+def _modal_form(F: np.ndarray, reference, blocks: tuple[int, ...] | None = None) -> _Modal | None:
     """Eigen-decomposition of ``F`` if it reproduces the matrix exponential to 1e-12, else None.
 
     A per-sample matrix exponential costs tens of microseconds; the modal form turns an
@@ -184,10 +309,9 @@ def _modal_form(F: np.ndarray, reference) -> _Modal | None:
     with many plants. Defective or ill-conditioned ``F`` falls back to ``expm``, and so does any
     ``F`` for which the check below fails, so exactness never depends on the shortcut.
     """
-    n = F.shape[0]
-    if n > 64 or not np.all(np.isfinite(F)):
+    if max(blocks or F.shape[:1]) > 64 or not np.all(np.isfinite(F)):
         return None
-    lam, V = np.linalg.eig(F)
+    lam, V = _eig_blocks(F, blocks)
     if np.linalg.cond(V) > 1e6:
         return None
     Vinv = np.linalg.inv(V)
@@ -200,3 +324,86 @@ def _modal_form(F: np.ndarray, reference) -> _Modal | None:
         if max(np.abs(Phi - Phi_ref).max(), np.abs(Gamma - Gamma_ref).max()) > 1e-12 * scale:
             return None
     return modal
+
+
+class BracketDynamics:
+    """The bracket ``z = [upper; lower]`` of an observer pair as one linear system of ``N = 2 n`` states.
+
+    .. math::
+
+        \\dot z = F z + E u(t) + K d, \\qquad
+        F = \\begin{bmatrix} F_u & 0 \\\\ 0 & F_l \\end{bmatrix}, \\;
+        E = \\begin{bmatrix} B_u \\\\ B_l \\end{bmatrix}, \\;
+        K = \\begin{bmatrix} K_u & 0 \\\\ 0 & K_l \\end{bmatrix},
+
+    with ``d = [d_u; d_l]`` the band edges held since the last sample. Each half has its own
+    system matrix, input gain and drive gain, so an interval model (upper and lower bounds of the
+    plant) is data, not another code path; ``coupling`` (``N x N``, added to ``F``) expresses
+    edges that follow a prediction both halves share. The positive observer of the paper is the
+    case ``F_u = F_l = A - L C``, ``B_u = B_l = B``, ``K_u = K_l = L``.
+
+    Parameters
+    ----------
+    F_upper, F_lower : (n, n) array_like
+    B_upper, B_lower : (n, m) array_like
+    K_upper, K_lower : (n, r) array_like
+    coupling : (2n, 2n) array_like, optional
+
+    Notes
+    -----
+    The scalar entry :meth:`step` and the batch entry :meth:`scan` are :meth:`AffineFlow.scan`
+    of the one flow of ``F``: a batch of one step is the same kernel as one step.
+    """
+
+    def __init__(
+        self,
+        F_upper: np.ndarray,
+        F_lower: np.ndarray,
+        B_upper: np.ndarray,
+        B_lower: np.ndarray,
+        K_upper: np.ndarray,
+        K_lower: np.ndarray,
+        coupling: np.ndarray | None = None,
+    ) -> None:
+        Fu, Fl = np.asarray(F_upper, dtype=float), np.asarray(F_lower, dtype=float)
+        n = Fu.shape[0]
+        F = np.zeros((2 * n, 2 * n))
+        F[:n, :n], F[n:, n:] = Fu, Fl
+        if coupling is not None:
+            F = F + np.asarray(coupling, dtype=float)
+        self.n = n
+        self.flow = AffineFlow(F, blocks=(n, n))
+        self.input_gain = np.vstack([np.asarray(B_upper, dtype=float), np.asarray(B_lower, dtype=float)])
+        Ku, Kl = np.asarray(K_upper, dtype=float), np.asarray(K_lower, dtype=float)
+        r = Ku.shape[1]
+        self.drive_gain = np.zeros((2 * n, 2 * r))
+        self.drive_gain[:n, :r], self.drive_gain[n:, r:] = Ku, Kl
+        self.KuT, self.KlT = Ku.T.copy(), Kl.T.copy()
+
+    @property
+    def modal(self) -> bool:
+        """Steps are evaluated in the validated modal form of ``F`` (else with ``expm`` blocks)."""
+        return self.flow.modal is not None
+
+    def input_forcing(self, u: np.ndarray) -> np.ndarray:
+        """``E u``, shape ``(N,)``."""
+        return self.input_gain @ u if self.input_gain.shape[1] else np.zeros(2 * self.n)
+
+    def drive_forcing(self, d_upper: np.ndarray, d_lower: np.ndarray) -> np.ndarray:
+        """``K d`` for held band edges ``(r,)`` each, or ``(M, r)`` each for ``M`` samples: ``(N,)`` or ``(M, N)``."""
+        return np.concatenate([d_upper @ self.KuT, d_lower @ self.KlT], axis=-1)
+
+    def step(self, z: np.ndarray, s: float, g: np.ndarray) -> np.ndarray:
+        """The bracket ``s >= 0`` later under the held forcing ``g`` (:meth:`AffineFlow.step`)."""
+        return self.flow.step(z, s, g)
+
+    def scan(
+        self,
+        z0: np.ndarray,
+        g0: np.ndarray,
+        steps: np.ndarray,
+        g_after: np.ndarray | None = None,
+        starts: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Many steps of many brackets at once (:meth:`AffineFlow.scan`)."""
+        return self.flow.scan(z0, g0, steps, g_after, starts)

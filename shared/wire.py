@@ -22,6 +22,13 @@ Three messages:
 ``t`` and every vector entry are float64 (msgpack ``float 64``); integers use msgpack's
 smallest encoding. The decoders validate everything and raise :class:`WireError` with a
 reason code from :data:`WIRE_REASONS`; they never raise anything else on any input bytes.
+
+The sample and estimate layouts are declared once, as the field tables :data:`SAMPLE_FIELDS`
+and :data:`ESTIMATE_FIELDS`. The encoders and the checked decoders follow them, and the batch
+codec (:class:`SampleBatchDecoder`, :class:`EstimateBatchEncoder`: one ``numpy`` structured
+array for many messages) builds its byte layout from them (:func:`canonical_dtype`); it accepts
+only what :func:`decode_sample` accepts, with the same values, and writes what
+:func:`encode_estimate` writes, byte for byte (``tests/test_wire_batch.py`` fuzzes both).
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ from etpo.shared.event_law import REASON_NAMES, Event
 
 __all__ = [
     "DESIGN",
+    "ESTIMATE_FIELDS",
     "GARBAGE",
     "LENGTH",
     "MAX_MAGNITUDE",
@@ -48,17 +56,23 @@ __all__ = [
     "OVERSIZE",
     "PROTOCOL_VERSION",
     "RANGE",
+    "SAMPLE_FIELDS",
     "SEQ_MAX",
     "SHAPE",
+    "SMALL_BATCH",
     "TRIGGER",
     "VERSION",
     "WIRE_REASONS",
+    "DecodedBatch",
+    "EstimateBatchEncoder",
     "EstimateMessage",
     "EstimateStatus",
+    "SampleBatchDecoder",
     "SensorState",
     "SensorStatus",
     "WireError",
     "WireSample",
+    "canonical_dtype",
     "decode_estimate",
     "decode_sample",
     "decode_sensor_status",
@@ -99,6 +113,31 @@ WIRE_REASONS: tuple[str, ...] = (
 #: ``beta y L`` and the observer's propagation stay finite in float64. (Times need no bound:
 #: the session's horizon bounds them, and a stable flow over a huge time only decays.)
 MAX_MAGNITUDE = 1e100
+
+#: The fields of a sample and of an estimate, in wire order, with their msgpack form: ``fixint``
+#: (a one-byte integer), ``bin8`` (8 raw bytes), ``uint`` (msgpack's smallest unsigned form),
+#: ``float64``, ``floats`` (an array of float64 whose length the design fixes).
+SAMPLE_FIELDS: tuple[tuple[str, str], ...] = (
+    ("version", "fixint"),
+    ("design", "bin8"),
+    ("session", "uint"),
+    ("seq", "uint"),
+    ("t", "float64"),
+    ("y", "floats"),
+    ("reason", "fixint"),
+    ("output", "fixint"),
+)
+ESTIMATE_FIELDS: tuple[tuple[str, str], ...] = (
+    ("version", "fixint"),
+    ("design", "bin8"),
+    ("session", "uint"),
+    ("seq", "uint"),
+    ("t", "float64"),
+    ("status", "fixint"),
+    ("upper", "floats"),
+    ("lower", "floats"),
+    ("midpoint", "floats"),
+)
 
 _SESSION_MAX = 2**32 - 1
 #: The largest sequence number (a signed 64-bit integer on every platform).
@@ -373,7 +412,7 @@ def decode_sample(data: bytes | bytearray | memoryview, *, design_id: str, n_out
     WireError
         With ``reason`` one of :data:`WIRE_REASONS`, checked in that order.
     """
-    f = _unpack(data, max_sample_size(n_outputs), 8, "sample")
+    f = _unpack(data, max_sample_size(n_outputs), len(SAMPLE_FIELDS), "sample")
     expected = _expected_id(design_id)
     if _plainly_valid_sample(f, expected, n_outputs):
         return WireSample(f[2], Event(f[3], f[4], np.array(f[5], dtype=float), f[6], f[7]))
@@ -417,7 +456,7 @@ def decode_estimate(
 ) -> EstimateMessage:
     """Decode and validate an estimate (``None`` for ``design_id``/``n_states`` accepts any)."""
     limit = 1 << 24 if n_states is None else _OVERHEAD + 3 * (_FLOAT_BYTES * n_states + 5)
-    f = _unpack(data, limit, 9, "estimate")
+    f = _unpack(data, limit, len(ESTIMATE_FIELDS), "estimate")
     _check_design(f[1], _expected_id(design_id))
     session = _int_field(f[2], "session", 0, _SESSION_MAX)
     seq = _int_field(f[3], "seq", -1, SEQ_MAX)
@@ -431,3 +470,238 @@ def decode_estimate(
     if not all(math.isfinite(x) for x in (*upper, *lower, *mid)):
         raise WireError(NONFINITE, "estimate vector is not finite")
     return EstimateMessage(session, seq, t, EstimateStatus(status), np.array(upper), np.array(lower), np.array(mid))
+
+
+# --- the batch codec, built from the field tables --------------------------------------------------
+
+#: msgpack markers of the canonical encoding (msgpack-python, ``use_bin_type=True``).
+_FIXARRAY, _BIN8, _FLOAT64 = 0x90, 0xC4, 0xCB
+#: Marker of an unsigned integer by the bytes after it (0: a positive fixint, no marker).
+_UINT_MARKERS = {1: 0xCC, 2: 0xCD, 4: 0xCE, 8: 0xCF}
+#: Vectors and arrays up to this length have msgpack's one-byte fixarray header.
+FIXARRAY_MAX = 15
+#: The batch codec writes and reads sessions in their 4-byte form (msgpack's for ``>= 2**16``).
+_SESSION_BYTES = 4
+
+
+def _uint_bytes(v: int) -> int:
+    """Bytes after the marker of ``0 <= v < 2**64`` in msgpack's smallest form (0: a fixint)."""
+    return 0 if v < 0x80 else next(k for k in (1, 2, 4, 8) if v < 1 << (8 * k))
+
+
+def canonical_dtype(
+    fields: tuple[tuple[str, str], ...], length: int, uint_bytes: dict[str, int]
+) -> tuple[np.dtype, dict[str, int]]:
+    """The byte layout of a message of ``fields`` as msgpack writes it, as a numpy structured dtype.
+
+    ``length`` is the length of every ``floats`` field; ``uint_bytes`` the bytes after the marker
+    of each ``uint`` field. Returns the dtype and the constant bytes it must hold (markers and
+    headers, by field name): the layout declared once in :data:`SAMPLE_FIELDS` /
+    :data:`ESTIMATE_FIELDS`, read by :class:`SampleBatchDecoder` and written by
+    :class:`EstimateBatchEncoder`.
+    """
+    if not 1 <= length <= FIXARRAY_MAX:
+        raise ValueError(f"the canonical layout has vectors of 1..{FIXARRAY_MAX} entries, got {length}")
+    parts: list[Any] = [("array", "u1")]
+    const = {"array": _FIXARRAY | len(fields)}
+    for name, form in fields:
+        if form == "fixint":
+            parts.append((name, "u1"))
+        elif form == "bin8":
+            parts += [(f"{name}_marker", "u1"), (f"{name}_len", "u1"), (name, "u1", (_DESIGN_ID_BYTES,))]
+            const[f"{name}_marker"], const[f"{name}_len"] = _BIN8, _DESIGN_ID_BYTES
+        elif form == "uint":
+            k = uint_bytes[name]
+            if k:
+                parts += [(f"{name}_marker", "u1"), (name, f">u{k}")]
+                const[f"{name}_marker"] = _UINT_MARKERS[k]
+            else:
+                parts.append((name, "u1"))
+        elif form == "float64":
+            parts += [(f"{name}_marker", "u1"), (name, ">f8")]
+            const[f"{name}_marker"] = _FLOAT64
+        elif form == "floats":
+            parts += [(f"{name}_head", "u1"), (name, [("marker", "u1"), ("value", ">f8")], (length,))]
+            const[f"{name}_head"] = _FIXARRAY | length
+        else:
+            raise ValueError(f"unknown field form {form!r}")
+    return np.dtype(parts), const
+
+
+@dataclass
+class DecodedBatch:
+    """Fields of a batch of sample payloads; ``ok[i]`` says whether payload ``i`` was decoded here."""
+
+    ok: np.ndarray
+    session: np.ndarray
+    seq: np.ndarray
+    t: np.ndarray
+    y: np.ndarray
+    reason: np.ndarray
+    output: np.ndarray
+
+
+#: Trigger reasons are the codes 0 .. _MAX_REASON, so a valid reason is one comparison.
+_MAX_REASON = max(REASON_NAMES)
+if sorted(REASON_NAMES) != list(range(_MAX_REASON + 1)):
+    raise RuntimeError("trigger reason codes are no longer 0..N: SampleBatchDecoder's check must change")
+
+
+#: Below this many messages the batch codec calls the one-message functions: numpy's fixed cost
+#: per call (about 1-2 us, a few dozen calls) is more than msgpack's per message.
+SMALL_BATCH = 8
+
+
+class SampleBatchDecoder:
+    """Decode many sample payloads of one design at once (the canonical layout; sessions >= 2**16).
+
+    A payload is decoded here only if :func:`decode_sample` accepts it with the same values;
+    anything else has ``ok`` false and is left to :func:`decode_sample`, which names the problem.
+    Fewer than :data:`SMALL_BATCH` payloads are decoded by :func:`decode_sample` itself.
+
+    Parameters
+    ----------
+    design_id : str
+    n_outputs : int
+        ``r``, at most :data:`FIXARRAY_MAX`.
+    """
+
+    def __init__(self, design_id: str, n_outputs: int) -> None:
+        self._design_id = design_id
+        self.design = np.frombuffer(design_id_bytes(design_id), dtype=np.uint8)
+        self.r = int(n_outputs)
+        #: (dtype, constant bytes) by payload length; one per form of the sequence number.
+        self._layouts: dict[int, tuple[np.dtype, dict[str, int]]] = {}
+        for k in (0, 1, 2, 4, 8):
+            dt, const = canonical_dtype(SAMPLE_FIELDS, self.r, {"session": _SESSION_BYTES, "seq": k})
+            self._layouts[dt.itemsize] = (dt, const)
+
+    def decode(self, payloads: Sequence[bytes], *, vectorised: bool | None = None) -> DecodedBatch:
+        """The fields of every payload (``vectorised``: force the numpy path on or off)."""
+        m, r = len(payloads), self.r
+        if not (m >= SMALL_BATCH if vectorised is None else vectorised):
+            return self._one_by_one(payloads)
+        out = DecodedBatch(
+            np.zeros(m, bool), np.zeros(m, np.int64), np.zeros(m, np.int64), np.zeros(m),
+            np.zeros((m, r)), np.zeros(m, np.int64), np.zeros(m, np.int64),
+        )  # fmt: skip
+        groups: dict[int, list[int]] = {}
+        for i, p in enumerate(payloads):
+            if len(p) in self._layouts:
+                groups.setdefault(len(p), []).append(i)
+        for length, idx in groups.items():
+            dt, const = self._layouts[length]
+            a = np.frombuffer(b"".join(payloads[i] for i in idx), dtype=dt)
+            ok = a["version"] == PROTOCOL_VERSION
+            for name, value in const.items():
+                ok &= a[name] == value
+            ok &= np.all(a["design"] == self.design, axis=1)
+            ok &= np.all(a["y"]["marker"] == _FLOAT64, axis=1)
+            seq = a["seq"].astype(np.uint64)
+            ok &= seq < 0x80 if "seq_marker" not in const else seq <= SEQ_MAX
+            t = a["t"].astype(float)
+            y = a["y"]["value"].astype(float)
+            # NaN fails every comparison; t needs no upper bound, as in decode_sample.
+            ok &= (t >= 0) & (t < math.inf) & np.all((y >= 0) & (y <= MAX_MAGNITUDE), axis=1)
+            reason = a["reason"].astype(np.int64)
+            ok &= reason <= _MAX_REASON
+            output = a["output"].astype(np.int64)
+            output = np.where(output == 0xFF, -1, output)  # the negative fixint -1
+            ok &= output < r
+            ii = np.asarray(idx)
+            out.ok[ii] = ok
+            out.session[ii] = a["session"]
+            out.seq[ii] = seq.astype(np.int64)
+            out.t[ii] = t
+            out.y[ii] = y
+            out.reason[ii] = reason
+            out.output[ii] = output
+        return out
+
+    def _one_by_one(self, payloads: Sequence[bytes]) -> DecodedBatch:
+        m = len(payloads)
+        out = DecodedBatch(
+            np.zeros(m, bool), np.zeros(m, np.int64), np.zeros(m, np.int64), np.zeros(m),
+            np.zeros((m, self.r)), np.zeros(m, np.int64), np.zeros(m, np.int64),
+        )  # fmt: skip
+        for i, p in enumerate(payloads):
+            try:
+                ws = decode_sample(p, design_id=self._design_id, n_outputs=self.r)
+            except WireError:
+                continue
+            if ws.session < 0x10000:  # not the 4-byte form the vectorised path reads
+                continue
+            ev = ws.event
+            out.ok[i], out.session[i], out.seq[i], out.t[i] = True, ws.session, ev.seq, ev.t
+            out.y[i], out.reason[i], out.output[i] = ev.y, ev.reason, ev.output
+        return out
+
+
+class EstimateBatchEncoder:
+    """Estimate messages of many samples at once, byte-identical to :func:`encode_estimate`.
+
+    Parameters
+    ----------
+    design_id : str
+    n_states : int
+        ``n``, at most :data:`FIXARRAY_MAX`.
+    """
+
+    def __init__(self, design_id: str, n_states: int) -> None:
+        self._design_id = design_id
+        self.design = np.frombuffer(design_id_bytes(design_id), dtype=np.uint8)
+        self.n = int(n_states)
+        self._layouts = {
+            k: canonical_dtype(ESTIMATE_FIELDS, self.n, {"session": _SESSION_BYTES, "seq": k}) for k in (0, 1, 2, 4, 8)
+        }
+
+    @staticmethod
+    def takes_session(session: int) -> bool:
+        """``session`` is written in the 4-byte form this encoder uses (msgpack's for it)."""
+        return 0x10000 <= session <= _SESSION_MAX
+
+    def encode(
+        self,
+        session: np.ndarray,
+        seq: np.ndarray,
+        t: np.ndarray,
+        status: np.ndarray,
+        upper: np.ndarray,
+        lower: np.ndarray,
+    ) -> list[bytes]:
+        """One message per row (every ``session`` one that :meth:`takes_session`); fewer than
+        :data:`SMALL_BATCH` rows are written by :func:`encode_estimate` itself."""
+        mid = 0.5 * (upper + lower)
+        if len(seq) < SMALL_BATCH:
+            did = self._design_id
+            return [
+                encode_estimate(did, EstimateMessage(int(a), int(b), float(c), EstimateStatus(int(d)), u, lo, md))
+                for a, b, c, d, u, lo, md in zip(
+                    session.tolist(), seq.tolist(), t.tolist(), status.tolist(), upper, lower, mid, strict=True
+                )
+            ]
+        out: list[bytes] = [b""] * len(seq)
+        forms = [_uint_bytes(v) for v in (int(seq.min()), int(seq.max()))]
+        groups: dict[int, np.ndarray | None]
+        if forms[0] == forms[1]:  # the form grows with seq: one form for the whole batch
+            groups = {forms[0]: None}
+        else:
+            each = np.array([_uint_bytes(int(v)) for v in seq])
+            groups = {int(k): np.flatnonzero(each == k) for k in np.unique(each)}
+        for k, idx in groups.items():
+            rows = slice(None) if idx is None else idx
+            dt, const = self._layouts[k]
+            a = np.zeros(len(seq) if idx is None else len(idx), dtype=dt)
+            for name, value in const.items():
+                a[name] = value
+            a["version"] = PROTOCOL_VERSION
+            a["design"] = self.design
+            a["session"], a["seq"], a["t"], a["status"] = session[rows], seq[rows], t[rows], status[rows]
+            for name, v in (("upper", upper), ("lower", lower), ("midpoint", mid)):
+                a[name]["marker"] = _FLOAT64
+                a[name]["value"] = v[rows]
+            blob, size = a.tobytes(), dt.itemsize
+            targets = range(len(a)) if idx is None else idx.tolist()
+            for j, i in enumerate(targets):
+                out[i] = blob[j * size : (j + 1) * size]
+        return out

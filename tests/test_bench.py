@@ -220,7 +220,7 @@ def test_throughput_quick_processes_every_sample_of_every_plant() -> None:
         assert r["samples_per_s"] > 0 and r["cpu_us_per_sample"] > 0
         assert r["peak_rss_bytes"] >= r["rss_before_bytes"] > 0
         if r["observer"] == "batched":
-            assert r["fast_path"]["enabled"] and r["fast_path"]["fast_samples"] > 0
+            assert r["batch"] is not None and r["batch"]["bulk_samples"] > 0
 
 
 @pytest.mark.parametrize(

@@ -19,7 +19,6 @@ from stream_helpers import design_fixture, events_fixture, sample_message, statu
 
 import etpo.observer_service.service as service_module
 from etpo.benchmarks.inproc import CallbackSample, RecordingSession
-from etpo.observer_service.fast_path import BatchedObserverService
 from etpo.observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
 from etpo.observer_service.state import REALTIME_LAG, PlantState
 from etpo.shared.event_law import TRIGGER_LOWER, Event
@@ -32,8 +31,8 @@ SID = 0x80000001
 SHARED_FIXTURES = (design_fixture, events_fixture)
 
 
-def _service(design, cls: type[ObserverService] = ObserverService, **kw: Any) -> ObserverService:
-    svc = cls(
+def _service(design, batched: bool = False, **kw: Any) -> ObserverService:
+    svc = ObserverService(
         RecordingSession(),  # type: ignore[arg-type]
         design,
         PlantKeys.for_pattern("etpo/*/y"),
@@ -41,6 +40,7 @@ def _service(design, cls: type[ObserverService] = ObserverService, **kw: Any) ->
         gap_timeout=kw.pop("gap_timeout", 1.0),
         telemetry=NullTelemetry(),
         stop=StopFlag(),
+        batched=batched,
         **kw,
     )
     svc._serving = True  # what run() sets once its subscriptions are declared
@@ -118,11 +118,11 @@ def test_only_the_plants_whose_timer_is_due_are_ticked(design, events: list[Even
 # -- inline handling ----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("cls", [ObserverService, BatchedObserverService])
+@pytest.mark.parametrize("batched", [False, True])
 def test_a_quiet_stream_is_handled_in_the_callback_and_a_busy_loop_gets_it_queued(
-    design, events: list[Event], cls: type[ObserverService]
+    design, events: list[Event], batched: bool
 ) -> None:
-    svc = _service(design, cls)
+    svc = _service(design, batched)
     svc._on_status(CallbackSample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
     svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[0])))
     _drain(svc)  # first contact: the main loop makes the plant and its publisher
@@ -201,22 +201,22 @@ class _Source:
     source_id: _SourceId
 
 
-def test_hot_samples_map_their_publisher_for_zenohs_miss_reports(design, events: list[Event]) -> None:
-    svc = _service(design, BatchedObserverService)
+def test_samples_applied_in_bulk_map_their_publisher_for_zenohs_miss_reports(design, events: list[Event]) -> None:
+    svc = _service(design, batched=True)
     svc._handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(design, SensorState.START, SID), 0.0, None))
     svc._handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[0]), 0.0, None))
     assert svc._sources == {}
     svc._handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[1]), 0.0, _Source(_SourceId("z1", 7))))
-    assert svc.single_samples == 1  # type: ignore[attr-defined]
+    assert svc.batch is not None and svc.batch.bulk_samples == 1
     assert svc._sources == {("z1", 7): "a"}
 
 
 @pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning", "ignore:overflow:RuntimeWarning")
-@pytest.mark.parametrize("cls", [ObserverService, BatchedObserverService])
-def test_an_overflowing_bound_is_never_published_as_guaranteed(design, cls: type[ObserverService]) -> None:
+@pytest.mark.parametrize("batched", [False, True])
+def test_an_overflowing_bound_is_never_published_as_guaranteed(design, batched: bool) -> None:
     """A gain and an output so large that ``L y`` overflows: every engine labels that estimate."""
     big = replace(design, L=design.L * 1e280)
-    svc = _service(big, cls)
+    svc = _service(big, batched)
     svc._handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(big, SensorState.START, SID), 0.0, None))
     for seq, (t, y) in enumerate([(0.0, 1.0), (0.1, 1e100), (0.2, 1.0), (0.3, 1.0)]):
         ev = Event(seq, t, np.array([y]), TRIGGER_LOWER, 0)

@@ -1,7 +1,7 @@
 """An observer service without a network: what it asks of a Zenoh session and of a sample.
 
 The observer's per-sample work is measured (``etpo bench latency``) and tested against the
-reference path (``tests/test_fast_path.py``, ``tests/test_observer_timers.py``) in one process:
+reference path (``tests/test_batch.py``, ``tests/test_observer_timers.py``) in one process:
 the service is built on a :class:`RecordingSession`, whose estimate publishers keep what they
 would send, and its Zenoh callback is handed :class:`CallbackSample` objects.
 """

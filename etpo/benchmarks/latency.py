@@ -49,8 +49,7 @@ from etpo.benchmarks.feed import (
 )
 from etpo.benchmarks.inproc import CallbackSample, RecordingSession
 from etpo.benchmarks.stats import percentiles
-from etpo.observer_service.fast_path import BatchedObserverService
-from etpo.observer_service.service import ITEM_STATUS
+from etpo.observer_service.service import ITEM_STATUS, ObserverService
 from etpo.observer_service.state import PlantState
 from etpo.processes import Child, ChildError, etpo_argv, free_port
 from etpo.shared.design_file import Design, save_design
@@ -126,14 +125,14 @@ def compute_cost_us(design: Design, payloads: list[bytes]) -> list[float]:
 def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> tuple[list[float], list[float]]:
     """Per-sample cost [us] of the default observer's Zenoh callback on a quiet stream, in one process.
 
-    A :class:`~etpo.observer_service.fast_path.BatchedObserverService` on a recording session (no
+    An :class:`~etpo.observer_service.service.ObserverService` on a recording session (no
     network) is handed ``payloads`` one by one through its callback, as an idle observer is.
     Returns, per sample after the first two (which start the plant and its chain), the time from
     the callback's entry to the estimate's ``put`` and to the callback's return.
     """
     keys = PlantKeys.for_plant(PLANT)
     stamps: list[int] = []
-    svc = BatchedObserverService(
+    svc = ObserverService(
         RecordingSession(stamps=stamps), design, PlantKeys.for_pattern(keys.samples), publish_rate=0.0,
         gap_timeout=30.0, telemetry=NullTelemetry(), stop=StopFlag(),
     )  # fmt: skip
@@ -260,7 +259,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "target_added_p50_us": 100.0,
         "target_met": added["p50"] < 100,
         "overhead_lines": lines,
-        # How the default observer handled the samples (inline, one by one, batched, full path).
+        # How the default observer handled the samples (inline; in bulk or by the full path).
         "observer_paths": paths_taken,
     }
     return out
@@ -272,7 +271,7 @@ def _paths_taken(summary: Path) -> dict[str, Any] | None:
         data = json.loads(summary.read_text())
     except (OSError, ValueError):
         return None
-    return {"inline_samples": data.get("inline_samples"), **(data.get("fast_path") or {})}
+    return {"inline_samples": data.get("inline_samples"), **(data.get("batch") or {})}
 
 
 def _measure(

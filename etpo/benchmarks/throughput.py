@@ -3,7 +3,7 @@
 Processes on loopback: ``etpo router``; one observer (``etpo observer --plants 'etpo/tp-$*/y'
 --publish-rate 0 --until-end``: one estimate per sample, the per-sample work alone) with either
 engine: ``--engine sequential`` (one sample at a time, the reference path) or ``--engine batched``
-(the default, :mod:`etpo.observer_service.fast_path`); one load generator (:mod:`etpo.benchmarks.loadgen`) hosting the
+(the default, :mod:`etpo.observer_service.batch`); one load generator (:mod:`etpo.benchmarks.loadgen`) hosting the
 N plants' sensors. This process subscribes to every estimate (a Rust-side FIFO: no Python per
 message while measuring) and reads them afterwards.
 
@@ -117,8 +117,9 @@ def _one(
     cfg = workdir / "zenoh-flood.json5"
     cfg.write_text(FLOOD_CONFIG)
     try:
-        start("router", etpo_argv("router", "-l", endpoint, "--no-multicast-scouting", "--cfg", str(cfg)),
-              "listening on")
+        start(
+            "router", etpo_argv("router", "-l", endpoint, "--no-multicast-scouting", "--cfg", str(cfg)), "listening on"
+        )
         pre = [sys.executable, "-m", "etpo.benchmarks.prewarm"]
         observer = start(
             "observer",
@@ -185,7 +186,7 @@ def _one(
         "peak_rss_bytes": usage.peak_rss_bytes,
         # The observer finished within 5 % of the time the generator took to send: it kept up.
         "generator_limited": window < 1.05 * (report["t_sent"] - report["t_start"]),
-        "fast_path": summary.get("fast_path"),
+        "batch": summary.get("batch"),
         # Every sample applied and every plant ended; otherwise samples_per_s is not a throughput.
         "complete": accepted - plants == n and ended == plants,
     }

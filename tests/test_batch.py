@@ -1,9 +1,10 @@
-"""The observer's batched fast path decodes, propagates and publishes what the service does.
+"""The observer's batch engine publishes what the full path publishes, message by message.
 
-Equivalence is checked against the service itself (:class:`ObserverService` fed the same queue
-items): same estimates (times, sequence numbers, statuses exactly; vectors to 1e-12 relative),
-same counters and summaries, for in-order streams of several plants, gaps, duplicates, garbage,
-new sessions and a real-time grid, whatever the batch boundaries.
+Equivalence is checked against the service without the engine (``batched=False``: every sample
+through ``PlantState.on_sample``) fed the same queue items: same estimates (times, sequence
+numbers, statuses exactly; vectors to 1e-12 relative), same counters and summaries, for in-order
+streams of several plants, gaps, duplicates, garbage, new sessions and a real-time grid,
+whatever the batch boundaries, and for samples handled in Zenoh's callback (batches of one).
 """
 
 from __future__ import annotations
@@ -22,37 +23,25 @@ from sim_helpers import example1, three_tank
 from etpo.benchmarks.feed import encode_events, status_payload, synthetic_events
 from etpo.benchmarks.inproc import CallbackSample, RecordingSession
 from etpo.observer_service import service as service_module
-from etpo.observer_service.fast_path import (
-    BatchedObserverService,
-    EstimateBatchEncoder,
-    SampleBatchDecoder,
-    modal_scan,
-)
 from etpo.observer_service.service import ObserverService
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import TRIGGER_PERIODIC, Event
 from etpo.shared.keys import PlantKeys
-from etpo.shared.propagation import AffineFlow
+from etpo.shared.observer import dynamics_for
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry
-from etpo.shared.wire import (
-    EstimateMessage,
-    EstimateStatus,
-    SensorState,
-    WireError,
-    decode_estimate,
-    decode_sample,
-    encode_estimate,
-    encode_sample,
-)
+from etpo.shared.wire import SensorState, decode_estimate, encode_sample
 
 _SAMPLE, _STATUS, _ALIVE = 0, 1, 2
 SESSION = 0x80000001
 
 
-def _service(cls: type, design: Design, publish_rate: float = 0.0) -> tuple[Any, RecordingSession]:
+BATCHED, FULL = True, False
+
+
+def _service(batched: bool, design: Design, publish_rate: float = 0.0) -> tuple[ObserverService, RecordingSession]:
     session = RecordingSession()
-    svc = cls(
+    svc = ObserverService(
         session,
         design,
         PlantKeys.for_pattern("etpo/*/y"),
@@ -60,6 +49,7 @@ def _service(cls: type, design: Design, publish_rate: float = 0.0) -> tuple[Any,
         gap_timeout=30.0,
         telemetry=NullTelemetry(),
         stop=StopFlag(),
+        batched=batched,
     )
     return svc, session
 
@@ -88,10 +78,10 @@ def _items(design: Design, plants: int, count: int, seed: int) -> list[tuple[int
 
 
 def _run(
-    cls: type, design: Design, items: list, cuts: set[int], publish_rate: float = 0.0
-) -> tuple[Any, RecordingSession]:
+    batched: bool, design: Design, items: list, cuts: set[int], publish_rate: float = 0.0
+) -> tuple[ObserverService, RecordingSession]:
     """Feed ``items`` as the service's loop does: queued in chunks (split at ``cuts``), then drained."""
-    svc, session = _service(cls, design, publish_rate)
+    svc, session = _service(batched, design, publish_rate)
     bounds = [0, *sorted(c for c in cuts if 0 < c < len(items)), len(items)]
     for a, b in itertools.pairwise(bounds):
         for item in items[a:b]:
@@ -123,9 +113,9 @@ def _assert_same(design: Design, a: RecordingSession, b: RecordingSession) -> No
                 np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-15)
 
 
-def _summaries_equal(slow: ObserverService, fast: BatchedObserverService) -> None:
+def _summaries_equal(slow: ObserverService, fast: ObserverService) -> None:
     a, b = slow.summary(), fast.summary()
-    assert b.pop("fast_path")["enabled"]
+    assert a.pop("batch") is None and b.pop("batch") is not None
     for s in (a, b):
         s.pop("wall_seconds")
     for plant in a["plants"].values():
@@ -136,17 +126,17 @@ def _summaries_equal(slow: ObserverService, fast: BatchedObserverService) -> Non
 
 
 @pytest.mark.parametrize("plants", [1, 5])
-def test_in_order_streams_take_the_fast_path_and_publish_what_the_service_publishes(plants: int) -> None:
+def test_in_order_streams_are_applied_in_bulk_and_publish_what_the_full_path_publishes(plants: int) -> None:
     design = _tank()
     items = _items(design, plants, 200, seed=3)
     cuts = set(range(0, len(items), 37))
-    slow, s_pub = _run(ObserverService, design, items, set())
-    fast, f_pub = _run(BatchedObserverService, design, items, cuts)
-    assert fast.fast
+    slow, s_pub = _run(FULL, design, items, set())
+    fast, f_pub = _run(BATCHED, design, items, cuts)
+    assert fast.batch is not None
     _assert_same(design, s_pub, f_pub)
     _summaries_equal(slow, fast)
     # Everything after each plant's first sample was hot.
-    assert fast.fast_samples == plants * 199 and fast.slow_samples == plants
+    assert fast.batch.bulk_samples == plants * 199 and fast.batch.full_samples == plants
     for plant in fast.summary()["plants"].values():
         assert plant["status"] == "ended" and plant["applied"] == 200
 
@@ -176,11 +166,11 @@ def test_gaps_duplicates_garbage_and_a_new_session_fall_back_in_order() -> None:
     rng = np.random.default_rng(0)
     for trial in range(3):
         cuts = set(rng.choice(len(items), size=20 * trial + 1, replace=False).tolist())
-        slow, s_pub = _run(ObserverService, design, items, set())
-        fast, f_pub = _run(BatchedObserverService, design, items, cuts)
+        slow, s_pub = _run(FULL, design, items, set())
+        fast, f_pub = _run(BATCHED, design, items, cuts)
         _assert_same(design, s_pub, f_pub)
         _summaries_equal(slow, fast)
-        assert fast.slow_samples > 0 and fast.fast_samples > 0
+        assert fast.batch.full_samples > 0 and fast.batch.bulk_samples > 0
     rejected = fast.summary()["plants"]["p1"]["received"]
     assert rejected["garbage"] == 1 and rejected["design"] == 1
 
@@ -188,86 +178,11 @@ def test_gaps_duplicates_garbage_and_a_new_session_fall_back_in_order() -> None:
 def test_a_grid_of_estimates_is_published_exactly_as_the_service_does() -> None:
     design = example1(0.3)
     items = _items(design, 2, 80, seed=2)
-    slow, s_pub = _run(ObserverService, design, items, set(), publish_rate=3.0)
-    fast, f_pub = _run(BatchedObserverService, design, items, set(range(0, len(items), 9)), publish_rate=3.0)
+    slow, s_pub = _run(FULL, design, items, set(), publish_rate=3.0)
+    fast, f_pub = _run(BATCHED, design, items, set(range(0, len(items), 9)), publish_rate=3.0)
     _assert_same(design, s_pub, f_pub)
     _summaries_equal(slow, fast)
-    assert fast.fast_samples > 0 and fast.slow_samples > 0  # samples with a grid point before them are slow
-
-
-def test_decoder_accepts_only_what_decode_sample_accepts_with_the_same_values() -> None:
-    design = _tank()
-    events = synthetic_events(design, 70_000)
-    payloads = encode_events(design, SESSION, events)
-    dec = SampleBatchDecoder(design.design_id, 1)
-    picks = [*range(0, 200), *range(60_000, 60_050), *range(65_530, 65_545)]  # every sequence-number form
-    out = dec.decode([payloads[i] for i in picks])
-    assert out.ok.all()
-    rng = np.random.default_rng(7)
-    mutated = []
-    for _ in range(5000):
-        b = bytearray(payloads[int(rng.integers(0, 200))])
-        for _ in range(int(rng.integers(1, 3))):
-            b[int(rng.integers(0, len(b)))] = int(rng.integers(0, 256))
-        mutated.append(bytes(b))
-    out_m = dec.decode(mutated)
-    assert 0 < out_m.ok.sum() < len(mutated)
-    for batch, res in ((picks, out), (range(len(mutated)), out_m)):
-        for j, i in enumerate(batch):
-            data = payloads[i] if res is out else mutated[i]
-            if not res.ok[j]:
-                continue
-            ws = decode_sample(data, design_id=design.design_id, n_outputs=1)  # raises if the fast path was wrong
-            assert (ws.session, ws.event.seq, ws.event.t, ws.event.reason, ws.event.output) == (
-                res.session[j],
-                res.seq[j],
-                res.t[j],
-                res.reason[j],
-                res.output[j],
-            )
-            assert np.array_equal(ws.event.y, res.y[j])
-    # Well-formed but refused by decode_sample's rules (garbage, a huge output): refused here too.
-    huge = encode_sample(design.design_id, SESSION, Event(3, 1.0, np.array([1e200]), TRIGGER_PERIODIC))
-    for bad in (b"\x93\x01\x02", huge):
-        with pytest.raises(WireError):
-            decode_sample(bad, design_id=design.design_id, n_outputs=1)
-        assert not dec.decode([bad]).ok[0]
-
-
-def test_estimate_encoder_is_byte_identical_to_encode_estimate() -> None:
-    design = _tank()
-    enc = EstimateBatchEncoder(design.design_id, 3)
-    seq = np.array([0, 5, 127, 128, 255, 256, 65_535, 65_536, 2**32 - 1, 2**32, 2**40])
-    rng = np.random.default_rng(1)
-    t = rng.uniform(0, 100, len(seq))
-    up, lo = rng.uniform(0, 1, (len(seq), 3)), rng.uniform(0, 1, (len(seq), 3))
-    k = len(seq)
-    got = enc.encode(np.full(k, SESSION), seq, t, np.full(k, int(EstimateStatus.GUARANTEED)), up, lo)
-    for k in range(len(seq)):
-        msg = EstimateMessage(SESSION, int(seq[k]), float(t[k]), EstimateStatus.GUARANTEED, up[k], lo[k],
-                              0.5 * (up[k] + lo[k]))  # fmt: skip
-        assert got[k] == encode_estimate(design.design_id, msg)
-
-
-def test_batched_propagation_equals_the_sequential_exact_flow() -> None:
-    design = _tank()
-    flow = AffineFlow(design.system.dense_A() - design.L @ design.system.C)
-    rng = np.random.default_rng(4)
-    P, K, n = 6, 40, 3
-    z0, g0 = rng.uniform(0, 1, (P, n, 2)), rng.uniform(0, 1e-4, (P, n, 2))
-    steps = rng.uniform(0, 10, P * K)
-    steps[[3, 50]] = 0.0  # empty steps copy the state
-    forcing = rng.uniform(0, 1e-4, (P * K, n, 2))
-    lam, V, Vinv = flow.modal  # type: ignore[misc]
-    W = modal_scan(lam, Vinv @ z0, Vinv @ g0, np.arange(P) * K, steps, Vinv @ forcing)
-    Z = (V @ W).real
-    for p in range(P):
-        z, g = z0[p].copy(), g0[p]
-        for k in range(K):
-            i = p * K + k
-            z = np.stack([flow.propagate(z[:, c], steps[i], g[:, c]) for c in range(2)], axis=1)
-            g = forcing[i]
-            np.testing.assert_allclose(Z[i], z, rtol=1e-12, atol=1e-300)
+    assert fast.batch.bulk_samples > 0 and fast.batch.full_samples > 0  # samples with a grid point before them are slow
 
 
 @pytest.fixture
@@ -277,12 +192,10 @@ def frozen_wall(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(service_module, "time", clock)
 
 
-def _run_callback(
-    design: Design, items: list, publish_rate: float = 0.0
-) -> tuple[BatchedObserverService, RecordingSession]:
-    """Samples through the Zenoh callback (inline: the express or single-sample path when hot),
+def _run_callback(design: Design, items: list, publish_rate: float = 0.0) -> tuple[ObserverService, RecordingSession]:
+    """Samples through the Zenoh callback (inline, a batch of one, when their plant is followed),
     everything else, and what the callback queues, through the main loop's handler."""
-    svc, session = _service(BatchedObserverService, design, publish_rate)
+    svc, session = _service(BATCHED, design, publish_rate)
     svc._serving = True
     for item in items:
         if item[0] == _SAMPLE:
@@ -291,13 +204,13 @@ def _run_callback(
         else:
             svc._handle_safely(item)
         _drain(svc, svc._handle_safely)
-        svc._flush_held()
+        svc._flush_batch()
     return svc, session
 
 
-def _summaries_equal_inline(slow: ObserverService, fast: BatchedObserverService) -> None:
+def _summaries_equal_inline(slow: ObserverService, fast: ObserverService) -> None:
     a, b = slow.summary(), fast.summary()
-    b.pop("fast_path")
+    a.pop("batch"), b.pop("batch")
     for s in (a, b):
         s.pop("wall_seconds")
         s.pop("inline_samples")
@@ -309,51 +222,51 @@ def _summaries_equal_inline(slow: ObserverService, fast: BatchedObserverService)
 
 @pytest.mark.parametrize("plants", [1, 3])
 @pytest.mark.usefixtures("frozen_wall")
-def test_samples_in_the_callback_take_the_express_path_and_publish_what_the_service_publishes(plants: int) -> None:
+def test_samples_in_the_callback_are_batches_of_one_and_publish_what_the_full_path_publishes(plants: int) -> None:
     design = _tank()
     items = _items(design, plants, 150, seed=5)
-    slow, s_pub = _run(ObserverService, design, items, set())
+    slow, s_pub = _run(FULL, design, items, set())
     fast, f_pub = _run_callback(design, items)
     _assert_same(design, s_pub, f_pub)
     _summaries_equal_inline(slow, fast)
-    # Per plant: the first sample takes the full path, the second starts its chain (single path),
-    # every later one is stepped on the chain straight from the callback.
-    assert fast.slow_samples == plants
-    assert fast.single_samples == plants * 149
-    assert fast.express_samples == plants * 148
+    # Per plant: the first sample takes the full path (from the main loop: the plant is not
+    # followed yet), every later one is a batch of one straight from the callback.
+    assert fast.batch.full_samples == plants
+    assert fast.batch.bulk_samples == plants * 149
+    assert fast.inline_samples == plants * 149
 
 
 @pytest.mark.usefixtures("frozen_wall")
-def test_anything_the_main_loop_handles_in_between_restarts_the_chain() -> None:
-    """Gaps, duplicates, garbage, another design's sample, a new session, statuses: the express
-    path must never act on a plant state another item changed (the epoch moves)."""
+def test_anything_the_main_loop_handles_in_between_is_seen_by_the_next_batch_of_one() -> None:
+    """Gaps, duplicates, garbage, another design's sample, a new session, statuses between
+    samples handled in the callback: each batch starts from the plant state as it is now."""
     design = example1(0.3)
     items, samples = _disturbed_items(design)
     # A status of plant 0 in the middle of its stream (a repeated START: handled by the main loop).
     start = next(it for it in items if it[0] == _STATUS and it[1].startswith("etpo/p0/"))
     items.insert(samples[25], start)
-    slow, s_pub = _run(ObserverService, design, items, set())
+    slow, s_pub = _run(FULL, design, items, set())
     fast, f_pub = _run_callback(design, items)
     _assert_same(design, s_pub, f_pub)
     _summaries_equal_inline(slow, fast)
-    assert fast.express_samples > 0 and fast.slow_samples > 3
+    assert fast.batch.bulk_samples > 0 and fast.batch.full_samples > 3
     rejected = fast.summary()["plants"]["p1"]["received"]
     assert rejected["garbage"] == 1 and rejected["design"] == 1
 
 
 @pytest.mark.usefixtures("frozen_wall")
-def test_the_express_path_with_a_grid_of_estimates_publishes_what_the_service_publishes() -> None:
+def test_batches_of_one_with_a_grid_of_estimates_publish_what_the_full_path_publishes() -> None:
     design = example1(0.3)
     items = _items(design, 2, 80, seed=2)
-    slow, s_pub = _run(ObserverService, design, items, set(), publish_rate=3.0)
+    slow, s_pub = _run(FULL, design, items, set(), publish_rate=3.0)
     fast, f_pub = _run_callback(design, items, publish_rate=3.0)
     _assert_same(design, s_pub, f_pub)
     _summaries_equal_inline(slow, fast)
-    assert fast.express_samples > 0 and fast.slow_samples > 2  # samples with a grid point before them are slow
+    assert fast.batch.bulk_samples > 0 and fast.batch.full_samples > 2  # samples with a grid point before them are slow
 
 
 def _cyclic_design() -> Design:
-    """A Metzler ``A - L C`` with a complex pair of eigenvalues: the chains hold complex modal states."""
+    """A Metzler ``A - L C`` with a complex pair of eigenvalues: the scan runs in complex modal coordinates."""
     from sim_helpers import design_of
 
     A = np.array([[-2.0, 0.0, 1.0], [1.0, -2.0, 0.0], [0.0, 1.0, -2.0]])
@@ -361,22 +274,22 @@ def _cyclic_design() -> Design:
 
 
 @pytest.mark.usefixtures("frozen_wall")
-def test_batches_single_samples_and_the_callback_hand_a_complex_chain_on() -> None:
-    """Batches of every size (chains continued by the batched scan), then the callback (express),
-    for a design whose modal coordinates are complex."""
+def test_batches_of_every_size_and_the_callback_agree_for_a_complex_spectrum() -> None:
+    """Batches of every size, then the callback (batches of one), for a design whose modal
+    coordinates are complex."""
     design = _cyclic_design()
-    assert np.iscomplexobj(AffineFlow(design.system.dense_A() - design.L @ design.system.C).modal[0])  # type: ignore[index]
+    assert np.iscomplexobj(dynamics_for(design).flow.modal[0])  # type: ignore[index]
     items = _items(design, 2, 120, seed=8)
-    slow, s_pub = _run(ObserverService, design, items, set())
+    slow, s_pub = _run(FULL, design, items, set())
     cuts = {0, 5, 6, 7, 30, 31, 90, 91, 92, 93, 150}
-    fast, f_pub = _run(BatchedObserverService, design, items, cuts)
+    fast, f_pub = _run(BATCHED, design, items, cuts)
     _assert_same(design, s_pub, f_pub)
     _summaries_equal(slow, fast)
-    assert fast.fast_samples > 0 and fast.single_samples > 0
+    assert fast.batch.bulk_samples > 0
     inline, i_pub = _run_callback(design, items)
     _assert_same(design, s_pub, i_pub)
     _summaries_equal_inline(slow, inline)
-    assert inline.express_samples > 200
+    assert inline.batch.bulk_samples > 200  # type: ignore[union-attr]
 
 
 def _unstable_items(design: Design) -> list[tuple[int, str, Any, float, Any]]:
@@ -391,17 +304,17 @@ def _unstable_items(design: Design) -> list[tuple[int, str, Any, float, Any]]:
 
 @pytest.mark.usefixtures("frozen_wall")
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
-def test_a_bound_that_overflows_in_plain_floats_takes_the_full_path_and_is_labelled() -> None:
-    """An unstable ``A - L C`` (an external gain nothing certified): ``math.exp`` raises where
-    numpy gives inf; the sample must still be applied, and its estimate labelled, as the
-    reference does -- in the callback and at the end of a main-loop turn alike."""
+def test_a_bound_that_overflows_in_a_batch_takes_the_full_path_and_is_labelled() -> None:
+    """An unstable ``A - L C`` (an external gain nothing certified): the batch's bracket
+    overflows; the sample must still be applied, and its estimate labelled, as the reference
+    does -- in the callback and at the end of a main-loop turn alike."""
     from sim_helpers import design_of
 
     design = design_of(np.array([[0.5, 0.0], [1.0, -1.0]]), np.array([[0.0, 1.0]]), np.zeros((2, 1)), np.ones(2))
     items = _unstable_items(design)
-    slow, s_pub = _run(ObserverService, design, items, set())
+    slow, s_pub = _run(FULL, design, items, set())
     assert slow.summary()["plants"]["p0"]["status"] == "unguaranteed"
-    for fast, f_pub in (_run_callback(design, items), _run(BatchedObserverService, design, items, {3, 4})):
+    for fast, f_pub in (_run_callback(design, items), _run(BATCHED, design, items, {3, 4})):
         assert fast.internal_errors == 0
         # Statuses straight from the bytes: decode_estimate refuses the non-finite bound itself.
         statuses = [msgpack.unpackb(m)[5] for m in f_pub.sent["etpo/p0/estimate"]]
@@ -417,9 +330,9 @@ def test_negative_zero_time_is_published_as_the_reference_publishes_it() -> None
     for seq, t in enumerate((0.0, 0.0, -0.0, -0.0)):
         payload = encode_sample(design.design_id, SESSION, Event(seq, t, np.array([0.5]), TRIGGER_PERIODIC))
         items.append((_SAMPLE, "etpo/p0/y", payload, 0.0, None))
-    _, s_pub = _run(ObserverService, design, items, set())
+    _, s_pub = _run(FULL, design, items, set())
     fast, f_pub = _run_callback(design, items)
-    assert fast.express_samples > 0
+    assert fast.batch.bulk_samples > 0
     assert f_pub.sent == s_pub.sent  # byte for byte: no propagation happened (t does not move)
 
 
@@ -433,17 +346,18 @@ def test_a_design_beyond_the_fixarray_layouts_takes_the_service_s_path() -> None
     C[0, 0] = 1.0
     design = design_of(A, C, np.zeros((16, 1)), rng.uniform(0.1, 1.0, 16))
     items = _items(design, 1, 30, seed=2)
-    _, s_pub = _run(ObserverService, design, items, set())
-    fast, f_pub = _run(BatchedObserverService, design, items, {10, 20})
-    assert not fast.fast
+    _, s_pub = _run(FULL, design, items, set())
+    fast, f_pub = _run(BATCHED, design, items, {10, 20})
+    assert fast.batch is None
     _assert_same(design, s_pub, f_pub)  # every estimate decodes, as the reference's
 
 
 def test_a_failing_batch_is_counted_and_the_item_that_flushed_it_is_still_handled() -> None:
     design = _tank()
     items = _items(design, 2, 30, seed=3)
-    svc, _ = _service(BatchedObserverService, design)
-    encode = svc._encoder.encode
+    svc, _ = _service(BATCHED, design)
+    assert svc.batch is not None
+    encode = svc.batch.encoder.encode
     calls = {"n": 0}
 
     def flaky(*args: Any, **kwargs: Any) -> list[bytes]:
@@ -452,11 +366,11 @@ def test_a_failing_batch_is_counted_and_the_item_that_flushed_it_is_still_handle
             raise RuntimeError("injected bug in the batch encoder")
         return encode(*args, **kwargs)
 
-    svc._encoder.encode = flaky  # type: ignore[method-assign]
+    svc.batch.encoder.encode = flaky  # type: ignore[method-assign]
     for item in items:  # everything queued at once, then drained as the main loop does
         svc._queue.put(item)
     _drain(svc, svc._handle_safely)
-    svc._flush_held()
+    svc._flush_batch()
     assert svc.internal_errors == 1
     # The samples of the failed batch are lost (a gap), but the END statuses that followed were
     # handled: without them the plants would still say "guaranteed".

@@ -1,0 +1,190 @@
+"""The batch engine: the in-order samples of many plants decoded, propagated and encoded together.
+
+The observer service hands it the sample items that arrived together (one or many: a lone
+sample is a batch of one, the same code). Which samples may skip the full path is each plant
+state's decision (:meth:`PlantState.in_order <etpo.observer_service.state.PlantState.in_order>`):
+the next sequence number of its session, in time order, no grid point or horizon before it, no
+status change it could cause. Those samples are
+
+1. decoded with one ``numpy.frombuffer`` per payload length (:class:`~etpo.shared.wire.SampleBatchDecoder`,
+   which accepts only what :func:`~etpo.shared.wire.decode_sample` accepts, with the same values);
+2. propagated with the design's :class:`~etpo.shared.propagation.BracketDynamics`, all plants in
+   one call of its batch entry ``scan`` (each plant's run restarted at its first sample);
+3. encoded with one structured array (:class:`~etpo.shared.wire.EstimateBatchEncoder`,
+   byte-identical to :func:`~etpo.shared.wire.encode_estimate`) and handed back with the plant
+   state's own bookkeeping (:meth:`PlantState.take_in_order
+   <etpo.observer_service.state.PlantState.take_in_order>`).
+
+Every other sample goes through the full path, in arrival order, after the samples of its plant
+collected before it. Nothing is kept between batches: each batch starts from the plant states.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from etpo.observer_service.state import InOrder, PlantState
+from etpo.shared.design_file import Design
+from etpo.shared.event_law import drive_values
+from etpo.shared.observer import dynamics_for
+from etpo.shared.wire import FIXARRAY_MAX, DecodedBatch, EstimateBatchEncoder, EstimateMessage, SampleBatchDecoder
+
+__all__ = ["MAX_BATCH", "BatchEngine"]
+
+#: Samples decoded and propagated together at most (bounds the latency a batch adds).
+MAX_BATCH = 4096
+
+#: A queue item of the service: ``(kind, key, payload, arrival wall time, source)``.
+Item = tuple[int, str, Any, float, Any]
+#: Publishes a plant's bulk estimates (encoded) and then its follow-up messages; the last
+#: argument is the source of the run's last sample (for Zenoh's miss reports).
+Send = Callable[[PlantState, list[bytes], list[EstimateMessage], Any], None]
+
+
+@dataclass
+class _Run:
+    """The samples of one plant in the current batch that continue its in-order window."""
+
+    state: PlantState
+    window: InOrder
+    items: list[int] = field(default_factory=list)
+
+
+class BatchEngine:
+    """Applies the in-order samples of a batch of items in bulk (see the module notes).
+
+    Parameters
+    ----------
+    design : Design
+        Every plant the engine sees follows it. Use :meth:`for_design`, which says whether the
+        design fits the canonical layouts at all.
+
+    Attributes
+    ----------
+    bulk_samples, full_samples : int
+        Samples applied in bulk, and samples handed to the full path.
+    """
+
+    def __init__(self, design: Design) -> None:
+        sysm = design.system
+        self.n = sysm.n
+        self.law = design.law
+        self.dynamics = dynamics_for(design)
+        self._eu = self.dynamics.input_forcing(design.scenario.input.at(0.0))
+        self._decoder = SampleBatchDecoder(design.design_id, sysm.r)
+        self.encoder = EstimateBatchEncoder(design.design_id, sysm.n)
+        self.bulk_samples = 0
+        self.full_samples = 0
+
+    @classmethod
+    def for_design(cls, design: Design) -> BatchEngine | None:
+        """An engine for ``design``, ``None`` if its vectors do not fit msgpack's fixarray layout."""
+        if design.system.n > FIXARRAY_MAX or design.system.r > FIXARRAY_MAX:
+            return None
+        return cls(design)
+
+    def _run(self, state: PlantState | None) -> _Run | None:
+        window = None if state is None else state.in_order()
+        if window is None or not self.encoder.takes_session(window.session):
+            return None
+        return _Run(state, window)  # type: ignore[arg-type]
+
+    def apply(
+        self,
+        items: Sequence[Item],
+        plant_of: Callable[[str], PlantState | None],
+        full_path: Callable[[Item], None],
+        send: Send,
+    ) -> None:
+        """Handle the sample ``items`` in order: in bulk where the plant allows it, else by
+        ``full_path`` (after the bulk samples of the same plant collected before it).
+
+        ``plant_of`` gives the followed plant of a key (``None``: not followed yet, full path).
+        """
+        dec = self._decoder.decode([it[2] for it in items])
+        # Python scalars: element access on numpy arrays costs ~100 ns each.
+        ok, sessions, seqs = dec.ok.tolist(), dec.session.tolist(), dec.seq.tolist()
+        times, reasons = dec.t.tolist(), dec.reason.tolist()
+        runs: dict[str, _Run | None] = {}
+        for i, item in enumerate(items):
+            key = item[1]
+            run = runs[key] if key in runs else runs.setdefault(key, self._run(plant_of(key)))
+            if (
+                run is not None
+                and ok[i]
+                and sessions[i] == run.window.session
+                and run.window.takes(seqs[i] - len(run.items), times[i], reasons[i])
+                and (not run.items or times[run.items[-1]] <= times[i])
+            ):
+                run.items.append(i)
+                continue
+            if run is not None and run.items:
+                self._apply_runs([run], dec, items, full_path, send)
+            self.full_samples += 1
+            full_path(item)
+            runs[key] = self._run(plant_of(key))
+        ready = [r for r in runs.values() if r is not None and r.items]
+        if ready:
+            self._apply_runs(ready, dec, items, full_path, send)
+
+    def _apply_runs(
+        self, runs: list[_Run], dec: DecodedBatch, items: Sequence[Item], full_path: Callable[[Item], None], send: Send
+    ) -> None:
+        """Propagate, encode and send the samples of ``runs``; hand each plant its new state."""
+        if len(runs) == 1:  # one plant (a quiet stream, or a dense one): no run bookkeeping
+            (run,) = runs
+            first, count = run.items[0], len(run.items)
+            # Contiguous rows (the usual case) are a slice, not a gather.
+            order: Any = slice(first, first + count) if run.items[-1] == first + count - 1 else run.items
+            t, Y = dec.t[order], dec.y[order]
+            steps = np.diff(t, prepend=run.window.t)
+            KD = self.dynamics.drive_forcing(*drive_values(self.law, Y))
+            Z = self.dynamics.scan(run.window.z[None], run.window.g[None], steps, KD + self._eu)
+            lengths, last = [count], slice(count - 1, count)
+        else:
+            lengths = [len(r.items) for r in runs]
+            ends = np.cumsum(lengths)
+            starts = ends - lengths
+            last = ends - 1
+            order = np.fromiter((i for r in runs for i in r.items), dtype=np.int64, count=int(ends[-1]))
+            t, Y = dec.t[order], dec.y[order]
+            prev_t = np.empty_like(t)
+            prev_t[1:] = t[:-1]
+            prev_t[starts] = [r.window.t for r in runs]
+            KD = self.dynamics.drive_forcing(*drive_values(self.law, Y))
+            z0, g0 = np.array([r.window.z for r in runs]), np.array([r.window.g for r in runs])
+            Z = self.dynamics.scan(z0, g0, t - prev_t, KD + self._eu, starts)
+        if not np.isfinite(Z).all():
+            # A bound overflowed: the full path labels the estimate (rare; order is kept per plant).
+            for r in runs:
+                for i in r.items:
+                    self.full_samples += 1
+                    full_path(items[i])
+            return
+        n = self.n
+        seq = dec.seq[order]
+        if len(runs) == 1:
+            session = np.full(lengths[0], runs[0].window.session, dtype=np.int64)
+            status = np.full(lengths[0], int(runs[0].window.status), dtype=np.int64)
+        else:
+            session = np.repeat([r.window.session for r in runs], lengths)
+            status = np.repeat([int(r.window.status) for r in runs], lengths)
+        messages = self.encoder.encode(session, seq, t, status, Z[:, :n], Z[:, n:])
+        # Small arrays of the runs' last rows: an observer must not keep a whole batch alive.
+        z_last, y_last, kd_last = Z[last], Y[last], KD[last]
+        t_last, seq_last = t[last].tolist(), seq[last].tolist()
+        e = 0
+        for j, r in enumerate(runs):
+            k = lengths[j]
+            # Recorded before the puts: a put that fails (a closing session) leaves the state whole.
+            follow = r.state.take_in_order(r.window, k, t_last[j], seq_last[j], z_last[j], y_last[j], kd_last[j])
+            send(r.state, messages[e : e + k], follow, items[r.items[-1]][4])
+            e += k
+        self.bulk_samples += e
+
+    def summary(self) -> dict[str, Any]:
+        return {"bulk_samples": self.bulk_samples, "full_samples": self.full_samples}

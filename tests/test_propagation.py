@@ -1,0 +1,101 @@
+"""The one propagator family: ``AffineFlow.scan`` (one step, many steps, many runs) is the exact
+flow, in modal coordinates and without them, and ``BracketDynamics`` expresses the bracket's
+generalisations (different upper and lower systems, coupled halves) as data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+from sim_helpers import three_tank
+
+from etpo.shared.observer import dynamics_for
+from etpo.shared.propagation import AffineFlow, BracketDynamics
+
+
+def _exact(F: np.ndarray, z: np.ndarray, s: float, g: np.ndarray) -> np.ndarray:
+    """Van Loan, from scratch: the reference every step is compared with."""
+    n = F.shape[0]
+    aug = np.zeros((n + 1, n + 1))
+    aug[:n, :n], aug[:n, n] = F, g
+    return (expm(aug * s) @ np.append(z, 1.0))[:n]
+
+
+def _runs(flow: AffineFlow, rng: np.random.Generator, P: int, K: int) -> None:
+    """``scan`` of P runs of K steps each equals K single steps per run, to 1e-12 relative."""
+    N = flow.n
+    z0, g0 = rng.uniform(0, 1, (P, N)), rng.uniform(0, 1e-2, (P, N))
+    steps = rng.uniform(0, 10, P * K)
+    steps[[1, min(5, P * K - 1)]] = 0.0  # empty steps copy the state
+    g_after = rng.uniform(0, 1e-2, (P * K, N))
+    Z = flow.scan(z0, g0, steps, g_after, np.arange(P) * K)
+    for p in range(P):
+        z, g = z0[p], g0[p]
+        for k in range(K):
+            i = p * K + k
+            z = _exact(flow.F, z, steps[i], g)
+            g = g_after[i]
+            np.testing.assert_allclose(Z[i], z, rtol=1e-10, atol=1e-13)
+
+
+def test_the_batch_scan_of_the_observer_is_the_exact_flow() -> None:
+    design = three_tank(L=[[0.0], [0.01152072], [0.0070921]])
+    flow = dynamics_for(design).flow
+    assert flow.modal is not None
+    _runs(flow, np.random.default_rng(4), P=6, K=40)
+
+
+def test_a_batch_of_one_is_the_scalar_step_bit_for_bit() -> None:
+    flow = dynamics_for(three_tank(L=[[0.0], [0.01152072], [0.0070921]])).flow
+    rng = np.random.default_rng(1)
+    z, g = rng.uniform(0, 1, flow.n), rng.uniform(0, 1, flow.n)
+    for s in (0.0, 1e-9, 0.3, 40.0):
+        one = flow.scan(z[None], g[None], np.array([s]))[0]
+        assert np.array_equal(flow.step(z, s, g), one)
+        np.testing.assert_allclose(one, _exact(flow.F, z, s, g), rtol=1e-11, atol=1e-14)
+
+
+def test_without_a_modal_form_the_scan_steps_one_by_one_exactly() -> None:
+    """A defective ``F`` (a Jordan block) has no modal form: the same entry falls back to expm blocks."""
+    F = np.array([[-1.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.5, -2.0]])
+    flow = AffineFlow(F)
+    assert flow.modal is None
+    _runs(flow, np.random.default_rng(2), P=3, K=7)
+
+
+def test_a_run_of_several_steps_needs_the_forcing_after_each() -> None:
+    flow = AffineFlow(-np.eye(2))
+    with pytest.raises(ValueError, match="g_after"):
+        flow.scan(np.zeros((1, 2)), np.zeros((1, 2)), np.ones(3))
+
+
+def test_different_upper_and_lower_systems_are_data() -> None:
+    """An interval model: the upper half runs one matrix, the lower another, each its own forcing."""
+    Fu = np.array([[-1.0, 0.2], [0.3, -2.0]])
+    Fl = np.array([[-1.5, 0.1], [0.0, -2.5]])
+    dyn = BracketDynamics(Fu, Fl, np.ones((2, 1)), np.zeros((2, 1)), np.array([[0.5], [0.0]]), np.array([[0.1], [0.2]]))
+    assert dyn.modal  # block by block: F = blockdiag(Fu, Fl)
+    z = np.array([1.0, 2.0, 0.5, 0.25])
+    g = dyn.input_forcing(np.array([0.3])) + dyn.drive_forcing(np.array([2.0]), np.array([1.0]))
+    np.testing.assert_allclose(g, [0.3 + 1.0, 0.3, 0.1, 0.2])
+    out = dyn.step(z, 0.7, g)
+    np.testing.assert_allclose(out[:2], _exact(Fu, z[:2], 0.7, g[:2]), rtol=1e-12)
+    np.testing.assert_allclose(out[2:], _exact(Fl, z[2:], 0.7, g[2:]), rtol=1e-12)
+    # The same data with the halves swapped gives another bracket: the halves are not shared.
+    assert not np.allclose(BracketDynamics(Fl, Fu, np.ones((2, 1)), np.zeros((2, 1)), np.zeros((2, 1)),
+                                           np.zeros((2, 1))).step(z, 0.7, g), out)  # fmt: skip
+
+
+def test_coupled_halves_are_one_system() -> None:
+    """Edges that follow a shared prediction couple the halves: still one exact flow."""
+    F = np.array([[-1.0, 0.0], [0.5, -2.0]])
+    coupling = np.zeros((4, 4))
+    coupling[0, 2] = coupling[3, 1] = 0.3
+    dyn = BracketDynamics(F, F, np.zeros((2, 0)), np.zeros((2, 0)), np.zeros((2, 1)), np.zeros((2, 1)), coupling)
+    full = np.zeros((4, 4))
+    full[:2, :2] = full[2:, 2:] = F
+    full += coupling
+    z, g = np.array([1.0, 2.0, 0.5, 0.25]), np.array([0.1, 0.0, 0.0, 0.2])
+    np.testing.assert_allclose(dyn.step(z, 1.3, g), _exact(full, z, 1.3, g), rtol=1e-11)
+    uncoupled = BracketDynamics(F, F, np.zeros((2, 0)), np.zeros((2, 0)), np.zeros((2, 1)), np.zeros((2, 1)))
+    assert not np.allclose(uncoupled.step(z, 1.3, g), dyn.step(z, 1.3, g))

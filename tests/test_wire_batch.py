@@ -1,0 +1,188 @@
+"""The batch codec (``SampleBatchDecoder``, ``EstimateBatchEncoder``) agrees with the wire format's
+reference functions, and both follow the one field table.
+
+The decoder may only accept what :func:`decode_sample` accepts, with the same values (a sample it
+let through wrongly would skip every check of the service), and must accept the canonical
+encoding of every valid sample; the encoder must write exactly the bytes of :func:`encode_estimate`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from etpo.shared.event_law import REASON_NAMES, Event
+from etpo.shared.wire import (
+    ESTIMATE_FIELDS,
+    MAX_MAGNITUDE,
+    SAMPLE_FIELDS,
+    SMALL_BATCH,
+    EstimateBatchEncoder,
+    EstimateMessage,
+    EstimateStatus,
+    SampleBatchDecoder,
+    WireError,
+    canonical_dtype,
+    decode_sample,
+    encode_estimate,
+    encode_sample,
+)
+
+DID = "0123456789abcdef"
+#: Sequence numbers at every boundary of msgpack's integer forms.
+INTS = [0, 1, 127, 128, 255, 256, 65_535, 65_536, 2**32 - 1, 2**32, 2**63 - 1]
+#: Sessions the batch codec reads and writes (msgpack's 4-byte form), both ends.
+SESSIONS = [65_536, 2**31 + 7, 2**32 - 1]
+
+
+def _check(dec: SampleBatchDecoder, payloads: list[bytes]) -> np.ndarray:
+    """Decode ``payloads``; fails if the batch decoder accepted what decode_sample would not, or
+    with other values. Returns ``ok``."""
+    out = dec.decode(payloads, vectorised=True)
+    for j, data in enumerate(payloads):
+        if not out.ok[j]:
+            continue
+        ws = decode_sample(data, design_id=DID, n_outputs=dec.r)  # raises if the batch decoder was wrong
+        got = (out.session[j], out.seq[j], out.t[j], out.reason[j], out.output[j])
+        assert (ws.session, ws.event.seq, ws.event.t, ws.event.reason, ws.event.output) == got
+        assert np.array_equal(ws.event.y, out.y[j])
+    return out.ok
+
+
+def test_the_tables_are_the_layouts_the_encoders_write() -> None:
+    """Every field of the tables, in order, is what msgpack writes (sizes from the table alone)."""
+    ev = Event(300, 1.5, np.array([0.25, 2.0]), 0, 1)
+    dt, _ = canonical_dtype(SAMPLE_FIELDS, 2, {"session": 4, "seq": 2})
+    assert dt.itemsize == len(encode_sample(DID, 2**31, ev))
+    msg = EstimateMessage(2**31, 5, 1.5, EstimateStatus.GUARANTEED, np.ones(3), np.zeros(3), 0.5 * np.ones(3))
+    dt, _ = canonical_dtype(ESTIMATE_FIELDS, 3, {"session": 4, "seq": 0})
+    assert dt.itemsize == len(encode_estimate(DID, msg))
+    assert [n for n, _ in SAMPLE_FIELDS] == ["version", "design", "session", "seq", "t", "y", "reason", "output"]
+
+
+@pytest.mark.parametrize("r", [1, 2, 15])
+def test_every_canonical_valid_sample_is_decoded_with_decode_sample_s_values(r: int) -> None:
+    rng = np.random.default_rng(r)
+    payloads = []
+    for session in SESSIONS:
+        for seq in INTS:
+            y = rng.uniform(0.0, 10.0, r)
+            y[0] = 0.0 if seq % 2 else MAX_MAGNITUDE  # both ends of the valid range
+            for reason in sorted(REASON_NAMES):
+                for output in (-1, r - 1):
+                    payloads.append(
+                        encode_sample(DID, session, Event(seq, float(rng.uniform(0, 1e4)), y, reason, output))
+                    )
+    assert _check(SampleBatchDecoder(DID, r), payloads).all()
+
+
+def test_mutated_samples_are_decoded_only_if_decode_sample_agrees() -> None:
+    rng = np.random.default_rng(3)
+    r = 2
+    payloads = []
+    for k in range(6000):
+        seq = INTS[k % len(INTS)]
+        reason, output = int(rng.integers(0, 4)), int(rng.integers(-1, r))
+        ev = Event(seq, float(rng.uniform(0, 50)), rng.uniform(0, 3, r), reason, output)
+        b = bytearray(encode_sample(DID, SESSIONS[k % 3], ev))
+        for _ in range(int(rng.integers(1, 3))):
+            b[int(rng.integers(0, len(b)))] = int(rng.integers(0, 256))
+        payloads.append(bytes(b))
+    ok = _check(SampleBatchDecoder(DID, r), payloads)
+    assert 0 < ok.sum() < len(ok)  # the mutations hit both values and structure
+
+
+@pytest.mark.parametrize(
+    "y, t",
+    [([math.nan, 1.0], 1.0), ([1.0, math.nan], 1.0), ([1.0, math.inf], 1.0), ([1.0, -0.5], 1.0),
+     ([1.0, 2e100], 1.0), ([1.0, 1.0], math.inf), ([1.0, 1.0], math.nan), ([1.0, 1.0], -1.0)],
+)  # fmt: skip
+def test_values_decode_sample_refuses_are_refused(y: list[float], t: float) -> None:
+    """Written with msgpack directly: the encoder would not produce them."""
+    data = msgpack.packb([1, bytes.fromhex(DID), 77_777, 12, t, y, 0, -1], use_bin_type=True)
+    with pytest.raises(WireError):
+        decode_sample(data, design_id=DID, n_outputs=2)
+    assert not SampleBatchDecoder(DID, 2).decode([data], vectorised=True).ok[0]
+    assert not SampleBatchDecoder(DID, 2).decode([data]).ok[0]
+
+
+def test_a_sequence_number_beyond_decode_sample_s_range_is_refused() -> None:
+    """A gap given up at the top of the range asks for seq 2**63 next, which msgpack can write."""
+    data = msgpack.packb([1, bytes.fromhex(DID), 77_777, 2**63, 1.0, [0.5], 0, -1], use_bin_type=True)
+    with pytest.raises(WireError):
+        decode_sample(data, design_id=DID, n_outputs=1)
+    assert not SampleBatchDecoder(DID, 1).decode([data], vectorised=True).ok[0]
+
+
+def test_other_encodings_of_a_valid_sample_take_the_full_path() -> None:
+    """float32 values, another design, trailing or missing bytes are not the canonical layout."""
+    dec = SampleBatchDecoder(DID, 1)
+    as_f32 = msgpack.packb([1, bytes.fromhex(DID), 77_777, 12, 1.0, [0.5], 0, -1], use_single_float=True)
+    assert decode_sample(as_f32, design_id=DID, n_outputs=1).event.t == 1.0
+    canonical = encode_sample(DID, 77_777, Event(12, 1.0, np.array([0.5]), 0))
+    other = encode_sample("fedcba9876543210", 77_777, Event(12, 1.0, np.array([0.5]), 0))
+    assert dec.decode([canonical], vectorised=True).ok.tolist() == [True]
+    assert not dec.decode([as_f32, canonical + b"\x00", canonical[:-1], other], vectorised=True).ok.any()
+    # A small batch is decode_sample's own: another encoding of valid values is accepted there.
+    assert dec.decode([as_f32, other]).ok.tolist() == [True, False]
+
+
+def test_small_batches_decode_and_encode_as_the_vectorised_path_does() -> None:
+    rng = np.random.default_rng(9)
+    dec, enc = SampleBatchDecoder(DID, 2), EstimateBatchEncoder(DID, 3)
+    for seq in INTS:
+        ev = Event(seq, float(rng.uniform(0, 9)), rng.uniform(0, 3, 2), 1, 0)
+        payloads = [encode_sample(DID, SESSIONS[1], ev), b"\x93\x01\x02", encode_sample(DID, 77, ev)]
+        a, b = dec.decode(payloads), dec.decode(payloads, vectorised=True)
+        assert a.ok.tolist() == b.ok.tolist() == [True, False, False]
+        for name in ("session", "seq", "t", "y", "reason", "output"):
+            assert np.array_equal(getattr(a, name)[:1], getattr(b, name)[:1]), name
+    k = 2 * SMALL_BATCH
+    seq, t = np.arange(k) * 1000, rng.uniform(0, 9, k)
+    up, lo, status = rng.uniform(0, 1, (k, 3)), rng.uniform(0, 1, (k, 3)), np.full(k, 5)
+    whole = enc.encode(np.full(k, SESSIONS[0]), seq, t, status, up, lo)
+    small = [enc.encode(np.full(1, SESSIONS[0]), seq[i : i + 1], t[i : i + 1], status[i : i + 1], up[i : i + 1],
+                        lo[i : i + 1])[0] for i in range(k)]  # fmt: skip
+    assert whole == small
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(min_size=30, max_size=60))
+def test_random_bytes_are_never_decoded_unless_decode_sample_agrees(data: bytes) -> None:
+    _check(SampleBatchDecoder(DID, 1), [data])
+
+
+@pytest.mark.parametrize("n", [1, 3, 15])
+def test_estimate_encoder_is_byte_identical_to_encode_estimate(n: int) -> None:
+    rng = np.random.default_rng(n)
+    enc = EstimateBatchEncoder(DID, n)
+    for session in SESSIONS:
+        k = len(INTS) * len(EstimateStatus)
+        seq = np.repeat(INTS, len(EstimateStatus))
+        status = np.tile([int(s) for s in EstimateStatus], len(INTS))
+        up, lo = rng.uniform(0, 5, (k, n)), rng.uniform(0, 1, (k, n))
+        up[:, 0], lo[:, 0] = 1e300, 0.0
+        t = rng.uniform(0, 1e5, k)
+        got = enc.encode(np.full(k, session), seq, t, status, up, lo)
+        assert k >= SMALL_BATCH  # the vectorised writer
+        for i in range(k):
+            msg = EstimateMessage(session, int(seq[i]), float(t[i]), EstimateStatus(int(status[i])), up[i], lo[i],
+                                  0.5 * (up[i] + lo[i]))  # fmt: skip
+            assert got[i] == encode_estimate(DID, msg)
+
+
+def test_sessions_outside_the_4_byte_form_are_not_taken() -> None:
+    assert not EstimateBatchEncoder.takes_session(65_535) and EstimateBatchEncoder.takes_session(65_536)
+    assert not EstimateBatchEncoder.takes_session(2**32)
+
+
+def test_layouts_beyond_a_fixarray_are_refused() -> None:
+    with pytest.raises(ValueError, match=r"1\.\.15 entries"):
+        SampleBatchDecoder(DID, 16)
+    with pytest.raises(ValueError, match=r"1\.\.15 entries"):
+        EstimateBatchEncoder(DID, 16)
