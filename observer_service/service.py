@@ -57,6 +57,7 @@ from etpo.observer_service.state import PlantState
 from etpo.observer_service.validation import KEY, RejectLog
 from etpo.shared.design_file import Design
 from etpo.shared.keys import PlantKeys, plant_id_from_key, session_from_alive_key
+from etpo.shared.qos import stream_subscriber
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 from etpo.shared.wire import EstimateMessage, encode_estimate
@@ -513,18 +514,9 @@ class ObserverService:
         """Serve until stopped (or, with ``until_end``, until every plant's session is over)."""
         k = self.keys
         self._started = time.monotonic()
-        history = ext.HistoryConfig(detect_late_publishers=True)
-        samples = ext.declare_advanced_subscriber(
-            self.session, k.samples, self._on_sample, history=history, recovery=ext.RecoveryConfig(heartbeat=True)
-        )
+        samples = stream_subscriber(self.session, k.samples, self._on_sample)
         misses = samples.sample_miss_listener(self._on_miss)
-        status = ext.declare_advanced_subscriber(
-            self.session,
-            k.status,
-            self._on_status,
-            history=ext.HistoryConfig(detect_late_publishers=True),
-            recovery=ext.RecoveryConfig(heartbeat=True),
-        )
+        status = stream_subscriber(self.session, k.status, self._on_status)
         alive = self.session.liveliness().declare_subscriber(k.alive_sessions, self._on_alive, history=True)
         if self.restored:
             log.info("restored %d plant(s) from checkpoint %s", len(self.restored), self.checkpoint)

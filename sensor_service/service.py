@@ -36,13 +36,12 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from zenoh import ext
 
-from etpo.design_tool.simulation import bracket_guarantee
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import REASON_NAMES, Event, band
 from etpo.shared.keys import PlantKeys
-from etpo.shared.sensor_core import SampleSource
+from etpo.shared.qos import HEARTBEAT_PERIOD, stream_publisher
+from etpo.shared.sensor_core import SampleSource, bracket_guarantee
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
@@ -62,7 +61,6 @@ log = logging.getLogger("etpo.sensor")
 
 #: Sporadic heartbeat of the sample publisher [s]: sent only when a sample went out in the last
 #: period, so a silent event-based sensor costs no heartbeat traffic.
-HEARTBEAT_PERIOD = 0.5
 #: Events computed ahead of their publication time, and how long the sensor waits at start for
 #: the lookahead to fill (so the first events are not late at high speeds).
 _LOOKAHEAD = 256
@@ -251,22 +249,10 @@ class _Channel:
         self._status: Any = None
 
     def declare(self, session: zenoh.Session, cache: int) -> None:
-        # Miss detection on both publishers: it numbers the samples (the alternative, HLC
-        # timestamps, would add ~24 bytes to every message) and lets a subscriber recover a lost
-        # last sample from the heartbeat.
-        common = {
-            "congestion_control": zenoh.CongestionControl.BLOCK,
-            "reliability": zenoh.Reliability.RELIABLE,
-            "sample_miss_detection": ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_PERIOD),
-            "publisher_detection": True,
-        }
-        self._samples = ext.declare_advanced_publisher(
-            session, self.keys.samples, cache=ext.CacheConfig(max_samples=cache), **common
-        )
+        # The streams' QoS (miss detection, cache, BLOCK) is etpo.shared.qos's.
+        self._samples = stream_publisher(session, self.keys.samples, cache=cache)
         self._entities.append(self._samples)
-        self._status = ext.declare_advanced_publisher(
-            session, self.keys.status, cache=ext.CacheConfig(max_samples=1), **common
-        )
+        self._status = stream_publisher(session, self.keys.status, cache=1)
         self._entities.append(self._status)
         self._entities.append(session.declare_queryable(self.keys.progress, self._answer_progress))
         liveliness = session.liveliness()

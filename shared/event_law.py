@@ -30,10 +30,9 @@ of size ``O(delta)`` of the truth. ``tau_min`` (``min_inter_event``) forbids eve
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
-
-from etpo.shared.design_file import EventLawConfig
 
 __all__ = [
     "REASON_NAMES",
@@ -95,7 +94,17 @@ class Event:
         return REASON_NAMES.get(self.reason, f"reason-{self.reason}")
 
 
-def band(law: EventLawConfig, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+class BandLaw(Protocol):
+    """What the band's edges need of an event law (``etpo.shared.design_file.EventLawConfig`` is
+    one): this module is math, and does not depend on the design file's format."""
+
+    alpha: float
+    beta: float
+    abs_threshold: float
+    rule: str
+
+
+def band(law: BandLaw, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Edges ``(lo, hi)`` of the interval the law keeps ``y`` in after sending ``y_k``.
 
     ``hi`` is ``+inf`` under the paper's literal rule, which has no upper edge.
@@ -106,7 +115,7 @@ def band(law: EventLawConfig, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def drive_values(law: EventLawConfig, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def drive_values(law: BandLaw, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Held outputs ``(y_up, y_lo)`` that drive the upper and lower observers.
 
     ``y_up = beta y_k + delta`` is the paper's ``beta y(t_k)`` (plus the guard); ``y_lo`` is the

@@ -48,10 +48,11 @@ from etpo.shared.event_law import (
     band,
     violation,
 )
+from etpo.shared.model import metzler_violations
 from etpo.shared.plant_sim import LinearPlant, NonlinearTankPlant, Plant, Segment
 from etpo.shared.three_tank import TankParameters, linearise
 
-__all__ = ["POLICIES", "SampleSource", "ZenoError"]
+__all__ = ["POLICIES", "SampleSource", "ZenoError", "bracket_guarantee"]
 
 POLICIES = ("event", "periodic", "deadband")
 MONITORS = ("exact", "sampled")
@@ -394,3 +395,40 @@ def _hermite_dips(
             cols.append(int(c))
             ends[int(c)] = t_min
     return np.array(cols, dtype=int), ends
+
+
+def bracket_guarantee(design: Design, *, policy: str, monitor: str, plant: str, noise_std: float) -> list[str]:
+    """Reasons why ``lower <= x <= upper`` is *not* guaranteed for a run; empty if it is.
+
+    The guarantee needs: the event policy with the positivity-preserving rule (so that
+    ``y(t_k)/(1+alpha) - delta <= y <= beta y(t_k) + delta`` between events), checked exactly on
+    the noiseless linear plant, a gain with ``L >= 0`` and ``A - L C`` Metzler, and initial
+    estimates ``xlow0 <= x0 <= xhat0``. ``LATE`` events (minimum inter-event time) are found only
+    by running, so :func:`simulate` adds that note afterwards.
+    """
+    notes: list[str] = []
+    law = design.law
+    if policy != "event":
+        notes.append(f"policy {policy!r}: the observer assumes the event law's band, which this policy does not keep")
+    elif law.rule != "positive":
+        notes.append("rule 'paper' has no upper band edge: y may exceed beta*y(t_k), so upper >= x is not guaranteed")
+    if monitor == "sampled" and policy != "periodic":
+        notes.append("sampled monitor: y can leave the band for up to h seconds before a check sees it")
+    if noise_std > 0:
+        notes.append("measurement noise: the transmitted samples are not the true output")
+    if plant != "linear":
+        notes.append("nonlinear plant: the observer runs the linearised model")
+    L = design.L
+    if np.any(L < 0):
+        i, j = np.argwhere(L < 0)[0]
+        notes.append(f"L[{i},{j}] = {L[i, j]:.6g} < 0")
+    bad = metzler_violations(design.system.dense_A() - L @ design.system.C)
+    if bad:
+        i, j, v = bad[0]
+        notes.append(f"A - L C is not Metzler: entry [{i},{j}] = {v:.6g} < 0")
+    sc = design.scenario
+    if np.any(sc.xhat0 < sc.x0):
+        notes.append("xhat0 does not dominate x0: the upper estimate starts below the state")
+    if np.any(sc.xlow0 > sc.x0):
+        notes.append("xlow0 exceeds x0: the lower estimate starts above the state")
+    return notes

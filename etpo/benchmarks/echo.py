@@ -22,8 +22,7 @@ import argparse
 import queue
 import sys
 
-from zenoh import ext
-
+from etpo.shared.qos import stream_subscriber
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.zenoh_session import config_from_args, open_session
 
@@ -48,12 +47,8 @@ def main(argv: list[str] | None = None) -> int:
             subs = [
                 session.declare_subscriber(PING + "callback", lambda s: pong_cb.put(s.payload.to_bytes())),
                 session.declare_subscriber(PING + "thread", lambda s: handoff.put(("thread", s.payload.to_bytes()))),
-                ext.declare_advanced_subscriber(
-                    session,
-                    PING + "advanced",
-                    lambda s: handoff.put(("advanced", s.payload.to_bytes())),
-                    history=ext.HistoryConfig(detect_late_publishers=True),
-                    recovery=ext.RecoveryConfig(heartbeat=True),
+                stream_subscriber(
+                    session, PING + "advanced", lambda s: handoff.put(("advanced", s.payload.to_bytes()))
                 ),
             ]
             print("ready", flush=True)

@@ -16,12 +16,12 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from zenoh import ext
 
-from etpo.sensor_service.service import HEARTBEAT_PERIOD, new_session_id
+from etpo.sensor_service.service import new_session_id
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import TRIGGER_LOWER, TRIGGER_UPPER, Event
 from etpo.shared.keys import PlantKeys
+from etpo.shared.qos import stream_publisher
 from etpo.shared.sensor_core import SampleSource
 from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
 
@@ -52,25 +52,16 @@ class SensorEntities:
         self.samples.undeclare()
 
 
-def _common_qos() -> dict[str, Any]:
-    return {
-        "congestion_control": zenoh.CongestionControl.BLOCK,
-        "reliability": zenoh.Reliability.RELIABLE,
-        "sample_miss_detection": ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_PERIOD),
-        "publisher_detection": True,
-    }
-
-
 def sensor_like_publisher(session: zenoh.Session, key: str, *, cache: int) -> Any:
-    """An AdvancedPublisher on ``key`` with the sensor's sample-publisher settings."""
-    return ext.declare_advanced_publisher(session, key, cache=ext.CacheConfig(max_samples=cache), **_common_qos())
+    """An AdvancedPublisher on ``key`` with the sensor's sample-publisher settings (:mod:`etpo.shared.qos`)."""
+    return stream_publisher(session, key, cache=cache)
 
 
 def declare_sensor_entities(session: zenoh.Session, plant_id: str, session_id: int, *, cache: int) -> SensorEntities:
     """Declare the sample and status publishers and the liveliness tokens of ``plant_id``."""
     keys = PlantKeys.for_plant(plant_id)
     samples = sensor_like_publisher(session, keys.samples, cache=cache)
-    status = ext.declare_advanced_publisher(session, keys.status, cache=ext.CacheConfig(max_samples=1), **_common_qos())
+    status = stream_publisher(session, keys.status, cache=1)
     liveliness = session.liveliness()
     tokens = [liveliness.declare_token(keys.alive_session(session_id)), liveliness.declare_token(keys.alive)]
     return SensorEntities(samples, status, tokens)
