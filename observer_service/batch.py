@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -31,7 +31,16 @@ from etpo.observer_service.state import InOrder, PlantState
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import drive_values
 from etpo.shared.observer import dynamics_for
-from etpo.shared.wire import FIXARRAY_MAX, DecodedBatch, EstimateBatchEncoder, EstimateMessage, SampleBatchDecoder
+from etpo.shared.wire import (
+    FIXARRAY_MAX,
+    DecodedBatch,
+    EstimateBatchEncoder,
+    EstimateMessage,
+    SampleBatchDecoder,
+    WireError,
+    decode_sample,
+    encode_estimate,
+)
 
 __all__ = ["MAX_BATCH", "BatchEngine"]
 
@@ -40,9 +49,17 @@ MAX_BATCH = 4096
 
 #: A queue item of the service: ``(kind, key, payload, arrival wall time, source)``.
 Item = tuple[int, str, Any, float, Any]
-#: Publishes a plant's bulk estimates (encoded) and then its follow-up messages; the last
-#: argument is the source of the run's last sample (for Zenoh's miss reports).
-Send = Callable[[PlantState, list[bytes], list[EstimateMessage], Any], None]
+
+
+class Outlet(Protocol):
+    """Where the engine's estimates go (the observer service)."""
+
+    def put_encoded(self, state: PlantState, payloads: list[bytes], source: Any) -> None:
+        """Put estimates of ``state`` already encoded; ``source`` is the publisher of the last
+        sample they answer (for Zenoh's miss reports)."""
+
+    def publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
+        """Publish ``messages`` of ``state`` (possibly none) and reschedule its timers."""
 
 
 @dataclass
@@ -71,7 +88,8 @@ class BatchEngine:
 
     def __init__(self, design: Design) -> None:
         sysm = design.system
-        self.n = sysm.n
+        self.n, self.r = sysm.n, sysm.r
+        self.design_id = design.design_id
         self.law = design.law
         self.dynamics = dynamics_for(design)
         self._eu = self.dynamics.input_forcing(design.scenario.input.at(0.0))
@@ -98,13 +116,15 @@ class BatchEngine:
         items: Sequence[Item],
         plant_of: Callable[[str], PlantState | None],
         full_path: Callable[[Item], None],
-        send: Send,
+        out: Outlet,
     ) -> None:
         """Handle the sample ``items`` in order: in bulk where the plant allows it, else by
         ``full_path`` (after the bulk samples of the same plant collected before it).
 
         ``plant_of`` gives the followed plant of a key (``None``: not followed yet, full path).
         """
+        if len(items) == 1 and self._apply_one(items[0], plant_of, out):
+            return
         dec = self._decoder.decode([it[2] for it in items])
         # Python scalars: element access on numpy arrays costs ~100 ns each.
         ok, sessions, seqs = dec.ok.tolist(), dec.session.tolist(), dec.seq.tolist()
@@ -123,16 +143,46 @@ class BatchEngine:
                 run.items.append(i)
                 continue
             if run is not None and run.items:
-                self._apply_runs([run], dec, items, full_path, send)
+                self._apply_runs([run], dec, items, full_path, out)
             self.full_samples += 1
             full_path(item)
             runs[key] = self._run(plant_of(key))
         ready = [r for r in runs.values() if r is not None and r.items]
         if ready:
-            self._apply_runs(ready, dec, items, full_path, send)
+            self._apply_runs(ready, dec, items, full_path, out)
+
+    def _apply_one(self, item: Item, plant_of: Callable[[str], PlantState | None], out: Outlet) -> bool:
+        """A batch of one (a quiet stream: the latency case), estimate first: the bracket at
+        ``t_k`` does not depend on ``y(t_k)``, so it is propagated (the same kernel, the dynamics'
+        ``step``), encoded and sent before the sample is held and recorded. ``False``: nothing
+        was done (not an in-order sample, or a bound overflowed), the general path decides."""
+        state = plant_of(item[1])
+        window = None if state is None else state.in_order()
+        if window is None or not self.encoder.takes_session(window.session):
+            return False
+        try:
+            ws = decode_sample(item[2], design_id=self.design_id, n_outputs=self.r)
+        except WireError:
+            return False
+        ev = ws.event
+        if ws.session != window.session or not window.takes(ev.seq, ev.t, ev.reason):
+            return False
+        z = self.dynamics.step(window.z, ev.t - window.t, window.g)
+        if not np.isfinite(z).all():
+            return False
+        up, lo = z[: self.n], z[self.n :]
+        msg = EstimateMessage(window.session, ev.seq, ev.t, window.status, up, lo, 0.5 * (up + lo))
+        try:
+            out.put_encoded(state, [encode_estimate(self.design_id, msg)], item[4])  # type: ignore[arg-type]
+        finally:  # the sample is applied even if the put failed (a closing session)
+            kd = self.dynamics.drive_forcing(*drive_values(self.law, ev.y))
+            follow = state.take_in_order(window, 1, ev.t, ev.seq, z, ev.y, kd)  # type: ignore[union-attr]
+            out.publish(state, follow)  # type: ignore[arg-type]
+            self.bulk_samples += 1
+        return True
 
     def _apply_runs(
-        self, runs: list[_Run], dec: DecodedBatch, items: Sequence[Item], full_path: Callable[[Item], None], send: Send
+        self, runs: list[_Run], dec: DecodedBatch, items: Sequence[Item], full_path: Callable[[Item], None], out: Outlet
     ) -> None:
         """Propagate, encode and send the samples of ``runs``; hand each plant its new state."""
         if len(runs) == 1:  # one plant (a quiet stream, or a dense one): no run bookkeeping
@@ -182,7 +232,8 @@ class BatchEngine:
             k = lengths[j]
             # Recorded before the puts: a put that fails (a closing session) leaves the state whole.
             follow = r.state.take_in_order(r.window, k, t_last[j], seq_last[j], z_last[j], y_last[j], kd_last[j])
-            send(r.state, messages[e : e + k], follow, items[r.items[-1]][4])
+            out.put_encoded(r.state, messages[e : e + k], items[r.items[-1]][4])
+            out.publish(r.state, follow)
             e += k
         self.bulk_samples += e
 

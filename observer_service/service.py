@@ -323,7 +323,7 @@ class ObserverService:
         items, self._pending = self._pending, []
         self._changed = True
         try:
-            self.batch.apply(items, self._followed, self._handle_item, self._send)  # type: ignore[union-attr]
+            self.batch.apply(items, self._followed, self._handle_item, self)  # type: ignore[union-attr]
         except Exception:
             self._internal_error("a batch of samples")
 
@@ -332,13 +332,13 @@ class ObserverService:
         pid = self.plant_id_of(key)
         return None if pid is None else self.plants.get(pid)
 
-    def _send(self, state: PlantState, payloads: list[bytes], follow: list[EstimateMessage], source: Any) -> None:
-        """Put estimates encoded elsewhere (the batch engine), then publish ``follow``."""
-        self.remember_source(state, source)
+    def put_encoded(self, state: PlantState, payloads: list[bytes], source: Any) -> None:
+        """Put estimates of ``state`` encoded elsewhere (the batch engine's :class:`Outlet
+        <etpo.observer_service.batch.Outlet>`), and map the publisher of their samples."""
         pub = self.publisher(state)
         for p in payloads:
             pub.put(p)
-        self._publish(state, follow)
+        self.remember_source(state, source)
 
     def _handle_item(self, item: tuple[int, str, Any, float, Any]) -> None:
         """The full path of one item."""
@@ -379,7 +379,7 @@ class ObserverService:
                 "" if current else ", not the one followed",
                 "is alive" if data else "disappeared",
             )
-        self._publish(state, out)
+        self.publish(state, out)
 
     def _ask_progress(self, state: PlantState, now: float) -> None:
         """Ask a reconnected sensor what it has sent; the reply arrives as a status message."""
@@ -415,7 +415,7 @@ class ObserverService:
         log.warning(
             "zenoh reports %d sample(s) of %s lost for good (no longer in the sensor's cache)", count, state.plant_id
         )
-        self._publish(state, state.on_miss(count, now))
+        self.publish(state, state.on_miss(count, now))
 
     def remember_source(self, state: PlantState, source: Any) -> tuple[str, int] | None:
         """Map the publisher of an accepted sample to its plant (for Zenoh's miss reports);
@@ -466,7 +466,9 @@ class ObserverService:
                 out.append(self.plants[pid])
         return out
 
-    def _publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
+    def publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
+        """Encode and put ``messages`` of ``state`` and reschedule its timers (after anything
+        that may have moved it)."""
         self._schedule(state)
         if not messages:
             return
@@ -577,7 +579,7 @@ class ObserverService:
         if time.monotonic() >= self._next_tick:
             self._next_tick = time.monotonic() + _TICK
             for state in self._due_plants(now):
-                self._publish(state, state.tick(now))
+                self.publish(state, state.tick(now))
                 if state.progress_query_due(now):
                     self._ask_progress(state, now)
                     self._schedule(state)

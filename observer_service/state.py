@@ -52,7 +52,7 @@ import logging
 import math
 from collections import Counter
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -113,8 +113,7 @@ PROGRESS_RETRY = 1.0
 SNAPSHOT_VERSION = 1
 
 
-@dataclass(frozen=True)
-class InOrder:
+class InOrder(NamedTuple):
     """Where a plant's next samples may be applied in bulk (:mod:`etpo.observer_service.batch`).
 
     A sample may be applied in bulk when doing so changes nothing but the bracket, the sequence

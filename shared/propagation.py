@@ -144,7 +144,15 @@ class AffineFlow:
         if self._modal is None:
             return self._scan_direct(z0, g0, steps, g_after, np.zeros(1, np.int64) if one_run else starts)
         m = self._modal
-        ls = np.multiply.outer(steps, m.lam)
+        if M == 1 and one_run:  # one step: the same formula on vectors (a third of the numpy calls)
+            ls1 = float(steps[0]) * m.lam
+            phi1 = np.expm1(ls1) / m.lam_safe
+            if m.any_small:
+                phi1 = np.where(m.small, float(steps[0]), phi1)
+            w = phi1 * (g0[0] @ m.VinvT) + np.exp(ls1) * (z0[0] @ m.VinvT)
+            one = (w @ m.VT)[None, :]
+            return one if m.real else one.real.copy()
+        ls = steps[:, None] * m.lam
         a = np.exp(ls)
         phi = np.expm1(ls) / m.lam_safe
         if m.any_small:

@@ -111,7 +111,7 @@ def test_only_the_plants_whose_timer_is_due_are_ticked(design, events: list[Even
     due = svc._due_plants(now + 2.5)
     assert [p.plant_id for p in due] == ["gappy"]
     assert svc._due_plants(now + 2.6) == []  # taken off the heap until rescheduled
-    svc._publish(due[0], due[0].tick(now + 2.5))
+    svc.publish(due[0], due[0].tick(now + 2.5))
     assert svc.plants["gappy"].summary()["lost"] == 1 and svc.plants["quiet"].summary()["lost"] == 0
 
 
