@@ -21,6 +21,7 @@ collected before it. Nothing is kept between batches: each batch starts from the
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -92,7 +93,7 @@ class BatchEngine:
         self.design_id = design.design_id
         self.law = design.law
         self.dynamics = dynamics_for(design)
-        self._eu = self.dynamics.input_forcing(design.scenario.input.at(0.0))
+        self._eu = np.array(self.dynamics.input_forcing(design.scenario.input.at(0.0)))
         self._decoder = SampleBatchDecoder(design.design_id, sysm.r)
         self.encoder = EstimateBatchEncoder(design.design_id, sysm.n)
         self.bulk_samples = 0
@@ -167,16 +168,21 @@ class BatchEngine:
         ev = ws.event
         if ws.session != window.session or not window.takes(ev.seq, ev.t, ev.reason):
             return False
-        z = self.dynamics.step(window.z, ev.t - window.t, window.g)
-        if not np.isfinite(z).all():
+        q = self.dynamics.step(window.q, window.c, ev.t - window.t)
+        z = self.dynamics.bracket(q)
+        if not all(map(math.isfinite, z)):
             return False
-        up, lo = z[: self.n], z[self.n :]
-        msg = EstimateMessage(window.session, ev.seq, ev.t, window.status, up, lo, 0.5 * (up + lo))
+        n = self.n
+        up, lo = z[:n], z[n:]
+        msg = EstimateMessage(
+            window.session, ev.seq, ev.t, window.status, up, lo, [0.5 * (a + b) for a, b in zip(up, lo, strict=True)]
+        )
         try:
             out.put_encoded(state, [encode_estimate(self.design_id, msg)], item[4])  # type: ignore[arg-type]
         finally:  # the sample is applied even if the put failed (a closing session)
-            kd = self.dynamics.drive_forcing(*drive_values(self.law, ev.y))
-            follow = state.take_in_order(window, 1, ev.t, ev.seq, z, ev.y, kd)  # type: ignore[union-attr]
+            up_d, lo_d = drive_values(self.law, ev.y)
+            cd = self.dynamics.drive_forcing_floats([*up_d.tolist(), *lo_d.tolist()])
+            follow = state.take_in_order(window, 1, ev.t, ev.seq, q, ev.y, cd)  # type: ignore[union-attr]
             out.publish(state, follow)  # type: ignore[arg-type]
             self.bulk_samples += 1
         return True
@@ -193,7 +199,7 @@ class BatchEngine:
             t, Y = dec.t[order], dec.y[order]
             steps = np.diff(t, prepend=run.window.t)
             KD = self.dynamics.drive_forcing(*drive_values(self.law, Y))
-            Z = self.dynamics.scan(run.window.z[None], run.window.g[None], steps, KD + self._eu)
+            Q = self.dynamics.scan(np.array([run.window.q]), np.array([run.window.c]), steps, KD + self._eu)
             lengths, last = [count], slice(count - 1, count)
         else:
             lengths = [len(r.items) for r in runs]
@@ -206,8 +212,9 @@ class BatchEngine:
             prev_t[1:] = t[:-1]
             prev_t[starts] = [r.window.t for r in runs]
             KD = self.dynamics.drive_forcing(*drive_values(self.law, Y))
-            z0, g0 = np.array([r.window.z for r in runs]), np.array([r.window.g for r in runs])
-            Z = self.dynamics.scan(z0, g0, t - prev_t, KD + self._eu, starts)
+            q0, c0 = np.array([r.window.q for r in runs]), np.array([r.window.c for r in runs])
+            Q = self.dynamics.scan(q0, c0, t - prev_t, KD + self._eu, starts)
+        Z = self.dynamics.brackets(Q)
         if not np.isfinite(Z).all():
             # A bound overflowed: the full path labels the estimate (rare; order is kept per plant).
             for r in runs:
@@ -225,13 +232,13 @@ class BatchEngine:
             status = np.repeat([int(r.window.status) for r in runs], lengths)
         messages = self.encoder.encode(session, seq, t, status, Z[:, :n], Z[:, n:])
         # Small arrays of the runs' last rows: an observer must not keep a whole batch alive.
-        z_last, y_last, kd_last = Z[last], Y[last], KD[last]
+        q_last, y_last, cd_last = Q[last].tolist(), Y[last].copy(), KD[last].tolist()
         t_last, seq_last = t[last].tolist(), seq[last].tolist()
         e = 0
         for j, r in enumerate(runs):
             k = lengths[j]
             # Recorded before the puts: a put that fails (a closing session) leaves the state whole.
-            follow = r.state.take_in_order(r.window, k, t_last[j], seq_last[j], z_last[j], y_last[j], kd_last[j])
+            follow = r.state.take_in_order(r.window, k, t_last[j], seq_last[j], q_last[j], y_last[j], cd_last[j])
             out.put_encoded(r.state, messages[e : e + k], items[r.items[-1]][4])
             out.publish(r.state, follow)
             e += k

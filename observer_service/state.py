@@ -120,8 +120,9 @@ class InOrder(NamedTuple):
     number and the counters: it has the next sequence number ``next_seq`` of session ``session``,
     a time in ``[t_from, t_max]`` (no real-time grid point and no horizon before it), and a
     trigger reason that adds nothing to ``uncertified``. Its estimate then carries ``status``.
-    ``t``, ``z`` and ``g`` are the observer's time, bracket and held forcing, from which the
-    samples are propagated; hand the result to :meth:`PlantState.take_in_order` before anything
+    ``t``, ``q`` and ``c`` are the observer's time, bracket and held forcing (in its dynamics'
+    coordinates, :attr:`BracketObserver.state <etpo.shared.observer.BracketObserver.state>`),
+    from which the samples are propagated; hand the result to :meth:`PlantState.take_in_order` before anything
     else touches the plant (a window is a view of the plant's state at one moment, not a copy
     kept in step).
     """
@@ -133,8 +134,8 @@ class InOrder(NamedTuple):
     status: EstimateStatus
     uncertified: tuple[str, ...]
     t: float
-    z: np.ndarray
-    g: np.ndarray
+    q: list[Any]
+    c: list[Any]
 
     def takes(self, seq: int, t: float, reason: int) -> bool:
         """Sample ``seq`` at ``t`` may be applied in bulk (given the samples before it were)."""
@@ -489,24 +490,22 @@ class PlantState:
                 return None
             t_max = min(t_max, s.next_grid * self.grid_step)
         obs = s.observer
-        t_from = max(s.stream.last_t, obs.t)
-        return InOrder(
-            s.id, s.stream.next_seq, t_from, t_max, self._last_status, tuple(s.uncertified), obs.t, obs.z,
-            obs.forcing(obs.t),
-        )  # fmt: skip
+        q, c = obs.state
+        return InOrder(s.id, s.stream.next_seq, max(s.stream.last_t, obs.t), t_max, self._last_status,
+                       tuple(s.uncertified), obs.t, q, c)  # fmt: skip
 
     def take_in_order(
-        self, window: InOrder, count: int, t_last: float, seq_last: int, z: np.ndarray, y: np.ndarray, kd: np.ndarray
+        self, window: InOrder, count: int, t_last: float, seq_last: int, q: list[Any], y: np.ndarray, cd: list[Any]
     ) -> list[EstimateMessage]:
         """Record ``count`` samples of ``window`` applied in bulk, whose estimates the caller
-        publishes: the last, at ``t_last`` with ``seq_last``, left the bracket ``z``, held ``y``
-        and set the drive forcing ``kd`` (:meth:`BracketObserver.take
+        publishes: the last, at ``t_last`` with ``seq_last``, left the state ``q``, held ``y``
+        and set the drive forcing ``cd`` (:meth:`BracketObserver.take
         <etpo.shared.observer.BracketObserver.take>`). Returns the status change this may cause
         (a non-finite bound)."""
         s = self._s
         if s is None or s.id != window.session or s.stream.next_seq != window.next_seq:
             raise RuntimeError("take_in_order with a window the plant has moved past")
-        s.observer.take(t_last, z, y, kd, count)
+        s.observer.take(t_last, q, y, cd, count)
         s.stream.advance(count, t_last)
         s.applied_seq = seq_last
         self.counts["accepted"] += count
@@ -700,8 +699,6 @@ class PlantState:
         s = self._s
         session = None
         if s is not None:
-            obs = s.observer
-            est = obs.estimate()
             session = {
                 "id": s.id,
                 "start": None if s.start is None else _status_dict(s.start),
@@ -716,13 +713,7 @@ class PlantState:
                 "outages": [list(o) for o in s.outages],
                 "resync": s.resync,
                 "stream": s.stream.snapshot(),
-                "observer": {
-                    "t": obs.t,
-                    "upper": _floats(est.upper),
-                    "lower": _floats(est.lower),
-                    "y_held": _floats(obs.y_held),
-                    "samples_applied": obs.samples_applied,
-                },
+                "observer": s.observer.snapshot(),
             }
         return {
             "version": SNAPSHOT_VERSION,
@@ -768,12 +759,8 @@ class PlantState:
         p._retired = dict.fromkeys(int(v) for v in data["retired"])
         d = data["session"]
         if d is not None:
-            o = d["observer"]
+            obs = BracketObserver.restored(design, d["observer"])
             n = design.system.n
-            obs = BracketObserver(design, xhat0=_vector(o["upper"], n), xlow0=_vector(o["lower"], n), t0=float(o["t"]))
-            if int(o["samples_applied"]) > 0:
-                obs.apply(obs.t, _vector(o["y_held"], design.system.r))
-                obs.samples_applied = int(o["samples_applied"])
             ses = _Session(int(d["id"]), obs, SampleStream.restore(d["stream"], now))
             ses.start = None if d["start"] is None else _status(d["start"])
             ses.end = None if d["end"] is None else _status(d["end"])

@@ -20,9 +20,10 @@ Both are non-negative because ``A - L C`` is Metzler and every forcing term is `
 from __future__ import annotations
 
 import itertools
+import math
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -77,7 +78,9 @@ class BracketObserver:
     Notes
     -----
     The state is one representation: the time :attr:`t`, the bracket ``z = [upper; lower]``
-    (``2 n`` floats), the held sample and the forcing it sets. Before the first sample arrives the
+    (``2 n`` floats) in the coordinates of the design's :class:`BracketDynamics
+    <etpo.shared.propagation.BracketDynamics>` (modal, when it has a modal form), the held sample
+    and the forcing it sets. Before the first sample arrives the
     held outputs are zero, so the estimates follow the plant's free response (plus the known
     input). ``apply`` must be called with non-decreasing times; the services check that before
     calling. The dynamics (:func:`dynamics_for`) are shared by every observer of the same design.
@@ -92,15 +95,18 @@ class BracketObserver:
         self.inputs = design.scenario.input
         self.dynamics = dynamics_for(design)
         n = sysm.n
-        self._z = np.concatenate(
+        z0 = np.concatenate(
             [
                 np.asarray(design.scenario.xhat0 if xhat0 is None else xhat0, dtype=float).reshape(n),
                 np.asarray(design.scenario.xlow0 if xlow0 is None else xlow0, dtype=float).reshape(n),
             ]
         )
         self.t = float(t0)
+        # The state, in the dynamics' coordinates (lists of floats): the bracket q and the drive
+        # forcing cd that the held sample y sets; the held forcing is E u(t) + cd.
+        self._q = self.dynamics.coords(z0)
         self._y = np.zeros(sysm.r)
-        self._kd = np.zeros(2 * n)
+        self._cd: list[Any] = [0.0] * (2 * n)
         self._constant_input = len(self.inputs.times) == 1
         self._eu0 = self.dynamics.input_forcing(self.inputs.at(0.0))
         self.samples_applied = 0
@@ -115,19 +121,25 @@ class BracketObserver:
         return self._constant_input
 
     @property
+    def z(self) -> list[float]:
+        """The bracket ``[upper; lower]`` at :attr:`t`, ``2 n`` floats."""
+        return self.dynamics.bracket(self._q)
+
+    @property
     def upper(self) -> np.ndarray:
-        """Upper estimate at :attr:`t` (a copy)."""
-        return self._z[: self.n].copy()
+        """Upper estimate at :attr:`t`."""
+        return np.array(self.z[: self.n])
 
     @property
     def lower(self) -> np.ndarray:
-        """Lower estimate at :attr:`t` (a copy)."""
-        return self._z[self.n :].copy()
+        """Lower estimate at :attr:`t`."""
+        return np.array(self.z[self.n :])
 
     @property
-    def z(self) -> np.ndarray:
-        """The bracket ``[upper; lower]`` at :attr:`t`, ``(2 n,)`` (a copy)."""
-        return self._z.copy()
+    def state(self) -> tuple[list[Any], list[Any]]:
+        """``(q, c)``: the bracket and the held forcing at :attr:`t` in the dynamics' coordinates
+        (what the batch engine propagates; lists, not to be changed)."""
+        return self._q, self.forcing(self.t)
 
     @property
     def y_held(self) -> np.ndarray:
@@ -137,37 +149,42 @@ class BracketObserver:
     @property
     def finite(self) -> bool:
         """Both bounds are finite (a bound that overflowed is no bound)."""
-        return bool(np.isfinite(self._z).all())
+        return all(map(math.isfinite, self.z))
 
-    def forcing(self, t: float) -> np.ndarray:
-        """``g(t) = E u(t) + K d``, ``(2 n,)``, for the held band edges."""
+    def forcing(self, t: float) -> list[Any]:
+        """The held forcing ``E u(t) + K d`` in the dynamics' coordinates."""
         eu = self._eu0 if self._constant_input else self.dynamics.input_forcing(self.inputs.at(t))
-        return eu + self._kd
+        return [a + b for a, b in zip(eu, self._cd, strict=True)]
 
-    def _propagated(self, t: float) -> np.ndarray:
+    def _propagated(self, t: float) -> list[Any]:
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         if t == self.t:
-            return self._z
+            return self._q
         if self._constant_input:
-            return self.dynamics.step(self._z, t - self.t, self.forcing(self.t))
-        z = self._z
+            return self.dynamics.step(self._q, self.forcing(self.t), t - self.t)
+        q = self._q
         cuts = [self.t, *self.inputs.switch_times(self.t, t), t]
         for a, b in itertools.pairwise(cuts):
-            z = self.dynamics.step(z, b - a, self.forcing(a))
-        return z
+            q = self.dynamics.step(q, self.forcing(a), b - a)
+        return q
 
     def advance(self, t: float) -> None:
         """Move the observer's state to plant time ``t``."""
         if t != self.t:
-            self._z = self._propagated(t)
+            self._q = self._propagated(t)
         self.t = float(t)  # also for an equal t: -0.0 after 0.0 is published as given
 
     def hold(self, y_k: np.ndarray) -> None:
         """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
         self._y = np.array(y_k, dtype=float)
-        up, lo = drive_values(self.law, self._y)
-        self._kd = self.dynamics.drive_forcing(up, lo)
+        self._cd = self.drive(self._y)
+
+    def drive(self, y_k: np.ndarray) -> list[Any]:
+        """The drive forcing ``K d`` that holding ``y_k`` sets (``d``: the band edges of
+        :func:`~etpo.shared.event_law.drive_values`), in the dynamics' coordinates."""
+        up, lo = drive_values(self.law, y_k)
+        return self.dynamics.drive_forcing_floats([*up.tolist(), *lo.tolist()])
 
     def apply(self, t_k: float, y_k: np.ndarray) -> None:
         """Propagate to ``t_k`` and hold the new sample ``y(t_k)`` from then on."""
@@ -175,27 +192,59 @@ class BracketObserver:
         self.hold(y_k)
         self.samples_applied += 1
 
-    def take(self, t: float, z: np.ndarray, y_k: np.ndarray, kd: np.ndarray, count: int) -> None:
+    def take(self, t: float, q: list[Any], y_k: np.ndarray, cd: list[Any], count: int) -> None:
         """Take the result of ``count`` samples applied in bulk with this observer's own
-        :attr:`dynamics` (its batch entry ``scan``; constant input only): the bracket ``z`` at
-        the last sample's time ``t``, that sample ``y_k`` and the drive forcing ``kd`` it set
-        (``dynamics.drive_forcing`` of its band edges)."""
+        :attr:`dynamics` (constant input only): the state ``q`` at the last sample's time ``t``
+        (dynamics' coordinates), that sample ``y_k`` and the drive forcing ``cd`` it set."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         if not self._constant_input:
             raise ValueError("samples are applied in bulk only under a constant known input")
         self.t = float(t)
-        self._z = z
-        self._y = y_k
-        self._kd = kd
+        self._q, self._y, self._cd = q, y_k, cd
         self.samples_applied += int(count)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The state as JSON-able data (:meth:`restored` continues from it bit for bit): the
+        bracket in plain coordinates for reading, and in the dynamics' own as ``[re, im]`` pairs."""
+        z = self.z
+        return {
+            "t": self.t,
+            "upper": z[: self.n],
+            "lower": z[self.n :],
+            "q": [[complex(v).real, complex(v).imag] for v in self._q],
+            "y_held": [float(v) for v in self._y],
+            "samples_applied": self.samples_applied,
+        }
+
+    @classmethod
+    def restored(cls, design: Design, data: dict[str, Any]) -> BracketObserver:
+        """The observer of :meth:`snapshot` (a snapshot without ``q`` restarts from its bounds).
+
+        Raises
+        ------
+        KeyError, TypeError, ValueError
+            If ``data`` is not such a snapshot for ``design``.
+        """
+        n, r = design.system.n, design.system.r
+        obs = cls(design, xhat0=_finite(data["upper"], n), xlow0=_finite(data["lower"], n), t0=float(data["t"]))
+        if int(data["samples_applied"]) > 0:
+            obs.hold(_finite(data["y_held"], r))
+            obs.samples_applied = int(data["samples_applied"])
+        if "q" in data:
+            pairs = np.array(data["q"], dtype=float)
+            if pairs.shape != (2 * n, 2) or not np.isfinite(pairs).all():
+                raise ValueError(f"expected {2 * n} [re, im] pairs, got {data['q']!r}")
+            cplx = any(isinstance(v, complex) for v in obs._q)
+            obs._q = [complex(a, b) for a, b in pairs.tolist()] if cplx else pairs[:, 0].tolist()
+        return obs
 
     def estimate(self, t: float | None = None) -> Estimate:
         """The bracket at ``t >= self.t`` (default: now), without changing the state."""
         t = self.t if t is None else float(t)
-        z = self._propagated(t)
+        z = self.dynamics.bracket(self._propagated(t))
         n = self.n
-        up, lo = z[:n].copy(), z[n:].copy()
+        up, lo = np.array(z[:n]), np.array(z[n:])
         return Estimate(t, up, lo, 0.5 * (up + lo))
 
     def estimates_on_grid(self, t_end: float, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -211,8 +260,16 @@ class BracketObserver:
         if self.inputs.switch_times(self.t, t_end):
             ests = [self.estimate(float(t)) for t in ts]
             return ts, np.array([e.upper for e in ests]), np.array([e.lower for e in ests])
-        Z = self.dynamics.flow.march(self._z, h, k, self.forcing(self.t))
+        g = np.array(self.dynamics.bracket(self.forcing(self.t)))  # the forcing in plain coordinates
+        Z = self.dynamics.flow.march(np.array(self.z), h, k, g)
         return ts, Z[:, :n], Z[:, n:]
+
+
+def _finite(v: Any, n: int) -> np.ndarray:
+    a = np.array(v, dtype=float)
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"expected {n} finite numbers, got {v!r}")
+    return a
 
 
 #: Dynamics by design id (a content hash of A, B, C, L and the law): building them validates the

@@ -19,7 +19,10 @@ once (a batch of one is the same kernel).
 
 from __future__ import annotations
 
+import cmath
 import itertools
+import math
+import operator
 from collections import OrderedDict
 from typing import Any
 
@@ -144,35 +147,9 @@ class AffineFlow:
         if self._modal is None:
             return self._scan_direct(z0, g0, steps, g_after, np.zeros(1, np.int64) if one_run else starts)
         m = self._modal
-        if M == 1 and one_run:  # one step: the same formula on vectors (a third of the numpy calls)
-            ls1 = float(steps[0]) * m.lam
-            phi1 = np.expm1(ls1) / m.lam_safe
-            if m.any_small:
-                phi1 = np.where(m.small, float(steps[0]), phi1)
-            w = phi1 * (g0[0] @ m.VinvT) + np.exp(ls1) * (z0[0] @ m.VinvT)
-            one = (w @ m.VT)[None, :]
-            return one if m.real else one.real.copy()
-        ls = steps[:, None] * m.lam
-        a = np.exp(ls)
-        phi = np.expm1(ls) / m.lam_safe
-        if m.any_small:
-            phi = np.where(m.small, steps[:, None], phi)
-        if M > 1:
-            prev = np.empty((M, self.n), dtype=m.V.dtype)
-            prev[1:] = g_after[:-1] @ m.VinvT  # type: ignore[index]
-            prev[first] = g0 @ m.VinvT
-            c = phi * prev
-        else:
-            c = phi * (g0 @ m.VinvT)
-        c[first] += a[first] * (z0 @ m.VinvT)
-        if M > 1:
-            a[first] = 0.0  # a run's first step does not depend on the previous run's states
-            d = 1
-            while d < M:
-                c[d:] = a[d:] * c[:-d] + c[d:]
-                a[d:] = a[d:] * a[:-d]
-                d *= 2
-        out = c @ m.VT
+        c_after = None if g_after is None or M == 1 else g_after[:-1] @ m.VinvT
+        W = m.recurrence(z0 @ m.VinvT, g0 @ m.VinvT, steps, c_after, first)
+        out = W @ m.VT
         return out if m.real else out.real.copy()
 
     def _scan_direct(
@@ -262,6 +239,37 @@ class _Modal:
     def as_tuple(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.lam, self.V, self.Vinv
 
+    def recurrence(
+        self, w0: np.ndarray, c0: np.ndarray, steps: np.ndarray, c_prev: np.ndarray | None, first: Any
+    ) -> np.ndarray:
+        """The kernel: modal states after each step, ``w_k = e^{lambda s_k} w_{k-1} + phi(s_k) c_{k-1}``.
+
+        ``w0, c0`` ``(P, N)``: each run's state and held forcing before its first step (at rows
+        ``first``); ``c_prev`` ``(M - 1, N)``: the forcing held after each step but the last. The
+        maps ``w -> a w + c`` are composed by an inclusive prefix scan (Hillis-Steele doubling,
+        ``log2 M`` elementwise steps), restarted at each run's first step by ``a = 0``.
+        """
+        M = len(steps)
+        ls = steps[:, None] * self.lam
+        a = np.exp(ls)
+        phi = np.expm1(ls) / self.lam_safe  # expm1: no cancellation of e^x - 1 for short steps
+        if self.any_small:
+            phi = np.where(self.small, steps[:, None], phi)
+        prev = np.empty((M, len(self.lam)), dtype=np.result_type(phi, c0))
+        if M > 1:
+            prev[1:] = c_prev  # type: ignore[assignment]
+        prev[first] = c0
+        c = phi * prev
+        c[first] += a[first] * w0
+        if M > 1:
+            a[first] = 0.0  # a run's first step does not depend on the previous run's states
+            d = 1
+            while d < M:
+                c[d:] = a[d:] * c[:-d] + c[d:]
+                a[d:] = a[d:] * a[:-d]
+                d *= 2
+        return c
+
     def weights(self, s: float) -> tuple[np.ndarray, np.ndarray]:
         """``e^{lambda s}`` and ``phi(s) = (e^{lambda s} - 1) / lambda`` (``s`` for ``lambda = 0``)."""
         ls = self.lam * s
@@ -350,17 +358,23 @@ class BracketDynamics:
     edges that follow a prediction both halves share. The positive observer of the paper is the
     case ``F_u = F_l = A - L C``, ``B_u = B_l = B``, ``K_u = K_l = L``.
 
+    State coordinates. A bracket is held in this object's coordinates ``q``: the modal
+    coordinates ``q = V^{-1} z`` of ``F`` when its modal form reproduces ``expm`` (a step is then
+    ``N`` independent scalar recurrences), else ``q = z``; its held forcing likewise, ``c``.
+    :meth:`coords` and :meth:`bracket` convert.
+
+    Entries. The scalar entry :meth:`step` (one step of one bracket, in plain floats: a few
+    dozen float operations, no array calls, which is what a lone sample costs) and the batch entry
+    :meth:`scan` (many steps of many brackets, one vectorised call) evaluate the same recurrence,
+    ``q_k = e^{lambda s_k} q_{k-1} + phi(s_k) c_{k-1}``, from the same precomputed data; without a
+    modal form both take ``(Phi(s), Gamma(s))`` from ``expm``.
+
     Parameters
     ----------
     F_upper, F_lower : (n, n) array_like
     B_upper, B_lower : (n, m) array_like
     K_upper, K_lower : (n, r) array_like
     coupling : (2n, 2n) array_like, optional
-
-    Notes
-    -----
-    The scalar entry :meth:`step` and the batch entry :meth:`scan` are :meth:`AffineFlow.scan`
-    of the one flow of ``F``: a batch of one step is the same kernel as one step.
     """
 
     def __init__(
@@ -381,37 +395,111 @@ class BracketDynamics:
             F = F + np.asarray(coupling, dtype=float)
         self.n = n
         self.flow = AffineFlow(F, blocks=(n, n))
-        self.input_gain = np.vstack([np.asarray(B_upper, dtype=float), np.asarray(B_lower, dtype=float)])
         Ku, Kl = np.asarray(K_upper, dtype=float), np.asarray(K_lower, dtype=float)
         r = Ku.shape[1]
-        self.drive_gain = np.zeros((2 * n, 2 * r))
-        self.drive_gain[:n, :r], self.drive_gain[n:, r:] = Ku, Kl
-        self.KuT, self.KlT = Ku.T.copy(), Kl.T.copy()
+        E = np.vstack([np.asarray(B_upper, dtype=float), np.asarray(B_lower, dtype=float)])
+        K = np.zeros((2 * n, 2 * r))
+        K[:n, :r], K[n:, r:] = Ku, Kl
+        m = self.flow._modal
+        self._m = m
+        # Gains in state coordinates: c = E_q u + K_q d.
+        self._Eq = E if m is None else m.Vinv @ E
+        self._Kq = K if m is None else m.Vinv @ K
+        self._KqT = self._Kq.T.copy()
+        self.r = r
+        if m is not None:
+            cplx = not m.real
+            self._exp, self._expm1 = (cmath.exp, _cexpm1) if cplx else (math.exp, math.expm1)
+            self._modes = tuple(
+                (v, 0.0 if sm else 1.0 / v, sm) for v, sm in zip(m.lam.tolist(), m.small.tolist(), strict=True)
+            )
+            self._V_rows = _sparse_rows(m.V, cplx)
+            self._Kq_rows = _sparse_rows(self._Kq, cplx)
+            self._real = not cplx
 
     @property
     def modal(self) -> bool:
         """Steps are evaluated in the validated modal form of ``F`` (else with ``expm`` blocks)."""
-        return self.flow.modal is not None
+        return self._m is not None
 
-    def input_forcing(self, u: np.ndarray) -> np.ndarray:
-        """``E u``, shape ``(N,)``."""
-        return self.input_gain @ u if self.input_gain.shape[1] else np.zeros(2 * self.n)
+    # -- coordinates ------------------------------------------------------------------------
+    def coords(self, z: np.ndarray) -> list[Any]:
+        """``q`` of a bracket or forcing ``z`` (``(N,)``), as a list."""
+        return (z if self._m is None else self._m.Vinv @ z).tolist()
+
+    def bracket(self, q: list[Any]) -> list[float]:
+        """``z = [upper; lower]`` of the state ``q`` (plain floats)."""
+        if self._m is None:
+            return [float(v) for v in q]
+        if self._real:
+            return [sum(map(operator.mul, cs, map(q.__getitem__, idx))) for idx, cs in self._V_rows]
+        return [sum(map(operator.mul, cs, map(q.__getitem__, idx))).real for idx, cs in self._V_rows]
+
+    def brackets(self, Q: np.ndarray) -> np.ndarray:
+        """``z`` of every row of ``Q`` (``(M, N)``), real."""
+        if self._m is None:
+            return Q
+        Z = Q @ self._m.VT
+        return Z if self._m.real else Z.real.copy()
+
+    # -- forcing ----------------------------------------------------------------------------
+    def input_forcing(self, u: np.ndarray) -> list[Any]:
+        """``E u`` in state coordinates, as a list."""
+        return (self._Eq @ u).tolist() if self._Eq.shape[1] else [0.0] * (2 * self.n)
 
     def drive_forcing(self, d_upper: np.ndarray, d_lower: np.ndarray) -> np.ndarray:
-        """``K d`` for held band edges ``(r,)`` each, or ``(M, r)`` each for ``M`` samples: ``(N,)`` or ``(M, N)``."""
-        return np.concatenate([d_upper @ self.KuT, d_lower @ self.KlT], axis=-1)
+        """``K d`` in state coordinates for held band edges ``(r,)`` each, or ``(M, r)`` each for
+        ``M`` samples: ``(N,)`` or ``(M, N)``."""
+        return np.concatenate([d_upper, d_lower], axis=-1) @ self._KqT
 
-    def step(self, z: np.ndarray, s: float, g: np.ndarray) -> np.ndarray:
-        """The bracket ``s >= 0`` later under the held forcing ``g`` (:meth:`AffineFlow.step`)."""
-        return self.flow.step(z, s, g)
+    def drive_forcing_floats(self, d: list[float]) -> list[Any]:
+        """:meth:`drive_forcing` of ``d = [d_u; d_l]`` (``2 r`` floats), in plain floats."""
+        if self._m is None:
+            return (self._Kq @ np.array(d)).tolist()
+        return [sum(map(operator.mul, cs, map(d.__getitem__, idx))) for idx, cs in self._Kq_rows]
+
+    # -- propagation ------------------------------------------------------------------------
+    def step(self, q: list[Any], c: list[Any], s: float) -> list[Any]:
+        """The scalar entry: the state ``s >= 0`` later under the held forcing ``c``."""
+        if self._m is None:
+            Phi, Gamma = self.flow.matrices(s)
+            return (Phi @ np.array(q) + Gamma @ np.array(c)).tolist()
+        exp, expm1 = self._exp, self._expm1
+        out = []
+        try:
+            for (lam, inv, small), qi, ci in zip(self._modes, q, c, strict=True):
+                x = lam * s
+                out.append(exp(x) * qi + (s if small else expm1(x) * inv) * ci)
+        except OverflowError:  # math raises where numpy gives inf: the same step through the batch kernel
+            return self.scan(np.array([q]), np.array([c]), np.array([float(s)]))[0].tolist()
+        return out
 
     def scan(
         self,
-        z0: np.ndarray,
-        g0: np.ndarray,
+        q0: np.ndarray,
+        c0: np.ndarray,
         steps: np.ndarray,
-        g_after: np.ndarray | None = None,
+        c_after: np.ndarray | None = None,
         starts: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Many steps of many brackets at once (:meth:`AffineFlow.scan`)."""
-        return self.flow.scan(z0, g0, steps, g_after, starts)
+        """The batch entry: states after each step of several runs (see :meth:`AffineFlow.scan`;
+        here in state coordinates, ``q0, c0`` ``(P, N)``, ``c_after`` ``(M, N)``)."""
+        M = len(steps)
+        first: Any = slice(0, 1) if starts is None else starts
+        if self._m is None:
+            return self.flow.scan(q0, c0, steps, c_after, starts)
+        c_prev = None if c_after is None or M == 1 else c_after[:-1]
+        return self._m.recurrence(q0, c0, steps, c_prev, first)
+
+
+def _sparse_rows(M: np.ndarray, cplx: bool) -> tuple[tuple[tuple[int, ...], tuple[Any, ...]], ...]:
+    """The nonzero entries of each row of ``M`` (block-diagonal matrices are half zeros)."""
+    M = M if cplx else M.real
+    return tuple((tuple(j for j, v in enumerate(row) if v != 0), tuple(v for v in row if v != 0)) for row in M.tolist())
+
+
+def _cexpm1(x: complex) -> complex:
+    """``e^x - 1`` without cancellation for small ``|x|`` (``cmath`` has no ``expm1``):
+    ``e^a cos b - 1 = expm1(a) cos b - 2 sin^2(b / 2)``."""
+    a, b = x.real, x.imag
+    return complex(math.expm1(a) * math.cos(b) - 2.0 * math.sin(0.5 * b) ** 2, math.exp(a) * math.sin(b))

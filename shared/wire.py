@@ -250,6 +250,8 @@ def design_id_bytes(design_id: str) -> bytes:
 
 
 def _floats(v: Any) -> list[float]:
+    if type(v) is list and all(type(x) is float for x in v):
+        return v  # already what msgpack writes (the observer's plain-float bracket)
     return np.asarray(v, dtype=float).ravel().tolist()
 
 

@@ -69,6 +69,11 @@ def test_a_run_of_several_steps_needs_the_forcing_after_each() -> None:
         flow.scan(np.zeros((1, 2)), np.zeros((1, 2)), np.ones(3))
 
 
+def _plain_step(dyn: BracketDynamics, z: np.ndarray, g: np.ndarray, s: float) -> np.ndarray:
+    """One step of ``dyn`` from and to plain coordinates (the scalar entry)."""
+    return np.array(dyn.bracket(dyn.step(dyn.coords(z), dyn.coords(g), s)))
+
+
 def test_different_upper_and_lower_systems_are_data() -> None:
     """An interval model: the upper half runs one matrix, the lower another, each its own forcing."""
     Fu = np.array([[-1.0, 0.2], [0.3, -2.0]])
@@ -76,14 +81,15 @@ def test_different_upper_and_lower_systems_are_data() -> None:
     dyn = BracketDynamics(Fu, Fl, np.ones((2, 1)), np.zeros((2, 1)), np.array([[0.5], [0.0]]), np.array([[0.1], [0.2]]))
     assert dyn.modal  # block by block: F = blockdiag(Fu, Fl)
     z = np.array([1.0, 2.0, 0.5, 0.25])
-    g = dyn.input_forcing(np.array([0.3])) + dyn.drive_forcing(np.array([2.0]), np.array([1.0]))
-    np.testing.assert_allclose(g, [0.3 + 1.0, 0.3, 0.1, 0.2])
-    out = dyn.step(z, 0.7, g)
+    c = [a + b for a, b in zip(dyn.input_forcing(np.array([0.3])), dyn.drive_forcing_floats([2.0, 1.0]), strict=True)]
+    g = np.array(dyn.bracket(c))
+    np.testing.assert_allclose(g, [0.3 + 1.0, 0.3, 0.1, 0.2], rtol=1e-12)
+    out = _plain_step(dyn, z, g, 0.7)
     np.testing.assert_allclose(out[:2], _exact(Fu, z[:2], 0.7, g[:2]), rtol=1e-12)
     np.testing.assert_allclose(out[2:], _exact(Fl, z[2:], 0.7, g[2:]), rtol=1e-12)
     # The same data with the halves swapped gives another bracket: the halves are not shared.
-    assert not np.allclose(BracketDynamics(Fl, Fu, np.ones((2, 1)), np.zeros((2, 1)), np.zeros((2, 1)),
-                                           np.zeros((2, 1))).step(z, 0.7, g), out)  # fmt: skip
+    zeros = np.zeros((2, 1))
+    assert not np.allclose(_plain_step(BracketDynamics(Fl, Fu, zeros, zeros, zeros, zeros), z, g, 0.7), out)
 
 
 def test_coupled_halves_are_one_system() -> None:
@@ -91,11 +97,32 @@ def test_coupled_halves_are_one_system() -> None:
     F = np.array([[-1.0, 0.0], [0.5, -2.0]])
     coupling = np.zeros((4, 4))
     coupling[0, 2] = coupling[3, 1] = 0.3
-    dyn = BracketDynamics(F, F, np.zeros((2, 0)), np.zeros((2, 0)), np.zeros((2, 1)), np.zeros((2, 1)), coupling)
+    none, zeros = np.zeros((2, 0)), np.zeros((2, 1))
+    dyn = BracketDynamics(F, F, none, none, zeros, zeros, coupling)
     full = np.zeros((4, 4))
     full[:2, :2] = full[2:, 2:] = F
     full += coupling
     z, g = np.array([1.0, 2.0, 0.5, 0.25]), np.array([0.1, 0.0, 0.0, 0.2])
-    np.testing.assert_allclose(dyn.step(z, 1.3, g), _exact(full, z, 1.3, g), rtol=1e-11)
-    uncoupled = BracketDynamics(F, F, np.zeros((2, 0)), np.zeros((2, 0)), np.zeros((2, 1)), np.zeros((2, 1)))
-    assert not np.allclose(uncoupled.step(z, 1.3, g), dyn.step(z, 1.3, g))
+    np.testing.assert_allclose(_plain_step(dyn, z, g, 1.3), _exact(full, z, 1.3, g), rtol=1e-11)
+    uncoupled = BracketDynamics(F, F, none, none, zeros, zeros)
+    assert not np.allclose(_plain_step(uncoupled, z, g, 1.3), _plain_step(dyn, z, g, 1.3))
+
+
+@pytest.mark.parametrize("cyclic", [False, True])
+def test_the_scalar_entry_and_the_batch_entry_are_the_same_recurrence(cyclic: bool) -> None:
+    """Steps of one bracket by ``step`` (plain floats) and by ``scan`` (arrays; complex modes
+    for a cyclic ``F``) agree to round-off, and so does a batch of one."""
+    F = np.array([[-2.0, 0.0, 1.0], [1.0, -2.0, 0.0], [0.0, 1.0, -2.0]]) if cyclic else np.diag([-1.0, -0.5, -2.0])
+    B, K = np.ones((3, 1)), np.array([[0.5], [0.0], [0.2]])
+    dyn = BracketDynamics(F, F, B, B, K, K)
+    assert dyn.modal
+    rng = np.random.default_rng(5)
+    steps = rng.uniform(0, 2, 30)
+    cs = [dyn.coords(rng.uniform(0, 1, 6)) for _ in range(31)]
+    q = dyn.coords(rng.uniform(0, 1, 6))
+    Q = dyn.scan(np.array([q]), np.array([cs[0]]), steps, np.array(cs[1:]))
+    for k, s in enumerate(steps):
+        q = dyn.step(q, cs[k], float(s))
+        np.testing.assert_allclose(dyn.bracket(q), dyn.brackets(Q[k : k + 1])[0], rtol=1e-12, atol=1e-15)
+    one = dyn.scan(np.array([q]), np.array([cs[0]]), np.array([0.4]))
+    np.testing.assert_allclose(dyn.brackets(one)[0], dyn.bracket(dyn.step(q, cs[0], 0.4)), rtol=1e-13)
