@@ -38,9 +38,8 @@ from etpo.shared.wire import (
     EstimateBatchEncoder,
     EstimateMessage,
     SampleBatchDecoder,
-    WireError,
-    decode_sample,
-    encode_estimate,
+    estimate_bytes,
+    sample_fields,
 )
 
 __all__ = ["MAX_BATCH", "BatchEngine"]
@@ -124,7 +123,7 @@ class BatchEngine:
 
         ``plant_of`` gives the followed plant of a key (``None``: not followed yet, full path).
         """
-        if len(items) == 1 and self._apply_one(items[0], plant_of, out):
+        if len(items) == 1 and self.apply_one(items[0][1], items[0][2], items[0][4], plant_of, out):
             return
         dec = self._decoder.decode([it[2] for it in items])
         # Python scalars: element access on numpy arrays costs ~100 ns each.
@@ -152,37 +151,34 @@ class BatchEngine:
         if ready:
             self._apply_runs(ready, dec, items, full_path, out)
 
-    def _apply_one(self, item: Item, plant_of: Callable[[str], PlantState | None], out: Outlet) -> bool:
+    def apply_one(self, key: str, payload: bytes, source: Any, plant_of: Callable[[str], PlantState | None],
+                  out: Outlet) -> bool:  # fmt: skip
         """A batch of one (a quiet stream: the latency case), estimate first: the bracket at
-        ``t_k`` does not depend on ``y(t_k)``, so it is propagated (the same kernel, the dynamics'
-        ``step``), encoded and sent before the sample is held and recorded. ``False``: nothing
-        was done (not an in-order sample, or a bound overflowed), the general path decides."""
-        state = plant_of(item[1])
+        ``t_k`` does not depend on ``y(t_k)``, so it is propagated (the scalar entry of the same
+        dynamics), encoded and put before the sample is held and recorded. ``False``: nothing
+        was done (not an in-order sample, or a bound overflowed); the caller takes the full path.
+        """
+        state = plant_of(key)
         window = None if state is None else state.in_order()
         if window is None or not self.encoder.takes_session(window.session):
             return False
-        try:
-            ws = decode_sample(item[2], design_id=self.design_id, n_outputs=self.r)
-        except WireError:
+        f = sample_fields(payload, design_id=self.design_id, n_outputs=self.r)
+        if f is None or f[2] != window.session or not window.takes(f[3], f[4], f[6]):
             return False
-        ev = ws.event
-        if ws.session != window.session or not window.takes(ev.seq, ev.t, ev.reason):
-            return False
-        q = self.dynamics.step(window.q, window.c, ev.t - window.t)
-        z = self.dynamics.bracket(q)
+        session, seq, t, y = f[2], f[3], f[4], f[5]
+        dyn, n = self.dynamics, self.n
+        q = dyn.step(window.q, window.c, t - window.t)
+        z = dyn.bracket(q)
         if not all(map(math.isfinite, z)):
             return False
-        n = self.n
         up, lo = z[:n], z[n:]
-        msg = EstimateMessage(
-            window.session, ev.seq, ev.t, window.status, up, lo, [0.5 * (a + b) for a, b in zip(up, lo, strict=True)]
-        )
+        mid = [0.5 * (a + b) for a, b in zip(up, lo, strict=True)]
         try:
-            out.put_encoded(state, [encode_estimate(self.design_id, msg)], item[4])  # type: ignore[arg-type]
+            payload = estimate_bytes(self.design_id, session, seq, t, window.status, up, lo, mid)
+            out.put_encoded(state, [payload], source)  # type: ignore[arg-type]
         finally:  # the sample is applied even if the put failed (a closing session)
-            up_d, lo_d = drive_values(self.law, ev.y)
-            cd = self.dynamics.drive_forcing_floats([*up_d.tolist(), *lo_d.tolist()])
-            follow = state.take_in_order(window, 1, ev.t, ev.seq, q, ev.y, cd)  # type: ignore[union-attr]
+            y_k = np.array(y, dtype=float)
+            follow = state.take_in_order(window, 1, t, seq, q, y_k)  # type: ignore[union-attr]
             out.publish(state, follow)  # type: ignore[arg-type]
             self.bulk_samples += 1
         return True

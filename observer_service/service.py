@@ -240,6 +240,14 @@ class ObserverService:
             if not self._serving:
                 return False
             self.inline_samples += 1
+            if self.batch is not None:  # nothing is pending: the main loop is between turns
+                try:
+                    if self.batch.apply_one(key, payload, sample.source_info, self._followed, self):
+                        self._changed = True
+                        return True
+                except Exception:
+                    self._internal_error(key)  # the sample is dropped, and counted
+                    return True
             self._handle_safely((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
             return True
         finally:

@@ -495,17 +495,25 @@ class PlantState:
                        tuple(s.uncertified), obs.t, q, c)  # fmt: skip
 
     def take_in_order(
-        self, window: InOrder, count: int, t_last: float, seq_last: int, q: list[Any], y: np.ndarray, cd: list[Any]
+        self,
+        window: InOrder,
+        count: int,
+        t_last: float,
+        seq_last: int,
+        q: list[Any],
+        y: np.ndarray,
+        cd: list[Any] | None = None,
     ) -> list[EstimateMessage]:
         """Record ``count`` samples of ``window`` applied in bulk, whose estimates the caller
         publishes: the last, at ``t_last`` with ``seq_last``, left the state ``q``, held ``y``
-        and set the drive forcing ``cd`` (:meth:`BracketObserver.take
+        and set the drive forcing ``cd`` (default: computed here, :meth:`BracketObserver.drive
+        <etpo.shared.observer.BracketObserver.drive>`; :meth:`BracketObserver.take
         <etpo.shared.observer.BracketObserver.take>`). Returns the status change this may cause
         (a non-finite bound)."""
         s = self._s
         if s is None or s.id != window.session or s.stream.next_seq != window.next_seq:
             raise RuntimeError("take_in_order with a window the plant has moved past")
-        s.observer.take(t_last, q, y, cd, count)
+        s.observer.take(t_last, q, y, s.observer.drive(y) if cd is None else cd, count)
         s.stream.advance(count, t_last)
         s.applied_seq = seq_last
         self.counts["accepted"] += count

@@ -80,7 +80,9 @@ __all__ = [
     "encode_estimate",
     "encode_sample",
     "encode_sensor_status",
+    "estimate_bytes",
     "max_sample_size",
+    "sample_fields",
 ]
 
 PROTOCOL_VERSION = 1
@@ -295,17 +297,25 @@ def encode_sensor_status(design_id: str, status: SensorStatus) -> bytes:
 
 def encode_estimate(design_id: str, msg: EstimateMessage) -> bytes:
     """Encode an estimate of the observer."""
+    return estimate_bytes(design_id, msg.session, msg.seq, msg.t, msg.status, msg.upper, msg.lower, msg.midpoint)
+
+
+def estimate_bytes(
+    design_id: str, session: int, seq: int, t: float, status: int, upper: Any, lower: Any, midpoint: Any
+) -> bytes:
+    """:func:`encode_estimate` of the fields themselves (vectors as arrays or lists of floats),
+    without building an :class:`EstimateMessage` first."""
     return _pack(
         [
             PROTOCOL_VERSION,
             design_id_bytes(design_id),
-            int(msg.session),
-            int(msg.seq),
-            float(msg.t),
-            int(msg.status),
-            _floats(msg.upper),
-            _floats(msg.lower),
-            _floats(msg.midpoint),
+            int(session),
+            int(seq),
+            float(t),
+            int(status),
+            _floats(upper),
+            _floats(lower),
+            _floats(midpoint),
         ]
     )
 
@@ -418,6 +428,21 @@ def decode_sample(data: bytes | bytearray | memoryview, *, design_id: str, n_out
     expected = _expected_id(design_id)
     if _plainly_valid_sample(f, expected, n_outputs):
         return WireSample(f[2], Event(f[3], f[4], np.array(f[5], dtype=float), f[6], f[7]))
+    return _checked_sample(f, expected, n_outputs)
+
+
+def sample_fields(data: bytes | bytearray | memoryview, *, design_id: str, n_outputs: int) -> list[Any] | None:
+    """The fast decoder: the fields of a sample in :data:`SAMPLE_FIELDS` order (``y`` a list of
+    floats) when one expression shows it valid -- only what :func:`decode_sample` accepts, with
+    its values; ``None`` otherwise (:func:`decode_sample` then decides, and names the problem)."""
+    try:
+        f = _unpack(data, max_sample_size(n_outputs), len(SAMPLE_FIELDS), "sample")
+    except WireError:
+        return None
+    return f if _plainly_valid_sample(f, _expected_id(design_id), n_outputs) else None
+
+
+def _checked_sample(f: list[Any], expected: bytes | None, n_outputs: int) -> WireSample:
     # Something is off: the checks one by one, to name the first problem.
     _check_design(f[1], expected)
     session = _int_field(f[2], "session", 0, _SESSION_MAX)
