@@ -51,7 +51,7 @@ MAX_BATCH = 4096
 Item = tuple[int, str, Any, float, Any]
 
 
-class Outlet(Protocol):
+class Sink(Protocol):
     """Where the engine's estimates go (the observer service)."""
 
     def put_encoded(self, state: PlantState, payloads: list[bytes], source: Any) -> None:
@@ -116,7 +116,7 @@ class BatchEngine:
         items: Sequence[Item],
         plant_of: Callable[[str], PlantState | None],
         full_path: Callable[[Item], None],
-        out: Outlet,
+        out: Sink,
     ) -> None:
         """Handle the sample ``items`` in order: in bulk where the plant allows it, else by
         ``full_path`` (after the bulk samples of the same plant collected before it).
@@ -152,7 +152,7 @@ class BatchEngine:
             self._apply_runs(ready, dec, items, full_path, out)
 
     def apply_one(self, key: str, payload: bytes, source: Any, plant_of: Callable[[str], PlantState | None],
-                  out: Outlet) -> bool:  # fmt: skip
+                  out: Sink) -> bool:  # fmt: skip
         """A batch of one (a quiet stream: the latency case), estimate first: the bracket at
         ``t_k`` does not depend on ``y(t_k)``, so it is propagated (the scalar entry of the same
         dynamics), encoded and put before the sample is held and recorded. ``False``: nothing
@@ -184,7 +184,7 @@ class BatchEngine:
         return True
 
     def _apply_runs(
-        self, runs: list[_Run], dec: DecodedBatch, items: Sequence[Item], full_path: Callable[[Item], None], out: Outlet
+        self, runs: list[_Run], dec: DecodedBatch, items: Sequence[Item], full_path: Callable[[Item], None], out: Sink
     ) -> None:
         """Propagate, encode and send the samples of ``runs``; hand each plant its new state."""
         if len(runs) == 1:  # one plant (a quiet stream, or a dense one): no run bookkeeping

@@ -37,13 +37,10 @@ exactly where it was even when the sensor's cache no longer holds the early samp
 
 from __future__ import annotations
 
-import heapq
 import logging
-import math
 import queue
 import threading
 import time
-from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -51,16 +48,24 @@ from typing import Any
 import zenoh
 from zenoh import ext
 
-from etpo.observer_service.batch import MAX_BATCH, BatchEngine
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
+from etpo.observer_service.items import (
+    CAPACITY,
+    DEFAULT_MAX_PLANTS,
+    ITEM_ALIVE,
+    ITEM_MISS,
+    ITEM_PROGRESS,
+    ITEM_SAMPLE,
+    ITEM_STATUS,
+    Item,
+    ItemHandler,
+)
 from etpo.observer_service.state import PlantState
-from etpo.observer_service.validation import KEY, RejectLog
 from etpo.shared.design_file import Design
-from etpo.shared.keys import PlantKeys, plant_id_from_key, session_from_alive_key
+from etpo.shared.keys import PlantKeys
 from etpo.shared.qos import stream_subscriber
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry, Telemetry
-from etpo.shared.wire import EstimateMessage, encode_estimate
 
 __all__ = [
     "CAPACITY",
@@ -76,8 +81,6 @@ __all__ = [
 
 log = logging.getLogger("etpo.observer")
 
-#: Kinds of the queue items ``(kind, key, data, arrival wall time, source)``.
-ITEM_SAMPLE, ITEM_STATUS, ITEM_ALIVE, ITEM_MISS, ITEM_PROGRESS = range(5)
 #: Wall seconds a progress query waits for the sensor's reply.
 _PROGRESS_TIMEOUT = 2.0
 #: Longest the main loop sleeps without looking at timers (gap timeouts, real-time grid).
@@ -91,11 +94,6 @@ QUEUE_MAX = 65_536
 #: A sample is handled inline only if the previous one arrived at least this long ago (seconds): a
 #: denser stream (over ~4,000 samples/s) is left to the main loop, which batches it.
 INLINE_MIN_GAP = 250e-6
-#: Messages of a plant beyond ``max_plants`` are counted under this reason and dropped.
-CAPACITY = "capacity"
-DEFAULT_MAX_PLANTS = 10_000
-#: Publishers remembered for mapping Zenoh's miss reports to plants (a sensor restart adds one).
-_SOURCES_MAX = 4 * DEFAULT_MAX_PLANTS
 
 
 class ObserverService:
@@ -165,42 +163,31 @@ class ObserverService:
         self.checkpoint_every = float(checkpoint_every)
         self.on_finish = on_finish
         self.inline = bool(inline)
-        quiet = isinstance(telemetry, NullTelemetry)
-        #: The batch engine (``None``: every sample takes the full path).
-        self.batch = BatchEngine.for_design(design) if batched and quiet else None
-        self._pending: list[tuple[int, str, Any, float, Any]] = []
         self.inline_samples = 0
         self.backpressure_waits = 0
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
-        self.internal_errors = 0
         self.progress_queries = 0
-        self.progress_replies = 0
-        self.plants: dict[str, PlantState] = {}
         self.restored: list[str] = []
+        plants = None
         if checkpoint is not None:
-            self.plants = load_checkpoint(
+            plants = load_checkpoint(
                 checkpoint, design, keys, publish_rate=publish_rate, gap_timeout=gap_timeout, now=time.time()
             )
-            self.restored = sorted(self.plants)
-        self.unrouted: Counter[str] = Counter()
-        self.zenoh_misses = 0
-        self.unmapped_misses = 0
+            self.restored = sorted(plants)
+        #: The item handling, pure (no Zenoh): this service is its outlet.
+        self.items = ItemHandler(
+            design, self, publish_rate=publish_rate, gap_timeout=gap_timeout, telemetry=telemetry,
+            max_plants=max_plants, batched=batched, plants=plants,
+        )  # fmt: skip
+        self.plants = self.items.plants
         # The main loop takes items off the queue only while it holds the lock, and waits for them
         # on ``_wake``: so "queue empty and lock free" means no older item is on its way (a
         # callback may then handle a sample inline without overtaking one).
-        self._queue: queue.SimpleQueue[tuple[int, str, Any, float, Any]] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[Item] = queue.SimpleQueue()
         self._wake = threading.Event()
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._sources: dict[tuple[str, int], str] = {}
-        self._pids: dict[str, str | None] = {}
-        # Timers: a heap of (wall time, plant id) with the latest due time per plant; an entry
-        # that no longer matches its plant's due time is stale and skipped when popped.
-        self._timers: list[tuple[float, str]] = []
-        self._due: dict[str, float] = {}
-        self._rejects = RejectLog(log)
         self._started = 0.0
-        self._changed = False
         self._next_tick = 0.0
         self._next_save = 0.0
         # Held by whoever touches the plants: the main loop, or a callback handling a sample inline.
@@ -217,22 +204,22 @@ class ObserverService:
         gap, self._last_arrival = now - self._last_arrival, now
         # Read-only lookups (the main loop fills both on first contact): a plant not followed
         # yet, or without its estimate publisher, is main-loop work.
-        pid = self._pids.get(key)
-        if pid is not None and pid in self.plants:
+        state = self.items.known(key)
+        if state is not None:
             self._last_sample = time.monotonic()
             # Never blocks: a busy main loop (lock taken, or items queued) gets the sample queued,
             # and so does a dense stream, which the main loop handles faster in batches.
             if (
                 self.inline
                 and gap > INLINE_MIN_GAP
-                and pid in self._publishers
+                and state.plant_id in self._publishers
                 and self._queue.empty()
-                and self._handle_inline(pid, key, payload, sample)
+                and self._handle_inline(key, payload, sample)
             ):
                 return
         self._enqueue((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
 
-    def _handle_inline(self, pid: str, key: str, payload: bytes, sample: zenoh.Sample) -> bool:
+    def _handle_inline(self, key: str, payload: bytes, sample: zenoh.Sample) -> bool:
         """Handle the sample in the callback if the lock is free; ``False``: queue it instead."""
         if not self._lock.acquire(blocking=False):
             return False
@@ -240,15 +227,7 @@ class ObserverService:
             if not self._serving:
                 return False
             self.inline_samples += 1
-            if self.batch is not None:  # nothing is pending: the main loop is between turns
-                try:
-                    if self.batch.apply_one(key, payload, sample.source_info, self._followed, self):
-                        self._changed = True
-                        return True
-                except Exception:
-                    self._internal_error(key)  # the sample is dropped, and counted
-                    return True
-            self._handle_safely((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
+            self.items.handle_sample_now(key, payload, sample.source_info, time.time())
             return True
         finally:
             self._lock.release()
@@ -282,113 +261,6 @@ class ObserverService:
         if not self._wake.is_set():
             self._wake.set()
 
-    def plant_id_of(self, key: str) -> str | None:
-        """:func:`~etpo.shared.keys.plant_id_from_key`, remembered (every sample asks; the parse is a regex)."""
-        pid = self._pids.get(key)
-        if pid is None and key not in self._pids:
-            if len(self._pids) >= 4 * self.max_plants:
-                self._pids.clear()  # invented keys must not grow it without bound
-            pid = self._pids[key] = plant_id_from_key(key)
-        return pid
-
-    # -- main loop --------------------------------------------------------------------------
-    def _plant(self, key: str) -> PlantState | None:
-        """The state of the plant ``key`` belongs to (made on first contact), ``None`` if refused."""
-        pid = self.plant_id_of(key)
-        if pid is None:
-            self.unrouted[KEY] += 1
-            self._rejects.note(KEY, key, "the key names no valid plant id")
-            return None
-        state = self.plants.get(pid)
-        if state is None:
-            if len(self.plants) >= self.max_plants:
-                self.unrouted[CAPACITY] += 1
-                self._rejects.note(CAPACITY, key, f"already following {self.max_plants} plants (--max-plants)")
-                return None
-            state = PlantState(pid, self.design, publish_rate=self.publish_rate, gap_timeout=self.gap_timeout)
-            self.plants[pid] = state
-            log.info("now following plant %s", pid)
-        return state
-
-    def _handle(self, item: tuple[int, str, Any, float, Any]) -> None:
-        """One queue item: a sample joins the batch (handled when the queue is empty or the batch
-        full), anything else first lets the batch before it be handled, so every plant's items
-        keep their order."""
-        if self.batch is not None and item[0] == ITEM_SAMPLE:
-            self._pending.append(item)
-            if len(self._pending) >= MAX_BATCH or self._queue.empty():
-                self._flush_batch()
-            return
-        self._flush_batch()
-        self._handle_item(item)
-
-    def _flush_batch(self) -> None:
-        """Hand the pending samples to the batch engine; a bug in it is counted, not raised (the
-        main loop, and the item that triggered the flush, go on). Pending samples never outlive
-        a turn of the main loop: a sample handled inline after it must not overtake them."""
-        if not self._pending:
-            return
-        items, self._pending = self._pending, []
-        self._changed = True
-        try:
-            self.batch.apply(items, self._followed, self._handle_item, self)  # type: ignore[union-attr]
-        except Exception:
-            self._internal_error("a batch of samples")
-
-    def _followed(self, key: str) -> PlantState | None:
-        """The plant ``key`` belongs to if it is already followed (else the full path makes it)."""
-        pid = self.plant_id_of(key)
-        return None if pid is None else self.plants.get(pid)
-
-    def put_encoded(self, state: PlantState, payloads: list[bytes], source: Any) -> None:
-        """Put estimates of ``state`` encoded elsewhere (the batch engine's :class:`Outlet
-        <etpo.observer_service.batch.Outlet>`), and map the publisher of their samples."""
-        pub = self.publisher(state)
-        for p in payloads:
-            pub.put(p)
-        self.remember_source(state, source)
-
-    def _handle_item(self, item: tuple[int, str, Any, float, Any]) -> None:
-        """The full path of one item."""
-        kind, key, data, now, source = item
-        self._changed = True
-        if kind == ITEM_MISS:
-            self._handle_miss(int(data), now, source)
-            return
-        if kind == ITEM_ALIVE:
-            session = session_from_alive_key(key)
-            if session is None:
-                self.unrouted[KEY] += 1
-                self._rejects.note(KEY, key, "not a per-session liveliness key")
-                return
-        state = self._plant(key)
-        if state is None:
-            return
-        if kind == ITEM_SAMPLE:
-            verdict, out = state.on_sample(data, now)
-            if verdict.reason is not None:
-                self._rejects.note(verdict.reason, key, verdict.detail)
-            else:
-                self.remember_source(state, source)
-            for ev in verdict.released:
-                accepted = state.counts["accepted"]
-                self.telemetry.received(ev, accepted, sum(state.counts.values()) - accepted)
-        elif kind in (ITEM_STATUS, ITEM_PROGRESS):
-            out = state.on_status(data, now)
-            if kind == ITEM_PROGRESS:
-                self.progress_replies += 1
-        else:
-            current = session == state.session_id
-            out = state.on_alive(bool(data), session, now)
-            log.info(
-                "sensor of %s (session %08x%s) %s",
-                state.plant_id,
-                session,
-                "" if current else ", not the one followed",
-                "is alive" if data else "disappeared",
-            )
-        self.publish(state, out)
-
     def _ask_progress(self, state: PlantState, now: float) -> None:
         """Ask a reconnected sensor what it has sent; the reply arrives as a status message."""
         state.progress_asked(now)
@@ -398,44 +270,11 @@ class ObserverService:
         except zenoh.ZError as exc:  # the session is closing, or the router is gone again: retried later
             log.info("cannot ask the progress of %s: %s", state.plant_id, exc)
 
-    def _handle_safely(self, item: tuple[int, str, Any, float, Any]) -> None:
-        """:meth:`_handle`, and a last line of defence: a bug met by one message is logged with
-        its traceback once and counted, and the observer goes on with the next message."""
-        try:
-            self._handle(item)
-        except Exception:
-            self._internal_error(item[1])
-
-    def _internal_error(self, key: str) -> None:
-        """Count a bug met by a message (in an ``except`` block); log the first with its traceback."""
-        self.internal_errors += 1
-        if self.internal_errors == 1:
-            log.exception("internal error on a message for %s (further ones counted)", key)
-
-    def _handle_miss(self, count: int, now: float, source: Any) -> None:
-        self.zenoh_misses += count
-        pid = None if source is None else self._sources.get((str(source.zid), int(source.eid)))
-        state = None if pid is None else self.plants.get(pid)
-        if state is None:
-            self.unmapped_misses += count
-            log.warning("zenoh reports %d sample(s) lost for good from a publisher of no known plant", count)
-            return
-        log.warning(
-            "zenoh reports %d sample(s) of %s lost for good (no longer in the sensor's cache)", count, state.plant_id
-        )
-        self.publish(state, state.on_miss(count, now))
-
-    def remember_source(self, state: PlantState, source: Any) -> tuple[str, int] | None:
-        """Map the publisher of an accepted sample to its plant (for Zenoh's miss reports);
-        returns the publisher's id, ``None`` if the sample carries none."""
-        if source is None or source.source_id is None:
-            return None
-        sid = (str(source.source_id.zid), int(source.source_id.eid))
-        if sid not in self._sources:
-            self._sources[sid] = state.plant_id
-            if len(self._sources) > _SOURCES_MAX:
-                del self._sources[next(iter(self._sources))]
-        return sid
+    def put(self, state: PlantState, payloads: list[bytes]) -> None:
+        """Put estimates of ``state`` on its publisher (the item handler's outlet)."""
+        pub = self.publisher(state)
+        for p in payloads:
+            pub.put(p)
 
     def publisher(self, state: PlantState) -> zenoh.Publisher:
         """The estimate publisher of the plant (declared on first use, from the main loop)."""
@@ -449,42 +288,6 @@ class ObserverService:
             )
             self._publishers[state.plant_id] = pub
         return pub
-
-    def _schedule(self, state: PlantState) -> None:
-        """Put the plant's next tick on the timer heap (after anything that may have moved it)."""
-        pid = state.plant_id
-        due = state.tick_due()
-        if self._due.get(pid) == due:
-            return
-        self._due[pid] = due
-        if due < math.inf:
-            heapq.heappush(self._timers, (due, pid))
-            if len(self._timers) > 4 * len(self.plants) + 1024:
-                # Stale entries pile up only under constant rescheduling: rebuild from the truth.
-                self._timers = [(d, p) for p, d in self._due.items() if d < math.inf]
-                heapq.heapify(self._timers)
-
-    def _due_plants(self, now: float) -> list[PlantState]:
-        """The plants whose tick is due at wall time ``now``, taken off the heap."""
-        out = []
-        while self._timers and self._timers[0][0] <= now:
-            due, pid = heapq.heappop(self._timers)
-            if self._due.get(pid) == due:
-                del self._due[pid]
-                out.append(self.plants[pid])
-        return out
-
-    def publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
-        """Encode and put ``messages`` of ``state`` and reschedule its timers (after anything
-        that may have moved it)."""
-        self._schedule(state)
-        if not messages:
-            return
-        pub = self.publisher(state)
-        for m in messages:
-            pub.put(encode_estimate(state.design_id, m))
-            self.telemetry.estimate(m.t, m.upper, m.lower, m.midpoint)
-            self.telemetry.status(m.t, m.status.label)
 
     def _done(self, now: float) -> bool:
         """Every plant ended, or its sensor is gone and nothing has come in for a while.
@@ -518,7 +321,7 @@ class ObserverService:
                 log.warning("cannot write checkpoint %s: %s (further failures counted)", self.checkpoint, exc.strerror)
             return
         self.checkpoints_written += 1
-        self._changed = False
+        self.items.changed = False
 
     def run(self) -> dict[str, Any]:
         """Serve until stopped (or, with ``until_end``, until every plant's session is over)."""
@@ -530,8 +333,6 @@ class ObserverService:
         alive = self.session.liveliness().declare_subscriber(k.alive_sessions, self._on_alive, history=True)
         if self.restored:
             log.info("restored %d plant(s) from checkpoint %s", len(self.restored), self.checkpoint)
-            for state in self.plants.values():
-                self._schedule(state)
         log.info(
             "following %s (design %s), estimates on %s, %g grid estimates per plant second",
             k.samples,
@@ -551,7 +352,7 @@ class ObserverService:
                         break
             with self._lock:
                 self._serving = False
-                self._flush_batch()
+                self.items.flush()
                 self._save()
                 if self.on_finish is not None:
                     # Before undeclaring: the summary is safe even if the shutdown then gets stuck.
@@ -577,21 +378,19 @@ class ObserverService:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 break
-            self._handle_safely(item)
+            self.items.handle(item, more=not self._queue.empty())
         else:
             self._wake.set()  # items left: the next turn must not wait
-        self._flush_batch()
+        self.items.flush()
         now = time.time()
         # Timers at most every _TICK, however fast messages arrive, and only for the plants whose
         # time has come: sweeping every plant at 50 Hz was half of a 1,000-plant observer's CPU.
         if time.monotonic() >= self._next_tick:
             self._next_tick = time.monotonic() + _TICK
-            for state in self._due_plants(now):
-                self.publish(state, state.tick(now))
-                if state.progress_query_due(now):
-                    self._ask_progress(state, now)
-                    self._schedule(state)
-        if self._changed and time.monotonic() >= self._next_save:
+            for state in self.items.tick(now):
+                self._ask_progress(state, now)
+                self.items.schedule(state)
+        if self.items.changed and time.monotonic() >= self._next_save:
             self._save()
             self._next_save = time.monotonic() + self.checkpoint_every
         return self.until_end and self._done(now)
@@ -602,19 +401,12 @@ class ObserverService:
             "role": "observer",
             "design_id": self.design.design_id,
             "following": self.keys.samples,
-            "plants": {pid: st.summary() for pid, st in sorted(self.plants.items())},
-            "unrouted": dict(self.unrouted),
-            "max_plants": self.max_plants,
-            "zenoh_misses": self.zenoh_misses,
-            "unmapped_misses": self.unmapped_misses,
+            **self.items.summary(),
             "restored_plants": self.restored,
             "checkpoints_written": self.checkpoints_written,
             "checkpoint_errors": self.checkpoint_errors,
-            "internal_errors": self.internal_errors,
             "progress_queries": self.progress_queries,
-            "progress_replies": self.progress_replies,
             "inline_samples": self.inline_samples,
-            "batch": None if self.batch is None else self.batch.summary(),
             "backpressure_waits": self.backpressure_waits,
             "queue_max": QUEUE_MAX,
             "wall_seconds": time.monotonic() - self._started,

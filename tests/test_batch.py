@@ -86,7 +86,7 @@ def _run(
     for a, b in itertools.pairwise(bounds):
         for item in items[a:b]:
             svc._queue.put(item)
-        _drain(svc, svc._handle)
+        _drain(svc, lambda item: svc.items.handle(item, more=not svc._queue.empty()))
     return svc, session
 
 
@@ -132,11 +132,11 @@ def test_in_order_streams_are_applied_in_bulk_and_publish_what_the_full_path_pub
     cuts = set(range(0, len(items), 37))
     slow, s_pub = _run(FULL, design, items, set())
     fast, f_pub = _run(BATCHED, design, items, cuts)
-    assert fast.batch is not None
+    assert fast.items.batch is not None
     _assert_same(design, s_pub, f_pub)
     _summaries_equal(slow, fast)
     # Everything after each plant's first sample was hot.
-    assert fast.batch.bulk_samples == plants * 199 and fast.batch.full_samples == plants
+    assert fast.items.batch.bulk_samples == plants * 199 and fast.items.batch.full_samples == plants
     for plant in fast.summary()["plants"].values():
         assert plant["status"] == "ended" and plant["applied"] == 200
 
@@ -170,7 +170,7 @@ def test_gaps_duplicates_garbage_and_a_new_session_fall_back_in_order() -> None:
         fast, f_pub = _run(BATCHED, design, items, cuts)
         _assert_same(design, s_pub, f_pub)
         _summaries_equal(slow, fast)
-        assert fast.batch.full_samples > 0 and fast.batch.bulk_samples > 0
+        assert fast.items.batch.full_samples > 0 and fast.items.batch.bulk_samples > 0
     rejected = fast.summary()["plants"]["p1"]["received"]
     assert rejected["garbage"] == 1 and rejected["design"] == 1
 
@@ -182,7 +182,9 @@ def test_a_grid_of_estimates_is_published_exactly_as_the_service_does() -> None:
     fast, f_pub = _run(BATCHED, design, items, set(range(0, len(items), 9)), publish_rate=3.0)
     _assert_same(design, s_pub, f_pub)
     _summaries_equal(slow, fast)
-    assert fast.batch.bulk_samples > 0 and fast.batch.full_samples > 0  # samples with a grid point before them are slow
+    assert (
+        fast.items.batch.bulk_samples > 0 and fast.items.batch.full_samples > 0
+    )  # samples with a grid point before them are slow
 
 
 @pytest.fixture
@@ -202,9 +204,9 @@ def _run_callback(design: Design, items: list, publish_rate: float = 0.0) -> tup
             svc._last_arrival = -1.0  # as if the previous sample came long ago: inline if idle
             svc._on_sample(CallbackSample(item[1], item[2]))  # type: ignore[arg-type]
         else:
-            svc._handle_safely(item)
-        _drain(svc, svc._handle_safely)
-        svc._flush_batch()
+            svc.items.handle(item)
+        _drain(svc, lambda item: svc.items.handle(item, more=not svc._queue.empty()))
+        svc.items.flush()
     return svc, session
 
 
@@ -217,7 +219,7 @@ def _summaries_equal_inline(slow: ObserverService, fast: ObserverService) -> Non
     for plant in (*a["plants"].values(), *b["plants"].values()):
         plant.pop("final")
     assert a == b
-    assert fast.internal_errors == 0
+    assert fast.items.internal_errors == 0
 
 
 @pytest.mark.parametrize("plants", [1, 3])
@@ -231,8 +233,8 @@ def test_samples_in_the_callback_are_batches_of_one_and_publish_what_the_full_pa
     _summaries_equal_inline(slow, fast)
     # Per plant: the first sample takes the full path (from the main loop: the plant is not
     # followed yet), every later one is a batch of one straight from the callback.
-    assert fast.batch.full_samples == plants
-    assert fast.batch.bulk_samples == plants * 149
+    assert fast.items.batch.full_samples == plants
+    assert fast.items.batch.bulk_samples == plants * 149
     assert fast.inline_samples == plants * 149
 
 
@@ -249,7 +251,7 @@ def test_anything_the_main_loop_handles_in_between_is_seen_by_the_next_batch_of_
     fast, f_pub = _run_callback(design, items)
     _assert_same(design, s_pub, f_pub)
     _summaries_equal_inline(slow, fast)
-    assert fast.batch.bulk_samples > 0 and fast.batch.full_samples > 3
+    assert fast.items.batch.bulk_samples > 0 and fast.items.batch.full_samples > 3
     rejected = fast.summary()["plants"]["p1"]["received"]
     assert rejected["garbage"] == 1 and rejected["design"] == 1
 
@@ -262,7 +264,9 @@ def test_batches_of_one_with_a_grid_of_estimates_publish_what_the_full_path_publ
     fast, f_pub = _run_callback(design, items, publish_rate=3.0)
     _assert_same(design, s_pub, f_pub)
     _summaries_equal_inline(slow, fast)
-    assert fast.batch.bulk_samples > 0 and fast.batch.full_samples > 2  # samples with a grid point before them are slow
+    assert (
+        fast.items.batch.bulk_samples > 0 and fast.items.batch.full_samples > 2
+    )  # samples with a grid point before them are slow
 
 
 def _cyclic_design() -> Design:
@@ -285,11 +289,11 @@ def test_batches_of_every_size_and_the_callback_agree_for_a_complex_spectrum() -
     fast, f_pub = _run(BATCHED, design, items, cuts)
     _assert_same(design, s_pub, f_pub)
     _summaries_equal(slow, fast)
-    assert fast.batch.bulk_samples > 0
+    assert fast.items.batch.bulk_samples > 0
     inline, i_pub = _run_callback(design, items)
     _assert_same(design, s_pub, i_pub)
     _summaries_equal_inline(slow, inline)
-    assert inline.batch.bulk_samples > 200  # type: ignore[union-attr]
+    assert inline.items.batch.bulk_samples > 200  # type: ignore[union-attr]
 
 
 def _unstable_items(design: Design) -> list[tuple[int, str, Any, float, Any]]:
@@ -315,7 +319,7 @@ def test_a_bound_that_overflows_in_a_batch_takes_the_full_path_and_is_labelled()
     slow, s_pub = _run(FULL, design, items, set())
     assert slow.summary()["plants"]["p0"]["status"] == "unguaranteed"
     for fast, f_pub in (_run_callback(design, items), _run(BATCHED, design, items, {3, 4})):
-        assert fast.internal_errors == 0
+        assert fast.items.internal_errors == 0
         # Statuses straight from the bytes: decode_estimate refuses the non-finite bound itself.
         statuses = [msgpack.unpackb(m)[5] for m in f_pub.sent["etpo/p0/estimate"]]
         assert statuses == [msgpack.unpackb(m)[5] for m in s_pub.sent["etpo/p0/estimate"]]
@@ -332,7 +336,7 @@ def test_negative_zero_time_is_published_as_the_reference_publishes_it() -> None
         items.append((_SAMPLE, "etpo/p0/y", payload, 0.0, None))
     _, s_pub = _run(FULL, design, items, set())
     fast, f_pub = _run_callback(design, items)
-    assert fast.batch.bulk_samples > 0
+    assert fast.items.batch.bulk_samples > 0
     assert f_pub.sent == s_pub.sent  # byte for byte: no propagation happened (t does not move)
 
 
@@ -348,7 +352,7 @@ def test_a_design_beyond_the_fixarray_layouts_takes_the_service_s_path() -> None
     items = _items(design, 1, 30, seed=2)
     _, s_pub = _run(FULL, design, items, set())
     fast, f_pub = _run(BATCHED, design, items, {10, 20})
-    assert fast.batch is None
+    assert fast.items.batch is None
     _assert_same(design, s_pub, f_pub)  # every estimate decodes, as the reference's
 
 
@@ -356,8 +360,8 @@ def test_a_failing_batch_is_counted_and_the_item_that_flushed_it_is_still_handle
     design = _tank()
     items = _items(design, 2, 30, seed=3)
     svc, _ = _service(BATCHED, design)
-    assert svc.batch is not None
-    encode = svc.batch.encoder.encode
+    assert svc.items.batch is not None
+    encode = svc.items.batch.encoder.encode
     calls = {"n": 0}
 
     def flaky(*args: Any, **kwargs: Any) -> list[bytes]:
@@ -366,12 +370,12 @@ def test_a_failing_batch_is_counted_and_the_item_that_flushed_it_is_still_handle
             raise RuntimeError("injected bug in the batch encoder")
         return encode(*args, **kwargs)
 
-    svc.batch.encoder.encode = flaky  # type: ignore[method-assign]
+    svc.items.batch.encoder.encode = flaky  # type: ignore[method-assign]
     for item in items:  # everything queued at once, then drained as the main loop does
         svc._queue.put(item)
-    _drain(svc, svc._handle_safely)
-    svc._flush_batch()
-    assert svc.internal_errors == 1
+    _drain(svc, lambda item: svc.items.handle(item, more=not svc._queue.empty()))
+    svc.items.flush()
+    assert svc.items.internal_errors == 1
     # The samples of the failed batch are lost (a gap), but the END statuses that followed were
     # handled: without them the plants would still say "guaranteed".
     assert {p["status"] for p in svc.summary()["plants"].values()} == {"gap"}

@@ -103,15 +103,15 @@ def test_only_the_plants_whose_timer_is_due_are_ticked(design, events: list[Even
     now = time.time()
     start = status_message(design, SensorState.START, SID)
     for pid in ("quiet", "gappy"):
-        svc._handle((ITEM_STATUS, f"etpo/{pid}/sensor/status", start, now, None))
-    svc._handle((ITEM_SAMPLE, "etpo/quiet/y", sample_message(design, SID, events[0]), now, None))
-    svc._handle((ITEM_SAMPLE, "etpo/gappy/y", sample_message(design, SID, events[0]), now, None))
-    svc._handle((ITEM_SAMPLE, "etpo/gappy/y", sample_message(design, SID, events[2]), now, None))
-    assert svc._due_plants(now + 1.0) == []
-    due = svc._due_plants(now + 2.5)
+        svc.items.handle((ITEM_STATUS, f"etpo/{pid}/sensor/status", start, now, None))
+    svc.items.handle((ITEM_SAMPLE, "etpo/quiet/y", sample_message(design, SID, events[0]), now, None))
+    svc.items.handle((ITEM_SAMPLE, "etpo/gappy/y", sample_message(design, SID, events[0]), now, None))
+    svc.items.handle((ITEM_SAMPLE, "etpo/gappy/y", sample_message(design, SID, events[2]), now, None))
+    assert svc.items.due_plants(now + 1.0) == []
+    due = svc.items.due_plants(now + 2.5)
     assert [p.plant_id for p in due] == ["gappy"]
-    assert svc._due_plants(now + 2.6) == []  # taken off the heap until rescheduled
-    svc.publish(due[0], due[0].tick(now + 2.5))
+    assert svc.items.due_plants(now + 2.6) == []  # taken off the heap until rescheduled
+    svc.items.publish(due[0], due[0].tick(now + 2.5))
     assert svc.plants["gappy"].summary()["lost"] == 1 and svc.plants["quiet"].summary()["lost"] == 0
 
 
@@ -161,9 +161,9 @@ def test_the_queue_pushes_back_when_full_and_loses_nothing(design, monkeypatch) 
 def test_until_end_waits_for_a_vanished_sensors_samples_still_arriving(design, events: list[Event]) -> None:
     svc = _service(design, until_end=True)
     now = time.time()
-    svc._handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(design, SensorState.START, SID), now, None))
-    svc._handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[0]), now, None))
-    svc._handle((ITEM_ALIVE, f"etpo/a/sensor/alive/{SID:08x}", False, now - 5.0, None))
+    svc.items.handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(design, SensorState.START, SID), now, None))
+    svc.items.handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[0]), now, None))
+    svc.items.handle((ITEM_ALIVE, f"etpo/a/sensor/alive/{SID:08x}", False, now - 5.0, None))
     assert svc.plants["a"].gone_at is not None
     svc._last_sample = time.monotonic()  # a sample of it arrived just now
     assert not svc._done(now)
@@ -203,12 +203,14 @@ class _Source:
 
 def test_samples_applied_in_bulk_map_their_publisher_for_zenohs_miss_reports(design, events: list[Event]) -> None:
     svc = _service(design, batched=True)
-    svc._handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(design, SensorState.START, SID), 0.0, None))
-    svc._handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[0]), 0.0, None))
-    assert svc._sources == {}
-    svc._handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[1]), 0.0, _Source(_SourceId("z1", 7))))
-    assert svc.batch is not None and svc.batch.bulk_samples == 1
-    assert svc._sources == {("z1", 7): "a"}
+    svc.items.handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(design, SensorState.START, SID), 0.0, None))
+    svc.items.handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[0]), 0.0, None))
+    assert svc.items._sources == {}
+    svc.items.handle(
+        (ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[1]), 0.0, _Source(_SourceId("z1", 7)))
+    )
+    assert svc.items.batch is not None and svc.items.batch.bulk_samples == 1
+    assert svc.items._sources == {("z1", 7): "a"}
 
 
 @pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning", "ignore:overflow:RuntimeWarning")
@@ -217,10 +219,10 @@ def test_an_overflowing_bound_is_never_published_as_guaranteed(design, batched: 
     """A gain and an output so large that ``L y`` overflows: every engine labels that estimate."""
     big = replace(design, L=design.L * 1e280)
     svc = _service(big, batched)
-    svc._handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(big, SensorState.START, SID), 0.0, None))
+    svc.items.handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(big, SensorState.START, SID), 0.0, None))
     for seq, (t, y) in enumerate([(0.0, 1.0), (0.1, 1e100), (0.2, 1.0), (0.3, 1.0)]):
         ev = Event(seq, t, np.array([y]), TRIGGER_LOWER, 0)
-        svc._handle((ITEM_SAMPLE, "etpo/a/y", sample_message(big, SID, ev), 0.0, None))
+        svc.items.handle((ITEM_SAMPLE, "etpo/a/y", sample_message(big, SID, ev), 0.0, None))
     fields = [msgpack.unpackb(m) for m in svc.session.sent["etpo/a/estimate"]]  # type: ignore[attr-defined]
     for f in fields:
         finite = np.isfinite(f[6]).all() and np.isfinite(f[7]).all()

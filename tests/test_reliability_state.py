@@ -205,9 +205,9 @@ def test_a_checkpoint_restores_the_state_bit_exactly(design, events, cut: int, t
     _feed(part, design, events[cut + 2 : cut + 4], A)  # a gap is open at the checkpoint
     path = tmp_path / "ck.json"
     save_checkpoint(path, design, {"p": part})
-    restored = load_checkpoint(
-        path, design, PlantKeys.for_plant("p"), publish_rate=10.0, gap_timeout=1.0, now=50.0
-    )["p"]
+    restored = load_checkpoint(path, design, PlantKeys.for_plant("p"), publish_rate=10.0, gap_timeout=1.0, now=50.0)[
+        "p"
+    ]
     before, after = json.loads(json.dumps(part.snapshot())), restored.snapshot()
     # Identical, but for the open gap's timer, which restarts with the process, and for the
     # resynchronisation: what the sensor sent after the checkpoint is unknown until it says.
@@ -292,11 +292,11 @@ def test_a_pattern_observer_follows_at_most_max_plants(design, events) -> None:
     )
     payload = sample_message(design, A, events[0])
     for k in range(10):
-        svc._handle((0, f"etpo/plant-{k}/y", payload, 0.0, None))
+        svc.items.handle((0, f"etpo/plant-{k}/y", payload, 0.0, None))
     assert sorted(svc.plants) == ["plant-0", "plant-1", "plant-2"]
-    assert svc.unrouted[CAPACITY] == 7
+    assert svc.items.unrouted[CAPACITY] == 7
     # Plants already followed keep working.
-    svc._handle((0, "etpo/plant-1/y", sample_message(design, A, events[1]), 0.0, None))
+    svc.items.handle((0, "etpo/plant-1/y", sample_message(design, A, events[1]), 0.0, None))
     assert svc.plants["plant-1"].counts["accepted"] == 2
     assert svc.summary()["unrouted"] == {CAPACITY: 7}
 

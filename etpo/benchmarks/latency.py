@@ -138,7 +138,7 @@ def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> 
     )  # fmt: skip
     svc._serving = True  # what run() sets once its subscriptions are declared
     start = status_payload(design, session_id, SensorState.START, -1, 0.0, 1e9)
-    svc._handle_safely((ITEM_STATUS, keys.status, start, time.time(), None))
+    svc.items.handle((ITEM_STATUS, keys.status, start, time.time(), None))
     to_put: list[float] = []
     total: list[float] = []
     for k, p in enumerate(payloads):
@@ -149,7 +149,7 @@ def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> 
         svc._on_sample(sample)  # type: ignore[arg-type]
         t1 = time.perf_counter_ns()
         while not svc._queue.empty():  # the first sample: the plant is followed from the main loop
-            svc._handle_safely(svc._queue.get_nowait())
+            svc.items.handle(svc._queue.get_nowait())
         if k >= 2 and len(stamps) == before + 1:
             to_put.append((stamps[-1] - t0) / 1e3)
             total.append((t1 - t0) / 1e3)

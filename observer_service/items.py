@@ -1,0 +1,332 @@
+"""The observer's item handling: queue items in, plant states updated, estimates out; no Zenoh.
+
+The service's Zenoh callbacks turn what arrives into items ``(kind, key, data, arrival wall
+time, source)``; :class:`ItemHandler` routes each to the :class:`~etpo.observer_service.state.PlantState`
+of its plant (made on first contact, up to ``max_plants``), hands runs of samples to the batch
+engine (:class:`~etpo.observer_service.batch.BatchEngine`, when there is one), maps Zenoh's
+publishers to plants for its miss reports, keeps the plants' timers (a heap of due times), and
+gives the estimates to an :class:`Outlet` (the service's publishers; a recording one in tests).
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+from collections import Counter
+from typing import Any, Protocol
+
+from etpo.observer_service.batch import MAX_BATCH, BatchEngine
+from etpo.observer_service.state import PlantState
+from etpo.observer_service.validation import KEY, RejectLog
+from etpo.shared.design_file import Design
+from etpo.shared.keys import plant_id_from_key, session_from_alive_key
+from etpo.shared.telemetry import NullTelemetry, Telemetry
+from etpo.shared.wire import EstimateMessage, encode_estimate
+
+__all__ = [
+    "CAPACITY",
+    "DEFAULT_MAX_PLANTS",
+    "ITEM_ALIVE",
+    "ITEM_MISS",
+    "ITEM_PROGRESS",
+    "ITEM_SAMPLE",
+    "ITEM_STATUS",
+    "Item",
+    "ItemHandler",
+    "Outlet",
+]
+
+log = logging.getLogger("etpo.observer")
+
+#: Kinds of the items ``(kind, key, data, arrival wall time, source)``.
+ITEM_SAMPLE, ITEM_STATUS, ITEM_ALIVE, ITEM_MISS, ITEM_PROGRESS = range(5)
+Item = tuple[int, str, Any, float, Any]
+#: Messages of a plant beyond ``max_plants`` are counted under this reason and dropped.
+CAPACITY = "capacity"
+DEFAULT_MAX_PLANTS = 10_000
+#: Publishers remembered for mapping Zenoh's miss reports to plants (a sensor restart adds one).
+_SOURCES_MAX = 4 * DEFAULT_MAX_PLANTS
+
+
+class Outlet(Protocol):
+    """Where a plant's estimates go, already encoded (the service's publishers)."""
+
+    def put(self, state: PlantState, payloads: list[bytes]) -> None: ...
+
+
+class ItemHandler:
+    """Handle the items of every plant one observer follows.
+
+    Parameters
+    ----------
+    design : Design
+    outlet : Outlet
+    publish_rate, gap_timeout : float
+        As :class:`~etpo.observer_service.state.PlantState` takes them.
+    telemetry : Telemetry or NullTelemetry
+    max_plants : int
+    batched : bool
+        Apply in-order samples with the batch engine (off with telemetry, which wants every
+        sample, and for designs beyond the engine's layouts).
+    plants : dict, optional
+        Plant states to continue (a checkpoint).
+    """
+
+    def __init__(
+        self,
+        design: Design,
+        outlet: Outlet,
+        *,
+        publish_rate: float,
+        gap_timeout: float,
+        telemetry: Telemetry | NullTelemetry,
+        max_plants: int = DEFAULT_MAX_PLANTS,
+        batched: bool = True,
+        plants: dict[str, PlantState] | None = None,
+    ) -> None:
+        self.design = design
+        self.outlet = outlet
+        self.publish_rate = publish_rate
+        self.gap_timeout = gap_timeout
+        self.telemetry = telemetry
+        self.max_plants = int(max_plants)
+        #: The batch engine (``None``: every sample takes the full path).
+        self.batch = BatchEngine.for_design(design) if batched and isinstance(telemetry, NullTelemetry) else None
+        self.plants: dict[str, PlantState] = {} if plants is None else plants
+        self.unrouted: Counter[str] = Counter()
+        self.zenoh_misses = 0
+        self.unmapped_misses = 0
+        self.internal_errors = 0
+        self.progress_replies = 0
+        #: Something changed since :meth:`saved` (the checkpoint's cue).
+        self.changed = False
+        self._pending: list[Item] = []
+        self._sources: dict[tuple[str, int], str] = {}
+        self._pids: dict[str, str | None] = {}
+        # Timers: a heap of (wall time, plant id) with the latest due time per plant; an entry
+        # that no longer matches its plant's due time is stale and skipped when popped.
+        self._timers: list[tuple[float, str]] = []
+        self._due: dict[str, float] = {}
+        self._rejects = RejectLog(log)
+        for state in self.plants.values():
+            self.schedule(state)
+
+    # -- items ------------------------------------------------------------------------------
+    def handle(self, item: Item, *, more: bool = False) -> None:
+        """One item, and a last line of defence: a bug met by it is logged once and counted.
+
+        A sample joins the batch, handled once ``more`` says nothing else is waiting (or the
+        batch is full); anything else first lets the batch before it be handled, so every
+        plant's items keep their order.
+        """
+        try:
+            if self.batch is not None and item[0] == ITEM_SAMPLE:
+                self._pending.append(item)
+                if not more or len(self._pending) >= MAX_BATCH:
+                    self.flush()
+                return
+            self.flush()
+            self._full_path(item)
+        except Exception:
+            self._internal_error(item[1])
+
+    def handle_sample_now(self, key: str, payload: bytes, source: Any, now: float) -> None:
+        """A sample of a followed plant with nothing else pending (the service's inline path):
+        a batch of one if the plant allows it, else the full path."""
+        try:
+            if self.batch is not None and self.batch.apply_one(key, payload, source, self.followed, self):
+                self.changed = True
+                return
+        except Exception:
+            self._internal_error(key)  # the sample is dropped, and counted
+            return
+        self.handle((ITEM_SAMPLE, key, payload, now, source))
+
+    def flush(self) -> None:
+        """Hand the pending samples to the batch engine; a bug in it is counted, not raised.
+        Call it at the end of every turn: a sample handled later must not overtake them."""
+        if not self._pending:
+            return
+        items, self._pending = self._pending, []
+        self.changed = True
+        try:
+            self.batch.apply(items, self.followed, self._full_path, self)  # type: ignore[union-attr]
+        except Exception:
+            self._internal_error("a batch of samples")
+
+    def _full_path(self, item: Item) -> None:
+        kind, key, data, now, source = item
+        self.changed = True
+        if kind == ITEM_MISS:
+            self._handle_miss(int(data), now, source)
+            return
+        if kind == ITEM_ALIVE:
+            session = session_from_alive_key(key)
+            if session is None:
+                self.unrouted[KEY] += 1
+                self._rejects.note(KEY, key, "not a per-session liveliness key")
+                return
+        state = self._plant(key)
+        if state is None:
+            return
+        if kind == ITEM_SAMPLE:
+            verdict, out = state.on_sample(data, now)
+            if verdict.reason is not None:
+                self._rejects.note(verdict.reason, key, verdict.detail)
+            else:
+                self.remember_source(state, source)
+            for ev in verdict.released:
+                accepted = state.counts["accepted"]
+                self.telemetry.received(ev, accepted, sum(state.counts.values()) - accepted)
+        elif kind in (ITEM_STATUS, ITEM_PROGRESS):
+            out = state.on_status(data, now)
+            if kind == ITEM_PROGRESS:
+                self.progress_replies += 1
+        else:
+            current = session == state.session_id
+            out = state.on_alive(bool(data), session, now)
+            log.info(
+                "sensor of %s (session %08x%s) %s",
+                state.plant_id,
+                session,
+                "" if current else ", not the one followed",
+                "is alive" if data else "disappeared",
+            )
+        self.publish(state, out)
+
+    def _internal_error(self, key: str) -> None:
+        """Count a bug met by a message (in an ``except`` block); log the first with its traceback."""
+        self.internal_errors += 1
+        if self.internal_errors == 1:
+            log.exception("internal error on a message for %s (further ones counted)", key)
+
+    # -- plants -----------------------------------------------------------------------------
+    def plant_id_of(self, key: str) -> str | None:
+        """:func:`~etpo.shared.keys.plant_id_from_key`, remembered (every sample asks; the parse is a regex)."""
+        pid = self._pids.get(key)
+        if pid is None and key not in self._pids:
+            if len(self._pids) >= 4 * self.max_plants:
+                self._pids.clear()  # invented keys must not grow it without bound
+            pid = self._pids[key] = plant_id_from_key(key)
+        return pid
+
+    def known(self, key: str) -> PlantState | None:
+        """:meth:`followed`, reading only (safe from a Zenoh callback while the main loop runs):
+        ``None`` also for a key not seen yet."""
+        pid = self._pids.get(key)
+        return None if pid is None else self.plants.get(pid)
+
+    def followed(self, key: str) -> PlantState | None:
+        """The plant ``key`` belongs to if it is already followed (the full path makes new ones)."""
+        pid = self.plant_id_of(key)
+        return None if pid is None else self.plants.get(pid)
+
+    def _plant(self, key: str) -> PlantState | None:
+        """The state of the plant ``key`` belongs to (made on first contact), ``None`` if refused."""
+        pid = self.plant_id_of(key)
+        if pid is None:
+            self.unrouted[KEY] += 1
+            self._rejects.note(KEY, key, "the key names no valid plant id")
+            return None
+        state = self.plants.get(pid)
+        if state is None:
+            if len(self.plants) >= self.max_plants:
+                self.unrouted[CAPACITY] += 1
+                self._rejects.note(CAPACITY, key, f"already following {self.max_plants} plants (--max-plants)")
+                return None
+            state = PlantState(pid, self.design, publish_rate=self.publish_rate, gap_timeout=self.gap_timeout)
+            self.plants[pid] = state
+            log.info("now following plant %s", pid)
+        return state
+
+    def _handle_miss(self, count: int, now: float, source: Any) -> None:
+        self.zenoh_misses += count
+        pid = None if source is None else self._sources.get((str(source.zid), int(source.eid)))
+        state = None if pid is None else self.plants.get(pid)
+        if state is None:
+            self.unmapped_misses += count
+            log.warning("zenoh reports %d sample(s) lost for good from a publisher of no known plant", count)
+            return
+        log.warning(
+            "zenoh reports %d sample(s) of %s lost for good (no longer in the sensor's cache)", count, state.plant_id
+        )
+        self.publish(state, state.on_miss(count, now))
+
+    def remember_source(self, state: PlantState, source: Any) -> tuple[str, int] | None:
+        """Map the publisher of an accepted sample to its plant (for Zenoh's miss reports);
+        returns the publisher's id, ``None`` if the sample carries none."""
+        if source is None or source.source_id is None:
+            return None
+        sid = (str(source.source_id.zid), int(source.source_id.eid))
+        if sid not in self._sources:
+            self._sources[sid] = state.plant_id
+            if len(self._sources) > _SOURCES_MAX:
+                del self._sources[next(iter(self._sources))]
+        return sid
+
+    # -- estimates (also the batch engine's outlet) -----------------------------------------
+    def put_encoded(self, state: PlantState, payloads: list[bytes], source: Any) -> None:
+        """Put estimates of ``state`` encoded elsewhere (the batch engine), and map the publisher
+        of the samples they answer."""
+        self.outlet.put(state, payloads)
+        self.remember_source(state, source)
+
+    def publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
+        """Encode and put ``messages`` of ``state`` and reschedule its timers (after anything
+        that may have moved it)."""
+        self.schedule(state)
+        if not messages:
+            return
+        self.outlet.put(state, [encode_estimate(state.design_id, m) for m in messages])
+        for m in messages:
+            self.telemetry.estimate(m.t, m.upper, m.lower, m.midpoint)
+            self.telemetry.status(m.t, m.status.label)
+
+    # -- timers -----------------------------------------------------------------------------
+    def schedule(self, state: PlantState) -> None:
+        """Put the plant's next tick on the timer heap."""
+        pid = state.plant_id
+        due = state.tick_due()
+        if self._due.get(pid) == due:
+            return
+        self._due[pid] = due
+        if due < math.inf:
+            heapq.heappush(self._timers, (due, pid))
+            if len(self._timers) > 4 * len(self.plants) + 1024:
+                # Stale entries pile up only under constant rescheduling: rebuild from the truth.
+                self._timers = [(d, p) for p, d in self._due.items() if d < math.inf]
+                heapq.heapify(self._timers)
+
+    def due_plants(self, now: float) -> list[PlantState]:
+        """The plants whose tick is due at wall time ``now``, taken off the heap."""
+        out = []
+        while self._timers and self._timers[0][0] <= now:
+            due, pid = heapq.heappop(self._timers)
+            if self._due.get(pid) == due:
+                del self._due[pid]
+                out.append(self.plants[pid])
+        return out
+
+    def tick(self, now: float) -> list[PlantState]:
+        """Run the due plants' timers; returns those whose sensor's progress should be asked now
+        (ask, then call :meth:`PlantState.progress_asked` and :meth:`schedule`)."""
+        ask = []
+        for state in self.due_plants(now):
+            self.publish(state, state.tick(now))
+            if state.progress_query_due(now):
+                ask.append(state)
+        return ask
+
+    def summary(self) -> dict[str, Any]:
+        """The plants' part of the observer's summary."""
+        return {
+            "plants": {pid: st.summary() for pid, st in sorted(self.plants.items())},
+            "unrouted": dict(self.unrouted),
+            "max_plants": self.max_plants,
+            "zenoh_misses": self.zenoh_misses,
+            "unmapped_misses": self.unmapped_misses,
+            "internal_errors": self.internal_errors,
+            "progress_replies": self.progress_replies,
+            "batch": None if self.batch is None else self.batch.summary(),
+        }
