@@ -38,6 +38,8 @@ import msgpack
 import zenoh
 
 from etpo.benchmarks.cases import make_case
+from etpo.benchmarks.codec import BATCH as CODEC_BATCH
+from etpo.benchmarks.codec import codec_costs_us
 from etpo.benchmarks.echo import PING, PONG
 from etpo.benchmarks.feed import (
     declare_sensor_entities,
@@ -217,6 +219,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
     compute = percentiles(compute_cost_us(design, payloads))
     to_put, callback_total = callback_cost_us(design, session_id, payloads)
     cb_put, cb_total = percentiles(to_put), percentiles(callback_total)
+    codec = codec_costs_us(design, session_id, payloads)
     stats = {k: percentiles(v) for k, v in lat.items()}
     labels = {
         "callback": "raw Zenoh ping-pong, echo in the callback (floor)",
@@ -241,6 +244,10 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         f"entry to the estimate's put ({cb_put.p90:.0f} at p90), {cb_total.p50:.0f} us with the bookkeeping after "
         f"the put; the full per-sample path (decode, validate, propagate, encode) alone: {compute.p50:.0f} us "
         f"({compute.p90:.0f} at p90).",
+        f"The wire codec per message (etpo.benchmarks.codec; samples of {codec['sample_bytes']:.0f} bytes): "
+        f"checked decoder {codec['decode_checked']:.2f} us, fast decoder {codec['decode_fast']:.2f} us, batch "
+        f"decoder {codec['decode_batch']:.2f} us; estimate encoder {codec['encode_one']:.2f} us, batch encoder "
+        f"{codec['encode_batch']:.2f} us (batches of {CODEC_BATCH}).",
         f"Every sample handed to the main thread (--engine sequential --no-inline, the path before inline "
         f"handling): {added_queued['p50']:.0f} us added at p50 ({added_queued['p90']:.0f} at p90, "
         f"{added_queued['p99']:.0f} at p99).",
@@ -256,6 +263,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "observer_compute_us": compute.to_dict(),
         "callback_to_put_us": cb_put.to_dict(),
         "callback_total_us": cb_total.to_dict(),
+        "codec_us": codec,
         "target_added_p50_us": 100.0,
         "target_met": added["p50"] < 100,
         "overhead_lines": lines,
