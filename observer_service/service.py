@@ -1,34 +1,19 @@
-"""The observer service: subscribe to samples, keep a bracket observer per plant, publish estimates.
+"""The observer service's Zenoh shell: subscriptions, callbacks, the queue, timers, publishers.
 
-Zenoh callbacks copy the payload and enqueue it (with its arrival time); the main loop does the
-work, so a slow computation never stalls the network. Samples are handled by the batch engine
-(:class:`~etpo.observer_service.batch.BatchEngine`, a collaborator: the samples of a turn of the
-loop together, a lone sample as a batch of one) where their plant allows it, and by the plant
-state's full path otherwise. One exception keeps the latency low: a
-sample of a plant already followed, arriving while the main loop is idle (its queue empty and
-its lock free, the previous sample not within :data:`INLINE_MIN_GAP`), is handled at once in
-the callback (``inline``). A hand-off to the main thread
-costs about as much as handling the sample (a thread wake-up and a GIL switch, ~100 us here);
-handling it in place is bounded work (decode, two small matrix products, a non-blocking ``put``
-with ``CongestionControl.DROP``) and never waits: if the main loop holds the lock or has items
-queued, the callback enqueues as before, so under load every sample goes through the queue in
-arrival order and the network thread is never held for more than one sample. Subscriptions:
+What is done with each message is :class:`~etpo.observer_service.items.ItemHandler`'s (pure,
+no Zenoh); this module moves messages between Zenoh and it. Callbacks copy the payload and
+enqueue it with its arrival time, and the main loop hands the items on, so a slow computation
+never stalls the network. One exception keeps the latency low: a sample of a plant already
+followed, arriving while the main loop is idle (queue empty, lock free, the previous sample not
+within :data:`INLINE_MIN_GAP`), is handled in the callback (``inline``): a hand-off to the main
+thread costs about as much as handling the sample. Under load every sample goes through the
+queue in arrival order. Subscriptions (their QoS is :mod:`etpo.shared.qos`'s):
 
-- samples: ``zenoh.ext`` AdvancedSubscriber with history (``detect_late_publishers``: an
-  observer that starts or restarts late receives the sensor's cache) and recovery (heartbeats:
-  a lost sample is fetched from the cache);
-- sensor status: AdvancedSubscriber with history, so a late observer learns the session's
-  START or END, and recovery, so a status lost in flight (a router restart) comes back;
-- the per-session liveliness tokens of the sensors (``history=True``: tokens already alive are
-  reported), so the observer knows which session's sensor is alive.
-
-Each plant id gets its own :class:`~etpo.observer_service.state.PlantState` on first contact, so one
-process serves one plant (``--plant-id``) or every plant matching a pattern (``--plants``), up
-to ``max_plants``: messages of further plants are counted under ``capacity`` and dropped, so a
-flood of invented plant ids cannot grow memory without bound.
-
-Zenoh's miss detection reports samples lost for good per publisher; the observer maps each
-publisher to its plant from the samples' source and gives that plant's gap up at once.
+- samples and sensor status: AdvancedSubscribers with history (a late or restarted observer
+  gets the sensor's cache: its samples, its START or END) and recovery (a lost message is
+  fetched again); Zenoh's miss reports give a plant's gap up at once;
+- the per-session liveliness tokens of the sensors (``history=True``), so the observer knows
+  which session's sensor is alive.
 
 With a checkpoint file the observer saves every plant's state every ``checkpoint_every`` wall
 seconds (and when it stops) and restores it when it starts, so a restarted observer continues

@@ -100,10 +100,6 @@ class AffineFlow:
         Phi, Gamma = self.matrices(s)
         return Phi @ z + Gamma @ g
 
-    def step(self, z: np.ndarray, s: float, g: np.ndarray) -> np.ndarray:
-        """``z(s)`` from ``z(0) = z`` (``(N,)``) under the constant forcing ``g``: :meth:`scan` of one step."""
-        return self.scan(z[None, :], g[None, :], np.array([float(s)]))[0]
-
     def scan(
         self,
         z0: np.ndarray,

@@ -59,7 +59,6 @@ __all__ = [
     "SAMPLE_FIELDS",
     "SEQ_MAX",
     "SHAPE",
-    "SMALL_BATCH",
     "TRIGGER",
     "VERSION",
     "WIRE_REASONS",
@@ -574,17 +573,11 @@ if sorted(REASON_NAMES) != list(range(_MAX_REASON + 1)):
     raise RuntimeError("trigger reason codes are no longer 0..N: SampleBatchDecoder's check must change")
 
 
-#: Below this many messages the batch codec calls the one-message functions: numpy's fixed cost
-#: per call (about 1-2 us, a few dozen calls) is more than msgpack's per message.
-SMALL_BATCH = 8
-
-
 class SampleBatchDecoder:
     """Decode many sample payloads of one design at once (the canonical layout; sessions >= 2**16).
 
     A payload is decoded here only if :func:`decode_sample` accepts it with the same values;
     anything else has ``ok`` false and is left to :func:`decode_sample`, which names the problem.
-    Fewer than :data:`SMALL_BATCH` payloads are decoded by :func:`decode_sample` itself.
 
     Parameters
     ----------
@@ -594,7 +587,6 @@ class SampleBatchDecoder:
     """
 
     def __init__(self, design_id: str, n_outputs: int) -> None:
-        self._design_id = design_id
         self.design = np.frombuffer(design_id_bytes(design_id), dtype=np.uint8)
         self.r = int(n_outputs)
         #: (dtype, constant bytes) by payload length; one per form of the sequence number.
@@ -603,11 +595,8 @@ class SampleBatchDecoder:
             dt, const = canonical_dtype(SAMPLE_FIELDS, self.r, {"session": _SESSION_BYTES, "seq": k})
             self._layouts[dt.itemsize] = (dt, const)
 
-    def decode(self, payloads: Sequence[bytes], *, vectorised: bool | None = None) -> DecodedBatch:
-        """The fields of every payload (``vectorised``: force the numpy path on or off)."""
+    def decode(self, payloads: Sequence[bytes]) -> DecodedBatch:
         m, r = len(payloads), self.r
-        if not (m >= SMALL_BATCH if vectorised is None else vectorised):
-            return self._one_by_one(payloads)
         out = DecodedBatch(
             np.zeros(m, bool), np.zeros(m, np.int64), np.zeros(m, np.int64), np.zeros(m),
             np.zeros((m, r)), np.zeros(m, np.int64), np.zeros(m, np.int64),
@@ -645,24 +634,6 @@ class SampleBatchDecoder:
             out.output[ii] = output
         return out
 
-    def _one_by_one(self, payloads: Sequence[bytes]) -> DecodedBatch:
-        m = len(payloads)
-        out = DecodedBatch(
-            np.zeros(m, bool), np.zeros(m, np.int64), np.zeros(m, np.int64), np.zeros(m),
-            np.zeros((m, self.r)), np.zeros(m, np.int64), np.zeros(m, np.int64),
-        )  # fmt: skip
-        for i, p in enumerate(payloads):
-            try:
-                ws = decode_sample(p, design_id=self._design_id, n_outputs=self.r)
-            except WireError:
-                continue
-            if ws.session < 0x10000:  # not the 4-byte form the vectorised path reads
-                continue
-            ev = ws.event
-            out.ok[i], out.session[i], out.seq[i], out.t[i] = True, ws.session, ev.seq, ev.t
-            out.y[i], out.reason[i], out.output[i] = ev.y, ev.reason, ev.output
-        return out
-
 
 class EstimateBatchEncoder:
     """Estimate messages of many samples at once, byte-identical to :func:`encode_estimate`.
@@ -675,7 +646,6 @@ class EstimateBatchEncoder:
     """
 
     def __init__(self, design_id: str, n_states: int) -> None:
-        self._design_id = design_id
         self.design = np.frombuffer(design_id_bytes(design_id), dtype=np.uint8)
         self.n = int(n_states)
         self._layouts = {
@@ -696,18 +666,11 @@ class EstimateBatchEncoder:
         upper: np.ndarray,
         lower: np.ndarray,
     ) -> list[bytes]:
-        """One message per row (every ``session`` one that :meth:`takes_session`); fewer than
-        :data:`SMALL_BATCH` rows are written by :func:`encode_estimate` itself."""
+        """One message per row (every ``session`` one that :meth:`takes_session`)."""
         mid = 0.5 * (upper + lower)
-        if len(seq) < SMALL_BATCH:
-            did = self._design_id
-            return [
-                encode_estimate(did, EstimateMessage(int(a), int(b), float(c), EstimateStatus(int(d)), u, lo, md))
-                for a, b, c, d, u, lo, md in zip(
-                    session.tolist(), seq.tolist(), t.tolist(), status.tolist(), upper, lower, mid, strict=True
-                )
-            ]
         out: list[bytes] = [b""] * len(seq)
+        if not len(seq):
+            return out
         forms = [_uint_bytes(v) for v in (int(seq.min()), int(seq.max()))]
         groups: dict[int, np.ndarray | None]
         if forms[0] == forms[1]:  # the form grows with seq: one form for the whole batch

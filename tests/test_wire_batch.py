@@ -21,7 +21,6 @@ from etpo.shared.wire import (
     ESTIMATE_FIELDS,
     MAX_MAGNITUDE,
     SAMPLE_FIELDS,
-    SMALL_BATCH,
     EstimateBatchEncoder,
     EstimateMessage,
     EstimateStatus,
@@ -43,7 +42,7 @@ SESSIONS = [65_536, 2**31 + 7, 2**32 - 1]
 def _check(dec: SampleBatchDecoder, payloads: list[bytes]) -> np.ndarray:
     """Decode ``payloads``; fails if the batch decoder accepted what decode_sample would not, or
     with other values. Returns ``ok``."""
-    out = dec.decode(payloads, vectorised=True)
+    out = dec.decode(payloads)
     for j, data in enumerate(payloads):
         if not out.ok[j]:
             continue
@@ -107,7 +106,6 @@ def test_values_decode_sample_refuses_are_refused(y: list[float], t: float) -> N
     data = msgpack.packb([1, bytes.fromhex(DID), 77_777, 12, t, y, 0, -1], use_bin_type=True)
     with pytest.raises(WireError):
         decode_sample(data, design_id=DID, n_outputs=2)
-    assert not SampleBatchDecoder(DID, 2).decode([data], vectorised=True).ok[0]
     assert not SampleBatchDecoder(DID, 2).decode([data]).ok[0]
 
 
@@ -116,7 +114,7 @@ def test_a_sequence_number_beyond_decode_sample_s_range_is_refused() -> None:
     data = msgpack.packb([1, bytes.fromhex(DID), 77_777, 2**63, 1.0, [0.5], 0, -1], use_bin_type=True)
     with pytest.raises(WireError):
         decode_sample(data, design_id=DID, n_outputs=1)
-    assert not SampleBatchDecoder(DID, 1).decode([data], vectorised=True).ok[0]
+    assert not SampleBatchDecoder(DID, 1).decode([data]).ok[0]
 
 
 def test_other_encodings_of_a_valid_sample_take_the_full_path() -> None:
@@ -126,29 +124,8 @@ def test_other_encodings_of_a_valid_sample_take_the_full_path() -> None:
     assert decode_sample(as_f32, design_id=DID, n_outputs=1).event.t == 1.0
     canonical = encode_sample(DID, 77_777, Event(12, 1.0, np.array([0.5]), 0))
     other = encode_sample("fedcba9876543210", 77_777, Event(12, 1.0, np.array([0.5]), 0))
-    assert dec.decode([canonical], vectorised=True).ok.tolist() == [True]
-    assert not dec.decode([as_f32, canonical + b"\x00", canonical[:-1], other], vectorised=True).ok.any()
-    # A small batch is decode_sample's own: another encoding of valid values is accepted there.
-    assert dec.decode([as_f32, other]).ok.tolist() == [True, False]
-
-
-def test_small_batches_decode_and_encode_as_the_vectorised_path_does() -> None:
-    rng = np.random.default_rng(9)
-    dec, enc = SampleBatchDecoder(DID, 2), EstimateBatchEncoder(DID, 3)
-    for seq in INTS:
-        ev = Event(seq, float(rng.uniform(0, 9)), rng.uniform(0, 3, 2), 1, 0)
-        payloads = [encode_sample(DID, SESSIONS[1], ev), b"\x93\x01\x02", encode_sample(DID, 77, ev)]
-        a, b = dec.decode(payloads), dec.decode(payloads, vectorised=True)
-        assert a.ok.tolist() == b.ok.tolist() == [True, False, False]
-        for name in ("session", "seq", "t", "y", "reason", "output"):
-            assert np.array_equal(getattr(a, name)[:1], getattr(b, name)[:1]), name
-    k = 2 * SMALL_BATCH
-    seq, t = np.arange(k) * 1000, rng.uniform(0, 9, k)
-    up, lo, status = rng.uniform(0, 1, (k, 3)), rng.uniform(0, 1, (k, 3)), np.full(k, 5)
-    whole = enc.encode(np.full(k, SESSIONS[0]), seq, t, status, up, lo)
-    small = [enc.encode(np.full(1, SESSIONS[0]), seq[i : i + 1], t[i : i + 1], status[i : i + 1], up[i : i + 1],
-                        lo[i : i + 1])[0] for i in range(k)]  # fmt: skip
-    assert whole == small
+    assert dec.decode([canonical]).ok.tolist() == [True]
+    assert not dec.decode([as_f32, canonical + b"\x00", canonical[:-1], other]).ok.any()
 
 
 @settings(max_examples=300, deadline=None)
@@ -169,7 +146,6 @@ def test_estimate_encoder_is_byte_identical_to_encode_estimate(n: int) -> None:
         up[:, 0], lo[:, 0] = 1e300, 0.0
         t = rng.uniform(0, 1e5, k)
         got = enc.encode(np.full(k, session), seq, t, status, up, lo)
-        assert k >= SMALL_BATCH  # the vectorised writer
         for i in range(k):
             msg = EstimateMessage(session, int(seq[i]), float(t[i]), EstimateStatus(int(status[i])), up[i], lo[i],
                                   0.5 * (up[i] + lo[i]))  # fmt: skip

@@ -49,9 +49,8 @@ from etpo.benchmarks.feed import (
     status_payload,
     synthetic_events,
 )
-from etpo.benchmarks.inproc import CallbackSample, RecordingSession
 from etpo.benchmarks.stats import percentiles
-from etpo.observer_service.service import ITEM_STATUS, ObserverService
+from etpo.observer_service.items import ITEM_STATUS, ItemHandler
 from etpo.observer_service.state import PlantState
 from etpo.processes import Child, ChildError, etpo_argv, free_port
 from etpo.shared.design_file import Design, save_design
@@ -125,34 +124,32 @@ def compute_cost_us(design: Design, payloads: list[bytes]) -> list[float]:
 
 
 def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> tuple[list[float], list[float]]:
-    """Per-sample cost [us] of the default observer's Zenoh callback on a quiet stream, in one process.
+    """Per-sample cost [us] of the default observer's inline handling on a quiet stream, in one process.
 
-    An :class:`~etpo.observer_service.service.ObserverService` on a recording session (no
-    network) is handed ``payloads`` one by one through its callback, as an idle observer is.
-    Returns, per sample after the first two (which start the plant and its chain), the time from
-    the callback's entry to the estimate's ``put`` and to the callback's return.
+    The observer's item handling (:class:`~etpo.observer_service.items.ItemHandler`, what the
+    Zenoh callback calls for a sample of a followed plant when the main loop is idle) is handed
+    ``payloads`` one by one, its estimates put on an outlet that only notes the time. Returns, per
+    sample after the first (which starts the plant), the time from the call to the estimate's
+    ``put`` and to the call's return.
     """
     keys = PlantKeys.for_plant(PLANT)
     stamps: list[int] = []
-    svc = ObserverService(
-        RecordingSession(stamps=stamps), design, PlantKeys.for_pattern(keys.samples), publish_rate=0.0,
-        gap_timeout=30.0, telemetry=NullTelemetry(), stop=StopFlag(),
-    )  # fmt: skip
-    svc._serving = True  # what run() sets once its subscriptions are declared
-    start = status_payload(design, session_id, SensorState.START, -1, 0.0, 1e9)
-    svc.items.handle((ITEM_STATUS, keys.status, start, time.time(), None))
+
+    class _Outlet:
+        def put(self, state: Any, payloads: list[bytes]) -> None:
+            stamps.append(time.perf_counter_ns())
+
+    items = ItemHandler(design, _Outlet(), publish_rate=0.0, gap_timeout=30.0, telemetry=NullTelemetry())
+    items.handle((ITEM_STATUS, keys.status, status_payload(design, session_id, SensorState.START, -1, 0.0, 1e9),
+                  time.time(), None))  # fmt: skip
     to_put: list[float] = []
     total: list[float] = []
     for k, p in enumerate(payloads):
-        sample = CallbackSample(keys.samples, p)
-        svc._last_arrival = -1.0  # as if the previous sample came long ago (the latency case)
         before = len(stamps)
         t0 = time.perf_counter_ns()
-        svc._on_sample(sample)  # type: ignore[arg-type]
+        items.handle_sample_now(keys.samples, p, None, time.time())
         t1 = time.perf_counter_ns()
-        while not svc._queue.empty():  # the first sample: the plant is followed from the main loop
-            svc.items.handle(svc._queue.get_nowait())
-        if k >= 2 and len(stamps) == before + 1:
+        if k >= 1 and len(stamps) == before + 1:
             to_put.append((stamps[-1] - t0) / 1e3)
             total.append((t1 - t0) / 1e3)
     return to_put, total
