@@ -688,14 +688,7 @@ class PlantState:
             "gap_seconds": 0.0 if s is None else s.stream.gap_seconds,
             "gap_log": [] if s is None else [g.to_dict() for g in s.stream.gap_log],
             "switches": [asdict(w) for w in self.switches],
-            "final": None
-            if est is None
-            else {
-                "t": float(est.t),
-                "upper": _floats(est.upper),
-                "lower": _floats(est.lower),
-                "midpoint": _floats(est.midpoint),
-            },
+            "final": None if est is None else est.to_dict(),
         }
 
     # -- checkpoints ------------------------------------------------------------------------
@@ -716,7 +709,7 @@ class PlantState:
                 "grid_step": self.grid_step,
                 "next_grid": s.next_grid,
                 "finalized": s.finalized,
-                "final": None if s.final is None else _estimate_dict(s.final),
+                "final": None if s.final is None else s.final.to_dict(),
                 "vanished": s.vanished,
                 "outages": [list(o) for o in s.outages],
                 "resync": s.resync,
@@ -775,7 +768,7 @@ class PlantState:
             ses.uncertified = [str(v) for v in d["uncertified"]]
             ses.applied_seq = int(d["applied_seq"])
             ses.finalized = bool(d["finalized"])
-            ses.final = None if d["final"] is None else _estimate(d["final"], n)
+            ses.final = None if d["final"] is None else Estimate.from_dict(d["final"], n)
             ses.vanished = int(d["vanished"])
             ses.outages = [[float(a), None if b is None else float(b)] for a, b in d["outages"]]
             # What the sensor sent after the checkpoint is unknown until it says (or a sample shows).
@@ -786,17 +779,6 @@ class PlantState:
             ses.stream.gap_timeout = gap_timeout
             p._s = ses
         return p
-
-
-def _floats(v: np.ndarray) -> list[float]:
-    return [float(x) for x in v]
-
-
-def _vector(v: Any, n: int) -> np.ndarray:
-    a = np.array(v, dtype=float)
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"expected {n} finite numbers, got {v!r}")
-    return a
 
 
 def _status_dict(st: SensorStatus) -> dict[str, Any]:
@@ -816,11 +798,3 @@ def _status(d: dict[str, Any]) -> SensorStatus:
         float(d["wall0"]),
         bool(d["certified"]),
     )
-
-
-def _estimate_dict(e: Estimate) -> dict[str, Any]:
-    return {"t": float(e.t), "upper": _floats(e.upper), "lower": _floats(e.lower), "midpoint": _floats(e.midpoint)}
-
-
-def _estimate(d: dict[str, Any], n: int) -> Estimate:
-    return Estimate(float(d["t"]), _vector(d["upper"], n), _vector(d["lower"], n), _vector(d["midpoint"], n))

@@ -62,6 +62,16 @@ class Estimate:
     lower: np.ndarray
     midpoint: np.ndarray
 
+    def to_dict(self) -> dict[str, Any]:
+        """As JSON-able data (floats round-trip exactly)."""
+        return {"t": float(self.t), **{k: [float(v) for v in getattr(self, k)] for k in ("upper", "lower", "midpoint")}}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], n: int) -> Estimate:
+        """The estimate of :meth:`to_dict` (``n`` states). Raises ``KeyError``, ``TypeError`` or
+        ``ValueError`` on anything else."""
+        return cls(float(d["t"]), *(_finite(d[k], n) for k in ("upper", "lower", "midpoint")))
+
 
 class BracketObserver:
     """Upper and lower event-based positive observers, propagated exactly.
