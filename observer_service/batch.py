@@ -177,8 +177,7 @@ class BatchEngine:
             payload = estimate_bytes(self.design_id, session, seq, t, window.status, up, lo, mid)
             out.put_encoded(state, [payload], source)  # type: ignore[arg-type]
         finally:  # the sample is applied even if the put failed (a closing session)
-            y_k = np.array(y, dtype=float)
-            follow = state.take_in_order(window, 1, t, seq, q, y_k)  # type: ignore[union-attr]
+            follow = state.take_in_order(window, 1, t, seq, q, y)  # type: ignore[union-attr]
             out.publish(state, follow)  # type: ignore[arg-type]
             self.bulk_samples += 1
         return True
@@ -228,7 +227,7 @@ class BatchEngine:
             status = np.repeat([int(r.window.status) for r in runs], lengths)
         messages = self.encoder.encode(session, seq, t, status, Z[:, :n], Z[:, n:])
         # Small arrays of the runs' last rows: an observer must not keep a whole batch alive.
-        q_last, y_last, cd_last = Q[last].tolist(), Y[last].copy(), KD[last].tolist()
+        q_last, y_last, cd_last = Q[last].tolist(), Y[last].tolist(), KD[last].tolist()
         t_last, seq_last = t[last].tolist(), seq[last].tolist()
         e = 0
         for j, r in enumerate(runs):

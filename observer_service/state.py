@@ -54,8 +54,6 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any, NamedTuple
 
-import numpy as np
-
 from etpo.observer_service.validation import HORIZON, SESSION, SampleStream, StreamError
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import REASON_NAMES, TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_PERIODIC, Event
@@ -501,15 +499,16 @@ class PlantState:
         t_last: float,
         seq_last: int,
         q: list[Any],
-        y: np.ndarray,
+        y: list[float],
         cd: list[Any] | None = None,
     ) -> list[EstimateMessage]:
         """Record ``count`` samples of ``window`` applied in bulk, whose estimates the caller
         publishes: the last, at ``t_last`` with ``seq_last``, left the state ``q``, held ``y``
         and set the drive forcing ``cd`` (default: computed here, :meth:`BracketObserver.drive
         <etpo.shared.observer.BracketObserver.drive>`; :meth:`BracketObserver.take
-        <etpo.shared.observer.BracketObserver.take>`). Returns the status change this may cause
-        (a non-finite bound)."""
+        <etpo.shared.observer.BracketObserver.take>`). The caller applies finite brackets only (the
+        batch engine hands one that overflowed to the full path, which labels it). Returns the
+        status change this may cause."""
         s = self._s
         if s is None or s.id != window.session or s.stream.next_seq != window.next_seq:
             raise RuntimeError("take_in_order with a window the plant has moved past")
@@ -518,8 +517,6 @@ class PlantState:
         s.applied_seq = seq_last
         self.counts["accepted"] += count
         self.estimates_published += count
-        if _NONFINITE not in s.uncertified and not s.observer.finite:
-            s.uncertified.append(_NONFINITE)
         return self._status_change()
 
     def tick_due(self) -> float:

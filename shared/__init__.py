@@ -11,4 +11,3 @@ import os as _os
 # setdefault keeps a user's explicit choice.
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
-

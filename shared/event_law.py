@@ -29,6 +29,7 @@ of size ``O(delta)`` of the truth. ``tau_min`` (``min_inter_event``) forbids eve
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -123,6 +124,14 @@ def drive_values(law: BandLaw, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     """
     y_k = np.asarray(y_k, dtype=float)
     return law.beta * y_k + law.abs_threshold, np.maximum(y_k / (1.0 + law.alpha) - law.abs_threshold, 0.0)
+
+
+def drive_edges(law: BandLaw, y_k: Sequence[float]) -> list[float]:
+    """:func:`drive_values` of one sample in plain floats, ``[y_up..., y_lo...]``: the same
+    operations element by element (``tests/test_event_law.py`` checks they agree bit for bit),
+    for the observer's path of a lone sample, where a numpy call costs more than the arithmetic."""
+    a, beta, scale = law.abs_threshold, law.beta, 1.0 + law.alpha
+    return [beta * v + a for v in y_k] + [max(v / scale - a, 0.0) for v in y_k]
 
 
 def violation(y: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[int, int] | None:

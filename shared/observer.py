@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from etpo.shared.event_law import drive_values
+from etpo.shared.event_law import drive_edges
 from etpo.shared.propagation import BracketDynamics
 
 if TYPE_CHECKING:
@@ -115,7 +115,7 @@ class BracketObserver:
         # The state, in the dynamics' coordinates (lists of floats): the bracket q and the drive
         # forcing cd that the held sample y sets; the held forcing is E u(t) + cd.
         self._q = self.dynamics.coords(z0)
-        self._y = np.zeros(sysm.r)
+        self._y: list[float] = [0.0] * sysm.r
         self._cd: list[Any] = [0.0] * (2 * n)
         self._constant_input = len(self.inputs.times) == 1
         self._eu0 = self.dynamics.input_forcing(self.inputs.at(0.0))
@@ -154,7 +154,7 @@ class BracketObserver:
     @property
     def y_held(self) -> np.ndarray:
         """The sample ``y(t_k)`` held since the last one applied (zeros before the first; a copy)."""
-        return self._y.copy()
+        return np.array(self._y)
 
     @property
     def finite(self) -> bool:
@@ -187,14 +187,13 @@ class BracketObserver:
 
     def hold(self, y_k: np.ndarray) -> None:
         """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
-        self._y = np.array(y_k, dtype=float)
+        self._y = np.asarray(y_k, dtype=float).ravel().tolist()
         self._cd = self.drive(self._y)
 
-    def drive(self, y_k: np.ndarray) -> list[Any]:
-        """The drive forcing ``K d`` that holding ``y_k`` sets (``d``: the band edges of
-        :func:`~etpo.shared.event_law.drive_values`), in the dynamics' coordinates."""
-        up, lo = drive_values(self.law, y_k)
-        return self.dynamics.drive_forcing_floats([*up.tolist(), *lo.tolist()])
+    def drive(self, y_k: list[float]) -> list[Any]:
+        """The drive forcing ``K d`` that holding ``y_k`` (plain floats) sets (``d``: the band
+        edges, :func:`~etpo.shared.event_law.drive_edges`), in the dynamics' coordinates."""
+        return self.dynamics.drive_forcing_floats(drive_edges(self.law, y_k))
 
     def apply(self, t_k: float, y_k: np.ndarray) -> None:
         """Propagate to ``t_k`` and hold the new sample ``y(t_k)`` from then on."""
@@ -202,10 +201,11 @@ class BracketObserver:
         self.hold(y_k)
         self.samples_applied += 1
 
-    def take(self, t: float, q: list[Any], y_k: np.ndarray, cd: list[Any], count: int) -> None:
+    def take(self, t: float, q: list[Any], y_k: list[float], cd: list[Any], count: int) -> None:
         """Take the result of ``count`` samples applied in bulk with this observer's own
         :attr:`dynamics` (constant input only): the state ``q`` at the last sample's time ``t``
-        (dynamics' coordinates), that sample ``y_k`` and the drive forcing ``cd`` it set."""
+        (dynamics' coordinates), that sample ``y_k`` (plain floats) and the drive forcing ``cd``
+        it set. The caller passes finite brackets only."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         if not self._constant_input:
@@ -223,7 +223,7 @@ class BracketObserver:
             "upper": z[: self.n],
             "lower": z[self.n :],
             "q": [[complex(v).real, complex(v).imag] for v in self._q],
-            "y_held": [float(v) for v in self._y],
+            "y_held": list(self._y),
             "samples_applied": self.samples_applied,
         }
 

@@ -293,3 +293,16 @@ def test_noisy_output_near_zero_storms_without_guard_and_not_with_it() -> None:
     # Pure noise around an output that is exactly zero: no storm either.
     zero = guarded.with_scenario(guarded.scenario.with_overrides(x0=[0.0, 0.0]))
     assert len(list(SampleSource(zero, monitor="sampled", noise_std=1e-3, seed=2, max_events=300))) - 1 <= 2
+
+
+def test_drive_edges_are_drive_values_bit_for_bit() -> None:
+    """The plain-float form of the band edges (a lone sample's path) and the array form (batches
+    and the full path) are the same arithmetic; a change to one alone fails here."""
+    from etpo.shared.event_law import drive_edges
+
+    rng = np.random.default_rng(3)
+    for alpha, beta, delta in ((0.3, 1.5, 0.0), (0.5, 2.0, 1e-3), (0.9, 1.1, 0.25)):
+        law = EventLawConfig(alpha=alpha, beta=beta, abs_threshold=delta)
+        for y in (rng.uniform(0, 3, 4), np.zeros(2), np.array([delta * (1 + alpha)]), np.array([1e100])):
+            up, lo = drive_values(law, y)
+            assert drive_edges(law, y.tolist()) == [*up.tolist(), *lo.tolist()]
