@@ -52,13 +52,11 @@ import logging
 import math
 from collections import Counter
 from dataclasses import asdict, dataclass, field
-from typing import Any
-
-import numpy as np
+from typing import Any, NamedTuple
 
 from etpo.observer_service.validation import HORIZON, SESSION, SampleStream, StreamError
 from etpo.shared.design_file import Design
-from etpo.shared.event_law import TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_PERIODIC, Event
+from etpo.shared.event_law import REASON_NAMES, TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_PERIODIC, Event
 from etpo.shared.observer import BracketObserver, Estimate
 from etpo.shared.wire import (
     EstimateMessage,
@@ -78,7 +76,7 @@ __all__ = [
     "SNAPSHOT_VERSION",
     "SWITCH_LOG_SIZE",
     "UNCERTIFIED_REASONS",
-    "HotWindow",
+    "InOrder",
     "PlantState",
     "SessionSwitch",
     "Verdict",
@@ -113,32 +111,36 @@ PROGRESS_RETRY = 1.0
 SNAPSHOT_VERSION = 1
 
 
-@dataclass(frozen=True)
-class HotWindow:
-    """Where a plant's next samples may be applied in bulk (:mod:`etpo.observer_service.fast_path`).
+class InOrder(NamedTuple):
+    """Where a plant's next samples may be applied in bulk (:mod:`etpo.observer_service.batch`).
 
-    A sample is *hot* when applying it changes nothing but the observer, the sequence number and
-    the counters: it has the next sequence number ``next_seq`` of session ``session``, a time in
-    ``[t_from, t_max]`` (no real-time grid point and no horizon before it), and a trigger reason
-    that adds nothing to ``uncertified``. Its estimate then carries ``status``. Apply hot samples
-    with :meth:`BracketObserver.step_to <etpo.shared.observer.BracketObserver.step_to>` on ``observer`` and
-    record them with :meth:`PlantState.commit_hot`.
+    A sample may be applied in bulk when doing so changes nothing but the bracket, the sequence
+    number and the counters: it has the next sequence number ``next_seq`` of session ``session``,
+    a time in ``[t_from, t_max]`` (no real-time grid point and no horizon before it), and a
+    trigger reason that adds nothing to ``uncertified``. Its estimate then carries ``status``.
+    ``t``, ``q`` and ``c`` are the observer's time, bracket and held forcing (in its dynamics'
+    coordinates, :attr:`BracketObserver.state <etpo.shared.observer.BracketObserver.state>`),
+    from which the samples are propagated; hand the result to :meth:`PlantState.take_in_order` before anything
+    else touches the plant (a window is a view of the plant's state at one moment, not a copy
+    kept in step).
     """
 
-    observer: BracketObserver
     session: int
     next_seq: int
     t_from: float
     t_max: float
     status: EstimateStatus
     uncertified: tuple[str, ...]
+    t: float
+    q: list[Any]
+    c: list[Any]
 
-    def takes(self, seq: int, t: float, reason: int, reason_name: str) -> bool:
-        """Sample ``seq`` at ``t`` is hot (given the samples before it were)."""
+    def takes(self, seq: int, t: float, reason: int) -> bool:
+        """Sample ``seq`` at ``t`` may be applied in bulk (given the samples before it were)."""
         return (
             seq == self.next_seq
             and self.t_from <= t <= self.t_max
-            and not (reason in UNCERTIFIED_REASONS and reason_name not in self.uncertified)
+            and not (reason in UNCERTIFIED_REASONS and REASON_NAMES.get(reason) not in self.uncertified)
         )
 
 
@@ -458,11 +460,12 @@ class PlantState:
                 del self._alive_other[next(iter(self._alive_other))]
         return self._status_change()
 
-    # -- bulk application (the batched fast path) ------------------------------------------
-    def hot_window(self) -> HotWindow | None:
-        """The window of hot samples (see :class:`HotWindow`), ``None`` if the next sample needs
-        the full path: no session or nothing applied yet, a gap, a resync, parked or backlogged
-        samples, an announced end, or a status change still to publish."""
+    # -- bulk application (the batch engine) ------------------------------------------------
+    def in_order(self) -> InOrder | None:
+        """The window of samples that may be applied in bulk (see :class:`InOrder`), ``None`` if
+        the next sample needs the full path: no session or nothing applied yet, a gap, a resync,
+        parked or backlogged samples, an announced end, a status change still to publish, a
+        known input that switches, or a bound that overflowed."""
         s = self._s
         if (
             s is None
@@ -474,6 +477,7 @@ class PlantState:
             or s.stream.expected_last is not None
             or self._backlog
             or s.observer.samples_applied == 0
+            or not s.observer.constant_input
             or self._last_status != self.status
             or _NONFINITE in s.uncertified  # a bound that overflowed stays so: the full path labels it
         ):
@@ -483,21 +487,36 @@ class PlantState:
             if (s.next_grid - 1) * self.grid_step > s.observer.t:
                 return None
             t_max = min(t_max, s.next_grid * self.grid_step)
-        t_from = max(s.stream.last_t, s.observer.t)
-        return HotWindow(s.observer, s.id, s.stream.next_seq, t_from, t_max, self._last_status, tuple(s.uncertified))
+        obs = s.observer
+        q, c = obs.state
+        return InOrder(s.id, s.stream.next_seq, max(s.stream.last_t, obs.t), t_max, self._last_status,
+                       tuple(s.uncertified), obs.t, q, c)  # fmt: skip
 
-    def commit_hot(self, count: int, t_last: float, seq_last: int) -> list[EstimateMessage]:
-        """Record ``count`` hot samples (the last at ``t_last``, ``seq_last``) already applied to
-        the observer and published; returns the status change this may cause (a non-finite bound)."""
+    def take_in_order(
+        self,
+        window: InOrder,
+        count: int,
+        t_last: float,
+        seq_last: int,
+        q: list[Any],
+        y: list[float],
+        cd: list[Any] | None = None,
+    ) -> list[EstimateMessage]:
+        """Record ``count`` samples of ``window`` applied in bulk, whose estimates the caller
+        publishes: the last, at ``t_last`` with ``seq_last``, left the state ``q``, held ``y``
+        and set the drive forcing ``cd`` (default: computed here, :meth:`BracketObserver.drive
+        <etpo.shared.observer.BracketObserver.drive>`; :meth:`BracketObserver.take
+        <etpo.shared.observer.BracketObserver.take>`). The caller applies finite brackets only (the
+        batch engine hands one that overflowed to the full path, which labels it). Returns the
+        status change this may cause."""
         s = self._s
-        if s is None:
-            raise RuntimeError("commit_hot without a session")
+        if s is None or s.id != window.session or s.stream.next_seq != window.next_seq:
+            raise RuntimeError("take_in_order with a window the plant has moved past")
+        s.observer.take(t_last, q, y, s.observer.drive(y) if cd is None else cd, count)
         s.stream.advance(count, t_last)
         s.applied_seq = seq_last
         self.counts["accepted"] += count
         self.estimates_published += count
-        if _NONFINITE not in s.uncertified and not s.observer.finite:
-            s.uncertified.append(_NONFINITE)
         return self._status_change()
 
     def tick_due(self) -> float:
@@ -666,14 +685,7 @@ class PlantState:
             "gap_seconds": 0.0 if s is None else s.stream.gap_seconds,
             "gap_log": [] if s is None else [g.to_dict() for g in s.stream.gap_log],
             "switches": [asdict(w) for w in self.switches],
-            "final": None
-            if est is None
-            else {
-                "t": float(est.t),
-                "upper": _floats(est.upper),
-                "lower": _floats(est.lower),
-                "midpoint": _floats(est.midpoint),
-            },
+            "final": None if est is None else est.to_dict(),
         }
 
     # -- checkpoints ------------------------------------------------------------------------
@@ -685,8 +697,6 @@ class PlantState:
         s = self._s
         session = None
         if s is not None:
-            obs = s.observer
-            est = obs.estimate()
             session = {
                 "id": s.id,
                 "start": None if s.start is None else _status_dict(s.start),
@@ -696,18 +706,12 @@ class PlantState:
                 "grid_step": self.grid_step,
                 "next_grid": s.next_grid,
                 "finalized": s.finalized,
-                "final": None if s.final is None else _estimate_dict(s.final),
+                "final": None if s.final is None else s.final.to_dict(),
                 "vanished": s.vanished,
                 "outages": [list(o) for o in s.outages],
                 "resync": s.resync,
                 "stream": s.stream.snapshot(),
-                "observer": {
-                    "t": obs.t,
-                    "upper": _floats(est.upper),
-                    "lower": _floats(est.lower),
-                    "y_held": _floats(obs.y_held),
-                    "samples_applied": obs.samples_applied,
-                },
+                "observer": s.observer.snapshot(),
             }
         return {
             "version": SNAPSHOT_VERSION,
@@ -753,19 +757,15 @@ class PlantState:
         p._retired = dict.fromkeys(int(v) for v in data["retired"])
         d = data["session"]
         if d is not None:
-            o = d["observer"]
+            obs = BracketObserver.restored(design, d["observer"])
             n = design.system.n
-            obs = BracketObserver(design, xhat0=_vector(o["upper"], n), xlow0=_vector(o["lower"], n), t0=float(o["t"]))
-            if int(o["samples_applied"]) > 0:
-                obs.apply(obs.t, _vector(o["y_held"], design.system.r))
-                obs.samples_applied = int(o["samples_applied"])
             ses = _Session(int(d["id"]), obs, SampleStream.restore(d["stream"], now))
             ses.start = None if d["start"] is None else _status(d["start"])
             ses.end = None if d["end"] is None else _status(d["end"])
             ses.uncertified = [str(v) for v in d["uncertified"]]
             ses.applied_seq = int(d["applied_seq"])
             ses.finalized = bool(d["finalized"])
-            ses.final = None if d["final"] is None else _estimate(d["final"], n)
+            ses.final = None if d["final"] is None else Estimate.from_dict(d["final"], n)
             ses.vanished = int(d["vanished"])
             ses.outages = [[float(a), None if b is None else float(b)] for a, b in d["outages"]]
             # What the sensor sent after the checkpoint is unknown until it says (or a sample shows).
@@ -776,17 +776,6 @@ class PlantState:
             ses.stream.gap_timeout = gap_timeout
             p._s = ses
         return p
-
-
-def _floats(v: np.ndarray) -> list[float]:
-    return [float(x) for x in v]
-
-
-def _vector(v: Any, n: int) -> np.ndarray:
-    a = np.array(v, dtype=float)
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"expected {n} finite numbers, got {v!r}")
-    return a
 
 
 def _status_dict(st: SensorStatus) -> dict[str, Any]:
@@ -806,11 +795,3 @@ def _status(d: dict[str, Any]) -> SensorStatus:
         float(d["wall0"]),
         bool(d["certified"]),
     )
-
-
-def _estimate_dict(e: Estimate) -> dict[str, Any]:
-    return {"t": float(e.t), "upper": _floats(e.upper), "lower": _floats(e.lower), "midpoint": _floats(e.midpoint)}
-
-
-def _estimate(d: dict[str, Any], n: int) -> Estimate:
-    return Estimate(float(d["t"]), _vector(d["upper"], n), _vector(d["lower"], n), _vector(d["midpoint"], n))

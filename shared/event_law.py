@@ -29,11 +29,11 @@ of size ``O(delta)`` of the truth. ``tau_min`` (``min_inter_event``) forbids eve
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
-
-from etpo.shared.design_file import EventLawConfig
 
 __all__ = [
     "REASON_NAMES",
@@ -95,7 +95,17 @@ class Event:
         return REASON_NAMES.get(self.reason, f"reason-{self.reason}")
 
 
-def band(law: EventLawConfig, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+class BandLaw(Protocol):
+    """What the band's edges need of an event law (``etpo.shared.design_file.EventLawConfig`` is
+    one): this module is math, and does not depend on the design file's format."""
+
+    alpha: float
+    beta: float
+    abs_threshold: float
+    rule: str
+
+
+def band(law: BandLaw, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Edges ``(lo, hi)`` of the interval the law keeps ``y`` in after sending ``y_k``.
 
     ``hi`` is ``+inf`` under the paper's literal rule, which has no upper edge.
@@ -106,7 +116,7 @@ def band(law: EventLawConfig, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def drive_values(law: EventLawConfig, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def drive_values(law: BandLaw, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Held outputs ``(y_up, y_lo)`` that drive the upper and lower observers.
 
     ``y_up = beta y_k + delta`` is the paper's ``beta y(t_k)`` (plus the guard); ``y_lo`` is the
@@ -114,6 +124,14 @@ def drive_values(law: EventLawConfig, y_k: np.ndarray) -> tuple[np.ndarray, np.n
     """
     y_k = np.asarray(y_k, dtype=float)
     return law.beta * y_k + law.abs_threshold, np.maximum(y_k / (1.0 + law.alpha) - law.abs_threshold, 0.0)
+
+
+def drive_edges(law: BandLaw, y_k: Sequence[float]) -> list[float]:
+    """:func:`drive_values` of one sample in plain floats, ``[y_up..., y_lo...]``: the same
+    operations element by element (``tests/test_event_law.py`` checks they agree bit for bit),
+    for the observer's path of a lone sample, where a numpy call costs more than the arithmetic."""
+    a, beta, scale = law.abs_threshold, law.beta, 1.0 + law.alpha
+    return [beta * v + a for v in y_k] + [max(v / scale - a, 0.0) for v in y_k]
 
 
 def violation(y: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[int, int] | None:

@@ -7,7 +7,8 @@ Between events the paper's observer (its eq. 6, with the known input added) is
     \\dot{\\hat x} = (A - L C)\\, \\hat x + B u + L\\, \\beta y(t_k),
 
 a linear system with constant forcing on ``[t_k, t_{k+1})``, so it is propagated exactly by
-:class:`~etpo.shared.propagation.AffineFlow`. With ``e = \\hat x - x`` one gets
+:class:`~etpo.shared.propagation.BracketDynamics` (both observers as one system of ``2 n``
+states). With ``e = \\hat x - x`` one gets
 ``\\dot e = (A - L C) e + L (\\beta y(t_k) - y)``: if ``A - L C`` is Metzler, ``L >= 0``,
 ``e(0) >= 0`` and the law keeps ``y <= \\beta y(t_k)``, then ``e(t) >= 0`` -- ``\\hat x`` is an
 **upper** estimate. The same structure driven by the band's lower edge
@@ -19,17 +20,20 @@ Both are non-negative because ``A - L C`` is Metzler and every forcing term is `
 from __future__ import annotations
 
 import itertools
+import math
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from etpo.shared.design_file import Design
-from etpo.shared.event_law import drive_values
-from etpo.shared.propagation import AffineFlow
+from etpo.shared.event_law import drive_edges
+from etpo.shared.propagation import BracketDynamics
 
-__all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance", "flow_for"]
+if TYPE_CHECKING:
+    from etpo.shared.design_file import Design
+
+__all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance", "dynamics_for"]
 
 
 #: Relative round-off allowance of a bracket check: the margins ``upper - x`` and ``x - lower`` are
@@ -58,25 +62,15 @@ class Estimate:
     lower: np.ndarray
     midpoint: np.ndarray
 
+    def to_dict(self) -> dict[str, Any]:
+        """As JSON-able data (floats round-trip exactly)."""
+        return {"t": float(self.t), **{k: [float(v) for v in getattr(self, k)] for k in ("upper", "lower", "midpoint")}}
 
-class _Settled:
-    """A :class:`BracketObserver` state attribute that first applies a step recorded by
-    :meth:`BracketObserver.step_to` (read-only; the observer writes the underlying ``name``)."""
-
-    def __init__(self, name: str, doc: str) -> None:
-        self.name = name
-        self.__doc__ = doc
-
-    def __get__(self, obj: BracketObserver | None, owner: type | None = None) -> Any:
-        if obj is None:
-            return self
-        if obj._later is not None:
-            obj._settle()
-        return getattr(obj, self.name)
-
-    def __set__(self, obj: BracketObserver, value: Any) -> None:
-        # An assignment would hide the pending step: the state changes only through the methods.
-        raise AttributeError(f"{self.name.lstrip('_')} is read-only (use apply, hold or step_to)")
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], n: int) -> Estimate:
+        """The estimate of :meth:`to_dict` (``n`` states). Raises ``KeyError``, ``TypeError`` or
+        ``ValueError`` on anything else."""
+        return cls(float(d["t"]), *(_finite(d[k], n) for k in ("upper", "lower", "midpoint")))
 
 
 class BracketObserver:
@@ -93,14 +87,13 @@ class BracketObserver:
 
     Notes
     -----
-    Before the first sample arrives the held outputs are zero, so the estimates follow the
-    plant's free response (plus the known input). ``apply`` must be called with
-    non-decreasing times; the services check that before calling.
-
-    Both observers share ``F = A - L C``, so they are propagated together as the columns of one
-    ``(n, 2)`` state ``Z = [upper, lower]`` with forcing ``G = B u 1^T + L [y_up, y_lo]``: one
-    ``Phi(s) Z + Gamma(s) G`` per input piece. The flow of ``F`` (its validated modal form and
-    step cache) is shared by every observer of the same design.
+    The state is one representation: the time :attr:`t`, the bracket ``z = [upper; lower]``
+    (``2 n`` floats) in the coordinates of the design's :class:`BracketDynamics
+    <etpo.shared.propagation.BracketDynamics>` (modal, when it has a modal form), the held sample
+    and the forcing it sets. Before the first sample arrives the
+    held outputs are zero, so the estimates follow the plant's free response (plus the known
+    input). ``apply`` must be called with non-decreasing times; the services check that before
+    calling. The dynamics (:func:`dynamics_for`) are shared by every observer of the same design.
     """
 
     def __init__(
@@ -108,117 +101,99 @@ class BracketObserver:
     ) -> None:
         sysm = design.system
         self.design = design
-        self.L = design.L
-        self.B = sysm.B
+        self.law = design.law
         self.inputs = design.scenario.input
-        self.flow = flow_for(design)
+        self.dynamics = dynamics_for(design)
         n = sysm.n
-        # The state: bracket, held output and its drive values (read through the _Settled
-        # attributes below, which first apply a step recorded by ``step_to``).
-        self._z = np.stack(
+        z0 = np.concatenate(
             [
                 np.asarray(design.scenario.xhat0 if xhat0 is None else xhat0, dtype=float).reshape(n),
                 np.asarray(design.scenario.xlow0 if xlow0 is None else xlow0, dtype=float).reshape(n),
-            ],
-            axis=1,
+            ]
         )
         self.t = float(t0)
-        self._y = np.zeros(sysm.r)
-        self._up = np.zeros(sysm.r)
-        self._lo = np.zeros(sysm.r)
+        # The state, in the dynamics' coordinates (lists of floats): the bracket q and the drive
+        # forcing cd that the held sample y sets; the held forcing is E u(t) + cd.
+        self._q = self.dynamics.coords(z0)
+        self._y: list[float] = [0.0] * sysm.r
+        self._cd: list[Any] = [0.0] * (2 * n)
         self._constant_input = len(self.inputs.times) == 1
-        self._bu0 = self._bu(0.0)
-        self._ld = np.zeros((n, 2))
-        self._later: tuple[list[float], list[float], tuple[float, ...]] | None = None
+        self._eu0 = self.dynamics.input_forcing(self.inputs.at(0.0))
         self.samples_applied = 0
-        #: Bumped by every change of the state (time, bracket or held sample): a copy of the
-        #: state kept elsewhere (``etpo.shared.modal_step``) is current while this has not moved.
-        self.version = 0
 
     @property
     def n(self) -> int:
-        return self.flow.n
+        return self.dynamics.n
 
-    def _settle(self) -> None:
-        """Turn a step recorded by :meth:`step_to` into the arrays (not a change: no version bump)."""
-        upper, lower, y = self._later  # type: ignore[misc]
-        self._later = None
-        self._z = np.array((upper, lower), dtype=float).T.copy()
-        self._hold(y)
+    @property
+    def constant_input(self) -> bool:
+        """The known input never switches: the held forcing is constant between samples."""
+        return self._constant_input
 
-    # The state, read through _settle: a step recorded by step_to becomes arrays on first read.
-    _Z = _Settled("_z", "The bracket ``[upper, lower]`` as an ``(n, 2)`` array (not a copy).")
-    _LD = _Settled("_ld", "``L [y_up, y_lo]``, ``(n, 2)``: the held outputs' forcing.")
-    y_held = _Settled("_y", "The sample ``y(t_k)`` held since the last one applied (zeros before the first).")
-    drive_up = _Settled("_up", "``y_up``: the held output that drives the upper observer (``drive_values``).")
-    drive_lo = _Settled("_lo", "``y_lo``: the held output that drives the lower observer.")
+    @property
+    def z(self) -> list[float]:
+        """The bracket ``[upper; lower]`` at :attr:`t`, ``2 n`` floats."""
+        return self.dynamics.bracket(self._q)
 
     @property
     def upper(self) -> np.ndarray:
-        """Upper estimate at :attr:`t` (a copy)."""
-        return self._Z[:, 0].copy()
+        """Upper estimate at :attr:`t`."""
+        return np.array(self.z[: self.n])
 
     @property
     def lower(self) -> np.ndarray:
-        """Lower estimate at :attr:`t` (a copy)."""
-        return self._Z[:, 1].copy()
+        """Lower estimate at :attr:`t`."""
+        return np.array(self.z[self.n :])
+
+    @property
+    def state(self) -> tuple[list[Any], list[Any]]:
+        """``(q, c)``: the bracket and the held forcing at :attr:`t` in the dynamics' coordinates
+        (what the batch engine propagates; lists, not to be changed)."""
+        return self._q, self.forcing(self.t)
+
+    @property
+    def y_held(self) -> np.ndarray:
+        """The sample ``y(t_k)`` held since the last one applied (zeros before the first; a copy)."""
+        return np.array(self._y)
 
     @property
     def finite(self) -> bool:
         """Both bounds are finite (a bound that overflowed is no bound)."""
-        if self._later is not None:
-            return True  # step_to's callers pass finite bounds only (its contract)
-        return bool(np.isfinite(self._z).all())
+        return all(map(math.isfinite, self.z))
 
-    @property
-    def bracket(self) -> np.ndarray:
-        """``[upper, lower]`` at :attr:`t` as an ``(n, 2)`` array (a copy)."""
-        return self._Z.copy()
+    def forcing(self, t: float) -> list[Any]:
+        """The held forcing ``E u(t) + K d`` in the dynamics' coordinates."""
+        eu = self._eu0 if self._constant_input else self.dynamics.input_forcing(self.inputs.at(t))
+        return [a + b for a, b in zip(eu, self._cd, strict=True)]
 
-    def _bu(self, t: float) -> np.ndarray:
-        return self.B @ self.inputs.at(t) if self.B.shape[1] else np.zeros(self.n)
-
-    def input_forcing(self, t: float) -> np.ndarray:
-        """``B u(t)``, shape ``(n,)``."""
-        return self._bu0 if self._constant_input else self._bu(t)
-
-    def forcing(self, t: float) -> np.ndarray:
-        """``G(t) = [B u(t) + L y_up, B u(t) + L y_lo]`` as an ``(n, 2)`` array, for the held outputs."""
-        return self._LD + self.input_forcing(t)[:, None]
-
-    def _propagated(self, t: float) -> np.ndarray:
+    def _propagated(self, t: float) -> list[Any]:
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         if t == self.t:
-            return self._Z
+            return self._q
         if self._constant_input:
-            return self.flow.propagate(self._Z, t - self.t, self.forcing(self.t))
-        Z = self._Z
+            return self.dynamics.step(self._q, self.forcing(self.t), t - self.t)
+        q = self._q
         cuts = [self.t, *self.inputs.switch_times(self.t, t), t]
         for a, b in itertools.pairwise(cuts):
-            Z = self.flow.propagate(Z, b - a, self.forcing(a))
-        return Z
+            q = self.dynamics.step(q, self.forcing(a), b - a)
+        return q
 
     def advance(self, t: float) -> None:
         """Move the observer's state to plant time ``t``."""
         if t != self.t:
-            self._z = self._propagated(t)
-            self.version += 1
+            self._q = self._propagated(t)
         self.t = float(t)  # also for an equal t: -0.0 after 0.0 is published as given
 
     def hold(self, y_k: np.ndarray) -> None:
         """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
-        if self._later is not None:
-            self._settle()
-        self._hold(y_k)
-        self.version += 1
+        self._y = np.asarray(y_k, dtype=float).ravel().tolist()
+        self._cd = self.drive(self._y)
 
-    def _hold(self, y_k: Any) -> None:
-        self._y = np.array(y_k, dtype=float)
-        self._up, self._lo = drive_values(self.design.law, self._y)
-        D = np.empty((self._y.shape[0], 2))
-        D[:, 0], D[:, 1] = self._up, self._lo
-        self._ld = self.L @ D
+    def drive(self, y_k: list[float]) -> list[Any]:
+        """The drive forcing ``K d`` that holding ``y_k`` (plain floats) sets (``d``: the band
+        edges, :func:`~etpo.shared.event_law.drive_edges`), in the dynamics' coordinates."""
+        return self.dynamics.drive_forcing_floats(drive_edges(self.law, y_k))
 
     def apply(self, t_k: float, y_k: np.ndarray) -> None:
         """Propagate to ``t_k`` and hold the new sample ``y(t_k)`` from then on."""
@@ -226,25 +201,60 @@ class BracketObserver:
         self.hold(y_k)
         self.samples_applied += 1
 
-    def step_to(
-        self, t: float, upper: list[float], lower: list[float], y_held: tuple[float, ...], applied: int = 1
-    ) -> None:
-        """Take a state propagated elsewhere (the fast paths): the bracket ``upper, lower`` at
-        ``t`` (finite, in plain floats) after ``applied`` more samples, the last of which was
-        ``y_held``. Recorded as it is, and turned into arrays only when something reads the
-        state: a chain of such steps costs no array work at all."""
+    def take(self, t: float, q: list[Any], y_k: list[float], cd: list[Any], count: int) -> None:
+        """Take the result of ``count`` samples applied in bulk with this observer's own
+        :attr:`dynamics` (constant input only): the state ``q`` at the last sample's time ``t``
+        (dynamics' coordinates), that sample ``y_k`` (plain floats) and the drive forcing ``cd``
+        it set. The caller passes finite brackets only."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
-        self._later = (upper, lower, y_held)
+        if not self._constant_input:
+            raise ValueError("samples are applied in bulk only under a constant known input")
         self.t = float(t)
-        self.samples_applied += int(applied)
-        self.version += 1
+        self._q, self._y, self._cd = q, y_k, cd
+        self.samples_applied += int(count)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The state as JSON-able data (:meth:`restored` continues from it bit for bit): the
+        bracket in plain coordinates for reading, and in the dynamics' own as ``[re, im]`` pairs."""
+        z = self.z
+        return {
+            "t": self.t,
+            "upper": z[: self.n],
+            "lower": z[self.n :],
+            "q": [[complex(v).real, complex(v).imag] for v in self._q],
+            "y_held": list(self._y),
+            "samples_applied": self.samples_applied,
+        }
+
+    @classmethod
+    def restored(cls, design: Design, data: dict[str, Any]) -> BracketObserver:
+        """The observer of :meth:`snapshot` (a snapshot without ``q`` restarts from its bounds).
+
+        Raises
+        ------
+        KeyError, TypeError, ValueError
+            If ``data`` is not such a snapshot for ``design``.
+        """
+        n, r = design.system.n, design.system.r
+        obs = cls(design, xhat0=_finite(data["upper"], n), xlow0=_finite(data["lower"], n), t0=float(data["t"]))
+        if int(data["samples_applied"]) > 0:
+            obs.hold(_finite(data["y_held"], r))
+            obs.samples_applied = int(data["samples_applied"])
+        if "q" in data:
+            pairs = np.array(data["q"], dtype=float)
+            if pairs.shape != (2 * n, 2) or not np.isfinite(pairs).all():
+                raise ValueError(f"expected {2 * n} [re, im] pairs, got {data['q']!r}")
+            cplx = any(isinstance(v, complex) for v in obs._q)
+            obs._q = [complex(a, b) for a, b in pairs.tolist()] if cplx else pairs[:, 0].tolist()
+        return obs
 
     def estimate(self, t: float | None = None) -> Estimate:
         """The bracket at ``t >= self.t`` (default: now), without changing the state."""
         t = self.t if t is None else float(t)
-        Z = self._propagated(t)
-        up, lo = Z[:, 0].copy(), Z[:, 1].copy()
+        z = self.dynamics.bracket(self._propagated(t))
+        n = self.n
+        up, lo = np.array(z[:n]), np.array(z[n:])
         return Estimate(t, up, lo, 0.5 * (up + lo))
 
     def estimates_on_grid(self, t_end: float, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -252,35 +262,43 @@ class BracketObserver:
 
         Uses one cached ``(Phi(h), Gamma(h))`` per step (exact within an input piece).
         """
+        n = self.n
         if t_end < self.t:
-            return np.empty(0), np.empty((0, self.n)), np.empty((0, self.n))
+            return np.empty(0), np.empty((0, n)), np.empty((0, n))
         k = int(np.floor((t_end - self.t) / h + 1e-9))
         ts = self.t + h * np.arange(k + 1)
-        switches = self.inputs.switch_times(self.t, t_end)
-        if switches:
+        if self.inputs.switch_times(self.t, t_end):
             ests = [self.estimate(float(t)) for t in ts]
             return ts, np.array([e.upper for e in ests]), np.array([e.lower for e in ests])
-        G = self.forcing(self.t)
-        U = self.flow.march(self._Z[:, 0], h, k, G[:, 0])
-        Lo = self.flow.march(self._Z[:, 1], h, k, G[:, 1])
-        return ts, U, Lo
+        g = np.array(self.dynamics.bracket(self.forcing(self.t)))  # the forcing in plain coordinates
+        Z = self.dynamics.flow.march(np.array(self.z), h, k, g)
+        return ts, Z[:, :n], Z[:, n:]
 
 
-#: Flows of ``A - L C`` by design id (a content hash of A, B, C, L and the law): building one
-#: validates its modal form against ``expm`` (~0.5 ms), which a new session must not pay again.
-_FLOWS: OrderedDict[str, AffineFlow] = OrderedDict()
-_FLOWS_MAX = 32
+def _finite(v: Any, n: int) -> np.ndarray:
+    a = np.array(v, dtype=float)
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"expected {n} finite numbers, got {v!r}")
+    return a
 
 
-def flow_for(design: Design) -> AffineFlow:
-    """The shared :class:`AffineFlow` of ``F = A - L C`` for ``design``."""
+#: Dynamics by design id (a content hash of A, B, C, L and the law): building them validates the
+#: modal form against ``expm`` (~0.5 ms), which a new session must not pay again.
+_DYNAMICS: OrderedDict[str, BracketDynamics] = OrderedDict()
+_DYNAMICS_MAX = 32
+
+
+def dynamics_for(design: Design) -> BracketDynamics:
+    """The shared :class:`BracketDynamics` of ``design``'s observer pair: both halves run
+    ``F = A - L C`` with input gain ``B`` and drive gain ``L`` (the paper's observer)."""
     key = design.design_id
-    flow = _FLOWS.get(key)
-    if flow is None:
+    dyn = _DYNAMICS.get(key)
+    if dyn is None:
         sysm = design.system
-        flow = _FLOWS[key] = AffineFlow(sysm.dense_A() - design.L @ sysm.C)
-        if len(_FLOWS) > _FLOWS_MAX:
-            _FLOWS.popitem(last=False)
+        F = sysm.dense_A() - design.L @ sysm.C
+        dyn = _DYNAMICS[key] = BracketDynamics(F, F, sysm.B, sysm.B, design.L, design.L)
+        if len(_DYNAMICS) > _DYNAMICS_MAX:
+            _DYNAMICS.popitem(last=False)
     else:
-        _FLOWS.move_to_end(key)
-    return flow
+        _DYNAMICS.move_to_end(key)
+    return dyn

@@ -201,10 +201,10 @@ def test_latency_quick_reports_every_path() -> None:
         assert p["count"] == 60
         assert 0 < p["min"] <= p["p50"] <= p["p90"] <= p["p99"] <= p["max"]
     assert report["observer_compute_us"]["count"] > 60
-    # The default observer handled the quiet stream in Zenoh's callback, on the single-sample path;
+    # The default observer handled the quiet stream in Zenoh's callback, as batches of one;
     # the comparison observer never did.
     taken = report["observer_paths"]
-    assert taken["bench-latency"]["inline_samples"] >= 60 and taken["bench-latency"]["single_samples"] >= 60
+    assert taken["bench-latency"]["inline_samples"] >= 60 and taken["bench-latency"]["bulk_samples"] >= 60
     assert taken["bench-latency-queued"]["inline_samples"] == 0
 
 
@@ -220,7 +220,7 @@ def test_throughput_quick_processes_every_sample_of_every_plant() -> None:
         assert r["samples_per_s"] > 0 and r["cpu_us_per_sample"] > 0
         assert r["peak_rss_bytes"] >= r["rss_before_bytes"] > 0
         if r["observer"] == "batched":
-            assert r["fast_path"]["enabled"] and r["fast_path"]["fast_samples"] > 0
+            assert r["batch"] is not None and r["batch"]["bulk_samples"] > 0
 
 
 @pytest.mark.parametrize(

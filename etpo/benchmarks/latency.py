@@ -38,6 +38,8 @@ import msgpack
 import zenoh
 
 from etpo.benchmarks.cases import make_case
+from etpo.benchmarks.codec import BATCH as CODEC_BATCH
+from etpo.benchmarks.codec import codec_costs_us
 from etpo.benchmarks.echo import PING, PONG
 from etpo.benchmarks.feed import (
     declare_sensor_entities,
@@ -47,10 +49,8 @@ from etpo.benchmarks.feed import (
     status_payload,
     synthetic_events,
 )
-from etpo.benchmarks.inproc import CallbackSample, RecordingSession
 from etpo.benchmarks.stats import percentiles
-from etpo.observer_service.fast_path import BatchedObserverService
-from etpo.observer_service.service import ITEM_STATUS
+from etpo.observer_service.items import ITEM_STATUS, ItemHandler
 from etpo.observer_service.state import PlantState
 from etpo.processes import Child, ChildError, etpo_argv, free_port
 from etpo.shared.design_file import Design, save_design
@@ -124,34 +124,32 @@ def compute_cost_us(design: Design, payloads: list[bytes]) -> list[float]:
 
 
 def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> tuple[list[float], list[float]]:
-    """Per-sample cost [us] of the default observer's Zenoh callback on a quiet stream, in one process.
+    """Per-sample cost [us] of the default observer's inline handling on a quiet stream, in one process.
 
-    A :class:`~etpo.observer_service.fast_path.BatchedObserverService` on a recording session (no
-    network) is handed ``payloads`` one by one through its callback, as an idle observer is.
-    Returns, per sample after the first two (which start the plant and its chain), the time from
-    the callback's entry to the estimate's ``put`` and to the callback's return.
+    The observer's item handling (:class:`~etpo.observer_service.items.ItemHandler`, what the
+    Zenoh callback calls for a sample of a followed plant when the main loop is idle) is handed
+    ``payloads`` one by one, its estimates put on an outlet that only notes the time. Returns, per
+    sample after the first (which starts the plant), the time from the call to the estimate's
+    ``put`` and to the call's return.
     """
     keys = PlantKeys.for_plant(PLANT)
     stamps: list[int] = []
-    svc = BatchedObserverService(
-        RecordingSession(stamps=stamps), design, PlantKeys.for_pattern(keys.samples), publish_rate=0.0,
-        gap_timeout=30.0, telemetry=NullTelemetry(), stop=StopFlag(),
-    )  # fmt: skip
-    svc._serving = True  # what run() sets once its subscriptions are declared
-    start = status_payload(design, session_id, SensorState.START, -1, 0.0, 1e9)
-    svc._handle_safely((ITEM_STATUS, keys.status, start, time.time(), None))
+
+    class _Outlet:
+        def put(self, state: Any, payloads: list[bytes]) -> None:
+            stamps.append(time.perf_counter_ns())
+
+    items = ItemHandler(design, _Outlet(), publish_rate=0.0, gap_timeout=30.0, telemetry=NullTelemetry())
+    items.handle((ITEM_STATUS, keys.status, status_payload(design, session_id, SensorState.START, -1, 0.0, 1e9),
+                  time.time(), None))  # fmt: skip
     to_put: list[float] = []
     total: list[float] = []
     for k, p in enumerate(payloads):
-        sample = CallbackSample(keys.samples, p)
-        svc._last_arrival = -1.0  # as if the previous sample came long ago (the latency case)
         before = len(stamps)
         t0 = time.perf_counter_ns()
-        svc._on_sample(sample)  # type: ignore[arg-type]
+        items.handle_sample_now(keys.samples, p, None, time.time())
         t1 = time.perf_counter_ns()
-        while not svc._queue.empty():  # the first sample: the plant is followed from the main loop
-            svc._handle_safely(svc._queue.get_nowait())
-        if k >= 2 and len(stamps) == before + 1:
+        if k >= 1 and len(stamps) == before + 1:
             to_put.append((stamps[-1] - t0) / 1e3)
             total.append((t1 - t0) / 1e3)
     return to_put, total
@@ -218,6 +216,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
     compute = percentiles(compute_cost_us(design, payloads))
     to_put, callback_total = callback_cost_us(design, session_id, payloads)
     cb_put, cb_total = percentiles(to_put), percentiles(callback_total)
+    codec = codec_costs_us(design, session_id, payloads)
     stats = {k: percentiles(v) for k, v in lat.items()}
     labels = {
         "callback": "raw Zenoh ping-pong, echo in the callback (floor)",
@@ -242,6 +241,10 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         f"entry to the estimate's put ({cb_put.p90:.0f} at p90), {cb_total.p50:.0f} us with the bookkeeping after "
         f"the put; the full per-sample path (decode, validate, propagate, encode) alone: {compute.p50:.0f} us "
         f"({compute.p90:.0f} at p90).",
+        f"The wire codec per message (etpo.benchmarks.codec; samples of {codec['sample_bytes']:.0f} bytes): "
+        f"checked decoder {codec['decode_checked']:.2f} us, fast decoder {codec['decode_fast']:.2f} us, batch "
+        f"decoder {codec['decode_batch']:.2f} us; estimate encoder {codec['encode_one']:.2f} us, batch encoder "
+        f"{codec['encode_batch']:.2f} us (batches of {CODEC_BATCH}).",
         f"Every sample handed to the main thread (--engine sequential --no-inline, the path before inline "
         f"handling): {added_queued['p50']:.0f} us added at p50 ({added_queued['p90']:.0f} at p90, "
         f"{added_queued['p99']:.0f} at p99).",
@@ -257,10 +260,11 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "observer_compute_us": compute.to_dict(),
         "callback_to_put_us": cb_put.to_dict(),
         "callback_total_us": cb_total.to_dict(),
+        "codec_us": codec,
         "target_added_p50_us": 100.0,
         "target_met": added["p50"] < 100,
         "overhead_lines": lines,
-        # How the default observer handled the samples (inline, one by one, batched, full path).
+        # How the default observer handled the samples (inline; in bulk or by the full path).
         "observer_paths": paths_taken,
     }
     return out
@@ -272,7 +276,7 @@ def _paths_taken(summary: Path) -> dict[str, Any] | None:
         data = json.loads(summary.read_text())
     except (OSError, ValueError):
         return None
-    return {"inline_samples": data.get("inline_samples"), **(data.get("fast_path") or {})}
+    return {"inline_samples": data.get("inline_samples"), **(data.get("batch") or {})}
 
 
 def _measure(
