@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 
 from etpo.sensor_service.fleet import fleet_specs
-from etpo.sensor_service.service import PlantSpec, SensorRun, fleet_summary
+from etpo.sensor_service.service import PlantSpec, SensorRun, fleet_summary, start_warnings
 from etpo.shared import service_cli
 from etpo.shared.cli_values import source_options
 from etpo.shared.design_file import load_design
@@ -14,6 +15,8 @@ from etpo.shared.errors import InputError
 from etpo.shared.logs import set_plant
 from etpo.shared.sensor_core import MONITORS, POLICIES, SampleSource
 from etpo.shared.zenoh_session import config_from_args
+
+log = logging.getLogger("etpo.sensor")
 
 __all__ = ["DESCRIPTION", "add_arguments", "run"]
 
@@ -90,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
         plants = fleet_specs(design, plant_id, args.plants, spread, **options)
     else:
         plants = [PlantSpec(plant_id, SampleSource(design, **options))]
+    for line in start_warnings(design, plants[0].source, args.plant):
+        log.warning("%s", line)
     run_id = service_cli.resolve_run_id(args.run_id)
     conf = config_from_args(args)
     with service_cli.open_service(args, "sensor", design, run_id=run_id, conf=conf, summary_path=summary_path) as svc:

@@ -40,6 +40,7 @@ import zenoh
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import REASON_NAMES, Event, band
 from etpo.shared.keys import PlantKeys
+from etpo.shared.plant_hazards import hazard_warnings
 from etpo.shared.qos import HEARTBEAT_PERIOD, stream_publisher
 from etpo.shared.sensor_core import SampleSource, bracket_guarantee
 from etpo.shared.shutdown import StopFlag
@@ -55,6 +56,7 @@ __all__ = [
     "fleet_summary",
     "merged_events",
     "periodic_count",
+    "start_warnings",
 ]
 
 log = logging.getLogger("etpo.sensor")
@@ -300,6 +302,17 @@ class _Channel:
         for entity in reversed(self._entities):
             entity.undeclare()
         self._entities.clear()
+
+
+def start_warnings(design: Design, source: SampleSource, plant: str) -> list[str]:
+    """What an operator must hear before the sensor starts: why the observer's bracket will not be
+    guaranteed (:func:`~etpo.shared.sensor_core.bracket_guarantee`) and legal-but-dangerous settings
+    such as a Zeno cascade (:func:`~etpo.shared.plant_hazards.hazard_warnings`)."""
+    notes = bracket_guarantee(
+        design, policy=source.policy, monitor=source.monitor, plant=plant, noise_std=source.noise_std
+    )
+    found = [f"the observer's bracket is not guaranteed for this run: {'; '.join(notes)}"] if notes else []
+    return found + hazard_warnings(design.system, design.scenario, design.law.abs_threshold, structure=False)
 
 
 class SensorRun:

@@ -21,9 +21,21 @@ from etpo.shared.plant_file import Scenario
 __all__ = ["hazard_warnings", "unseen_decay_rate", "unseen_states", "zero_outputs"]
 
 
-def zero_outputs(system: PositiveSystem, x0: np.ndarray) -> list[int]:
-    """Indices of the outputs with ``(C x0)_j = 0``."""
-    return [int(j) for j in np.flatnonzero(system.C @ np.asarray(x0, dtype=float) == 0)]
+#: An output starting below this fraction of its scale climbs through many relative bands.
+NEAR_ZERO = 1e-3
+
+
+def zero_outputs(system: PositiveSystem, x0: np.ndarray, scale: np.ndarray | None = None) -> list[int]:
+    """Indices of the outputs with ``(C x0)_j = 0``, or below ``NEAR_ZERO`` times ``scale_j`` when given.
+
+    A relative band ``[y_k / (1 + alpha), beta y_k]`` grows by a factor ``beta`` per event, so an
+    output that starts at ``y0`` and reaches ``scale`` costs about ``log(scale / y0) / log(beta)``
+    events on the way: 68 from 1e-12 to 1 at ``beta = 1.5``.
+    """
+    y0 = system.C @ np.asarray(x0, dtype=float)
+    if scale is None:
+        return [int(j) for j in np.flatnonzero(y0 == 0)]
+    return [int(j) for j in np.flatnonzero(y0 <= NEAR_ZERO * np.asarray(scale, dtype=float))]
 
 
 def unseen_states(system: PositiveSystem) -> list[int]:
@@ -62,7 +74,9 @@ def unseen_decay_rate(system: PositiveSystem, states: list[int]) -> float | None
     return float(np.max(np.linalg.eigvals(N.T @ A @ N).real))
 
 
-def hazard_warnings(system: PositiveSystem, scenario: Scenario, abs_threshold: float | None) -> list[str]:
+def hazard_warnings(
+    system: PositiveSystem, scenario: Scenario, abs_threshold: float | None, *, structure: bool = True
+) -> list[str]:
     """One line per hazard, each naming its remedy.
 
     Parameters
@@ -72,20 +86,26 @@ def hazard_warnings(system: PositiveSystem, scenario: Scenario, abs_threshold: f
     abs_threshold : float or None
         The event law's ``abs_threshold``; None when no law is known (``etpo check`` without one),
         which skips the Zeno finding.
+    structure : bool
+        Also report states no output sees (the design's business; a sensor skips it).
     """
     found: list[str] = []
     if abs_threshold is not None and abs_threshold <= 0:
-        zeros = zero_outputs(system, scenario.x0)
+        # The output's scale: what the observer's upper estimate starts at (at least the output itself).
+        scale_vec = np.maximum(system.C @ scenario.xhat0, system.C @ scenario.x0)
+        zeros = zero_outputs(system, scenario.x0, scale_vec)
         if zeros:
             names = ", ".join(system.output_names[j] for j in zeros)
-            scale = float(np.max(system.C @ scenario.xhat0)) or 1.0
+            y0 = system.C @ scenario.x0
+            scale = float(np.max(scale_vec[zeros])) or 1.0
+            start = "is 0" if all(y0[j] == 0 for j in zeros) else f"starts at {min(y0[j] for j in zeros):.3g}, near 0,"
             found.append(
-                f"output {names} is 0 at the start (C x0) and the event law has no abs_threshold: a Zeno cascade "
+                f"output {names} {start} at the start (C x0) and the event law has no abs_threshold: a Zeno cascade "
                 "(events pile up at the start, down to 1e-12 s apart); use "
                 f"--abs-threshold {1e-3 * scale:.2g} (event_law.abs_threshold in a design file), or start the state "
-                "where the output is above 0"
+                "where the output is well above 0"
             )
-    if system.n > DENSE_REPORT_LIMIT:
+    if not structure or system.n > DENSE_REPORT_LIMIT:
         return found
     states = unseen_states(system)
     rate = unseen_decay_rate(system, states)

@@ -426,9 +426,5 @@ def bracket_guarantee(design: Design, *, policy: str, monitor: str, plant: str, 
     if bad:
         i, j, v = bad[0]
         notes.append(f"A - L C is not Metzler: entry [{i},{j}] = {v:.6g} < 0")
-    sc = design.scenario
-    if np.any(sc.xhat0 < sc.x0):
-        notes.append("xhat0 does not dominate x0: the upper estimate starts below the state")
-    if np.any(sc.xlow0 > sc.x0):
-        notes.append("xlow0 exceeds x0: the lower estimate starts above the state")
+    notes.extend(design.scenario.start_violations())
     return notes

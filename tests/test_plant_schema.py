@@ -4,6 +4,7 @@ later command would check, one-line errors, the hazard warnings, and the generat
 from __future__ import annotations
 
 import math
+import subprocess
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -290,6 +291,34 @@ def test_simulate_warns_once_for_a_zero_start_from_the_command_line(tmp_path: Pa
     code, _, err = _cli(capsys, "simulate", str(design), "--json", "--x0", "0,1.8", "--horizon", "1", "--abs-threshold",
                         "1e-3")  # fmt: skip
     assert code == 0 and err == []
+
+
+def test_an_output_that_starts_near_zero_warns_too(tmp_path: Path, capsys) -> None:
+    """1e-12 is not 0, but the relative band still climbs ~68 times (log 1e12 / log 1.5) to reach 1."""
+    path = _write(tmp_path, _with(ACADEMIC, "scenario", x0=[1e-12, 1.8]))
+    code, _, err = _cli(capsys, "design", str(path), *LAW)
+    assert code == 0 and len(err) == 1 and "output y1 starts at 1e-12, near 0, at the start" in err[0], err
+    path = _write(tmp_path, _with(ACADEMIC, "scenario", x0=[0.01, 1.8]))  # 0.5 % of the scale: a few events
+    code, _, err = _cli(capsys, "design", str(path), *LAW)
+    assert code == 0 and err == []
+
+
+def test_the_sensor_says_why_its_run_is_not_guaranteed_and_warns_of_zeno(tmp_path: Path) -> None:
+    """The service that causes the storm warns too (before it even reaches its router)."""
+    from etpo.processes import etpo_argv, free_port
+
+    design = tmp_path / "d.toml"
+    save_design(example1(0.3), design)
+    argv = [str(design), "--x0", "0,5", "-m", "client", "-e", f"tcp/127.0.0.1:{free_port()}", "--connect-retry", "0"]
+    res = subprocess.run(etpo_argv("sensor", *argv), capture_output=True, text=True, timeout=60, check=False)
+    err = res.stderr.splitlines()
+    assert res.returncode == 2, res.stderr
+    assert any(
+        "warning: the observer's bracket is not guaranteed for this run" in line
+        and "scenario.xhat0[1] = 2.5 < scenario.x0[1] = 5" in line
+        for line in err
+    ), err
+    assert any("warning: output y1 is 0 at the start" in line and "--abs-threshold" in line for line in err), err
 
 
 def _slow_unseen(horizon: float) -> dict[str, Any]:
