@@ -5,10 +5,10 @@ the cause of each endpoint's failure is in Zenoh's own log line ``Unable to conn
 CAUSE`` (see :mod:`etpo.shared.zenoh_probe`, which gets that line). :func:`explain` turns those
 lines into one :class:`ConnectFailure` per endpoint: refused, unreachable, name not found, no
 answer, TLS certificate problems (unknown CA, name mismatch, expired), authentication or protocol
-mismatch. Failures that time can fix (the router is not up yet, the network or DNS is still
-coming up, the clock of a device without a real-time clock is not set yet) are *transient*: a
-service waits for them (``--connect-retry``); the others are configuration mistakes, reported at
-once.
+mismatch, an endpoint protocol that the configuration or Zenoh does not offer. Failures that time
+can fix (the router is not up yet, the network or DNS is still coming up, the clock of a device
+without a real-time clock is not set yet) are *transient*: a service waits for them
+(``--connect-retry``); the others are configuration mistakes, reported at once.
 """
 
 from __future__ import annotations
@@ -26,6 +26,10 @@ _ENDPOINT_LINE = re.compile(r"Unable to connect to (?!any of )(\S+?)! (.*)")
 _NAME = re.compile(r'not valid for name "([^"]*)"')
 _BAD_CERT = re.compile(r"invalid peer certificate: ([^:]+)")
 _ALERT = re.compile(r"received fatal alert: (\w+)")
+# The configuration's transport/link/protocols leaves the endpoint's protocol out.
+_NOT_ALLOWED = re.compile(r"Unsupported protocol: (\w+)\. Supported protocols are: \[([^\]]*)\]")
+# Zenoh has no such link at all (a typo, or a link not built into the wheel).
+_NO_LINK = re.compile(r"Unicast not supported for (\S+) protocol")
 
 
 @dataclass(frozen=True)
@@ -103,7 +107,21 @@ def _tls_reason(cause: str) -> str | None:
     return None
 
 
+def _protocol_reason(cause: str) -> str | None:
+    if m := _NOT_ALLOWED.search(cause):
+        allowed = [a.strip().lower() for a in m.group(2).split(",") if a.strip()]
+        only = ", ".join(f"{a}/" for a in allowed) or "no"
+        use = f": use {allowed[0]}/HOST:PORT" if allowed else ""
+        return f"the configuration allows only {only} endpoints (transport/link/protocols), not {m.group(1)}/{use}"
+    if m := _NO_LINK.search(cause):
+        return f"Zenoh has no {m.group(1)}/ links (a typo? tcp/, tls/, udp/, quic/ and ws/ are)"
+    return None
+
+
 def _classify(endpoint: str, cause: str) -> ConnectFailure:
+    protocol = _protocol_reason(cause)
+    if protocol is not None:
+        return ConnectFailure(endpoint, "protocol", protocol, False)
     tls = _tls_reason(cause)
     if tls is not None:
         return ConnectFailure(endpoint, "tls", f"TLS handshake failed: {tls}", _CLOCK in tls)

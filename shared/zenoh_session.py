@@ -42,6 +42,7 @@ import logging
 import math
 import os
 import re
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -53,7 +54,7 @@ import zenoh
 from etpo.shared.connect_errors import clean_zenoh_text, describe, explain
 from etpo.shared.errors import InputError
 from etpo.shared.shutdown import ShutdownGuard, StopFlag
-from etpo.shared.zenoh_probe import probe_open
+from etpo.shared.zenoh_probe import OPEN_TIMEOUT_KEY, Probe, start_probe
 
 __all__ = [
     "DEFAULT_CONNECT_RETRY",
@@ -78,6 +79,16 @@ DEFAULT_CONNECT_RETRY = 30.0
 _RETRY_MAX = 86400.0
 #: Seconds between two attempts to open (and between two "waiting for" lines).
 _RETRY_PERIOD = 1.0
+#: ``--connect-retry 0``: the one attempt's bound [s], probe included (Zenoh's own is 10 s per endpoint).
+_ONE_ATTEMPT = 3.0
+#: Least time [s] an attempt is given; a wait with less left starts no new attempt.
+_MIN_ATTEMPT = 0.5
+#: An open still running after this long [s] gets its probe started beside it.
+_PROBE_AFTER = 0.5
+#: How long past the end of the wait the probe's answer is awaited [s] (the child's start-up).
+_PROBE_GRACE = 1.0
+#: Zenoh's default ``transport/unicast/open_timeout`` [s].
+_ZENOH_OPEN_TIMEOUT = 10.0
 
 log = logging.getLogger("etpo.zenoh")
 
@@ -180,7 +191,8 @@ def config_from_args(args: argparse.Namespace, *, mode: str | None = None) -> ze
     Raises
     ------
     InputError
-        If the configuration file or an endpoint is malformed.
+        If the configuration file or an endpoint is malformed, or an endpoint's protocol is one
+        the configuration's ``transport/link/protocols`` rules out (``tcp/`` in a tls-only file).
     """
     conf = _load_cfg(args.cfg) if args.cfg else zenoh.Config()
     chosen = mode or getattr(args, "mode", None)
@@ -210,6 +222,14 @@ def config_from_args(args: argparse.Namespace, *, mode: str | None = None) -> ze
             raise InputError(f"--lease must be between {_LEASE_MIN:g} and {_LEASE_MAX:g} seconds, got {lease}")
         _insert(conf, "transport/link/tx/lease", round(lease * 1000))
         _insert(conf, "transport/link/tx/keep_alive", _KEEP_ALIVES_PER_LEASE)
+    in_file = f"in {args.cfg}"
+    _check_protocols(
+        conf,
+        {
+            "connect/endpoints": "-e" if connect else f"connect/endpoints {in_file}",
+            "listen/endpoints": "-l" if listen else f"listen/endpoints {in_file}",
+        },
+    )
     return conf
 
 
@@ -230,14 +250,131 @@ def _far_end(conf: zenoh.Config) -> str:
     return "router or peer" if mode == "peer" else "router"
 
 
-def open_session(conf: zenoh.Config, what: str = "zenoh session", *, retry: float = 0.0) -> zenoh.Session:
-    """Open a Zenoh session; for ``retry`` seconds, try again once a second while the endpoints are
-    not reachable (see the module docstring).
+def _endpoints(conf: zenoh.Config, key: str) -> list[str]:
+    """The endpoints under ``key`` for the configured mode (the value may be a list or a per-mode table)."""
+    try:
+        value = json.loads(conf.get_json(key))
+        mode = json.loads(conf.get_json("mode")) or "peer"
+    except (zenoh.ZError, ValueError):
+        return []
+    if isinstance(value, dict):
+        value = value.get(mode, [])
+    return [e for e in value if isinstance(e, str)] if isinstance(value, list) else []
 
-    Every failed attempt of a wait logs one warning on ``etpo.zenoh``, e.g. ``waiting for the
-    router at tcp/127.0.0.1:7447: connection refused (3 s of 30 s)``; at debug level, Zenoh's raw
-    texts too. With ``RUST_LOG`` set (e.g. ``RUST_LOG=zenoh=info``), Zenoh's own log goes to
-    stdout: the way to see why a link closed or a lease expired.
+
+def _check_protocols(conf: zenoh.Config, sources: dict[str, str]) -> None:
+    """Endpoints that the configuration's ``transport/link/protocols`` rules out: one line, before any open.
+
+    ``sources`` names where each key's endpoints came from (``-e``, or ``connect/endpoints in FILE``).
+    """
+    try:
+        allowed = json.loads(conf.get_json("transport/link/protocols"))
+    except (zenoh.ZError, ValueError):
+        return
+    if not isinstance(allowed, list):
+        return
+    allowed = [str(a).lower() for a in allowed]
+    for key, source in sources.items():
+        for endpoint in _endpoints(conf, key):
+            protocol = endpoint.split("/", 1)[0].lower()
+            if protocol not in allowed:
+                only = ", ".join(f"{a}/" for a in allowed) or "no"
+                use = f": use {allowed[0]}/HOST:PORT" if allowed else ""
+                raise InputError(
+                    f"the configuration allows only {only} endpoints (transport/link/protocols), "
+                    f"but {source} gives {endpoint}{use}"
+                )
+
+
+def _open_timeout(conf: zenoh.Config) -> float:
+    """The configuration's bound [s] on opening one link (Zenoh's ``transport/unicast/open_timeout``)."""
+    try:
+        return float(json.loads(conf.get_json(OPEN_TIMEOUT_KEY))) / 1000.0
+    except (zenoh.ZError, ValueError, TypeError):
+        return _ZENOH_OPEN_TIMEOUT
+
+
+class _Wait:
+    """One :func:`open_session`: what is known of the wait, shared by the opening thread and a ticker
+    thread that says it once a second and starts the probe beside an open that takes over a second."""
+
+    def __init__(self, conf: zenoh.Config, retry: float, start: float, deadline: float) -> None:
+        self.conf, self.retry, self.start, self.deadline = conf, retry, start, deadline
+        endpoints = _endpoints(conf, "connect/endpoints")
+        self.count = max(1, len(endpoints))
+        self.limit = _open_timeout(conf)
+        self.reason = f"the {_far_end(conf)} at {', '.join(endpoints) or 'the connect endpoints'}: no answer yet"
+        self._lock = threading.Lock()
+        self._next_line = start
+        self._open_since: float | None = None
+        self._probe: Probe | None = None
+        self._stop = threading.Event()
+        self._ticker = threading.Thread(target=self._tick, name="etpo-connect-wait", daemon=True)
+
+    def __enter__(self) -> _Wait:
+        self._ticker.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._ticker.join()
+        probe = self.end_attempt()
+        if probe is not None:
+            probe.cancel()
+
+    def timeout(self, now: float) -> float:
+        """Seconds per endpoint for an open starting ``now``: the time left shared by the endpoints,
+        at most the configuration's own bound and at least :data:`_MIN_ATTEMPT` in all."""
+        return min(self.limit, max(self.deadline - now, _MIN_ATTEMPT) / self.count)
+
+    def begin_attempt(self, now: float) -> None:
+        with self._lock:
+            self._open_since, self._probe = now, None
+
+    def end_attempt(self) -> Probe | None:
+        """The attempt is over; the probe started beside it, if any."""
+        with self._lock:
+            probe, self._open_since, self._probe = self._probe, None, None
+        return probe
+
+    def say(self, now: float) -> None:
+        """The waiting line, if one is due (at most one a second, none at or after ``retry`` s)."""
+        with self._lock:
+            elapsed = now - self.start
+            if self.retry <= 0 or now < self._next_line or elapsed >= self.retry:
+                return
+            log.warning("waiting for %s (%d s of %g s)", self.reason, int(elapsed), self.retry)
+            self._next_line = self.start + (math.floor(elapsed / _RETRY_PERIOD) + 1) * _RETRY_PERIOD
+
+    def _tick(self) -> None:
+        while True:
+            now = time.monotonic()
+            due = self.start + (math.floor((now - self.start) / _RETRY_PERIOD) + 1) * _RETRY_PERIOD
+            if self._stop.wait(max(0.0, due - now)):
+                return
+            now = time.monotonic()
+            with self._lock:
+                if self._open_since is not None and self._probe is None and now - self._open_since >= _PROBE_AFTER:
+                    self._probe = start_probe(self.conf, self.timeout(now))
+            self.say(now)
+
+
+def open_session(conf: zenoh.Config, what: str = "zenoh session", *, retry: float = 0.0) -> zenoh.Session:
+    """Open a Zenoh session; for ``retry`` seconds of wall-clock time, try again once a second while
+    the endpoints are not reachable (see the module docstring).
+
+    The wait ends ``retry`` seconds after the start (``retry=0``: one attempt of at most
+    :data:`_ONE_ATTEMPT` s): each attempt's open is given the time left (``transport/unicast/open_timeout``,
+    shared by the connect endpoints, which Zenoh tries one after the other; at most the
+    configuration's own value, 10 s by default), and so is the probe that learns why it failed.
+    The session keeps the open timeout of the attempt that opened it (for its reconnections). An
+    open still running after a second gets its probe started beside it.
+
+    Once a second while it waits, one warning on ``etpo.zenoh`` says so with the true elapsed time,
+    e.g. ``waiting for the router at tcp/127.0.0.1:7447: connection refused (3 s of 30 s)``
+    (``no answer yet`` while an open is still running and the cause is not known); at debug level,
+    Zenoh's raw texts too. With ``RUST_LOG`` set (e.g. ``RUST_LOG=zenoh=info``), Zenoh's own log
+    goes to stdout: the way to see why a link closed or a lease expired.
 
     Raises
     ------
@@ -249,33 +386,46 @@ def open_session(conf: zenoh.Config, what: str = "zenoh session", *, retry: floa
     if os.environ.get("RUST_LOG"):
         zenoh.try_init_log_from_env()
     start = time.monotonic()
-    attempt = 0
+    deadline = start + (retry if retry > 0 else _ONE_ATTEMPT)
     rechecked = False
-    while True:
-        try:
-            return zenoh.open(conf)
-        except zenoh.ZError as exc:
-            raw = zenoh_error_text(exc)
-        log.debug("%s: zenoh.open failed: %s", what, raw)
-        probe = probe_open(conf)
-        log.debug("%s: Zenoh's log of the same open in a child process: %s", what, probe.log.strip() or "(none)")
-        if probe.opened:
-            # The endpoints are reachable: either they came up a moment ago (try once more at once)
-            # or the failure is elsewhere, e.g. a listen address in use, which waiting does not fix.
-            if rechecked:
-                raise InputError(f"cannot open the {what}: {raw}")
-            rechecked = True
-            continue
-        failures = explain(probe.log)
-        reason = f"the {_far_end(conf)} {describe(failures)}" if failures else raw
-        attempt += 1
-        elapsed = time.monotonic() - start
-        permanent = bool(failures) and not any(f.transient for f in failures)
-        if permanent or attempt * _RETRY_PERIOD > retry:
-            waited = f" (gave up after {int(elapsed)} s)" if retry > 0 and not permanent else ""
-            raise InputError(f"cannot open the {what}: {reason}{waited}")
-        log.warning("waiting for %s (%d s of %g s)", reason, int(elapsed), retry)
-        time.sleep(max(0.0, start + attempt * _RETRY_PERIOD - time.monotonic()))
+    with _Wait(conf, retry, start, deadline) as wait:
+        while True:
+            now = time.monotonic()
+            _insert(conf, OPEN_TIMEOUT_KEY, max(1, round(wait.timeout(now) * 1000)))
+            wait.begin_attempt(now)
+            try:
+                session: zenoh.Session | None = zenoh.open(conf)
+            except zenoh.ZError as exc:
+                session, raw = None, zenoh_error_text(exc)
+            probe = wait.end_attempt()
+            if session is not None:
+                if probe is not None:
+                    probe.cancel()
+                return session
+            log.debug("%s: zenoh.open failed: %s", what, raw)
+            if probe is None:
+                probe = start_probe(conf, wait.timeout(time.monotonic()))
+            result = probe.result(until=max(deadline, time.monotonic()) + _PROBE_GRACE)
+            log.debug("%s: Zenoh's log of the same open in a child process: %s", what, result.log.strip() or "(none)")
+            if result.opened:
+                # The endpoints are reachable: either they came up a moment ago (try once more at once)
+                # or the failure is elsewhere, e.g. a listen address in use, which waiting does not fix.
+                if rechecked:
+                    raise InputError(f"cannot open the {what}: {raw}")
+                rechecked = True
+                continue
+            failures = explain(result.log)
+            reason = f"the {_far_end(conf)} {describe(failures)}" if failures else raw
+            if (failures and not any(f.transient for f in failures)) or retry <= 0:
+                raise InputError(f"cannot open the {what}: {reason}")
+            wait.reason = reason
+            now = time.monotonic()
+            wait.say(now)
+            next_at = start + (math.floor((now - start) / _RETRY_PERIOD) + 1) * _RETRY_PERIOD
+            if next_at > deadline - _MIN_ATTEMPT:
+                time.sleep(max(0.0, deadline - now))
+                raise InputError(f"cannot open the {what}: {reason} (gave up after {int(time.monotonic() - start)} s)")
+            time.sleep(next_at - now)
 
 
 @contextmanager

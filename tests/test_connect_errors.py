@@ -35,6 +35,10 @@ EXPECTED = {
     "tcp_to_tls_listener": ("protocol", "closed the connection during the handshake", False),
     "wrong_password": ("auth", "authentication failed: the router rejected the user/password", False),
     "no_credentials": ("auth", "authentication failed: the router ended the handshake", False),
+    # Configuration mistakes that no wait fixes: a tcp/ endpoint in a tls-only configuration, a protocol Zenoh lacks.
+    "tcp_with_tls_only_config": ("protocol", "the configuration allows only tls/ endpoints (transport/link/protocols), "
+                                 "not tcp/: use tls/HOST:PORT", False),
+    "unknown_protocol": ("protocol", "Zenoh has no foo/ links", False),
 }
 
 
@@ -48,7 +52,7 @@ def test_each_real_zenoh_error_gets_its_class_and_plain_words(case: str) -> None
     (failure,) = explain(CASES[case]["log"])
     assert (failure.kind, failure.transient) == (kind, transient)
     assert words in failure.reason
-    assert failure.endpoint.startswith(("tcp/", "tls/"))
+    assert failure.endpoint.startswith(("tcp/", "tls/", "foo/"))
     # One line, without Rust's source locations or its debug dumps.
     assert "\n" not in failure.reason and ".rs:" not in failure.reason and "TransportLinkUnicast" not in failure.reason
 
