@@ -3,7 +3,8 @@
 Each subcommand module provides ``add_arguments(parser)`` and ``run(args) -> int``; ``--version``
 is added here to every subcommand's parser. Every
 :class:`~etpo.shared.errors.EtpoError` (bad file, bad flag value, infeasible design) becomes one line
-on stderr and exit code 2; argparse usage errors are folded into one line as well.
+on stderr and exit code 2; argparse usage errors are folded into one line as well. A service run
+with ``--log-format json`` gets that line as a JSON record of its log (:func:`etpo.shared.logs.log_fatal`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections.abc import Sequence
 from typing import NoReturn
 
 from etpo.shared.errors import EtpoError
+from etpo.shared.logs import json_requested, log_fatal
 
 __all__ = ["COMMANDS", "OneLineParser", "main"]
 
@@ -38,10 +40,25 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """An ArgumentParser whose usage errors are a single line and exit code 2."""
+    """An ArgumentParser whose usage errors are a single line and exit code 2 (a JSON record for a
+    service run with ``--log-format json``: :attr:`json_service` names it)."""
+
+    json_service: str | None = None
 
     def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+        line = f"{message} (see --help)"
+        if self.json_service is not None:
+            log_fatal(self.json_service, line)
+            self.exit(2)
+        self.exit(2, f"{self.prog}: error: {line}\n")
+
+
+def _fail(name: str, message: str, json_log: bool) -> None:
+    """The one line that ends ``etpo NAME``: ``etpo NAME: MESSAGE``, or a JSON record of its log."""
+    if json_log:
+        log_fatal(name, message)
+    else:
+        print(f"etpo {name}: {message}", file=sys.stderr)
 
 
 def _top_parser() -> OneLineParser:
@@ -79,14 +96,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = OneLineParser(prog=f"etpo {name}", description=getattr(module, "DESCRIPTION", help_))
     parser.add_argument("--version", action="version", version=_version_text(), help="print the version and exit")
     module.add_arguments(parser)
+    # Services with --log-format json write every stderr line as JSON, their last error too.
+    json_log = parser.get_default("log_format") is not None and json_requested(rest)
+    if json_log:
+        parser.json_service = name
     ns = parser.parse_args(rest)
     try:
         return int(module.run(ns) or 0)
     except EtpoError as exc:
-        print(f"etpo {name}: error: {exc}", file=sys.stderr)
+        _fail(name, f"error: {exc}" if not json_log else str(exc), json_log)
         return exc.exit_code
     except KeyboardInterrupt:
-        print(f"etpo {name}: interrupted", file=sys.stderr)
+        _fail(name, "interrupted", json_log)
         return 130
     except BrokenPipeError:
         # `etpo ... | head` closed our stdout: not an error of ours; silence the flush at exit.

@@ -3,7 +3,9 @@
 ``text`` (the default) is one line per message, ``etpo ROLE: message``, for a terminal.
 ``json`` is one JSON object per line, ``{"ts", "level", "service", "plant", "message"}`` (``ts`` in
 UTC, ISO 8601, milliseconds), for a fleet's log collector. Every etpo logger (``etpo.*``) goes
-through it; Zenoh's own log stays with ``RUST_LOG`` (Rust writes it to stderr directly).
+through it, and so does the error that ends a JSON-logging service (:func:`log_fatal`, called by
+``etpo/cli.py``): with ``--log-format json`` every line etpo writes to stderr is JSON. Zenoh's own
+log stays with ``RUST_LOG`` (Rust writes it to stderr directly).
 """
 
 from __future__ import annotations
@@ -12,14 +14,17 @@ import argparse
 import json
 import logging
 import sys
+from collections.abc import Sequence
 from datetime import UTC, datetime
-from typing import TextIO
+from typing import NoReturn, TextIO
 
 __all__ = [
     "LOG_FORMATS",
     "LOG_LEVELS",
     "JsonFormatter",
     "add_log_arguments",
+    "json_requested",
+    "log_fatal",
     "set_plant",
     "setup_logging",
 ]
@@ -65,6 +70,8 @@ class JsonFormatter(logging.Formatter):
 
 
 _context: _Context | None = None
+#: The format :func:`setup_logging` last installed (``None`` before the first call).
+_format: str | None = None
 
 
 def add_log_arguments(parser: argparse.ArgumentParser) -> None:
@@ -99,7 +106,7 @@ def setup_logging(service: str, level: str = "info", fmt: str = "text", stream: 
 
     Calling it again replaces the previous configuration.
     """
-    global _context
+    global _context, _format
     if level not in LOG_LEVELS or fmt not in LOG_FORMATS:
         raise ValueError(f"unknown log level {level!r} or format {fmt!r}")
     handler = logging.StreamHandler(sys.stderr if stream is None else stream)
@@ -113,9 +120,38 @@ def setup_logging(service: str, level: str = "info", fmt: str = "text", stream: 
         root.removeHandler(old)
     root.addHandler(handler)
     root.setLevel(level.upper())
+    _format = fmt
 
 
 def set_plant(plant: str | None) -> None:
     """Name the plant (id or pattern) in every following record of :func:`setup_logging`'s log."""
     if _context is not None:
         _context.plant = plant
+
+
+class _RaisingParser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        raise argparse.ArgumentError(None, message)
+
+
+def json_requested(argv: Sequence[str]) -> bool:
+    """Whether ``argv`` asks for ``--log-format json`` (read before the full parse, so that even a
+    usage error of the command can be a JSON record); ``False`` if the log flags themselves are wrong."""
+    pre = _RaisingParser(add_help=False)
+    add_log_arguments(pre)
+    try:
+        known, _ = pre.parse_known_args(list(argv))
+    except argparse.ArgumentError:
+        return False
+    return bool(known.log_format == "json")
+
+
+def log_fatal(service: str, message: str) -> None:
+    """Write the error that ends ``service`` as the last record of its JSON log on stderr.
+
+    The log :func:`setup_logging` installed is used when it is the JSON one (its plant included);
+    otherwise (the error came before it, a usage error say) a JSON log at level error is set up first.
+    """
+    if _format != "json" or _context is None or _context.service != service:
+        setup_logging(service, "error", "json")
+    logging.getLogger(f"{_ROOT}.cli").error(message)

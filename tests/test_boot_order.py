@@ -6,9 +6,12 @@ The TLS and password cases use the development certificates of :func:`etpo.share
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
+import socket
 import subprocess
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -22,7 +25,6 @@ from etpo.shared.design_file import save_design
 from etpo.shared.secure import secure_configs
 
 pytestmark = [pytest.mark.network]
-
 
 
 @pytest.fixture(scope="module")
@@ -117,6 +119,63 @@ def test_connect_retry_0_tries_once(design_path):
     assert took < 10
 
 
+@pytest.fixture
+def silent_endpoint() -> Iterator[str]:
+    """``tcp/127.0.0.1:P`` of a listener that accepts every connection and never sends a byte."""
+    server = socket.create_server(("127.0.0.1", 0))
+    held: list[socket.socket] = []
+
+    def accept() -> None:
+        with contextlib.suppress(OSError):  # the server closed at the end
+            while True:
+                held.append(server.accept()[0])
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    yield f"tcp/127.0.0.1:{server.getsockname()[1]}"
+    server.close()
+    for conn in held:
+        conn.close()
+    thread.join(5)
+
+
+_NO_ANSWER = "no answer (timed out: a firewall, or not a Zenoh endpoint?)"
+
+
+def test_connect_retry_bounds_the_wait_on_an_endpoint_that_never_answers(design_path, silent_endpoint):
+    """Issue 13: each attempt used to cost Zenoh's 10 s open timeout plus a 10 s probe (62 s for 2 s)."""
+    client = ["-m", "client", "-e", silent_endpoint, "--no-multicast-scouting"]
+    res, took = _run("sensor", design_path, *client, "--connect-retry", "2")
+    assert res.returncode == 2
+    last = _assert_one_error_line(res.stderr)
+    prefix = f"etpo sensor: error: cannot open the sensor's Zenoh session: the router at {silent_endpoint}: "
+    prefix += _NO_ANSWER
+    assert re.fullmatch(re.escape(prefix) + r" \(gave up after [23] s\)", last), last
+    # Said once a second while the open was in flight, with the true elapsed seconds.
+    waiting = f"etpo sensor: warning: waiting for the router at {silent_endpoint}: no answer yet (1 s of 2 s)"
+    assert res.stderr.strip().splitlines()[:-1] == [waiting], res.stderr
+    assert 2.0 < took < 6.0, took
+
+
+def test_a_longer_connect_retry_waits_longer_on_the_silent_endpoint(design_path, silent_endpoint):
+    """The counterpart: the bound is --connect-retry itself, not a fixed short timeout."""
+    client = ["-m", "client", "-e", silent_endpoint, "--no-multicast-scouting"]
+    res, took = _run("observer", design_path, *client, "--connect-retry", "4")
+    assert res.returncode == 2 and "(gave up after 4 s)" in res.stderr
+    seconds = [int(s) for s in re.findall(r"no answer yet \((\d) s of 4 s\)", res.stderr)]
+    assert seconds == [1, 2, 3], res.stderr
+    assert 4.0 < took < 8.0, took
+
+
+def test_connect_retry_0_on_the_silent_endpoint_is_one_short_attempt(design_path, silent_endpoint):
+    res, took = _run("sensor", design_path, "-m", "client", "-e", silent_endpoint, "--connect-retry", "0")
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        f"etpo sensor: error: cannot open the sensor's Zenoh session: the router at {silent_endpoint}: {_NO_ANSWER}"
+    ]
+    assert took < 6.0, took  # one attempt of 3 s and its probe, plus the process's start-up
+
+
 def test_a_bad_connect_retry_is_one_line(design_path):
     res, _ = _run("sensor", design_path, "--connect-retry", "-1")
     assert res.returncode == 2
@@ -203,6 +262,45 @@ def test_a_wrong_password_fails_at_once_as_authentication_failed(pki, secured_ro
     assert "not-the-password" not in res.stderr
 
 
+@pytest.fixture(scope="module")
+def dev_ca(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The ``zenoh/`` directory of ``etpo dev-ca`` (tls-only configurations: ``transport/link/protocols``)."""
+    out = tmp_path_factory.mktemp("dev-ca")
+    res, _ = _run("dev-ca", str(out))
+    assert res.returncode == 0, res.stderr
+    return out / "zenoh"
+
+
+def test_a_tcp_endpoint_with_a_tls_only_config_is_one_plain_line_at_once(dev_ca, design_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = str(dev_ca / "sensor-secure.json5")
+    res, took = _run("sensor", design_path, "--cfg", cfg, "-m", "client", "-e", endpoint, "--connect-retry", "30")
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        "etpo sensor: error: the configuration allows only tls/ endpoints (transport/link/protocols), "
+        f"but -e gives {endpoint}: use tls/HOST:PORT"
+    ]
+    assert took < 10  # not the 30 s of --connect-retry
+
+
+def test_a_tcp_endpoint_in_the_tls_only_file_itself_is_named_there(dev_ca, design_path, tmp_path):
+    cfg = tmp_path / "sensor-tcp.json5"
+    cfg.write_text((dev_ca / "sensor.json5").read_text().replace('"tls/router:7447"', '"tcp/127.0.0.1:7447"'))
+    res, _ = _run("sensor", design_path, "--cfg", str(cfg), "--connect-retry", "30")
+    assert res.returncode == 2
+    _assert_one_error_line(res.stderr, f"but connect/endpoints in {cfg} gives tcp/127.0.0.1:7447: use tls/HOST:PORT")
+
+
+def test_a_tls_endpoint_with_the_tls_only_config_passes_the_check_and_is_waited_for(dev_ca, design_path):
+    """The counterpart: the protocol check does not reject the endpoints the configuration allows."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    cfg = str(dev_ca / "sensor-secure.json5")
+    res, _ = _run("sensor", design_path, "--cfg", cfg, "-e", endpoint, "--connect-retry", "1")
+    assert res.returncode == 2
+    assert f"waiting for the router at {endpoint}: connection refused" in res.stderr
+    _assert_one_error_line(res.stderr, "connection refused (gave up after 1 s)")
+
+
 def test_the_raw_zenoh_text_is_there_at_log_level_debug(pki, secured_router, design_path):
     endpoint = secured_router("tls")
     res, _ = _run("sensor", design_path, "--cfg", str(pki["other"]["sensor"]), "-e", endpoint, "--log-level", "debug")
@@ -224,15 +322,41 @@ def test_the_router_logs_json_lines(procs):
     assert {r["service"] for r in records} == {"router"} and {r["level"] for r in records} == {"info"}
 
 
-def test_json_waiting_lines_name_the_service_and_plant_and_the_error_stays_one_line(design_path):
+def test_json_waiting_lines_and_the_final_error_name_the_service_and_plant(design_path):
     args = ["-m", "client", "-e", f"tcp/127.0.0.1:{free_port()}", "--connect-retry", "1", "--log-format", "json"]
     res, _ = _run("sensor", design_path, *args, "--plant-id", "pump-7")
     assert res.returncode == 2
-    *logs, last = res.stderr.strip().splitlines()
-    (record,) = [json.loads(line) for line in logs]
-    assert (record["service"], record["plant"], record["level"]) == ("sensor", "pump-7", "warning")
-    assert record["message"].startswith("waiting for the router at tcp/127.0.0.1:")
-    assert last.startswith("etpo sensor: error: cannot open the sensor's Zenoh session:")
+    waiting, last = [json.loads(line) for line in res.stderr.strip().splitlines()]
+    assert (waiting["service"], waiting["plant"], waiting["level"]) == ("sensor", "pump-7", "warning")
+    assert waiting["message"].startswith("waiting for the router at tcp/127.0.0.1:")
+    assert (last["service"], last["plant"], last["level"]) == ("sensor", "pump-7", "error")
+    assert last["message"].startswith("cannot open the sensor's Zenoh session: the router at tcp/127.0.0.1:")
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["no such design", "usage error", "refused, waited for", "silent endpoint", "tls-only config"],
+)
+def test_every_stderr_line_of_a_failed_json_sensor_run_is_json(case, design_path, silent_endpoint, dev_ca):
+    """Issue 13: fleet operators collect the services' stderr as JSON; the fatal line was plain text."""
+    client = ["-m", "client", "--no-multicast-scouting", "--connect-retry", "1"]
+    argv = {
+        "no such design": ["nosuch.toml"],
+        "usage error": [design_path, "--speed", "fast"],
+        "refused, waited for": [design_path, *client, "-e", f"tcp/127.0.0.1:{free_port()}"],
+        "silent endpoint": [design_path, *client, "-e", silent_endpoint],
+        "tls-only config": [design_path, *client, "--cfg", str(dev_ca / "sensor.json5"), "-e", "tcp/127.0.0.1:7447"],
+    }[case]
+    res, _ = _run("sensor", *argv, "--log-format", "json")
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    records = [json.loads(line) for line in lines]  # fails on any line that is not JSON
+    assert records and records[-1]["level"] == "error" and records[-1]["service"] == "sensor", res.stderr
+    assert all(r["level"] != "error" for r in records[:-1]), res.stderr
+    # The same run without --log-format json keeps the text line.
+    text, _ = _run("sensor", *argv)
+    assert text.returncode == 2
+    assert text.stderr.strip().splitlines()[-1] == f"etpo sensor: error: {records[-1]['message']}"
 
 
 @pytest.mark.parametrize("flags", [["--log-level", "trace"], ["--log-format", "xml"]])

@@ -36,8 +36,11 @@ EXPECTED = {
     "wrong_password": ("auth", "authentication failed: the router rejected the user/password", False),
     "no_credentials": ("auth", "authentication failed: the router ended the handshake", False),
     # Configuration mistakes that no wait fixes: a tcp/ endpoint in a tls-only configuration, a protocol Zenoh lacks.
-    "tcp_with_tls_only_config": ("protocol", "the configuration allows only tls/ endpoints (transport/link/protocols), "
-                                 "not tcp/: use tls/HOST:PORT", False),
+    "tcp_with_tls_only_config": (
+        "protocol",
+        "the configuration allows only tls/ endpoints (transport/link/protocols), not tcp/: use tls/HOST:PORT",
+        False,
+    ),
     "unknown_protocol": ("protocol", "Zenoh has no foo/ links", False),
 }
 
