@@ -11,15 +11,26 @@ from datetime import datetime
 
 import pytest
 
-from etpo.shared.logs import LOG_FORMATS, LOG_LEVELS, add_log_arguments, set_plant, setup_logging
+from etpo.shared import logs
+from etpo.shared.logs import (
+    LOG_FORMATS,
+    LOG_LEVELS,
+    add_log_arguments,
+    json_requested,
+    log_fatal,
+    set_plant,
+    setup_logging,
+)
 
 
 @pytest.fixture(autouse=True)
 def _restore_etpo_logger() -> Iterator[None]:
     root = logging.getLogger("etpo")
     saved = (list(root.handlers), root.level, root.propagate)
+    module_state = (logs._context, logs._format)
     yield
     root.handlers[:], root.level, root.propagate = saved[0], saved[1], saved[2]
+    logs._context, logs._format = module_state
 
 
 def _emit_all(level: str, fmt: str) -> str:
@@ -101,3 +112,48 @@ def test_flags_offer_the_levels_and_formats_and_reject_others() -> None:
         p.parse_args(["--log-level", "trace"])
     with pytest.raises(ValueError, match="unknown log level"):
         setup_logging("sensor", "verbose", "text")
+
+
+@pytest.mark.parametrize(
+    ("argv", "wanted"),
+    [
+        (["d.toml", "--log-format", "json", "-m", "client"], True),
+        (["d.toml", "--log-format=json"], True),
+        (["--log-f", "json", "d.toml"], True),  # argparse's abbreviation, as the service's own parser allows
+        (["d.toml", "--log-format", "text"], False),
+        (["d.toml"], False),
+        (["d.toml", "--log-format", "xml"], False),  # the flag itself is wrong: its usage error stays text
+        (["--log", "json"], False),  # ambiguous (--log-level or --log-format)
+    ],
+)
+def test_json_requested_reads_the_log_format_ahead_of_the_full_parse(argv: list[str], wanted: bool) -> None:
+    assert json_requested(argv) is wanted
+
+
+def test_log_fatal_before_setup_writes_one_json_error_record(capsys: pytest.CaptureFixture[str]) -> None:
+    """A usage error comes before the service set up its log: the record is JSON all the same."""
+    logs._format = logs._context = None
+    log_fatal("sensor", "argument --speed: invalid float value: 'fast' (see --help)")
+    (line,) = capsys.readouterr().err.splitlines()
+    record = json.loads(line)
+    assert (record["level"], record["service"], record["plant"]) == ("error", "sensor", None)
+    assert record["message"] == "argument --speed: invalid float value: 'fast' (see --help)"
+
+
+def test_log_fatal_goes_through_the_services_json_log_with_its_plant() -> None:
+    out = io.StringIO()
+    setup_logging("observer", "warning", "json", stream=out)
+    set_plant("tank-3")
+    logging.getLogger("etpo.zenoh").warning("waiting")
+    log_fatal("observer", "cannot open the observer's Zenoh session")
+    records = [json.loads(line) for line in out.getvalue().splitlines()]
+    assert [(r["level"], r["plant"]) for r in records] == [("warning", "tank-3"), ("error", "tank-3")]
+
+
+def test_log_fatal_after_a_text_setup_still_writes_json(capsys: pytest.CaptureFixture[str]) -> None:
+    """The counterpart: a text log is not reused for the JSON error (it would give a text line)."""
+    text = io.StringIO()
+    setup_logging("sensor", "info", "text", stream=text)
+    log_fatal("sensor", "boom")
+    assert text.getvalue() == ""
+    assert json.loads(capsys.readouterr().err)["message"] == "boom"

@@ -3,16 +3,21 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+import re
 import socket
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from service_procs import free_port
 
 from etpo.shared.errors import InputError
+from etpo.shared.secure import secure_configs
 from etpo.shared.zenoh_probe import probe_config
 from etpo.shared.zenoh_session import (
     DEFAULT_CONNECT_RETRY,
@@ -145,3 +150,100 @@ def test_a_refused_endpoint_is_waited_for_then_reported_in_plain_words(caplog: p
     # Whole seconds since the first attempt: 0 unless the machine is very loaded.
     (record,) = caplog.records
     assert record.getMessage() == f"waiting for the router at {endpoint}: connection refused (0 s of 1 s)"
+
+
+def test_the_probe_gets_the_open_timeout_it_is_given() -> None:
+    conf = _conf(["-m", "client", "-e", "tcp/127.0.0.1:1"])
+    assert json.loads(probe_config(conf, 1.5))["transport"]["unicast"]["open_timeout"] == 1500
+    assert json.loads(probe_config(conf))["transport"]["unicast"]["open_timeout"] == 10000  # Zenoh's default
+
+
+@pytest.fixture
+def silent_endpoint() -> Iterator[str]:
+    """``tcp/127.0.0.1:P`` of a listener that accepts and never answers; closed at the end."""
+    server = socket.create_server(("127.0.0.1", 0))
+    held: list[socket.socket] = []
+
+    def accept() -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                held.append(server.accept()[0])
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    yield f"tcp/127.0.0.1:{server.getsockname()[1]}"
+    server.close()
+    for conn in held:
+        conn.close()
+    thread.join(5)
+
+
+def test_the_wait_on_a_silent_endpoint_ends_at_the_retry_deadline(silent_endpoint, caplog) -> None:
+    conf = _conf(["-m", "client", "-e", silent_endpoint, "--no-multicast-scouting"])
+    start = time.monotonic()
+    with caplog.at_level(logging.WARNING, logger="etpo.zenoh"), pytest.raises(InputError) as info:
+        open_session(conf, "test session", retry=2.0)
+    took = time.monotonic() - start
+    assert 2.0 <= took < 4.0, took  # was 62 s: 20 s per attempt of Zenoh's open timeout and the probe's
+    assert str(info.value) == (
+        f"cannot open the test session: the router at {silent_endpoint}: no answer (timed out: a firewall, "
+        "or not a Zenoh endpoint?) (gave up after 2 s)"
+    )
+    assert [r.getMessage() for r in caplog.records] == [
+        f"waiting for the router at {silent_endpoint}: no answer yet (1 s of 2 s)"
+    ]
+
+
+def test_each_attempt_gets_the_time_left_shared_by_the_endpoints(silent_endpoint) -> None:
+    """retry 0: one attempt of 3 s, split between two endpoints tried one after the other."""
+    refused = f"tcp/127.0.0.1:{free_port()}"
+    conf = _conf(["-m", "client", "-e", silent_endpoint, "-e", refused, "--no-multicast-scouting"])
+    start = time.monotonic()
+    with pytest.raises(InputError) as info:
+        open_session(conf, "test session", retry=0.0)
+    assert time.monotonic() - start < 4.5
+    text = str(info.value)
+    assert f"at {silent_endpoint}: no answer" in text and f"; {refused}: connection refused" in text
+    assert _get(conf, "transport/unicast/open_timeout") == 1500
+
+
+def test_the_configuration_s_open_timeout_bounds_each_attempt_and_the_time_left_too() -> None:
+    """The counterpart: a wait of 30 s does not stretch Zenoh's own 10 s bound per attempt, nor 0 s its 2 s."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(_conf(["-l", endpoint, "--no-multicast-scouting"], router=True), "test router")
+    try:
+        conf = _conf(["-m", "client", "-e", endpoint, "--no-multicast-scouting"])
+        open_session(conf, "test session", retry=30.0).close()
+        assert _get(conf, "transport/unicast/open_timeout") == 10000
+    finally:
+        router.close()
+    conf = _conf(["-m", "client", "-e", f"tcp/127.0.0.1:{free_port()}", "--no-multicast-scouting"])
+    conf.insert_json5("transport/unicast/open_timeout", "2000")
+    with pytest.raises(InputError):
+        open_session(conf, "test session", retry=0.0)
+    assert _get(conf, "transport/unicast/open_timeout") == 2000
+    conf = _conf(["-m", "client", "-e", f"tcp/127.0.0.1:{free_port()}", "--no-multicast-scouting"])
+    with pytest.raises(InputError):
+        open_session(conf, "test session", retry=0.6)
+    assert 500 <= _get(conf, "transport/unicast/open_timeout") <= 600
+
+
+@pytest.fixture(scope="module")
+def tls_only(tmp_path_factory: pytest.TempPathFactory) -> str:
+    return str(secure_configs(tmp_path_factory.mktemp("ca"), level="tls")["sensor"])
+
+
+def test_an_endpoint_the_configuration_rules_out_is_one_line_before_any_open(tls_only: str) -> None:
+    with pytest.raises(InputError) as info:
+        _conf(["--cfg", tls_only, "-e", "tcp/127.0.0.1:7447"])
+    assert str(info.value) == (
+        "the configuration allows only tls/ endpoints (transport/link/protocols), but -e gives "
+        "tcp/127.0.0.1:7447: use tls/HOST:PORT"
+    )
+    with pytest.raises(InputError, match=re.escape("but -l gives tcp/127.0.0.1:0: use tls/HOST:PORT")):
+        _conf(["--cfg", tls_only, "-e", "tls/127.0.0.1:7447", "-l", "tcp/127.0.0.1:0"])
+
+
+def test_endpoints_the_configuration_allows_pass_the_check(tls_only: str) -> None:
+    assert _get(_conf(["--cfg", tls_only, "-e", "tls/127.0.0.1:7447"]), "connect/endpoints") == ["tls/127.0.0.1:7447"]
+    assert _get(_conf(["-e", "udp/127.0.0.1:7447"]), "connect/endpoints") == ["udp/127.0.0.1:7447"]  # no list: all
