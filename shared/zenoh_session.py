@@ -16,11 +16,12 @@ Choices made here (each overridable with the flags or ``--cfg``):
   sensor that silently waits for a router that was mistyped would look like a sensor with
   nothing to say. (Zenoh's default does this only for clients.) Once open, Zenoh reconnects by
   itself if the link drops.
-- Boot order does not matter: for ``--connect-retry`` seconds (default 30; 0 = try once) a
-  failed open is tried again once a second, with one log line per attempt naming the endpoint
-  and the cause in plain words (:mod:`etpo.shared.connect_errors`); then it is one
-  :class:`InputError`. Causes that waiting cannot fix (a TLS certificate, a password, tcp/ to a
-  tls/ listener) end the wait at once. Zenoh's error names no cause, so it is learned from a
+- Boot order does not matter: for ``--connect-retry`` seconds of wall-clock time (default 30;
+  0 = one attempt of at most 3 s) a failed open is tried again once a second, each attempt
+  bounded by the time left, with one log line a second naming the endpoint and the cause in
+  plain words (:mod:`etpo.shared.connect_errors`); then it is one :class:`InputError`. Causes
+  that waiting cannot fix (a TLS certificate, a password, tcp/ to a tls/ listener, a protocol
+  the configuration rules out) end the wait at once. Zenoh's error names no cause, so it is learned from a
   child process that repeats the open with Zenoh's log on (:mod:`etpo.shared.zenoh_probe`); the
   raw texts are logged at ``--log-level debug``.
 - ``--lease`` matters on the side whose death must be noticed: a *frozen* process (stopped,
@@ -301,6 +302,7 @@ class _Wait:
     def __init__(self, conf: zenoh.Config, retry: float, start: float, deadline: float) -> None:
         self.conf, self.retry, self.start, self.deadline = conf, retry, start, deadline
         endpoints = _endpoints(conf, "connect/endpoints")
+        self.waits_for_endpoints = bool(endpoints)
         self.count = max(1, len(endpoints))
         self.limit = _open_timeout(conf)
         self.reason = f"the {_far_end(conf)} at {', '.join(endpoints) or 'the connect endpoints'}: no answer yet"
@@ -347,6 +349,8 @@ class _Wait:
             self._next_line = self.start + (math.floor(elapsed / _RETRY_PERIOD) + 1) * _RETRY_PERIOD
 
     def _tick(self) -> None:
+        if not self.waits_for_endpoints:
+            return  # nothing to wait for: an open without connect endpoints fails or succeeds by itself
         while True:
             now = time.monotonic()
             due = self.start + (math.floor((now - self.start) / _RETRY_PERIOD) + 1) * _RETRY_PERIOD
