@@ -2,7 +2,7 @@
 
 A row holds the plant id, the plant time, the status, whether ``lower <= x <= upper`` is
 guaranteed, each state's lower bound, upper bound and midpoint named after the state
-(``x1_lower, x1_upper, x1_midpoint, ...``; ``x0..x{n-1}`` without a design), and the sequence
+(``x1_lower, x1_upper, x1_midpoint, ...``; ``x1..xn``, the model's default names, without a design), and the sequence
 number of the last sample the observer applied. The same columns serve JSON lines, CSV and
 Parquet, so the three are interchangeable. :class:`EstimateDecoder` decodes with
 :func:`etpo.shared.wire.decode_estimate` and counts what it has to drop.
@@ -19,6 +19,7 @@ from typing import Any
 
 from etpo.shared.errors import InputError
 from etpo.shared.keys import PLANT_ID_RE, PlantKeys, plant_id_from_key
+from etpo.shared.model import default_names
 from etpo.shared.wire import EstimateMessage, EstimateStatus, WireError, decode_estimate
 
 __all__ = [
@@ -40,8 +41,8 @@ BOUNDS = ("lower", "upper", "midpoint")
 
 
 def default_state_names(n: int) -> tuple[str, ...]:
-    """``x0 .. x{n-1}``: the state names when no design is given."""
-    return tuple(f"x{i}" for i in range(n))
+    """``x1 .. xn``: the state names when no design is given (the model's defaults, 1-based)."""
+    return default_names("x", n)
 
 
 def columns(state_names: Sequence[str]) -> list[str]:
@@ -123,7 +124,7 @@ class EstimateDecoder:
     design_id : str or None
         Accept only estimates of this design (``None``: any).
     state_names : sequence of str or None
-        Names of the states; ``None`` takes ``x0..x{n-1}`` with ``n`` from the first valid
+        Names of the states; ``None`` takes ``x1..xn`` with ``n`` from the first valid
         estimate, after which every estimate must have ``n`` states (one set of columns per run).
     """
 

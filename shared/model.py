@@ -32,6 +32,7 @@ __all__ = [
     "PositiveSystem",
     "SystemReport",
     "as_matrix",
+    "default_names",
     "metzler_violations",
     "spectral_abscissa",
 ]
@@ -329,9 +330,14 @@ class PositiveSystem:
         return f"PositiveSystem(name={self.name!r}, n={self.n}, r={self.r}, m={self.m})"
 
 
+def default_names(prefix: str, k: int) -> tuple[str, ...]:
+    """``PREFIX1 .. PREFIXk`` (1-based): the names of states, outputs or inputs a model does not name."""
+    return tuple(f"{prefix}{i + 1}" for i in range(k))
+
+
 def _names(given: Sequence[str] | None, prefix: str, k: int, label: str) -> tuple[str, ...]:
     if given is None:
-        return tuple(f"{prefix}{i + 1}" for i in range(k))
+        return default_names(prefix, k)
     names = tuple(str(s) for s in given)
     if len(names) != k:
         raise ModelError(f"{label} must list {k} names, got {len(names)}")

@@ -96,18 +96,18 @@ def _stdout_rows(p: ServiceProcess) -> list[str]:
 def _observer_json(run: dict) -> list[dict]:
     """The JSON listener's rows after the first, the other design's estimate it took as data (no --design)."""
     rows = [json.loads(line) for line in _stdout_rows(run["json"])]
-    assert (rows[0]["seq"], rows[0]["x0_upper"], rows[0]["x0_midpoint"]) == (0, 1.0, 0.5)
+    assert (rows[0]["seq"], rows[0]["x1_upper"], rows[0]["x1_midpoint"]) == (0, 1.0, 0.5)
     return rows[1:]
 
 
 def test_json_lines_hold_every_estimate_until_the_end(run: dict) -> None:
     rows = _observer_json(run)
     assert len(rows) > 20
-    assert list(rows[0]) == columns(["x0", "x1"])  # no design: x0..x{n-1}
+    assert list(rows[0]) == columns(["x1", "x2"])  # no design: the model's default names x1..xn
     assert {r["plant"] for r in rows} == {"academic"}
     assert rows[-1]["status"] == "ended" and rows[-1]["guaranteed"] is True
     assert rows[-1]["t"] == pytest.approx(run["design"].scenario.horizon)
-    assert all(r["x0_lower"] <= r["x0_midpoint"] <= r["x0_upper"] for r in rows)
+    assert all(r["x1_lower"] <= r["x1_midpoint"] <= r["x1_upper"] for r in rows)
 
 
 def test_csv_names_the_columns_after_the_design_and_matches_the_json(run: dict) -> None:

@@ -90,8 +90,8 @@ def test_the_decoder_drops_and_counts_malformed_estimates_and_keeps_going() -> N
     assert dec.row("etpo/p/estimate", b"\xc1garbage")[0] is None
     assert dec.row("etpo/p/estimate", msgpack.packb([1, 2, 3]))[0] is None
     row, err = dec.row("etpo/p/estimate", good)
-    assert err is None and row is not None and row["x0_upper"] == pytest.approx(1.1)
-    assert dec.state_names == ("x0", "x1")  # fixed by the first valid estimate
+    assert err is None and row is not None and row["x1_upper"] == pytest.approx(1.1)
+    assert dec.state_names == ("x1", "x2")  # the model's default names  # fixed by the first valid estimate
     assert dec.row("etpo/p/estimate", encode_estimate(DESIGN_ID, _msg(n=3)))[1].reason == "length"
     assert dec.row("not/a/plant key", good)[1].reason == "key"
     assert (dec.decoded, dec.dropped_total) == (1, 4)
