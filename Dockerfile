@@ -20,15 +20,19 @@ WORKDIR /opt/etpo-src
 COPY . .
 RUN pip install . && rm -rf /opt/etpo-src
 # The real rerun binary (the `rerun` script is a Python wrapper that does not forward signals);
-# the user the services run as; /var/lib/etpo, where they write (compose mounts runs/ there).
+# the user the services run as; /var/lib/etpo, where they write (compose mounts runs/ there), and
+# matplotlib's cache directory (not in the runs/ mount).
 RUN ln -s "$(python -c 'import pathlib, rerun_cli; print(pathlib.Path(rerun_cli.__file__).with_name("rerun"))')" \
         /usr/local/bin/rerun-viewer \
     && useradd --uid 10001 --user-group --no-create-home --home-dir /nonexistent etpo \
-    && mkdir -p /var/lib/etpo \
-    && chown 10001:10001 /var/lib/etpo
+    && mkdir -p /var/lib/etpo /var/cache/etpo/matplotlib \
+    && chown 10001:10001 /var/lib/etpo /var/cache/etpo/matplotlib
 
 USER 10001
 WORKDIR /var/lib/etpo
+# HOME is not writable: matplotlib (etpo demo --plot, etpo sweep --plot) keeps its cache in a
+# directory of its own instead of warning and leaving a temporary one behind on every run.
+ENV MPLCONFIGDIR=/var/cache/etpo/matplotlib
 # Zenoh (7447) when a service listens (peer-to-peer); Rerun gRPC (9876) and web viewer (9090).
 EXPOSE 7447/tcp 9876/tcp 9090/tcp
 ENTRYPOINT ["etpo"]

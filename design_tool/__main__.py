@@ -1,4 +1,4 @@
-"""``python -m design_tool`` is ``etpo design``."""
+"""``python -m etpo.design_tool`` is ``etpo design``."""
 
 import sys
 

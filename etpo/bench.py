@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from etpo.benchmarks.machine import command_line, machine_info
+from etpo.cli import _version_text  # the one --version text of every etpo command
 from etpo.shared.errors import InputError
 
 __all__ = ["DESCRIPTION", "add_arguments", "run"]
@@ -99,6 +100,8 @@ def _objectives(value: str) -> list[str]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="bench", required=True, metavar="{" + ",".join(_RUNNERS) + "}")
     offline = argparse.ArgumentParser(add_help=False)
+    # Every benchmark's parser inherits from this one: `etpo bench SUB --version` as on every command.
+    offline.add_argument("--version", action="version", version=_version_text(), help="print the version and exit")
     offline.add_argument("--quick", action="store_true", help="the smoke version (under a minute)")
     offline.add_argument("--json", action="store_true", help="print the full report as JSON instead of Markdown")
     offline.add_argument("--report", metavar="FILE.md", help="also write the Markdown report to FILE")

@@ -137,7 +137,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--plot", metavar="FILE.png", help="write the true state, the bracket and the sample instants to FILE.png"
     )
-    add_rerun_arguments(p)
+    add_rerun_arguments(p, default="save runs/<run-id>.rrd")
     p.add_argument(
         "--keep-viewer",
         action="store_true",

@@ -1,4 +1,4 @@
-"""``python -m sensor_service ARGS`` is ``etpo sensor ARGS``."""
+"""``python -m etpo.sensor_service ARGS`` is ``etpo sensor ARGS``."""
 
 import sys
 

@@ -1,4 +1,4 @@
-"""``etpo sensor DESIGN.toml``: the sensor service's command line (also ``python -m sensor_service``)."""
+"""``etpo sensor DESIGN.toml``: the sensor service's command line (also ``python -m etpo.sensor_service``)."""
 
 from __future__ import annotations
 

@@ -229,8 +229,15 @@ class _RerunAction(argparse.Action):
         setattr(namespace, self.dest, list(values))
 
 
-def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--rerun MODE [ARG]``, ``--rerun-bind ADDR`` and ``--rerun-web-port PORT``."""
+def add_rerun_arguments(parser: argparse.ArgumentParser, *, default: str = "off") -> None:
+    """Add ``--rerun MODE [ARG]``, ``--rerun-bind ADDR`` and ``--rerun-web-port PORT``.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+    default : str
+        What the command does without ``--rerun``, as the help text shows it.
+    """
     group = parser.add_argument_group("live dashboard (Rerun)")
     group.add_argument(
         "--rerun",
@@ -238,7 +245,8 @@ def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
         action=_RerunAction,
         metavar=("MODE", "ARG"),
         default=None,
-        help="off (default) | spawn [PORT] | connect URL | save FILE.rrd | serve [PORT]; see docs/dashboard.md",
+        help=f"off | spawn [PORT] | connect URL | save FILE.rrd | serve [PORT] (default: {default}); "
+        "see docs/dashboard.md",
     )
     group.add_argument(
         "--rerun-bind",

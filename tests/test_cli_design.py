@@ -1,7 +1,7 @@
 """``etpo design``, ``etpo check``, ``etpo sweep``: outputs, exit codes, and every bad-input path.
 
 A few commands run as real subprocesses (the installed console entry point and
-``python -m design_tool``); the rest run in-process through :func:`etpo.cli.main`.
+``python -m etpo.design_tool``); the rest run in-process through :func:`etpo.cli.main`.
 """
 
 from __future__ import annotations

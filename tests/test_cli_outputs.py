@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from etpo import __version__
+from etpo.bench import _RUNNERS
 from etpo.cli import COMMANDS, main
 from etpo.resources import example_plant
 
@@ -17,6 +18,14 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 def test_every_subcommand_prints_the_version(command: str, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         main([command, "--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out == f"etpo {__version__}\n"
+
+
+@pytest.mark.parametrize("bench", sorted(_RUNNERS))
+def test_every_bench_subcommand_prints_the_version(bench: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", bench, "--version"])
     assert exc.value.code == 0
     assert capsys.readouterr().out == f"etpo {__version__}\n"
 
@@ -43,3 +52,15 @@ def test_sweep_refuses_a_plot_file_it_cannot_write_before_any_work(
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and all(line.startswith("etpo sweep: error: plot file") for line in err)
     assert "designing" not in "".join(err)  # refused before the first solve
+
+
+def _help(command: str, capsys: pytest.CaptureFixture[str]) -> str:
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    return " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+
+
+def test_the_rerun_help_states_each_commands_own_default(capsys: pytest.CaptureFixture[str]) -> None:
+    demo = _help("demo", capsys)
+    assert "(default: save runs/<run-id>.rrd)" in demo and "off (default)" not in demo
+    assert "(default: off)" in _help("sensor", capsys)

@@ -240,7 +240,8 @@ def test_the_image_runs_etpo_demo_as_the_compose_user_in_a_writable_directory() 
     # The demo writes runs/ in the working directory: it exists and belongs to that user, and it is
     # where compose mounts the runs directory.
     workdir = _last(INSTRUCTIONS, "WORKDIR")
-    assert ["mkdir", "-p", workdir] in steps and ["chown", f"{user}:{user}", workdir] in steps
+    assert any(s[:2] == ["mkdir", "-p"] and workdir in s[2:] for s in steps), steps
+    assert any(s[:2] == ["chown", f"{user}:{user}"] and workdir in s[2:] for s in steps), steps
     services = resolved()["services"]
     assert services["sensor"]["user"] == user
     assert workdir in {m["target"] for m in services["sensor"]["volumes"]}
@@ -324,3 +325,16 @@ def test_the_dockerignore_check_is_docker_s_semantics() -> None:
     assert not dockerignore_excludes(["deploy/certs/*", "!deploy/certs/keep.txt"], "deploy/certs/keep.txt")
     assert dockerignore_excludes(["deploy/certs/*"], "deploy/certs/dev/ca.pem")
     assert not dockerignore_excludes(["build"], "shared/build_helpers.py")
+
+
+def test_matplotlib_gets_a_writable_config_directory_outside_the_runs_mount() -> None:
+    # HOME is /nonexistent: without MPLCONFIGDIR, `etpo demo --plot` warns and leaves a temp dir.
+    env = dict(shlex.split(a)[0].split("=", 1) for k, a in INSTRUCTIONS if k == "ENV" and a.startswith("MPLCONFIGDIR="))
+    mpl = env["MPLCONFIGDIR"]
+    user = _last(INSTRUCTIONS, "USER")
+    steps = _shell_steps(INSTRUCTIONS)
+    mkdir = next(s for s in steps if s[:2] == ["mkdir", "-p"])
+    chown = next(s for s in steps if s[0] == "chown" and s[1] == f"{user}:{user}")
+    assert mpl in mkdir and mpl in chown, (mkdir, chown)
+    mounts = {m["target"] for m in resolved()["services"]["sensor"]["volumes"]}
+    assert not any(mpl == t or mpl.startswith(t.rstrip("/") + "/") for t in mounts), mounts

@@ -85,3 +85,40 @@ def test_the_pin_is_written_in_one_place_and_nothing_edits_sys_path() -> None:
     assert pins == ["etpo/__init__.py"]
     # benchmarks/wire_codec.py moves with the codec rewrite (helper core); nothing else may edit the path.
     assert set(edits) <= {"benchmarks/wire_codec.py"}, edits
+
+
+# The old top-level names, as code would write them: ``from shared.x``, ``import design_tool``,
+# ``python -m sensor_service``. ``etpo.shared.x`` does not match (the name must not follow a dot).
+_OLD_PACKAGES = r"(?:shared|design_tool|sensor_service|observer_service|examples|deploy)"
+_OLD_NAMESPACE = re.compile(
+    rf"(?<![.\w])(?:from {_OLD_PACKAGES}[.\s]|import {_OLD_PACKAGES}\b|python -m {_OLD_PACKAGES}\b)"
+)
+# observer_service/ belongs to another change in flight (its two docstrings are fixed there).
+_NAMESPACE_PENDING = {"observer_service/cli.py", "observer_service/__main__.py"}
+
+
+def _old_namespace_uses(text: str) -> list[str]:
+    return [m.group(0).strip() for m in _OLD_NAMESPACE.finditer(text)]
+
+
+def test_the_old_namespace_rule_flags_old_imports_and_module_runs_but_not_etpo_ones() -> None:
+    assert _old_namespace_uses("from shared.telemetry import x\npython -m design_tool a.toml\nimport examples") == [
+        "from shared.",
+        "python -m design_tool",
+        "import examples",
+    ]
+    etpo_text = "from etpo.shared.telemetry import x\npython -m etpo.design_tool\nthe shared state"
+    assert _old_namespace_uses(etpo_text) == []
+
+
+def test_docs_docstrings_and_code_use_the_etpo_namespace_only() -> None:
+    found = []
+    for f in sorted([*REPO.rglob("*.py"), *REPO.rglob("*.md"), REPO / "Dockerfile", REPO / "docker-compose.yml"]):
+        rel = f.relative_to(REPO)
+        if rel.parts[0].startswith(".") or rel.parts[0] in {"runs", "build"} or f == Path(__file__):
+            continue
+        if str(rel) in _NAMESPACE_PENDING:
+            continue
+        found += [f"{rel}: {use}" for use in _old_namespace_uses(f.read_text())]
+    # test_packaging checks that a foreign top-level `shared` package is not the one imported.
+    assert found == ["tests/test_packaging.py: import shared"], found

@@ -383,7 +383,7 @@ def test_recording_id_depends_on_the_run_only() -> None:
     a = recording_id_for("run-1")
     assert a == recording_id_for("run-1") != recording_id_for("run-2")
     res = subprocess.run(
-        [sys.executable, "-c", "from shared.telemetry import recording_id_for; print(recording_id_for('run-1'))"],
+        [sys.executable, "-c", "from etpo.shared.telemetry import recording_id_for; print(recording_id_for('run-1'))"],
         capture_output=True,
         text=True,
         cwd=ROOT,
