@@ -32,7 +32,8 @@ _NOT_SOURCE = shutil.ignore_patterns(
 def expected_files() -> dict[str, set[str]]:
     """What the wheel must hold: every module of the packages pyproject.toml maps, and the data files.
 
-    The data files are taken from the source tree (``examples/*.toml``, ``deploy/zenoh/*.json5``),
+    The data files are taken from the source tree (``examples/*.toml``, every file of
+    ``examples/cascaded_tanks/``, the record with its README of source and licence, ``deploy/zenoh/*.json5``),
     not from pyproject.toml's package-data, so dropping them there is caught. Returns
     ``{"modules": {"etpo/shared/keys.py", ...}, "data": {"etpo/examples/academic.toml", ...}}``.
     """
@@ -42,6 +43,7 @@ def expected_files() -> dict[str, set[str]]:
         folder = REPO / tool["package-dir"].get(package, package.replace(".", "/"))
         modules |= {f"{package.replace('.', '/')}/{p.name}" for p in folder.glob("*.py")}
     data = {f"etpo/examples/{p.name}" for p in (REPO / "examples").glob("*.toml")}
+    data |= {f"etpo/examples/cascaded_tanks/{p.name}" for p in (REPO / "examples" / "cascaded_tanks").iterdir()}
     data |= {f"etpo/deploy/zenoh/{p.name}" for p in (REPO / "deploy" / "zenoh").glob("*.json5")}
     return {"modules": modules, "data": data}
 
@@ -75,8 +77,13 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
         check=False,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    (base / "build.log").write_text(proc.stdout + proc.stderr)
     (built,) = (base / "dist").glob("etpo-*.whl")
     return built
+
+
+#: What setuptools says when a folder of package data is not a listed package (it would stop shipping it).
+_PACKAGE_WARNINGS = re.compile(r"is absent from the `packages` configuration|Package would be ignored")
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +133,22 @@ def test_the_wheel_holds_etpo_only_with_its_package_data(wheel: Path) -> None:
     assert {"etpo/examples/academic.toml", "etpo/examples/three_tank.toml"} <= expected["data"]
     assert {"etpo/deploy/zenoh/router-secure.json5", "etpo/deploy/zenoh/sensor.json5"} <= expected["data"]
     assert "etpo/shared/dev_certs.py" in expected["modules"]
+    # The real record ships with the README that keeps its attribution and licence.
+    assert {"etpo/examples/cascaded_tanks/estimation.csv", "etpo/examples/cascaded_tanks/README.md"} <= expected["data"]
+    assert "CC BY-SA 4.0" in (REPO / "examples" / "cascaded_tanks" / "README.md").read_text()
     assert wheel_problems(names, expected) == []
+
+
+@pytest.mark.slow
+def test_the_build_gives_no_warning_about_unlisted_data_packages(wheel: Path) -> None:
+    log = (wheel.parent.parent / "build.log").read_text()
+    assert not _PACKAGE_WARNINGS.findall(log), [ln for ln in log.splitlines() if _PACKAGE_WARNINGS.search(ln)]
+
+
+def test_the_build_warning_pattern_matches_what_setuptools_prints() -> None:
+    # Two of setuptools' lines for a data folder missing from `packages` (setuptools 77-80).
+    assert _PACKAGE_WARNINGS.search("Package 'etpo.deploy.zenoh' is absent from the `packages` configuration.")
+    assert _PACKAGE_WARNINGS.search("!!   ############################ Package would be ignored ####")
 
 
 def test_the_layout_check_catches_top_level_packages_and_missing_files() -> None:
