@@ -49,7 +49,7 @@ class GainInput:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("plant", metavar="PLANT.toml", help="plant file (see examples/)")
+    p.add_argument("plant", metavar="PLANT.toml", help="plant file (see `etpo examples`)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument(
         "--gain",

@@ -29,7 +29,7 @@ DESCRIPTION = (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("plant", metavar="PLANT.toml", help="plant file (see examples/)")
+    p.add_argument("plant", metavar="PLANT.toml", help="plant file (see `etpo examples`)")
     add_law_arguments(p)
     p.add_argument("--method", choices=METHODS, default="lmi", help="lmi (Theorem 1, cvxpy) or lp (HiGHS)")
     p.add_argument("--objective", choices=OBJECTIVES, default="feasible", help="feasible or decay (default feasible)")

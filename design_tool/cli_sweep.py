@@ -133,7 +133,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("plant", metavar="PLANT.toml", help="plant file (see examples/)")
+    p.add_argument("plant", metavar="PLANT.toml", help="plant file (see `etpo examples`)")
     add_law_arguments(p, alpha_list=True)
     p.add_argument("--method", choices=METHODS, default="lmi")
     p.add_argument("--objective", choices=OBJECTIVES, default="feasible")

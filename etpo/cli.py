@@ -34,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("etpo.bench", "benchmarks: packets, latency, throughput, soak, design, simulate, telemetry"),
     "screenshot": ("etpo.screenshot", "render a dashboard recording to a PNG (needs Xvfb)"),
     "listen": ("etpo.listen", "print live estimates as JSON lines or CSV, or write them to Parquet"),
+    "examples": ("etpo.example_files", "list the shipped plant files and records, or copy them (-o DIR)"),
 }
 
 

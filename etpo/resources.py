@@ -1,8 +1,9 @@
 """Files shipped inside the package, found through :mod:`importlib.resources`.
 
-The example plant files (``examples/``, installed as ``etpo.examples``) and the Zenoh deploy
-templates (``deploy/zenoh/``, installed as ``etpo.deploy``) are package data, so an installed
-wheel finds them exactly as a source checkout does.
+The example plant files and records (``examples/``, installed as ``etpo.examples``; a record
+is a folder with its data and a README of source and licence) and the Zenoh deploy templates
+(``deploy/zenoh/``, installed as ``etpo.deploy``) are package data, so an installed wheel finds
+them exactly as a source checkout does.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 from importlib.resources import files
 from pathlib import Path
 
-__all__ = ["example_plant", "example_plants", "zenoh_templates"]
+__all__ = ["example_plant", "example_plants", "example_record", "example_records", "zenoh_templates"]
 
 
 def _on_disk(resource: object, what: str) -> Path:
@@ -28,6 +29,16 @@ def example_plant(name: str) -> Path:
 def example_plants() -> list[str]:
     """The names of the shipped example plant files."""
     return sorted(p.name for p in files("etpo.examples").iterdir() if p.name.endswith(".toml"))
+
+
+def example_records() -> list[str]:
+    """The names of the shipped records: folders of ``etpo.examples`` with a ``README.md``."""
+    return sorted(p.name for p in files("etpo.examples").iterdir() if p.is_dir() and p.joinpath("README.md").is_file())
+
+
+def example_record(name: str) -> Path:
+    """The folder of the shipped record ``name`` (``"cascaded_tanks"``): its data files and README."""
+    return _on_disk(files("etpo.examples").joinpath(name), f"example record {name!r}")
 
 
 def zenoh_templates() -> Path:
