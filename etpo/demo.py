@@ -11,7 +11,9 @@ both services to finish, stops the router and prints the report:
 - whether ``lower <= x(t) <= upper`` held at every estimate the observer published, with the
   true state ``x(t)`` recomputed here from the same design and initial state.
 
-While it runs, stderr shows a progress line (plant time against the horizon and samples received,
+At the start, stderr names the router's endpoint and the ``etpo listen PLANT -e ENDPOINT`` line
+that follows the estimates from another shell (the report repeats it as ``router``). While it
+runs, stderr shows a progress line (plant time against the horizon and samples received,
 from those estimates: :mod:`etpo.demo_progress`), every warning or error line a child writes to
 its log, and the address and PID of the viewer ``--rerun spawn|serve`` starts; the report goes
 to stdout (``--json``: one object, :mod:`etpo.demo_report`). The demo starts that viewer itself
@@ -261,6 +263,12 @@ def _rerun_args(args: argparse.Namespace, values: list[str], run_dir: Path, role
     return ["--rerun", *values, *extra]
 
 
+def _listen_hint(plant: str, endpoint: str, cfg: Path | None) -> str:
+    """Where the demo's router listens, and the ``etpo listen`` line that follows the estimates from another shell."""
+    creds = f" --cfg {cfg}" if cfg is not None else ""  # any authenticated user may read estimates
+    return f"etpo demo: router on {endpoint}; follow the estimates with: etpo listen {plant} -e {endpoint}{creds}"
+
+
 def _read_json(path: Path, who: str) -> dict[str, Any]:
     try:
         return json.loads(path.read_text())
@@ -339,6 +347,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"cannot create the run directory {str(run_dir)!r}: {exc.strerror}") from None
     design_path = run_dir / "design.toml"
     save_design(design, design_path)
+    endpoint = f"{'tls' if args.secure else 'tcp'}/127.0.0.1:{free_port()}"
     started = time.monotonic()
     console = _Console(Progress(horizon, tty=sys.stderr.isatty()))
     estimates = _EstimateLog(design)
@@ -346,7 +355,9 @@ def run(args: argparse.Namespace) -> int:
     with StopFlag() as stop:
         viewer = _start_viewer(target, console, keep=args.keep_viewer)
         try:
-            finished = _run_services(args, design, design_path, run_dir, speed, rerun_values, console, estimates, stop)
+            finished = _run_services(
+                args, design, design_path, run_dir, endpoint, speed, rerun_values, console, estimates, stop
+            )
         finally:
             console.done()
             viewer_info = _release_viewer(viewer, args.keep_viewer, target, console)
@@ -364,6 +375,7 @@ def run(args: argparse.Namespace) -> int:
         title = f"etpo demo: {args.example} (design {design.design_id}), {report['samples_sent']} samples sent"
         _plot(design, estimates.messages, plot_path, title)
     report.update(
+        router=endpoint,
         recording=None if recording is None else str(recording),
         plot=None if plot_path is None else str(plot_path),
         viewer=viewer_info,
@@ -375,6 +387,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(json_safe(report)))
     else:
         print(format_report(report))
+        print(f"  router                    {endpoint} (stopped)")
         if recording is not None:
             print(f"  recording                 {recording} (open it with: rerun {recording})")
         if plot_path is not None:
@@ -407,6 +420,7 @@ def _run_services(
     design: Design,
     design_path: Path,
     run_dir: Path,
+    endpoint: str,
     speed: float,
     rerun_values: list[str],
     console: _Console,
@@ -418,13 +432,11 @@ def _run_services(
     Every child is stopped on the way out, in reverse order, whatever happens.
     """
     pid = PlantKeys.for_plant(design.system.name)
-    port = free_port()
     cfg: dict[str, Path | None] = {"router": None, "sensor": None, "observer": None}
     if args.secure:
         from etpo.shared.secure import secure_configs
 
         cfg.update(secure_configs(run_dir / "pki", plant=design.system.name))
-    endpoint = f"{'tls' if args.secure else 'tcp'}/127.0.0.1:{port}"
     common = ["--run-id", run_dir.name]  # the run directory is named for the run id
     children: list[Child] = []
     watch = _Watch(console, estimates, time.monotonic())
@@ -436,6 +448,7 @@ def _run_services(
         children.append(router)
         if router.wait_for_line(r"listening on", _READY_TIMEOUT, stop) is None:
             return False
+        console.say(_listen_hint(design.system.name, endpoint, cfg["observer"]))
         observer_argv = etpo_argv(
             "observer",
             str(design_path),

@@ -49,7 +49,7 @@ REPORT_KEYS = (
 )
 #: Keys ``etpo demo`` adds after the run: the merged recording, the plot, the viewer it started
 #: (``{mode, url, pid, kept}``), the warning lines the services wrote, wall seconds, the run directory.
-RUN_KEYS = ("recording", "plot", "viewer", "warnings", "wall_seconds", "run_dir")
+RUN_KEYS = ("router", "recording", "plot", "viewer", "warnings", "wall_seconds", "run_dir")
 
 
 def latest_per_time(estimates: list[EstimateMessage]) -> list[EstimateMessage]:

@@ -232,3 +232,35 @@ def test_ctrl_c_stops_the_viewer_too(tmp_path: Path) -> None:
     (pid,) = {int(m.group(1)) for line in run.lines() if (m := re.search(r"web viewer at \S+ \(pid (\d+)", line))}
     assert _gone(pid, timeout=1.0), "the viewer outlived an interrupted demo"
     assert "interrupted; every process stopped" in run.lines()[-1]
+
+
+_HINT = re.compile(r"^etpo demo: router on (\S+); follow the estimates with: (etpo listen academic -e (\S+))$")
+
+
+def test_etpo_listen_with_the_printed_endpoint_receives_the_demos_estimates(tmp_path: Path) -> None:
+    listeners: list[subprocess.Popen[str]] = []
+    hints: list[str] = []
+
+    def listen(proc: subprocess.Popen[str], line: str) -> None:
+        m = _HINT.match(line.rstrip("\n"))
+        if m and not listeners:
+            hints.append(m.group(1))
+            argv = m.group(2).split()  # the printed line, run as it is
+            assert argv[:2] == ["etpo", "listen"] and m.group(3) == m.group(1)
+            listeners.append(
+                subprocess.Popen(
+                    [*etpo_command(*argv[1:]), "--count", "5", "--duration", "30"],
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+            )
+
+    run = _timed_demo(tmp_path, "hint", "--speed", "1.5", "--json", "--rerun", "off", on_line=listen)
+    assert run.rc == 0, run.stdout + "\n".join(run.lines())
+    assert listeners, f"no listen line on stderr: {run.lines()}"
+    out, err = listeners[0].communicate(timeout=60)
+    rows = [json.loads(line) for line in out.splitlines()]
+    assert len(rows) == 5 and {r["plant"] for r in rows} == {"academic"}, err
+    assert json.loads(run.stdout)["router"] == hints[0]
+    assert hints[0].startswith("tcp/127.0.0.1:")
