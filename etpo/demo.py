@@ -18,7 +18,8 @@ from those estimates: :mod:`etpo.demo_progress`), every warning or error line a 
 its log, and the address and PID of the viewer ``--rerun spawn|serve`` starts; the report goes
 to stdout (``--json``: one object, :mod:`etpo.demo_report`). The demo starts that viewer itself
 (the services join it) and stops it when it exits, also on Ctrl-C or an error, unless
-``--keep-viewer``.
+``--keep-viewer``; a demo killed with SIGKILL takes it along too (``PR_SET_PDEATHSIG``, as its
+services).
 
 SIGINT or SIGTERM stops the children in order (sensor, observer, router: each with SIGTERM,
 then SIGKILL after a timeout); a child never outlives the demo.
@@ -291,9 +292,9 @@ def _start_viewer(target: RerunTarget, console: _Console, *, keep: bool) -> Reru
         return None
     try:
         if target.mode == "serve":
-            viewer = start_web_viewer(target.port, target.web_port, bind=target.bind)
+            viewer = start_web_viewer(target.port, target.web_port, bind=target.bind, tied=not keep)
         else:
-            viewer = start_native_viewer(target.port)
+            viewer = start_native_viewer(target.port, tied=not keep)
     except InputError as exc:
         hint = " (is there a display? try --rerun serve)" if target.mode == "spawn" else ""
         console.say(f"etpo demo: warning: the rerun {what} did not start: {exc}{hint}")

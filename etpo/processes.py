@@ -1,14 +1,14 @@
 """Child processes of ``etpo demo``: started after the parent's setup, always stopped, never orphaned.
 
 Each child runs in its own session (a Ctrl-C in the terminal reaches only the parent, which
-stops the children in order) and gets ``PR_SET_PDEATHSIG`` (on Linux), so even a parent
+stops the children in order) and gets ``PR_SET_PDEATHSIG`` (on Linux,
+:mod:`etpo.shared.parent_death`), so even a parent
 killed with SIGKILL takes its children with it. Output goes to a log file, which is also
 where readiness lines are looked for.
 """
 
 from __future__ import annotations
 
-import ctypes
 import os
 import re
 import signal
@@ -20,14 +20,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from etpo.shared.errors import EtpoError
+from etpo.shared.parent_death import die_with_parent
 from etpo.shared.shutdown import StopFlag
 
 __all__ = ["Child", "ChildError", "etpo_argv", "free_port"]
 
-_PR_SET_PDEATHSIG = 1
 _POLL = 0.05
-# Resolved before any fork: the pre-exec hook must not import, spawn or allocate much.
-_PRCTL = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
 
 
 class ChildError(EtpoError):
@@ -49,11 +47,6 @@ def etpo_argv(*args: str) -> list[str]:
     lacks ``etpo.shared``: the package-dir mapping exists only in an installation).
     """
     return [sys.executable, "-P", "-m", "etpo", *args]
-
-
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    if _PRCTL is not None:
-        _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
 class Child:
@@ -78,7 +71,7 @@ class Child:
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,
-                preexec_fn=_die_with_parent,
+                preexec_fn=die_with_parent,
                 # No env=: the child inherits this environment, BLAS threads pinned (etpo/__init__.py).
             )
 

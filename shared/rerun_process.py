@@ -25,6 +25,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from etpo.shared.errors import InputError
+from etpo.shared.parent_death import die_with_parent
 
 __all__ = [
     "LOOPBACK",
@@ -140,12 +141,15 @@ def _wait_until_stable(path: Path, settle: float, timeout: float) -> None:
         time.sleep(0.05)
 
 
-def _start(args: list[str], *, host: str, port: int, detach: bool, timeout: float) -> subprocess.Popen[bytes]:
+def _start(
+    args: list[str], *, host: str, port: int, detach: bool, timeout: float, tied: bool = False
+) -> subprocess.Popen[bytes]:
     """Start ``rerun ARGS`` and wait until it listens on ``host:port``.
 
     Raises :class:`InputError` naming the reason if it exits first or does not listen in time.
     ``detach`` puts it in its own session: it outlives this process and ignores a Ctrl-C meant
-    for it, like the viewer ``rr.spawn`` starts.
+    for it, like the viewer ``rr.spawn`` starts. ``tied`` makes it die with this process, even
+    one killed with SIGKILL (:func:`~etpo.shared.parent_death.die_with_parent`).
     """
     env = dict(os.environ, RERUN_APP_ONLY="true")  # skips the first-run analytics banner
     popen = subprocess.Popen(
@@ -155,6 +159,7 @@ def _start(args: list[str], *, host: str, port: int, detach: bool, timeout: floa
         stderr=subprocess.DEVNULL,
         env=env,
         start_new_session=detach,
+        preexec_fn=die_with_parent if tied else None,
     )
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -186,18 +191,27 @@ def start_grpc_server(
 
 
 def start_web_viewer(
-    port: int, web_port: int, *, bind: str = LOOPBACK, detach: bool = True, timeout: float = 10.0
+    port: int,
+    web_port: int,
+    *,
+    bind: str = LOOPBACK,
+    detach: bool = True,
+    tied: bool = False,
+    timeout: float = 10.0,
 ) -> RerunProcess:
-    """A headless web viewer over HTTP on ``web_port`` with its gRPC server on ``port``."""
+    """A headless web viewer over HTTP on ``web_port`` with its gRPC server on ``port``.
+
+    ``tied``: it dies with this process (the demo's viewer); otherwise it outlives it.
+    """
     args = ["--serve-web", "--bind", bind, "--port", str(port), "--web-viewer-port", str(web_port)]
     host = reachable_host(bind)
-    popen = _start(args, host=host, port=port, detach=detach, timeout=timeout)
+    popen = _start(args, host=host, port=port, detach=detach, timeout=timeout, tied=tied)
     shown = socket.gethostname() if bind in _WILDCARDS else bind
     return RerunProcess(popen, grpc_url(host, port), web_viewer_url(shown, web_port, port))
 
 
-def start_native_viewer(port: int, *, detach: bool = True, timeout: float = 15.0) -> RerunProcess:
-    """A native viewer window listening on loopback ``port`` (needs a display)."""
+def start_native_viewer(port: int, *, detach: bool = True, tied: bool = False, timeout: float = 15.0) -> RerunProcess:
+    """A native viewer window listening on loopback ``port`` (needs a display); ``tied`` as for the web viewer."""
     args = ["--bind", LOOPBACK, "--port", str(port), "--memory-limit", "75%", "--expect-data-soon"]
-    popen = _start(args, host=LOOPBACK, port=port, detach=detach, timeout=timeout)
+    popen = _start(args, host=LOOPBACK, port=port, detach=detach, timeout=timeout, tied=tied)
     return RerunProcess(popen, grpc_url(LOOPBACK, port))

@@ -264,3 +264,22 @@ def test_etpo_listen_with_the_printed_endpoint_receives_the_demos_estimates(tmp_
     assert len(rows) == 5 and {r["plant"] for r in rows} == {"academic"}, err
     assert json.loads(run.stdout)["router"] == hints[0]
     assert hints[0].startswith("tcp/127.0.0.1:")
+
+
+def test_a_sigkilled_demo_takes_its_viewer_and_services_along(tmp_path: Path) -> None:
+    viewer: list[int] = []
+    children: list[int] = []
+
+    def kill(proc: subprocess.Popen[str], line: str) -> None:
+        if m := re.search(r"web viewer at \S+ \(pid (\d+)", line):
+            viewer.append(int(m.group(1)))
+        m = PROGRESS.match(line)
+        if m and float(m.group(1)) > 0 and viewer and not children:
+            children.extend(c.pid for c in psutil.Process(proc.pid).children())
+            proc.kill()  # SIGKILL: no cleanup code of the demo runs
+
+    run = _timed_demo(tmp_path, "kill9", "--speed", "1", *_viewer_ports(), on_line=kill)
+    assert run.rc == -signal.SIGKILL and viewer and children, run.stdout + "\n".join(run.lines())
+    assert viewer[0] in children  # the demo started it (not a viewer someone else left running)
+    assert _gone(viewer[0], timeout=5.0), "the viewer outlived a SIGKILLed demo"
+    assert all(_gone(pid, timeout=10.0) for pid in children)
