@@ -53,6 +53,7 @@ from etpo.shared.plant_file import load_plant_file
 from etpo.shared.rerun_process import (
     LOOPBACK,
     RerunProcess,
+    is_rerun_server,
     port_open,
     reachable_host,
     start_native_viewer,
@@ -280,14 +281,25 @@ def _read_json(path: Path, who: str) -> dict[str, Any]:
 def _start_viewer(target: RerunTarget, console: _Console, *, keep: bool) -> RerunProcess | None:
     """Start the viewer ``--rerun spawn|serve`` asks for, so the demo owns it (the services join it).
 
-    ``None`` for the other modes, when a viewer already listens on the port (someone else's: it
-    is left alone), or when it cannot start (then the services report telemetry as degraded).
+    ``None`` for the other modes, when a Rerun viewer already listens on the port (someone
+    else's: it is left alone), or when it cannot start (then the services report telemetry as
+    degraded).
+
+    Raises
+    ------
+    InputError
+        If something that is not a Rerun viewer holds the port.
     """
     if target.mode not in ("spawn", "serve"):
         return None
     what = "web viewer" if target.mode == "serve" else "native viewer"
     host = reachable_host(target.bind) if target.mode == "serve" else LOOPBACK
     if port_open(host, target.port):
+        if not is_rerun_server(host, target.port):
+            raise InputError(
+                f"--rerun {target.mode}: {host}:{target.port} is taken by something that is not a Rerun viewer; "
+                "choose another port"
+            )
         console.say(f"etpo demo: rerun: logging to the viewer already listening on {host}:{target.port} (left running)")
         return None
     try:

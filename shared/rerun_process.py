@@ -31,6 +31,7 @@ __all__ = [
     "LOOPBACK",
     "RerunProcess",
     "grpc_url",
+    "is_rerun_server",
     "port_open",
     "reachable_host",
     "rerun_executable",
@@ -86,6 +87,39 @@ def port_open(host: str, port: int, timeout: float = 0.5) -> bool:
             return True
     except OSError:
         return False
+
+
+#: A Rerun method an SDK calls to log; called with no message it logs nothing and answers status 0.
+_PROBE_PATH = "/rerun.sdk_comms.v1alpha1.MessageProxyService/WriteMessages"
+
+
+def is_rerun_server(host: str, port: int, timeout: float = 2.0) -> bool:
+    """Whether ``host:port`` is a Rerun viewer or server, not just any open port.
+
+    Makes the empty call ``WriteMessages`` (no message: nothing is logged) over gRPC-web, which
+    Rerun's server also speaks on its gRPC port, and looks for ``grpc-status:0`` in the answer.
+    Any other server (HTTP, another gRPC service, a silent socket) fails within ``timeout``.
+    """
+    request = (
+        f"POST {_PROBE_PATH} HTTP/1.1\r\nHost: {_url_host(host)}:{port}\r\n"
+        "Content-Type: application/grpc-web+proto\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+    ).encode()
+    answer = b""
+    deadline = time.monotonic() + timeout
+    try:
+        with socket.create_connection((host, port), timeout=timeout) as sock:
+            sock.sendall(request)
+            while len(answer) < 65536 and (left := deadline - time.monotonic()) > 0:
+                sock.settimeout(left)
+                chunk = sock.recv(4096)
+                if not chunk:
+                    break
+                answer += chunk
+                if b"grpc-status:" in answer:
+                    break
+    except OSError:
+        pass
+    return answer.startswith(b"HTTP/1.1 200") and b"grpc-status:0" in answer
 
 
 @dataclass

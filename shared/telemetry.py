@@ -56,6 +56,7 @@ from etpo.shared.rerun_process import (
     LOOPBACK,
     RerunProcess,
     grpc_url,
+    is_rerun_server,
     port_open,
     start_native_viewer,
     start_web_viewer,
@@ -673,16 +674,13 @@ class Telemetry:
         The other process of a run may be starting one at the same moment: if ours fails to
         start but the port answers, the other one won the race and this process joins it.
         """
-        joined = f"rerun: joining the {what} already listening on {host}:{port}"
         if port_open(host, port):
-            print(joined, file=sys.stderr, flush=True)
-            return True
+            return self._join(host, port, what)
         try:
             proc = start()
         except InputError as exc:
             if port_open(host, port):
-                print(joined, file=sys.stderr, flush=True)
-                return True
+                return self._join(host, port, what)
             self._sink_lost(f"the {what} did not start: {exc}")
             return False
         where = f"at {proc.web_url}" if proc.web_url else f"on {host}:{port}"
@@ -692,6 +690,14 @@ class Telemetry:
             file=sys.stderr,
             flush=True,
         )
+        return True
+
+    def _join(self, host: str, port: int, what: str) -> bool:
+        """Join what listens on ``host:port`` if it is a Rerun viewer; else degrade (never log to a stranger)."""
+        if not is_rerun_server(host, port):
+            self._sink_lost(f"{host}:{port} is taken by something that is not a Rerun {what}; choose another port")
+            return False
+        print(f"rerun: joining the {what} already listening on {host}:{port}", file=sys.stderr, flush=True)
         return True
 
     def _encode(self, items: list[tuple[Any, ...]]) -> _Columns:

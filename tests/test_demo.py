@@ -7,6 +7,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -283,3 +284,22 @@ def test_a_sigkilled_demo_takes_its_viewer_and_services_along(tmp_path: Path) ->
     assert viewer[0] in children  # the demo started it (not a viewer someone else left running)
     assert _gone(viewer[0], timeout=5.0), "the viewer outlived a SIGKILLed demo"
     assert all(_gone(pid, timeout=10.0) for pid in children)
+
+
+def test_a_port_held_by_something_else_than_rerun_is_refused_with_one_line(tmp_path: Path) -> None:
+    with socket.socket() as stranger:  # accepts connections, never answers: not a Rerun viewer
+        stranger.bind(("127.0.0.1", 0))
+        stranger.listen(8)
+        port = stranger.getsockname()[1]
+        res = subprocess.run(
+            etpo_command("demo", "--runs-dir", str(tmp_path), "--run-id", "taken", "--rerun", "serve", str(port)),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert res.stderr.splitlines()[-1] == (
+        f"etpo demo: error: --rerun serve: 127.0.0.1:{port} is taken by something that is not a Rerun viewer; "
+        "choose another port"
+    )
+    assert not (tmp_path / "taken" / "router.log").exists()  # refused before any service started

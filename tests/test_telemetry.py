@@ -22,7 +22,7 @@ from _telemetry_writer import academic_design  # next to this file (pytest puts 
 
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import Event
-from etpo.shared.rerun_process import start_grpc_server
+from etpo.shared.rerun_process import is_rerun_server, start_grpc_server
 from etpo.shared.telemetry import (
     NullTelemetry,
     Telemetry,
@@ -446,3 +446,64 @@ def test_worker_thread_is_a_daemon_and_ends_on_close(tmp_path: Path) -> None:
     assert "telemetry-sensor" in names
     tel.close()
     assert "telemetry-sensor" not in {t.name for t in threading.enumerate()}
+
+
+# --------------------------------------------------------------------------- a stranger on the port
+
+
+class _Stranger:
+    """A loopback listener that is not Rerun: ``silent`` accepts and never answers, else plain HTTP."""
+
+    def __init__(self, silent: bool) -> None:
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(8)
+        self.port = int(self.sock.getsockname()[1])
+        self._silent = silent
+        self._conns: list[socket.socket] = []
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                return
+            self._conns.append(conn)
+            if not self._silent:
+                conn.recv(4096)
+                conn.sendall(b"HTTP/1.1 200 OK\r\nContent-Length: 2\r\nConnection: close\r\n\r\nok")
+                conn.close()
+
+    def close(self) -> None:
+        self.sock.close()
+        for c in self._conns:
+            c.close()
+
+
+@pytest.mark.network
+def test_is_rerun_server_tells_a_rerun_server_from_an_http_server_and_a_silent_socket() -> None:
+    server = start_grpc_server(free_port())
+    strangers = [_Stranger(silent=False), _Stranger(silent=True)]
+    try:
+        assert is_rerun_server("127.0.0.1", int(server.grpc_url.split(":")[2].split("/")[0]))
+        started = time.monotonic()
+        assert [is_rerun_server("127.0.0.1", s.port, timeout=1.0) for s in strangers] == [False, False]
+        assert time.monotonic() - started < 3.0  # the silent one costs the timeout, no more
+    finally:
+        server.stop()
+        for s in strangers:
+            s.close()
+
+
+@pytest.mark.network
+def test_a_service_does_not_log_to_a_stranger_on_the_serve_port() -> None:
+    stranger = _Stranger(silent=False)
+    try:
+        target = parse_rerun_target(["serve", str(stranger.port)], web_port=free_port())
+        tel = open_telemetry(target, role="sensor", run_id="stranger", design=academic_design())
+        _hammer(tel, 3)
+        tel.close()
+        assert tel.degraded and "is taken by something that is not a Rerun web viewer" in str(tel.degraded_reason)
+    finally:
+        stranger.close()
