@@ -148,13 +148,20 @@ def _port(text: str, what: str) -> int:
     return port
 
 
+#: Ports Rerun's URL parser treats as the scheme's default and replaces with 9876 (measured on
+#: rerun-sdk 0.41: rerun+http://h:80/proxy and rerun+https://h:443/proxy both log to h:9876).
+_DROPPED_PORTS = {"rerun+http": 80, "rerun+https": 443, "rerun": 443}
+#: Below this, binding needs root; 80 under http would also be replaced by Rerun.
+_FIRST_UNPRIVILEGED = 1024
+
+
 def _normalise_url(text: str) -> str:
     """A gRPC URL from ``rerun+http(s)://HOST:PORT/proxy``, ``HOST:PORT`` or ``PORT``."""
     if "://" not in text:
         host, sep, port = text.rpartition(":")
         if not sep:
             host, port = LOOPBACK, text
-        return grpc_url(host.strip("[]") or LOOPBACK, _port(port, "--rerun connect PORT"))
+        return _normalise_url(grpc_url(host.strip("[]") or LOOPBACK, _port(port, "--rerun connect PORT")))
     parts = urlsplit(text)
     if parts.scheme in ("http", "https"):
         raise InputError(f"--rerun connect takes the gRPC URL rerun+http://HOST:PORT/proxy, not a web page ({text!r})")
@@ -167,6 +174,11 @@ def _normalise_url(text: str) -> str:
     if not parts.hostname or url_port is None:
         raise InputError(
             f"--rerun connect: URL needs a host and a port, e.g. rerun+http://127.0.0.1:9876/proxy, got {text!r}"
+        )
+    if url_port == _DROPPED_PORTS[parts.scheme]:
+        raise InputError(
+            f"--rerun connect: Rerun replaces port {url_port} in a {parts.scheme} URL with its default 9876; "
+            f"put the viewer on another port, got {text!r}"
         )
     return text
 
@@ -200,6 +212,11 @@ def parse_rerun_target(
         if len(args) > 1 or (args and not args[0].isdigit()):
             raise InputError(f"--rerun {mode} takes at most a PORT, got {' '.join(args)!r}{extra_hint}")
         port = _port(args[0], f"--rerun {mode} PORT") if args else DEFAULT_GRPC_PORT
+        if port < _FIRST_UNPRIVILEGED:
+            raise InputError(
+                f"--rerun {mode} PORT must be {_FIRST_UNPRIVILEGED}-65535, got {port} (a privileged port; "
+                "Rerun would also log port 80 to its default 9876)"
+            )
         if mode == "serve" and port == wport:
             raise InputError(f"--rerun serve: gRPC port and --rerun-web-port are both {port}")
         return RerunTarget(mode, port=port, bind=bind, web_port=wport)
@@ -448,6 +465,10 @@ class Telemetry:
         self._dropped = 0
         self._closing = threading.Event()
         self._sink_down = threading.Event()
+        # Set once the sink was lost: a viewer that came and went may take the next flush with it.
+        self._sink_was_lost = threading.Event()
+        # Set at the first flush a viewer or server confirmed.
+        self._sink_ok = threading.Event()
         self._closed = False
         # Derived on the caller's side so they stay exact even when the queue drops rows.
         self._sent = 0
@@ -489,6 +510,7 @@ class Telemetry:
     def _sink_lost(self, reason: str) -> None:
         """The viewer is unreachable, could not start, or stopped accepting data."""
         self._sink_down.set()
+        self._sink_was_lost.set()
         _any_sink_lost.set()
         self._degrade(reason)
 
@@ -560,14 +582,19 @@ class Telemetry:
             return
         self._closed = True
         self._closing.set()
-        deadline = time.monotonic() + timeout
+        started = time.monotonic()
+        deadline = started + timeout
         while self._thread.is_alive() and time.monotonic() < deadline:
             self._thread.join(0.05)
-            if self._sink_down.is_set():
-                # The data is lost anyway: do not keep the caller waiting long for a dead peer.
+            if self._sink_was_lost.is_set() or (self.target.mode != "save" and not self._sink_ok.is_set()):
+                # The data is lost anyway, or the peer never confirmed a flush (it may never answer:
+                # a socket that accepts and stays silent, a port Rerun's URL parser replaced): do not
+                # keep the caller waiting long for it. A file sink is always waited for.
                 deadline = min(deadline, time.monotonic() + _DEGRADED_WAIT_S)
         if self._thread.is_alive():
-            self._degrade(f"could not finish sending within {timeout:g} s; the recording may miss its end")
+            _any_sink_lost.set()  # the exit hook then waits briefly too
+            waited = time.monotonic() - started
+            self._degrade(f"could not finish sending within {waited:.2g} s; the recording may miss its end")
 
     def __enter__(self) -> Telemetry:
         return self
@@ -626,6 +653,7 @@ class Telemetry:
         try:
             rec.flush(timeout_sec=self._flush_timeout)
             self._sink_down.clear()
+            self._sink_ok.set()
             return True
         except Exception as exc:
             self._sink_lost(f"the viewer is slow or gone ({_first_line(exc)})")

@@ -302,7 +302,8 @@ def test_wrong_shapes_are_a_caller_bug(tmp_path: Path) -> None:
         (["spawn", "9999"], "spawn", 9999),
         (["serve"], "serve", 9876),
         (["connect", "rerun+http://10.0.0.2:9876/proxy"], "connect", "rerun+http://10.0.0.2:9876/proxy"),
-        (["connect", "rerun+https://viewer.example:443/proxy"], "connect", "rerun+https://viewer.example:443/proxy"),
+        (["connect", "rerun+https://viewer.example:8443/proxy"], "connect", "rerun+https://viewer.example:8443/proxy"),
+        (["serve", "1024"], "serve", 1024),
         (["connect", "10.0.0.2:9877"], "connect", "rerun+http://10.0.0.2:9877/proxy"),
         (["connect", "9877"], "connect", "rerun+http://127.0.0.1:9877/proxy"),
         (["save", "runs/a.rrd"], "save", Path("runs/a.rrd")),
@@ -335,6 +336,13 @@ def test_rerun_flag_values(values: list[str] | None, mode: str, detail: object) 
         (["spawn", "70000"], "port number 1-65535"),
         (["serve", "1", "2"], "at most a PORT"),
         (["off", "x"], "takes no argument"),
+        # Rerun's URL parser replaces a scheme's default port with 9876: the viewer would be on 80,
+        # the services log to 9876. Below 1024 the port is privileged anyway.
+        (["serve", "80"], "--rerun serve PORT must be 1024-65535, got 80"),
+        (["spawn", "1023"], "--rerun spawn PORT must be 1024-65535, got 1023"),
+        (["connect", "rerun+http://10.0.0.2:80/proxy"], "Rerun replaces port 80 in a rerun+http URL"),
+        (["connect", "10.0.0.2:80"], "Rerun replaces port 80 in a rerun+http URL"),
+        (["connect", "rerun+https://viewer.example:443/proxy"], "Rerun replaces port 443 in a rerun+https URL"),
     ],
 )
 def test_bad_rerun_flag_values_are_one_line(values: list[str], message: str) -> None:
@@ -505,5 +513,22 @@ def test_a_service_does_not_log_to_a_stranger_on_the_serve_port() -> None:
         _hammer(tel, 3)
         tel.close()
         assert tel.degraded and "is taken by something that is not a Rerun web viewer" in str(tel.degraded_reason)
+    finally:
+        stranger.close()
+
+
+@pytest.mark.network
+def test_close_does_not_wait_long_for_a_peer_that_never_confirmed_a_flush() -> None:
+    """A socket that accepts and never answers (like a viewer on a port Rerun rewrote): close is brief."""
+    stranger = _Stranger(silent=True)
+    try:
+        target = parse_rerun_target(["connect", str(stranger.port)])
+        tel = open_telemetry(target, role="observer", run_id="mute", design=academic_design())
+        _hammer(tel, 5)
+        started = time.monotonic()
+        tel.close(timeout=5.0)
+        took = time.monotonic() - started
+        assert took < 2.5, f"close took {took:.1f} s of its 5 s"
+        assert tel.degraded, "the lost end of the recording is reported"
     finally:
         stranger.close()
