@@ -118,7 +118,7 @@ def test_csv_names_the_columns_after_the_design_and_matches_the_json(run: dict) 
     as_json = _observer_json(run)
     assert len(rows) == len(as_json)
     last, last_json = rows[-1], as_json[-1]
-    assert float(last[f"{names[1]}_upper"]) == last_json["x1_upper"]  # every digit survives CSV
+    assert float(last[f"{names[1]}_upper"]) == last_json["x2_upper"]  # every digit survives CSV
     assert (last["status"], last["guaranteed"], int(last["seq"])) == ("ended", "true", last_json["seq"])
 
 
