@@ -56,6 +56,7 @@ from etpo.shared.rerun_process import (
     LOOPBACK,
     RerunProcess,
     grpc_url,
+    is_rerun_server,
     port_open,
     start_native_viewer,
     start_web_viewer,
@@ -147,13 +148,20 @@ def _port(text: str, what: str) -> int:
     return port
 
 
+#: Ports Rerun's URL parser treats as the scheme's default and replaces with 9876 (measured on
+#: rerun-sdk 0.41: rerun+http://h:80/proxy and rerun+https://h:443/proxy both log to h:9876).
+_DROPPED_PORTS = {"rerun+http": 80, "rerun+https": 443, "rerun": 443}
+#: Below this, binding needs root; 80 under http would also be replaced by Rerun.
+_FIRST_UNPRIVILEGED = 1024
+
+
 def _normalise_url(text: str) -> str:
     """A gRPC URL from ``rerun+http(s)://HOST:PORT/proxy``, ``HOST:PORT`` or ``PORT``."""
     if "://" not in text:
         host, sep, port = text.rpartition(":")
         if not sep:
             host, port = LOOPBACK, text
-        return grpc_url(host.strip("[]") or LOOPBACK, _port(port, "--rerun connect PORT"))
+        return _normalise_url(grpc_url(host.strip("[]") or LOOPBACK, _port(port, "--rerun connect PORT")))
     parts = urlsplit(text)
     if parts.scheme in ("http", "https"):
         raise InputError(f"--rerun connect takes the gRPC URL rerun+http://HOST:PORT/proxy, not a web page ({text!r})")
@@ -166,6 +174,11 @@ def _normalise_url(text: str) -> str:
     if not parts.hostname or url_port is None:
         raise InputError(
             f"--rerun connect: URL needs a host and a port, e.g. rerun+http://127.0.0.1:9876/proxy, got {text!r}"
+        )
+    if url_port == _DROPPED_PORTS[parts.scheme]:
+        raise InputError(
+            f"--rerun connect: Rerun replaces port {url_port} in a {parts.scheme} URL with its default 9876; "
+            f"put the viewer on another port, got {text!r}"
         )
     return text
 
@@ -199,6 +212,11 @@ def parse_rerun_target(
         if len(args) > 1 or (args and not args[0].isdigit()):
             raise InputError(f"--rerun {mode} takes at most a PORT, got {' '.join(args)!r}{extra_hint}")
         port = _port(args[0], f"--rerun {mode} PORT") if args else DEFAULT_GRPC_PORT
+        if port < _FIRST_UNPRIVILEGED:
+            raise InputError(
+                f"--rerun {mode} PORT must be {_FIRST_UNPRIVILEGED}-65535, got {port} (a privileged port; "
+                "Rerun would also log port 80 to its default 9876)"
+            )
         if mode == "serve" and port == wport:
             raise InputError(f"--rerun serve: gRPC port and --rerun-web-port are both {port}")
         return RerunTarget(mode, port=port, bind=bind, web_port=wport)
@@ -229,8 +247,15 @@ class _RerunAction(argparse.Action):
         setattr(namespace, self.dest, list(values))
 
 
-def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--rerun MODE [ARG]``, ``--rerun-bind ADDR`` and ``--rerun-web-port PORT``."""
+def add_rerun_arguments(parser: argparse.ArgumentParser, *, default: str = "off") -> None:
+    """Add ``--rerun MODE [ARG]``, ``--rerun-bind ADDR`` and ``--rerun-web-port PORT``.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+    default : str
+        What the command does without ``--rerun``, as the help text shows it.
+    """
     group = parser.add_argument_group("live dashboard (Rerun)")
     group.add_argument(
         "--rerun",
@@ -238,7 +263,8 @@ def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
         action=_RerunAction,
         metavar=("MODE", "ARG"),
         default=None,
-        help="off (default) | spawn [PORT] | connect URL | save FILE.rrd | serve [PORT]; see docs/dashboard.md",
+        help=f"off | spawn [PORT] | connect URL | save FILE.rrd | serve [PORT] (default: {default}); "
+        "see docs/dashboard.md",
     )
     group.add_argument(
         "--rerun-bind",
@@ -439,6 +465,10 @@ class Telemetry:
         self._dropped = 0
         self._closing = threading.Event()
         self._sink_down = threading.Event()
+        # Set once the sink was lost: a viewer that came and went may take the next flush with it.
+        self._sink_was_lost = threading.Event()
+        # Set at the first flush a viewer or server confirmed.
+        self._sink_ok = threading.Event()
         self._closed = False
         # Derived on the caller's side so they stay exact even when the queue drops rows.
         self._sent = 0
@@ -480,6 +510,7 @@ class Telemetry:
     def _sink_lost(self, reason: str) -> None:
         """The viewer is unreachable, could not start, or stopped accepting data."""
         self._sink_down.set()
+        self._sink_was_lost.set()
         _any_sink_lost.set()
         self._degrade(reason)
 
@@ -551,14 +582,19 @@ class Telemetry:
             return
         self._closed = True
         self._closing.set()
-        deadline = time.monotonic() + timeout
+        started = time.monotonic()
+        deadline = started + timeout
         while self._thread.is_alive() and time.monotonic() < deadline:
             self._thread.join(0.05)
-            if self._sink_down.is_set():
-                # The data is lost anyway: do not keep the caller waiting long for a dead peer.
+            if self._sink_was_lost.is_set() or (self.target.mode != "save" and not self._sink_ok.is_set()):
+                # The data is lost anyway, or the peer never confirmed a flush (it may never answer:
+                # a socket that accepts and stays silent, a port Rerun's URL parser replaced): do not
+                # keep the caller waiting long for it. A file sink is always waited for.
                 deadline = min(deadline, time.monotonic() + _DEGRADED_WAIT_S)
         if self._thread.is_alive():
-            self._degrade(f"could not finish sending within {timeout:g} s; the recording may miss its end")
+            _any_sink_lost.set()  # the exit hook then waits briefly too
+            waited = time.monotonic() - started
+            self._degrade(f"could not finish sending within {waited:.2g} s; the recording may miss its end")
 
     def __enter__(self) -> Telemetry:
         return self
@@ -617,6 +653,7 @@ class Telemetry:
         try:
             rec.flush(timeout_sec=self._flush_timeout)
             self._sink_down.clear()
+            self._sink_ok.set()
             return True
         except Exception as exc:
             self._sink_lost(f"the viewer is slow or gone ({_first_line(exc)})")
@@ -665,16 +702,13 @@ class Telemetry:
         The other process of a run may be starting one at the same moment: if ours fails to
         start but the port answers, the other one won the race and this process joins it.
         """
-        joined = f"rerun: joining the {what} already listening on {host}:{port}"
         if port_open(host, port):
-            print(joined, file=sys.stderr, flush=True)
-            return True
+            return self._join(host, port, what)
         try:
             proc = start()
         except InputError as exc:
             if port_open(host, port):
-                print(joined, file=sys.stderr, flush=True)
-                return True
+                return self._join(host, port, what)
             self._sink_lost(f"the {what} did not start: {exc}")
             return False
         where = f"at {proc.web_url}" if proc.web_url else f"on {host}:{port}"
@@ -684,6 +718,14 @@ class Telemetry:
             file=sys.stderr,
             flush=True,
         )
+        return True
+
+    def _join(self, host: str, port: int, what: str) -> bool:
+        """Join what listens on ``host:port`` if it is a Rerun viewer; else degrade (never log to a stranger)."""
+        if not is_rerun_server(host, port):
+            self._sink_lost(f"{host}:{port} is taken by something that is not a Rerun {what}; choose another port")
+            return False
+        print(f"rerun: joining the {what} already listening on {host}:{port}", file=sys.stderr, flush=True)
         return True
 
     def _encode(self, items: list[tuple[Any, ...]]) -> _Columns:

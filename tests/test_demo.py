@@ -7,6 +7,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -232,3 +233,73 @@ def test_ctrl_c_stops_the_viewer_too(tmp_path: Path) -> None:
     (pid,) = {int(m.group(1)) for line in run.lines() if (m := re.search(r"web viewer at \S+ \(pid (\d+)", line))}
     assert _gone(pid, timeout=1.0), "the viewer outlived an interrupted demo"
     assert "interrupted; every process stopped" in run.lines()[-1]
+
+
+_HINT = re.compile(r"^etpo demo: router on (\S+); follow the estimates with: (etpo listen academic -e (\S+))$")
+
+
+def test_etpo_listen_with_the_printed_endpoint_receives_the_demos_estimates(tmp_path: Path) -> None:
+    listeners: list[subprocess.Popen[str]] = []
+    hints: list[str] = []
+
+    def listen(proc: subprocess.Popen[str], line: str) -> None:
+        m = _HINT.match(line.rstrip("\n"))
+        if m and not listeners:
+            hints.append(m.group(1))
+            argv = m.group(2).split()  # the printed line, run as it is
+            assert argv[:2] == ["etpo", "listen"] and m.group(3) == m.group(1)
+            listeners.append(
+                subprocess.Popen(
+                    [*etpo_command(*argv[1:]), "--count", "5", "--duration", "30"],
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+            )
+
+    run = _timed_demo(tmp_path, "hint", "--speed", "1.5", "--json", "--rerun", "off", on_line=listen)
+    assert run.rc == 0, run.stdout + "\n".join(run.lines())
+    assert listeners, f"no listen line on stderr: {run.lines()}"
+    out, err = listeners[0].communicate(timeout=60)
+    rows = [json.loads(line) for line in out.splitlines()]
+    assert len(rows) == 5 and {r["plant"] for r in rows} == {"academic"}, err
+    assert json.loads(run.stdout)["router"] == hints[0]
+    assert hints[0].startswith("tcp/127.0.0.1:")
+
+
+def test_a_sigkilled_demo_takes_its_viewer_and_services_along(tmp_path: Path) -> None:
+    viewer: list[int] = []
+    children: list[int] = []
+
+    def kill(proc: subprocess.Popen[str], line: str) -> None:
+        if m := re.search(r"web viewer at \S+ \(pid (\d+)", line):
+            viewer.append(int(m.group(1)))
+        m = PROGRESS.match(line)
+        if m and float(m.group(1)) > 0 and viewer and not children:
+            children.extend(c.pid for c in psutil.Process(proc.pid).children())
+            proc.kill()  # SIGKILL: no cleanup code of the demo runs
+
+    run = _timed_demo(tmp_path, "kill9", "--speed", "1", *_viewer_ports(), on_line=kill)
+    assert run.rc == -signal.SIGKILL and viewer and children, run.stdout + "\n".join(run.lines())
+    assert viewer[0] in children  # the demo started it (not a viewer someone else left running)
+    assert _gone(viewer[0], timeout=5.0), "the viewer outlived a SIGKILLed demo"
+    assert all(_gone(pid, timeout=10.0) for pid in children)
+
+
+def test_a_port_held_by_something_else_than_rerun_is_refused_with_one_line(tmp_path: Path) -> None:
+    with socket.socket() as stranger:  # accepts connections, never answers: not a Rerun viewer
+        stranger.bind(("127.0.0.1", 0))
+        stranger.listen(8)
+        port = stranger.getsockname()[1]
+        res = subprocess.run(
+            etpo_command("demo", "--runs-dir", str(tmp_path), "--run-id", "taken", "--rerun", "serve", str(port)),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert res.stderr.splitlines()[-1] == (
+        f"etpo demo: error: --rerun serve: 127.0.0.1:{port} is taken by something that is not a Rerun viewer; "
+        "choose another port"
+    )
+    assert not (tmp_path / "taken" / "router.log").exists()  # refused before any service started

@@ -22,7 +22,7 @@ from _telemetry_writer import academic_design  # next to this file (pytest puts 
 
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import Event
-from etpo.shared.rerun_process import start_grpc_server
+from etpo.shared.rerun_process import is_rerun_server, start_grpc_server
 from etpo.shared.telemetry import (
     NullTelemetry,
     Telemetry,
@@ -302,7 +302,8 @@ def test_wrong_shapes_are_a_caller_bug(tmp_path: Path) -> None:
         (["spawn", "9999"], "spawn", 9999),
         (["serve"], "serve", 9876),
         (["connect", "rerun+http://10.0.0.2:9876/proxy"], "connect", "rerun+http://10.0.0.2:9876/proxy"),
-        (["connect", "rerun+https://viewer.example:443/proxy"], "connect", "rerun+https://viewer.example:443/proxy"),
+        (["connect", "rerun+https://viewer.example:8443/proxy"], "connect", "rerun+https://viewer.example:8443/proxy"),
+        (["serve", "1024"], "serve", 1024),
         (["connect", "10.0.0.2:9877"], "connect", "rerun+http://10.0.0.2:9877/proxy"),
         (["connect", "9877"], "connect", "rerun+http://127.0.0.1:9877/proxy"),
         (["save", "runs/a.rrd"], "save", Path("runs/a.rrd")),
@@ -335,6 +336,13 @@ def test_rerun_flag_values(values: list[str] | None, mode: str, detail: object) 
         (["spawn", "70000"], "port number 1-65535"),
         (["serve", "1", "2"], "at most a PORT"),
         (["off", "x"], "takes no argument"),
+        # Rerun's URL parser replaces a scheme's default port with 9876: the viewer would be on 80,
+        # the services log to 9876. Below 1024 the port is privileged anyway.
+        (["serve", "80"], "--rerun serve PORT must be 1024-65535, got 80"),
+        (["spawn", "1023"], "--rerun spawn PORT must be 1024-65535, got 1023"),
+        (["connect", "rerun+http://10.0.0.2:80/proxy"], "Rerun replaces port 80 in a rerun+http URL"),
+        (["connect", "10.0.0.2:80"], "Rerun replaces port 80 in a rerun+http URL"),
+        (["connect", "rerun+https://viewer.example:443/proxy"], "Rerun replaces port 443 in a rerun+https URL"),
     ],
 )
 def test_bad_rerun_flag_values_are_one_line(values: list[str], message: str) -> None:
@@ -383,7 +391,7 @@ def test_recording_id_depends_on_the_run_only() -> None:
     a = recording_id_for("run-1")
     assert a == recording_id_for("run-1") != recording_id_for("run-2")
     res = subprocess.run(
-        [sys.executable, "-c", "from shared.telemetry import recording_id_for; print(recording_id_for('run-1'))"],
+        [sys.executable, "-c", "from etpo.shared.telemetry import recording_id_for; print(recording_id_for('run-1'))"],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -446,3 +454,81 @@ def test_worker_thread_is_a_daemon_and_ends_on_close(tmp_path: Path) -> None:
     assert "telemetry-sensor" in names
     tel.close()
     assert "telemetry-sensor" not in {t.name for t in threading.enumerate()}
+
+
+# --------------------------------------------------------------------------- a stranger on the port
+
+
+class _Stranger:
+    """A loopback listener that is not Rerun: ``silent`` accepts and never answers, else plain HTTP."""
+
+    def __init__(self, silent: bool) -> None:
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(8)
+        self.port = int(self.sock.getsockname()[1])
+        self._silent = silent
+        self._conns: list[socket.socket] = []
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                return
+            self._conns.append(conn)
+            if not self._silent:
+                conn.recv(4096)
+                conn.sendall(b"HTTP/1.1 200 OK\r\nContent-Length: 2\r\nConnection: close\r\n\r\nok")
+                conn.close()
+
+    def close(self) -> None:
+        self.sock.close()
+        for c in self._conns:
+            c.close()
+
+
+@pytest.mark.network
+def test_is_rerun_server_tells_a_rerun_server_from_an_http_server_and_a_silent_socket() -> None:
+    server = start_grpc_server(free_port())
+    strangers = [_Stranger(silent=False), _Stranger(silent=True)]
+    try:
+        assert is_rerun_server("127.0.0.1", int(server.grpc_url.split(":")[2].split("/")[0]))
+        started = time.monotonic()
+        assert [is_rerun_server("127.0.0.1", s.port, timeout=1.0) for s in strangers] == [False, False]
+        assert time.monotonic() - started < 3.0  # the silent one costs the timeout, no more
+    finally:
+        server.stop()
+        for s in strangers:
+            s.close()
+
+
+@pytest.mark.network
+def test_a_service_does_not_log_to_a_stranger_on_the_serve_port() -> None:
+    stranger = _Stranger(silent=False)
+    try:
+        target = parse_rerun_target(["serve", str(stranger.port)], web_port=free_port())
+        tel = open_telemetry(target, role="sensor", run_id="stranger", design=academic_design())
+        _hammer(tel, 3)
+        tel.close()
+        assert tel.degraded and "is taken by something that is not a Rerun web viewer" in str(tel.degraded_reason)
+    finally:
+        stranger.close()
+
+
+@pytest.mark.network
+def test_close_does_not_wait_long_for_a_peer_that_never_confirmed_a_flush() -> None:
+    """A socket that accepts and never answers (like a viewer on a port Rerun rewrote): close is brief."""
+    stranger = _Stranger(silent=True)
+    try:
+        target = parse_rerun_target(["connect", str(stranger.port)])
+        tel = open_telemetry(target, role="observer", run_id="mute", design=academic_design())
+        _hammer(tel, 5)
+        started = time.monotonic()
+        tel.close(timeout=5.0)
+        took = time.monotonic() - started
+        assert took < 2.5, f"close took {took:.1f} s of its 5 s"
+        assert tel.degraded, "the lost end of the recording is reported"
+    finally:
+        stranger.close()
