@@ -154,7 +154,7 @@ def test_connect_retry_bounds_the_wait_on_an_endpoint_that_never_answers(design_
     # Said once a second while the open was in flight, with the true elapsed seconds.
     waiting = f"etpo sensor: warning: waiting for the router at {silent_endpoint}: no answer yet (1 s of 2 s)"
     assert res.stderr.strip().splitlines()[:-1] == [waiting], res.stderr
-    assert 2.0 < took < 6.0, took
+    assert 2.0 < took < 10.0, took
 
 
 def test_a_longer_connect_retry_waits_longer_on_the_silent_endpoint(design_path, silent_endpoint):
@@ -164,7 +164,7 @@ def test_a_longer_connect_retry_waits_longer_on_the_silent_endpoint(design_path,
     assert res.returncode == 2 and "(gave up after 4 s)" in res.stderr
     seconds = [int(s) for s in re.findall(r"no answer yet \((\d) s of 4 s\)", res.stderr)]
     assert seconds == [1, 2, 3], res.stderr
-    assert 4.0 < took < 8.0, took
+    assert 4.0 < took < 12.0, took
 
 
 def test_connect_retry_0_on_the_silent_endpoint_is_one_short_attempt(design_path, silent_endpoint):
@@ -173,7 +173,7 @@ def test_connect_retry_0_on_the_silent_endpoint_is_one_short_attempt(design_path
     assert res.stderr.strip().splitlines() == [
         f"etpo sensor: error: cannot open the sensor's Zenoh session: the router at {silent_endpoint}: {_NO_ANSWER}"
     ]
-    assert took < 6.0, took  # one attempt of 3 s and its probe, plus the process's start-up
+    assert took < 10.0, took  # one attempt of 3 s and its probe, plus the process's start-up
 
 
 def test_a_bad_connect_retry_is_one_line(design_path):

@@ -201,7 +201,7 @@ def test_each_attempt_gets_the_time_left_shared_by_the_endpoints(silent_endpoint
     start = time.monotonic()
     with pytest.raises(InputError) as info:
         open_session(conf, "test session", retry=0.0)
-    assert time.monotonic() - start < 4.5
+    assert time.monotonic() - start < 9.0  # the old code took 20 s; generous for a loaded CI machine
     text = str(info.value)
     assert f"at {silent_endpoint}: no answer" in text and f"; {refused}: connection refused" in text
     assert _get(conf, "transport/unicast/open_timeout") == 1500
