@@ -1,4 +1,4 @@
-"""``python -m observer_service ARGS`` is ``etpo observer ARGS``."""
+"""``python -m etpo.observer_service ARGS`` is ``etpo observer ARGS``."""
 
 import sys
 

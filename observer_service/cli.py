@@ -1,4 +1,4 @@
-"""``etpo observer DESIGN.toml``: the observer service's command line (also ``python -m observer_service``)."""
+"""``etpo observer DESIGN.toml``: the observer service's command line (also ``python -m etpo.observer_service``)."""
 
 from __future__ import annotations
 

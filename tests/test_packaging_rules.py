@@ -94,9 +94,6 @@ _OLD_NAMESPACE = re.compile(
     rf"(?<![.\w])(?:from {_OLD_PACKAGES}[.\s]|import {_OLD_PACKAGES}\b|python -m {_OLD_PACKAGES}\b)"
 )
 # observer_service/ belongs to another change in flight (its two docstrings are fixed there).
-_NAMESPACE_PENDING = {"observer_service/cli.py", "observer_service/__main__.py"}
-
-
 def _old_namespace_uses(text: str) -> list[str]:
     return [m.group(0).strip() for m in _OLD_NAMESPACE.finditer(text)]
 
@@ -116,8 +113,6 @@ def test_docs_docstrings_and_code_use_the_etpo_namespace_only() -> None:
     for f in sorted([*REPO.rglob("*.py"), *REPO.rglob("*.md"), REPO / "Dockerfile", REPO / "docker-compose.yml"]):
         rel = f.relative_to(REPO)
         if rel.parts[0].startswith(".") or rel.parts[0] in {"runs", "build"} or f == Path(__file__):
-            continue
-        if str(rel) in _NAMESPACE_PENDING:
             continue
         found += [f"{rel}: {use}" for use in _old_namespace_uses(f.read_text())]
     # test_packaging checks that a foreign top-level `shared` package is not the one imported.
