@@ -57,7 +57,7 @@ def test_the_services_mark_their_warnings_in_the_log_line(capsys: pytest.Capture
         log.warning("zenoh reports %d sample(s) lost", 2)
         err = capsys.readouterr().err.splitlines()
     finally:
-        logging.basicConfig(force=True)
+        logging.getLogger("etpo").handlers.clear()  # leave the root logger as it was
     assert err == [
         "etpo observer: now following plant academic",
         "etpo observer: warning: zenoh reports 2 sample(s) lost",
