@@ -38,8 +38,6 @@ from etpo.shared.wire import (
     EstimateBatchEncoder,
     EstimateMessage,
     SampleBatchDecoder,
-    estimate_bytes,
-    sample_fields,
 )
 
 __all__ = ["MAX_BATCH", "BatchEngine"]
@@ -123,8 +121,10 @@ class BatchEngine:
 
         ``plant_of`` gives the followed plant of a key (``None``: not followed yet, full path).
         """
-        if len(items) == 1 and self.apply_one(items[0][1], items[0][2], items[0][4], plant_of, out):
-            return
+        if len(items) == 1:
+            state = plant_of(items[0][1])
+            if state is not None and self.apply_one(state, items[0][2], items[0][4], out):
+                return
         dec = self._decoder.decode([it[2] for it in items])
         # Python scalars: element access on numpy arrays costs ~100 ns each.
         ok, sessions, seqs = dec.ok.tolist(), dec.session.tolist(), dec.seq.tolist()
@@ -151,34 +151,29 @@ class BatchEngine:
         if ready:
             self._apply_runs(ready, dec, items, full_path, out)
 
-    def apply_one(self, key: str, payload: bytes, source: Any, plant_of: Callable[[str], PlantState | None],
-                  out: Sink) -> bool:  # fmt: skip
-        """A batch of one (a quiet stream: the latency case), estimate first: the bracket at
-        ``t_k`` does not depend on ``y(t_k)``, so it is propagated (the scalar entry of the same
-        dynamics), encoded and put before the sample is held and recorded. ``False``: nothing
-        was done (not an in-order sample, or a bound overflowed); the caller takes the full path.
+    def apply_one(self, state: PlantState, payload: bytes, source: Any, out: Sink) -> bool:
+        """A batch of one (a quiet stream: the latency case) of the followed plant ``state``,
+        estimate first: the bracket at ``t_k`` does not depend on ``y(t_k)``, so it is propagated
+        (the scalar entry of the same dynamics), encoded and put before the sample is held and
+        recorded. ``False``: nothing was done (not an in-order sample, or a bound overflowed); the
+        caller takes the full path.
         """
-        state = plant_of(key)
-        window = None if state is None else state.in_order()
-        if window is None or not self.encoder.takes_session(window.session):
+        window = state.in_order()
+        if window is None:
             return False
-        f = sample_fields(payload, design_id=self.design_id, n_outputs=self.r)
+        f = self._decoder.decode_one(payload)
         if f is None or f[2] != window.session or not window.takes(f[3], f[4], f[6]):
             return False
-        session, seq, t, y = f[2], f[3], f[4], f[5]
-        dyn, n = self.dynamics, self.n
+        _, _, session, seq, t, y, _, _ = f
+        dyn = self.dynamics
         q = dyn.step(window.q, window.c, t - window.t)
         z = dyn.bracket(q)
         if not all(map(math.isfinite, z)):
             return False
-        up, lo = z[:n], z[n:]
-        mid = [0.5 * (a + b) for a, b in zip(up, lo, strict=True)]
         try:
-            payload = estimate_bytes(self.design_id, session, seq, t, window.status, up, lo, mid)
-            out.put_encoded(state, [payload], source)  # type: ignore[arg-type]
+            out.put_encoded(state, [self.encoder.encode_one(session, seq, t, window.status, z)], source)
         finally:  # the sample is applied even if the put failed (a closing session)
-            follow = state.take_in_order(window, 1, t, seq, q, y)  # type: ignore[union-attr]
-            out.publish(state, follow)  # type: ignore[arg-type]
+            out.publish(state, state.take_in_order(window, 1, t, seq, q, y))
             self.bulk_samples += 1
         return True
 
@@ -193,8 +188,8 @@ class BatchEngine:
             order: Any = slice(first, first + count) if run.items[-1] == first + count - 1 else run.items
             t, Y = dec.t[order], dec.y[order]
             steps = np.diff(t, prepend=run.window.t)
-            KD = self.dynamics.drive_forcing(*drive_values(self.law, Y))
-            Q = self.dynamics.scan(np.array([run.window.q]), np.array([run.window.c]), steps, KD + self._eu)
+            C = self.dynamics.drive_forcing(*drive_values(self.law, Y)) + self._eu
+            Q = self.dynamics.scan(np.array([run.window.q]), np.array([run.window.c]), steps, C)
             lengths, last = [count], slice(count - 1, count)
         else:
             lengths = [len(r.items) for r in runs]
@@ -206,9 +201,9 @@ class BatchEngine:
             prev_t = np.empty_like(t)
             prev_t[1:] = t[:-1]
             prev_t[starts] = [r.window.t for r in runs]
-            KD = self.dynamics.drive_forcing(*drive_values(self.law, Y))
+            C = self.dynamics.drive_forcing(*drive_values(self.law, Y)) + self._eu
             q0, c0 = np.array([r.window.q for r in runs]), np.array([r.window.c for r in runs])
-            Q = self.dynamics.scan(q0, c0, t - prev_t, KD + self._eu, starts)
+            Q = self.dynamics.scan(q0, c0, t - prev_t, C, starts)
         Z = self.dynamics.brackets(Q)
         if not np.isfinite(Z).all():
             # A bound overflowed: the full path labels the estimate (rare; order is kept per plant).
@@ -227,13 +222,13 @@ class BatchEngine:
             status = np.repeat([int(r.window.status) for r in runs], lengths)
         messages = self.encoder.encode(session, seq, t, status, Z[:, :n], Z[:, n:])
         # Small arrays of the runs' last rows: an observer must not keep a whole batch alive.
-        q_last, y_last, cd_last = Q[last].tolist(), Y[last].tolist(), KD[last].tolist()
+        q_last, y_last, c_last = Q[last].tolist(), Y[last].tolist(), C[last].tolist()
         t_last, seq_last = t[last].tolist(), seq[last].tolist()
         e = 0
         for j, r in enumerate(runs):
             k = lengths[j]
             # Recorded before the puts: a put that fails (a closing session) leaves the state whole.
-            follow = r.state.take_in_order(r.window, k, t_last[j], seq_last[j], q_last[j], y_last[j], cd_last[j])
+            follow = r.state.take_in_order(r.window, k, t_last[j], seq_last[j], q_last[j], y_last[j], c_last[j])
             out.put_encoded(r.state, messages[e : e + k], items[r.items[-1]][4])
             out.publish(r.state, follow)
             e += k

@@ -131,11 +131,11 @@ class ItemHandler:
         except Exception:
             self._internal_error(item[1])
 
-    def handle_sample_now(self, key: str, payload: bytes, source: Any, now: float) -> None:
-        """A sample of a followed plant with nothing else pending (the service's inline path):
-        a batch of one if the plant allows it, else the full path."""
+    def handle_sample_now(self, state: PlantState, key: str, payload: bytes, source: Any, now: float) -> None:
+        """A sample on ``key`` of the followed plant ``state`` (:meth:`known`) with nothing else
+        pending (the service's inline path): a batch of one if the plant allows it, else the full path."""
         try:
-            if self.batch is not None and self.batch.apply_one(key, payload, source, self.followed, self):
+            if self.batch is not None and self.batch.apply_one(state, payload, source, self):
                 self.changed = True
                 return
         except Exception:

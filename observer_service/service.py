@@ -199,23 +199,16 @@ class ObserverService:
                 and gap > INLINE_MIN_GAP
                 and state.plant_id in self._publishers
                 and self._queue.empty()
-                and self._handle_inline(key, payload, sample)
+                and self._lock.acquire(blocking=False)
             ):
-                return
+                try:
+                    if self._serving:
+                        self.inline_samples += 1
+                        self.items.handle_sample_now(state, key, payload, sample.source_info, time.time())
+                        return
+                finally:
+                    self._lock.release()
         self._enqueue((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
-
-    def _handle_inline(self, key: str, payload: bytes, sample: zenoh.Sample) -> bool:
-        """Handle the sample in the callback if the lock is free; ``False``: queue it instead."""
-        if not self._lock.acquire(blocking=False):
-            return False
-        try:
-            if not self._serving:
-                return False
-            self.inline_samples += 1
-            self.items.handle_sample_now(key, payload, sample.source_info, time.time())
-            return True
-        finally:
-            self._lock.release()
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         self._enqueue((ITEM_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time(), None))
@@ -257,7 +250,9 @@ class ObserverService:
 
     def put(self, state: PlantState, payloads: list[bytes]) -> None:
         """Put estimates of ``state`` on its publisher (the item handler's outlet)."""
-        pub = self.publisher(state)
+        pub = self._publishers.get(state.plant_id)
+        if pub is None:
+            pub = self.publisher(state)
         for p in payloads:
             pub.put(p)
 

@@ -109,6 +109,7 @@ _OUTAGE_LOG_SIZE = 16
 PROGRESS_RETRY = 1.0
 #: Version of :meth:`PlantState.snapshot`'s layout.
 SNAPSHOT_VERSION = 1
+_tuple_new = tuple.__new__
 
 
 class InOrder(NamedTuple):
@@ -467,30 +468,36 @@ class PlantState:
         parked or backlogged samples, an announced end, a status change still to publish, a
         known input that switches, or a bound that overflowed."""
         s = self._s
+        if s is None:
+            return None
+        stream, obs = s.stream, s.observer
         if (
-            s is None
-            or s.finalized
+            s.finalized
             or s.end is not None
             or s.resync
-            or s.stream.gap_open
-            or s.stream.pending
-            or s.stream.expected_last is not None
+            or stream.gap_since is not None  # a gap is open
+            or stream.pending
+            or stream.expected_last is not None
             or self._backlog
-            or s.observer.samples_applied == 0
-            or not s.observer.constant_input
-            or self._last_status != self.status
+            or not obs.samples_applied
+            or not obs.constant_input
             or _NONFINITE in s.uncertified  # a bound that overflowed stays so: the full path labels it
         ):
             return None
+        status = self.status
+        if status != self._last_status:
+            return None
         t_max = math.inf if s.start is None else s.start.horizon
         if self.grid_step is not None:
-            if (s.next_grid - 1) * self.grid_step > s.observer.t:
+            if (s.next_grid - 1) * self.grid_step > obs.t:
                 return None
             t_max = min(t_max, s.next_grid * self.grid_step)
-        obs = s.observer
+        t = obs.t
         q, c = obs.state
-        return InOrder(s.id, s.stream.next_seq, max(s.stream.last_t, obs.t), t_max, self._last_status,
-                       tuple(s.uncertified), obs.t, q, c)  # fmt: skip
+        last_t = stream.last_t
+        # tuple.__new__ is what InOrder(...) calls, without its Python-level __new__ (a lone sample's path).
+        return _tuple_new(InOrder, (s.id, stream.next_seq, t if t > last_t else last_t, t_max, status,
+                                    tuple(s.uncertified), t, q, c))  # fmt: skip
 
     def take_in_order(
         self,
@@ -500,19 +507,19 @@ class PlantState:
         seq_last: int,
         q: list[Any],
         y: list[float],
-        cd: list[Any] | None = None,
+        c: list[Any] | None = None,
     ) -> list[EstimateMessage]:
         """Record ``count`` samples of ``window`` applied in bulk, whose estimates the caller
         publishes: the last, at ``t_last`` with ``seq_last``, left the state ``q``, held ``y``
-        and set the drive forcing ``cd`` (default: computed here, :meth:`BracketObserver.drive
-        <etpo.shared.observer.BracketObserver.drive>`; :meth:`BracketObserver.take
+        and the forcing ``c`` (default: computed here, :meth:`BracketObserver.held_forcing
+        <etpo.shared.observer.BracketObserver.held_forcing>`; :meth:`BracketObserver.take
         <etpo.shared.observer.BracketObserver.take>`). The caller applies finite brackets only (the
         batch engine hands one that overflowed to the full path, which labels it). Returns the
         status change this may cause."""
         s = self._s
         if s is None or s.id != window.session or s.stream.next_seq != window.next_seq:
             raise RuntimeError("take_in_order with a window the plant has moved past")
-        s.observer.take(t_last, q, y, s.observer.drive(y) if cd is None else cd, count)
+        s.observer.take(t_last, q, y, s.observer.held_forcing(y) if c is None else c, count)
         s.stream.advance(count, t_last)
         s.applied_seq = seq_last
         self.counts["accepted"] += count

@@ -112,13 +112,14 @@ class BracketObserver:
             ]
         )
         self.t = float(t0)
-        # The state, in the dynamics' coordinates (lists of floats): the bracket q and the drive
-        # forcing cd that the held sample y sets; the held forcing is E u(t) + cd.
-        self._q = self.dynamics.coords(z0)
-        self._y: list[float] = [0.0] * sysm.r
-        self._cd: list[Any] = [0.0] * (2 * n)
         self._constant_input = len(self.inputs.times) == 1
         self._eu0 = self.dynamics.input_forcing(self.inputs.at(0.0))
+        # The state, in the dynamics' coordinates (lists of floats): the bracket q, the held sample
+        # y and the part of the forcing it holds, c = K d (plus E u under a constant known input,
+        # which makes c the whole held forcing; a switching input is added at each time instead).
+        self._q = self.dynamics.coords(z0)
+        self._y: list[float] = [0.0] * sysm.r
+        self._c: list[Any] = self._holding([0.0] * (2 * n))  # no drive before the first sample
         self.samples_applied = 0
 
     @property
@@ -149,7 +150,7 @@ class BracketObserver:
     def state(self) -> tuple[list[Any], list[Any]]:
         """``(q, c)``: the bracket and the held forcing at :attr:`t` in the dynamics' coordinates
         (what the batch engine propagates; lists, not to be changed)."""
-        return self._q, self.forcing(self.t)
+        return self._q, (self._c if self._constant_input else self.forcing(self.t))
 
     @property
     def y_held(self) -> np.ndarray:
@@ -163,8 +164,9 @@ class BracketObserver:
 
     def forcing(self, t: float) -> list[Any]:
         """The held forcing ``E u(t) + K d`` in the dynamics' coordinates."""
-        eu = self._eu0 if self._constant_input else self.dynamics.input_forcing(self.inputs.at(t))
-        return [a + b for a, b in zip(eu, self._cd, strict=True)]
+        if self._constant_input:
+            return self._c
+        return [a + b for a, b in zip(self.dynamics.input_forcing(self.inputs.at(t)), self._c, strict=True)]
 
     def _propagated(self, t: float) -> list[Any]:
         if t < self.t:
@@ -188,12 +190,16 @@ class BracketObserver:
     def hold(self, y_k: np.ndarray) -> None:
         """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
         self._y = np.asarray(y_k, dtype=float).ravel().tolist()
-        self._cd = self.drive(self._y)
+        self._c = self.held_forcing(self._y)
 
-    def drive(self, y_k: list[float]) -> list[Any]:
-        """The drive forcing ``K d`` that holding ``y_k`` (plain floats) sets (``d``: the band
-        edges, :func:`~etpo.shared.event_law.drive_edges`), in the dynamics' coordinates."""
-        return self.dynamics.drive_forcing_floats(drive_edges(self.law, y_k))
+    def held_forcing(self, y_k: list[float]) -> list[Any]:
+        """What holding ``y_k`` (plain floats) holds of the forcing, in the dynamics' coordinates:
+        the drive ``K d`` (``d``: the band edges, :func:`~etpo.shared.event_law.drive_edges`),
+        plus ``E u`` under a constant known input (then the whole held forcing)."""
+        return self._holding(self.dynamics.drive_forcing_floats(drive_edges(self.law, y_k)))
+
+    def _holding(self, kd: list[Any]) -> list[Any]:
+        return [a + b for a, b in zip(self._eu0, kd, strict=True)] if self._constant_input else kd
 
     def apply(self, t_k: float, y_k: np.ndarray) -> None:
         """Propagate to ``t_k`` and hold the new sample ``y(t_k)`` from then on."""
@@ -201,17 +207,17 @@ class BracketObserver:
         self.hold(y_k)
         self.samples_applied += 1
 
-    def take(self, t: float, q: list[Any], y_k: list[float], cd: list[Any], count: int) -> None:
+    def take(self, t: float, q: list[Any], y_k: list[float], c: list[Any], count: int) -> None:
         """Take the result of ``count`` samples applied in bulk with this observer's own
         :attr:`dynamics` (constant input only): the state ``q`` at the last sample's time ``t``
-        (dynamics' coordinates), that sample ``y_k`` (plain floats) and the drive forcing ``cd``
-        it set. The caller passes finite brackets only."""
+        (dynamics' coordinates), that sample ``y_k`` (plain floats) and the forcing ``c`` it
+        holds (:meth:`held_forcing`). The caller passes finite brackets only."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         if not self._constant_input:
             raise ValueError("samples are applied in bulk only under a constant known input")
         self.t = float(t)
-        self._q, self._y, self._cd = q, y_k, cd
+        self._q, self._y, self._c = q, y_k, c
         self.samples_applied += int(count)
 
     def snapshot(self) -> dict[str, Any]:

@@ -35,7 +35,9 @@ from __future__ import annotations
 
 import enum
 import functools
+import itertools
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -81,7 +83,6 @@ __all__ = [
     "encode_sensor_status",
     "estimate_bytes",
     "max_sample_size",
-    "sample_fields",
 ]
 
 PROTOCOL_VERSION = 1
@@ -148,6 +149,7 @@ _DESIGN_ID_BYTES = 8
 _OVERHEAD = 96
 #: msgpack float64: 1 marker byte + 8 bytes.
 _FLOAT_BYTES = 9
+_SAMPLE_LEN = len(SAMPLE_FIELDS)
 
 
 class WireError(ValueError):
@@ -256,8 +258,13 @@ def _floats(v: Any) -> list[float]:
     return np.asarray(v, dtype=float).ravel().tolist()
 
 
+#: One packer for every message (``msgpack.packb`` builds one, with its buffer, per call). Its
+#: ``pack`` of the plain values here runs no Python code, so under the GIL no two calls interleave.
+_PACKER = msgpack.Packer(use_bin_type=True)
+
+
 def _pack(fields: list[Any]) -> bytes:
-    return msgpack.packb(fields, use_bin_type=True)
+    return _PACKER.pack(fields)
 
 
 def encode_sample(design_id: str, session: int, event: Event) -> bytes:
@@ -304,19 +311,19 @@ def estimate_bytes(
 ) -> bytes:
     """:func:`encode_estimate` of the fields themselves (vectors as arrays or lists of floats),
     without building an :class:`EstimateMessage` first."""
-    return _pack(
-        [
-            PROTOCOL_VERSION,
-            design_id_bytes(design_id),
-            int(session),
-            int(seq),
-            float(t),
-            int(status),
-            _floats(upper),
-            _floats(lower),
-            _floats(midpoint),
-        ]
-    )
+    return _estimate_message(
+        design_id_bytes(design_id), int(session), int(seq), float(t), int(status),
+        _floats(upper), _floats(lower), _floats(midpoint),
+    )  # fmt: skip
+
+
+def _estimate_message(
+    design: bytes, session: int, seq: int, t: float, status: int, upper: list[float], lower: list[float],
+    midpoint: list[float],
+) -> bytes:  # fmt: skip
+    """The estimate's msgpack array, in :data:`ESTIMATE_FIELDS` order, of values of the exact types
+    msgpack writes as the layout says (ints, a float, lists of floats)."""
+    return _PACKER.pack([PROTOCOL_VERSION, design, session, seq, t, status, upper, lower, midpoint])
 
 
 def max_sample_size(n_outputs: int) -> int:
@@ -428,17 +435,6 @@ def decode_sample(data: bytes | bytearray | memoryview, *, design_id: str, n_out
     if _plainly_valid_sample(f, expected, n_outputs):
         return WireSample(f[2], Event(f[3], f[4], np.array(f[5], dtype=float), f[6], f[7]))
     return _checked_sample(f, expected, n_outputs)
-
-
-def sample_fields(data: bytes | bytearray | memoryview, *, design_id: str, n_outputs: int) -> list[Any] | None:
-    """The fast decoder: the fields of a sample in :data:`SAMPLE_FIELDS` order (``y`` a list of
-    floats) when one expression shows it valid -- only what :func:`decode_sample` accepts, with
-    its values; ``None`` otherwise (:func:`decode_sample` then decides, and names the problem)."""
-    try:
-        f = _unpack(data, max_sample_size(n_outputs), len(SAMPLE_FIELDS), "sample")
-    except WireError:
-        return None
-    return f if _plainly_valid_sample(f, _expected_id(design_id), n_outputs) else None
 
 
 def _checked_sample(f: list[Any], expected: bytes | None, n_outputs: int) -> WireSample:
@@ -587,13 +583,37 @@ class SampleBatchDecoder:
     """
 
     def __init__(self, design_id: str, n_outputs: int) -> None:
-        self.design = np.frombuffer(design_id_bytes(design_id), dtype=np.uint8)
+        self._expected = design_id_bytes(design_id)
+        self.design = np.frombuffer(self._expected, dtype=np.uint8)
         self.r = int(n_outputs)
+        self._limit = max_sample_size(self.r)
         #: (dtype, constant bytes) by payload length; one per form of the sequence number.
         self._layouts: dict[int, tuple[np.dtype, dict[str, int]]] = {}
         for k in (0, 1, 2, 4, 8):
             dt, const = canonical_dtype(SAMPLE_FIELDS, self.r, {"session": _SESSION_BYTES, "seq": k})
             self._layouts[dt.itemsize] = (dt, const)
+
+    def decode_one(self, data: bytes) -> list[Any] | None:
+        """A batch of one, without numpy (the latency case: any valid sample, not only the canonical
+        layout): the fields in :data:`SAMPLE_FIELDS` order (``y`` a list of floats) when one
+        expression shows the sample valid -- only what :func:`decode_sample` accepts, with its
+        values; ``None`` otherwise (:func:`decode_sample` then decides, and names the problem)."""
+        if len(data) > self._limit:
+            return None
+        try:
+            # unpackb's own limits are len(data), at most this design's (decode_sample's _unpack).
+            f = msgpack.unpackb(data)
+        except (ValueError, msgpack.UnpackException):
+            return None
+        if (
+            type(f) is list
+            and len(f) == _SAMPLE_LEN
+            and type(f[0]) is int
+            and f[0] == PROTOCOL_VERSION
+            and _plainly_valid_sample(f, self._expected, self.r)
+        ):
+            return f
+        return None
 
     def decode(self, payloads: Sequence[bytes]) -> DecodedBatch:
         m, r = len(payloads), self.r
@@ -646,7 +666,8 @@ class EstimateBatchEncoder:
     """
 
     def __init__(self, design_id: str, n_states: int) -> None:
-        self.design = np.frombuffer(design_id_bytes(design_id), dtype=np.uint8)
+        self._design = design_id_bytes(design_id)
+        self.design = np.frombuffer(self._design, dtype=np.uint8)
         self.n = int(n_states)
         self._layouts = {
             k: canonical_dtype(ESTIMATE_FIELDS, self.n, {"session": _SESSION_BYTES, "seq": k}) for k in (0, 1, 2, 4, 8)
@@ -656,6 +677,14 @@ class EstimateBatchEncoder:
     def takes_session(session: int) -> bool:
         """``session`` is written in the 4-byte form this encoder uses (msgpack's for it)."""
         return 0x10000 <= session <= _SESSION_MAX
+
+    def encode_one(self, session: int, seq: int, t: float, status: int, bracket: list[float]) -> bytes:
+        """A batch of one, without numpy (any session, any ``seq``): the estimate of ``bracket``
+        (``[upper; lower]``, ``2 n`` floats) as :func:`encode_estimate` writes it."""
+        n = self.n
+        upper, lower = bracket[:n], bracket[n:]
+        mid = list(map(operator.mul, itertools.repeat(0.5), map(operator.add, upper, lower)))  # 0.5 (u + l)
+        return _estimate_message(self._design, session, seq, t, int(status), upper, lower, mid)
 
     def encode(
         self,

@@ -1,11 +1,11 @@
 """Cost of the wire codec per message, each form built from ``etpo.shared.wire``'s field tables.
 
 Measured in one process on the latency benchmark's sample stream (``etpo bench latency`` reports
-it): the checked decoder (:func:`~etpo.shared.wire.decode_sample`), the fast decoder
-(:func:`~etpo.shared.wire.sample_fields`), the one-message encoder
-(:func:`~etpo.shared.wire.encode_estimate`), and the batch decoder and encoder
+it): the checked decoder (:func:`~etpo.shared.wire.decode_sample`), the one-message encoder
+(:func:`~etpo.shared.wire.encode_estimate`), the batch decoder and encoder
 (:class:`~etpo.shared.wire.SampleBatchDecoder`, :class:`~etpo.shared.wire.EstimateBatchEncoder`)
-on batches of :data:`BATCH` messages, per message.
+on batches of :data:`BATCH` messages, per message, and their batches of one (``decode_one``,
+``encode_one``: the lone sample's path).
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ from etpo.shared.wire import (
     SampleBatchDecoder,
     decode_sample,
     encode_estimate,
-    sample_fields,
 )
 
 __all__ = ["BATCH", "codec_costs_us"]
@@ -54,14 +53,16 @@ def codec_costs_us(design: Design, session: int, payloads: list[bytes]) -> dict[
     status = np.full(BATCH, int(EstimateStatus.GUARANTEED))
     sessions = np.full(BATCH, session)
     mid = 0.5 * (up + lo)
+    rows = [(k, float(t[k]), [*up[k].tolist(), *lo[k].tolist()]) for k in range(BATCH)]
     msgs = [
         EstimateMessage(session, k, float(t[k]), EstimateStatus.GUARANTEED, up[k], lo[k], mid[k]) for k in range(BATCH)
     ]
     return {
         "decode_checked": _per_message_us(lambda: [decode_sample(p, design_id=did, n_outputs=r) for p in batch], BATCH),
-        "decode_fast": _per_message_us(lambda: [sample_fields(p, design_id=did, n_outputs=r) for p in batch], BATCH),
+        "decode_fast": _per_message_us(lambda: [dec.decode_one(p) for p in batch], BATCH),
         "decode_batch": _per_message_us(lambda: dec.decode(batch), BATCH),
         "encode_one": _per_message_us(lambda: [encode_estimate(did, m) for m in msgs], BATCH),
         "encode_batch": _per_message_us(lambda: enc.encode(sessions, seq, t, status, up, lo), BATCH),
+        "encode_fast": _per_message_us(lambda: [enc.encode_one(session, k, tk, 5, zk) for k, tk, zk in rows], BATCH),
         "sample_bytes": float(np.mean([len(p) for p in payloads])),
     }

@@ -50,7 +50,7 @@ from etpo.benchmarks.feed import (
     synthetic_events,
 )
 from etpo.benchmarks.stats import percentiles
-from etpo.observer_service.items import ITEM_STATUS, ItemHandler
+from etpo.observer_service.items import ITEM_SAMPLE, ITEM_STATUS, ItemHandler
 from etpo.observer_service.state import PlantState
 from etpo.processes import Child, ChildError, etpo_argv, free_port
 from etpo.shared.design_file import Design, save_design
@@ -147,7 +147,11 @@ def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> 
     for k, p in enumerate(payloads):
         before = len(stamps)
         t0 = time.perf_counter_ns()
-        items.handle_sample_now(keys.samples, p, None, time.time())
+        state = items.known(keys.samples)  # as the service's callback does: the first sample starts the plant
+        if state is None:
+            items.handle((ITEM_SAMPLE, keys.samples, p, time.time(), None))
+        else:
+            items.handle_sample_now(state, keys.samples, p, None, time.time())
         t1 = time.perf_counter_ns()
         if k >= 1 and len(stamps) == before + 1:
             to_put.append((stamps[-1] - t0) / 1e3)
@@ -242,9 +246,9 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         f"the put; the full per-sample path (decode, validate, propagate, encode) alone: {compute.p50:.0f} us "
         f"({compute.p90:.0f} at p90).",
         f"The wire codec per message (etpo.benchmarks.codec; samples of {codec['sample_bytes']:.0f} bytes): "
-        f"checked decoder {codec['decode_checked']:.2f} us, fast decoder {codec['decode_fast']:.2f} us, batch "
-        f"decoder {codec['decode_batch']:.2f} us; estimate encoder {codec['encode_one']:.2f} us, batch encoder "
-        f"{codec['encode_batch']:.2f} us (batches of {CODEC_BATCH}).",
+        f"checked decoder {codec['decode_checked']:.2f} us, batch of one {codec['decode_fast']:.2f} us, batch "
+        f"decoder {codec['decode_batch']:.2f} us; estimate encoder {codec['encode_one']:.2f} us, batch of one "
+        f"{codec['encode_fast']:.2f} us, batch encoder {codec['encode_batch']:.2f} us (batches of {CODEC_BATCH}).",
         f"Every sample handed to the main thread (--engine sequential --no-inline, the path before inline "
         f"handling): {added_queued['p50']:.0f} us added at p50 ({added_queued['p90']:.0f} at p90, "
         f"{added_queued['p99']:.0f} at p99).",
