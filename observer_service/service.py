@@ -77,8 +77,10 @@ _GONE_GRACE = 0.5
 #: Items the main loop's queue holds at most before the callbacks wait (about 300 bytes each).
 QUEUE_MAX = 65_536
 #: A sample is handled inline only if the previous one arrived at least this long ago (seconds): a
-#: denser stream (over ~4,000 samples/s) is left to the main loop, which batches it.
-INLINE_MIN_GAP = 250e-6
+#: denser stream (over ~10,000 samples/s) is left to the main loop, which batches it. A lone
+#: sample's round trip on loopback can be shorter than 250 us, so a larger gap sent such quiet
+#: streams through the queue.
+INLINE_MIN_GAP = 100e-6
 
 
 class ObserverService:
