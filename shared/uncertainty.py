@@ -16,19 +16,12 @@ from typing import Any
 import numpy as np
 
 from etpo.shared.errors import ModelError
-from etpo.shared.model import PositiveSystem
+from etpo.shared.model import PositiveSystem, metzler_violations
 
 __all__ = ["Uncertainty"]
 
 #: Round-off allowed when the nominal matrix is compared with its declared bounds.
 _TOL = 1e-12
-
-
-def _off_diagonal_min(M: np.ndarray) -> tuple[float, tuple[int, int]]:
-    off = M.copy()
-    np.fill_diagonal(off, np.inf)
-    idx = np.unravel_index(int(np.argmin(off)), off.shape)
-    return float(off[idx]), (int(idx[0]), int(idx[1]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -174,10 +167,10 @@ class Uncertainty:
                         f"the bounds must contain the nominal model"
                     )
         for name, M in (("A_lo", self.A_lo), ("A_hi", self.A_hi)):
-            if M.shape[0] > 1:
-                low, (i, j) = _off_diagonal_min(M)
-                if low < 0:
-                    raise ModelError(f"{w}.{name} is not Metzler: entry [{i}, {j}] = {low:g} < 0")
+            bad = metzler_violations(M)
+            if bad:
+                i, j, low = bad[0]
+                raise ModelError(f"{w}.{name} is not Metzler: entry [{i}, {j}] = {low:g} < 0")
         if np.any(self.B_lo < 0):
             i, j = (int(k) for k in np.argwhere(self.B_lo < 0)[0])
             raise ModelError(f"{w}.B_lo[{i}, {j}] = {self.B_lo[i, j]:g} < 0: the input matrix must stay >= 0")
@@ -202,17 +195,7 @@ class Uncertainty:
     @property
     def is_exact(self) -> bool:
         """Whether every bound has zero width (today's exactly known, noise-free plant)."""
-        return bool(
-            np.array_equal(self.A_lo, self.A_hi)
-            and np.array_equal(self.B_lo, self.B_hi)
-            and not np.any(self.w_lo)
-            and not np.any(self.w_hi)
-            and not np.any(self.v_abs)
-            and not np.any(self.v_rel)
-            and np.all(np.isinf(self.y_min))
-            and np.all(np.isinf(self.y_max))
-            and self.x0_lo is None
-        )
+        return not self.needs_robust_observer and self.x0_lo is None
 
     @property
     def needs_robust_observer(self) -> bool:

@@ -6,12 +6,9 @@ The TLS and password cases use the development certificates of :func:`etpo.share
 
 from __future__ import annotations
 
-import contextlib
 import json
 import re
-import socket
 import subprocess
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -32,21 +29,6 @@ def design_path(tmp_path_factory: pytest.TempPathFactory) -> str:
     path = tmp_path_factory.mktemp("design") / "academic.toml"
     save_design(example_design("academic"), path)
     return str(path)
-
-
-@pytest.fixture
-def procs() -> Iterator[Callable[..., ServiceProcess]]:
-    """``start(name, *etpo_args)``; every process is stopped at teardown."""
-    started: list[ServiceProcess] = []
-
-    def start(name: str, *args: str) -> ServiceProcess:
-        p = ServiceProcess(etpo_command(*args), name)
-        started.append(p)
-        return p
-
-    yield start
-    for p in reversed(started):
-        p.stop(timeout=10)
 
 
 def _run(*args: str, timeout: float = 60) -> tuple[subprocess.CompletedProcess[str], float]:
@@ -117,26 +99,6 @@ def test_connect_retry_0_tries_once(design_path):
         f"etpo observer: error: cannot open the observer's Zenoh session: the router at {endpoint}: connection refused"
     ]
     assert took < 10
-
-
-@pytest.fixture
-def silent_endpoint() -> Iterator[str]:
-    """``tcp/127.0.0.1:P`` of a listener that accepts every connection and never sends a byte."""
-    server = socket.create_server(("127.0.0.1", 0))
-    held: list[socket.socket] = []
-
-    def accept() -> None:
-        with contextlib.suppress(OSError):  # the server closed at the end
-            while True:
-                held.append(server.accept()[0])
-
-    thread = threading.Thread(target=accept, daemon=True)
-    thread.start()
-    yield f"tcp/127.0.0.1:{server.getsockname()[1]}"
-    server.close()
-    for conn in held:
-        conn.close()
-    thread.join(5)
 
 
 _NO_ANSWER = "no answer (timed out: a firewall, or not a Zenoh endpoint?)"

@@ -15,7 +15,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
@@ -48,21 +48,6 @@ def design_path(design: Design, tmp_path_factory: pytest.TempPathFactory) -> str
     path = tmp_path_factory.mktemp("design") / "academic.toml"
     save_design(design, path)
     return str(path)
-
-
-@pytest.fixture
-def procs() -> Iterator[Callable[..., ServiceProcess]]:
-    """``start(name, *etpo_args)``; every process is stopped at teardown, whatever happened."""
-    started: list[ServiceProcess] = []
-
-    def start(name: str, *args: str) -> ServiceProcess:
-        p = ServiceProcess(etpo_command(*args), name)
-        started.append(p)
-        return p
-
-    yield start
-    for p in reversed(started):
-        p.stop(timeout=10)
 
 
 @pytest.fixture

@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
 import re
 import socket
-import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -156,26 +153,6 @@ def test_the_probe_gets_the_open_timeout_it_is_given() -> None:
     conf = _conf(["-m", "client", "-e", "tcp/127.0.0.1:1"])
     assert json.loads(probe_config(conf, 1.5))["transport"]["unicast"]["open_timeout"] == 1500
     assert json.loads(probe_config(conf))["transport"]["unicast"]["open_timeout"] == 10000  # Zenoh's default
-
-
-@pytest.fixture
-def silent_endpoint() -> Iterator[str]:
-    """``tcp/127.0.0.1:P`` of a listener that accepts and never answers; closed at the end."""
-    server = socket.create_server(("127.0.0.1", 0))
-    held: list[socket.socket] = []
-
-    def accept() -> None:
-        with contextlib.suppress(OSError):
-            while True:
-                held.append(server.accept()[0])
-
-    thread = threading.Thread(target=accept, daemon=True)
-    thread.start()
-    yield f"tcp/127.0.0.1:{server.getsockname()[1]}"
-    server.close()
-    for conn in held:
-        conn.close()
-    thread.join(5)
 
 
 def test_the_wait_on_a_silent_endpoint_ends_at_the_retry_deadline(silent_endpoint, caplog) -> None:
