@@ -17,9 +17,11 @@ A design file is TOML written by ``etpo design -o DESIGN.toml``::
     [plant]                     # the matrix model, resolved (a three-tank file is linearised)
     [scenario]                  # x0, xhat0, xlow0, horizon, input
     [physical.three_tank]       # optional: the physical parameters a three-tank plant came from
+    [uncertainty]               # optional: the declared bounds the robust observer runs (explicit)
 
 Every key is declared in :mod:`etpo.shared.design_schema` (reference: docs/plant_file.md).
-The design id hashes the plant matrices, the gain and the event law: two services that hold
+The design id hashes the plant matrices, the gain, the event law and, for an uncertain plant, the
+declared bounds: two services that hold
 designs with different ids would disagree about what a sample means, so they refuse to talk.
 Scenario values (initial conditions, horizon) are not part of the id: they differ per run.
 """
@@ -40,6 +42,7 @@ from etpo.shared.errors import DesignError, InputError
 from etpo.shared.model import PositiveSystem, as_matrix
 from etpo.shared.plant_file import Scenario, build_system, read_toml
 from etpo.shared.schema_base import validate_document, with_path
+from etpo.shared.uncertainty import Uncertainty
 
 __all__ = ["RULES", "Design", "EventLawConfig", "load_design", "save_design"]
 
@@ -133,6 +136,9 @@ class Design:
     physical : dict
         Physical parameters the plant was derived from (``{"three_tank": {...}}`` in the
         paper's units), so a sensor can run the nonlinear plant; not part of the design id.
+    uncertainty : Uncertainty or None
+        The declared bounds when the plant needs the robust observer (``None``: exactly known);
+        part of the design id.
     """
 
     system: PositiveSystem
@@ -143,6 +149,7 @@ class Design:
     objective: str = "feasible"
     certificate: dict[str, Any] = field(default_factory=dict)
     physical: dict[str, Any] = field(default_factory=dict)
+    uncertainty: Uncertainty | None = None
 
     def __post_init__(self) -> None:
         n, r = self.system.n, self.system.r
@@ -162,6 +169,8 @@ class Design:
             "L": self.L.tolist(),
             "law": self.law.to_dict(),
         }
+        if self.uncertainty is not None:
+            payload["uncertainty"] = self.uncertainty.to_dict()
         blob = json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -185,6 +194,7 @@ class Design:
             "plant": self.system.to_dict(),
             "scenario": self.scenario.to_dict(),
             **({"physical": _tomlable(self.physical)} if self.physical else {}),
+            **({"uncertainty": self.uncertainty.to_dict()} if self.uncertainty is not None else {}),
         }
 
 
@@ -218,8 +228,20 @@ def load_design(path: str | Path) -> Design:
     except InputError as exc:
         raise type(exc)(f"{src}: {exc}") from None
     physical = raw.get("physical", {})
+    try:
+        uncertainty = None if doc.uncertainty is None else Uncertainty.declare(system, doc.uncertainty.table())
+    except InputError as exc:
+        raise type(exc)(f"{src}: {exc}") from None
     design = Design(
-        system, scenario, law, L, doc.design.method, doc.design.objective, dict(doc.design.certificate), dict(physical)
+        system,
+        scenario,
+        law,
+        L,
+        doc.design.method,
+        doc.design.objective,
+        dict(doc.design.certificate),
+        dict(physical),
+        uncertainty,
     )
     stored = doc.design.id
     if stored is not None and stored != design.design_id:

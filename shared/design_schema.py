@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from etpo.shared.plant_schema import MATRIX_TEXT, Matrix, PlantTable, ScenarioTable, ThreeTankTable
+from etpo.shared.plant_schema import MATRIX_TEXT, Matrix, PlantTable, ScenarioTable, ThreeTankTable, UncertaintyTable
 from etpo.shared.schema_base import FiniteFloat, NonNegFloat, StrictTable, key
 
 __all__ = ["DESIGN_TABLES", "DesignDocument", "DesignTable", "EventLawTable", "PhysicalTable"]
@@ -75,6 +75,11 @@ class DesignDocument(StrictTable):
     plant: PlantTable = key("The resolved matrix model (a three-tank plant is stored linearised)", example="[plant]")
     scenario: ScenarioTable = key("The scenario it was designed for", default=ScenarioTable(), example="[scenario]")
     physical: PhysicalTable | None = key("Physical parameters", default=None, default_text="none")
+    uncertainty: UncertaintyTable | None = key(
+        "The declared bounds of an uncertain plant, explicit (the robust observer runs them)",
+        default=None,
+        default_text="none: the plant is exactly known",
+    )
 
 
 #: The tables of a design file that are not a plant file's, in the order the docs list them.

@@ -57,10 +57,8 @@ def reading_interval(
         raise ValueError("a relative noise bound v_rel >= 1 proves no upper bound on the output")
     top = y_meas >= y_max
     bottom = y_meas <= y_min
-    lo = _out_down((np.where(top, y_max, y_meas) - v_abs) / (1.0 + v_rel))
-    hi = _out_up((np.where(bottom, y_min, y_meas) + v_abs) / (1.0 - v_rel))
-    lo = np.where(bottom, 0.0, np.maximum(lo, 0.0))
-    hi = np.where(top, np.inf, hi)
+    lo = np.where(bottom, 0.0, np.maximum(_out_down((np.where(top, y_max, y_meas) - v_abs) / (1.0 + v_rel)), 0.0))
+    hi = np.where(top, np.inf, _out_up((np.where(bottom, y_min, y_meas) + v_abs) / (1.0 - v_rel)))
     return lo, hi
 
 

@@ -15,6 +15,13 @@ states). With ``e = \\hat x - x`` one gets
 ``\\underline y = y(t_k) / (1 + \\alpha)`` and started below the truth (at 0) is a **lower**
 estimate, so ``lower <= x <= upper`` for all ``t`` and the midpoint is the point estimate.
 Both are non-negative because ``A - L C`` is Metzler and every forcing term is ``>= 0``.
+
+For a plant with declared bounds (:class:`~etpo.shared.uncertainty.Uncertainty`) the same pair runs
+the interval model: the upper half ``A_hi - L C``, ``B_hi``, ``w_hi``, the lower ``A_lo - L C``,
+``B_lo``, ``w_lo``, both driven by what the band proves about the true output
+(:class:`~etpo.shared.proven_band.ProvenBand`), and each received sample cuts the bracket down to
+what it proves (:func:`~etpo.shared.measurement.intersect`); docs/design.md, "Robust bracket", has
+the proof. With no uncertainty declared all of this is the exact observer above, bit for bit.
 """
 
 from __future__ import annotations
@@ -27,13 +34,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from etpo.shared.assumptions import AssumptionMonitor
 from etpo.shared.event_law import drive_edges
+from etpo.shared.measurement import intersect, reading_interval
+from etpo.shared.plant_file import InputSchedule
 from etpo.shared.propagation import BracketDynamics
+from etpo.shared.proven_band import ProvenBand
 
 if TYPE_CHECKING:
     from etpo.shared.design_file import Design
 
-__all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance", "dynamics_for"]
+__all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance", "dynamics_for", "intersects"]
 
 
 #: Relative round-off allowance of a bracket check: the margins ``upper - x`` and ``x - lower`` are
@@ -94,6 +105,10 @@ class BracketObserver:
     held outputs are zero, so the estimates follow the plant's free response (plus the known
     input). ``apply`` must be called with non-decreasing times; the services check that before
     calling. The dynamics (:func:`dynamics_for`) are shared by every observer of the same design.
+
+    An uncertain design (:func:`intersects`) intersects the bracket with every sample and records
+    what it sees in :attr:`assumptions` (an :class:`~etpo.shared.assumptions.AssumptionMonitor`);
+    its samples are applied one by one (:attr:`bulk_ok` is false).
     """
 
     def __init__(
@@ -121,6 +136,17 @@ class BracketObserver:
         self._y: list[float] = [0.0] * sysm.r
         self._c: list[Any] = self._holding([0.0] * (2 * n))  # no drive before the first sample
         self.samples_applied = 0
+        self._input_held = False
+        bounds = design.uncertainty
+        self._robust = intersects(design)
+        #: What this observer has seen of the declared assumptions (checks nothing for an exact plant).
+        self.assumptions = AssumptionMonitor(bounds if self._robust else None)
+        if self._robust and bounds is not None:
+            u_max = self.inputs.values.max(axis=0) if self.inputs.m else np.zeros(0)
+            self._band: ProvenBand | None = ProvenBand(self.law, bounds, sysm.C, u_max)
+            self.assumptions.check_bracket(self.t, self.lower, self.upper)
+        else:
+            self._band = None
 
     @property
     def n(self) -> int:
@@ -130,6 +156,12 @@ class BracketObserver:
     def constant_input(self) -> bool:
         """The known input never switches: the held forcing is constant between samples."""
         return self._constant_input
+
+    @property
+    def bulk_ok(self) -> bool:
+        """Samples may be applied in bulk (:meth:`take`): an exact design under the scenario's input.
+        False for a design that intersects at each sample, or once a sample carried its own input."""
+        return not self._robust and not self._input_held
 
     @property
     def z(self) -> list[float]:
@@ -196,16 +228,57 @@ class BracketObserver:
         """What holding ``y_k`` (plain floats) holds of the forcing, in the dynamics' coordinates:
         the drive ``K d`` (``d``: the band edges, :func:`~etpo.shared.event_law.drive_edges`),
         plus ``E u`` under a constant known input (then the whole held forcing)."""
-        return self._holding(self.dynamics.drive_forcing_floats(drive_edges(self.law, y_k)))
+        edges = drive_edges(self.law, y_k) if self._band is None else self._band.edges(y_k)
+        return self._holding(self.dynamics.drive_forcing_floats(edges))
 
     def _holding(self, kd: list[Any]) -> list[Any]:
         return [a + b for a, b in zip(self._eu0, kd, strict=True)] if self._constant_input else kd
 
-    def apply(self, t_k: float, y_k: np.ndarray) -> None:
-        """Propagate to ``t_k`` and hold the new sample ``y(t_k)`` from then on."""
+    def apply(self, t_k: float, y_k: np.ndarray, u_k: np.ndarray | None = None) -> None:
+        """Propagate to ``t_k`` and hold the new sample ``y(t_k)`` from then on.
+
+        ``u_k``, a transmitted input, replaces the scenario's input from ``t_k`` on, held until a
+        later sample brings another. An uncertain design then intersects the bracket with what
+        ``y_k`` proves (an empty intersection is recorded in :attr:`assumptions` and leaves the
+        bracket as it was) and checks the declared ranges.
+
+        Raises
+        ------
+        ValueError
+            If ``u_k`` is not ``m`` finite numbers ``>= 0``.
+        """
         self.advance(t_k)
+        if u_k is not None:
+            self._hold_input(u_k)
+        if self._robust:
+            self._intersect(y_k)
         self.hold(y_k)
         self.samples_applied += 1
+
+    def _hold_input(self, u_k: np.ndarray) -> None:
+        m = self.inputs.m
+        u = np.asarray(u_k, dtype=float).ravel()
+        if u.shape != (m,) or not np.all(np.isfinite(u)) or np.any(u < 0):
+            raise ValueError(f"a transmitted input must be {m} finite numbers >= 0, got {np.asarray(u_k).tolist()}")
+        self.inputs = InputSchedule.constant(u, m)
+        self._constant_input = True
+        self._input_held = True
+        self._eu0 = self.dynamics.input_forcing(u)  # the next hold() folds it into the held forcing
+
+    def _intersect(self, y_k: np.ndarray) -> None:
+        """Cut the bracket at :attr:`t` down to what the reading ``y_k`` proves; check the ranges."""
+        b, band = self.design.uncertainty, self._band
+        assert b is not None and band is not None
+        y = np.asarray(y_k, dtype=float).ravel()
+        mon, t = self.assumptions, self.t
+        mon.check_reading(t, y)
+        mon.check_band(t, *band.band_edges(y))
+        lo, hi = reading_interval(y, b.v_abs, b.v_rel, b.y_min, b.y_max)
+        cut = intersect(self.lower, self.upper, self.design.system.C, lo, hi)
+        mon.check_intersection(t, cut.empty)
+        if not cut.empty:
+            self._q = self.dynamics.coords(np.concatenate([cut.upper, cut.lower]))
+        mon.check_bracket(t, cut.lower, cut.upper)
 
     def take(self, t: float, q: list[Any], y_k: list[float], c: list[Any], count: int) -> None:
         """Take the result of ``count`` samples applied in bulk with this observer's own
@@ -214,8 +287,8 @@ class BracketObserver:
         holds (:meth:`held_forcing`). The caller passes finite brackets only."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
-        if not self._constant_input:
-            raise ValueError("samples are applied in bulk only under a constant known input")
+        if not self._constant_input or not self.bulk_ok:
+            raise ValueError("samples are applied in bulk only for an exact design under a constant known input")
         self.t = float(t)
         self._q, self._y, self._c = q, y_k, c
         self.samples_applied += int(count)
@@ -294,15 +367,37 @@ _DYNAMICS: OrderedDict[str, BracketDynamics] = OrderedDict()
 _DYNAMICS_MAX = 32
 
 
+def intersects(design: Design) -> bool:
+    """Whether ``design`` declares bounds that need the robust observer (interval model, disturbance,
+    noise, sensor range or a sampled monitor): it then intersects at every sample and cannot be
+    applied in bulk (the observer service's batch engine asks this)."""
+    return design.uncertainty is not None and design.uncertainty.needs_robust_observer
+
+
 def dynamics_for(design: Design) -> BracketDynamics:
-    """The shared :class:`BracketDynamics` of ``design``'s observer pair: both halves run
-    ``F = A - L C`` with input gain ``B`` and drive gain ``L`` (the paper's observer)."""
+    """The shared :class:`BracketDynamics` of ``design``'s observer pair.
+
+    The upper half runs ``A_hi - L C`` with input gain ``B_hi`` and constant forcing ``w_hi``, the
+    lower half ``A_lo - L C``, ``B_lo``, ``w_lo``; both have drive gain ``L``. An exactly known plant
+    is the case ``A_lo = A_hi = A``, ``B_lo = B_hi = B``, ``w = 0``: the paper's observer, with the
+    same matrices as before bounds existed.
+    """
     key = design.design_id
     dyn = _DYNAMICS.get(key)
     if dyn is None:
         sysm = design.system
-        F = sysm.dense_A() - design.L @ sysm.C
-        dyn = _DYNAMICS[key] = BracketDynamics(F, F, sysm.B, sysm.B, design.L, design.L)
+        b = design.uncertainty
+        if b is not None and intersects(design):
+            A_hi, A_lo, B_hi, B_lo = b.A_hi, b.A_lo, b.B_hi, b.B_lo
+            w = np.concatenate([b.w_hi, b.w_lo])
+        else:
+            A_hi = A_lo = sysm.dense_A()
+            B_hi = B_lo = sysm.B
+            w = np.zeros(2 * sysm.n)
+        LC = design.L @ sysm.C
+        dyn = _DYNAMICS[key] = BracketDynamics(
+            A_hi - LC, A_lo - LC, B_hi, B_lo, design.L, design.L, constant=w if np.any(w) else None
+        )
         if len(_DYNAMICS) > _DYNAMICS_MAX:
             _DYNAMICS.popitem(last=False)
     else:

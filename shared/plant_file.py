@@ -34,7 +34,7 @@ from etpo.shared.keys import validate_plant_id
 from etpo.shared.model import PositiveSystem
 from etpo.shared.plant_schema import InputTable, PlantDocument, PlantTable, ScenarioTable
 from etpo.shared.schema_base import validate_document, with_path
-from etpo.shared.three_tank import TankParameters, linearise
+from etpo.shared.three_tank import TankParameters, sector_bounds, tank_model
 from etpo.shared.uncertainty import Uncertainty
 
 __all__ = [
@@ -204,14 +204,20 @@ def parse_plant(raw: dict[str, Any], source: str = "<memory>", *, warn: bool = T
             tank = TankParameters.from_table(doc.three_tank.table())
         except ModelError as exc:
             raise ModelError(f"{source}: {exc}") from None
-        A, B, u0 = linearise(tank)
+        A, B, u0 = tank_model(tank, interval=_tank_box(doc) is not None)
         for k, v in _TANK_DEFAULTS.items():
             plant.setdefault(k, v)
         plant["A"], plant["B"] = A.tolist(), B.tolist()
         default_input = [u0]
     system = build_system(plant, source, warn=warn)
     try:
-        uncertainty = None if doc.uncertainty is None else Uncertainty.declare(system, doc.uncertainty.table())
+        table = None if doc.uncertainty is None else doc.uncertainty.table()
+        box = _tank_box(doc)
+        if tank is not None and table is not None and box is not None:
+            # The nonlinear tanks as an interval model: sector bounds over the declared level box.
+            A_lo, A_hi, _ = sector_bounds(tank, *box)
+            table = {"A_lo": A_lo.tolist(), "A_hi": A_hi.tolist(), **table}
+        uncertainty = None if table is None else Uncertainty.declare(system, table)
         scenario_table = doc.scenario
         if uncertainty is not None and uncertainty.x0_lo is not None and uncertainty.x0_hi is not None:
             # A real plant's x0 is unknown: the prior box, not a guess, is where the bracket starts.
@@ -220,6 +226,22 @@ def parse_plant(raw: dict[str, Any], source: str = "<memory>", *, warn: bool = T
     except InputError as exc:
         raise type(exc)(f"{source}: {exc}") from None
     return PlantFile(system, scenario, source, tank, raw, uncertainty)
+
+
+def _tank_box(doc: PlantDocument) -> tuple[np.ndarray, np.ndarray] | None:
+    """The level box ``(x_min, x_max)`` a three-tank plant declares in ``[uncertainty]``, if both are given."""
+    if doc.three_tank is None or doc.uncertainty is None:
+        return None
+    ends = []
+    for name in ("x_min", "x_max"):
+        v = getattr(doc.uncertainty, name)
+        if v is None:
+            return None
+        try:
+            ends.append(np.broadcast_to(np.asarray(v, dtype=float), (3,)).copy())
+        except (TypeError, ValueError):
+            raise ModelError(f"uncertainty.{name} must be a number or 3 numbers (one per tank), got {v!r}") from None
+    return ends[0], ends[1]
 
 
 def _start_from_box(table: ScenarioTable, lo: np.ndarray, hi: np.ndarray) -> ScenarioTable:

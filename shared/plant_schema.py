@@ -361,6 +361,33 @@ class UncertaintyTable(StrictTable):
         example="x0_hi = [10.0, 10.0]",
     )
 
+    sample_period: NonNegFloat | None = key(
+        "Period of the sensor's event monitor: the law is checked every `sample_period` s and the band is "
+        "widened by a proven margin for what `y` can do in between (needs a finite `x_max`)",
+        unit="s",
+        default=None,
+        default_text="0 (the exact, continuous monitor)",
+        example="sample_period = 0.01",
+    )
+    x_min: Bound = key(
+        "Lower end of the state's declared operating range (three_tank: with `x_max`, the level box whose "
+        "sector bounds become the model interval, > 0)",
+        unit="state units",
+        default=None,
+        default_text="0",
+        type_text=BOUND_TEXT,
+        example="x_min = [0.05, 0.05, 0.05]",
+    )
+    x_max: Bound = key(
+        "Upper end of the state's declared operating range: the interval model is claimed only inside it, "
+        "and a bracket whose lower edge leaves it withdraws the guarantee",
+        unit="state units",
+        default=None,
+        default_text="no limit",
+        type_text=BOUND_TEXT,
+        example="x_max = [0.3, 0.3, 0.3]",
+    )
+
     def table(self) -> dict[str, Any]:
         """The given keys, as :meth:`etpo.shared.uncertainty.Uncertainty.declare` reads them."""
         return self.model_dump(exclude_none=True)

@@ -343,12 +343,13 @@ class BracketDynamics:
 
     .. math::
 
-        \\dot z = F z + E u(t) + K d, \\qquad
+        \\dot z = F z + E u(t) + K d + g_0, \\qquad
         F = \\begin{bmatrix} F_u & 0 \\\\ 0 & F_l \\end{bmatrix}, \\;
         E = \\begin{bmatrix} B_u \\\\ B_l \\end{bmatrix}, \\;
         K = \\begin{bmatrix} K_u & 0 \\\\ 0 & K_l \\end{bmatrix},
 
-    with ``d = [d_u; d_l]`` the band edges held since the last sample. Each half has its own
+    with ``d = [d_u; d_l]`` the band edges held since the last sample and ``g_0 = [w_u; w_l]`` a
+    constant forcing (the disturbance bounds of an interval model; absent for the exact observer). Each half has its own
     system matrix, input gain and drive gain, so an interval model (upper and lower bounds of the
     plant) is data, not another code path; ``coupling`` (``N x N``, added to ``F``) expresses
     edges that follow a prediction both halves share. The positive observer of the paper is the
@@ -371,6 +372,8 @@ class BracketDynamics:
     B_upper, B_lower : (n, m) array_like
     K_upper, K_lower : (n, r) array_like
     coupling : (2n, 2n) array_like, optional
+    constant : (2n,) array_like, optional
+        ``g_0``, added to :meth:`input_forcing` (so every held forcing carries it).
     """
 
     def __init__(
@@ -382,6 +385,7 @@ class BracketDynamics:
         K_upper: np.ndarray,
         K_lower: np.ndarray,
         coupling: np.ndarray | None = None,
+        constant: np.ndarray | None = None,
     ) -> None:
         Fu, Fl = np.asarray(F_upper, dtype=float), np.asarray(F_lower, dtype=float)
         n = Fu.shape[0]
@@ -402,6 +406,8 @@ class BracketDynamics:
         self._Eq = E if m is None else m.Vinv @ E
         self._Kq = K if m is None else m.Vinv @ K
         self._KqT = self._Kq.T.copy()
+        g0 = None if constant is None else np.asarray(constant, dtype=float).reshape(2 * n)
+        self._g0q = None if g0 is None else (g0 if m is None else m.Vinv @ g0)
         self.r = r
         if m is not None:
             cplx = not m.real
@@ -440,7 +446,9 @@ class BracketDynamics:
 
     # -- forcing ----------------------------------------------------------------------------
     def input_forcing(self, u: np.ndarray) -> list[Any]:
-        """``E u`` in state coordinates, as a list."""
+        """``E u`` (plus the constant forcing ``g_0``, if any) in state coordinates, as a list."""
+        if self._g0q is not None:
+            return ((self._Eq @ u if self._Eq.shape[1] else 0.0) + self._g0q).tolist()
         return (self._Eq @ u).tolist() if self._Eq.shape[1] else [0.0] * (2 * self.n)
 
     def drive_forcing(self, d_upper: np.ndarray, d_lower: np.ndarray) -> np.ndarray:

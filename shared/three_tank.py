@@ -42,7 +42,9 @@ __all__ = [
     "linearise",
     "nonlinear_rhs",
     "numerical_jacobian",
+    "secant_model",
     "sector_bounds",
+    "tank_model",
 ]
 
 _CM = 0.01
@@ -208,9 +210,7 @@ def linearise(p: TankParameters) -> tuple[np.ndarray, np.ndarray, float]:
     return A, B, u0
 
 
-def sector_bounds(
-    p: TankParameters, H_lo: np.ndarray, H_hi: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sector_bounds(p: TankParameters, H_lo: np.ndarray, H_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Metzler bounds of the nonlinear tanks on a level box: ``A_lo H + B Q <= f(H, Q) <= A_hi H + B Q``.
 
     Each outflow is written ``q_i = s_i(H_i) H_i`` with ``s_i = C_i H_i^(alpha_i - 1)``, so
@@ -248,6 +248,39 @@ def sector_bounds(
             A_hi[i, i - 1] = s_at_lo[i - 1] / beta_lo[i]
     B = np.array([[1.0 / beta_lo[0]], [0.0], [0.0]])
     return A_lo, A_hi, B
+
+
+def secant_model(p: TankParameters, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The sector model ``f(H, Q) = A(H) H + B Q`` of :func:`sector_bounds` frozen at the levels ``H``.
+
+    At the operating point ``A(H0) H0 + B Q0 = f(H0, Q0)``, the tanks' own equilibrium (to Table 2's
+    rounding), so with the input ``u = Q`` it is a nominal model that lies inside the sector bounds
+    of every level box holding ``H0``: the nominal plant of an interval three-tank model.
+    """
+    H = np.asarray(H, dtype=float)
+    coeff = np.array([p.C1, p.C2, p.C3])
+    alphas = np.array([p.alpha1, p.alpha2, p.alpha3])
+    s = coeff * H ** (alphas - 1)
+    beta = p.cross_sections(H)
+    A = np.zeros((3, 3))
+    for i in range(3):
+        A[i, i] = -s[i] / beta[i]
+        if i > 0:
+            A[i, i - 1] = s[i - 1] / beta[i]
+    return A, np.array([[1.0 / beta[0]], [0.0], [0.0]])
+
+
+def tank_model(p: TankParameters, interval: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(A, B, u0)`` of the linear model etpo runs for the tanks: ``Q = u - u0 + Q0`` is the pump flow.
+
+    Without a declared level box, the tangent model of :func:`linearise`; with one (``interval``),
+    the secant model :func:`secant_model` at ``H0`` with the pump flow itself as input (``u0 = Q0``),
+    which the box's sector bounds contain.
+    """
+    if not interval:
+        return linearise(p)
+    A, B = secant_model(p, p.H0)
+    return A, B, float(p.Q0)
 
 
 def closed_loop_matrix(p: TankParameters) -> np.ndarray:

@@ -3,9 +3,11 @@
 The observer's guarantee holds for every plant ``x' = A x + B u + w`` with ``A_lo <= A <= A_hi``,
 ``B_lo <= B <= B_hi``, ``w_lo <= w(t) <= w_hi``, measured as ``y = C x + v`` with
 ``|v| <= v_abs + v_rel |y|`` inside the sensor's range ``[y_min, y_max]``, started anywhere in the
-prior box ``x0_lo <= x(0) <= x0_hi``. Every item defaults to zero width, and :meth:`Uncertainty.exact`
-is today's exactly known, noise-free plant. This module checks the declaration against the nominal
-system; the robust propagation that uses it lives in :mod:`etpo.shared.propagation`.
+prior box ``x0_lo <= x(0) <= x0_hi``, while the state stays in its declared operating range
+``x_min <= x <= x_max`` (where an interval model, for example the sector bounds of the three tanks,
+holds) and the sensor checks its event law every ``sample_period`` seconds (0: continuously). Every
+item defaults to zero width, and :meth:`Uncertainty.exact` is today's exactly known, noise-free plant.
+This module checks the declaration against the nominal system; the robust propagation that uses it lives in :mod:`etpo.shared.propagation`.
 """
 
 from __future__ import annotations
@@ -43,6 +45,11 @@ class Uncertainty:
     x0_lo, x0_hi : (n,) ndarray or None
         The prior box of the initial state; ``None`` when not declared (the scenario's
         ``xlow0``/``xhat0`` are then the start).
+    sample_period : float
+        Period ``h`` of the sensor's event monitor in seconds; 0 is the exact (continuous) monitor.
+    x_min, x_max : (n,) ndarray or None
+        The declared operating range of the state (``None``: ``0`` and ``inf``). The interval model
+        is claimed only inside it; a finite ``x_max`` bounds the sampled monitor's margin.
     """
 
     A_lo: np.ndarray
@@ -57,6 +64,9 @@ class Uncertainty:
     y_max: np.ndarray
     x0_lo: np.ndarray | None = None
     x0_hi: np.ndarray | None = None
+    sample_period: float = 0.0
+    x_min: np.ndarray | None = None
+    x_max: np.ndarray | None = None
     source: str = field(default="", compare=False)
 
     @classmethod
@@ -131,6 +141,8 @@ class Uncertainty:
         x0_hi = None if table.get("x0_hi") is None else vec("x0_hi", n, np.zeros(n))
         if (x0_lo is None) != (x0_hi is None):
             raise ModelError(f"{where}: give both x0_lo and x0_hi (the prior box), or neither")
+        x_min = None if table.get("x_min") is None else vec("x_min", n, np.zeros(n))
+        x_max = None if table.get("x_max") is None else vec("x_max", n, np.zeros(n))
         u = cls(
             A_lo=A_lo,
             A_hi=A_hi,
@@ -144,6 +156,9 @@ class Uncertainty:
             y_max=vec("y_max", r, base.y_max),
             x0_lo=x0_lo,
             x0_hi=x0_hi,
+            sample_period=float(table.get("sample_period") or 0.0),
+            x_min=x_min,
+            x_max=x_max,
             source=where,
         )
         u.check(system)
@@ -181,6 +196,7 @@ class Uncertainty:
             ("w_lo", "w_hi", self.w_lo, self.w_hi, False),
             ("y_min", "y_max", self.y_min, self.y_max, True),
             ("x0_lo", "x0_hi", self.x0_lo, self.x0_hi, False),
+            ("x_min", "x_max", self.state_min, self.state_max, True),
         ):
             if lo is None or hi is None:
                 continue
@@ -191,6 +207,27 @@ class Uncertainty:
         if self.x0_lo is not None and np.any(self.x0_lo < 0):
             i = int(np.flatnonzero(self.x0_lo < 0)[0])
             raise ModelError(f"{w}.x0_lo[{i}] = {self.x0_lo[i]:g} < 0: a positive system's state is >= 0")
+        if self.x_min is not None and np.any(self.x_min < 0):
+            i = int(np.flatnonzero(self.x_min < 0)[0])
+            raise ModelError(f"{w}.x_min[{i}] = {self.x_min[i]:g} < 0: a positive system's state is >= 0")
+        if not (np.isfinite(self.sample_period) and self.sample_period >= 0):
+            raise ModelError(f"{w}.sample_period must be a finite number of seconds >= 0, got {self.sample_period}")
+        if self.sample_period > 0 and not np.all(np.isfinite(self.state_max)):
+            i = int(np.flatnonzero(~np.isfinite(self.state_max))[0])
+            raise ModelError(
+                f"{w}.sample_period = {self.sample_period:g} s needs a finite x_max (x_max[{i}] is not declared): "
+                "the sampled monitor's margin is proven from the state's range"
+            )
+
+    @property
+    def state_min(self) -> np.ndarray:
+        """The declared lower end of the state's range (zeros when not declared)."""
+        return np.zeros(self.A_lo.shape[0]) if self.x_min is None else self.x_min
+
+    @property
+    def state_max(self) -> np.ndarray:
+        """The declared upper end of the state's range (``inf`` when not declared)."""
+        return np.full(self.A_lo.shape[0], np.inf) if self.x_max is None else self.x_max
 
     @property
     def is_exact(self) -> bool:
@@ -199,9 +236,11 @@ class Uncertainty:
 
     @property
     def needs_robust_observer(self) -> bool:
-        """Whether anything but the prior box is uncertain (model, disturbance, noise or sensor range).
+        """Whether anything but the prior box and the state range is uncertain (model, disturbance,
+        noise, sensor range or a sampled monitor).
 
-        A prior box alone is today's observer started at the box's corners.
+        A prior box alone is today's observer started at the box's corners; a state range alone
+        changes nothing but what the observer checks.
         """
         return bool(
             not np.array_equal(self.A_lo, self.A_hi)
@@ -212,6 +251,7 @@ class Uncertainty:
             or np.any(self.v_rel)
             or not np.all(np.isinf(self.y_min))
             or not np.all(np.isinf(self.y_max))
+            or self.sample_period > 0
         )
 
     def noise_bound(self, y: np.ndarray) -> np.ndarray:
@@ -238,4 +278,10 @@ class Uncertainty:
             out["y_min"], out["y_max"] = self.y_min.tolist(), self.y_max.tolist()  # TOML writes inf
         if self.x0_lo is not None and self.x0_hi is not None:
             out["x0_lo"], out["x0_hi"] = self.x0_lo.tolist(), self.x0_hi.tolist()
+        if self.sample_period > 0:
+            out["sample_period"] = float(self.sample_period)
+        for name in ("x_min", "x_max"):
+            v = getattr(self, name)
+            if v is not None:
+                out[name] = v.tolist()  # TOML writes inf
         return out

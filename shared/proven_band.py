@@ -1,0 +1,74 @@
+"""What the event law's band proves about the true output between two events, under declared bounds.
+
+The sensor keeps its *measured* reading inside the band of the last transmitted reading ``y_k``,
+``y_k / (1 + alpha) - delta <= y_meas <= beta y_k + delta`` (:mod:`etpo.shared.event_law`), at
+every instant (exact monitor) or at every check ``t_j = j h`` (sampled monitor). With the noise
+bound ``|y_meas - y| <= v_abs + v_rel y`` each edge is turned into a bound on the true output
+``y = C x`` by :func:`~etpo.shared.measurement.reading_interval`, and the sampled monitor's proven
+excursion between two checks (:func:`~etpo.shared.sampling_margin.sampled_margin`) widens it:
+
+.. math::
+
+    \\underline y_b = \\max\\Big(0, \\frac{y_k / (1 + \\alpha) - \\delta - v_{abs}}{1 + v_{rel}} - m\\Big)
+    \\le y(t) \\le
+    \\frac{\\beta y_k + \\delta + v_{abs}}{1 - v_{rel}} + m = \\overline y_b,
+    \\qquad t \\in [t_k, t_{k+1}).
+
+These are the held outputs that drive the robust bracket's upper and lower halves. With no noise
+and the exact monitor they are the band's own edges (rounded outward by a few ulps).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from etpo.shared.event_law import BandLaw
+from etpo.shared.measurement import reading_interval
+from etpo.shared.sampling_margin import sampled_margin
+from etpo.shared.uncertainty import Uncertainty
+
+__all__ = ["ProvenBand"]
+
+
+class ProvenBand:
+    """The drive edges ``[y_b_hi..., y_b_lo...]`` of the robust bracket for one design.
+
+    Parameters
+    ----------
+    law : BandLaw
+    bounds : Uncertainty
+        Noise bound, sample period and (for the margin) the model bounds and the state range.
+    C : (r, n) ndarray
+    u_max : (m,) ndarray
+        The largest input the plant receives (the margin's input term).
+    """
+
+    def __init__(self, law: BandLaw, bounds: Uncertainty, C: np.ndarray, u_max: np.ndarray) -> None:
+        self.law = law
+        self.bounds = bounds
+        period = bounds.sample_period
+        x_max = bounds.state_max if period > 0 else np.zeros(bounds.A_lo.shape[0])
+        #: The sampled monitor's proven excursion per output (zeros for the exact monitor).
+        self.margin = sampled_margin(C, bounds, x_max, np.asarray(u_max, dtype=float), period)
+        r = np.asarray(C).shape[0]
+        self._open = np.full(r, -np.inf), np.full(r, np.inf)
+
+    def band_edges(self, y_k: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """The band's edges on the *measured* reading: ``(beta y_k + delta, y_k / (1 + alpha) - delta)``
+        (the lower one not clipped)."""
+        y = np.asarray(y_k, dtype=float)
+        return self.law.beta * y + self.law.abs_threshold, y / (1.0 + self.law.alpha) - self.law.abs_threshold
+
+    def edges(self, y_k: Sequence[float]) -> list[float]:
+        """``[y_b_hi..., y_b_lo...]`` for the transmitted reading ``y_k`` (plain floats).
+
+        The sensor's range is not applied here: a band that reaches it is reported by
+        :class:`~etpo.shared.assumptions.AssumptionMonitor`, not silently turned into an infinite drive.
+        """
+        b = self.bounds
+        hi_band, lo_band = self.band_edges(y_k)
+        lo, _ = reading_interval(lo_band, b.v_abs, b.v_rel, *self._open)  # clipped at 0: y >= 0 anyway
+        _, hi = reading_interval(hi_band, b.v_abs, b.v_rel, *self._open)
+        return [*(hi + self.margin).tolist(), *np.maximum(lo - self.margin, 0.0).tolist()]
