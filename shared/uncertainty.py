@@ -7,7 +7,8 @@ prior box ``x0_lo <= x(0) <= x0_hi``, while the state stays in its declared oper
 ``x_min <= x <= x_max`` (where an interval model, for example the sector bounds of the three tanks,
 holds) and the sensor checks its event law every ``sample_period`` seconds (0: continuously). Every
 item defaults to zero width, and :meth:`Uncertainty.exact` is today's exactly known, noise-free plant.
-This module checks the declaration against the nominal system; the robust propagation that uses it lives in :mod:`etpo.shared.propagation`.
+This module checks the declaration against the nominal system; the robust observer that uses it
+is :mod:`etpo.shared.observer`.
 """
 
 from __future__ import annotations
