@@ -58,20 +58,10 @@ def law_from_args(args: argparse.Namespace, alpha: float | None = None) -> Event
 def load_plant(path: str) -> PlantFile:
     """Load and validate a plant file without emitting Python warnings (see :func:`plant_warnings`).
 
-    Raises
-    ------
-    InputError
-        If the file declares model, disturbance, noise or sensor-range uncertainty: the gain
-        designed here and the observer certify the nominal plant only, and a design that ignored
-        the declaration would publish a guarantee it does not have.
+    A file that declares bounds (``[uncertainty]``) gets a robust gain from ``etpo design``
+    (:func:`~etpo.design_tool.design.design_robust_gain`) and a design that carries the bounds.
     """
-    pf = load_plant_file(path, warn=False)
-    if pf.uncertainty is not None and pf.uncertainty.needs_robust_observer:
-        raise InputError(
-            f"{path}: [uncertainty] declares model, disturbance, noise or range bounds, which the nominal "
-            "design cannot guarantee yet; keep only x0_lo/x0_hi (the prior box) or remove the section"
-        )
-    return pf
+    return load_plant_file(path, warn=False)
 
 
 def plant_warnings(pf: PlantFile) -> list[str]:

@@ -14,7 +14,7 @@ from etpo.design_tool.cli_common import (
     plant_warnings,
     warn_hazards,
 )
-from etpo.design_tool.design import METHODS, OBJECTIVES, DesignResult, design_gain, make_design
+from etpo.design_tool.design import METHODS, OBJECTIVES, DesignResult, design_for_plant, make_design
 from etpo.shared.design_file import EventLawConfig, save_design
 from etpo.shared.errors import DesignError
 from etpo.shared.plant_file import PlantFile
@@ -68,6 +68,13 @@ def format_result(pf: PlantFile, law: EventLawConfig, r: DesignResult) -> str:
         + ", ".join(f"{k} {yes[v]}" for k, v in cert.checks.items())
         + (f"   (largest LMI eigenvalue {cert.lmi_max_eig:.4g})" if cert.lmi_max_eig is not None else ""),
     ]
+    if r.interval is not None:
+        lines.append(
+            "interval certificate: "
+            + ", ".join(f"{k} {yes[v]}" for k, v in r.interval.checks.items())
+            + f"   (smallest off-diagonal of A_lo - L C {r.interval.metzler_margin:.4g}, "
+            f"spectral abscissa of A_hi - L C {r.interval.spectral_abscissa:.6g})"
+        )
     lines += [f"note: {n}" for n in r.notes]
     lines += [f"warning: {w}" for w in plant_warnings(pf)]
     return "\n".join(lines)
@@ -79,8 +86,8 @@ def run(args: argparse.Namespace) -> int:
     warn_hazards("design", pf.system, pf.scenario, law)
     progress = (lambda msg: print(msg, file=sys.stderr)) if args.verbose else None
     try:
-        result = design_gain(
-            pf.system,
+        result = design_for_plant(
+            pf,
             law,
             method=args.method,
             objective=args.objective,

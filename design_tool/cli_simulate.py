@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plant", choices=("linear", "nonlinear"), default="linear", help="plant simulator")
     p.add_argument("--noise", type=float, default=0.0, metavar="STD", help="measurement noise std (sampled monitor)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the noise")
+    p.add_argument(
+        "--clip-noise", action="store_true", help="clip the noise to the design's declared bound (a bounded sensor)"
+    )
     p.add_argument("--grid", type=float, metavar="DT", help="step of the dense trace [s] (default horizon/2000)")
     p.add_argument("--max-events", type=int, default=100_000, metavar="N", help="stop a run with more events")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
@@ -76,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
         horizon=args.horizon,
         grid=args.grid,
         max_events=args.max_events,
+        clip_noise=args.clip_noise,
     )
     if plot_path is not None:
         from etpo.design_tool.plots import save_figure, simulation_figure
@@ -118,6 +122,8 @@ def format_report(result: SimulationResult) -> str:
         + ("  [guaranteed]" if m.guaranteed else "  [not guaranteed]")
     )
     lines.extend(f"  - {note}" for note in m.guarantee_notes)
+    lines.extend(f"  - assumption failed at t = {f.t:.6g} s: {f.name} ({f.detail})" for f in m.failed_assumptions)
+    lines.extend(f"  - unverified from t = {f.t:.6g} s: {f.name} ({f.detail})" for f in m.unverified_assumptions)
     lines.append(
         f"midpoint error: final {m.final_error:.3e}, max {m.max_error:.3e}, IAE {m.iae:.3e}; "
         f"final bracket width {m.final_width:.3e}"

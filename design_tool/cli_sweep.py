@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from etpo.design_tool.cli_common import add_law_arguments, dump_json, load_plant, parse_float_list, plant_warnings
-from etpo.design_tool.design import METHODS, OBJECTIVES, design_gain, make_design
+from etpo.design_tool.design import METHODS, OBJECTIVES, design_for_plant, make_design
 from etpo.design_tool.simulation import event_columns
 from etpo.shared.design_file import Design, EventLawConfig
 from etpo.shared.errors import DesignError, InputError
@@ -65,7 +65,7 @@ def sweep_rows(
             progress(f"[{k}/{len(laws)}] alpha = {law.alpha:g}: designing ({method}, {objective})")
         row: dict[str, Any] = {"alpha": law.alpha, "beta": law.beta}
         try:
-            result = design_gain(plant_file.system, law, method=method, objective=objective, max_decay=max_decay)
+            result = design_for_plant(plant_file, law, method=method, objective=objective, max_decay=max_decay)
         except DesignError as exc:
             row.update(feasible=False, error=str(exc))
             rows.append(row)

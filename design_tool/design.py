@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from etpo.design_tool.certificate import DEFAULT_TOLERANCES, Certificate, Tolerances, certify
+from etpo.design_tool.interval_certificate import IntervalCertificate
 from etpo.design_tool.steps import SolverStep
 from etpo.design_tool.structure import decay_upper_bound, gain_structure, polish_gain, time_scale
 from etpo.shared.design_file import Design, EventLawConfig
@@ -39,7 +40,16 @@ from etpo.shared.errors import DesignError, InputError
 from etpo.shared.model import PositiveSystem
 from etpo.shared.plant_file import PlantFile
 
-__all__ = ["DEFAULT_DECAY_CAP", "METHODS", "OBJECTIVES", "DesignResult", "design_gain", "make_design"]
+__all__ = [
+    "DEFAULT_DECAY_CAP",
+    "METHODS",
+    "OBJECTIVES",
+    "DesignResult",
+    "design_for_plant",
+    "design_gain",
+    "design_robust_gain",
+    "make_design",
+]
 
 METHODS = ("lmi", "lp")
 OBJECTIVES = ("feasible", "decay")
@@ -83,6 +93,9 @@ class DesignResult:
     certificate : Certificate
     notes : tuple of str
         Findings about the result (what limits the decay rate, a cap that was hit).
+    interval : IntervalCertificate or None
+        For a robust gain (:func:`design_robust_gain`): which of ``A_lo - L C`` Metzler and
+        ``A_hi - L C`` Hurwitz passed, with margins.
     """
 
     method: str
@@ -102,6 +115,7 @@ class DesignResult:
     solves: int
     certificate: Certificate
     notes: tuple[str, ...] = field(default_factory=tuple)
+    interval: IntervalCertificate | None = None
 
     @property
     def feasible(self) -> bool:
@@ -130,6 +144,7 @@ class DesignResult:
             "checks": dict(self.certificate.checks),
             "certificate": self.certificate.as_dict(),
             "notes": list(self.notes),
+            **({"interval_certificate": self.interval.as_dict()} if self.interval is not None else {}),
         }
 
 
@@ -366,6 +381,93 @@ def _decay_note(
     return None
 
 
+def design_robust_gain(
+    plant_file: PlantFile,
+    law: EventLawConfig,
+    *,
+    objective: str = "feasible",
+    tol: Tolerances = DEFAULT_TOLERANCES,
+    progress: Callable[[str], None] | None = None,
+) -> DesignResult:
+    """A gain for the declared interval model (:func:`~etpo.design_tool.interval_design.design_interval_gain`).
+
+    ``L >= 0`` with ``A_lo - L C`` Metzler and ``A_hi - L C`` Hurwitz makes both halves of the robust
+    bracket cooperative and stable for every model in the bounds (docs/design.md, "Robust bracket");
+    the nominal ``A`` lies in the bounds, so the nominal certificate (:func:`certify`) passes too and
+    is what the result carries, with the interval certificate in :attr:`DesignResult.interval`.
+
+    Raises
+    ------
+    DesignError
+        When no gain passes the interval certificate (the message names the matrix and entry).
+    """
+    from etpo.design_tool.interval_design import design_interval_gain
+
+    bounds = plant_file.uncertainty
+    if bounds is None:
+        raise InputError("a robust gain needs declared bounds ([uncertainty] in the plant file)")
+    t0 = time.perf_counter()
+    system = plant_file.system
+    found = design_interval_gain(bounds.A_lo, bounds.A_hi, system.C, objective=objective)
+    _say(progress, f"  interval lp: {found.solves} solve(s), sigma = {found.sigma:.6g}")
+    L = found.L
+    cert = certify(system, L, law, sigma=0.0, tol=tol)
+    if not cert.ok:  # cannot happen when the nominal model lies in the bounds; never publish it if it does
+        raise DesignError("the robust gain fails the nominal certificate: " + "; ".join(cert.failures))
+    q = np.ones(system.n)
+    rate = -found.certificate.spectral_abscissa
+    return DesignResult(
+        method="lp",
+        objective=objective,
+        L=L,
+        P=None,
+        Q=q,
+        W=q[:, None] * L,
+        lam=cert.lam,
+        zeno_bound=float(cert.zeno_bound) if cert.zeno_bound is not None else float("nan"),
+        decay_rate=float(rate),
+        sigma=found.sigma,
+        spectral_abscissa=found.certificate.spectral_abscissa,
+        solver="interval LP (HiGHS)",
+        status="optimal",
+        seconds=time.perf_counter() - t0,
+        solves=found.solves,
+        certificate=cert,
+        notes=(
+            "robust gain for the interval model: A_lo - L C Metzler and A_hi - L C Hurwitz, so both "
+            "halves of the bracket are cooperative and stable for every model in the bounds; decay_rate "
+            "and spectral_abscissa are those of A_hi - L C",
+        ),
+        interval=found.certificate,
+    )
+
+
+def design_for_plant(
+    plant_file: PlantFile,
+    law: EventLawConfig,
+    *,
+    method: str = "lmi",
+    objective: str = "feasible",
+    max_decay: float | None = None,
+    solver: str | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> DesignResult:
+    """The gain ``etpo design`` makes for a plant file: :func:`design_robust_gain` when it declares
+    bounds that need the robust observer (``method`` is then the interval LP), else :func:`design_gain`."""
+    bounds = plant_file.uncertainty
+    if bounds is not None and bounds.needs_robust_observer:
+        return design_robust_gain(plant_file, law, objective=objective, progress=progress)
+    return design_gain(
+        plant_file.system,
+        law,
+        method=method,
+        objective=objective,
+        max_decay=max_decay,
+        solver=solver,
+        progress=progress,
+    )
+
+
 def make_design(plant_file: PlantFile, law: EventLawConfig, result: DesignResult) -> Design:
     """The runnable design (plant, scenario, event law, gain) for a certified result."""
     cert = result.certificate.as_dict()
@@ -386,8 +488,22 @@ def make_design(plant_file: PlantFile, law: EventLawConfig, result: DesignResult
     if plant_file.system.n <= 400:
         record["P"] = None if result.P is None else result.P.tolist()
         record["Q"] = result.Q.tolist()
+    if result.interval is not None:
+        record["interval"] = result.interval.as_dict()
     # The physical parameters travel with the design so a sensor can run the nonlinear plant.
     physical = {"three_tank": dict(plant_file.raw["three_tank"])} if plant_file.tank is not None else {}
+    bounds = plant_file.uncertainty
+    robust = bounds if bounds is not None and bounds.needs_robust_observer else None
+    if robust is not None and result.interval is None:
+        raise DesignError("the plant declares bounds: its design needs a robust gain (design_robust_gain)")
     return Design(
-        plant_file.system, plant_file.scenario, law, result.L, result.method, result.objective, record, physical
+        plant_file.system,
+        plant_file.scenario,
+        law,
+        result.L,
+        result.method,
+        result.objective,
+        record,
+        physical,
+        robust,
     )

@@ -12,7 +12,8 @@ nothing a solver reported.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -33,11 +34,28 @@ class IntervalCertificate:
         One line per failed check, naming the matrix and the entry.
     spectral_abscissa : float
         Of ``A_hi - L C`` (the slowest error mode over the whole interval).
+    checks : dict
+        Which matrix passed which check: ``"L >= 0"``, ``"A_lo - L C Metzler"``,
+        ``"A_hi - L C Hurwitz"`` (the last with its copositive proof).
+    metzler_margin : float
+        The smallest off-diagonal entry of ``A_lo - L C`` (``>= -tol`` passes; ``inf`` for ``n = 1``).
     """
 
     ok: bool
     failures: tuple[str, ...]
     spectral_abscissa: float
+    checks: dict[str, bool] = field(default_factory=dict)
+    metzler_margin: float = float("inf")
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON- and TOML-ready form (what the design file records)."""
+        return {
+            "ok": self.ok,
+            "checks": dict(self.checks),
+            "failures": list(self.failures),
+            "spectral_abscissa_A_hi_LC": self.spectral_abscissa,
+            "metzler_margin_A_lo_LC": self.metzler_margin,
+        }
 
 
 def certify_interval(
@@ -63,7 +81,8 @@ def certify_interval(
         i, j, v = bad[0]
         failures.append(f"A_lo - L C is not Metzler: entry [{i},{j}] = {v:.6g} < -{tol.metzler:g}")
     abscissa = spectral_abscissa(F_hi)
-    if not abscissa < -sigma - tol.hurwitz:
+    hurwitz = bool(abscissa < -sigma - tol.hurwitz)
+    if not hurwitz:
         failures.append(f"A_hi - L C is not Hurwitz with margin {sigma:g}: spectral abscissa {abscissa:.6g}")
     elif not bad:
         # The independent proof: a copositive q with q^T (A_hi - L C + sigma I) < 0.
@@ -71,4 +90,8 @@ def certify_interval(
         q = copositive_vector(M)
         if q is None or not (np.all(q > 0) and np.all(q @ M < -tol.hurwitz * np.max(q))):
             failures.append("A_hi - L C: no copositive Lyapunov vector passed the check")
-    return IntervalCertificate(not failures, tuple(failures), float(abscissa))
+            hurwitz = False
+    off = F_lo[~np.eye(F_lo.shape[0], dtype=bool)]
+    checks = {"L >= 0": not bool(np.any(negative)), "A_lo - L C Metzler": not bad, "A_hi - L C Hurwitz": hurwitz}
+    margin = float(off.min()) if off.size else float("inf")
+    return IntervalCertificate(not failures, tuple(failures), float(abscissa), checks, margin)

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from etpo.design_tool.certificate import matrix_two_norm
+from etpo.shared.assumptions import Failure
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import REASON_NAMES, TRIGGER_INITIAL, TRIGGER_LATE, Event
@@ -119,6 +120,12 @@ class SimulationMetrics:
         Whether the theory promises the bracket for this run (see :func:`bracket_guarantee`).
     guarantee_notes : tuple of str
         Why it does not, one reason each.
+    failed_assumptions : tuple of Failure
+        Declared assumptions the run showed to fail, first time each: what the observer saw
+        (:class:`~etpo.shared.assumptions.AssumptionMonitor`) and the true state leaving the
+        declared range. Any of them withdraws :attr:`guaranteed`.
+    unverified_assumptions : tuple of Failure
+        Assumptions the observer alone could not verify (its upper edge above ``x_max``), first time each.
     reasons : dict
         Count of transmissions per trigger reason name.
     """
@@ -138,6 +145,8 @@ class SimulationMetrics:
     guaranteed: bool
     guarantee_notes: tuple[str, ...]
     reasons: dict[str, int] = field(default_factory=dict)
+    failed_assumptions: tuple[Failure, ...] = ()
+    unverified_assumptions: tuple[Failure, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -155,6 +164,8 @@ class SimulationMetrics:
             "bracket_held": self.bracket_held,
             "guaranteed": self.guaranteed,
             "guarantee_notes": list(self.guarantee_notes),
+            "failed_assumptions": [f.to_dict() for f in self.failed_assumptions],
+            "unverified_assumptions": [f.to_dict() for f in self.unverified_assumptions],
             "reasons": dict(self.reasons),
         }
 
@@ -249,6 +260,7 @@ def simulate(
     horizon: float | None = None,
     grid: float | None = None,
     max_events: int = 100_000,
+    clip_noise: bool = False,
 ) -> SimulationResult:
     """Run the sensor and the observer of ``design`` together and measure the bracket.
 
@@ -265,6 +277,8 @@ def simulate(
         Step of the dense trace in seconds (default ``horizon / 2000``).
     max_events : int
         A run with more transmissions stops with :class:`~etpo.shared.sensor_core.ZenoError`.
+    clip_noise : bool
+        Clip the noise to the design's declared bound (see :class:`~etpo.shared.sensor_core.SampleSource`).
 
     Returns
     -------
@@ -294,6 +308,7 @@ def simulate(
         noise_std=noise_std,
         seed=seed,
         max_events=max_events,
+        clip_noise=clip_noise,
     )
     observer = BracketObserver(design)
     events = tuple(source)
@@ -331,10 +346,16 @@ def simulate(
 
     times = np.array([e.t for e in events])
     triggered = [e for e in events if e.reason != TRIGGER_INITIAL]
-    notes = bracket_guarantee(design, policy=policy, monitor=monitor, plant=plant, noise_std=noise_std)
+    notes = bracket_guarantee(
+        design, policy=policy, monitor=monitor, plant=plant, noise_std=noise_std, h=h, clip_noise=clip_noise
+    )
     late = sum(1 for e in events if e.reason == TRIGGER_LATE)
     if late:
         notes.append(f"{late} LATE event(s): the output left the band during the minimum inter-event time")
+    # The offline check of the truth: the true state against the declared range (grid and events).
+    seen = observer.assumptions
+    seen.check_states(ts, X)
+    seen.check_states(times, ev_x)
     metrics = SimulationMetrics(
         events=len(triggered),
         transmissions=len(events),
@@ -348,9 +369,11 @@ def simulate(
         max_error=float(max(np.max(err), np.max(ev_err))),
         final_width=float(np.max(end.upper - end.lower)),
         bracket_held=bool(up_margin >= -tol and lo_margin >= -tol),
-        guaranteed=not notes,
+        guaranteed=not notes and seen.guaranteed,
         guarantee_notes=tuple(notes),
         reasons=dict(Counter(REASON_NAMES.get(e.reason, str(e.reason)) for e in events)),
+        failed_assumptions=seen.failed,
+        unverified_assumptions=seen.unverified,
     )
     settings = SimulationSettings(
         policy=policy,

@@ -29,6 +29,9 @@ from etpo.shared.uncertainty import Uncertainty
 
 __all__ = ["AssumptionMonitor", "Failure"]
 
+#: Relative allowance before an edge counts as outside the declared state range (outward rounding).
+_RTOL = 1e-9
+
 
 @dataclass(frozen=True)
 class Failure:
@@ -132,7 +135,9 @@ class AssumptionMonitor:
         """The bracket against the declared state range (proven: outside; unverified: straddling)."""
         if self.bounds is None or (self.bounds.x_max is None and self.bounds.x_min is None):
             return
-        x_min, x_max = self.bounds.state_min, self.bounds.state_max
+        # Round-off allowance: intersecting rounds the edges outward by a few ulps.
+        tol = _RTOL * np.maximum(1.0, np.abs(np.nan_to_num(self.bounds.state_max, posinf=0.0)))
+        x_min, x_max = self.bounds.state_min - tol, self.bounds.state_max + tol
         lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
         for i in np.flatnonzero(lower > x_max):
             self.record(f"state range x_max[{i}]", t, detail=f"lower {lower[i]:.6g} > x_max {x_max[i]:.6g}")

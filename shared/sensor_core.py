@@ -23,7 +23,9 @@ Monitors (for ``event`` and ``deadband``)
     Brent's method to 1e-12 s. Counts are the mathematical ones.
 ``sampled``
     The law is checked at ``t = j h`` (default ``h = 1 ms``), as a real sensor does, optionally
-    on noisy measurements ``y + N(0, noise_std^2)`` clipped at 0.
+    on noisy measurements ``y + N(0, noise_std^2)`` clipped at 0. With ``clip_noise`` the noise is
+    also clipped to the design's declared bound ``|v| <= v_abs + v_rel y`` (a bounded noise model,
+    which the robust observer's guarantee covers; a Gaussian is unbounded).
 """
 
 from __future__ import annotations
@@ -50,9 +52,9 @@ from etpo.shared.event_law import (
 )
 from etpo.shared.model import metzler_violations
 from etpo.shared.plant_sim import LinearPlant, NonlinearTankPlant, Plant, Segment
-from etpo.shared.three_tank import TankParameters, linearise
+from etpo.shared.three_tank import TankParameters, tank_model
 
-__all__ = ["POLICIES", "SampleSource", "ZenoError", "bracket_guarantee"]
+__all__ = ["POLICIES", "SampleSource", "ZenoError", "bracket_guarantee", "tank_interval"]
 
 POLICIES = ("event", "periodic", "deadband")
 MONITORS = ("exact", "sampled")
@@ -97,6 +99,8 @@ class SampleSource:
         Standard deviation of additive measurement noise (``sampled`` monitor only).
     seed : int
         Seed of the noise generator.
+    clip_noise : bool
+        Clip the noise to the design's declared bound (needs ``[uncertainty]`` with ``v_abs``/``v_rel``).
     x0, horizon : optional
         Overrides of the scenario's initial state and horizon.
     max_events : int
@@ -123,6 +127,7 @@ class SampleSource:
         x0: np.ndarray | None = None,
         horizon: float | None = None,
         max_events: int = 1_000_000,
+        clip_noise: bool = False,
     ) -> None:
         if policy not in POLICIES:
             raise InputError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
@@ -140,6 +145,9 @@ class SampleSource:
             raise InputError("the deadband policy needs a positive --deadband")
         if noise_std > 0 and monitor == "exact":
             raise InputError("measurement noise needs monitor = 'sampled' (exact event times are for noiseless plants)")
+        if clip_noise and (design.uncertainty is None or not np.any(design.uncertainty.noise_bound(np.ones(1)))):
+            raise InputError("clip_noise needs a design whose [uncertainty] declares a noise bound (v_abs, v_rel)")
+        self.clip_noise = bool(clip_noise)
         self.design = design
         self.policy = policy
         self.period = float(period)
@@ -168,7 +176,7 @@ class SampleSource:
             if table is None:
                 raise InputError("the nonlinear plant needs a design made from a three-tank plant file")
             params = TankParameters.from_table(table)
-            _, _, u0 = linearise(params)
+            _, _, u0 = tank_model(params, interval=tank_interval(self.design))
             return NonlinearTankPlant(params, self.scenario.input, u0)
         raise InputError(f"plant must be 'linear' or 'nonlinear', got {kind!r}")
 
@@ -265,10 +273,18 @@ class SampleSource:
         return band(self.design.law, y_k)
 
     def _measure(self, x: np.ndarray) -> np.ndarray:
-        y = self.C @ x
-        if self.noise_std > 0:
-            y = np.maximum(y + self.noise_std * self._rng.standard_normal(y.shape), 0.0)
-        return y
+        return self._noisy(self.C @ x)
+
+    def _noisy(self, Y: np.ndarray) -> np.ndarray:
+        """Readings of the true outputs ``Y`` (a row or rows): Gaussian noise, clipped to the declared
+        bound with :attr:`clip_noise`, then at 0."""
+        if self.noise_std <= 0:
+            return Y
+        v = self.noise_std * self._rng.standard_normal(Y.shape)
+        if self.clip_noise and self.design.uncertainty is not None:
+            b = self.design.uncertainty.noise_bound(Y)
+            v = np.clip(v, -b, b)
+        return np.maximum(Y + v, 0.0)
 
     def _first_violation(
         self, t_from: float, t_to: float, lo: np.ndarray, hi: np.ndarray, *, strict_after: bool = False
@@ -356,9 +372,7 @@ class SampleSource:
             # Stay inside one input piece per batch: states() is exact only within it.
             k = min(k, max(0, int(np.floor(p.t1 / h + 1e-9)) - j))
             X = p.seg.states(t0, h, k)
-            Y = X @ self.C.T
-            if self.noise_std > 0:
-                Y = np.maximum(Y + self.noise_std * self._rng.standard_normal(Y.shape), 0.0)
+            Y = self._noisy(X @ self.C.T)
             outside = np.flatnonzero(np.any((lo > Y) | (hi < Y), axis=1))
             if outside.size:
                 i = int(outside[0])
@@ -397,7 +411,22 @@ def _hermite_dips(
     return np.array(cols, dtype=int), ends
 
 
-def bracket_guarantee(design: Design, *, policy: str, monitor: str, plant: str, noise_std: float) -> list[str]:
+def tank_interval(design: Design) -> bool:
+    """Whether ``design`` is the three tanks' interval model (a level box declared: sector bounds)."""
+    b = design.uncertainty
+    return "three_tank" in design.physical and b is not None and b.x_min is not None and b.x_max is not None
+
+
+def bracket_guarantee(
+    design: Design,
+    *,
+    policy: str,
+    monitor: str,
+    plant: str,
+    noise_std: float,
+    h: float | None = None,
+    clip_noise: bool = False,
+) -> list[str]:
     """Reasons why ``lower <= x <= upper`` is *not* guaranteed for a run; empty if it is.
 
     The guarantee needs: the event policy with the positivity-preserving rule (so that
@@ -405,26 +434,49 @@ def bracket_guarantee(design: Design, *, policy: str, monitor: str, plant: str, 
     the noiseless linear plant, a gain with ``L >= 0`` and ``A - L C`` Metzler, and initial
     estimates ``xlow0 <= x0 <= xhat0``. ``LATE`` events (minimum inter-event time) are found only
     by running, so :func:`simulate` adds that note afterwards.
+
+    A design with declared bounds (the robust observer, docs/design.md "Robust bracket") covers
+    more: the sampled monitor when it declares ``sample_period >= h``, noise clipped to its declared
+    bound (``clip_noise``; a Gaussian is unbounded), and the nonlinear three tanks when their
+    interval model comes from a declared level box (the run must then stay in the box, which only
+    running shows: :func:`simulate` checks it). Its gain must make ``A_lo - L C`` Metzler.
     """
     notes: list[str] = []
     law = design.law
+    bounds = design.uncertainty if design.uncertainty is not None and design.uncertainty.needs_robust_observer else None
     if policy != "event":
         notes.append(f"policy {policy!r}: the observer assumes the event law's band, which this policy does not keep")
     elif law.rule != "positive":
         notes.append("rule 'paper' has no upper band edge: y may exceed beta*y(t_k), so upper >= x is not guaranteed")
     if monitor == "sampled" and policy != "periodic":
-        notes.append("sampled monitor: y can leave the band for up to h seconds before a check sees it")
+        if bounds is None or bounds.sample_period <= 0:
+            notes.append("sampled monitor: y can leave the band for up to h seconds before a check sees it")
+        elif h is None or bounds.sample_period < h * (1 - 1e-9):
+            notes.append(
+                f"sampled monitor at h = {h} s, but the design's margin is for sample_period = "
+                f"{bounds.sample_period:g} s: y can leave the widened band unseen"
+            )
     if noise_std > 0:
-        notes.append("measurement noise: the transmitted samples are not the true output")
+        if bounds is None or not np.any(bounds.noise_bound(np.ones(design.system.r))):
+            notes.append("measurement noise: the transmitted samples are not the true output")
+        elif not clip_noise:
+            notes.append(
+                "measurement noise is Gaussian, hence unbounded: the declared bound |v| <= v_abs + v_rel y does not "
+                "cover it (clip it to the bound to model a bounded sensor)"
+            )
     if plant != "linear":
-        notes.append("nonlinear plant: the observer runs the linearised model")
+        if not tank_interval(design):
+            notes.append("nonlinear plant: the observer runs the linearised model")
+    if bounds is not None and not (np.all(bounds.w_lo <= 0) and np.all(bounds.w_hi >= 0)):
+        notes.append("the simulated plant has no disturbance (w = 0), which lies outside the declared [w_lo, w_hi]")
     L = design.L
     if np.any(L < 0):
         i, j = np.argwhere(L < 0)[0]
         notes.append(f"L[{i},{j}] = {L[i, j]:.6g} < 0")
-    bad = metzler_violations(design.system.dense_A() - L @ design.system.C)
+    A_lo, name = (design.system.dense_A(), "A - L C") if bounds is None else (bounds.A_lo, "A_lo - L C")
+    bad = metzler_violations(A_lo - L @ design.system.C)
     if bad:
         i, j, v = bad[0]
-        notes.append(f"A - L C is not Metzler: entry [{i},{j}] = {v:.6g} < 0")
+        notes.append(f"{name} is not Metzler: entry [{i},{j}] = {v:.6g} < 0")
     notes.extend(design.scenario.start_violations())
     return notes

@@ -67,7 +67,7 @@ def test_the_copy_refuses_a_dangling_symlink_too(tmp_path: Path) -> None:
 def test_an_unknown_name_is_one_line_listing_what_there_is(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["examples", "nosuch"]) == 2
     err = capsys.readouterr().err
-    there = "academic.toml, three_tank.toml, cascaded_tanks/"
+    there = "academic.toml, three_tank.toml, three_tank_interval.toml, cascaded_tanks/"
     assert err == f"etpo examples: error: no shipped example 'nosuch'; there are: {there}\n"
 
 

@@ -89,13 +89,24 @@ def test_the_true_start_must_lie_in_the_prior_box() -> None:
         parse_plant(doc)
 
 
-def test_design_refuses_what_the_nominal_observer_cannot_guarantee(tmp_path: Path, capsys: Any) -> None:
-    """A declared disturbance must never become a design that claims the nominal guarantee."""
+def test_a_declared_disturbance_becomes_a_robust_design_that_carries_it(tmp_path: Path, capsys: Any) -> None:
+    """A declared disturbance must never become a design that claims the nominal guarantee: the
+    design carries the bounds (and hashes them), and its observer runs them."""
+    from etpo.shared.design_file import load_design
+    from etpo.shared.observer import dynamics_for, intersects
+
     plant = tmp_path / "p.toml"
     plant.write_text(tomli_w.dumps(_with(w_hi=0.01)))
-    assert main(["design", str(plant), "--alpha", "0.3", "--beta", "1.5", "-o", str(tmp_path / "d.toml")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "nominal design cannot guarantee" in err[0] and not (tmp_path / "d.toml").exists()
+    assert main(["design", str(plant), "--alpha", "0.3", "--beta", "1.5", "-o", str(tmp_path / "d.toml")]) == 0
+    assert "A_hi - L C Hurwitz yes" in capsys.readouterr().out
+    d = load_design(tmp_path / "d.toml")
+    assert d.uncertainty is not None and d.uncertainty.w_hi.tolist() == [0.01, 0.01] and intersects(d)
+    assert d.certificate["interval"]["checks"]["A_lo - L C Metzler"]
+    assert dynamics_for(d).input_forcing(np.zeros(0)) != [0.0] * 4  # the disturbance bound forces the upper half
+    nominal = tmp_path / "n.toml"
+    nominal.write_text(tomli_w.dumps(PLANT))
+    assert main(["design", str(nominal), "--alpha", "0.3", "--beta", "1.5", "-o", str(tmp_path / "e.toml")]) == 0
+    assert load_design(tmp_path / "e.toml").design_id != d.design_id  # the bounds are part of the identity
     # The prior box alone is the nominal observer started at the box: designable.
     box = _with(x0_lo=[0.0, 0.0], x0_hi=[5.0, 6.0])
     del box["scenario"]["xhat0"]
