@@ -464,9 +464,8 @@ def bracket_guarantee(
                 "measurement noise is Gaussian, hence unbounded: the declared bound |v| <= v_abs + v_rel y does not "
                 "cover it (clip it to the bound to model a bounded sensor)"
             )
-    if plant != "linear":
-        if not tank_interval(design):
-            notes.append("nonlinear plant: the observer runs the linearised model")
+    if plant != "linear" and not tank_interval(design):
+        notes.append("nonlinear plant: the observer runs the linearised model")
     if bounds is not None and not (np.all(bounds.w_lo <= 0) and np.all(bounds.w_hi >= 0)):
         notes.append("the simulated plant has no disturbance (w = 0), which lies outside the declared [w_lo, w_hi]")
     L = design.L
