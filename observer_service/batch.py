@@ -31,7 +31,7 @@ import numpy as np
 from etpo.observer_service.state import InOrder, PlantState
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import drive_values
-from etpo.shared.observer import dynamics_for
+from etpo.shared.observer import dynamics_for, intersects
 from etpo.shared.wire import (
     FIXARRAY_MAX,
     DecodedBatch,
@@ -98,8 +98,9 @@ class BatchEngine:
 
     @classmethod
     def for_design(cls, design: Design) -> BatchEngine | None:
-        """An engine for ``design``, ``None`` if its vectors do not fit msgpack's fixarray layout."""
-        if design.system.n > FIXARRAY_MAX or design.system.r > FIXARRAY_MAX:
+        """An engine for ``design``, ``None`` if its vectors do not fit msgpack's fixarray layout, or if
+        its observer intersects at every sample (declared bounds: each goes through ``apply``)."""
+        if design.system.n > FIXARRAY_MAX or design.system.r > FIXARRAY_MAX or intersects(design):
             return None
         return cls(design)
 
