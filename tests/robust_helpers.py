@@ -25,7 +25,7 @@ from etpo.shared.observer import BracketObserver, bracket_tolerance
 from etpo.shared.plant_file import InputSchedule, Scenario
 from etpo.shared.uncertainty import Uncertainty
 
-__all__ = ["Piece", "RunResult", "flow", "interval_design", "run_switched", "piece_between"]
+__all__ = ["Piece", "RunResult", "flow", "interval_design", "linear_pieces", "piece_between", "run_switched"]
 
 
 @dataclass(frozen=True)
@@ -100,9 +100,21 @@ def interval_design(
     return Design(system, scenario, law, L, method="lp", uncertainty=bounds)
 
 
+def linear_pieces(pieces: list[Piece], u: np.ndarray) -> Callable[[np.ndarray, float, float], np.ndarray]:
+    """``propagate(x, t, s)``: the state ``s`` later of the switched linear plant (pieces aligned to the
+    grid, so a step never crosses a switch)."""
+    starts = [p.t0 for p in pieces]
+
+    def propagate(x: np.ndarray, t: float, s: float) -> np.ndarray:
+        p = pieces[int(np.searchsorted(starts, t + 1e-12, side="right")) - 1]
+        return flow(p.A, p.B @ u + p.w, x, s)
+
+    return propagate
+
+
 def run_switched(
     design: Design,
-    pieces: list[Piece],
+    pieces: list[Piece] | Callable[[np.ndarray, float, float], np.ndarray],
     *,
     h: float,
     monitor: str,
@@ -111,6 +123,7 @@ def run_switched(
 ) -> RunResult:
     """Run the sensor and the observer of ``design`` on the switched plant ``pieces`` (see the module notes).
 
+    ``pieces`` may also be a ``propagate(x, t, s)`` callable (a nonlinear plant, for example).
     ``noise(y)`` returns the reading's noise for the true outputs ``y`` (sampled monitor only). The
     bracket is also checked at ``sub`` instants inside every step (between the sensor's checks).
     """
@@ -118,10 +131,7 @@ def run_switched(
     C, u, T = sysm.C, sc.input.at(0.0), sc.horizon
     obs = BracketObserver(design)
     res = RunResult(observer=obs)
-    starts = [p.t0 for p in pieces]
-
-    def piece_at(t: float) -> Piece:
-        return pieces[int(np.searchsorted(starts, t + 1e-12, side="right")) - 1]
+    propagate = linear_pieces(pieces, u) if isinstance(pieces, list) else pieces
 
     def read(x: np.ndarray) -> np.ndarray:
         y = C @ x
@@ -140,16 +150,14 @@ def run_switched(
     y_k = read(x)
     obs.apply(0.0, y_k)
     check(0.0, x)
-    steps = int(round(T / h))
+    steps = round(T / h)
     for j in range(1, steps + 1):
         t_prev, t = (j - 1) * h, j * h
-        p = piece_at(t_prev)
-        g = p.B @ u + p.w
-        x_prev, x = x, flow(p.A, g, x, h)
+        x_prev, x = x, propagate(x, t_prev, h)
         if monitor == "sampled":
             for i in range(1, sub + 1):  # between two checks: nothing is sent, the bracket must hold
                 s_i = h * i / (sub + 1)
-                check(t_prev + s_i, flow(p.A, g, x_prev, s_i))
+                check(t_prev + s_i, propagate(x_prev, t_prev, s_i))
             y = read(x)
             lo, hi = band(design.law, y_k)
             if np.any(y < lo) or np.any(y > hi):
@@ -164,16 +172,16 @@ def run_switched(
                 yt = C @ x
                 if not (np.any(yt < lo) or np.any(yt > hi)):
                     break
-                xa = flow(p.A, g, x_prev, a - t_prev)
+                xa = propagate(x_prev, t_prev, a - t_prev)
                 left, right = a, t
                 for _ in range(60):
                     mid = 0.5 * (left + right)
-                    ym = C @ flow(p.A, g, xa, mid - a)
+                    ym = C @ propagate(xa, a, mid - a)
                     if np.any(ym < lo) or np.any(ym > hi):
                         right = mid
                     else:
                         left = mid
-                x_e = flow(p.A, g, xa, right - a)
+                x_e = propagate(xa, a, right - a)
                 check(right, x_e)  # the bracket just before the event, at the event time
                 y_k = C @ x_e
                 obs.apply(right, y_k)

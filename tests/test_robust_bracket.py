@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from robust_helpers import Piece, interval_design, piece_between, run_switched
 
 from etpo.design_tool.interval_design import design_interval_gain
 from etpo.shared.design_file import EventLawConfig
 from etpo.shared.errors import DesignError
 from etpo.shared.observer import BracketObserver, dynamics_for, intersects
 from etpo.shared.uncertainty import Uncertainty
-from robust_helpers import Piece, interval_design, piece_between, run_switched
 
 H = 0.02  # the sensor's check period in these runs (s)
 
@@ -205,7 +205,7 @@ def test_a_transmitted_input_replaces_the_scenario_input_from_its_sample_on() ->
 
 def test_the_observer_flags_a_bracket_that_leaves_the_declared_range() -> None:
     """lower > x_max proves the state left its range; upper > x_max only leaves it unverified."""
-    bounds, design = _academic_interval(0.0)
+    _, design = _academic_interval(0.0)
     obs = BracketObserver(design)
     mon = obs.assumptions
     mon.check_bracket(1.0, np.array([0.0, 0.0]), np.array([25.0, 1.0]))
