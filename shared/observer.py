@@ -260,6 +260,13 @@ class BracketObserver:
         u = np.asarray(u_k, dtype=float).ravel()
         if u.shape != (m,) or not np.all(np.isfinite(u)) or np.any(u < 0):
             raise ValueError(f"a transmitted input must be {m} finite numbers >= 0, got {np.asarray(u_k).tolist()}")
+        if self._band is not None and self._band.margin.any():
+            for i in np.flatnonzero(u > self._band.u_max):  # the sampled margin was proven for u <= u_max
+                self.assumptions.record(
+                    f"input bound u_max[{i}]",
+                    self.t,
+                    detail=f"transmitted input {u[i]:.6g} > {self._band.u_max[i]:.6g}, the largest the margin covers",
+                )
         self.inputs = InputSchedule.constant(u, m)
         self._constant_input = True
         self._input_held = True

@@ -50,8 +50,10 @@ class ProvenBand:
         self.bounds = bounds
         period = bounds.sample_period
         x_max = bounds.state_max if period > 0 else np.zeros(bounds.A_lo.shape[0])
+        #: The largest input the margin covers.
+        self.u_max = np.asarray(u_max, dtype=float)
         #: The sampled monitor's proven excursion per output (zeros for the exact monitor).
-        self.margin = sampled_margin(C, bounds, x_max, np.asarray(u_max, dtype=float), period)
+        self.margin = sampled_margin(C, bounds, x_max, self.u_max, period)
         r = np.asarray(C).shape[0]
         self._open = np.full(r, -np.inf), np.full(r, np.inf)
 
