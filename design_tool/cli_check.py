@@ -24,6 +24,7 @@ from etpo.design_tool.cli_common import (
     plant_warnings,
     warn_hazards,
 )
+from etpo.design_tool.interval_certificate import certify_interval
 from etpo.shared.design_file import EventLawConfig
 from etpo.shared.errors import InputError
 from etpo.shared.model import as_matrix
@@ -164,13 +165,24 @@ def run(args: argparse.Namespace) -> int:
     if not np.isfinite(args.sigma) or args.sigma < 0:
         raise InputError(f"--sigma must be a number >= 0, got {args.sigma}")
     cert = certify(pf.system, gain.L, law, P=P, Q=Q, sigma=args.sigma, construct=law is not None)
+    bounds = pf.uncertainty
+    interval = None
+    if bounds is not None and bounds.needs_robust_observer:  # the robust bracket needs the interval checks too
+        interval = certify_interval(bounds.A_lo, bounds.A_hi, pf.system.C, gain.L, sigma=args.sigma)
     if args.json:
         out = cert.as_dict()
         out["L"] = gain.L.tolist()
         out["warnings"] = plant_warnings(pf)
+        if interval is not None:
+            out["interval_certificate"] = interval.as_dict()
         dump_json(out)
     else:
         print(format_certificate(cert, law, gain.L, pf.system.state_names))
+        if interval is not None:
+            yes = {True: "yes", False: "NO"}
+            print("interval certificate: " + ", ".join(f"{k} {yes[v]}" for k, v in interval.checks.items()))
+            for f in interval.failures:
+                print(f"  failed: {f}")
         for w in plant_warnings(pf):
             print(f"warning: {w}")
-    return 0 if cert.ok else 1
+    return 0 if cert.ok and (interval is None or interval.ok) else 1

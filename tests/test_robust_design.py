@@ -1,0 +1,109 @@
+"""Designs with declared bounds: the robust gain and its certificate, the design file that carries the
+bounds, the exact reduction, and what a run may claim (sensor_core.bracket_guarantee)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from etpo.cli import main
+from etpo.design_tool.design import design_for_plant, make_design
+from etpo.design_tool.simulation import simulate
+from etpo.shared.design_file import EventLawConfig, load_design, save_design
+from etpo.shared.observer import BracketObserver
+from etpo.shared.plant_file import parse_plant
+from etpo.shared.sensor_core import bracket_guarantee
+
+PLANT: dict[str, Any] = {
+    "plant": {"name": "academic", "A": [[-1.0, 3.0], [0.0, -1.0]], "C": [[1.0, 0.0]], "B": [[1.0], [0.5]]},
+    "scenario": {"x0": [1.2, 1.8], "xhat0": [2.0, 2.5], "input": 1.0},
+}
+LAW = EventLawConfig(0.3, 1.5)
+
+
+def _doc(**unc: Any) -> dict[str, Any]:
+    doc = {k: dict(v) for k, v in PLANT.items()}
+    if unc:
+        doc["uncertainty"] = unc
+    return doc
+
+
+def _design(**unc: Any):
+    pf = parse_plant(_doc(**unc))
+    return make_design(pf, LAW, design_for_plant(pf, LAW, method="lp"))
+
+
+def test_all_default_bounds_are_the_exact_design_bit_for_bit() -> None:
+    """An [uncertainty] section with every default is no section: same id, same estimates, no bounds."""
+    exact, defaults = _design(), _design(w_lo=0.0, w_hi=0.0, v_abs=0.0, A_rel=0.0)
+    assert defaults.uncertainty is None and exact.design_id == defaults.design_id
+    a, b = BracketObserver(exact), BracketObserver(defaults)
+    for t, y in ((0.0, 1.2), (0.4, 1.0), (1.3, 0.7)):
+        a.apply(t, np.array([y]))
+        b.apply(t, np.array([y]))
+    assert a.estimate(2.0).to_dict() == b.estimate(2.0).to_dict()
+
+
+def test_the_design_file_carries_and_hashes_the_bounds(tmp_path: Path) -> None:
+    d = _design(A_rel=0.1, w_hi=[0.01, 0.02], v_abs=0.01, sample_period=0.01, x_max=[10.0, 10.0])
+    path = tmp_path / "d.toml"
+    save_design(d, path)
+    back = load_design(path)
+    assert back.design_id == d.design_id and back.uncertainty is not None
+    assert back.uncertainty.to_dict() == d.uncertainty.to_dict()
+    assert back.uncertainty.sample_period == 0.01 and back.uncertainty.x_max.tolist() == [10.0, 10.0]
+    assert back.certificate["interval"]["checks"] == {
+        "L >= 0": True,
+        "A_lo - L C Metzler": True,
+        "A_hi - L C Hurwitz": True,
+    }
+    other = _design(A_rel=0.1, w_hi=[0.01, 0.03], v_abs=0.01, sample_period=0.01, x_max=[10.0, 10.0])
+    assert other.design_id != d.design_id
+
+
+def test_a_sampled_monitor_without_a_state_range_is_one_line(tmp_path: Path, capsys: Any) -> None:
+    plant = tmp_path / "p.toml"
+    plant.write_text(tomli_w.dumps(_doc(sample_period=0.01)))
+    assert main(["design", str(plant), "--alpha", "0.3", "--beta", "1.5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sample_period = 0.01 s needs a finite x_max" in err[0]
+
+
+def test_check_names_the_interval_matrix_and_entry_that_fail(tmp_path: Path, capsys: Any) -> None:
+    """A gain the nominal model accepts but the interval's lower bound does not (A_lo[1,0] = 0)."""
+    doc = _doc(A_lo=[[-1.2, 2.0], [0.0, -1.2]], A_hi=[[-0.8, 3.5], [0.0, -0.8]])
+    doc["plant"]["C"] = [[0.0, 1.0]]
+    plant = tmp_path / "p.toml"
+    plant.write_text(tomli_w.dumps(doc))
+    assert main(["check", str(plant), "--gain", "2.5,0.5", "--json"]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert out["ok"] and not out["interval_certificate"]["ok"]  # nominal A - L C is Metzler, A_lo - L C is not
+    assert out["interval_certificate"]["failures"] == ["A_lo - L C is not Metzler: entry [0,1] = -0.5 < -1e-09"]
+    assert main(["check", str(plant), "--gain", "1.5,0.5", "--json"]) == 0
+
+
+def test_what_a_run_of_a_robust_design_may_claim() -> None:
+    sampled = _design(v_abs=0.01, sample_period=0.01, x_max=[10.0, 10.0])
+    exact = _design()
+    kw: dict[str, Any] = {"policy": "event", "plant": "linear"}
+    # The sampled monitor is covered by a declared margin for a period >= h, never without one.
+    assert bracket_guarantee(sampled, monitor="sampled", noise_std=0.0, h=0.01, **kw) == []
+    assert "sample_period" in bracket_guarantee(sampled, monitor="sampled", noise_std=0.0, h=0.02, **kw)[0]
+    assert "sampled monitor" in bracket_guarantee(exact, monitor="sampled", noise_std=0.0, h=0.01, **kw)[0]
+    # Noise is covered only when it is clipped to the declared bound.
+    assert "unbounded" in bracket_guarantee(sampled, monitor="sampled", noise_std=0.005, h=0.01, **kw)[0]
+    assert bracket_guarantee(sampled, monitor="sampled", noise_std=0.005, h=0.01, clip_noise=True, **kw) == []
+    # A plant that is not the three tanks' interval model is not covered when nonlinear.
+    assert bracket_guarantee(sampled, monitor="exact", noise_std=0.0, policy="event", plant="nonlinear")
+
+
+def test_a_clipped_noisy_sampled_run_of_a_robust_design_holds_and_is_guaranteed() -> None:
+    d = _design(v_abs=0.02, v_rel=0.01, sample_period=0.01, x_max=[10.0, 10.0])
+    m = simulate(d, monitor="sampled", h=0.01, noise_std=0.05, clip_noise=True, seed=3).metrics
+    assert m.guaranteed and m.bracket_held and m.failed_assumptions == () and m.events > 0
+    m2 = simulate(d, monitor="sampled", h=0.01, noise_std=0.05, seed=3).metrics  # Gaussian: not claimed
+    assert not m2.guaranteed
