@@ -65,7 +65,8 @@ def markdown_reference() -> str:
     parts += [_section(header, model) for header, model in PLANT_TABLES]
     parts.append(
         '## Design file keys\n\nA design file also holds `[plant]` (always `model = "matrix"`, the resolved '
-        "matrices) and `[scenario]` as above, and `physical.three_tank` as `[three_tank]` above.\n"
+        "matrices) and `[scenario]` as above, `physical.three_tank` as `[three_tank]` above, and, for a plant "
+        "that declares bounds, `[uncertainty]` as above with every bound explicit (hashed into the design id).\n"
     )
     parts += [_section(header, model) for header, model in DESIGN_TABLES]
     return "\n".join(parts)
