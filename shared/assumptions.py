@@ -83,6 +83,11 @@ class AssumptionMonitor:
         return tuple(sorted((f for f in self._first.values() if not f.proven), key=lambda f: f.t))
 
     @property
+    def failures(self) -> tuple[Failure, ...]:
+        """Every record, proven and unverified, in time order."""
+        return tuple(sorted(self._first.values(), key=lambda f: f.t))
+
+    @property
     def guaranteed(self) -> bool:
         """No declared assumption has been shown to fail."""
         return not self.failed

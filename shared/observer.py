@@ -29,7 +29,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -154,8 +154,9 @@ class BracketObserver:
 
     @property
     def constant_input(self) -> bool:
-        """The known input never switches: the held forcing is constant between samples."""
-        return self._constant_input
+        """The known input never switches and samples may be taken in bulk (:attr:`bulk_ok`): the held
+        forcing is the scenario's, constant between samples, as the batch engine assumes."""
+        return self._constant_input and self.bulk_ok
 
     @property
     def bulk_ok(self) -> bool:
@@ -311,6 +312,9 @@ class BracketObserver:
             "q": [[complex(v).real, complex(v).imag] for v in self._q],
             "y_held": list(self._y),
             "samples_applied": self.samples_applied,
+            # What the robust observer has seen fail (absent when nothing has: exact designs' snapshots
+            # are unchanged).
+            **({"assumptions": [asdict(f) for f in self.assumptions.failures]} if self.assumptions.failures else {}),
         }
 
     @classmethod
@@ -327,6 +331,8 @@ class BracketObserver:
         if int(data["samples_applied"]) > 0:
             obs.hold(_finite(data["y_held"], r))
             obs.samples_applied = int(data["samples_applied"])
+        for f in data.get("assumptions", ()):
+            obs.assumptions.record(str(f["name"]), float(f["t"]), proven=bool(f["proven"]), detail=str(f["detail"]))
         if "q" in data:
             pairs = np.array(data["q"], dtype=float)
             if pairs.shape != (2 * n, 2) or not np.isfinite(pairs).all():

@@ -212,3 +212,25 @@ def test_the_observer_flags_a_bracket_that_leaves_the_declared_range() -> None:
     assert [f.name for f in mon.unverified] == ["state range x_max[0]"] and mon.guaranteed
     mon.check_bracket(2.0, np.array([21.0, 0.0]), np.array([25.0, 1.0]))
     assert [(f.name, f.t) for f in mon.failed] == [("state range x_max[0]", 2.0)] and not mon.guaranteed
+
+
+def test_a_snapshot_keeps_what_the_observer_saw_fail() -> None:
+    _, design = _academic_interval(0.0, v_abs=0.01)
+    obs = BracketObserver(design)
+    obs.apply(0.0, np.array([3.0]))
+    obs.apply(0.5, np.array([0.2]))  # far below what the bracket allows: an empty intersection
+    assert [f.name for f in obs.assumptions.failed] == ["noise, disturbance or model bound"]
+    back = BracketObserver.restored(design, obs.snapshot())
+    assert back.assumptions.failures == obs.assumptions.failures
+    assert back.estimate(1.0).to_dict() == obs.estimate(1.0).to_dict()
+    assert "assumptions" not in BracketObserver(_academic_interval(0.0)[1]).snapshot()
+
+
+def test_only_exact_designs_under_the_scenario_input_are_offered_to_the_batch_engine() -> None:
+    from sim_helpers import example1
+
+    exact = BracketObserver(example1())
+    assert exact.constant_input
+    exact.apply(0.0, np.array([1.0]), u_k=np.zeros(0))
+    assert not exact.constant_input and not exact.bulk_ok  # a transmitted input: sample by sample
+    assert not BracketObserver(_academic_interval(0.1)[1]).constant_input
