@@ -24,7 +24,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from etpo.shared.event_law import BandLaw
+from etpo.shared.event_law import BandLaw, drive_values
 from etpo.shared.measurement import reading_interval
 from etpo.shared.sampling_margin import sampled_margin
 from etpo.shared.uncertainty import Uncertainty
@@ -58,10 +58,9 @@ class ProvenBand:
         self._open = np.full(r, -np.inf), np.full(r, np.inf)
 
     def band_edges(self, y_k: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-        """The band's edges on the *measured* reading: ``(beta y_k + delta, y_k / (1 + alpha) - delta)``
-        (the lower one not clipped)."""
-        y = np.asarray(y_k, dtype=float)
-        return self.law.beta * y + self.law.abs_threshold, y / (1.0 + self.law.alpha) - self.law.abs_threshold
+        """The band's edges on the *measured* reading, ``(beta y_k + delta, max(y_k / (1 + alpha) - delta, 0))``:
+        the exact observer's drive (:func:`~etpo.shared.event_law.drive_values`)."""
+        return drive_values(self.law, np.asarray(y_k, dtype=float))
 
     def edges(self, y_k: Sequence[float]) -> list[float]:
         """``[y_b_hi..., y_b_lo...]`` for the transmitted reading ``y_k`` (plain floats).

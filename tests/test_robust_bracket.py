@@ -234,3 +234,20 @@ def test_only_exact_designs_under_the_scenario_input_are_offered_to_the_batch_en
     exact.apply(0.0, np.array([1.0]), u_k=np.zeros(0))
     assert not exact.constant_input and not exact.bulk_ok  # a transmitted input: sample by sample
     assert not BracketObserver(_academic_interval(0.1)[1]).constant_input
+
+
+def test_the_proven_band_is_the_band_widened_by_noise_and_margin_and_nothing_else() -> None:
+    from etpo.shared.event_law import drive_edges
+    from etpo.shared.proven_band import ProvenBand
+
+    bounds, design = _academic_interval(0.0)
+    law, C, y = design.law, design.system.C, [2.0]
+    plain = ProvenBand(law, bounds, C, np.array([1.0]))
+    np.testing.assert_allclose(plain.edges(y), drive_edges(law, y), rtol=1e-14)
+    assert plain.edges(y)[0] >= drive_edges(law, y)[0] and plain.edges(y)[1] <= drive_edges(law, y)[1]
+    noisy, _ = _academic_interval(0.0, v_abs=0.05, period=0.1)
+    band = ProvenBand(law, noisy, C, np.array([1.0]))
+    up, lo = drive_edges(law, y)
+    m = float(band.margin[0])
+    assert m > 0
+    np.testing.assert_allclose(band.edges(y), [up + 0.05 + m, lo - 0.05 - m], rtol=1e-14)
