@@ -250,4 +250,6 @@ def test_the_proven_band_is_the_band_widened_by_noise_and_margin_and_nothing_els
     up, lo = drive_edges(law, y)
     m = float(band.margin[0])
     assert m > 0
-    np.testing.assert_allclose(band.edges(y), [up + 0.05 + m, lo - 0.05 - m], rtol=1e-14)
+    np.testing.assert_allclose(band.edges(y), [up + 0.05 + m, max(lo - 0.05 - m, 0.0)], rtol=1e-14)
+    quiet = ProvenBand(law, _academic_interval(0.0, v_abs=0.05)[0], C, np.array([1.0]))  # exact monitor
+    np.testing.assert_allclose(quiet.edges(y), [up + 0.05, lo - 0.05], rtol=1e-14)
