@@ -3,6 +3,8 @@ bounds, disturbances and bounded noise, exact and sampled monitors -- and the ru
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -253,3 +255,32 @@ def test_the_proven_band_is_the_band_widened_by_noise_and_margin_and_nothing_els
     np.testing.assert_allclose(band.edges(y), [up + 0.05 + m, max(lo - 0.05 - m, 0.0)], rtol=1e-14)
     quiet = ProvenBand(law, _academic_interval(0.0, v_abs=0.05)[0], C, np.array([1.0]))  # exact monitor
     np.testing.assert_allclose(quiet.edges(y), [up + 0.05, lo - 0.05], rtol=1e-14)
+
+
+def test_readings_and_bands_beyond_the_sensor_range_and_inputs_beyond_the_margin_are_named() -> None:
+    bounds, _ = _academic_interval(0.0, v_abs=0.01, period=0.1)
+    ranged = replace(bounds, y_min=np.zeros(1), y_max=np.array([5.0]))
+    design = interval_design(
+        ranged,
+        np.array([[1.0, 0.0]]),
+        np.zeros((2, 1)),
+        EventLawConfig(0.1, 1.1, abs_threshold=0.01),
+        np.array([1.0]),
+        np.zeros(2),
+        np.array([8.0, 8.0]),
+        np.array([4.0, 1.0]),
+        4.0,
+    )
+    obs = BracketObserver(design)
+    obs.apply(0.0, np.array([4.0]))  # in range, band edge 4.41 below y_max: nothing to say
+    assert obs.assumptions.failures == ()
+    obs.apply(0.1, np.array([4.8]))  # the band's upper edge 5.29 passes y_max: unseen above the range
+    assert [f.name for f in obs.assumptions.failed] == ["sensor range y_max[0]"]
+    obs.apply(0.2, np.array([4.5]), u_k=np.array([3.0]))  # the margin was proven for u <= 1
+    assert "input bound u_max[0]" in [f.name for f in obs.assumptions.failed]
+    other = BracketObserver(design)
+    other.apply(0.0, np.array([6.0]))  # a reading above the declared range
+    assert (
+        other.assumptions.failed[0].name == "sensor range y_max[0]"
+        and "reading 6" in other.assumptions.failed[0].detail
+    )
