@@ -199,12 +199,16 @@ def parse_plant(raw: dict[str, Any], source: str = "<memory>", *, warn: bool = T
     tank: TankParameters | None = None
     default_input: Any = None
     plant = doc.plant.model_dump(exclude_none=True)
+    try:
+        box = _tank_box(doc)
+    except ModelError as exc:
+        raise ModelError(f"{source}: {exc}") from None
     if doc.three_tank is not None:
         try:
             tank = TankParameters.from_table(doc.three_tank.table())
         except ModelError as exc:
             raise ModelError(f"{source}: {exc}") from None
-        A, B, u0 = tank_model(tank, interval=_tank_box(doc) is not None)
+        A, B, u0 = tank_model(tank, interval=box is not None)
         for k, v in _TANK_DEFAULTS.items():
             plant.setdefault(k, v)
         plant["A"], plant["B"] = A.tolist(), B.tolist()
@@ -212,7 +216,6 @@ def parse_plant(raw: dict[str, Any], source: str = "<memory>", *, warn: bool = T
     system = build_system(plant, source, warn=warn)
     try:
         table = None if doc.uncertainty is None else doc.uncertainty.table()
-        box = _tank_box(doc)
         if tank is not None and table is not None and box is not None:
             # The nonlinear tanks as an interval model: sector bounds over the declared level box.
             A_lo, A_hi, _ = sector_bounds(tank, *box)

@@ -132,3 +132,21 @@ def test_a_three_tank_box_below_the_operating_point_is_one_line(tmp_path: Path, 
     assert main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "must contain the nominal model" in err[0]
+
+
+@pytest.mark.parametrize(
+    ("box", "message"),
+    [
+        ({"x_min": [0.05, 0.05]}, "uncertainty.x_min must be a number or 3 numbers"),
+        ({"x_max": [0.3, 0.5, 0.3]}, "the level box's H2 = 0.5 m is above the tank's height 0.35 m"),
+        ({"x_min": 0.0}, "the level box needs 0 < H_lo < H_hi"),
+    ],
+)
+def test_a_bad_level_box_is_one_line(tmp_path: Path, capsys: Any, box: dict[str, Any], message: str) -> None:
+    raw = _raw()
+    raw["uncertainty"].update(box)
+    plant = tmp_path / "p.toml"
+    plant.write_text(tomli_w.dumps(raw))
+    assert main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and str(plant) in err[0]
