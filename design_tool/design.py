@@ -385,11 +385,14 @@ def design_robust_gain(
     plant_file: PlantFile,
     law: EventLawConfig,
     *,
+    method: str = "lp",
     objective: str = "feasible",
+    solver: str | None = None,
     tol: Tolerances = DEFAULT_TOLERANCES,
     progress: Callable[[str], None] | None = None,
 ) -> DesignResult:
-    """A gain for the declared interval model (:func:`~etpo.design_tool.interval_design.design_interval_gain`).
+    """A gain for the declared interval model (:func:`~etpo.design_tool.interval_design.design_interval_gain`,
+    the LP, or the LMI on ``A_hi`` with its Metzler rows on ``A_lo``).
 
     ``L >= 0`` with ``A_lo - L C`` Metzler and ``A_hi - L C`` Hurwitz makes both halves of the robust
     bracket cooperative and stable for every model in the bounds (docs/design.md, "Robust bracket");
@@ -408,8 +411,12 @@ def design_robust_gain(
         raise InputError("a robust gain needs declared bounds ([uncertainty] in the plant file)")
     t0 = time.perf_counter()
     system = plant_file.system
-    found = design_interval_gain(bounds.A_lo, bounds.A_hi, system.C, objective=objective)
-    _say(progress, f"  interval lp: {found.solves} solve(s), sigma = {found.sigma:.6g}")
+    if method not in METHODS:
+        raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    found = design_interval_gain(
+        bounds.A_lo, bounds.A_hi, system.C, objective=objective, method=method, gamma=law.gamma, solver=solver
+    )
+    _say(progress, f"  interval {method}: {found.solves} solve(s), sigma = {found.sigma:.6g}")
     L = found.L
     cert = certify(system, L, law, sigma=0.0, tol=tol)
     if not cert.ok:  # cannot happen when the nominal model lies in the bounds; never publish it if it does
@@ -417,7 +424,7 @@ def design_robust_gain(
     q = np.ones(system.n)
     rate = -found.certificate.spectral_abscissa
     return DesignResult(
-        method="lp",
+        method=method,
         objective=objective,
         L=L,
         P=None,
@@ -428,13 +435,13 @@ def design_robust_gain(
         decay_rate=float(rate),
         sigma=found.sigma,
         spectral_abscissa=found.certificate.spectral_abscissa,
-        solver="interval LP (HiGHS)",
-        status="optimal",
+        solver="interval LP (HiGHS)" if method == "lp" else "interval LMI (cvxpy)",
+        status=found.status,
         seconds=time.perf_counter() - t0,
         solves=found.solves,
         certificate=cert,
         notes=(
-            "robust gain for the interval model: A_lo - L C Metzler and A_hi - L C Hurwitz, so both "
+            f"robust gain for the interval model ({method}): A_lo - L C Metzler and A_hi - L C Hurwitz, so both "
             "halves of the bracket are cooperative and stable for every model in the bounds; decay_rate "
             "and spectral_abscissa are those of A_hi - L C",
         ),
@@ -453,10 +460,10 @@ def design_for_plant(
     progress: Callable[[str], None] | None = None,
 ) -> DesignResult:
     """The gain ``etpo design`` makes for a plant file: :func:`design_robust_gain` when it declares
-    bounds that need the robust observer (``method`` is then the interval LP), else :func:`design_gain`."""
+    bounds that need the robust observer (the interval LP or LMI), else :func:`design_gain`."""
     bounds = plant_file.uncertainty
     if bounds is not None and bounds.needs_robust_observer:
-        return design_robust_gain(plant_file, law, objective=objective, progress=progress)
+        return design_robust_gain(plant_file, law, method=method, objective=objective, solver=solver, progress=progress)
     return design_gain(
         plant_file.system,
         law,

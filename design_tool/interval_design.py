@@ -1,4 +1,4 @@
-"""A gain for an interval model ``A_lo <= A <= A_hi``: the copositive LP, compiled once, the certificate decides.
+"""A gain for an interval model ``A_lo <= A <= A_hi``: the copositive LP (or the LMI), the certificate decides.
 
 The LP of :mod:`etpo.design_tool.lp` with its Metzler rows on ``A_lo`` and its Lyapunov rows on
 ``A_hi`` (:mod:`etpo.design_tool.interval_certificate` shows these two matrices decide for the whole
@@ -8,6 +8,7 @@ interval). ``objective="decay"`` bisects the certified decay rate of ``A_hi - L 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -21,18 +22,30 @@ __all__ = ["IntervalDesign", "design_interval_gain"]
 
 @dataclass(frozen=True)
 class IntervalDesign:
-    """A certified gain for the interval model, its decay rate and the certificate."""
+    """A certified gain for the interval model, its decay rate, the certificate and the solver's status."""
 
     L: np.ndarray
     sigma: float
     certificate: IntervalCertificate
     solves: int
+    status: str = "optimal"
 
 
 def design_interval_gain(
-    A_lo: np.ndarray, A_hi: np.ndarray, C: np.ndarray, *, objective: str = "feasible", steps: int = 12
+    A_lo: np.ndarray,
+    A_hi: np.ndarray,
+    C: np.ndarray,
+    *,
+    objective: str = "feasible",
+    steps: int = 12,
+    method: str = "lp",
+    gamma: float | None = None,
+    solver: str | None = None,
 ) -> IntervalDesign:
     """Design ``L >= 0`` with ``A_lo - L C`` Metzler and ``A_hi - L C`` Hurwitz (LP, HiGHS).
+
+    ``method = "lmi"`` solves Theorem 1's SDP on ``A_hi`` (event law ``gamma``) with its Metzler
+    rows on ``A_lo`` instead (cvxpy; ``solver`` as for the nominal LMI); the same certificate decides.
 
     Raises
     ------
@@ -45,12 +58,20 @@ def design_interval_gain(
     """
     if objective not in ("feasible", "decay"):
         raise InputError(f"objective must be 'feasible' or 'decay', got {objective!r}")
+    if method not in ("lp", "lmi") or (method == "lmi" and gamma is None):
+        raise InputError(f"method must be 'lp' or 'lmi' (with the event law's gamma), got {method!r}")
     A_lo, A_hi, C = (np.asarray(M, dtype=float) for M in (A_lo, A_hi, C))
     if np.any(A_lo > A_hi):
         i, j = (int(k) for k in np.argwhere(A_lo > A_hi)[0])
         raise InputError(f"the interval is not ordered: A_lo[{i},{j}] = {A_lo[i, j]:g} > A_hi[{i},{j}]")
     structure = gain_structure(A_lo, C)
-    problem = LpProblem(A_hi, C, structure, A_metzler=A_lo)
+    problem: Any
+    if method == "lmi":
+        from etpo.design_tool.lmi import LmiProblem  # cvxpy takes a second to import
+
+        problem = LmiProblem(A_hi, C, float(gamma), structure, solver, A_metzler=A_lo)  # type: ignore[arg-type]
+    else:
+        problem = LpProblem(A_hi, C, structure, A_metzler=A_lo)
     solves = 0
     last = "no solve"
 
@@ -59,14 +80,14 @@ def design_interval_gain(
         step = problem.solve(sigma)
         solves += 1
         if not step.usable or step.L is None:
-            last = f"LP status {step.status}"
+            last = f"{method.upper()} status {step.status}"
             return None
         L = polish_gain(A_lo, C, step.L, structure)
         cert = certify_interval(A_lo, A_hi, C, L, sigma=sigma)
         if not cert.ok:
             last = "; ".join(cert.failures)
             return None
-        return IntervalDesign(L, sigma, cert, solves)
+        return IntervalDesign(L, sigma, cert, solves, step.status)
 
     best = attempt(0.0)
     if best is None:
@@ -80,4 +101,4 @@ def design_interval_gain(
                 hi = mid
             else:
                 best, lo = found, mid
-    return IntervalDesign(best.L, best.sigma, best.certificate, solves)
+    return IntervalDesign(best.L, best.sigma, best.certificate, solves, best.status)

@@ -68,10 +68,19 @@ class LmiProblem:
     structure : GainStructure
     solver : {"CLARABEL", "SCS"}, optional
         Default: Clarabel up to :data:`CLARABEL_MAX_STATES` states, SCS above.
+    A_metzler : (n, n) array or sparse, optional
+        The matrix whose ``A - L C`` must be Metzler, when it differs from the one in the LMI: for an
+        interval model pass ``A = A_hi`` and ``A_metzler = A_lo`` (as :class:`~etpo.design_tool.lp.LpProblem`).
     """
 
     def __init__(
-        self, A: Matrix, C: np.ndarray, gamma: float, structure: GainStructure, solver: str | None = None
+        self,
+        A: Matrix,
+        C: np.ndarray,
+        gamma: float,
+        structure: GainStructure,
+        solver: str | None = None,
+        A_metzler: Matrix | None = None,
     ) -> None:
         n = A.shape[0]
         if n > LMI_MAX_STATES:
@@ -81,7 +90,7 @@ class LmiProblem:
             )
         self.n, self.r = n, C.shape[0]
         self.scale = time_scale(A)
-        Ad = (A.toarray() if sp.issparse(A) else np.asarray(A, dtype=float)) / self.scale
+        Ad = _dense(A) / self.scale
         self.structure = structure
         self.solver = solver or ("CLARABEL" if n <= CLARABEL_MAX_STATES else "SCS")
         if self.solver not in ("CLARABEL", "SCS"):
@@ -100,7 +109,8 @@ class LmiProblem:
             W = cp.reshape(structure.selector() @ w, (n, self.r), order="F")
             WC = W @ C
             if structure.G.shape[0]:
-                a = offdiag_values(Ad, structure.pair_i, structure.pair_j)
+                Am = Ad if A_metzler is None else _dense(A_metzler) / self.scale
+                a = offdiag_values(Am, structure.pair_i, structure.pair_j)
                 constraints.append(cp.multiply(a, q[structure.pair_i]) - structure.G @ w >= 0)
         else:
             self._w = None
@@ -150,3 +160,7 @@ class LmiProblem:
         # (P, Q, W) is only defined up to a common factor: report it with max(P, Q) = 1.
         c = max(float(np.max(np.abs(p))), float(np.max(np.abs(q))))
         return SolverStep(sigma, status, True, L, p / c, q / c, W / c, seconds)
+
+
+def _dense(A: Matrix) -> np.ndarray:
+    return A.toarray() if sp.issparse(A) else np.asarray(A, dtype=float)

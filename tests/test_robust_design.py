@@ -107,3 +107,19 @@ def test_a_clipped_noisy_sampled_run_of_a_robust_design_holds_and_is_guaranteed(
     assert m.guaranteed and m.bracket_held and m.failed_assumptions == () and m.events > 0
     m2 = simulate(d, monitor="sampled", h=0.01, noise_std=0.05, seed=3).metrics  # Gaussian: not claimed
     assert not m2.guaranteed
+
+
+def test_the_lmi_path_designs_interval_gains_too() -> None:
+    """Theorem 1's SDP on A_hi with its Metzler rows on A_lo: certified by the same interval checks; a
+    gain the nominal LMI would give is not assumed (A_lo's entry bounds it)."""
+    doc = _doc(A_lo=[[-1.2, 0.5], [0.2, -1.2]], A_hi=[[-0.8, 1.5], [0.3, -0.9]])
+    doc["plant"]["A"] = [[-1.0, 1.2], [0.25, -1.0]]
+    pf = parse_plant(doc, warn=False)
+    for objective in ("feasible", "decay"):
+        r = design_for_plant(pf, LAW, method="lmi", objective=objective)
+        assert r.method == "lmi" and r.interval is not None and r.interval.ok
+        assert r.L[1, 0] <= 0.2 + 1e-9  # (A_lo - L C)[1, 0] = 0.2 - L[1, 0] must stay >= 0
+    nominal = design_for_plant(
+        parse_plant({**doc, "uncertainty": {}}, warn=False), LAW, method="lmi", objective="decay"
+    )
+    assert nominal.interval is None
