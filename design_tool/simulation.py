@@ -17,6 +17,10 @@ taken over the dense grid, every event time and the horizon, the point-estimate 
 ``IAE = \\int_0^T e\\,dt``), and the Theorem-2 bound ``alpha / ((alpha + 1) ||A||_2)`` next to the
 measured minimum inter-event time.
 
+For a design with declared bounds the run also reports which declared assumption failed, and
+when (``failed_assumptions``: what the observer saw, plus the offline check of the true state
+against the declared range); any such failure makes ``guaranteed`` false.
+
 This module is pure: no printing, no files, no plots.
 """
 
