@@ -39,6 +39,7 @@ __all__ = [
     "REASON_NAMES",
     "TRIGGER_DEADBAND",
     "TRIGGER_INITIAL",
+    "TRIGGER_INPUT",
     "TRIGGER_LATE",
     "TRIGGER_LOWER",
     "TRIGGER_PERIODIC",
@@ -55,6 +56,8 @@ TRIGGER_UPPER = 2
 TRIGGER_PERIODIC = 3
 TRIGGER_DEADBAND = 4
 TRIGGER_LATE = 5
+#: The known input changed (or left its band): sent so the observer never assumes an input it has not received.
+TRIGGER_INPUT = 6
 
 REASON_NAMES: dict[int, str] = {
     TRIGGER_INITIAL: "initial",
@@ -63,6 +66,7 @@ REASON_NAMES: dict[int, str] = {
     TRIGGER_PERIODIC: "periodic",
     TRIGGER_DEADBAND: "deadband",
     TRIGGER_LATE: "late",
+    TRIGGER_INPUT: "input",
 }
 
 
@@ -81,7 +85,10 @@ class Event:
     reason : int
         ``TRIGGER_*`` code: which rule made the sensor send.
     output : int
-        Index of the output that crossed its band edge, ``-1`` when none did (initial, periodic).
+        Index of the output that crossed its band edge, ``-1`` when none did (initial, periodic, input).
+    u : (m,) ndarray or None
+        The known input ``u(t_k)`` the sensor measured, held by the observer from ``t_k`` on;
+        ``None`` (sent as an empty array) means "the design's scenario input".
     """
 
     seq: int
@@ -89,6 +96,7 @@ class Event:
     y: np.ndarray
     reason: int
     output: int = -1
+    u: np.ndarray | None = None
 
     @property
     def reason_name(self) -> str:

@@ -1,4 +1,4 @@
-"""The msgpack wire format of etpo, version 1 (field tables and sizes in docs/protocol.md).
+"""The msgpack wire format of etpo, version 2 (field tables and sizes in docs/protocol.md).
 
 Every message is a msgpack array whose first element is the protocol version, so a reader can
 reject a message from another version before looking at anything else. Fields are positional:
@@ -8,7 +8,10 @@ Three messages:
 
 - :func:`encode_sample` -- one transmission of the sensor (key ``etpo/<id>/y``)::
 
-      [version, design_id(8 bytes), session, seq, t, [y_1..y_r], reason, output]
+      [version, design_id(8 bytes), session, seq, t, [y_1..y_r], reason, output, [u_1..u_m]]
+
+  ``u`` is the known input the sensor measured at ``t`` (held from ``t`` on); an empty array
+  means "the design's scenario input" (a simulated plant). Version 2 added it.
 
 - :func:`encode_sensor_status` -- the sensor's session start and end (``etpo/<id>/sensor/status``),
   and its progress (``RUNNING``, the reply to a query on ``etpo/<id>/sensor/progress``)::
@@ -85,7 +88,7 @@ __all__ = [
     "max_sample_size",
 ]
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
 # Rejection reasons of the decoders, in the order they are checked.
 OVERSIZE = "oversize"  #: longer than any valid message of this design could be (not unpacked)
@@ -128,6 +131,7 @@ SAMPLE_FIELDS: tuple[tuple[str, str], ...] = (
     ("y", "floats"),
     ("reason", "fixint"),
     ("output", "fixint"),
+    ("u", "floats"),
 )
 ESTIMATE_FIELDS: tuple[tuple[str, str], ...] = (
     ("version", "fixint"),
@@ -279,6 +283,7 @@ def encode_sample(design_id: str, session: int, event: Event) -> bytes:
             _floats(event.y),
             int(event.reason),
             int(event.output),
+            [] if event.u is None else _floats(event.u),
         ]
     )
 
@@ -326,9 +331,10 @@ def _estimate_message(
     return _PACKER.pack([PROTOCOL_VERSION, design, session, seq, t, status, upper, lower, midpoint])
 
 
-def max_sample_size(n_outputs: int) -> int:
-    """An upper bound on the encoded size of a valid sample with ``n_outputs`` outputs."""
-    return _OVERHEAD + _FLOAT_BYTES * n_outputs
+def max_sample_size(n_outputs: int, n_inputs: int | None = None) -> int:
+    """An upper bound on the encoded size of a valid sample with ``n_outputs`` outputs and
+    ``n_inputs`` inputs (``None``: any number up to :data:`FIXARRAY_MAX`)."""
+    return _OVERHEAD + _FLOAT_BYTES * (n_outputs + (FIXARRAY_MAX if n_inputs is None else n_inputs))
 
 
 # --- decoding -------------------------------------------------------------------------------------
@@ -395,14 +401,24 @@ def _expected_id(design_id: str | None) -> bytes | None:
     return None if design_id is None else design_id_bytes(design_id)
 
 
-def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int) -> bool:
+def _inputs_ok(u: Any, m: int | None) -> bool:
+    """``u`` is an empty array or ``m`` (any count up to :data:`FIXARRAY_MAX` when ``m`` is ``None``)
+    float64 entries in ``[0, MAX_MAGNITUDE]``."""
+    return (
+        type(u) is list
+        and (len(u) == 0 or (len(u) == m if m is not None else len(u) <= FIXARRAY_MAX))
+        and all(type(v) is float and 0.0 <= v <= MAX_MAGNITUDE for v in u)
+    )
+
+
+def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int, m: int | None = None) -> bool:
     """All of :func:`decode_sample`'s checks at once, for the usual case of a valid sample.
 
     ``True`` implies that every check below it passes (exact types, as msgpack returns them);
     ``False`` only sends the sample through the checks one by one, which name the problem. One
     expression instead of a dozen calls: this runs for every sample an observer receives.
     """
-    _, design, session, seq, t, y, reason, output = f
+    _, design, session, seq, t, y, reason, output, u = f
     return (
         type(design) is bytes
         and (design == expected if expected is not None else len(design) == _DESIGN_ID_BYTES)
@@ -419,25 +435,36 @@ def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int) -> bool:
         and reason in REASON_NAMES
         and type(output) is int
         and -1 <= output < n
+        and _inputs_ok(u, m)
     )
 
 
-def decode_sample(data: bytes | bytearray | memoryview, *, design_id: str, n_outputs: int) -> WireSample:
+def decode_sample(
+    data: bytes | bytearray | memoryview, *, design_id: str, n_outputs: int, n_inputs: int | None = None
+) -> WireSample:
     """Decode and validate one output sample for the design ``design_id`` with ``n_outputs`` outputs.
+
+    ``u`` must be empty (the scenario's input) or have ``n_inputs`` entries (``None``: any number
+    up to :data:`FIXARRAY_MAX`); the decoded :attr:`Event.u <etpo.shared.event_law.Event.u>` is
+    ``None`` for an empty one.
 
     Raises
     ------
     WireError
         With ``reason`` one of :data:`WIRE_REASONS`, checked in that order.
     """
-    f = _unpack(data, max_sample_size(n_outputs), len(SAMPLE_FIELDS), "sample")
+    f = _unpack(data, max_sample_size(n_outputs, n_inputs), len(SAMPLE_FIELDS), "sample")
     expected = _expected_id(design_id)
-    if _plainly_valid_sample(f, expected, n_outputs):
-        return WireSample(f[2], Event(f[3], f[4], np.array(f[5], dtype=float), f[6], f[7]))
-    return _checked_sample(f, expected, n_outputs)
+    if _plainly_valid_sample(f, expected, n_outputs, n_inputs):
+        return WireSample(f[2], Event(f[3], f[4], np.array(f[5], dtype=float), f[6], f[7], _held_input(f[8])))
+    return _checked_sample(f, expected, n_outputs, n_inputs)
 
 
-def _checked_sample(f: list[Any], expected: bytes | None, n_outputs: int) -> WireSample:
+def _held_input(u: list[float]) -> np.ndarray | None:
+    return np.array(u, dtype=float) if u else None
+
+
+def _checked_sample(f: list[Any], expected: bytes | None, n_outputs: int, n_inputs: int | None) -> WireSample:
     # Something is off: the checks one by one, to name the first problem.
     _check_design(f[1], expected)
     session = _int_field(f[2], "session", 0, _SESSION_MAX)
@@ -446,15 +473,20 @@ def _checked_sample(f: list[Any], expected: bytes | None, n_outputs: int) -> Wir
     y = _vector(f[5], "y", n_outputs)
     reason = _int_field(f[6], "reason", -(2**31), 2**31)
     output = _int_field(f[7], "output", -(2**31), 2**31)
+    u = _vector(f[8], "u", None)
+    if u and len(u) != (n_inputs if n_inputs is not None else min(len(u), FIXARRAY_MAX)):
+        want = f"0 or {n_inputs}" if n_inputs is not None else f"at most {FIXARRAY_MAX}"
+        raise WireError(LENGTH, f"u has {len(u)} entries, expected {want}")
     _finite_nonneg([t], "t")
     _finite_nonneg(y, "y")
-    if any(v > MAX_MAGNITUDE for v in y):
-        raise WireError(RANGE, f"y above {MAX_MAGNITUDE:g}")
+    _finite_nonneg(u, "u")
+    if any(v > MAX_MAGNITUDE for v in (*y, *u)):
+        raise WireError(RANGE, f"y or u above {MAX_MAGNITUDE:g}")
     if reason not in REASON_NAMES:
         raise WireError(TRIGGER, f"unknown trigger reason {reason}")
     if not -1 <= output < n_outputs:
         raise WireError(TRIGGER, f"output index {output} outside [-1, {n_outputs})")
-    return WireSample(session, Event(seq, t, np.array(y, dtype=float), reason, output))
+    return WireSample(session, Event(seq, t, np.array(y, dtype=float), reason, output, _held_input(u)))
 
 
 def decode_sensor_status(data: bytes | bytearray | memoryview, *, design_id: str | None = None) -> SensorStatus:
@@ -512,18 +544,23 @@ def _uint_bytes(v: int) -> int:
 
 
 def canonical_dtype(
-    fields: tuple[tuple[str, str], ...], length: int, uint_bytes: dict[str, int]
+    fields: tuple[tuple[str, str], ...],
+    length: int,
+    uint_bytes: dict[str, int],
+    lengths: dict[str, int] | None = None,
 ) -> tuple[np.dtype, dict[str, int]]:
     """The byte layout of a message of ``fields`` as msgpack writes it, as a numpy structured dtype.
 
-    ``length`` is the length of every ``floats`` field; ``uint_bytes`` the bytes after the marker
+    ``length`` is the length of every ``floats`` field not named in ``lengths`` (which may also
+    give 0: an empty array, its header alone); ``uint_bytes`` the bytes after the marker
     of each ``uint`` field. Returns the dtype and the constant bytes it must hold (markers and
     headers, by field name): the layout declared once in :data:`SAMPLE_FIELDS` /
     :data:`ESTIMATE_FIELDS`, read by :class:`SampleBatchDecoder` and written by
     :class:`EstimateBatchEncoder`.
     """
-    if not 1 <= length <= FIXARRAY_MAX:
-        raise ValueError(f"the canonical layout has vectors of 1..{FIXARRAY_MAX} entries, got {length}")
+    sizes = lengths or {}
+    if not 1 <= length <= FIXARRAY_MAX or not all(0 <= v <= FIXARRAY_MAX for v in sizes.values()):
+        raise ValueError(f"the canonical layout has vectors of 1..{FIXARRAY_MAX} entries, got {length}, {sizes}")
     parts: list[Any] = [("array", "u1")]
     const = {"array": _FIXARRAY | len(fields)}
     for name, form in fields:
@@ -543,8 +580,11 @@ def canonical_dtype(
             parts += [(f"{name}_marker", "u1"), (name, ">f8")]
             const[f"{name}_marker"] = _FLOAT64
         elif form == "floats":
-            parts += [(f"{name}_head", "u1"), (name, [("marker", "u1"), ("value", ">f8")], (length,))]
-            const[f"{name}_head"] = _FIXARRAY | length
+            k = sizes.get(name, length)
+            parts.append((f"{name}_head", "u1"))
+            if k:
+                parts.append((name, [("marker", "u1"), ("value", ">f8")], (k,)))
+            const[f"{name}_head"] = _FIXARRAY | k
         else:
             raise ValueError(f"unknown field form {form!r}")
     return np.dtype(parts), const
@@ -552,7 +592,11 @@ def canonical_dtype(
 
 @dataclass
 class DecodedBatch:
-    """Fields of a batch of sample payloads; ``ok[i]`` says whether payload ``i`` was decoded here."""
+    """Fields of a batch of sample payloads; ``ok[i]`` says whether payload ``i`` was decoded here.
+
+    ``u`` has the design's ``m`` columns; ``u_given[i]`` is false for a sample whose ``u`` was
+    empty (the scenario's input; its row of ``u`` is zeros).
+    """
 
     ok: np.ndarray
     session: np.ndarray
@@ -561,6 +605,8 @@ class DecodedBatch:
     y: np.ndarray
     reason: np.ndarray
     output: np.ndarray
+    u: np.ndarray
+    u_given: np.ndarray
 
 
 #: Trigger reasons are the codes 0 .. _MAX_REASON, so a valid reason is one comparison.
@@ -580,18 +626,25 @@ class SampleBatchDecoder:
     design_id : str
     n_outputs : int
         ``r``, at most :data:`FIXARRAY_MAX`.
+    n_inputs : int, optional
+        ``m``: samples carry an empty ``u`` or ``m`` entries (``None``: the batch path takes only
+        empty ones, and :meth:`decode_one` any count up to :data:`FIXARRAY_MAX`, as
+        :func:`decode_sample` does).
     """
 
-    def __init__(self, design_id: str, n_outputs: int) -> None:
+    def __init__(self, design_id: str, n_outputs: int, n_inputs: int | None = None) -> None:
         self._expected = design_id_bytes(design_id)
         self.design = np.frombuffer(self._expected, dtype=np.uint8)
         self.r = int(n_outputs)
-        self._limit = max_sample_size(self.r)
-        #: (dtype, constant bytes) by payload length; one per form of the sequence number.
-        self._layouts: dict[int, tuple[np.dtype, dict[str, int]]] = {}
-        for k in (0, 1, 2, 4, 8):
-            dt, const = canonical_dtype(SAMPLE_FIELDS, self.r, {"session": _SESSION_BYTES, "seq": k})
-            self._layouts[dt.itemsize] = (dt, const)
+        self.m = n_inputs
+        self._limit = max_sample_size(self.r, n_inputs)
+        #: (dtype, constant bytes, u entries) by payload length; one per form of the sequence number
+        #: and length of u (two of them can have the same size: each is tried).
+        self._layouts: dict[int, list[tuple[np.dtype, dict[str, int], int]]] = {}
+        for mu in sorted({0, n_inputs or 0}):
+            for k in (0, 1, 2, 4, 8):
+                dt, const = canonical_dtype(SAMPLE_FIELDS, self.r, {"session": _SESSION_BYTES, "seq": k}, {"u": mu})
+                self._layouts.setdefault(dt.itemsize, []).append((dt, const, mu))
 
     def decode_one(self, data: bytes) -> list[Any] | None:
         """A batch of one, without numpy (the latency case: any valid sample, not only the canonical
@@ -610,49 +663,63 @@ class SampleBatchDecoder:
             and len(f) == _SAMPLE_LEN
             and type(f[0]) is int
             and f[0] == PROTOCOL_VERSION
-            and _plainly_valid_sample(f, self._expected, self.r)
+            and _plainly_valid_sample(f, self._expected, self.r, self.m)
         ):
             return f
         return None
 
     def decode(self, payloads: Sequence[bytes]) -> DecodedBatch:
-        m, r = len(payloads), self.r
+        m, r, mu = len(payloads), self.r, self.m or 0
         out = DecodedBatch(
             np.zeros(m, bool), np.zeros(m, np.int64), np.zeros(m, np.int64), np.zeros(m),
-            np.zeros((m, r)), np.zeros(m, np.int64), np.zeros(m, np.int64),
+            np.zeros((m, r)), np.zeros(m, np.int64), np.zeros(m, np.int64), np.zeros((m, mu)), np.zeros(m, bool),
         )  # fmt: skip
         groups: dict[int, list[int]] = {}
         for i, p in enumerate(payloads):
             if len(p) in self._layouts:
                 groups.setdefault(len(p), []).append(i)
         for length, idx in groups.items():
-            dt, const = self._layouts[length]
-            a = np.frombuffer(b"".join(payloads[i] for i in idx), dtype=dt)
-            ok = a["version"] == PROTOCOL_VERSION
-            for name, value in const.items():
-                ok &= a[name] == value
-            ok &= np.all(a["design"] == self.design, axis=1)
-            ok &= np.all(a["y"]["marker"] == _FLOAT64, axis=1)
-            seq = a["seq"].astype(np.uint64)
-            ok &= seq < 0x80 if "seq_marker" not in const else seq <= SEQ_MAX
-            t = a["t"].astype(float)
-            y = a["y"]["value"].astype(float)
-            # NaN fails every comparison; t needs no upper bound, as in decode_sample.
-            ok &= (t >= 0) & (t < math.inf) & np.all((y >= 0) & (y <= MAX_MAGNITUDE), axis=1)
-            reason = a["reason"].astype(np.int64)
-            ok &= reason <= _MAX_REASON
-            output = a["output"].astype(np.int64)
-            output = np.where(output == 0xFF, -1, output)  # the negative fixint -1
-            ok &= output < r
-            ii = np.asarray(idx)
-            out.ok[ii] = ok
-            out.session[ii] = a["session"]
-            out.seq[ii] = seq.astype(np.int64)
-            out.t[ii] = t
-            out.y[ii] = y
-            out.reason[ii] = reason
-            out.output[ii] = output
+            blob = b"".join(payloads[i] for i in idx)
+            for dt, const, size_u in self._layouts[length]:
+                self._decode_layout(out, np.asarray(idx), np.frombuffer(blob, dtype=dt), const, size_u)
         return out
+
+    def _decode_layout(
+        self, out: DecodedBatch, ii: np.ndarray, a: np.ndarray, const: dict[str, int], size_u: int
+    ) -> None:
+        """Decode the rows ``ii`` as one layout; rows another layout already decoded stay."""
+        r = self.r
+        ok = a["version"] == PROTOCOL_VERSION
+        for name, value in const.items():
+            ok &= a[name] == value
+        ok &= np.all(a["design"] == self.design, axis=1)
+        ok &= np.all(a["y"]["marker"] == _FLOAT64, axis=1)
+        seq = a["seq"].astype(np.uint64)
+        ok &= seq < 0x80 if "seq_marker" not in const else seq <= SEQ_MAX
+        t = a["t"].astype(float)
+        y = a["y"]["value"].astype(float)
+        # NaN fails every comparison; t needs no upper bound, as in decode_sample.
+        ok &= (t >= 0) & (t < math.inf) & np.all((y >= 0) & (y <= MAX_MAGNITUDE), axis=1)
+        reason = a["reason"].astype(np.int64)
+        ok &= reason <= _MAX_REASON
+        output = a["output"].astype(np.int64)
+        output = np.where(output == 0xFF, -1, output)  # the negative fixint -1
+        ok &= output < r
+        if size_u:
+            u = a["u"]["value"].astype(float)
+            ok &= np.all(a["u"]["marker"] == _FLOAT64, axis=1) & np.all((u >= 0) & (u <= MAX_MAGNITUDE), axis=1)
+        ok &= ~out.ok[ii]
+        rows = ii[ok]
+        out.ok[rows] = True
+        out.session[rows] = a["session"][ok]
+        out.seq[rows] = seq.astype(np.int64)[ok]
+        out.t[rows] = t[ok]
+        out.y[rows] = y[ok]
+        out.reason[rows] = reason[ok]
+        out.output[rows] = output[ok]
+        if size_u:
+            out.u[rows] = u[ok]
+            out.u_given[rows] = True
 
 
 class EstimateBatchEncoder:

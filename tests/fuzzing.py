@@ -16,6 +16,8 @@ from typing import Any
 
 import msgpack
 
+from etpo.shared.wire import PROTOCOL_VERSION
+
 __all__ = ["mutate", "mutations", "random_value", "sample_fields"]
 
 _SPECIAL_FLOATS = (0.0, -0.0, 1e-310, 1e308, -1.0, math.inf, -math.inf, math.nan, 2.5, 1e300)
@@ -45,8 +47,8 @@ def random_value(rng: random.Random, depth: int = 0) -> Any:
 
 
 def sample_fields(design_id: bytes, session: int, seq: int, t: float, y: list[float]) -> list[Any]:
-    """The fields of a valid version-1 sample (see :mod:`etpo.shared.wire`)."""
-    return [1, design_id, session, seq, t, list(y), 1, 0]
+    """The fields of a valid sample of the current version (see :mod:`etpo.shared.wire`), no input."""
+    return [PROTOCOL_VERSION, design_id, session, seq, t, list(y), 1, 0, []]
 
 
 def _pack(obj: Any) -> bytes:

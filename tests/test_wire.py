@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from etpo.shared.event_law import TRIGGER_LATE, TRIGGER_LOWER, TRIGGER_UPPER, Event
+from etpo.shared.event_law import TRIGGER_INPUT, TRIGGER_LATE, TRIGGER_LOWER, TRIGGER_UPPER, Event
 from etpo.shared.wire import (
     DESIGN,
     GARBAGE,
@@ -19,6 +19,7 @@ from etpo.shared.wire import (
     NONFINITE,
     OVERSIZE,
     PROTOCOL_VERSION,
+    RANGE,
     SHAPE,
     TRIGGER,
     VERSION,
@@ -57,6 +58,7 @@ def _fields(**changes) -> list:
         "y": [0.5],
         "reason": TRIGGER_LOWER,
         "output": 0,
+        "u": [],
     }
     f.update(changes)
     return list(f.values())
@@ -79,13 +81,37 @@ def test_sample_round_trip_is_exact(r: int) -> None:
 
 @pytest.mark.parametrize(
     ("r", "seq", "size"),
-    [(1, 0, 39), (1, 127, 39), (1, 128, 40), (1, 65535, 41), (1, 65536, 43), (3, 0, 57), (3, 200, 58)],
+    [(1, 0, 40), (1, 127, 40), (1, 128, 41), (1, 65535, 42), (1, 65536, 44), (3, 0, 58), (3, 200, 59)],
 )
 def test_sample_sizes_are_the_documented_ones(r: int, seq: int, size: int) -> None:
-    # docs/protocol.md: 30 + 9 r bytes for seq < 128, +1 / +2 / +4 for larger sequence numbers.
+    # docs/protocol.md: 31 + 9 r bytes for seq < 128, +1 / +2 / +4 for larger sequence numbers.
     payload = encode_sample(DID, SESSION, _event(seq=seq, y=np.ones(r)))
     assert len(payload) == size
-    assert len(payload) <= max_sample_size(r)
+    assert len(payload) <= max_sample_size(r, 0)
+    # With the input: 9 bytes per entry of u.
+    with_u = encode_sample(DID, SESSION, Event(seq, 1.25, np.ones(r), TRIGGER_INPUT, -1, np.array([3.25, 0.0])))
+    assert len(with_u) == size + 18 and len(with_u) <= max_sample_size(r, 2)
+
+
+def test_the_input_round_trips_and_empty_means_the_scenario_s() -> None:
+    u = np.array([3.2567, 0.0])
+    ws = decode_sample(encode_sample(DID, SESSION, Event(4, 8.0, np.ones(1), TRIGGER_INPUT, -1, u)),
+                       design_id=DID, n_outputs=1, n_inputs=2)  # fmt: skip
+    assert ws.event.reason == TRIGGER_INPUT and ws.event.reason_name == "input"
+    assert np.array_equal(ws.event.u, u) and ws.event.u.dtype == np.float64
+    assert _decode(encode_sample(DID, SESSION, _event())).event.u is None
+
+
+@pytest.mark.parametrize(
+    ("u", "n_inputs", "reason"),
+    [([1.0], 2, LENGTH), ([1.0] * 16, None, LENGTH), ([math.nan], None, NONFINITE), ([-0.5], 1, NEGATIVE),
+     ([2e100], 1, RANGE), (1.0, 1, SHAPE), ([1], 1, SHAPE)],
+)  # fmt: skip
+def test_a_bad_input_vector_has_its_reason(u, n_inputs, reason: str) -> None:
+    data = msgpack.packb(_fields(u=u), use_bin_type=True)
+    with pytest.raises(WireError) as info:
+        decode_sample(data, design_id=DID, n_outputs=1, n_inputs=n_inputs)
+    assert info.value.reason == reason
 
 
 def test_status_and_estimate_round_trip_and_sizes() -> None:
@@ -116,7 +142,7 @@ def _reason(payload: bytes, r: int = 1) -> str:
         (msgpack.packb({"seq": 1}), GARBAGE),
         (msgpack.packb(7), GARBAGE),
         (msgpack.packb(_fields()) + b"\x00", GARBAGE),  # trailing bytes
-        (msgpack.packb(_fields(version=2), use_bin_type=True), VERSION),
+        (msgpack.packb(_fields(version=1), use_bin_type=True), VERSION),  # the version before the input
         (msgpack.packb(_fields(version="1"), use_bin_type=True), VERSION),
         (msgpack.packb(_fields()[:-1], use_bin_type=True), SHAPE),
         (msgpack.packb([*_fields(), 0], use_bin_type=True), SHAPE),
@@ -180,7 +206,7 @@ def test_random_bytes_only_ever_raise_wire_error(data: bytes) -> None:
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.integers(0, 38), st.integers(0, 255))
+@given(st.integers(0, 39), st.integers(0, 255))
 def test_single_byte_corruption_of_a_valid_sample_is_caught_or_harmless(pos: int, value: int) -> None:
     payload = bytearray(encode_sample(DID, SESSION, _event()))
     payload[pos] = value

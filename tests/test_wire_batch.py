@@ -20,6 +20,7 @@ from etpo.shared.event_law import REASON_NAMES, Event
 from etpo.shared.wire import (
     ESTIMATE_FIELDS,
     MAX_MAGNITUDE,
+    PROTOCOL_VERSION,
     SAMPLE_FIELDS,
     EstimateBatchEncoder,
     EstimateMessage,
@@ -46,22 +47,27 @@ def _check(dec: SampleBatchDecoder, payloads: list[bytes]) -> np.ndarray:
     for j, data in enumerate(payloads):
         if not out.ok[j]:
             continue
-        ws = decode_sample(data, design_id=DID, n_outputs=dec.r)  # raises if the batch decoder was wrong
+        ws = decode_sample(data, design_id=DID, n_outputs=dec.r, n_inputs=dec.m)  # raises if the decoder was wrong
         got = (out.session[j], out.seq[j], out.t[j], out.reason[j], out.output[j])
         assert (ws.session, ws.event.seq, ws.event.t, ws.event.reason, ws.event.output) == got
         assert np.array_equal(ws.event.y, out.y[j])
+        assert (ws.event.u is not None) == out.u_given[j]
+        if ws.event.u is not None:
+            assert np.array_equal(ws.event.u, out.u[j])
     return out.ok
 
 
 def test_the_tables_are_the_layouts_the_encoders_write() -> None:
     """Every field of the tables, in order, is what msgpack writes (sizes from the table alone)."""
     ev = Event(300, 1.5, np.array([0.25, 2.0]), 0, 1)
-    dt, _ = canonical_dtype(SAMPLE_FIELDS, 2, {"session": 4, "seq": 2})
+    dt, _ = canonical_dtype(SAMPLE_FIELDS, 2, {"session": 4, "seq": 2}, {"u": 0})
     assert dt.itemsize == len(encode_sample(DID, 2**31, ev))
+    dt, _ = canonical_dtype(SAMPLE_FIELDS, 2, {"session": 4, "seq": 2}, {"u": 3})
+    assert dt.itemsize == len(encode_sample(DID, 2**31, Event(300, 1.5, np.array([0.25, 2.0]), 6, -1, np.ones(3))))
     msg = EstimateMessage(2**31, 5, 1.5, EstimateStatus.GUARANTEED, np.ones(3), np.zeros(3), 0.5 * np.ones(3))
     dt, _ = canonical_dtype(ESTIMATE_FIELDS, 3, {"session": 4, "seq": 0})
     assert dt.itemsize == len(encode_estimate(DID, msg))
-    assert [n for n, _ in SAMPLE_FIELDS] == ["version", "design", "session", "seq", "t", "y", "reason", "output"]
+    assert [n for n, _ in SAMPLE_FIELDS] == ["version", "design", "session", "seq", "t", "y", "reason", "output", "u"]
 
 
 @pytest.mark.parametrize("r", [1, 2, 15])
@@ -96,6 +102,29 @@ def test_mutated_samples_are_decoded_only_if_decode_sample_agrees() -> None:
     assert 0 < ok.sum() < len(ok)  # the mutations hit both values and structure
 
 
+@pytest.mark.parametrize("m", [1, 2])
+def test_samples_with_and_without_the_input_decode_as_decode_sample_does(m: int) -> None:
+    """Both lengths of u (empty: the scenario's input; m entries) in one batch, valid and mutated;
+    with m = 1 an 8-byte sequence number and an empty u have the size of a fixint one with u."""
+    rng = np.random.default_rng(40 + m)
+    dec = SampleBatchDecoder(DID, 1, n_inputs=m)
+    valid, mutated = [], []
+    for k, seq in enumerate(INTS * 4):
+        u = None if k % 2 else rng.uniform(0.0, 5.0, m)
+        ev = Event(seq, float(rng.uniform(0, 50)), rng.uniform(0, 3, 1), 6 if u is not None else 1, -1, u)
+        b = encode_sample(DID, SESSIONS[k % 3], ev)
+        valid.append(b)
+        c = bytearray(b)
+        c[int(rng.integers(0, len(c)))] = int(rng.integers(0, 256))
+        mutated.append(bytes(c))
+    assert _check(dec, valid).all()
+    ok = _check(dec, mutated)
+    assert 0 < ok.sum() < len(ok)
+    # A decoder that does not know m takes only the empty input in bulk (the rest: decode_sample).
+    plain = SampleBatchDecoder(DID, 1).decode(valid)
+    assert plain.ok.tolist() == [k % 2 == 1 for k in range(len(valid))]
+
+
 @pytest.mark.parametrize(
     "y, t",
     [([math.nan, 1.0], 1.0), ([1.0, math.nan], 1.0), ([1.0, math.inf], 1.0), ([1.0, -0.5], 1.0),
@@ -103,7 +132,7 @@ def test_mutated_samples_are_decoded_only_if_decode_sample_agrees() -> None:
 )  # fmt: skip
 def test_values_decode_sample_refuses_are_refused(y: list[float], t: float) -> None:
     """Written with msgpack directly: the encoder would not produce them."""
-    data = msgpack.packb([1, bytes.fromhex(DID), 77_777, 12, t, y, 0, -1], use_bin_type=True)
+    data = msgpack.packb([PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 12, t, y, 0, -1, []], use_bin_type=True)
     with pytest.raises(WireError):
         decode_sample(data, design_id=DID, n_outputs=2)
     assert not SampleBatchDecoder(DID, 2).decode([data]).ok[0]
@@ -111,7 +140,9 @@ def test_values_decode_sample_refuses_are_refused(y: list[float], t: float) -> N
 
 def test_a_sequence_number_beyond_decode_sample_s_range_is_refused() -> None:
     """A gap given up at the top of the range asks for seq 2**63 next, which msgpack can write."""
-    data = msgpack.packb([1, bytes.fromhex(DID), 77_777, 2**63, 1.0, [0.5], 0, -1], use_bin_type=True)
+    data = msgpack.packb(
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 2**63, 1.0, [0.5], 0, -1, []], use_bin_type=True
+    )
     with pytest.raises(WireError):
         decode_sample(data, design_id=DID, n_outputs=1)
     assert not SampleBatchDecoder(DID, 1).decode([data]).ok[0]
@@ -120,7 +151,9 @@ def test_a_sequence_number_beyond_decode_sample_s_range_is_refused() -> None:
 def test_other_encodings_of_a_valid_sample_take_the_full_path() -> None:
     """float32 values, another design, trailing or missing bytes are not the canonical layout."""
     dec = SampleBatchDecoder(DID, 1)
-    as_f32 = msgpack.packb([1, bytes.fromhex(DID), 77_777, 12, 1.0, [0.5], 0, -1], use_single_float=True)
+    as_f32 = msgpack.packb(
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 12, 1.0, [0.5], 0, -1, []], use_single_float=True
+    )
     assert decode_sample(as_f32, design_id=DID, n_outputs=1).event.t == 1.0
     canonical = encode_sample(DID, 77_777, Event(12, 1.0, np.array([0.5]), 0))
     other = encode_sample("fedcba9876543210", 77_777, Event(12, 1.0, np.array([0.5]), 0))

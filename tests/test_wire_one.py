@@ -18,6 +18,7 @@ from fuzzing import mutations, sample_fields
 from etpo.shared.event_law import REASON_NAMES, Event
 from etpo.shared.wire import (
     MAX_MAGNITUDE,
+    PROTOCOL_VERSION,
     EstimateBatchEncoder,
     EstimateMessage,
     EstimateStatus,
@@ -38,10 +39,11 @@ def _agrees(dec: SampleBatchDecoder, data: bytes) -> bool:
     f = dec.decode_one(data)
     if f is None:
         return False
-    ws = decode_sample(data, design_id=DID, n_outputs=dec.r)  # raises if decode_one was wrong
+    ws = decode_sample(data, design_id=DID, n_outputs=dec.r, n_inputs=dec.m)  # raises if decode_one was wrong
     assert f[2:5] == [ws.session, ws.event.seq, ws.event.t]
     assert f[5] == ws.event.y.tolist() and all(type(v) is float for v in f[5])
     assert (f[6], f[7]) == (ws.event.reason, ws.event.output)
+    assert f[8] == ([] if ws.event.u is None else ws.event.u.tolist())
     return True
 
 
@@ -80,7 +82,7 @@ def test_mutated_samples_are_decoded_only_if_decode_sample_agrees() -> None:
 @pytest.mark.parametrize(
     "fields",
     [
-        [1, bytes.fromhex(DID), 7, 3, -1.0, [1.0], 1, 0],  # negative time
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, -1.0, [1.0], 1, 0, []],  # negative time
         [1, bytes.fromhex(DID), 7, 3, 1.0, [float("nan")], 1, 0],  # NaN output
         [1, bytes.fromhex(DID), 7, 3, 1.0, [2 * MAX_MAGNITUDE], 1, 0],  # output out of range
         [1, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 99, 0],  # unknown reason
@@ -117,3 +119,14 @@ def test_estimate_batch_of_one_is_byte_identical_to_encode_estimate(n: int) -> N
                 assert enc.encode_one(session, seq, t, status, [*up.tolist(), *lo.tolist()]) == encode_estimate(
                     DID, msg
                 )
+
+
+def test_decode_one_takes_the_input_only_as_decode_sample_does() -> None:
+    rng = np.random.default_rng(15)
+    with_m, any_m = SampleBatchDecoder(DID, 1, n_inputs=2), SampleBatchDecoder(DID, 1)
+    for k in range(200):
+        u = None if k % 3 == 0 else rng.uniform(0.0, 4.0, 1 + k % 3)  # lengths 0, 2 and 1
+        data = encode_sample(DID, 2**31 + k, Event(k, 0.5 * k, rng.uniform(0, 2, 1), 6, -1, u))
+        # decode_sample with n_inputs=2 refuses u of length 1; decode_one must then refuse it too.
+        assert _agrees(with_m, data) == (u is None or len(u) == 2)
+        assert _agrees(any_m, data)
