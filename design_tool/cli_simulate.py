@@ -7,6 +7,11 @@ counted), the minimum inter-event time next to Theorem 2's bound, the bracket ma
 point-estimate error. ``--rule``, ``--abs-threshold`` and ``--min-inter-event`` override the
 design's event law for this run only.
 
+``--replay FILE`` replays a measured record instead of simulating
+(:mod:`etpo.design_tool.replay`): readings -> event law -> observer, the bracket checked against
+every reading (``output_coverage``); the record's columns come from ``--plant-file``'s
+``[record]`` table or the column flags.
+
 Exit status: 0 when the bracket held and the theory guarantees it, 1 when it broke or is not
 guaranteed (``guaranteed: false``), 2 bad input.
 """
@@ -19,7 +24,8 @@ import json
 from etpo.design_tool.cli_common import warn_hazards
 from etpo.design_tool.simulation import SimulationResult, simulate
 from etpo.shared.cli_values import json_safe, source_options
-from etpo.shared.design_file import RULES, load_design
+from etpo.shared.design_file import RULES, Design, load_design
+from etpo.shared.readings_cli import add_record_arguments
 from etpo.shared.sensor_core import MONITORS, POLICIES
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
@@ -54,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-events", type=int, default=100_000, metavar="N", help="stop a run with more events")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     p.add_argument("--plot", metavar="FILE.png", help="write states, estimates and inter-event times to FILE.png")
+    g = p.add_argument_group("replay of a measured record (instead of the simulator)")
+    g.add_argument("--replay", metavar="FILE", help="replay this record (.csv or .parquet) through law and observer")
+    add_record_arguments(g)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {k: getattr(args, k) for k in _LAW_FLAGS if getattr(args, k) is not None}
     if overrides:
         design = design.with_law(**overrides)
+    if args.replay is not None:
+        return _run_replay(design, args, plot_path)
     scenario = design.scenario.with_overrides(x0=args.x0, xhat0=args.xhat0, horizon=args.horizon)
     warn_hazards("simulate", design.system, scenario, design.law)
     result = simulate(
@@ -122,4 +133,51 @@ def format_report(result: SimulationResult) -> str:
         f"midpoint error: final {m.final_error:.3e}, max {m.max_error:.3e}, IAE {m.iae:.3e}; "
         f"final bracket width {m.final_width:.3e}"
     )
+    return "\n".join(lines)
+
+
+def _run_replay(design: Design, args: argparse.Namespace, plot_path: object) -> int:
+    from etpo.design_tool.replay import replay
+    from etpo.shared.readings import record_readings
+    from etpo.shared.readings_cli import record_setup
+
+    setup = record_setup(args.replay, args)
+    unc = setup.plant_file.uncertainty if setup.plant_file is not None else None
+    result = replay(
+        design, list(record_readings(setup.record)), period=setup.record.period, uncertainty=unc,
+        input_band=setup.input_band,
+    )  # fmt: skip
+    if plot_path is not None:
+        from etpo.design_tool.plots import save_figure
+        from etpo.design_tool.replay_plot import replay_figure
+
+        save_figure(replay_figure(result), plot_path)  # type: ignore[arg-type]
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(json_safe(summary), indent=None))
+    else:
+        print(format_replay_report(summary))
+        if plot_path is not None:
+            print(f"plot written to {plot_path}")
+    return 0 if result.guaranteed and result.output_coverage == 1.0 else 1
+
+
+def format_replay_report(s: dict) -> str:
+    """The human-readable report of one replay (its ``--json`` summary)."""
+    law = s["law"]
+    lines = [
+        f"design {s['design_id']}: alpha {law['alpha']:g}, beta {law['beta']:g}, rule {law['rule']}",
+        f"readings: {s['samples']} ({s['readings']['used']} used, skipped {s['readings']['skipped'] or 'none'})",
+        f"sent:     {s['transmissions']} of {s['periodic_equivalent']} periodic "
+        f"({100 * s['transmission_fraction']:.1f} %); by reason: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(s["by_reason"].items())),
+        f"coverage: {s['output_coverage']:.4f} of the readings inside the output bracket "
+        f"({s['uncovered']} outside, {s['saturated']} saturated)",
+        f"width:    output bracket median {s['output_bracket_width']['median']:.4g}, "
+        f"max {s['output_bracket_width']['max']:.4g}",
+        "bracket:  " + ("[guaranteed]" if s["guaranteed"] else "[not guaranteed]"),
+    ]
+    lines += [f"  - {note}" for note in s["not_guaranteed_because"]]
+    lines += [f"  - failed: {f['name']} from t = {f['t']:g} s" + (f" ({f['count']} readings)" if "count" in f else "")
+              for f in s["failed_assumptions"]]  # fmt: skip
     return "\n".join(lines)

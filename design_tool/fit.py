@@ -28,7 +28,7 @@ from scipy.optimize import least_squares
 from etpo.shared.errors import InputError
 from etpo.shared.record import Record
 
-__all__ = ["TwoTankFit", "fit_two_tank", "simulate_two_tank"]
+__all__ = ["SAFETY", "TwoTankBounds", "TwoTankFit", "calibrate", "fit_two_tank", "simulate_two_tank"]
 
 #: Runge-Kutta substeps per record sample in the free-run simulation.
 _SUBSTEPS = 4
@@ -205,4 +205,123 @@ def fit_two_tank(
         residuals=r,
         saturated=sat,
         nfev=int(sol.nfev),
+    )
+
+
+#: Default safety factor on every bound calibrated from the residuals (documented in docs/real_data.md).
+SAFETY = 2.0
+#: Samples of the centred moving average whose residual estimates the measurement noise.
+_NOISE_WINDOW = 5
+#: The sector bounds' level range is the simulated range widened by this fraction each way.
+_RANGE_MARGIN = 0.2
+
+
+@dataclass(frozen=True)
+class TwoTankBounds:
+    """A fitted two-tank model as a positive system with declared bounds (all in the fit's units).
+
+    Attributes
+    ----------
+    x_op, u_op : the operating point (mean simulated levels, mean input)
+    A, B, C : the nominal model ``x' = A x + B u``, ``y = x2``; ``A`` is the sector matrix at the
+        operating point (see :func:`calibrate`)
+    A_lo, A_hi : sector bounds over the level range ``[x_lo, x_hi]``
+    x_lo, x_hi : the level range (also the state range ``x_max = x_hi``)
+    w_lo, w_hi : disturbance bounds
+    v_abs : noise bound of the reading
+    x0_lo, x0_hi : the prior box of the initial levels (physical: empty to the range's top)
+    safety : the factor every calibrated bound was multiplied by
+    w2_raw, noise_raw : the largest residuals before the factor (equation error of the lower tank,
+        deviation of a reading from its moving average)
+    """
+
+    x_op: np.ndarray
+    u_op: float
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    A_lo: np.ndarray
+    A_hi: np.ndarray
+    x_lo: np.ndarray
+    x_hi: np.ndarray
+    w_lo: np.ndarray
+    w_hi: np.ndarray
+    v_abs: float
+    x0_lo: np.ndarray
+    x0_hi: np.ndarray
+    safety: float
+    w2_raw: tuple[float, float]
+    noise_raw: float
+
+
+def calibrate(fit: TwoTankFit, record: Record, *, safety: float = SAFETY, input_band: float = 0.0) -> TwoTankBounds:
+    """Bounds of a fitted two-tank model, calibrated from its residuals on ``record``.
+
+    - **Nominal model.** ``x' = A(x) x + B u`` with the sector matrix ``A(x)`` of
+      :meth:`TwoTankFit.interval_model`, evaluated at the operating point (the mean simulated
+      levels). It is the secant linearisation: at an equilibrium ``x*`` it gives ``x*' = 0``
+      exactly, with no offset, so the model stays a positive system in absolute levels (the
+      tangent linearisation needs an affine term that ``x' = A x + B u`` does not have).
+    - **Model interval.** The sector bounds over the simulated level range widened by 20 % each
+      way (kept above 0, where the sector is unbounded).
+    - **Disturbance.** Lower tank: the equation error ``w2 = dy/dt - k2 sqrt(x1) + k3 sqrt(y)`` on
+      the smoothed readings with the simulated ``x1`` (unsaturated readings), its extremes times
+      ``safety``. Upper tank (not measured, nothing to calibrate against): the overflow can divert
+      the whole pump flow, ``w1 >= -k4 max u``, and ``w1 <= safety max |w2|``. An input band
+      ``du`` adds ``-/+ B du`` (the held input's error).
+    - **Noise.** ``safety`` times the largest deviation of an unsaturated reading from its centred
+      5-sample moving average.
+
+    Raises
+    ------
+    InputError
+        If ``safety < 1`` or ``input_band < 0``.
+    """
+    if not math.isfinite(safety) or safety < 1.0:
+        raise InputError(f"the safety factor must be a number >= 1, got {safety}")
+    if not math.isfinite(input_band) or input_band < 0:
+        raise InputError(f"the input band must be finite and >= 0, got {input_band}")
+    k1, k2, k3, k4 = fit.k
+    y, u, t = record.y[:, 0], record.u[:, 0], record.t
+    X = fit.states
+    x_lo = np.maximum((1.0 - _RANGE_MARGIN) * X.min(axis=0), 1e-3 * X.max(axis=0))
+    x_hi = (1.0 + _RANGE_MARGIN) * X.max(axis=0)
+    x_hi[1] = max(x_hi[1], fit.y_max if math.isfinite(fit.y_max) else 0.0)
+    A_lo, A_hi = fit.interval_model((float(x_lo[0]), float(x_lo[1])), (float(x_hi[0]), float(x_hi[1])))
+    x_op = np.clip(X.mean(axis=0), x_lo, x_hi)
+    s1, s2 = 1.0 / math.sqrt(x_op[0]), 1.0 / math.sqrt(x_op[1])
+    A = np.array([[-k1 * s1, 0.0], [k2 * s1, -k3 * s2]])
+    B = np.array([[k4], [0.0]])
+    kernel = np.ones(_NOISE_WINDOW) / _NOISE_WINDOW
+    smooth = np.convolve(y, kernel, mode="same")
+    half = _NOISE_WINDOW // 2
+    inner = np.zeros(y.size, bool)
+    inner[half : y.size - half] = True
+    ok = inner & ~fit.saturated
+    noise_raw = float(np.max(np.abs(y - smooth)[ok]))
+    dy = np.gradient(smooth, t)
+    w2 = dy - (k2 * np.sqrt(np.maximum(X[:, 0], 0.0)) - k3 * np.sqrt(np.maximum(smooth, 0.0)))
+    w2_ok = w2[ok]
+    w2_raw = (float(w2_ok.min()), float(w2_ok.max()))
+    band = B[:, 0] * input_band
+    w_lo = np.array([-k4 * float(np.max(u)), safety * min(w2_raw[0], 0.0)]) - band
+    w_hi = np.array([safety * max(abs(w2_raw[0]), abs(w2_raw[1])), safety * max(w2_raw[1], 0.0)]) + band
+    return TwoTankBounds(
+        x_op=x_op,
+        u_op=float(np.mean(u)),
+        A=A,
+        B=B,
+        C=np.array([[0.0, 1.0]]),
+        A_lo=A_lo,
+        A_hi=A_hi,
+        x_lo=x_lo,
+        x_hi=x_hi,
+        w_lo=w_lo,
+        w_hi=w_hi,
+        v_abs=safety * noise_raw,
+        x0_lo=np.zeros(2),
+        x0_hi=x_hi.copy(),
+        safety=float(safety),
+        w2_raw=w2_raw,
+        noise_raw=noise_raw,
     )

@@ -22,6 +22,7 @@ __all__ = [
     "InputTable",
     "PlantDocument",
     "PlantTable",
+    "RecordTable",
     "ScenarioTable",
     "ThreeTankTable",
     "UncertaintyTable",
@@ -366,6 +367,31 @@ class UncertaintyTable(StrictTable):
         return self.model_dump(exclude_none=True)
 
 
+class RecordTable(StrictTable):
+    """``[record]``: which columns of a measurement record (CSV or Parquet) feed the plant, and how
+    the sensor sends the input."""
+
+    time: str = key("Column of the sample times (seconds, strictly increasing)", default="t_s", example='time = "t_s"')
+    outputs: Names = key(
+        "Columns of the r measured outputs, in the order of `C`'s rows",
+        default=["y_V"],
+        example='outputs = ["y_V"]',
+    )
+    inputs: Names = key(
+        "Columns of the m known inputs, in the order of `B`'s columns (none: the scenario's input)",
+        default=[],
+        default_text="none",
+        example='inputs = ["u_V"]',
+    )
+    input_band: NonNegFloat = key(
+        "The sensor sends the input when an entry moves more than this from the last sent value "
+        "(0: on every change); the held input's error enters the disturbance bound of `[uncertainty]`",
+        unit="input unit",
+        default=0.0,
+        example="input_band = 0.25",
+    )
+
+
 class PlantDocument(StrictTable):
     """A whole plant file."""
 
@@ -382,6 +408,13 @@ class PlantDocument(StrictTable):
         default=None,
         default_text="none: the plant is exactly known and noise-free",
         example="[uncertainty]",
+    )
+    record: RecordTable | None = key(
+        "Column mapping of a measurement record of this plant (`etpo sensor --source replay`, "
+        "`etpo simulate --replay`)",
+        default=None,
+        default_text="none: the flags or the defaults `t_s`, `y_V`",
+        example="[record]",
     )
 
     @model_validator(mode="after")
@@ -401,4 +434,5 @@ PLANT_TABLES: tuple[tuple[str, type[StrictTable]], ...] = (
     ("[three_tank]", ThreeTankTable),
     ("three_tank.units", UnitsTable),
     ("[uncertainty]", UncertaintyTable),
+    ("[record]", RecordTable),
 )

@@ -1,0 +1,253 @@
+"""Offline replay of measured readings: readings -> event law -> events -> bracket observer -> estimates.
+
+``etpo simulate DESIGN --replay FILE`` runs here, in one process, the same pieces the services
+run over the network: :class:`~etpo.shared.readings.ReadingTrigger` decides what the sensor
+sends, and :class:`~etpo.shared.observer.BracketObserver` holds each transmitted sample and its
+input from ``t_k`` on. The bracket is evaluated at *every* reading, sent or not, and compared
+with what that reading proves about the output (:func:`~etpo.shared.measurement.reading_interval`
+of the declared noise bound and sensor range): ``output_coverage`` is the fraction of readings
+whose interval meets ``[C lower, C upper]``. A real plant's state is unknown, so this is the
+only check of the bracket the data allows.
+
+An observer whose ``apply`` takes the input (``apply(t_k, y_k, u_k)``) gets it with each sample;
+an older one gets the same held input as the scenario's piecewise-constant input with a switch at
+every sample that carried one, which is the same forcing (the sample stream is known in advance
+offline, and the held value changes only at samples).
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections import Counter
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from etpo.shared.design_file import Design
+from etpo.shared.errors import InputError
+from etpo.shared.event_law import TRIGGER_LATE, Event
+from etpo.shared.measurement import reading_interval
+from etpo.shared.observer import BracketObserver
+from etpo.shared.plant_file import InputSchedule
+from etpo.shared.readings import Reading, ReadingStats, ReadingTrigger
+from etpo.shared.uncertainty import Uncertainty
+
+__all__ = ["ReplayResult", "observer_takes_input", "replay"]
+
+
+def observer_takes_input() -> bool:
+    """Whether :meth:`BracketObserver.apply` takes the sample's input (``u_k``)."""
+    return "u_k" in inspect.signature(BracketObserver.apply).parameters
+
+
+@dataclass
+class ReplayResult:
+    """One offline replay.
+
+    Attributes
+    ----------
+    design : Design
+    t, y : (N,), (N, r) ndarray
+        The readings the law used (skipped ones left out).
+    u : (N, m) ndarray
+        Their inputs (the scenario's where a reading had none).
+    upper, lower : (N, n) ndarray
+        The bracket at every reading (after applying the sample sent at it, if any).
+    y_lo, y_hi : (N, r) ndarray
+        What each reading proves about the true output (noise bound and sensor range).
+    events : list of Event
+        What the sensor sent.
+    stats : ReadingStats
+    uncertainty : Uncertainty
+        The bounds the coverage was judged with.
+    notes : list of str
+        Why the run is not guaranteed by construction (empty: nothing in its set-up breaks it).
+    observer_failures : list of dict
+        Assumptions the observer itself reported failed (``{name, t}``), if it reports any.
+    """
+
+    design: Design
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    upper: np.ndarray
+    lower: np.ndarray
+    y_lo: np.ndarray
+    y_hi: np.ndarray
+    events: list[Event]
+    stats: ReadingStats
+    uncertainty: Uncertainty
+    notes: list[str]
+    observer_failures: list[dict[str, Any]]
+    period: float
+
+    @property
+    def C(self) -> np.ndarray:
+        return self.design.system.C
+
+    @property
+    def out_lower(self) -> np.ndarray:
+        """``C lower`` at every reading."""
+        return self.lower @ self.C.T
+
+    @property
+    def out_upper(self) -> np.ndarray:
+        """``C upper`` at every reading."""
+        return self.upper @ self.C.T
+
+    @property
+    def covered(self) -> np.ndarray:
+        """Per reading: its interval meets the bracket on every output."""
+        return np.all((self.y_hi >= self.out_lower) & (self.y_lo <= self.out_upper), axis=1)
+
+    @property
+    def saturated(self) -> np.ndarray:
+        top, bottom = self.uncertainty.saturated(self.y)
+        return np.any(top | bottom, axis=1)
+
+    @property
+    def output_coverage(self) -> float:
+        return float(np.mean(self.covered)) if self.t.size else 0.0
+
+    @property
+    def periodic_equivalent(self) -> int:
+        """What a periodic sensor at the record's period sends over the same span."""
+        return int(np.floor((self.t[-1] - self.t[0]) / self.period + 1e-9)) + 1 if self.t.size else 0
+
+    def failed_assumptions(self) -> list[dict[str, Any]]:
+        """``[{name, t, count}]``: what did not hold, first time and how often (the observer's own
+        reports first, then the readings' checks)."""
+        out = [dict(f) for f in self.observer_failures]
+        for name, mask in (("output_coverage", ~self.covered), ("saturated_reading", self.saturated)):
+            if np.any(mask):
+                out.append({"name": name, "t": float(self.t[np.argmax(mask)]), "count": int(mask.sum())})
+        late = [ev.t for ev in self.events if ev.reason == TRIGGER_LATE]
+        if late:
+            out.append({"name": "min_inter_event", "t": float(late[0]), "count": len(late)})
+        return out
+
+    @property
+    def guaranteed(self) -> bool:
+        return not self.notes and not any(f["name"] != "saturated_reading" for f in self.failed_assumptions())
+
+    def summary(self) -> dict[str, Any]:
+        """The ``--json`` report."""
+        width = self.out_upper - self.out_lower
+        law = self.design.law
+        return {
+            "design_id": self.design.design_id,
+            "samples": int(self.t.size),
+            "transmissions": len(self.events),
+            "periodic_equivalent": self.periodic_equivalent,
+            "transmission_fraction": len(self.events) / self.periodic_equivalent if self.periodic_equivalent else 0.0,
+            "by_reason": dict(Counter(ev.reason_name for ev in self.events)),
+            "output_coverage": self.output_coverage,
+            "uncovered": int((~self.covered).sum()),
+            "saturated": int(self.saturated.sum()),
+            "guaranteed": self.guaranteed,
+            "failed_assumptions": self.failed_assumptions(),
+            "not_guaranteed_because": list(self.notes),
+            "law": {"alpha": law.alpha, "beta": law.beta, "abs_threshold": law.abs_threshold, "rule": law.rule},
+            "output_bracket_width": {
+                "median": float(np.median(width)),
+                "max": float(np.max(width)),
+                "final": [float(v) for v in width[-1]],
+            },
+            "final": {"t": float(self.t[-1]), "upper": self.upper[-1].tolist(), "lower": self.lower[-1].tolist()},
+            "readings": self.stats.to_dict(),
+            "observer_takes_input": observer_takes_input(),
+        }
+
+
+def _held_input_design(design: Design, events: list[Event]) -> Design:
+    """The design whose scenario input is the input held from each sample that carried one."""
+    given = [(ev.t, ev.u) for ev in events if ev.u is not None]
+    if not given:
+        return design
+    base = design.scenario.input
+    times = [0.0] + [t for t, _ in given if t > 0.0]
+    values = [given[0][1] if given[0][0] == 0.0 else base.at(0.0)] + [u for t, u in given if t > 0.0]
+    schedule = InputSchedule(np.array(times), np.array(values, dtype=float).reshape(len(times), base.m))
+    return design.with_scenario(replace(design.scenario, input=schedule))
+
+
+def replay(
+    design: Design,
+    readings: list[Reading],
+    *,
+    period: float,
+    uncertainty: Uncertainty | None = None,
+    input_band: float = 0.0,
+) -> ReplayResult:
+    """Run the event law and the observer over ``readings`` (see the module docstring).
+
+    Parameters
+    ----------
+    design : Design
+        Plant, gain, law and the scenario's initial bracket (``xhat0``, ``xlow0``: for a real
+        plant, the prior box of ``[uncertainty]``).
+    readings : list of Reading
+        In time order, starting at ``t = 0`` (:func:`~etpo.shared.readings.record_readings`).
+    period : float
+        The record's sampling period (for the periodic baseline).
+    uncertainty : Uncertainty, optional
+        The declared noise bound and sensor range the coverage is judged with (default: the
+        design's own, else exactly known).
+    input_band : float
+        Band of the transmitted input (:class:`~etpo.shared.readings.ReadingTrigger`).
+
+    Raises
+    ------
+    InputError
+        If the readings' inputs do not match the plant's input count, or no reading is usable.
+    """
+    sysm = design.system
+    unc = uncertainty or getattr(design, "uncertainty", None) or Uncertainty.exact(sysm)
+    with_u = [rd for rd in readings if rd.u is not None]
+    if with_u and np.asarray(with_u[0].u).size != sysm.m:
+        raise InputError(
+            f"the readings carry {np.asarray(with_u[0].u).size} input(s), the design's plant has {sysm.m}: "
+            "map the record's input columns to the plant's inputs"
+        )
+    trigger = ReadingTrigger(design.law, sysm.r, sysm.m, input_band=input_band)
+    used: list[Reading] = []
+    sent: list[Event | None] = []
+    for rd in readings:
+        checked = trigger.check(rd)
+        if checked is None:
+            continue
+        used.append(checked)
+        sent.append(trigger.send(checked))
+    if not used:
+        raise InputError("no usable reading in the record")
+    events = [ev for ev in sent if ev is not None]
+    takes_u = observer_takes_input()
+    obs = BracketObserver(design if takes_u else _held_input_design(design, events))
+    N, n = len(used), sysm.n
+    upper, lower = np.empty((N, n)), np.empty((N, n))
+    for i, (rd, ev) in enumerate(zip(used, sent, strict=True)):
+        if ev is not None:
+            if takes_u:
+                obs.apply(ev.t, ev.y, u_k=ev.u)  # type: ignore[call-arg]
+            else:
+                obs.apply(ev.t, ev.y)
+        est = obs.estimate(rd.t)
+        upper[i], lower[i] = est.upper, est.lower
+    t = np.array([rd.t for rd in used])
+    y = np.array([rd.y for rd in used])
+    u = np.array([design.scenario.input.at(rd.t) if rd.u is None else rd.u for rd in used]).reshape(N, sysm.m)
+    y_lo, y_hi = reading_interval(y, unc.v_abs, unc.v_rel, unc.y_min, unc.y_max)
+    notes = []
+    if unc.needs_robust_observer and not hasattr(obs, "failed_assumptions"):
+        notes.append(
+            "the plant declares model, disturbance or noise bounds, and this observer runs the exact nominal model"
+        )
+    if not hasattr(obs, "failed_assumptions"):
+        notes.append("the law is checked at the readings only, and this observer has no margin for the time between")
+    failures = [
+        {"name": str(getattr(f, "name", f.get("name") if isinstance(f, dict) else f)),
+         "t": float(getattr(f, "t", f.get("t", 0.0) if isinstance(f, dict) else 0.0))}
+        for f in getattr(obs, "failed_assumptions", [])
+    ]  # fmt: skip
+    return ReplayResult(design, t, y, u, upper, lower, y_lo, y_hi, events, trigger.stats, unc, notes, failures, period)

@@ -1,0 +1,239 @@
+"""Timed readings ``(t, y_meas, u)`` and the event law applied to them.
+
+A real sensor does not hand over a trajectory: it produces readings at its own instants. Every
+measurement source is an iterable of :class:`Reading`: the simulator sampled every ``h`` seconds
+(:func:`simulated_readings`), a recorded file (:func:`record_readings`), or a live Zenoh key
+(:mod:`etpo.sensor_service.live`). :class:`ReadingTrigger` is the event law on readings, the one
+implementation the sensor service and ``etpo simulate --replay`` share:
+
+- the first reading is sent (reason ``initial``);
+- a reading outside the band of the last *sent* one (:func:`etpo.shared.event_law.band`) is sent
+  (``lower``/``upper``; ``late`` if the minimum inter-event time held it back);
+- a reading whose input moved more than ``input_band`` from the last sent input is sent
+  (``input``), so the observer never assumes an input it has not received.
+
+A live source can deliver anything: a reading with a non-finite value, the wrong number of
+outputs or inputs, or a time that does not increase is counted in :class:`ReadingStats` by
+reason and skipped, never fatal; a negative output (noise around zero) is clipped to 0 and
+counted (clipping keeps ``|y_meas - y| <= v`` for a true ``y >= 0``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from etpo.shared.event_law import (
+    REASON_NAMES,
+    TRIGGER_INITIAL,
+    TRIGGER_INPUT,
+    TRIGGER_LATE,
+    BandLaw,
+    Event,
+    band,
+    violation,
+)
+from etpo.shared.record import Record
+
+__all__ = [
+    "BAD_READING_REASONS",
+    "Reading",
+    "ReadingStats",
+    "ReadingTrigger",
+    "Readings",
+    "record_readings",
+    "simulated_readings",
+]
+
+#: Why a reading was skipped (counted, never fatal).
+BAD_READING_REASONS = ("nonfinite", "backwards", "outputs", "inputs")
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One reading of the sensor.
+
+    Attributes
+    ----------
+    t : float
+        Plant time in seconds.
+    y : (r,) ndarray
+        The measured outputs ``y_meas = C x + v``.
+    u : (m,) ndarray or None
+        The known input measured with it; ``None``: the design's scenario input (a simulator).
+    """
+
+    t: float
+    y: np.ndarray
+    u: np.ndarray | None = None
+
+
+class Readings(Protocol):
+    """A measurement source: readings in time order (a live source may break the order; the
+    trigger counts and skips what does)."""
+
+    def __iter__(self) -> Iterator[Reading]: ...
+
+
+def record_readings(record: Record, *, t0: float | None = None) -> Iterator[Reading]:
+    """The rows of a checked record as readings, times shifted so the first is at 0 (or at ``-t0``).
+
+    The input columns are the input measured with each row; a record without input columns gives
+    ``u = None`` (the design's scenario input).
+    """
+    start = float(record.t[0]) if t0 is None else float(t0)
+    has_u = record.u.shape[1] > 0
+    for i in range(len(record)):
+        yield Reading(float(record.t[i]) - start, record.y[i].copy(), record.u[i].copy() if has_u else None)
+
+
+def simulated_readings(
+    trajectory: tuple[np.ndarray, np.ndarray, np.ndarray], *, noise_std: float = 0.0, seed: int = 0
+) -> Iterator[Reading]:
+    """Readings of a simulated plant on its sampling grid: ``(ts, X, Y)`` of
+    :meth:`SampleSource.trajectory <etpo.shared.sensor_core.SampleSource.trajectory>`, with
+    optional Gaussian noise clipped at 0; the input is the scenario's (``u = None``)."""
+    ts, _, Y = trajectory
+    rng = np.random.default_rng(seed)
+    for t, y in zip(ts.tolist(), Y, strict=True):
+        meas = np.maximum(y + noise_std * rng.standard_normal(y.shape), 0.0) if noise_std > 0 else y.copy()
+        yield Reading(float(t), meas)
+
+
+@dataclass
+class ReadingStats:
+    """What a trigger saw: readings offered, skipped by reason, clipped, and transmissions by reason."""
+
+    readings: int = 0
+    used: int = 0
+    clipped: int = 0
+    skipped: Counter[str] = field(default_factory=Counter)
+    sent: Counter[str] = field(default_factory=Counter)
+    #: Plant time of the first skipped reading per reason (for the report).
+    first_skipped_at: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def transmissions(self) -> int:
+        return sum(self.sent.values())
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "readings": self.readings,
+            "used": self.used,
+            "clipped_negative": self.clipped,
+            "skipped": dict(self.skipped),
+            "first_skipped_at": dict(self.first_skipped_at),
+            "transmissions": self.transmissions,
+            "by_reason": dict(self.sent),
+        }
+
+
+class ReadingTrigger:
+    """The event law on readings (module docstring): :meth:`offer` one reading, get the event to send.
+
+    Parameters
+    ----------
+    law : BandLaw
+        ``alpha``, ``beta``, ``abs_threshold``, ``rule`` and optionally ``min_inter_event``.
+    n_outputs : int
+        ``r``: a reading with another number of outputs is skipped.
+    n_inputs : int
+        ``m``: a reading whose input has another length is skipped (``u = None`` is always accepted).
+    input_band : float
+        An input is sent when some entry moved more than this from the last sent input (0: on any change).
+    """
+
+    def __init__(self, law: BandLaw, n_outputs: int, n_inputs: int, *, input_band: float = 0.0) -> None:
+        if not math.isfinite(input_band) or input_band < 0:
+            raise ValueError(f"input_band must be finite and >= 0, got {input_band}")
+        self.law = law
+        self.r = int(n_outputs)
+        self.m = int(n_inputs)
+        self.input_band = float(input_band)
+        self.tau = float(getattr(law, "min_inter_event", 0.0) or 0.0)
+        self.stats = ReadingStats()
+        self._seq = -1
+        self._t_last = -math.inf
+        self._t_sent = -math.inf
+        self._band: tuple[np.ndarray, np.ndarray] | None = None
+        self._u_sent: np.ndarray | None = None
+        self._late = False
+
+    def _skip(self, reason: str, t: float) -> None:
+        self.stats.skipped[reason] += 1
+        self.stats.first_skipped_at.setdefault(reason, t)
+
+    def check(self, reading: Reading) -> Reading | None:
+        """The reading as the law uses it (negative outputs clipped), or ``None`` if it is skipped."""
+        self.stats.readings += 1
+        t = float(reading.t)
+        y = np.asarray(reading.y, dtype=float).ravel()
+        u = None if reading.u is None else np.asarray(reading.u, dtype=float).ravel()
+        if y.size != self.r:
+            self._skip("outputs", t)
+            return None
+        if u is not None and u.size != self.m:
+            self._skip("inputs", t)
+            return None
+        if not math.isfinite(t) or not np.all(np.isfinite(y)) or (u is not None and not np.all(np.isfinite(u))):
+            self._skip("nonfinite", t)
+            return None
+        if t <= self._t_last:
+            self._skip("backwards", t)
+            return None
+        self._t_last = t
+        if np.any(y < 0):
+            self.stats.clipped += 1
+            y = np.maximum(y, 0.0)
+        self.stats.used += 1
+        return Reading(t, y, u)
+
+    def offer(self, reading: Reading) -> Event | None:
+        """Check one reading; the event to transmit, or ``None`` (inside the band, or skipped)."""
+        rd = self.check(reading)
+        return None if rd is None else self.send(rd)
+
+    def send(self, rd: Reading) -> Event | None:
+        """The event for a reading :meth:`check` returned, or ``None`` if the law keeps quiet."""
+        reason, output = self._decide(rd)
+        if reason is None:
+            return None
+        self._seq += 1
+        self._t_sent = rd.t
+        self._band = band(self.law, rd.y)
+        if rd.u is not None:
+            self._u_sent = rd.u
+        self._late = False
+        self.stats.sent[REASON_NAMES[reason]] += 1
+        return Event(self._seq, rd.t, rd.y, reason, output, rd.u)
+
+    def _decide(self, rd: Reading) -> tuple[int | None, int]:
+        if self._band is None:
+            return TRIGGER_INITIAL, -1
+        crossed = violation(rd.y, *self._band)
+        moved = rd.u is not None and (
+            self._u_sent is None or bool(np.any(np.abs(rd.u - self._u_sent) > self.input_band))
+        )
+        if crossed is None and not moved and not self._late:
+            return None, -1
+        if rd.t - self._t_sent < self.tau:
+            # Held back by the minimum inter-event time: sent at the first reading after it, as "late".
+            self._late = self._late or crossed is not None
+            return None, -1
+        if self._late:
+            return TRIGGER_LATE, -1 if crossed is None else crossed[1]
+        if crossed is not None:
+            return crossed
+        return TRIGGER_INPUT, -1
+
+    def events(self, readings: Iterable[Reading]) -> Iterator[Event]:
+        """The events of ``readings``, lazily."""
+        for rd in readings:
+            ev = self.offer(rd)
+            if ev is not None:
+                yield ev

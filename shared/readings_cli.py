@@ -1,0 +1,77 @@
+"""Command-line options of a recorded source, shared by ``etpo sensor --source replay`` and
+``etpo simulate --replay``: which columns hold the time, outputs and inputs, and the input band.
+
+The mapping comes from the flags, else from the ``[record]`` table of ``--plant-file``, else the
+defaults of :class:`~etpo.shared.record.RecordColumns`. ``--plant-file`` also gives the declared
+``[uncertainty]`` (noise bound, sensor range) the replay judges its coverage with.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+from etpo.shared.errors import InputError
+from etpo.shared.plant_file import PlantFile, load_plant_file
+from etpo.shared.plant_schema import RecordTable
+from etpo.shared.record import Record, RecordColumns, load_record
+
+__all__ = ["RecordSetup", "add_record_arguments", "record_setup"]
+
+
+@dataclass(frozen=True)
+class RecordSetup:
+    """A loaded record with its mapping, and the plant file it came with (if any)."""
+
+    record: Record
+    input_band: float
+    plant_file: PlantFile | None
+
+
+def add_record_arguments(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """``--plant-file``, ``--time-column``, ``--output-columns``, ``--input-columns``, ``--input-band``."""
+    p.add_argument(
+        "--plant-file",
+        metavar="PLANT.toml",
+        help="plant file whose [record] table maps the record's columns and whose [uncertainty] bounds the noise",
+    )
+    p.add_argument("--time-column", metavar="NAME", help="record column of the times (default: [record] or t_s)")
+    p.add_argument("--output-columns", metavar="A,B", help="record columns of the outputs, comma-separated")
+    p.add_argument("--input-columns", metavar="A,B", help="record columns of the inputs (empty: the scenario's)")
+    p.add_argument(
+        "--input-band",
+        type=float,
+        metavar="B",
+        help="send the input when it moves more than B from the last sent value (default: [record] or 0)",
+    )
+
+
+def _names(text: str | None) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def record_setup(path: str, args: argparse.Namespace) -> RecordSetup:
+    """Load the record at ``path`` with the mapping of ``args`` (see the module docstring).
+
+    Raises
+    ------
+    InputError
+        A bad plant file, record, column or input band (one line).
+    """
+    plant_file = load_plant_file(args.plant_file, warn=False) if getattr(args, "plant_file", None) else None
+    table = RecordTable()
+    if plant_file is not None and "record" in plant_file.raw:
+        table = RecordTable.model_validate(plant_file.raw["record"])
+    outputs = _names(args.output_columns)
+    inputs = _names(args.input_columns)
+    columns = RecordColumns(
+        args.time_column or table.time,
+        outputs if outputs is not None else tuple(table.outputs),
+        inputs if inputs is not None else tuple(table.inputs),
+    )
+    band = table.input_band if args.input_band is None else float(args.input_band)
+    if not band >= 0 or band == float("inf"):
+        raise InputError(f"--input-band must be a finite number >= 0, got {args.input_band}")
+    return RecordSetup(load_record(path, columns), band, plant_file)
