@@ -1,4 +1,10 @@
-"""``etpo sensor DESIGN.toml``: the sensor service's command line (also ``python -m etpo.sensor_service``)."""
+"""``etpo sensor DESIGN.toml``: the sensor service's command line (also ``python -m etpo.sensor_service``).
+
+``--source`` says where the readings come from: ``sim`` (the design's plant, simulated; the
+default), ``replay FILE`` (a measured record, played at ``--speed``, 0 = as fast as possible) or
+``zenoh KEYEXPR`` (a device's raw readings, live; the input on ``--input-key``). A measured
+source runs the event law on its readings (:mod:`etpo.shared.readings`).
+"""
 
 from __future__ import annotations
 
@@ -10,9 +16,12 @@ from etpo.sensor_service.fleet import fleet_specs
 from etpo.sensor_service.service import PlantSpec, SensorRun, fleet_summary, start_warnings
 from etpo.shared import service_cli
 from etpo.shared.cli_values import source_options
-from etpo.shared.design_file import load_design
+from etpo.shared.design_file import Design, load_design
 from etpo.shared.errors import InputError
+from etpo.shared.keys import PlantKeys
 from etpo.shared.logs import set_plant
+from etpo.shared.readings import record_readings
+from etpo.shared.readings_cli import add_record_arguments, input_band, record_setup
 from etpo.shared.sensor_core import MONITORS, POLICIES, SampleSource
 from etpo.shared.zenoh_session import config_from_args
 
@@ -21,9 +30,11 @@ log = logging.getLogger("etpo.sensor")
 __all__ = ["DESCRIPTION", "add_arguments", "run"]
 
 DESCRIPTION = (
-    "Run the plant of DESIGN.toml and its event law, and publish each transmission over Zenoh "
-    "(reliable, cached for late observers) on etpo/<plant-id>/y."
+    "Run the plant of DESIGN.toml (or replay a measured record, or read a live Zenoh key) through its event law, "
+    "and publish each transmission over Zenoh (reliable, cached for late observers) on etpo/<plant-id>/y."
 )
+
+SOURCES = ("sim", "replay", "zenoh")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,9 +55,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="with --plants: plant k starts at x0 (1 - S k / (N - 1)), 0 <= S <= 1 (default 0: all alike)",
     )
     g = p.add_argument_group("sensor")
+    g.add_argument(
+        "--source",
+        nargs="+",
+        default=["sim"],
+        metavar="KIND",
+        help="sim (default) | replay FILE (a .csv/.parquet record) | zenoh [KEYEXPR] (live readings; "
+        "default key etpo/<plant-id>/raw/y)",
+    )
     g.add_argument("--policy", choices=POLICIES, default="event", help="when to transmit (default: event)")
     g.add_argument(
-        "--period", type=float, default=1.0, metavar="P", help="period of --policy periodic and of the baseline [s]"
+        "--period",
+        type=float,
+        default=None,
+        metavar="P",
+        help="period of --policy periodic and of the baseline [s] (default 1; a replay: the record's)",
     )
     g.add_argument("--deadband", type=float, default=0.0, metavar="D", help="threshold of --policy deadband")
     g.add_argument("--monitor", choices=MONITORS, default="exact", help="exact event times or checks every --h s")
@@ -67,6 +90,47 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--cache", type=int, default=10_000, metavar="N", help="samples kept for late observers (default 10000)"
     )
+    r = p.add_argument_group("measured sources (--source replay | zenoh)")
+    add_record_arguments(r)
+    r.add_argument("--input-key", metavar="KEY", help="zenoh: key of the known input (default etpo/<plant-id>/raw/u)")
+    r.add_argument(
+        "--no-input",
+        action="store_true",
+        help="zenoh: no input key; the observer uses the design's scenario input",
+    )
+    r.add_argument(
+        "--timestamps",
+        choices=("message", "zenoh"),
+        default="message",
+        help="zenoh: time of a reading from its message's field (default) or from the Zenoh timestamp",
+    )
+    r.add_argument("--time-field", default="t", metavar="NAME", help="zenoh: the message's time field (default t)")
+
+
+def _source_kind(args: argparse.Namespace) -> tuple[str, str | None]:
+    kind, *rest = args.source
+    if kind not in SOURCES:
+        raise InputError(f"--source must be one of {', '.join(SOURCES)}, got {kind!r}")
+    if len(rest) > 1 or (kind == "sim" and rest):
+        raise InputError(f"--source {kind} takes {'no argument' if kind == 'sim' else 'one argument'}, got {rest}")
+    if kind == "replay" and not rest:
+        raise InputError("--source replay needs the record: --source replay FILE")
+    return kind, (rest[0] if rest else None)
+
+
+def _replay_spec(design: Design, plant_id: str, path: str, args: argparse.Namespace) -> PlantSpec:
+    from etpo.sensor_service.sources import ReadingSource
+
+    setup = record_setup(path, args)
+    readings = list(record_readings(setup.record))
+    if setup.record.u.shape[1] not in (0, design.system.m):
+        raise InputError(
+            f"the record has {setup.record.u.shape[1]} input column(s), the design's plant has {design.system.m}"
+        )
+    horizon = args.horizon if args.horizon is not None else readings[-1].t
+    if args.period is None:
+        args.period = setup.record.period
+    return PlantSpec(plant_id, ReadingSource(design, readings, horizon=horizon, input_band=setup.input_band))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,6 +144,9 @@ def run(args: argparse.Namespace) -> int:
     set_plant(plant_id if args.plants is None else f"{plant_id}-*")
     design = design.with_scenario(design.scenario.with_overrides(x0=args.x0, horizon=args.horizon))
     fleet = args.plants is not None
+    kind, arg = _source_kind(args)
+    if kind != "sim" and (fleet or getattr(args, "rerun", None)):
+        raise InputError(f"--source {kind} runs one measured plant: use it without --plants and without the dashboard")
     if fleet:
         service_cli.at_least_one(args.plants, "--plants")
     service_cli.check_rerun_one_plant(args, fleet, "use it without --plants")
@@ -88,16 +155,50 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--x0-spread must be between 0 and 1, got {spread}")
     if spread and not fleet:
         raise InputError("--x0-spread needs --plants")
+    plants: list[PlantSpec] = []
+    if kind == "replay":
+        plants = [_replay_spec(design, plant_id, str(arg), args)]
+    if args.period is None:
+        args.period = 1.0
     options = source_options(args)
-    if fleet:
-        plants = fleet_specs(design, plant_id, args.plants, spread, **options)
+    if kind == "sim":
+        if fleet:
+            plants = fleet_specs(design, plant_id, args.plants, spread, **options)
+        else:
+            plants = [PlantSpec(plant_id, SampleSource(design, **options))]
+    if kind == "zenoh":
+        if speed != 1.0:
+            log.warning("--speed is ignored for a live source: readings are sent as they arrive")
+        speed = 0.0
+        keys = PlantKeys.for_plant(plant_id)
+        live_key = arg or keys.raw_readings
+        input_key = None if args.no_input or design.system.m == 0 else (args.input_key or keys.raw_input)
+        if input_key is None and design.system.m:
+            log.warning("no input key: the observer assumes the design's scenario input")
     else:
-        plants = [PlantSpec(plant_id, SampleSource(design, **options))]
-    for line in start_warnings(design, plants[0].source, args.plant):
-        log.warning("%s", line)
+        for line in start_warnings(design, plants[0].source, args.plant):
+            log.warning("%s", line)
     run_id = service_cli.resolve_run_id(args.run_id)
     conf = config_from_args(args)
     with service_cli.open_service(args, "sensor", design, run_id=run_id, conf=conf, summary_path=summary_path) as svc:
+        live = None
+        if kind == "zenoh":
+            from etpo.sensor_service.live import ZenohReadings
+            from etpo.sensor_service.sources import ReadingSource
+
+            live = ZenohReadings(
+                svc.session, live_key, input_key=input_key, timestamps=args.timestamps, time_field=args.time_field,
+                stopped=svc.stop.is_set,
+            )  # fmt: skip
+            horizon = args.horizon if args.horizon is not None else design.scenario.horizon
+            source = ReadingSource(
+                design, live, horizon=horizon, input_band=input_band(args), kind="zenoh",
+                extra_counts=live.skipped_counts,
+            )  # fmt: skip
+            plants = [PlantSpec(plant_id, source)]
+            for line in start_warnings(design, source, args.plant):
+                log.warning("%s", line)
+            log.info("reading %s%s", live_key, f" (input on {input_key})" if input_key else "")
         sensor = SensorRun(
             svc.session,
             design,
@@ -110,7 +211,11 @@ def run(args: argparse.Namespace) -> int:
             stop=svc.stop,
             plant=args.plant,
         )
-        summary = sensor.run()
+        try:
+            summary = sensor.run()
+        finally:
+            if live is not None:
+                live.close()
         data = fleet_summary(sensor.summaries) if fleet else summary.to_dict()
         # Before the session closes: the summary is safe even if closing gets stuck.
         svc.save_summary(data, then="closing the Zenoh session")

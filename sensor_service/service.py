@@ -32,7 +32,7 @@ import time
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
@@ -43,6 +43,9 @@ from etpo.shared.keys import PlantKeys
 from etpo.shared.plant_hazards import hazard_warnings
 from etpo.shared.qos import HEARTBEAT_PERIOD, stream_publisher
 from etpo.shared.sensor_core import SampleSource, bracket_guarantee
+
+if TYPE_CHECKING:
+    from etpo.sensor_service.sources import ReadingSource
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
@@ -56,6 +59,7 @@ __all__ = [
     "fleet_summary",
     "merged_events",
     "periodic_count",
+    "source_notes",
     "start_warnings",
 ]
 
@@ -132,6 +136,8 @@ class SensorSummary:
     max_lag_at_t: float = 0.0
     wall_seconds: float = 0.0
     not_certified_because: list[str] = field(default_factory=list)
+    #: A measured source's readings: seen, used, skipped by reason, clipped (empty for the simulator).
+    readings: dict[str, Any] = field(default_factory=dict)
 
     @property
     def saving_percent(self) -> float:
@@ -157,6 +163,14 @@ class SensorSummary:
                 f"  periodic equivalent  {self.periodic_equivalent} (one every {self.period:g} s)",
                 f"  saving               {self.saving_percent:.1f} %",
             ]
+            + (
+                [
+                    f"  readings             {self.readings['readings']} ({self.readings['used']} used, skipped "
+                    f"{self.readings['skipped'] or 'none'}, {self.readings['clipped_negative']} clipped at 0)"
+                ]
+                if self.readings
+                else []
+            )
         )
 
 
@@ -220,7 +234,7 @@ class PlantSpec:
     """One plant a sensor process publishes: its id and its plant + policy."""
 
     plant_id: str
-    source: SampleSource
+    source: SampleSource | ReadingSource
 
 
 class _Channel:
@@ -304,13 +318,22 @@ class _Channel:
         self._entities.clear()
 
 
-def start_warnings(design: Design, source: SampleSource, plant: str) -> list[str]:
+def source_notes(design: Design, source: SampleSource | ReadingSource, plant: str) -> list[str]:
+    """Why the observer's bracket will not be guaranteed for this source (empty: it will be):
+    :func:`~etpo.shared.sensor_core.bracket_guarantee` of the simulator, or what a measured
+    source's readings leave open (:meth:`ReadingSource.guarantee_notes`)."""
+    if isinstance(source, SampleSource):
+        return bracket_guarantee(
+            design, policy=source.policy, monitor=source.monitor, plant=plant, noise_std=source.noise_std
+        )
+    return source.guarantee_notes()
+
+
+def start_warnings(design: Design, source: SampleSource | ReadingSource, plant: str) -> list[str]:
     """What an operator must hear before the sensor starts: why the observer's bracket will not be
-    guaranteed (:func:`~etpo.shared.sensor_core.bracket_guarantee`) and legal-but-dangerous settings
+    guaranteed (:func:`source_notes`) and legal-but-dangerous settings
     such as a Zeno cascade (:func:`~etpo.shared.plant_hazards.hazard_warnings`)."""
-    notes = bracket_guarantee(
-        design, policy=source.policy, monitor=source.monitor, plant=plant, noise_std=source.noise_std
-    )
+    notes = source_notes(design, source, plant)
     found = [f"the observer's bracket is not guaranteed for this run: {'; '.join(notes)}"] if notes else []
     return found + hazard_warnings(design.system, design.scenario, design.law.abs_threshold, structure=False)
 
@@ -325,8 +348,8 @@ class SensorRun:
     design : Design
         The design; its scenario must already carry the run's overrides (x0, horizon).
     plant_id : str, optional
-    source : SampleSource, optional
-        The plant and its policy (built from ``design``), for one plant.
+    source : SampleSource or ReadingSource, optional
+        The plant and its policy (built from ``design``), or measured readings, for one plant.
     plants : sequence of PlantSpec, optional
         Several plants of ``design`` instead (ids and sources; the sources share the horizon).
     speed : float
@@ -350,7 +373,7 @@ class SensorRun:
         design: Design,
         *,
         plant_id: str | None = None,
-        source: SampleSource | None = None,
+        source: SampleSource | ReadingSource | None = None,
         plants: Sequence[PlantSpec] = (),
         speed: float,
         period: float,
@@ -376,10 +399,7 @@ class SensorRun:
         self.telemetry = telemetry
         self.stop = stop
         self.horizon = specs[0].source.horizon
-        first = specs[0].source
-        notes = bracket_guarantee(
-            design, policy=first.policy, monitor=first.monitor, plant=plant, noise_std=first.noise_std
-        )
+        notes = source_notes(design, specs[0].source, plant)
         self.channels = [_Channel(self, spec, notes) for spec in specs]
         self._wall0 = 0.0
         self._mono0 = 0.0
@@ -405,7 +425,7 @@ class SensorRun:
         return self.channels[0].keys
 
     @property
-    def source(self) -> SampleSource:
+    def source(self) -> SampleSource | ReadingSource:
         return self.channels[0].source
 
     @property
@@ -444,7 +464,7 @@ class SensorRun:
     def run(self) -> SensorSummary:
         """Publish the whole session (or until stopped); returns the first plant's summary
         (all of them are in :attr:`summaries`)."""
-        if not isinstance(self.telemetry, NullTelemetry):
+        if not isinstance(self.telemetry, NullTelemetry) and isinstance(self.source, SampleSource):
             self._truth = self.source.trajectory(max(_TRUTH_STEP, self.horizon / _TRUTH_MAX_POINTS))
         started = time.monotonic()
         declared: list[_Channel] = []
@@ -497,6 +517,9 @@ class SensorRun:
                 c.summary.max_lag_s = self._max_lag
                 c.summary.max_lag_at_t = self._max_lag_t
                 c.summary.by_reason = dict(c.reasons)
+                counts = getattr(c.source, "reading_counts", None)
+                if counts is not None:
+                    c.summary.readings = counts()
         return self.summary
 
     def _end(self, state: SensorState, t_stop: float, ended: str) -> None:

@@ -8,6 +8,9 @@ One plant owns these keys under ``etpo/<plant-id>/``::
     etpo/<plant-id>/sensor/alive/<session>    the same, per sensor session (8 hex digits)
     etpo/<plant-id>/sensor/progress           queryable: the sensor's session and last sequence number
     etpo/<plant-id>/estimate                  the observer's estimate (observer -> anyone)
+    etpo/<plant-id>/raw/y                     raw readings of a device or gateway (device -> sensor), JSON;
+                                              the default of `etpo sensor --source zenoh`
+    etpo/<plant-id>/raw/u                     the plant's known input as the device measures it (device -> sensor)
 
 Zenoh merges tokens on one key (it reports the key gone only when the last holder is), so the
 plain token says "some sensor of this plant runs"; the per-session token tells the observer
@@ -17,6 +20,8 @@ and a session that reconnects after a router restart is recognised as the same o
 A plant id is exactly one key chunk, so the plant a key belongs to is always the second chunk
 and a one-chunk wildcard (``etpo/*/y``) selects plants without ever matching a status,
 liveliness or estimate key. Several observers split a fleet by pattern (``etpo/line1-$*/y``).
+The raw keys have four chunks, so ``etpo/*/y`` never matches them either: an observer never
+mistakes a device's raw reading for a sensor's sample.
 """
 
 from __future__ import annotations
@@ -48,6 +53,8 @@ _STATUS_SUFFIX = "sensor/status"
 _ALIVE_SUFFIX = "sensor/alive"
 _PROGRESS_SUFFIX = "sensor/progress"
 _ESTIMATE_SUFFIX = "estimate"
+_RAW_READINGS_SUFFIX = "raw/y"
+_RAW_INPUT_SUFFIX = "raw/u"
 
 
 def validate_plant_id(plant_id: str, what: str = "plant id") -> str:
@@ -147,6 +154,16 @@ class PlantKeys:
     @property
     def estimate(self) -> str:
         return self._key(_ESTIMATE_SUFFIX)
+
+    @property
+    def raw_readings(self) -> str:
+        """Where a device publishes the plant's raw readings (``etpo sensor --source zenoh``'s default)."""
+        return self._key(_RAW_READINGS_SUFFIX)
+
+    @property
+    def raw_input(self) -> str:
+        """Where a device publishes the plant's known input (``--input-key``'s default)."""
+        return self._key(_RAW_INPUT_SUFFIX)
 
 
 def plant_id_from_key(key: str) -> str | None:

@@ -16,7 +16,7 @@ from etpo.shared.plant_file import PlantFile, load_plant_file
 from etpo.shared.plant_schema import RecordTable
 from etpo.shared.record import Record, RecordColumns, load_record
 
-__all__ = ["RecordSetup", "add_record_arguments", "record_setup"]
+__all__ = ["RecordSetup", "add_record_arguments", "input_band", "record_setup"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,30 @@ def _names(text: str | None) -> tuple[str, ...] | None:
     return tuple(n.strip() for n in text.split(",") if n.strip())
 
 
+def _plant_and_table(args: argparse.Namespace) -> tuple[PlantFile | None, RecordTable]:
+    plant_file = load_plant_file(args.plant_file, warn=False) if getattr(args, "plant_file", None) else None
+    table = RecordTable()
+    if plant_file is not None and "record" in plant_file.raw:
+        table = RecordTable.model_validate(plant_file.raw["record"])
+    return plant_file, table
+
+
+def input_band(args: argparse.Namespace, table: RecordTable | None = None) -> float:
+    """``--input-band``, else the ``[record]`` table's (of ``--plant-file``), else 0.
+
+    Raises
+    ------
+    InputError
+        If the band is negative or not finite.
+    """
+    if table is None:
+        table = _plant_and_table(args)[1]
+    band = table.input_band if args.input_band is None else float(args.input_band)
+    if not band >= 0 or band == float("inf"):
+        raise InputError(f"--input-band must be a finite number >= 0, got {args.input_band}")
+    return band
+
+
 def record_setup(path: str, args: argparse.Namespace) -> RecordSetup:
     """Load the record at ``path`` with the mapping of ``args`` (see the module docstring).
 
@@ -60,10 +84,7 @@ def record_setup(path: str, args: argparse.Namespace) -> RecordSetup:
     InputError
         A bad plant file, record, column or input band (one line).
     """
-    plant_file = load_plant_file(args.plant_file, warn=False) if getattr(args, "plant_file", None) else None
-    table = RecordTable()
-    if plant_file is not None and "record" in plant_file.raw:
-        table = RecordTable.model_validate(plant_file.raw["record"])
+    plant_file, table = _plant_and_table(args)
     outputs = _names(args.output_columns)
     inputs = _names(args.input_columns)
     columns = RecordColumns(
@@ -71,7 +92,4 @@ def record_setup(path: str, args: argparse.Namespace) -> RecordSetup:
         outputs if outputs is not None else tuple(table.outputs),
         inputs if inputs is not None else tuple(table.inputs),
     )
-    band = table.input_band if args.input_band is None else float(args.input_band)
-    if not band >= 0 or band == float("inf"):
-        raise InputError(f"--input-band must be a finite number >= 0, got {args.input_band}")
-    return RecordSetup(load_record(path, columns), band, plant_file)
+    return RecordSetup(load_record(path, columns), input_band(args, table), plant_file)
