@@ -171,8 +171,12 @@ def run(args: argparse.Namespace) -> int:
             log.warning("--speed is ignored for a live source: readings are sent as they arrive")
         speed = 0.0
         keys = PlantKeys.for_plant(plant_id)
-        live_key = arg or keys.raw_readings
+        from etpo.sensor_service.live import validate_key
+
+        live_key = validate_key(arg or keys.raw_readings, "--source zenoh")
         input_key = None if args.no_input or design.system.m == 0 else (args.input_key or keys.raw_input)
+        if input_key is not None:
+            validate_key(input_key, "--input-key")
         if input_key is None and design.system.m:
             log.warning("no input key: the observer assumes the design's scenario input")
     else:

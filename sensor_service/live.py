@@ -6,7 +6,8 @@ a number (one output), a list of ``r`` numbers, or an object ``{"t": seconds, "y
 The reading's time is the message's field (``--timestamps message``, the default when the field
 is present) or the Zenoh timestamp (``--timestamps zenoh``: set by the publisher, or by the
 router, ``timestamping/enabled``), made relative to the first reading so plant time starts at 0.
-An input payload is a number or a list of ``m`` numbers.
+An input payload is a number or a list of ``m`` numbers. Readings and input are two streams with
+no order between them: a reading carries the input that had arrived when the reading did.
 
 Payloads are parsed on the Zenoh thread (cheap) and queued; :class:`ZenohReadings` yields them to
 the sensor's event thread. A payload that cannot be parsed is counted (``malformed``), and so is
