@@ -62,7 +62,7 @@ def test_the_band_is_the_last_sent_reading_s_not_the_last_reading_s() -> None:
     trig = ReadingTrigger(Law(), 1, 0)
     ys = [1.0 * 1.04**k for k in range(6)]
     got = _reasons(trig, [_r(float(k), y) for k, y in enumerate(ys)])
-    lo, hi = band(Law(), np.array([1.0]))
+    _, hi = band(Law(), np.array([1.0]))
     first_out = next(k for k, y in enumerate(ys) if y > hi[0])
     assert got == [(0.0, "initial"), (float(first_out), "upper")]
 
@@ -273,14 +273,15 @@ def test_live_readings_from_zenoh_count_what_they_drop_and_start_at_zero() -> No
         live = ZenohReadings(session, "dev/level", input_key="dev/pump", stopped=done.is_set)
         try:
             session.put("dev/level", json.dumps({"t": 99.0, "y": [1.0]}))  # before any input: dropped
+            time.sleep(0.2)
             session.put("dev/pump", "2.5")
-            time.sleep(0.05)
+            time.sleep(0.2)
             for t, y in ((100.0, 1.0), (104.0, 1.5)):
                 session.put("dev/level", json.dumps({"t": t, "y": [y]}))
             session.put("dev/level", b"not json")
-            time.sleep(0.05)  # two keys are two streams: an input is held from when it arrives
+            time.sleep(0.2)  # two keys are two streams: an input is held from when it arrives
             session.put("dev/pump", "[3.0]")
-            time.sleep(0.05)
+            time.sleep(0.2)
             session.put("dev/level", "2.0")  # no time field: the Zenoh timestamp (timestamping enabled)
             time.sleep(0.2)
             done.set()
