@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from etpo.design_tool.fit import SAFETY, TwoTankBounds, TwoTankFit, calibrate, fit_two_tank
+from etpo.design_tool.fit import SAFETY, TwoTankBounds, TwoTankFit, calibrate, check_safety, fit_two_tank
 from etpo.shared.errors import InputError
 from etpo.shared.keys import validate_plant_id
 from etpo.shared.plant_file import parse_plant
@@ -138,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
     name = validate_plant_id(args.name or out.stem.replace(" ", "_"))
     if not np.isfinite(args.input_band) or args.input_band < 0:
         raise InputError(f"--input-band must be a finite number >= 0, got {args.input_band}")
+    check_safety(args.safety)
     record = load_record(args.record, RecordColumns(args.time_column, (args.output_column,), (args.input_column,)))
 
     def progress(calls: int, rms: float) -> None:

@@ -28,7 +28,7 @@ from scipy.optimize import least_squares
 from etpo.shared.errors import InputError
 from etpo.shared.record import Record
 
-__all__ = ["SAFETY", "TwoTankBounds", "TwoTankFit", "calibrate", "fit_two_tank", "simulate_two_tank"]
+__all__ = ["SAFETY", "TwoTankBounds", "TwoTankFit", "calibrate", "check_safety", "fit_two_tank", "simulate_two_tank"]
 
 #: Runge-Kutta substeps per record sample in the free-run simulation.
 _SUBSTEPS = 4
@@ -254,6 +254,13 @@ class TwoTankBounds:
     noise_raw: float
 
 
+def check_safety(safety: float) -> float:
+    """``safety`` if it is a usable safety factor (finite, >= 1), else :class:`InputError`."""
+    if not math.isfinite(safety) or safety < 1.0:
+        raise InputError(f"the safety factor must be a number >= 1, got {safety}")
+    return float(safety)
+
+
 def calibrate(fit: TwoTankFit, record: Record, *, safety: float = SAFETY, input_band: float = 0.0) -> TwoTankBounds:
     """Bounds of a fitted two-tank model, calibrated from its residuals on ``record``.
 
@@ -277,8 +284,7 @@ def calibrate(fit: TwoTankFit, record: Record, *, safety: float = SAFETY, input_
     InputError
         If ``safety < 1`` or ``input_band < 0``.
     """
-    if not math.isfinite(safety) or safety < 1.0:
-        raise InputError(f"the safety factor must be a number >= 1, got {safety}")
+    check_safety(safety)
     if not math.isfinite(input_band) or input_band < 0:
         raise InputError(f"the input band must be finite and >= 0, got {input_band}")
     k1, k2, k3, k4 = fit.k

@@ -1,0 +1,220 @@
+"""Offline replay (``etpo simulate DESIGN --replay FILE``) and the networked replay it must equal."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomli_w
+from scipy.linalg import expm
+from service_procs import ServiceProcess, free_port
+
+from etpo.cli import main as etpo_main
+from etpo.design_tool.replay import observer_takes_input, replay
+from etpo.resources import example_plant
+from etpo.shared.design_file import load_design
+from etpo.shared.errors import InputError
+from etpo.shared.observer import bracket_tolerance
+from etpo.shared.plant_file import load_plant_file
+from etpo.shared.readings import Reading, record_readings
+from etpo.shared.record import RecordColumns, load_record
+
+RECORD = example_plant("academic.toml").parent / "cascaded_tanks" / "estimation.csv"
+TANKS = RecordColumns("t_s", ("y_V",), ("u_V",))
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def tanks(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """``etpo fit`` of the real record (input band 1 V) and its design: (plant file, design file)."""
+    d = tmp_path_factory.mktemp("tanks")
+    plant = d / "tanks.toml"
+    assert etpo_main(["fit", str(RECORD), "-o", str(plant), "--input-band", "1.0"]) == 0
+    args = ["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(d / "design.toml")]
+    if etpo_main(args) != 0:  # the nominal model until the robust design accepts the bounds
+        doc = tomllib.loads(plant.read_text())
+        doc["uncertainty"] = {k: doc["uncertainty"][k] for k in ("x0_lo", "x0_hi")}
+        (d / "nominal.toml").write_text(tomli_w.dumps(doc))
+        args[1] = str(d / "nominal.toml")
+        assert etpo_main(args) == 0
+    return plant, d / "design.toml"
+
+
+def _replay_json(design: Path, plant: Path, capsys: pytest.CaptureFixture[str], *extra: str) -> tuple[int, dict]:
+    capsys.readouterr()
+    code = etpo_main(["simulate", str(design), "--replay", str(RECORD), "--plant-file", str(plant), "--json", *extra])
+    out = capsys.readouterr().out
+    return code, json.loads(out)
+
+
+def test_the_record_replays_with_the_documented_report(tanks: tuple[Path, Path], capsys) -> None:
+    plant, design = tanks
+    code, s = _replay_json(design, plant, capsys)
+    assert s["samples"] == 1024 and s["periodic_equivalent"] == 1024
+    # The [record] table's input band (1 V) holds the pump input between samples: ~9 % sent.
+    assert s["by_reason"]["initial"] == 1 and s["by_reason"]["input"] > 0
+    assert 0.05 * 1024 < s["transmissions"] <= 0.1 * 1024
+    assert set(s) >= {"samples", "transmissions", "output_coverage", "guaranteed", "failed_assumptions"}
+    names = {f["name"] for f in s["failed_assumptions"]}
+    assert "saturated_reading" in names and s["saturated"] == 47
+    if s["output_coverage"] < 1.0:  # the exact observer on the nominal model: honestly not guaranteed
+        assert not s["guaranteed"] and code == 1 and "output_coverage" in names
+    # Every reading counts, sent or not: a zero band sends the input at every one of its changes.
+    _, every = _replay_json(design, plant, capsys, "--input-band", "0")
+    assert every["transmissions"] > 900 and every["samples"] == 1024
+
+
+def test_the_plot_shows_the_bracket_over_the_level_and_the_upper_tank(tanks, tmp_path: Path, capsys) -> None:
+    plant, design = tanks
+    png = tmp_path / "replay.png"
+    etpo_main(["simulate", str(design), "--replay", str(RECORD), "--plant-file", str(plant), "--plot", str(png)])
+    out = capsys.readouterr().out
+    assert png.read_bytes()[:8] == PNG_MAGIC and f"plot written to {png}" in out
+    assert "coverage:" in out and "sent:" in out
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--output-columns", "level"], "has no column 'level'"),
+        (["--time-column", "time"], "has no column 'time'"),
+        (["--input-columns", ""], None),  # no input column: the scenario's input; valid
+        (["--input-band", "-0.5"], "--input-band must be a finite number >= 0"),
+        (["--input-columns", "u_V,y_V"], "the readings carry 2 input(s), the design's plant has 1"),
+    ],
+)
+def test_bad_replay_options_are_one_line_exit_2(tanks, capsys, extra: list[str], message: str | None) -> None:
+    plant, design = tanks
+    capsys.readouterr()
+    code = etpo_main(["simulate", str(design), "--replay", str(RECORD), "--plant-file", str(plant), *extra])
+    err = capsys.readouterr().err
+    if message is None:
+        assert code in (0, 1), err
+    else:
+        assert code == 2 and message in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("t_s,u_V,y_V\n0,1,2\n8,1,2\n4,1,2\n", "row 3: time 4 does not increase"),
+        ("t_s,u_V,y_V\n0,1,2\nnan,1,2\n", "row 2: time is not finite"),
+        ("u_V,y_V\n1,2\n1,2\n", "has no column 't_s'"),
+        ("t_s,u_V,y_V\n0,1,2\n4,1,nan\n", "column 'y_V' row 2: value is not finite"),
+    ],
+)
+def test_a_bad_record_file_is_one_line_exit_2(tanks, tmp_path: Path, capsys, text: str, message: str) -> None:
+    _, design = tanks
+    bad = tmp_path / "bad.csv"
+    bad.write_text(text)
+    code = etpo_main(["simulate", str(design), "--replay", str(bad), "--input-columns", "u_V"])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and err.count("\n") == 1
+
+
+# -- the bracket on exact readings of a known plant: held, and broken when the input is withheld --------------
+
+
+@pytest.fixture(scope="module")
+def known_plant(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    d = tmp_path_factory.mktemp("known")
+    plant = d / "known.toml"
+    plant.write_text(
+        "[plant]\nname = 'known'\nA = [[-0.5, 0.0], [0.8, -1.0]]\nB = [[1.0], [0.0]]\nC = [[0.0, 1.0]]\n"
+        "[scenario]\nx0 = [1.0, 0.5]\nhorizon = 20.0\ninput = [0.5]\n"
+        "[uncertainty]\nx0_lo = [0.0, 0.0]\nx0_hi = [3.0, 3.0]\n"
+    )
+    out = d / "design.toml"
+    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(out)]) == 0
+    return plant, out
+
+
+def _exact_readings(h: float, horizon: float) -> tuple[list[Reading], np.ndarray]:
+    """Exact readings of the known plant (x0 inside the prior box) under an input stepping at t = 4 and 11."""
+    A = np.array([[-0.5, 0.0], [0.8, -1.0]])
+    B = np.array([[1.0], [0.0]])
+    M = np.zeros((3, 3))
+    M[:2, :2], M[:2, 2:] = A, B
+    step = expm(M * h)
+    x = np.array([1.0, 0.5])
+    readings, states = [], []
+    k_end = round(horizon / h)
+    for k in range(k_end + 1):
+        t = k * h
+        u = 0.5 if t < 4.0 else (2.0 if t < 11.0 else 0.2)
+        readings.append(Reading(t, np.array([x[1]]), np.array([u])))
+        states.append(x.copy())
+        x = step[:2, :2] @ x + step[:2, 2] * u
+    return readings, np.array(states)
+
+
+def test_exact_readings_of_a_known_plant_keep_the_bracket(known_plant) -> None:
+    """Guarantee case: every input change is sent, the readings are the true output. The bracket
+    holds at every reading up to the sampled monitor's margin (the output may leave the band for
+    less than one reading period; the robust observer's sampled margin makes this exact)."""
+    _, design_path = known_plant
+    design = load_design(design_path)
+    readings, X = _exact_readings(1e-3, 20.0)
+    res = replay(design, readings, period=1e-3)
+    assert res.output_coverage == 1.0
+    assert res.stats.sent["input"] == 2 and len(res.events) < 0.01 * len(readings)
+    tol = bracket_tolerance(X, axis=1)[:, None]
+    assert np.all(res.lower <= X + tol) and np.all(X <= res.upper + tol)
+
+
+def test_an_input_withheld_by_a_wide_band_breaks_the_bracket(known_plant) -> None:
+    """The case that must break: with a band wider than the input's steps, the observer holds the
+    first input while the plant gets another; the replay shows it in the coverage, never hides it."""
+    _, design_path = known_plant
+    design = load_design(design_path)
+    readings, X = _exact_readings(1e-2, 20.0)
+    res = replay(design, readings, period=1e-2, input_band=5.0)
+    assert "input" not in res.stats.sent
+    assert res.output_coverage < 1.0 and not res.guaranteed
+    assert any(f["name"] == "output_coverage" for f in res.failed_assumptions())
+    assert np.any(X > res.upper + 1e-3) or np.any(X < res.lower - 1e-3)
+
+
+def test_readings_with_the_wrong_input_count_are_refused(known_plant) -> None:
+    design = load_design(known_plant[1])
+    with pytest.raises(InputError, match="the readings carry 2 input"):
+        replay(design, [Reading(0.0, np.array([1.0]), np.array([1.0, 2.0]))], period=1.0)
+
+
+# -- the networked replay equals the offline one -----------------------------------------------------------
+
+
+@pytest.mark.network
+@pytest.mark.skipif(not observer_takes_input(), reason="needs BracketObserver.apply(t_k, y_k, u_k) (robust branch)")
+def test_the_networked_replay_equals_the_offline_replay(
+    tanks, tmp_path: Path, procs: Callable[..., ServiceProcess]
+) -> None:
+    plant, design_path = tanks
+    design = load_design(design_path)
+    pf = load_plant_file(plant, warn=False)
+    rec = load_record(RECORD, TANKS)
+    offline = replay(design, list(record_readings(rec)), period=rec.period, uncertainty=pf.uncertainty, input_band=1.0)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
+    procs("router", "router", "-l", endpoint, "--no-multicast-scouting").wait_for_line("listening on", 30)
+    obs = procs("observer", "observer", str(design_path), *client, "--summary", str(tmp_path / "obs.json"))
+    obs.wait_for_line("following ", 30)
+    sensor = procs(
+        "sensor", "sensor", str(design_path), *client, "--source", "replay", str(RECORD), "--plant-file", str(plant),
+        "--speed", "0", "--summary", str(tmp_path / "sensor.json"),
+    )  # fmt: skip
+    assert sensor.wait(120) == 0, sensor.output
+    sent = json.loads((tmp_path / "sensor.json").read_text())
+    assert sent["samples_sent"] == len(offline.events)
+    obs.wait_for_line("ended", 60)
+    obs.stop()
+    (plant_summary,) = json.loads((tmp_path / "obs.json").read_text())["plants"].values()
+    assert plant_summary["received"]["accepted"] == len(offline.events)
+    final = plant_summary["final"]
+    assert final["t"] == pytest.approx(offline.t[-1], abs=1e-12)
+    np.testing.assert_allclose(final["upper"], offline.upper[-1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(final["lower"], offline.lower[-1], rtol=0, atol=1e-9)
