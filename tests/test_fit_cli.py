@@ -38,7 +38,7 @@ def test_the_fit_writes_a_plant_file_that_loads_with_its_bounds(fitted) -> None:
     assert unc is not None and (sysm.n, sysm.m, sysm.r) == (2, 1, 1)
     assert np.array_equal(sysm.C, [[0.0, 1.0]])
     # The nominal model lies inside its sector interval; both bounds Metzler (checked on load too).
-    assert np.all(unc.A_lo <= sysm.A) and np.all(sysm.A <= unc.A_hi)
+    assert np.all(unc.A_lo <= sysm.A) and np.all(unc.A_hi >= sysm.A)
     assert unc.A_lo[0, 1] == 0.0 and unc.A_lo[1, 0] > 0
     assert unc.y_max.tolist() == [10.0] and unc.v_abs[0] > 0 and np.all(unc.w_lo < 0) and np.all(unc.w_hi > 0)
     # The prior box is the physical range and the bracket starts at its corners.

@@ -163,7 +163,7 @@ def test_exact_readings_of_a_known_plant_keep_the_bracket(known_plant) -> None:
     assert res.output_coverage == 1.0
     assert res.stats.sent["input"] == 2 and len(res.events) < 0.01 * len(readings)
     tol = bracket_tolerance(X, axis=1)[:, None]
-    assert np.all(res.lower <= X + tol) and np.all(X <= res.upper + tol)
+    assert np.all(res.lower <= X + tol) and np.all(res.upper + tol >= X)
 
 
 def test_an_input_withheld_by_a_wide_band_breaks_the_bracket(known_plant) -> None:
@@ -176,7 +176,7 @@ def test_an_input_withheld_by_a_wide_band_breaks_the_bracket(known_plant) -> Non
     assert "input" not in res.stats.sent
     assert res.output_coverage < 1.0 and not res.guaranteed
     assert any(f["name"] == "output_coverage" for f in res.failed_assumptions())
-    assert np.any(X > res.upper + 1e-3) or np.any(X < res.lower - 1e-3)
+    assert np.any(res.upper + 1e-3 < X) or np.any(res.lower - 1e-3 > X)
 
 
 def test_readings_with_the_wrong_input_count_are_refused(known_plant) -> None:
