@@ -83,15 +83,19 @@ def test_mutated_samples_are_decoded_only_if_decode_sample_agrees() -> None:
     "fields",
     [
         [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, -1.0, [1.0], 1, 0, []],  # negative time
-        [1, bytes.fromhex(DID), 7, 3, 1.0, [float("nan")], 1, 0],  # NaN output
-        [1, bytes.fromhex(DID), 7, 3, 1.0, [2 * MAX_MAGNITUDE], 1, 0],  # output out of range
-        [1, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 99, 0],  # unknown reason
-        [1, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 1],  # output index outside the design
-        [2, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0],  # another protocol version
-        [True, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0],  # a boolean version
-        [1, bytes.fromhex("fedcba9876543210"), 7, 3, 1.0, [1.0], 1, 0],  # another design
-        [1, bytes.fromhex(DID), 7, 3, 1, [1.0], 1, 0],  # an integer time
-        [1, bytes.fromhex(DID), 7, 3, 1.0, [1.0, 2.0], 1, 0],  # two outputs for one
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [float("nan")], 1, 0, []],  # NaN output
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [2 * MAX_MAGNITUDE], 1, 0, []],  # output out of range
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 99, 0, []],  # unknown reason
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 1, []],  # output index outside the design
+        [1, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, []],  # version 1 (before the input field)
+        [1, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0],  # a version 1 sample as it was
+        [True, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, []],  # a boolean version
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0],  # no input field
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, [-1.0]],  # a negative input
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, [1.0] * 16],  # too many inputs
+        [PROTOCOL_VERSION, bytes.fromhex("fedcba9876543210"), 7, 3, 1.0, [1.0], 1, 0, []],  # another design
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1, [1.0], 1, 0, []],  # an integer time
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0, 2.0], 1, 0, []],  # two outputs for one
     ],
 )
 def test_samples_decode_sample_refuses_are_refused(fields: list) -> None:
