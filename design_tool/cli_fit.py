@@ -141,7 +141,10 @@ def run(args: argparse.Namespace) -> int:
     check_safety(args.safety)
     record = load_record(args.record, RecordColumns(args.time_column, (args.output_column,), (args.input_column,)))
 
+    simulations = [0]
+
     def progress(calls: int, rms: float) -> None:
+        simulations[0] = calls
         if calls % _PROGRESS_EVERY == 0:
             print(f"fit: {calls} simulations, RMS {rms:.4g}", file=sys.stderr, flush=True)
 
@@ -156,8 +159,8 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise InputError(f"cannot write {str(out)!r}: {exc.strerror}") from None
     k1, k2, k3, k4 = fit.k
-    print(f"fit: {fit.nfev} simulations; k = [{k1:.4g}, {k2:.4g}, {k3:.4g}, {k4:.4g}], x0 = "
-          f"[{fit.x0[0]:.4g}, {fit.x0[1]:.4g}]")  # fmt: skip
+    print(f"fit: {simulations[0]} simulations ({fit.nfev} solver steps); k = [{k1:.4g}, {k2:.4g}, {k3:.4g}, "
+          f"{k4:.4g}], x0 = [{fit.x0[0]:.4g}, {fit.x0[1]:.4g}]")  # fmt: skip
     print(
         f"fit: RMS of the simulated output {fit.rms:.4g}, max residual {fit.max_abs_residual:.4g} "
         f"({int(fit.saturated.sum())} saturated readings at y_max = {fit.y_max:g}, one-sided)"
