@@ -218,3 +218,50 @@ def test_the_networked_replay_equals_the_offline_replay(
     assert final["t"] == pytest.approx(offline.t[-1], abs=1e-12)
     np.testing.assert_allclose(final["upper"], offline.upper[-1], rtol=0, atol=1e-9)
     np.testing.assert_allclose(final["lower"], offline.lower[-1], rtol=0, atol=1e-9)
+
+
+@pytest.mark.network
+def test_the_sensor_replays_the_record_with_the_offline_samples_and_their_inputs(
+    tanks, tmp_path: Path, procs: Callable[..., ServiceProcess]
+) -> None:
+    """``etpo sensor --source replay`` publishes exactly the offline replay's events, each with the
+    input it was read with (wire version 2's ``u``), and counts the readings in its summary."""
+    import argparse
+    import threading
+
+    from etpo.shared.wire import decode_sample
+    from etpo.shared.zenoh_session import config_from_args, open_session
+
+    plant, design_path = tanks
+    design = load_design(design_path)
+    rec = load_record(RECORD, TANKS)
+    offline = replay(design, list(record_readings(rec)), period=rec.period, input_band=1.0)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs("router", "router", "-l", endpoint, "--no-multicast-scouting").wait_for_line("listening on", 30)
+    flags = argparse.Namespace(mode="client", connect=[endpoint], listen=[], cfg=None, no_multicast_scouting=True)
+    got: list[bytes] = []
+    lock = threading.Lock()
+
+    def on_sample(sample) -> None:  # a Zenoh thread
+        with lock:
+            got.append(sample.payload.to_bytes())
+
+    session = open_session(config_from_args(flags), "test session")
+    try:
+        sub = session.declare_subscriber("etpo/tanks/y", on_sample)
+        summary = tmp_path / "sensor.json"
+        sensor = procs(
+            "sensor", "sensor", str(design_path), "-m", "client", "-e", endpoint, "--no-multicast-scouting",
+            "--source", "replay", str(RECORD), "--plant-file", str(plant), "--speed", "0", "--summary", str(summary),
+        )  # fmt: skip
+        assert sensor.wait(120) == 0, sensor.output
+        sub.undeclare()
+    finally:
+        session.close()
+    s = json.loads(summary.read_text())
+    assert s["samples_sent"] == len(offline.events) and s["periodic_equivalent"] == 1024
+    assert s["readings"]["readings"] == 1024 and s["readings"]["skipped"] == {}
+    decoded = [decode_sample(p, design_id=design.design_id, n_outputs=1, n_inputs=1).event for p in got]
+    assert [(e.seq, e.t, e.reason, e.y.tolist(), e.u.tolist()) for e in decoded] == [
+        (e.seq, e.t, e.reason, e.y.tolist(), e.u.tolist()) for e in offline.events
+    ]
