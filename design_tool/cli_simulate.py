@@ -25,6 +25,7 @@ from etpo.design_tool.cli_common import warn_hazards
 from etpo.design_tool.simulation import SimulationResult, simulate
 from etpo.shared.cli_values import json_safe, source_options
 from etpo.shared.design_file import RULES, Design, load_design
+from etpo.shared.errors import InputError
 from etpo.shared.readings_cli import add_record_arguments
 from etpo.shared.sensor_core import MONITORS, POLICIES
 
@@ -38,6 +39,13 @@ DESCRIPTION = (
 
 #: Flags that override the design's event law for one run (argparse ``dest`` = ``EventLawConfig`` field).
 _LAW_FLAGS = ("rule", "abs_threshold", "min_inter_event")
+#: The simulator's flags (dest, default): a replay has its own readings, so it refuses them.
+_SIMULATOR_FLAGS = (
+    ("horizon", None), ("x0", None), ("xhat0", None), ("policy", "event"), ("monitor", "exact"),
+    ("plant", "linear"), ("noise", 0.0), ("grid", None),
+)  # fmt: skip
+#: The record flags (they need --replay).
+_RECORD_FLAGS = ("plant_file", "time_column", "output_columns", "input_columns", "input_band")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -74,7 +82,11 @@ def run(args: argparse.Namespace) -> int:
     if overrides:
         design = design.with_law(**overrides)
     if args.replay is not None:
+        _no_simulator_flags(args)
         return _run_replay(design, args, plot_path)
+    given = [k for k in _RECORD_FLAGS if getattr(args, k) is not None]
+    if given:
+        raise InputError(f"--{given[0].replace('_', '-')} is for a record: it needs --replay FILE")
     scenario = design.scenario.with_overrides(x0=args.x0, xhat0=args.xhat0, horizon=args.horizon)
     warn_hazards("simulate", design.system, scenario, design.law)
     result = simulate(
@@ -134,6 +146,12 @@ def format_report(result: SimulationResult) -> str:
         f"final bracket width {m.final_width:.3e}"
     )
     return "\n".join(lines)
+
+
+def _no_simulator_flags(args: argparse.Namespace) -> None:
+    for dest, default in _SIMULATOR_FLAGS:
+        if getattr(args, dest) != default:
+            raise InputError(f"--{dest.replace('_', '-')} is for the simulator: a --replay runs the record's readings")
 
 
 def _run_replay(design: Design, args: argparse.Namespace, plot_path: object) -> int:

@@ -238,16 +238,24 @@ def replay(
     y = np.array([rd.y for rd in used])
     u = np.array([design.scenario.input.at(rd.t) if rd.u is None else rd.u for rd in used]).reshape(N, sysm.m)
     y_lo, y_hi = reading_interval(y, unc.v_abs, unc.v_rel, unc.y_min, unc.y_max)
+    reports = getattr(obs, "failed_assumptions", None)
+    notes = [] if reports is not None else _exact_observer_notes(unc)
+    failures = [_failure(f) for f in reports or ()]
+    return ReplayResult(design, t, y, u, upper, lower, y_lo, y_hi, events, trigger.stats, unc, notes, failures, period)
+
+
+def _exact_observer_notes(unc: Uncertainty) -> list[str]:
+    """Why an observer that reports no assumptions (today's exact one) cannot guarantee a replay."""
     notes = []
-    if unc.needs_robust_observer and not hasattr(obs, "failed_assumptions"):
+    if unc.needs_robust_observer:
         notes.append(
             "the plant declares model, disturbance or noise bounds, and this observer runs the exact nominal model"
         )
-    if not hasattr(obs, "failed_assumptions"):
-        notes.append("the law is checked at the readings only, and this observer has no margin for the time between")
-    failures = [
-        {"name": str(getattr(f, "name", f.get("name") if isinstance(f, dict) else f)),
-         "t": float(getattr(f, "t", f.get("t", 0.0) if isinstance(f, dict) else 0.0))}
-        for f in getattr(obs, "failed_assumptions", [])
-    ]  # fmt: skip
-    return ReplayResult(design, t, y, u, upper, lower, y_lo, y_hi, events, trigger.stats, unc, notes, failures, period)
+    notes.append("the law is checked at the readings only, and this observer has no margin for the time between")
+    return notes
+
+
+def _failure(report: Any) -> dict[str, Any]:
+    """``{name, t}`` of one failed assumption the observer reports (an object or a mapping)."""
+    get = report.get if isinstance(report, dict) else lambda k, d=None: getattr(report, k, d)
+    return {"name": str(get("name", report)), "t": float(get("t", 0.0))}

@@ -265,3 +265,20 @@ def test_the_sensor_replays_the_record_with_the_offline_samples_and_their_inputs
     assert [(e.seq, e.t, e.reason, e.y.tolist(), e.u.tolist()) for e in decoded] == [
         (e.seq, e.t, e.reason, e.y.tolist(), e.u.tolist()) for e in offline.events
     ]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--replay", "{rec}", "--monitor", "sampled"], "--monitor is for the simulator"),
+        (["--replay", "{rec}", "--horizon", "5"], "--horizon is for the simulator"),
+        (["--replay", "{rec}", "--policy", "periodic"], "--policy is for the simulator"),
+        (["--plant-file", "{plant}"], "--plant-file is for a record: it needs --replay FILE"),
+        (["--input-band", "1"], "--input-band is for a record: it needs --replay FILE"),
+    ],
+)
+def test_simulator_and_record_flags_do_not_mix(tanks, capsys, args: list[str], message: str) -> None:
+    plant, design = tanks
+    code = etpo_main(["simulate", str(design), *[a.format(rec=RECORD, plant=plant) for a in args]])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and err.count("\n") == 1
