@@ -292,3 +292,47 @@ def test_live_readings_from_zenoh_count_what_they_drop_and_start_at_zero() -> No
     # The Zenoh timestamp is wall time: far after the message times, relative to the first reading.
     assert len(readings) == 3 and readings[2].u.tolist() == [3.0] and readings[2].t > 1e6
     assert live.skipped_counts() == {"no_input": 1, "malformed": 1}
+
+
+@pytest.mark.network
+def test_a_live_sensor_survives_bad_readings_and_sends_what_the_law_decides(
+    academic_path: str, tmp_path: Path, procs
+) -> None:
+    """``etpo sensor --source zenoh``: a device publishes readings (some broken) on the default raw
+    key; the sensor counts the broken ones, never stops for one, and sends exactly the events the
+    law decides on the good ones, ending at its horizon."""
+    import argparse
+    import json
+    import time
+
+    from service_procs import free_port
+
+    from etpo.shared.zenoh_session import config_from_args, open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
+    procs("router", "router", "-l", endpoint, "--no-multicast-scouting").wait_for_line("listening on", 30)
+    summary = tmp_path / "sensor.json"
+    sensor = procs(
+        "sensor", "sensor", academic_path, *client, "--plant-id", "live1", "--source", "zenoh", "--horizon", "5",
+        "--summary", str(summary), "--linger", "0",
+    )  # fmt: skip
+    sensor.wait_for_line("reading etpo/live1/raw/y", 30)
+    good = [(0.5 * k, 1.0 + 0.3 * math.sin(0.7 * k)) for k in range(12)]  # t = 0 .. 5.5: the last is past 5
+    bad = [b"oops", b'{"t": 1.25, "y": [1.0, 2.0]}', b'{"t": 0.75, "y": [1.0]}', b'{"t": 2.2, "y": [NaN]}']
+    flags = argparse.Namespace(mode="client", connect=[endpoint], listen=[], cfg=None, no_multicast_scouting=True)
+    with open_session(config_from_args(flags), "device") as device:
+        pub = device.declare_publisher("etpo/live1/raw/y")
+        for k, (t, y) in enumerate(good):
+            pub.put(json.dumps({"t": t, "y": [y]}))
+            if k == 3:
+                for payload in bad:
+                    pub.put(payload)
+            time.sleep(0.01)
+        assert sensor.wait(60) == 0, sensor.output
+    s = json.loads(summary.read_text())
+    reference = ReadingTrigger(example_design("academic").law, 1, 0)
+    expected = list(reference.events([_r(t, y) for t, y in good if t <= 5.0]))
+    assert s["ended"] == "ended" and s["samples_sent"] == len(expected) >= 3
+    assert s["readings"]["skipped"] == {"malformed": 1, "outputs": 1, "backwards": 1, "nonfinite": 1}
+    assert "bad reading (outputs)" in sensor.output
