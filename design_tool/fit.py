@@ -229,7 +229,8 @@ class TwoTankBounds:
     x_lo, x_hi : the level range (also the state range ``x_max = x_hi``)
     w_lo, w_hi : disturbance bounds
     v_abs : noise bound of the reading
-    x0_lo, x0_hi : the prior box of the initial levels (physical: empty to the range's top)
+    x0_lo, x0_hi : the prior box of the initial levels: the level range, the only place where the
+        declared sector model holds (below ``x_lo`` the outflow ``k sqrt(h)`` leaves its sector)
     safety : the factor every calibrated bound was multiplied by
     w2_raw, noise_raw : the largest residuals before the factor (equation error of the lower tank,
         deviation of a reading from its moving average)
@@ -325,7 +326,7 @@ def calibrate(fit: TwoTankFit, record: Record, *, safety: float = SAFETY, input_
         w_lo=w_lo,
         w_hi=w_hi,
         v_abs=safety * noise_raw,
-        x0_lo=np.zeros(2),
+        x0_lo=x_lo.copy(),
         x0_hi=x_hi.copy(),
         safety=float(safety),
         w2_raw=w2_raw,

@@ -41,8 +41,11 @@ def test_the_fit_writes_a_plant_file_that_loads_with_its_bounds(fitted) -> None:
     assert np.all(unc.A_lo <= sysm.A) and np.all(unc.A_hi >= sysm.A)
     assert unc.A_lo[0, 1] == 0.0 and unc.A_lo[1, 0] > 0
     assert unc.y_max.tolist() == [10.0] and unc.v_abs[0] > 0 and np.all(unc.w_lo < 0) and np.all(unc.w_hi > 0)
-    # The prior box is the physical range and the bracket starts at its corners.
-    assert unc.x0_lo.tolist() == [0.0, 0.0] and np.all(unc.x0_hi >= 10.0)
+    # The prior box is the level range the sector model holds on; the bracket starts at its corners.
+    lo, hi = unc.x0_lo, unc.x0_hi
+    assert np.all(lo > 0) and np.all(hi > lo) and hi[1] >= 10.0
+    # A_lo/A_hi are the sector bounds on exactly that box: -A[0, 0] sqrt(h) = k1 at both ends.
+    assert -unc.A_hi[0, 0] * np.sqrt(hi[0]) == pytest.approx(-unc.A_lo[0, 0] * np.sqrt(lo[0]))
     assert np.array_equal(pf.scenario.xhat0, unc.x0_hi) and np.array_equal(pf.scenario.xlow0, unc.x0_lo)
     raw = tomllib.loads(path.read_text())
     assert raw["record"] == {"time": "t_s", "outputs": ["y_V"], "inputs": ["u_V"], "input_band": 0.5}
