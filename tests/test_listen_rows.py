@@ -14,7 +14,7 @@ import pytest
 from etpo.listen_rows import EstimateDecoder, columns, csv_line, estimate_row, json_line, plant_keys
 from etpo.listen_sinks import PARQUET_BATCH, CsvSink, JsonLinesSink, ParquetSink
 from etpo.shared.errors import InputError
-from etpo.shared.wire import EstimateMessage, EstimateStatus, encode_estimate
+from etpo.shared.wire import PROTOCOL_VERSION, EstimateMessage, EstimateStatus, encode_estimate
 
 DESIGN_ID = "0123456789abcdef"
 OTHER_ID = "fedcba9876543210"
@@ -88,7 +88,7 @@ def test_the_decoder_drops_and_counts_malformed_estimates_and_keeps_going() -> N
     dec = EstimateDecoder()
     good = encode_estimate(DESIGN_ID, _msg())
     assert dec.row("etpo/p/estimate", b"\xc1garbage")[0] is None
-    assert dec.row("etpo/p/estimate", msgpack.packb([1, 2, 3]))[0] is None
+    assert dec.row("etpo/p/estimate", msgpack.packb([PROTOCOL_VERSION, 2, 3]))[0] is None
     row, err = dec.row("etpo/p/estimate", good)
     assert err is None and row is not None and row["x1_upper"] == pytest.approx(1.1)
     assert dec.state_names == ("x1", "x2")  # the model's default names  # fixed by the first valid estimate
