@@ -64,8 +64,8 @@ def test_every_session_arrives_whole_and_costs_more_on_the_wire_than_its_payload
         for r in case["rows"]:
             assert r["samples_sent"] > 0, r["plant_id"]
             assert r["samples_received"] == r["samples_sent"] and r["lost"] == 0, r["plant_id"]
-            # One output: 39 bytes while seq < 128, up to 41 below 65536 (docs/protocol.md).
-            assert 39 * r["samples_sent"] <= r["payload_bytes"] <= 41 * r["samples_sent"], r["plant_id"]
+            # One output: 40 bytes while seq < 128, up to 42 below 65536 (docs/protocol.md).
+            assert 40 * r["samples_sent"] <= r["payload_bytes"] <= 42 * r["samples_sent"], r["plant_id"]
             wire = r["wire"]
             assert wire["tx_bytes"] >= r["payload_bytes"] + r["status_bytes"], r["plant_id"]
             assert wire["packets"] > r["samples_sent"] / 10, r["plant_id"]

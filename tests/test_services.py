@@ -30,7 +30,7 @@ from etpo.demo import example_design
 from etpo.shared.design_file import Design, save_design
 from etpo.shared.observer import BracketObserver
 from etpo.shared.sensor_core import SampleSource
-from etpo.shared.wire import EstimateStatus, decode_estimate, decode_sample, design_id_bytes
+from etpo.shared.wire import PROTOCOL_VERSION, EstimateStatus, decode_estimate, decode_sample, design_id_bytes
 from etpo.shared.zenoh_session import config_from_args, open_session
 
 pytestmark = [pytest.mark.network]
@@ -117,7 +117,7 @@ def test_demo_end_to_end_matches_offline(design: Design, tmp_path: Path) -> None
     sensor = _load(tmp_path / "e2e" / "sensor.json")
     observer = _load(tmp_path / "e2e" / "observer.json")
     assert sensor["samples_sent"] == count and sensor["ended"] == "ended"
-    assert sensor["payload_bytes"] == 39 * count  # r = 1: 39 bytes per sample (docs/protocol.md)
+    assert sensor["payload_bytes"] == 40 * count  # r = 1: 40 bytes per sample (docs/protocol.md, version 2)
     _assert_matches_offline(observer["plants"]["academic"], count, ref)
 
 
@@ -252,13 +252,14 @@ def test_malformed_payloads_are_counted_by_reason_and_the_stream_survives(
         sid, did = first.session, design_id_bytes(design.design_id)
 
         def fields(**kw) -> bytes:
-            f = {"v": 1, "d": did, "s": sid, "seq": 100_000, "t": 1.0, "y": [0.5], "r": 1, "o": 0}
+            f = {"v": PROTOCOL_VERSION, "d": did, "s": sid, "seq": 100_000, "t": 1.0, "y": [0.5], "r": 1, "o": 0}
+            f["u"] = []
             f.update(kw)
             return msgpack.packb(list(f.values()), use_bin_type=True)
 
         bad = {
             "garbage": b"\x00\xffnot msgpack at all",
-            "version": fields(v=2),
+            "version": fields(v=1),
             "shape": fields(t="later"),
             "design": fields(d=design_id_bytes("0123456789abcdef")),
             "length": fields(y=[0.5, 0.5]),
