@@ -200,7 +200,9 @@ def replay(
     Raises
     ------
     InputError
-        If the readings' inputs do not match the plant's input count, or no reading is usable.
+        If the readings' inputs do not match the plant's input count, no reading is usable, or
+        the first reading is impossible for every state of the initial bracket (the prior box or
+        the noise bound contradicts the data).
     """
     sysm = design.system
     unc = uncertainty or getattr(design, "uncertainty", None) or Uncertainty.exact(sysm)
@@ -238,10 +240,26 @@ def replay(
     y = np.array([rd.y for rd in used])
     u = np.array([design.scenario.input.at(rd.t) if rd.u is None else rd.u for rd in used]).reshape(N, sysm.m)
     y_lo, y_hi = reading_interval(y, unc.v_abs, unc.v_rel, unc.y_min, unc.y_max)
+    _check_start(design, t[0], y[0], y_lo[0], y_hi[0])
     reports = getattr(obs, "failed_assumptions", None)
     notes = [] if reports is not None else _exact_observer_notes(unc)
     failures = [_failure(f) for f in reports or ()]
     return ReplayResult(design, t, y, u, upper, lower, y_lo, y_hi, events, trigger.stats, unc, notes, failures, period)
+
+
+def _check_start(design: Design, t0: float, y0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    """The first reading must be possible for a state in the initial bracket: bounds that
+    contradict the data at the start are a bad declaration, refused before anything runs."""
+    C, sc = design.system.C, design.scenario
+    out_lo, out_hi = C @ sc.xlow0, C @ sc.xhat0
+    bad = np.flatnonzero((hi < out_lo) | (lo > out_hi))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(
+            f"the first reading (t = {t0:g} s) y[{i}] = {y0[i]:g} (true output in [{lo[i]:g}, {hi[i]:g}] by the noise "
+            f"bound) is outside what the initial bracket allows, C x0 in [{out_lo[i]:g}, {out_hi[i]:g}]: the prior box "
+            "or the noise bound contradicts the data"
+        )
 
 
 def _exact_observer_notes(unc: Uncertainty) -> list[str]:

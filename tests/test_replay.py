@@ -105,6 +105,7 @@ def test_bad_replay_options_are_one_line_exit_2(tanks, capsys, extra: list[str],
         ("t_s,u_V,y_V\n0,1,2\nnan,1,2\n", "row 2: time is not finite"),
         ("u_V,y_V\n1,2\n1,2\n", "has no column 't_s'"),
         ("t_s,u_V,y_V\n0,1,2\n4,1,nan\n", "column 'y_V' row 2: value is not finite"),
+        ("t_s,u_V,y_V\n0,1,14\n4,1,14\n", "the prior box or the noise bound contradicts the data"),
     ],
 )
 def test_a_bad_record_file_is_one_line_exit_2(tanks, tmp_path: Path, capsys, text: str, message: str) -> None:
