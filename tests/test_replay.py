@@ -202,7 +202,9 @@ def test_the_networked_replay_equals_the_offline_replay(
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
     procs("router", "router", "-l", endpoint, "--no-multicast-scouting").wait_for_line("listening on", 30)
-    obs = procs("observer", "observer", str(design_path), *client, "--summary", str(tmp_path / "obs.json"))
+    obs = procs(
+        "observer", "observer", str(design_path), *client, "--summary", str(tmp_path / "obs.json"), "--until-end"
+    )
     obs.wait_for_line("following ", 30)
     sensor = procs(
         "sensor", "sensor", str(design_path), *client, "--source", "replay", str(RECORD), "--plant-file", str(plant),
@@ -211,9 +213,8 @@ def test_the_networked_replay_equals_the_offline_replay(
     assert sensor.wait(120) == 0, sensor.output
     sent = json.loads((tmp_path / "sensor.json").read_text())
     assert sent["samples_sent"] == len(offline.events)
-    obs.wait_for_line("ended", 60)
-    obs.stop()
-    (plant_summary,) = json.loads((tmp_path / "obs.json").read_text())["plants"].values()
+    assert obs.wait(60) == 0, obs.output
+    plant_summary = json.loads((tmp_path / "obs.json").read_text())["plants"]["tanks"]
     assert plant_summary["received"]["accepted"] == len(offline.events)
     final = plant_summary["final"]
     assert final["t"] == pytest.approx(offline.t[-1], abs=1e-12)
