@@ -284,3 +284,45 @@ def test_simulator_and_record_flags_do_not_mix(tanks, capsys, args: list[str], m
     code = etpo_main(["simulate", str(design), *[a.format(rec=RECORD, plant=plant) for a in args]])
     err = capsys.readouterr().err
     assert code == 2 and message in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ("[record]\ncolumns = ['y_V']\n", "record.columns"),
+        ("[record]\ninput_band = -1.0\n", "record.input_band"),
+        ("[record]\noutputs = 'y_V'\n", "record.outputs"),
+    ],
+)
+def test_a_bad_record_table_is_one_line_exit_2(tanks, tmp_path: Path, capsys, table: str, message: str) -> None:
+    plant, design = tanks
+    doc = tomllib.loads(plant.read_text())
+    del doc["record"]
+    bad = tmp_path / "bad_plant.toml"
+    bad.write_text(tomli_w.dumps(doc) + table)
+    code = etpo_main(["simulate", str(design), "--replay", str(RECORD), "--plant-file", str(bad)])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and err.count("\n") == 1, err
+
+
+def test_the_record_table_maps_the_columns_without_flags(tanks, tmp_path: Path, capsys) -> None:
+    """A record with other column names: the [record] table maps them, and a flag wins over it."""
+    plant, design = tanks
+    rec = load_record(RECORD, TANKS)
+    other = tmp_path / "renamed.csv"
+    other.write_text(
+        "time,pump,level\n" + "".join(f"{t},{u},{y}\n" for t, u, y in zip(rec.t, rec.u[:, 0], rec.y[:, 0], strict=True))
+    )
+    doc = tomllib.loads(plant.read_text())
+    doc["record"] = {"time": "time", "outputs": ["level"], "inputs": ["pump"], "input_band": 1.0}
+    mapped = tmp_path / "mapped.toml"
+    mapped.write_text(tomli_w.dumps(doc))
+    _, reference = _replay_json(design, plant, capsys)
+    capsys.readouterr()
+    etpo_main(["simulate", str(design), "--replay", str(other), "--plant-file", str(mapped), "--json"])
+    got = json.loads(capsys.readouterr().out)
+    assert (got["transmissions"], got["final"]) == (reference["transmissions"], reference["final"])
+    code = etpo_main(
+        ["simulate", str(design), "--replay", str(other), "--plant-file", str(mapped), "--time-column", "t"]
+    )
+    assert code == 2 and "has no column 't'" in capsys.readouterr().err
