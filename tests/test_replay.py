@@ -223,7 +223,7 @@ def test_the_networked_replay_equals_the_offline_replay(
 
 
 @pytest.mark.network
-def test_the_sensor_replays_the_record_with_the_offline_samples_and_their_inputs(
+def test_the_sensor_replays_the_record_at_its_speed_with_the_offline_samples_and_their_inputs(
     tanks, tmp_path: Path, procs: Callable[..., ServiceProcess]
 ) -> None:
     """``etpo sensor --source replay`` publishes exactly the offline replay's events, each with the
@@ -254,7 +254,7 @@ def test_the_sensor_replays_the_record_with_the_offline_samples_and_their_inputs
         summary = tmp_path / "sensor.json"
         sensor = procs(
             "sensor", "sensor", str(design_path), "-m", "client", "-e", endpoint, "--no-multicast-scouting",
-            "--source", "replay", str(RECORD), "--plant-file", str(plant), "--speed", "0", "--summary", str(summary),
+            "--source", "replay", str(RECORD), "--plant-file", str(plant), "--speed", "2000", "--summary", str(summary),
         )  # fmt: skip
         assert sensor.wait(120) == 0, sensor.output
         sub.undeclare()
@@ -262,6 +262,7 @@ def test_the_sensor_replays_the_record_with_the_offline_samples_and_their_inputs
         session.close()
     s = json.loads(summary.read_text())
     assert s["samples_sent"] == len(offline.events) and s["periodic_equivalent"] == 1024
+    assert s["wall_seconds"] >= 4092 / 2000 and s["speed"] == 2000  # played at --speed: 2 plant ks per wall s
     assert s["readings"]["readings"] == 1024 and s["readings"]["skipped"] == {}
     decoded = [decode_sample(p, design_id=design.design_id, n_outputs=1, n_inputs=1).event for p in got]
     assert [(e.seq, e.t, e.reason, e.y.tolist(), e.u.tolist()) for e in decoded] == [
@@ -326,3 +327,21 @@ def test_the_record_table_maps_the_columns_without_flags(tanks, tmp_path: Path, 
         ["simulate", str(design), "--replay", str(other), "--plant-file", str(mapped), "--time-column", "t"]
     )
     assert code == 2 and "has no column 't'" in capsys.readouterr().err
+
+
+def test_a_parquet_record_replays_as_its_csv(tanks, tmp_path: Path, capsys) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    plant, design = tanks
+    rec = load_record(RECORD, TANKS)
+    pq.write_table(pa.table({"t_s": rec.t, "u_V": rec.u[:, 0], "y_V": rec.y[:, 0]}), tmp_path / "r.parquet")
+    _, reference = _replay_json(design, plant, capsys)
+    code = etpo_main(
+        ["simulate", str(design), "--replay", str(tmp_path / "r.parquet"), "--plant-file", str(plant), "--json"]
+    )
+    got = json.loads(capsys.readouterr().out)
+    assert code == (0 if reference["guaranteed"] else 1)
+    assert (got["transmissions"], got["output_coverage"], got["final"]) == (
+        reference["transmissions"], reference["output_coverage"], reference["final"],
+    )  # fmt: skip
