@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from etpo.sensor_service.fleet import fleet_specs
 from etpo.sensor_service.service import PlantSpec, SensorRun, fleet_summary, start_warnings
@@ -24,6 +26,9 @@ from etpo.shared.readings import record_readings
 from etpo.shared.readings_cli import add_record_arguments, input_band, record_setup
 from etpo.shared.sensor_core import MONITORS, POLICIES, SampleSource
 from etpo.shared.zenoh_session import config_from_args
+
+if TYPE_CHECKING:
+    from etpo.sensor_service.live import ZenohReadings
 
 log = logging.getLogger("etpo.sensor")
 
@@ -118,6 +123,62 @@ def _source_kind(args: argparse.Namespace) -> tuple[str, str | None]:
     return kind, (rest[0] if rest else None)
 
 
+#: The simulator's flags (dest, default): a measured source has its own readings, so it refuses them.
+_SIMULATOR_FLAGS = (
+    ("policy", "event"), ("deadband", 0.0), ("monitor", "exact"), ("h", 1e-3), ("plant", "linear"), ("x0", None),
+)  # fmt: skip
+
+
+def _no_simulator_flags(kind: str, args: argparse.Namespace) -> None:
+    for dest, default in _SIMULATOR_FLAGS:
+        if getattr(args, dest) != default:
+            raise InputError(f"--{dest} is for the simulator: --source {kind} sends its readings through the event law")
+
+
+@dataclass(frozen=True)
+class _LivePlan:
+    """What a live source subscribes to, checked before the session opens."""
+
+    key: str
+    input_key: str | None
+    input_band: float
+
+
+def _live_plan(design: Design, plant_id: str, key: str | None, args: argparse.Namespace) -> _LivePlan:
+    from etpo.sensor_service.live import validate_key
+
+    keys = PlantKeys.for_plant(plant_id)
+    input_key = None if args.no_input or design.system.m == 0 else (args.input_key or keys.raw_input)
+    if input_key is None and design.system.m:
+        log.warning("no input key: the observer assumes the design's scenario input")
+    return _LivePlan(
+        validate_key(key or keys.raw_readings, "--source zenoh"),
+        None if input_key is None else validate_key(input_key, "--input-key"),
+        input_band(args),
+    )
+
+
+def _live_spec(
+    svc: service_cli.ServiceRun, design: Design, plant_id: str, plan: _LivePlan, args: argparse.Namespace
+) -> tuple[ZenohReadings, PlantSpec]:
+    """The live readings (to close after the run) and the plant they feed."""
+    from etpo.sensor_service.live import ZenohReadings
+    from etpo.sensor_service.sources import ReadingSource
+
+    live = ZenohReadings(
+        svc.session, plan.key, input_key=plan.input_key, timestamps=args.timestamps, time_field=args.time_field,
+        stopped=svc.stop.is_set,
+    )  # fmt: skip
+    source = ReadingSource(
+        design, live, horizon=design.scenario.horizon, input_band=plan.input_band, kind="zenoh",
+        extra_counts=live.skipped_counts,
+    )  # fmt: skip
+    for line in start_warnings(design, source, args.plant):
+        log.warning("%s", line)
+    log.info("reading %s%s", plan.key, f" (input on {plan.input_key})" if plan.input_key else "")
+    return live, PlantSpec(plant_id, source)
+
+
 def _replay_spec(design: Design, plant_id: str, path: str, args: argparse.Namespace) -> PlantSpec:
     from etpo.sensor_service.sources import ReadingSource
 
@@ -155,54 +216,34 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--x0-spread must be between 0 and 1, got {spread}")
     if spread and not fleet:
         raise InputError("--x0-spread needs --plants")
+    if kind != "sim":
+        _no_simulator_flags(kind, args)
     plants: list[PlantSpec] = []
+    live_plan = None
     if kind == "replay":
-        plants = [_replay_spec(design, plant_id, str(arg), args)]
-    if args.period is None:
-        args.period = 1.0
-    options = source_options(args)
-    if kind == "sim":
-        if fleet:
-            plants = fleet_specs(design, plant_id, args.plants, spread, **options)
-        else:
-            plants = [PlantSpec(plant_id, SampleSource(design, **options))]
+        plants = [_replay_spec(design, plant_id, str(arg), args)]  # the record's period is the baseline's
+    args.period = 1.0 if args.period is None else args.period
     if kind == "zenoh":
         if speed != 1.0:
             log.warning("--speed is ignored for a live source: readings are sent as they arrive")
         speed = 0.0
-        keys = PlantKeys.for_plant(plant_id)
-        from etpo.sensor_service.live import validate_key
-
-        live_key = validate_key(arg or keys.raw_readings, "--source zenoh")
-        input_key = None if args.no_input or design.system.m == 0 else (args.input_key or keys.raw_input)
-        if input_key is not None:
-            validate_key(input_key, "--input-key")
-        if input_key is None and design.system.m:
-            log.warning("no input key: the observer assumes the design's scenario input")
-    else:
+        live_plan = _live_plan(design, plant_id, arg, args)
+    elif kind == "sim":
+        options = source_options(args)
+        if fleet:
+            plants = fleet_specs(design, plant_id, args.plants, spread, **options)
+        else:
+            plants = [PlantSpec(plant_id, SampleSource(design, **options))]
+    if plants:
         for line in start_warnings(design, plants[0].source, args.plant):
             log.warning("%s", line)
     run_id = service_cli.resolve_run_id(args.run_id)
     conf = config_from_args(args)
     with service_cli.open_service(args, "sensor", design, run_id=run_id, conf=conf, summary_path=summary_path) as svc:
         live = None
-        if kind == "zenoh":
-            from etpo.sensor_service.live import ZenohReadings
-            from etpo.sensor_service.sources import ReadingSource
-
-            live = ZenohReadings(
-                svc.session, live_key, input_key=input_key, timestamps=args.timestamps, time_field=args.time_field,
-                stopped=svc.stop.is_set,
-            )  # fmt: skip
-            horizon = args.horizon if args.horizon is not None else design.scenario.horizon
-            source = ReadingSource(
-                design, live, horizon=horizon, input_band=input_band(args), kind="zenoh",
-                extra_counts=live.skipped_counts,
-            )  # fmt: skip
-            plants = [PlantSpec(plant_id, source)]
-            for line in start_warnings(design, source, args.plant):
-                log.warning("%s", line)
-            log.info("reading %s%s", live_key, f" (input on {input_key})" if input_key else "")
+        if live_plan is not None:
+            live, spec = _live_spec(svc, design, plant_id, live_plan, args)
+            plants = [spec]
         sensor = SensorRun(
             svc.session,
             design,

@@ -336,3 +336,15 @@ def test_a_live_sensor_survives_bad_readings_and_sends_what_the_law_decides(
     assert s["ended"] == "ended" and s["samples_sent"] == len(expected) >= 3
     assert s["readings"]["skipped"] == {"malformed": 1, "outputs": 1, "backwards": 1, "nonfinite": 1}
     assert "bad reading (outputs)" in sensor.output
+
+
+@pytest.mark.parametrize("flag", [["--policy", "periodic"], ["--monitor", "sampled"], ["--x0", "1,1"]])
+def test_a_measured_source_refuses_the_simulator_s_flags(
+    academic_path: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], flag: list[str]
+) -> None:
+    rec = tmp_path / "ok.csv"
+    rec.write_text("t_s,y_V\n0,2\n4,2.1\n")
+    unreachable = ["-m", "client", "-e", "tcp/127.0.0.1:1", "--no-multicast-scouting"]
+    code = etpo_main(["sensor", academic_path, *unreachable, "--source", "replay", str(rec), *flag])
+    err = capsys.readouterr().err
+    assert code == 2 and f"{flag[0]} is for the simulator" in err and err.count("\n") == 1
