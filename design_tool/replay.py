@@ -243,6 +243,8 @@ def replay(
     _check_start(design, t[0], y[0], y_lo[0], y_hi[0])
     reports = getattr(obs, "failed_assumptions", None)
     notes = [] if reports is not None else _exact_observer_notes(unc)
+    if sysm.m and not with_u:
+        notes.append("the readings carry no input: the observer assumes the design's scenario input")
     failures = [_failure(f) for f in reports or ()]
     return ReplayResult(design, t, y, u, upper, lower, y_lo, y_hi, events, trigger.stats, unc, notes, failures, period)
 

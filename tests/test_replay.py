@@ -180,6 +180,13 @@ def test_an_input_withheld_by_a_wide_band_breaks_the_bracket(known_plant) -> Non
     assert np.any(res.upper + 1e-3 < X) or np.any(res.lower - 1e-3 > X)
 
 
+def test_readings_without_an_input_say_the_scenario_s_was_assumed(known_plant) -> None:
+    design = load_design(known_plant[1])
+    readings = [Reading(r.t, r.y) for r in _exact_readings(1e-2, 20.0)[0]]
+    res = replay(design, readings, period=1e-2)
+    assert not res.guaranteed and any("scenario input" in note for note in res.notes)
+
+
 def test_readings_with_the_wrong_input_count_are_refused(known_plant) -> None:
     design = load_design(known_plant[1])
     with pytest.raises(InputError, match="the readings carry 2 input"):
