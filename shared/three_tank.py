@@ -208,7 +208,9 @@ def linearise(p: TankParameters) -> tuple[np.ndarray, np.ndarray, float]:
     return A, B, u0
 
 
-def sector_bounds(p: TankParameters, H_lo: np.ndarray, H_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sector_bounds(
+    p: TankParameters, H_lo: np.ndarray, H_hi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Metzler bounds of the nonlinear tanks on a level box: ``A_lo H + B Q <= f(H, Q) <= A_hi H + B Q``.
 
     Each outflow is written ``q_i = s_i(H_i) H_i`` with ``s_i = C_i H_i^(alpha_i - 1)``, so
