@@ -401,16 +401,6 @@ def _expected_id(design_id: str | None) -> bytes | None:
     return None if design_id is None else design_id_bytes(design_id)
 
 
-def _inputs_ok(u: Any, m: int | None) -> bool:
-    """``u`` is an empty array or ``m`` (any count up to :data:`FIXARRAY_MAX` when ``m`` is ``None``)
-    float64 entries in ``[0, MAX_MAGNITUDE]``."""
-    return (
-        type(u) is list
-        and (len(u) == 0 or (len(u) == m if m is not None else len(u) <= FIXARRAY_MAX))
-        and all(type(v) is float and 0.0 <= v <= MAX_MAGNITUDE for v in u)
-    )
-
-
 def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int, m: int | None = None) -> bool:
     """All of :func:`decode_sample`'s checks at once, for the usual case of a valid sample.
 
@@ -435,7 +425,9 @@ def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int, m: int |
         and reason in REASON_NAMES
         and type(output) is int
         and -1 <= output < n
-        and _inputs_ok(u, m)
+        and type(u) is list  # empty (the scenario's input), or m entries (any count <= 15 if m is None)
+        and (not u or (len(u) == m if m is not None else len(u) <= FIXARRAY_MAX))
+        and all(type(v) is float and 0.0 <= v <= MAX_MAGNITUDE for v in u)
     )
 
 
@@ -474,7 +466,7 @@ def _checked_sample(f: list[Any], expected: bytes | None, n_outputs: int, n_inpu
     reason = _int_field(f[6], "reason", -(2**31), 2**31)
     output = _int_field(f[7], "output", -(2**31), 2**31)
     u = _vector(f[8], "u", None)
-    if u and len(u) != (n_inputs if n_inputs is not None else min(len(u), FIXARRAY_MAX)):
+    if u and (len(u) > FIXARRAY_MAX if n_inputs is None else len(u) != n_inputs):
         want = f"0 or {n_inputs}" if n_inputs is not None else f"at most {FIXARRAY_MAX}"
         raise WireError(LENGTH, f"u has {len(u)} entries, expected {want}")
     _finite_nonneg([t], "t")
