@@ -129,7 +129,7 @@ class BatchEngine:
         dec = self._decoder.decode([it[2] for it in items])
         # Python scalars: element access on numpy arrays costs ~100 ns each.
         ok, sessions, seqs = dec.ok.tolist(), dec.session.tolist(), dec.seq.tolist()
-        times, reasons = dec.t.tolist(), dec.reason.tolist()
+        times, reasons, given = dec.t.tolist(), dec.reason.tolist(), dec.u_given.tolist()
         runs: dict[str, _Run | None] = {}
         for i, item in enumerate(items):
             key = item[1]
@@ -137,6 +137,7 @@ class BatchEngine:
             if (
                 run is not None
                 and ok[i]
+                and not given[i]  # a sample that carries its input changes the held forcing: the full path
                 and sessions[i] == run.window.session
                 and run.window.takes(seqs[i] - len(run.items), times[i], reasons[i])
                 and (not run.items or times[run.items[-1]] <= times[i])
@@ -163,9 +164,9 @@ class BatchEngine:
         if window is None:
             return False
         f = self._decoder.decode_one(payload)
-        if f is None or f[2] != window.session or not window.takes(f[3], f[4], f[6]):
-            return False
-        _, _, session, seq, t, y, _, _ = f
+        if f is None or f[2] != window.session or f[8] or not window.takes(f[3], f[4], f[6]):
+            return False  # a sample that carries its input changes the held forcing: the full path
+        session, seq, t, y = f[2:6]
         dyn = self.dynamics
         q = dyn.step(window.q, window.c, t - window.t)
         z = dyn.bracket(q)

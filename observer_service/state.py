@@ -628,7 +628,7 @@ class PlantState:
         out: list[EstimateMessage] = []
         for ev in released:
             out.extend(self._grid(s, ev.t, inclusive=False))
-            s.observer.apply(ev.t, ev.y)
+            s.observer.apply(ev.t, ev.y, ev.u)
             if self.grid_step is not None and (s.next_grid - 1) * self.grid_step > ev.t:
                 # The real-time grid ran past this sample: publish those points again, corrected.
                 self.overtaken += 1
