@@ -6,6 +6,8 @@ of its plant (made on first contact, up to ``max_plants``), hands runs of sample
 engine (:class:`~etpo.observer_service.batch.BatchEngine`, when there is one), maps Zenoh's
 publishers to plants for its miss reports, keeps the plants' timers (a heap of due times), and
 gives the estimates to an :class:`Outlet` (the service's publishers; a recording one in tests).
+It also says which plants' sensor caches should be queried for history (:meth:`take_history_wanted`):
+those with a new session or a new gap, once per event, not per sample.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ __all__ = [
     "ITEM_ALIVE",
     "ITEM_MISS",
     "ITEM_PROGRESS",
+    "ITEM_RECOVERED",
     "ITEM_SAMPLE",
     "ITEM_STATUS",
     "Item",
@@ -39,8 +42,9 @@ __all__ = [
 
 log = logging.getLogger("etpo.observer")
 
-#: Kinds of the items ``(kind, key, data, arrival wall time, source)``.
-ITEM_SAMPLE, ITEM_STATUS, ITEM_ALIVE, ITEM_MISS, ITEM_PROGRESS = range(5)
+#: Kinds of the items ``(kind, key, data, arrival wall time, source)``; ``ITEM_RECOVERED`` is a
+#: sample fetched from the sensor's cache by a history query.
+ITEM_SAMPLE, ITEM_STATUS, ITEM_ALIVE, ITEM_MISS, ITEM_PROGRESS, ITEM_RECOVERED = range(6)
 Item = tuple[int, str, Any, float, Any]
 #: Messages of a plant beyond ``max_plants`` are counted under this reason and dropped.
 CAPACITY = "capacity"
@@ -99,6 +103,9 @@ class ItemHandler:
         self.unmapped_misses = 0
         self.internal_errors = 0
         self.progress_replies = 0
+        #: Samples a history query brought that the plant still needed.
+        self.recovered = 0
+        self._history: dict[str, None] = {}
         #: Something changed since :meth:`saved` (the checkpoint's cue).
         self.changed = False
         self._pending: list[Item] = []
@@ -170,8 +177,13 @@ class ItemHandler:
         state = self._plant(key)
         if state is None:
             return
-        if kind == ITEM_SAMPLE:
-            verdict, out = state.on_sample(data, now)
+        before = (state.sessions, state.gaps)
+        if kind in (ITEM_SAMPLE, ITEM_RECOVERED):
+            taken = state.on_sample(data, now) if kind == ITEM_SAMPLE else state.on_recovered(data, now)
+            if taken is None:
+                return
+            self.recovered += kind == ITEM_RECOVERED
+            verdict, out = taken
             if verdict.reason is not None:
                 self._rejects.note(verdict.reason, key, verdict.detail)
             else:
@@ -185,6 +197,8 @@ class ItemHandler:
                 self.progress_replies += 1
         else:
             current = session == state.session_id
+            if data and not current:
+                self._history[state.plant_id] = None
             out = state.on_alive(bool(data), session, now)
             log.info(
                 "sensor of %s (session %08x%s) %s",
@@ -193,7 +207,17 @@ class ItemHandler:
                 "" if current else ", not the one followed",
                 "is alive" if data else "disappeared",
             )
+        if (state.sessions, state.gaps) != before:
+            self._history[state.plant_id] = None
         self.publish(state, out)
+
+    def take_history_wanted(self) -> list[PlantState]:
+        """The plants whose sensor's cache should be queried now (a new session, a new gap, or the
+        token of a session not followed yet since the last call): the service asks, and the
+        replies come back as ``ITEM_RECOVERED`` items. This is what finds the samples of a sensor
+        that started or came back after the observer subscribed and that never reached it."""
+        pids, self._history = self._history, {}
+        return [self.plants[p] for p in pids if p in self.plants]
 
     def _internal_error(self, key: str) -> None:
         """Count a bug met by a message (in an ``except`` block); log the first with its traceback."""
@@ -328,5 +352,6 @@ class ItemHandler:
             "unmapped_misses": self.unmapped_misses,
             "internal_errors": self.internal_errors,
             "progress_replies": self.progress_replies,
+            "recovered_by_query": self.recovered,
             "batch": None if self.batch is None else self.batch.summary(),
         }

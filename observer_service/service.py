@@ -11,7 +11,10 @@ queue in arrival order. Subscriptions (their QoS is :mod:`etpo.shared.qos`'s):
 
 - samples and sensor status: AdvancedSubscribers with history (a late or restarted observer
   gets the sensor's cache: its samples, its START or END) and recovery (a lost message is
-  fetched again); Zenoh's miss reports give a plant's gap up at once;
+  fetched again); Zenoh's miss reports give a plant's gap up at once. A plant with a new session
+  or a new gap gets its sensor's sample cache queried (replies are items like samples; what the
+  plant has is dropped unseen): a sensor that starts or comes back after the observer subscribed
+  is found once per session, not by Zenoh's late-publisher detection on every sample;
 - the per-session liveliness tokens of the sensors (``history=True``), so the observer knows
   which session's sensor is alive.
 
@@ -40,6 +43,7 @@ from etpo.observer_service.items import (
     ITEM_ALIVE,
     ITEM_MISS,
     ITEM_PROGRESS,
+    ITEM_RECOVERED,
     ITEM_SAMPLE,
     ITEM_STATUS,
     Item,
@@ -48,7 +52,7 @@ from etpo.observer_service.items import (
 from etpo.observer_service.state import PlantState
 from etpo.shared.design_file import Design
 from etpo.shared.keys import PlantKeys
-from etpo.shared.qos import stream_subscriber
+from etpo.shared.qos import estimate_publisher, query_history, stream_subscriber
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 
@@ -155,6 +159,7 @@ class ObserverService:
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
         self.progress_queries = 0
+        self.history_queries = 0
         self.restored: list[str] = []
         plants = None
         if checkpoint is not None:
@@ -225,6 +230,11 @@ class ObserverService:
         if reply.ok is not None:
             self._enqueue((ITEM_PROGRESS, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time(), None))
 
+    def _on_history(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            s = reply.ok
+            self._enqueue((ITEM_RECOVERED, str(s.key_expr), s.payload.to_bytes(), time.time(), s.source_info))
+
     def _enqueue(self, item: tuple[int, str, Any, float, Any]) -> None:
         """Queue an item for the main loop; with :data:`QUEUE_MAX` waiting, wait for room first.
 
@@ -250,6 +260,14 @@ class ObserverService:
         except zenoh.ZError as exc:  # the session is closing, or the router is gone again: retried later
             log.info("cannot ask the progress of %s: %s", state.plant_id, exc)
 
+    def _ask_history(self, state: PlantState) -> None:
+        """Query the sensor's sample cache of ``state`` (see the module notes); never blocks."""
+        self.history_queries += 1
+        try:
+            query_history(self.session, PlantKeys.for_plant(state.plant_id).samples, self._on_history)
+        except zenoh.ZError as exc:  # the session is closing; Zenoh's own recovery still runs
+            log.info("cannot query the sample cache of %s: %s", state.plant_id, exc)
+
     def put(self, state: PlantState, payloads: list[bytes]) -> None:
         """Put estimates of ``state`` on its publisher (the item handler's outlet)."""
         pub = self._publishers.get(state.plant_id)
@@ -262,12 +280,7 @@ class ObserverService:
         """The estimate publisher of the plant (declared on first use, from the main loop)."""
         pub = self._publishers.get(state.plant_id)
         if pub is None:
-            # DROP: an estimate is superseded by the next one; a slow consumer must not stall the observer.
-            pub = self.session.declare_publisher(
-                PlantKeys.for_plant(state.plant_id).estimate,
-                congestion_control=zenoh.CongestionControl.DROP,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
+            pub = estimate_publisher(self.session, PlantKeys.for_plant(state.plant_id).estimate)
             self._publishers[state.plant_id] = pub
         return pub
 
@@ -364,6 +377,8 @@ class ObserverService:
         else:
             self._wake.set()  # items left: the next turn must not wait
         self.items.flush()
+        for state in self.items.take_history_wanted():
+            self._ask_history(state)
         now = time.time()
         # Timers at most every _TICK, however fast messages arrive, and only for the plants whose
         # time has come: sweeping every plant at 50 Hz was half of a 1,000-plant observer's CPU.
@@ -388,6 +403,7 @@ class ObserverService:
             "checkpoints_written": self.checkpoints_written,
             "checkpoint_errors": self.checkpoint_errors,
             "progress_queries": self.progress_queries,
+            "history_queries": self.history_queries,
             "inline_samples": self.inline_samples,
             "backpressure_waits": self.backpressure_waits,
             "queue_max": QUEUE_MAX,

@@ -105,6 +105,8 @@ _ALIVE_OTHER_MAX = 16
 PARKED_MAX = 256
 #: Sensor absences kept per session (the count covers all of them).
 _OUTAGE_LOG_SIZE = 16
+#: Samples applied from history queries remembered until their live copy comes (see on_recovered).
+_RECOVERED_MAX = 4096
 #: Wall seconds between progress queries while a reconnected sensor has not answered.
 PROGRESS_RETRY = 1.0
 #: Version of :meth:`PlantState.snapshot`'s layout.
@@ -399,6 +401,30 @@ class PlantState:
             self.counts["accepted"] += 1
         out = self._apply(s, released)
         return Verdict(tuple(released)), out
+
+    def on_recovered(self, payload: bytes, now: float) -> tuple[Verdict, list[EstimateMessage]] | None:
+        """A sample fetched from the sensor's cache by a history query: taken as a live one unless
+        the plant has it already, or it is malformed or of a replaced session (``None``: dropped
+        unseen and uncounted, as its live copy, if any, was counted)."""
+        try:
+            ws = decode_sample(payload, design_id=self.design_id, n_outputs=self.r)
+        except WireError:
+            return None
+        s = self._s
+        if ws.session in self._retired or (s is not None and ws.session == s.id and s.stream.has(ws.event.seq)):
+            return None
+        verdict, out = self.on_sample(payload, now)
+        if verdict.reason is None and self._s is not None:
+            recovered = self._s.stream.recovered
+            if len(recovered) >= _RECOVERED_MAX:  # their live copies never came: holes Zenoh did not fill
+                recovered.clear()
+            recovered.add(ws.event.seq)
+        return verdict, out
+
+    @property
+    def gaps(self) -> int:
+        """Gaps opened in the current session's stream."""
+        return 0 if self._s is None else self._s.stream.gaps
 
     def on_status(self, payload: bytes, now: float) -> list[EstimateMessage]:
         """A sensor status message (START, END or STOP)."""

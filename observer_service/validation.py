@@ -23,7 +23,9 @@ given up at once instead of after the timeout. Every gap is kept in a short log
 
 A stream restored from a checkpoint remembers where it was: samples below that point, which
 the sensor's cache sends again after a restart, are *replays* -- counted, not applied, and not
-a rejection.
+a rejection. A sample fetched by the observer's own history query (:meth:`SampleStream.has` says
+whether it is still needed) that then also arrives live is no duplicate either: it arrived twice
+by design, and its live copy is dropped unseen.
 """
 
 from __future__ import annotations
@@ -178,6 +180,8 @@ class SampleStream:
     #: Sequence numbers below this were applied before a restart (see :meth:`restore`).
     restored_below: int = 0
     replayed: int = 0
+    #: Sequence numbers applied from a history query whose live copy may still come (not saved).
+    recovered: set[int] = field(default_factory=set)
     gap_log: list[GapRecord] = field(default_factory=list)
     gap_seconds: float = 0.0
     zenoh_missed: int = 0
@@ -238,6 +242,10 @@ class SampleStream:
         if not self.pending and not self._tail_missing():
             self._close_gap(now)
 
+    def has(self, seq: int) -> bool:
+        """Whether sample ``seq`` was applied, given up, or is waiting (a history reply of it is not needed)."""
+        return seq < self.next_seq or seq in self.pending
+
     def advance(self, count: int, t_last: float) -> None:
         """``count`` in-order samples, the last at ``t_last``, were applied without :meth:`offer`
         (the batched fast path; only when no gap is open and nothing is pending)."""
@@ -254,6 +262,10 @@ class SampleStream:
         StreamError
             For a duplicate, a late (given-up) sample or one whose time is out of order.
         """
+        if ev.seq in self.recovered and self.has(ev.seq):  # the live copy of a history reply
+            self.recovered.discard(ev.seq)
+            self.replayed += 1
+            return []
         if ev.seq < self.next_seq:
             if self._was_skipped(ev.seq):
                 raise StreamError(LATE, f"seq {ev.seq} was given up as lost before it arrived")

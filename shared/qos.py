@@ -8,8 +8,12 @@ so that what is measured is what runs:
   subscriber), reliable, a cache (late joiners and recovery) and miss detection with sporadic
   heartbeats (it numbers the samples -- HLC timestamps would add ~24 bytes per message -- and
   lets a subscriber recover a lost last sample), and publisher detection;
-- subscribers: ``AdvancedSubscriber`` with history (``detect_late_publishers``: a late or
-  restarted observer gets the cache) and recovery by heartbeat.
+- subscribers: ``AdvancedSubscriber`` with history (a late or restarted observer gets the cache)
+  and recovery by heartbeat. Not ``detect_late_publishers``: at 1,000 publishers it cost about
+  100 us of Zenoh's CPU per sample (docs/benchmarks.md). Instead the observer queries one plant's
+  sample cache (:func:`query_history`) when that plant has a new session or a new gap;
+- the observer's estimate publisher: a plain publisher, reliable, congestion control DROP (an
+  estimate is superseded by the next one; a slow consumer must not stall the observer).
 """
 
 from __future__ import annotations
@@ -20,10 +24,19 @@ from typing import Any
 import zenoh
 from zenoh import ext
 
-__all__ = ["HEARTBEAT_PERIOD", "stream_publisher", "stream_subscriber"]
+__all__ = [
+    "HEARTBEAT_PERIOD",
+    "HISTORY_TIMEOUT",
+    "estimate_publisher",
+    "query_history",
+    "stream_publisher",
+    "stream_subscriber",
+]
 
 #: Seconds between the sporadic heartbeats of a sensor's publishers (miss detection).
 HEARTBEAT_PERIOD = 0.5
+#: Seconds a history query waits for the caches' replies.
+HISTORY_TIMEOUT = 5.0
 
 
 def stream_publisher(session: zenoh.Session, key: str, *, cache: int) -> Any:
@@ -45,6 +58,29 @@ def stream_subscriber(session: zenoh.Session, key: str, callback: Callable[[zeno
         session,
         key,
         callback,
-        history=ext.HistoryConfig(detect_late_publishers=True),
+        history=ext.HistoryConfig(),
         recovery=ext.RecoveryConfig(heartbeat=True),
+    )
+
+
+def estimate_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """An observer-side publisher of estimates on ``key``."""
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE
+    )
+
+
+def query_history(session: zenoh.Session, key: str, callback: Callable[[zenoh.Reply], None]) -> None:
+    """Ask every AdvancedPublisher cache on ``key`` for what it holds; returns at once.
+
+    A cache answers on ``<key>/@adv/...`` with replies on ``key`` (carrying their source info), so
+    the query accepts replies on any key, from every cache, unconsolidated.
+    """
+    session.get(
+        f"{key}/@adv/**",
+        callback,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        accept_replies=zenoh.ReplyKeyExpr.ANY,
+        timeout=HISTORY_TIMEOUT,
     )

@@ -196,7 +196,7 @@ def test_auto_falls_back_to_the_loopback_relay_and_netns_says_why_not(monkeypatc
 def test_latency_quick_reports_every_path() -> None:
     report = _json("latency", "--quick", "--samples", "60")
     paths = {p["path"]: p for p in report["paths"]}
-    assert set(paths) == {"callback", "thread", "advanced", "etpo", "queued"}
+    assert set(paths) == {"callback", "thread", "advanced", "same_qos", "etpo", "queued"}
     for p in paths.values():
         assert p["count"] == 60
         assert 0 < p["min"] <= p["p50"] <= p["p90"] <= p["p99"] <= p["max"]

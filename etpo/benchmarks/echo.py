@@ -2,7 +2,7 @@
 
     python -m etpo.benchmarks.echo -e ENDPOINT
 
-Two echoes, both Zenoh clients of the same router as the observer:
+Echoes, all Zenoh clients of the same router as the observer:
 
 - ``bench/ping/callback`` -> ``bench/pong/callback``: the payload is published again from inside
   the subscriber callback (zenoh-python's ``z_pong`` pattern): the stack's floor;
@@ -11,9 +11,13 @@ Two echoes, both Zenoh clients of the same router as the observer:
   callbacks): the floor plus one thread hand-off;
 - ``bench/ping/advanced`` -> ``bench/pong/advanced``: as ``thread``, but received by a ``zenoh.ext``
   AdvancedSubscriber with the observer's history and recovery settings (the driver publishes it
-  with the sensor's AdvancedPublisher settings): etpo's transport without the observer's work.
+  with the sensor's AdvancedPublisher settings): etpo's transport without the observer's work;
+- ``bench/ping/same_qos`` -> ``bench/pong/same_qos``: the QoS of the observer's default path,
+  echoed from the AdvancedSubscriber's callback on a publisher declared as the observer declares
+  its estimate publishers (:func:`etpo.shared.qos.estimate_publisher`): the floor of a lone
+  sample handled inline.
 
-Prints ``ready`` once both are declared; runs until SIGINT/SIGTERM.
+Prints ``ready`` once all are declared; runs until SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -22,13 +26,13 @@ import argparse
 import queue
 import sys
 
-from etpo.shared.qos import stream_subscriber
+from etpo.shared.qos import estimate_publisher, stream_subscriber
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.zenoh_session import config_from_args, open_session
 
 __all__ = ["PING", "PONG", "main"]
 
-#: Key prefixes: ``PING + mode`` is echoed on ``PONG + mode`` (mode ``callback`` or ``thread``).
+#: Key prefixes: ``PING + mode`` is echoed on ``PONG + mode`` (``callback``, ``thread``, ``advanced``, ``same_qos``).
 PING = "bench/ping/"
 PONG = "bench/pong/"
 
@@ -44,12 +48,14 @@ def main(argv: list[str] | None = None) -> int:
         with StopFlag() as stop:
             pong_cb = session.declare_publisher(PONG + "callback")
             pongs = {m: session.declare_publisher(PONG + m) for m in ("thread", "advanced")}
+            pong_qos = estimate_publisher(session, PONG + "same_qos")
             subs = [
                 session.declare_subscriber(PING + "callback", lambda s: pong_cb.put(s.payload.to_bytes())),
                 session.declare_subscriber(PING + "thread", lambda s: handoff.put(("thread", s.payload.to_bytes()))),
                 stream_subscriber(
                     session, PING + "advanced", lambda s: handoff.put(("advanced", s.payload.to_bytes()))
                 ),
+                stream_subscriber(session, PING + "same_qos", lambda s: pong_qos.put(s.payload.to_bytes())),
             ]
             print("ready", flush=True)
             while not stop.is_set():
@@ -61,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
             for sub in subs:
                 sub.undeclare()  # the advanced subscriber before the session closes
             pong_cb.undeclare()
+            pong_qos.undeclare()
             for pub in pongs.values():
                 pub.undeclare()
     finally:

@@ -13,7 +13,11 @@ The floor is a raw ping-pong over the same router with a payload of the same siz
 run, interleaved with the observer's measurements in rounds (so slow phases of a shared machine
 hit all paths alike): echoed from the echo's Zenoh callback (the stack itself), and echoed from
 its main thread after a queue hand-off (what any service that does its work outside Zenoh's
-threads pays). The observer's added latency is ``etpo - floor`` per percentile.
+threads pays); and over the transport the services use, with their QoS
+(:mod:`etpo.shared.qos`: the sensor's AdvancedPublisher, the observer's AdvancedSubscriber, echoed
+from its callback on a publisher declared as the observer's estimate publishers): the floor of the
+observer's default path, where a lone sample is handled inline. The observer's added latency is
+``etpo - floor`` per percentile, over the plain floor and over the same-QoS floor.
 
 Also reported: the observer's per-sample compute alone, measured in this process on the same
 sample stream (:class:`etpo.observer_service.state.PlantState` plus the estimate's encoding), which
@@ -67,6 +71,8 @@ PLANT_BEFORE = "bench-latency-queued"
 #: The two observers measured: the default, and every sample through the queue one at a time
 #: (what the service did before it handled samples inline: the "before" of the comparison).
 _OBSERVERS = ((PLANT, ()), (PLANT_BEFORE, ("--engine", "sequential", "--no-inline")))
+#: Ping-pong paths over the sensor's AdvancedPublisher (the others use a plain publisher).
+_ADVANCED = ("advanced", "same_qos")
 _ROUNDS = 10
 _WARMUP = 50
 _TIMEOUT = 2.0
@@ -226,19 +232,26 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "callback": "raw Zenoh ping-pong, echo in the callback (floor)",
         "thread": "raw Zenoh ping-pong, echo after a thread hand-off",
         "advanced": "as above, over the sensor's AdvancedPublisher and the observer's AdvancedSubscriber",
+        "same_qos": "the services' QoS, echo in the AdvancedSubscriber's callback (same-QoS floor)",
         "etpo": "etpo: sample publish -> observer's estimate (default: inline when idle)",
         "queued": "etpo --engine sequential --no-inline (every sample handed to the main thread)",
     }
-    order = ("callback", "thread", "advanced", "etpo", "queued")
+    order = ("callback", "thread", "advanced", "same_qos", "etpo", "queued")
     paths = [{"path": k, "label": labels[k], **stats[k].to_dict()} for k in order]
-    floor, handoff, adv = stats["callback"], stats["thread"], stats["advanced"]
+    floor, handoff, adv, qos = stats["callback"], stats["thread"], stats["advanced"], stats["same_qos"]
     etpo, queued = stats["etpo"], stats["queued"]
-    added = {q: getattr(etpo, q) - getattr(floor, q) for q in ("p50", "p90", "p99")}
-    added_queued = {q: getattr(queued, q) - getattr(floor, q) for q in ("p50", "p90", "p99")}
+
+    def over(a: Any, b: Any) -> dict[str, float]:
+        return {q: getattr(a, q) - getattr(b, q) for q in ("p50", "p90", "p99")}
+
+    added, added_qos, added_queued = over(etpo, floor), over(etpo, qos), over(queued, floor)
     lines = [
         f"etpo adds {added['p50']:.0f} us at p50 ({added['p90']:.0f} at p90, {added['p99']:.0f} at p99) to the raw "
         f"round trip; ratio etpo / floor at p50 = {etpo.p50 / floor.p50:.2f} (target: under 100 us added at p50: "
         f"{'met' if added['p50'] < 100 else 'NOT met'}).",
+        f"Over the same-QoS floor (the services' publishers and subscribers, echoed in the callback, "
+        f"{qos.p50 - floor.p50:.0f} us over the plain floor at p50), the observer's own work adds "
+        f"{added_qos['p50']:.0f} us at p50 ({added_qos['p90']:.0f} at p90, {added_qos['p99']:.0f} at p99).",
         f"For comparison, at p50: a raw thread hand-off costs {handoff.p50 - floor.p50:.0f} us over the floor; the "
         f"advanced publisher and subscriber (with a hand-off) {adv.p50 - floor.p50:.0f} us. The default observer's "
         f"callback on a quiet stream, measured in one process without a network: {cb_put.p50:.0f} us from its "
@@ -259,6 +272,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "samples": samples,
         "paths": paths,
         "added_us": added,
+        "added_over_same_qos_us": added_qos,
         "added_queued_us": added_queued,
         "ratio_p50": etpo.p50 / floor.p50,
         "observer_compute_us": compute.to_dict(),
@@ -300,12 +314,14 @@ def _measure(
         "callback": _Waiter(_ping_id),
         "thread": _Waiter(_ping_id),
         "advanced": _Waiter(_ping_id),
+        "same_qos": _Waiter(_ping_id),
         "etpo": _Waiter(_estimate_seq),
         "queued": _Waiter(_estimate_seq),
     }
     pubs = {m: session.declare_publisher(PING + m) for m in ("callback", "thread")}
-    pubs["advanced"] = sensor_like_publisher(session, PING + "advanced", cache=len(payloads))
-    subs = [session.declare_subscriber(PONG + m, waiters[m]) for m in ("callback", "thread", "advanced")]
+    for m in _ADVANCED:
+        pubs[m] = sensor_like_publisher(session, PING + m, cache=len(payloads))
+    subs = [session.declare_subscriber(PONG + m, waiters[m]) for m in ("callback", "thread", *_ADVANCED)]
     subs.append(session.declare_subscriber(f"etpo/{PLANT}/estimate", waiters["etpo"]))
     subs.append(session.declare_subscriber(f"etpo/{PLANT_BEFORE}/estimate", waiters["queued"]))
     size = len(payloads[0])
