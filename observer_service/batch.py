@@ -214,12 +214,8 @@ class BatchEngine:
             return
         n = self.n
         seq = dec.seq[order]
-        if len(runs) == 1:
-            session = np.full(lengths[0], runs[0].window.session, dtype=np.int64)
-            status = np.full(lengths[0], int(runs[0].window.status), dtype=np.int64)
-        else:
-            session = np.repeat([r.window.session for r in runs], lengths)
-            status = np.repeat([int(r.window.status) for r in runs], lengths)
+        session = np.repeat(np.array([r.window.session for r in runs], dtype=np.int64), lengths)
+        status = np.repeat(np.array([int(r.window.status) for r in runs], dtype=np.int64), lengths)
         messages = self.encoder.encode(session, seq, t, status, Z[:, :n], Z[:, n:])
         # Small arrays of the runs' last rows: an observer must not keep a whole batch alive.
         q_last, y_last, c_last = Q[last].tolist(), Y[last].tolist(), C[last].tolist()

@@ -33,57 +33,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="follow every plant whose sample key matches PATTERN, e.g. 'etpo/*/y' or 'etpo/line1-$*/y'",
     )
     g = p.add_argument_group("observer")
-    g.add_argument(
-        "--publish-rate",
-        type=float,
-        default=10.0,
-        metavar="HZ",
-        help="estimates per plant second between samples (default 10; 0 = only on samples and status changes)",
-    )
-    g.add_argument(
-        "--gap-timeout",
-        type=float,
-        default=2.0,
-        metavar="SEC",
-        help="wall seconds to wait for missing samples before declaring them lost (default 2)",
-    )
-    g.add_argument(
-        "--until-end",
-        action="store_true",
-        help="exit once every plant followed has ended its session (or its sensor vanished)",
-    )
-    g.add_argument(
-        "--max-plants",
-        type=int,
-        default=DEFAULT_MAX_PLANTS,
-        metavar="N",
-        help=f"follow at most N plants; messages of more are counted under 'capacity' (default {DEFAULT_MAX_PLANTS})",
-    )
-    g.add_argument(
-        "--checkpoint",
-        metavar="FILE.json",
-        help="save every plant's state to FILE (atomically) and restore it from there at start",
-    )
-    g.add_argument(
-        "--checkpoint-every",
-        type=float,
-        default=1.0,
-        metavar="SEC",
-        help="wall seconds between checkpoint writes while something changes (default 1)",
-    )
-    g.add_argument(
-        "--engine",
-        choices=ENGINES,
-        default="batched",
-        help="batched (default): samples that arrive together are decoded, propagated and encoded "
-        "together (observer_service/batch.py); sequential: one at a time (the reference path)",
-    )
-    g.add_argument(
-        "--no-inline",
-        dest="inline",
-        action="store_false",
-        help="never handle a sample in Zenoh's callback, even when idle (costs a thread hand-off per sample)",
-    )
+    for flag, kw in _OPTIONS:
+        g.add_argument(flag, **kw)
+
+
+_MAX = DEFAULT_MAX_PLANTS
+#: The observer's own options: flag, then ``add_argument``'s keywords.
+_OPTIONS: tuple[tuple[str, dict], ...] = (
+    ("--publish-rate", dict(type=float, default=10.0, metavar="HZ", help="estimates per plant second between samples "
+                            "(default 10; 0 = only on samples and status changes)")),
+    ("--gap-timeout", dict(type=float, default=2.0, metavar="SEC", help="wall seconds to wait for missing samples "
+                           "before declaring them lost (default 2)")),
+    ("--until-end", dict(action="store_true", help="exit once every plant followed has ended its session (or its "
+                         "sensor vanished)")),
+    ("--max-plants", dict(type=int, default=_MAX, metavar="N", help=f"follow at most N plants; messages of more are "
+                          f"counted under 'capacity' (default {_MAX})")),
+    ("--checkpoint", dict(metavar="FILE.json", help="save every plant's state to FILE (atomically) and restore it "
+                          "from there at start")),
+    ("--checkpoint-every", dict(type=float, default=1.0, metavar="SEC", help="wall seconds between checkpoint writes "
+                                "while something changes (default 1)")),
+    ("--engine", dict(choices=ENGINES, default="batched", help="batched (default): samples that arrive together are "
+                      "decoded, propagated and encoded together (observer_service/batch.py); sequential: one at a "
+                      "time (the reference path)")),
+    ("--no-inline", dict(dest="inline", action="store_false", help="never handle a sample in Zenoh's callback, even "
+                         "when idle (costs a thread hand-off per sample)")),
+)  # fmt: skip
 
 
 def format_report(summary: dict) -> str:
@@ -124,21 +98,10 @@ def run(args: argparse.Namespace) -> int:
             svc.save_summary(summary, then="undeclaring the Zenoh subscriptions")
 
         service = ObserverService(
-            svc.session,
-            design,
-            keys,
-            publish_rate=rate,
-            gap_timeout=gap_timeout,
-            telemetry=svc.telemetry,
-            stop=svc.stop,
-            until_end=args.until_end,
-            max_plants=max_plants,
-            checkpoint=checkpoint,
-            checkpoint_every=every,
-            on_finish=finish,
-            inline=args.inline,
-            batched=ENGINES[args.engine],
-        )
+            svc.session, design, keys, publish_rate=rate, gap_timeout=gap_timeout, telemetry=svc.telemetry,
+            stop=svc.stop, until_end=args.until_end, max_plants=max_plants, checkpoint=checkpoint,
+            checkpoint_every=every, on_finish=finish, inline=args.inline, batched=ENGINES[args.engine],
+        )  # fmt: skip
         summary = service.run()
     svc.save_summary(summary)
     print(format_report(summary), flush=True)

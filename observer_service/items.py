@@ -197,25 +197,18 @@ class ItemHandler:
                 self.progress_replies += 1
         else:
             current = session == state.session_id
-            if data and not current:
-                self._history[state.plant_id] = None
             out = state.on_alive(bool(data), session, now)
-            log.info(
-                "sensor of %s (session %08x%s) %s",
-                state.plant_id,
-                session,
-                "" if current else ", not the one followed",
-                "is alive" if data else "disappeared",
-            )
+            log.info("sensor of %s (session %08x%s) %s", state.plant_id, session,
+                     "" if current else ", not the one followed", "is alive" if data else "disappeared")  # fmt: skip
         if (state.sessions, state.gaps) != before:
             self._history[state.plant_id] = None
         self.publish(state, out)
 
     def take_history_wanted(self) -> list[PlantState]:
-        """The plants whose sensor's cache should be queried now (a new session, a new gap, or the
-        token of a session not followed yet since the last call): the service asks, and the
-        replies come back as ``ITEM_RECOVERED`` items. This is what finds the samples of a sensor
-        that started or came back after the observer subscribed and that never reached it."""
+        """The plants whose sensor's cache should be queried now (a new session or a new gap since
+        the last call): the service asks, and the replies come back as ``ITEM_RECOVERED`` items.
+        This finds the samples of a sensor that started after the observer subscribed, and that
+        never reached it."""
         pids, self._history = self._history, {}
         return [self.plants[p] for p in pids if p in self.plants]
 

@@ -144,12 +144,8 @@ class ObserverService:
         self.session = session
         self.design = design
         self.keys = keys
-        self.publish_rate = publish_rate
-        self.gap_timeout = gap_timeout
-        self.telemetry = telemetry
         self.stop = stop
         self.until_end = until_end
-        self.max_plants = int(max_plants)
         self.checkpoint = checkpoint
         self.checkpoint_every = float(checkpoint_every)
         self.on_finish = on_finish
@@ -328,13 +324,8 @@ class ObserverService:
         alive = self.session.liveliness().declare_subscriber(k.alive_sessions, self._on_alive, history=True)
         if self.restored:
             log.info("restored %d plant(s) from checkpoint %s", len(self.restored), self.checkpoint)
-        log.info(
-            "following %s (design %s), estimates on %s, %g grid estimates per plant second",
-            k.samples,
-            self.design.design_id,
-            k.estimate,
-            self.publish_rate,
-        )
+        log.info("following %s (design %s), estimates on %s, %g grid estimates per plant second",
+                 k.samples, self.design.design_id, k.estimate, self.items.publish_rate)  # fmt: skip
         self._next_save = time.monotonic() + self.checkpoint_every
         self._next_tick = 0.0
         try:

@@ -111,6 +111,8 @@ _RECOVERED_MAX = 4096
 PROGRESS_RETRY = 1.0
 #: Version of :meth:`PlantState.snapshot`'s layout.
 SNAPSHOT_VERSION = 1
+#: The plant's counters a snapshot keeps as they are.
+_SNAPSHOT_COUNTS = ("sessions", "estimates_published", "overtaken", "zenoh_missed")
 _tuple_new = tuple.__new__
 
 
@@ -568,21 +570,24 @@ class PlantState:
         if s.resync and s.alive is True:
             due = min(due, -math.inf if s.progress_asked is None else s.progress_asked + PROGRESS_RETRY)
         st = s.start
-        if (
-            st is not None
-            and st.speed > 0
-            and self.grid_step is not None
-            and not s.finalized
-            and not s.stream.gap_open
-            and not s.resync
-            and s.alive is not False
-            and s.observer.samples_applied
-        ):
+        if st is not None and self.grid_step is not None and self._realtime(s, st):
             g = s.next_grid * self.grid_step
             if g <= st.horizon:
                 # tick publishes g once its clock (now - wall0 - REALTIME_LAG) * speed reaches it.
                 due = min(due, st.wall0 + REALTIME_LAG + g / st.speed)
         return due
+
+    @staticmethod
+    def _realtime(s: _Session, st: SensorStatus) -> bool:
+        """The real-time grid runs: a finite speed, nothing missing, the sensor not gone."""
+        return (
+            st.speed > 0
+            and not s.finalized
+            and not s.stream.gap_open
+            and not s.resync
+            and s.alive is not False
+            and bool(s.observer.samples_applied)
+        )
 
     def progress_query_due(self, now: float) -> bool:
         """A reconnected sensor's progress should be asked now (the service asks, then calls
@@ -614,15 +619,7 @@ class PlantState:
             return []
         out = self._apply(s, s.stream.give_up(now)) if s.stream.gap_open else []
         st = s.start
-        if (
-            st is not None
-            and st.speed > 0
-            and not s.finalized
-            and not s.stream.gap_open
-            and not s.resync
-            and s.alive is not False
-            and s.observer.samples_applied
-        ):
+        if st is not None and self._realtime(s, st):
             t_clock = min((now - st.wall0 - REALTIME_LAG) * st.speed, st.horizon)
             out.extend(self._grid(s, t_clock, inclusive=True))
         return out + self._status_change()
@@ -752,11 +749,8 @@ class PlantState:
             "design_id": self.design_id,
             "counts": dict(self.counts),
             "status_rejected": dict(self.status_rejected),
-            "sessions": self.sessions,
+            **{k: getattr(self, k) for k in _SNAPSHOT_COUNTS},
             "switches": [asdict(w) for w in self.switches],
-            "estimates_published": self.estimates_published,
-            "overtaken": self.overtaken,
-            "zenoh_missed": self.zenoh_missed,
             "retired": list(self._retired),
             "session": session,
         }
@@ -782,11 +776,9 @@ class PlantState:
         p = cls(str(data["plant_id"]), design, publish_rate=publish_rate, gap_timeout=gap_timeout)
         p.counts = Counter({str(k): int(v) for k, v in data["counts"].items()})
         p.status_rejected = Counter({str(k): int(v) for k, v in data["status_rejected"].items()})
-        p.sessions = int(data["sessions"])
+        for k in _SNAPSHOT_COUNTS:
+            setattr(p, k, int(data[k]))
         p.switches = [SessionSwitch(**w) for w in data["switches"]]
-        p.estimates_published = int(data["estimates_published"])
-        p.overtaken = int(data["overtaken"])
-        p.zenoh_missed = int(data["zenoh_missed"])
         p._retired = dict.fromkeys(int(v) for v in data["retired"])
         d = data["session"]
         if d is not None:
@@ -818,13 +810,5 @@ def _status_dict(st: SensorStatus) -> dict[str, Any]:
 
 
 def _status(d: dict[str, Any]) -> SensorStatus:
-    return SensorStatus(
-        int(d["session"]),
-        SensorState(int(d["state"])),
-        int(d["last_seq"]),
-        float(d["t"]),
-        float(d["horizon"]),
-        float(d["speed"]),
-        float(d["wall0"]),
-        bool(d["certified"]),
-    )
+    ids = (int(d["session"]), SensorState(int(d["state"])), int(d["last_seq"]))
+    return SensorStatus(*ids, *(float(d[k]) for k in ("t", "horizon", "speed", "wall0")), bool(d["certified"]))

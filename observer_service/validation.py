@@ -140,13 +140,8 @@ class RejectLog:
     def note(self, reason: str, where: str, detail: str) -> None:
         if reason not in self._seen:
             self._seen.add(reason)
-            self._log.warning(
-                "rejected a sample (%s) on %s: %s [further %r rejections counted, not logged]",
-                reason,
-                where,
-                detail,
-                reason,
-            )
+            self._log.warning("rejected a sample (%s) on %s: %s [further %r rejections counted, not logged]",
+                              reason, where, detail, reason)  # fmt: skip
 
 
 @dataclass
@@ -209,16 +204,19 @@ class SampleStream:
         if not t_before <= ev.t <= t_after:
             raise StreamError(BACKWARDS, f"seq {ev.seq} at t = {ev.t:.9g} s is out of order with its neighbours")
 
+    def _first_present(self) -> int | None:
+        """The first sequence number after the gap: the first waiting, or one past a missing
+        announced tail; ``None`` if nothing is missing."""
+        if self._order:
+            return self._order[0]
+        return self._tail_target() + 1 if self._tail_missing() else None
+
     def _open_gap(self, now: float) -> None:
         if self.gap_since is None:
             self.gap_since = now
             self.gaps += 1
-            if self._order:
-                first_present = self._order[0]
-            elif self._tail_missing():
-                first_present = self._tail_target() + 1
-            else:
-                first_present = self.next_seq + 1
+            first_present = self._first_present()
+            first_present = self.next_seq + 1 if first_present is None else first_present
             self.gap_log.append(GapRecord(self.next_seq, first_present - self.next_seq, self.last_t, now))
             del self.gap_log[:-GAP_LOG_SIZE]
             self._lost_at_open = self.lost
@@ -344,13 +342,7 @@ class SampleStream:
         if self.gap_since is None or (not force and now - self.gap_since < self.gap_timeout):
             return []
         out: list[Event] = []
-        while True:
-            if self.pending:
-                first = self._order[0]
-            elif self._tail_missing():
-                first = self._tail_target() + 1
-            else:
-                break
+        while (first := self._first_present()) is not None:
             if first > self.next_seq:
                 self._skipped.append((self.next_seq, first))
                 self.lost += first - self.next_seq

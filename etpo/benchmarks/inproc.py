@@ -33,17 +33,22 @@ class RecordingPublisher:
 
 @dataclass
 class RecordingSession:
-    """What the observer service asks of a Zenoh session outside its ``run``: estimate publishers.
+    """What the observer service asks of a Zenoh session outside its ``run``: estimate publishers
+    and queries (history, progress), which no one answers here.
 
     ``sent`` maps each key to the payloads put on it; ``stamps`` (if given) collects the put
-    times of every publisher.
+    times of every publisher; ``queries`` the selectors asked.
     """
 
     sent: dict[str, list[bytes]] = field(default_factory=dict)
     stamps: list[int] | None = None
+    queries: list[str] = field(default_factory=list)
 
     def declare_publisher(self, key: str, **_: Any) -> RecordingPublisher:
         return RecordingPublisher(self.sent.setdefault(key, []), self.stamps)
+
+    def get(self, selector: str, handler: Any, **_: Any) -> None:
+        self.queries.append(selector)
 
 
 @dataclass
