@@ -6,8 +6,7 @@ of its plant (made on first contact, up to ``max_plants``), hands runs of sample
 engine (:class:`~etpo.observer_service.batch.BatchEngine`, when there is one), maps Zenoh's
 publishers to plants for its miss reports, keeps the plants' timers (a heap of due times), and
 gives the estimates to an :class:`Outlet` (the service's publishers; a recording one in tests).
-It also says which plants' sensor caches should be queried for history (:meth:`take_history_wanted`):
-those with a new session or a new gap, once per event, not per sample.
+It also names the plants whose sensor's cache to query, once per new session or gap.
 """
 
 from __future__ import annotations
@@ -205,10 +204,8 @@ class ItemHandler:
         self.publish(state, out)
 
     def take_history_wanted(self) -> list[PlantState]:
-        """The plants whose sensor's cache should be queried now (a new session or a new gap since
-        the last call): the service asks, and the replies come back as ``ITEM_RECOVERED`` items.
-        This finds the samples of a sensor that started after the observer subscribed, and that
-        never reached it."""
+        """The plants with a new session or gap since the last call, whose sensor's cache the service
+        then queries; the replies come back as ``ITEM_RECOVERED`` items (docs/protocol.md)."""
         pids, self._history = self._history, {}
         return [self.plants[p] for p in pids if p in self.plants]
 

@@ -11,10 +11,9 @@ queue in arrival order. Subscriptions (their QoS is :mod:`etpo.shared.qos`'s):
 
 - samples and sensor status: AdvancedSubscribers with history (a late or restarted observer
   gets the sensor's cache: its samples, its START or END) and recovery (a lost message is
-  fetched again); Zenoh's miss reports give a plant's gap up at once. A plant with a new session
-  or a new gap gets its sensor's sample cache queried (replies are items like samples; what the
-  plant has is dropped unseen): a sensor that starts or comes back after the observer subscribed
-  is found once per session, not by Zenoh's late-publisher detection on every sample;
+  fetched again); Zenoh's miss reports give a plant's gap up at once. A plant's new session or
+  gap has its sensor's sample cache queried once (:func:`~etpo.shared.qos.query_history`): what
+  a sensor that started after the observer subscribed sent too early is found that way;
 - the per-session liveliness tokens of the sensors (``history=True``), so the observer knows
   which session's sensor is alive.
 
@@ -52,7 +51,7 @@ from etpo.observer_service.items import (
 from etpo.observer_service.state import PlantState
 from etpo.shared.design_file import Design
 from etpo.shared.keys import PlantKeys
-from etpo.shared.qos import estimate_publisher, query_history, stream_subscriber
+from etpo.shared.qos import estimate_publisher, query_history, route_anchor, stream_subscriber
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 
@@ -175,6 +174,7 @@ class ObserverService:
         self._queue: queue.SimpleQueue[Item] = queue.SimpleQueue()
         self._wake = threading.Event()
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._anchors: list[zenoh.Subscriber] = []
         self._started = 0.0
         self._next_tick = 0.0
         self._next_save = 0.0
@@ -273,11 +273,14 @@ class ObserverService:
             pub.put(p)
 
     def publisher(self, state: PlantState) -> zenoh.Publisher:
-        """The estimate publisher of the plant (declared on first use, from the main loop)."""
+        """The estimate publisher of the plant, declared on first use (from the main loop) with,
+        under a pattern, the plant's :func:`~etpo.shared.qos.route_anchor`."""
         pub = self._publishers.get(state.plant_id)
         if pub is None:
-            pub = estimate_publisher(self.session, PlantKeys.for_plant(state.plant_id).estimate)
-            self._publishers[state.plant_id] = pub
+            keys = PlantKeys.for_plant(state.plant_id)
+            pub = self._publishers[state.plant_id] = estimate_publisher(self.session, keys.estimate)
+            if self.keys.is_pattern:
+                self._anchors.append(route_anchor(self.session, keys.samples))
         return pub
 
     def _done(self, now: float) -> bool:
@@ -350,7 +353,7 @@ class ObserverService:
             samples.undeclare()
             status.undeclare()
             alive.undeclare()
-            for pub in self._publishers.values():
+            for pub in [*self._publishers.values(), *self._anchors]:
                 pub.undeclare()
         return self.summary()
 

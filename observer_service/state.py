@@ -405,9 +405,8 @@ class PlantState:
         return Verdict(tuple(released)), out
 
     def on_recovered(self, payload: bytes, now: float) -> tuple[Verdict, list[EstimateMessage]] | None:
-        """A sample fetched from the sensor's cache by a history query: taken as a live one unless
-        the plant has it already, or it is malformed or of a replaced session (``None``: dropped
-        unseen and uncounted, as its live copy, if any, was counted)."""
+        """A sample a history query fetched: taken as a live one unless the plant has it, or it is
+        malformed or of a replaced session (``None``: dropped unseen, as its live copy was counted)."""
         try:
             ws = decode_sample(payload, design_id=self.design_id, n_outputs=self.r)
         except WireError:

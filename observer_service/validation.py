@@ -23,9 +23,8 @@ given up at once instead of after the timeout. Every gap is kept in a short log
 
 A stream restored from a checkpoint remembers where it was: samples below that point, which
 the sensor's cache sends again after a restart, are *replays* -- counted, not applied, and not
-a rejection. A sample fetched by the observer's own history query (:meth:`SampleStream.has` says
-whether it is still needed) that then also arrives live is no duplicate either: it arrived twice
-by design, and its live copy is dropped unseen.
+a rejection; so is the live copy of a sample the observer's history query already brought
+(:meth:`SampleStream.has` says whether a reply is still needed).
 """
 
 from __future__ import annotations

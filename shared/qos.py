@@ -13,7 +13,8 @@ so that what is measured is what runs:
   100 us of Zenoh's CPU per sample (docs/benchmarks.md). Instead the observer queries one plant's
   sample cache (:func:`query_history`) when that plant has a new session or a new gap;
 - the observer's estimate publisher: a plain publisher, reliable, congestion control DROP (an
-  estimate is superseded by the next one; a slow consumer must not stall the observer).
+  estimate is superseded by the next one; a slow consumer must not stall the observer);
+- for an observer of a pattern, a route anchor per plant (:func:`route_anchor`).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ __all__ = [
     "HISTORY_TIMEOUT",
     "estimate_publisher",
     "query_history",
+    "route_anchor",
     "stream_publisher",
     "stream_subscriber",
 ]
@@ -84,3 +86,16 @@ def query_history(session: zenoh.Session, key: str, callback: Callable[[zenoh.Re
         accept_replies=zenoh.ReplyKeyExpr.ANY,
         timeout=HISTORY_TIMEOUT,
     )
+
+
+def route_anchor(session: zenoh.Session, key: str) -> zenoh.Subscriber:
+    """A subscription of one exact key that keeps nothing (a ring of one, never read, no Python).
+
+    Zenoh 1.10 caches the route of incoming data only on a resource that a subscription of the
+    session declares. A sample that only a pattern subscription matches has its route computed
+    again on every message, against every resource of the session (each plant's estimate
+    publisher and liveliness tokens): at 1,000 plants that was most of an observer's CPU
+    (docs/benchmarks.md). Declared once per plant, this makes the route cached. Undeclare it
+    before closing the session.
+    """
+    return session.declare_subscriber(key, zenoh.handlers.RingChannel(1))

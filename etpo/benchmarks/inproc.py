@@ -33,16 +33,22 @@ class RecordingPublisher:
 
 @dataclass
 class RecordingSession:
-    """What the observer service asks of a Zenoh session outside its ``run``: estimate publishers
-    and queries (history, progress), which no one answers here.
+    """What the observer service asks of a Zenoh session outside its ``run``: estimate publishers,
+    route anchors (subscriptions nothing is delivered to here) and queries (history, progress),
+    which no one answers here.
 
     ``sent`` maps each key to the payloads put on it; ``stamps`` (if given) collects the put
-    times of every publisher; ``queries`` the selectors asked.
+    times of every publisher; ``subscribed`` and ``queries`` the keys and selectors asked.
     """
 
     sent: dict[str, list[bytes]] = field(default_factory=dict)
     stamps: list[int] | None = None
+    subscribed: list[str] = field(default_factory=list)
     queries: list[str] = field(default_factory=list)
+
+    def declare_subscriber(self, key: str, handler: Any, **_: Any) -> RecordingPublisher:
+        self.subscribed.append(key)
+        return RecordingPublisher([])  # only its ``undeclare`` is used
 
     def declare_publisher(self, key: str, **_: Any) -> RecordingPublisher:
         return RecordingPublisher(self.sent.setdefault(key, []), self.stamps)
