@@ -9,9 +9,9 @@ so that what is measured is what runs:
   heartbeats (it numbers the samples -- HLC timestamps would add ~24 bytes per message -- and
   lets a subscriber recover a lost last sample), and publisher detection;
 - subscribers: ``AdvancedSubscriber`` with history (a late or restarted observer gets the cache)
-  and recovery by heartbeat. Not ``detect_late_publishers``: at 1,000 publishers it cost about
-  100 us of Zenoh's CPU per sample (docs/benchmarks.md). Instead the observer queries one plant's
-  sample cache (:func:`query_history`) when that plant has a new session or a new gap;
+  and recovery by heartbeat. Not ``detect_late_publishers``, whose cost is per sample (about
+  100 us in a bare receiver at 1,000 publishers, docs/benchmarks.md): instead the observer
+  queries one plant's sample cache (:func:`query_history`) when the plant has a new session or gap;
 - the observer's estimate publisher: a plain publisher, reliable, congestion control DROP (an
   estimate is superseded by the next one; a slow consumer must not stall the observer);
 - for an observer of a pattern, a route anchor per plant (:func:`route_anchor`).
