@@ -11,7 +11,9 @@ queue in arrival order. Subscriptions (their QoS is :mod:`etpo.shared.qos`'s):
 
 - samples and sensor status: AdvancedSubscribers with history (a late or restarted observer
   gets the sensor's cache: its samples, its START or END) and recovery (a lost message is
-  fetched again); Zenoh's miss reports give a plant's gap up at once;
+  fetched again); Zenoh's miss reports give a plant's gap up at once. A plant's new session or
+  gap has its sensor's sample cache queried once (:func:`~etpo.shared.qos.query_history`): what
+  a sensor that started after the observer subscribed sent too early is found that way;
 - the per-session liveliness tokens of the sensors (``history=True``), so the observer knows
   which session's sensor is alive.
 
@@ -40,6 +42,7 @@ from etpo.observer_service.items import (
     ITEM_ALIVE,
     ITEM_MISS,
     ITEM_PROGRESS,
+    ITEM_RECOVERED,
     ITEM_SAMPLE,
     ITEM_STATUS,
     Item,
@@ -48,7 +51,7 @@ from etpo.observer_service.items import (
 from etpo.observer_service.state import PlantState
 from etpo.shared.design_file import Design
 from etpo.shared.keys import PlantKeys
-from etpo.shared.qos import stream_subscriber
+from etpo.shared.qos import estimate_publisher, query_history, route_anchor, stream_subscriber
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 
@@ -140,12 +143,8 @@ class ObserverService:
         self.session = session
         self.design = design
         self.keys = keys
-        self.publish_rate = publish_rate
-        self.gap_timeout = gap_timeout
-        self.telemetry = telemetry
         self.stop = stop
         self.until_end = until_end
-        self.max_plants = int(max_plants)
         self.checkpoint = checkpoint
         self.checkpoint_every = float(checkpoint_every)
         self.on_finish = on_finish
@@ -155,6 +154,7 @@ class ObserverService:
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
         self.progress_queries = 0
+        self.history_queries = 0
         self.restored: list[str] = []
         plants = None
         if checkpoint is not None:
@@ -174,6 +174,7 @@ class ObserverService:
         self._queue: queue.SimpleQueue[Item] = queue.SimpleQueue()
         self._wake = threading.Event()
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._anchors: list[zenoh.Subscriber] = []
         self._started = 0.0
         self._next_tick = 0.0
         self._next_save = 0.0
@@ -225,6 +226,11 @@ class ObserverService:
         if reply.ok is not None:
             self._enqueue((ITEM_PROGRESS, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time(), None))
 
+    def _on_history(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            s = reply.ok
+            self._enqueue((ITEM_RECOVERED, str(s.key_expr), s.payload.to_bytes(), time.time(), s.source_info))
+
     def _enqueue(self, item: tuple[int, str, Any, float, Any]) -> None:
         """Queue an item for the main loop; with :data:`QUEUE_MAX` waiting, wait for room first.
 
@@ -250,6 +256,14 @@ class ObserverService:
         except zenoh.ZError as exc:  # the session is closing, or the router is gone again: retried later
             log.info("cannot ask the progress of %s: %s", state.plant_id, exc)
 
+    def _ask_history(self, state: PlantState) -> None:
+        """Query the sensor's sample cache of ``state`` (see the module notes); never blocks."""
+        self.history_queries += 1
+        try:
+            query_history(self.session, PlantKeys.for_plant(state.plant_id).samples, self._on_history)
+        except zenoh.ZError as exc:  # the session is closing; Zenoh's own recovery still runs
+            log.info("cannot query the sample cache of %s: %s", state.plant_id, exc)
+
     def put(self, state: PlantState, payloads: list[bytes]) -> None:
         """Put estimates of ``state`` on its publisher (the item handler's outlet)."""
         pub = self._publishers.get(state.plant_id)
@@ -259,16 +273,14 @@ class ObserverService:
             pub.put(p)
 
     def publisher(self, state: PlantState) -> zenoh.Publisher:
-        """The estimate publisher of the plant (declared on first use, from the main loop)."""
+        """The estimate publisher of the plant, declared on first use (from the main loop) with,
+        under a pattern, the plant's :func:`~etpo.shared.qos.route_anchor`."""
         pub = self._publishers.get(state.plant_id)
         if pub is None:
-            # DROP: an estimate is superseded by the next one; a slow consumer must not stall the observer.
-            pub = self.session.declare_publisher(
-                PlantKeys.for_plant(state.plant_id).estimate,
-                congestion_control=zenoh.CongestionControl.DROP,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
-            self._publishers[state.plant_id] = pub
+            keys = PlantKeys.for_plant(state.plant_id)
+            pub = self._publishers[state.plant_id] = estimate_publisher(self.session, keys.estimate)
+            if self.keys.is_pattern:
+                self._anchors.append(route_anchor(self.session, keys.samples))
         return pub
 
     def _done(self, now: float) -> bool:
@@ -315,13 +327,8 @@ class ObserverService:
         alive = self.session.liveliness().declare_subscriber(k.alive_sessions, self._on_alive, history=True)
         if self.restored:
             log.info("restored %d plant(s) from checkpoint %s", len(self.restored), self.checkpoint)
-        log.info(
-            "following %s (design %s), estimates on %s, %g grid estimates per plant second",
-            k.samples,
-            self.design.design_id,
-            k.estimate,
-            self.publish_rate,
-        )
+        log.info("following %s (design %s), estimates on %s, %g grid estimates per plant second",
+                 k.samples, self.design.design_id, k.estimate, self.items.publish_rate)  # fmt: skip
         self._next_save = time.monotonic() + self.checkpoint_every
         self._next_tick = 0.0
         try:
@@ -346,7 +353,7 @@ class ObserverService:
             samples.undeclare()
             status.undeclare()
             alive.undeclare()
-            for pub in self._publishers.values():
+            for pub in [*self._publishers.values(), *self._anchors]:
                 pub.undeclare()
         return self.summary()
 
@@ -364,6 +371,8 @@ class ObserverService:
         else:
             self._wake.set()  # items left: the next turn must not wait
         self.items.flush()
+        for state in self.items.take_history_wanted():
+            self._ask_history(state)
         now = time.time()
         # Timers at most every _TICK, however fast messages arrive, and only for the plants whose
         # time has come: sweeping every plant at 50 Hz was half of a 1,000-plant observer's CPU.
@@ -388,6 +397,7 @@ class ObserverService:
             "checkpoints_written": self.checkpoints_written,
             "checkpoint_errors": self.checkpoint_errors,
             "progress_queries": self.progress_queries,
+            "history_queries": self.history_queries,
             "inline_samples": self.inline_samples,
             "backpressure_waits": self.backpressure_waits,
             "queue_max": QUEUE_MAX,

@@ -105,10 +105,14 @@ _ALIVE_OTHER_MAX = 16
 PARKED_MAX = 256
 #: Sensor absences kept per session (the count covers all of them).
 _OUTAGE_LOG_SIZE = 16
+#: Samples applied from history queries remembered until their live copy comes (see on_recovered).
+_RECOVERED_MAX = 4096
 #: Wall seconds between progress queries while a reconnected sensor has not answered.
 PROGRESS_RETRY = 1.0
 #: Version of :meth:`PlantState.snapshot`'s layout.
 SNAPSHOT_VERSION = 1
+#: The plant's counters a snapshot keeps as they are.
+_SNAPSHOT_COUNTS = ("sessions", "estimates_published", "overtaken", "zenoh_missed")
 _tuple_new = tuple.__new__
 
 
@@ -400,6 +404,29 @@ class PlantState:
         out = self._apply(s, released)
         return Verdict(tuple(released)), out
 
+    def on_recovered(self, payload: bytes, now: float) -> tuple[Verdict, list[EstimateMessage]] | None:
+        """A sample a history query fetched: taken as a live one unless the plant has it, or it is
+        malformed or of a replaced session (``None``: dropped unseen, as its live copy was counted)."""
+        try:
+            ws = decode_sample(payload, design_id=self.design_id, n_outputs=self.r)
+        except WireError:
+            return None
+        s = self._s
+        if ws.session in self._retired or (s is not None and ws.session == s.id and s.stream.has(ws.event.seq)):
+            return None
+        verdict, out = self.on_sample(payload, now)
+        if verdict.reason is None and self._s is not None:
+            recovered = self._s.stream.recovered
+            if len(recovered) >= _RECOVERED_MAX:  # their live copies never came: holes Zenoh did not fill
+                recovered.clear()
+            recovered.add(ws.event.seq)
+        return verdict, out
+
+    @property
+    def gaps(self) -> int:
+        """Gaps opened in the current session's stream."""
+        return 0 if self._s is None else self._s.stream.gaps
+
     def on_status(self, payload: bytes, now: float) -> list[EstimateMessage]:
         """A sensor status message (START, END or STOP)."""
         try:
@@ -542,21 +569,24 @@ class PlantState:
         if s.resync and s.alive is True:
             due = min(due, -math.inf if s.progress_asked is None else s.progress_asked + PROGRESS_RETRY)
         st = s.start
-        if (
-            st is not None
-            and st.speed > 0
-            and self.grid_step is not None
-            and not s.finalized
-            and not s.stream.gap_open
-            and not s.resync
-            and s.alive is not False
-            and s.observer.samples_applied
-        ):
+        if st is not None and self.grid_step is not None and self._realtime(s, st):
             g = s.next_grid * self.grid_step
             if g <= st.horizon:
                 # tick publishes g once its clock (now - wall0 - REALTIME_LAG) * speed reaches it.
                 due = min(due, st.wall0 + REALTIME_LAG + g / st.speed)
         return due
+
+    @staticmethod
+    def _realtime(s: _Session, st: SensorStatus) -> bool:
+        """The real-time grid runs: a finite speed, nothing missing, the sensor not gone."""
+        return (
+            st.speed > 0
+            and not s.finalized
+            and not s.stream.gap_open
+            and not s.resync
+            and s.alive is not False
+            and bool(s.observer.samples_applied)
+        )
 
     def progress_query_due(self, now: float) -> bool:
         """A reconnected sensor's progress should be asked now (the service asks, then calls
@@ -588,15 +618,7 @@ class PlantState:
             return []
         out = self._apply(s, s.stream.give_up(now)) if s.stream.gap_open else []
         st = s.start
-        if (
-            st is not None
-            and st.speed > 0
-            and not s.finalized
-            and not s.stream.gap_open
-            and not s.resync
-            and s.alive is not False
-            and s.observer.samples_applied
-        ):
+        if st is not None and self._realtime(s, st):
             t_clock = min((now - st.wall0 - REALTIME_LAG) * st.speed, st.horizon)
             out.extend(self._grid(s, t_clock, inclusive=True))
         return out + self._status_change()
@@ -726,11 +748,8 @@ class PlantState:
             "design_id": self.design_id,
             "counts": dict(self.counts),
             "status_rejected": dict(self.status_rejected),
-            "sessions": self.sessions,
+            **{k: getattr(self, k) for k in _SNAPSHOT_COUNTS},
             "switches": [asdict(w) for w in self.switches],
-            "estimates_published": self.estimates_published,
-            "overtaken": self.overtaken,
-            "zenoh_missed": self.zenoh_missed,
             "retired": list(self._retired),
             "session": session,
         }
@@ -756,11 +775,9 @@ class PlantState:
         p = cls(str(data["plant_id"]), design, publish_rate=publish_rate, gap_timeout=gap_timeout)
         p.counts = Counter({str(k): int(v) for k, v in data["counts"].items()})
         p.status_rejected = Counter({str(k): int(v) for k, v in data["status_rejected"].items()})
-        p.sessions = int(data["sessions"])
+        for k in _SNAPSHOT_COUNTS:
+            setattr(p, k, int(data[k]))
         p.switches = [SessionSwitch(**w) for w in data["switches"]]
-        p.estimates_published = int(data["estimates_published"])
-        p.overtaken = int(data["overtaken"])
-        p.zenoh_missed = int(data["zenoh_missed"])
         p._retired = dict.fromkeys(int(v) for v in data["retired"])
         d = data["session"]
         if d is not None:
@@ -792,13 +809,5 @@ def _status_dict(st: SensorStatus) -> dict[str, Any]:
 
 
 def _status(d: dict[str, Any]) -> SensorStatus:
-    return SensorStatus(
-        int(d["session"]),
-        SensorState(int(d["state"])),
-        int(d["last_seq"]),
-        float(d["t"]),
-        float(d["horizon"]),
-        float(d["speed"]),
-        float(d["wall0"]),
-        bool(d["certified"]),
-    )
+    ids = (int(d["session"]), SensorState(int(d["state"])), int(d["last_seq"]))
+    return SensorStatus(*ids, *(float(d[k]) for k in ("t", "horizon", "speed", "wall0")), bool(d["certified"]))

@@ -23,7 +23,8 @@ given up at once instead of after the timeout. Every gap is kept in a short log
 
 A stream restored from a checkpoint remembers where it was: samples below that point, which
 the sensor's cache sends again after a restart, are *replays* -- counted, not applied, and not
-a rejection.
+a rejection; so is the live copy of a sample the observer's history query already brought
+(:meth:`SampleStream.has` says whether a reply is still needed).
 """
 
 from __future__ import annotations
@@ -138,13 +139,8 @@ class RejectLog:
     def note(self, reason: str, where: str, detail: str) -> None:
         if reason not in self._seen:
             self._seen.add(reason)
-            self._log.warning(
-                "rejected a sample (%s) on %s: %s [further %r rejections counted, not logged]",
-                reason,
-                where,
-                detail,
-                reason,
-            )
+            self._log.warning("rejected a sample (%s) on %s: %s [further %r rejections counted, not logged]",
+                              reason, where, detail, reason)  # fmt: skip
 
 
 @dataclass
@@ -178,6 +174,8 @@ class SampleStream:
     #: Sequence numbers below this were applied before a restart (see :meth:`restore`).
     restored_below: int = 0
     replayed: int = 0
+    #: Sequence numbers applied from a history query whose live copy may still come (not saved).
+    recovered: set[int] = field(default_factory=set)
     gap_log: list[GapRecord] = field(default_factory=list)
     gap_seconds: float = 0.0
     zenoh_missed: int = 0
@@ -205,16 +203,19 @@ class SampleStream:
         if not t_before <= ev.t <= t_after:
             raise StreamError(BACKWARDS, f"seq {ev.seq} at t = {ev.t:.9g} s is out of order with its neighbours")
 
+    def _first_present(self) -> int | None:
+        """The first sequence number after the gap: the first waiting, or one past a missing
+        announced tail; ``None`` if nothing is missing."""
+        if self._order:
+            return self._order[0]
+        return self._tail_target() + 1 if self._tail_missing() else None
+
     def _open_gap(self, now: float) -> None:
         if self.gap_since is None:
             self.gap_since = now
             self.gaps += 1
-            if self._order:
-                first_present = self._order[0]
-            elif self._tail_missing():
-                first_present = self._tail_target() + 1
-            else:
-                first_present = self.next_seq + 1
+            first_present = self._first_present()
+            first_present = self.next_seq + 1 if first_present is None else first_present
             self.gap_log.append(GapRecord(self.next_seq, first_present - self.next_seq, self.last_t, now))
             del self.gap_log[:-GAP_LOG_SIZE]
             self._lost_at_open = self.lost
@@ -238,6 +239,10 @@ class SampleStream:
         if not self.pending and not self._tail_missing():
             self._close_gap(now)
 
+    def has(self, seq: int) -> bool:
+        """Whether sample ``seq`` was applied, given up, or is waiting (a history reply of it is not needed)."""
+        return seq < self.next_seq or seq in self.pending
+
     def advance(self, count: int, t_last: float) -> None:
         """``count`` in-order samples, the last at ``t_last``, were applied without :meth:`offer`
         (the batched fast path; only when no gap is open and nothing is pending)."""
@@ -254,6 +259,10 @@ class SampleStream:
         StreamError
             For a duplicate, a late (given-up) sample or one whose time is out of order.
         """
+        if ev.seq in self.recovered and self.has(ev.seq):  # the live copy of a history reply
+            self.recovered.discard(ev.seq)
+            self.replayed += 1
+            return []
         if ev.seq < self.next_seq:
             if self._was_skipped(ev.seq):
                 raise StreamError(LATE, f"seq {ev.seq} was given up as lost before it arrived")
@@ -332,13 +341,7 @@ class SampleStream:
         if self.gap_since is None or (not force and now - self.gap_since < self.gap_timeout):
             return []
         out: list[Event] = []
-        while True:
-            if self.pending:
-                first = self._order[0]
-            elif self._tail_missing():
-                first = self._tail_target() + 1
-            else:
-                break
+        while (first := self._first_present()) is not None:
             if first > self.next_seq:
                 self._skipped.append((self.next_seq, first))
                 self.lost += first - self.next_seq
