@@ -97,7 +97,9 @@ def plant_document(
             "output_names": [record.columns.outputs[0]],
             "input_names": [record.columns.inputs[0]],
         },
-        "scenario": {"x0": x0.tolist(), "horizon": span, "input": [bounds.u_op]},
+        # The largest input of the record: the observer's sampled margin covers inputs up to the
+        # scenario's (every replayed sample carries its own input, held from its time on).
+        "scenario": {"x0": x0.tolist(), "horizon": span, "input": [float(np.max(record.u[:, 0]))]},
         "uncertainty": unc,
         "record": {
             "time": record.columns.time,

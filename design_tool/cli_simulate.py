@@ -204,4 +204,5 @@ def format_replay_report(s: dict) -> str:
     lines += [f"  - {note}" for note in s["not_guaranteed_because"]]
     lines += [f"  - failed: {f['name']} from t = {f['t']:g} s" + (f" ({f['count']} readings)" if "count" in f else "")
               for f in s["failed_assumptions"]]  # fmt: skip
+    lines += [f"  - unverified from t = {f['t']:g} s: {f['name']} ({f['detail']})" for f in s["unverified_assumptions"]]
     return "\n".join(lines)

@@ -9,17 +9,16 @@ of the declared noise bound and sensor range): ``output_coverage`` is the fracti
 whose interval meets ``[C lower, C upper]``. A real plant's state is unknown, so this is the
 only check of the bracket the data allows.
 
-An observer whose ``apply`` takes the input (``apply(t_k, y_k, u_k)``) gets it with each sample;
-an older one gets the same held input as the scenario's piecewise-constant input with a switch at
-every sample that carried one, which is the same forcing (the sample stream is known in advance
-offline, and the held value changes only at samples).
+Each sample goes to the observer with the input it was read with (``apply(t_k, y_k, u_k)``, held
+from ``t_k`` on). What the observer's :class:`~etpo.shared.assumptions.AssumptionMonitor` records
+is the replay's honest status: a *proven* failure (``obs.assumptions.failed``) withdraws the
+guarantee, an *unverified* one (``obs.assumptions.unverified``) is reported and keeps it.
 """
 
 from __future__ import annotations
 
-import inspect
 from collections import Counter
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -28,17 +27,11 @@ from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import TRIGGER_LATE, Event
 from etpo.shared.measurement import reading_interval
-from etpo.shared.observer import BracketObserver
-from etpo.shared.plant_file import InputSchedule
+from etpo.shared.observer import BracketObserver, intersects
 from etpo.shared.readings import Reading, ReadingStats, ReadingTrigger
 from etpo.shared.uncertainty import Uncertainty
 
-__all__ = ["ReplayResult", "observer_takes_input", "replay"]
-
-
-def observer_takes_input() -> bool:
-    """Whether :meth:`BracketObserver.apply` takes the sample's input (``u_k``)."""
-    return "u_k" in inspect.signature(BracketObserver.apply).parameters
+__all__ = ["ReplayResult", "replay"]
 
 
 @dataclass
@@ -64,7 +57,11 @@ class ReplayResult:
     notes : list of str
         Why the run is not guaranteed by construction (empty: nothing in its set-up breaks it).
     observer_failures : list of dict
-        Assumptions the observer itself reported failed (``{name, t}``), if it reports any.
+        Assumptions the observer's monitor proved to fail (``{name, t, detail}``).
+    observer_unverified : list of dict
+        Assumptions it could no longer verify (``{name, t, detail}``; the guarantee stands on them).
+    period : float
+        The record's sampling period.
     """
 
     design: Design
@@ -80,6 +77,7 @@ class ReplayResult:
     uncertainty: Uncertainty
     notes: list[str]
     observer_failures: list[dict[str, Any]]
+    observer_unverified: list[dict[str, Any]]
     period: float
 
     @property
@@ -147,6 +145,7 @@ class ReplayResult:
             "saturated": int(self.saturated.sum()),
             "guaranteed": self.guaranteed,
             "failed_assumptions": self.failed_assumptions(),
+            "unverified_assumptions": [dict(f) for f in self.observer_unverified],
             "not_guaranteed_because": list(self.notes),
             "law": {"alpha": law.alpha, "beta": law.beta, "abs_threshold": law.abs_threshold, "rule": law.rule},
             "output_bracket_width": {
@@ -156,20 +155,7 @@ class ReplayResult:
             },
             "final": {"t": float(self.t[-1]), "upper": self.upper[-1].tolist(), "lower": self.lower[-1].tolist()},
             "readings": self.stats.to_dict(),
-            "observer_takes_input": observer_takes_input(),
         }
-
-
-def _held_input_design(design: Design, events: list[Event]) -> Design:
-    """The design whose scenario input is the input held from each sample that carried one."""
-    given = [(ev.t, ev.u) for ev in events if ev.u is not None]
-    if not given:
-        return design
-    base = design.scenario.input
-    times = [0.0] + [t for t, _ in given if t > 0.0]
-    values = [given[0][1] if given[0][0] == 0.0 else base.at(0.0)] + [u for t, u in given if t > 0.0]
-    schedule = InputSchedule(np.array(times), np.array(values, dtype=float).reshape(len(times), base.m))
-    return design.with_scenario(replace(design.scenario, input=schedule))
 
 
 def replay(
@@ -224,35 +210,43 @@ def replay(
     if not used:
         raise InputError("no usable reading in the record")
     events = [ev for ev in sent if ev is not None]
-    takes_u = observer_takes_input()
-    obs = BracketObserver(design if takes_u else _held_input_design(design, events))
+    obs = BracketObserver(design)
     N, n = len(used), sysm.n
     upper, lower = np.empty((N, n)), np.empty((N, n))
     for i, (rd, ev) in enumerate(zip(used, sent, strict=True)):
         if ev is not None:
-            if takes_u:
-                obs.apply(ev.t, ev.y, u_k=ev.u)  # type: ignore[call-arg]
-            else:
-                obs.apply(ev.t, ev.y)
+            obs.apply(ev.t, ev.y, ev.u)
         est = obs.estimate(rd.t)
         upper[i], lower[i] = est.upper, est.lower
     t = np.array([rd.t for rd in used])
     y = np.array([rd.y for rd in used])
     u = np.array([design.scenario.input.at(rd.t) if rd.u is None else rd.u for rd in used]).reshape(N, sysm.m)
     y_lo, y_hi = reading_interval(y, unc.v_abs, unc.v_rel, unc.y_min, unc.y_max)
-    _check_start(design, t[0], y[0], y_lo[0], y_hi[0])
-    reports = getattr(obs, "failed_assumptions", None)
-    notes = [] if reports is not None else _exact_observer_notes(unc)
+    _check_start(design, unc, t[0], y[0], y_lo[0], y_hi[0])
+    notes = _setup_notes(design, unc, period)
     if sysm.m and not with_u:
         notes.append("the readings carry no input: the observer assumes the design's scenario input")
-    failures = [_failure(f) for f in reports or ()]
-    return ReplayResult(design, t, y, u, upper, lower, y_lo, y_hi, events, trigger.stats, unc, notes, failures, period)
+    mon = obs.assumptions
+    failed, unverified = [f.to_dict() for f in mon.failed], [f.to_dict() for f in mon.unverified]
+    return ReplayResult(
+        design, t, y, u, upper, lower, y_lo, y_hi, events, trigger.stats, unc, notes, failed, unverified, period
+    )
 
 
-def _check_start(design: Design, t0: float, y0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
-    """The first reading must be possible for a state in the initial bracket: bounds that
-    contradict the data at the start are a bad declaration, refused before anything runs."""
+def _check_start(
+    design: Design, unc: Uncertainty, t0: float, y0: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> None:
+    """The first reading must be possible for a state in the initial bracket and inside the sensor's
+    declared range: bounds that contradict the data at the start are a bad declaration, refused
+    before anything runs."""
     C, sc = design.system.C, design.scenario
+    outside = np.flatnonzero((y0 > unc.y_max) | (y0 < unc.y_min))
+    if outside.size:
+        i = int(outside[0])
+        raise InputError(
+            f"the first reading (t = {t0:g} s) y[{i}] = {y0[i]:g} is outside the sensor's declared range "
+            f"[{unc.y_min[i]:g}, {unc.y_max[i]:g}]: the sensor range contradicts the data"
+        )
     out_lo, out_hi = C @ sc.xlow0, C @ sc.xhat0
     bad = np.flatnonzero((hi < out_lo) | (lo > out_hi))
     if bad.size:
@@ -264,18 +258,23 @@ def _check_start(design: Design, t0: float, y0: np.ndarray, lo: np.ndarray, hi: 
         )
 
 
-def _exact_observer_notes(unc: Uncertainty) -> list[str]:
-    """Why an observer that reports no assumptions (today's exact one) cannot guarantee a replay."""
+def _setup_notes(design: Design, unc: Uncertainty, period: float) -> list[str]:
+    """Why the set-up itself cannot guarantee a replay of readings taken every ``period`` seconds:
+    an exact design on a plant with bounds, or a design whose sampled margin is not the record's."""
     notes = []
-    if unc.needs_robust_observer:
+    robust = intersects(design)
+    if unc.needs_robust_observer and not robust:
         notes.append(
-            "the plant declares model, disturbance or noise bounds, and this observer runs the exact nominal model"
+            "the plant declares model, disturbance or noise bounds, and this design runs the exact nominal model"
         )
-    notes.append("the law is checked at the readings only, and this observer has no margin for the time between")
+    declared = design.uncertainty.sample_period if robust and design.uncertainty is not None else 0.0
+    if declared == 0.0:
+        notes.append(
+            f"the law is checked at the readings only (every {period:g} s), and this design has no margin for the "
+            "time between (declare [uncertainty] sample_period)"
+        )
+    elif declared + 1e-9 * max(1.0, period) < period:
+        notes.append(
+            f"the readings are {period:g} s apart, the design's sampled margin covers checks every {declared:g} s"
+        )
     return notes
-
-
-def _failure(report: Any) -> dict[str, Any]:
-    """``{name, t}`` of one failed assumption the observer reports (an object or a mapping)."""
-    get = report.get if isinstance(report, dict) else lambda k, d=None: getattr(report, k, d)
-    return {"name": str(get("name", report)), "t": float(get("t", 0.0))}

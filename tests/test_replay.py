@@ -14,7 +14,7 @@ from scipy.linalg import expm
 from service_procs import ServiceProcess, free_port
 
 from etpo.cli import main as etpo_main
-from etpo.design_tool.replay import observer_takes_input, replay
+from etpo.design_tool.replay import replay
 from etpo.resources import example_plant
 from etpo.shared.design_file import load_design
 from etpo.shared.errors import InputError
@@ -34,13 +34,7 @@ def tanks(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     d = tmp_path_factory.mktemp("tanks")
     plant = d / "tanks.toml"
     assert etpo_main(["fit", str(RECORD), "-o", str(plant), "--input-band", "1.0"]) == 0
-    args = ["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(d / "design.toml")]
-    if etpo_main(args) != 0:  # the nominal model until the robust design accepts the bounds
-        doc = tomllib.loads(plant.read_text())
-        doc["uncertainty"] = {k: doc["uncertainty"][k] for k in ("x0_lo", "x0_hi")}
-        (d / "nominal.toml").write_text(tomli_w.dumps(doc))
-        args[1] = str(d / "nominal.toml")
-        assert etpo_main(args) == 0
+    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(d / "design.toml")]) == 0
     return plant, d / "design.toml"
 
 
@@ -105,7 +99,8 @@ def test_bad_replay_options_are_one_line_exit_2(tanks, capsys, extra: list[str],
         ("t_s,u_V,y_V\n0,1,2\nnan,1,2\n", "row 2: time is not finite"),
         ("u_V,y_V\n1,2\n1,2\n", "has no column 't_s'"),
         ("t_s,u_V,y_V\n0,1,2\n4,1,nan\n", "column 'y_V' row 2: value is not finite"),
-        ("t_s,u_V,y_V\n0,1,14\n4,1,14\n", "the prior box or the noise bound contradicts the data"),
+        ("t_s,u_V,y_V\n0,1,0.5\n4,1,0.5\n", "the prior box or the noise bound contradicts the data"),
+        ("t_s,u_V,y_V\n0,1,14\n4,1,14\n", "y[0] = 14 is outside the sensor's declared range [-inf, 10]"),
     ],
 )
 def test_a_bad_record_file_is_one_line_exit_2(tanks, tmp_path: Path, capsys, text: str, message: str) -> None:
@@ -197,7 +192,6 @@ def test_readings_with_the_wrong_input_count_are_refused(known_plant) -> None:
 
 
 @pytest.mark.network
-@pytest.mark.skipif(not observer_takes_input(), reason="needs BracketObserver.apply(t_k, y_k, u_k) (robust branch)")
 def test_the_networked_replay_equals_the_offline_replay(
     tanks, tmp_path: Path, procs: Callable[..., ServiceProcess]
 ) -> None:
