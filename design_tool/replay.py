@@ -233,9 +233,7 @@ def replay(
     )
 
 
-def _check_start(
-    design: Design, unc: Uncertainty, t0: float, y0: np.ndarray, lo: np.ndarray, hi: np.ndarray
-) -> None:
+def _check_start(design: Design, unc: Uncertainty, t0: float, y0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
     """The first reading must be possible for a state in the initial bracket and inside the sensor's
     declared range: bounds that contradict the data at the start are a bad declaration, refused
     before anything runs."""
