@@ -639,6 +639,11 @@ class PlantState:
             # Checked after every step: a bound that overflowed is no bound.
             if _NONFINITE not in s.uncertified and not s.observer.finite:
                 s.uncertified.append(_NONFINITE)
+            # A declared assumption the robust observer proved wrong ends the guarantee, by name.
+            for f in s.observer.assumptions.failed:
+                why = f"assumption: {f.name} at t={f.t:g}"
+                if why not in s.uncertified:
+                    s.uncertified.append(why)
             out.append(self._message(s, s.observer.estimate()))
         return out
 

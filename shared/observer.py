@@ -280,7 +280,7 @@ class BracketObserver:
         y = np.asarray(y_k, dtype=float).ravel()
         mon, t = self.assumptions, self.t
         mon.check_reading(t, y)
-        mon.check_band(t, *band.band_edges(y))
+        mon.check_band(t, *band.unproven_edges(y))
         lo, hi = reading_interval(y, b.v_abs, b.v_rel, b.y_min, b.y_max)
         cut = intersect(self.lower, self.upper, self.design.system.C, lo, hi)
         mon.check_intersection(t, cut.empty)

@@ -16,6 +16,11 @@ excursion between two checks (:func:`~etpo.shared.sampling_margin.sampled_margin
 
 These are the held outputs that drive the robust bracket's upper and lower halves. With no noise
 and the exact monitor they are the band's own edges (rounded outward by a few ulps).
+
+A band edge at or beyond the sensor's range proves nothing on that side (a saturated sensor cannot
+see the output leave the band). There the drive falls back to what the declared state range
+proves, ``y = C x <= C x_max`` (``C >= 0``), and ``y >= 0`` below; only where no finite range is
+declared is the side left unproven (:meth:`ProvenBand.unproven_edges`, reported by the monitor).
 """
 
 from __future__ import annotations
@@ -54,8 +59,12 @@ class ProvenBand:
         self.u_max = np.asarray(u_max, dtype=float)
         #: The sampled monitor's proven excursion per output (zeros for the exact monitor).
         self.margin = sampled_margin(C, bounds, x_max, self.u_max, period)
-        r = np.asarray(C).shape[0]
+        C = np.asarray(C, dtype=float)
+        r = C.shape[0]
         self._open = np.full(r, -np.inf), np.full(r, np.inf)
+        #: ``C x_max`` per output: the drive above a band that reaches ``y_max`` (``inf``: no range declared).
+        self.range_top = np.where(C > 0, C * bounds.state_max, 0.0).sum(axis=1)
+        self._top_covered = np.isfinite(self.range_top)
 
     def band_edges(self, y_k: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
         """The band's edges on the *measured* reading, ``(beta y_k + delta, max(y_k / (1 + alpha) - delta, 0))``:
@@ -72,4 +81,13 @@ class ProvenBand:
         hi_band, lo_band = self.band_edges(y_k)
         lo, _ = reading_interval(lo_band, b.v_abs, b.v_rel, *self._open)  # clipped at 0: y >= 0 anyway
         _, hi = reading_interval(hi_band, b.v_abs, b.v_rel, *self._open)
-        return [*(hi + self.margin).tolist(), *np.maximum(lo - self.margin, 0.0).tolist()]
+        hi = np.where((hi_band >= b.y_max) & self._top_covered, self.range_top, hi + self.margin)
+        lo = np.where(lo_band <= b.y_min, 0.0, np.maximum(lo - self.margin, 0.0))
+        return [*hi.tolist(), *lo.tolist()]
+
+    def unproven_edges(self, y_k: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """The band's edges (as :meth:`band_edges`) with the sides :meth:`edges` does prove masked
+        out (``-inf`` above, ``inf`` below): what is left beyond the sensor's range proves nothing,
+        for :meth:`AssumptionMonitor.check_band <etpo.shared.assumptions.AssumptionMonitor.check_band>`."""
+        hi_band, lo_band = self.band_edges(y_k)
+        return np.where(self._top_covered, -np.inf, hi_band), np.full_like(lo_band, np.inf)

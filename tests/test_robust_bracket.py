@@ -15,6 +15,7 @@ from etpo.design_tool.interval_design import design_interval_gain
 from etpo.shared.design_file import EventLawConfig
 from etpo.shared.errors import DesignError
 from etpo.shared.observer import BracketObserver, dynamics_for, intersects
+from etpo.shared.proven_band import ProvenBand
 from etpo.shared.uncertainty import Uncertainty
 
 H = 0.02  # the sensor's check period in these runs (s)
@@ -240,7 +241,6 @@ def test_only_exact_designs_under_the_scenario_input_are_offered_to_the_batch_en
 
 def test_the_proven_band_is_the_band_widened_by_noise_and_margin_and_nothing_else() -> None:
     from etpo.shared.event_law import drive_edges
-    from etpo.shared.proven_band import ProvenBand
 
     bounds, design = _academic_interval(0.0)
     law, C, y = design.law, design.system.C, [2.0]
@@ -274,10 +274,17 @@ def test_readings_and_bands_beyond_the_sensor_range_and_inputs_beyond_the_margin
     obs = BracketObserver(design)
     obs.apply(0.0, np.array([4.0]))  # in range, band edge 4.41 below y_max: nothing to say
     assert obs.assumptions.failures == ()
-    obs.apply(0.1, np.array([4.8]))  # the band's upper edge 5.29 passes y_max: unseen above the range
-    assert [f.name for f in obs.assumptions.failed] == ["sensor range y_max[0]"]
+    obs.apply(0.1, np.array([4.8]))  # the band's upper edge 5.29 passes y_max: the state range proves y <= 20
+    assert obs.assumptions.failed == ()
+    band = ProvenBand(design.law, ranged, design.system.C, np.array([1.0]))
+    assert band.edges([4.8])[0] == 20.0 and band.edges([4.0])[0] < 20.0
     obs.apply(0.2, np.array([4.5]), u_k=np.array([3.0]))  # the margin was proven for u <= 1
     assert "input bound u_max[0]" in [f.name for f in obs.assumptions.failed]
+    # With no state range declared (exact monitor), nothing bounds y above a saturating band: named.
+    unranged = replace(ranged, sample_period=0.0, x_max=None)
+    blind = BracketObserver(replace(design, uncertainty=unranged))
+    blind.apply(0.0, np.array([4.8]))
+    assert [f.name for f in blind.assumptions.failed] == ["sensor range y_max[0]"]
     other = BracketObserver(design)
     other.apply(0.0, np.array([6.0]))  # a reading above the declared range
     assert (
