@@ -27,8 +27,8 @@ from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import TRIGGER_LATE, Event
 from etpo.shared.measurement import reading_interval
-from etpo.shared.observer import BracketObserver, intersects
-from etpo.shared.readings import Reading, ReadingStats, ReadingTrigger
+from etpo.shared.observer import BracketObserver
+from etpo.shared.readings import Reading, ReadingStats, ReadingTrigger, max_gap, reading_guarantee
 from etpo.shared.uncertainty import Uncertainty
 
 __all__ = ["ReplayResult", "replay"]
@@ -223,9 +223,7 @@ def replay(
     u = np.array([design.scenario.input.at(rd.t) if rd.u is None else rd.u for rd in used]).reshape(N, sysm.m)
     y_lo, y_hi = reading_interval(y, unc.v_abs, unc.v_rel, unc.y_min, unc.y_max)
     _check_start(design, unc, t[0], y[0], y_lo[0], y_hi[0])
-    notes = _setup_notes(design, unc, period)
-    if sysm.m and not with_u:
-        notes.append("the readings carry no input: the observer assumes the design's scenario input")
+    notes = reading_guarantee(design, max_gap(used), bounds=unc, has_inputs=bool(with_u))
     mon = obs.assumptions
     failed, unverified = [f.to_dict() for f in mon.failed], [f.to_dict() for f in mon.unverified]
     return ReplayResult(
@@ -254,25 +252,3 @@ def _check_start(design: Design, unc: Uncertainty, t0: float, y0: np.ndarray, lo
             f"bound) is outside what the initial bracket allows, C x0 in [{out_lo[i]:g}, {out_hi[i]:g}]: the prior box "
             "or the noise bound contradicts the data"
         )
-
-
-def _setup_notes(design: Design, unc: Uncertainty, period: float) -> list[str]:
-    """Why the set-up itself cannot guarantee a replay of readings taken every ``period`` seconds:
-    an exact design on a plant with bounds, or a design whose sampled margin is not the record's."""
-    notes = []
-    robust = intersects(design)
-    if unc.needs_robust_observer and not robust:
-        notes.append(
-            "the plant declares model, disturbance or noise bounds, and this design runs the exact nominal model"
-        )
-    declared = design.uncertainty.sample_period if robust and design.uncertainty is not None else 0.0
-    if declared == 0.0:
-        notes.append(
-            f"the law is checked at the readings only (every {period:g} s), and this design has no margin for the "
-            "time between (declare [uncertainty] sample_period)"
-        )
-    elif declared + 1e-9 * max(1.0, period) < period:
-        notes.append(
-            f"the readings are {period:g} s apart, the design's sampled margin covers checks every {declared:g} s"
-        )
-    return notes

@@ -22,7 +22,7 @@ from etpo.shared.design_file import Design, load_design
 from etpo.shared.errors import InputError
 from etpo.shared.keys import PlantKeys
 from etpo.shared.logs import set_plant
-from etpo.shared.readings import record_readings
+from etpo.shared.readings import max_gap, record_readings
 from etpo.shared.readings_cli import add_record_arguments, input_band, record_setup
 from etpo.shared.sensor_core import MONITORS, POLICIES, SampleSource
 from etpo.shared.zenoh_session import config_from_args
@@ -191,7 +191,11 @@ def _replay_spec(design: Design, plant_id: str, path: str, args: argparse.Namesp
     horizon = args.horizon if args.horizon is not None else readings[-1].t
     if args.period is None:
         args.period = setup.record.period
-    return PlantSpec(plant_id, ReadingSource(design, readings, horizon=horizon, input_band=setup.input_band))
+    source = ReadingSource(
+        design, readings, horizon=horizon, input_band=setup.input_band, max_gap=max_gap(readings),
+        has_inputs=setup.record.u.shape[1] > 0,
+    )  # fmt: skip
+    return PlantSpec(plant_id, source)
 
 
 def run(args: argparse.Namespace) -> int:

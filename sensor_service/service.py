@@ -324,8 +324,9 @@ def source_notes(design: Design, source: SampleSource | ReadingSource, plant: st
     source's readings leave open (:meth:`ReadingSource.guarantee_notes`)."""
     if isinstance(source, SampleSource):
         return bracket_guarantee(
-            design, policy=source.policy, monitor=source.monitor, plant=plant, noise_std=source.noise_std
-        )
+            design, policy=source.policy, monitor=source.monitor, plant=plant, noise_std=source.noise_std,
+            h=source.h, clip_noise=source.clip_noise,
+        )  # fmt: skip
     return source.guarantee_notes()
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import Event
-from etpo.shared.readings import Reading, ReadingTrigger
+from etpo.shared.readings import Reading, ReadingTrigger, reading_guarantee
 
 __all__ = ["ReadingSource"]
 
@@ -46,6 +46,10 @@ class ReadingSource:
     extra_counts : callable, optional
         Counts the source keeps itself (a live source's undecodable payloads), merged into
         :meth:`reading_counts`.
+    max_gap : float, optional
+        The largest time between two readings, when known in advance (a record); ``None``: live.
+    has_inputs : bool
+        The readings carry the plant's input.
     """
 
     policy = "event"
@@ -62,6 +66,8 @@ class ReadingSource:
         input_band: float = 0.0,
         kind: str = "replay",
         extra_counts: Any = None,
+        max_gap: float | None = None,
+        has_inputs: bool = True,
     ) -> None:
         sysm = design.system
         self.design = design
@@ -71,6 +77,8 @@ class ReadingSource:
         self._readings = readings
         self._extra = extra_counts
         self._last_y: np.ndarray | None = None
+        self.max_gap = max_gap
+        self.has_inputs = has_inputs
 
     def __iter__(self) -> Iterator[Event]:
         logged: dict[str, int] = {}
@@ -92,12 +100,9 @@ class ReadingSource:
         return np.empty(0)
 
     def guarantee_notes(self) -> list[str]:
-        """Why the observer's bracket is not guaranteed by the set-up alone."""
-        unc = getattr(self.design, "uncertainty", None)
-        notes = [f"{self.kind} readings: the law is checked at the readings only"]
-        if unc is None or not getattr(unc, "sample_period", 0.0):
-            notes[0] += " (no sampled margin declared: uncertainty.sample_period)"
-        return notes
+        """Why the observer's bracket is not guaranteed by the set-up alone
+        (:func:`~etpo.shared.readings.reading_guarantee`, as the offline replay reports it)."""
+        return reading_guarantee(self.design, self.max_gap, has_inputs=self.has_inputs)
 
     def reading_counts(self) -> dict[str, Any]:
         """The readings seen, used, skipped by reason and clipped (for the summary)."""

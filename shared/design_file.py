@@ -160,7 +160,8 @@ class Design:
 
     @property
     def design_id(self) -> str:
-        """First 16 hex digits of the SHA-256 of the plant, gain and event law (canonical JSON)."""
+        """First 16 hex digits of the SHA-256 of the plant, gain, event law and declared bounds
+        (canonical JSON; with a sampled margin also the largest input it covers)."""
         sysd = self.system.to_dict()
         payload = {
             "A": sysd["A"],
@@ -171,6 +172,9 @@ class Design:
         }
         if self.uncertainty is not None:
             payload["uncertainty"] = self.uncertainty.to_dict()
+            if self.uncertainty.sample_period > 0:
+                # The sampled margin is proven for inputs up to the scenario's largest: part of the bounds.
+                payload["u_max"] = self.scenario.input.values.max(axis=0).tolist() if self.system.m else []
         blob = json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 

@@ -24,7 +24,7 @@ import math
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -40,15 +40,77 @@ from etpo.shared.event_law import (
 )
 from etpo.shared.record import Record
 
+if TYPE_CHECKING:
+    from etpo.shared.design_file import Design
+    from etpo.shared.uncertainty import Uncertainty
+
 __all__ = [
     "BAD_READING_REASONS",
     "Reading",
     "ReadingStats",
     "ReadingTrigger",
     "Readings",
+    "max_gap",
+    "reading_guarantee",
     "record_readings",
     "simulated_readings",
 ]
+
+
+def reading_guarantee(
+    design: Design, max_gap: float | None, *, bounds: Uncertainty | None = None, has_inputs: bool = True
+) -> list[str]:
+    """Why the bracket of a design fed with measured readings is not guaranteed by the set-up alone
+    (empty: it is, while the observer's monitor sees no failure); the offline replay and the sensor
+    service both report it.
+
+    The law is checked at the readings only, so the design must declare a sampled margin
+    (``[uncertainty] sample_period``) at least the largest gap between two readings.
+
+    Parameters
+    ----------
+    design : Design
+    max_gap : float or None
+        The largest time between two readings (``None``: a live source, not known in advance).
+    bounds : Uncertainty, optional
+        What the plant file declares, if it is not the design's own (an exact design on a plant
+        with bounds runs the wrong model).
+    has_inputs : bool
+        The readings carry the plant's input (else the observer assumes the scenario's).
+    """
+    from etpo.shared.observer import intersects
+
+    notes = []
+    robust = intersects(design)
+    if bounds is not None and bounds.needs_robust_observer and not robust:
+        notes.append(
+            "the plant declares model, disturbance or noise bounds, and this design runs the exact nominal model"
+        )
+    declared = design.uncertainty.sample_period if robust and design.uncertainty is not None else 0.0
+    if declared == 0.0:
+        notes.append(
+            "the law is checked at the readings only, and this design has no margin for the time between "
+            "(declare [uncertainty] sample_period)"
+        )
+    elif max_gap is None:
+        notes.append(
+            f"live readings: their spacing is not known in advance, the design's sampled margin covers gaps up to "
+            f"{declared:g} s"
+        )
+    elif max_gap > declared * (1 + 1e-9):
+        notes.append(
+            f"readings up to {max_gap:g} s apart, the design's sampled margin covers gaps up to {declared:g} s"
+        )
+    if design.system.m and not has_inputs:
+        notes.append("the readings carry no input: the observer assumes the design's scenario input")
+    return notes
+
+
+def max_gap(readings: Iterable[Reading]) -> float:
+    """The largest time between two consecutive readings (0 for fewer than two)."""
+    t = np.array([rd.t for rd in readings], dtype=float)
+    return float(np.max(np.diff(t))) if t.size > 1 else 0.0
+
 
 #: Why a reading was skipped (counted, never fatal).
 BAD_READING_REASONS = ("nonfinite", "backwards", "outputs", "inputs")

@@ -346,3 +346,97 @@ def test_a_parquet_record_replays_as_its_csv(tanks, tmp_path: Path, capsys) -> N
     assert (got["transmissions"], got["output_coverage"], got["final"]) == (
         reference["transmissions"], reference["output_coverage"], reference["final"],
     )  # fmt: skip
+
+
+# -- the observer service's honest status on a replay -----------------------------------------------------
+
+
+def _served_replay(
+    record: Path, plant: Path, design_path: Path, tmp_path: Path, procs: Callable[..., ServiceProcess]
+) -> tuple[dict, list]:
+    """Router, ``etpo observer`` and ``etpo sensor --source replay record`` as processes: the observer's
+    plant summary and every estimate it published (decoded, in arrival order)."""
+    import argparse
+    import threading
+
+    from etpo.shared.wire import decode_estimate
+    from etpo.shared.zenoh_session import config_from_args, open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
+    procs("router", "router", "-l", endpoint, "--no-multicast-scouting").wait_for_line("listening on", 30)
+    flags = argparse.Namespace(mode="client", connect=[endpoint], listen=[], cfg=None, no_multicast_scouting=True)
+    got: list = []
+    lock = threading.Lock()
+
+    def on_estimate(sample) -> None:  # a Zenoh thread
+        with lock:
+            got.append(decode_estimate(sample.payload.to_bytes(), n_states=2))
+
+    session = open_session(config_from_args(flags), "test session")
+    try:
+        sub = session.declare_subscriber("etpo/tanks/estimate", on_estimate)
+        obs = procs(
+            "observer", "observer", str(design_path), *client, "--summary", str(tmp_path / "obs.json"), "--until-end"
+        )
+        obs.wait_for_line("following ", 30)
+        sensor = procs(
+            "sensor", "sensor", str(design_path), *client, "--source", "replay", str(record), "--plant-file",
+            str(plant), "--speed", "0",
+        )  # fmt: skip
+        assert sensor.wait(120) == 0, sensor.output
+        assert obs.wait(60) == 0, obs.output
+        sub.undeclare()
+    finally:
+        session.close()
+    with lock:
+        return json.loads((tmp_path / "obs.json").read_text())["plants"]["tanks"], list(got)
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("edited", [False, True], ids=["clean", "reading-beyond-the-sensor-range"])
+def test_the_observer_service_withdraws_the_guarantee_when_a_reading_contradicts_the_bounds(
+    tanks, tmp_path: Path, procs: Callable[..., ServiceProcess], edited: bool
+) -> None:
+    """The clean record stays guaranteed through the services; with one reading (t = 200 s) edited to
+    12 V, above the sensor's declared range (10 V), every estimate from then on is unguaranteed and
+    the summary names the assumption and its time. The offline replay says the same."""
+    from etpo.shared.wire import EstimateStatus
+
+    plant, design_path = tanks
+    record = RECORD
+    if edited:
+        lines = RECORD.read_text().splitlines()
+        head = lines[0].split(",")
+        row = lines[1 + 50].split(",")  # t = 200 s
+        assert float(row[head.index("t_s")]) == 200.0
+        row[head.index("y_V")] = "12"
+        lines[1 + 50] = ",".join(row)
+        record = tmp_path / "edited.csv"
+        record.write_text("\n".join(lines) + "\n")
+    summary, estimates = _served_replay(record, plant, design_path, tmp_path, procs)
+    why = "assumption: sensor range y_max[0] at t=200"
+    offline = replay(
+        load_design(design_path), list(record_readings(load_record(record, TANKS))), period=4.0,
+        uncertainty=load_plant_file(plant, warn=False).uncertainty, input_band=1.0,
+    )  # fmt: skip
+    assert estimates and summary["ended"]
+    if not edited:
+        assert summary["guaranteed"] and summary["not_guaranteed_because"] == [], summary["not_guaranteed_because"]
+        # (WAITING before the first sample, GAP while the fast replay's samples are reordered: transport, not bounds.)
+        assert EstimateStatus.UNGUARANTEED not in {e.status for e in estimates}
+        assert estimates[-1].status == EstimateStatus.ENDED
+        assert offline.guaranteed
+        return
+    assert not summary["guaranteed"] and summary["status"] == "unguaranteed"
+    # The bad reading first (sensor range), then the next one, which the bracket cut by it excludes.
+    assert summary["not_guaranteed_because"] == [why, "assumption: noise, disturbance or model bound at t=204"]
+    before = [e for e in estimates if e.t < 200.0]
+    after = [e for e in estimates if e.t >= 200.0]
+    assert before and EstimateStatus.UNGUARANTEED not in {e.status for e in before}
+    assert after and {e.status for e in after} <= {EstimateStatus.UNGUARANTEED, EstimateStatus.GAP}
+    assert after[-1].status == EstimateStatus.UNGUARANTEED
+    assert not offline.guaranteed
+    assert {"name": "sensor range y_max[0]", "t": 200.0} in [
+        {k: f[k] for k in ("name", "t")} for f in offline.failed_assumptions()
+    ]

@@ -4,6 +4,7 @@ bounds, the exact reduction, and what a run may claim (sensor_core.bracket_guara
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,7 @@ from etpo.design_tool.design import design_for_plant, make_design
 from etpo.design_tool.simulation import simulate
 from etpo.shared.design_file import EventLawConfig, load_design, save_design
 from etpo.shared.observer import BracketObserver
-from etpo.shared.plant_file import parse_plant
+from etpo.shared.plant_file import InputSchedule, parse_plant
 from etpo.shared.sensor_core import bracket_guarantee
 
 PLANT: dict[str, Any] = {
@@ -63,6 +64,9 @@ def test_the_design_file_carries_and_hashes_the_bounds(tmp_path: Path) -> None:
     }
     other = _design(A_rel=0.1, w_hi=[0.01, 0.03], v_abs=0.01, sample_period=0.01, x_max=[10.0, 10.0])
     assert other.design_id != d.design_id
+    # The sampled margin's input bound (the scenario's largest input) is part of the identity too.
+    bigger = InputSchedule.constant(d.scenario.input.values.max(axis=0) + 1.0, d.system.m)
+    assert d.with_scenario(replace(d.scenario, input=bigger)).design_id != d.design_id
 
 
 def test_a_sampled_monitor_without_a_state_range_is_one_line(tmp_path: Path, capsys: Any) -> None:
