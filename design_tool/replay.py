@@ -28,7 +28,7 @@ from etpo.shared.errors import InputError
 from etpo.shared.event_law import TRIGGER_LATE, Event
 from etpo.shared.measurement import reading_interval
 from etpo.shared.observer import BracketObserver
-from etpo.shared.readings import Reading, ReadingStats, ReadingTrigger, max_gap, reading_guarantee
+from etpo.shared.readings import Reading, ReadingStats, ReadingTrigger, reading_guarantee
 from etpo.shared.uncertainty import Uncertainty
 
 __all__ = ["ReplayResult", "replay"]
@@ -223,7 +223,7 @@ def replay(
     u = np.array([design.scenario.input.at(rd.t) if rd.u is None else rd.u for rd in used]).reshape(N, sysm.m)
     y_lo, y_hi = reading_interval(y, unc.v_abs, unc.v_rel, unc.y_min, unc.y_max)
     _check_start(design, unc, t[0], y[0], y_lo[0], y_hi[0])
-    notes = reading_guarantee(design, max_gap(used), bounds=unc, has_inputs=bool(with_u))
+    notes = reading_guarantee(design, np.array([rd.t for rd in used]), bounds=unc, has_inputs=bool(with_u))
     mon = obs.assumptions
     failed, unverified = [f.to_dict() for f in mon.failed], [f.to_dict() for f in mon.unverified]
     return ReplayResult(

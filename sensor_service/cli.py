@@ -22,7 +22,7 @@ from etpo.shared.design_file import Design, load_design
 from etpo.shared.errors import InputError
 from etpo.shared.keys import PlantKeys
 from etpo.shared.logs import set_plant
-from etpo.shared.readings import max_gap, record_readings
+from etpo.shared.readings import record_readings
 from etpo.shared.readings_cli import add_record_arguments, input_band, record_setup
 from etpo.shared.sensor_core import MONITORS, POLICIES, SampleSource
 from etpo.shared.zenoh_session import config_from_args
@@ -192,7 +192,7 @@ def _replay_spec(design: Design, plant_id: str, path: str, args: argparse.Namesp
     if args.period is None:
         args.period = setup.record.period
     source = ReadingSource(
-        design, readings, horizon=horizon, input_band=setup.input_band, max_gap=max_gap(readings),
+        design, readings, horizon=horizon, input_band=setup.input_band, times=setup.record.t - setup.record.t[0],
         has_inputs=setup.record.u.shape[1] > 0,
     )  # fmt: skip
     return PlantSpec(plant_id, source)

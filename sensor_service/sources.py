@@ -46,8 +46,8 @@ class ReadingSource:
     extra_counts : callable, optional
         Counts the source keeps itself (a live source's undecodable payloads), merged into
         :meth:`reading_counts`.
-    max_gap : float, optional
-        The largest time between two readings, when known in advance (a record); ``None``: live.
+    times : ndarray, optional
+        The readings' times, when known in advance (a record); ``None``: live.
     has_inputs : bool
         The readings carry the plant's input.
     """
@@ -66,7 +66,7 @@ class ReadingSource:
         input_band: float = 0.0,
         kind: str = "replay",
         extra_counts: Any = None,
-        max_gap: float | None = None,
+        times: np.ndarray | None = None,
         has_inputs: bool = True,
     ) -> None:
         sysm = design.system
@@ -77,7 +77,7 @@ class ReadingSource:
         self._readings = readings
         self._extra = extra_counts
         self._last_y: np.ndarray | None = None
-        self.max_gap = max_gap
+        self.times = times
         self.has_inputs = has_inputs
 
     def __iter__(self) -> Iterator[Event]:
@@ -102,7 +102,7 @@ class ReadingSource:
     def guarantee_notes(self) -> list[str]:
         """Why the observer's bracket is not guaranteed by the set-up alone
         (:func:`~etpo.shared.readings.reading_guarantee`, as the offline replay reports it)."""
-        return reading_guarantee(self.design, self.max_gap, has_inputs=self.has_inputs)
+        return reading_guarantee(self.design, self.times, has_inputs=self.has_inputs)
 
     def reading_counts(self) -> dict[str, Any]:
         """The readings seen, used, skipped by reason and clipped (for the summary)."""

@@ -147,6 +147,11 @@ class BracketObserver:
             self.assumptions.check_bracket(self.t, self.lower, self.upper)
         else:
             self._band = None
+        #: The sensor's check period: a check that sent nothing proves the output in the band at
+        #: ``t = j * check_period`` (0: no such cuts, the exact observer).
+        self.check_period = bounds.sample_period if self._band is not None and bounds is not None else 0.0
+        # The bracket cut at the latest check time reached since the last sample: (t, q, first empty cut).
+        self._cut_memo: tuple[float, list[Any], float | None] | None = None
 
     @property
     def n(self) -> int:
@@ -201,27 +206,76 @@ class BracketObserver:
             return self._c
         return [a + b for a, b in zip(self.dynamics.input_forcing(self.inputs.at(t)), self._c, strict=True)]
 
-    def _propagated(self, t: float) -> list[Any]:
+    def _propagated(self, t: float, *, record: bool = False, at_t: bool = True) -> list[Any]:
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         if t == self.t:
             return self._q
+        if self.check_period > 0 and self.samples_applied > 0:
+            return self._checked_flow(t, record, at_t)
+        return self._flow(self._q, self.t, t)
+
+    def _flow(self, q: list[Any], a: float, b: float) -> list[Any]:
+        """``q`` at time ``a`` propagated to ``b >= a`` (no cuts)."""
+        if b == a:
+            return q
         if self._constant_input:
-            return self.dynamics.step(self._q, self.forcing(self.t), t - self.t)
-        q = self._q
-        cuts = [self.t, *self.inputs.switch_times(self.t, t), t]
-        for a, b in itertools.pairwise(cuts):
-            q = self.dynamics.step(q, self.forcing(a), b - a)
+            return self.dynamics.step(q, self.forcing(a), b - a)
+        cuts = [a, *self.inputs.switch_times(a, b), b]
+        for c, d in itertools.pairwise(cuts):
+            q = self.dynamics.step(q, self.forcing(c), d - c)
         return q
 
-    def advance(self, t: float) -> None:
-        """Move the observer's state to plant time ``t``."""
+    def _checked_flow(self, t: float, record: bool, at_t: bool) -> list[Any]:
+        """The state at ``t``, cut at every check time after the last sample, up to ``t`` (``at_t``) or before it.
+
+        The sensor checks its reading every :attr:`check_period` seconds (``t_j = j h``) and sends it
+        when it leaves the band; a check before ``t`` that sent nothing proves ``C x(t_j)`` in the
+        band widened by the noise bound (:meth:`ProvenBand.checked`), and cutting a valid bracket
+        down to it keeps it valid (cooperative comparison). :meth:`apply` leaves out the check at its
+        own ``t_k`` (that check sent the sample); :meth:`estimate` and :meth:`advance` use a check at
+        ``t`` (no sample was applied there). The cut states are memoised until the next sample (bit
+        for bit the same sequence of operations either way)."""
+        h, band = self.check_period, self._band
+        assert band is not None
+        tol = 1e-9 * max(1.0, abs(t))
+        a, q, empty_at = self.t, self._q, None
+        memo = self._cut_memo
+        if memo is not None and (memo[0] <= t + tol if at_t else memo[0] < t - tol):
+            a, q, empty_at = memo
+        lo, hi = band.checked(self._y)
+        C = self.design.system.C
+        j = math.floor(a / h + 1e-9) + 1
+        end = t + tol if at_t else t - tol
+        while j * h < end:
+            tj = min(j * h, t)  # a check within round-off of t is taken at t
+            j += 1
+            if tj <= a:
+                continue
+            q = self._flow(q, a, tj)
+            z = self.dynamics.bracket(q)
+            cut = intersect(np.array(z[self.n :]), np.array(z[: self.n]), C, lo, hi)
+            if cut.empty:
+                empty_at = tj if empty_at is None else empty_at
+            else:
+                q = self.dynamics.coords(np.concatenate([cut.upper, cut.lower]))
+            a = tj
+            self._cut_memo = (a, q, empty_at)
+        if record and empty_at is not None:
+            self.assumptions.check_intersection(empty_at, True)
+        return self._flow(q, a, t)
+
+    def advance(self, t: float, *, check_at_t: bool = True) -> None:
+        """Move the observer's state to plant time ``t`` (``check_at_t``: also cut at a check at ``t``,
+        which sent nothing; :meth:`apply` moves to its sample's time without it)."""
         if t != self.t:
-            self._q = self._propagated(t)
+            self._q = self._propagated(t, record=True, at_t=check_at_t)
         self.t = float(t)  # also for an equal t: -0.0 after 0.0 is published as given
+        self._cut_memo = None
 
     def hold(self, y_k: np.ndarray) -> None:
         """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
+        self._cut_memo = None
         self._y = np.asarray(y_k, dtype=float).ravel().tolist()
         self._c = self.held_forcing(self._y)
 
@@ -248,7 +302,7 @@ class BracketObserver:
         ValueError
             If ``u_k`` is not ``m`` finite numbers ``>= 0``.
         """
-        self.advance(t_k)
+        self.advance(t_k, check_at_t=False)
         if u_k is not None:
             self._hold_input(u_k)
         if self._robust:
@@ -359,7 +413,7 @@ class BracketObserver:
             return np.empty(0), np.empty((0, n)), np.empty((0, n))
         k = int(np.floor((t_end - self.t) / h + 1e-9))
         ts = self.t + h * np.arange(k + 1)
-        if self.inputs.switch_times(self.t, t_end):
+        if self.inputs.switch_times(self.t, t_end) or (self.check_period > 0 and self.samples_applied > 0):
             ests = [self.estimate(float(t)) for t in ts]
             return ts, np.array([e.upper for e in ests]), np.array([e.lower for e in ests])
         g = np.array(self.dynamics.bracket(self.forcing(self.t)))  # the forcing in plain coordinates

@@ -29,7 +29,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from etpo.shared.event_law import BandLaw, drive_values
+from etpo.shared.event_law import BandLaw, band
 from etpo.shared.measurement import reading_interval
 from etpo.shared.sampling_margin import sampled_margin
 from etpo.shared.uncertainty import Uncertainty
@@ -63,13 +63,28 @@ class ProvenBand:
         r = C.shape[0]
         self._open = np.full(r, -np.inf), np.full(r, np.inf)
         #: ``C x_max`` per output: the drive above a band that reaches ``y_max`` (``inf``: no range declared).
-        self.range_top = np.where(C > 0, C * bounds.state_max, 0.0).sum(axis=1)
+        with np.errstate(invalid="ignore"):  # 0 * inf where a state does not enter an output
+            self.range_top = np.where(C > 0, C * bounds.state_max, 0.0).sum(axis=1)
         self._top_covered = np.isfinite(self.range_top)
 
     def band_edges(self, y_k: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-        """The band's edges on the *measured* reading, ``(beta y_k + delta, max(y_k / (1 + alpha) - delta, 0))``:
-        the exact observer's drive (:func:`~etpo.shared.event_law.drive_values`)."""
-        return drive_values(self.law, np.asarray(y_k, dtype=float))
+        """The band's edges on the *measured* reading, ``(hi, max(lo, 0))`` of the band the sensor's
+        trigger checks (:func:`~etpo.shared.event_law.band`, the one law on both sides; ``hi`` is
+        ``inf`` under the paper's rule, which keeps no upper edge)."""
+        lo, hi = band(self.law, np.asarray(y_k, dtype=float))
+        return hi, np.maximum(lo, 0.0)
+
+    def checked(self, y_k: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)``: what a check that sent nothing proves about the true output at that instant.
+
+        The reading lay in the band, so the true output lies in the band widened by the noise bound
+        (no sampled margin: this is *at* the check). Beyond the sensor's range a side proves nothing
+        (``0`` below, ``inf`` above)."""
+        b = self.bounds
+        hi_band, lo_band = self.band_edges(y_k)
+        lo, _ = reading_interval(lo_band, b.v_abs, b.v_rel, *self._open)
+        _, hi = reading_interval(hi_band, b.v_abs, b.v_rel, *self._open)
+        return np.where(lo_band <= b.y_min, 0.0, lo), np.where(hi_band >= b.y_max, np.inf, hi)
 
     def edges(self, y_k: Sequence[float]) -> list[float]:
         """``[y_b_hi..., y_b_lo...]`` for the transmitted reading ``y_k`` (plain floats).

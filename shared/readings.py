@@ -50,7 +50,6 @@ __all__ = [
     "ReadingStats",
     "ReadingTrigger",
     "Readings",
-    "max_gap",
     "reading_guarantee",
     "record_readings",
     "simulated_readings",
@@ -58,20 +57,22 @@ __all__ = [
 
 
 def reading_guarantee(
-    design: Design, max_gap: float | None, *, bounds: Uncertainty | None = None, has_inputs: bool = True
+    design: Design, times: np.ndarray | None, *, bounds: Uncertainty | None = None, has_inputs: bool = True
 ) -> list[str]:
     """Why the bracket of a design fed with measured readings is not guaranteed by the set-up alone
     (empty: it is, while the observer's monitor sees no failure); the offline replay and the sensor
     service both report it.
 
     The law is checked at the readings only, so the design must declare a sampled margin
-    (``[uncertainty] sample_period``) at least the largest gap between two readings.
+    (``[uncertainty] sample_period`` ``H``) at least the largest gap between two readings, and the
+    observer cuts its bracket at every ``t = j H`` (:class:`~etpo.shared.observer.BracketObserver`):
+    each of those instants must be a reading.
 
     Parameters
     ----------
     design : Design
-    max_gap : float or None
-        The largest time between two readings (``None``: a live source, not known in advance).
+    times : ndarray or None
+        The readings' times (``None``: a live source, not known in advance).
     bounds : Uncertainty, optional
         What the plant file declares, if it is not the design's own (an exact design on a plant
         with bounds runs the wrong model).
@@ -92,24 +93,25 @@ def reading_guarantee(
             "the law is checked at the readings only, and this design has no margin for the time between "
             "(declare [uncertainty] sample_period)"
         )
-    elif max_gap is None:
+    elif times is None:
         notes.append(
-            f"live readings: their spacing is not known in advance, the design's sampled margin covers gaps up to "
-            f"{declared:g} s"
+            f"live readings: their times are not known in advance, the design assumes a check every {declared:g} s "
+            f"(at t = j * {declared:g} s)"
         )
-    elif max_gap > declared * (1 + 1e-9):
-        notes.append(
-            f"readings up to {max_gap:g} s apart, the design's sampled margin covers gaps up to {declared:g} s"
-        )
+    else:
+        t = np.asarray(times, dtype=float)
+        gap = float(np.max(np.diff(t))) if t.size > 1 else 0.0
+        grid = declared * np.arange(math.ceil(t[0] / declared - 1e-9), math.floor(t[-1] / declared + 1e-9) + 1)
+        off = grid[np.abs(t[np.clip(np.searchsorted(t, grid), 0, t.size - 1)] - grid) > 1e-9 * np.maximum(1.0, grid)]
+        if gap > declared * (1 + 1e-9):
+            notes.append(f"readings up to {gap:g} s apart, the design's sampled margin covers gaps of {declared:g} s")
+        elif off.size:
+            notes.append(
+                f"no reading at t = {off[0]:g} s: the design assumes a check at every multiple of {declared:g} s"
+            )
     if design.system.m and not has_inputs:
         notes.append("the readings carry no input: the observer assumes the design's scenario input")
     return notes
-
-
-def max_gap(readings: Iterable[Reading]) -> float:
-    """The largest time between two consecutive readings (0 for fewer than two)."""
-    t = np.array([rd.t for rd in readings], dtype=float)
-    return float(np.max(np.diff(t))) if t.size > 1 else 0.0
 
 
 #: Why a reading was skipped (counted, never fatal).

@@ -436,7 +436,8 @@ def bracket_guarantee(
     by running, so :func:`simulate` adds that note afterwards.
 
     A design with declared bounds (the robust observer, docs/design.md "Robust bracket") covers
-    more: the sampled monitor when it declares ``sample_period >= h``, noise clipped to its declared
+    more: the sampled monitor when it declares ``sample_period`` a multiple of ``h`` (the observer
+    cuts the bracket at every multiple of ``sample_period``, which must be a check), noise clipped to its declared
     bound (``clip_noise``; a Gaussian is unbounded), and the nonlinear three tanks when their
     interval model comes from a declared level box (the run must then stay in the box, which only
     running shows: :func:`simulate` checks it). Its gain must make ``A_lo - L C`` Metzler.
@@ -455,6 +456,11 @@ def bracket_guarantee(
             notes.append(
                 f"sampled monitor at h = {h} s, but the design's margin is for sample_period = "
                 f"{bounds.sample_period:g} s: y can leave the widened band unseen"
+            )
+        elif abs(bounds.sample_period / h - round(bounds.sample_period / h)) > 1e-9 * bounds.sample_period / h:
+            notes.append(
+                f"sampled monitor at h = {h} s: the observer cuts its bracket at every multiple of sample_period = "
+                f"{bounds.sample_period:g} s, which must be a check (a multiple of h)"
             )
     if noise_std > 0:
         if bounds is None or not np.any(bounds.noise_bound(np.ones(design.system.r))):
