@@ -22,12 +22,19 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 from netlab import Counters, NetLab, netns_unavailable_reason, remove_stale
 from service_procs import ServiceProcess, etpo_command
 from sim_helpers import example1
 
-from etpo.shared.design_file import save_design
+from etpo.cli import main as etpo_main
+from etpo.design_tool.replay import replay
+from etpo.resources import example_plant
+from etpo.shared.design_file import load_design, save_design
+from etpo.shared.plant_file import load_plant_file
+from etpo.shared.readings import record_readings
+from etpo.shared.record import RecordColumns, load_record
 from etpo.shared.secure import secure_configs
 
 _REASON = netns_unavailable_reason()
@@ -459,3 +466,55 @@ def test_secured_across_hosts_the_estimate_equals_the_plain_one(services: Servic
     n = run.sensor["samples_sent"]
     assert n == undisturbed.sensor["samples_sent"]
     print(f"\nsecure: {n} samples, link {run.link} (plain: {undisturbed.link})")
+
+
+# --- a real record across hosts ----------------------------------------------------------------
+
+
+def test_the_record_replayed_across_hosts_equals_the_offline_replay(
+    lab: NetLab, spawn: Callable[..., ServiceProcess], tmp_path: Path
+) -> None:
+    """The cascaded-tanks record: ``etpo sensor --source replay`` in the sensor's namespace,
+    ``etpo observer`` in the observer's, the router between them; the same transmissions and the
+    same final bracket (to 1e-9) as ``etpo simulate --replay`` in this process."""
+    record = example_plant("academic.toml").parent / "cascaded_tanks" / "estimation.csv"
+    plant, design_path = tmp_path / "tanks.toml", tmp_path / "tanks.design.toml"
+    assert etpo_main(["fit", str(record), "-o", str(plant), "--input-band", "1.0"]) == 0
+    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(design_path)]) == 0
+    rec = load_record(record, RecordColumns("t_s", ("y_V",), ("u_V",)))
+    offline = replay(
+        load_design(design_path), list(record_readings(rec)), period=rec.period,
+        uncertainty=load_plant_file(plant, warn=False).uncertainty, input_band=1.0,
+    )  # fmt: skip
+    assert offline.guaranteed and offline.output_coverage == 1.0
+    start_router(lab, spawn)
+    summaries = {role: tmp_path / f"{role}.json" for role in ("sensor", "observer")}
+    observer = spawn(
+        "observer",
+        etpo_command(
+            "observer", str(design_path), "-m", "client", "-e", f"tcp/{lab.ROUTER_FOR_OBSERVER}:{ROUTER_PORT}",
+            "--summary", str(summaries["observer"]), "--until-end",
+        ),
+        "observer",
+    )  # fmt: skip
+    observer.wait_for_line("following ", timeout=60)
+    sensor = spawn(
+        "sensor",
+        etpo_command(
+            "sensor", str(design_path), "-m", "client", "-e", f"tcp/{lab.ROUTER_FOR_SENSOR}:{ROUTER_PORT}",
+            "--source", "replay", str(record), "--plant-file", str(plant), "--speed", "0",
+            "--summary", str(summaries["sensor"]),
+        ),
+        "sensor",
+    )  # fmt: skip
+    assert sensor.wait(timeout=120) == 0, sensor.output
+    assert observer.wait(timeout=60) == 0, observer.output
+    sent = json.loads(summaries["sensor"].read_text())
+    plant_summary = json.loads(summaries["observer"].read_text())["plants"]["tanks"]
+    assert sent["samples_sent"] == len(offline.events)
+    assert plant_summary["received"] == {"accepted": len(offline.events)}, plant_summary
+    assert plant_summary["status"] == "ended" and plant_summary["not_guaranteed_because"] == []
+    final = plant_summary["final"]
+    assert final["t"] == offline.t[-1]
+    np.testing.assert_allclose(final["upper"], offline.upper[-1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(final["lower"], offline.lower[-1], rtol=0, atol=1e-9)
