@@ -55,8 +55,12 @@ def test_the_record_replays_with_the_documented_report(tanks: tuple[Path, Path],
     assert set(s) >= {"samples", "transmissions", "output_coverage", "guaranteed", "failed_assumptions"}
     names = {f["name"] for f in s["failed_assumptions"]}
     assert "saturated_reading" in names and s["saturated"] == 47
-    if s["output_coverage"] < 1.0:  # the exact observer on the nominal model: honestly not guaranteed
-        assert not s["guaranteed"] and code == 1 and "output_coverage" in names
+    # The robust observer: every reading inside the bracket, guaranteed, and the output bracket as
+    # narrow as the band the checks prove (docs/real_data.md: median 2.03 V).
+    assert s["output_coverage"] == 1.0 and s["guaranteed"] and code == 0, s
+    assert s["not_guaranteed_because"] == [] and names == {"saturated_reading"}
+    assert s["output_bracket_width"]["median"] < 2.5
+    assert {f["name"] for f in s["unverified_assumptions"]} <= {"state range x_max[0]", "state range x_max[1]"}
     # Every reading counts, sent or not: a zero band sends the input at every one of its changes.
     _, every = _replay_json(design, plant, capsys, "--input-band", "0")
     assert every["transmissions"] > 900 and every["samples"] == 1024
@@ -440,3 +444,21 @@ def test_the_observer_service_withdraws_the_guarantee_when_a_reading_contradicts
     assert {"name": "sensor range y_max[0]", "t": 200.0} in [
         {k: f[k] for k in ("name", "t")} for f in offline.failed_assumptions()
     ]
+
+
+@pytest.mark.parametrize(
+    ("times", "note"),
+    [
+        ([0.0, 4.0, 8.0, 12.0], None),
+        ([0.0, 4.0, 12.0], "readings up to 8 s apart, the design's sampled margin covers gaps of 4 s"),
+        ([0.0, 2.0, 6.0, 8.0], "no reading at t = 4 s: the design assumes a check at every multiple of 4 s"),
+    ],
+)
+def test_readings_off_the_design_s_check_grid_are_not_guaranteed(tanks, times: list[float], note: str | None) -> None:
+    """The observer cuts at every multiple of sample_period (4 s): each must be a reading, and no gap
+    may exceed it; the replay says which does not hold."""
+    design = load_design(tanks[1])
+    readings = [Reading(t, np.array([5.0]), np.array([2.0])) for t in times]
+    res = replay(design, readings, period=4.0)
+    assert res.notes == ([] if note is None else [note])
+    assert res.guaranteed == (note is None)

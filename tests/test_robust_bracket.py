@@ -291,3 +291,27 @@ def test_readings_and_bands_beyond_the_sensor_range_and_inputs_beyond_the_margin
         other.assumptions.failed[0].name == "sensor range y_max[0]"
         and "reading 6" in other.assumptions.failed[0].detail
     )
+
+
+def test_the_checks_that_sent_nothing_cut_the_bracket_and_a_sensor_that_hides_one_breaks_it() -> None:
+    """Sampled monitor at the design's period: every check that sent nothing proves the output in the
+    band there, and the observer cuts the bracket to it (much narrower output bracket than the
+    propagated one, still valid). A sensor that skips a due transmission makes that cut wrong: the
+    bracket breaks (the cut uses the checks, it does not just look narrow)."""
+    bounds, design = _academic_interval(0.05, v_abs=0.01, period=H)
+    pieces = [Piece(0.0, bounds.A_hi, bounds.B_hi, bounds.w_hi)]
+    held = run_switched(design, pieces, h=H, monitor="sampled")
+    assert held.violations == 0 and held.failed == [] and held.events > 0
+    obs = BracketObserver(design)
+    obs.apply(0.0, np.array([3.0]))
+    band = ProvenBand(design.law, bounds, design.system.C, np.array([1.0]))
+    lo, hi = band.checked([3.0])
+    at = obs.estimate(5 * H)  # cut at H, 2H, ..., 5H
+    assert lo[0] - 1e-12 <= at.lower[0] and at.upper[0] <= hi[0] + 1e-12
+    uncut = BracketObserver(replace(design, uncertainty=replace(bounds, sample_period=0.0)))
+    uncut.apply(0.0, np.array([3.0]))
+    assert uncut.estimate(5 * H).upper[0] - uncut.estimate(5 * H).lower[0] > at.upper[0] - at.lower[0]
+    # A sensor whose output left the band at the check t = 2H and stayed silent: the cut there
+    # excludes that output, which the propagated (uncut) bracket still holds.
+    y_true = float(hi[0]) + 0.05
+    assert obs.estimate(2 * H).upper[0] < y_true < uncut.estimate(2 * H).upper[0]

@@ -96,6 +96,9 @@ def test_what_a_run_of_a_robust_design_may_claim() -> None:
     kw: dict[str, Any] = {"policy": "event", "plant": "linear"}
     # The sampled monitor is covered by a declared margin for a period >= h, never without one.
     assert bracket_guarantee(sampled, monitor="sampled", noise_std=0.0, h=0.01, **kw) == []
+    assert bracket_guarantee(sampled, monitor="sampled", noise_std=0.0, h=0.005, **kw) == []  # checks every 0.01 too
+    # Checks every 0.003 s miss the observer's cuts at multiples of 0.01 s.
+    assert "must be a check" in bracket_guarantee(sampled, monitor="sampled", noise_std=0.0, h=0.003, **kw)[0]
     assert "sample_period" in bracket_guarantee(sampled, monitor="sampled", noise_std=0.0, h=0.02, **kw)[0]
     assert "sampled monitor" in bracket_guarantee(exact, monitor="sampled", noise_std=0.0, h=0.01, **kw)[0]
     # Noise is covered only when it is clipped to the declared bound.
