@@ -30,6 +30,7 @@ import numpy as np
 
 from etpo.shared.event_law import (
     REASON_NAMES,
+    TRIGGER_DEADBAND,
     TRIGGER_INITIAL,
     TRIGGER_INPUT,
     TRIGGER_LATE,
@@ -210,16 +211,22 @@ class ReadingTrigger:
         ``m``: a reading whose input has another length is skipped (``u = None`` is always accepted).
     input_band : float
         An input is sent when some entry moved more than this from the last sent input (0: on any change).
+    deadband : float, optional
+        The deadband policy instead of the law's band: ``y_k -/+ deadband``, reason ``deadband``, no
+        minimum inter-event time (the simulator's ``--policy deadband``).
     """
 
-    def __init__(self, law: BandLaw, n_outputs: int, n_inputs: int, *, input_band: float = 0.0) -> None:
+    def __init__(
+        self, law: BandLaw, n_outputs: int, n_inputs: int, *, input_band: float = 0.0, deadband: float | None = None
+    ) -> None:
         if not math.isfinite(input_band) or input_band < 0:
             raise ValueError(f"input_band must be finite and >= 0, got {input_band}")
         self.law = law
         self.r = int(n_outputs)
         self.m = int(n_inputs)
         self.input_band = float(input_band)
-        self.tau = float(getattr(law, "min_inter_event", 0.0) or 0.0)
+        self.deadband = None if deadband is None else float(deadband)
+        self.tau = 0.0 if deadband is not None else float(getattr(law, "min_inter_event", 0.0) or 0.0)
         self.stats = ReadingStats()
         self._seq = -1
         self._t_last = -math.inf
@@ -269,7 +276,7 @@ class ReadingTrigger:
             return None
         self._seq += 1
         self._t_sent = rd.t
-        self._band = band(self.law, rd.y)
+        self._band = band(self.law, rd.y) if self.deadband is None else (rd.y - self.deadband, rd.y + self.deadband)
         if rd.u is not None:
             self._u_sent = rd.u
         self._late = False
@@ -292,8 +299,42 @@ class ReadingTrigger:
         if self._late:
             return TRIGGER_LATE, -1 if crossed is None else crossed[1]
         if crossed is not None:
-            return crossed
+            return (TRIGGER_DEADBAND, crossed[1]) if self.deadband is not None else crossed
         return TRIGGER_INPUT, -1
+
+    def offer_batch(self, t: np.ndarray, Y: np.ndarray) -> tuple[int, Event] | None:
+        """Offer the readings ``(t[i], Y[i])`` (no input) in order, up to the first one the law sends.
+
+        Returns its index and event, or ``None`` if none is sent (all were offered). The same law as
+        :meth:`offer` one reading at a time (a batch of one is a batch): only the stretch of readings
+        that are plainly inside the band, before anything is pending, is checked at once.
+        """
+        t = np.asarray(t, dtype=float)
+        Y = np.asarray(Y, dtype=float).reshape(len(t), -1)
+        start = 0
+        if (
+            self._band is not None
+            and not self._late
+            and len(t)
+            and Y.shape[1] == self.r
+            and t[0] > self._t_last
+            and np.all(np.isfinite(t))
+            and np.all(np.isfinite(Y))
+            and np.all(Y >= 0)
+            and np.all(np.diff(t) > 0)
+        ):
+            lo, hi = self._band
+            outside = np.flatnonzero(np.any((lo > Y) | (hi < Y), axis=1))
+            start = int(outside[0]) if outside.size else len(t)
+            if start:  # inside the band, nothing pending: offer() would keep quiet on each
+                self.stats.readings += start
+                self.stats.used += start
+                self._t_last = float(t[start - 1])
+        for i in range(start, len(t)):
+            ev = self.offer(Reading(float(t[i]), Y[i]))
+            if ev is not None:
+                return i, ev
+        return None
 
     def events(self, readings: Iterable[Reading]) -> Iterator[Event]:
         """The events of ``readings``, lazily."""

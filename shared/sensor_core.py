@@ -48,10 +48,10 @@ from etpo.shared.event_law import (
     TRIGGER_UPPER,
     Event,
     band,
-    violation,
 )
 from etpo.shared.model import metzler_violations
 from etpo.shared.plant_sim import LinearPlant, NonlinearTankPlant, Plant, Segment
+from etpo.shared.readings import Reading, ReadingTrigger
 from etpo.shared.three_tank import TankParameters, tank_model
 
 __all__ = ["POLICIES", "SampleSource", "ZenoError", "bracket_guarantee", "tank_interval"]
@@ -160,7 +160,6 @@ class SampleSource:
         self.horizon = self.scenario.horizon
         self.plant: Plant = self._make_plant(plant)
         self._rng = np.random.default_rng(seed)
-        self._last_measured = np.zeros(design.system.r)
         self.C = design.system.C
         self._pieces = self._build_pieces()
         scale = self.plant.rate_scale()
@@ -234,6 +233,9 @@ class SampleSource:
                 t = j * self.period
                 yield Event(j, t, self._measure(self.state_at(t)), TRIGGER_PERIODIC, -1)
             return
+        if self.monitor == "sampled":
+            yield from self._sampled_events(y0)
+            return
         t_k, y_k, seq = 0.0, y0, 0
         tau = self.design.law.min_inter_event if self.policy == "event" else 0.0
         while True:
@@ -241,8 +243,6 @@ class SampleSource:
             found = None
             if tau > 0:
                 t_free = min(t_k + tau, self.horizon)
-                if self.monitor == "sampled":  # a sampled sensor can only send at its check instants
-                    t_free = min(np.ceil(t_free / self.h - 1e-9) * self.h, self.horizon)
                 early = self._first_violation(t_k, t_free, lo, hi)
                 if early is not None:
                     found = (t_free, TRIGGER_LATE, early[1])
@@ -257,15 +257,43 @@ class SampleSource:
             if self.policy == "deadband" and reason != TRIGGER_LATE:
                 reason = TRIGGER_DEADBAND
             seq += 1
-            if seq > self.max_events:
-                raise ZenoError(
-                    f"more than {self.max_events} events before t = {t_e:.6g} s: the event law is firing without "
-                    "bound (an output at zero with abs_threshold = 0?); set --abs-threshold or --min-inter-event"
-                )
-            fresh = self.monitor == "exact" or reason == TRIGGER_LATE
-            y_e = self._measure(self.state_at(t_e)) if fresh else self._last_measured
+            self._check_count(seq, t_e)
+            y_e = self._measure(self.state_at(t_e))
             yield Event(seq, float(t_e), y_e, reason, idx)
             t_k, y_k = t_e, y_e
+
+    def _check_count(self, seq: int, t: float) -> None:
+        if seq > self.max_events:
+            raise ZenoError(
+                f"more than {self.max_events} events before t = {t:.6g} s: the event law is firing without "
+                "bound (an output at zero with abs_threshold = 0?); set --abs-threshold or --min-inter-event"
+            )
+
+    def _sampled_events(self, y0: np.ndarray) -> Iterator[Event]:
+        """The sampled monitor: the plant read every ``h`` seconds, each reading through the event law
+        on readings (:class:`~etpo.shared.readings.ReadingTrigger`, the sensor service's and the
+        replay's own), in batches within one input piece (``states()`` is exact only within it)."""
+        deadband = self.deadband if self.policy == "deadband" else None
+        trigger = ReadingTrigger(self.design.law, self.design.system.r, self.design.system.m, deadband=deadband)
+        trigger.offer(Reading(0.0, y0))  # the initial event, already yielded
+        h = self.h
+        j, j_end = 1, int(np.floor(self.horizon / h + 1e-9))
+        while j <= j_end:
+            t0 = j * h
+            p = self._piece(t0)
+            k = min(_SAMPLED_CHUNK, j_end - j, max(0, int(np.floor(p.t1 / h + 1e-9)) - j))
+            Y = self._noisy(p.seg.states(t0, h, k) @ self.C.T)
+            ts = h * (j + np.arange(k + 1))
+            i0 = 0
+            while i0 < len(ts):
+                found = trigger.offer_batch(ts[i0:], Y[i0:])
+                if found is None:
+                    break
+                i, ev = found
+                self._check_count(ev.seq, ev.t)
+                yield ev
+                i0 += i + 1
+            j += k + 1
 
     def _band(self, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.policy == "deadband":
@@ -292,8 +320,6 @@ class SampleSource:
         """First time in ``(t_from, t_to]`` where ``y`` leaves ``[lo, hi]``, with reason and output."""
         if t_to <= t_from:
             return None
-        if self.monitor == "sampled":
-            return self._first_violation_sampled(t_from, t_to, lo, hi)
         # A degenerate band (y_k = 0, no absolute term) is left immediately. Starting the search a
         # hair after t_k (1e-12 s, or a few ulps of t_k late in long runs) turns the mathematical
         # accumulation of events at t_k into a finite, geometric sequence instead of an infinite loop.
@@ -358,29 +384,6 @@ class SampleSource:
         if col < r:
             return TRIGGER_LOWER, col
         return TRIGGER_UPPER, int(np.flatnonzero(finite_hi)[col - r])
-
-    def _first_violation_sampled(
-        self, t_from: float, t_to: float, lo: np.ndarray, hi: np.ndarray
-    ) -> tuple[float, int, int] | None:
-        h = self.h
-        j = int(np.floor(t_from / h + 1e-9)) + 1
-        j_end = int(np.floor(t_to / h + 1e-9))
-        while j <= j_end:
-            k = min(_SAMPLED_CHUNK, j_end - j)
-            t0 = j * h
-            p = self._piece(t0)
-            # Stay inside one input piece per batch: states() is exact only within it.
-            k = min(k, max(0, int(np.floor(p.t1 / h + 1e-9)) - j))
-            X = p.seg.states(t0, h, k)
-            Y = self._noisy(X @ self.C.T)
-            outside = np.flatnonzero(np.any((lo > Y) | (hi < Y), axis=1))
-            if outside.size:
-                i = int(outside[0])
-                reason, idx = violation(Y[i], lo, hi) or (TRIGGER_LOWER, 0)
-                self._last_measured = Y[i].copy()
-                return (j + i) * h, reason, idx
-            j += k + 1
-        return None
 
 
 def _hermite_basis() -> tuple[np.ndarray, ...]:

@@ -348,3 +348,66 @@ def test_a_measured_source_refuses_the_simulator_s_flags(
     code = etpo_main(["sensor", academic_path, *unreachable, "--source", "replay", str(rec), *flag])
     err = capsys.readouterr().err
     assert code == 2 and f"{flag[0]} is for the simulator" in err and err.count("\n") == 1
+
+
+# -- one law on readings: the simulator's sampled monitor is the readings trigger -----------------------
+
+
+@pytest.mark.parametrize(
+    ("policy", "law", "noise"),
+    [
+        ("event", {}, 0.0),
+        ("event", {"min_inter_event": 0.35}, 0.0),
+        ("deadband", {}, 0.0),
+        ("event", {}, 0.02),
+    ],
+    ids=["event", "min-inter-event", "deadband", "noisy"],
+)
+def test_the_sampled_monitor_is_the_readings_trigger_on_the_simulated_readings(policy, law, noise) -> None:
+    """``SampleSource(monitor="sampled")`` sends exactly what :class:`ReadingTrigger` sends when fed the
+    plant's readings every ``h`` seconds one by one (the same law, the same reasons, LATE included):
+    the simulator has no event law of its own."""
+    from dataclasses import replace
+
+    from sim_helpers import example1
+
+    d = example1(0.3)
+    d = replace(d, law=replace(d.law, **law))
+    h = 0.05
+    src = SampleSource(d, monitor="sampled", h=h, policy=policy, deadband=0.1, noise_std=noise, seed=4)
+    sampled = [(e.seq, e.t, e.reason, e.y.tolist()) for e in src]
+    trigger = ReadingTrigger(d.law, d.system.r, d.system.m, deadband=0.1 if policy == "deadband" else None)
+    if noise == 0.0:
+        readings = simulated_readings(src.trajectory(h))
+        one_by_one = [(e.seq, e.t, e.reason, e.y.tolist()) for e in trigger.events(readings)]
+        np.testing.assert_allclose([s[1] for s in sampled], [o[1] for o in one_by_one], rtol=0, atol=1e-12)
+        assert [(s[0], s[2]) for s in sampled] == [(o[0], o[2]) for o in one_by_one]
+        np.testing.assert_allclose([s[3] for s in sampled], [o[3] for o in one_by_one], rtol=1e-12, atol=1e-12)
+    assert len(sampled) > 3
+    if law:
+        assert "late" in {REASON_NAMES[s[2]] for s in sampled}
+    if policy == "deadband":
+        assert {REASON_NAMES[s[2]] for s in sampled} <= {"initial", "deadband"}
+
+
+def test_a_batch_of_readings_is_offered_like_one_reading_at_a_time() -> None:
+    """``offer_batch`` over random readings (inside and outside the band, with a minimum inter-event
+    time pending) returns the events ``offer`` returns one reading at a time, with the same counts."""
+    from etpo.shared.design_file import EventLawConfig
+
+    rng = np.random.default_rng(7)
+    for tau in (0.0, 0.3):
+        law = EventLawConfig(0.2, 1.2, min_inter_event=tau)
+        t = np.cumsum(rng.uniform(0.05, 0.15, 400))
+        Y = np.abs(2.0 + np.cumsum(rng.normal(0, 0.08, (400, 2)), axis=0))
+        one, batch = ReadingTrigger(law, 2, 0), ReadingTrigger(law, 2, 0)
+        singles = [(i, ev) for i, ev in ((i, one.offer(Reading(t[i], Y[i]))) for i in range(400)) if ev is not None]
+        got, i0 = [], 0
+        while i0 < 400:
+            found = batch.offer_batch(t[i0:], Y[i0:])
+            if found is None:
+                break
+            got.append((i0 + found[0], found[1]))
+            i0 += found[0] + 1
+        assert [(i, e.seq, e.t, e.reason) for i, e in singles] == [(i, e.seq, e.t, e.reason) for i, e in got]
+        assert one.stats.to_dict() == batch.stats.to_dict() and len(singles) > 10
