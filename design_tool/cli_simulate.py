@@ -169,7 +169,7 @@ def _run_replay(design: Design, args: argparse.Namespace, plot_path: object) -> 
     unc = setup.plant_file.uncertainty if setup.plant_file is not None else None
     result = replay(
         design, list(record_readings(setup.record)), period=setup.record.period, uncertainty=unc,
-        input_band=setup.input_band,
+        input_band=setup.input_band, covered_band=setup.covered_band,
     )  # fmt: skip
     if plot_path is not None:
         from etpo.design_tool.plots import save_figure

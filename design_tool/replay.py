@@ -165,6 +165,7 @@ def replay(
     period: float,
     uncertainty: Uncertainty | None = None,
     input_band: float = 0.0,
+    covered_band: float | None = None,
 ) -> ReplayResult:
     """Run the event law and the observer over ``readings`` (see the module docstring).
 
@@ -182,6 +183,8 @@ def replay(
         design's own, else exactly known).
     input_band : float
         Band of the transmitted input (:class:`~etpo.shared.readings.ReadingTrigger`).
+    covered_band : float, optional
+        The input band the declared disturbance bound covers (the plant file's ``[record]``).
 
     Raises
     ------
@@ -223,7 +226,10 @@ def replay(
     u = np.array([design.scenario.input.at(rd.t) if rd.u is None else rd.u for rd in used]).reshape(N, sysm.m)
     y_lo, y_hi = reading_interval(y, unc.v_abs, unc.v_rel, unc.y_min, unc.y_max)
     _check_start(design, unc, t[0], y[0], y_lo[0], y_hi[0])
-    notes = reading_guarantee(design, np.array([rd.t for rd in used]), bounds=unc, has_inputs=bool(with_u))
+    notes = reading_guarantee(
+        design, np.array([rd.t for rd in used]), bounds=unc, has_inputs=bool(with_u), input_band=input_band,
+        covered_band=covered_band,
+    )  # fmt: skip
     mon = obs.assumptions
     failed, unverified = [f.to_dict() for f in mon.failed], [f.to_dict() for f in mon.unverified]
     return ReplayResult(

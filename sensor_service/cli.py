@@ -193,7 +193,7 @@ def _replay_spec(design: Design, plant_id: str, path: str, args: argparse.Namesp
         args.period = setup.record.period
     source = ReadingSource(
         design, readings, horizon=horizon, input_band=setup.input_band, times=setup.record.t - setup.record.t[0],
-        has_inputs=setup.record.u.shape[1] > 0,
+        has_inputs=setup.record.u.shape[1] > 0, covered_band=setup.covered_band,
     )  # fmt: skip
     return PlantSpec(plant_id, source)
 

@@ -50,6 +50,8 @@ class ReadingSource:
         The readings' times, when known in advance (a record); ``None``: live.
     has_inputs : bool
         The readings carry the plant's input.
+    covered_band : float, optional
+        The input band the plant file's disturbance bound covers (:func:`~etpo.shared.readings.reading_guarantee`).
     """
 
     policy = "event"
@@ -68,6 +70,7 @@ class ReadingSource:
         extra_counts: Any = None,
         times: np.ndarray | None = None,
         has_inputs: bool = True,
+        covered_band: float | None = None,
     ) -> None:
         sysm = design.system
         self.design = design
@@ -79,6 +82,8 @@ class ReadingSource:
         self._last_y: np.ndarray | None = None
         self.times = times
         self.has_inputs = has_inputs
+        self.input_band = float(input_band)
+        self.covered_band = covered_band
 
     def __iter__(self) -> Iterator[Event]:
         logged: dict[str, int] = {}
@@ -102,7 +107,10 @@ class ReadingSource:
     def guarantee_notes(self) -> list[str]:
         """Why the observer's bracket is not guaranteed by the set-up alone
         (:func:`~etpo.shared.readings.reading_guarantee`, as the offline replay reports it)."""
-        return reading_guarantee(self.design, self.times, has_inputs=self.has_inputs)
+        return reading_guarantee(
+            self.design, self.times, has_inputs=self.has_inputs, input_band=self.input_band,
+            covered_band=self.covered_band,
+        )  # fmt: skip
 
     def reading_counts(self) -> dict[str, Any]:
         """The readings seen, used, skipped by reason and clipped (for the summary)."""

@@ -58,7 +58,13 @@ __all__ = [
 
 
 def reading_guarantee(
-    design: Design, times: np.ndarray | None, *, bounds: Uncertainty | None = None, has_inputs: bool = True
+    design: Design,
+    times: np.ndarray | None,
+    *,
+    bounds: Uncertainty | None = None,
+    has_inputs: bool = True,
+    input_band: float = 0.0,
+    covered_band: float | None = None,
 ) -> list[str]:
     """Why the bracket of a design fed with measured readings is not guaranteed by the set-up alone
     (empty: it is, while the observer's monitor sees no failure); the offline replay and the sensor
@@ -79,6 +85,9 @@ def reading_guarantee(
         with bounds runs the wrong model).
     has_inputs : bool
         The readings carry the plant's input (else the observer assumes the scenario's).
+    input_band, covered_band : float
+        The band the transmitted input is held within, and the band the plant file's disturbance
+        bound was calibrated for (``etpo fit --input-band``; ``None``: not known).
     """
     from etpo.shared.observer import intersects
 
@@ -110,6 +119,11 @@ def reading_guarantee(
             notes.append(
                 f"no reading at t = {off[0]:g} s: the design assumes a check at every multiple of {declared:g} s"
             )
+    if covered_band is not None and input_band > covered_band * (1 + 1e-12):
+        notes.append(
+            f"the input is held up to {input_band:g} off, the plant file's disturbance bound covers {covered_band:g} "
+            "(etpo fit --input-band)"
+        )
     if design.system.m and not has_inputs:
         notes.append("the readings carry no input: the observer assumes the design's scenario input")
     return notes

@@ -26,6 +26,9 @@ class RecordSetup:
     record: Record
     input_band: float
     plant_file: PlantFile | None
+    #: The input band the plant file's disturbance bound was calibrated for (its ``[record]`` table's
+    #: ``input_band``; ``None``: the plant file has no such table, or there is none).
+    covered_band: float | None = None
 
 
 def add_record_arguments(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
@@ -92,4 +95,5 @@ def record_setup(path: str, args: argparse.Namespace) -> RecordSetup:
         outputs if outputs is not None else tuple(table.outputs),
         inputs if inputs is not None else tuple(table.inputs),
     )
-    return RecordSetup(load_record(path, columns), input_band(args, table), plant_file)
+    covered = table.input_band if plant_file is not None and "record" in plant_file.raw else None
+    return RecordSetup(load_record(path, columns), input_band(args, table), plant_file, covered)

@@ -462,3 +462,16 @@ def test_readings_off_the_design_s_check_grid_are_not_guaranteed(tanks, times: l
     res = replay(design, readings, period=4.0)
     assert res.notes == ([] if note is None else [note])
     assert res.guaranteed == (note is None)
+
+
+def test_an_input_band_wider_than_the_fitted_one_is_not_covered(tanks, capsys) -> None:
+    """The plant file's disturbance bound covers a held input up to its [record] input_band (1 V):
+    a narrower band is covered, a wider one is named and not guaranteed."""
+    plant, design = tanks
+    code, narrow = _replay_json(design, plant, capsys, "--input-band", "0.5")
+    assert code == 0 and narrow["guaranteed"] and narrow["not_guaranteed_because"] == []
+    code, wide = _replay_json(design, plant, capsys, "--input-band", "2")
+    assert code == 1 and not wide["guaranteed"]
+    assert wide["not_guaranteed_because"] == [
+        "the input is held up to 2 off, the plant file's disturbance bound covers 1 (etpo fit --input-band)"
+    ]
