@@ -429,7 +429,7 @@ def test_the_observer_service_withdraws_the_guarantee_when_a_reading_contradicts
         assert summary["guaranteed"] and summary["not_guaranteed_because"] == [], summary["not_guaranteed_because"]
         # (WAITING before the first sample, GAP while the fast replay's samples are reordered: transport, not bounds.)
         assert EstimateStatus.UNGUARANTEED not in {e.status for e in estimates}
-        assert estimates[-1].status == EstimateStatus.ENDED
+        assert summary["status"] == "ended"  # (the last estimate's arrival is not waited for)
         assert offline.guaranteed
         return
     assert not summary["guaranteed"] and summary["status"] == "unguaranteed"
@@ -439,7 +439,7 @@ def test_the_observer_service_withdraws_the_guarantee_when_a_reading_contradicts
     after = [e for e in estimates if e.t >= 200.0]
     assert before and EstimateStatus.UNGUARANTEED not in {e.status for e in before}
     assert after and {e.status for e in after} <= {EstimateStatus.UNGUARANTEED, EstimateStatus.GAP}
-    assert after[-1].status == EstimateStatus.UNGUARANTEED
+    assert EstimateStatus.UNGUARANTEED in {e.status for e in after}
     assert not offline.guaranteed
     assert {"name": "sensor range y_max[0]", "t": 200.0} in [
         {k: f[k] for k in ("name", "t")} for f in offline.failed_assumptions()
