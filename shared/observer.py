@@ -401,6 +401,8 @@ class BracketObserver:
         z = self.dynamics.bracket(self._propagated(t))
         n = self.n
         up, lo = np.array(z[:n]), np.array(z[n:])
+        if self._band is not None:  # a disturbance bound below 0 may pull the lower half under x >= 0
+            lo = np.maximum(lo, 0.0)
         return Estimate(t, up, lo, 0.5 * (up + lo))
 
     def estimates_on_grid(self, t_end: float, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -18,7 +18,7 @@ from etpo.design_tool.replay import replay
 from etpo.resources import example_plant
 from etpo.shared.design_file import load_design
 from etpo.shared.errors import InputError
-from etpo.shared.observer import bracket_tolerance
+from etpo.shared.observer import BracketObserver, bracket_tolerance
 from etpo.shared.plant_file import load_plant_file
 from etpo.shared.readings import Reading, record_readings
 from etpo.shared.record import RecordColumns, load_record
@@ -475,3 +475,18 @@ def test_an_input_band_wider_than_the_fitted_one_is_not_covered(tanks, capsys) -
     assert wide["not_guaranteed_because"] == [
         "the input is held up to 2 off, the plant file's disturbance bound covers 1 (etpo fit --input-band)"
     ]
+
+
+def test_the_robust_bracket_between_checks_stays_non_negative(tanks) -> None:
+    """The tanks' disturbance bound is negative below (w_lo < 0): between two checks the lower half
+    may fall under 0, which x >= 0 excludes; every estimate, also between checks, is clipped there."""
+    design = load_design(tanks[1])
+    rec = load_record(RECORD, TANKS)
+    res = replay(design, list(record_readings(rec)), period=rec.period, input_band=1.0)
+    obs = BracketObserver(design)
+    lows = []
+    for i, ev in enumerate(res.events):
+        obs.apply(ev.t, ev.y, ev.u)
+        t_next = res.events[i + 1].t if i + 1 < len(res.events) else res.t[-1]
+        lows += [obs.estimate(t).lower for t in np.linspace(ev.t, t_next, 7)[1:-1]]
+    assert np.min(lows) == 0.0  # reached (the bound is active) and never passed
