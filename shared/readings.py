@@ -249,6 +249,11 @@ class ReadingTrigger:
         self._u_sent: np.ndarray | None = None
         self._late = False
 
+    @property
+    def band(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(lo, hi)``: the band the next readings are checked against (``None`` before the first is sent)."""
+        return self._band
+
     def _skip(self, reason: str, t: float) -> None:
         self.stats.skipped[reason] += 1
         self.stats.first_skipped_at.setdefault(reason, t)

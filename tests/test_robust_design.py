@@ -130,3 +130,38 @@ def test_the_lmi_path_designs_interval_gains_too() -> None:
         parse_plant({**doc, "uncertainty": {}}, warn=False), LAW, method="lmi", objective="decay"
     )
     assert nominal.interval is None
+
+
+def test_the_sensor_service_certifies_a_robust_sampled_run_with_its_h_and_clipping() -> None:
+    """The sensor's certificate (``source_notes``) passes the source's ``h`` and ``clip_noise`` to
+    ``bracket_guarantee``: a sampled monitor at the design's period with noise clipped to its bound is
+    certified; a check period the margin does not cover, or unclipped noise, is not."""
+    from etpo.sensor_service.service import source_notes
+    from etpo.shared.sensor_core import SampleSource
+
+    d = _design(v_abs=0.05, sample_period=0.01, x_max=[10.0, 10.0])
+    ok = SampleSource(d, monitor="sampled", h=0.01, noise_std=0.01, clip_noise=True)
+    assert source_notes(d, ok, "linear") == []
+    slow = SampleSource(d, monitor="sampled", h=0.02)
+    assert "sample_period = 0.01" in source_notes(d, slow, "linear")[0]
+    loud = SampleSource(d, monitor="sampled", h=0.01, noise_std=0.01)
+    assert "unbounded" in source_notes(d, loud, "linear")[0]
+
+
+def test_the_observer_drives_with_the_band_the_sensor_checks() -> None:
+    """One band on both sides: after the trigger sends ``y_k``, the band it checks the next readings
+    against is the one the observer's proven band starts from (then widened by noise and margin)."""
+    from etpo.shared.proven_band import ProvenBand
+    from etpo.shared.readings import Reading, ReadingTrigger
+
+    d = _design(v_abs=0.05, sample_period=0.01, x_max=[10.0, 10.0])
+    band = ProvenBand(d.law, d.uncertainty, d.system.C, np.array([1.0]))
+    for y in (0.0, 0.3, 2.5, 7.0):
+        trigger = ReadingTrigger(d.law, 1, d.system.m)
+        trigger.offer(Reading(0.0, np.array([y])))
+        lo, hi = trigger.band
+        b_hi, b_lo = band.band_edges([y])
+        np.testing.assert_array_equal(b_hi, hi)
+        np.testing.assert_array_equal(b_lo, np.maximum(lo, 0.0))
+        up, down = band.edges([y])
+        assert up >= hi[0] + 0.05 and down <= max(lo[0] - 0.05, 0.0)
