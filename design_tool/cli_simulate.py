@@ -169,7 +169,7 @@ def _run_replay(design: Design, args: argparse.Namespace, plot_path: object) -> 
     unc = setup.plant_file.uncertainty if setup.plant_file is not None else None
     result = replay(
         design, list(record_readings(setup.record)), period=setup.record.period, uncertainty=unc,
-        input_band=setup.input_band,
+        input_band=setup.input_band, covered_band=setup.covered_band,
     )  # fmt: skip
     if plot_path is not None:
         from etpo.design_tool.plots import save_figure
@@ -204,4 +204,5 @@ def format_replay_report(s: dict) -> str:
     lines += [f"  - {note}" for note in s["not_guaranteed_because"]]
     lines += [f"  - failed: {f['name']} from t = {f['t']:g} s" + (f" ({f['count']} readings)" if "count" in f else "")
               for f in s["failed_assumptions"]]  # fmt: skip
+    lines += [f"  - unverified from t = {f['t']:g} s: {f['name']} ({f['detail']})" for f in s["unverified_assumptions"]]
     return "\n".join(lines)

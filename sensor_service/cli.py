@@ -191,7 +191,11 @@ def _replay_spec(design: Design, plant_id: str, path: str, args: argparse.Namesp
     horizon = args.horizon if args.horizon is not None else readings[-1].t
     if args.period is None:
         args.period = setup.record.period
-    return PlantSpec(plant_id, ReadingSource(design, readings, horizon=horizon, input_band=setup.input_band))
+    source = ReadingSource(
+        design, readings, horizon=horizon, input_band=setup.input_band, times=setup.record.t - setup.record.t[0],
+        has_inputs=setup.record.u.shape[1] > 0, covered_band=setup.covered_band,
+    )  # fmt: skip
+    return PlantSpec(plant_id, source)
 
 
 def run(args: argparse.Namespace) -> int:

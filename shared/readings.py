@@ -24,12 +24,13 @@ import math
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from etpo.shared.event_law import (
     REASON_NAMES,
+    TRIGGER_DEADBAND,
     TRIGGER_INITIAL,
     TRIGGER_INPUT,
     TRIGGER_LATE,
@@ -40,15 +41,93 @@ from etpo.shared.event_law import (
 )
 from etpo.shared.record import Record
 
+if TYPE_CHECKING:
+    from etpo.shared.design_file import Design
+    from etpo.shared.uncertainty import Uncertainty
+
 __all__ = [
     "BAD_READING_REASONS",
     "Reading",
     "ReadingStats",
     "ReadingTrigger",
     "Readings",
+    "reading_guarantee",
     "record_readings",
     "simulated_readings",
 ]
+
+
+def reading_guarantee(
+    design: Design,
+    times: np.ndarray | None,
+    *,
+    bounds: Uncertainty | None = None,
+    has_inputs: bool = True,
+    input_band: float = 0.0,
+    covered_band: float | None = None,
+) -> list[str]:
+    """Why the bracket of a design fed with measured readings is not guaranteed by the set-up alone
+    (empty: it is, while the observer's monitor sees no failure); the offline replay and the sensor
+    service both report it.
+
+    The law is checked at the readings only, so the design must declare a sampled margin
+    (``[uncertainty] sample_period`` ``H``) at least the largest gap between two readings, and the
+    observer cuts its bracket at every ``t = j H`` (:class:`~etpo.shared.observer.BracketObserver`):
+    each of those instants must be a reading.
+
+    Parameters
+    ----------
+    design : Design
+    times : ndarray or None
+        The readings' times (``None``: a live source, not known in advance).
+    bounds : Uncertainty, optional
+        What the plant file declares, if it is not the design's own (an exact design on a plant
+        with bounds runs the wrong model).
+    has_inputs : bool
+        The readings carry the plant's input (else the observer assumes the scenario's).
+    input_band, covered_band : float
+        The band the transmitted input is held within, and the band the plant file's disturbance
+        bound was calibrated for (``etpo fit --input-band``; ``None``: not known).
+    """
+    from etpo.shared.observer import intersects
+
+    notes = []
+    robust = intersects(design)
+    if bounds is not None and bounds.needs_robust_observer and not robust:
+        notes.append(
+            "the plant declares model, disturbance or noise bounds, and this design runs the exact nominal model"
+        )
+    declared = design.uncertainty.sample_period if robust and design.uncertainty is not None else 0.0
+    if declared == 0.0:
+        notes.append(
+            "the law is checked at the readings only, and this design has no margin for the time between "
+            "(declare [uncertainty] sample_period)"
+        )
+    elif times is None:
+        notes.append(
+            f"live readings: their times are not known in advance, the design assumes a check every {declared:g} s "
+            f"(at t = j * {declared:g} s)"
+        )
+    else:
+        t = np.asarray(times, dtype=float)
+        gap = float(np.max(np.diff(t))) if t.size > 1 else 0.0
+        grid = declared * np.arange(math.ceil(t[0] / declared - 1e-9), math.floor(t[-1] / declared + 1e-9) + 1)
+        off = grid[np.abs(t[np.clip(np.searchsorted(t, grid), 0, t.size - 1)] - grid) > 1e-9 * np.maximum(1.0, grid)]
+        if gap > declared * (1 + 1e-9):
+            notes.append(f"readings up to {gap:g} s apart, the design's sampled margin covers gaps of {declared:g} s")
+        elif off.size:
+            notes.append(
+                f"no reading at t = {off[0]:g} s: the design assumes a check at every multiple of {declared:g} s"
+            )
+    if covered_band is not None and input_band > covered_band * (1 + 1e-12):
+        notes.append(
+            f"the input is held up to {input_band:g} off, the plant file's disturbance bound covers {covered_band:g} "
+            "(etpo fit --input-band)"
+        )
+    if design.system.m and not has_inputs:
+        notes.append("the readings carry no input: the observer assumes the design's scenario input")
+    return notes
+
 
 #: Why a reading was skipped (counted, never fatal).
 BAD_READING_REASONS = ("nonfinite", "backwards", "outputs", "inputs")
@@ -146,16 +225,22 @@ class ReadingTrigger:
         ``m``: a reading whose input has another length is skipped (``u = None`` is always accepted).
     input_band : float
         An input is sent when some entry moved more than this from the last sent input (0: on any change).
+    deadband : float, optional
+        The deadband policy instead of the law's band: ``y_k -/+ deadband``, reason ``deadband``, no
+        minimum inter-event time (the simulator's ``--policy deadband``).
     """
 
-    def __init__(self, law: BandLaw, n_outputs: int, n_inputs: int, *, input_band: float = 0.0) -> None:
+    def __init__(
+        self, law: BandLaw, n_outputs: int, n_inputs: int, *, input_band: float = 0.0, deadband: float | None = None
+    ) -> None:
         if not math.isfinite(input_band) or input_band < 0:
             raise ValueError(f"input_band must be finite and >= 0, got {input_band}")
         self.law = law
         self.r = int(n_outputs)
         self.m = int(n_inputs)
         self.input_band = float(input_band)
-        self.tau = float(getattr(law, "min_inter_event", 0.0) or 0.0)
+        self.deadband = None if deadband is None else float(deadband)
+        self.tau = 0.0 if deadband is not None else float(getattr(law, "min_inter_event", 0.0) or 0.0)
         self.stats = ReadingStats()
         self._seq = -1
         self._t_last = -math.inf
@@ -163,6 +248,11 @@ class ReadingTrigger:
         self._band: tuple[np.ndarray, np.ndarray] | None = None
         self._u_sent: np.ndarray | None = None
         self._late = False
+
+    @property
+    def band(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(lo, hi)``: the band the next readings are checked against (``None`` before the first is sent)."""
+        return self._band
 
     def _skip(self, reason: str, t: float) -> None:
         self.stats.skipped[reason] += 1
@@ -205,7 +295,7 @@ class ReadingTrigger:
             return None
         self._seq += 1
         self._t_sent = rd.t
-        self._band = band(self.law, rd.y)
+        self._band = band(self.law, rd.y) if self.deadband is None else (rd.y - self.deadband, rd.y + self.deadband)
         if rd.u is not None:
             self._u_sent = rd.u
         self._late = False
@@ -228,8 +318,42 @@ class ReadingTrigger:
         if self._late:
             return TRIGGER_LATE, -1 if crossed is None else crossed[1]
         if crossed is not None:
-            return crossed
+            return (TRIGGER_DEADBAND, crossed[1]) if self.deadband is not None else crossed
         return TRIGGER_INPUT, -1
+
+    def offer_batch(self, t: np.ndarray, Y: np.ndarray) -> tuple[int, Event] | None:
+        """Offer the readings ``(t[i], Y[i])`` (no input) in order, up to the first one the law sends.
+
+        Returns its index and event, or ``None`` if none is sent (all were offered). The same law as
+        :meth:`offer` one reading at a time (a batch of one is a batch): only the stretch of readings
+        that are plainly inside the band, before anything is pending, is checked at once.
+        """
+        t = np.asarray(t, dtype=float)
+        Y = np.asarray(Y, dtype=float).reshape(len(t), -1)
+        start = 0
+        if (
+            self._band is not None
+            and not self._late
+            and len(t)
+            and Y.shape[1] == self.r
+            and t[0] > self._t_last
+            and np.all(np.isfinite(t))
+            and np.all(np.isfinite(Y))
+            and np.all(Y >= 0)
+            and np.all(np.diff(t) > 0)
+        ):
+            lo, hi = self._band
+            outside = np.flatnonzero(np.any((lo > Y) | (hi < Y), axis=1))
+            start = int(outside[0]) if outside.size else len(t)
+            if start:  # inside the band, nothing pending: offer() would keep quiet on each
+                self.stats.readings += start
+                self.stats.used += start
+                self._t_last = float(t[start - 1])
+        for i in range(start, len(t)):
+            ev = self.offer(Reading(float(t[i]), Y[i]))
+            if ev is not None:
+                return i, ev
+        return None
 
     def events(self, readings: Iterable[Reading]) -> Iterator[Event]:
         """The events of ``readings``, lazily."""

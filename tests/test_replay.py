@@ -14,11 +14,11 @@ from scipy.linalg import expm
 from service_procs import ServiceProcess, free_port
 
 from etpo.cli import main as etpo_main
-from etpo.design_tool.replay import observer_takes_input, replay
+from etpo.design_tool.replay import replay
 from etpo.resources import example_plant
 from etpo.shared.design_file import load_design
 from etpo.shared.errors import InputError
-from etpo.shared.observer import bracket_tolerance
+from etpo.shared.observer import BracketObserver, bracket_tolerance
 from etpo.shared.plant_file import load_plant_file
 from etpo.shared.readings import Reading, record_readings
 from etpo.shared.record import RecordColumns, load_record
@@ -34,13 +34,7 @@ def tanks(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     d = tmp_path_factory.mktemp("tanks")
     plant = d / "tanks.toml"
     assert etpo_main(["fit", str(RECORD), "-o", str(plant), "--input-band", "1.0"]) == 0
-    args = ["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(d / "design.toml")]
-    if etpo_main(args) != 0:  # the nominal model until the robust design accepts the bounds
-        doc = tomllib.loads(plant.read_text())
-        doc["uncertainty"] = {k: doc["uncertainty"][k] for k in ("x0_lo", "x0_hi")}
-        (d / "nominal.toml").write_text(tomli_w.dumps(doc))
-        args[1] = str(d / "nominal.toml")
-        assert etpo_main(args) == 0
+    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(d / "design.toml")]) == 0
     return plant, d / "design.toml"
 
 
@@ -61,8 +55,12 @@ def test_the_record_replays_with_the_documented_report(tanks: tuple[Path, Path],
     assert set(s) >= {"samples", "transmissions", "output_coverage", "guaranteed", "failed_assumptions"}
     names = {f["name"] for f in s["failed_assumptions"]}
     assert "saturated_reading" in names and s["saturated"] == 47
-    if s["output_coverage"] < 1.0:  # the exact observer on the nominal model: honestly not guaranteed
-        assert not s["guaranteed"] and code == 1 and "output_coverage" in names
+    # The robust observer: every reading inside the bracket, guaranteed, and the output bracket as
+    # narrow as the band the checks prove (docs/real_data.md: median 2.03 V).
+    assert s["output_coverage"] == 1.0 and s["guaranteed"] and code == 0, s
+    assert s["not_guaranteed_because"] == [] and names == {"saturated_reading"}
+    assert s["output_bracket_width"]["median"] < 2.5
+    assert {f["name"] for f in s["unverified_assumptions"]} <= {"state range x_max[0]", "state range x_max[1]"}
     # Every reading counts, sent or not: a zero band sends the input at every one of its changes.
     _, every = _replay_json(design, plant, capsys, "--input-band", "0")
     assert every["transmissions"] > 900 and every["samples"] == 1024
@@ -105,7 +103,8 @@ def test_bad_replay_options_are_one_line_exit_2(tanks, capsys, extra: list[str],
         ("t_s,u_V,y_V\n0,1,2\nnan,1,2\n", "row 2: time is not finite"),
         ("u_V,y_V\n1,2\n1,2\n", "has no column 't_s'"),
         ("t_s,u_V,y_V\n0,1,2\n4,1,nan\n", "column 'y_V' row 2: value is not finite"),
-        ("t_s,u_V,y_V\n0,1,14\n4,1,14\n", "the prior box or the noise bound contradicts the data"),
+        ("t_s,u_V,y_V\n0,1,0.5\n4,1,0.5\n", "the prior box or the noise bound contradicts the data"),
+        ("t_s,u_V,y_V\n0,1,14\n4,1,14\n", "y[0] = 14 is outside the sensor's declared range [-inf, 10]"),
     ],
 )
 def test_a_bad_record_file_is_one_line_exit_2(tanks, tmp_path: Path, capsys, text: str, message: str) -> None:
@@ -197,7 +196,6 @@ def test_readings_with_the_wrong_input_count_are_refused(known_plant) -> None:
 
 
 @pytest.mark.network
-@pytest.mark.skipif(not observer_takes_input(), reason="needs BracketObserver.apply(t_k, y_k, u_k) (robust branch)")
 def test_the_networked_replay_equals_the_offline_replay(
     tanks, tmp_path: Path, procs: Callable[..., ServiceProcess]
 ) -> None:
@@ -352,3 +350,143 @@ def test_a_parquet_record_replays_as_its_csv(tanks, tmp_path: Path, capsys) -> N
     assert (got["transmissions"], got["output_coverage"], got["final"]) == (
         reference["transmissions"], reference["output_coverage"], reference["final"],
     )  # fmt: skip
+
+
+# -- the observer service's honest status on a replay -----------------------------------------------------
+
+
+def _served_replay(
+    record: Path, plant: Path, design_path: Path, tmp_path: Path, procs: Callable[..., ServiceProcess]
+) -> tuple[dict, list]:
+    """Router, ``etpo observer`` and ``etpo sensor --source replay record`` as processes: the observer's
+    plant summary and every estimate it published (decoded, in arrival order)."""
+    import argparse
+    import threading
+
+    from etpo.shared.wire import decode_estimate
+    from etpo.shared.zenoh_session import config_from_args, open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
+    procs("router", "router", "-l", endpoint, "--no-multicast-scouting").wait_for_line("listening on", 30)
+    flags = argparse.Namespace(mode="client", connect=[endpoint], listen=[], cfg=None, no_multicast_scouting=True)
+    got: list = []
+    lock = threading.Lock()
+
+    def on_estimate(sample) -> None:  # a Zenoh thread
+        with lock:
+            got.append(decode_estimate(sample.payload.to_bytes(), n_states=2))
+
+    session = open_session(config_from_args(flags), "test session")
+    try:
+        sub = session.declare_subscriber("etpo/tanks/estimate", on_estimate)
+        obs = procs(
+            "observer", "observer", str(design_path), *client, "--summary", str(tmp_path / "obs.json"), "--until-end"
+        )
+        obs.wait_for_line("following ", 30)
+        sensor = procs(
+            "sensor", "sensor", str(design_path), *client, "--source", "replay", str(record), "--plant-file",
+            str(plant), "--speed", "0",
+        )  # fmt: skip
+        assert sensor.wait(120) == 0, sensor.output
+        assert obs.wait(60) == 0, obs.output
+        sub.undeclare()
+    finally:
+        session.close()
+    with lock:
+        return json.loads((tmp_path / "obs.json").read_text())["plants"]["tanks"], list(got)
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("edited", [False, True], ids=["clean", "reading-beyond-the-sensor-range"])
+def test_the_observer_service_withdraws_the_guarantee_when_a_reading_contradicts_the_bounds(
+    tanks, tmp_path: Path, procs: Callable[..., ServiceProcess], edited: bool
+) -> None:
+    """The clean record stays guaranteed through the services; with one reading (t = 200 s) edited to
+    12 V, above the sensor's declared range (10 V), every estimate from then on is unguaranteed and
+    the summary names the assumption and its time. The offline replay says the same."""
+    from etpo.shared.wire import EstimateStatus
+
+    plant, design_path = tanks
+    record = RECORD
+    if edited:
+        lines = RECORD.read_text().splitlines()
+        head = lines[0].split(",")
+        row = lines[1 + 50].split(",")  # t = 200 s
+        assert float(row[head.index("t_s")]) == 200.0
+        row[head.index("y_V")] = "12"
+        lines[1 + 50] = ",".join(row)
+        record = tmp_path / "edited.csv"
+        record.write_text("\n".join(lines) + "\n")
+    summary, estimates = _served_replay(record, plant, design_path, tmp_path, procs)
+    why = "assumption: sensor range y_max[0] at t=200"
+    offline = replay(
+        load_design(design_path), list(record_readings(load_record(record, TANKS))), period=4.0,
+        uncertainty=load_plant_file(plant, warn=False).uncertainty, input_band=1.0,
+    )  # fmt: skip
+    assert estimates and summary["ended"]
+    if not edited:
+        assert summary["guaranteed"] and summary["not_guaranteed_because"] == [], summary["not_guaranteed_because"]
+        # (WAITING before the first sample, GAP while the fast replay's samples are reordered: transport, not bounds.)
+        assert EstimateStatus.UNGUARANTEED not in {e.status for e in estimates}
+        assert summary["status"] == "ended"  # (the last estimate's arrival is not waited for)
+        assert offline.guaranteed
+        return
+    assert not summary["guaranteed"] and summary["status"] == "unguaranteed"
+    # The bad reading first (sensor range), then the next one, which the bracket cut by it excludes.
+    assert summary["not_guaranteed_because"] == [why, "assumption: noise, disturbance or model bound at t=204"]
+    before = [e for e in estimates if e.t < 200.0]
+    after = [e for e in estimates if e.t >= 200.0]
+    assert before and EstimateStatus.UNGUARANTEED not in {e.status for e in before}
+    assert after and {e.status for e in after} <= {EstimateStatus.UNGUARANTEED, EstimateStatus.GAP}
+    assert EstimateStatus.UNGUARANTEED in {e.status for e in after}
+    assert not offline.guaranteed
+    assert {"name": "sensor range y_max[0]", "t": 200.0} in [
+        {k: f[k] for k in ("name", "t")} for f in offline.failed_assumptions()
+    ]
+
+
+@pytest.mark.parametrize(
+    ("times", "note"),
+    [
+        ([0.0, 4.0, 8.0, 12.0], None),
+        ([0.0, 4.0, 12.0], "readings up to 8 s apart, the design's sampled margin covers gaps of 4 s"),
+        ([0.0, 2.0, 6.0, 8.0], "no reading at t = 4 s: the design assumes a check at every multiple of 4 s"),
+    ],
+)
+def test_readings_off_the_design_s_check_grid_are_not_guaranteed(tanks, times: list[float], note: str | None) -> None:
+    """The observer cuts at every multiple of sample_period (4 s): each must be a reading, and no gap
+    may exceed it; the replay says which does not hold."""
+    design = load_design(tanks[1])
+    readings = [Reading(t, np.array([5.0]), np.array([2.0])) for t in times]
+    res = replay(design, readings, period=4.0)
+    assert res.notes == ([] if note is None else [note])
+    assert res.guaranteed == (note is None)
+
+
+def test_an_input_band_wider_than_the_fitted_one_is_not_covered(tanks, capsys) -> None:
+    """The plant file's disturbance bound covers a held input up to its [record] input_band (1 V):
+    a narrower band is covered, a wider one is named and not guaranteed."""
+    plant, design = tanks
+    code, narrow = _replay_json(design, plant, capsys, "--input-band", "0.5")
+    assert code == 0 and narrow["guaranteed"] and narrow["not_guaranteed_because"] == []
+    code, wide = _replay_json(design, plant, capsys, "--input-band", "2")
+    assert code == 1 and not wide["guaranteed"]
+    assert wide["not_guaranteed_because"] == [
+        "the input is held up to 2 off, the plant file's disturbance bound covers 1 (etpo fit --input-band)"
+    ]
+
+
+def test_the_robust_bracket_between_checks_stays_non_negative(tanks) -> None:
+    """The tanks' disturbance bound is negative below (w_lo < 0): between two checks the lower half
+    may fall under 0, which x >= 0 excludes; every estimate, also between checks, is clipped there."""
+    design = load_design(tanks[1])
+    rec = load_record(RECORD, TANKS)
+    res = replay(design, list(record_readings(rec)), period=rec.period, input_band=1.0)
+    obs = BracketObserver(design)
+    lows = []
+    for i, ev in enumerate(res.events):
+        obs.apply(ev.t, ev.y, ev.u)
+        t_next = res.events[i + 1].t if i + 1 < len(res.events) else res.t[-1]
+        lows += [obs.estimate(t).lower for t in np.linspace(ev.t, t_next, 7)[1:-1]]
+    assert np.min(lows) == 0.0  # reached (the bound is active) and never passed

@@ -15,6 +15,7 @@ from etpo.design_tool.interval_design import design_interval_gain
 from etpo.shared.design_file import EventLawConfig
 from etpo.shared.errors import DesignError
 from etpo.shared.observer import BracketObserver, dynamics_for, intersects
+from etpo.shared.proven_band import ProvenBand
 from etpo.shared.uncertainty import Uncertainty
 
 H = 0.02  # the sensor's check period in these runs (s)
@@ -240,7 +241,6 @@ def test_only_exact_designs_under_the_scenario_input_are_offered_to_the_batch_en
 
 def test_the_proven_band_is_the_band_widened_by_noise_and_margin_and_nothing_else() -> None:
     from etpo.shared.event_law import drive_edges
-    from etpo.shared.proven_band import ProvenBand
 
     bounds, design = _academic_interval(0.0)
     law, C, y = design.law, design.system.C, [2.0]
@@ -274,13 +274,44 @@ def test_readings_and_bands_beyond_the_sensor_range_and_inputs_beyond_the_margin
     obs = BracketObserver(design)
     obs.apply(0.0, np.array([4.0]))  # in range, band edge 4.41 below y_max: nothing to say
     assert obs.assumptions.failures == ()
-    obs.apply(0.1, np.array([4.8]))  # the band's upper edge 5.29 passes y_max: unseen above the range
-    assert [f.name for f in obs.assumptions.failed] == ["sensor range y_max[0]"]
+    obs.apply(0.1, np.array([4.8]))  # the band's upper edge 5.29 passes y_max: the state range proves y <= 20
+    assert obs.assumptions.failed == ()
+    band = ProvenBand(design.law, ranged, design.system.C, np.array([1.0]))
+    assert band.edges([4.8])[0] == 20.0 and band.edges([4.0])[0] < 20.0
     obs.apply(0.2, np.array([4.5]), u_k=np.array([3.0]))  # the margin was proven for u <= 1
     assert "input bound u_max[0]" in [f.name for f in obs.assumptions.failed]
+    # With no state range declared (exact monitor), nothing bounds y above a saturating band: named.
+    unranged = replace(ranged, sample_period=0.0, x_max=None)
+    blind = BracketObserver(replace(design, uncertainty=unranged))
+    blind.apply(0.0, np.array([4.8]))
+    assert [f.name for f in blind.assumptions.failed] == ["sensor range y_max[0]"]
     other = BracketObserver(design)
     other.apply(0.0, np.array([6.0]))  # a reading above the declared range
     assert (
         other.assumptions.failed[0].name == "sensor range y_max[0]"
         and "reading 6" in other.assumptions.failed[0].detail
     )
+
+
+def test_the_checks_that_sent_nothing_cut_the_bracket_and_a_sensor_that_hides_one_breaks_it() -> None:
+    """Sampled monitor at the design's period: every check that sent nothing proves the output in the
+    band there, and the observer cuts the bracket to it (much narrower output bracket than the
+    propagated one, still valid). A sensor that skips a due transmission makes that cut wrong: the
+    bracket breaks (the cut uses the checks, it does not just look narrow)."""
+    bounds, design = _academic_interval(0.05, v_abs=0.01, period=H)
+    pieces = [Piece(0.0, bounds.A_hi, bounds.B_hi, bounds.w_hi)]
+    held = run_switched(design, pieces, h=H, monitor="sampled")
+    assert held.violations == 0 and held.failed == [] and held.events > 0
+    obs = BracketObserver(design)
+    obs.apply(0.0, np.array([3.0]))
+    band = ProvenBand(design.law, bounds, design.system.C, np.array([1.0]))
+    lo, hi = band.checked([3.0])
+    at = obs.estimate(5 * H)  # cut at H, 2H, ..., 5H
+    assert lo[0] - 1e-12 <= at.lower[0] and at.upper[0] <= hi[0] + 1e-12
+    uncut = BracketObserver(replace(design, uncertainty=replace(bounds, sample_period=0.0)))
+    uncut.apply(0.0, np.array([3.0]))
+    assert uncut.estimate(5 * H).upper[0] - uncut.estimate(5 * H).lower[0] > at.upper[0] - at.lower[0]
+    # A sensor whose output left the band at the check t = 2H and stayed silent: the cut there
+    # excludes that output, which the propagated (uncut) bracket still holds.
+    y_true = float(hi[0]) + 0.05
+    assert obs.estimate(2 * H).upper[0] < y_true < uncut.estimate(2 * H).upper[0]

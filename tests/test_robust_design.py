@@ -4,6 +4,7 @@ bounds, the exact reduction, and what a run may claim (sensor_core.bracket_guara
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,7 @@ from etpo.design_tool.design import design_for_plant, make_design
 from etpo.design_tool.simulation import simulate
 from etpo.shared.design_file import EventLawConfig, load_design, save_design
 from etpo.shared.observer import BracketObserver
-from etpo.shared.plant_file import parse_plant
+from etpo.shared.plant_file import InputSchedule, parse_plant
 from etpo.shared.sensor_core import bracket_guarantee
 
 PLANT: dict[str, Any] = {
@@ -63,6 +64,9 @@ def test_the_design_file_carries_and_hashes_the_bounds(tmp_path: Path) -> None:
     }
     other = _design(A_rel=0.1, w_hi=[0.01, 0.03], v_abs=0.01, sample_period=0.01, x_max=[10.0, 10.0])
     assert other.design_id != d.design_id
+    # The sampled margin's input bound (the scenario's largest input) is part of the identity too.
+    bigger = InputSchedule.constant(d.scenario.input.values.max(axis=0) + 1.0, d.system.m)
+    assert d.with_scenario(replace(d.scenario, input=bigger)).design_id != d.design_id
 
 
 def test_a_sampled_monitor_without_a_state_range_is_one_line(tmp_path: Path, capsys: Any) -> None:
@@ -92,6 +96,9 @@ def test_what_a_run_of_a_robust_design_may_claim() -> None:
     kw: dict[str, Any] = {"policy": "event", "plant": "linear"}
     # The sampled monitor is covered by a declared margin for a period >= h, never without one.
     assert bracket_guarantee(sampled, monitor="sampled", noise_std=0.0, h=0.01, **kw) == []
+    assert bracket_guarantee(sampled, monitor="sampled", noise_std=0.0, h=0.005, **kw) == []  # checks every 0.01 too
+    # Checks every 0.003 s miss the observer's cuts at multiples of 0.01 s.
+    assert "must be a check" in bracket_guarantee(sampled, monitor="sampled", noise_std=0.0, h=0.003, **kw)[0]
     assert "sample_period" in bracket_guarantee(sampled, monitor="sampled", noise_std=0.0, h=0.02, **kw)[0]
     assert "sampled monitor" in bracket_guarantee(exact, monitor="sampled", noise_std=0.0, h=0.01, **kw)[0]
     # Noise is covered only when it is clipped to the declared bound.
@@ -123,3 +130,38 @@ def test_the_lmi_path_designs_interval_gains_too() -> None:
         parse_plant({**doc, "uncertainty": {}}, warn=False), LAW, method="lmi", objective="decay"
     )
     assert nominal.interval is None
+
+
+def test_the_sensor_service_certifies_a_robust_sampled_run_with_its_h_and_clipping() -> None:
+    """The sensor's certificate (``source_notes``) passes the source's ``h`` and ``clip_noise`` to
+    ``bracket_guarantee``: a sampled monitor at the design's period with noise clipped to its bound is
+    certified; a check period the margin does not cover, or unclipped noise, is not."""
+    from etpo.sensor_service.service import source_notes
+    from etpo.shared.sensor_core import SampleSource
+
+    d = _design(v_abs=0.05, sample_period=0.01, x_max=[10.0, 10.0])
+    ok = SampleSource(d, monitor="sampled", h=0.01, noise_std=0.01, clip_noise=True)
+    assert source_notes(d, ok, "linear") == []
+    slow = SampleSource(d, monitor="sampled", h=0.02)
+    assert "sample_period = 0.01" in source_notes(d, slow, "linear")[0]
+    loud = SampleSource(d, monitor="sampled", h=0.01, noise_std=0.01)
+    assert "unbounded" in source_notes(d, loud, "linear")[0]
+
+
+def test_the_observer_drives_with_the_band_the_sensor_checks() -> None:
+    """One band on both sides: after the trigger sends ``y_k``, the band it checks the next readings
+    against is the one the observer's proven band starts from (then widened by noise and margin)."""
+    from etpo.shared.proven_band import ProvenBand
+    from etpo.shared.readings import Reading, ReadingTrigger
+
+    d = _design(v_abs=0.05, sample_period=0.01, x_max=[10.0, 10.0])
+    band = ProvenBand(d.law, d.uncertainty, d.system.C, np.array([1.0]))
+    for y in (0.0, 0.3, 2.5, 7.0):
+        trigger = ReadingTrigger(d.law, 1, d.system.m)
+        trigger.offer(Reading(0.0, np.array([y])))
+        lo, hi = trigger.band
+        b_hi, b_lo = band.band_edges([y])
+        np.testing.assert_array_equal(b_hi, hi)
+        np.testing.assert_array_equal(b_lo, np.maximum(lo, 0.0))
+        up, down = band.edges([y])
+        assert up >= hi[0] + 0.05 and down <= max(lo[0] - 0.05, 0.0)
