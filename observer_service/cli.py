@@ -55,8 +55,6 @@ _OPTIONS: tuple[tuple[str, dict], ...] = (
     ("--engine", dict(choices=ENGINES, default="batched", help="batched (default): samples that arrive together are "
                       "decoded, propagated and encoded together (observer_service/batch.py); sequential: one at a "
                       "time (the reference path)")),
-    ("--no-inline", dict(dest="inline", action="store_false", help="never handle a sample in Zenoh's callback, even "
-                         "when idle (costs a thread hand-off per sample)")),
 )  # fmt: skip
 
 
@@ -100,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         service = ObserverService(
             svc.session, design, keys, publish_rate=rate, gap_timeout=gap_timeout, telemetry=svc.telemetry,
             stop=svc.stop, until_end=args.until_end, max_plants=max_plants, checkpoint=checkpoint,
-            checkpoint_every=every, on_finish=finish, inline=args.inline, batched=ENGINES[args.engine],
+            checkpoint_every=every, on_finish=finish, batched=ENGINES[args.engine],
         )  # fmt: skip
         summary = service.run()
     svc.save_summary(summary)

@@ -137,18 +137,6 @@ class ItemHandler:
         except Exception:
             self._internal_error(item[1])
 
-    def handle_sample_now(self, state: PlantState, key: str, payload: bytes, source: Any, now: float) -> None:
-        """A sample on ``key`` of the followed plant ``state`` (:meth:`known`) with nothing else
-        pending (the service's inline path): a batch of one if the plant allows it, else the full path."""
-        try:
-            if self.batch is not None and self.batch.apply_one(state, payload, source, self):
-                self.changed = True
-                return
-        except Exception:
-            self._internal_error(key)  # the sample is dropped, and counted
-            return
-        self.handle((ITEM_SAMPLE, key, payload, now, source))
-
     def flush(self) -> None:
         """Hand the pending samples to the batch engine; a bug in it is counted, not raised.
         Call it at the end of every turn: a sample handled later must not overtake them."""
@@ -224,12 +212,6 @@ class ItemHandler:
                 self._pids.clear()  # invented keys must not grow it without bound
             pid = self._pids[key] = plant_id_from_key(key)
         return pid
-
-    def known(self, key: str) -> PlantState | None:
-        """:meth:`followed`, reading only (safe from a Zenoh callback while the main loop runs):
-        ``None`` also for a key not seen yet."""
-        pid = self._pids.get(key)
-        return None if pid is None else self.plants.get(pid)
 
     def followed(self, key: str) -> PlantState | None:
         """The plant ``key`` belongs to if it is already followed (the full path makes new ones)."""

@@ -1,13 +1,17 @@
-"""The observer service's Zenoh shell: subscriptions, callbacks, the queue, timers, publishers.
+"""The observer service's Zenoh shell: subscriptions, the sample channel, timers, publishers.
 
 What is done with each message is :class:`~etpo.observer_service.items.ItemHandler`'s (pure,
-no Zenoh); this module moves messages between Zenoh and it. Callbacks copy the payload and
-enqueue it with its arrival time, and the main loop hands the items on, so a slow computation
-never stalls the network. One exception keeps the latency low: a sample of a plant already
-followed, arriving while the main loop is idle (queue empty, lock free, the previous sample not
-within :data:`INLINE_MIN_GAP`), is handled in the callback (``inline``): a hand-off to the main
-thread costs about as much as handling the sample. Under load every sample goes through the
-queue in arrival order. Subscriptions (their QoS is :mod:`etpo.shared.qos`'s):
+no Zenoh); this module moves messages between Zenoh and it. Samples are not handled in a Python
+callback: the sample subscriber delivers into a Rust-side FIFO channel (``FifoChannel``), so
+Zenoh's receive thread never takes the GIL for a sample, and the main loop, the only thread that
+touches the plants, drains that channel in bulk (one batch for the batch engine) and blocks in its
+``recv`` (GIL released) when it is empty, so a lone sample is handled at once. The rarer messages
+(status, liveliness, miss reports, query replies) still arrive by callback: each appends its item
+to a side queue and puts a *wake* into the same channel (a session-local publisher on a key of the
+sample subscription, :func:`~etpo.shared.qos.wake_publisher`), so the main loop takes it exactly
+where it arrived among the samples. A ticker thread puts a wake every :data:`_TICK` for the timers
+and for a prompt stop (a signal's Python handler runs once ``recv`` returns). Subscriptions
+(their QoS is :mod:`etpo.shared.qos`'s):
 
 - samples and sensor status: AdvancedSubscribers with history (a late or restarted observer
   gets the sensor's cache: its samples, its START or END) and recovery (a lost message is
@@ -24,10 +28,12 @@ exactly where it was even when the sensor's cache no longer holds the early samp
 
 from __future__ import annotations
 
+import contextlib
 import logging
-import queue
+import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -51,7 +57,7 @@ from etpo.observer_service.items import (
 from etpo.observer_service.state import PlantState
 from etpo.shared.design_file import Design
 from etpo.shared.keys import PlantKeys
-from etpo.shared.qos import estimate_publisher, query_history, route_anchor, stream_subscriber
+from etpo.shared.qos import estimate_publisher, query_history, route_anchor, stream_subscriber, wake_publisher
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 
@@ -71,19 +77,17 @@ log = logging.getLogger("etpo.observer")
 
 #: Wall seconds a progress query waits for the sensor's reply.
 _PROGRESS_TIMEOUT = 2.0
-#: Longest the main loop sleeps without looking at timers (gap timeouts, real-time grid).
+#: Longest the main loop waits without looking at timers (gap timeouts, real-time grid): the ticker's period.
 _TICK = 0.02
-#: Items handled between two ticks, so a flood cannot starve the timers.
+#: Items handled between two looks at the timers, so a flood cannot starve them.
 _BATCH = 1000
 #: With ``until_end``, wall seconds a vanished sensor's END or STOP may still be on its way.
 _GONE_GRACE = 0.5
-#: Items the main loop's queue holds at most before the callbacks wait (about 300 bytes each).
+#: Samples the channel holds at most before Zenoh's receive thread waits (backpressure, not loss:
+#: the router and then the sensors' publishers, ``CongestionControl.BLOCK``, slow down).
 QUEUE_MAX = 65_536
-#: A sample is handled inline only if the previous one arrived at least this long ago (seconds): a
-#: denser stream (over ~10,000 samples/s) is left to the main loop, which batches it. A lone
-#: sample's round trip on loopback can be shorter than 250 us, so a larger gap sent such quiet
-#: streams through the queue.
-INLINE_MIN_GAP = 100e-6
+#: Payloads of the wakes (:data:`_TICK_WAKE` from the ticker, :data:`_ITEM_WAKE` for a side item).
+_TICK_WAKE, _ITEM_WAKE = b"", b"\x00"
 
 
 class ObserverService:
@@ -114,8 +118,6 @@ class ObserverService:
     checkpoint_every : float
     on_finish : callable, optional
         Called with the summary when the main loop ends, before anything is undeclared.
-    inline : bool
-        Handle a sample in the Zenoh callback when the main loop is idle (see the module notes).
     batched : bool
         Apply in-order samples with the batch engine (the default); ``False``: every sample takes
         the full path (the reference the tests compare with). The engine is also off with
@@ -137,7 +139,6 @@ class ObserverService:
         checkpoint: Path | None = None,
         checkpoint_every: float = 1.0,
         on_finish: Callable[[dict[str, Any]], None] | None = None,
-        inline: bool = True,
         batched: bool = True,
     ) -> None:
         self.session = session
@@ -148,9 +149,6 @@ class ObserverService:
         self.checkpoint = checkpoint
         self.checkpoint_every = float(checkpoint_every)
         self.on_finish = on_finish
-        self.inline = bool(inline)
-        self.inline_samples = 0
-        self.backpressure_waits = 0
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
         self.progress_queries = 0
@@ -168,51 +166,23 @@ class ObserverService:
             max_plants=max_plants, batched=batched, plants=plants,
         )  # fmt: skip
         self.plants = self.items.plants
-        # The main loop takes items off the queue only while it holds the lock, and waits for them
-        # on ``_wake``: so "queue empty and lock free" means no older item is on its way (a
-        # callback may then handle a sample inline without overtaking one).
-        self._queue: queue.SimpleQueue[Item] = queue.SimpleQueue()
-        self._wake = threading.Event()
+        # Items of the callbacks, each announced by a wake in the sample channel (see the module
+        # notes); appended and announced under the lock, so the n-th wake stands for the n-th item.
+        self._side: deque[Item] = deque()
+        self._side_lock = threading.Lock()
+        self._wake: Any = None
+        #: Marks this process's wakes (an attachment), so that no remote message is taken for one.
+        self._token = os.urandom(8)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._anchors: list[zenoh.Subscriber] = []
         self._started = 0.0
         self._next_tick = 0.0
         self._next_save = 0.0
-        # Held by whoever touches the plants: the main loop, or a callback handling a sample inline.
-        self._lock = threading.Lock()
         self._serving = False
-        self._last_arrival = 0.0
+        self._idle = True  # the channel was empty when the main loop last looked
         self._last_sample = 0.0
 
-    # -- callbacks (Zenoh threads): copy and enqueue (or handle a sample inline, see above) ----
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        payload = sample.payload.to_bytes()
-        now = time.perf_counter()
-        gap, self._last_arrival = now - self._last_arrival, now
-        # Read-only lookups (the main loop fills both on first contact): a plant not followed
-        # yet, or without its estimate publisher, is main-loop work.
-        state = self.items.known(key)
-        if state is not None:
-            self._last_sample = time.monotonic()
-            # Never blocks: a busy main loop (lock taken, or items queued) gets the sample queued,
-            # and so does a dense stream, which the main loop handles faster in batches.
-            if (
-                self.inline
-                and gap > INLINE_MIN_GAP
-                and state.plant_id in self._publishers
-                and self._queue.empty()
-                and self._lock.acquire(blocking=False)
-            ):
-                try:
-                    if self._serving:
-                        self.inline_samples += 1
-                        self.items.handle_sample_now(state, key, payload, sample.source_info, time.time())
-                        return
-                finally:
-                    self._lock.release()
-        self._enqueue((ITEM_SAMPLE, key, payload, time.time(), sample.source_info))
-
+    # -- callbacks (Zenoh threads): the rarer messages, copied into side items ------------------
     def _on_status(self, sample: zenoh.Sample) -> None:
         self._enqueue((ITEM_STATUS, str(sample.key_expr), sample.payload.to_bytes(), time.time(), None))
 
@@ -232,20 +202,21 @@ class ObserverService:
             self._enqueue((ITEM_RECOVERED, str(s.key_expr), s.payload.to_bytes(), time.time(), s.source_info))
 
     def _enqueue(self, item: tuple[int, str, Any, float, Any]) -> None:
-        """Queue an item for the main loop; with :data:`QUEUE_MAX` waiting, wait for room first.
+        """Append a side item and announce it in the sample channel (it may wait while the channel is full)."""
+        with self._side_lock:
+            self._side.append(item)
+            wake = self._wake
+            if wake is not None:
+                with contextlib.suppress(zenoh.ZError):  # the service is stopping: the item is not wanted
+                    wake.put(_ITEM_WAKE, attachment=self._token)
 
-        Backpressure, not loss: a dropped sample would be a gap the sensor's cache can no longer
-        fill (Zenoh delivered it), while a callback that waits holds up Zenoh's receive path, so
-        the router and then the sensors' publishers (``CongestionControl.BLOCK``) slow down. This
-        happens only when the main loop falls that far behind; ``backpressure_waits`` counts it.
-        """
-        if self._queue.qsize() >= QUEUE_MAX:
-            self.backpressure_waits += 1
-            while self._queue.qsize() >= QUEUE_MAX and self._serving and not self.stop.is_set():
-                time.sleep(0.001)
-        self._queue.put(item)
-        if not self._wake.is_set():
-            self._wake.set()
+    def _tick_loop(self) -> None:
+        """Put a wake every :data:`_TICK` while serving: the main loop's timers and its prompt stop."""
+        while self._serving:
+            time.sleep(_TICK)
+            with self._side_lock:
+                if self._wake is not None:
+                    self._wake.put(_TICK_WAKE, attachment=self._token)
 
     def _ask_progress(self, state: PlantState, now: float) -> None:
         """Ask a reconnected sensor what it has sent; the reply arrives as a status message."""
@@ -301,7 +272,8 @@ class ObserverService:
             gone_any = True
         if not self.plants:
             return False
-        return not gone_any or (self._queue.empty() and time.monotonic() - self._last_sample >= _GONE_GRACE)
+        idle = self._idle and not self._side
+        return not gone_any or (idle and time.monotonic() - self._last_sample >= _GONE_GRACE)
 
     def _save(self) -> None:
         if self.checkpoint is None:
@@ -321,10 +293,15 @@ class ObserverService:
         """Serve until stopped (or, with ``until_end``, until every plant's session is over)."""
         k = self.keys
         self._started = time.monotonic()
-        samples = stream_subscriber(self.session, k.samples, self._on_sample)
+        samples = stream_subscriber(self.session, k.samples, zenoh.handlers.FifoChannel(QUEUE_MAX))
         misses = samples.sample_miss_listener(self._on_miss)
         status = stream_subscriber(self.session, k.status, self._on_status)
         alive = self.session.liveliness().declare_subscriber(k.alive_sessions, self._on_alive, history=True)
+        with self._side_lock:
+            self._wake = wake_publisher(self.session, k.samples)
+            for _ in self._side:  # items that came before the wakes could be put
+                self._wake.put(_ITEM_WAKE, attachment=self._token)
+        ticker = threading.Thread(target=self._tick_loop, name="etpo-observer-ticker", daemon=True)
         if self.restored:
             log.info("restored %d plant(s) from checkpoint %s", len(self.restored), self.checkpoint)
         log.info("following %s (design %s), estimates on %s, %g grid estimates per plant second",
@@ -333,47 +310,59 @@ class ObserverService:
         self._next_tick = 0.0
         try:
             self._serving = True
+            ticker.start()
             while not self.stop.is_set():
-                self._wake.wait(_TICK)
-                self._wake.clear()  # before draining: an item put after this sets it again
-                with self._lock:
-                    if self._step():
-                        break
-            with self._lock:
-                self._serving = False
-                self.items.flush()
-                self._save()
-                if self.on_finish is not None:
-                    # Before undeclaring: the summary is safe even if the shutdown then gets stuck.
-                    self.on_finish(self.summary())
+                # Blocks with the GIL released until a sample or a wake comes (at most _TICK).
+                if self._step(samples, samples.recv() if self._idle else None):
+                    break
+            self._serving = False
+            self.items.flush()
+            self._save()
+            if self.on_finish is not None:
+                # Before undeclaring: the summary is safe even if the shutdown then gets stuck.
+                self.on_finish(self.summary())
         finally:
             self._serving = False
+            if ticker.is_alive():
+                ticker.join()
+            # Not under the lock: a callback may be waiting in a wake's put on a full channel.
+            wake, self._wake = self._wake, None
             # Advanced subscribers before the session (closing with them declared can hang).
             misses.undeclare()
             samples.undeclare()
             status.undeclare()
             alive.undeclare()
-            for pub in [*self._publishers.values(), *self._anchors]:
+            for pub in [wake, *self._publishers.values(), *self._anchors]:
                 pub.undeclare()
         return self.summary()
 
-    def _step(self) -> bool:
-        """One turn of the main loop (under the lock): the queued items, then the due timers.
+    def _step(self, samples: Any, first: zenoh.Sample | None) -> bool:
+        """One turn of the main loop: ``first`` and what else the channel holds (up to
+        :data:`_BATCH`), in arrival order, as one batch; then the due timers.
 
         Returns whether the loop is done (``until_end`` and every plant over).
         """
-        for _ in range(_BATCH):
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                break
-            self.items.handle(item, more=not self._queue.empty())
-        else:
-            self._wake.set()  # items left: the next turn must not wait
+        now = time.time()
+        handle, token = self.items.handle, self._token
+        s, taken = first, 0
+        self._idle = False
+        while taken < _BATCH:
+            if s is None:
+                s = samples.try_recv()
+                if s is None:
+                    self._idle = True
+                    break
+            payload = s.payload.to_bytes()
+            taken += 1
+            if len(payload) > 1 or s.attachment is None or s.attachment.to_bytes() != token:
+                self._last_sample = time.monotonic()
+                handle((ITEM_SAMPLE, str(s.key_expr), payload, now, s.source_info), more=True)
+            elif payload == _ITEM_WAKE:
+                handle(self._side.popleft(), more=True)
+            s = None
         self.items.flush()
         for state in self.items.take_history_wanted():
             self._ask_history(state)
-        now = time.time()
         # Timers at most every _TICK, however fast messages arrive, and only for the plants whose
         # time has come: sweeping every plant at 50 Hz was half of a 1,000-plant observer's CPU.
         if time.monotonic() >= self._next_tick:
@@ -398,8 +387,6 @@ class ObserverService:
             "checkpoint_errors": self.checkpoint_errors,
             "progress_queries": self.progress_queries,
             "history_queries": self.history_queries,
-            "inline_samples": self.inline_samples,
-            "backpressure_waits": self.backpressure_waits,
             "queue_max": QUEUE_MAX,
             "wall_seconds": time.monotonic() - self._started,
         }

@@ -14,7 +14,8 @@ so that what is measured is what runs:
   queries one plant's sample cache (:func:`query_history`) when the plant has a new session or gap;
 - the observer's estimate publisher: a plain publisher, reliable, congestion control DROP (an
   estimate is superseded by the next one; a slow consumer must not stall the observer);
-- for an observer of a pattern, a route anchor per plant (:func:`route_anchor`).
+- for an observer of a pattern, a route anchor per plant (:func:`route_anchor`);
+- the observer's wakes into its own sample channel: a session-local publisher (:func:`wake_publisher`).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ __all__ = [
     "route_anchor",
     "stream_publisher",
     "stream_subscriber",
+    "wake_key",
+    "wake_publisher",
 ]
 
 #: Seconds between the sporadic heartbeats of a sensor's publishers (miss detection).
@@ -54,12 +57,13 @@ def stream_publisher(session: zenoh.Session, key: str, *, cache: int) -> Any:
     )
 
 
-def stream_subscriber(session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample], None]) -> Any:
-    """An observer-side AdvancedSubscriber on ``key`` (undeclare it before closing the session)."""
+def stream_subscriber(session: zenoh.Session, key: str, handler: Callable[[zenoh.Sample], None] | Any) -> Any:
+    """An observer-side AdvancedSubscriber on ``key`` delivering to ``handler`` (a callback, or a
+    channel such as ``zenoh.handlers.FifoChannel(n)``); undeclare it before closing the session."""
     return ext.declare_advanced_subscriber(
         session,
         key,
-        callback,
+        handler,
         history=ext.HistoryConfig(),
         recovery=ext.RecoveryConfig(heartbeat=True),
     )
@@ -99,3 +103,28 @@ def route_anchor(session: zenoh.Session, key: str) -> zenoh.Subscriber:
     before closing the session.
     """
     return session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+
+
+def wake_key(pattern: str) -> str:
+    """A key that the key expression ``pattern`` matches (``*`` and ``**`` -> ``_``, ``$*`` -> nothing).
+
+    Raises
+    ------
+    ValueError
+        No such key was found for ``pattern``.
+    """
+    key = "/".join("_" if c in ("*", "**") else c.replace("$*", "") or "_" for c in pattern.split("/"))
+    if not zenoh.KeyExpr(pattern).includes(zenoh.KeyExpr(key)):
+        raise ValueError(f"no wake key for {pattern!r}")
+    return key
+
+
+def wake_publisher(session: zenoh.Session, pattern: str) -> zenoh.Publisher:
+    """A publisher on :func:`wake_key` of ``pattern`` whose puts only this session's subscribers get.
+
+    The observer puts on it to wake its main loop blocked in the ``recv`` of the sample channel of
+    its subscription on ``pattern``: Zenoh delivers a session-local put into that channel during
+    the ``put``, behind every sample already in it, and never sends it to the network. Undeclare
+    it before closing the session.
+    """
+    return session.declare_publisher(wake_key(pattern), allowed_destination=zenoh.Locality.SESSION_LOCAL)

@@ -201,11 +201,10 @@ def test_latency_quick_reports_every_path() -> None:
         assert p["count"] == 60
         assert 0 < p["min"] <= p["p50"] <= p["p90"] <= p["p99"] <= p["max"]
     assert report["observer_compute_us"]["count"] > 60
-    # The default observer handled the quiet stream in Zenoh's callback, as batches of one;
-    # the comparison observer never did.
+    # The default observer handled the quiet stream as batches of one; the sequential one never did.
     taken = report["observer_paths"]
-    assert taken["bench-latency"]["inline_samples"] >= 60 and taken["bench-latency"]["bulk_samples"] >= 60
-    assert taken["bench-latency-queued"]["inline_samples"] == 0
+    assert taken["bench-latency"]["bulk_samples"] >= 60
+    assert taken["bench-latency-queued"].get("bulk_samples", 0) == 0
 
 
 def test_throughput_quick_processes_every_sample_of_every_plant() -> None:

@@ -1,5 +1,6 @@
-"""The observer service's scheduling without a network: timers on a heap, inline handling, the
-bounded queue and ``--until-end`` with a vanished sensor.
+"""The observer service's scheduling without a network: timers on a heap, the sample channel
+drained in bulk with the callbacks' items in arrival order, and ``--until-end`` with a vanished
+sensor; and, with a real Zenoh session, the wakes that end the channel's ``recv``.
 
 A stand-in session records the estimates the service publishes; everything else is the service's
 own code, driven the way its Zenoh callbacks and main loop drive it.
@@ -9,12 +10,14 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any
 
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 from stream_helpers import design_fixture, events_fixture, sample_message, status_message
 
 import etpo.observer_service.service as service_module
@@ -23,6 +26,7 @@ from etpo.observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, 
 from etpo.observer_service.state import REALTIME_LAG, PlantState
 from etpo.shared.event_law import TRIGGER_LOWER, Event
 from etpo.shared.keys import PlantKeys
+from etpo.shared.qos import wake_key
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry
 from etpo.shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sensor_status
@@ -52,10 +56,28 @@ def _start(design, speed: float = 0.0, wall0: float = 0.0) -> bytes:
     return encode_sensor_status(design.design_id, st)
 
 
-def _drain(svc: ObserverService) -> None:
-    while not svc._queue.empty():
-        with svc._lock:
-            svc._step()
+class _Channel:
+    """A stand-in for the sample channel: what is put on the service's wake publisher lands here too."""
+
+    def __init__(self, svc: ObserverService) -> None:
+        self.items: deque[CallbackSample] = deque()
+        self.token = svc._token
+        svc._wake = self
+
+    def sample(self, key: str, payload: bytes) -> None:
+        self.items.append(CallbackSample(key, payload))
+
+    def put(self, payload: bytes, attachment: bytes | None = None) -> None:  # the wake publisher's
+        self.items.append(CallbackSample("etpo/_/y", payload, attachment=CallbackSample("", attachment or b"")))
+
+    def try_recv(self) -> CallbackSample | None:
+        return self.items.popleft() if self.items else None
+
+
+def _drain(svc: ObserverService, channel: _Channel) -> None:
+    """What the main loop does after its ``recv`` returned (``recv`` is the first ``try_recv`` here)."""
+    while channel.items:
+        svc._step(channel, None)
 
 
 # -- PlantState.tick_due ------------------------------------------------------------------------
@@ -115,44 +137,99 @@ def test_only_the_plants_whose_timer_is_due_are_ticked(design, events: list[Even
     assert svc.plants["gappy"].summary()["lost"] == 1 and svc.plants["quiet"].summary()["lost"] == 0
 
 
-# -- inline handling ----------------------------------------------------------------------------
+# -- the sample channel ---------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("batched", [False, True])
-def test_a_quiet_stream_is_handled_in_the_callback_and_a_busy_loop_gets_it_queued(
-    design, events: list[Event], batched: bool
-) -> None:
+def test_the_samples_in_the_channel_are_handled_together_in_one_turn(design, events: list[Event], batched) -> None:
     svc = _service(design, batched)
+    ch = _Channel(svc)
     svc._on_status(CallbackSample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
-    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[0])))
-    _drain(svc)  # first contact: the main loop makes the plant and its publisher
-    time.sleep(2 * service_module.INLINE_MIN_GAP)
-    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[1])))
-    assert svc.inline_samples == 1 and svc._queue.empty()
-    assert svc.plants["a"].summary()["applied"] == 2
-    with svc._lock:  # the main loop is busy: the callback must not wait for it
-        time.sleep(2 * service_module.INLINE_MIN_GAP)
-        svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[2])))
-    assert svc.inline_samples == 1 and svc._queue.qsize() == 1
-    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[3])))  # queue not empty
-    assert svc._queue.qsize() == 2
-    _drain(svc)
-    assert svc.plants["a"].summary()["applied"] == 4
-    assert len(svc.session.sent["etpo/a/estimate"]) >= 4  # type: ignore[attr-defined]
+    for ev in events[:5]:
+        ch.sample("etpo/a/y", sample_message(design, SID, ev))
+    svc._step(ch, ch.try_recv())  # the first one as ``recv`` returned it
+    assert not ch.items and svc._idle and not svc._side
+    assert svc.plants["a"].summary()["applied"] == 5
+    assert len(svc.session.sent["etpo/a/estimate"]) >= 5  # type: ignore[attr-defined]
+    if batched:  # the first makes the plant (full path); the other four are one run of the batch engine
+        assert svc.items.batch is not None and svc.items.batch.bulk_samples == 4
 
 
-def test_the_queue_pushes_back_when_full_and_loses_nothing(design, monkeypatch) -> None:
-    monkeypatch.setattr(service_module, "QUEUE_MAX", 3)
-    svc = _service(design, inline=False)
-    for k in range(3):
-        svc._enqueue((ITEM_ALIVE, f"etpo/p{k}/sensor/alive", True, 0.0, None))
-    waiter = threading.Thread(target=svc._enqueue, args=((ITEM_ALIVE, "etpo/p3/sensor/alive", True, 0.0, None),))
-    waiter.start()
-    time.sleep(0.1)
-    assert waiter.is_alive() and svc.backpressure_waits == 1 and svc._queue.qsize() == 3
-    svc._queue.get_nowait()  # the main loop takes one
-    waiter.join(timeout=2.0)
-    assert not waiter.is_alive() and svc._queue.qsize() == 3
+def test_a_turn_takes_at_most_a_batch_and_then_does_not_wait(design, events: list[Event], monkeypatch) -> None:
+    monkeypatch.setattr(service_module, "_BATCH", 2)
+    svc = _service(design, batched=True)
+    ch = _Channel(svc)
+    for ev in events[:3]:
+        ch.sample("etpo/a/y", sample_message(design, SID, ev))
+    svc._step(ch, None)
+    assert len(ch.items) == 1 and not svc._idle  # the next turn must not block in ``recv``
+    svc._step(ch, None)
+    assert not ch.items and svc._idle
+
+
+@pytest.mark.parametrize("wake_first", [False, True])
+def test_a_callbacks_item_is_handled_where_it_arrived_among_the_samples(
+    design, events: list[Event], wake_first: bool
+) -> None:
+    """The sensor's END arrives after its last samples: handled after them, no gap opens. Handled
+    before them (``wake_first``: what taking the callbacks' items ahead of the channel would do),
+    the END announces samples not yet seen, and a gap that never was is counted."""
+    svc = _service(design, batched=True)
+    ch = _Channel(svc)
+    svc._on_status(CallbackSample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
+    ch.sample("etpo/a/y", sample_message(design, SID, events[0]))
+    _drain(svc, ch)
+    end = status_message(design, SensorState.END, SID, last_seq=events[2].seq)
+    if wake_first:
+        svc._on_status(CallbackSample("etpo/a/sensor/status", end))
+    for ev in events[1:3]:
+        ch.sample("etpo/a/y", sample_message(design, SID, ev))
+    if not wake_first:
+        svc._on_status(CallbackSample("etpo/a/sensor/status", end))  # Zenoh's thread: after the samples
+    _drain(svc, ch)
+    summary = svc.plants["a"].summary()
+    assert summary["applied"] == 3 and summary["ended"]
+    assert summary["gaps"] == (1 if wake_first else 0)
+
+
+def test_a_message_that_only_looks_like_a_wake_is_a_sample(design) -> None:
+    svc = _service(design)
+    ch = _Channel(svc)
+    ch.items.append(CallbackSample("etpo/a/y", b"\x00", attachment=CallbackSample("", b"not the token")))
+    ch.items.append(CallbackSample("etpo/a/y", b""))  # no attachment
+    _drain(svc, ch)
+    assert not svc._side and svc.plants["a"].summary()["rejected_total"] == 2
+
+
+def test_wake_keys_are_matched_by_their_pattern() -> None:
+    for pattern in ("etpo/a/y", "etpo/*/y", "etpo/tp-$*/y", "etpo/**/y"):
+        assert zenoh.KeyExpr(pattern).includes(zenoh.KeyExpr(wake_key(pattern)))
+    assert wake_key("etpo/tp-$*/y") == "etpo/tp-/y"
+
+
+def test_the_main_loop_blocked_in_recv_stops_promptly(design) -> None:
+    """A real session: the main loop waits in the channel's ``recv`` (nothing is published); a stop,
+    which a signal handler sets only once ``recv`` returns, is seen within about one tick."""
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    session = zenoh.open(conf)
+    try:
+        stop = StopFlag()
+        svc = ObserverService(session, design, PlantKeys.for_pattern("etpo/*/y"), publish_rate=0.0,
+                              gap_timeout=1.0, telemetry=NullTelemetry(), stop=stop)  # fmt: skip
+        out: dict[str, Any] = {}
+        runner = threading.Thread(target=lambda: out.update(svc.run()))
+        runner.start()
+        time.sleep(0.3)
+        assert runner.is_alive() and svc._serving
+        t0 = time.monotonic()
+        stop.set()
+        runner.join(timeout=2.0)
+        assert not runner.is_alive() and time.monotonic() - t0 < 5 * service_module._TICK
+        assert out["role"] == "observer" and out["plants"] == {}
+    finally:
+        session.close()
 
 
 # -- --until-end with a vanished sensor -----------------------------------------------------------
@@ -169,25 +246,6 @@ def test_until_end_waits_for_a_vanished_sensors_samples_still_arriving(design, e
     assert not svc._done(now)
     svc._last_sample = time.monotonic() - 2 * service_module._GONE_GRACE
     assert svc._done(now)
-
-
-def test_a_queued_sample_is_never_overtaken_by_an_inline_one(design, events: list[Event]) -> None:
-    """A sample waiting for the main loop (queued, the loop not awake yet, its lock free): the
-    next sample must wait its turn too, else a gap that never was is published."""
-    svc = _service(design)
-    svc._on_status(CallbackSample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
-    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[0])))
-    _drain(svc)
-    time.sleep(2 * service_module.INLINE_MIN_GAP)
-    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[1])))
-    assert svc.inline_samples == 1
-    svc._enqueue((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[2]), time.time(), None))
-    time.sleep(2 * service_module.INLINE_MIN_GAP)
-    svc._on_sample(CallbackSample("etpo/a/y", sample_message(design, SID, events[3])))
-    assert svc.inline_samples == 1 and svc._queue.qsize() == 2  # queued behind it, not handled inline
-    assert svc._wake.is_set()  # and the main loop is woken for them
-    _drain(svc)
-    assert svc.plants["a"].summary()["gaps"] == 0 and svc.plants["a"].summary()["applied"] == 4
 
 
 @dataclass

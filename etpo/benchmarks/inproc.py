@@ -59,11 +59,13 @@ class RecordingSession:
 
 @dataclass
 class CallbackSample:
-    """The fields of a ``zenoh.Sample`` the observer's callbacks read."""
+    """The fields of a ``zenoh.Sample`` the observer's callbacks and main loop read (an
+    ``attachment`` is one too: it has ``to_bytes``)."""
 
     key_expr: str
     data: bytes
     source_info: Any = None
+    attachment: Any = None
 
     @property
     def payload(self) -> CallbackSample:

@@ -16,7 +16,8 @@ its main thread after a queue hand-off (what any service that does its work outs
 threads pays); and over the transport the services use, with their QoS
 (:mod:`etpo.shared.qos`: the sensor's AdvancedPublisher, the observer's AdvancedSubscriber, echoed
 from its callback on a publisher declared as the observer's estimate publishers): the floor of the
-observer's default path, where a lone sample is handled inline. The observer's added latency is
+observer's default path, where a lone sample is taken from the sample channel by the observer's
+main loop blocked in its ``recv``. The observer's added latency is
 ``etpo - floor`` per percentile, over the plain floor and over the same-QoS floor.
 
 Also reported: the observer's per-sample compute alone, measured in this process on the same
@@ -68,9 +69,9 @@ __all__ = ["callback_cost_us", "compute_cost_us", "run_latency"]
 
 PLANT = "bench-latency"
 PLANT_BEFORE = "bench-latency-queued"
-#: The two observers measured: the default, and every sample through the queue one at a time
-#: (what the service did before it handled samples inline: the "before" of the comparison).
-_OBSERVERS = ((PLANT, ()), (PLANT_BEFORE, ("--engine", "sequential", "--no-inline")))
+#: The two observers measured: the default, and every sample by the full path one at a time
+#: (the sequential engine, the reference the batch engine is compared with).
+_OBSERVERS = ((PLANT, ()), (PLANT_BEFORE, ("--engine", "sequential")))
 #: Ping-pong paths over the sensor's AdvancedPublisher (the others use a plain publisher).
 _ADVANCED = ("advanced", "same_qos")
 _ROUNDS = 10
@@ -130,10 +131,10 @@ def compute_cost_us(design: Design, payloads: list[bytes]) -> list[float]:
 
 
 def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> tuple[list[float], list[float]]:
-    """Per-sample cost [us] of the default observer's inline handling on a quiet stream, in one process.
+    """Per-sample cost [us] of the default observer's handling of a lone sample, in one process.
 
     The observer's item handling (:class:`~etpo.observer_service.items.ItemHandler`, what the
-    Zenoh callback calls for a sample of a followed plant when the main loop is idle) is handed
+    main loop calls for a sample it took alone from the channel: a batch of one) is handed
     ``payloads`` one by one, its estimates put on an outlet that only notes the time. Returns, per
     sample after the first (which starts the plant), the time from the call to the estimate's
     ``put`` and to the call's return.
@@ -153,11 +154,8 @@ def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> 
     for k, p in enumerate(payloads):
         before = len(stamps)
         t0 = time.perf_counter_ns()
-        state = items.known(keys.samples)  # as the service's callback does: the first sample starts the plant
-        if state is None:
-            items.handle((ITEM_SAMPLE, keys.samples, p, time.time(), None))
-        else:
-            items.handle_sample_now(state, keys.samples, p, None, time.time())
+        items.handle((ITEM_SAMPLE, keys.samples, p, time.time(), None))  # as the main loop does: then flush
+        items.flush()
         t1 = time.perf_counter_ns()
         if k >= 1 and len(stamps) == before + 1:
             to_put.append((stamps[-1] - t0) / 1e3)
@@ -233,8 +231,8 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "thread": "raw Zenoh ping-pong, echo after a thread hand-off",
         "advanced": "as above, over the sensor's AdvancedPublisher and the observer's AdvancedSubscriber",
         "same_qos": "the services' QoS, echo in the AdvancedSubscriber's callback (same-QoS floor)",
-        "etpo": "etpo: sample publish -> observer's estimate (default: inline when idle)",
-        "queued": "etpo --engine sequential --no-inline (every sample handed to the main thread)",
+        "etpo": "etpo: sample publish -> observer's estimate (default: batch engine)",
+        "queued": "etpo --engine sequential (every sample by the full path)",
     }
     order = ("callback", "thread", "advanced", "same_qos", "etpo", "queued")
     paths = [{"path": k, "label": labels[k], **stats[k].to_dict()} for k in order]
@@ -262,9 +260,8 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         f"checked decoder {codec['decode_checked']:.2f} us, batch of one {codec['decode_fast']:.2f} us, batch "
         f"decoder {codec['decode_batch']:.2f} us; estimate encoder {codec['encode_one']:.2f} us, batch of one "
         f"{codec['encode_fast']:.2f} us, batch encoder {codec['encode_batch']:.2f} us (batches of {CODEC_BATCH}).",
-        f"Every sample handed to the main thread (--engine sequential --no-inline, the path before inline "
-        f"handling): {added_queued['p50']:.0f} us added at p50 ({added_queued['p90']:.0f} at p90, "
-        f"{added_queued['p99']:.0f} at p99).",
+        f"Every sample by the full path (--engine sequential): {added_queued['p50']:.0f} us added at p50 "
+        f"({added_queued['p90']:.0f} at p90, {added_queued['p99']:.0f} at p99).",
     ]
     out: dict[str, Any] = {
         "design_id": design.design_id,
@@ -282,7 +279,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "target_added_p50_us": 100.0,
         "target_met": added["p50"] < 100,
         "overhead_lines": lines,
-        # How the default observer handled the samples (inline; in bulk or by the full path).
+        # How the default observer handled the samples (in bulk or by the full path).
         "observer_paths": paths_taken,
     }
     return out
@@ -294,7 +291,7 @@ def _paths_taken(summary: Path) -> dict[str, Any] | None:
         data = json.loads(summary.read_text())
     except (OSError, ValueError):
         return None
-    return {"inline_samples": data.get("inline_samples"), **(data.get("batch") or {})}
+    return dict(data.get("batch") or {})
 
 
 def _measure(
