@@ -4,7 +4,7 @@ Equivalence is checked against the service without the engine (``batched=False``
 through ``PlantState.on_sample``) fed the same queue items: same estimates (times, sequence
 numbers, statuses exactly; vectors to 1e-12 relative), same counters and summaries, for in-order
 streams of several plants, gaps, duplicates, garbage, new sessions and a real-time grid,
-whatever the batch boundaries, and for samples handled in Zenoh's callback (batches of one).
+whatever the batch boundaries, and for samples alone in the sample channel (batches of one).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import pytest
 from sim_helpers import example1, three_tank
 
 from etpo.benchmarks.feed import encode_events, status_payload, synthetic_events
-from etpo.benchmarks.inproc import CallbackSample, RecordingSession
+from etpo.benchmarks.inproc import RecordingChannel, RecordingSession
 from etpo.observer_service import service as service_module
 from etpo.observer_service.service import ObserverService
 from etpo.shared.design_file import Design
@@ -80,21 +80,22 @@ def _items(design: Design, plants: int, count: int, seed: int) -> list[tuple[int
 def _run(
     batched: bool, design: Design, items: list, cuts: set[int], publish_rate: float = 0.0
 ) -> tuple[ObserverService, RecordingSession]:
-    """Feed ``items`` as the service's loop does: queued in chunks (split at ``cuts``), then drained."""
+    """Feed ``items`` as the service's loop does: arrived in chunks (split at ``cuts``), each handed on in one turn."""
     svc, session = _service(batched, design, publish_rate)
     bounds = [0, *sorted(c for c in cuts if 0 < c < len(items)), len(items)]
+    q: queue.SimpleQueue[Any] = queue.SimpleQueue()
     for a, b in itertools.pairwise(bounds):
         for item in items[a:b]:
-            svc._queue.put(item)
-        _drain(svc, lambda item: svc.items.handle(item, more=not svc._queue.empty()))
+            q.put(item)
+        _drain(q, lambda item: svc.items.handle(item, more=not q.empty()))
     return svc, session
 
 
-def _drain(svc: Any, handle: Any) -> None:
-    """Hand every queued item to ``handle``, as the main loop's turn does."""
+def _drain(q: queue.SimpleQueue[Any], handle: Any) -> None:
+    """Hand every item of ``q`` to ``handle``, as the main loop's turn does."""
     while True:
         try:
-            item = svc._queue.get_nowait()
+            item = q.get_nowait()
         except queue.Empty:
             return
         handle(item)
@@ -189,33 +190,33 @@ def test_a_grid_of_estimates_is_published_exactly_as_the_service_does() -> None:
 
 @pytest.fixture
 def frozen_wall(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The callback stamps what it queues with ``time.time()``; the reference items carry 0."""
+    """The main loop stamps the samples it takes with ``time.time()``; the reference items carry 0."""
     clock = types.SimpleNamespace(time=lambda: 0.0, perf_counter=time.perf_counter, monotonic=time.monotonic)
     monkeypatch.setattr(service_module, "time", clock)
 
 
-def _run_callback(design: Design, items: list, publish_rate: float = 0.0) -> tuple[ObserverService, RecordingSession]:
-    """Samples through the Zenoh callback (inline, a batch of one, when their plant is followed),
-    everything else, and what the callback queues, through the main loop's handler."""
+def _run_alone(design: Design, items: list, publish_rate: float = 0.0) -> tuple[ObserverService, RecordingSession]:
+    """Each sample alone in the sample channel, taken by the main loop's turn as ``recv`` returns it
+    (a batch of one when its plant is followed); everything else through the main loop's handler."""
     svc, session = _service(BATCHED, design, publish_rate)
-    svc._serving = True
+    channel = RecordingChannel().attach(svc)
     for item in items:
         if item[0] == _SAMPLE:
-            svc._last_arrival = -1.0  # as if the previous sample came long ago: inline if idle
-            svc._on_sample(CallbackSample(item[1], item[2]))  # type: ignore[arg-type]
+            channel.sample(item[1], item[2])
+            svc._step(channel, channel.try_recv())
         else:
             svc.items.handle(item)
-        _drain(svc, lambda item: svc.items.handle(item, more=not svc._queue.empty()))
         svc.items.flush()
     return svc, session
 
 
-def _summaries_equal_inline(slow: ObserverService, fast: ObserverService) -> None:
+def _summaries_equal_alone(slow: ObserverService, fast: ObserverService) -> None:
     a, b = slow.summary(), fast.summary()
     a.pop("batch"), b.pop("batch")
     for s in (a, b):
         s.pop("wall_seconds")
-        s.pop("inline_samples")
+        # The main loop's turn asks the sensors' caches (the shell's count); the reference's drain does not.
+        s.pop("history_queries")
     for plant in (*a["plants"].values(), *b["plants"].values()):
         plant.pop("final")
     assert a == b
@@ -224,33 +225,32 @@ def _summaries_equal_inline(slow: ObserverService, fast: ObserverService) -> Non
 
 @pytest.mark.parametrize("plants", [1, 3])
 @pytest.mark.usefixtures("frozen_wall")
-def test_samples_in_the_callback_are_batches_of_one_and_publish_what_the_full_path_publishes(plants: int) -> None:
+def test_samples_alone_in_the_channel_are_batches_of_one_and_publish_what_the_full_path_publishes(plants: int) -> None:
     design = _tank()
     items = _items(design, plants, 150, seed=5)
     slow, s_pub = _run(FULL, design, items, set())
-    fast, f_pub = _run_callback(design, items)
+    fast, f_pub = _run_alone(design, items)
     _assert_same(design, s_pub, f_pub)
-    _summaries_equal_inline(slow, fast)
-    # Per plant: the first sample takes the full path (from the main loop: the plant is not
-    # followed yet), every later one is a batch of one straight from the callback.
+    _summaries_equal_alone(slow, fast)
+    # Per plant: the first sample takes the full path (the plant is not followed yet), every
+    # later one is a batch of one.
     assert fast.items.batch.full_samples == plants
     assert fast.items.batch.bulk_samples == plants * 149
-    assert fast.inline_samples == plants * 149
 
 
 @pytest.mark.usefixtures("frozen_wall")
 def test_anything_the_main_loop_handles_in_between_is_seen_by_the_next_batch_of_one() -> None:
     """Gaps, duplicates, garbage, another design's sample, a new session, statuses between
-    samples handled in the callback: each batch starts from the plant state as it is now."""
+    samples alone in the channel: each batch starts from the plant state as it is now."""
     design = example1(0.3)
     items, samples = _disturbed_items(design)
     # A status of plant 0 in the middle of its stream (a repeated START: handled by the main loop).
     start = next(it for it in items if it[0] == _STATUS and it[1].startswith("etpo/p0/"))
     items.insert(samples[25], start)
     slow, s_pub = _run(FULL, design, items, set())
-    fast, f_pub = _run_callback(design, items)
+    fast, f_pub = _run_alone(design, items)
     _assert_same(design, s_pub, f_pub)
-    _summaries_equal_inline(slow, fast)
+    _summaries_equal_alone(slow, fast)
     assert fast.items.batch.bulk_samples > 0 and fast.items.batch.full_samples > 3
     rejected = fast.summary()["plants"]["p1"]["received"]
     assert rejected["garbage"] == 1 and rejected["design"] == 1
@@ -261,9 +261,9 @@ def test_batches_of_one_with_a_grid_of_estimates_publish_what_the_full_path_publ
     design = example1(0.3)
     items = _items(design, 2, 80, seed=2)
     slow, s_pub = _run(FULL, design, items, set(), publish_rate=3.0)
-    fast, f_pub = _run_callback(design, items, publish_rate=3.0)
+    fast, f_pub = _run_alone(design, items, publish_rate=3.0)
     _assert_same(design, s_pub, f_pub)
-    _summaries_equal_inline(slow, fast)
+    _summaries_equal_alone(slow, fast)
     assert (
         fast.items.batch.bulk_samples > 0 and fast.items.batch.full_samples > 2
     )  # samples with a grid point before them are slow
@@ -278,8 +278,8 @@ def _cyclic_design() -> Design:
 
 
 @pytest.mark.usefixtures("frozen_wall")
-def test_batches_of_every_size_and_the_callback_agree_for_a_complex_spectrum() -> None:
-    """Batches of every size, then the callback (batches of one), for a design whose modal
+def test_batches_of_every_size_and_of_one_agree_for_a_complex_spectrum() -> None:
+    """Batches of every size, then batches of one, for a design whose modal
     coordinates are complex."""
     design = _cyclic_design()
     assert np.iscomplexobj(dynamics_for(design).flow.modal[0])  # type: ignore[index]
@@ -290,10 +290,10 @@ def test_batches_of_every_size_and_the_callback_agree_for_a_complex_spectrum() -
     _assert_same(design, s_pub, f_pub)
     _summaries_equal(slow, fast)
     assert fast.items.batch.bulk_samples > 0
-    inline, i_pub = _run_callback(design, items)
+    alone, i_pub = _run_alone(design, items)
     _assert_same(design, s_pub, i_pub)
-    _summaries_equal_inline(slow, inline)
-    assert inline.items.batch.bulk_samples > 200  # type: ignore[union-attr]
+    _summaries_equal_alone(slow, alone)
+    assert alone.items.batch.bulk_samples > 200  # type: ignore[union-attr]
 
 
 def _unstable_items(design: Design) -> list[tuple[int, str, Any, float, Any]]:
@@ -318,7 +318,7 @@ def test_a_bound_that_overflows_in_a_batch_takes_the_full_path_and_is_labelled()
     items = _unstable_items(design)
     slow, s_pub = _run(FULL, design, items, set())
     assert slow.summary()["plants"]["p0"]["status"] == "unguaranteed"
-    for fast, f_pub in (_run_callback(design, items), _run(BATCHED, design, items, {3, 4})):
+    for fast, f_pub in (_run_alone(design, items), _run(BATCHED, design, items, {3, 4})):
         assert fast.items.internal_errors == 0
         # Statuses straight from the bytes: decode_estimate refuses the non-finite bound itself.
         statuses = [msgpack.unpackb(m)[5] for m in f_pub.sent["etpo/p0/estimate"]]
@@ -335,7 +335,7 @@ def test_negative_zero_time_is_published_as_the_reference_publishes_it() -> None
         payload = encode_sample(design.design_id, SESSION, Event(seq, t, np.array([0.5]), TRIGGER_PERIODIC))
         items.append((_SAMPLE, "etpo/p0/y", payload, 0.0, None))
     _, s_pub = _run(FULL, design, items, set())
-    fast, f_pub = _run_callback(design, items)
+    fast, f_pub = _run_alone(design, items)
     assert fast.items.batch.bulk_samples > 0
     assert f_pub.sent == s_pub.sent  # byte for byte: no propagation happened (t does not move)
 
@@ -371,9 +371,10 @@ def test_a_failing_batch_is_counted_and_the_item_that_flushed_it_is_still_handle
         return encode(*args, **kwargs)
 
     svc.items.batch.encoder.encode = flaky  # type: ignore[method-assign]
-    for item in items:  # everything queued at once, then drained as the main loop does
-        svc._queue.put(item)
-    _drain(svc, lambda item: svc.items.handle(item, more=not svc._queue.empty()))
+    q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    for item in items:  # everything arrived at once, then drained as the main loop does
+        q.put(item)
+    _drain(q, lambda item: svc.items.handle(item, more=not q.empty()))
     svc.items.flush()
     assert svc.items.internal_errors == 1
     # The samples of the failed batch are lost (a gap), but the END statuses that followed were

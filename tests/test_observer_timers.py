@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -21,7 +20,7 @@ import zenoh
 from stream_helpers import design_fixture, events_fixture, sample_message, status_message
 
 import etpo.observer_service.service as service_module
-from etpo.benchmarks.inproc import CallbackSample, RecordingSession
+from etpo.benchmarks.inproc import CallbackSample, RecordingChannel, RecordingSession
 from etpo.observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
 from etpo.observer_service.state import REALTIME_LAG, PlantState
 from etpo.shared.event_law import TRIGGER_LOWER, Event
@@ -56,25 +55,7 @@ def _start(design, speed: float = 0.0, wall0: float = 0.0) -> bytes:
     return encode_sensor_status(design.design_id, st)
 
 
-class _Channel:
-    """A stand-in for the sample channel: what is put on the service's wake publisher lands here too."""
-
-    def __init__(self, svc: ObserverService) -> None:
-        self.items: deque[CallbackSample] = deque()
-        self.token = svc._token
-        svc._wake = self
-
-    def sample(self, key: str, payload: bytes) -> None:
-        self.items.append(CallbackSample(key, payload))
-
-    def put(self, payload: bytes, attachment: bytes | None = None) -> None:  # the wake publisher's
-        self.items.append(CallbackSample("etpo/_/y", payload, attachment=CallbackSample("", attachment or b"")))
-
-    def try_recv(self) -> CallbackSample | None:
-        return self.items.popleft() if self.items else None
-
-
-def _drain(svc: ObserverService, channel: _Channel) -> None:
+def _drain(svc: ObserverService, channel: RecordingChannel) -> None:
     """What the main loop does after its ``recv`` returned (``recv`` is the first ``try_recv`` here)."""
     while channel.items:
         svc._step(channel, None)
@@ -143,7 +124,7 @@ def test_only_the_plants_whose_timer_is_due_are_ticked(design, events: list[Even
 @pytest.mark.parametrize("batched", [False, True])
 def test_the_samples_in_the_channel_are_handled_together_in_one_turn(design, events: list[Event], batched) -> None:
     svc = _service(design, batched)
-    ch = _Channel(svc)
+    ch = RecordingChannel().attach(svc)
     svc._on_status(CallbackSample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
     for ev in events[:5]:
         ch.sample("etpo/a/y", sample_message(design, SID, ev))
@@ -158,7 +139,7 @@ def test_the_samples_in_the_channel_are_handled_together_in_one_turn(design, eve
 def test_a_turn_takes_at_most_a_batch_and_then_does_not_wait(design, events: list[Event], monkeypatch) -> None:
     monkeypatch.setattr(service_module, "_BATCH", 2)
     svc = _service(design, batched=True)
-    ch = _Channel(svc)
+    ch = RecordingChannel().attach(svc)
     for ev in events[:3]:
         ch.sample("etpo/a/y", sample_message(design, SID, ev))
     svc._step(ch, None)
@@ -175,7 +156,7 @@ def test_a_callbacks_item_is_handled_where_it_arrived_among_the_samples(
     before them (``wake_first``: what taking the callbacks' items ahead of the channel would do),
     the END announces samples not yet seen, and a gap that never was is counted."""
     svc = _service(design, batched=True)
-    ch = _Channel(svc)
+    ch = RecordingChannel().attach(svc)
     svc._on_status(CallbackSample("etpo/a/sensor/status", status_message(design, SensorState.START, SID)))
     ch.sample("etpo/a/y", sample_message(design, SID, events[0]))
     _drain(svc, ch)
@@ -194,7 +175,7 @@ def test_a_callbacks_item_is_handled_where_it_arrived_among_the_samples(
 
 def test_a_message_that_only_looks_like_a_wake_is_a_sample(design) -> None:
     svc = _service(design)
-    ch = _Channel(svc)
+    ch = RecordingChannel().attach(svc)
     ch.items.append(CallbackSample("etpo/a/y", b"\x00", attachment=CallbackSample("", b"not the token")))
     ch.items.append(CallbackSample("etpo/a/y", b""))  # no attachment
     _drain(svc, ch)

@@ -3,16 +3,18 @@
 The observer's per-sample work is measured (``etpo bench latency``) and tested against the
 reference path (``tests/test_batch.py``, ``tests/test_observer_timers.py``) in one process:
 the service is built on a :class:`RecordingSession`, whose estimate publishers keep what they
-would send, and its Zenoh callback is handed :class:`CallbackSample` objects.
+would send, its callbacks are handed :class:`CallbackSample` objects, and its main loop's turn
+(``ObserverService._step``) drains a :class:`RecordingChannel` in place of the sample channel.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["CallbackSample", "RecordingPublisher", "RecordingSession"]
+__all__ = ["CallbackSample", "RecordingChannel", "RecordingPublisher", "RecordingSession"]
 
 
 @dataclass
@@ -73,3 +75,31 @@ class CallbackSample:
 
     def to_bytes(self) -> bytes:
         return self.data
+
+
+class RecordingChannel:
+    """A stand-in for the observer's sample channel, which is also its wake publisher.
+
+    ``attach(service)`` makes the service's callbacks put their wakes here (behind the samples
+    already in it, as Zenoh's session-local delivery does); :meth:`sample` is a sample arriving.
+    """
+
+    def __init__(self) -> None:
+        self.items: deque[CallbackSample] = deque()
+
+    def attach(self, service: Any) -> RecordingChannel:
+        service._wake = self
+        return self
+
+    def sample(self, key: str, payload: bytes) -> None:
+        self.items.append(CallbackSample(key, payload))
+
+    def put(self, payload: bytes, attachment: bytes | None = None) -> None:
+        """The wake publisher's ``put``."""
+        self.items.append(CallbackSample("", bytes(payload), attachment=CallbackSample("", attachment or b"")))
+
+    def try_recv(self) -> CallbackSample | None:
+        return self.items.popleft() if self.items else None
+
+    def undeclare(self) -> None:
+        pass
