@@ -378,8 +378,12 @@ class PlantState:
             return EstimateStatus.GAP
         if s.alive is False and not s.finalized:
             return EstimateStatus.STALE
-        if s.uncertified or s.stream.lost or (s.start is None and s.end is None):
+        if s.uncertified or s.stream.lost:
             return EstimateStatus.UNGUARANTEED
+        if s.start is None and s.end is None:
+            # The session's START (its settings, horizon, certificate) has not arrived: its key is not the
+            # samples', so Zenoh may deliver it after them. Not guaranteed, and waiting for it, as for a gap.
+            return EstimateStatus.GAP
         return EstimateStatus.ENDED if s.finalized else EstimateStatus.GUARANTEED
 
     # -- inputs -----------------------------------------------------------------------------
