@@ -26,6 +26,7 @@ from etpo.design_tool.simulation import SimulationResult, simulate
 from etpo.shared.cli_values import json_safe, source_options
 from etpo.shared.design_file import RULES, Design, load_design
 from etpo.shared.errors import InputError
+from etpo.shared.laws import KINDS, WIDTHS
 from etpo.shared.readings_cli import add_record_arguments
 from etpo.shared.sensor_core import MONITORS, POLICIES
 
@@ -38,7 +39,7 @@ DESCRIPTION = (
 )
 
 #: Flags that override the design's event law for one run (argparse ``dest`` = ``EventLawConfig`` field).
-_LAW_FLAGS = ("rule", "abs_threshold", "min_inter_event")
+_LAW_FLAGS = ("rule", "abs_threshold", "min_inter_event", "kind", "rel", "width")
 #: The simulator's flags (dest, default): a replay has its own readings, so it refuses them.
 _SIMULATOR_FLAGS = (
     ("horizon", None), ("x0", None), ("xhat0", None), ("policy", "event"), ("monitor", "exact"),
@@ -56,6 +57,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rule", choices=RULES, help="event-law rule: positive (default law) or paper (the literal law)")
     p.add_argument("--abs-threshold", type=float, metavar="D", help="absolute band term delta (noise/zero guard)")
     p.add_argument("--min-inter-event", type=float, metavar="T", help="minimum inter-event time in seconds")
+    p.add_argument(
+        "--law",
+        dest="kind",
+        choices=KINDS,
+        help="event law (docs/event_law.md): relative (the paper's), absolute, mixed, predictive or periodic "
+        "(at --period); the band's delta is --abs-threshold",
+    )
+    p.add_argument("--rel", type=float, metavar="R", help="relative half-width of --law mixed")
+    p.add_argument("--width", choices=WIDTHS, help="band around the prediction of --law predictive")
     p.add_argument("--policy", choices=POLICIES, default="event", help="when the sensor sends (default: event)")
     p.add_argument("--period", type=float, default=1.0, metavar="P", help="period of --policy periodic [s]")
     p.add_argument("--deadband", type=float, default=0.0, metavar="D", help="threshold of --policy deadband")
@@ -82,6 +92,10 @@ def run(args: argparse.Namespace) -> int:
     plot_path = check_figure_path(args.plot) if args.plot else None
     design = load_design(args.design)
     overrides = {k: getattr(args, k) for k in _LAW_FLAGS if getattr(args, k) is not None}
+    if args.kind is not None:  # another law: its own parameters, the others back to their defaults
+        overrides = {"rel": 0.0, "width": "absolute", "period": 0.0, **overrides}
+        if args.kind == "periodic":
+            overrides["period"] = args.period
     if overrides:
         design = design.with_law(**overrides)
     if args.replay is not None:
@@ -130,6 +144,7 @@ def format_report(result: SimulationResult) -> str:
     lines = [
         f"design {d.design_id}: plant {d.system.name!r}, alpha {law.alpha:g}, beta {law.beta:g}, rule {law.rule}"
         + (f", {', '.join(guards)}" if guards else ""),
+        *([f"law:      {law.summary}"] if law.kind != "relative" else []),
         f"run: policy {s.policy}, monitor {s.monitor}"
         + (f" (h = {s.h:g} s)" if s.monitor == "sampled" else "")
         + f", plant {s.plant}, horizon {s.horizon:g} s"

@@ -33,11 +33,13 @@ from typing import Any
 import numpy as np
 
 from etpo.design_tool.certificate import matrix_two_norm
+from etpo.shared import laws
 from etpo.shared.assumptions import Failure
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import REASON_NAMES, TRIGGER_INITIAL, TRIGGER_LATE, Event
 from etpo.shared.observer import BracketObserver, bracket_tolerance
+from etpo.shared.predictive import predictive_events
 from etpo.shared.sensor_core import SampleSource, bracket_guarantee
 
 __all__ = [
@@ -295,6 +297,10 @@ def simulate(
     """
     scenario = design.scenario.with_overrides(x0=x0, xhat0=xhat0, horizon=horizon)
     design = design.with_scenario(scenario)
+    if not laws.has_band(design.law):  # the periodic law is the periodic policy at the law's period
+        if policy not in ("event", "periodic"):
+            raise InputError(f"the periodic law sends every {design.law.period:g} s; policy {policy!r} is another law")
+        policy, period = "periodic", design.law.period
     T = scenario.horizon
     step = T / DEFAULT_GRID_POINTS if grid is None else float(grid)
     if not np.isfinite(step) or step <= 0:
@@ -315,7 +321,7 @@ def simulate(
         clip_noise=clip_noise,
     )
     observer = BracketObserver(design)
-    events = tuple(source)
+    events = tuple(predictive_events(source) if laws.predictive(design.law) else source)
 
     ts, X, Y = source.trajectory(step)
     N, n = X.shape

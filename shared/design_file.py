@@ -14,6 +14,10 @@ A design file is TOML written by ``etpo design -o DESIGN.toml``::
     rule = "positive"           # or "paper" (the literal law, see docs/event_law.md)
     abs_threshold = 0.0         # optional absolute band term (noise guard)
     min_inter_event = 0.0       # optional minimum inter-event time in seconds
+    kind = "relative"           # or "absolute", "mixed", "predictive", "periodic" (etpo.shared.laws)
+    rel = 0.0                   # mixed: relative half-width (half-width max(abs_threshold, rel |y_k|))
+    width = "absolute"          # predictive: the band's width around yhat, "absolute" or "relative"
+    period = 0.0                # periodic: seconds between transmissions
     [plant]                     # the matrix model, resolved (a three-tank file is linearised)
     [scenario]                  # x0, xhat0, xlow0, horizon, input
     [physical.three_tank]       # optional: the physical parameters a three-tank plant came from
@@ -39,6 +43,7 @@ import tomli_w
 
 from etpo.shared.design_schema import DesignDocument, EventLawTable
 from etpo.shared.errors import DesignError, InputError
+from etpo.shared.laws import KINDS, WIDTHS
 from etpo.shared.model import PositiveSystem, as_matrix
 from etpo.shared.plant_file import Scenario, build_system, read_toml
 from etpo.shared.schema_base import validate_document, with_path
@@ -63,9 +68,23 @@ class EventLawConfig:
         Weight, ``beta > 1``. The upper edge of the band is ``beta * y_k``.
     rule : {"positive", "paper"}
     abs_threshold : float
-        ``delta >= 0``: widens the band by ``delta`` on both sides (noise and near-zero guard).
+        ``delta >= 0``: widens the band by ``delta`` on both sides (noise and near-zero guard); the
+        half-width of the ``absolute`` law and of a ``predictive`` band of ``absolute`` width.
     min_inter_event : float
         ``tau_min >= 0`` seconds: no event fires sooner than this after the previous one.
+    kind : {"relative", "absolute", "mixed", "predictive", "periodic"}
+        Which band the law keeps (:mod:`etpo.shared.laws`); ``relative`` is the paper's.
+    rel : float
+        The ``mixed`` law's relative half-width, ``> 0`` there (0 otherwise).
+    width : {"absolute", "relative"}
+        The ``predictive`` law's width around the prediction (``relative`` uses ``alpha``, ``beta``).
+    period : float
+        The ``periodic`` law's period in seconds, ``> 0`` there (0 otherwise).
+
+    Notes
+    -----
+    :meth:`to_dict` writes ``kind`` and its parameters only for a law other than ``relative``, so a
+    relative law's table, and the design id that hashes it, are what they were before laws had kinds.
     """
 
     alpha: float
@@ -73,9 +92,13 @@ class EventLawConfig:
     rule: str = "positive"
     abs_threshold: float = 0.0
     min_inter_event: float = 0.0
+    kind: str = "relative"
+    rel: float = 0.0
+    width: str = "absolute"
+    period: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("alpha", "beta", "abs_threshold", "min_inter_event"):
+        for name in ("alpha", "beta", "abs_threshold", "min_inter_event", "rel", "period"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or isinstance(v, bool) or not np.isfinite(v):
                 raise InputError(f"{name} must be a finite number, got {v!r}")
@@ -89,6 +112,37 @@ class EventLawConfig:
             raise InputError(f"abs_threshold must be >= 0, got {self.abs_threshold}")
         if self.min_inter_event < 0:
             raise InputError(f"min_inter_event must be >= 0, got {self.min_inter_event}")
+        self._check_kind()
+
+    def _check_kind(self) -> None:
+        kind = self.kind
+        if kind not in KINDS:
+            raise InputError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+        if self.width not in WIDTHS:
+            raise InputError(f"width must be one of {', '.join(WIDTHS)}, got {self.width!r}")
+        if self.rel < 0 or self.period < 0:
+            raise InputError(f"rel and period must be >= 0, got rel {self.rel}, period {self.period}")
+        if kind != "relative" and self.rule != "positive":
+            raise InputError(f"rule {self.rule!r} belongs to the relative law; the {kind} law keeps both edges")
+        needs = {
+            "absolute": ("abs_threshold", self.abs_threshold > 0),
+            "mixed": ("rel", self.rel > 0),
+            "periodic": ("period", self.period > 0),
+            "predictive": ("abs_threshold", self.width == "relative" or self.abs_threshold > 0),
+        }
+        if kind in needs and not needs[kind][1]:
+            raise InputError(f"the {kind} law needs {needs[kind][0]} > 0")
+        extra = [
+            name
+            for name, used in (
+                ("rel", kind == "mixed"),
+                ("period", kind == "periodic"),
+                ("width", kind == "predictive"),
+            )
+            if not used and getattr(self, name) != _LAW_DEFAULTS[name]
+        ]
+        if extra:
+            raise InputError(f"{', '.join(extra)} is not a parameter of the {kind} law")
 
     @property
     def gamma(self) -> float:
@@ -96,13 +150,30 @@ class EventLawConfig:
         return self.alpha * self.beta + self.beta - 1.0
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "alpha": float(self.alpha),
             "beta": float(self.beta),
             "rule": self.rule,
             "abs_threshold": float(self.abs_threshold),
             "min_inter_event": float(self.min_inter_event),
         }
+        if self.kind != "relative":  # a relative law keeps the table (and the design id) it always had
+            out["kind"] = self.kind
+            out.update({k: getattr(self, k) for k, v in _LAW_DEFAULTS.items() if getattr(self, k) != v})
+        return out
+
+    @property
+    def summary(self) -> str:
+        """The law in a few words, for messages: ``predictive (absolute width, delta 0.05)``."""
+        parts = {
+            "relative": f"alpha {self.alpha:g}, beta {self.beta:g}, delta {self.abs_threshold:g}",
+            "absolute": f"delta {self.abs_threshold:g}",
+            "mixed": f"delta {self.abs_threshold:g}, rel {self.rel:g}",
+            "predictive": f"{self.width} width, delta {self.abs_threshold:g}"
+            + (f", alpha {self.alpha:g}, beta {self.beta:g}" if self.width == "relative" else ""),
+            "periodic": f"period {self.period:g} s",
+        }
+        return f"{self.kind} ({parts[self.kind]})"
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EventLawConfig:
@@ -113,9 +184,13 @@ class EventLawConfig:
     def from_table(cls, table: EventLawTable) -> EventLawConfig:
         """The law of a checked ``[event_law]`` table; a range error names ``event_law.<key>``."""
         try:
-            return cls(**table.model_dump())
+            return cls(**table.model_dump(exclude_none=True))
         except InputError as exc:
             raise InputError(with_path(str(exc), (), EventLawTable, ("event_law",))) from None
+
+
+#: Defaults of the kind-specific parameters (left out of :meth:`EventLawConfig.to_dict` when unchanged).
+_LAW_DEFAULTS: dict[str, Any] = {"rel": 0.0, "width": "absolute", "period": 0.0}
 
 
 @dataclass(frozen=True, eq=False)

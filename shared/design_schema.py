@@ -59,6 +59,25 @@ class EventLawTable(StrictTable):
         default=0.0,
         example="min_inter_event = 0.05",
     )
+    kind: Literal["relative", "absolute", "mixed", "predictive", "periodic"] = key(
+        "Which band the law keeps (docs/event_law.md): the paper's `relative`, send-on-delta `absolute`, "
+        "`mixed`, `predictive` (around the observer's prediction) or `periodic`",
+        default="relative",
+        example='kind = "predictive"',
+    )
+    rel: NonNegFloat = key(
+        "`mixed`: relative half-width; the band is `y_k -/+ max(abs_threshold, rel |y_k|)`",
+        default=0.0,
+        example="rel = 0.05",
+    )
+    width: Literal["absolute", "relative"] = key(
+        "`predictive`: the band around the prediction, `yhat -/+ abs_threshold` or the relative band of `yhat`",
+        default="absolute",
+        example='width = "absolute"',
+    )
+    period: NonNegFloat = key(
+        "`periodic`: seconds between transmissions", unit="s", default=0.0, example="period = 1.0"
+    )
 
 
 class PhysicalTable(StrictTable):

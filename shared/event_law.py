@@ -35,6 +35,8 @@ from typing import Protocol
 
 import numpy as np
 
+from etpo.shared import laws
+
 __all__ = [
     "REASON_NAMES",
     "TRIGGER_DEADBAND",
@@ -111,33 +113,51 @@ class BandLaw(Protocol):
     beta: float
     abs_threshold: float
     rule: str
+    #: One of :data:`etpo.shared.laws.KINDS` (a law without it is ``relative``).
+    kind: str
+    rel: float
+    width: str
 
 
 def band(law: BandLaw, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Edges ``(lo, hi)`` of the interval the law keeps ``y`` in after sending ``y_k``.
 
-    ``hi`` is ``+inf`` under the paper's literal rule, which has no upper edge.
+    ``hi`` is ``+inf`` under the paper's literal rule, which has no upper edge. The edges of every
+    law are declared in :func:`etpo.shared.laws.edges`; a ``predictive`` band follows the
+    prediction, not ``y_k`` (:mod:`etpo.shared.predictive`), so it has no band of ``y_k`` alone.
+
+    Raises
+    ------
+    ValueError
+        For a ``predictive`` law.
     """
-    y_k = np.asarray(y_k, dtype=float)
-    lo = y_k / (1.0 + law.alpha) - law.abs_threshold
-    hi = law.beta * y_k + law.abs_threshold if law.rule == "positive" else np.full_like(y_k, np.inf)
-    return lo, hi
+    if laws.predictive(law):
+        raise ValueError("a predictive law's band follows the prediction yhat(t), not the last sample")
+    return laws.edges(law, y_k)
 
 
 def drive_values(law: BandLaw, y_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Held outputs ``(y_up, y_lo)`` that drive the upper and lower observers.
 
-    ``y_up = beta y_k + delta`` is the paper's ``beta y(t_k)`` (plus the guard); ``y_lo`` is the
-    lower band edge, clipped at 0 because ``y >= 0`` is known anyway.
+    ``y_up`` is the band's upper edge (``beta y_k + delta``, the paper's ``beta y(t_k)`` plus the
+    guard, under the default law); ``y_lo`` is the lower band edge, clipped at 0 because ``y >= 0``
+    is known anyway. A static law only (``relative``, ``absolute``, ``mixed``); a ``relative`` law's
+    upper drive is ``beta y_k + delta`` under either rule, as the paper's observer has it.
     """
     y_k = np.asarray(y_k, dtype=float)
-    return law.beta * y_k + law.abs_threshold, np.maximum(y_k / (1.0 + law.alpha) - law.abs_threshold, 0.0)
+    if getattr(law, "kind", "relative") == "relative":
+        return law.beta * y_k + law.abs_threshold, np.maximum(y_k / (1.0 + law.alpha) - law.abs_threshold, 0.0)
+    lo, hi = band(law, y_k)
+    return hi, np.maximum(lo, 0.0)
 
 
 def drive_edges(law: BandLaw, y_k: Sequence[float]) -> list[float]:
     """:func:`drive_values` of one sample in plain floats, ``[y_up..., y_lo...]``: the same
     operations element by element (``tests/test_event_law.py`` checks they agree bit for bit),
     for the observer's path of a lone sample, where a numpy call costs more than the arithmetic."""
+    if getattr(law, "kind", "relative") != "relative":
+        up, lo = drive_values(law, np.asarray(y_k, dtype=float))
+        return [*up.tolist(), *lo.tolist()]
     a, beta, scale = law.abs_threshold, law.beta, 1.0 + law.alpha
     return [beta * v + a for v in y_k] + [max(v / scale - a, 0.0) for v in y_k]
 

@@ -34,17 +34,28 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from etpo.shared import laws
 from etpo.shared.assumptions import AssumptionMonitor
 from etpo.shared.event_law import drive_edges
 from etpo.shared.measurement import intersect, reading_interval
 from etpo.shared.plant_file import InputSchedule
 from etpo.shared.propagation import BracketDynamics
 from etpo.shared.proven_band import ProvenBand
+from etpo.shared.uncertainty import Uncertainty
 
 if TYPE_CHECKING:
     from etpo.shared.design_file import Design
 
-__all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance", "dynamics_for", "intersects"]
+__all__ = [
+    "BRACKET_RTOL",
+    "BracketObserver",
+    "Estimate",
+    "bracket_tolerance",
+    "dynamics_for",
+    "intersects",
+    "prediction_coupling",
+    "proven_band",
+]
 
 
 #: Relative round-off allowance of a bracket check: the margins ``upper - x`` and ``x - lower`` are
@@ -137,13 +148,15 @@ class BracketObserver:
         self._c: list[Any] = self._holding([0.0] * (2 * n))  # no drive before the first sample
         self.samples_applied = 0
         self._input_held = False
-        bounds = design.uncertainty
+        bounds = _bounds(design)
+        self._bounds = bounds
+        self._predictive = laws.predictive(self.law)
+        self._offset = np.zeros(sysm.r)
         self._robust = intersects(design)
         #: What this observer has seen of the declared assumptions (checks nothing for an exact plant).
         self.assumptions = AssumptionMonitor(bounds if self._robust else None)
-        if self._robust and bounds is not None:
-            u_max = self.inputs.values.max(axis=0) if self.inputs.m else np.zeros(0)
-            self._band: ProvenBand | None = ProvenBand(self.law, bounds, sysm.C, u_max)
+        if self._robust:
+            self._band: ProvenBand | None = proven_band(design)
             self.assumptions.check_bracket(self.t, self.lower, self.upper)
         else:
             self._band = None
@@ -221,15 +234,32 @@ class BracketObserver:
         self.t = float(t)  # also for an equal t: -0.0 after 0.0 is published as given
 
     def hold(self, y_k: np.ndarray) -> None:
-        """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
+        """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers).
+
+        Under a ``predictive`` law it also sets the prediction's offset ``e_k = y_k - C m(t_k)``
+        (``m``: the bracket's midpoint now), so that :meth:`prediction` starts at the sample."""
         self._y = np.asarray(y_k, dtype=float).ravel().tolist()
+        if self._predictive:
+            self._offset = np.array(self._y) - self.design.system.C @ self.estimate().midpoint
         self._c = self.held_forcing(self._y)
+
+    def prediction(self, t: float | None = None) -> np.ndarray:
+        """The predictive law's ``yhat(t) = C (upper(t) + lower(t)) / 2 + e_k`` (default: now), the band's
+        centre; the sensor's replica (:mod:`etpo.shared.predictive`) calls the same code on the same data."""
+        return self.design.system.C @ self.estimate(t).midpoint + self._offset
 
     def held_forcing(self, y_k: list[float]) -> list[Any]:
         """What holding ``y_k`` (plain floats) holds of the forcing, in the dynamics' coordinates:
         the drive ``K d`` (``d``: the band edges, :func:`~etpo.shared.event_law.drive_edges`),
-        plus ``E u`` under a constant known input (then the whole held forcing)."""
-        edges = drive_edges(self.law, y_k) if self._band is None else self._band.edges(y_k)
+        plus ``E u`` under a constant known input (then the whole held forcing). A predictive law
+        holds the proven band's offsets at the current prediction offset (its slopes act through
+        the coupling of :func:`dynamics_for`)."""
+        if self._band is None:
+            edges = drive_edges(self.law, y_k)
+        elif self._predictive:
+            edges = self._band.offset_edges(self._offset)
+        else:
+            edges = self._band.edges(y_k)
         return self._holding(self.dynamics.drive_forcing_floats(edges))
 
     def _holding(self, kd: list[Any]) -> list[Any]:
@@ -275,12 +305,13 @@ class BracketObserver:
 
     def _intersect(self, y_k: np.ndarray) -> None:
         """Cut the bracket at :attr:`t` down to what the reading ``y_k`` proves; check the ranges."""
-        b, band = self.design.uncertainty, self._band
-        assert b is not None and band is not None
+        b, band = self._bounds, self._band
+        assert band is not None
         y = np.asarray(y_k, dtype=float).ravel()
         mon, t = self.assumptions, self.t
         mon.check_reading(t, y)
-        mon.check_band(t, *band.band_edges(y))
+        if laws.has_band(self.law) and not laws.predictive(self.law):
+            mon.check_band(t, *band.band_edges(y))
         lo, hi = reading_interval(y, b.v_abs, b.v_rel, b.y_min, b.y_max)
         cut = intersect(self.lower, self.upper, self.design.system.C, lo, hi)
         mon.check_intersection(t, cut.empty)
@@ -312,6 +343,7 @@ class BracketObserver:
             "q": [[complex(v).real, complex(v).imag] for v in self._q],
             "y_held": list(self._y),
             "samples_applied": self.samples_applied,
+            **({"offset": self._offset.tolist()} if self._predictive else {}),
             # What the robust observer has seen fail (absent when nothing has: exact designs' snapshots
             # are unchanged).
             **({"assumptions": [asdict(f) for f in self.assumptions.failures]} if self.assumptions.failures else {}),
@@ -329,7 +361,12 @@ class BracketObserver:
         n, r = design.system.n, design.system.r
         obs = cls(design, xhat0=_finite(data["upper"], n), xlow0=_finite(data["lower"], n), t0=float(data["t"]))
         if int(data["samples_applied"]) > 0:
-            obs.hold(_finite(data["y_held"], r))
+            if obs._predictive:  # the offset belongs to the last sample's time, not the snapshot's
+                obs._offset = np.array(data["offset"], dtype=float).reshape(r)
+                obs._y = _finite(data["y_held"], r).tolist()
+                obs._c = obs.held_forcing(obs._y)
+            else:
+                obs.hold(_finite(data["y_held"], r))
             obs.samples_applied = int(data["samples_applied"])
         for f in data.get("assumptions", ()):
             obs.assumptions.record(str(f["name"]), float(f["t"]), proven=bool(f["proven"]), detail=str(f["detail"]))
@@ -381,10 +418,25 @@ _DYNAMICS_MAX = 32
 
 
 def intersects(design: Design) -> bool:
-    """Whether ``design`` declares bounds that need the robust observer (interval model, disturbance,
-    noise, sensor range or a sampled monitor): it then intersects at every sample and cannot be
-    applied in bulk (the observer service's batch engine asks this)."""
+    """Whether ``design`` needs the robust observer: it declares bounds (interval model, disturbance,
+    noise, sensor range or a sampled monitor), or its law is ``predictive`` or ``periodic``, whose
+    bracket is corrected by intersecting with every sample (docs/design.md, "Laws"). It then cannot
+    be applied in bulk (the observer service's batch engine asks this)."""
+    if not laws.has_band(design.law) or laws.predictive(design.law):
+        return True
     return design.uncertainty is not None and design.uncertainty.needs_robust_observer
+
+
+def _bounds(design: Design) -> Uncertainty:
+    """The bounds the robust path runs: the declared ones, or zero width for an exactly known plant."""
+    return design.uncertainty if design.uncertainty is not None else Uncertainty.exact(design.system)
+
+
+def proven_band(design: Design) -> ProvenBand:
+    """The :class:`ProvenBand` of ``design``'s law under its bounds (the margin covers the scenario's largest input)."""
+    inputs = design.scenario.input
+    u_max = inputs.values.max(axis=0) if inputs.m else np.zeros(0)
+    return ProvenBand(design.law, _bounds(design), design.system.C, u_max)
 
 
 def dynamics_for(design: Design) -> BracketDynamics:
@@ -394,6 +446,11 @@ def dynamics_for(design: Design) -> BracketDynamics:
     lower half ``A_lo - L C``, ``B_lo``, ``w_lo``; both have drive gain ``L``. An exactly known plant
     is the case ``A_lo = A_hi = A``, ``B_lo = B_hi = B``, ``w = 0``: the paper's observer, with the
     same matrices as before bounds existed.
+
+    The law shapes the drive (docs/design.md, "Laws"): a ``predictive`` band ``a yhat + b`` with
+    ``yhat = C (upper + lower) / 2`` adds the coupling ``(1/2) [[L a_hi C, L a_hi C], [L a_lo C, L a_lo C]]``
+    (``a`` diagonal per output) and holds the offsets ``b`` as the drive; ``periodic`` has no band, so
+    its halves run the open-loop interval model ``A_hi``, ``A_lo`` with zero drive gain.
     """
     key = design.design_id
     dyn = _DYNAMICS.get(key)
@@ -408,11 +465,25 @@ def dynamics_for(design: Design) -> BracketDynamics:
             B_hi = B_lo = sysm.B
             w = np.zeros(2 * sysm.n)
         LC = design.L @ sysm.C
+        coupling, K = None, design.L
+        if not laws.has_band(design.law):
+            LC, K = np.zeros_like(LC), np.zeros_like(design.L)
+        elif laws.predictive(design.law):
+            coupling = prediction_coupling(design)
         dyn = _DYNAMICS[key] = BracketDynamics(
-            A_hi - LC, A_lo - LC, B_hi, B_lo, design.L, design.L, constant=w if np.any(w) else None
+            A_hi - LC, A_lo - LC, B_hi, B_lo, K, K, coupling=coupling, constant=w if np.any(w) else None
         )
         if len(_DYNAMICS) > _DYNAMICS_MAX:
             _DYNAMICS.popitem(last=False)
     else:
         _DYNAMICS.move_to_end(key)
     return dyn
+
+
+def prediction_coupling(design: Design) -> np.ndarray:
+    """The ``2 n x 2 n`` coupling of a predictive law: the drive ``L (a yhat + b)`` with
+    ``yhat = C (upper + lower) / 2``, less the offsets ``b`` (held as the drive)."""
+    p = proven_band(design).affine()
+    L, C = design.L, design.system.C
+    up, lo = 0.5 * L @ (p.a_hi[:, None] * C), 0.5 * L @ (p.a_lo[:, None] * C)
+    return np.block([[up, up], [lo, lo]])

@@ -16,20 +16,37 @@ excursion between two checks (:func:`~etpo.shared.sampling_margin.sampled_margin
 
 These are the held outputs that drive the robust bracket's upper and lower halves. With no noise
 and the exact monitor they are the band's own edges (rounded outward by a few ulps).
+
+Every law's band is declared in :mod:`etpo.shared.laws`. A ``predictive`` band is affine in the
+prediction, ``hi = a_hi yhat + b_hi``, ``lo = a_lo yhat + b_lo``, and so is the bound it proves:
+:meth:`ProvenBand.affine` gives its slopes and offsets on the true output (the observer puts the
+slopes in its coupling matrix and holds the offsets as its drive). ``periodic`` keeps no band: its
+drive is zero.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
+from etpo.shared import laws
 from etpo.shared.event_law import BandLaw, drive_values
 from etpo.shared.measurement import reading_interval
 from etpo.shared.sampling_margin import sampled_margin
 from etpo.shared.uncertainty import Uncertainty
 
-__all__ = ["ProvenBand"]
+__all__ = ["ProvenAffine", "ProvenBand"]
+
+
+class ProvenAffine(NamedTuple):
+    """What a predictive band proves, per output: ``a_lo yhat + b_lo <= y <= a_hi yhat + b_hi``."""
+
+    a_hi: np.ndarray
+    b_hi: np.ndarray
+    a_lo: np.ndarray
+    b_lo: np.ndarray
 
 
 class ProvenBand:
@@ -68,8 +85,37 @@ class ProvenBand:
         The sensor's range is not applied here: a band that reaches it is reported by
         :class:`~etpo.shared.assumptions.AssumptionMonitor`, not silently turned into an infinite drive.
         """
+        if laws.predictive(self.law):
+            raise ValueError("a predictive band's drive depends on the prediction offset: use offset_edges")
+        if not laws.has_band(self.law):
+            return [0.0] * (2 * len(self.margin))
         b = self.bounds
         hi_band, lo_band = self.band_edges(y_k)
         lo, _ = reading_interval(lo_band, b.v_abs, b.v_rel, *self._open)  # clipped at 0: y >= 0 anyway
         _, hi = reading_interval(hi_band, b.v_abs, b.v_rel, *self._open)
         return [*(hi + self.margin).tolist(), *np.maximum(lo - self.margin, 0.0).tolist()]
+
+    def offset_edges(self, offset: np.ndarray) -> list[float]:
+        """The held drive of a predictive band, ``[a_hi e + b_hi..., a_lo e + b_lo...]`` for the prediction's
+        offset ``e`` (the slopes on ``C m`` act through the observer's coupling)."""
+        p = self.affine()
+        e = np.asarray(offset, dtype=float)
+        return [*(p.a_hi * e + p.b_hi).tolist(), *(p.a_lo * e + p.b_lo).tolist()]
+
+    def affine(self) -> ProvenAffine:
+        """The predictive band's proven bound on the true output (slopes and offsets, ``(r,)`` each).
+
+        From ``|y_meas - y| <= v_abs + v_rel y`` and the band on ``y_meas``:
+        ``y <= (a_hi yhat + b_hi + v_abs) / (1 - v_rel) + m`` and
+        ``y >= (a_lo yhat + b_lo - v_abs) / (1 + v_rel) - m`` (the offsets rounded outward; no clip
+        at 0, which would make the drive nonlinear in ``yhat``).
+        """
+        f = laws.affine(self.law)
+        b, m = self.bounds, self.margin
+        up, down = 1.0 / (1.0 - b.v_rel), 1.0 / (1.0 + b.v_rel)
+        b_hi = (f.b_hi + b.v_abs) * up + m
+        b_lo = (f.b_lo - b.v_abs) * down - m
+        eps = 8 * np.finfo(float).eps
+        return ProvenAffine(
+            f.a_hi * up, b_hi + eps * np.abs(b_hi) + eps, f.a_lo * down, b_lo - eps * np.abs(b_lo) - eps
+        )

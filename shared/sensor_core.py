@@ -50,6 +50,7 @@ from etpo.shared.event_law import (
     band,
     violation,
 )
+from etpo.shared.law_guarantee import law_notes
 from etpo.shared.model import metzler_violations
 from etpo.shared.plant_sim import LinearPlant, NonlinearTankPlant, Plant, Segment
 from etpo.shared.three_tank import TankParameters, tank_model
@@ -444,7 +445,8 @@ def bracket_guarantee(
     notes: list[str] = []
     law = design.law
     bounds = design.uncertainty if design.uncertainty is not None and design.uncertainty.needs_robust_observer else None
-    if policy != "event":
+    notes.extend(law_notes(law, policy=policy, monitor=monitor))
+    if policy != "event" and not (policy == "periodic" and law.kind == "periodic"):
         notes.append(f"policy {policy!r}: the observer assumes the event law's band, which this policy does not keep")
     elif law.rule != "positive":
         notes.append("rule 'paper' has no upper band edge: y may exceed beta*y(t_k), so upper >= x is not guaranteed")
