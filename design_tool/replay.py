@@ -30,6 +30,7 @@ from etpo.shared.event_law import TRIGGER_LATE, Event
 from etpo.shared.measurement import reading_interval
 from etpo.shared.observer import BracketObserver
 from etpo.shared.plant_file import InputSchedule
+from etpo.shared.predictive import replica_for
 from etpo.shared.readings import Reading, ReadingStats, ReadingTrigger
 from etpo.shared.uncertainty import Uncertainty
 
@@ -212,7 +213,7 @@ def replay(
             f"the readings carry {np.asarray(with_u[0].u).size} input(s), the design's plant has {sysm.m}: "
             "map the record's input columns to the plant's inputs"
         )
-    trigger = ReadingTrigger(design.law, sysm.r, sysm.m, input_band=input_band)
+    trigger = ReadingTrigger(design.law, sysm.r, sysm.m, input_band=input_band, predictor=replica_for(design))
     used: list[Reading] = []
     sent: list[Event | None] = []
     for rd in readings:

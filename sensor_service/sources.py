@@ -19,6 +19,7 @@ import numpy as np
 
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import Event
+from etpo.shared.predictive import replica_for
 from etpo.shared.readings import Reading, ReadingTrigger
 
 __all__ = ["ReadingSource"]
@@ -67,7 +68,7 @@ class ReadingSource:
         self.design = design
         self.horizon = float(horizon)
         self.kind = kind
-        self.trigger = ReadingTrigger(design.law, sysm.r, sysm.m, input_band=input_band)
+        self.trigger = ReadingTrigger(design.law, sysm.r, sysm.m, input_band=input_band, predictor=replica_for(design))
         self._readings = readings
         self._extra = extra_counts
         self._last_y: np.ndarray | None = None

@@ -29,7 +29,7 @@ if TYPE_CHECKING:
     from etpo.shared.design_file import Design
     from etpo.shared.sensor_core import SampleSource
 
-__all__ = ["Replica", "predictive_events"]
+__all__ = ["Replica", "predictive_events", "replica_for"]
 
 #: Scan step of the exact monitor, in units of the fastest time constant of plant and bracket.
 _SCAN_FRACTION = 0.01
@@ -61,6 +61,11 @@ class Replica:
     def band(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(lo, hi)``: the band the law keeps the measured output in at ``t``."""
         return laws.edges(self.law, self.prediction(t))
+
+
+def replica_for(design: Design) -> Replica | None:
+    """The replica a sensor of ``design`` runs for its trigger (``None`` unless the law is predictive)."""
+    return Replica(design) if laws.predictive(design.law) else None
 
 
 def predictive_events(source: SampleSource) -> Iterator[Event]:

@@ -28,11 +28,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from etpo.shared import laws
 from etpo.shared.event_law import (
     REASON_NAMES,
     TRIGGER_INITIAL,
     TRIGGER_INPUT,
     TRIGGER_LATE,
+    TRIGGER_PERIODIC,
     BandLaw,
     Event,
     band,
@@ -105,6 +107,14 @@ def simulated_readings(
         yield Reading(float(t), meas)
 
 
+class BandPredictor(Protocol):
+    """A predictive law's band at a time, kept by the events sent (:class:`etpo.shared.predictive.Replica`)."""
+
+    def band(self, t: float) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def sent(self, event: Event) -> None: ...
+
+
 @dataclass
 class ReadingStats:
     """What a trigger saw: readings offered, skipped by reason, clipped, and transmissions by reason."""
@@ -148,9 +158,21 @@ class ReadingTrigger:
         An input is sent when some entry moved more than this from the last sent input (0: on any change).
     """
 
-    def __init__(self, law: BandLaw, n_outputs: int, n_inputs: int, *, input_band: float = 0.0) -> None:
+    def __init__(
+        self,
+        law: BandLaw,
+        n_outputs: int,
+        n_inputs: int,
+        *,
+        input_band: float = 0.0,
+        predictor: BandPredictor | None = None,
+    ) -> None:
         if not math.isfinite(input_band) or input_band < 0:
             raise ValueError(f"input_band must be finite and >= 0, got {input_band}")
+        if laws.predictive(law) and predictor is None:
+            raise ValueError("a predictive law needs the sensor's replica of the observer (etpo.shared.predictive)")
+        #: The band at a time and what was sent (a predictive law's replica); ``None``: the band of the last sample.
+        self.predictor = predictor
         self.law = law
         self.r = int(n_outputs)
         self.m = int(n_inputs)
@@ -205,17 +227,22 @@ class ReadingTrigger:
             return None
         self._seq += 1
         self._t_sent = rd.t
-        self._band = band(self.law, rd.y)
+        self._band = band(self.law, rd.y) if self.predictor is None else (rd.y, rd.y)
         if rd.u is not None:
             self._u_sent = rd.u
         self._late = False
         self.stats.sent[REASON_NAMES[reason]] += 1
-        return Event(self._seq, rd.t, rd.y, reason, output, rd.u)
+        event = Event(self._seq, rd.t, rd.y, reason, output, rd.u)
+        if self.predictor is not None:
+            self.predictor.sent(event)
+        return event
 
     def _decide(self, rd: Reading) -> tuple[int | None, int]:
         if self._band is None:
             return TRIGGER_INITIAL, -1
-        crossed = violation(rd.y, *self._band)
+        crossed = violation(rd.y, *(self._band if self.predictor is None else self.predictor.band(rd.t)))
+        if not laws.has_band(self.law) and rd.t - self._t_sent >= self.law.period * (1 - 1e-9):
+            crossed = TRIGGER_PERIODIC, -1
         moved = rd.u is not None and (
             self._u_sent is None or bool(np.any(np.abs(rd.u - self._u_sent) > self.input_band))
         )

@@ -1,0 +1,235 @@
+"""The event laws (etpo.shared.laws, docs/design.md "Laws"): each keeps its declared band, the observer
+driven by exactly that band keeps the bracket, and an observer driven by another band breaks it."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+from sim_helpers import example1, positive_designs
+
+from etpo.cli import main as etpo_main
+from etpo.design_tool.simulation import simulate
+from etpo.shared import laws
+from etpo.shared.design_file import EventLawConfig, load_design, save_design
+from etpo.shared.errors import DesignError, InputError
+from etpo.shared.event_law import band
+from etpo.shared.observer import BracketObserver, bracket_tolerance, dynamics_for, intersects
+from etpo.shared.predictive import Replica, predictive_events
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.wire import WireError, decode_sample, encode_sample
+
+#: One law of each kind, as ``EventLawConfig`` overrides.
+LAWS = {
+    "absolute": {"kind": "absolute", "abs_threshold": 0.05},
+    "mixed": {"kind": "mixed", "abs_threshold": 0.02, "rel": 0.1},
+    "predictive": {"kind": "predictive", "abs_threshold": 0.05},
+    "predictive-relative": {"kind": "predictive", "width": "relative", "abs_threshold": 0.01},
+    "periodic": {"kind": "periodic", "period": 0.5},
+}
+
+
+def _bracket_violations(result) -> int:
+    """Grid points where the run's bracket misses the true state (round-off allowed)."""
+    tol = bracket_tolerance(np.stack([result.x, result.upper]))
+    return int(np.sum(np.any((result.upper < result.x - tol) | (result.lower > result.x + tol), axis=1)))
+
+
+def _band_leaks(result) -> int:
+    """Grid points where the noiseless output is outside the band the law keeps (after t0)."""
+    design, events = result.design, result.events
+    law = design.law
+    if not laws.has_band(law):
+        return 0
+    replica = Replica(design) if laws.predictive(law) else None
+    leaks, k = 0, 0
+    if replica is not None:
+        replica.sent(events[0])
+    for t, y in zip(result.t.tolist(), result.y, strict=True):
+        while k + 1 < len(events) and events[k + 1].t <= t:
+            k += 1
+            if replica is not None:
+                replica.sent(events[k])
+        lo, hi = band(law, events[k].y) if replica is None else replica.band(t)
+        scale = 1e-9 * max(1.0, float(np.abs(y).max()))
+        leaks += int(np.any(y < lo - scale) or np.any(y > hi + scale))
+    return leaks
+
+
+@pytest.mark.filterwarnings("ignore:.*not observable:UserWarning")
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(design=positive_designs(with_input=True, gains=(0.3, 0.9)), which=st.sampled_from(sorted(LAWS)))
+def test_each_law_keeps_its_band_and_the_bracket_holds(design, which: str) -> None:
+    """Random positive plants, each law: the output stays in the declared band between events, the
+    bracket holds at every grid point and event time, and the run is guaranteed."""
+    design = design.with_law(**LAWS[which])
+    try:
+        result = simulate(design, max_events=5000, grid=design.scenario.horizon / 600)
+    except InputError as exc:  # a degenerate band firing without bound is refused, never silently run
+        assume("firing without bound" not in str(exc))
+        raise
+    m = result.metrics
+    assert _band_leaks(result) == 0
+    assert _bracket_violations(result) == 0 and m.bracket_held, (m.min_upper_margin, m.min_lower_margin)
+    assert m.guaranteed, m.guarantee_notes
+
+
+def _drive_with(events, observer: BracketObserver, source: SampleSource, step: float) -> int:
+    """Apply ``events`` to ``observer`` and count grid points where its bracket misses the truth."""
+    bad, k, T = 0, 0, source.horizon
+    for t in np.arange(0.0, T, step).tolist():
+        while k < len(events) and events[k].t <= t:
+            observer.apply(events[k].t, events[k].y)
+            k += 1
+        est, x = observer.estimate(t), source.state_at(t)
+        tol = float(bracket_tolerance(np.stack([x, est.upper])))
+        bad += int(np.any(est.upper < x - tol) or np.any(est.lower > x + tol))
+    return bad
+
+
+@pytest.mark.parametrize(
+    ("sensor", "observer"),
+    [
+        ({"kind": "absolute", "abs_threshold": 0.2}, {"kind": "absolute", "abs_threshold": 0.01}),
+        ({"kind": "mixed", "abs_threshold": 0.01, "rel": 0.4}, {"kind": "mixed", "abs_threshold": 0.01, "rel": 0.02}),
+        ({"kind": "predictive", "abs_threshold": 0.3}, {"kind": "predictive", "abs_threshold": 0.01}),
+        (  # a predictor mismatch: the sensor's replica started from another bracket than the observer
+            {"kind": "predictive", "abs_threshold": 0.01},
+            {"kind": "predictive", "abs_threshold": 0.01, "xhat0": [6.0, 12.0]},
+        ),
+        ({"kind": "periodic", "period": 1.0}, {}),  # periodic samples into an observer that assumes a band
+    ],
+    ids=["absolute", "mixed", "predictive", "predictor-mismatch", "periodic"],
+)
+def test_an_observer_driven_by_a_narrower_band_than_the_sensor_keeps_breaks(sensor: dict, observer: dict) -> None:
+    """The must-break case of each law: the same events, an observer that assumes another band."""
+    base = example1()
+    base = base.with_scenario(base.scenario.with_overrides(x0=np.array([3.0, 1.0]), xhat0=np.array([6.0, 4.0])))
+    observer = dict(observer)
+    xhat0 = observer.pop("xhat0", None)
+    kept, assumed = base.with_law(**sensor), base.with_law(**observer)
+    if xhat0 is not None:
+        assumed = assumed.with_scenario(assumed.scenario.with_overrides(xhat0=np.array(xhat0)))
+    source = SampleSource(kept, policy="periodic" if sensor["kind"] == "periodic" else "event", period=1.0)
+    events = list(predictive_events(source) if laws.predictive(kept.law) else source)
+    step = source.horizon / 2000
+    assert _drive_with(events, BracketObserver(kept), source, step) == 0  # the band it keeps: held
+    assert _drive_with(events, BracketObserver(assumed), source, step) > 0  # another band: broken
+
+
+def test_the_replica_and_the_observer_predict_the_same_at_every_sample() -> None:
+    """The sensor's replica, fed what it sent, and the observer, fed what it received over the wire
+    format, give the same prediction at every reading and every sample (to round-off: here exactly)."""
+    from etpo.shared.readings import ReadingTrigger, simulated_readings
+
+    design = example1().with_law(kind="predictive", abs_threshold=0.01)
+    design = design.with_scenario(design.scenario.with_overrides(x0=np.array([3.0, 1.0])))
+    replica = Replica(design)
+    trigger = ReadingTrigger(design.law, 1, design.system.m, predictor=replica)
+    observer = BracketObserver(design)
+    source = SampleSource(design, policy="event")
+    worst, samples = 0.0, 0
+    for rd in simulated_readings(source.trajectory(0.01)):
+        ev = trigger.offer(rd)
+        if ev is not None:
+            wire = decode_sample(encode_sample(design.design_id, 1, ev), design_id=design.design_id, n_outputs=1)
+            observer.apply(wire.event.t, wire.event.y, wire.event.u)
+            samples += 1
+        worst = max(worst, float(np.abs(replica.prediction(rd.t) - observer.prediction(rd.t)).max()))
+    assert samples > 3
+    assert worst <= 1e-12 * max(1.0, float(np.abs(observer.prediction()).max()))
+
+
+def test_a_sensor_and_an_observer_with_different_laws_refuse_each_other() -> None:
+    """The law and its parameters are in the design id: a sample of one law is refused by the other."""
+    relative = example1()
+    ids = {relative.design_id}
+    for kw in LAWS.values():
+        ids.add(relative.with_law(**kw).design_id)
+    ids.add(relative.with_law(kind="predictive", abs_threshold=0.06).design_id)
+    assert len(ids) == len(LAWS) + 2
+    pred = relative.with_law(**LAWS["predictive"])
+    ev = next(iter(SampleSource(relative)))
+    with pytest.raises(WireError):
+        decode_sample(encode_sample(pred.design_id, 1, ev), design_id=relative.design_id, n_outputs=1)
+
+
+def test_the_relative_law_keeps_its_table_and_id(tmp_path) -> None:
+    """Today's law writes the five keys it always wrote (so existing design ids stay); every kind
+    round-trips through a design file, and an edited kind is refused by the id check."""
+    d = example1()
+    assert list(d.law.to_dict()) == ["alpha", "beta", "rule", "abs_threshold", "min_inter_event"]
+    for kw in LAWS.values():
+        dk = d.with_law(**kw)
+        save_design(dk, tmp_path / "d.toml")
+        back = load_design(tmp_path / "d.toml")
+        assert back.law == dk.law and back.design_id == dk.design_id
+    text = (tmp_path / "d.toml").read_text().replace('kind = "periodic"', 'kind = "absolute"')
+    (tmp_path / "e.toml").write_text(text)
+    with pytest.raises((DesignError, InputError)):
+        load_design(tmp_path / "e.toml")
+
+
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"kind": "absolute"}, "absolute law needs abs_threshold > 0"),
+        ({"kind": "mixed", "abs_threshold": 0.1}, "mixed law needs rel > 0"),
+        ({"kind": "periodic"}, "periodic law needs period > 0"),
+        ({"kind": "predictive"}, "predictive law needs abs_threshold > 0"),
+        ({"kind": "absolute", "abs_threshold": 0.1, "rel": 0.2}, "rel is not a parameter of the absolute law"),
+        ({"kind": "sometimes"}, "kind must be one of"),
+        ({"kind": "absolute", "abs_threshold": 0.1, "rule": "paper"}, "rule 'paper' belongs to the relative law"),
+    ],
+)
+def test_a_law_missing_its_parameter_is_refused(kw: dict, message: str) -> None:
+    with pytest.raises(InputError, match=message):
+        EventLawConfig(0.3, 1.5, **kw)
+
+
+def test_the_predictive_coupling_is_metzler_and_the_midpoint_runs_the_model() -> None:
+    """Absolute width, exact plant: the coupled ``F`` is Metzler; in midpoint/width coordinates it is
+    ``blockdiag(A, A - L C)`` (docs/design.md, "Laws"); the periodic law runs ``blockdiag(A, A)``."""
+    d = example1().with_law(**LAWS["predictive"])
+    F = dynamics_for(d).flow.F
+    n = d.system.n
+    off = F - np.diag(np.diag(F))
+    assert np.all(off >= 0)
+    A, LC = d.system.dense_A(), d.L @ d.system.C
+    T = np.block([[0.5 * np.eye(n), 0.5 * np.eye(n)], [np.eye(n), -np.eye(n)]])  # (m, w) = T z
+    G = T @ F @ np.linalg.inv(T)
+    assert np.allclose(G, np.block([[A, np.zeros((n, n))], [np.zeros((n, n)), A - LC]]), atol=1e-12)
+    P = dynamics_for(example1().with_law(**LAWS["periodic"])).flow.F
+    assert np.allclose(P, np.block([[A, np.zeros((n, n))], [np.zeros((n, n)), A]]))
+    assert intersects(d) and not intersects(example1())
+
+
+def test_simulate_runs_each_law_from_the_command_line(tmp_path, capsys) -> None:
+    path = tmp_path / "d.toml"
+    save_design(example1(), path)
+    for args in (
+        ["--law", "absolute", "--abs-threshold", "0.05"],
+        ["--law", "mixed", "--abs-threshold", "0.02", "--rel", "0.1"],
+        ["--law", "predictive", "--abs-threshold", "0.05"],
+        ["--law", "periodic", "--period", "0.5"],
+    ):
+        capsys.readouterr()
+        assert etpo_main(["simulate", str(path), "--json", *args]) == 0, args
+        s = json.loads(capsys.readouterr().out)
+        assert s["event_law"]["kind"] == args[1] and s["bracket_held"] and s["guaranteed"]
+    capsys.readouterr()
+    assert etpo_main(["simulate", str(path), "--law", "absolute"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "abs_threshold > 0" in err[0]
+
+
+def test_a_predictive_sensor_without_its_replica_is_refused() -> None:
+    from etpo.shared.readings import ReadingTrigger
+
+    law = replace(example1().law, kind="predictive", abs_threshold=0.1)
+    with pytest.raises(ValueError, match="replica"):
+        ReadingTrigger(law, 1, 0)
