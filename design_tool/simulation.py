@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from etpo.design_tool.certificate import matrix_two_norm
+from etpo.design_tool.coupled_certificate import coupled_checks
 from etpo.shared import laws
 from etpo.shared.assumptions import Failure
 from etpo.shared.design_file import Design
@@ -223,6 +224,7 @@ class SimulationResult:
             **self.metrics.to_dict(),
             "design_id": self.design.design_id,
             "event_law": self.design.law.to_dict(),
+            **({"law_dynamics": checks} if (checks := coupled_checks(self.design)) else {}),
             "settings": self.settings.to_dict(),
             "log": [
                 {"seq": e.seq, "t": e.t, "y": [float(v) for v in e.y], "reason": e.reason_name, "output": e.output}

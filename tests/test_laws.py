@@ -234,3 +234,25 @@ def test_a_predictive_sensor_without_its_replica_is_refused() -> None:
     law = replace(example1().law, kind="predictive", abs_threshold=0.1)
     with pytest.raises(ValueError, match="replica"):
         ReadingTrigger(law, 1, 0)
+
+
+def test_the_coupled_certificate_reports_the_predictive_dynamics() -> None:
+    """Absolute width: F is Metzler with the spectrum of A and A - L C; any width keeps it Metzler, and a
+    gain whose A - L C is not Metzler is named; static laws have nothing to add."""
+    from etpo.design_tool.coupled_certificate import coupled_checks
+    from etpo.shared.model import spectral_abscissa
+
+    d = example1()
+    A, LC = d.system.dense_A(), d.L @ d.system.C
+    c = coupled_checks(d.with_law(**LAWS["predictive"]))
+    assert c["metzler"] and c["hurwitz"] and c["first_negative"] is None
+    assert c["spectral_abscissa"] == pytest.approx(max(spectral_abscissa(A), spectral_abscissa(A - LC)), abs=1e-9)
+    assert c["width_spectral_abscissa"] == pytest.approx(spectral_abscissa(A - LC), abs=1e-12)
+    wide = coupled_checks(d.with_law(beta=3.0, kind="predictive", width="relative", abs_threshold=0.01))
+    assert wide["metzler"]  # any slope a >= 0 keeps A - L C + a L C / 2 at least as Metzler as A - L C
+    from sim_helpers import three_tank
+
+    paper = coupled_checks(three_tank().with_law(**LAWS["predictive"]))  # the paper's L2: A - L C not Metzler
+    assert not paper["metzler"] and paper["first_negative"]["entry"] == [0, 1]
+    assert coupled_checks(d) == {}
+    assert coupled_checks(d.with_law(**LAWS["periodic"]))["spectral_abscissa"] == pytest.approx(spectral_abscissa(A))
