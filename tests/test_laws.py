@@ -256,3 +256,18 @@ def test_the_coupled_certificate_reports_the_predictive_dynamics() -> None:
     assert not paper["metzler"] and paper["first_negative"]["entry"] == [0, 1]
     assert coupled_checks(d) == {}
     assert coupled_checks(d.with_law(**LAWS["periodic"]))["spectral_abscissa"] == pytest.approx(spectral_abscissa(A))
+
+
+def test_a_predictive_observer_restored_from_its_snapshot_continues_bit_for_bit() -> None:
+    """The prediction's offset belongs to the last sample: a snapshot taken later restores it exactly."""
+    d = example1().with_law(**LAWS["predictive"])
+    source = SampleSource(d)
+    events = list(predictive_events(source))[:4]
+    a = BracketObserver(d)
+    for ev in events:
+        a.apply(ev.t, ev.y)
+    a.advance(events[-1].t + 0.3)
+    b = BracketObserver.restored(d, json.loads(json.dumps(a.snapshot())))
+    for t in (events[-1].t + 0.3, events[-1].t + 1.0):
+        assert b.prediction(t).tolist() == a.prediction(t).tolist()
+        assert b.estimate(t).upper.tolist() == a.estimate(t).upper.tolist()
