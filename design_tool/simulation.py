@@ -323,7 +323,7 @@ def simulate(
         clip_noise=clip_noise,
     )
     observer = BracketObserver(design)
-    events = tuple(predictive_events(source) if laws.predictive(design.law) else source)
+    events = tuple(predictive_events(source, seed=seed) if laws.predictive(design.law) else source)
 
     ts, X, Y = source.trajectory(step)
     N, n = X.shape

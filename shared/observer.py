@@ -51,6 +51,7 @@ __all__ = [
     "BracketObserver",
     "Estimate",
     "bracket_tolerance",
+    "check_period",
     "dynamics_for",
     "intersects",
     "prediction_coupling",
@@ -152,6 +153,8 @@ class BracketObserver:
         self._bounds = bounds
         self._predictive = laws.predictive(self.law)
         self._offset = np.zeros(sysm.r)
+        #: A predictive law under a sampled monitor: its drive is re-held at every check ``j h`` (0: continuous).
+        self._check_period = check_period(design)
         self._robust = intersects(design)
         #: What this observer has seen of the declared assumptions (checks nothing for an exact plant).
         self.assumptions = AssumptionMonitor(bounds if self._robust else None)
@@ -210,27 +213,59 @@ class BracketObserver:
 
     def forcing(self, t: float) -> list[Any]:
         """The held forcing ``E u(t) + K d`` in the dynamics' coordinates."""
-        if self._constant_input:
-            return self._c
-        return [a + b for a, b in zip(self.dynamics.input_forcing(self.inputs.at(t)), self._c, strict=True)]
+        return self._forcing_with(self._c, t)
 
-    def _propagated(self, t: float) -> list[Any]:
+    def _forcing_with(self, c: list[Any], t: float) -> list[Any]:
+        if self._constant_input:
+            return c
+        return [a + b for a, b in zip(self.dynamics.input_forcing(self.inputs.at(t)), c, strict=True)]
+
+    def _run(self, q: list[Any], c: list[Any], a: float, b: float) -> list[Any]:
+        """The state ``q`` at ``a`` carried to ``b >= a`` under the held part ``c`` (and the known input)."""
+        if b == a:
+            return q
+        if self._constant_input:
+            return self.dynamics.step(q, c, b - a)
+        cuts = [a, *self.inputs.switch_times(a, b), b]
+        for s0, s1 in itertools.pairwise(cuts):
+            q = self.dynamics.step(q, self._forcing_with(c, s0), s1 - s0)
+        return q
+
+    def _propagated_with_drive(self, t: float) -> tuple[list[Any], list[Any]]:
+        """``(q, c)`` at ``t``: the state and the held forcing then (the held forcing changes between
+        samples only under a predictive law checked every ``sample_period``, at each check)."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
-        if t == self.t:
-            return self._q
-        if self._constant_input:
-            return self.dynamics.step(self._q, self.forcing(self.t), t - self.t)
-        q = self._q
-        cuts = [self.t, *self.inputs.switch_times(self.t, t), t]
-        for a, b in itertools.pairwise(cuts):
-            q = self.dynamics.step(q, self.forcing(a), b - a)
-        return q
+        h = self._check_period
+        if not h:
+            return self._run(self._q, self._c, self.t, t), self._c
+        q, c, s = self._q, self._c, self.t
+        j = math.floor(s / h + 1e-9) + 1
+        while j * h <= t * (1 + 1e-15):
+            q = self._run(q, c, s, j * h)
+            s = j * h
+            c = self._check_forcing(q)
+            j += 1
+        return self._run(q, c, s, t), c
+
+    def _propagated(self, t: float) -> list[Any]:
+        return self._propagated_with_drive(t)[0]
+
+    def _check_forcing(self, q: list[Any]) -> list[Any]:
+        """The drive a predictive law checked at a check time holds until the next check: the proven
+        band at the prediction ``yhat = C m + e_k`` of the bracket ``q`` then (docs/design.md, "Laws")."""
+        z = self.dynamics.bracket(q)
+        n = self.n
+        mid = 0.5 * (np.array(z[:n]) + np.array(z[n:]))
+        assert self._band is not None
+        return self._holding(
+            self.dynamics.drive_forcing_floats(self._band.affine_edges(self.design.system.C @ mid + self._offset))
+        )
 
     def advance(self, t: float) -> None:
         """Move the observer's state to plant time ``t``."""
         if t != self.t:
-            self._q = self._propagated(t)
+            self._q, self._c = self._propagated_with_drive(t)
         self.t = float(t)  # also for an equal t: -0.0 after 0.0 is published as given
 
     def hold(self, y_k: np.ndarray) -> None:
@@ -256,8 +291,10 @@ class BracketObserver:
         the coupling of :func:`dynamics_for`)."""
         if self._band is None:
             edges = drive_edges(self.law, y_k)
+        elif self._check_period:  # checked at samples: the band at yhat = C m + e_k = y_k, held to the next check
+            return self._check_forcing(self._q)
         elif self._predictive:
-            edges = self._band.offset_edges(self._offset)
+            edges = self._band.affine_edges(self._offset)
         else:
             edges = self._band.edges(y_k)
         return self._holding(self.dynamics.drive_forcing_floats(edges))
@@ -313,6 +350,9 @@ class BracketObserver:
         if laws.has_band(self.law) and not laws.predictive(self.law):
             mon.check_band(t, *band.band_edges(y))
         lo, hi = reading_interval(y, b.v_abs, b.v_rel, b.y_min, b.y_max)
+        if self.design.uncertainty is None:  # an exact plant here for its law: allow the bracket's round-off
+            slack = BRACKET_RTOL * np.maximum(1.0, np.abs(y))
+            lo, hi = np.maximum(lo - slack, 0.0), hi + slack
         cut = intersect(self.lower, self.upper, self.design.system.C, lo, hi)
         mon.check_intersection(t, cut.empty)
         if not cut.empty:
@@ -344,6 +384,7 @@ class BracketObserver:
             "y_held": list(self._y),
             "samples_applied": self.samples_applied,
             **({"offset": self._offset.tolist()} if self._predictive else {}),
+            **({"c": [[complex(v).real, complex(v).imag] for v in self._c]} if self._check_period else {}),
             # What the robust observer has seen fail (absent when nothing has: exact designs' snapshots
             # are unchanged).
             **({"assumptions": [asdict(f) for f in self.assumptions.failures]} if self.assumptions.failures else {}),
@@ -365,6 +406,10 @@ class BracketObserver:
                 obs._offset = np.array(data["offset"], dtype=float).reshape(r)
                 obs._y = _finite(data["y_held"], r).tolist()
                 obs._c = obs.held_forcing(obs._y)
+                if obs._check_period:  # the drive held since the last check, not the one at the snapshot's time
+                    c = np.array(data["c"], dtype=float)
+                    cplx = any(isinstance(v, complex) for v in obs._c)
+                    obs._c = [complex(a, b) for a, b in c.tolist()] if cplx else c[:, 0].tolist()
             else:
                 obs.hold(_finite(data["y_held"], r))
             obs.samples_applied = int(data["samples_applied"])
@@ -396,7 +441,7 @@ class BracketObserver:
             return np.empty(0), np.empty((0, n)), np.empty((0, n))
         k = int(np.floor((t_end - self.t) / h + 1e-9))
         ts = self.t + h * np.arange(k + 1)
-        if self.inputs.switch_times(self.t, t_end):
+        if self.inputs.switch_times(self.t, t_end) or self._check_period:
             ests = [self.estimate(float(t)) for t in ts]
             return ts, np.array([e.upper for e in ests]), np.array([e.lower for e in ests])
         g = np.array(self.dynamics.bracket(self.forcing(self.t)))  # the forcing in plain coordinates
@@ -425,6 +470,13 @@ def intersects(design: Design) -> bool:
     if not laws.has_band(design.law) or laws.predictive(design.law):
         return True
     return design.uncertainty is not None and design.uncertainty.needs_robust_observer
+
+
+def check_period(design: Design) -> float:
+    """The declared check period of a predictive law under a sampled monitor (0: exact monitor, or
+    another law): its prediction is then held from check to check, not coupled continuously."""
+    b = design.uncertainty
+    return float(b.sample_period) if laws.predictive(design.law) and b is not None else 0.0
 
 
 def _bounds(design: Design) -> Uncertainty:
@@ -468,7 +520,7 @@ def dynamics_for(design: Design) -> BracketDynamics:
         coupling, K = None, design.L
         if not laws.has_band(design.law):
             LC, K = np.zeros_like(LC), np.zeros_like(design.L)
-        elif laws.predictive(design.law):
+        elif laws.predictive(design.law) and not check_period(design):
             coupling = prediction_coupling(design)
         dyn = _DYNAMICS[key] = BracketDynamics(
             A_hi - LC, A_lo - LC, B_hi, B_lo, K, K, coupling=coupling, constant=w if np.any(w) else None

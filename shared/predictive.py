@@ -68,24 +68,38 @@ def replica_for(design: Design) -> Replica | None:
     return Replica(design) if laws.predictive(design.law) else None
 
 
-def predictive_events(source: SampleSource) -> Iterator[Event]:
-    """The transmissions of a predictive sensor on ``source``'s plant (exact monitor, noiseless).
+def predictive_events(source: SampleSource, *, seed: int = 0) -> Iterator[Event]:
+    """The transmissions of a predictive sensor on ``source``'s plant.
+
+    The exact monitor finds the crossings of the moving band (noiseless); the sampled monitor runs
+    the sensor's own trigger (:class:`~etpo.shared.readings.ReadingTrigger` with a :class:`Replica`)
+    on readings every ``source.h`` (with ``source.noise_std``, seeded by ``seed``).
 
     Raises
     ------
     InputError
-        For another monitor, noise, or a minimum inter-event time (not supported by this monitor).
+        For noise under the exact monitor, or a minimum inter-event time (not supported yet).
     ZenoError
         After ``source.max_events`` events.
     """
+    from etpo.shared.readings import ReadingTrigger, simulated_readings
     from etpo.shared.sensor_core import ZenoError
 
     design = source.design
-    if source.monitor != "exact" or source.noise_std > 0:
-        raise InputError("the predictive law is simulated with the exact, noiseless monitor only")
     if design.law.min_inter_event > 0:
         raise InputError("the predictive law does not support min_inter_event yet")
     replica = Replica(design)
+    if source.monitor == "sampled":
+        sysm = design.system
+        trigger = ReadingTrigger(design.law, sysm.r, sysm.m, predictor=replica)
+        readings = simulated_readings(source.trajectory(source.h), noise_std=source.noise_std, seed=seed)
+        for ev in trigger.events(readings):
+            if ev.seq > source.max_events:
+                raise ZenoError(f"more than {source.max_events} events before t = {ev.t:.6g} s (predictive law)")
+            yield ev
+        return
+    if source.noise_std > 0:
+        raise InputError("the predictive law's exact monitor is noiseless; use --monitor sampled for noise")
     F = replica.observer.dynamics.flow.F
     rate = max(source.plant.rate_scale(), float(np.max(np.abs(np.linalg.eigvals(F)))), 1e-9)
     T = source.horizon

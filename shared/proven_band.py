@@ -86,7 +86,7 @@ class ProvenBand:
         :class:`~etpo.shared.assumptions.AssumptionMonitor`, not silently turned into an infinite drive.
         """
         if laws.predictive(self.law):
-            raise ValueError("a predictive band's drive depends on the prediction offset: use offset_edges")
+            raise ValueError("a predictive band's drive depends on the prediction offset: use affine_edges")
         if not laws.has_band(self.law):
             return [0.0] * (2 * len(self.margin))
         b = self.bounds
@@ -95,12 +95,14 @@ class ProvenBand:
         _, hi = reading_interval(hi_band, b.v_abs, b.v_rel, *self._open)
         return [*(hi + self.margin).tolist(), *np.maximum(lo - self.margin, 0.0).tolist()]
 
-    def offset_edges(self, offset: np.ndarray) -> list[float]:
-        """The held drive of a predictive band, ``[a_hi e + b_hi..., a_lo e + b_lo...]`` for the prediction's
-        offset ``e`` (the slopes on ``C m`` act through the observer's coupling)."""
+    def affine_edges(self, v: np.ndarray) -> list[float]:
+        """``[a_hi v + b_hi..., a_lo v + b_lo...]``: the proven predictive band at ``v``. With ``v`` the
+        prediction ``yhat`` it is the drive of a band held from check to check; with ``v`` the offset
+        ``e_k`` it is the held part of the continuous drive (the slopes on ``C m`` then act through the
+        observer's coupling)."""
         p = self.affine()
-        e = np.asarray(offset, dtype=float)
-        return [*(p.a_hi * e + p.b_hi).tolist(), *(p.a_lo * e + p.b_lo).tolist()]
+        v = np.asarray(v, dtype=float)
+        return [*(p.a_hi * v + p.b_hi).tolist(), *(p.a_lo * v + p.b_lo).tolist()]
 
     def affine(self) -> ProvenAffine:
         """The predictive band's proven bound on the true output (slopes and offsets, ``(r,)`` each).

@@ -445,7 +445,8 @@ def bracket_guarantee(
     notes: list[str] = []
     law = design.law
     bounds = design.uncertainty if design.uncertainty is not None and design.uncertainty.needs_robust_observer else None
-    notes.extend(law_notes(law, policy=policy, monitor=monitor))
+    period = bounds.sample_period if bounds is not None else 0.0
+    notes.extend(law_notes(law, policy=policy, monitor=monitor, h=h, sample_period=period))
     if policy != "event" and not (policy == "periodic" and law.kind == "periodic"):
         notes.append(f"policy {policy!r}: the observer assumes the event law's band, which this policy does not keep")
     elif law.rule != "positive":

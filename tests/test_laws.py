@@ -121,13 +121,19 @@ def test_an_observer_driven_by_a_narrower_band_than_the_sensor_keeps_breaks(sens
     assert _drive_with(events, BracketObserver(assumed), source, step) > 0  # another band: broken
 
 
-def test_the_replica_and_the_observer_predict_the_same_at_every_sample() -> None:
+@pytest.mark.parametrize("period", [0.0, 0.01], ids=["continuous", "held-at-checks"])
+def test_the_replica_and_the_observer_predict_the_same_at_every_sample(period: float) -> None:
     """The sensor's replica, fed what it sent, and the observer, fed what it received over the wire
-    format, give the same prediction at every reading and every sample (to round-off: here exactly)."""
+    format, give the same prediction at every reading and every sample (to round-off: here exactly),
+    with the continuous prediction and with the one held from check to check (a sampled monitor)."""
     from etpo.shared.readings import ReadingTrigger, simulated_readings
+    from etpo.shared.uncertainty import Uncertainty
 
     design = example1().with_law(kind="predictive", abs_threshold=0.01)
     design = design.with_scenario(design.scenario.with_overrides(x0=np.array([3.0, 1.0])))
+    if period:
+        exact = Uncertainty.exact(design.system)
+        design = replace(design, uncertainty=replace(exact, sample_period=period, x_max=np.full(2, 10.0)))
     replica = Replica(design)
     trigger = ReadingTrigger(design.law, 1, design.system.m, predictor=replica)
     observer = BracketObserver(design)

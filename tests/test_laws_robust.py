@@ -24,6 +24,8 @@ STATIC = {
     "absolute": {"kind": "absolute", "abs_threshold": 0.05},
     "mixed": {"kind": "mixed", "abs_threshold": 0.02, "rel": 0.1},
     "periodic": {"kind": "periodic", "period": 0.2},
+    "predictive": {"kind": "predictive", "abs_threshold": 0.05},  # held from check to check (sampled)
+    "predictive-relative": {"kind": "predictive", "width": "relative", "abs_threshold": 0.02},
 }
 
 
@@ -117,9 +119,7 @@ def _run_readings(
 @pytest.mark.filterwarnings("ignore:.*not observable:UserWarning")
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 3), r=st.integers(1, 2), which=st.sampled_from(sorted(STATIC)))
-def test_static_and_periodic_laws_hold_under_noise_disturbance_and_the_sampled_margin(
-    seed: int, n: int, r: int, which: str
-) -> None:
+def test_every_law_holds_under_noise_disturbance_and_the_sampled_margin(seed: int, n: int, r: int, which: str) -> None:
     """Readings every H with noise at the bound, models switching inside the bounds: 0 violations."""
     case = _case(seed, n, r, STATIC[which], noisy=True, period=H)
     assume(case is not None)
@@ -130,23 +130,27 @@ def test_static_and_periodic_laws_hold_under_noise_disturbance_and_the_sampled_m
     assert events >= 1
 
 
-@pytest.mark.parametrize("which", ["absolute", "mixed"])
-def test_a_static_law_without_the_sampled_margin_breaks(which: str) -> None:
-    """The same readings once a second into an observer whose design declares the exact monitor."""
+@pytest.mark.parametrize("which", ["absolute", "mixed", "predictive"])
+def test_a_law_without_the_sampled_margin_breaks(which: str) -> None:
+    """The same readings once a second into an observer whose design declares the exact monitor. (The
+    predictive band follows an exact model's prediction, so its run needs a model error to break:
+    a disturbance inside its declared bound, which the prediction's midpoint gets only half of.)"""
     A = np.array([[-3.0, 0.0], [0.0, -1.0]])
     C = np.array([[1.0, 0.0]])
     inf = np.full(1, np.inf)
+    w = np.array([1.0, 0.0]) if which == "predictive" else np.zeros(2)
 
     def bounds(period: float) -> Uncertainty:
         z = np.zeros(2)
-        return Uncertainty(A, A, np.zeros((2, 1)), np.zeros((2, 1)), z, z, z[:1], z[:1], -inf, inf,
+        return Uncertainty(A, A, np.zeros((2, 1)), np.zeros((2, 1)), z, w, z[:1], z[:1], -inf, inf,
                            sample_period=period, x_max=np.full(2, 20.0))  # fmt: skip
 
-    law = {"kind": which, "abs_threshold": 0.3, **({"rel": 0.2} if which == "mixed" else {})}
+    delta = 0.05 if which == "predictive" else 0.3
+    law = {"kind": which, "abs_threshold": delta, **({"rel": 0.2} if which == "mixed" else {})}
     start = (np.array([0.0]), np.zeros(2), np.array([12.0, 4.0]), np.array([10.0, 3.0]), 6.0)
     gain, config = np.array([[2.0], [0.0]]), EventLawConfig(0.3, 1.5, **law)
     designs = [interval_design(bounds(period), C, gain, config, *start) for period in (1.0, 0.0)]
-    pieces = [Piece(0.0, A, np.zeros((2, 1)), np.zeros(2))]
+    pieces = [Piece(0.0, A, np.zeros((2, 1)), w)]
     held = _run_readings(designs[0], pieces, None, h=1.0, sub=8)
     broken = _run_readings(designs[1], pieces, None, h=1.0, sub=8)
     assert held[0] == 0 and held[1] > 1
