@@ -34,13 +34,11 @@ import numpy as np
 
 from etpo.design_tool.certificate import matrix_two_norm
 from etpo.design_tool.coupled_certificate import coupled_checks
-from etpo.shared import laws
 from etpo.shared.assumptions import Failure
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import REASON_NAMES, TRIGGER_INITIAL, TRIGGER_LATE, Event
 from etpo.shared.observer import BracketObserver, bracket_tolerance
-from etpo.shared.predictive import predictive_events
 from etpo.shared.sensor_core import SampleSource, bracket_guarantee
 
 __all__ = [
@@ -299,10 +297,6 @@ def simulate(
     """
     scenario = design.scenario.with_overrides(x0=x0, xhat0=xhat0, horizon=horizon)
     design = design.with_scenario(scenario)
-    if not laws.has_band(design.law):  # the periodic law is the periodic policy at the law's period
-        if policy not in ("event", "periodic"):
-            raise InputError(f"the periodic law sends every {design.law.period:g} s; policy {policy!r} is another law")
-        policy, period = "periodic", design.law.period
     T = scenario.horizon
     step = T / DEFAULT_GRID_POINTS if grid is None else float(grid)
     if not np.isfinite(step) or step <= 0:
@@ -323,7 +317,8 @@ def simulate(
         clip_noise=clip_noise,
     )
     observer = BracketObserver(design)
-    events = tuple(predictive_events(source, seed=seed) if laws.predictive(design.law) else source)
+    events = tuple(source)
+    policy, period = source.policy, source.period  # the periodic law runs the periodic policy
 
     ts, X, Y = source.trajectory(step)
     N, n = X.shape

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 
+from etpo.shared import laws
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import (
@@ -132,6 +133,10 @@ class SampleSource:
     ) -> None:
         if policy not in POLICIES:
             raise InputError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+        if not laws.has_band(design.law):  # the periodic law is the periodic policy at the law's period
+            if policy == "deadband":
+                raise InputError(f"the periodic law sends every {design.law.period:g} s; policy 'deadband' is another")
+            policy, period = "periodic", design.law.period
         if monitor not in MONITORS:
             raise InputError(f"monitor must be one of {', '.join(MONITORS)}, got {monitor!r}")
         for name, v, strict in (
@@ -156,6 +161,7 @@ class SampleSource:
         self.monitor = monitor
         self.h = float(h)
         self.noise_std = float(noise_std)
+        self.seed = int(seed)
         self.max_events = int(max_events)
         self.scenario = design.scenario.with_overrides(x0=x0, horizon=horizon)
         self.horizon = self.scenario.horizon
@@ -227,6 +233,11 @@ class SampleSource:
 
     # -- events ---------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Event]:
+        if self.policy == "event" and laws.predictive(self.design.law):  # the band follows the sensor's replica
+            from etpo.shared.predictive import predictive_events
+
+            yield from predictive_events(self, seed=self.seed)
+            return
         y0 = self._measure(self.state_at(0.0))
         yield Event(0, 0.0, y0, TRIGGER_INITIAL, -1)
         if self.policy == "periodic":

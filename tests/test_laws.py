@@ -277,3 +277,18 @@ def test_a_predictive_observer_restored_from_its_snapshot_continues_bit_for_bit(
     for t in (events[-1].t + 0.3, events[-1].t + 1.0):
         assert b.prediction(t).tolist() == a.prediction(t).tolist()
         assert b.estimate(t).upper.tolist() == a.estimate(t).upper.tolist()
+
+
+def test_the_sensor_s_sample_source_keeps_every_law_under_its_default_policy() -> None:
+    """What the sensor service iterates (SampleSource, policy 'event'): the periodic law sends every
+    period, the predictive law follows its replica (the observer's bracket holds on those events)."""
+    d = example1()
+    periodic = [ev.t for ev in SampleSource(d.with_law(kind="periodic", period=2.5))]
+    assert periodic == [0.0, 2.5, 5.0, 7.5, 10.0]
+    pred = d.with_law(**LAWS["predictive"])
+    source = SampleSource(pred)
+    events = list(source)
+    assert len(events) > 2 and events[0].reason_name == "initial"
+    assert _drive_with(events, BracketObserver(pred), source, source.horizon / 1000) == 0
+    with pytest.raises(InputError, match="periodic law"):
+        SampleSource(d.with_law(kind="periodic", period=1.0), policy="deadband", deadband=0.1)
