@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from etpo.design_tool.certificate import matrix_two_norm
+from etpo.design_tool.coupled_certificate import coupled_checks
 from etpo.shared.assumptions import Failure
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
@@ -221,6 +222,7 @@ class SimulationResult:
             **self.metrics.to_dict(),
             "design_id": self.design.design_id,
             "event_law": self.design.law.to_dict(),
+            **({"law_dynamics": checks} if (checks := coupled_checks(self.design)) else {}),
             "settings": self.settings.to_dict(),
             "log": [
                 {"seq": e.seq, "t": e.t, "y": [float(v) for v in e.y], "reason": e.reason_name, "output": e.output}
@@ -316,6 +318,7 @@ def simulate(
     )
     observer = BracketObserver(design)
     events = tuple(source)
+    policy, period = source.policy, source.period  # the periodic law runs the periodic policy
 
     ts, X, Y = source.trajectory(step)
     N, n = X.shape

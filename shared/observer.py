@@ -34,17 +34,29 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from etpo.shared import laws
 from etpo.shared.assumptions import AssumptionMonitor
 from etpo.shared.event_law import drive_edges
 from etpo.shared.measurement import intersect, reading_interval
 from etpo.shared.plant_file import InputSchedule
 from etpo.shared.propagation import BracketDynamics
 from etpo.shared.proven_band import ProvenBand
+from etpo.shared.uncertainty import Uncertainty
 
 if TYPE_CHECKING:
     from etpo.shared.design_file import Design
 
-__all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance", "dynamics_for", "intersects"]
+__all__ = [
+    "BRACKET_RTOL",
+    "BracketObserver",
+    "Estimate",
+    "bracket_tolerance",
+    "check_period",
+    "dynamics_for",
+    "intersects",
+    "prediction_coupling",
+    "proven_band",
+]
 
 
 #: Relative round-off allowance of a bracket check: the margins ``upper - x`` and ``x - lower`` are
@@ -137,21 +149,25 @@ class BracketObserver:
         self._c: list[Any] = self._holding([0.0] * (2 * n))  # no drive before the first sample
         self.samples_applied = 0
         self._input_held = False
-        bounds = design.uncertainty
+        bounds = _bounds(design)
+        self._bounds = bounds
+        self._predictive = laws.predictive(self.law)
+        self._offset = np.zeros(sysm.r)
         self._robust = intersects(design)
         #: What this observer has seen of the declared assumptions (checks nothing for an exact plant).
         self.assumptions = AssumptionMonitor(bounds if self._robust else None)
-        if self._robust and bounds is not None:
-            u_max = self.inputs.values.max(axis=0) if self.inputs.m else np.zeros(0)
-            self._band: ProvenBand | None = ProvenBand(self.law, bounds, sysm.C, u_max)
+        if self._robust:
+            self._band: ProvenBand | None = proven_band(design)
             self.assumptions.check_bracket(self.t, self.lower, self.upper)
         else:
             self._band = None
-        #: The sensor's check period: a check that sent nothing proves the output in the band at
-        #: ``t = j * check_period`` (0: no such cuts, the exact observer).
-        self.check_period = bounds.sample_period if self._band is not None and bounds is not None else 0.0
-        # The bracket cut at the latest check time reached since the last sample: (t, q, first empty cut).
-        self._cut_memo: tuple[float, list[Any], float | None] | None = None
+        #: The sensor's check period (:func:`check_period`): a check that sent nothing proves the output
+        #: in the band at ``t = j * check_period``, and a predictive law re-holds its drive there (0: none).
+        self.check_period = check_period(design)
+        # The state at the latest check time reached since the last sample: (t, q, c, first empty cut).
+        self._cut_memo: tuple[float, list[Any], list[Any], float | None] | None = None
+        # A predictive law checked every check_period re-holds its drive at each check (snapshots keep it).
+        self._holds_checks = self._predictive and self.check_period > 0
 
     @property
     def n(self) -> int:
@@ -202,48 +218,69 @@ class BracketObserver:
 
     def forcing(self, t: float) -> list[Any]:
         """The held forcing ``E u(t) + K d`` in the dynamics' coordinates."""
-        if self._constant_input:
-            return self._c
-        return [a + b for a, b in zip(self.dynamics.input_forcing(self.inputs.at(t)), self._c, strict=True)]
+        return self._forcing_with(self._c, t)
 
-    def _propagated(self, t: float, *, record: bool = False, at_t: bool = True) -> list[Any]:
+    def _forcing_with(self, c: list[Any], t: float) -> list[Any]:
+        if self._constant_input:
+            return c
+        return [a + b for a, b in zip(self.dynamics.input_forcing(self.inputs.at(t)), c, strict=True)]
+
+    def _propagated_with_drive(
+        self, t: float, *, record: bool = False, at_t: bool = True
+    ) -> tuple[list[Any], list[Any]]:
+        """``(q, c)`` at ``t``: the state and the held forcing then (the held forcing changes between
+        samples only under a predictive law checked every ``sample_period``, at each check)."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         if t == self.t:
-            return self._q
+            return self._q, self._c
         if self.check_period > 0 and self.samples_applied > 0:
             return self._checked_flow(t, record, at_t)
-        return self._flow(self._q, self.t, t)
+        return self._flow(self._q, self._c, self.t, t), self._c
 
-    def _flow(self, q: list[Any], a: float, b: float) -> list[Any]:
-        """``q`` at time ``a`` propagated to ``b >= a`` (no cuts)."""
+    def _propagated(self, t: float, *, record: bool = False, at_t: bool = True) -> list[Any]:
+        return self._propagated_with_drive(t, record=record, at_t=at_t)[0]
+
+    def _flow(self, q: list[Any], c: list[Any], a: float, b: float) -> list[Any]:
+        """The state ``q`` at ``a`` carried to ``b >= a`` under the held part ``c`` (and the known input; no cuts)."""
         if b == a:
             return q
         if self._constant_input:
-            return self.dynamics.step(q, self.forcing(a), b - a)
+            return self.dynamics.step(q, c, b - a)
         cuts = [a, *self.inputs.switch_times(a, b), b]
-        for c, d in itertools.pairwise(cuts):
-            q = self.dynamics.step(q, self.forcing(c), d - c)
+        for s0, s1 in itertools.pairwise(cuts):
+            q = self.dynamics.step(q, self._forcing_with(c, s0), s1 - s0)
         return q
 
-    def _checked_flow(self, t: float, record: bool, at_t: bool) -> list[Any]:
-        """The state at ``t``, cut at every check time after the last sample, up to ``t`` (``at_t``) or before it.
+    def _predicted(self, q: list[Any]) -> np.ndarray:
+        """``yhat = C m + e_k`` of the bracket state ``q`` (``m``: its midpoint, unclipped, as the coupling has it)."""
+        z = self.dynamics.bracket(q)
+        n = self.n
+        return self.design.system.C @ (0.5 * (np.array(z[:n]) + np.array(z[n:]))) + self._offset
+
+    def _checked_flow(self, t: float, record: bool, at_t: bool) -> tuple[list[Any], list[Any]]:
+        """``(q, c)`` at ``t``, with every check time after the last sample, up to ``t`` (``at_t``) or before it.
 
         The sensor checks its reading every :attr:`check_period` seconds (``t_j = j h``) and sends it
         when it leaves the band; a check before ``t`` that sent nothing proves ``C x(t_j)`` in the
         band widened by the noise bound (:meth:`ProvenBand.checked`), and cutting a valid bracket
-        down to it keeps it valid (cooperative comparison). :meth:`apply` leaves out the check at its
-        own ``t_k`` (that check sent the sample); :meth:`estimate` and :meth:`advance` use a check at
-        ``t`` (no sample was applied there). The cut states are memoised until the next sample (bit
-        for bit the same sequence of operations either way)."""
+        down to it keeps it valid (cooperative comparison). The band is the last sample's (static
+        laws) or the one at the prediction ``yhat(t_j)`` of the uncut bracket (predictive: what the
+        sensor's replica checks, :meth:`prediction`), whose proven edges the predictive observer
+        then holds as its drive to the next check; ``periodic`` keeps no band, so nothing is cut.
+        :meth:`apply` leaves out the check at its own ``t_k`` (that check sent the sample);
+        :meth:`estimate` and :meth:`advance` use a check at ``t`` (no sample was applied there). The
+        states are memoised until the next sample (bit for bit the same operations either way)."""
         h, band = self.check_period, self._band
         assert band is not None
         tol = 1e-9 * max(1.0, abs(t))
-        a, q, empty_at = self.t, self._q, None
+        a, q, c, empty_at = self.t, self._q, self._c, None
         memo = self._cut_memo
         if memo is not None and (memo[0] <= t + tol if at_t else memo[0] < t - tol):
-            a, q, empty_at = memo
-        lo, hi = band.checked(self._y)
+            a, q, c, empty_at = memo
+        cuts = laws.has_band(self.law)
+        if cuts and not self._predictive:
+            lo, hi = band.checked(self._y)
         C = self.design.system.C
         j = math.floor(a / h + 1e-9) + 1
         end = t + tol if at_t else t - tol
@@ -252,38 +289,65 @@ class BracketObserver:
             j += 1
             if tj <= a:
                 continue
-            q = self._flow(q, a, tj)
-            z = self.dynamics.bracket(q)
-            cut = intersect(np.array(z[self.n :]), np.array(z[: self.n]), C, lo, hi)
-            if cut.empty:
-                empty_at = tj if empty_at is None else empty_at
-            else:
-                q = self.dynamics.coords(np.concatenate([cut.upper, cut.lower]))
+            q = self._flow(q, c, a, tj)
+            if self._predictive:
+                yhat = self._predicted(q)
+                lo, hi = band.checked(yhat)
+                c = self._holding(self.dynamics.drive_forcing_floats(band.edges(yhat)))
+            if cuts:
+                z = self.dynamics.bracket(q)
+                cut = intersect(np.array(z[self.n :]), np.array(z[: self.n]), C, lo, hi)
+                if cut.empty:
+                    empty_at = tj if empty_at is None else empty_at
+                else:
+                    q = self.dynamics.coords(np.concatenate([cut.upper, cut.lower]))
             a = tj
-            self._cut_memo = (a, q, empty_at)
+            self._cut_memo = (a, q, c, empty_at)
         if record and empty_at is not None:
             self.assumptions.check_intersection(empty_at, True)
-        return self._flow(q, a, t)
+        return self._flow(q, c, a, t), c
 
     def advance(self, t: float, *, check_at_t: bool = True) -> None:
-        """Move the observer's state to plant time ``t`` (``check_at_t``: also cut at a check at ``t``,
+        """Move the observer's state to plant time ``t`` (``check_at_t``: also take a check at ``t``,
         which sent nothing; :meth:`apply` moves to its sample's time without it)."""
         if t != self.t:
-            self._q = self._propagated(t, record=True, at_t=check_at_t)
+            self._q, self._c = self._propagated_with_drive(t, record=True, at_t=check_at_t)
         self.t = float(t)  # also for an equal t: -0.0 after 0.0 is published as given
         self._cut_memo = None
 
     def hold(self, y_k: np.ndarray) -> None:
-        """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers)."""
+        """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers).
+
+        Under a ``predictive`` law it also sets the prediction's offset ``e_k = y_k - C m(t_k)``
+        (``m``: the bracket's midpoint now), so that :meth:`prediction` starts at the sample."""
         self._cut_memo = None
         self._y = np.asarray(y_k, dtype=float).ravel().tolist()
+        if self._predictive:
+            self._offset = np.zeros(len(self._y))
+            self._offset = np.array(self._y) - self._predicted(self._q)
         self._c = self.held_forcing(self._y)
+
+    def prediction(self, t: float | None = None) -> np.ndarray:
+        """The predictive law's ``yhat(t) = C (upper(t) + lower(t)) / 2 + e_k`` (default: now), the band's
+        centre; the sensor's replica (:mod:`etpo.shared.predictive`) calls the same code on the same data.
+        A check at ``t`` is not taken first: its band is this prediction's."""
+        return self._predicted(self._propagated(self.t if t is None else t, at_t=False))
 
     def held_forcing(self, y_k: list[float]) -> list[Any]:
         """What holding ``y_k`` (plain floats) holds of the forcing, in the dynamics' coordinates:
         the drive ``K d`` (``d``: the band edges, :func:`~etpo.shared.event_law.drive_edges`),
-        plus ``E u`` under a constant known input (then the whole held forcing)."""
-        edges = drive_edges(self.law, y_k) if self._band is None else self._band.edges(y_k)
+        plus ``E u`` under a constant known input (then the whole held forcing). A predictive law
+        holds the proven band's offsets at the current prediction offset (its slopes act through
+        the coupling of :func:`dynamics_for`), or, checked every ``sample_period``, the proven band
+        at ``yhat = C m + e_k = y_k`` until the next check."""
+        if self._band is None:
+            edges = drive_edges(self.law, y_k)
+        elif self._holds_checks:
+            edges = self._band.edges(self._predicted(self._q))
+        elif self._predictive:
+            edges = self._band.affine_edges(self._offset)
+        else:
+            edges = self._band.edges(y_k)
         return self._holding(self.dynamics.drive_forcing_floats(edges))
 
     def _holding(self, kd: list[Any]) -> list[Any]:
@@ -329,13 +393,17 @@ class BracketObserver:
 
     def _intersect(self, y_k: np.ndarray) -> None:
         """Cut the bracket at :attr:`t` down to what the reading ``y_k`` proves; check the ranges."""
-        b, band = self.design.uncertainty, self._band
-        assert b is not None and band is not None
+        b, band = self._bounds, self._band
+        assert band is not None
         y = np.asarray(y_k, dtype=float).ravel()
         mon, t = self.assumptions, self.t
         mon.check_reading(t, y)
-        mon.check_band(t, *band.unproven_edges(y))
+        if laws.has_band(self.law) and not self._predictive:  # a predictive band follows yhat, not y_k
+            mon.check_band(t, *band.unproven_edges(y))
         lo, hi = reading_interval(y, b.v_abs, b.v_rel, b.y_min, b.y_max)
+        if self.design.uncertainty is None:  # an exact plant here for its law: allow the bracket's round-off
+            slack = BRACKET_RTOL * np.maximum(1.0, np.abs(y))
+            lo, hi = np.maximum(lo - slack, 0.0), hi + slack
         cut = intersect(self.lower, self.upper, self.design.system.C, lo, hi)
         mon.check_intersection(t, cut.empty)
         if not cut.empty:
@@ -366,6 +434,8 @@ class BracketObserver:
             "q": [[complex(v).real, complex(v).imag] for v in self._q],
             "y_held": list(self._y),
             "samples_applied": self.samples_applied,
+            **({"offset": self._offset.tolist()} if self._predictive else {}),
+            **({"c": [[complex(v).real, complex(v).imag] for v in self._c]} if self._holds_checks else {}),
             # What the robust observer has seen fail (absent when nothing has: exact designs' snapshots
             # are unchanged).
             **({"assumptions": [asdict(f) for f in self.assumptions.failures]} if self.assumptions.failures else {}),
@@ -383,7 +453,16 @@ class BracketObserver:
         n, r = design.system.n, design.system.r
         obs = cls(design, xhat0=_finite(data["upper"], n), xlow0=_finite(data["lower"], n), t0=float(data["t"]))
         if int(data["samples_applied"]) > 0:
-            obs.hold(_finite(data["y_held"], r))
+            if obs._predictive:  # the offset belongs to the last sample's time, not the snapshot's
+                obs._offset = np.array(data["offset"], dtype=float).reshape(r)
+                obs._y = _finite(data["y_held"], r).tolist()
+                obs._c = obs.held_forcing(obs._y)
+                if obs._holds_checks:  # the drive held since the last check, not the one at the snapshot's time
+                    c = np.array(data["c"], dtype=float)
+                    cplx = any(isinstance(v, complex) for v in obs._c)
+                    obs._c = [complex(a, b) for a, b in c.tolist()] if cplx else c[:, 0].tolist()
+            else:
+                obs.hold(_finite(data["y_held"], r))
             obs.samples_applied = int(data["samples_applied"])
         for f in data.get("assumptions", ()):
             obs.assumptions.record(str(f["name"]), float(f["t"]), proven=bool(f["proven"]), detail=str(f["detail"]))
@@ -437,10 +516,36 @@ _DYNAMICS_MAX = 32
 
 
 def intersects(design: Design) -> bool:
-    """Whether ``design`` declares bounds that need the robust observer (interval model, disturbance,
-    noise, sensor range or a sampled monitor): it then intersects at every sample and cannot be
-    applied in bulk (the observer service's batch engine asks this)."""
+    """Whether ``design`` needs the robust observer: it declares bounds (interval model, disturbance,
+    noise, sensor range or a sampled monitor), or its law is ``predictive`` or ``periodic``, whose
+    bracket is corrected by intersecting with every sample (docs/design.md, "Laws"). It then cannot
+    be applied in bulk (the observer service's batch engine asks this)."""
+    if not laws.has_band(design.law) or laws.predictive(design.law):
+        return True
     return design.uncertainty is not None and design.uncertainty.needs_robust_observer
+
+
+def check_period(design: Design) -> float:
+    """The declared check period of a law with a band under a sampled monitor (0: exact monitor,
+    an exact plant, or ``periodic``, which keeps no band). A check that sent nothing proves the
+    output in the band then; a ``predictive`` law's prediction is held from check to check, not
+    coupled continuously."""
+    b = design.uncertainty
+    if b is None or not laws.has_band(design.law) or not intersects(design):
+        return 0.0
+    return float(b.sample_period)
+
+
+def _bounds(design: Design) -> Uncertainty:
+    """The bounds the robust path runs: the declared ones, or zero width for an exactly known plant."""
+    return design.uncertainty if design.uncertainty is not None else Uncertainty.exact(design.system)
+
+
+def proven_band(design: Design) -> ProvenBand:
+    """The :class:`ProvenBand` of ``design``'s law under its bounds (the margin covers the scenario's largest input)."""
+    inputs = design.scenario.input
+    u_max = inputs.values.max(axis=0) if inputs.m else np.zeros(0)
+    return ProvenBand(design.law, _bounds(design), design.system.C, u_max)
 
 
 def dynamics_for(design: Design) -> BracketDynamics:
@@ -450,6 +555,11 @@ def dynamics_for(design: Design) -> BracketDynamics:
     lower half ``A_lo - L C``, ``B_lo``, ``w_lo``; both have drive gain ``L``. An exactly known plant
     is the case ``A_lo = A_hi = A``, ``B_lo = B_hi = B``, ``w = 0``: the paper's observer, with the
     same matrices as before bounds existed.
+
+    The law shapes the drive (docs/design.md, "Laws"): a ``predictive`` band ``a yhat + b`` with
+    ``yhat = C (upper + lower) / 2`` adds the coupling ``(1/2) [[L a_hi C, L a_hi C], [L a_lo C, L a_lo C]]``
+    (``a`` diagonal per output) and holds the offsets ``b`` as the drive; ``periodic`` has no band, so
+    its halves run the open-loop interval model ``A_hi``, ``A_lo`` with zero drive gain.
     """
     key = design.design_id
     dyn = _DYNAMICS.get(key)
@@ -464,11 +574,25 @@ def dynamics_for(design: Design) -> BracketDynamics:
             B_hi = B_lo = sysm.B
             w = np.zeros(2 * sysm.n)
         LC = design.L @ sysm.C
+        coupling, K = None, design.L
+        if not laws.has_band(design.law):
+            LC, K = np.zeros_like(LC), np.zeros_like(design.L)
+        elif laws.predictive(design.law) and not check_period(design):
+            coupling = prediction_coupling(design)
         dyn = _DYNAMICS[key] = BracketDynamics(
-            A_hi - LC, A_lo - LC, B_hi, B_lo, design.L, design.L, constant=w if np.any(w) else None
+            A_hi - LC, A_lo - LC, B_hi, B_lo, K, K, coupling=coupling, constant=w if np.any(w) else None
         )
         if len(_DYNAMICS) > _DYNAMICS_MAX:
             _DYNAMICS.popitem(last=False)
     else:
         _DYNAMICS.move_to_end(key)
     return dyn
+
+
+def prediction_coupling(design: Design) -> np.ndarray:
+    """The ``2 n x 2 n`` coupling of a predictive law: the drive ``L (a yhat + b)`` with
+    ``yhat = C (upper + lower) / 2``, less the offsets ``b`` (held as the drive)."""
+    p = proven_band(design).affine()
+    L, C = design.L, design.system.C
+    up, lo = 0.5 * L @ (p.a_hi[:, None] * C), 0.5 * L @ (p.a_lo[:, None] * C)
+    return np.block([[up, up], [lo, lo]])

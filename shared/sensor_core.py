@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 
+from etpo.shared import laws
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import (
@@ -49,6 +50,7 @@ from etpo.shared.event_law import (
     Event,
     band,
 )
+from etpo.shared.law_guarantee import law_notes
 from etpo.shared.model import metzler_violations
 from etpo.shared.plant_sim import LinearPlant, NonlinearTankPlant, Plant, Segment
 from etpo.shared.readings import Reading, ReadingTrigger
@@ -131,6 +133,10 @@ class SampleSource:
     ) -> None:
         if policy not in POLICIES:
             raise InputError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+        if not laws.has_band(design.law):  # the periodic law is the periodic policy at the law's period
+            if policy == "deadband":
+                raise InputError(f"the periodic law sends every {design.law.period:g} s; policy 'deadband' is another")
+            policy, period = "periodic", design.law.period
         if monitor not in MONITORS:
             raise InputError(f"monitor must be one of {', '.join(MONITORS)}, got {monitor!r}")
         for name, v, strict in (
@@ -225,6 +231,14 @@ class SampleSource:
 
     # -- events ---------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Event]:
+        predictive = self.policy == "event" and laws.predictive(self.design.law)
+        if predictive and self.design.law.min_inter_event > 0:
+            raise InputError("the predictive law does not support min_inter_event yet")
+        if predictive and self.monitor != "sampled":  # the band follows the sensor's replica: its own scan
+            from etpo.shared.predictive import predictive_events
+
+            yield from predictive_events(self)
+            return
         y0 = self._measure(self.state_at(0.0))
         yield Event(0, 0.0, y0, TRIGGER_INITIAL, -1)
         if self.policy == "periodic":
@@ -234,7 +248,7 @@ class SampleSource:
                 yield Event(j, t, self._measure(self.state_at(t)), TRIGGER_PERIODIC, -1)
             return
         if self.monitor == "sampled":
-            yield from self._sampled_events(y0)
+            yield from self._sampled_events(y0, predictive=predictive)
             return
         t_k, y_k, seq = 0.0, y0, 0
         tau = self.design.law.min_inter_event if self.policy == "event" else 0.0
@@ -269,12 +283,17 @@ class SampleSource:
                 "bound (an output at zero with abs_threshold = 0?); set --abs-threshold or --min-inter-event"
             )
 
-    def _sampled_events(self, y0: np.ndarray) -> Iterator[Event]:
+    def _sampled_events(self, y0: np.ndarray, *, predictive: bool = False) -> Iterator[Event]:
         """The sampled monitor: the plant read every ``h`` seconds, each reading through the event law
         on readings (:class:`~etpo.shared.readings.ReadingTrigger`, the sensor service's and the
-        replay's own), in batches within one input piece (``states()`` is exact only within it)."""
+        replay's own), in batches within one input piece (``states()`` is exact only within it). A
+        ``predictive`` law's trigger checks the band of the sensor's replica of the observer."""
+        from etpo.shared.predictive import replica_for
+
         deadband = self.deadband if self.policy == "deadband" else None
-        trigger = ReadingTrigger(self.design.law, self.design.system.r, self.design.system.m, deadband=deadband)
+        sysm = self.design.system
+        replica = replica_for(self.design) if predictive else None
+        trigger = ReadingTrigger(self.design.law, sysm.r, sysm.m, deadband=deadband, predictor=replica)
         trigger.offer(Reading(0.0, y0))  # the initial event, already yielded
         h = self.h
         j, j_end = 1, int(np.floor(self.horizon / h + 1e-9))
@@ -448,7 +467,9 @@ def bracket_guarantee(
     notes: list[str] = []
     law = design.law
     bounds = design.uncertainty if design.uncertainty is not None and design.uncertainty.needs_robust_observer else None
-    if policy != "event":
+    period = bounds.sample_period if bounds is not None else 0.0
+    notes.extend(law_notes(law, policy=policy, monitor=monitor, h=h, sample_period=period))
+    if policy != "event" and not (policy == "periodic" and law.kind == "periodic"):
         notes.append(f"policy {policy!r}: the observer assumes the event law's band, which this policy does not keep")
     elif law.rule != "positive":
         notes.append("rule 'paper' has no upper band edge: y may exceed beta*y(t_k), so upper >= x is not guaranteed")
