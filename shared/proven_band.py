@@ -107,7 +107,8 @@ class ProvenBand:
         return np.where(lo_band <= b.y_min, 0.0, lo), np.where(hi_band >= b.y_max, np.inf, hi)
 
     def edges(self, y_k: Sequence[float]) -> list[float]:
-        """``[y_b_hi..., y_b_lo...]`` for the transmitted reading ``y_k`` (plain floats).
+        """``[y_b_hi..., y_b_lo...]`` for the transmitted reading ``y_k`` (plain floats), or for the
+        prediction ``yhat`` a predictive law holds from check to check.
 
         The sensor's range is not applied here: a band that reaches it is reported by
         :class:`~etpo.shared.assumptions.AssumptionMonitor`, not silently turned into an infinite drive.
@@ -130,10 +131,10 @@ class ProvenBand:
         return np.where(self._top_covered, -np.inf, hi_band), np.full_like(lo_band, np.inf)
 
     def affine_edges(self, v: np.ndarray) -> list[float]:
-        """``[a_hi v + b_hi..., a_lo v + b_lo...]``: the proven predictive band at ``v``. With ``v`` the
-        prediction ``yhat`` it is the drive of a band held from check to check; with ``v`` the offset
-        ``e_k`` it is the held part of the continuous drive (the slopes on ``C m`` then act through the
-        observer's coupling)."""
+        """``[a_hi v + b_hi..., a_lo v + b_lo...]``: the proven predictive band at ``v``, linear in it. With
+        ``v`` the offset ``e_k`` it is the held part of the continuous drive (the slopes on ``C m`` act
+        through the observer's coupling). A band held from check to check needs no linearity: it is
+        :meth:`edges` at ``yhat`` (clipped at 0, and ``C x_max`` at the sensor's range)."""
         p = self.affine()
         v = np.asarray(v, dtype=float)
         return [*(p.a_hi * v + p.b_hi).tolist(), *(p.a_lo * v + p.b_lo).tolist()]
