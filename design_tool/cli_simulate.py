@@ -206,6 +206,7 @@ def format_replay_report(s: dict) -> str:
     law = s["law"]
     lines = [
         f"design {s['design_id']}: alpha {law['alpha']:g}, beta {law['beta']:g}, rule {law['rule']}",
+        *([f"law:      {law['summary']}"] if "summary" in law else []),
         f"readings: {s['samples']} ({s['readings']['used']} used, skipped {s['readings']['skipped'] or 'none'})",
         f"sent:     {s['transmissions']} of {s['periodic_equivalent']} periodic "
         f"({100 * s['transmission_fraction']:.1f} %); by reason: "

@@ -148,7 +148,13 @@ class ReplayResult:
             "failed_assumptions": self.failed_assumptions(),
             "unverified_assumptions": [dict(f) for f in self.observer_unverified],
             "not_guaranteed_because": list(self.notes),
-            "law": {"alpha": law.alpha, "beta": law.beta, "abs_threshold": law.abs_threshold, "rule": law.rule},
+            "law": {
+                "alpha": law.alpha,
+                "beta": law.beta,
+                "abs_threshold": law.abs_threshold,
+                "rule": law.rule,
+                **({"kind": law.kind, "summary": law.summary} if law.kind != "relative" else {}),
+            },
             "output_bracket_width": {
                 "median": float(np.median(width)),
                 "max": float(np.max(width)),

@@ -490,3 +490,28 @@ def test_the_robust_bracket_between_checks_stays_non_negative(tanks) -> None:
         t_next = res.events[i + 1].t if i + 1 < len(res.events) else res.t[-1]
         lows += [obs.estimate(t).lower for t in np.linspace(ev.t, t_next, 7)[1:-1]]
     assert np.min(lows) == 0.0  # reached (the bound is active) and never passed
+
+
+@pytest.mark.parametrize(
+    ("law", "most_sent", "widest_median"),
+    [
+        (["--law", "absolute", "--abs-threshold", "1"], 0.1, 5.0),
+        (["--law", "mixed", "--abs-threshold", "0.5", "--rel", "0.15"], 0.1, 5.0),
+        (["--law", "predictive", "--abs-threshold", "1"], 1.0, 1.2),
+        (["--law", "periodic", "--period", "40"], 0.11, None),
+    ],
+    ids=["absolute", "mixed", "predictive", "periodic"],
+)
+def test_every_law_replays_the_record_guaranteed_and_names_itself(
+    tanks, capsys, law: list[str], most_sent: float, widest_median: float | None
+) -> None:
+    """Each law through the one trigger and the check-time cuts: coverage 1, guaranteed; a law with a band
+    keeps the output bracket near its band (cut at every silent check), periodic (no band) is not cut."""
+    plant, design = tanks
+    code, s = _replay_json(design, plant, capsys, *law)
+    assert code == 0 and s["output_coverage"] == 1.0 and s["guaranteed"], s
+    assert s["law"]["kind"] == law[1] and s["transmissions"] <= most_sent * 1024
+    median = s["output_bracket_width"]["median"]
+    assert median < widest_median if widest_median is not None else median > 10.0
+    etpo_main(["simulate", str(design), "--replay", str(RECORD), "--plant-file", str(plant), *law])
+    assert f"law:      {s['law']['summary']}" in capsys.readouterr().out
