@@ -28,6 +28,7 @@ from etpo.shared.errors import InputError
 from etpo.shared.event_law import TRIGGER_LATE, Event
 from etpo.shared.measurement import reading_interval
 from etpo.shared.observer import BracketObserver
+from etpo.shared.predictive import replica_for
 from etpo.shared.readings import Reading, ReadingStats, ReadingTrigger, reading_guarantee
 from etpo.shared.uncertainty import Uncertainty
 
@@ -147,7 +148,13 @@ class ReplayResult:
             "failed_assumptions": self.failed_assumptions(),
             "unverified_assumptions": [dict(f) for f in self.observer_unverified],
             "not_guaranteed_because": list(self.notes),
-            "law": {"alpha": law.alpha, "beta": law.beta, "abs_threshold": law.abs_threshold, "rule": law.rule},
+            "law": {
+                "alpha": law.alpha,
+                "beta": law.beta,
+                "abs_threshold": law.abs_threshold,
+                "rule": law.rule,
+                **({"kind": law.kind, "summary": law.summary} if law.kind != "relative" else {}),
+            },
             "output_bracket_width": {
                 "median": float(np.median(width)),
                 "max": float(np.max(width)),
@@ -201,7 +208,7 @@ def replay(
             f"the readings carry {np.asarray(with_u[0].u).size} input(s), the design's plant has {sysm.m}: "
             "map the record's input columns to the plant's inputs"
         )
-    trigger = ReadingTrigger(design.law, sysm.r, sysm.m, input_band=input_band)
+    trigger = ReadingTrigger(design.law, sysm.r, sysm.m, input_band=input_band, predictor=replica_for(design))
     used: list[Reading] = []
     sent: list[Event | None] = []
     for rd in readings:

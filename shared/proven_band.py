@@ -21,20 +21,39 @@ A band edge at or beyond the sensor's range proves nothing on that side (a satur
 see the output leave the band). There the drive falls back to what the declared state range
 proves, ``y = C x <= C x_max`` (``C >= 0``), and ``y >= 0`` below; only where no finite range is
 declared is the side left unproven (:meth:`ProvenBand.unproven_edges`, reported by the monitor).
+
+Every law's band is declared in :mod:`etpo.shared.laws`. A ``predictive`` band is affine in the
+prediction, ``hi = a_hi yhat + b_hi``, ``lo = a_lo yhat + b_lo``, and so is the bound it proves:
+:meth:`ProvenBand.affine` gives its slopes and offsets on the true output (the observer puts the
+slopes in its coupling matrix and holds the offsets as its drive); a predictive band checked every
+``sample_period`` is the band at the prediction ``yhat(t_j)``, held to the next check, and goes
+through the same :meth:`ProvenBand.edges` and :meth:`ProvenBand.checked` as a static law's with
+``yhat`` for ``y_k``. ``periodic`` keeps no band: its drive is zero.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
-from etpo.shared.event_law import BandLaw, band
+from etpo.shared import laws
+from etpo.shared.event_law import BandLaw
 from etpo.shared.measurement import reading_interval
 from etpo.shared.sampling_margin import sampled_margin
 from etpo.shared.uncertainty import Uncertainty
 
-__all__ = ["ProvenBand"]
+__all__ = ["ProvenAffine", "ProvenBand"]
+
+
+class ProvenAffine(NamedTuple):
+    """What a predictive band proves, per output: ``a_lo yhat + b_lo <= y <= a_hi yhat + b_hi``."""
+
+    a_hi: np.ndarray
+    b_hi: np.ndarray
+    a_lo: np.ndarray
+    b_lo: np.ndarray
 
 
 class ProvenBand:
@@ -69,9 +88,10 @@ class ProvenBand:
 
     def band_edges(self, y_k: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
         """The band's edges on the *measured* reading, ``(hi, max(lo, 0))`` of the band the sensor's
-        trigger checks (:func:`~etpo.shared.event_law.band`, the one law on both sides; ``hi`` is
-        ``inf`` under the paper's rule, which keeps no upper edge)."""
-        lo, hi = band(self.law, np.asarray(y_k, dtype=float))
+        trigger checks (:func:`~etpo.shared.laws.edges`, the one law on both sides; ``hi`` is
+        ``inf`` under the paper's rule, which keeps no upper edge). ``y_k`` is the band's reference:
+        the last transmitted reading, or the prediction ``yhat`` of a ``predictive`` law."""
+        lo, hi = laws.edges(self.law, np.asarray(y_k, dtype=float))
         return hi, np.maximum(lo, 0.0)
 
     def checked(self, y_k: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -87,11 +107,14 @@ class ProvenBand:
         return np.where(lo_band <= b.y_min, 0.0, lo), np.where(hi_band >= b.y_max, np.inf, hi)
 
     def edges(self, y_k: Sequence[float]) -> list[float]:
-        """``[y_b_hi..., y_b_lo...]`` for the transmitted reading ``y_k`` (plain floats).
+        """``[y_b_hi..., y_b_lo...]`` for the transmitted reading ``y_k`` (plain floats), or for the
+        prediction ``yhat`` a predictive law holds from check to check.
 
         The sensor's range is not applied here: a band that reaches it is reported by
         :class:`~etpo.shared.assumptions.AssumptionMonitor`, not silently turned into an infinite drive.
         """
+        if not laws.has_band(self.law):
+            return [0.0] * (2 * len(self.margin))
         b = self.bounds
         hi_band, lo_band = self.band_edges(y_k)
         lo, _ = reading_interval(lo_band, b.v_abs, b.v_rel, *self._open)  # clipped at 0: y >= 0 anyway
@@ -106,3 +129,30 @@ class ProvenBand:
         for :meth:`AssumptionMonitor.check_band <etpo.shared.assumptions.AssumptionMonitor.check_band>`."""
         hi_band, lo_band = self.band_edges(y_k)
         return np.where(self._top_covered, -np.inf, hi_band), np.full_like(lo_band, np.inf)
+
+    def affine_edges(self, v: np.ndarray) -> list[float]:
+        """``[a_hi v + b_hi..., a_lo v + b_lo...]``: the proven predictive band at ``v``, linear in it. With
+        ``v`` the offset ``e_k`` it is the held part of the continuous drive (the slopes on ``C m`` act
+        through the observer's coupling). A band held from check to check needs no linearity: it is
+        :meth:`edges` at ``yhat`` (clipped at 0, and ``C x_max`` at the sensor's range)."""
+        p = self.affine()
+        v = np.asarray(v, dtype=float)
+        return [*(p.a_hi * v + p.b_hi).tolist(), *(p.a_lo * v + p.b_lo).tolist()]
+
+    def affine(self) -> ProvenAffine:
+        """The predictive band's proven bound on the true output (slopes and offsets, ``(r,)`` each).
+
+        From ``|y_meas - y| <= v_abs + v_rel y`` and the band on ``y_meas``:
+        ``y <= (a_hi yhat + b_hi + v_abs) / (1 - v_rel) + m`` and
+        ``y >= (a_lo yhat + b_lo - v_abs) / (1 + v_rel) - m`` (the offsets rounded outward; no clip
+        at 0, which would make the drive nonlinear in ``yhat``).
+        """
+        f = laws.affine(self.law)
+        b, m = self.bounds, self.margin
+        up, down = 1.0 / (1.0 - b.v_rel), 1.0 / (1.0 + b.v_rel)
+        b_hi = (f.b_hi + b.v_abs) * up + m
+        b_lo = (f.b_lo - b.v_abs) * down - m
+        eps = 8 * np.finfo(float).eps
+        return ProvenAffine(
+            f.a_hi * up, b_hi + eps * np.abs(b_hi) + eps, f.a_lo * down, b_lo - eps * np.abs(b_lo) - eps
+        )
