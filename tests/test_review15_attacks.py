@@ -1,0 +1,147 @@
+"""Defects found by the hostile review of issue 15 (real data, robust bracket): each test states the
+expected behaviour and is ``xfail(strict=True)`` until the defect named in its reason is fixed."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from etpo.cli import main as etpo_main
+from etpo.resources import example_plant
+
+RECORD = example_plant("academic.toml").parent / "cascaded_tanks" / "estimation.csv"
+ETPO = str(Path(sys.executable).with_name("etpo"))
+
+
+@pytest.fixture(scope="module")
+def tanks(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """``etpo fit`` of the real record (input band 1 V) and its design: (plant file, design file)."""
+    d = tmp_path_factory.mktemp("tanks15")
+    plant = d / "tanks.toml"
+    assert etpo_main(["fit", str(RECORD), "-o", str(plant), "--input-band", "1.0"]) == 0
+    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(d / "design.toml")]) == 0
+    return plant, d / "design.toml"
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([ETPO, *args], capture_output=True, text=True, timeout=120)
+
+
+def _one_line_error(p: subprocess.CompletedProcess[str]) -> bool:
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    return p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr
+
+
+def _edited_plant(plant: Path, tmp_path: Path, old: str, new: str) -> Path:
+    text = plant.read_text()
+    assert old in text, old
+    out = tmp_path / "edited.toml"
+    out.write_text(text.replace(old, new, 1))
+    return out
+
+
+def _uncertainty_line(plant: Path, tmp_path: Path, line: str) -> Path:
+    return _edited_plant(plant, tmp_path, "[uncertainty]\n", f"[uncertainty]\n{line}\n")
+
+
+def _y_max_nan(plant: Path, tmp_path: Path) -> Path:
+    text = plant.read_text()
+    head, tail = text.split("y_max = [", 1)
+    value, rest = tail.split("]", 1)
+    assert value.strip().rstrip(",") == "10.0", value
+    out = tmp_path / "ymax_nan.toml"
+    out.write_text(f"{head}y_max = [nan]{rest}")
+    return out
+
+
+def test_the_unedited_record_replays_guaranteed(tanks: tuple[Path, Path]) -> None:
+    """The control case for the tests below: the shipped record replays guaranteed, exit 0."""
+    plant, design = tanks
+    p = _run("simulate", str(design), "--replay", str(RECORD), "--plant-file", str(plant), "--json")
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect: a record with a negative input value makes `etpo simulate --replay` die with a "
+    "ValueError traceback from BracketObserver._hold_input (exit 1) instead of a one-line error or a "
+    "counted, flagged reading; the sensor service forwards the same reading unflagged",
+)
+def test_a_negative_input_in_the_record_is_not_a_traceback(tanks: tuple[Path, Path], tmp_path: Path) -> None:
+    plant, design = tanks
+    rows = RECORD.read_text().splitlines()
+    header = rows[0].split(",")
+    iu = header.index("u_V")
+    cells = rows[11].split(",")
+    cells[iu] = "-1.0"
+    rows[11] = ",".join(cells)
+    rec = tmp_path / "neg_u.csv"
+    rec.write_text("\n".join(rows) + "\n")
+    p = _run("simulate", str(design), "--replay", str(rec), "--plant-file", str(plant), "--json")
+    assert "Traceback" not in p.stderr, p.stderr[-400:]
+    assert p.returncode in (1, 2), p.returncode
+    if p.returncode == 2:
+        assert _one_line_error(p), p.stderr
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect: [uncertainty] v_rel >= 1 is accepted by `etpo design` and the replay then dies with "
+    "the ValueError traceback of measurement.reading_interval (exit 1)",
+)
+@pytest.mark.parametrize("v_rel", ["1.0", "1.5"])
+def test_a_relative_noise_bound_of_one_or_more_is_a_one_line_error(
+    tanks: tuple[Path, Path], tmp_path: Path, v_rel: str
+) -> None:
+    plant, _ = tanks
+    edited = _uncertainty_line(plant, tmp_path, f"v_rel = [{v_rel}]")
+    d = _run("design", str(edited), "--alpha", "0.1", "--beta", "1.1", "-o", str(tmp_path / "d.toml"))
+    if d.returncode == 0:
+        p = _run("simulate", str(tmp_path / "d.toml"), "--replay", str(RECORD), "--plant-file", str(edited))
+        assert _one_line_error(p), p.stderr[-400:]
+    else:
+        assert _one_line_error(d), d.stderr[-400:]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect: [uncertainty] y_max = [nan] is accepted; every comparison with NaN is false, so the 47 "
+    "readings at the sensor's 10 V top are used as two-sided readings (no saturated_reading, bracket max "
+    "width 2.99 instead of 32.9) and the replay still reports guaranteed: true, exit 0",
+)
+def test_a_nan_sensor_range_is_rejected(tanks: tuple[Path, Path], tmp_path: Path) -> None:
+    plant, _ = tanks
+    edited = _y_max_nan(plant, tmp_path)
+    d = _run("design", str(edited), "--alpha", "0.1", "--beta", "1.1", "-o", str(tmp_path / "d.toml"))
+    assert _one_line_error(d), (d.returncode, d.stderr[-400:])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect: NaN/inf entries of A_lo, A_hi, w_hi are not rejected when the plant file is read: "
+    "A_hi = nan dies in cvxpy with a ValueError traceback (exit 1); A_lo = nan, w_hi = nan or inf "
+    "write a design whose replay has a NaN bracket (coverage 0.001)",
+)
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        ("0.04360982556286612", "nan"),  # A_hi[1][0]
+        ("-0.030326385643284832", "nan"),  # A_lo[0][0]
+        ("0.3082351440252632", "nan"),  # w_hi[0]
+        ("0.3082351440252632", "inf"),  # w_hi[0]
+    ],
+    ids=["A_hi-nan", "A_lo-nan", "w_hi-nan", "w_hi-inf"],
+)
+def test_non_finite_model_or_disturbance_bounds_are_one_line_errors(
+    tanks: tuple[Path, Path], tmp_path: Path, old: str, new: str
+) -> None:
+    plant, _ = tanks
+    text = plant.read_text()
+    if old not in text:
+        pytest.skip(f"the fitted plant file no longer holds {old} (refit changed the numbers)")
+    edited = _edited_plant(plant, tmp_path, old, new)
+    d = _run("design", str(edited), "--alpha", "0.1", "--beta", "1.1", "-o", str(tmp_path / "d.toml"))
+    assert _one_line_error(d), (d.returncode, d.stderr[-400:])
