@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from etpo.cli import main as etpo_main
@@ -14,6 +15,8 @@ from etpo.resources import example_plant
 
 RECORD = example_plant("academic.toml").parent / "cascaded_tanks" / "estimation.csv"
 ETPO = str(Path(sys.executable).with_name("etpo"))
+NINES = b"9" * 400
+HUGE_PAYLOADS = [NINES, b'{"t": 0, "y": [%s]}' % NINES, b'{"t": %s, "y": [5]}' % NINES]
 
 
 @pytest.fixture(scope="module")
@@ -145,3 +148,69 @@ def test_non_finite_model_or_disturbance_bounds_are_one_line_errors(
     edited = _edited_plant(plant, tmp_path, old, new)
     d = _run("design", str(edited), "--alpha", "0.1", "--beta", "1.1", "-o", str(tmp_path / "d.toml"))
     assert _one_line_error(d), (d.returncode, d.stderr[-400:])
+
+
+def _reading_source(design_path: Path, readings: list, horizon: float):
+    from etpo.sensor_service.sources import ReadingSource
+    from etpo.shared.design_file import load_design
+
+    return ReadingSource(load_design(design_path), readings, horizon=horizon, kind="zenoh")
+
+
+def test_a_live_source_keeps_going_past_good_readings(tanks: tuple[Path, Path]) -> None:
+    """Control for the next test: finite readings inside the horizon are all used."""
+    import numpy as np
+
+    from etpo.shared.readings import Reading
+
+    _, design = tanks
+    rds = [Reading(4.0 * i, np.array([5.0 + 0.8 * i]), np.array([3.0])) for i in range(6)]
+    src = _reading_source(design, rds, 100.0)
+    events = list(src)
+    assert src.trigger.stats.used == 6 and len(events) >= 2
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect: ReadingSource.__iter__ tests `rd.t > horizon` before the trigger checks the time, so "
+    "one live reading with t = inf (JSON 1e400) or a far-future timestamp ends the live sensor's session "
+    "(`session ... ended at t = 4092 s`) instead of being counted as a bad reading and skipped",
+)
+def test_one_reading_with_an_infinite_time_does_not_end_a_live_source(tanks: tuple[Path, Path]) -> None:
+    import numpy as np
+
+    from etpo.shared.readings import Reading
+
+    _, design = tanks
+    rds = [Reading(4.0 * i, np.array([5.0 + 0.8 * i]), np.array([3.0])) for i in range(3)]
+    rds.append(Reading(float("inf"), np.array([5.0]), np.array([3.0])))
+    rds += [Reading(4.0 * i, np.array([5.0 + 0.8 * i]), np.array([3.0])) for i in range(3, 6)]
+    src = _reading_source(design, rds, 100.0)
+    list(src)
+    assert src.trigger.stats.used == 6, src.trigger.stats.to_dict()
+    assert sum(src.trigger.stats.skipped.values()) == 1, src.trigger.stats.to_dict()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect: a live reading whose JSON number is an integer too large for a float (e.g. 400 nines) "
+    "raises OverflowError in sensor_service.live.parse_reading: a traceback on the Zenoh callback thread "
+    "('callback error') and the reading is neither counted nor flagged",
+)
+@pytest.mark.parametrize("payload", HUGE_PAYLOADS, ids=["bare", "in-y", "in-t"])
+def test_a_huge_integer_reading_is_malformed_not_a_traceback(payload: bytes) -> None:
+    from etpo.sensor_service.live import parse_reading
+
+    parsed = parse_reading(payload)
+    assert parsed is None or all(np.isfinite(v) for v in [*(parsed[1]), parsed[0] or 0.0])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect: a live input whose JSON integer is too large for a float raises OverflowError in "
+    "sensor_service.live.parse_input (callback traceback, not counted as malformed_input)",
+)
+def test_a_huge_integer_input_is_malformed_not_a_traceback() -> None:
+    from etpo.sensor_service.live import parse_input
+
+    assert parse_input(b"9" * 400) is None
