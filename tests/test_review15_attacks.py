@@ -214,3 +214,50 @@ def test_a_huge_integer_input_is_malformed_not_a_traceback() -> None:
     from etpo.sensor_service.live import parse_input
 
     assert parse_input(b"9" * 400) is None
+
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect (docs vs reality): the README's demo report says `payload bytes 1053 (39.0 per sample)`; "
+    "`etpo demo --speed 0 --json` sends 27 samples of 40 bytes, 1080 in all, since the sample gained its `u` field "
+    "(wire field 8; docs/benchmarks.md and docs/deploy.md quote 1053 B too)",
+)
+def test_the_readme_demo_bytes_are_what_the_demo_sends() -> None:
+    import json
+    import re
+
+    m = re.search(r"payload bytes\s+(\d+) \(([\d.]+) per sample\)", README.read_text())
+    assert m, "the README no longer quotes the demo's payload bytes"
+    p = _run("demo", "--speed", "0", "--json")
+    assert p.returncode == 0, p.stderr[-400:]
+    report = json.loads(p.stdout)
+    assert (report["payload_bytes"], report["bytes_per_sample"]) == (int(m.group(1)), float(m.group(2)))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect: `etpo simulate` does not saturate readings at the declared sensor range y_max: a run "
+    "whose true output rises above y_max (the state inside x_max) is reported `assumption failed: sensor "
+    "range y_max[0] (reading 0.199 > y_max 0.19)` and not guaranteed, so the saturated (one-sided) path "
+    "of the guarantee is never exercised by the simulator",
+)
+def test_simulate_saturates_readings_at_the_declared_sensor_range(tmp_path: Path) -> None:
+    import json
+
+    src = example_plant("three_tank_interval.toml").read_text()
+    old = "x0_hi = [0.25, 0.20, 0.25]\n"
+    assert old in src
+    plant = tmp_path / "tt.toml"
+    plant.write_text(src.replace(old, old + "sample_period = 5.0\nv_abs = [0.002]\ny_max = [0.19]\n"))
+    design = tmp_path / "d.toml"
+    assert etpo_main(["design", str(plant), "--alpha", "0.02", "--beta", "1.02", "-o", str(design)]) == 0
+    common = ["simulate", str(design), "--plant", "nonlinear", "--monitor", "sampled", "--h", "5"]
+    common += ["--noise", "0.002", "--clip-noise", "--json"]
+    inside = json.loads(_run(*common).stdout)  # control: the output stays below y_max
+    assert inside["guaranteed"] and inside["bracket_held"], inside["guarantee_notes"]
+    above = json.loads(_run(*common, "--x0", "0.2,0.199,0.2").stdout)  # true y = 0.199 > y_max, x < x_max
+    assert above["bracket_held"], above
+    assert above["guaranteed"], (above["failed_assumptions"], above["guarantee_notes"])
