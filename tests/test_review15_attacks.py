@@ -261,3 +261,49 @@ def test_simulate_saturates_readings_at_the_declared_sensor_range(tmp_path: Path
     above = json.loads(_run(*common, "--x0", "0.2,0.199,0.2").stdout)  # true y = 0.199 > y_max, x < x_max
     assert above["bracket_held"], above
     assert above["guaranteed"], (above["failed_assumptions"], above["guarantee_notes"])
+
+
+def _three_tanks_at_inflow(tmp_path: Path, q: float | None) -> Path:
+    src = example_plant("three_tank_interval.toml").read_text()
+    old = "horizon = 400.0"
+    assert old in src
+    plant = tmp_path / "tq.toml"
+    plant.write_text(src if q is None else src.replace(old, f"{old}\ninput = [{q}]", 1))
+    design = tmp_path / "tqd.toml"
+    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(design)]) == 0
+    return design
+
+
+def _sensor_summary(design: Path, tmp_path: Path) -> dict:
+    import json
+
+    out = tmp_path / "sensor.json"
+    p = _run(
+        "sensor", str(design), "--no-multicast-scouting", "--plant", "nonlinear", "--speed", "0", "--summary", str(out)
+    )
+    assert p.returncode == 0, p.stderr[-400:]
+    return json.loads(out.read_text())
+
+
+def test_the_networked_three_tanks_at_the_paper_inflow_are_certified(tmp_path: Path) -> None:
+    """Control: at the example's inflow the levels stay in the declared box and the sensor certifies the run."""
+    s = _sensor_summary(_three_tanks_at_inflow(tmp_path, None), tmp_path)
+    assert s["certified"] and not s["not_certified_because"], s["not_certified_because"]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect: networked `etpo sensor --plant nonlinear` on the three-tank interval design with a pump "
+    "inflow of 7e-5 m^3/s drives x[0] above x_max at t = 40.2 s (`etpo simulate` withdraws the guarantee "
+    "there and reports the bracket broken, min(upper - x) = -0.126); the sensor, which simulates the "
+    "truth, still reports certified: true and sends no status, so `etpo observer` publishes guaranteed "
+    "estimates of a broken bracket until its own monitor sees lower > x_max[1] at t = 141.5 s",
+)
+def test_a_networked_nonlinear_run_that_leaves_the_level_box_is_not_certified(tmp_path: Path) -> None:
+    import json
+
+    design = _three_tanks_at_inflow(tmp_path, 7.0e-5)
+    offline = json.loads(_run("simulate", str(design), "--plant", "nonlinear", "--json").stdout)
+    assert not offline["guaranteed"] and any("x_max" in f["name"] for f in offline["failed_assumptions"])
+    s = _sensor_summary(design, tmp_path)
+    assert not s["certified"] and any("x_max" in why for why in s["not_certified_because"]), s
