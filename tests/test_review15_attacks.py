@@ -326,3 +326,47 @@ def test_a_plant_file_whose_bounds_differ_from_the_design_is_refused(tanks: tupl
     other.write_text(text.replace(old, "5.0", 1))
     p = _run("simulate", str(design), "--replay", str(RECORD), "--plant-file", str(other), "--json")
     assert p.returncode == 2 or "differ" in p.stderr or "design" in p.stderr, (p.returncode, p.stderr[-300:])
+
+
+def _networked_three_tanks(tmp_path: Path, procs, sensor_design: Path, observer_design: Path) -> tuple[dict, dict]:
+    import json
+
+    from service_procs import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
+    procs("router", "router", "-l", endpoint, "--no-multicast-scouting").wait_for_line("listening on", 30)
+    obs = procs(
+        "observer", "observer", str(observer_design), *client, "--summary", str(tmp_path / "o.json"), "--until-end"
+    )
+    obs.wait_for_line("following ", 30)
+    sensor = procs(
+        "sensor", "sensor", str(sensor_design), *client, "--plant", "nonlinear", "--speed", "0",
+        "--summary", str(tmp_path / "s.json"),
+    )  # fmt: skip
+    assert sensor.wait(120) == 0, sensor.output
+    assert obs.wait(60) == 0, obs.output
+    return json.loads((tmp_path / "s.json").read_text()), json.loads((tmp_path / "o.json").read_text())
+
+
+@pytest.mark.network
+@pytest.mark.xfail(
+    strict=True,
+    reason="defect: the sim sensor does not transmit its input (40-byte samples, no `u`) and the design id does "
+    "not hash the scenario's input, so a sensor whose plant runs at a pump inflow of 5e-5 m^3/s and an observer "
+    "whose design file says Q0 = 3.7958e-5 share design 6a976aa841c8f9c4: the observer assumes the input it "
+    "never received, ends `guaranteed` with upper[0] = 0.189 < x[0] = 0.246 (issue 15: input that has not "
+    "been received must never be assumed)",
+)
+def test_an_observer_never_claims_a_bracket_on_an_input_it_did_not_receive(tmp_path: Path, procs) -> None:
+    import numpy as np
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    sensor_design = _three_tanks_at_inflow(tmp_path / "a", 5.0e-5)
+    observer_design = _three_tanks_at_inflow(tmp_path / "b", None)
+    s, o = _networked_three_tanks(tmp_path, procs, sensor_design, observer_design)
+    p = o["plants"]["three_tank_interval"]
+    x = np.array(s["final_state"])
+    held = bool(np.all(np.array(p["final"]["lower"]) <= x) and np.all(x <= np.array(p["final"]["upper"])))
+    assert held or not p["guaranteed"], (p["status"], p["final"], x.tolist())
