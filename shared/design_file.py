@@ -235,8 +235,9 @@ class Design:
 
     @property
     def design_id(self) -> str:
-        """First 16 hex digits of the SHA-256 of the plant, gain, event law and declared bounds
-        (canonical JSON; with a sampled margin also the largest input it covers)."""
+        """First 16 hex digits of the SHA-256 of the plant, gain, event law, declared bounds and, for a
+        plant with inputs, the scenario's input schedule (canonical JSON; with a sampled margin also the
+        largest input it covers)."""
         sysd = self.system.to_dict()
         payload = {
             "A": sysd["A"],
@@ -245,6 +246,10 @@ class Design:
             "L": self.L.tolist(),
             "law": self.law.to_dict(),
         }
+        if self.system.m:
+            # The observer assumes the scenario's input schedule: a sensor driving another input must not
+            # share its id (an autonomous plant declares no input and keeps the id it always had).
+            payload["input"] = self.scenario.input.to_dict()
         if self.uncertainty is not None:
             payload["uncertainty"] = self.uncertainty.to_dict()
             if self.uncertainty.sample_period > 0:

@@ -345,19 +345,14 @@ def _networked_three_tanks(tmp_path: Path, procs, sensor_design: Path, observer_
         "--summary", str(tmp_path / "s.json"),
     )  # fmt: skip
     assert sensor.wait(120) == 0, sensor.output
-    assert obs.wait(60) == 0, obs.output
+    if obs.wait_for_line(r"differs from this design|session \w+ ended", 60).group(0).startswith("differs"):
+        obs.stop()  # the observer refused every sample by id: it waits for its own sensor, stop it
+    else:
+        assert obs.wait(60) == 0, obs.output
     return json.loads((tmp_path / "s.json").read_text()), json.loads((tmp_path / "o.json").read_text())
 
 
 @pytest.mark.network
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: the sim sensor does not transmit its input (40-byte samples, no `u`) and the design id does "
-    "not hash the scenario's input, so a sensor whose plant runs at a pump inflow of 5e-5 m^3/s and an observer "
-    "whose design file says Q0 = 3.7958e-5 share design 6a976aa841c8f9c4: the observer assumes the input it "
-    "never received, ends `guaranteed` with upper[0] = 0.189 < x[0] = 0.246 (issue 15: input that has not "
-    "been received must never be assumed)",
-)
 def test_an_observer_never_claims_a_bracket_on_an_input_it_did_not_receive(tmp_path: Path, procs) -> None:
     import numpy as np
 
@@ -368,5 +363,8 @@ def test_an_observer_never_claims_a_bracket_on_an_input_it_did_not_receive(tmp_p
     s, o = _networked_three_tanks(tmp_path, procs, sensor_design, observer_design)
     p = o["plants"]["three_tank_interval"]
     x = np.array(s["final_state"])
+    if p.get("final") is None:  # every sample refused by design id (the id hashes the input): nothing claimed
+        assert not p.get("guaranteed"), p
+        return
     held = bool(np.all(np.array(p["final"]["lower"]) <= x) and np.all(x <= np.array(p["final"]["upper"])))
     assert held or not p["guaranteed"], (p["status"], p["final"], x.tolist())
