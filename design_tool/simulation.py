@@ -39,7 +39,7 @@ from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import REASON_NAMES, TRIGGER_INITIAL, TRIGGER_LATE, Event
 from etpo.shared.observer import BracketObserver, bracket_tolerance
-from etpo.shared.sensor_core import SampleSource, bracket_guarantee
+from etpo.shared.sensor_core import DEFAULT_GRID_POINTS, SampleSource, bracket_guarantee
 
 __all__ = [
     "DEFAULT_GRID_POINTS",
@@ -51,9 +51,6 @@ __all__ = [
     "simulate",
     "zeno_bound",
 ]
-
-#: The dense trace has this many intervals over the horizon unless ``grid`` is given.
-DEFAULT_GRID_POINTS = 2000
 
 
 @dataclass(frozen=True)

@@ -56,7 +56,14 @@ from typing import Any, NamedTuple
 
 from etpo.observer_service.validation import HORIZON, SESSION, SampleStream, StreamError
 from etpo.shared.design_file import Design
-from etpo.shared.event_law import REASON_NAMES, TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_PERIODIC, Event
+from etpo.shared.event_law import (
+    REASON_NAMES,
+    TRIGGER_ASSUMPTION,
+    TRIGGER_DEADBAND,
+    TRIGGER_LATE,
+    TRIGGER_PERIODIC,
+    Event,
+)
 from etpo.shared.observer import BracketObserver, Estimate
 from etpo.shared.wire import (
     EstimateMessage,
@@ -89,7 +96,7 @@ REALTIME_LAG = 0.1
 #: Trigger reasons whose sample does not certify that y stayed in the band until then: the
 #: periodic and deadband policies do not keep the event law's band, and LATE means y left it
 #: during the minimum inter-event time.
-UNCERTIFIED_REASONS = frozenset({TRIGGER_PERIODIC, TRIGGER_DEADBAND, TRIGGER_LATE})
+UNCERTIFIED_REASONS = frozenset({TRIGGER_PERIODIC, TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_ASSUMPTION})
 #: Listed in ``not_guaranteed_because`` when the sensor's status says its settings are not certified.
 _NOT_CERTIFIED = "sensor not certified"
 #: Listed in ``not_guaranteed_because`` when the propagated bracket stopped being finite.

@@ -37,8 +37,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import zenoh
 
+from etpo.sensor_service.range_flag import exit_note, flag_range_exit
 from etpo.shared.design_file import Design
-from etpo.shared.event_law import REASON_NAMES, Event, band
+from etpo.shared.event_law import REASON_NAMES, TRIGGER_ASSUMPTION, Event, band
 from etpo.shared.keys import PlantKeys
 from etpo.shared.plant_hazards import hazard_warnings
 from etpo.shared.qos import HEARTBEAT_PERIOD, stream_publisher
@@ -258,6 +259,8 @@ class _Channel:
             not_certified_because=list(notes),
         )
         self.reasons: Counter[str] = Counter()
+        # A simulated truth leaving the declared state range is flagged when its time comes (range_flag).
+        self.range_exit = spec.source.range_exit() if isinstance(spec.source, SampleSource) else None
         self.wall0 = 0.0
         self.ended_as: SensorState | None = None
         self._entities: list[Any] = []
@@ -302,8 +305,20 @@ class _Channel:
         query.reply(self.keys.progress, self._encode_status(state, self.summary.last_t))
         self.summary.progress_replies += 1
 
+    def events(self) -> Iterable[Event]:
+        """The source's transmissions, with the ``assumption`` sample where the truth leaves the declared range."""
+        if isinstance(self.source, SampleSource):
+            return flag_range_exit(self.source, self.source, self.range_exit)
+        return self.source
+
     def publish(self, ev: Event) -> None:
         s = self.summary
+        if ev.reason == TRIGGER_ASSUMPTION and self.range_exit is not None:
+            # From here on the run is not certified: the END status says so, and the summary names it.
+            note = exit_note(self.range_exit)
+            log.warning("%s: %s: estimates from now on are not guaranteed", self.keys.samples, note)
+            s.certified = False
+            s.not_certified_because.append(note)
         payload = encode_sample(self.design_id, self.session_id, ev)
         self._samples.put(payload)
         s.samples_sent += 1
@@ -469,7 +484,7 @@ class SensorRun:
             self._truth = self.source.trajectory(max(_TRUTH_STEP, self.horizon / _TRUTH_MAX_POINTS))
         started = time.monotonic()
         declared: list[_Channel] = []
-        sources = [c.source for c in self.channels]
+        sources = [c.events() for c in self.channels]
         n = len(sources)
         events = Lookahead(
             merged_events(sources) if n > 1 else ((0, ev) for ev in sources[0]),

@@ -39,6 +39,7 @@ from etpo.shared import laws
 
 __all__ = [
     "REASON_NAMES",
+    "TRIGGER_ASSUMPTION",
     "TRIGGER_DEADBAND",
     "TRIGGER_INITIAL",
     "TRIGGER_INPUT",
@@ -60,6 +61,9 @@ TRIGGER_DEADBAND = 4
 TRIGGER_LATE = 5
 #: The known input changed (or left its band): sent so the observer never assumes an input it has not received.
 TRIGGER_INPUT = 6
+#: A declared assumption failed (a simulating sensor saw the true state leave the declared range): the
+#: observer's bracket is not guaranteed from this sample on.
+TRIGGER_ASSUMPTION = 7
 
 REASON_NAMES: dict[int, str] = {
     TRIGGER_INITIAL: "initial",
@@ -69,6 +73,7 @@ REASON_NAMES: dict[int, str] = {
     TRIGGER_DEADBAND: "deadband",
     TRIGGER_LATE: "late",
     TRIGGER_INPUT: "input",
+    TRIGGER_ASSUMPTION: "assumption",
 }
 
 

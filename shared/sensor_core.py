@@ -38,6 +38,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from etpo.shared import laws
+from etpo.shared.assumptions import AssumptionMonitor, Failure
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import (
@@ -56,7 +57,11 @@ from etpo.shared.plant_sim import LinearPlant, NonlinearTankPlant, Plant, Segmen
 from etpo.shared.readings import Reading, ReadingTrigger
 from etpo.shared.three_tank import TankParameters, tank_model
 
-__all__ = ["POLICIES", "SampleSource", "ZenoError", "bracket_guarantee", "tank_interval"]
+__all__ = ["DEFAULT_GRID_POINTS", "POLICIES", "SampleSource", "ZenoError", "bracket_guarantee", "tank_interval"]
+
+#: The dense trace of the truth has this many intervals over the horizon (``etpo simulate``'s grid,
+#: also where a simulating sensor looks for the state leaving its declared range).
+DEFAULT_GRID_POINTS = 2000
 
 POLICIES = ("event", "periodic", "deadband")
 MONITORS = ("exact", "sampled")
@@ -228,6 +233,18 @@ class SampleSource:
     @property
     def final_state(self) -> np.ndarray:
         return self.state_at(self.horizon)
+
+    def range_exit(self, step: float | None = None) -> Failure | None:
+        """The first time the true state leaves the declared range ``[x_min, x_max]``, if it does.
+
+        Checked on the grid ``0, step, 2 step, ...`` (default ``horizon / DEFAULT_GRID_POINTS``,
+        ``etpo simulate``'s, so both report the same time); ``None`` without a declared range.
+        """
+        monitor = AssumptionMonitor(self.design.uncertainty)
+        ts, X, _ = self.trajectory(self.horizon / DEFAULT_GRID_POINTS if step is None else float(step))
+        monitor.check_states(ts, X)
+        failed = monitor.failed
+        return failed[0] if failed else None
 
     # -- events ---------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Event]:

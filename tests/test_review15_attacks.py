@@ -291,14 +291,6 @@ def test_the_networked_three_tanks_at_the_paper_inflow_are_certified(tmp_path: P
     assert s["certified"] and not s["not_certified_because"], s["not_certified_because"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: networked `etpo sensor --plant nonlinear` on the three-tank interval design with a pump "
-    "inflow of 7e-5 m^3/s drives x[0] above x_max at t = 40.2 s (`etpo simulate` withdraws the guarantee "
-    "there and reports the bracket broken, min(upper - x) = -0.126); the sensor, which simulates the "
-    "truth, still reports certified: true and sends no status, so `etpo observer` publishes guaranteed "
-    "estimates of a broken bracket until its own monitor sees lower > x_max[1] at t = 141.5 s",
-)
 def test_a_networked_nonlinear_run_that_leaves_the_level_box_is_not_certified(tmp_path: Path) -> None:
     import json
 
@@ -345,7 +337,11 @@ def _networked_three_tanks(tmp_path: Path, procs, sensor_design: Path, observer_
         "--summary", str(tmp_path / "s.json"),
     )  # fmt: skip
     assert sensor.wait(120) == 0, sensor.output
-    if obs.wait_for_line(r"differs from this design|session \w+ ended", 60).group(0).startswith("differs"):
+    try:
+        refused = obs.wait_for_line("differs from this design", 30)
+    except AssertionError:  # the observer ended (its session ended) before refusing anything
+        refused = None
+    if refused is not None:
         obs.stop()  # the observer refused every sample by id: it waits for its own sensor, stop it
     else:
         assert obs.wait(60) == 0, obs.output
@@ -368,3 +364,29 @@ def test_an_observer_never_claims_a_bracket_on_an_input_it_did_not_receive(tmp_p
         return
     held = bool(np.all(np.array(p["final"]["lower"]) <= x) and np.all(x <= np.array(p["final"]["upper"])))
     assert held or not p["guaranteed"], (p["status"], p["final"], x.tolist())
+
+
+@pytest.mark.network
+def test_the_observer_withdraws_the_guarantee_when_the_sensor_flags_the_level_box(tmp_path: Path, procs) -> None:
+    """Real processes: the simulating sensor sends an ``assumption`` sample at the time `etpo simulate`
+    reports the truth leaving x_max; the observer's estimates from then on are not guaranteed."""
+    import json
+
+    design = _three_tanks_at_inflow(tmp_path, 7.0e-5)
+    offline = json.loads(_run("simulate", str(design), "--plant", "nonlinear", "--json").stdout)
+    t_exit = min(f["t"] for f in offline["failed_assumptions"] if "x_max" in f["name"])
+    s, o = _networked_three_tanks(tmp_path, procs, design, design)
+    assert s["by_reason"].get("assumption") == 1, s["by_reason"]
+    assert any(f"at t = {t_exit:g} s" in why for why in s["not_certified_because"]), (t_exit, s)
+    p = o["plants"]["three_tank_interval"]
+    assert not p["guaranteed"] and "assumption" in p["not_guaranteed_because"], p
+
+
+@pytest.mark.network
+def test_the_observer_stays_guaranteed_when_the_levels_stay_in_the_box(tmp_path: Path, procs) -> None:
+    """Control for the test above: at the example's inflow no ``assumption`` sample, a guaranteed end."""
+    design = _three_tanks_at_inflow(tmp_path, None)
+    s, o = _networked_three_tanks(tmp_path, procs, design, design)
+    assert "assumption" not in s["by_reason"] and s["certified"], s
+    p = o["plants"]["three_tank_interval"]
+    assert p["guaranteed"], p
