@@ -168,6 +168,7 @@ class Uncertainty:
     def check(self, system: PositiveSystem) -> None:
         """Raise :class:`ModelError` naming the first entry that makes the declaration inconsistent."""
         w = self.source or "uncertainty"
+        self._check_finite(w)
         for name, lo, hi, nominal in (
             ("A", self.A_lo, self.A_hi, system.A),
             ("B", self.B_lo, self.B_hi, system.B),
@@ -193,6 +194,12 @@ class Uncertainty:
         for name, arr in (("v_abs", self.v_abs), ("v_rel", self.v_rel)):
             if np.any(arr < 0) or not np.all(np.isfinite(arr)):
                 raise ModelError(f"{w}.{name} must be finite and >= 0, got {arr.tolist()}")
+        if np.any(self.v_rel >= 1):
+            i = int(np.flatnonzero(self.v_rel >= 1)[0])
+            raise ModelError(
+                f"{w}.v_rel[{i}] = {self.v_rel[i]:g} must be < 1: with |v| <= v_rel |y| >= |y| a reading proves "
+                "nothing about the output"
+            )
         for lo_name, hi_name, lo, hi, strict in (
             ("w_lo", "w_hi", self.w_lo, self.w_hi, False),
             ("y_min", "y_max", self.y_min, self.y_max, True),
@@ -219,6 +226,27 @@ class Uncertainty:
                 f"{w}.sample_period = {self.sample_period:g} s needs a finite x_max (x_max[{i}] is not declared): "
                 "the sampled monitor's margin is proven from the state's range"
             )
+
+    def _check_finite(self, w: str) -> None:
+        """No NaN anywhere, and +/-inf only where it means "no limit": ``y_min = -inf``, ``y_max = inf``,
+        ``x_max = inf``. Model, disturbance, noise bounds, the prior box and ``x_min`` are finite."""
+        items: list[tuple[str, np.ndarray | None, float | None]] = [
+            ("x_min", self.x_min, None), ("x_max", self.x_max, np.inf), ("x0_lo", self.x0_lo, None),
+            ("x0_hi", self.x0_hi, None), ("A_lo", self.A_lo, None), ("A_hi", self.A_hi, None),
+            ("B_lo", self.B_lo, None), ("B_hi", self.B_hi, None), ("w_lo", self.w_lo, None),
+            ("w_hi", self.w_hi, None), ("v_abs", self.v_abs, None), ("v_rel", self.v_rel, None),
+            ("y_min", self.y_min, -np.inf), ("y_max", self.y_max, np.inf),
+        ]  # fmt: skip
+        for name, arr, no_limit in items:
+            if arr is None:
+                continue
+            bad = ~np.isfinite(arr) & ~(arr == no_limit if no_limit is not None else False)
+            if np.any(bad):
+                idx = ", ".join(str(int(k)) for k in np.argwhere(bad)[0])
+                allowed = "" if no_limit is None else f" or {no_limit:g} (no limit)"
+                raise ModelError(
+                    f"{w}.{name}[{idx}] = {arr[tuple(np.argwhere(bad)[0])]:g}: must be a finite number{allowed}"
+                )
 
     @property
     def state_min(self) -> np.ndarray:

@@ -90,11 +90,6 @@ def test_a_negative_input_in_the_record_is_not_a_traceback(tanks: tuple[Path, Pa
         assert _one_line_error(p), p.stderr
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: [uncertainty] v_rel >= 1 is accepted by `etpo design` and the replay then dies with "
-    "the ValueError traceback of measurement.reading_interval (exit 1)",
-)
 @pytest.mark.parametrize("v_rel", ["1.0", "1.5"])
 def test_a_relative_noise_bound_of_one_or_more_is_a_one_line_error(
     tanks: tuple[Path, Path], tmp_path: Path, v_rel: str
@@ -109,12 +104,6 @@ def test_a_relative_noise_bound_of_one_or_more_is_a_one_line_error(
         assert _one_line_error(d), d.stderr[-400:]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: [uncertainty] y_max = [nan] is accepted; every comparison with NaN is false, so the 47 "
-    "readings at the sensor's 10 V top are used as two-sided readings (no saturated_reading, bracket max "
-    "width 2.99 instead of 32.9) and the replay still reports guaranteed: true, exit 0",
-)
 def test_a_nan_sensor_range_is_rejected(tanks: tuple[Path, Path], tmp_path: Path) -> None:
     plant, _ = tanks
     edited = _y_max_nan(plant, tmp_path)
@@ -122,12 +111,6 @@ def test_a_nan_sensor_range_is_rejected(tanks: tuple[Path, Path], tmp_path: Path
     assert _one_line_error(d), (d.returncode, d.stderr[-400:])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: NaN/inf entries of A_lo, A_hi, w_hi are not rejected when the plant file is read: "
-    "A_hi = nan dies in cvxpy with a ValueError traceback (exit 1); A_lo = nan, w_hi = nan or inf "
-    "write a design whose replay has a NaN bracket (coverage 0.001)",
-)
 @pytest.mark.parametrize(
     ("old", "new"),
     [
@@ -148,6 +131,41 @@ def test_non_finite_model_or_disturbance_bounds_are_one_line_errors(
     edited = _edited_plant(plant, tmp_path, old, new)
     d = _run("design", str(edited), "--alpha", "0.1", "--beta", "1.1", "-o", str(tmp_path / "d.toml"))
     assert _one_line_error(d), (d.returncode, d.stderr[-400:])
+
+
+def test_an_infinite_sensor_range_means_no_limit(tanks: tuple[Path, Path], tmp_path: Path) -> None:
+    """Control for the NaN tests: ``y_max = inf`` is the documented "no limit" and is accepted."""
+    plant, _ = tanks
+    text = plant.read_text()
+    head, tail = text.split("y_max = [", 1)
+    edited = tmp_path / "ymax_inf.toml"
+    edited.write_text(f"{head}y_max = [inf]{tail.split(']', 1)[1]}")
+    d = _run("design", str(edited), "--alpha", "0.1", "--beta", "1.1", "-o", str(tmp_path / "d.toml"))
+    assert d.returncode == 0, d.stderr[-400:]
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "named"),
+    [
+        ("x_min", [float("nan"), 0.0], "x_min[0]"),
+        ("w_lo", [-float("inf"), 0.0], "w_lo[0]"),
+        ("v_abs", [float("nan")], "v_abs"),
+    ],
+)
+def test_other_non_finite_bounds_name_their_key(
+    tanks: tuple[Path, Path], tmp_path: Path, key: str, value: list, named: str
+) -> None:
+    import tomllib
+
+    import tomli_w
+
+    plant, _ = tanks
+    doc = tomllib.loads(plant.read_text())
+    doc["uncertainty"][key] = value
+    edited = tmp_path / "edited.toml"
+    edited.write_text(tomli_w.dumps(doc))
+    d = _run("design", str(edited), "--alpha", "0.1", "--beta", "1.1", "-o", str(tmp_path / "d.toml"))
+    assert _one_line_error(d) and named in d.stderr, (d.returncode, d.stderr[-400:])
 
 
 def _reading_source(design_path: Path, readings: list, horizon: float):
