@@ -180,7 +180,7 @@ def _run_replay(design: Design, args: argparse.Namespace, plot_path: object) -> 
     from etpo.shared.readings import record_readings
     from etpo.shared.readings_cli import record_setup
 
-    setup = record_setup(args.replay, args)
+    setup = record_setup(args.replay, args, design)
     unc = setup.plant_file.uncertainty if setup.plant_file is not None else None
     result = replay(
         design, list(record_readings(setup.record)), period=setup.record.period, uncertainty=unc,

@@ -182,7 +182,7 @@ def _live_spec(
 def _replay_spec(design: Design, plant_id: str, path: str, args: argparse.Namespace) -> PlantSpec:
     from etpo.sensor_service.sources import ReadingSource
 
-    setup = record_setup(path, args)
+    setup = record_setup(path, args, design)
     readings = list(record_readings(setup.record))
     if setup.record.u.shape[1] not in (0, design.system.m):
         raise InputError(

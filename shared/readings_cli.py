@@ -10,13 +10,19 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
 
 from etpo.shared.errors import InputError
 from etpo.shared.plant_file import PlantFile, load_plant_file
 from etpo.shared.plant_schema import RecordTable
 from etpo.shared.record import Record, RecordColumns, load_record
 
-__all__ = ["RecordSetup", "add_record_arguments", "input_band", "record_setup"]
+if TYPE_CHECKING:
+    from etpo.shared.design_file import Design
+
+__all__ = ["RecordSetup", "add_record_arguments", "check_same_bounds", "input_band", "record_setup"]
 
 
 @dataclass(frozen=True)
@@ -79,15 +85,42 @@ def input_band(args: argparse.Namespace, table: RecordTable | None = None) -> fl
     return band
 
 
-def record_setup(path: str, args: argparse.Namespace) -> RecordSetup:
-    """Load the record at ``path`` with the mapping of ``args`` (see the module docstring).
+def check_same_bounds(design: Design, plant_file: PlantFile) -> None:
+    """Refuse a ``--plant-file`` whose declared bounds are not the ones hashed into ``design``.
+
+    The guarantee, and the coverage judged with the noise bound, are the design's: a plant file
+    with other bounds would judge the run by assumptions the observer does not make.
 
     Raises
     ------
     InputError
-        A bad plant file, record, column or input band (one line).
+        Naming the first ``[uncertainty]`` key that differs (one line).
+    """
+    ours = {} if design.uncertainty is None else design.uncertainty.to_dict()
+    theirs = {} if plant_file.uncertainty is None else plant_file.uncertainty.to_dict()
+    for key in [*ours, *(k for k in theirs if k not in ours)]:
+        a, b = ours.get(key), theirs.get(key)
+        same = a is not None and b is not None and np.shape(a) == np.shape(b)
+        if not (same and np.allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=0, equal_nan=True)):
+            raise InputError(
+                f"--plant-file {plant_file.source}: uncertainty.{key} differs from the design's "
+                f"({b if b is not None else 'absent'} vs {a if a is not None else 'absent'}): make the design from "
+                "this plant file, or pass the one it was made from"
+            )
+
+
+def record_setup(path: str, args: argparse.Namespace, design: Design | None = None) -> RecordSetup:
+    """Load the record at ``path`` with the mapping of ``args`` (see the module docstring); with
+    ``design``, a ``--plant-file`` must declare the design's bounds (:func:`check_same_bounds`).
+
+    Raises
+    ------
+    InputError
+        A bad plant file, record, column or input band, or bounds other than the design's (one line).
     """
     plant_file, table = _plant_and_table(args)
+    if design is not None and plant_file is not None:
+        check_same_bounds(design, plant_file)
     outputs = _names(args.output_columns)
     inputs = _names(args.input_columns)
     columns = RecordColumns(

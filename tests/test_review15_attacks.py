@@ -319,13 +319,6 @@ def test_a_networked_nonlinear_run_that_leaves_the_level_box_is_not_certified(tm
     assert not s["certified"] and any("x_max" in why for why in s["not_certified_because"]), s
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: `etpo simulate DESIGN --replay FILE --plant-file P` accepts a plant file whose [uncertainty] "
-    "differs from the bounds hashed into DESIGN (no error, no warning) and judges output_coverage with P's "
-    "noise bound: with v_abs = 5 instead of the design's 0.54 the record edited to read 12 V at t = 200 s "
-    "reports output_coverage 1.0 instead of 0.999 (the sensor service takes such a plant file silently too)",
-)
 def test_a_plant_file_whose_bounds_differ_from_the_design_is_refused(tanks: tuple[Path, Path], tmp_path: Path) -> None:
     plant, design = tanks
     text = plant.read_text()
@@ -335,7 +328,9 @@ def test_a_plant_file_whose_bounds_differ_from_the_design_is_refused(tanks: tupl
     other = tmp_path / "other_noise.toml"
     other.write_text(text.replace(old, "5.0", 1))
     p = _run("simulate", str(design), "--replay", str(RECORD), "--plant-file", str(other), "--json")
-    assert p.returncode == 2 or "differ" in p.stderr or "design" in p.stderr, (p.returncode, p.stderr[-300:])
+    assert _one_line_error(p) and "uncertainty.v_abs differs" in p.stderr, (p.returncode, p.stderr[-300:])
+    s = _run("sensor", str(design), "--source", "replay", str(RECORD), "--plant-file", str(other), "--speed", "0")
+    assert _one_line_error(s) and "uncertainty.v_abs differs" in s.stderr, (s.returncode, s.stderr[-300:])
 
 
 def _networked_three_tanks(tmp_path: Path, procs, sensor_design: Path, observer_design: Path) -> tuple[dict, dict]:
