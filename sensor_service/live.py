@@ -49,14 +49,22 @@ def validate_key(key: str, flag: str) -> str:
     return key
 
 
-def _numbers(v: Any) -> list[float] | None:
-    if isinstance(v, bool):
+def _float(v: Any) -> float | None:
+    """``float(v)`` of a JSON number; ``None`` for a bool, a non-number, or an integer too big for a float."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
         return None
-    if isinstance(v, int | float):
-        return [float(v)]
-    if isinstance(v, list) and v and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
-        return [float(x) for x in v]
-    return None
+    try:
+        return float(v)
+    except OverflowError:  # JSON integers are unbounded: 400 nines is a malformed reading, not a traceback
+        return None
+
+
+def _numbers(v: Any) -> list[float] | None:
+    values = [v] if not isinstance(v, list) else v
+    out = [_float(x) for x in values]
+    if not out or any(x is None for x in out):
+        return None
+    return [float(x) for x in out if x is not None]
 
 
 def parse_reading(payload: bytes, time_field: str = "t") -> tuple[float | None, list[float]] | None:
@@ -71,9 +79,10 @@ def parse_reading(payload: bytes, time_field: str = "t") -> tuple[float | None, 
     if isinstance(obj, dict):
         y = _numbers(obj.get("y"))
         t = obj.get(time_field)
-        if y is None or (t is not None and (isinstance(t, bool) or not isinstance(t, int | float))):
+        t_s = None if t is None else _float(t)
+        if y is None or (t is not None and t_s is None):
             return None
-        return (None if t is None else float(t)), y
+        return t_s, y
     y = _numbers(obj)
     return None if y is None else (None, y)
 

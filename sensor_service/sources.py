@@ -12,6 +12,7 @@ are logged once per reason (and every ``_LOG_EVERY``-th after), never fatal.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Iterable, Iterator
 from typing import Any
 
@@ -90,8 +91,8 @@ class ReadingSource:
         logged: dict[str, int] = {}
         stats = self.trigger.stats
         for rd in self._readings:
-            if rd.t > self.horizon:
-                return
+            if math.isfinite(rd.t) and rd.t > self.horizon:
+                return  # a non-finite time is not the horizon reached: the trigger counts it ("nonfinite")
             ev = self.trigger.offer(rd)
             for reason, count in stats.skipped.items():
                 if count != logged.get(reason, 0) and (reason not in logged or count % _LOG_EVERY == 0):

@@ -188,12 +188,6 @@ def test_a_live_source_keeps_going_past_good_readings(tanks: tuple[Path, Path]) 
     assert src.trigger.stats.used == 6 and len(events) >= 2
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: ReadingSource.__iter__ tests `rd.t > horizon` before the trigger checks the time, so "
-    "one live reading with t = inf (JSON 1e400) or a far-future timestamp ends the live sensor's session "
-    "(`session ... ended at t = 4092 s`) instead of being counted as a bad reading and skipped",
-)
 def test_one_reading_with_an_infinite_time_does_not_end_a_live_source(tanks: tuple[Path, Path]) -> None:
     import numpy as np
 
@@ -209,12 +203,6 @@ def test_one_reading_with_an_infinite_time_does_not_end_a_live_source(tanks: tup
     assert sum(src.trigger.stats.skipped.values()) == 1, src.trigger.stats.to_dict()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: a live reading whose JSON number is an integer too large for a float (e.g. 400 nines) "
-    "raises OverflowError in sensor_service.live.parse_reading: a traceback on the Zenoh callback thread "
-    "('callback error') and the reading is neither counted nor flagged",
-)
 @pytest.mark.parametrize("payload", HUGE_PAYLOADS, ids=["bare", "in-y", "in-t"])
 def test_a_huge_integer_reading_is_malformed_not_a_traceback(payload: bytes) -> None:
     from etpo.sensor_service.live import parse_reading
@@ -223,11 +211,6 @@ def test_a_huge_integer_reading_is_malformed_not_a_traceback(payload: bytes) -> 
     assert parsed is None or all(np.isfinite(v) for v in [*(parsed[1]), parsed[0] or 0.0])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: a live input whose JSON integer is too large for a float raises OverflowError in "
-    "sensor_service.live.parse_input (callback traceback, not counted as malformed_input)",
-)
 def test_a_huge_integer_input_is_malformed_not_a_traceback() -> None:
     from etpo.sensor_service.live import parse_input
 
