@@ -132,7 +132,7 @@ def reading_guarantee(
 
 
 #: Why a reading was skipped (counted, never fatal).
-BAD_READING_REASONS = ("nonfinite", "backwards", "outputs", "inputs")
+BAD_READING_REASONS = ("nonfinite", "backwards", "outputs", "inputs", "negative_input")
 
 
 @dataclass(frozen=True)
@@ -296,6 +296,9 @@ class ReadingTrigger:
             return None
         if t <= self._t_last:
             self._skip("backwards", t)
+            return None
+        if u is not None and np.any(u < 0):  # a positive system's input is >= 0: the observer must not hold it
+            self._skip("negative_input", t)
             return None
         self._t_last = t
         if np.any(y < 0):

@@ -148,4 +148,12 @@ def load_record(path: str | Path, columns: RecordColumns | None = None) -> Recor
 
     if not cols.outputs:
         raise InputError("a record needs at least one output column")
-    return Record(t=t, y=block(cols.outputs), u=block(cols.inputs), columns=cols, source=source)
+    u = block(cols.inputs)
+    neg = np.argwhere(u < 0)
+    if neg.size:
+        i, j = (int(k) for k in neg[0])
+        raise InputError(
+            f"record {source!r} column {cols.inputs[j]!r} row {i + 1}: input {u[i, j]:g} < 0 (at t = {t[i]:g}): "
+            "a positive system's known input is >= 0"
+        )
+    return Record(t=t, y=block(cols.outputs), u=u, columns=cols, source=source)

@@ -67,12 +67,6 @@ def test_the_unedited_record_replays_guaranteed(tanks: tuple[Path, Path]) -> Non
     assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: a record with a negative input value makes `etpo simulate --replay` die with a "
-    "ValueError traceback from BracketObserver._hold_input (exit 1) instead of a one-line error or a "
-    "counted, flagged reading; the sensor service forwards the same reading unflagged",
-)
 def test_a_negative_input_in_the_record_is_not_a_traceback(tanks: tuple[Path, Path], tmp_path: Path) -> None:
     plant, design = tanks
     rows = RECORD.read_text().splitlines()
@@ -84,10 +78,20 @@ def test_a_negative_input_in_the_record_is_not_a_traceback(tanks: tuple[Path, Pa
     rec = tmp_path / "neg_u.csv"
     rec.write_text("\n".join(rows) + "\n")
     p = _run("simulate", str(design), "--replay", str(rec), "--plant-file", str(plant), "--json")
-    assert "Traceback" not in p.stderr, p.stderr[-400:]
-    assert p.returncode in (1, 2), p.returncode
-    if p.returncode == 2:
-        assert _one_line_error(p), p.stderr
+    assert _one_line_error(p) and "'u_V' row 11: input -1 < 0" in p.stderr, (p.returncode, p.stderr[-400:])
+    s = _run("sensor", str(design), "--source", "replay", str(rec), "--plant-file", str(plant), "--speed", "0")
+    assert _one_line_error(s) and "input -1 < 0" in s.stderr, (s.returncode, s.stderr[-400:])
+
+
+def test_a_negative_live_input_is_counted_and_skipped(tanks: tuple[Path, Path]) -> None:
+    """A live source cannot refuse a stream: the reading with u < 0 is skipped and counted, the rest are used."""
+    from etpo.shared.readings import Reading
+
+    _, design = tanks
+    rds = [Reading(4.0 * i, np.array([5.0 + 0.8 * i]), np.array([3.0 if i != 2 else -1.0])) for i in range(6)]
+    src = _reading_source(design, rds, 100.0)
+    list(src)
+    assert src.trigger.stats.used == 5 and src.trigger.stats.skipped == {"negative_input": 1}, src.trigger.stats
 
 
 @pytest.mark.parametrize("v_rel", ["1.0", "1.5"])
