@@ -341,14 +341,21 @@ class SampleSource:
 
     def _noisy(self, Y: np.ndarray) -> np.ndarray:
         """Readings of the true outputs ``Y`` (a row or rows): Gaussian noise, clipped to the declared
-        bound with :attr:`clip_noise`, then at 0."""
-        if self.noise_std <= 0:
+        bound with :attr:`clip_noise`, then at 0, then saturated at the declared sensor range."""
+        if self.noise_std > 0:
+            v = self.noise_std * self._rng.standard_normal(Y.shape)
+            if self.clip_noise and self.design.uncertainty is not None:
+                b = self.design.uncertainty.noise_bound(Y)
+                v = np.clip(v, -b, b)
+            Y = np.maximum(Y + v, 0.0)
+        return self._saturated(Y)
+
+    def _saturated(self, Y: np.ndarray) -> np.ndarray:
+        """A sensor with the declared range ``[y_min, y_max]`` reads its limit beyond it (no range: ``Y``)."""
+        b = self.design.uncertainty
+        if b is None or (np.all(np.isneginf(b.y_min)) and np.all(np.isposinf(b.y_max))):
             return Y
-        v = self.noise_std * self._rng.standard_normal(Y.shape)
-        if self.clip_noise and self.design.uncertainty is not None:
-            b = self.design.uncertainty.noise_bound(Y)
-            v = np.clip(v, -b, b)
-        return np.maximum(Y + v, 0.0)
+        return np.clip(Y, b.y_min, b.y_max)
 
     def _first_violation(
         self, t_from: float, t_to: float, lo: np.ndarray, hi: np.ndarray, *, strict_after: bool = False

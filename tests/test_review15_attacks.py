@@ -242,13 +242,6 @@ def test_the_readme_demo_bytes_are_what_the_demo_sends() -> None:
     assert (report["payload_bytes"], report["bytes_per_sample"]) == (int(m.group(1)), float(m.group(2)))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect: `etpo simulate` does not saturate readings at the declared sensor range y_max: a run "
-    "whose true output rises above y_max (the state inside x_max) is reported `assumption failed: sensor "
-    "range y_max[0] (reading 0.199 > y_max 0.19)` and not guaranteed, so the saturated (one-sided) path "
-    "of the guarantee is never exercised by the simulator",
-)
 def test_simulate_saturates_readings_at_the_declared_sensor_range(tmp_path: Path) -> None:
     import json
 
