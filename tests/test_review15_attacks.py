@@ -224,12 +224,6 @@ def test_a_huge_integer_input_is_malformed_not_a_traceback() -> None:
 README = Path(__file__).resolve().parent.parent / "README.md"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="defect (docs vs reality): the README's demo report says `payload bytes 1053 (39.0 per sample)`; "
-    "`etpo demo --speed 0 --json` sends 27 samples of 40 bytes, 1080 in all, since the sample gained its `u` field "
-    "(wire field 8; docs/benchmarks.md and docs/deploy.md quote 1053 B too)",
-)
 def test_the_readme_demo_bytes_are_what_the_demo_sends() -> None:
     import json
     import re
