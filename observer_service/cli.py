@@ -64,7 +64,11 @@ def format_report(summary: dict) -> str:
     for pid, p in summary["plants"].items():
         received = ", ".join(f"{k} {v}" for k, v in p["received"].items())
         final = p["final"]
-        lines.append(f"observer {pid}: {p['status']} ({received}; lost {p['lost']}, gaps {p['gaps']})")
+        why = p.get("not_guaranteed_because") or []
+        because = (
+            f": not guaranteed because {why[0]}" + (f" (+{len(why) - 1} more)" if len(why) > 1 else "") if why else ""
+        )
+        lines.append(f"observer {pid}: {p['status']}{because} ({received}; lost {p['lost']}, gaps {p['gaps']})")
         if final is not None:
             lines.append(f"  t = {final['t']:g} s  lower {final['lower']}  upper {final['upper']}")
     if not summary["plants"]:

@@ -158,6 +158,16 @@ def _live_plan(design: Design, plant_id: str, key: str | None, args: argparse.Na
     )
 
 
+def baseline_period(design: Design, kind: str, period: float | None) -> float:
+    """The period of the "periodic equivalent" the summary compares with: ``--period``, else (a live
+    source) the design's declared ``sample_period``, else 1 s (a replay sets the record's first)."""
+    if period is not None:
+        return float(period)
+    if kind == "zenoh" and design.uncertainty is not None and design.uncertainty.sample_period > 0:
+        return float(design.uncertainty.sample_period)  # a live sensor's own period is the one the design declares
+    return 1.0
+
+
 def _live_spec(
     svc: service_cli.ServiceRun, design: Design, plant_id: str, plan: _LivePlan, args: argparse.Namespace
 ) -> tuple[ZenohReadings, PlantSpec]:
@@ -226,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
     live_plan = None
     if kind == "replay":
         plants = [_replay_spec(design, plant_id, str(arg), args)]  # the record's period is the baseline's
-    args.period = 1.0 if args.period is None else args.period
+    args.period = baseline_period(design, kind, args.period)
     if kind == "zenoh":
         if speed != 1.0:
             log.warning("--speed is ignored for a live source: readings are sent as they arrive")

@@ -163,6 +163,8 @@ class SensorSummary:
                 f"  payload bytes        {self.payload_bytes} ({per:.1f} per sample)",
                 f"  periodic equivalent  {self.periodic_equivalent} (one every {self.period:g} s)",
                 f"  saving               {self.saving_percent:.1f} %",
+                "  certified            "
+                + ("yes" if self.certified else f"no ({'; '.join(self.not_certified_because) or 'see the log'})"),
             ]
             + (
                 [

@@ -377,3 +377,39 @@ def test_the_observer_stays_guaranteed_when_the_levels_stay_in_the_box(tmp_path:
     assert "assumption" not in s["by_reason"] and s["certified"], s
     p = o["plants"]["three_tank_interval"]
     assert p["guaranteed"], p
+
+
+def test_the_observer_end_line_names_the_first_reason() -> None:
+    from etpo.observer_service.cli import format_report
+
+    def plant(status: str, why: list[str]) -> dict:
+        return {"status": status, "received": {"accepted": 3}, "lost": 0, "gaps": 0, "final": None,
+                "not_guaranteed_because": why}  # fmt: skip
+
+    bad = format_report({"plants": {"p": plant("unguaranteed", ["assumption", "late"])}, "following": "k"})
+    assert "observer p: unguaranteed: not guaranteed because assumption (+1 more) (accepted 3" in bad, bad
+    good = format_report({"plants": {"p": plant("ended", [])}, "following": "k"})
+    assert "because" not in good and "observer p: ended (accepted 3" in good, good
+
+
+def test_the_sensor_text_summary_prints_certified() -> None:
+    from etpo.sensor_service.service import SensorSummary
+
+    common = {"plant_id": "p", "design_id": "0" * 16, "session": 1, "policy": "event", "horizon": 1.0}
+    ok = SensorSummary(**common, speed=0.0, period=1.0, certified=True).report()
+    no = SensorSummary(**common, speed=0.0, period=1.0, certified=False, not_certified_because=["x_max"]).report()
+    assert "certified            yes" in ok and "certified            no (x_max)" in no, (ok, no)
+
+
+def test_the_live_periodic_equivalent_uses_the_declared_sample_period(tmp_path: Path) -> None:
+    from etpo.sensor_service.cli import baseline_period
+    from etpo.shared.design_file import load_design
+
+    src = example_plant("three_tank_interval.toml").read_text()
+    old = "x0_hi = [0.25, 0.20, 0.25]\n"
+    plant = tmp_path / "tt.toml"
+    plant.write_text(src.replace(old, old + "sample_period = 5.0\n"))
+    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(tmp_path / "d.toml")]) == 0
+    design = load_design(tmp_path / "d.toml")
+    assert baseline_period(design, "zenoh", None) == 5.0
+    assert baseline_period(design, "zenoh", 2.0) == 2.0 and baseline_period(design, "sim", None) == 1.0
