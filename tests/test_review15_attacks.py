@@ -1,5 +1,6 @@
 """Defects found by the hostile review of issue 15 (real data, robust bracket): each test states the
-expected behaviour and is ``xfail(strict=True)`` until the defect named in its reason is fixed."""
+expected behaviour (they were ``xfail(strict=True)`` until fixed on branch fix15), with control cases
+that must keep passing."""
 
 from __future__ import annotations
 
