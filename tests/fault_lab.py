@@ -229,4 +229,3 @@ def status_changes(ests: list[tuple[float, EstimateMessage]]) -> list[tuple[floa
         if not out or out[-1][2] != m.status.label:
             out.append((w, m.t, m.status.label))
     return out
-

@@ -294,9 +294,7 @@ def test_router_sigkill_and_restart_on_the_same_port_both_services_reconnect(lab
 # -- lossy link -----------------------------------------------------------------------------------
 
 
-def test_a_flaky_link_loses_nothing_the_cache_holds_and_flags_every_unproven_estimate(
-    lab: Lab, design, ref
-) -> None:
+def test_a_flaky_link_loses_nothing_the_cache_holds_and_flags_every_unproven_estimate(lab: Lab, design, ref) -> None:
     """The sensors reach the router through a proxy whose link fails every 1.2-2 s for 0.4 s
     (connections reset: what was in flight is lost). With the default cache every sample is
     recovered; with a cache of 2 the losses are detected and counted exactly. While the link is
@@ -350,9 +348,7 @@ def test_a_flaky_link_loses_nothing_the_cache_holds_and_flags_every_unproven_est
         if later and later[0] < u + 5:
             delays.append(later[0] - u)
     assert delays and max(delays) < 2.0, (delays, changes)
-    unproven = sum(
-        b[0] - a[0] for a, b in itertools.pairwise(changes) if a[2] not in ("guaranteed", "ended")
-    )
+    unproven = sum(b[0] - a[0] for a, b in itertools.pairwise(changes) if a[2] not in ("guaranteed", "ended"))
     print(
         f"\nflaky link: {len(cuts)} cuts of 0.4 s; default cache lost 0 of {ok['received']['accepted']} "
         f"(vanished {ok['sensor_vanished']}x, {unproven:.2f} s flagged, back to guaranteed {min(delays):.2f}-"

@@ -93,6 +93,8 @@ _OLD_PACKAGES = r"(?:shared|design_tool|sensor_service|observer_service|examples
 _OLD_NAMESPACE = re.compile(
     rf"(?<![.\w])(?:from {_OLD_PACKAGES}[.\s]|import {_OLD_PACKAGES}\b|python -m {_OLD_PACKAGES}\b)"
 )
+
+
 # observer_service/ belongs to another change in flight (its two docstrings are fixed there).
 def _old_namespace_uses(text: str) -> list[str]:
     return [m.group(0).strip() for m in _OLD_NAMESPACE.finditer(text)]
