@@ -6,6 +6,7 @@ import contextlib
 import socket
 import threading
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 from service_procs import ServiceProcess, etpo_command
@@ -47,3 +48,22 @@ def silent_endpoint() -> Iterator[str]:
     for conn in held:
         conn.close()
     thread.join(5)
+
+
+#: The shipped cascaded-tanks record (a real laboratory record; its README gives source and licence).
+TANKS_RECORD_NAME = "estimation.csv"
+
+
+@pytest.fixture(scope="session")
+def tanks(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """``etpo fit`` of the real record (input band 1 V) and its design: (plant file, design file),
+    made once per test session."""
+    from etpo.cli import main as etpo_main
+    from etpo.resources import example_record
+
+    record = example_record("cascaded_tanks") / TANKS_RECORD_NAME
+    d = tmp_path_factory.mktemp("tanks")
+    plant = d / "tanks.toml"
+    assert etpo_main(["fit", str(record), "-o", str(plant), "--input-band", "1.0"]) == 0
+    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(d / "design.toml")]) == 0
+    return plant, d / "design.toml"

@@ -28,7 +28,6 @@ from netlab import Counters, NetLab, netns_unavailable_reason, remove_stale
 from service_procs import ServiceProcess, etpo_command
 from sim_helpers import example1
 
-from etpo.cli import main as etpo_main
 from etpo.design_tool.replay import replay
 from etpo.resources import example_plant
 from etpo.shared.design_file import load_design, save_design
@@ -472,15 +471,13 @@ def test_secured_across_hosts_the_estimate_equals_the_plain_one(services: Servic
 
 
 def test_the_record_replayed_across_hosts_equals_the_offline_replay(
-    lab: NetLab, spawn: Callable[..., ServiceProcess], tmp_path: Path
+    lab: NetLab, spawn: Callable[..., ServiceProcess], tmp_path: Path, tanks: tuple[Path, Path]
 ) -> None:
     """The cascaded-tanks record: ``etpo sensor --source replay`` in the sensor's namespace,
     ``etpo observer`` in the observer's, the router between them; the same transmissions and the
     same final bracket (to 1e-9) as ``etpo simulate --replay`` in this process."""
     record = example_plant("academic.toml").parent / "cascaded_tanks" / "estimation.csv"
-    plant, design_path = tmp_path / "tanks.toml", tmp_path / "tanks.design.toml"
-    assert etpo_main(["fit", str(record), "-o", str(plant), "--input-band", "1.0"]) == 0
-    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(design_path)]) == 0
+    plant, design_path = tanks
     rec = load_record(record, RecordColumns("t_s", ("y_V",), ("u_V",)))
     offline = replay(
         load_design(design_path), list(record_readings(rec)), period=rec.period,

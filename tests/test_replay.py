@@ -28,16 +28,6 @@ TANKS = RecordColumns("t_s", ("y_V",), ("u_V",))
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.fixture(scope="module")
-def tanks(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """``etpo fit`` of the real record (input band 1 V) and its design: (plant file, design file)."""
-    d = tmp_path_factory.mktemp("tanks")
-    plant = d / "tanks.toml"
-    assert etpo_main(["fit", str(RECORD), "-o", str(plant), "--input-band", "1.0"]) == 0
-    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(d / "design.toml")]) == 0
-    return plant, d / "design.toml"
-
-
 def _replay_json(design: Path, plant: Path, capsys: pytest.CaptureFixture[str], *extra: str) -> tuple[int, dict]:
     capsys.readouterr()
     code = etpo_main(["simulate", str(design), "--replay", str(RECORD), "--plant-file", str(plant), "--json", *extra])

@@ -20,16 +20,6 @@ NINES = b"9" * 400
 HUGE_PAYLOADS = [NINES, b'{"t": 0, "y": [%s]}' % NINES, b'{"t": %s, "y": [5]}' % NINES]
 
 
-@pytest.fixture(scope="module")
-def tanks(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """``etpo fit`` of the real record (input band 1 V) and its design: (plant file, design file)."""
-    d = tmp_path_factory.mktemp("tanks15")
-    plant = d / "tanks.toml"
-    assert etpo_main(["fit", str(RECORD), "-o", str(plant), "--input-band", "1.0"]) == 0
-    assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(d / "design.toml")]) == 0
-    return plant, d / "design.toml"
-
-
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([ETPO, *args], capture_output=True, text=True, timeout=120)
 
