@@ -265,6 +265,18 @@ class _Lab:
         self.net.close()
 
 
+#: Seconds the recorder gets to write its file and close its session after SIGTERM.
+_RECORDER_STOP = 30.0
+
+
+def _stop_recorder(lab: _Lab) -> dict[str, list[bytes]]:
+    """Stop the recorder and read what it wrote; a recorder that wrote nothing is a :class:`ChildError`."""
+    rc = lab.recorder.stop(timeout=_RECORDER_STOP)
+    if not lab.recording.is_file():
+        raise ChildError(f"the estimate recorder wrote no recording (exit code {rc}): {lab.recorder.tail()}")
+    return load_recording(lab.recording)
+
+
 @dataclass
 class _Session:
     """One sensor process of the benchmark, started early (warm) and measured when its turn comes."""
@@ -511,8 +523,7 @@ def run_packets(
                         "wire_counts": lab.net.count_unit}  # fmt: skip
                 per_plan, idle = _run_all(lab, plans, settings)
                 all_results = list(zip(plans, per_plan, strict=True))
-                lab.recorder.stop()
-                recording = load_recording(lab.recording)
+                recording = _stop_recorder(lab)
             finally:
                 lab.close()
         progress("evaluating estimates against the true state")

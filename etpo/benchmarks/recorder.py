@@ -5,8 +5,9 @@
 It subscribes (Zenoh client), prints ``ready``, then one line ``ended PLANT-ID`` the first time a
 plant's estimate has status ``ended`` (the observer applied the whole session), so the benchmark
 knows when a run is over. On SIGINT/SIGTERM it writes ``{key: [payload, ...]}`` (msgpack, in
-arrival order) to ``--out`` and exits. The callback only appends the payload and, for an ended
-estimate, queues the plant id; printing happens on the main thread.
+arrival order) to ``--out``, prints ``wrote FILE``, then closes its session and exits. The
+callback only appends the payload and, for an ended estimate, queues the plant id; printing
+happens on the main thread.
 """
 
 from __future__ import annotations
@@ -86,10 +87,13 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"ended {rec.ended.get(timeout=0.02)}", flush=True)
                 except queue.Empty:
                     continue
+            # Written before the Zenoh entities are closed: a close that is slow on a loaded machine
+            # must not cost the recording (the benchmark waits a bounded time, then kills).
+            rec.dump(args.out)
+            print(f"wrote {args.out}", flush=True)
             sub.undeclare()
     finally:
         session.close()
-    rec.dump(args.out)
     return 0
 
 
