@@ -36,5 +36,5 @@ def coupled_checks(design: Design) -> dict[str, Any]:
         "first_negative": None if not bad else {"entry": [int(bad[0][0]), int(bad[0][1])], "value": float(bad[0][2])},
         "spectral_abscissa": sa,
         "hurwitz": sa < 0,
-        "width_spectral_abscissa": float(spectral_abscissa(F[:n, :n] - F[:n, n:])),
+        "width_spectral_abscissa": float(spectral_abscissa(F[:n, :n] - F[:n, n : 2 * n])),
     }

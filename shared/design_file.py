@@ -43,7 +43,7 @@ import tomli_w
 
 from etpo.shared.design_schema import DesignDocument, EventLawTable
 from etpo.shared.errors import DesignError, InputError
-from etpo.shared.laws import KINDS, WIDTHS
+from etpo.shared.laws import KINDS, PREDICTORS, WIDTHS
 from etpo.shared.model import PositiveSystem, as_matrix
 from etpo.shared.plant_file import Scenario, build_system, read_toml
 from etpo.shared.schema_base import validate_document, with_path
@@ -80,6 +80,13 @@ class EventLawConfig:
         The ``predictive`` law's width around the prediction (``relative`` uses ``alpha``, ``beta``).
     period : float
         The ``periodic`` law's period in seconds, ``> 0`` there (0 otherwise).
+    predictor : {"model", "midpoint"}
+        The ``predictive`` law's predictor (:data:`etpo.shared.laws.PREDICTORS`): a point state running
+        the nominal model, restarted at each sample (default), or the bracket's midpoint.
+    open_loop : bool or None
+        Carry the open-loop interval bracket alongside the driven one and meet them at every sample
+        and check; ``None``: the law's default (on for every law but ``relative``; not a parameter of
+        ``periodic``, whose bracket is the open-loop one).
 
     Notes
     -----
@@ -96,6 +103,8 @@ class EventLawConfig:
     rel: float = 0.0
     width: str = "absolute"
     period: float = 0.0
+    predictor: str = "model"
+    open_loop: bool | None = None
 
     def __post_init__(self) -> None:
         for name in ("alpha", "beta", "abs_threshold", "min_inter_event", "rel", "period"):
@@ -120,6 +129,12 @@ class EventLawConfig:
             raise InputError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
         if self.width not in WIDTHS:
             raise InputError(f"width must be one of {', '.join(WIDTHS)}, got {self.width!r}")
+        if self.predictor not in PREDICTORS:
+            raise InputError(f"predictor must be one of {', '.join(PREDICTORS)}, got {self.predictor!r}")
+        if self.open_loop is not None and not isinstance(self.open_loop, bool):
+            raise InputError(f"open_loop must be true or false, got {self.open_loop!r}")
+        if kind == "periodic" and self.open_loop is not None:
+            raise InputError("open_loop is not a parameter of the periodic law (its bracket is the open-loop one)")
         if self.rel < 0 or self.period < 0:
             raise InputError(f"rel and period must be >= 0, got rel {self.rel}, period {self.period}")
         if kind != "relative" and self.rule != "positive":
@@ -138,6 +153,7 @@ class EventLawConfig:
                 ("rel", kind == "mixed"),
                 ("period", kind == "periodic"),
                 ("width", kind == "predictive"),
+                ("predictor", kind == "predictive"),
             )
             if not used and getattr(self, name) != _LAW_DEFAULTS[name]
         ]
@@ -160,6 +176,10 @@ class EventLawConfig:
         if self.kind != "relative":  # a relative law keeps the table (and the design id) it always had
             out["kind"] = self.kind
             out.update({k: getattr(self, k) for k, v in _LAW_DEFAULTS.items() if getattr(self, k) != v})
+        if self.kind == "predictive":  # always: a midpoint-era predictive id never matches a model one
+            out["predictor"] = self.predictor
+        if self.open_loop is not None and self.open_loop != (self.kind != "relative"):
+            out["open_loop"] = bool(self.open_loop)
         return out
 
     @property
@@ -169,11 +189,14 @@ class EventLawConfig:
             "relative": f"alpha {self.alpha:g}, beta {self.beta:g}, delta {self.abs_threshold:g}",
             "absolute": f"delta {self.abs_threshold:g}",
             "mixed": f"delta {self.abs_threshold:g}, rel {self.rel:g}",
-            "predictive": f"{self.width} width, delta {self.abs_threshold:g}"
+            "predictive": f"{self.predictor} predictor, {self.width} width, delta {self.abs_threshold:g}"
             + (f", alpha {self.alpha:g}, beta {self.beta:g}" if self.width == "relative" else ""),
             "periodic": f"period {self.period:g} s",
         }
-        return f"{self.kind} ({parts[self.kind]})"
+        opened = (
+            "" if self.open_loop is None or self.kind == "periodic" else f", open_loop {str(self.open_loop).lower()}"
+        )
+        return f"{self.kind} ({parts[self.kind]}{opened})"
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EventLawConfig:
@@ -190,7 +213,7 @@ class EventLawConfig:
 
 
 #: Defaults of the kind-specific parameters (left out of :meth:`EventLawConfig.to_dict` when unchanged).
-_LAW_DEFAULTS: dict[str, Any] = {"rel": 0.0, "width": "absolute", "period": 0.0}
+_LAW_DEFAULTS: dict[str, Any] = {"rel": 0.0, "width": "absolute", "period": 0.0, "predictor": "model"}
 
 
 @dataclass(frozen=True, eq=False)

@@ -78,6 +78,19 @@ class EventLawTable(StrictTable):
     period: NonNegFloat = key(
         "`periodic`: seconds between transmissions", unit="s", default=0.0, example="period = 1.0"
     )
+    predictor: Literal["model", "midpoint"] = key(
+        "`predictive`: the band's centre, a point state running the nominal model restarted at each sample "
+        "(`model`) or the bracket's midpoint (`midpoint`)",
+        default="model",
+        example='predictor = "model"',
+    )
+    open_loop: bool | None = key(
+        "Meet the driven bracket with the open-loop interval bracket at every sample and check "
+        "(default: on for every law but `relative`; not for `periodic`)",
+        default=None,
+        default_text="the law's default",
+        example="open_loop = true",
+    )
 
 
 class PhysicalTable(StrictTable):

@@ -12,14 +12,19 @@ drives its bracket with exactly the same edges (turned into bounds on the true o
 ``mixed``
     ``ref = y_k``: ``[y_k - w, y_k + w]`` with ``w = max(delta, rel |y_k|)``.
 ``predictive``
-    ``ref = yhat(t) = C (upper(t) + lower(t)) / 2``, the observer's own midpoint, which the sensor
-    computes with a replica observer fed what it sent; the width is ``absolute`` (``yhat -/+ delta``)
-    or ``relative`` (``[yhat / (1 + alpha) - delta, beta yhat + delta]``). Both are affine in
-    ``yhat`` (:func:`affine`), which keeps the observer linear: the prediction enters its dynamics as a
-    coupling matrix (docs/design.md, "Laws").
+    ``ref = yhat(t)``, a prediction the sensor computes with a replica observer fed what it sent:
+    ``predictor = "model"`` (default) ``yhat = C zeta(t) + e_k``, a point state running the nominal
+    model, restarted at each sample from a point of the bracket consistent with ``y_k``;
+    ``predictor = "midpoint"``, ``yhat = C (upper(t) + lower(t)) / 2 + e_k``. The width is
+    ``absolute`` (``yhat -/+ delta``) or ``relative`` (``[yhat / (1 + alpha) - delta, beta yhat + delta]``).
+    Both are affine in ``yhat`` (:func:`affine`), which keeps the observer linear: the prediction
+    enters its dynamics as a coupling matrix (docs/design.md, "Laws").
 ``periodic``
     No band (every ``period`` seconds): the observer runs the open-loop interval model between
     samples and intersects at samples.
+
+Every law but ``relative`` (opt-in there, ``open_loop = true``) also carries the open-loop interval
+bracket alongside its driven one and meets the two at every sample and check (:func:`encloses`).
 """
 
 from __future__ import annotations
@@ -29,7 +34,20 @@ from typing import Protocol
 
 import numpy as np
 
-__all__ = ["KINDS", "STATIC_KINDS", "WIDTHS", "Affine", "LawParams", "affine", "edges", "has_band", "predictive"]
+__all__ = [
+    "KINDS",
+    "PREDICTORS",
+    "STATIC_KINDS",
+    "WIDTHS",
+    "Affine",
+    "LawParams",
+    "affine",
+    "edges",
+    "encloses",
+    "has_band",
+    "point_predictor",
+    "predictive",
+]
 
 #: Every law kind; ``relative`` is the default (today's law, its design ids unchanged).
 KINDS = ("relative", "absolute", "mixed", "predictive", "periodic")
@@ -37,6 +55,9 @@ KINDS = ("relative", "absolute", "mixed", "predictive", "periodic")
 STATIC_KINDS = ("relative", "absolute", "mixed")
 #: Widths of the predictive band (both affine in the prediction).
 WIDTHS = ("absolute", "relative")
+#: The predictive law's predictors: ``model``, a point state running the nominal model, restarted at
+#: each sample from a point consistent with it (default); ``midpoint``, the bracket's own midpoint.
+PREDICTORS = ("model", "midpoint")
 
 
 class LawParams(Protocol):
@@ -49,6 +70,8 @@ class LawParams(Protocol):
     rel: float
     width: str
     rule: str
+    predictor: str
+    open_loop: bool | None
 
 
 @dataclass(frozen=True)
@@ -69,6 +92,22 @@ def has_band(law: LawParams) -> bool:
 def predictive(law: LawParams) -> bool:
     """Whether the band follows the observer's prediction instead of the last sample."""
     return _kind(law) == "predictive"
+
+
+def point_predictor(law: LawParams) -> bool:
+    """Whether a predictive band is centred on a point state of its own (``predictor = "model"``)."""
+    return predictive(law) and getattr(law, "predictor", "model") == "model"
+
+
+def encloses(law: LawParams) -> bool:
+    """Whether the observer carries the open-loop interval bracket alongside the driven one and meets the
+    two at every sample and check (``open_loop``; default on for every law but ``relative``, whose
+    observer stays the paper's, and meaningless for ``periodic``, whose driven bracket is the open-loop one)."""
+    kind = _kind(law)
+    if kind == "periodic":
+        return False
+    flag = getattr(law, "open_loop", None)
+    return kind != "relative" if flag is None else bool(flag)
 
 
 def _kind(law: LawParams) -> str:

@@ -39,7 +39,7 @@ from etpo.shared.assumptions import AssumptionMonitor
 from etpo.shared.event_law import drive_edges
 from etpo.shared.measurement import intersect, reading_interval
 from etpo.shared.plant_file import InputSchedule
-from etpo.shared.propagation import BracketDynamics
+from etpo.shared.propagation import BracketDynamics, PointModel
 from etpo.shared.proven_band import ProvenBand
 from etpo.shared.uncertainty import Uncertainty
 
@@ -54,6 +54,8 @@ __all__ = [
     "check_period",
     "dynamics_for",
     "intersects",
+    "open_loop_dynamics",
+    "point_model",
     "prediction_coupling",
     "proven_band",
 ]
@@ -141,12 +143,19 @@ class BracketObserver:
         self.t = float(t0)
         self._constant_input = len(self.inputs.times) == 1
         self._eu0 = self.dynamics.input_forcing(self.inputs.at(0.0))
-        # The state, in the dynamics' coordinates (lists of floats): the bracket q, the held sample
-        # y and the part of the forcing it holds, c = K d (plus E u under a constant known input,
-        # which makes c the whole held forcing; a switching input is added at each time instead).
-        self._q = self.dynamics.coords(z0)
+        # The state, in the dynamics' coordinates (lists of floats): the bracket q (and a predictive
+        # law's point state after it, started at the midpoint), the held sample y and the part of
+        # the forcing it holds, c = K d (plus E u under a constant known input, which makes c the
+        # whole held forcing; a switching input is added at each time instead).
+        p = self.dynamics.p
+        self._q = self.dynamics.coords(np.concatenate([z0, 0.5 * (z0[:n] + z0[n:])]) if p else z0)
+        # The open-loop interval bracket carried alongside (laws.encloses), in its own dynamics' coordinates.
+        self._open = open_loop_dynamics(design) if laws.encloses(self.law) else None
+        self._qo: list[Any] = [] if self._open is None else self._open.coords(z0)
+        self._eo = [] if self._open is None else self._open.input_forcing(self.inputs.at(0.0))
+        self._C_pinv = np.linalg.pinv(sysm.C) if p else None
         self._y: list[float] = [0.0] * sysm.r
-        self._c: list[Any] = self._holding([0.0] * (2 * n))  # no drive before the first sample
+        self._c: list[Any] = self._holding([0.0] * (2 * n + p))  # no drive before the first sample
         self.samples_applied = 0
         self._input_held = False
         bounds = _bounds(design)
@@ -187,8 +196,38 @@ class BracketObserver:
 
     @property
     def z(self) -> list[float]:
-        """The bracket ``[upper; lower]`` at :attr:`t`, ``2 n`` floats."""
-        return self.dynamics.bracket(self._q)
+        """The bracket ``[upper; lower]`` at :attr:`t`, ``2 n`` floats (met with the open-loop one, if carried)."""
+        return self._met(self._q, self._qo)[0]
+
+    def _met(self, q: list[Any], qo: list[Any]) -> tuple[list[float], bool]:
+        """``([upper; lower], crossed)``: the driven bracket of ``q``, met with the open-loop one of ``qo``
+        (if carried): ``min`` of the upper, ``max`` of the lower halves, both valid enclosures. Where the
+        two do not overlap (an assumption failed; ``crossed``) the driven bracket's entries are kept."""
+        z = self.dynamics.bracket(q)
+        n = self.n
+        if self._open is None:
+            return z[: 2 * n], False
+        zo = self._open.bracket(qo)
+        up, lo = np.minimum(z[:n], zo[:n]), np.maximum(z[n : 2 * n], zo[n:])
+        crossed = lo > up
+        if crossed.any():
+            up, lo = np.where(crossed, z[:n], up), np.where(crossed, z[n : 2 * n], lo)
+        return [*up.tolist(), *lo.tolist()], bool(crossed.any())
+
+    def _restarted(self, q: list[Any], upper: np.ndarray, lower: np.ndarray) -> tuple[list[Any], list[Any]]:
+        """``(q, qo)`` with both brackets restarted at ``[upper; lower]`` (the point state kept)."""
+        z = np.concatenate([upper, lower])
+        rest = self.dynamics.bracket(q)[2 * self.n :] if self.dynamics.p else []
+        q = self.dynamics.coords(np.concatenate([z, rest]) if self.dynamics.p else z)
+        return q, ([] if self._open is None else self._open.coords(z))
+
+    def _meet(self, q: list[Any], qo: list[Any]) -> tuple[list[Any], list[Any]]:
+        """Both brackets restarted at their meet (:meth:`_met`); unchanged without an open-loop one."""
+        if self._open is None:
+            return q, qo
+        z, _ = self._met(q, qo)
+        n = self.n
+        return self._restarted(q, np.array(z[:n]), np.array(z[n:]))
 
     @property
     def upper(self) -> np.ndarray:
@@ -227,19 +266,32 @@ class BracketObserver:
 
     def _propagated_with_drive(
         self, t: float, *, record: bool = False, at_t: bool = True
-    ) -> tuple[list[Any], list[Any]]:
-        """``(q, c)`` at ``t``: the state and the held forcing then (the held forcing changes between
-        samples only under a predictive law checked every ``sample_period``, at each check)."""
+    ) -> tuple[list[Any], list[Any], list[Any]]:
+        """``(q, c, qo)`` at ``t``: the state, the held forcing then (it changes between samples only
+        under a predictive law checked every ``sample_period``, at each check) and the open-loop bracket."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         if t == self.t:
-            return self._q, self._c
+            return self._q, self._c, self._qo
         if self.check_period > 0 and self.samples_applied > 0:
             return self._checked_flow(t, record, at_t)
-        return self._flow(self._q, self._c, self.t, t), self._c
+        return self._flow(self._q, self._c, self.t, t), self._c, self._flow_open(self._qo, self.t, t)
 
-    def _propagated(self, t: float, *, record: bool = False, at_t: bool = True) -> list[Any]:
-        return self._propagated_with_drive(t, record=record, at_t=at_t)[0]
+    def _propagated(self, t: float, *, record: bool = False, at_t: bool = True) -> tuple[list[Any], list[Any]]:
+        q, _, qo = self._propagated_with_drive(t, record=record, at_t=at_t)
+        return q, qo
+
+    def _flow_open(self, qo: list[Any], a: float, b: float) -> list[Any]:
+        """The open-loop bracket ``qo`` at ``a`` carried to ``b >= a`` (no drive; the known input)."""
+        dyn = self._open
+        if dyn is None or b == a:
+            return qo
+        if self._constant_input:
+            return dyn.step(qo, self._eo, b - a)
+        cuts = [a, *self.inputs.switch_times(a, b), b]
+        for s0, s1 in itertools.pairwise(cuts):
+            qo = dyn.step(qo, dyn.input_forcing(self.inputs.at(s0)), s1 - s0)
+        return qo
 
     def _flow(self, q: list[Any], c: list[Any], a: float, b: float) -> list[Any]:
         """The state ``q`` at ``a`` carried to ``b >= a`` under the held part ``c`` (and the known input; no cuts)."""
@@ -253,13 +305,15 @@ class BracketObserver:
         return q
 
     def _predicted(self, q: list[Any]) -> np.ndarray:
-        """``yhat = C m + e_k`` of the bracket state ``q`` (``m``: its midpoint, unclipped, as the coupling has it)."""
+        """``yhat = C zeta + e_k`` of the state ``q`` (``zeta``: the point state of the ``model`` predictor,
+        or the driven bracket's midpoint, unclipped, as the coupling has it)."""
         z = self.dynamics.bracket(q)
         n = self.n
-        return self.design.system.C @ (0.5 * (np.array(z[:n]) + np.array(z[n:]))) + self._offset
+        point = np.array(z[2 * n :]) if self.dynamics.p else 0.5 * (np.array(z[:n]) + np.array(z[n : 2 * n]))
+        return self.design.system.C @ point + self._offset
 
-    def _checked_flow(self, t: float, record: bool, at_t: bool) -> tuple[list[Any], list[Any]]:
-        """``(q, c)`` at ``t``, with every check time after the last sample, up to ``t`` (``at_t``) or before it.
+    def _checked_flow(self, t: float, record: bool, at_t: bool) -> tuple[list[Any], list[Any], list[Any]]:
+        """``(q, c, qo)`` at ``t``, with every check time after the last sample, up to ``t`` (``at_t``) or before it.
 
         The sensor checks its reading every :attr:`check_period` seconds (``t_j = j h``) and sends it
         when it leaves the band; a check before ``t`` that sent nothing proves ``C x(t_j)`` in the
@@ -270,14 +324,16 @@ class BracketObserver:
         then holds as its drive to the next check; ``periodic`` keeps no band, so nothing is cut.
         :meth:`apply` leaves out the check at its own ``t_k`` (that check sent the sample);
         :meth:`estimate` and :meth:`advance` use a check at ``t`` (no sample was applied there). The
-        states are memoised until the next sample (bit for bit the same operations either way)."""
+        states are memoised until the next sample (bit for bit the same operations either way). An
+        open-loop bracket carried alongside is met with the driven one at each check, after the
+        prediction is taken (the replica's band at ``t_j`` is the prediction of the state before it)."""
         h, band = self.check_period, self._band
         assert band is not None
         tol = 1e-9 * max(1.0, abs(t))
-        a, q, c, empty_at = self.t, self._q, self._c, None
+        a, q, c, qo, empty_at = self.t, self._q, self._c, self._qo, None
         memo = self._cut_memo
         if memo is not None and (memo[0] <= t + tol if at_t else memo[0] < t - tol):
-            a, q, c, empty_at = memo
+            a, q, c, qo, empty_at = memo
         cuts = laws.has_band(self.law)
         if cuts and not self._predictive:
             lo, hi = band.checked(self._y)
@@ -289,49 +345,65 @@ class BracketObserver:
             j += 1
             if tj <= a:
                 continue
-            q = self._flow(q, c, a, tj)
+            q, qo = self._flow(q, c, a, tj), self._flow_open(qo, a, tj)
             if self._predictive:
                 yhat = self._predicted(q)
                 lo, hi = band.checked(yhat)
                 c = self._holding(self.dynamics.drive_forcing_floats(band.edges(yhat)))
+            q, qo = self._meet(q, qo)
             if cuts:
                 z = self.dynamics.bracket(q)
-                cut = intersect(np.array(z[self.n :]), np.array(z[: self.n]), C, lo, hi)
+                n = self.n
+                cut = intersect(np.array(z[n : 2 * n]), np.array(z[:n]), C, lo, hi)
                 if cut.empty:
                     empty_at = tj if empty_at is None else empty_at
                 else:
-                    q = self.dynamics.coords(np.concatenate([cut.upper, cut.lower]))
+                    q, qo = self._restarted(q, cut.upper, cut.lower)
             a = tj
-            self._cut_memo = (a, q, c, empty_at)
+            self._cut_memo = (a, q, c, qo, empty_at)
         if record and empty_at is not None:
             self.assumptions.check_intersection(empty_at, True)
-        return self._flow(q, c, a, t), c
+        return self._flow(q, c, a, t), c, self._flow_open(qo, a, t)
 
     def advance(self, t: float, *, check_at_t: bool = True) -> None:
         """Move the observer's state to plant time ``t`` (``check_at_t``: also take a check at ``t``,
         which sent nothing; :meth:`apply` moves to its sample's time without it)."""
         if t != self.t:
-            self._q, self._c = self._propagated_with_drive(t, record=True, at_t=check_at_t)
+            self._q, self._c, self._qo = self._propagated_with_drive(t, record=True, at_t=check_at_t)
         self.t = float(t)  # also for an equal t: -0.0 after 0.0 is published as given
         self._cut_memo = None
 
     def hold(self, y_k: np.ndarray) -> None:
         """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers).
 
-        Under a ``predictive`` law it also sets the prediction's offset ``e_k = y_k - C m(t_k)``
-        (``m``: the bracket's midpoint now), so that :meth:`prediction` starts at the sample."""
+        Under a ``predictive`` law it also sets the prediction's offset ``e_k = y_k - C zeta(t_k)``, so that
+        :meth:`prediction` starts at the sample: ``zeta`` is the bracket's midpoint now (``midpoint``), or
+        (``model``) the point state, restarted first at :meth:`restart_point`."""
         self._cut_memo = None
         self._y = np.asarray(y_k, dtype=float).ravel().tolist()
         if self._predictive:
+            if self.dynamics.p:
+                up, lo = self.upper, self.lower
+                z = np.concatenate([up, lo, self.restart_point(np.array(self._y), up, lo)])
+                self._q = self.dynamics.coords(z)
             self._offset = np.zeros(len(self._y))
             self._offset = np.array(self._y) - self._predicted(self._q)
         self._c = self.held_forcing(self._y)
+
+    def restart_point(self, y_k: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray:
+        """The ``model`` predictor's point at a sample: the bracket's midpoint moved onto ``{C x = y_k}``
+        by the least-norm correction, then clipped into the bracket (a deterministic function of what
+        both sides hold). Clipping may leave ``C zeta != y_k``; the held offset ``e_k`` takes the rest."""
+        assert self._C_pinv is not None
+        m = 0.5 * (upper + lower)
+        z = m + self._C_pinv @ (y_k - self.design.system.C @ m)
+        return np.minimum(np.maximum(z, lower), upper)
 
     def prediction(self, t: float | None = None) -> np.ndarray:
         """The predictive law's ``yhat(t) = C (upper(t) + lower(t)) / 2 + e_k`` (default: now), the band's
         centre; the sensor's replica (:mod:`etpo.shared.predictive`) calls the same code on the same data.
         A check at ``t`` is not taken first: its band is this prediction's."""
-        return self._predicted(self._propagated(self.t if t is None else t, at_t=False))
+        return self._predicted(self._propagated(self.t if t is None else t, at_t=False)[0])
 
     def held_forcing(self, y_k: list[float]) -> list[Any]:
         """What holding ``y_k`` (plain floats) holds of the forcing, in the dynamics' coordinates:
@@ -390,6 +462,8 @@ class BracketObserver:
         self._constant_input = True
         self._input_held = True
         self._eu0 = self.dynamics.input_forcing(u)  # the next hold() folds it into the held forcing
+        if self._open is not None:
+            self._eo = self._open.input_forcing(u)
 
     def _intersect(self, y_k: np.ndarray) -> None:
         """Cut the bracket at :attr:`t` down to what the reading ``y_k`` proves; check the ranges."""
@@ -404,10 +478,11 @@ class BracketObserver:
         if self.design.uncertainty is None:  # an exact plant here for its law: allow the bracket's round-off
             slack = BRACKET_RTOL * np.maximum(1.0, np.abs(y))
             lo, hi = np.maximum(lo - slack, 0.0), hi + slack
+        self._q, self._qo = self._meet(self._q, self._qo)
         cut = intersect(self.lower, self.upper, self.design.system.C, lo, hi)
         mon.check_intersection(t, cut.empty)
         if not cut.empty:
-            self._q = self.dynamics.coords(np.concatenate([cut.upper, cut.lower]))
+            self._q, self._qo = self._restarted(self._q, cut.upper, cut.lower)
         mon.check_bracket(t, cut.lower, cut.upper)
 
     def take(self, t: float, q: list[Any], y_k: list[float], c: list[Any], count: int) -> None:
@@ -432,6 +507,7 @@ class BracketObserver:
             "upper": z[: self.n],
             "lower": z[self.n :],
             "q": [[complex(v).real, complex(v).imag] for v in self._q],
+            **({"qo": [[complex(v).real, complex(v).imag] for v in self._qo]} if self._open is not None else {}),
             "y_held": list(self._y),
             "samples_applied": self.samples_applied,
             **({"offset": self._offset.tolist()} if self._predictive else {}),
@@ -467,17 +543,15 @@ class BracketObserver:
         for f in data.get("assumptions", ()):
             obs.assumptions.record(str(f["name"]), float(f["t"]), proven=bool(f["proven"]), detail=str(f["detail"]))
         if "q" in data:
-            pairs = np.array(data["q"], dtype=float)
-            if pairs.shape != (2 * n, 2) or not np.isfinite(pairs).all():
-                raise ValueError(f"expected {2 * n} [re, im] pairs, got {data['q']!r}")
-            cplx = any(isinstance(v, complex) for v in obs._q)
-            obs._q = [complex(a, b) for a, b in pairs.tolist()] if cplx else pairs[:, 0].tolist()
+            obs._q = _pairs(data["q"], obs._q)
+        if obs._open is not None and "qo" in data:
+            obs._qo = _pairs(data["qo"], obs._qo)
         return obs
 
     def estimate(self, t: float | None = None) -> Estimate:
         """The bracket at ``t >= self.t`` (default: now), without changing the state."""
         t = self.t if t is None else float(t)
-        z = self.dynamics.bracket(self._propagated(t))
+        z, _ = self._met(*self._propagated(t))
         n = self.n
         up, lo = np.array(z[:n]), np.array(z[n:])
         if self._band is not None:  # a disturbance bound below 0 may pull the lower half under x >= 0
@@ -498,8 +572,30 @@ class BracketObserver:
             ests = [self.estimate(float(t)) for t in ts]
             return ts, np.array([e.upper for e in ests]), np.array([e.lower for e in ests])
         g = np.array(self.dynamics.bracket(self.forcing(self.t)))  # the forcing in plain coordinates
-        Z = self.dynamics.flow.march(np.array(self.z), h, k, g)
-        return ts, Z[:, :n], Z[:, n:]
+        Z = self.dynamics.flow.march(np.array(self.dynamics.bracket(self._q)), h, k, g)
+        U, Lo = Z[:, :n], Z[:, n : 2 * n]
+        if self._open is not None:
+            go = np.array(
+                self._open.bracket(
+                    self._eo if self._constant_input else self._open.input_forcing(self.inputs.at(self.t))
+                )
+            )
+            Zo = self._open.flow.march(np.array(self._open.bracket(self._qo)), h, k, go)
+            up, lo = np.minimum(U, Zo[:, :n]), np.maximum(Lo, Zo[:, n:])
+            crossed = lo > up
+            U, Lo = np.where(crossed, U, up), np.where(crossed, Lo, lo)
+        if self._band is not None:
+            Lo = np.maximum(Lo, 0.0)
+        return ts, U, Lo
+
+
+def _pairs(data: Any, like: list[Any]) -> list[Any]:
+    """A state of ``[re, im]`` pairs (snapshot), in the coordinates (real or complex) of ``like``."""
+    pairs = np.array(data, dtype=float)
+    if pairs.shape != (len(like), 2) or not np.isfinite(pairs).all():
+        raise ValueError(f"expected {len(like)} [re, im] pairs, got {data!r}")
+    cplx = any(isinstance(v, complex) for v in like)
+    return [complex(a, b) for a, b in pairs.tolist()] if cplx else pairs[:, 0].tolist()
 
 
 def _finite(v: Any, n: int) -> np.ndarray:
@@ -520,7 +616,7 @@ def intersects(design: Design) -> bool:
     noise, sensor range or a sampled monitor), or its law is ``predictive`` or ``periodic``, whose
     bracket is corrected by intersecting with every sample (docs/design.md, "Laws"). It then cannot
     be applied in bulk (the observer service's batch engine asks this)."""
-    if not laws.has_band(design.law) or laws.predictive(design.law):
+    if not laws.has_band(design.law) or laws.predictive(design.law) or laws.encloses(design.law):
         return True
     return design.uncertainty is not None and design.uncertainty.needs_robust_observer
 
@@ -574,18 +670,57 @@ def dynamics_for(design: Design) -> BracketDynamics:
             B_hi = B_lo = sysm.B
             w = np.zeros(2 * sysm.n)
         LC = design.L @ sysm.C
-        coupling, K = None, design.L
+        coupling, K, point = None, design.L, None
         if not laws.has_band(design.law):
             LC, K = np.zeros_like(LC), np.zeros_like(design.L)
+        elif laws.point_predictor(design.law):
+            point = point_model(design)
         elif laws.predictive(design.law) and not check_period(design):
             coupling = prediction_coupling(design)
         dyn = _DYNAMICS[key] = BracketDynamics(
-            A_hi - LC, A_lo - LC, B_hi, B_lo, K, K, coupling=coupling, constant=w if np.any(w) else None
+            A_hi - LC, A_lo - LC, B_hi, B_lo, K, K, coupling=coupling, constant=w if np.any(w) else None, point=point
         )
         if len(_DYNAMICS) > _DYNAMICS_MAX:
             _DYNAMICS.popitem(last=False)
     else:
         _DYNAMICS.move_to_end(key)
+    return dyn
+
+
+def point_model(design: Design) -> PointModel:
+    """The ``model`` predictor's point state: the nominal model ``zeta' = A zeta + B u + w_mid`` (the design's
+    ``A``, ``B``; ``w_mid = (w_lo + w_hi) / 2`` of declared disturbance bounds), driving the halves with
+    ``L A'_hi C zeta`` and ``L A'_lo C zeta`` (the proven band's slopes, :meth:`ProvenBand.affine`) under the
+    exact monitor; checked every ``sample_period`` the band is held from check to check, so the point state
+    runs alone (zero drive)."""
+    sysm, b = design.system, design.uncertainty
+    w = np.zeros(sysm.n) if b is None else 0.5 * (b.w_lo + b.w_hi)
+    drive = np.zeros((2 * sysm.n, sysm.n))
+    if not check_period(design):
+        p = proven_band(design).affine()
+        L, C = design.L, sysm.C
+        drive = np.vstack([L @ (p.a_hi[:, None] * C), L @ (p.a_lo[:, None] * C)])
+    return PointModel(sysm.dense_A(), np.asarray(sysm.B, dtype=float).reshape(sysm.n, -1), w, drive)
+
+
+_OPEN: OrderedDict[str, BracketDynamics] = OrderedDict()
+
+
+def open_loop_dynamics(design: Design) -> BracketDynamics:
+    """The open-loop interval bracket carried alongside a driven one (:func:`~etpo.shared.laws.encloses`):
+    ``xu' = A_hi xu + B_hi u + w_hi``, ``xl' = A_lo xl + B_lo u + w_lo`` (the ``periodic`` law's halves,
+    no drive); an exactly known plant runs ``A``, ``B`` in both."""
+    key = design.design_id
+    dyn = _OPEN.get(key)
+    if dyn is None:
+        b = _bounds(design)
+        K = np.zeros_like(design.L)
+        w = np.concatenate([b.w_hi, b.w_lo])
+        dyn = _OPEN[key] = BracketDynamics(b.A_hi, b.A_lo, b.B_hi, b.B_lo, K, K, constant=w if np.any(w) else None)
+        if len(_OPEN) > _DYNAMICS_MAX:
+            _OPEN.popitem(last=False)
+    else:
+        _OPEN.move_to_end(key)
     return dyn
 
 

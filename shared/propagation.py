@@ -24,12 +24,12 @@ import itertools
 import math
 import operator
 from collections import OrderedDict
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.linalg import expm
 
-__all__ = ["AffineFlow", "block_sizes_of"]
+__all__ = ["AffineFlow", "BracketDynamics", "PointModel", "block_sizes_of"]
 
 #: Systems up to this many states march dense grids with cached powers of the step matrix.
 _POWER_STACK_MAX_N = 16
@@ -285,20 +285,26 @@ class _Modal:
 
 
 def block_sizes_of(F: np.ndarray, blocks: tuple[int, ...] | None) -> tuple[int, ...] | None:
-    """``blocks`` if ``F`` is block diagonal with these diagonal block sizes, else ``None``."""
+    """``blocks`` if ``F`` is block upper triangular with these diagonal block sizes (block diagonal
+    included), else ``None``."""
     if blocks is None or sum(blocks) != F.shape[0]:
         return None
     edges = np.cumsum((0, *blocks))
     for a, b in itertools.pairwise(edges):
-        if np.any(F[a:b, :a]) or np.any(F[a:b, b:]):
+        if np.any(F[a:b, :a]):
             return None
     return blocks
 
 
 def _eig_blocks(F: np.ndarray, blocks: tuple[int, ...] | None) -> tuple[np.ndarray, np.ndarray]:
-    """Eigenvalues and eigenvectors of ``F``, block by block when it is block diagonal: the bracket's
-    ``blockdiag(A - L C, A - L C)`` repeats every eigenvalue, and the eigenvectors of a repeated
-    eigenvalue computed from the whole matrix can be nearly parallel."""
+    """Eigenvalues and eigenvectors of ``F``, block by block when it is block upper triangular: the
+    bracket's ``blockdiag(A - L C, A - L C)`` repeats every eigenvalue, and the eigenvectors of a
+    repeated eigenvalue computed from the whole matrix can be nearly parallel.
+
+    An eigenpair ``(mu, w)`` of diagonal block ``j`` is one of ``F`` with the components of the
+    blocks ``i < j`` solved upwards, ``v_i = (mu I - F_ii)^{-1} sum_{i < l <= j} F_il v_l`` (zero
+    for a block diagonal ``F``); a ``mu`` that is also an eigenvalue of an earlier block makes that
+    solve singular, and the caller's check against ``expm`` then refuses the modal form."""
     if blocks is None or len(blocks) == 1:
         return np.linalg.eig(F)
     parts = []
@@ -308,8 +314,23 @@ def _eig_blocks(F: np.ndarray, blocks: tuple[int, ...] | None) -> tuple[np.ndarr
     lam = np.concatenate([p[0] for p in parts])
     cplx = any(np.iscomplexobj(p[0]) or np.iscomplexobj(p[1]) for p in parts)
     V = np.zeros(F.shape, dtype=complex if cplx else float)
-    for (a, b), (_, Vb) in zip(itertools.pairwise(edges), parts, strict=True):
+    spans = list(itertools.pairwise(edges))
+    for j, ((a, b), (lam_j, Vb)) in enumerate(zip(spans, parts, strict=True)):
         V[a:b, a:b] = Vb
+        if not np.any(F[:a, a:]):
+            continue
+        for col in range(a, b):
+            mu = lam_j[col - a]
+            for i in range(j - 1, -1, -1):
+                ia, ib = spans[i]
+                rhs = F[ia:ib, ib:b] @ V[ib:b, col]
+                with np.errstate(all="ignore"):
+                    try:
+                        V[ia:ib, col] = np.linalg.solve(mu * np.eye(ib - ia) - F[ia:ib, ia:ib], rhs)
+                    except np.linalg.LinAlgError:
+                        V[ia:ib, col] = np.nan
+    if not np.all(np.isfinite(V)):
+        return np.linalg.eig(F)
     return lam, V
 
 
@@ -336,6 +357,24 @@ def _modal_form(F: np.ndarray, reference, blocks: tuple[int, ...] | None = None)
         if max(np.abs(Phi - Phi_ref).max(), np.abs(Gamma - Gamma_ref).max()) > 1e-12 * scale:
             return None
     return modal
+
+
+class PointModel(NamedTuple):
+    """A point state's model ``zeta' = A zeta + B u + w`` and its drive ``G zeta`` of a :class:`BracketDynamics`.
+
+    Attributes
+    ----------
+    A : (p, p) ndarray
+    B : (p, m) ndarray
+    w : (p,) ndarray
+    drive : (2n, p) ndarray
+        ``G``: how ``zeta`` enters ``[upper'; lower']``.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    w: np.ndarray
+    drive: np.ndarray
 
 
 class BracketDynamics:
@@ -366,6 +405,13 @@ class BracketDynamics:
     ``q_k = e^{lambda s_k} q_{k-1} + phi(s_k) c_{k-1}``, from the same precomputed data; without a
     modal form both take ``(Phi(s), Gamma(s))`` from ``expm``.
 
+    A point state. ``point`` adds ``p`` states ``zeta`` that run a model of their own,
+    ``zeta' = A_p zeta + B_p u + w_p``, and drive the halves through ``G zeta`` (a predictive band
+    centred on a point predictor, ``G = [L A'_hi C; L A'_lo C]``): the state is then
+    ``z = [upper; lower; zeta]`` (``N = 2 n + p``), ``F = [[blockdiag(F_u, F_l), G], [0, A_p]]`` is
+    block upper triangular, and its modal form is found block by block (:func:`_eig_blocks`). The
+    drive ``K d`` does not reach ``zeta``.
+
     Parameters
     ----------
     F_upper, F_lower : (n, n) array_like
@@ -374,6 +420,8 @@ class BracketDynamics:
     coupling : (2n, 2n) array_like, optional
     constant : (2n,) array_like, optional
         ``g_0``, added to :meth:`input_forcing` (so every held forcing carries it).
+    point : PointModel, optional
+        The point state's model and how it drives the halves.
     """
 
     def __init__(
@@ -386,27 +434,37 @@ class BracketDynamics:
         K_lower: np.ndarray,
         coupling: np.ndarray | None = None,
         constant: np.ndarray | None = None,
+        point: PointModel | None = None,
     ) -> None:
         Fu, Fl = np.asarray(F_upper, dtype=float), np.asarray(F_lower, dtype=float)
         n = Fu.shape[0]
-        F = np.zeros((2 * n, 2 * n))
-        F[:n, :n], F[n:, n:] = Fu, Fl
+        p = 0 if point is None else point.A.shape[0]
+        N = 2 * n + p
+        F = np.zeros((N, N))
+        F[:n, :n], F[n : 2 * n, n : 2 * n] = Fu, Fl
         if coupling is not None:
-            F = F + np.asarray(coupling, dtype=float)
+            F[: 2 * n, : 2 * n] += np.asarray(coupling, dtype=float)
+        E = np.vstack([np.asarray(B_upper, dtype=float), np.asarray(B_lower, dtype=float)])
+        g0 = None if constant is None else np.asarray(constant, dtype=float).reshape(2 * n)
+        if point is not None:
+            F[2 * n :, 2 * n :], F[: 2 * n, 2 * n :] = point.A, point.drive
+            E = np.vstack([E, point.B])
+            if g0 is not None or np.any(point.w):
+                g0 = np.concatenate([np.zeros(2 * n) if g0 is None else g0, point.w])
         self.n = n
-        self.flow = AffineFlow(F, blocks=(n, n))
+        #: Point states after the bracket (0: none).
+        self.p = p
+        self.flow = AffineFlow(F, blocks=(n, n) if p == 0 else (n, n, p))
         Ku, Kl = np.asarray(K_upper, dtype=float), np.asarray(K_lower, dtype=float)
         r = Ku.shape[1]
-        E = np.vstack([np.asarray(B_upper, dtype=float), np.asarray(B_lower, dtype=float)])
-        K = np.zeros((2 * n, 2 * r))
-        K[:n, :r], K[n:, r:] = Ku, Kl
+        K = np.zeros((N, 2 * r))
+        K[:n, :r], K[n : 2 * n, r:] = Ku, Kl
         m = self.flow._modal
         self._m = m
         # Gains in state coordinates: c = E_q u + K_q d.
         self._Eq = E if m is None else m.Vinv @ E
         self._Kq = K if m is None else m.Vinv @ K
         self._KqT = self._Kq.T.copy()
-        g0 = None if constant is None else np.asarray(constant, dtype=float).reshape(2 * n)
         self._g0q = None if g0 is None else (g0 if m is None else m.Vinv @ g0)
         self.r = r
         if m is not None:
@@ -430,7 +488,7 @@ class BracketDynamics:
         return (z if self._m is None else self._m.Vinv @ z).tolist()
 
     def bracket(self, q: list[Any]) -> list[float]:
-        """``z = [upper; lower]`` of the state ``q`` (plain floats)."""
+        """``z = [upper; lower]`` of the state ``q`` (plain floats; ``[upper; lower; zeta]`` with a point state)."""
         if self._m is None:
             return [float(v) for v in q]
         if self._real:
@@ -449,7 +507,7 @@ class BracketDynamics:
         """``E u`` (plus the constant forcing ``g_0``, if any) in state coordinates, as a list."""
         if self._g0q is not None:
             return ((self._Eq @ u if self._Eq.shape[1] else 0.0) + self._g0q).tolist()
-        return (self._Eq @ u).tolist() if self._Eq.shape[1] else [0.0] * (2 * self.n)
+        return (self._Eq @ u).tolist() if self._Eq.shape[1] else [0.0] * (2 * self.n + self.p)
 
     def drive_forcing(self, d_upper: np.ndarray, d_lower: np.ndarray) -> np.ndarray:
         """``K d`` in state coordinates for held band edges ``(r,)`` each, or ``(M, r)`` each for

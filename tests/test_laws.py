@@ -28,6 +28,7 @@ LAWS = {
     "absolute": {"kind": "absolute", "abs_threshold": 0.05},
     "mixed": {"kind": "mixed", "abs_threshold": 0.02, "rel": 0.1},
     "predictive": {"kind": "predictive", "abs_threshold": 0.05},
+    "predictive-midpoint": {"kind": "predictive", "abs_threshold": 0.05, "predictor": "midpoint"},
     "predictive-relative": {"kind": "predictive", "width": "relative", "abs_threshold": 0.01},
     "periodic": {"kind": "periodic", "period": 0.5},
 }
@@ -201,7 +202,7 @@ def test_a_law_missing_its_parameter_is_refused(kw: dict, message: str) -> None:
 def test_the_predictive_coupling_is_metzler_and_the_midpoint_runs_the_model() -> None:
     """Absolute width, exact plant: the coupled ``F`` is Metzler; in midpoint/width coordinates it is
     ``blockdiag(A, A - L C)`` (docs/design.md, "Laws"); the periodic law runs ``blockdiag(A, A)``."""
-    d = example1().with_law(**LAWS["predictive"])
+    d = example1().with_law(**LAWS["predictive-midpoint"])
     F = dynamics_for(d).flow.F
     n = d.system.n
     off = F - np.diag(np.diag(F))

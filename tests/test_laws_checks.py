@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from robust_helpers import interval_design
+from scipy.linalg import expm
 
 from etpo.shared.design_file import EventLawConfig
 from etpo.shared.observer import BracketObserver, check_period
@@ -50,22 +51,28 @@ def test_a_silent_check_cuts_the_predictive_bracket_to_the_band_the_replica_chec
         assert (C @ e.upper)[0] <= hi[0] + 1e-12 and (C @ e.lower)[0] >= lo[0] - 1e-12
         if uncut is not None:
             z = obs.dynamics.bracket(uncut)
-            wider += int((C @ (np.array(z[:2]) - np.array(z[2:])))[0] > hi[0] - lo[0] + 1e-9)
+            wider += int((C @ (np.array(z[:2]) - np.array(z[2:4])))[0] > hi[0] - lo[0] + 1e-9)
     assert wider == 1  # the cut did something
 
 
-def test_a_check_cut_to_a_narrower_band_than_the_sensor_keeps_breaks() -> None:
+@pytest.mark.parametrize("open_loop", [False, None])
+def test_a_check_cut_to_a_narrower_band_than_the_sensor_keeps_breaks(open_loop: bool | None) -> None:
     """The observer cuts at delta = 0.05 while the sensor keeps delta = 0.3 on a slow output (0.19 per
-    check): the true state leaves the bracket at the first silent check."""
+    check): without the open-loop bracket the true state leaves the bracket at the first silent check;
+    with it (the default) the open-loop bracket of the exactly known ``x1`` excludes the narrow cut, and
+    the observer reports the empty intersection instead of keeping a wrong bracket."""
     slow = np.array([[-0.1, 0.0], [1.0, -1.0]])
     sensor, observer = (
-        _design({"kind": "absolute", "abs_threshold": d}, w_hi=0.0, a=slow, x0=(2.0, 3.0)) for d in (0.3, 0.05)
+        _design({"kind": "absolute", "abs_threshold": d, "open_loop": open_loop}, w_hi=0.0, a=slow, x0=(2.0, 3.0))
+        for d in (0.3, 0.05)
     )
+    seen = []
 
     def violations(observed) -> int:
         trig, obs = ReadingTrigger(sensor.law, 1, 1), BracketObserver(observed)
+        seen.append(obs.assumptions)
         x, dt, bad = sensor.scenario.x0.copy(), 0.05, 0
-        Ad = np.eye(2) + dt * slow  # Euler: its error (1e-3 over the run) is far below the miss
+        Ad = expm(dt * slow)  # the exact flow: the open-loop bracket of the exactly known x1 is a point
         for j in range(int(6.0 / dt) + 1):
             t = j * dt
             if j:
@@ -79,8 +86,12 @@ def test_a_check_cut_to_a_narrower_band_than_the_sensor_keeps_breaks() -> None:
                 bad += int(np.any(e.upper < x - 1e-2) or np.any(e.lower > x + 1e-2))
         return bad
 
-    assert violations(sensor) == 0
-    assert violations(observer) > 0
+    assert violations(sensor) == 0 and seen[0].guaranteed
+    if open_loop is False:
+        assert violations(observer) > 0
+    else:
+        assert violations(observer) == 0 and not seen[1].guaranteed
+        assert any("empty intersection" in f.detail for f in seen[1].failures)
 
 
 def test_the_periodic_law_is_not_cut_at_its_checks() -> None:
