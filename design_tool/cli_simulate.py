@@ -26,7 +26,7 @@ from etpo.design_tool.simulation import SimulationResult, simulate
 from etpo.shared.cli_values import json_safe, source_options
 from etpo.shared.design_file import RULES, Design, load_design
 from etpo.shared.errors import InputError
-from etpo.shared.laws import KINDS, WIDTHS
+from etpo.shared.laws import KINDS, PREDICTORS, WIDTHS
 from etpo.shared.readings_cli import add_record_arguments
 from etpo.shared.sensor_core import MONITORS, POLICIES
 
@@ -39,7 +39,7 @@ DESCRIPTION = (
 )
 
 #: Flags that override the design's event law for one run (argparse ``dest`` = ``EventLawConfig`` field).
-_LAW_FLAGS = ("rule", "abs_threshold", "min_inter_event", "kind", "rel", "width")
+_LAW_FLAGS = ("rule", "abs_threshold", "min_inter_event", "kind", "rel", "width", "predictor", "open_loop")
 #: The simulator's flags (dest, default): a replay has its own readings, so it refuses them.
 _SIMULATOR_FLAGS = (
     ("horizon", None), ("x0", None), ("xhat0", None), ("policy", "event"), ("monitor", "exact"),
@@ -66,6 +66,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--rel", type=float, metavar="R", help="relative half-width of --law mixed")
     p.add_argument("--width", choices=WIDTHS, help="band around the prediction of --law predictive")
+    p.add_argument(
+        "--predictor",
+        choices=PREDICTORS,
+        help="centre of the --law predictive band: model (a point state running the nominal model, the default) "
+        "or midpoint (the bracket's midpoint)",
+    )
+    p.add_argument(
+        "--open-loop",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="meet the driven bracket with the open-loop interval bracket at samples and checks "
+        "(default: on for every law but relative)",
+    )
     p.add_argument("--policy", choices=POLICIES, default="event", help="when the sensor sends (default: event)")
     p.add_argument("--period", type=float, default=1.0, metavar="P", help="period of --policy periodic [s]")
     p.add_argument("--deadband", type=float, default=0.0, metavar="D", help="threshold of --policy deadband")
@@ -93,7 +106,14 @@ def run(args: argparse.Namespace) -> int:
     design = load_design(args.design)
     overrides = {k: getattr(args, k) for k in _LAW_FLAGS if getattr(args, k) is not None}
     if args.kind is not None:  # another law: its own parameters, the others back to their defaults
-        overrides = {"rel": 0.0, "width": "absolute", "period": 0.0, **overrides}
+        overrides = {
+            "rel": 0.0,
+            "width": "absolute",
+            "period": 0.0,
+            "predictor": "model",
+            "open_loop": None,
+            **overrides,
+        }
         if args.kind == "periodic":
             overrides["period"] = args.period
     if overrides:

@@ -384,18 +384,21 @@ class BracketObserver:
         if self._predictive:
             if self.dynamics.p:
                 up, lo = self.upper, self.lower
-                z = np.concatenate([up, lo, self.restart_point(np.array(self._y), up, lo)])
+                before = np.array(self.dynamics.bracket(self._q)[2 * self.n :])
+                z = np.concatenate([up, lo, self.restart_point(np.array(self._y), before, up, lo)])
                 self._q = self.dynamics.coords(z)
             self._offset = np.zeros(len(self._y))
             self._offset = np.array(self._y) - self._predicted(self._q)
         self._c = self.held_forcing(self._y)
 
-    def restart_point(self, y_k: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray:
-        """The ``model`` predictor's point at a sample: the bracket's midpoint moved onto ``{C x = y_k}``
-        by the least-norm correction, then clipped into the bracket (a deterministic function of what
-        both sides hold). Clipping may leave ``C zeta != y_k``; the held offset ``e_k`` takes the rest."""
+    def restart_point(self, y_k: np.ndarray, before: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray:
+        """The ``model`` predictor's point at a sample: its value just before (``before``; the bracket's
+        midpoint at the first sample) moved onto ``{C x = y_k}`` by the least-norm correction, then
+        clipped into the bracket (a deterministic function of what both sides hold). Clipping may leave
+        ``C zeta != y_k``; the held offset ``e_k`` takes the rest. The unmeasured directions keep what
+        the model has run them to: the point is a running model estimate, not a restart at the midpoint."""
         assert self._C_pinv is not None
-        m = 0.5 * (upper + lower)
+        m = 0.5 * (upper + lower) if self.samples_applied == 0 else before
         z = m + self._C_pinv @ (y_k - self.design.system.C @ m)
         return np.minimum(np.maximum(z, lower), upper)
 

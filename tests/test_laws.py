@@ -122,15 +122,16 @@ def test_an_observer_driven_by_a_narrower_band_than_the_sensor_keeps_breaks(sens
     assert _drive_with(events, BracketObserver(assumed), source, step) > 0  # another band: broken
 
 
+@pytest.mark.parametrize("predictor", ["model", "midpoint"])
 @pytest.mark.parametrize("period", [0.0, 0.01], ids=["continuous", "held-at-checks"])
-def test_the_replica_and_the_observer_predict_the_same_at_every_sample(period: float) -> None:
+def test_the_replica_and_the_observer_predict_the_same_at_every_sample(period: float, predictor: str) -> None:
     """The sensor's replica, fed what it sent, and the observer, fed what it received over the wire
     format, give the same prediction at every reading and every sample (to round-off: here exactly),
     with the continuous prediction and with the one held from check to check (a sampled monitor)."""
     from etpo.shared.readings import ReadingTrigger, simulated_readings
     from etpo.shared.uncertainty import Uncertainty
 
-    design = example1().with_law(kind="predictive", abs_threshold=0.01)
+    design = example1().with_law(kind="predictive", abs_threshold=0.01, predictor=predictor)
     design = design.with_scenario(design.scenario.with_overrides(x0=np.array([3.0, 1.0])))
     if period:
         exact = Uncertainty.exact(design.system)
@@ -158,7 +159,14 @@ def test_a_sensor_and_an_observer_with_different_laws_refuse_each_other() -> Non
     for kw in LAWS.values():
         ids.add(relative.with_law(**kw).design_id)
     ids.add(relative.with_law(kind="predictive", abs_threshold=0.06).design_id)
-    assert len(ids) == len(LAWS) + 2
+    ids.add(relative.with_law(**LAWS["absolute"], open_loop=False).design_id)
+    ids.add(relative.with_law(open_loop=True).design_id)
+    assert len(ids) == len(LAWS) + 4
+    # the law's own default written out is the same law, the same id
+    assert (
+        relative.with_law(**LAWS["absolute"], open_loop=True).design_id
+        == relative.with_law(**LAWS["absolute"]).design_id
+    )
     pred = relative.with_law(**LAWS["predictive"])
     ev = next(iter(SampleSource(relative)))
     with pytest.raises(WireError):
@@ -192,6 +200,10 @@ def test_the_relative_law_keeps_its_table_and_id(tmp_path) -> None:
         ({"kind": "absolute", "abs_threshold": 0.1, "rel": 0.2}, "rel is not a parameter of the absolute law"),
         ({"kind": "sometimes"}, "kind must be one of"),
         ({"kind": "absolute", "abs_threshold": 0.1, "rule": "paper"}, "rule 'paper' belongs to the relative law"),
+        ({"kind": "absolute", "abs_threshold": 0.1, "predictor": "midpoint"}, "predictor is not a parameter"),
+        ({"kind": "predictive", "abs_threshold": 0.1, "predictor": "kalman"}, "predictor must be one of"),
+        ({"kind": "periodic", "period": 1.0, "open_loop": True}, "open_loop is not a parameter of the periodic"),
+        ({"kind": "absolute", "abs_threshold": 0.1, "open_loop": 1}, "open_loop must be true or false"),
     ],
 )
 def test_a_law_missing_its_parameter_is_refused(kw: dict, message: str) -> None:

@@ -125,3 +125,27 @@ def test_the_scalar_entry_and_the_batch_entry_are_the_same_recurrence(cyclic: bo
         np.testing.assert_allclose(dyn.bracket(q), dyn.brackets(Q[k : k + 1])[0], rtol=1e-12, atol=1e-15)
     one = dyn.scan(np.array([q]), np.array([cs[0]]), np.array([0.4]))
     np.testing.assert_allclose(dyn.brackets(one)[0], dyn.bracket(dyn.step(q, cs[0], 0.4)), rtol=1e-13)
+
+
+def test_a_point_state_is_found_block_by_block_in_modal_form_and_is_the_exact_flow() -> None:
+    """``[[blockdiag(F_u, F_l), G], [0, A_p]]``: block upper triangular, so its modal form is built from the
+    three diagonal blocks (back-substituted eigenvectors), checked against ``expm``; the drive never
+    reaches the point state, and the input and its constant do."""
+    from etpo.shared.propagation import PointModel
+
+    Fu = np.array([[-2.0, 0.5], [0.3, -1.5]])
+    Ap = np.array([[-0.7, 0.2], [0.0, -0.4]])
+    G = np.array([[0.4, 0.1], [0.0, 0.2], [0.3, 0.0], [0.1, 0.5]])
+    point = PointModel(Ap, np.array([[1.0], [0.5]]), np.array([0.1, 0.0]), G)
+    K = np.array([[0.5], [0.2]])
+    dyn = BracketDynamics(Fu, Fu, np.ones((2, 1)), np.ones((2, 1)), K, K, point=point)
+    F = dyn.flow.F
+    assert dyn.p == 2 and dyn.modal
+    assert np.array_equal(F[4:, 4:], Ap) and np.array_equal(F[:4, 4:], G) and not F[4:, :4].any()
+    rng = np.random.default_rng(3)
+    z = rng.uniform(0, 1, 6)
+    c = np.array(dyn.input_forcing(np.array([2.0]))) + np.array(dyn.drive_forcing(np.array([0.3]), np.array([0.1])))
+    g = np.array(dyn.bracket(c.tolist()))
+    assert g[4:] == pytest.approx([2.1, 1.0]) and g[:4] == pytest.approx([2.15, 2.06, 2.05, 2.02])
+    for s in (0.0, 0.2, 3.0):
+        np.testing.assert_allclose(_plain_step(dyn, z, g, s), _exact(F, z, s, g), rtol=1e-11, atol=1e-13)

@@ -1,0 +1,136 @@
+"""The predictive law's point predictor and every law's meet with the open-loop bracket (docs/design.md, "Laws"):
+the point state runs the nominal model exactly and starts at each sample, a sensor and an observer with
+different predictors refuse each other (and the observer breaks if fed anyway), and a law met with the
+open-loop interval bracket is never wider than the periodic bracket on the same samples."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+from sim_helpers import example1
+from test_laws import _drive_with
+
+from etpo.shared.model import PositiveSystem
+from etpo.shared.observer import BracketObserver, bracket_tolerance, dynamics_for, intersects
+from etpo.shared.predictive import Replica, predictive_events
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.wire import WireError, decode_sample, encode_sample
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*not observable:UserWarning")
+
+
+def _summed(L1: float = 0.5):
+    """Example 1's dynamics measured as ``y = x1 + x2``: the bracket's midpoint and the running point differ."""
+    base = example1()
+    sysm = PositiveSystem(np.array([[-1.0, 3.0], [0.0, -1.0]]), np.array([[1.0, 1.0]]), name="summed")
+    d = replace(base, system=sysm, L=np.array([[L1], [0.0]]))
+    return d.with_scenario(d.scenario.with_overrides(x0=np.array([3.0, 1.0]), xhat0=np.array([6.0, 4.0])))
+
+
+def test_the_point_state_runs_the_nominal_model_in_the_one_propagator() -> None:
+    """``F = [[blockdiag(A - L C, A - L C), G], [0, A]]`` with ``G = [L C; L C]`` (absolute width), found
+    exact (this ``A`` is a Jordan block: no modal form, the ``expm`` blocks); between samples the prediction is
+    ``C expm(A s) zeta_k + e_k``, and it starts at the sample."""
+    d = _summed().with_law(kind="predictive", abs_threshold=0.05)
+    dyn = dynamics_for(d)
+    n, A, LC = 2, d.system.dense_A(), d.L @ d.system.C
+    F = dyn.flow.F
+    assert dyn.p == n and F.shape == (3 * n, 3 * n)
+    assert np.array_equal(F[2 * n :, 2 * n :], A) and not F[2 * n :, : 2 * n].any()
+    assert np.allclose(F[:n, 2 * n :], LC) and np.allclose(F[n : 2 * n, 2 * n :], LC)
+    assert not dyn.modal
+    for s in (0.01, 0.7, 5.0):
+        Phi, _ = dyn.flow.matrices(s)
+        np.testing.assert_allclose(Phi, expm(F * s), rtol=1e-11, atol=1e-13)
+    obs = BracketObserver(d)
+    y0 = d.system.C @ d.scenario.x0
+    obs.apply(0.0, y0)
+    assert obs.prediction(0.0) == pytest.approx(y0, abs=1e-12)
+    zeta = np.array(obs.dynamics.bracket(obs._q)[2 * n :])
+    offset = y0 - d.system.C @ zeta
+    for s in (0.3, 1.7):
+        assert obs.prediction(s) == pytest.approx(d.system.C @ expm(A * s) @ zeta + offset, rel=1e-11, abs=1e-12)
+
+
+def test_a_predictor_mismatch_is_refused_and_breaks_the_bracket_if_fed_anyway() -> None:
+    """The sensor's replica runs the model predictor; an observer that centres the band on the bracket's
+    midpoint holds another design id (the wire refuses its samples) and, fed the same events anyway,
+    loses the truth; the observer with the sensor's predictor holds it."""
+    kept = _summed().with_law(kind="predictive", abs_threshold=0.01)
+    other = kept.with_law(predictor="midpoint")
+    assert kept.design_id != other.design_id
+    source = SampleSource(kept)
+    events = list(predictive_events(source))
+    with pytest.raises(WireError):
+        decode_sample(encode_sample(kept.design_id, 1, events[1]), design_id=other.design_id, n_outputs=1)
+    step = source.horizon / 2000
+    assert _drive_with(events, BracketObserver(kept), source, step) == 0
+    assert _drive_with(events, BracketObserver(other), source, step) > 0
+
+
+def test_the_model_predictor_keeps_the_running_point_across_samples() -> None:
+    """At a sample the point is the previous point moved onto ``{C x = y_k}`` (then clipped into the bracket),
+    not the bracket's midpoint: fewer sends than restarting at the midpoint on this weak gain."""
+    d = _summed().with_law(kind="predictive", abs_threshold=0.01)
+    replica = Replica(d)
+    events = list(predictive_events(SampleSource(d)))
+    replica.sent(events[0])
+    obs = replica.observer
+    for ev in events[1:4]:
+        before = np.array(obs.dynamics.bracket(obs._propagated(ev.t, at_t=False)[0])[4:])
+        replica.sent(ev)
+        up, lo = obs.upper, obs.lower
+        moved = before + np.linalg.pinv(d.system.C) @ (ev.y - d.system.C @ before)
+        assert np.allclose(obs.dynamics.bracket(obs._q)[4:], np.clip(moved, lo, up), atol=1e-12)
+    midpoint = list(predictive_events(SampleSource(d.with_law(predictor="midpoint"))))
+    assert len(events) < len(midpoint)
+
+
+@pytest.mark.parametrize(
+    "law",
+    [
+        {"kind": "absolute", "abs_threshold": 0.05},
+        {"kind": "mixed", "abs_threshold": 0.02, "rel": 0.05},
+        {"kind": "predictive", "abs_threshold": 0.05},
+        {"kind": "relative", "open_loop": True},
+    ],
+    ids=["absolute", "mixed", "predictive", "relative-opt-in"],
+)
+def test_a_law_met_with_the_open_loop_bracket_is_no_wider_than_periodic_on_the_same_samples(law: dict) -> None:
+    """The law's events fed to its own observer and to the periodic law's (open loop + intersection at
+    samples): with the meet, the law's bracket lies inside the periodic one at every grid point and
+    holds the truth; without it (``open_loop = false``), it is wider somewhere."""
+    base = _summed(L1=2.0)
+    kept = base.with_law(**law)
+    assert intersects(kept)
+    source = SampleSource(kept)
+    events = list(predictive_events(source) if law["kind"] == "predictive" else source)
+    periodic = BracketObserver(base.with_law(kind="periodic", period=1.0))
+    met, alone = BracketObserver(kept), BracketObserver(kept.with_law(open_loop=False))
+    wider, bad, k = 0, 0, 0
+    for t in np.linspace(0.0, source.horizon, 801).tolist():
+        while k < len(events) and events[k].t <= t:
+            for o in (periodic, met, alone):
+                o.apply(events[k].t, events[k].y)
+            k += 1
+        p, m, a, x = periodic.estimate(t), met.estimate(t), alone.estimate(t), source.state_at(t)
+        tol = float(bracket_tolerance(np.stack([x, p.upper])))
+        assert np.all(m.upper <= p.upper + tol) and np.all(m.lower >= p.lower - tol)
+        assert np.all(m.upper >= m.lower - tol)
+        bad += int(np.any(m.upper < x - tol) or np.any(m.lower > x + tol))
+        wider += int(np.any(a.upper > p.upper + 1e-6) or np.any(a.lower < p.lower - 1e-6))
+    assert bad == 0 and met.assumptions.guaranteed
+    assert wider > 0
+
+
+def test_the_relative_law_keeps_the_paper_s_observer_unless_asked() -> None:
+    """The paper's law is not met with the open-loop bracket by default (its observer, ids and bulk path
+    are the paper's); ``open_loop = true`` opts in and changes the id."""
+    d = example1()
+    assert not intersects(d) and BracketObserver(d).bulk_ok
+    opted = d.with_law(open_loop=True)
+    assert intersects(opted) and opted.design_id != d.design_id
+    assert "open_loop" in opted.law.to_dict() and "open_loop" not in d.law.to_dict()
