@@ -79,7 +79,7 @@ class EventLawTable(StrictTable):
         "`periodic`: seconds between transmissions", unit="s", default=0.0, example="period = 1.0"
     )
     predictor: Literal["model", "midpoint"] = key(
-        "`predictive`: the band's centre, a point state running the nominal model restarted at each sample "
+        "`predictive`: the band's centre, a point state running the nominal model, moved onto each sample "
         "(`model`) or the bracket's midpoint (`midpoint`)",
         default="model",
         example='predictor = "model"',
