@@ -52,6 +52,7 @@ __all__ = [
     "Estimate",
     "bracket_tolerance",
     "check_period",
+    "cut_period",
     "dynamics_for",
     "intersects",
     "open_loop_dynamics",
@@ -170,13 +171,17 @@ class BracketObserver:
             self.assumptions.check_bracket(self.t, self.lower, self.upper)
         else:
             self._band = None
-        #: The sensor's check period (:func:`check_period`): a check that sent nothing proves the output
-        #: in the band at ``t = j * check_period``, and a predictive law re-holds its drive there (0: none).
-        self.check_period = check_period(design)
-        # The state at the latest check time reached since the last sample: (t, q, c, first empty cut).
-        self._cut_memo: tuple[float, list[Any], list[Any], float | None] | None = None
-        # A predictive law checked every check_period re-holds its drive at each check (snapshots keep it).
-        self._holds_checks = self._predictive and self.check_period > 0
+        #: The period of the cuts (:func:`cut_period`): a check that sent nothing proves the output in the
+        #: band at ``t = j * check_period`` (the sensor's checks, or under the exact monitor a grid of the
+        #: design's own), and a predictive law checked every ``sample_period`` re-holds its drive there (0: none).
+        self.check_period = cut_period(design)
+        # The state at the latest check time reached since the last sample: (t, q, c, qo, first empty cut).
+        self._cut_memo: tuple[float, list[Any], list[Any], list[Any], float | None] | None = None
+        # A predictive law checked every sample_period re-holds its drive at each check (snapshots keep it).
+        self._holds_checks = self._predictive and check_period(design) > 0
+        # Under the exact monitor every instant is a silent check: between the grid's cuts the published
+        # bracket is cut to the band too (not for min_inter_event > 0, whose band is not kept in the dead time).
+        self._publish_cuts = self.check_period > 0 and not self._holds_checks and check_period(design) == 0
 
     @property
     def n(self) -> int:
@@ -336,7 +341,7 @@ class BracketObserver:
             a, q, c, qo, empty_at = memo
         cuts = laws.has_band(self.law)
         if cuts and not self._predictive:
-            lo, hi = band.checked(self._y)
+            lo, hi = self._silent_bounds(self._y)
         C = self.design.system.C
         j = math.floor(a / h + 1e-9) + 1
         end = t + tol if at_t else t - tol
@@ -348,8 +353,9 @@ class BracketObserver:
             q, qo = self._flow(q, c, a, tj), self._flow_open(qo, a, tj)
             if self._predictive:
                 yhat = self._predicted(q)
-                lo, hi = band.checked(yhat)
-                c = self._holding(self.dynamics.drive_forcing_floats(band.edges(yhat)))
+                lo, hi = self._silent_bounds(yhat)
+                if self._holds_checks:
+                    c = self._holding(self.dynamics.drive_forcing_floats(band.edges(yhat)))
             q, qo = self._meet(q, qo)
             if cuts:
                 z = self.dynamics.bracket(q)
@@ -554,12 +560,36 @@ class BracketObserver:
     def estimate(self, t: float | None = None) -> Estimate:
         """The bracket at ``t >= self.t`` (default: now), without changing the state."""
         t = self.t if t is None else float(t)
-        z, _ = self._met(*self._propagated(t))
+        q, qo = self._propagated(t)
+        z, _ = self._met(q, qo)
         n = self.n
         up, lo = np.array(z[:n]), np.array(z[n:])
         if self._band is not None:  # a disturbance bound below 0 may pull the lower half under x >= 0
             lo = np.maximum(lo, 0.0)
+        if self._publish_cuts and self.samples_applied:
+            up, lo = self._silence_cut(q, up, lo)
         return Estimate(t, up, lo, 0.5 * (up + lo))
+
+    def _silence_cut(self, q: list[Any], up: np.ndarray, lo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The published bracket cut to what the silence since the last sample proves now: under the exact
+        monitor the reading has been in the band at every instant, so ``C x(t)`` lies in the band at ``t``
+        widened by the noise bound (:meth:`ProvenBand.checked`; the band of ``y_k``, or of the prediction
+        ``yhat(t)`` of the state ``q``). Published only: the state is not cut, so the observer's (and a
+        predictive sensor's replica's) dynamics do not depend on when estimates are asked for."""
+        ylo, yhi = self._silent_bounds(self._predicted(q) if self._predictive else self._y)
+        cut = intersect(lo, up, self.design.system.C, ylo, yhi)
+        return (up, lo) if cut.empty else (cut.upper, cut.lower)
+
+    def _silent_bounds(self, ref: Any) -> tuple[np.ndarray, np.ndarray]:
+        """What a check that sent nothing proves about ``C x`` for the band's reference ``ref``
+        (:meth:`ProvenBand.checked`), with the round-off of a band crossing allowed on an exact plant."""
+        band = self._band
+        assert band is not None
+        ylo, yhi = band.checked(ref)
+        if self.design.uncertainty is None:
+            slack = BRACKET_RTOL * np.maximum(1.0, np.maximum(np.abs(ylo), np.where(np.isfinite(yhi), yhi, 0.0)))
+            ylo, yhi = np.maximum(ylo - slack, 0.0), yhi + slack
+        return ylo, yhi
 
     def estimates_on_grid(self, t_end: float, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(ts, U, Lo)`` at ``self.t, self.t + h, ... <= t_end`` for dense traces, without mutating.
@@ -571,7 +601,8 @@ class BracketObserver:
             return np.empty(0), np.empty((0, n)), np.empty((0, n))
         k = int(np.floor((t_end - self.t) / h + 1e-9))
         ts = self.t + h * np.arange(k + 1)
-        if self.inputs.switch_times(self.t, t_end) or (self.check_period > 0 and self.samples_applied > 0):
+        checks = (self.check_period > 0 or self._publish_cuts) and self.samples_applied > 0
+        if self.inputs.switch_times(self.t, t_end) or checks:
             ests = [self.estimate(float(t)) for t in ts]
             return ts, np.array([e.upper for e in ests]), np.array([e.lower for e in ests])
         g = np.array(self.dynamics.bracket(self.forcing(self.t)))  # the forcing in plain coordinates
@@ -633,6 +664,29 @@ def check_period(design: Design) -> float:
     if b is None or not laws.has_band(design.law) or not intersects(design):
         return 0.0
     return float(b.sample_period)
+
+
+#: The exact monitor's cut grid, in units of the fastest time constant of the plant's interval model and
+#: of the bracket (:func:`cut_period`).
+_CUT_FRACTION = 0.1
+
+
+def cut_period(design: Design) -> float:
+    """The period of the observer's cuts at silent checks: the sensor's declared check period
+    (:func:`check_period`), or under the exact monitor (the sensor watches every instant, so every instant
+    is a silent check) a grid of the design's own, ``_CUT_FRACTION`` of the fastest time constant of
+    ``A_hi``, ``A_lo`` and ``A_hi - L C`` -- a function of the design, so a predictive sensor's replica cuts
+    on the same grid. 0 for a law without a band, ``min_inter_event > 0`` (the band is not kept in the
+    dead time) and the paper's observer (:func:`intersects` false)."""
+    sampled = check_period(design)
+    if sampled > 0:
+        return sampled
+    if not laws.has_band(design.law) or design.law.min_inter_event > 0 or not intersects(design):
+        return 0.0
+    b = _bounds(design)
+    LC = design.L @ design.system.C
+    rate = max(float(np.max(np.abs(np.linalg.eigvals(M)))) for M in (b.A_hi, b.A_lo, b.A_hi - LC))
+    return _CUT_FRACTION / max(rate, 1e-9)
 
 
 def _bounds(design: Design) -> Uncertainty:

@@ -122,3 +122,28 @@ def test_the_batch_path_keeps_the_periodic_trigger_and_the_predictive_band() -> 
             sent.append(found[1].t)
             i0 += found[0] + 1
         assert sent == singles and len(sent) > 1
+
+
+def test_the_exact_monitor_cuts_on_its_own_grid_and_tightens_the_unmeasured_tanks() -> None:
+    """The nonlinear three tanks under send-on-delta with the exact monitor: every instant is a silent
+    check, so the observer cuts on the design's own grid (``cut_period``) and the published bracket of the
+    measured tank is the band; the cuts feed the unmeasured tanks through the dynamics, so their bracket
+    is tighter than the periodic law's with 40 times more samples, and the truth stays inside."""
+    from etpo.design_tool.design import design_for_plant, make_design
+    from etpo.design_tool.simulation import simulate
+    from etpo.resources import example_plant
+    from etpo.shared.observer import cut_period
+    from etpo.shared.plant_file import load_plant_file
+
+    pf = load_plant_file(example_plant("three_tank_interval.toml"), warn=False)
+    law = EventLawConfig(0.3, 1.5)
+    design = make_design(pf, law, design_for_plant(pf, law)).with_law(kind="absolute", abs_threshold=0.002)
+    assert check_period(design) == 0.0 and 0 < cut_period(design) < design.scenario.horizon / 20
+    sod = simulate(design, plant="nonlinear")
+    per = simulate(design.with_law(kind="periodic", period=5.0, abs_threshold=0.0), plant="nonlinear")
+    assert sod.metrics.guaranteed and sod.metrics.bracket_held and per.metrics.bracket_held
+    late = sod.t >= sod.settings.horizon / 2
+    half = lambda r: ((r.upper - r.lower)[late] / 2).max(axis=0)  # noqa: E731
+    assert half(sod)[1] <= 0.002 + 1e-9  # the measured middle tank: the band itself
+    assert half(sod).max() < half(per).max()
+    assert sod.metrics.transmissions * 10 < per.metrics.transmissions

@@ -59,7 +59,7 @@ def test_a_predictor_mismatch_is_refused_and_breaks_the_bracket_if_fed_anyway() 
     """The sensor's replica runs the model predictor; an observer that centres the band on the bracket's
     midpoint holds another design id (the wire refuses its samples) and, fed the same events anyway,
     loses the truth; the observer with the sensor's predictor holds it."""
-    kept = _summed().with_law(kind="predictive", abs_threshold=0.01)
+    kept = _summed(L1=0.1).with_law(kind="predictive", abs_threshold=0.01)  # a weak gain: the drive matters
     other = kept.with_law(predictor="midpoint")
     assert kept.design_id != other.design_id
     source = SampleSource(kept)
