@@ -308,7 +308,11 @@ def test_the_checks_that_sent_nothing_cut_the_bracket_and_a_sensor_that_hides_on
     lo, hi = band.checked([3.0])
     at = obs.estimate(5 * H)  # cut at H, 2H, ..., 5H
     assert lo[0] - 1e-12 <= at.lower[0] and at.upper[0] <= hi[0] + 1e-12
-    uncut = BracketObserver(replace(design, uncertainty=replace(bounds, sample_period=0.0)))
+    # The propagated bracket without any cut: a dead time after each event means silence proves nothing
+    # (an exact monitor would cut on its own grid, every instant being a silent check).
+    uncut = BracketObserver(
+        replace(design, uncertainty=replace(bounds, sample_period=0.0)).with_law(min_inter_event=1e-9)
+    )
     uncut.apply(0.0, np.array([3.0]))
     assert uncut.estimate(5 * H).upper[0] - uncut.estimate(5 * H).lower[0] > at.upper[0] - at.lower[0]
     # A sensor whose output left the band at the check t = 2H and stayed silent: the cut there
