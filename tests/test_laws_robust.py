@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
-from robust_helpers import Piece, interval_design, linear_pieces, piece_between
+from robust_helpers import Piece, interval_design, linear_pieces, piece_between, run_switched
 
 from etpo.design_tool.interval_design import design_interval_gain
 from etpo.shared.design_file import Design, EventLawConfig
@@ -128,6 +128,29 @@ def test_every_law_holds_under_noise_disturbance_and_the_sampled_margin(seed: in
     assume(x_top <= 30.0)
     assert bad == 0 and failed == []
     assert events >= 1
+
+
+@pytest.mark.filterwarnings("ignore:.*not observable:UserWarning")
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(2, 3),
+    r=st.integers(1, 2),
+    which=st.sampled_from(["relative", "absolute", "mixed"]),
+    open_loop=st.sampled_from([None, False]),
+)
+def test_every_static_law_holds_under_the_exact_monitor_with_its_grid_cuts(
+    seed: int, n: int, r: int, which: str, open_loop: bool | None
+) -> None:
+    """Exact monitor (the first crossing of the true output, by bisection) on models switching inside the
+    bounds, with a disturbance: the observer cuts on its own grid (every instant is a silent check) and,
+    by default, meets the open-loop bracket; the bracket holds at every step, event and in between."""
+    case = _case(seed, n, r, {**STATIC[which], "open_loop": open_loop}, noisy=False, period=0.0)
+    assume(case is not None)
+    design, pieces, _ = case
+    res = run_switched(design, pieces, h=H, monitor="exact")
+    assume(res.x_max <= 30.0)
+    assert res.violations == 0 and res.failed == [] and res.checked > 0
 
 
 @pytest.mark.parametrize("which", ["absolute", "mixed", "predictive"])
