@@ -155,6 +155,9 @@ class BracketObserver:
         self._qo: list[Any] = [] if self._open is None else self._open.coords(z0)
         self._eo = [] if self._open is None else self._open.input_forcing(self.inputs.at(0.0))
         self._C_pinv = np.linalg.pinv(sysm.C) if p else None
+        # The model predictor's projection onto the unmeasured directions, and the last sample's time.
+        self._P_unseen = np.eye(n) - self._C_pinv @ sysm.C if self._C_pinv is not None else None
+        self._t_sample = float(t0)
         self._y: list[float] = [0.0] * sysm.r
         self._c: list[Any] = self._holding([0.0] * (2 * n + p))  # no drive before the first sample
         self.samples_applied = 0
@@ -393,20 +396,40 @@ class BracketObserver:
                 before = np.array(self.dynamics.bracket(self._q)[2 * self.n :])
                 z = np.concatenate([up, lo, self.restart_point(np.array(self._y), before, up, lo)])
                 self._q = self.dynamics.coords(z)
+                self._t_sample = self.t
             self._offset = np.zeros(len(self._y))
             self._offset = np.array(self._y) - self._predicted(self._q)
         self._c = self.held_forcing(self._y)
 
     def restart_point(self, y_k: np.ndarray, before: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray:
-        """The ``model`` predictor's point at a sample: its value just before (``before``; the bracket's
-        midpoint at the first sample) moved onto ``{C x = y_k}`` by the least-norm correction, then
-        clipped into the bracket (a deterministic function of what both sides hold). Clipping may leave
-        ``C zeta != y_k``; the held offset ``e_k`` takes the rest. The unmeasured directions keep what
-        the model has run them to: the point is a running model estimate, not a restart at the midpoint."""
+        """The ``model`` predictor's point at a sample (a deterministic function of what both sides hold).
+
+        From its value just before, ``before`` (the bracket's midpoint at the first sample): the unmeasured
+        directions are corrected by the least-norm change at the previous sample that would have predicted
+        this one (:meth:`unseen_correction`), the result is moved onto ``{C x = y_k}`` by the least-norm
+        correction and clipped into the bracket. Clipping may leave ``C zeta != y_k``; the held offset
+        ``e_k`` takes the rest."""
         assert self._C_pinv is not None
-        m = 0.5 * (upper + lower) if self.samples_applied == 0 else before
-        z = m + self._C_pinv @ (y_k - self.design.system.C @ m)
+        C = self.design.system.C
+        if self.samples_applied == 0:
+            m = 0.5 * (upper + lower)
+        else:
+            m = before + self.unseen_correction(y_k - C @ before, self.t - self._t_sample)
+        z = m + self._C_pinv @ (y_k - C @ m)
         return np.minimum(np.maximum(z, lower), upper)
+
+    def unseen_correction(self, innovation: np.ndarray, dt: float) -> np.ndarray:
+        """``Phi P (C Phi P)^+ nu``: the change of the point now that a change ``P d`` in the unmeasured
+        directions (``P = I - C^+ C``) at the previous sample, ``dt`` ago, makes to explain the innovation
+        ``nu`` in the least-norm sense (``Phi = e^{A dt}``, the point state's own block of the one
+        propagator). Zero for ``dt = 0``."""
+        assert self._P_unseen is not None
+        if dt <= 0:
+            return np.zeros(self.n)
+        n = self.n
+        Phi = self.dynamics.flow.matrices(dt)[0][2 * n :, 2 * n :]
+        G = Phi @ self._P_unseen
+        return G @ (np.linalg.pinv(self.design.system.C @ G) @ innovation)
 
     def prediction(self, t: float | None = None) -> np.ndarray:
         """The predictive law's ``yhat(t) = C (upper(t) + lower(t)) / 2 + e_k`` (default: now), the band's
@@ -520,6 +543,7 @@ class BracketObserver:
             "y_held": list(self._y),
             "samples_applied": self.samples_applied,
             **({"offset": self._offset.tolist()} if self._predictive else {}),
+            **({"t_sample": self._t_sample} if self.dynamics.p else {}),
             **({"c": [[complex(v).real, complex(v).imag] for v in self._c]} if self._holds_checks else {}),
             # What the robust observer has seen fail (absent when nothing has: exact designs' snapshots
             # are unchanged).
@@ -540,6 +564,8 @@ class BracketObserver:
         if int(data["samples_applied"]) > 0:
             if obs._predictive:  # the offset belongs to the last sample's time, not the snapshot's
                 obs._offset = np.array(data["offset"], dtype=float).reshape(r)
+                if obs.dynamics.p:
+                    obs._t_sample = float(data["t_sample"])
                 obs._y = _finite(data["y_held"], r).tolist()
                 obs._c = obs.held_forcing(obs._y)
                 if obs._holds_checks:  # the drive held since the last check, not the one at the snapshot's time

@@ -98,9 +98,10 @@ def _drive_with(events, observer: BracketObserver, source: SampleSource, step: f
         ({"kind": "absolute", "abs_threshold": 0.2}, {"kind": "absolute", "abs_threshold": 0.01}),
         ({"kind": "mixed", "abs_threshold": 0.01, "rel": 0.4}, {"kind": "mixed", "abs_threshold": 0.01, "rel": 0.02}),
         ({"kind": "predictive", "abs_threshold": 0.3}, {"kind": "predictive", "abs_threshold": 0.01}),
-        (  # a predictor mismatch: the sensor's replica started from another bracket than the observer
-            {"kind": "predictive", "abs_threshold": 0.01},
-            {"kind": "predictive", "abs_threshold": 0.01, "xhat0": [6.0, 12.0]},
+        (  # a replica mismatch: the sensor's replica started from another bracket than the observer (the
+            # midpoint predictor: the model predictor identifies x2 from one innovation, and then both agree)
+            {"kind": "predictive", "abs_threshold": 0.01, "predictor": "midpoint"},
+            {"kind": "predictive", "abs_threshold": 0.01, "predictor": "midpoint", "xhat0": [6.0, 12.0]},
         ),
         ({"kind": "periodic", "period": 1.0}, {}),  # periodic samples into an observer that assumes a band
     ],
@@ -301,7 +302,7 @@ def test_the_sensor_s_sample_source_keeps_every_law_under_its_default_policy() -
     pred = d.with_law(**LAWS["predictive"])
     source = SampleSource(pred)
     events = list(source)
-    assert len(events) > 2 and events[0].reason_name == "initial"
+    assert len(events) >= 2 and events[0].reason_name == "initial" and events[1].reason_name != "initial"
     assert _drive_with(events, BracketObserver(pred), source, source.horizon / 1000) == 0
     with pytest.raises(InputError, match="periodic law"):
         SampleSource(d.with_law(kind="periodic", period=1.0), policy="deadband", deadband=0.1)

@@ -71,22 +71,29 @@ def test_a_predictor_mismatch_is_refused_and_breaks_the_bracket_if_fed_anyway() 
     assert _drive_with(events, BracketObserver(other), source, step) > 0
 
 
-def test_the_model_predictor_keeps_the_running_point_across_samples() -> None:
-    """At a sample the point is the previous point moved onto ``{C x = y_k}`` (then clipped into the bracket),
-    not the bracket's midpoint: fewer sends than restarting at the midpoint on this weak gain."""
+def test_the_model_predictor_learns_the_unmeasured_state_from_each_innovation() -> None:
+    """At a sample the point is the previous point, corrected in the unmeasured directions by the least-norm
+    change at the previous sample that explains the innovation (``Phi P (C Phi P)^+ nu``), moved onto
+    ``{C x = y_k}`` and clipped into the bracket: on this exactly known plant one innovation identifies the
+    unmeasured state, and the exact monitor has nothing left to send (the midpoint predictor keeps sending)."""
     d = _summed().with_law(kind="predictive", abs_threshold=0.01)
+    C = d.system.C
     replica = Replica(d)
     events = list(predictive_events(SampleSource(d)))
     replica.sent(events[0])
     obs = replica.observer
-    for ev in events[1:4]:
+    for ev in events[1:]:
         before = np.array(obs.dynamics.bracket(obs._propagated(ev.t, at_t=False)[0])[4:])
+        dt = ev.t - obs._t_sample
         replica.sent(ev)
-        up, lo = obs.upper, obs.lower
-        moved = before + np.linalg.pinv(d.system.C) @ (ev.y - d.system.C @ before)
-        assert np.allclose(obs.dynamics.bracket(obs._q)[4:], np.clip(moved, lo, up), atol=1e-12)
+        P = np.eye(2) - np.linalg.pinv(C) @ C
+        G = expm(d.system.dense_A() * dt) @ P
+        corrected = before + G @ np.linalg.pinv(C @ G) @ (ev.y - C @ before)
+        moved = corrected + np.linalg.pinv(C) @ (ev.y - C @ corrected)
+        assert np.allclose(obs.dynamics.bracket(obs._q)[4:], np.clip(moved, obs.lower, obs.upper), atol=1e-9)
+    assert len(events) <= 3
     midpoint = list(predictive_events(SampleSource(d.with_law(predictor="midpoint"))))
-    assert len(events) < len(midpoint)
+    assert len(midpoint) > 10 * len(events)
 
 
 @pytest.mark.parametrize(
