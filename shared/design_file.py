@@ -82,7 +82,7 @@ class EventLawConfig:
         The ``periodic`` law's period in seconds, ``> 0`` there (0 otherwise).
     predictor : {"model", "midpoint"}
         The ``predictive`` law's predictor (:data:`etpo.shared.laws.PREDICTORS`): a point state running
-        the nominal model, restarted at each sample (default), or the bracket's midpoint.
+        the nominal model, corrected by each sample (default), or the bracket's midpoint.
     open_loop : bool or None
         Carry the open-loop interval bracket alongside the driven one and meet them at every sample
         and check; ``None``: the law's default (on for every law but ``relative``; not a parameter of

@@ -14,7 +14,7 @@ drives its bracket with exactly the same edges (turned into bounds on the true o
 ``predictive``
     ``ref = yhat(t)``, a prediction the sensor computes with a replica observer fed what it sent:
     ``predictor = "model"`` (default) ``yhat = C zeta(t) + e_k``, a point state running the nominal
-    model, restarted at each sample from a point of the bracket consistent with ``y_k``;
+    model, corrected at each sample by the innovation (its unmeasured directions too) and moved onto ``y_k``;
     ``predictor = "midpoint"``, ``yhat = C (upper(t) + lower(t)) / 2 + e_k``. The width is
     ``absolute`` (``yhat -/+ delta``) or ``relative`` (``[yhat / (1 + alpha) - delta, beta yhat + delta]``).
     Both are affine in ``yhat`` (:func:`affine`), which keeps the observer linear: the prediction

@@ -432,7 +432,8 @@ class BracketObserver:
         return G @ (np.linalg.pinv(self.design.system.C @ G) @ innovation)
 
     def prediction(self, t: float | None = None) -> np.ndarray:
-        """The predictive law's ``yhat(t) = C (upper(t) + lower(t)) / 2 + e_k`` (default: now), the band's
+        """The predictive law's ``yhat(t) = C zeta(t) + e_k`` (``zeta``: the point state, or the midpoint of
+        the driven bracket; default ``t``: now), the band's
         centre; the sensor's replica (:mod:`etpo.shared.predictive`) calls the same code on the same data.
         A check at ``t`` is not taken first: its band is this prediction's."""
         return self._predicted(self._propagated(self.t if t is None else t, at_t=False)[0])
