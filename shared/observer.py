@@ -22,6 +22,12 @@ the interval model: the upper half ``A_hi - L C``, ``B_hi``, ``w_hi``, the lower
 (:class:`~etpo.shared.proven_band.ProvenBand`), and each received sample cuts the bracket down to
 what it proves (:func:`~etpo.shared.measurement.intersect`); docs/design.md, "Robust bracket", has
 the proof. With no uncertainty declared all of this is the exact observer above, bit for bit.
+
+Every law but the paper's (docs/design.md, "Laws") also carries the open-loop interval bracket and meets
+the two at every sample and silent check (:func:`open_loop_dynamics`), cuts at the silent checks of an
+exact monitor on a grid of the design's own (:func:`cut_period`), and a ``predictive`` law's ``model``
+predictor runs a point state in the same :class:`~etpo.shared.propagation.BracketDynamics`
+(:func:`point_model`, :meth:`BracketObserver.restart_point`).
 """
 
 from __future__ import annotations

@@ -1,9 +1,11 @@
 """The sensor's side of the predictive law: a replica of the observer, and the events it triggers.
 
 The band of a ``predictive`` law (:mod:`etpo.shared.laws`) is centred on the observer's prediction
-``yhat(t) = C m(t) + e_k`` (:meth:`BracketObserver.prediction
-<etpo.shared.observer.BracketObserver.prediction>`), a deterministic function of what the sensor
-transmitted. The sensor therefore runs a :class:`Replica`: the same ``BracketObserver`` class, the
+``yhat(t) = C zeta(t) + e_k`` (:meth:`BracketObserver.prediction
+<etpo.shared.observer.BracketObserver.prediction>`; ``zeta`` the point state of the ``model`` predictor
+or the bracket's midpoint), a deterministic function of what the sensor transmitted: the point state,
+its correction at each sample, the open-loop meet and the cuts at silent checks all run on data both
+sides hold. The sensor therefore runs a :class:`Replica`: the same ``BracketObserver`` class, the
 same design, fed exactly the events it sent, so its prediction is the observer's bit for bit
 (``tests/test_laws_predictive.py`` checks it at every sample).
 
