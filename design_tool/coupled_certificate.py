@@ -14,8 +14,8 @@ from typing import Any
 
 from etpo.shared import laws
 from etpo.shared.design_file import Design
+from etpo.shared.law_dynamics import dynamics_for
 from etpo.shared.model import metzler_violations, spectral_abscissa
-from etpo.shared.observer import dynamics_for
 
 __all__ = ["coupled_checks"]
 
