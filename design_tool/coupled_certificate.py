@@ -14,8 +14,8 @@ from typing import Any
 
 from etpo.shared import laws
 from etpo.shared.design_file import Design
+from etpo.shared.law_dynamics import dynamics_for
 from etpo.shared.model import metzler_violations, spectral_abscissa
-from etpo.shared.observer import dynamics_for
 
 __all__ = ["coupled_checks"]
 
@@ -36,5 +36,5 @@ def coupled_checks(design: Design) -> dict[str, Any]:
         "first_negative": None if not bad else {"entry": [int(bad[0][0]), int(bad[0][1])], "value": float(bad[0][2])},
         "spectral_abscissa": sa,
         "hurwitz": sa < 0,
-        "width_spectral_abscissa": float(spectral_abscissa(F[:n, :n] - F[:n, n:])),
+        "width_spectral_abscissa": float(spectral_abscissa(F[:n, :n] - F[:n, n : 2 * n])),
     }

@@ -22,13 +22,18 @@ the interval model: the upper half ``A_hi - L C``, ``B_hi``, ``w_hi``, the lower
 (:class:`~etpo.shared.proven_band.ProvenBand`), and each received sample cuts the bracket down to
 what it proves (:func:`~etpo.shared.measurement.intersect`); docs/design.md, "Robust bracket", has
 the proof. With no uncertainty declared all of this is the exact observer above, bit for bit.
+
+Every law but the paper's (docs/design.md, "Laws") also carries the open-loop interval bracket and meets
+the two at every sample and silent check, cuts at the silent checks of an
+exact monitor on a grid of the design's own, and a ``predictive`` law's ``model``
+predictor runs a point state in the same :class:`~etpo.shared.propagation.BracketDynamics`
+(:meth:`BracketObserver.restart_point`); which dynamics a design runs is :mod:`etpo.shared.law_dynamics`.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -37,11 +42,20 @@ import numpy as np
 from etpo.shared import laws
 from etpo.shared.assumptions import AssumptionMonitor
 from etpo.shared.event_law import drive_edges
+from etpo.shared.law_dynamics import (
+    bounds_of,
+    check_period,
+    cut_period,
+    dynamics_for,
+    intersects,
+    open_loop_dynamics,
+    point_model,
+    prediction_coupling,
+    proven_band,
+)
 from etpo.shared.measurement import intersect, reading_interval
 from etpo.shared.plant_file import InputSchedule
-from etpo.shared.propagation import BracketDynamics
 from etpo.shared.proven_band import ProvenBand
-from etpo.shared.uncertainty import Uncertainty
 
 if TYPE_CHECKING:
     from etpo.shared.design_file import Design
@@ -52,8 +66,11 @@ __all__ = [
     "Estimate",
     "bracket_tolerance",
     "check_period",
+    "cut_period",
     "dynamics_for",
     "intersects",
+    "open_loop_dynamics",
+    "point_model",
     "prediction_coupling",
     "proven_band",
 ]
@@ -141,15 +158,25 @@ class BracketObserver:
         self.t = float(t0)
         self._constant_input = len(self.inputs.times) == 1
         self._eu0 = self.dynamics.input_forcing(self.inputs.at(0.0))
-        # The state, in the dynamics' coordinates (lists of floats): the bracket q, the held sample
-        # y and the part of the forcing it holds, c = K d (plus E u under a constant known input,
-        # which makes c the whole held forcing; a switching input is added at each time instead).
-        self._q = self.dynamics.coords(z0)
+        # The state, in the dynamics' coordinates (lists of floats): the bracket q (and a predictive
+        # law's point state after it, started at the midpoint), the held sample y and the part of
+        # the forcing it holds, c = K d (plus E u under a constant known input, which makes c the
+        # whole held forcing; a switching input is added at each time instead).
+        p = self.dynamics.p
+        self._q = self.dynamics.coords(np.concatenate([z0, 0.5 * (z0[:n] + z0[n:])]) if p else z0)
+        # The open-loop interval bracket carried alongside (laws.encloses), in its own dynamics' coordinates.
+        self._open = open_loop_dynamics(design) if laws.encloses(self.law) else None
+        self._qo: list[Any] = [] if self._open is None else self._open.coords(z0)
+        self._eo = [] if self._open is None else self._open.input_forcing(self.inputs.at(0.0))
+        self._C_pinv = np.linalg.pinv(sysm.C) if p else None
+        # The model predictor's projection onto the unmeasured directions, and the last sample's time.
+        self._P_unseen = np.eye(n) - self._C_pinv @ sysm.C if self._C_pinv is not None else None
+        self._t_sample = float(t0)
         self._y: list[float] = [0.0] * sysm.r
-        self._c: list[Any] = self._holding([0.0] * (2 * n))  # no drive before the first sample
+        self._c: list[Any] = self._holding([0.0] * (2 * n + p))  # no drive before the first sample
         self.samples_applied = 0
         self._input_held = False
-        bounds = _bounds(design)
+        bounds = bounds_of(design)
         self._bounds = bounds
         self._predictive = laws.predictive(self.law)
         self._offset = np.zeros(sysm.r)
@@ -161,13 +188,17 @@ class BracketObserver:
             self.assumptions.check_bracket(self.t, self.lower, self.upper)
         else:
             self._band = None
-        #: The sensor's check period (:func:`check_period`): a check that sent nothing proves the output
-        #: in the band at ``t = j * check_period``, and a predictive law re-holds its drive there (0: none).
-        self.check_period = check_period(design)
-        # The state at the latest check time reached since the last sample: (t, q, c, first empty cut).
-        self._cut_memo: tuple[float, list[Any], list[Any], float | None] | None = None
-        # A predictive law checked every check_period re-holds its drive at each check (snapshots keep it).
-        self._holds_checks = self._predictive and self.check_period > 0
+        #: The period of the cuts (:func:`cut_period`): a check that sent nothing proves the output in the
+        #: band at ``t = j * check_period`` (the sensor's checks, or under the exact monitor a grid of the
+        #: design's own), and a predictive law checked every ``sample_period`` re-holds its drive there (0: none).
+        self.check_period = cut_period(design)
+        # The state at the latest check time reached since the last sample: (t, q, c, qo, first empty cut).
+        self._cut_memo: tuple[float, list[Any], list[Any], list[Any], float | None] | None = None
+        # A predictive law checked every sample_period re-holds its drive at each check (snapshots keep it).
+        self._holds_checks = self._predictive and check_period(design) > 0
+        # Under the exact monitor every instant is a silent check: between the grid's cuts the published
+        # bracket is cut to the band too (not for min_inter_event > 0, whose band is not kept in the dead time).
+        self._publish_cuts = self.check_period > 0 and not self._holds_checks and check_period(design) == 0
 
     @property
     def n(self) -> int:
@@ -187,8 +218,38 @@ class BracketObserver:
 
     @property
     def z(self) -> list[float]:
-        """The bracket ``[upper; lower]`` at :attr:`t`, ``2 n`` floats."""
-        return self.dynamics.bracket(self._q)
+        """The bracket ``[upper; lower]`` at :attr:`t`, ``2 n`` floats (met with the open-loop one, if carried)."""
+        return self._met(self._q, self._qo)[0]
+
+    def _met(self, q: list[Any], qo: list[Any]) -> tuple[list[float], bool]:
+        """``([upper; lower], crossed)``: the driven bracket of ``q``, met with the open-loop one of ``qo``
+        (if carried): ``min`` of the upper, ``max`` of the lower halves, both valid enclosures. Where the
+        two do not overlap (an assumption failed; ``crossed``) the driven bracket's entries are kept."""
+        z = self.dynamics.bracket(q)
+        n = self.n
+        if self._open is None:
+            return z[: 2 * n], False
+        zo = self._open.bracket(qo)
+        up, lo = np.minimum(z[:n], zo[:n]), np.maximum(z[n : 2 * n], zo[n:])
+        crossed = lo > up
+        if crossed.any():
+            up, lo = np.where(crossed, z[:n], up), np.where(crossed, z[n : 2 * n], lo)
+        return [*up.tolist(), *lo.tolist()], bool(crossed.any())
+
+    def _restarted(self, q: list[Any], upper: np.ndarray, lower: np.ndarray) -> tuple[list[Any], list[Any]]:
+        """``(q, qo)`` with both brackets restarted at ``[upper; lower]`` (the point state kept)."""
+        z = np.concatenate([upper, lower])
+        rest = self.dynamics.bracket(q)[2 * self.n :] if self.dynamics.p else []
+        q = self.dynamics.coords(np.concatenate([z, rest]) if self.dynamics.p else z)
+        return q, ([] if self._open is None else self._open.coords(z))
+
+    def _meet(self, q: list[Any], qo: list[Any]) -> tuple[list[Any], list[Any]]:
+        """Both brackets restarted at their meet (:meth:`_met`); unchanged without an open-loop one."""
+        if self._open is None:
+            return q, qo
+        z, _ = self._met(q, qo)
+        n = self.n
+        return self._restarted(q, np.array(z[:n]), np.array(z[n:]))
 
     @property
     def upper(self) -> np.ndarray:
@@ -227,19 +288,32 @@ class BracketObserver:
 
     def _propagated_with_drive(
         self, t: float, *, record: bool = False, at_t: bool = True
-    ) -> tuple[list[Any], list[Any]]:
-        """``(q, c)`` at ``t``: the state and the held forcing then (the held forcing changes between
-        samples only under a predictive law checked every ``sample_period``, at each check)."""
+    ) -> tuple[list[Any], list[Any], list[Any]]:
+        """``(q, c, qo)`` at ``t``: the state, the held forcing then (it changes between samples only
+        under a predictive law checked every ``sample_period``, at each check) and the open-loop bracket."""
         if t < self.t:
             raise ValueError(f"observer time cannot go backwards: {t} < {self.t}")
         if t == self.t:
-            return self._q, self._c
+            return self._q, self._c, self._qo
         if self.check_period > 0 and self.samples_applied > 0:
             return self._checked_flow(t, record, at_t)
-        return self._flow(self._q, self._c, self.t, t), self._c
+        return self._flow(self._q, self._c, self.t, t), self._c, self._flow_open(self._qo, self.t, t)
 
-    def _propagated(self, t: float, *, record: bool = False, at_t: bool = True) -> list[Any]:
-        return self._propagated_with_drive(t, record=record, at_t=at_t)[0]
+    def _propagated(self, t: float, *, record: bool = False, at_t: bool = True) -> tuple[list[Any], list[Any]]:
+        q, _, qo = self._propagated_with_drive(t, record=record, at_t=at_t)
+        return q, qo
+
+    def _flow_open(self, qo: list[Any], a: float, b: float) -> list[Any]:
+        """The open-loop bracket ``qo`` at ``a`` carried to ``b >= a`` (no drive; the known input)."""
+        dyn = self._open
+        if dyn is None or b == a:
+            return qo
+        if self._constant_input:
+            return dyn.step(qo, self._eo, b - a)
+        cuts = [a, *self.inputs.switch_times(a, b), b]
+        for s0, s1 in itertools.pairwise(cuts):
+            qo = dyn.step(qo, dyn.input_forcing(self.inputs.at(s0)), s1 - s0)
+        return qo
 
     def _flow(self, q: list[Any], c: list[Any], a: float, b: float) -> list[Any]:
         """The state ``q`` at ``a`` carried to ``b >= a`` under the held part ``c`` (and the known input; no cuts)."""
@@ -253,13 +327,15 @@ class BracketObserver:
         return q
 
     def _predicted(self, q: list[Any]) -> np.ndarray:
-        """``yhat = C m + e_k`` of the bracket state ``q`` (``m``: its midpoint, unclipped, as the coupling has it)."""
+        """``yhat = C zeta + e_k`` of the state ``q`` (``zeta``: the point state of the ``model`` predictor,
+        or the driven bracket's midpoint, unclipped, as the coupling has it)."""
         z = self.dynamics.bracket(q)
         n = self.n
-        return self.design.system.C @ (0.5 * (np.array(z[:n]) + np.array(z[n:]))) + self._offset
+        point = np.array(z[2 * n :]) if self.dynamics.p else 0.5 * (np.array(z[:n]) + np.array(z[n : 2 * n]))
+        return self.design.system.C @ point + self._offset
 
-    def _checked_flow(self, t: float, record: bool, at_t: bool) -> tuple[list[Any], list[Any]]:
-        """``(q, c)`` at ``t``, with every check time after the last sample, up to ``t`` (``at_t``) or before it.
+    def _checked_flow(self, t: float, record: bool, at_t: bool) -> tuple[list[Any], list[Any], list[Any]]:
+        """``(q, c, qo)`` at ``t``, with every check time after the last sample, up to ``t`` (``at_t``) or before it.
 
         The sensor checks its reading every :attr:`check_period` seconds (``t_j = j h``) and sends it
         when it leaves the band; a check before ``t`` that sent nothing proves ``C x(t_j)`` in the
@@ -270,17 +346,19 @@ class BracketObserver:
         then holds as its drive to the next check; ``periodic`` keeps no band, so nothing is cut.
         :meth:`apply` leaves out the check at its own ``t_k`` (that check sent the sample);
         :meth:`estimate` and :meth:`advance` use a check at ``t`` (no sample was applied there). The
-        states are memoised until the next sample (bit for bit the same operations either way)."""
+        states are memoised until the next sample (bit for bit the same operations either way). An
+        open-loop bracket carried alongside is met with the driven one at each check, after the
+        prediction is taken (the replica's band at ``t_j`` is the prediction of the state before it)."""
         h, band = self.check_period, self._band
         assert band is not None
         tol = 1e-9 * max(1.0, abs(t))
-        a, q, c, empty_at = self.t, self._q, self._c, None
+        a, q, c, qo, empty_at = self.t, self._q, self._c, self._qo, None
         memo = self._cut_memo
         if memo is not None and (memo[0] <= t + tol if at_t else memo[0] < t - tol):
-            a, q, c, empty_at = memo
+            a, q, c, qo, empty_at = memo
         cuts = laws.has_band(self.law)
         if cuts and not self._predictive:
-            lo, hi = band.checked(self._y)
+            lo, hi = self._silent_bounds(self._y)
         C = self.design.system.C
         j = math.floor(a / h + 1e-9) + 1
         end = t + tol if at_t else t - tol
@@ -289,49 +367,90 @@ class BracketObserver:
             j += 1
             if tj <= a:
                 continue
-            q = self._flow(q, c, a, tj)
+            q, qo = self._flow(q, c, a, tj), self._flow_open(qo, a, tj)
             if self._predictive:
                 yhat = self._predicted(q)
-                lo, hi = band.checked(yhat)
-                c = self._holding(self.dynamics.drive_forcing_floats(band.edges(yhat)))
+                lo, hi = self._silent_bounds(yhat)
+                if self._holds_checks:
+                    c = self._holding(self.dynamics.drive_forcing_floats(band.edges(yhat)))
+            q, qo = self._meet(q, qo)
             if cuts:
                 z = self.dynamics.bracket(q)
-                cut = intersect(np.array(z[self.n :]), np.array(z[: self.n]), C, lo, hi)
+                n = self.n
+                cut = intersect(np.array(z[n : 2 * n]), np.array(z[:n]), C, lo, hi)
                 if cut.empty:
                     empty_at = tj if empty_at is None else empty_at
                 else:
-                    q = self.dynamics.coords(np.concatenate([cut.upper, cut.lower]))
+                    q, qo = self._restarted(q, cut.upper, cut.lower)
             a = tj
-            self._cut_memo = (a, q, c, empty_at)
+            self._cut_memo = (a, q, c, qo, empty_at)
         if record and empty_at is not None:
             self.assumptions.check_intersection(empty_at, True)
-        return self._flow(q, c, a, t), c
+        return self._flow(q, c, a, t), c, self._flow_open(qo, a, t)
 
     def advance(self, t: float, *, check_at_t: bool = True) -> None:
         """Move the observer's state to plant time ``t`` (``check_at_t``: also take a check at ``t``,
         which sent nothing; :meth:`apply` moves to its sample's time without it)."""
         if t != self.t:
-            self._q, self._c = self._propagated_with_drive(t, record=True, at_t=check_at_t)
+            self._q, self._c, self._qo = self._propagated_with_drive(t, record=True, at_t=check_at_t)
         self.t = float(t)  # also for an equal t: -0.0 after 0.0 is published as given
         self._cut_memo = None
 
     def hold(self, y_k: np.ndarray) -> None:
         """Hold the sample ``y(t_k)`` from :attr:`t` on (the outputs that drive both observers).
 
-        Under a ``predictive`` law it also sets the prediction's offset ``e_k = y_k - C m(t_k)``
-        (``m``: the bracket's midpoint now), so that :meth:`prediction` starts at the sample."""
+        Under a ``predictive`` law it also sets the prediction's offset ``e_k = y_k - C zeta(t_k)``, so that
+        :meth:`prediction` starts at the sample: ``zeta`` is the bracket's midpoint now (``midpoint``), or
+        (``model``) the point state, restarted first at :meth:`restart_point`."""
         self._cut_memo = None
         self._y = np.asarray(y_k, dtype=float).ravel().tolist()
         if self._predictive:
+            if self.dynamics.p:
+                up, lo = self.upper, self.lower
+                before = np.array(self.dynamics.bracket(self._q)[2 * self.n :])
+                z = np.concatenate([up, lo, self.restart_point(np.array(self._y), before, up, lo)])
+                self._q = self.dynamics.coords(z)
+                self._t_sample = self.t
             self._offset = np.zeros(len(self._y))
             self._offset = np.array(self._y) - self._predicted(self._q)
         self._c = self.held_forcing(self._y)
 
+    def restart_point(self, y_k: np.ndarray, before: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray:
+        """The ``model`` predictor's point at a sample (a deterministic function of what both sides hold).
+
+        From its value just before, ``before`` (the bracket's midpoint at the first sample): the unmeasured
+        directions are corrected by the least-norm change at the previous sample that would have predicted
+        this one (:meth:`unseen_correction`), the result is moved onto ``{C x = y_k}`` by the least-norm
+        correction and clipped into the bracket. Clipping may leave ``C zeta != y_k``; the held offset
+        ``e_k`` takes the rest."""
+        assert self._C_pinv is not None
+        C = self.design.system.C
+        if self.samples_applied == 0:
+            m = 0.5 * (upper + lower)
+        else:
+            m = before + self.unseen_correction(y_k - C @ before, self.t - self._t_sample)
+        z = m + self._C_pinv @ (y_k - C @ m)
+        return np.minimum(np.maximum(z, lower), upper)
+
+    def unseen_correction(self, innovation: np.ndarray, dt: float) -> np.ndarray:
+        """``Phi P (C Phi P)^+ nu``: the change of the point now that a change ``P d`` in the unmeasured
+        directions (``P = I - C^+ C``) at the previous sample, ``dt`` ago, makes to explain the innovation
+        ``nu`` in the least-norm sense (``Phi = e^{A dt}``, the point state's own block of the one
+        propagator). Zero for ``dt = 0``."""
+        assert self._P_unseen is not None
+        if dt <= 0:
+            return np.zeros(self.n)
+        n = self.n
+        Phi = self.dynamics.flow.matrices(dt)[0][2 * n :, 2 * n :]
+        G = Phi @ self._P_unseen
+        return G @ (np.linalg.pinv(self.design.system.C @ G) @ innovation)
+
     def prediction(self, t: float | None = None) -> np.ndarray:
-        """The predictive law's ``yhat(t) = C (upper(t) + lower(t)) / 2 + e_k`` (default: now), the band's
+        """The predictive law's ``yhat(t) = C zeta(t) + e_k`` (``zeta``: the point state, or the midpoint of
+        the driven bracket; default ``t``: now), the band's
         centre; the sensor's replica (:mod:`etpo.shared.predictive`) calls the same code on the same data.
         A check at ``t`` is not taken first: its band is this prediction's."""
-        return self._predicted(self._propagated(self.t if t is None else t, at_t=False))
+        return self._predicted(self._propagated(self.t if t is None else t, at_t=False)[0])
 
     def held_forcing(self, y_k: list[float]) -> list[Any]:
         """What holding ``y_k`` (plain floats) holds of the forcing, in the dynamics' coordinates:
@@ -390,6 +509,8 @@ class BracketObserver:
         self._constant_input = True
         self._input_held = True
         self._eu0 = self.dynamics.input_forcing(u)  # the next hold() folds it into the held forcing
+        if self._open is not None:
+            self._eo = self._open.input_forcing(u)
 
     def _intersect(self, y_k: np.ndarray) -> None:
         """Cut the bracket at :attr:`t` down to what the reading ``y_k`` proves; check the ranges."""
@@ -404,10 +525,11 @@ class BracketObserver:
         if self.design.uncertainty is None:  # an exact plant here for its law: allow the bracket's round-off
             slack = BRACKET_RTOL * np.maximum(1.0, np.abs(y))
             lo, hi = np.maximum(lo - slack, 0.0), hi + slack
+        self._q, self._qo = self._meet(self._q, self._qo)
         cut = intersect(self.lower, self.upper, self.design.system.C, lo, hi)
         mon.check_intersection(t, cut.empty)
         if not cut.empty:
-            self._q = self.dynamics.coords(np.concatenate([cut.upper, cut.lower]))
+            self._q, self._qo = self._restarted(self._q, cut.upper, cut.lower)
         mon.check_bracket(t, cut.lower, cut.upper)
 
     def take(self, t: float, q: list[Any], y_k: list[float], c: list[Any], count: int) -> None:
@@ -432,9 +554,11 @@ class BracketObserver:
             "upper": z[: self.n],
             "lower": z[self.n :],
             "q": [[complex(v).real, complex(v).imag] for v in self._q],
+            **({"qo": [[complex(v).real, complex(v).imag] for v in self._qo]} if self._open is not None else {}),
             "y_held": list(self._y),
             "samples_applied": self.samples_applied,
             **({"offset": self._offset.tolist()} if self._predictive else {}),
+            **({"t_sample": self._t_sample} if self.dynamics.p else {}),
             **({"c": [[complex(v).real, complex(v).imag] for v in self._c]} if self._holds_checks else {}),
             # What the robust observer has seen fail (absent when nothing has: exact designs' snapshots
             # are unchanged).
@@ -455,6 +579,8 @@ class BracketObserver:
         if int(data["samples_applied"]) > 0:
             if obs._predictive:  # the offset belongs to the last sample's time, not the snapshot's
                 obs._offset = np.array(data["offset"], dtype=float).reshape(r)
+                if obs.dynamics.p:
+                    obs._t_sample = float(data["t_sample"])
                 obs._y = _finite(data["y_held"], r).tolist()
                 obs._c = obs.held_forcing(obs._y)
                 if obs._holds_checks:  # the drive held since the last check, not the one at the snapshot's time
@@ -467,22 +593,44 @@ class BracketObserver:
         for f in data.get("assumptions", ()):
             obs.assumptions.record(str(f["name"]), float(f["t"]), proven=bool(f["proven"]), detail=str(f["detail"]))
         if "q" in data:
-            pairs = np.array(data["q"], dtype=float)
-            if pairs.shape != (2 * n, 2) or not np.isfinite(pairs).all():
-                raise ValueError(f"expected {2 * n} [re, im] pairs, got {data['q']!r}")
-            cplx = any(isinstance(v, complex) for v in obs._q)
-            obs._q = [complex(a, b) for a, b in pairs.tolist()] if cplx else pairs[:, 0].tolist()
+            obs._q = _pairs(data["q"], obs._q)
+        if obs._open is not None and "qo" in data:
+            obs._qo = _pairs(data["qo"], obs._qo)
         return obs
 
     def estimate(self, t: float | None = None) -> Estimate:
         """The bracket at ``t >= self.t`` (default: now), without changing the state."""
         t = self.t if t is None else float(t)
-        z = self.dynamics.bracket(self._propagated(t))
+        q, qo = self._propagated(t)
+        z, _ = self._met(q, qo)
         n = self.n
         up, lo = np.array(z[:n]), np.array(z[n:])
         if self._band is not None:  # a disturbance bound below 0 may pull the lower half under x >= 0
             lo = np.maximum(lo, 0.0)
+        if self._publish_cuts and self.samples_applied:
+            up, lo = self._silence_cut(q, up, lo)
         return Estimate(t, up, lo, 0.5 * (up + lo))
+
+    def _silence_cut(self, q: list[Any], up: np.ndarray, lo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The published bracket cut to what the silence since the last sample proves now: under the exact
+        monitor the reading has been in the band at every instant, so ``C x(t)`` lies in the band at ``t``
+        widened by the noise bound (:meth:`ProvenBand.checked`; the band of ``y_k``, or of the prediction
+        ``yhat(t)`` of the state ``q``). Published only: the state is not cut, so the observer's (and a
+        predictive sensor's replica's) dynamics do not depend on when estimates are asked for."""
+        ylo, yhi = self._silent_bounds(self._predicted(q) if self._predictive else self._y)
+        cut = intersect(lo, up, self.design.system.C, ylo, yhi)
+        return (up, lo) if cut.empty else (cut.upper, cut.lower)
+
+    def _silent_bounds(self, ref: Any) -> tuple[np.ndarray, np.ndarray]:
+        """What a check that sent nothing proves about ``C x`` for the band's reference ``ref``
+        (:meth:`ProvenBand.checked`), with the round-off of a band crossing allowed on an exact plant."""
+        band = self._band
+        assert band is not None
+        ylo, yhi = band.checked(ref)
+        if self.design.uncertainty is None:
+            slack = BRACKET_RTOL * np.maximum(1.0, np.maximum(np.abs(ylo), np.where(np.isfinite(yhi), yhi, 0.0)))
+            ylo, yhi = np.maximum(ylo - slack, 0.0), yhi + slack
+        return ylo, yhi
 
     def estimates_on_grid(self, t_end: float, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(ts, U, Lo)`` at ``self.t, self.t + h, ... <= t_end`` for dense traces, without mutating.
@@ -494,12 +642,35 @@ class BracketObserver:
             return np.empty(0), np.empty((0, n)), np.empty((0, n))
         k = int(np.floor((t_end - self.t) / h + 1e-9))
         ts = self.t + h * np.arange(k + 1)
-        if self.inputs.switch_times(self.t, t_end) or (self.check_period > 0 and self.samples_applied > 0):
+        checks = (self.check_period > 0 or self._publish_cuts) and self.samples_applied > 0
+        if self.inputs.switch_times(self.t, t_end) or checks:
             ests = [self.estimate(float(t)) for t in ts]
             return ts, np.array([e.upper for e in ests]), np.array([e.lower for e in ests])
         g = np.array(self.dynamics.bracket(self.forcing(self.t)))  # the forcing in plain coordinates
-        Z = self.dynamics.flow.march(np.array(self.z), h, k, g)
-        return ts, Z[:, :n], Z[:, n:]
+        Z = self.dynamics.flow.march(np.array(self.dynamics.bracket(self._q)), h, k, g)
+        U, Lo = Z[:, :n], Z[:, n : 2 * n]
+        if self._open is not None:
+            go = np.array(
+                self._open.bracket(
+                    self._eo if self._constant_input else self._open.input_forcing(self.inputs.at(self.t))
+                )
+            )
+            Zo = self._open.flow.march(np.array(self._open.bracket(self._qo)), h, k, go)
+            up, lo = np.minimum(U, Zo[:, :n]), np.maximum(Lo, Zo[:, n:])
+            crossed = lo > up
+            U, Lo = np.where(crossed, U, up), np.where(crossed, Lo, lo)
+        if self._band is not None:
+            Lo = np.maximum(Lo, 0.0)
+        return ts, U, Lo
+
+
+def _pairs(data: Any, like: list[Any]) -> list[Any]:
+    """A state of ``[re, im]`` pairs (snapshot), in the coordinates (real or complex) of ``like``."""
+    pairs = np.array(data, dtype=float)
+    if pairs.shape != (len(like), 2) or not np.isfinite(pairs).all():
+        raise ValueError(f"expected {len(like)} [re, im] pairs, got {data!r}")
+    cplx = any(isinstance(v, complex) for v in like)
+    return [complex(a, b) for a, b in pairs.tolist()] if cplx else pairs[:, 0].tolist()
 
 
 def _finite(v: Any, n: int) -> np.ndarray:
@@ -507,92 +678,3 @@ def _finite(v: Any, n: int) -> np.ndarray:
     if a.shape != (n,) or not np.all(np.isfinite(a)):
         raise ValueError(f"expected {n} finite numbers, got {v!r}")
     return a
-
-
-#: Dynamics by design id (a content hash of A, B, C, L and the law): building them validates the
-#: modal form against ``expm`` (~0.5 ms), which a new session must not pay again.
-_DYNAMICS: OrderedDict[str, BracketDynamics] = OrderedDict()
-_DYNAMICS_MAX = 32
-
-
-def intersects(design: Design) -> bool:
-    """Whether ``design`` needs the robust observer: it declares bounds (interval model, disturbance,
-    noise, sensor range or a sampled monitor), or its law is ``predictive`` or ``periodic``, whose
-    bracket is corrected by intersecting with every sample (docs/design.md, "Laws"). It then cannot
-    be applied in bulk (the observer service's batch engine asks this)."""
-    if not laws.has_band(design.law) or laws.predictive(design.law):
-        return True
-    return design.uncertainty is not None and design.uncertainty.needs_robust_observer
-
-
-def check_period(design: Design) -> float:
-    """The declared check period of a law with a band under a sampled monitor (0: exact monitor,
-    an exact plant, or ``periodic``, which keeps no band). A check that sent nothing proves the
-    output in the band then; a ``predictive`` law's prediction is held from check to check, not
-    coupled continuously."""
-    b = design.uncertainty
-    if b is None or not laws.has_band(design.law) or not intersects(design):
-        return 0.0
-    return float(b.sample_period)
-
-
-def _bounds(design: Design) -> Uncertainty:
-    """The bounds the robust path runs: the declared ones, or zero width for an exactly known plant."""
-    return design.uncertainty if design.uncertainty is not None else Uncertainty.exact(design.system)
-
-
-def proven_band(design: Design) -> ProvenBand:
-    """The :class:`ProvenBand` of ``design``'s law under its bounds (the margin covers the scenario's largest input)."""
-    inputs = design.scenario.input
-    u_max = inputs.values.max(axis=0) if inputs.m else np.zeros(0)
-    return ProvenBand(design.law, _bounds(design), design.system.C, u_max)
-
-
-def dynamics_for(design: Design) -> BracketDynamics:
-    """The shared :class:`BracketDynamics` of ``design``'s observer pair.
-
-    The upper half runs ``A_hi - L C`` with input gain ``B_hi`` and constant forcing ``w_hi``, the
-    lower half ``A_lo - L C``, ``B_lo``, ``w_lo``; both have drive gain ``L``. An exactly known plant
-    is the case ``A_lo = A_hi = A``, ``B_lo = B_hi = B``, ``w = 0``: the paper's observer, with the
-    same matrices as before bounds existed.
-
-    The law shapes the drive (docs/design.md, "Laws"): a ``predictive`` band ``a yhat + b`` with
-    ``yhat = C (upper + lower) / 2`` adds the coupling ``(1/2) [[L a_hi C, L a_hi C], [L a_lo C, L a_lo C]]``
-    (``a`` diagonal per output) and holds the offsets ``b`` as the drive; ``periodic`` has no band, so
-    its halves run the open-loop interval model ``A_hi``, ``A_lo`` with zero drive gain.
-    """
-    key = design.design_id
-    dyn = _DYNAMICS.get(key)
-    if dyn is None:
-        sysm = design.system
-        b = design.uncertainty
-        if b is not None and intersects(design):
-            A_hi, A_lo, B_hi, B_lo = b.A_hi, b.A_lo, b.B_hi, b.B_lo
-            w = np.concatenate([b.w_hi, b.w_lo])
-        else:
-            A_hi = A_lo = sysm.dense_A()
-            B_hi = B_lo = sysm.B
-            w = np.zeros(2 * sysm.n)
-        LC = design.L @ sysm.C
-        coupling, K = None, design.L
-        if not laws.has_band(design.law):
-            LC, K = np.zeros_like(LC), np.zeros_like(design.L)
-        elif laws.predictive(design.law) and not check_period(design):
-            coupling = prediction_coupling(design)
-        dyn = _DYNAMICS[key] = BracketDynamics(
-            A_hi - LC, A_lo - LC, B_hi, B_lo, K, K, coupling=coupling, constant=w if np.any(w) else None
-        )
-        if len(_DYNAMICS) > _DYNAMICS_MAX:
-            _DYNAMICS.popitem(last=False)
-    else:
-        _DYNAMICS.move_to_end(key)
-    return dyn
-
-
-def prediction_coupling(design: Design) -> np.ndarray:
-    """The ``2 n x 2 n`` coupling of a predictive law: the drive ``L (a yhat + b)`` with
-    ``yhat = C (upper + lower) / 2``, less the offsets ``b`` (held as the drive)."""
-    p = proven_band(design).affine()
-    L, C = design.L, design.system.C
-    up, lo = 0.5 * L @ (p.a_hi[:, None] * C), 0.5 * L @ (p.a_lo[:, None] * C)
-    return np.block([[up, up], [lo, lo]])
