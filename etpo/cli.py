@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "observer": ("etpo.observer_service.cli", "run the observer service (subscribes, publishes estimates)"),
     "router": ("etpo.router", "run a Zenoh router (zenoh-python, router mode)"),
     "demo": ("etpo.demo", "router + sensor + observer as three processes on loopback"),
+    "keys": ("etpo.keys_cli", "write a plant's stream key (HMAC-SHA256, mode 0600) for --key / --key-dir"),
     "dev-ca": ("etpo.dev_ca", "make a development CA, certificates, passwords and secured Zenoh configs"),
     "bench": ("etpo.bench", "benchmarks: packets, latency, throughput, soak, design, simulate, telemetry"),
     "screenshot": ("etpo.screenshot", "render a dashboard recording to a PNG (needs Xvfb)"),

@@ -1,4 +1,4 @@
-"""The msgpack wire format of etpo, version 2 (field tables and sizes in docs/protocol.md).
+"""The msgpack wire format of etpo, version 3 (field tables and sizes in docs/protocol.md).
 
 Every message is a msgpack array whose first element is the protocol version, so a reader can
 reject a message from another version before looking at anything else. Fields are positional:
@@ -8,19 +8,31 @@ Three messages:
 
 - :func:`encode_sample` -- one transmission of the sensor (key ``etpo/<id>/y``)::
 
-      [version, design_id(8 bytes), session, seq, t, [y_1..y_r], reason, output, [u_1..u_m]]
+      [version, design_id(8 bytes), session, seq, t, [y_1..y_r], reason, output, [u_1..u_m], mac]
 
   ``u`` is the known input the sensor measured at ``t`` (held from ``t`` on); an empty array
   means "the design's scenario input" (a simulated plant). Version 2 added it.
 
+  ``mac`` (version 3) is the message's authentication tag under the plant's stream key,
+  :data:`~etpo.shared.stream_auth.MAC_BYTES` raw bytes, or empty for a sensor without a key
+  (development). The encoders write it empty; :func:`etpo.shared.stream_auth.sign` fills it and
+  :func:`~etpo.shared.stream_auth.verify` checks it on the raw bytes. The decoders check only its
+  form (0 or ``MAC_BYTES`` bytes): which plant a message belongs to, and its key, are the receiver's.
+
 - :func:`encode_sensor_status` -- the sensor's session start and end (``etpo/<id>/sensor/status``),
   and its progress (``RUNNING``, the reply to a query on ``etpo/<id>/sensor/progress``)::
 
-      [version, design_id, session, state, last_seq, t, horizon, speed, wall0, certified]
+      [version, design_id, session, state, last_seq, t, horizon, speed, wall0, certified, mac]
+
+  ``ATTEST`` (version 3) is the sensor's periodic attestation: it has checked its event law up to
+  plant time ``t`` and sent every event before it (``last_seq``).
 
 - :func:`encode_estimate` -- the observer's estimate (``etpo/<id>/estimate``)::
 
-      [version, design_id, session, seq, t, status, [upper], [lower], [midpoint]]
+      [version, design_id, session, seq, t, status, authenticated, [upper], [lower], [midpoint]]
+
+  ``authenticated`` (version 3) is 1 when every message the estimate rests on was verified under
+  the plant's stream key, 0 (``unauthenticated``) without one; it is separate from ``status``.
 
 ``t`` and every vector entry are float64 (msgpack ``float 64``); integers use msgpack's
 smallest encoding. The decoders validate everything and raise :class:`WireError` with a
@@ -49,12 +61,14 @@ import msgpack
 import numpy as np
 
 from etpo.shared.event_law import REASON_NAMES, Event
+from etpo.shared.stream_auth import MAC_BYTES
 
 __all__ = [
     "DESIGN",
     "ESTIMATE_FIELDS",
     "GARBAGE",
     "LENGTH",
+    "MAC_LENGTHS",
     "MAX_MAGNITUDE",
     "NEGATIVE",
     "NONFINITE",
@@ -88,7 +102,7 @@ __all__ = [
     "max_sample_size",
 ]
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 
 # Rejection reasons of the decoders, in the order they are checked.
 OVERSIZE = "oversize"  #: longer than any valid message of this design could be (not unpacked)
@@ -121,7 +135,8 @@ MAX_MAGNITUDE = 1e100
 
 #: The fields of a sample and of an estimate, in wire order, with their msgpack form: ``fixint``
 #: (a one-byte integer), ``bin8`` (8 raw bytes), ``uint`` (msgpack's smallest unsigned form),
-#: ``float64``, ``floats`` (an array of float64 whose length the design fixes).
+#: ``float64``, ``floats`` (an array of float64 whose length the design fixes), ``mac`` (``bin8`` of
+#: 0 or :data:`MAC_BYTES` raw bytes, always the last field).
 SAMPLE_FIELDS: tuple[tuple[str, str], ...] = (
     ("version", "fixint"),
     ("design", "bin8"),
@@ -132,6 +147,7 @@ SAMPLE_FIELDS: tuple[tuple[str, str], ...] = (
     ("reason", "fixint"),
     ("output", "fixint"),
     ("u", "floats"),
+    ("mac", "mac"),
 )
 ESTIMATE_FIELDS: tuple[tuple[str, str], ...] = (
     ("version", "fixint"),
@@ -140,6 +156,7 @@ ESTIMATE_FIELDS: tuple[tuple[str, str], ...] = (
     ("seq", "uint"),
     ("t", "float64"),
     ("status", "fixint"),
+    ("auth", "fixint"),
     ("upper", "floats"),
     ("lower", "floats"),
     ("midpoint", "floats"),
@@ -154,6 +171,9 @@ _OVERHEAD = 96
 #: msgpack float64: 1 marker byte + 8 bytes.
 _FLOAT_BYTES = 9
 _SAMPLE_LEN = len(SAMPLE_FIELDS)
+_STATUS_LEN = 11
+#: Lengths a ``mac`` field may have: empty (no key) or a tag.
+MAC_LENGTHS = (0, MAC_BYTES)
 
 
 class WireError(ValueError):
@@ -172,6 +192,7 @@ class SensorState(enum.IntEnum):
     END = 1  #: the session reached its horizon ``t``; ``last_seq`` was the final sample
     STOP = 2  #: the session was stopped (SIGINT/SIGTERM) at plant time ``t``; ``last_seq`` was the final sample
     RUNNING = 3  #: reply to a progress query: the session runs, ``last_seq`` sent so far, ``t`` its time
+    ATTEST = 4  #: the sensor checked its law up to plant time ``t`` and sent every event before it (``last_seq``)
 
 
 class EstimateStatus(enum.IntEnum):
@@ -183,6 +204,7 @@ class EstimateStatus(enum.IntEnum):
     UNGUARANTEED = 3  #: a sample was lost for good or arrived late: lower <= x <= upper is not proven
     ENDED = 4  #: the sensor ended its session; the estimate at the horizon is final and guaranteed
     GUARANTEED = 5  #: every sample so far applied in order: lower <= x <= upper holds
+    UNPROVEN = 6  #: as GUARANTEED up to the sensor's last attestation; this later time is predicted, not proven
 
     @property
     def label(self) -> str:
@@ -242,6 +264,8 @@ class EstimateMessage:
     upper: np.ndarray
     lower: np.ndarray
     midpoint: np.ndarray
+    #: Every message the estimate rests on was verified under the plant's key (separate from ``status``).
+    authenticated: bool = False
 
 
 @functools.lru_cache(maxsize=64)
@@ -284,6 +308,7 @@ def encode_sample(design_id: str, session: int, event: Event) -> bytes:
             int(event.reason),
             int(event.output),
             [] if event.u is None else _floats(event.u),
+            b"",
         ]
     )
 
@@ -302,39 +327,49 @@ def encode_sensor_status(design_id: str, status: SensorStatus) -> bytes:
             float(status.speed),
             float(status.wall0),
             bool(status.certified),
+            b"",
         ]
     )
 
 
 def encode_estimate(design_id: str, msg: EstimateMessage) -> bytes:
     """Encode an estimate of the observer."""
-    return estimate_bytes(design_id, msg.session, msg.seq, msg.t, msg.status, msg.upper, msg.lower, msg.midpoint)
+    return estimate_bytes(
+        design_id, msg.session, msg.seq, msg.t, msg.status, msg.upper, msg.lower, msg.midpoint,
+        authenticated=msg.authenticated,
+    )  # fmt: skip
 
 
 def estimate_bytes(
-    design_id: str, session: int, seq: int, t: float, status: int, upper: Any, lower: Any, midpoint: Any
-) -> bytes:
+    design_id: str, session: int, seq: int, t: float, status: int, upper: Any, lower: Any, midpoint: Any,
+    *, authenticated: bool = False,
+) -> bytes:  # fmt: skip
     """:func:`encode_estimate` of the fields themselves (vectors as arrays or lists of floats),
     without building an :class:`EstimateMessage` first."""
     return _estimate_message(
-        design_id_bytes(design_id), int(session), int(seq), float(t), int(status),
+        design_id_bytes(design_id), int(session), int(seq), float(t), int(status), int(bool(authenticated)),
         _floats(upper), _floats(lower), _floats(midpoint),
     )  # fmt: skip
 
 
 def _estimate_message(
-    design: bytes, session: int, seq: int, t: float, status: int, upper: list[float], lower: list[float],
+    design: bytes, session: int, seq: int, t: float, status: int, auth: int, upper: list[float], lower: list[float],
     midpoint: list[float],
 ) -> bytes:  # fmt: skip
     """The estimate's msgpack array, in :data:`ESTIMATE_FIELDS` order, of values of the exact types
     msgpack writes as the layout says (ints, a float, lists of floats)."""
-    return _PACKER.pack([PROTOCOL_VERSION, design, session, seq, t, status, upper, lower, midpoint])
+    return _PACKER.pack([PROTOCOL_VERSION, design, session, seq, t, status, auth, upper, lower, midpoint])
 
 
 def max_sample_size(n_outputs: int, n_inputs: int | None = None) -> int:
     """An upper bound on the encoded size of a valid sample with ``n_outputs`` outputs and
     ``n_inputs`` inputs (``None``: any number up to :data:`FIXARRAY_MAX`)."""
     return _OVERHEAD + _FLOAT_BYTES * (n_outputs + (FIXARRAY_MAX if n_inputs is None else n_inputs))
+
+
+def _check_mac(v: Any) -> None:
+    if type(v) is not bytes or len(v) not in MAC_LENGTHS:
+        raise WireError(SHAPE, f"mac must be {MAC_BYTES} raw bytes or empty")
 
 
 # --- decoding -------------------------------------------------------------------------------------
@@ -408,7 +443,7 @@ def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int, m: int |
     ``False`` only sends the sample through the checks one by one, which name the problem. One
     expression instead of a dozen calls: this runs for every sample an observer receives.
     """
-    _, design, session, seq, t, y, reason, output, u = f
+    _, design, session, seq, t, y, reason, output, u, mac = f
     return (
         type(design) is bytes
         and (design == expected if expected is not None else len(design) == _DESIGN_ID_BYTES)
@@ -428,6 +463,8 @@ def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int, m: int |
         and type(u) is list  # empty (the scenario's input), or m entries (any count <= 15 if m is None)
         and (not u or (len(u) == m if m is not None else len(u) <= FIXARRAY_MAX))
         and all(type(v) is float and 0.0 <= v <= MAX_MAGNITUDE for v in u)
+        and type(mac) is bytes
+        and len(mac) in MAC_LENGTHS
     )
 
 
@@ -466,6 +503,7 @@ def _checked_sample(f: list[Any], expected: bytes | None, n_outputs: int, n_inpu
     reason = _int_field(f[6], "reason", -(2**31), 2**31)
     output = _int_field(f[7], "output", -(2**31), 2**31)
     u = _vector(f[8], "u", None)
+    _check_mac(f[9])
     if u and (len(u) > FIXARRAY_MAX if n_inputs is None else len(u) != n_inputs):
         want = f"0 or {n_inputs}" if n_inputs is not None else f"at most {FIXARRAY_MAX}"
         raise WireError(LENGTH, f"u has {len(u)} entries, expected {want}")
@@ -483,7 +521,7 @@ def _checked_sample(f: list[Any], expected: bytes | None, n_outputs: int, n_inpu
 
 def decode_sensor_status(data: bytes | bytearray | memoryview, *, design_id: str | None = None) -> SensorStatus:
     """Decode and validate a sensor status message (``design_id=None`` accepts any design)."""
-    f = _unpack(data, _OVERHEAD, 10, "sensor status")
+    f = _unpack(data, _OVERHEAD, _STATUS_LEN, "sensor status")
     _check_design(f[1], _expected_id(design_id))
     session = _int_field(f[2], "session", 0, _SESSION_MAX)
     state = _int_field(f[3], "state", 0, max(SensorState))
@@ -493,6 +531,7 @@ def decode_sensor_status(data: bytes | bytearray | memoryview, *, design_id: str
     )
     if not isinstance(f[9], bool):
         raise WireError(SHAPE, f"certified must be a boolean, got {f[9]!r}")
+    _check_mac(f[10])
     _finite_nonneg([t, horizon, speed, wall0], "sensor status times")
     return SensorStatus(session, SensorState(state), last_seq, t, horizon, speed, wall0, f[9])
 
@@ -508,14 +547,17 @@ def decode_estimate(
     seq = _int_field(f[3], "seq", -1, SEQ_MAX)
     t = _float_field(f[4], "t")
     status = _int_field(f[5], "status", 0, max(EstimateStatus))
-    upper = _vector(f[6], "upper", n_states)
-    lower = _vector(f[7], "lower", len(upper))
-    mid = _vector(f[8], "midpoint", len(upper))
+    auth = _int_field(f[6], "authenticated", 0, 1)
+    upper = _vector(f[7], "upper", n_states)
+    lower = _vector(f[8], "lower", len(upper))
+    mid = _vector(f[9], "midpoint", len(upper))
     _finite_nonneg([t], "t")
     # Bounds are finite but not checked for sign: round-off may leave a lower bound at -1e-17.
     if not all(math.isfinite(x) for x in (*upper, *lower, *mid)):
         raise WireError(NONFINITE, "estimate vector is not finite")
-    return EstimateMessage(session, seq, t, EstimateStatus(status), np.array(upper), np.array(lower), np.array(mid))
+    return EstimateMessage(
+        session, seq, t, EstimateStatus(status), np.array(upper), np.array(lower), np.array(mid), bool(auth)
+    )
 
 
 # --- the batch codec, built from the field tables --------------------------------------------------
@@ -544,14 +586,15 @@ def canonical_dtype(
     """The byte layout of a message of ``fields`` as msgpack writes it, as a numpy structured dtype.
 
     ``length`` is the length of every ``floats`` field not named in ``lengths`` (which may also
-    give 0: an empty array, its header alone); ``uint_bytes`` the bytes after the marker
+    give 0: an empty array, its header alone; for a ``mac`` field it gives 0, the
+    default, as the encoders write it, or :data:`MAC_BYTES`, signed); ``uint_bytes`` the bytes after the marker
     of each ``uint`` field. Returns the dtype and the constant bytes it must hold (markers and
     headers, by field name): the layout declared once in :data:`SAMPLE_FIELDS` /
     :data:`ESTIMATE_FIELDS`, read by :class:`SampleBatchDecoder` and written by
     :class:`EstimateBatchEncoder`.
     """
     sizes = lengths or {}
-    if not 1 <= length <= FIXARRAY_MAX or not all(0 <= v <= FIXARRAY_MAX for v in sizes.values()):
+    if not 1 <= length <= FIXARRAY_MAX or not all(0 <= v <= FIXARRAY_MAX for k, v in sizes.items() if k != "mac"):
         raise ValueError(f"the canonical layout has vectors of 1..{FIXARRAY_MAX} entries, got {length}, {sizes}")
     parts: list[Any] = [("array", "u1")]
     const = {"array": _FIXARRAY | len(fields)}
@@ -571,6 +614,14 @@ def canonical_dtype(
         elif form == "float64":
             parts += [(f"{name}_marker", "u1"), (name, ">f8")]
             const[f"{name}_marker"] = _FLOAT64
+        elif form == "mac":
+            k = sizes.get(name, 0)
+            if k not in MAC_LENGTHS:
+                raise ValueError(f"a mac has {MAC_LENGTHS} bytes, got {k}")
+            parts += [(f"{name}_marker", "u1"), (f"{name}_len", "u1")]
+            if k:
+                parts.append((name, "u1", (k,)))
+            const[f"{name}_marker"], const[f"{name}_len"] = _BIN8, k
         elif form == "floats":
             k = sizes.get(name, length)
             parts.append((f"{name}_head", "u1"))
@@ -635,8 +686,10 @@ class SampleBatchDecoder:
         self._layouts: dict[int, list[tuple[np.dtype, dict[str, int], int]]] = {}
         for mu in sorted({0, n_inputs or 0}):
             for k in (0, 1, 2, 4, 8):
-                dt, const = canonical_dtype(SAMPLE_FIELDS, self.r, {"session": _SESSION_BYTES, "seq": k}, {"u": mu})
-                self._layouts.setdefault(dt.itemsize, []).append((dt, const, mu))
+                for mac in MAC_LENGTHS:
+                    uints = {"session": _SESSION_BYTES, "seq": k}
+                    dt, const = canonical_dtype(SAMPLE_FIELDS, self.r, uints, {"u": mu, "mac": mac})
+                    self._layouts.setdefault(dt.itemsize, []).append((dt, const, mu))
 
     def decode_one(self, data: bytes) -> list[Any] | None:
         """A batch of one, without numpy (the latency case: any valid sample, not only the canonical
@@ -737,13 +790,15 @@ class EstimateBatchEncoder:
         """``session`` is written in the 4-byte form this encoder uses (msgpack's for it)."""
         return 0x10000 <= session <= _SESSION_MAX
 
-    def encode_one(self, session: int, seq: int, t: float, status: int, bracket: list[float]) -> bytes:
+    def encode_one(
+        self, session: int, seq: int, t: float, status: int, bracket: list[float], authenticated: bool = False
+    ) -> bytes:
         """A batch of one, without numpy (any session, any ``seq``): the estimate of ``bracket``
         (``[upper; lower]``, ``2 n`` floats) as :func:`encode_estimate` writes it."""
         n = self.n
         upper, lower = bracket[:n], bracket[n:]
         mid = list(map(operator.mul, itertools.repeat(0.5), map(operator.add, upper, lower)))  # 0.5 (u + l)
-        return _estimate_message(self._design, session, seq, t, int(status), upper, lower, mid)
+        return _estimate_message(self._design, session, seq, t, int(status), int(authenticated), upper, lower, mid)
 
     def encode(
         self,
@@ -753,8 +808,10 @@ class EstimateBatchEncoder:
         status: np.ndarray,
         upper: np.ndarray,
         lower: np.ndarray,
+        authenticated: np.ndarray | bool = False,
     ) -> list[bytes]:
-        """One message per row (every ``session`` one that :meth:`takes_session`)."""
+        """One message per row (every ``session`` one that :meth:`takes_session`; ``authenticated``
+        per row or for all)."""
         mid = 0.5 * (upper + lower)
         out: list[bytes] = [b""] * len(seq)
         if not len(seq):
@@ -775,6 +832,7 @@ class EstimateBatchEncoder:
             a["version"] = PROTOCOL_VERSION
             a["design"] = self.design
             a["session"], a["seq"], a["t"], a["status"] = session[rows], seq[rows], t[rows], status[rows]
+            a["auth"] = authenticated if np.ndim(authenticated) == 0 else np.asarray(authenticated)[rows]
             for name, v in (("upper", upper), ("lower", lower), ("midpoint", mid)):
                 a[name]["marker"] = _FLOAT64
                 a[name]["value"] = v[rows]

@@ -48,7 +48,7 @@ def random_value(rng: random.Random, depth: int = 0) -> Any:
 
 def sample_fields(design_id: bytes, session: int, seq: int, t: float, y: list[float]) -> list[Any]:
     """The fields of a valid sample of the current version (see :mod:`etpo.shared.wire`), no input."""
-    return [PROTOCOL_VERSION, design_id, session, seq, t, list(y), 1, 0, []]
+    return [PROTOCOL_VERSION, design_id, session, seq, t, list(y), 1, 0, [], b""]
 
 
 def _pack(obj: Any) -> bytes:

@@ -130,7 +130,7 @@ def test_random_and_mutated_status_and_estimate_payloads_never_crash(design) -> 
     did = design_id_bytes(design.design_id)
     plant = _plant(design)
     events = list(SampleSource(design))
-    status_fields = [[PROTOCOL_VERSION, did, SID + k, k % 3, k - 1, 0.5 * k, 10.0, 1.0, 1e9, True] for k in range(5)]
+    status_fields = [[PROTOCOL_VERSION, did, SID + k, k % 3, k - 1, 0.5 * k, 10.0, 1.0, 1e9, True, b""] for k in range(5)]
     status_base = [msgpack.packb(f, use_bin_type=True) for f in status_fields]
     outcomes: Counter[str] = Counter()
     for k, p in enumerate(mutations(rng, status_base, status_fields, 20_000)):
@@ -142,7 +142,7 @@ def test_random_and_mutated_status_and_estimate_payloads_never_crash(design) -> 
         plant.tick(float(k))
     assert set(plant.status_rejected) <= set(REJECT_REASONS)
     assert outcomes["rejected"] > 15_000 and outcomes["accepted"] > 100, outcomes
-    est_fields = [[PROTOCOL_VERSION, did, SID, k, 0.1 * k, 5, [1.0, 2.0], [0.5, 1.0], [0.75, 1.5]] for k in range(4)]
+    est_fields = [[PROTOCOL_VERSION, did, SID, k, 0.1 * k, 5, 0, [1.0, 2.0], [0.5, 1.0], [0.75, 1.5]] for k in range(4)]
     est_base = [msgpack.packb(f, use_bin_type=True) for f in est_fields]
     reasons: Counter[str] = Counter()
     for p in mutations(rng, est_base, est_fields, 20_000):

@@ -59,6 +59,7 @@ def _fields(**changes) -> list:
         "reason": TRIGGER_LOWER,
         "output": 0,
         "u": [],
+        "mac": b"",
     }
     f.update(changes)
     return list(f.values())
@@ -81,10 +82,10 @@ def test_sample_round_trip_is_exact(r: int) -> None:
 
 @pytest.mark.parametrize(
     ("r", "seq", "size"),
-    [(1, 0, 40), (1, 127, 40), (1, 128, 41), (1, 65535, 42), (1, 65536, 44), (3, 0, 58), (3, 200, 59)],
+    [(1, 0, 42), (1, 127, 42), (1, 128, 43), (1, 65535, 44), (1, 65536, 46), (3, 0, 60), (3, 200, 61)],
 )
 def test_sample_sizes_are_the_documented_ones(r: int, seq: int, size: int) -> None:
-    # docs/protocol.md: 31 + 9 r bytes for seq < 128, +1 / +2 / +4 for larger sequence numbers.
+    # docs/protocol.md: 33 + 9 r bytes for seq < 128 (51 + 9 r signed), +1 / +2 / +4 for larger sequence numbers.
     payload = encode_sample(DID, SESSION, _event(seq=seq, y=np.ones(r)))
     assert len(payload) == size
     assert len(payload) <= max_sample_size(r, 0)
@@ -117,11 +118,11 @@ def test_a_bad_input_vector_has_its_reason(u, n_inputs, reason: str) -> None:
 def test_status_and_estimate_round_trip_and_sizes() -> None:
     st_in = SensorStatus(SESSION, SensorState.END, 26, 10.0, 10.0, 2.5, 1.7e9, True)
     payload = encode_sensor_status(DID, st_in)
-    assert len(payload) == 56
+    assert len(payload) == 58
     assert decode_sensor_status(payload, design_id=DID) == st_in
     est = EstimateMessage(SESSION, 26, 10.0, EstimateStatus.ENDED, np.array([1.0, 2.0]), np.zeros(2), np.ones(2))
     payload = encode_estimate(DID, est)
-    assert len(payload) == 85
+    assert len(payload) == 86
     back = decode_estimate(payload, design_id=DID, n_states=2)
     assert (back.session, back.seq, back.t, back.status) == (SESSION, 26, 10.0, EstimateStatus.ENDED)
     assert np.array_equal(back.upper, est.upper) and np.array_equal(back.midpoint, est.midpoint)

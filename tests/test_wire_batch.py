@@ -67,7 +67,12 @@ def test_the_tables_are_the_layouts_the_encoders_write() -> None:
     msg = EstimateMessage(2**31, 5, 1.5, EstimateStatus.GUARANTEED, np.ones(3), np.zeros(3), 0.5 * np.ones(3))
     dt, _ = canonical_dtype(ESTIMATE_FIELDS, 3, {"session": 4, "seq": 0})
     assert dt.itemsize == len(encode_estimate(DID, msg))
-    assert [n for n, _ in SAMPLE_FIELDS] == ["version", "design", "session", "seq", "t", "y", "reason", "output", "u"]
+    dt, _ = canonical_dtype(SAMPLE_FIELDS, 2, {"session": 4, "seq": 2}, {"u": 0, "mac": 0})
+    assert dt.itemsize == len(encode_sample(DID, 2**31, ev))
+    dt, _ = canonical_dtype(SAMPLE_FIELDS, 2, {"session": 4, "seq": 2}, {"u": 0, "mac": 16})
+    assert dt.itemsize == len(encode_sample(DID, 2**31, ev)) + 16  # signed: the tag's 16 bytes
+    names = ["version", "design", "session", "seq", "t", "y", "reason", "output", "u", "mac"]
+    assert [n for n, _ in SAMPLE_FIELDS] == names
 
 
 @pytest.mark.parametrize("r", [1, 2, 15])
@@ -132,7 +137,7 @@ def test_samples_with_and_without_the_input_decode_as_decode_sample_does(m: int)
 )  # fmt: skip
 def test_values_decode_sample_refuses_are_refused(y: list[float], t: float) -> None:
     """Written with msgpack directly: the encoder would not produce them."""
-    data = msgpack.packb([PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 12, t, y, 0, -1, []], use_bin_type=True)
+    data = msgpack.packb([PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 12, t, y, 0, -1, [], b""], use_bin_type=True)
     with pytest.raises(WireError):
         decode_sample(data, design_id=DID, n_outputs=2)
     assert not SampleBatchDecoder(DID, 2).decode([data]).ok[0]
@@ -141,7 +146,7 @@ def test_values_decode_sample_refuses_are_refused(y: list[float], t: float) -> N
 def test_a_sequence_number_beyond_decode_sample_s_range_is_refused() -> None:
     """A gap given up at the top of the range asks for seq 2**63 next, which msgpack can write."""
     data = msgpack.packb(
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 2**63, 1.0, [0.5], 0, -1, []], use_bin_type=True
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 2**63, 1.0, [0.5], 0, -1, [], b""], use_bin_type=True
     )
     with pytest.raises(WireError):
         decode_sample(data, design_id=DID, n_outputs=1)
@@ -152,7 +157,7 @@ def test_other_encodings_of_a_valid_sample_take_the_full_path() -> None:
     """float32 values, another design, trailing or missing bytes are not the canonical layout."""
     dec = SampleBatchDecoder(DID, 1)
     as_f32 = msgpack.packb(
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 12, 1.0, [0.5], 0, -1, []], use_single_float=True
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 12, 1.0, [0.5], 0, -1, [], b""], use_single_float=True
     )
     assert decode_sample(as_f32, design_id=DID, n_outputs=1).event.t == 1.0
     canonical = encode_sample(DID, 77_777, Event(12, 1.0, np.array([0.5]), 0))

@@ -82,20 +82,24 @@ def test_mutated_samples_are_decoded_only_if_decode_sample_agrees() -> None:
 @pytest.mark.parametrize(
     "fields",
     [
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, -1.0, [1.0], 1, 0, []],  # negative time
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [float("nan")], 1, 0, []],  # NaN output
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [2 * MAX_MAGNITUDE], 1, 0, []],  # output out of range
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 99, 0, []],  # unknown reason
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 1, []],  # output index outside the design
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, -1.0, [1.0], 1, 0, [], b""],  # negative time
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [float("nan")], 1, 0, [], b""],  # NaN output
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [2 * MAX_MAGNITUDE], 1, 0, [], b""],  # output out of range
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 99, 0, [], b""],  # unknown reason
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 1, [], b""],  # output index outside the design
         [1, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, []],  # version 1 (before the input field)
         [1, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0],  # a version 1 sample as it was
+        [2, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, []],  # a version 2 sample as it was (no mac)
+        [2, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, [], b""],  # version 2 with a v3 field count
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, [], b"x" * 15],  # a mac of 15 bytes
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, [], "mac"],  # a mac that is a string
         [True, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, []],  # a boolean version
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0],  # no input field
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, [-1.0]],  # a negative input
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, [1.0] * 16],  # too many inputs
-        [PROTOCOL_VERSION, bytes.fromhex("fedcba9876543210"), 7, 3, 1.0, [1.0], 1, 0, []],  # another design
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1, [1.0], 1, 0, []],  # an integer time
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0, 2.0], 1, 0, []],  # two outputs for one
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, b""],  # no input field
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, [-1.0], b""],  # a negative input
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0], 1, 0, [1.0] * 16, b""],  # too many inputs
+        [PROTOCOL_VERSION, bytes.fromhex("fedcba9876543210"), 7, 3, 1.0, [1.0], 1, 0, [], b""],  # another design
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1, [1.0], 1, 0, [], b""],  # an integer time
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 7, 3, 1.0, [1.0, 2.0], 1, 0, [], b""],  # two outputs for one
     ],
 )
 def test_samples_decode_sample_refuses_are_refused(fields: list) -> None:
