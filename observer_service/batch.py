@@ -29,6 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from etpo.observer_service.state import InOrder, PlantState
+from etpo.observer_service.validation import FINGERPRINTS
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import drive_values
 from etpo.shared.observer import dynamics_for, intersects
@@ -141,6 +142,7 @@ class BatchEngine:
                 and sessions[i] == run.window.session
                 and run.window.takes(seqs[i] - len(run.items), times[i], reasons[i])
                 and (not run.items or times[run.items[-1]] <= times[i])
+                and run.state.verifies(item[2])  # with a key: a tag that does not verify takes the full path (auth)
             ):
                 run.items.append(i)
                 continue
@@ -166,6 +168,8 @@ class BatchEngine:
         f = self._decoder.decode_one(payload)
         if f is None or f[2] != window.session or f[8] or not window.takes(f[3], f[4], f[6]):
             return False  # a sample that carries its input changes the held forcing: the full path
+        if not state.verifies(payload):
+            return False  # the full path counts it (auth)
         session, seq, t, y = f[2:6]
         dyn = self.dynamics
         q = dyn.step(window.q, window.c, t - window.t)
@@ -173,9 +177,10 @@ class BatchEngine:
         if not all(map(math.isfinite, z)):
             return False
         try:
-            out.put_encoded(state, [self.encoder.encode_one(session, seq, t, window.status, z)], source)
+            msg = self.encoder.encode_one(session, seq, t, window.status, z, state.authenticated)
+            out.put_encoded(state, [msg], source)
         finally:  # the sample is applied even if the put failed (a closing session)
-            out.publish(state, state.take_in_order(window, 1, t, seq, q, y))
+            out.publish(state, state.take_in_order(window, 1, t, seq, q, y, prints=[hash(payload)]))
             self.bulk_samples += 1
         return True
 
@@ -218,7 +223,8 @@ class BatchEngine:
         seq = dec.seq[order]
         session = np.repeat(np.array([r.window.session for r in runs], dtype=np.int64), lengths)
         status = np.repeat(np.array([int(r.window.status) for r in runs], dtype=np.int64), lengths)
-        messages = self.encoder.encode(session, seq, t, status, Z[:, :n], Z[:, n:])
+        auth = np.repeat(np.array([int(r.state.authenticated) for r in runs], dtype=np.int64), lengths)
+        messages = self.encoder.encode(session, seq, t, status, Z[:, :n], Z[:, n:], auth)
         # Small arrays of the runs' last rows: an observer must not keep a whole batch alive.
         q_last, y_last, c_last = Q[last].tolist(), Y[last].tolist(), C[last].tolist()
         t_last, seq_last = t[last].tolist(), seq[last].tolist()
@@ -226,7 +232,10 @@ class BatchEngine:
         for j, r in enumerate(runs):
             k = lengths[j]
             # Recorded before the puts: a put that fails (a closing session) leaves the state whole.
-            follow = r.state.take_in_order(r.window, k, t_last[j], seq_last[j], q_last[j], y_last[j], c_last[j])
+            prints = [hash(items[i][2]) for i in r.items[-FINGERPRINTS:]]
+            follow = r.state.take_in_order(
+                r.window, k, t_last[j], seq_last[j], q_last[j], y_last[j], c_last[j], prints=prints
+            )
             out.put_encoded(r.state, messages[e : e + k], items[r.items[-1]][4])
             out.publish(r.state, follow)
             e += k

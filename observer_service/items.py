@@ -6,7 +6,10 @@ of its plant (made on first contact, up to ``max_plants``), hands runs of sample
 engine (:class:`~etpo.observer_service.batch.BatchEngine`, when there is one), maps Zenoh's
 publishers to plants for its miss reports, keeps the plants' timers (a heap of due times), and
 gives the estimates to an :class:`Outlet` (the service's publishers; a recording one in tests).
-It also names the plants whose sensor's cache to query, once per new session or gap.
+It also names the plants whose sensor's cache to query, once per new session or gap. With
+stream keys (``--key`` / ``--key-dir``) each plant verifies its messages under its own key, and
+a plant id with no key is refused (``auth``): authenticated streams are never mixed with
+unauthenticated ones in one observer.
 """
 
 from __future__ import annotations
@@ -19,9 +22,10 @@ from typing import Any, Protocol
 
 from etpo.observer_service.batch import MAX_BATCH, BatchEngine
 from etpo.observer_service.state import PlantState
-from etpo.observer_service.validation import KEY, RejectLog
+from etpo.observer_service.validation import AUTH, KEY, RejectLog
 from etpo.shared.design_file import Design
 from etpo.shared.keys import plant_id_from_key, session_from_alive_key
+from etpo.shared.stream_auth import KeyRing
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 from etpo.shared.wire import EstimateMessage, encode_estimate
 
@@ -74,6 +78,10 @@ class ItemHandler:
         sample, and for designs beyond the engine's layouts).
     plants : dict, optional
         Plant states to continue (a checkpoint).
+    keys : KeyRing, optional
+        The plants' stream keys (none: every plant unauthenticated).
+    attest_limit : bool
+        As :class:`~etpo.observer_service.state.PlantState` takes it (only the tests' control turns it off).
     """
 
     def __init__(
@@ -87,7 +95,11 @@ class ItemHandler:
         max_plants: int = DEFAULT_MAX_PLANTS,
         batched: bool = True,
         plants: dict[str, PlantState] | None = None,
+        keys: KeyRing | None = None,
+        attest_limit: bool = True,
     ) -> None:
+        self.keys = KeyRing() if keys is None else keys
+        self.attest_limit = attest_limit
         self.design = design
         self.outlet = outlet
         self.publish_rate = publish_rate
@@ -116,6 +128,7 @@ class ItemHandler:
         self._due: dict[str, float] = {}
         self._rejects = RejectLog(log)
         for state in self.plants.values():
+            self._keyed(state)
             self.schedule(state)
 
     # -- items ------------------------------------------------------------------------------
@@ -231,10 +244,30 @@ class ItemHandler:
                 self.unrouted[CAPACITY] += 1
                 self._rejects.note(CAPACITY, key, f"already following {self.max_plants} plants (--max-plants)")
                 return None
-            state = PlantState(pid, self.design, publish_rate=self.publish_rate, gap_timeout=self.gap_timeout)
+            state = self._new_plant(pid, key)
+            if state is None:
+                return None
             self.plants[pid] = state
             log.info("now following plant %s", pid)
         return state
+
+    def _new_plant(self, pid: str, key: str) -> PlantState | None:
+        """A new plant's state with its stream key; ``None`` (counted ``auth``) if the observer has
+        keys but none for this plant."""
+        stream_key = self.keys.key_for(pid)
+        if stream_key is None and self.keys.enabled:
+            self.unrouted[AUTH] += 1
+            self._rejects.note(AUTH, key, f"no stream key for plant {pid} in --key-dir")
+            return None
+        return PlantState(
+            pid, self.design, publish_rate=self.publish_rate, gap_timeout=self.gap_timeout, key=stream_key,
+            attest_limit=self.attest_limit,
+        )  # fmt: skip
+
+    def _keyed(self, state: PlantState) -> None:
+        """Give a plant restored from a checkpoint its stream key (keys are never in a checkpoint)."""
+        state.key = self.keys.key_for(state.plant_id)
+        state.authenticated = state.key is not None
 
     def _handle_miss(self, count: int, now: float, source: Any) -> None:
         self.zenoh_misses += count

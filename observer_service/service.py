@@ -264,8 +264,10 @@ class ObserverService:
         """
         gone_any = False
         for p in self.plants.values():
-            if p.finalized:
+            if p.settled:
                 continue
+            if p.finalized:
+                return False  # an unauthenticated END counts once its sensor left (a forged END must not end the run)
             gone = p.gone_at
             if gone is None or now - gone < _GONE_GRACE:
                 return False

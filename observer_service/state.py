@@ -38,6 +38,21 @@ alive is logged as a warning (two sensors on one plant id, or forged messages: r
 may publish is the access control's job, see ``deploy/zenoh/router-secure.json5``). Samples
 and status of replaced sessions are refused.
 
+Authentication, conflicts, attestations (docs/protocol.md). With the plant's stream key every
+sample and status must carry a valid tag (:mod:`etpo.shared.stream_auth`), or it is counted
+under ``auth`` and dropped; without one the plant runs unauthenticated (development), and
+every estimate says so in its own field. A *conflict* -- a sequence number received again with
+other content, a sample after the announced last one, an END below what was received, a START
+of another session while the current one is live and unverified -- is counted, logged once, and
+withdraws the plant's guarantee (``not_guaranteed_because``) until a new session starts whose
+START verified under the key; the status change is published at once, so a final estimate a
+forged END made is withdrawn when the real stream contradicts it (``--until-end`` waits, without a
+key, for the ended sensor's token to go: :attr:`PlantState.settled`). Silence is
+evidence only up to what the sensor attests: every sample, ATTEST (sent every
+``--attest-period`` while nothing else goes out), RUNNING, END and STOP says the sensor checked
+its law up to its plant time; estimates later than that plus the law's check period are
+``unproven``, and published again with the current status once an attestation covers them.
+
 Reconnections. When the current session's sensor vanishes (its per-session token goes: a
 router restart, a cut link) and comes back, the samples it sent meanwhile may be sitting in
 its cache, not yet recovered: silence no longer means "nothing happened". The status stays
@@ -54,7 +69,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any, NamedTuple
 
-from etpo.observer_service.validation import HORIZON, SESSION, SampleStream, StreamError
+from etpo.observer_service.validation import AUTH, CONFLICT, HORIZON, SESSION, SampleStream, StreamError
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import (
     REASON_NAMES,
@@ -65,6 +80,7 @@ from etpo.shared.event_law import (
     Event,
 )
 from etpo.shared.observer import BracketObserver, Estimate
+from etpo.shared.stream_auth import StreamKey, verify
 from etpo.shared.wire import (
     EstimateMessage,
     EstimateStatus,
@@ -101,6 +117,10 @@ UNCERTIFIED_REASONS = frozenset({TRIGGER_PERIODIC, TRIGGER_DEADBAND, TRIGGER_LAT
 _NOT_CERTIFIED = "sensor not certified"
 #: Listed in ``not_guaranteed_because`` when the propagated bracket stopped being finite.
 _NONFINITE = "non-finite estimate"
+#: Statuses an attestation limits (later estimates are UNPROVEN instead).
+_PROVEN = (EstimateStatus.GUARANTEED, EstimateStatus.ENDED)
+#: Plant-time round-off allowed between an estimate's time and the attested time.
+_ATTEST_TOL = 1e-9
 #: Session switches kept in :attr:`PlantState.switches` (the count covers all of them).
 SWITCH_LOG_SIZE = 16
 #: Replaced session ids remembered (their late messages are refused) and liveliness reports
@@ -220,6 +240,10 @@ class _Session:
     progress_asked: float | None = None
     #: ``[gone, back]`` wall times of the sensor's absences (``back`` is ``None`` while gone).
     outages: list[list[float | None]] = field(default_factory=list)
+    #: Plant time up to which the sensor attested checking its law (samples, ATTEST, END, ...).
+    attested: float = float("-inf")
+    #: First grid index published ``unproven`` and not yet published again (``None``: none).
+    unproven_grid: int | None = None
 
 
 class PlantState:
@@ -234,10 +258,33 @@ class PlantState:
         Grid estimates per plant second; 0 disables the grid.
     gap_timeout : float
         Wall seconds before a gap in sequence numbers is declared a loss.
+    key : StreamKey, optional
+        The plant's stream key: every sample and status must verify under it (``None``:
+        unauthenticated, development).
+    attest_limit : bool
+        Estimates later than the sensor's last attestation are ``unproven`` (the default). ``False``
+        takes silence as checked, as version 2 did: only the tests' control case turns it off.
     """
 
-    def __init__(self, plant_id: str, design: Design, *, publish_rate: float, gap_timeout: float) -> None:
+    def __init__(
+        self,
+        plant_id: str,
+        design: Design,
+        *,
+        publish_rate: float,
+        gap_timeout: float,
+        key: StreamKey | None = None,
+        attest_limit: bool = True,
+    ) -> None:
         self.plant_id = plant_id
+        self.key = key
+        #: Every message is verified under the plant's key (the estimates' ``authenticated`` field).
+        self.authenticated = key is not None
+        self.attest_limit = attest_limit
+        #: Why the guarantee is withdrawn after a conflict (``None``: no conflict since the last
+        #: authenticated session start); logged once per conflict kind.
+        self.conflict: str | None = None
+        self._conflicts_logged: set[str] = set()
         self.design = design
         self.design_id = design.design_id
         self.r = design.system.r
@@ -285,6 +332,12 @@ class PlantState:
                 old_live=old.alive is True and not self._is_over(old),
             )
         new = self._s = _Session(session, BracketObserver(self.design), SampleStream(self.gap_timeout))
+        if self.authenticated and why == "start":
+            self.conflict = None  # a new session whose START verified under the key
+        if self.conflict is not None:
+            new.uncertified.append(self.conflict)
+        if self.attest_limit:
+            new.observer.checked_until = -math.inf  # nothing attested yet
         new.alive = self._alive_other.pop(session, self._alive_default)
         self.sessions += 1
         self.switches.append(record)
@@ -376,6 +429,13 @@ class PlantState:
         return self._s is not None and self._s.finalized
 
     @property
+    def settled(self) -> bool:
+        """The session finished and nothing can still contradict it: its END verified under the key,
+        or (unauthenticated) its sensor's token is gone, so a forged END is not taken for the end."""
+        s = self._s
+        return s is not None and s.finalized and (self.authenticated or s.alive is not True)
+
+    @property
     def status(self) -> EstimateStatus:
         """The estimate's status now (see :class:`~etpo.shared.wire.EstimateStatus` for the order)."""
         s = self._s
@@ -393,16 +453,47 @@ class PlantState:
             return EstimateStatus.GAP
         return EstimateStatus.ENDED if s.finalized else EstimateStatus.GUARANTEED
 
+    # -- authentication and conflicts ---------------------------------------------------------
+    def verifies(self, payload: bytes) -> bool:
+        """``payload`` carries a valid tag of this plant (always true without a key)."""
+        return self.key is None or verify(self.key, self.plant_id, payload)
+
+    def _check_tag(self, payload: bytes, what: str) -> None:
+        if not self.verifies(payload):
+            raise StreamError(AUTH, f"the {what}'s tag does not verify under the plant's stream key")
+
+    def _alarm(self, s: _Session | None, why: str) -> None:
+        """A conflict: count it, log it once, withdraw the guarantee until an authenticated START."""
+        self.counts[CONFLICT] += 1
+        note = f"conflict: {why}"
+        kind = why.split(" ", 1)[0]
+        if kind not in self._conflicts_logged:
+            self._conflicts_logged.add(kind)
+            log.warning(
+                "plant %s: %s; its guarantee is withdrawn until a new authenticated session starts "
+                "(a forged or second sensor; further conflicts counted)",
+                self.plant_id,
+                note,
+            )
+        if self.conflict is None:
+            self.conflict = note
+        if s is not None and not any(u.startswith("conflict:") for u in s.uncertified):
+            s.uncertified.append(note)
+
     # -- inputs -----------------------------------------------------------------------------
     def on_sample(self, payload: bytes, now: float) -> tuple[Verdict, list[EstimateMessage]]:
         """Decode, validate and apply one sample payload that arrived at wall time ``now``."""
         try:
+            self._check_tag(payload, "sample")
             ws = decode_sample(payload, design_id=self.design_id, n_outputs=self.r)
             s = self._session_for_sample(ws, now)
             replays = s.stream.replayed
-            released = s.stream.offer(ws.event, now)
+            released = s.stream.offer(ws.event, now, hash(payload))
         except WireError as exc:
-            self.counts[exc.reason] += 1
+            if exc.reason == CONFLICT:
+                self._alarm(self._s, exc.detail)
+            else:
+                self.counts[exc.reason] += 1
             s = self._s
             backlog = self._take_backlog()
             out = self._status_change() if s is None or not backlog else self._apply(s, backlog)
@@ -441,6 +532,7 @@ class PlantState:
     def on_status(self, payload: bytes, now: float) -> list[EstimateMessage]:
         """A sensor status message (START, END or STOP)."""
         try:
+            self._check_tag(payload, "sensor status")
             st = decode_sensor_status(payload, design_id=self.design_id)
             if st.session in self._retired:
                 raise StreamError(SESSION, f"status of replaced session {st.session:08x}")
@@ -452,6 +544,8 @@ class PlantState:
             s = self._new_session(st.session, "first contact", now)
         elif st.session != s.id:
             if st.state == SensorState.START:
+                if not self.authenticated and s.alive is True and not self._is_over(s) and s.observer.samples_applied:
+                    self._alarm(s, f"START of session {st.session:08x} while session {s.id:08x} is live")
                 s = self._new_session(st.session, "start", now)
             elif s.observer.samples_applied == 0:
                 s = self._new_session(st.session, "status", now)
@@ -463,14 +557,52 @@ class PlantState:
         released = self._take_backlog()
         if st.state == SensorState.START:
             s.start = st
-        elif st.state == SensorState.RUNNING:
+        elif st.state in (SensorState.RUNNING, SensorState.ATTEST):
+            if s.start is None:
+                s.start = st  # it carries START's settings (a late observer may get it first from the cache)
             released += s.stream.expect_at_least(st.last_seq, now)
+            if s.end is None:
+                self._attest(s, st.t)
             s.resync = False
         else:
+            if s.end is not None and (s.end.last_seq, s.end.state) != (st.last_seq, st.state):
+                self._alarm(s, f"a second end of session {s.id:08x} (last_seq {st.last_seq}, was {s.end.last_seq})")
+                return self._status_change()
+            if st.last_seq < s.stream.highest:
+                self._alarm(s, f"END with last_seq {st.last_seq} below the received seq {s.stream.highest}")
+                return self._status_change()
             s.end = st
             released += s.stream.expect_last(st.last_seq, now)
             s.resync = False
-        return self._finish(s, self._apply_only(s, released))
+        out = self._apply_only(s, released)
+        return self._finish(s, out + self._reprove(s, self._proven_until(s), inclusive=True))
+
+    # -- attestations -------------------------------------------------------------------------
+    def _attest(self, s: _Session, t: float) -> None:
+        """The sensor checked its law up to plant time ``t`` (the check-time cuts may use it)."""
+        if t > s.attested:
+            s.attested = t
+            s.observer.checked_until = t if self.attest_limit else math.inf
+
+    def _proven_until(self, s: _Session) -> float:
+        """The latest plant time an estimate may be guaranteed at: the last attestation plus the law's
+        check period (a sampled monitor's check after it covers that long)."""
+        return s.attested + s.observer.check_period if self.attest_limit else math.inf
+
+    def _reprove(self, s: _Session, t_until: float, *, inclusive: bool) -> list[EstimateMessage]:
+        """Publish again, with the status they now have, the grid estimates published ``unproven``
+        up to ``t_until`` (the latest attestation now covers them)."""
+        first = s.unproven_grid
+        if first is None or self.grid_step is None:
+            return []
+        resume = s.next_grid
+        s.unproven_grid, s.next_grid = None, first
+        limit = min(t_until, (resume - 1) * self.grid_step)
+        out = self._grid(s, limit, inclusive=inclusive or limit < t_until)
+        if s.next_grid < resume and s.unproven_grid is None:
+            s.unproven_grid = s.next_grid  # still beyond the attestation
+        s.next_grid = resume
+        return out
 
     def on_alive(self, alive: bool, session: int | None = None, now: float = 0.0) -> list[EstimateMessage]:
         """A sensor's liveliness token appeared (``True``) or disappeared.
@@ -519,6 +651,7 @@ class PlantState:
             or self._backlog
             or not obs.samples_applied
             or not obs.constant_input
+            or s.unproven_grid is not None  # grid estimates to publish again first
             or _NONFINITE in s.uncertified  # a bound that overflowed stays so: the full path labels it
         ):
             return None
@@ -546,19 +679,22 @@ class PlantState:
         q: list[Any],
         y: list[float],
         c: list[Any] | None = None,
+        prints: list[int] | None = None,
     ) -> list[EstimateMessage]:
         """Record ``count`` samples of ``window`` applied in bulk, whose estimates the caller
         publishes: the last, at ``t_last`` with ``seq_last``, left the state ``q``, held ``y``
         and the forcing ``c`` (default: computed here, :meth:`BracketObserver.held_forcing
         <etpo.shared.observer.BracketObserver.held_forcing>`; :meth:`BracketObserver.take
-        <etpo.shared.observer.BracketObserver.take>`). The caller applies finite brackets only (the
-        batch engine hands one that overflowed to the full path, which labels it). Returns the
-        status change this may cause."""
+        <etpo.shared.observer.BracketObserver.take>`); ``prints`` are the samples' payload
+        fingerprints (``hash``, in order: conflicts are told from copies by them). The caller
+        applies finite brackets only (the batch engine hands one that overflowed to the full path,
+        which labels it). Returns the status change this may cause."""
         s = self._s
         if s is None or s.id != window.session or s.stream.next_seq != window.next_seq:
             raise RuntimeError("take_in_order with a window the plant has moved past")
         s.observer.take(t_last, q, y, s.observer.held_forcing(y) if c is None else c, count)
-        s.stream.advance(count, t_last)
+        s.stream.advance(count, t_last, prints)
+        self._attest(s, t_last)
         s.applied_seq = seq_last
         self.counts["accepted"] += count
         self.estimates_published += count
@@ -637,8 +773,12 @@ class PlantState:
     # -- estimates --------------------------------------------------------------------------
     def _message(self, s: _Session, est: Estimate) -> EstimateMessage:
         self.estimates_published += 1
-        self._last_status = self.status
-        return EstimateMessage(s.id, s.applied_seq, est.t, self._last_status, est.upper, est.lower, est.midpoint)
+        status = self._last_status = self.status
+        if status in _PROVEN and est.t > self._proven_until(s) + _ATTEST_TOL * max(1.0, abs(est.t)):
+            status = EstimateStatus.UNPROVEN  # silence after the last attestation proves nothing
+        return EstimateMessage(
+            s.id, s.applied_seq, est.t, status, est.upper, est.lower, est.midpoint, self.authenticated
+        )
 
     def _grid(self, s: _Session, t_until: float, *, inclusive: bool) -> list[EstimateMessage]:
         if self.grid_step is None:
@@ -651,7 +791,9 @@ class PlantState:
                 break
             s.next_grid += 1
             if g >= obs.t:
-                out.append(self._message(s, obs.estimate(g)))
+                out.append(m := self._message(s, obs.estimate(g)))
+                if m.status == EstimateStatus.UNPROVEN and s.unproven_grid is None:
+                    s.unproven_grid = s.next_grid - 1
         return out
 
     def _apply(self, s: _Session, released: list[Event]) -> list[EstimateMessage]:
@@ -660,12 +802,16 @@ class PlantState:
     def _apply_only(self, s: _Session, released: list[Event]) -> list[EstimateMessage]:
         out: list[EstimateMessage] = []
         for ev in released:
+            self._attest(s, ev.t)  # a sample says the law was checked up to it
+            out.extend(self._reprove(s, ev.t, inclusive=False))
             out.extend(self._grid(s, ev.t, inclusive=False))
             s.observer.apply(ev.t, ev.y, ev.u)
             if self.grid_step is not None and (s.next_grid - 1) * self.grid_step > ev.t:
                 # The real-time grid ran past this sample: publish those points again, corrected.
                 self.overtaken += 1
                 s.next_grid = math.floor(ev.t / self.grid_step) + 1
+                if s.unproven_grid is not None and s.unproven_grid >= s.next_grid:
+                    s.unproven_grid = None  # published again from here anyway
             s.applied_seq = ev.seq
             if ev.reason in UNCERTIFIED_REASONS and ev.reason_name not in s.uncertified:
                 s.uncertified.append(ev.reason_name)
@@ -683,6 +829,8 @@ class PlantState:
     def _finish(self, s: _Session, out: list[EstimateMessage]) -> list[EstimateMessage]:
         end = s.end
         if end is not None and not s.finalized and s.stream.complete and s.observer.samples_applied:
+            self._attest(s, end.t)
+            out.extend(self._reprove(s, end.t, inclusive=True))
             out.extend(self._grid(s, end.t, inclusive=False))
             s.observer.advance(max(end.t, s.observer.t))
             s.finalized = True
@@ -720,6 +868,9 @@ class PlantState:
             "lost": 0 if s is None else s.stream.lost,
             "gaps": 0 if s is None else s.stream.gaps,
             "not_guaranteed_because": [] if s is None else list(s.uncertified),
+            "authenticated": self.authenticated,
+            "conflict": self.conflict,
+            "attested_until": None if s is None or not math.isfinite(s.attested) else s.attested,
             "estimates_published": self.estimates_published,
             "overtaken": self.overtaken,
             "replayed": 0 if s is None else s.stream.replayed,
@@ -811,6 +962,8 @@ class PlantState:
             # What the sensor sent after the checkpoint is unknown until it says (or a sample shows).
             ses.resync = not (ses.finalized or ses.end is not None)
             ses.next_grid = int(d["next_grid"])
+            ses.attested = obs.t  # the checkpointed bracket was reached on evidence
+            obs.checked_until = obs.t
             if p.grid_step is not None and d["grid_step"] != p.grid_step:
                 ses.next_grid = math.floor(obs.t / p.grid_step) + 1
             ses.stream.gap_timeout = gap_timeout

@@ -11,6 +11,14 @@ relative to what came before:
 ``session``    a session id that was replaced (or never announced and not starting at 0)
 ``horizon``    a time after the session's announced horizon
 ``key``        a key expression that names no plant (counted by the service)
+``auth``       a message whose tag does not verify under the plant's stream key (counted by the plant)
+``conflict``   a sequence number already received with other content, a sample after the announced
+               last one, an END below what was received, or a START during a live session from a
+               source that was not verified: an alarm, not a duplicate (the plant's guarantee is withdrawn)
+
+Conflicts are told from duplicates by a fingerprint of each sample's payload, kept for the last
+:data:`FINGERPRINTS` sequence numbers (a copy from the sensor's cache or a history query is the
+same payload; a forged sample that took a number first is not the real one).
 
 Sequence numbers make loss visible: a jump opens a *gap*; later samples wait in a buffer
 until the missing ones arrive (Zenoh's recovery from the sensor's cache usually fills it) and
@@ -32,6 +40,7 @@ from __future__ import annotations
 import bisect
 import logging
 import math
+from array import array
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -41,8 +50,11 @@ from etpo.shared.event_law import Event
 from etpo.shared.wire import WIRE_REASONS, WireError
 
 __all__ = [
+    "AUTH",
     "BACKWARDS",
+    "CONFLICT",
     "DUPLICATE",
+    "FINGERPRINTS",
     "GAP_LOG_SIZE",
     "HORIZON",
     "KEY",
@@ -61,15 +73,19 @@ BACKWARDS = "backwards"
 SESSION = "session"
 HORIZON = "horizon"
 KEY = "key"
+AUTH = "auth"
+CONFLICT = "conflict"
 
 #: Every reason a sample can be rejected for, wire-level first.
-REJECT_REASONS: tuple[str, ...] = (*WIRE_REASONS, SESSION, HORIZON, DUPLICATE, LATE, BACKWARDS, KEY)
+REJECT_REASONS: tuple[str, ...] = (*WIRE_REASONS, SESSION, HORIZON, DUPLICATE, LATE, BACKWARDS, KEY, AUTH, CONFLICT)
 
 #: Samples that may wait in a gap's buffer; beyond it the gap is given up at once, so a flood
 #: of far-future sequence numbers cannot grow memory without bound.
 MAX_PENDING = 10_000
 #: Gaps kept in a stream's log (the oldest are dropped; the totals count them all).
 GAP_LOG_SIZE = 64
+#: Sequence numbers whose payload fingerprint a stream keeps (a ring: 16 bytes each).
+FINGERPRINTS = 256
 
 
 @dataclass
@@ -182,6 +198,9 @@ class SampleStream:
     _miss_reported: bool = False
     _lost_at_open: int = 0
     _restored_pending: set[int] = field(default_factory=set)
+    #: Fingerprint ring (made on first use): slot ``seq % FINGERPRINTS`` holds ``(seq, hash)``.
+    _print_seq: array | None = None
+    _print_hash: array | None = None
 
     @property
     def gap_open(self) -> bool:
@@ -243,22 +262,52 @@ class SampleStream:
         """Whether sample ``seq`` was applied, given up, or is waiting (a history reply of it is not needed)."""
         return seq < self.next_seq or seq in self.pending
 
-    def advance(self, count: int, t_last: float) -> None:
+    def advance(self, count: int, t_last: float, prints: list[int] | None = None) -> None:
         """``count`` in-order samples, the last at ``t_last``, were applied without :meth:`offer`
-        (the batched fast path; only when no gap is open and nothing is pending)."""
+        (the batched fast path; only when no gap is open and nothing is pending); ``prints`` are
+        the fingerprints of their payloads, in order (the last :data:`FINGERPRINTS` are kept)."""
         if self.pending or self.gap_open:
             raise RuntimeError("advance with a gap open or samples pending")
+        if prints:
+            first = self.next_seq + int(count) - len(prints)
+            for j in range(max(0, len(prints) - FINGERPRINTS), len(prints)):
+                self._remember(first + j, prints[j])
         self.next_seq += int(count)
         self.last_t = float(t_last)
 
-    def offer(self, ev: Event, now: float) -> list[Event]:
+    def _remember(self, seq: int, fingerprint: int) -> None:
+        if self._print_seq is None:
+            self._print_seq = array("q", [-1]) * FINGERPRINTS
+            self._print_hash = array("q", [0]) * FINGERPRINTS
+        i = seq % FINGERPRINTS
+        self._print_seq[i] = seq
+        self._print_hash[i] = fingerprint  # type: ignore[index]
+
+    def _differs(self, seq: int, fingerprint: int | None) -> bool:
+        """Sample ``seq`` was received before with another payload (``False`` if it cannot be told)."""
+        if fingerprint is None or self._print_seq is None:
+            return False
+        i = seq % FINGERPRINTS
+        return self._print_seq[i] == seq and self._print_hash[i] != fingerprint  # type: ignore[index]
+
+    @property
+    def highest(self) -> int:
+        """The highest sequence number received (applied or waiting), ``-1`` if none."""
+        return max(self.next_seq - 1, self._order[-1] if self._order else -1)
+
+    def offer(self, ev: Event, now: float, fingerprint: int | None = None) -> list[Event]:
         """Take one decoded sample; return the samples now released in order (maybe none).
+
+        ``fingerprint`` (a hash of its payload) tells a copy of a received sample from another
+        sample with the same number (a conflict).
 
         Raises
         ------
         StreamError
-            For a duplicate, a late (given-up) sample or one whose time is out of order.
+            For a duplicate, a conflict, a late (given-up) sample or one whose time is out of order.
         """
+        if self._differs(ev.seq, fingerprint) and (ev.seq < self.next_seq or ev.seq in self.pending):
+            raise StreamError(CONFLICT, f"seq {ev.seq} was received before with other content")
         if ev.seq in self.recovered and self.has(ev.seq):  # the live copy of a history reply
             self.recovered.discard(ev.seq)
             self.replayed += 1
@@ -280,9 +329,11 @@ class SampleStream:
             raise StreamError(DUPLICATE, f"seq {ev.seq} is already waiting in the gap buffer")
         if self.expected_last is not None and ev.seq > self.expected_last:
             raise StreamError(
-                SESSION, f"seq {ev.seq} comes after the session's announced last sample {self.expected_last}"
+                CONFLICT, f"seq {ev.seq} comes after the session's announced last sample {self.expected_last}"
             )
         self._check_order(ev)
+        if fingerprint is not None:
+            self._remember(ev.seq, fingerprint)
         self.pending[ev.seq] = ev
         bisect.insort(self._order, ev.seq)
         out: list[Event] = []

@@ -164,6 +164,9 @@ class BracketObserver:
         #: The sensor's check period (:func:`check_period`): a check that sent nothing proves the output
         #: in the band at ``t = j * check_period``, and a predictive law re-holds its drive there (0: none).
         self.check_period = check_period(design)
+        #: Plant time up to which the sensor attested its checks (the observer service sets it): a silent
+        #: check time after it proves nothing, so no cut is taken there (``inf``: every check counts).
+        self.checked_until = math.inf
         # The state at the latest check time reached since the last sample: (t, q, c, first empty cut).
         self._cut_memo: tuple[float, list[Any], list[Any], float | None] | None = None
         # A predictive law checked every check_period re-holds its drive at each check (snapshots keep it).
@@ -284,6 +287,7 @@ class BracketObserver:
         C = self.design.system.C
         j = math.floor(a / h + 1e-9) + 1
         end = t + tol if at_t else t - tol
+        end = min(end, self.checked_until + tol)  # no cut at a check nobody attested
         while j * h < end:
             tj = min(j * h, t)  # a check within round-off of t is taken at t
             j += 1

@@ -129,9 +129,7 @@ def load_key(path: str | Path) -> StreamKey:
         if not stat.S_ISREG(st.st_mode):
             raise InputError(f"key {p} is not a regular file")
         if st.st_mode & 0o077:
-            raise InputError(
-                f"key {p} is readable by others (mode {stat.S_IMODE(st.st_mode):04o}): chmod 600 {p}"
-            )
+            raise InputError(f"key {p} is readable by others (mode {stat.S_IMODE(st.st_mode):04o}): chmod 600 {p}")
         secret = p.read_bytes()
     except FileNotFoundError:
         raise InputError(f"key {p} does not exist (make one with: etpo keys new PLANT-ID --out {p})") from None

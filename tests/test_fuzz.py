@@ -130,7 +130,9 @@ def test_random_and_mutated_status_and_estimate_payloads_never_crash(design) -> 
     did = design_id_bytes(design.design_id)
     plant = _plant(design)
     events = list(SampleSource(design))
-    status_fields = [[PROTOCOL_VERSION, did, SID + k, k % 3, k - 1, 0.5 * k, 10.0, 1.0, 1e9, True, b""] for k in range(5)]
+    status_fields = [
+        [PROTOCOL_VERSION, did, SID + k, k % 3, k - 1, 0.5 * k, 10.0, 1.0, 1e9, True, b""] for k in range(5)
+    ]
     status_base = [msgpack.packb(f, use_bin_type=True) for f in status_fields]
     outcomes: Counter[str] = Counter()
     for k, p in enumerate(mutations(rng, status_base, status_fields, 20_000)):

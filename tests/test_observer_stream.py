@@ -7,7 +7,7 @@ import pytest
 from stream_helpers import design_fixture, events_fixture, offline_estimate, sample_message, status_message
 
 from etpo.observer_service.state import PlantState
-from etpo.observer_service.validation import BACKWARDS, DUPLICATE, LATE, MAX_PENDING, SESSION, SampleStream
+from etpo.observer_service.validation import BACKWARDS, CONFLICT, DUPLICATE, LATE, MAX_PENDING, SESSION, SampleStream
 from etpo.shared.event_law import TRIGGER_LATE, TRIGGER_LOWER, Event
 from etpo.shared.wire import (
     DESIGN,
@@ -95,7 +95,7 @@ def test_a_missing_tail_is_detected_from_the_announced_last_sample() -> None:
     assert s.lost == 2 and s.complete
     with pytest.raises(Exception) as info:
         s.offer(_ev(3, 3.0), 1.0)
-    assert info.value.reason == SESSION
+    assert info.value.reason == CONFLICT  # a sample after the announced last one is an alarm (issue 17)
 
 
 def test_a_flood_of_future_sequence_numbers_is_bounded() -> None:

@@ -264,6 +264,6 @@ def test_an_overflowing_bound_is_never_published_as_guaranteed(design, batched: 
         svc.items.handle((ITEM_SAMPLE, "etpo/a/y", sample_message(big, SID, ev), 0.0, None))
     fields = [msgpack.unpackb(m) for m in svc.session.sent["etpo/a/estimate"]]  # type: ignore[attr-defined]
     for f in fields:
-        finite = np.isfinite(f[6]).all() and np.isfinite(f[7]).all()
+        finite = np.isfinite(f[7]).all() and np.isfinite(f[8]).all()
         assert finite or f[5] != EstimateStatus.GUARANTEED, f
-    assert any(not np.isfinite(f[6]).all() for f in fields)  # the overflow did happen
+    assert any(not np.isfinite(f[7]).all() for f in fields)  # the overflow did happen

@@ -118,8 +118,10 @@ def test_samples_that_overtake_their_start_are_taken_back(design, events) -> Non
     assert plant.counts[SESSION] == 0 and plant.unparked == 4
     assert _feed(plant, design, events[4:], B) == [None] * (len(events) - 4)
     plant.on_status(status_message(design, SensorState.END, B, events[-1].seq, 10.0), 2.0)
-    assert plant.status == EstimateStatus.ENDED and plant.summary()["lost"] == 0
-    assert plant.counts["accepted"] == 3 + len(events)
+    # B's START came while A's sensor was alive, unauthenticated: a conflict (issue 17), not guaranteed.
+    assert plant.status == EstimateStatus.UNGUARANTEED and plant.summary()["lost"] == 0
+    assert plant.summary()["conflict"].startswith("conflict: START of session 80000002")
+    assert plant.counts["accepted"] == 3 + len(events) and plant.counts["conflict"] == 1
 
 
 def test_samples_held_for_an_unannounced_session_are_bounded(design, events) -> None:
