@@ -9,6 +9,7 @@ from etpo.shared import service_cli
 from etpo.shared.design_file import load_design
 from etpo.shared.keys import PlantKeys
 from etpo.shared.logs import set_plant
+from etpo.shared.stream_auth import KeyRing, add_key_arguments
 from etpo.shared.zenoh_session import config_from_args
 
 __all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
@@ -35,6 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("observer")
     for flag, kw in _OPTIONS:
         g.add_argument(flag, **kw)
+    add_key_arguments(p.add_argument_group("stream authentication"))  # --key FILE | --key-dir DIR (issue 17)
 
 
 _MAX = DEFAULT_MAX_PLANTS
@@ -68,7 +70,8 @@ def format_report(summary: dict) -> str:
         because = (
             f": not guaranteed because {why[0]}" + (f" (+{len(why) - 1} more)" if len(why) > 1 else "") if why else ""
         )
-        lines.append(f"observer {pid}: {p['status']}{because} ({received}; lost {p['lost']}, gaps {p['gaps']})")
+        auth = "authenticated" if p.get("authenticated") else "unauthenticated"
+        lines.append(f"observer {pid}: {p['status']}{because}, {auth} ({received}; lost {p['lost']}, gaps {p['gaps']})")
         if final is not None:
             lines.append(f"  t = {final['t']:g} s  lower {final['lower']}  upper {final['upper']}")
     if not summary["plants"]:
@@ -85,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
     summary_path = service_cli.check_summary_path(args.summary)
     checkpoint = service_cli.check_output_path(args.checkpoint, "--checkpoint")
     design = load_design(args.design)
+    stream_keys = KeyRing.from_flags(args.key, args.key_dir)
     if args.plants:
         keys = PlantKeys.for_pattern(args.plants)
     else:
@@ -102,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         service = ObserverService(
             svc.session, design, keys, publish_rate=rate, gap_timeout=gap_timeout, telemetry=svc.telemetry,
             stop=svc.stop, until_end=args.until_end, max_plants=max_plants, checkpoint=checkpoint,
-            checkpoint_every=every, on_finish=finish, batched=ENGINES[args.engine],
+            checkpoint_every=every, on_finish=finish, batched=ENGINES[args.engine], stream_keys=stream_keys,
         )  # fmt: skip
         summary = service.run()
     svc.save_summary(summary)

@@ -59,6 +59,7 @@ from etpo.shared.design_file import Design
 from etpo.shared.keys import PlantKeys
 from etpo.shared.qos import estimate_publisher, query_history, route_anchor, stream_subscriber, wake_publisher
 from etpo.shared.shutdown import StopFlag
+from etpo.shared.stream_auth import KeyRing
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 
 __all__ = [
@@ -122,6 +123,8 @@ class ObserverService:
         Apply in-order samples with the batch engine (the default); ``False``: every sample takes
         the full path (the reference the tests compare with). The engine is also off with
         telemetry (the dashboard wants every sample) and for designs beyond its layouts.
+    stream_keys : KeyRing, optional
+        The plants' stream keys (``--key`` / ``--key-dir``); none: unauthenticated (development).
     """
 
     def __init__(
@@ -140,6 +143,7 @@ class ObserverService:
         checkpoint_every: float = 1.0,
         on_finish: Callable[[dict[str, Any]], None] | None = None,
         batched: bool = True,
+        stream_keys: KeyRing | None = None,
     ) -> None:
         self.session = session
         self.design = design
@@ -163,7 +167,7 @@ class ObserverService:
         #: The item handling, pure (no Zenoh): this service is its outlet.
         self.items = ItemHandler(
             design, self, publish_rate=publish_rate, gap_timeout=gap_timeout, telemetry=telemetry,
-            max_plants=max_plants, batched=batched, plants=plants,
+            max_plants=max_plants, batched=batched, plants=plants, keys=stream_keys,
         )  # fmt: skip
         self.plants = self.items.plants
         # Items of the callbacks, each announced by a wake in the sample channel (see the module

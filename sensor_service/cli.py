@@ -25,6 +25,7 @@ from etpo.shared.logs import set_plant
 from etpo.shared.readings import record_readings
 from etpo.shared.readings_cli import add_record_arguments, input_band, record_setup
 from etpo.shared.sensor_core import MONITORS, POLICIES, SampleSource
+from etpo.shared.stream_auth import KeyRing, add_key_arguments
 from etpo.shared.zenoh_session import config_from_args
 
 if TYPE_CHECKING:
@@ -40,6 +41,10 @@ DESCRIPTION = (
 )
 
 SOURCES = ("sim", "replay", "zenoh")
+#: The default ``--attest-period`` is the Zenoh lease divided by this (1 s with the default 10 s lease).
+ATTESTS_PER_LEASE = 10.0
+#: Zenoh's default lease [s], when ``--lease`` is not given.
+_DEFAULT_LEASE = 10.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -95,6 +100,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--cache", type=int, default=10_000, metavar="N", help="samples kept for late observers (default 10000)"
     )
+    g.add_argument(
+        "--attest-period",
+        type=float,
+        default=None,
+        metavar="SEC",
+        help="while nothing else is sent, attest every SEC wall seconds the plant time the law was checked up to; "
+        f"the observer guarantees nothing past the last attestation (default: the lease / {ATTESTS_PER_LEASE:g}; "
+        "0 = never)",
+    )
+    add_key_arguments(p.add_argument_group("stream authentication"))
     r = p.add_argument_group("measured sources (--source replay | zenoh)")
     add_record_arguments(r)
     r.add_argument("--input-key", metavar="KEY", help="zenoh: key of the known input (default etpo/<plant-id>/raw/u)")
@@ -213,6 +228,10 @@ def run(args: argparse.Namespace) -> int:
     speed = service_cli.non_negative(args.speed, "--speed")
     linger = service_cli.non_negative(args.linger, "--linger")
     cache = service_cli.at_least_one(args.cache, "--cache")
+    lease = _DEFAULT_LEASE if getattr(args, "lease", None) is None else float(args.lease)
+    attest_period = lease / ATTESTS_PER_LEASE if args.attest_period is None else args.attest_period
+    attest_period = service_cli.non_negative(attest_period, "--attest-period")
+    stream_keys = KeyRing.from_flags(args.key, args.key_dir)
     summary_path = service_cli.check_summary_path(args.summary)
     design = load_design(args.design)
     plant_id = service_cli.resolve_plant_id(args.plant_id, design)
@@ -251,6 +270,10 @@ def run(args: argparse.Namespace) -> int:
     if plants:
         for line in start_warnings(design, plants[0].source, args.plant):
             log.warning("%s", line)
+        for spec in plants:
+            stream_keys.require(spec.plant_id)  # a missing key is a one-line error before anything opens
+    if not stream_keys.enabled:
+        log.warning("no --key: samples and status are unauthenticated (development only; etpo keys new PLANT-ID)")
     run_id = service_cli.resolve_run_id(args.run_id)
     conf = config_from_args(args)
     with service_cli.open_service(args, "sensor", design, run_id=run_id, conf=conf, summary_path=summary_path) as svc:
@@ -269,6 +292,8 @@ def run(args: argparse.Namespace) -> int:
             telemetry=svc.telemetry,
             stop=svc.stop,
             plant=args.plant,
+            keys=stream_keys,
+            attest_period=attest_period,
         )
         try:
             summary = sensor.run()

@@ -14,6 +14,13 @@ Zenoh session. For every plant it
 3. publishes END once plant time reaches the horizon (STOP if interrupted), keeps serving its
    cache for ``linger`` seconds, then undeclares everything.
 
+With a stream key (:mod:`etpo.shared.stream_auth`) every sample, status and progress reply
+carries its tag. While it waits for the next event the sensor *attests* every ``attest_period``
+wall seconds (status ``ATTEST``: it has checked its law up to that plant time): the observer
+takes silence as "inside the band" only up to the last attestation, so a frozen sensor cannot
+leave estimates standing as guaranteed. A sample attests its own time, so a plant that sent
+something within the period sends no attestation.
+
 The transmissions are computed in plant time by the SampleSource alone, so what is sent does
 not depend on the speed; only when it is sent does. Several plants share one clock: their
 events are merged in plant-time order (:func:`merged_events`) and computed ahead by one
@@ -48,6 +55,7 @@ from etpo.shared.sensor_core import SampleSource, bracket_guarantee
 if TYPE_CHECKING:
     from etpo.sensor_service.sources import ReadingSource
 from etpo.shared.shutdown import StopFlag
+from etpo.shared.stream_auth import KeyRing, StreamKey, sign
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
 
@@ -126,6 +134,9 @@ class SensorSummary:
     payload_bytes: int = 0
     status_messages: int = 0
     status_bytes: int = 0
+    #: ATTEST messages among ``status_messages`` (their bytes are in ``status_bytes``).
+    attestations: int = 0
+    authenticated: bool = False
     progress_replies: int = 0
     last_seq: int = -1
     last_t: float = 0.0
@@ -161,6 +172,8 @@ class SensorSummary:
                 f"(horizon {self.horizon:g} s, policy {self.policy}, speed {self.speed:g})",
                 f"  samples sent         {self.samples_sent} ({reasons})",
                 f"  payload bytes        {self.payload_bytes} ({per:.1f} per sample)",
+                f"  status messages      {self.status_messages} ({self.attestations} attestations, "
+                f"{self.status_bytes} bytes; stream {'signed' if self.authenticated else 'unauthenticated'})",
                 f"  periodic equivalent  {self.periodic_equivalent} (one every {self.period:g} s)",
                 f"  saving               {self.saving_percent:.1f} %",
                 "  certified            "
@@ -245,6 +258,10 @@ class _Channel:
 
     def __init__(self, run: SensorRun, spec: PlantSpec, notes: list[str]) -> None:
         self.keys = PlantKeys.for_plant(spec.plant_id)
+        self.plant_id = spec.plant_id
+        self._key: StreamKey | None = run.stream_keys.require(spec.plant_id)
+        #: Monotonic time the plant last said something that attests (a sample, a status).
+        self.last_word = 0.0
         self.source = spec.source
         self.session_id = new_session_id()
         self.design_id = run.design.design_id
@@ -259,6 +276,7 @@ class _Channel:
             certified=not notes,
             periodic_equivalent=periodic_count(spec.source.horizon, run.period),
             not_certified_because=list(notes),
+            authenticated=self._key is not None,
         )
         self.reasons: Counter[str] = Counter()
         # A simulated truth leaving the declared state range is flagged when its time comes (range_flag).
@@ -292,14 +310,21 @@ class _Channel:
             wall0=self.wall0,
             certified=s.certified,
         )
-        return encode_sensor_status(self.design_id, status)
+        return self._signed(encode_sensor_status(self.design_id, status))
+
+    def _signed(self, payload: bytes) -> bytes:
+        return payload if self._key is None else sign(self._key, self.plant_id, payload)
 
     def put_status(self, state: SensorState, t: float) -> None:
         payload = self._encode_status(state, t)
         self._status.put(payload)
+        self.last_word = time.monotonic()
         self.summary.status_messages += 1
         self.summary.status_bytes += len(payload)
-        self.ended_as = state if state != SensorState.START else None
+        if state == SensorState.ATTEST:
+            self.summary.attestations += 1
+        elif state in (SensorState.END, SensorState.STOP):
+            self.ended_as = state
 
     def _answer_progress(self, query: zenoh.Query) -> None:
         """Zenoh thread: what this session has sent so far (asked by an observer that reconnected)."""
@@ -321,8 +346,9 @@ class _Channel:
             log.warning("%s: %s: estimates from now on are not guaranteed", self.keys.samples, note)
             s.certified = False
             s.not_certified_because.append(note)
-        payload = encode_sample(self.design_id, self.session_id, ev)
+        payload = self._signed(encode_sample(self.design_id, self.session_id, ev))
         self._samples.put(payload)
+        self.last_word = time.monotonic()
         s.samples_sent += 1
         s.payload_bytes += len(payload)
         s.last_seq, s.last_t = ev.seq, ev.t
@@ -383,6 +409,11 @@ class SensorRun:
     stop : StopFlag
     plant : str
         ``"linear"`` or ``"nonlinear"``, as given to the sources (for the guarantee).
+    keys : KeyRing, optional
+        The plants' stream keys (none: unauthenticated, development).
+    attest_period : float
+        Wall seconds of silence after which a plant attests the plant time it has checked its law
+        up to (0: never; the observer then guarantees nothing past the last sample).
     """
 
     def __init__(
@@ -400,8 +431,12 @@ class SensorRun:
         telemetry: Telemetry | NullTelemetry,
         stop: StopFlag,
         plant: str = "linear",
+        keys: KeyRing | None = None,
+        attest_period: float = 0.0,
     ) -> None:
         specs = list(plants)
+        self.stream_keys = KeyRing() if keys is None else keys
+        self.attest_period = float(attest_period)
         if plant_id is not None and source is not None:
             specs.insert(0, PlantSpec(plant_id, source))
         if not specs:
@@ -458,14 +493,28 @@ class SensorRun:
         return min((time.monotonic() - self._mono0) * self.speed, self.horizon)
 
     def _wait_until(self, t: float) -> bool:
-        """Sleep until plant time ``t`` is due; ``False`` if stopped meanwhile."""
+        """Sleep until plant time ``t`` is due, attesting meanwhile; ``False`` if stopped meanwhile."""
         if self.speed > 0:
-            delay = self._mono0 + t / self.speed - time.monotonic()
-            if delay > 0 and self.stop.wait(delay):
-                return False
+            period = self.attest_period
+            while (delay := self._mono0 + t / self.speed - time.monotonic()) > 0:
+                step = delay
+                if period > 0:
+                    step = min(delay, min(c.last_word for c in self.channels) + period - time.monotonic())
+                if step > 0 and self.stop.wait(step):
+                    return False
+                if period > 0:
+                    self._attest(t, time.monotonic() - period)
             if -delay > self._max_lag:
                 self._max_lag, self._max_lag_t = -delay, t
         return not self.stop.is_set()
+
+    def _attest(self, t_next: float, quiet_since: float) -> None:
+        """Every plant silent since ``quiet_since`` (monotonic) attests the plant time now: no event
+        is due before ``t_next`` (events are published in plant-time order), and none was missed."""
+        t = min(self._plant_now(), t_next)
+        for c in self.channels:
+            if c.last_word <= quiet_since:
+                c.put_status(SensorState.ATTEST, t)
 
     # -- telemetry (one plant) --------------------------------------------------------------
     def _send_truth_until(self, t: float) -> None:
@@ -584,6 +633,7 @@ def fleet_summary(summaries: Sequence[SensorSummary]) -> dict[str, Any]:
         "payload_bytes": payload,
         "status_messages": sum(s.status_messages for s in summaries),
         "status_bytes": sum(s.status_bytes for s in summaries),
+        "attestations": sum(s.attestations for s in summaries),
         "periodic_equivalent": periodic,
         "saving_percent": 100.0 * (1.0 - sent / periodic) if periodic else 0.0,
         "bytes_per_sample": payload / sent if sent else 0.0,

@@ -17,6 +17,7 @@ The key is never on the wire, in a log line or in a ``repr``: :class:`StreamKey`
 
 from __future__ import annotations
 
+import argparse
 import hmac
 import os
 import secrets
@@ -33,6 +34,7 @@ __all__ = [
     "MAC_FIELD_BYTES",
     "KeyRing",
     "StreamKey",
+    "add_key_arguments",
     "key_path",
     "load_key",
     "sign",
@@ -181,3 +183,19 @@ class KeyRing:
         if k is None and self.enabled:
             raise InputError(f"--key-dir {self.directory} has no key for plant {plant_id} ({plant_id}{KEY_SUFFIX})")
         return k
+
+
+def add_key_arguments(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """``--key FILE`` and ``--key-dir DIR``, the same on the sensor and the observer."""
+    p.add_argument(
+        "--key",
+        metavar="FILE",
+        help="the plant's stream key (etpo keys new): sign (sensor) or verify (observer) every sample and status "
+        "with it; without a key or --key-dir the stream is unauthenticated (development only)",
+    )
+    p.add_argument(
+        "--key-dir",
+        metavar="DIR",
+        help=f"a directory of stream keys, one <plant-id>{KEY_SUFFIX} per plant (a fleet, or an observer of many "
+        "plants; a plant with no key there is refused)",
+    )
