@@ -272,8 +272,6 @@ def run(args: argparse.Namespace) -> int:
             log.warning("%s", line)
         for spec in plants:
             stream_keys.require(spec.plant_id)  # a missing key is a one-line error before anything opens
-    if not stream_keys.enabled:
-        log.warning("no --key: samples and status are unauthenticated (development only; etpo keys new PLANT-ID)")
     run_id = service_cli.resolve_run_id(args.run_id)
     conf = config_from_args(args)
     with service_cli.open_service(args, "sensor", design, run_id=run_id, conf=conf, summary_path=summary_path) as svc:

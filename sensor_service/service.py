@@ -552,7 +552,7 @@ class SensorRun:
                 c.put_status(SensorState.START, 0.0)
             first = self.channels[0].summary
             log.info(
-                "publishing %s on %s (design %s, session %08x, policy %s, horizon %g s, speed %g)",
+                "publishing %s on %s (design %s, session %08x, policy %s, horizon %g s, speed %g, %s)",
                 first.plant_id if len(self.channels) == 1 else f"{len(self.channels)} plants",
                 self.keys.samples if len(self.channels) == 1 else f"etpo/{first.plant_id}/y ...",
                 first.design_id,
@@ -560,6 +560,7 @@ class SensorRun:
                 first.policy,
                 self.horizon,
                 self.speed,
+                "signed" if first.authenticated else "unauthenticated: no --key, development only",
             )
             completed = self._publish_events(events)
             events.close()  # the sources are the main thread's alone from here on

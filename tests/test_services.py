@@ -30,6 +30,7 @@ from etpo.demo import example_design
 from etpo.shared.design_file import Design, save_design
 from etpo.shared.observer import BracketObserver
 from etpo.shared.sensor_core import SampleSource
+from etpo.shared.stream_auth import write_key
 from etpo.shared.wire import PROTOCOL_VERSION, EstimateStatus, decode_estimate, decode_sample, design_id_bytes
 from etpo.shared.zenoh_session import config_from_args, open_session
 
@@ -117,7 +118,7 @@ def test_demo_end_to_end_matches_offline(design: Design, tmp_path: Path) -> None
     sensor = _load(tmp_path / "e2e" / "sensor.json")
     observer = _load(tmp_path / "e2e" / "observer.json")
     assert sensor["samples_sent"] == count and sensor["ended"] == "ended"
-    assert sensor["payload_bytes"] == 40 * count  # r = 1: 40 bytes per sample (docs/protocol.md, version 2)
+    assert sensor["payload_bytes"] == 42 * count  # r = 1: 42 bytes per unsigned sample (docs/protocol.md, version 3)
     _assert_matches_offline(observer["plants"]["academic"], count, ref)
 
 
@@ -153,13 +154,15 @@ def test_demo_stops_every_process_on_sigterm(tmp_path: Path) -> None:
 
 def test_late_observers_recover_the_missed_samples(procs, router: str, design: Design, design_path: str, tmp_path):
     count, ref = _offline(design)
-    early = _observer(procs, "early", router, design_path, tmp_path / "early.json", "--until-end")
-    sensor = _sensor(procs, "sensor", router, design_path, tmp_path / "s.json", "--speed", "4", "--linger", "8")
+    # Signed: an authenticated END ends --until-end at once (without a key it waits for the sensor to leave).
+    key = ["--key", str(write_key(tmp_path / "academic.key"))]
+    early = _observer(procs, "early", router, design_path, tmp_path / "early.json", "--until-end", *key)
+    sensor = _sensor(procs, "sensor", router, design_path, tmp_path / "s.json", "--speed", "4", "--linger", "8", *key)
     sensor.wait_for_line("publishing", 30)
     time.sleep(1.0)  # mid-run: about a third of the samples are out
-    mid = _observer(procs, "mid", router, design_path, tmp_path / "mid.json", "--until-end")
+    mid = _observer(procs, "mid", router, design_path, tmp_path / "mid.json", "--until-end", *key)
     assert early.wait(30) == 0  # the early observer saw END: the session is over
-    after = _observer(procs, "after", router, design_path, tmp_path / "after.json", "--until-end")
+    after = _observer(procs, "after", router, design_path, tmp_path / "after.json", "--until-end", *key)
     assert mid.wait(30) == 0
     assert after.wait(30) == 0
     finals = []
@@ -254,6 +257,7 @@ def test_malformed_payloads_are_counted_by_reason_and_the_stream_survives(
         def fields(**kw) -> bytes:
             f = {"v": PROTOCOL_VERSION, "d": did, "s": sid, "seq": 100_000, "t": 1.0, "y": [0.5], "r": 1, "o": 0}
             f["u"] = []
+            f["mac"] = b""
             f.update(kw)
             return msgpack.packb(list(f.values()), use_bin_type=True)
 
