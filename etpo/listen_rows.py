@@ -1,7 +1,8 @@
 """Rows of ``etpo listen``: one flat record per estimate, and its JSON-line and CSV forms (pure).
 
 A row holds the plant id, the plant time, the status, whether ``lower <= x <= upper`` is
-guaranteed, each state's lower bound, upper bound and midpoint named after the state
+guaranteed, whether the stream was authenticated (a column of its own: never read one from the
+other), each state's lower bound, upper bound and midpoint named after the state
 (``x1_lower, x1_upper, x1_midpoint, ...``; ``x1..xn``, the model's default names, without a design), and the sequence
 number of the last sample the observer applied. The same columns serve JSON lines, CSV and
 Parquet, so the three are interchangeable. :class:`EstimateDecoder` decodes with
@@ -46,8 +47,11 @@ def default_state_names(n: int) -> tuple[str, ...]:
 
 
 def columns(state_names: Sequence[str]) -> list[str]:
-    """Column names: ``plant, t, status, guaranteed``, ``<state>_<bound>`` per state, ``seq``."""
-    return ["plant", "t", "status", "guaranteed", *(f"{s}_{b}" for s in state_names for b in BOUNDS), "seq"]
+    """Column names: ``plant, t, status, guaranteed, authenticated``, ``<state>_<bound>`` per state, ``seq``."""
+    return [
+        "plant", "t", "status", "guaranteed", "authenticated", *(f"{s}_{b}" for s in state_names for b in BOUNDS),
+        "seq",
+    ]  # fmt: skip
 
 
 def estimate_row(plant: str, msg: EstimateMessage, state_names: Sequence[str]) -> dict[str, Any]:
@@ -65,6 +69,8 @@ def estimate_row(plant: str, msg: EstimateMessage, state_names: Sequence[str]) -
         "t": float(msg.t),
         "status": msg.status.label,
         "guaranteed": msg.status in GUARANTEED,
+        # Separate from the status: a guaranteed bracket of an unauthenticated stream is still unauthenticated.
+        "authenticated": bool(msg.authenticated),
     }
     for i, name in enumerate(state_names):
         row[f"{name}_lower"] = float(msg.lower[i])

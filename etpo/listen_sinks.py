@@ -75,7 +75,10 @@ class ParquetSink:
         self._pa = pa
         self.path = path
         self.cols = list(cols)
-        types = {"plant": pa.string(), "status": pa.string(), "guaranteed": pa.bool_(), "seq": pa.int64()}
+        types = {
+            "plant": pa.string(), "status": pa.string(), "guaranteed": pa.bool_(), "authenticated": pa.bool_(),
+            "seq": pa.int64(),
+        }  # fmt: skip
         self.schema = pa.schema([(c, types.get(c, pa.float64())) for c in self.cols])
         self._rows: list[dict[str, Any]] = []
         self.rows_written = 0

@@ -311,6 +311,7 @@ class ItemHandler:
         for m in messages:
             self.telemetry.estimate(m.t, m.upper, m.lower, m.midpoint)
             self.telemetry.status(m.t, m.status.label)
+            self.telemetry.stream(m.t, m.authenticated)
 
     # -- timers -----------------------------------------------------------------------------
     def schedule(self, state: PlantState) -> None:

@@ -368,6 +368,9 @@ class NullTelemetry:
     def status(self, t: float, status: str) -> None:
         pass
 
+    def stream(self, t: float, authenticated: bool) -> None:
+        pass
+
     def close(self, timeout: float = 5.0) -> None:
         pass
 
@@ -474,6 +477,7 @@ class Telemetry:
         self._sent = 0
         self._last_event_t: float | None = None
         self._status: str | None = None
+        self._stream: str | None = None
         self._last_band: tuple[np.ndarray, np.ndarray] | None = None
         self._styles: dict[str, Any] = {}
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{role}", daemon=True)
@@ -575,6 +579,15 @@ class Telemetry:
             return
         previous, self._status = self._status, status
         self._put(("status", float(t), str(status), previous))
+
+    def stream(self, t: float, authenticated: bool) -> None:
+        """Observer: whether the plant's stream is verified under its key (``authenticated`` or
+        ``unauthenticated``), a row of its own beside the status; logged when it changes."""
+        label = "authenticated" if authenticated else "unauthenticated"
+        if label == self._stream:
+            return
+        self._stream = label
+        self._put(("stream", float(t), label))
 
     def close(self, timeout: float = 5.0) -> None:
         """Send what is queued, flush and close the sink, waiting at most ``timeout`` seconds."""
@@ -780,6 +793,12 @@ class Telemetry:
                 cols.state(p.status, t, status)
                 level = "WARN" if status in WARNING_STATUSES else "INFO"
                 cols.text(p.observer_log, t, f"status {previous or 'start'} -> {status} at t={t:.6g} s", level)
+            elif kind == "stream":
+                _, t, label = item
+                cols.state(p.stream, t, label)
+                cols.text(
+                    p.observer_log, t, f"stream {label} at t={t:.6g} s", "INFO" if label == "authenticated" else "WARN"
+                )
         return cols
 
     def _send(self, rec: Any, cols: _Columns, styled: set[str]) -> None:

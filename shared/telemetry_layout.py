@@ -57,7 +57,10 @@ STATUS_COLORS: dict[str, int] = {
     "stale": 0xE45756FF,
     "unguaranteed": 0xEECA3BFF,
     "ended": 0x4C78A8FF,
+    "unproven": 0xB279A2FF,
 }
+#: Whether the stream was verified under the plant's key: its own timeline row, never mixed with the status.
+STREAM_COLORS: dict[str, int] = {"authenticated": 0x54A24BFF, "unauthenticated": 0xE45756FF}
 #: Statuses under which ``lower <= x <= upper`` is not proven (logged as warnings).
 WARNING_STATUSES = frozenset({"gap", "stale", "unguaranteed"})
 
@@ -91,6 +94,7 @@ class EntityPaths:
     accepted: str = "/observer/count/accepted"
     rejected: str = "/observer/count/rejected"
     status: str = "/observer/status"
+    stream: str = "/observer/stream"
     observer_log: str = "/observer/log"
 
 
@@ -153,6 +157,9 @@ def series_styles(paths: EntityPaths, design: Design) -> dict[str, Any]:
     styles[paths.status] = rr.StateConfiguration(
         values=list(STATUS_COLORS), colors=np.array(list(STATUS_COLORS.values()), dtype=np.uint32)
     )
+    styles[paths.stream] = rr.StateConfiguration(
+        values=list(STREAM_COLORS), colors=np.array(list(STREAM_COLORS.values()), dtype=np.uint32)
+    )
     return styles
 
 
@@ -191,7 +198,10 @@ def build_blueprint(paths: EntityPaths, design: Design) -> Any:
     inter = series("inter-event time [s]", [paths.inter_event])
     packets = series("packets: event-based vs periodic", [paths.sent, paths.periodic, paths.accepted, paths.rejected])
     status = rrb.StateTimelineView(
-        name="observer status", origin="/", contents=[paths.status], time_view=rrb.TimeAxis(view_range=whole)
+        name="observer status / stream",
+        origin="/",
+        contents=[paths.status, paths.stream],
+        time_view=rrb.TimeAxis(view_range=whole),
     )
     log = rrb.TextLogView(name="events and status", origin="/", contents=[paths.event_log, paths.observer_log])
     return rrb.Blueprint(

@@ -28,7 +28,7 @@ def _msg(t: float = 1.25, seq: int = 4, status: EstimateStatus = EstimateStatus.
 
 def test_columns_name_each_bound_after_its_state() -> None:
     assert columns(["H1", "H2"]) == [
-        "plant", "t", "status", "guaranteed",
+        "plant", "t", "status", "guaranteed", "authenticated",
         "H1_lower", "H1_upper", "H1_midpoint", "H2_lower", "H2_upper", "H2_midpoint",
         "seq",
     ]  # fmt: skip
@@ -58,6 +58,7 @@ def test_a_row_carries_every_value_of_the_estimate() -> None:
         (EstimateStatus.GAP, False),
         (EstimateStatus.STALE, False),
         (EstimateStatus.UNGUARANTEED, False),
+        (EstimateStatus.UNPROVEN, False),
         (EstimateStatus.WAITING, False),
     ],
 )
@@ -121,3 +122,14 @@ def test_the_three_sinks_hold_the_same_rows(tmp_path) -> None:
     table = pq.read_table(tmp_path / "e.parquet")
     assert table.column_names == cols and table.num_rows == len(rows)
     assert table.to_pylist() == rows  # typed: bool, int64 and float64 come back as they went in
+
+
+def test_authenticated_and_guaranteed_are_separate_columns() -> None:
+    """Issue 17: a guaranteed bracket of an unauthenticated stream is never shown as authenticated,
+    and an authenticated but unproven one never as guaranteed."""
+    from dataclasses import replace
+
+    plain = estimate_row("p", _msg(), ["a", "b"])
+    assert (plain["guaranteed"], plain["authenticated"]) == (True, False)
+    signed = estimate_row("p", replace(_msg(), status=EstimateStatus.UNPROVEN, authenticated=True), ["a", "b"])
+    assert (signed["status"], signed["guaranteed"], signed["authenticated"]) == ("unproven", False, True)
