@@ -2,6 +2,8 @@
 
 A thin command over :func:`etpo.shared.secure.make_dev_ca` (which documents every file); it
 needs nothing but the installed package, so it works from a wheel and in the Docker image.
+``--plant`` is required: the sensor credential opens the keys of the plant named, and every plant
+(``--plant '*'``) only when asked (issue 17: any holder of a ``*`` credential could write any plant).
 """
 
 from __future__ import annotations
@@ -38,9 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--plant",
-        default="*",
+        required=True,
         metavar="ID",
-        help="the plant whose keys the sensor and observer may write under router-secure (default: *, every plant)",
+        help="the plant whose keys the sensor credential may write under router-secure (required: a credential "
+        "for every plant only when asked, with --plant '*'; each plant's streams are also signed with its own "
+        "stream key, etpo keys new)",
     )
 
 

@@ -228,7 +228,7 @@ def test_a_wrong_password_fails_at_once_as_authentication_failed(pki, secured_ro
 def dev_ca(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The ``zenoh/`` directory of ``etpo dev-ca`` (tls-only configurations: ``transport/link/protocols``)."""
     out = tmp_path_factory.mktemp("dev-ca")
-    res, _ = _run("dev-ca", str(out))
+    res, _ = _run("dev-ca", "--plant", "*", str(out))
     assert res.returncode == 0, res.stderr
     return out / "zenoh"
 

@@ -230,7 +230,7 @@ def test_bad_arguments_are_one_line_errors_before_anything_is_written(
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["dev-ca", "OUT", "198.18.0.1"], "SAN '198.18.0.1' must start with IP: or DNS:"),
+        (["dev-ca", "--plant", "tank-1", "OUT", "198.18.0.1"], "SAN '198.18.0.1' must start with IP: or DNS:"),
         (["dev-ca", "--plant", "a/b", "OUT"], "invalid plant id 'a/b'"),
     ],
 )
@@ -307,3 +307,16 @@ def test_the_password_dictionary_round_trips_and_rejects_what_it_cannot_hold() -
     for bad in ({"a:b": "x"}, {"sensor": "x\ny"}, {"sensor": ""}):
         with pytest.raises(InputError):
             format_usrpwd(bad)
+
+
+def test_a_credential_for_every_plant_only_when_asked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 17: ``--plant`` is required, ``'*'`` opens every plant's keys, a named plant only its own."""
+    with pytest.raises(SystemExit) as info:
+        main(["dev-ca", str(tmp_path / "none")])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and err.count("\n") == 1 and "--plant" in err and not (tmp_path / "none").exists()
+    assert main(["dev-ca", "--plant", "*", str(tmp_path / "all")]) == 0
+    assert '"etpo/*/y"' in (tmp_path / "all" / "zenoh" / "router-secure.json5").read_text()
+    assert main(["dev-ca", "--plant", "tank-1", str(tmp_path / "one")]) == 0
+    rendered = (tmp_path / "one" / "zenoh" / "router-secure.json5").read_text()
+    assert '"etpo/tank-1/y"' in rendered and '"etpo/*/y"' not in rendered

@@ -36,7 +36,8 @@ OTHER_PLANT = PlantKeys.for_plant("tank-2")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """The etpo development CA and an unrelated CA, each with certificates and configurations."""
     base = tmp_path_factory.mktemp("pki")
-    return {"ca": make_dev_ca(base / "ca"), "other": make_dev_ca(base / "other-ca")}
+    # The sensor credential is issued for the plant named (issue 17: never every plant unless asked).
+    return {"ca": make_dev_ca(base / "ca", plant="tank-1"), "other": make_dev_ca(base / "other-ca", plant="tank-1")}
 
 
 def client_config(path: Path, endpoint: str, **overrides: object) -> zenoh.Config:
@@ -267,6 +268,7 @@ def test_acl_lets_only_the_sensor_publish_samples_and_only_the_observer_estimate
         # Forgeries first, then the legitimate messages: once these arrived, the forgeries had time to.
         observer.put(PLANT.samples, b"forged sample")
         observer.put(OTHER_PLANT.samples, b"forged sample, other plant")
+        sensor.put(OTHER_PLANT.samples, b"the tank-1 sensor credential writing tank-2")
         entities.append(observer.liveliness().declare_token(OTHER_PLANT.alive))
         sensor.put(PLANT.estimate, b"forged estimate")
         for i in range(3):
