@@ -585,9 +585,15 @@ class PlantState:
             s.observer.checked_until = t if self.attest_limit else math.inf
 
     def _proven_until(self, s: _Session) -> float:
-        """The latest plant time an estimate may be guaranteed at: the last attestation plus the law's
-        check period (a sampled monitor's check after it covers that long)."""
-        return s.attested + s.observer.check_period if self.attest_limit else math.inf
+        """The latest plant time an estimate may be guaranteed at: the last attestation (exact
+        monitor), or one check period past the last check it covers (a sampled monitor's check at
+        ``t_j`` proves the widened band on ``[t_j, t_j + h]``, the law's declared margin)."""
+        if not self.attest_limit:
+            return math.inf
+        h = s.observer.check_period
+        if h <= 0 or not math.isfinite(s.attested):
+            return s.attested
+        return (math.floor(s.attested / h + 1e-9) + 1) * h
 
     def _reprove(self, s: _Session, t_until: float, *, inclusive: bool) -> list[EstimateMessage]:
         """Publish again, with the status they now have, the grid estimates published ``unproven``

@@ -64,10 +64,12 @@ def test_every_session_arrives_whole_and_costs_more_on_the_wire_than_its_payload
         for r in case["rows"]:
             assert r["samples_sent"] > 0, r["plant_id"]
             assert r["samples_received"] == r["samples_sent"] and r["lost"] == 0, r["plant_id"]
-            # One output: 40 bytes while seq < 128, up to 42 below 65536 (docs/protocol.md).
-            assert 40 * r["samples_sent"] <= r["payload_bytes"] <= 42 * r["samples_sent"], r["plant_id"]
+            # One output: 42 bytes while seq < 128, up to 44 below 65536 (docs/protocol.md, v3 unsigned).
+            assert 42 * r["samples_sent"] <= r["sample_bytes"] <= 44 * r["samples_sent"], r["plant_id"]
+            # The payload counted is every message the sensor sent: samples, START, END and attestations.
+            assert r["payload_bytes"] == r["sample_bytes"] + r["status_bytes"] and r["attestations"] >= 0
             wire = r["wire"]
-            assert wire["tx_bytes"] >= r["payload_bytes"] + r["status_bytes"], r["plant_id"]
+            assert wire["tx_bytes"] >= r["payload_bytes"], r["plant_id"]
             assert wire["packets"] > r["samples_sent"] / 10, r["plant_id"]
     idle = report["idle"]
     assert idle["seconds"] == 3 and idle["bytes_per_s"] > 0  # keep-alives every lease / 4 = 2.5 s
@@ -126,7 +128,7 @@ def test_packets_without_namespaces_count_tcp_payload_through_a_loopback_relay(t
             wire = r["wire"]
             # Every payload byte crosses the relay, inside Zenoh's framing; the router answers too.
             assert wire["bytes"] > r["payload_bytes"], r["plant_id"]
-            assert wire["tx_bytes"] > r["payload_bytes"] + r["status_bytes"], r["plant_id"]
+            assert wire["tx_bytes"] > r["payload_bytes"], r["plant_id"]
             assert wire["rx_bytes"] > 0 and wire["rx_packets"] > 0, r["plant_id"]
     idle = report["idle"]
     assert idle["seconds"] == 3 and idle["bytes_per_s"] > 0

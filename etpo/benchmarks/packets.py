@@ -163,8 +163,11 @@ class RunResult:
     samples_sent: int = 0
     samples_received: int = 0
     lost: int = 0
+    #: Every payload byte the sensor sent: samples, and status messages (START, ATTEST, END).
     payload_bytes: int = 0
+    sample_bytes: int = 0
     status_bytes: int = 0
+    attestations: int = 0
     wire: Counters = field(default_factory=lambda: Counters(0, 0, 0, 0))
     wall_seconds: float = 0.0
     observer_status: str = "none"
@@ -395,8 +398,11 @@ def _measure(lab: _Lab, s: _Session, settings: PacketSettings) -> dict[str, floa
     s.result.wall_seconds = time.monotonic() - started
     summary = json.loads(s.summary.read_text())
     s.result.samples_sent = int(summary["samples_sent"])
-    s.result.payload_bytes = int(summary["payload_bytes"])
+    # Attestations are the price of "silence is checked" (issue 17): they count, with every status message.
+    s.result.sample_bytes = int(summary["payload_bytes"])
     s.result.status_bytes = int(summary["status_bytes"])
+    s.result.attestations = int(summary.get("attestations", 0))
+    s.result.payload_bytes = s.result.sample_bytes + s.result.status_bytes
     return idle
 
 
