@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from etpo.shared.event_law import REASON_NAMES, Event
+from etpo.shared.stream_auth import StreamKey, sign
 from etpo.shared.wire import (
     ESTIMATE_FIELDS,
     MAX_MAGNITUDE,
@@ -33,6 +34,7 @@ from etpo.shared.wire import (
     encode_sample,
 )
 
+KEY = StreamKey(bytes(32), "test")
 DID = "0123456789abcdef"
 #: Sequence numbers at every boundary of msgpack's integer forms.
 INTS = [0, 1, 127, 128, 255, 256, 65_535, 65_536, 2**32 - 1, 2**32, 2**63 - 1]
@@ -88,6 +90,7 @@ def test_every_canonical_valid_sample_is_decoded_with_decode_sample_s_values(r: 
                     payloads.append(
                         encode_sample(DID, session, Event(seq, float(rng.uniform(0, 1e4)), y, reason, output))
                     )
+                    payloads.append(sign(KEY, "p", payloads[-1]))  # the signed form: a 16-byte mac
     assert _check(SampleBatchDecoder(DID, r), payloads).all()
 
 
@@ -100,6 +103,8 @@ def test_mutated_samples_are_decoded_only_if_decode_sample_agrees() -> None:
         reason, output = int(rng.integers(0, 4)), int(rng.integers(-1, r))
         ev = Event(seq, float(rng.uniform(0, 50)), rng.uniform(0, 3, r), reason, output)
         b = bytearray(encode_sample(DID, SESSIONS[k % 3], ev))
+        if k % 2:
+            b = bytearray(sign(KEY, "p", bytes(b)))
         for _ in range(int(rng.integers(1, 3))):
             b[int(rng.integers(0, len(b)))] = int(rng.integers(0, 256))
         payloads.append(bytes(b))
@@ -183,11 +188,14 @@ def test_estimate_encoder_is_byte_identical_to_encode_estimate(n: int) -> None:
         up, lo = rng.uniform(0, 5, (k, n)), rng.uniform(0, 1, (k, n))
         up[:, 0], lo[:, 0] = 1e300, 0.0
         t = rng.uniform(0, 1e5, k)
-        got = enc.encode(np.full(k, session), seq, t, status, up, lo)
+        auth = np.arange(k) % 2
+        got = enc.encode(np.full(k, session), seq, t, status, up, lo, auth)
         for i in range(k):
             msg = EstimateMessage(session, int(seq[i]), float(t[i]), EstimateStatus(int(status[i])), up[i], lo[i],
-                                  0.5 * (up[i] + lo[i]))  # fmt: skip
+                                  0.5 * (up[i] + lo[i]), bool(auth[i]))  # fmt: skip
             assert got[i] == encode_estimate(DID, msg)
+            z = [*up[i].tolist(), *lo[i].tolist()]
+            assert enc.encode_one(session, int(seq[i]), float(t[i]), int(status[i]), z, bool(auth[i])) == got[i]
 
 
 def test_sessions_outside_the_4_byte_form_are_not_taken() -> None:
