@@ -143,8 +143,10 @@ def test_samples_that_only_a_cache_holds_reach_a_running_observer(
         for ev in events[k:]:
             samples.put(sample_message(design, SID, ev))
         status.put(status_message(design, SensorState.END, SID, events[-1].seq, design.scenario.horizon))
+        time.sleep(0.3)
+        token.undeclare()  # the sensor leaves after its END, as a real one does after --linger (an
+        # unauthenticated END ends --until-end only then, issue 17)
         assert observer.wait(30) == 0, observer.output
-        token.undeclare()
         for p in (samples, status, cached_only):
             p.undeclare()
     finally:
