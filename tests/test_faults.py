@@ -392,9 +392,11 @@ def test_duplicated_and_reordered_samples_over_zenoh_are_applied_once_in_order(l
         for i in order:
             samples.put(encode_sample(design.design_id, sid, ref.events[i]))
         status.put(st_(SensorState.END, ref.events[-1].seq, T))
+        time.sleep(0.3)
+        token.undeclare()  # the sensor leaves after END (an unauthenticated END ends --until-end then)
         assert obs.wait(30) == 0, obs.output
     finally:
-        for e in (samples, status, token):
+        for e in (samples, status):
             e.undeclare()
     plant = lab.summary("observer")["plants"]["dup"]
     assert plant["received"] == {"accepted": len(ref.events), "duplicate": 20}
