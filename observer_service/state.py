@@ -924,6 +924,7 @@ class PlantState:
             **{k: getattr(self, k) for k in _SNAPSHOT_COUNTS},
             "switches": [asdict(w) for w in self.switches],
             "retired": list(self._retired),
+            "conflict": self.conflict,
             "session": session,
         }
 
@@ -952,6 +953,8 @@ class PlantState:
             setattr(p, k, int(data[k]))
         p.switches = [SessionSwitch(**w) for w in data["switches"]]
         p._retired = dict.fromkeys(int(v) for v in data["retired"])
+        conflict = data.get("conflict")  # a withdrawal survives a restart (absent in older snapshots)
+        p.conflict = None if conflict is None else str(conflict)
         d = data["session"]
         if d is not None:
             obs = BracketObserver.restored(design, d["observer"])

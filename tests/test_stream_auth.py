@@ -346,3 +346,17 @@ def test_the_check_time_cuts_stop_at_the_attestation(tanks: tuple[Path, Path]) -
     assert np.all(cut.upper <= uncut.upper + 1e-12) and np.any(cut.upper < uncut.upper - 1e-9)
     limited.checked_until = t  # attested later: the same cuts as without a limit
     np.testing.assert_array_equal(limited.estimate(t).upper, cut.upper)
+
+
+def test_a_withdrawal_survives_a_checkpoint_and_a_key_is_never_in_one(design, events) -> None:
+    import json
+
+    plant = _keyed(design)
+    plant.on_status(_signed_status(design, SensorState.START), 0.0)
+    for ev in events[:4]:
+        plant.on_sample(_signed(design, ev), 0.0)
+    plant.on_status(_signed_status(design, SensorState.END, 1, 10.0), 0.0)  # below what was received
+    data = plant.snapshot()
+    assert data["conflict"] is not None and KEY.secret.hex() not in json.dumps(data)
+    back = PlantState.restore(data, design, publish_rate=0.0, gap_timeout=1.0, now=1.0)
+    assert back.conflict == plant.conflict and back.status == EstimateStatus.UNGUARANTEED

@@ -147,8 +147,10 @@ def _estimates(args: argparse.Namespace) -> int:
             if not changes or changes[-1][2] != label:
                 changes.append(list(last))
             # Final: the sensor ended its session, or the horizon is reached without a guarantee
-            # to wait for (a guaranteed estimate at the horizon still awaits the sensor's end).
-            if label == "ended" or (args.until_t is not None and t >= args.until_t and label != "guaranteed"):
+            # to wait for (a guaranteed estimate at the horizon still awaits the sensor's end, and an
+            # unproven one the attestation or END that covers it).
+            pending = ("guaranteed", "unproven")
+            if label == "ended" or (args.until_t is not None and t >= args.until_t and label not in pending):
                 done.set()
 
     sub = session.declare_subscriber(args.key, on_estimate)
