@@ -359,4 +359,5 @@ def test_a_withdrawal_survives_a_checkpoint_and_a_key_is_never_in_one(design, ev
     data = plant.snapshot()
     assert data["conflict"] is not None and KEY.secret.hex() not in json.dumps(data)
     back = PlantState.restore(data, design, publish_rate=0.0, gap_timeout=1.0, now=1.0)
-    assert back.conflict == plant.conflict and back.status == EstimateStatus.UNGUARANTEED
+    assert back.conflict == plant.conflict and back.status != EstimateStatus.GUARANTEED  # gap: it resyncs first
+    assert any(u.startswith("conflict:") for u in back.summary()["not_guaranteed_because"])
