@@ -44,10 +44,19 @@ class SensorEntities:
     status: Any
     tokens: list[Any]
 
-    def undeclare(self) -> None:
-        """Tokens first (an observer must see END before the sensor goes), then the publishers."""
+    def leave(self) -> None:
+        """Undeclare the tokens (after END), as a sensor leaving does; the publishers keep serving their caches.
+
+        An observer takes an unauthenticated END as the end of the stream only once its sensor has
+        left (``--until-end``: a forged END must not end a run whose sensor still sends).
+        """
         for token in self.tokens:
             token.undeclare()
+        self.tokens.clear()
+
+    def undeclare(self) -> None:
+        """Tokens first (an observer must see END before the sensor goes), then the publishers."""
+        self.leave()
         self.status.undeclare()
         self.samples.undeclare()
 

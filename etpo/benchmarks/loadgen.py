@@ -86,6 +86,9 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(report), flush=True)
             for ent, sid in zip(entities, sessions, strict=True):
                 ent.status.put(status_payload(design, sid, SensorState.END, per_plant - 1, horizon, horizon))
+            time.sleep(0.2)  # the ENDs on their way, the sensors leave (their caches stay until stopped)
+            for ent in entities:
+                ent.leave()
             stop.wait()
     finally:
         for ent in entities:
