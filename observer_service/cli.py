@@ -71,7 +71,7 @@ def format_report(summary: dict) -> str:
             f": not guaranteed because {why[0]}" + (f" (+{len(why) - 1} more)" if len(why) > 1 else "") if why else ""
         )
         auth = "authenticated" if p.get("authenticated") else "unauthenticated"
-        lines.append(f"observer {pid}: {p['status']}{because}, {auth} ({received}; lost {p['lost']}, gaps {p['gaps']})")
+        lines.append(f"observer {pid}: {p['status']}{because} ({received}; lost {p['lost']}, gaps {p['gaps']}), {auth}")
         if final is not None:
             lines.append(f"  t = {final['t']:g} s  lower {final['lower']}  upper {final['upper']}")
     if not summary["plants"]:
