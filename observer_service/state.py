@@ -530,7 +530,7 @@ class PlantState:
         return 0 if self._s is None else self._s.stream.gaps
 
     def on_status(self, payload: bytes, now: float) -> list[EstimateMessage]:
-        """A sensor status message (START, END or STOP)."""
+        """A sensor status message (START, ATTEST, RUNNING, END or STOP)."""
         try:
             self._check_tag(payload, "sensor status")
             st = decode_sensor_status(payload, design_id=self.design_id)
