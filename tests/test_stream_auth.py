@@ -155,6 +155,12 @@ def test_a_service_refuses_an_open_key_file_in_one_line(tmp_path: Path) -> None:
         p = _etpo(role, str(tmp_path / "d.toml"), "--key", str(key), cwd=tmp_path)
         lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
         assert p.returncode == 2 and len(lines) == 1 and "readable by others" in p.stderr, (role, p.stderr)
+    os.chmod(key, 0o600)
+    bad = [("--key", str(key), "--key-dir", str(tmp_path), "not both"), ("--attest-period", "-1", "--attest-period")]
+    for *flags, text in bad:
+        p = _etpo("sensor", str(tmp_path / "d.toml"), *flags, cwd=tmp_path)
+        lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+        assert p.returncode == 2 and len(lines) == 1 and text in p.stderr, (flags, p.stderr)
 
 
 # -- authenticated plants --------------------------------------------------------------------------
