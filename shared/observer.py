@@ -192,13 +192,18 @@ class BracketObserver:
         #: band at ``t = j * check_period`` (the sensor's checks, or under the exact monitor a grid of the
         #: design's own), and a predictive law checked every ``sample_period`` re-holds its drive there (0: none).
         self.check_period = cut_period(design)
+        #: Plant time up to which the sensor attested its checks (the observer service sets it): a silent
+        #: check time after it proves nothing, so no cut is taken there (``inf``: every check counts).
+        self.checked_until = math.inf
         # The state at the latest check time reached since the last sample: (t, q, c, qo, first empty cut).
         self._cut_memo: tuple[float, list[Any], list[Any], list[Any], float | None] | None = None
         # A predictive law checked every sample_period re-holds its drive at each check (snapshots keep it).
-        self._holds_checks = self._predictive and check_period(design) > 0
+        #: The sensor's own check period (0: the exact monitor), the margin an attestation extends to.
+        self.sensor_check_period = check_period(design)
+        self._holds_checks = self._predictive and self.sensor_check_period > 0
         # Under the exact monitor every instant is a silent check: between the grid's cuts the published
         # bracket is cut to the band too (not for min_inter_event > 0, whose band is not kept in the dead time).
-        self._publish_cuts = self.check_period > 0 and not self._holds_checks and check_period(design) == 0
+        self._publish_cuts = self.check_period > 0 and not self._holds_checks and self.sensor_check_period == 0
 
     @property
     def n(self) -> int:
@@ -362,6 +367,7 @@ class BracketObserver:
         C = self.design.system.C
         j = math.floor(a / h + 1e-9) + 1
         end = t + tol if at_t else t - tol
+        end = min(end, self.checked_until + tol)  # no cut at a check nobody attested
         while j * h < end:
             tj = min(j * h, t)  # a check within round-off of t is taken at t
             j += 1
@@ -607,7 +613,7 @@ class BracketObserver:
         up, lo = np.array(z[:n]), np.array(z[n:])
         if self._band is not None:  # a disturbance bound below 0 may pull the lower half under x >= 0
             lo = np.maximum(lo, 0.0)
-        if self._publish_cuts and self.samples_applied:
+        if self._publish_cuts and self.samples_applied and t <= self.checked_until:  # an attested instant
             up, lo = self._silence_cut(q, up, lo)
         return Estimate(t, up, lo, 0.5 * (up + lo))
 

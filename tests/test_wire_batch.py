@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from etpo.shared.event_law import REASON_NAMES, Event
+from etpo.shared.stream_auth import StreamKey, sign
 from etpo.shared.wire import (
     ESTIMATE_FIELDS,
     MAX_MAGNITUDE,
@@ -33,6 +34,7 @@ from etpo.shared.wire import (
     encode_sample,
 )
 
+KEY = StreamKey(bytes(32), "test")
 DID = "0123456789abcdef"
 #: Sequence numbers at every boundary of msgpack's integer forms.
 INTS = [0, 1, 127, 128, 255, 256, 65_535, 65_536, 2**32 - 1, 2**32, 2**63 - 1]
@@ -67,7 +69,12 @@ def test_the_tables_are_the_layouts_the_encoders_write() -> None:
     msg = EstimateMessage(2**31, 5, 1.5, EstimateStatus.GUARANTEED, np.ones(3), np.zeros(3), 0.5 * np.ones(3))
     dt, _ = canonical_dtype(ESTIMATE_FIELDS, 3, {"session": 4, "seq": 0})
     assert dt.itemsize == len(encode_estimate(DID, msg))
-    assert [n for n, _ in SAMPLE_FIELDS] == ["version", "design", "session", "seq", "t", "y", "reason", "output", "u"]
+    dt, _ = canonical_dtype(SAMPLE_FIELDS, 2, {"session": 4, "seq": 2}, {"u": 0, "mac": 0})
+    assert dt.itemsize == len(encode_sample(DID, 2**31, ev))
+    dt, _ = canonical_dtype(SAMPLE_FIELDS, 2, {"session": 4, "seq": 2}, {"u": 0, "mac": 16})
+    assert dt.itemsize == len(encode_sample(DID, 2**31, ev)) + 16  # signed: the tag's 16 bytes
+    names = ["version", "design", "session", "seq", "t", "y", "reason", "output", "u", "mac"]
+    assert [n for n, _ in SAMPLE_FIELDS] == names
 
 
 @pytest.mark.parametrize("r", [1, 2, 15])
@@ -83,6 +90,7 @@ def test_every_canonical_valid_sample_is_decoded_with_decode_sample_s_values(r: 
                     payloads.append(
                         encode_sample(DID, session, Event(seq, float(rng.uniform(0, 1e4)), y, reason, output))
                     )
+                    payloads.append(sign(KEY, "p", payloads[-1]))  # the signed form: a 16-byte mac
     assert _check(SampleBatchDecoder(DID, r), payloads).all()
 
 
@@ -95,6 +103,8 @@ def test_mutated_samples_are_decoded_only_if_decode_sample_agrees() -> None:
         reason, output = int(rng.integers(0, 4)), int(rng.integers(-1, r))
         ev = Event(seq, float(rng.uniform(0, 50)), rng.uniform(0, 3, r), reason, output)
         b = bytearray(encode_sample(DID, SESSIONS[k % 3], ev))
+        if k % 2:
+            b = bytearray(sign(KEY, "p", bytes(b)))
         for _ in range(int(rng.integers(1, 3))):
             b[int(rng.integers(0, len(b)))] = int(rng.integers(0, 256))
         payloads.append(bytes(b))
@@ -132,7 +142,7 @@ def test_samples_with_and_without_the_input_decode_as_decode_sample_does(m: int)
 )  # fmt: skip
 def test_values_decode_sample_refuses_are_refused(y: list[float], t: float) -> None:
     """Written with msgpack directly: the encoder would not produce them."""
-    data = msgpack.packb([PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 12, t, y, 0, -1, []], use_bin_type=True)
+    data = msgpack.packb([PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 12, t, y, 0, -1, [], b""], use_bin_type=True)
     with pytest.raises(WireError):
         decode_sample(data, design_id=DID, n_outputs=2)
     assert not SampleBatchDecoder(DID, 2).decode([data]).ok[0]
@@ -141,7 +151,7 @@ def test_values_decode_sample_refuses_are_refused(y: list[float], t: float) -> N
 def test_a_sequence_number_beyond_decode_sample_s_range_is_refused() -> None:
     """A gap given up at the top of the range asks for seq 2**63 next, which msgpack can write."""
     data = msgpack.packb(
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 2**63, 1.0, [0.5], 0, -1, []], use_bin_type=True
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 2**63, 1.0, [0.5], 0, -1, [], b""], use_bin_type=True
     )
     with pytest.raises(WireError):
         decode_sample(data, design_id=DID, n_outputs=1)
@@ -152,7 +162,7 @@ def test_other_encodings_of_a_valid_sample_take_the_full_path() -> None:
     """float32 values, another design, trailing or missing bytes are not the canonical layout."""
     dec = SampleBatchDecoder(DID, 1)
     as_f32 = msgpack.packb(
-        [PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 12, 1.0, [0.5], 0, -1, []], use_single_float=True
+        [PROTOCOL_VERSION, bytes.fromhex(DID), 77_777, 12, 1.0, [0.5], 0, -1, [], b""], use_single_float=True
     )
     assert decode_sample(as_f32, design_id=DID, n_outputs=1).event.t == 1.0
     canonical = encode_sample(DID, 77_777, Event(12, 1.0, np.array([0.5]), 0))
@@ -178,11 +188,14 @@ def test_estimate_encoder_is_byte_identical_to_encode_estimate(n: int) -> None:
         up, lo = rng.uniform(0, 5, (k, n)), rng.uniform(0, 1, (k, n))
         up[:, 0], lo[:, 0] = 1e300, 0.0
         t = rng.uniform(0, 1e5, k)
-        got = enc.encode(np.full(k, session), seq, t, status, up, lo)
+        auth = np.arange(k) % 2
+        got = enc.encode(np.full(k, session), seq, t, status, up, lo, auth)
         for i in range(k):
             msg = EstimateMessage(session, int(seq[i]), float(t[i]), EstimateStatus(int(status[i])), up[i], lo[i],
-                                  0.5 * (up[i] + lo[i]))  # fmt: skip
+                                  0.5 * (up[i] + lo[i]), bool(auth[i]))  # fmt: skip
             assert got[i] == encode_estimate(DID, msg)
+            z = [*up[i].tolist(), *lo[i].tolist()]
+            assert enc.encode_one(session, int(seq[i]), float(t[i]), int(status[i]), z, bool(auth[i])) == got[i]
 
 
 def test_sessions_outside_the_4_byte_form_are_not_taken() -> None:
