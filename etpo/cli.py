@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("etpo.design_tool.cli_check", "certify a gain computed elsewhere"),
     "sweep": ("etpo.design_tool.cli_sweep", "design over a range of alpha and tabulate the results"),
     "simulate": ("etpo.design_tool.cli_simulate", "run sensor and observer in one process, no network"),
+    "tune": ("etpo.design_tool.cli_tune", "find the event law and parameter with the fewest sends for an accuracy"),
     "fit": ("etpo.design_tool.cli_fit", "fit a model to a measured record and write a plant file with bounds"),
     "reproduce": ("etpo.design_tool.reproduce", "regenerate the paper's tables and figures"),
     "sensor": ("etpo.sensor_service.cli", "run the sensor service (plant + event law, publishes samples)"),

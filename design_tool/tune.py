@@ -1,0 +1,476 @@
+"""``etpo tune``'s search: for each event law, the parameter with the fewest transmissions that meets an accuracy.
+
+Each law has one searched parameter (:data:`FAMILIES`); a larger value means a wider band (or a
+longer period), so fewer transmissions and a wider bracket. The count is monotone in the
+parameter only roughly (an event moved in time changes the ones after it), so the search is:
+
+1. a coarse log grid over the law's range, evaluated from the cheapest end (largest value) down,
+   stopping :data:`EXTRA_BELOW` points after the first value that meets the SPEC;
+2. a log-bisection between that value and its cheaper, failing neighbour;
+3. the answer is the *evaluated* point meeting the SPEC with the fewest transmissions (ties: the
+   better accuracy), run once more to check that it reproduces (``verified``).
+
+A point meets the SPEC only when its run is guaranteed (the declared assumptions hold, the bracket
+held on the simulation's grid or covered every reading of a record) and every requirement's
+guaranteed half-width is within its bound (:class:`~etpo.design_tool.accuracy_spec.AccuracySpec`).
+A run is a simulation (:class:`Simulated`, :func:`~etpo.design_tool.simulation.simulate`) or the
+replay of a measured record (:class:`Recorded`, :func:`~etpo.design_tool.replay.replay`).
+
+Pure: no printing, no files (``progress`` is the caller's callback).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from etpo.design_tool.accuracy_spec import AccuracySpec
+from etpo.shared.design_file import Design
+from etpo.shared.errors import InputError
+from etpo.shared.laws import KINDS
+from etpo.shared.observer import bracket_tolerance
+from etpo.shared.readings import Reading
+from etpo.shared.sensor_core import ZenoError
+from etpo.shared.uncertainty import Uncertainty
+
+__all__ = [
+    "COARSE",
+    "EXTRA_BELOW",
+    "FAMILIES",
+    "REFINE",
+    "LawFamily",
+    "LawResult",
+    "Outcome",
+    "Point",
+    "Recorded",
+    "Scenario",
+    "Simulated",
+    "TuneResult",
+    "best_point",
+    "describe",
+    "law_design",
+    "search_scalar",
+    "tune",
+]
+
+#: Points of the coarse log grid, bisection steps, and grid points tried past the first that meets.
+COARSE = 12
+REFINE = 6
+EXTRA_BELOW = 2
+#: The ``mixed`` law's fixed relative half-width while its ``delta`` is searched.
+MIXED_REL = 0.05
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """One run of a law on a scenario: what was sent and the bracket it left.
+
+    Attributes
+    ----------
+    sends : int
+        Transmissions, the first one included.
+    t, upper, lower : ndarray
+        The bracket at the run's times (a simulation's dense grid, or every reading of a record).
+    valid : bool
+        The run is guaranteed and the bracket held (simulation) or covered every reading (record).
+    violations : int
+        Grid points where the true state left the bracket, or readings outside the output bracket.
+    note : str
+        Why the run is not valid (empty when it is).
+    """
+
+    sends: int
+    t: np.ndarray
+    upper: np.ndarray
+    lower: np.ndarray
+    valid: bool
+    violations: int
+    note: str = ""
+
+
+class Scenario(Protocol):
+    """Where a law is evaluated: a simulated scenario or a measured record."""
+
+    label: str
+
+    def run(self, design: Design) -> Outcome:
+        """Run ``design`` (its law) and return what it sent and the bracket."""
+        ...
+
+    def horizon(self, design: Design) -> float:
+        """The span of plant time a run covers (seconds)."""
+        ...
+
+    def output_scale(self, design: Design) -> float:
+        """A typical output magnitude (``max |y|``): the scale of a band's ``delta``."""
+        ...
+
+    def min_period(self, design: Design) -> float:
+        """The shortest period worth trying for the periodic law."""
+        ...
+
+
+@dataclass(frozen=True)
+class Simulated:
+    """The design's own scenario, simulated (:func:`~etpo.design_tool.simulation.simulate` options).
+
+    A run with more than ``max_events`` transmissions counts as not meeting any SPEC.
+    """
+
+    plant: str = "linear"
+    monitor: str = "exact"
+    h: float = 1e-3
+    max_events: int = 20_000
+    label: str = "simulated scenario"
+
+    def run(self, design: Design) -> Outcome:
+        from etpo.design_tool.simulation import simulate
+
+        try:
+            r = simulate(design, plant=self.plant, monitor=self.monitor, h=self.h, max_events=self.max_events)
+        except ZenoError:
+            return _overflow(self.max_events)
+        m = r.metrics
+        tol = float(bracket_tolerance(np.stack([r.x, r.upper])))
+        bad = int(np.count_nonzero(np.any((r.x > r.upper + tol) | (r.x < r.lower - tol), axis=1)))
+        notes = [*m.guarantee_notes, *(f"assumption failed: {f.name}" for f in m.failed_assumptions)]
+        if not m.bracket_held:
+            notes.append("the bracket broke")
+        valid = m.guaranteed and m.bracket_held
+        return Outcome(m.transmissions, r.t, r.upper, r.lower, valid, bad, "; ".join(notes))
+
+    def horizon(self, design: Design) -> float:
+        return float(design.scenario.horizon)
+
+    def output_scale(self, design: Design) -> float:
+        from etpo.shared.sensor_core import SampleSource
+
+        _, _, Y = SampleSource(design, plant=self.plant).trajectory(design.scenario.horizon / 500)
+        return float(np.max(np.abs(Y))) or 1.0
+
+    def min_period(self, design: Design) -> float:
+        return float(design.scenario.horizon) / 2000
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """A measured record, replayed (:func:`~etpo.design_tool.replay.replay` options)."""
+
+    readings: tuple[Reading, ...]
+    period: float
+    uncertainty: Uncertainty | None = None
+    input_band: float = 0.0
+    covered_band: float | None = None
+    label: str = "record"
+
+    def run(self, design: Design) -> Outcome:
+        from etpo.design_tool.replay import replay
+
+        r = replay(
+            design, list(self.readings), period=self.period, uncertainty=self.uncertainty,
+            input_band=self.input_band, covered_band=self.covered_band,
+        )  # fmt: skip
+        bad = int(np.count_nonzero(~r.covered))
+        notes = [*r.notes, *(f"assumption failed: {f['name']}" for f in r.failed_assumptions())]
+        valid = r.guaranteed and r.output_coverage == 1.0
+        return Outcome(len(r.events), r.t, r.upper, r.lower, valid, bad, "; ".join(notes) if not valid else "")
+
+    def horizon(self, design: Design) -> float:
+        return float(self.readings[-1].t - self.readings[0].t)
+
+    def output_scale(self, design: Design) -> float:
+        return float(max(np.max(np.abs(rd.y)) for rd in self.readings)) or 1.0
+
+    def min_period(self, design: Design) -> float:
+        return float(self.period)
+
+
+def _overflow(max_events: int) -> Outcome:
+    empty = np.empty((0, 0))
+    return Outcome(max_events + 1, np.empty(0), empty, empty, False, 0, f"more than {max_events} transmissions")
+
+
+@dataclass(frozen=True)
+class LawFamily:
+    """One law with its searched parameter (larger: fewer transmissions).
+
+    Attributes
+    ----------
+    kind : str
+        The law (:data:`etpo.shared.laws.KINDS`).
+    param : str
+        The searched parameter's name in reports (``alpha``, ``delta``, ``period``).
+    scale : {"alpha", "output", "period"}
+        What the search range is relative to: fixed ``[1e-3, 10]``, the output's magnitude, or
+        the scenario's time span.
+    """
+
+    kind: str
+    param: str
+    scale: str
+
+    def range(self, design: Design, scenario: Scenario) -> tuple[float, float]:
+        """``(lo, hi)`` of the coarse grid."""
+        if self.scale == "alpha":
+            return 1e-3, 10.0
+        if self.scale == "output":
+            ys = scenario.output_scale(design)
+            return 1e-4 * ys, 2.0 * ys
+        return scenario.min_period(design), 0.5 * scenario.horizon(design)
+
+
+#: The laws ``etpo tune`` searches, in report order.
+FAMILIES: dict[str, LawFamily] = {
+    "relative": LawFamily("relative", "alpha", "alpha"),
+    "absolute": LawFamily("absolute", "delta", "output"),
+    "mixed": LawFamily("mixed", "delta", "output"),
+    "predictive": LawFamily("predictive", "delta", "output"),
+    "periodic": LawFamily("periodic", "period", "period"),
+}
+
+
+def law_design(design: Design, kind: str, value: float, *, mixed_rel: float = MIXED_REL) -> Design:
+    """``design`` with law ``kind`` at parameter ``value`` (the other laws' parameters at their defaults).
+
+    ``relative``: ``alpha = value, beta = 1 + value`` (the design's ``delta`` kept as its guard);
+    ``absolute``, ``predictive`` (absolute width): ``delta = value``; ``mixed``: ``delta = value``
+    with ``rel = mixed_rel``; ``periodic``: ``period = value``. The gain ``L`` is the design's.
+    """
+    base: dict[str, Any] = {"kind": kind, "rule": "positive", "rel": 0.0, "width": "absolute", "period": 0.0}
+    v = float(value)
+    if kind == "relative":
+        guard = design.law.abs_threshold if design.law.kind == "relative" else 0.0
+        return design.with_law(**base, alpha=v, beta=1.0 + v, abs_threshold=guard)
+    if kind in ("absolute", "predictive"):
+        return design.with_law(**base, abs_threshold=v)
+    if kind == "mixed":
+        return design.with_law(**{**base, "rel": float(mixed_rel)}, abs_threshold=v)
+    if kind == "periodic":
+        return design.with_law(**{**base, "period": v}, abs_threshold=0.0)
+    raise InputError(f"unknown law {kind!r}: expected one of {', '.join(KINDS)}")
+
+
+@dataclass(frozen=True)
+class Point:
+    """One evaluated parameter of one law."""
+
+    kind: str
+    param: str
+    value: float
+    sends: int
+    achieved: tuple[float, ...]
+    valid: bool
+    violations: int
+    meets: bool
+    design_id: str
+    note: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "law": self.kind,
+            "param": self.param,
+            "value": self.value,
+            "sends": self.sends,
+            "achieved": list(self.achieved),
+            "valid": self.valid,
+            "violations": self.violations,
+            "meets": self.meets,
+            "design_id": self.design_id,
+            **({"note": self.note} if self.note else {}),
+        }
+
+
+@dataclass
+class LawResult:
+    """The search of one law: every point it evaluated, the best one, and whether it reproduced."""
+
+    kind: str
+    param: str
+    points: list[Point] = field(default_factory=list)
+    best: Point | None = None
+    verified: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "law": self.kind,
+            "param": self.param,
+            "best": None if self.best is None else self.best.to_dict(),
+            "verified": self.verified,
+            "evaluated": [p.to_dict() for p in sorted(self.points, key=lambda p: p.value)],
+        }
+
+
+@dataclass
+class TuneResult:
+    """What :func:`tune` found: per law, and the ranking of the laws that met the SPEC."""
+
+    spec: AccuracySpec
+    scenario: str
+    laws: dict[str, LawResult]
+    ranking: list[Point]
+    tuned: Design | None
+
+    @property
+    def winner(self) -> Point | None:
+        return self.ranking[0] if self.ranking else None
+
+    @property
+    def runner_up(self) -> Point | None:
+        return self.ranking[1] if len(self.ranking) > 1 else None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "spec": self.spec.text,
+            "scenario": self.scenario,
+            "winner": None if self.winner is None else self.winner.to_dict(),
+            "runner_up": None if self.runner_up is None else self.runner_up.to_dict(),
+            "tuned_design_id": None if self.tuned is None else self.tuned.design_id,
+            "laws": {k: v.to_dict() for k, v in self.laws.items()},
+        }
+
+
+class _Evaluator:
+    """Runs points and remembers them (a point's outcome does not depend on the SPEC's bounds)."""
+
+    def __init__(self, design: Design, scenario: Scenario, mixed_rel: float, cache: dict[Any, Outcome]) -> None:
+        self.design, self.scenario, self.mixed_rel, self.cache = design, scenario, mixed_rel, cache
+
+    def outcome(self, kind: str, value: float, *, fresh: bool = False) -> tuple[Design, Outcome]:
+        d = law_design(self.design, kind, value, mixed_rel=self.mixed_rel)
+        key = (d.design_id, id(self.scenario))
+        if fresh or key not in self.cache:
+            self.cache[key] = self.scenario.run(d)
+        return d, self.cache[key]
+
+    def point(self, fam: LawFamily, value: float, spec: AccuracySpec, *, fresh: bool = False) -> Point:
+        d, o = self.outcome(fam.kind, value, fresh=fresh)
+        if o.t.size:
+            horizon = self.scenario.horizon(d)
+            achieved = spec.achieved(o.t - o.t[0], o.upper, o.lower, d.system.C, horizon)
+        else:
+            achieved = tuple(np.inf for _ in spec.requirements)
+        meets = o.valid and spec.met(achieved)
+        return Point(fam.kind, fam.param, float(value), o.sends, achieved, o.valid, o.violations, meets,
+                     d.design_id, o.note)  # fmt: skip
+
+
+def _key(p: Point, spec: AccuracySpec) -> tuple[int, float]:
+    return p.sends, spec.worst_ratio(p.achieved)
+
+
+def search_scalar(visit: Callable[[float], Point], lo: float, hi: float, coarse: int, refine: int) -> list[Point]:
+    """Every point the search of the module docstring evaluates over ``[lo, hi]`` (steps 1 and 2).
+
+    ``visit(value)`` runs one value; a larger value is cheaper. The caller picks the best point.
+    """
+    grid = np.geomspace(hi, lo, coarse)
+    points: list[Point] = []
+    first = None
+    for k, v in enumerate(grid):
+        points.append(visit(float(v)))
+        if points[-1].meets and first is None:
+            first = k
+        if first is not None and k >= first + EXTRA_BELOW:
+            break
+    if first is not None and first > 0:  # bisect (log) between the first that meets and its failing neighbour
+        good, bad = float(grid[first]), float(grid[first - 1])
+        for _ in range(refine):
+            mid = float(np.sqrt(good * bad))
+            points.append(visit(mid))
+            if points[-1].meets:
+                good = mid
+            else:
+                bad = mid
+    return points
+
+
+def best_point(points: Iterable[Point], spec: AccuracySpec) -> Point | None:
+    """The point meeting ``spec`` with the fewest transmissions (ties: the better accuracy)."""
+    meeting = [p for p in points if p.meets]
+    return min(meeting, key=lambda p: _key(p, spec)) if meeting else None
+
+
+def _search(ev: _Evaluator, fam: LawFamily, spec: AccuracySpec, coarse: int, refine: int,
+            progress: Progress) -> LawResult:  # fmt: skip
+    lo, hi = fam.range(ev.design, ev.scenario)
+
+    def visit(v: float) -> Point:
+        p = ev.point(fam, v, spec)
+        progress(describe(p, spec))
+        return p
+
+    res = LawResult(fam.kind, fam.param, search_scalar(visit, lo, hi, coarse, refine))
+    best = best_point(res.points, spec)
+    if best is not None:
+        again = ev.point(fam, best.value, spec, fresh=True)  # the reported point, run once more
+        res.best, res.verified = best, (again.sends, again.achieved, again.meets) == (best.sends, best.achieved, True)
+    return res
+
+
+def describe(p: Point, spec: AccuracySpec) -> str:
+    """One progress line: ``absolute delta 0.01: 74 sends, x1 0.0093, x2 0.0084 (meets)``."""
+    ach = ", ".join(f"{q.label} {a:.4g}" for q, a in zip(spec.requirements, p.achieved, strict=True))
+    status = "meets" if p.meets else ("fails" if p.valid else f"not guaranteed: {p.note}")
+    return f"{p.kind} {p.param} {p.value:.4g}: {p.sends} sends, {ach} ({status})"
+
+
+def tune(
+    design: Design,
+    spec: AccuracySpec,
+    scenario: Scenario,
+    laws: Iterable[str] = KINDS,
+    progress: Progress | None = None,
+    *,
+    coarse: int = COARSE,
+    refine: int = REFINE,
+    mixed_rel: float = MIXED_REL,
+    cache: dict[Any, Outcome] | None = None,
+) -> TuneResult:
+    """Search every law of ``laws`` for the fewest transmissions meeting ``spec`` on ``scenario``.
+
+    Parameters
+    ----------
+    design : Design
+        Plant, gain and initial bracket; its law is replaced by each searched law.
+    spec : AccuracySpec
+    scenario : Scenario
+        :class:`Simulated` or :class:`Recorded`.
+    laws : iterable of str
+        Law kinds to search (default all of :data:`etpo.shared.laws.KINDS`).
+    progress : callable, optional
+        Called with one line per evaluated point.
+    coarse, refine : int
+        Points of the coarse grid and bisection steps.
+    mixed_rel : float
+        The ``mixed`` law's fixed relative half-width.
+    cache : dict, optional
+        Outcomes by design id, shared between calls (a benchmark's several accuracy levels).
+
+    Returns
+    -------
+    TuneResult
+        ``ranking``: each law's best point, fewest transmissions first; ``tuned``: the design of
+        the winner (None when no law meets ``spec``).
+
+    Raises
+    ------
+    InputError
+        An unknown law, ``coarse < 2`` or ``refine < 0``.
+    """
+    kinds = list(dict.fromkeys(laws))
+    bad = [k for k in kinds if k not in FAMILIES]
+    if bad or not kinds:
+        raise InputError(f"unknown law {bad[0] if bad else '(none)'!r}: expected some of {', '.join(FAMILIES)}")
+    if coarse < 2 or refine < 0:
+        raise InputError(f"the search needs coarse >= 2 and refine >= 0, got {coarse}, {refine}")
+    say = progress or (lambda _msg: None)
+    ev = _Evaluator(design, scenario, mixed_rel, {} if cache is None else cache)
+    results = {k: _search(ev, FAMILIES[k], spec, coarse, refine, say) for k in kinds}
+    ranking = sorted((r.best for r in results.values() if r.best is not None), key=lambda p: _key(p, spec))
+    tuned = law_design(design, ranking[0].kind, ranking[0].value, mixed_rel=mixed_rel) if ranking else None
+    return TuneResult(spec, scenario.label, results, ranking, tuned)
