@@ -141,20 +141,29 @@ class AccuracySpec:
         return self._stats(t, half_x, half_x @ np.asarray(C).T, horizon)
 
     def errors(
-        self, t: np.ndarray, estimate: np.ndarray, truth: np.ndarray, C: np.ndarray, horizon: float
+        self,
+        t: np.ndarray,
+        estimate: np.ndarray,
+        C: np.ndarray,
+        horizon: float,
+        *,
+        state: np.ndarray | None = None,
+        output: np.ndarray | None = None,
     ) -> tuple[float, ...]:
         """The same statistic of a point estimate's error ``|estimate - truth|`` (no guarantee).
 
-        ``truth`` is the true state ``(N, n)``, or the measured output ``(N, r)`` when the state is
-        unknown (then only output requirements can be scored; a state requirement scores ``inf``).
+        The truth is the true ``state`` ``(N, n)``, or, when the state is unknown (a record), the
+        measured ``output`` ``(N, r)``: then a state requirement scores ``inf``.
         """
-        est = np.asarray(estimate)
-        truth = np.asarray(truth)
-        C = np.asarray(C)
-        if truth.shape[1] == est.shape[1]:
-            ex, ey = np.abs(est - truth), np.abs(est @ C.T - truth @ C.T)
+        est = np.asarray(estimate, dtype=float)
+        C = np.asarray(C, dtype=float)
+        if state is not None:
+            x = np.asarray(state, dtype=float)
+            ex, ey = np.abs(est - x), np.abs((est - x) @ C.T)
+        elif output is not None:
+            ex, ey = np.full_like(est, np.inf), np.abs(est @ C.T - np.asarray(output, dtype=float))
         else:
-            ex, ey = np.full_like(est, np.inf), np.abs(est @ C.T - truth)
+            raise ValueError("errors() needs the true state or the measured output")
         return self._stats(t, ex, ey, horizon)
 
     def _stats(self, t: np.ndarray, vx: np.ndarray, vy: np.ndarray, horizon: float) -> tuple[float, ...]:

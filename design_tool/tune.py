@@ -5,7 +5,8 @@ longer period), so fewer transmissions and a wider bracket. The count is monoton
 parameter only roughly (an event moved in time changes the ones after it), so the search is:
 
 1. a coarse log grid over the law's range, evaluated from the cheapest end (largest value) down,
-   stopping :data:`EXTRA_BELOW` points after the first value that meets the SPEC;
+   stopping :data:`EXTRA_BELOW` points after the first value that meets the SPEC, or when
+   :data:`PLATEAU` points in a row bought no accuracy;
 2. a log-bisection between that value and its cheaper, failing neighbour;
 3. the answer is the *evaluated* point meeting the SPEC with the fewest transmissions (ties: the
    better accuracy), run once more to check that it reproduces (``verified``).
@@ -40,6 +41,7 @@ __all__ = [
     "COARSE",
     "EXTRA_BELOW",
     "FAMILIES",
+    "PLATEAU",
     "REFINE",
     "LawFamily",
     "LawResult",
@@ -59,7 +61,8 @@ __all__ = [
 #: Points of the coarse log grid, bisection steps, and grid points tried past the first that meets.
 COARSE = 12
 REFINE = 6
-EXTRA_BELOW = 2
+EXTRA_BELOW = 1
+PLATEAU = 3
 #: The ``mixed`` law's fixed relative half-width while its ``delta`` is searched.
 MIXED_REL = 0.05
 
@@ -363,10 +366,21 @@ def _key(p: Point, spec: AccuracySpec) -> tuple[int, float]:
     return p.sends, spec.worst_ratio(p.achieved)
 
 
-def search_scalar(visit: Callable[[float], Point], lo: float, hi: float, coarse: int, refine: int) -> list[Point]:
+def search_scalar(
+    visit: Callable[[float], Point],
+    lo: float,
+    hi: float,
+    coarse: int,
+    refine: int,
+    spec: AccuracySpec,
+    max_sends: int | None = None,
+) -> list[Point]:
     """Every point the search of the module docstring evaluates over ``[lo, hi]`` (steps 1 and 2).
 
-    ``visit(value)`` runs one value; a larger value is cheaper. The caller picks the best point.
+    ``visit(value)`` runs one value; a larger value is cheaper. The descent also stops when
+    :data:`PLATEAU` points in a row improved the worst requirement by less than 2 % in all (more
+    transmissions no longer buy accuracy: the bound is set by something else), or past a point
+    with more than ``max_sends`` transmissions. The caller picks the best point.
     """
     grid = np.geomspace(hi, lo, coarse)
     points: list[Point] = []
@@ -376,6 +390,10 @@ def search_scalar(visit: Callable[[float], Point], lo: float, hi: float, coarse:
         if points[-1].meets and first is None:
             first = k
         if first is not None and k >= first + EXTRA_BELOW:
+            break
+        if max_sends is not None and points[-1].sends > max_sends:
+            break
+        if first is None and k >= PLATEAU and _stalled(points[-PLATEAU - 1 :], spec):
             break
     if first is not None and first > 0:  # bisect (log) between the first that meets and its failing neighbour
         good, bad = float(grid[first]), float(grid[first - 1])
@@ -389,6 +407,14 @@ def search_scalar(visit: Callable[[float], Point], lo: float, hi: float, coarse:
     return points
 
 
+def _stalled(last: list[Point], spec: AccuracySpec) -> bool:
+    """The last points are all valid and their worst ratio improved by less than 2 % over the run."""
+    if not all(p.valid for p in last):
+        return False
+    ratios = [spec.worst_ratio(p.achieved) for p in last]
+    return min(ratios[1:]) >= 0.98 * ratios[0]
+
+
 def best_point(points: Iterable[Point], spec: AccuracySpec) -> Point | None:
     """The point meeting ``spec`` with the fewest transmissions (ties: the better accuracy)."""
     meeting = [p for p in points if p.meets]
@@ -396,7 +422,7 @@ def best_point(points: Iterable[Point], spec: AccuracySpec) -> Point | None:
 
 
 def _search(ev: _Evaluator, fam: LawFamily, spec: AccuracySpec, coarse: int, refine: int,
-            progress: Progress) -> LawResult:  # fmt: skip
+            progress: Progress, max_sends: int | None) -> LawResult:  # fmt: skip
     lo, hi = fam.range(ev.design, ev.scenario)
 
     def visit(v: float) -> Point:
@@ -404,7 +430,7 @@ def _search(ev: _Evaluator, fam: LawFamily, spec: AccuracySpec, coarse: int, ref
         progress(describe(p, spec))
         return p
 
-    res = LawResult(fam.kind, fam.param, search_scalar(visit, lo, hi, coarse, refine))
+    res = LawResult(fam.kind, fam.param, search_scalar(visit, lo, hi, coarse, refine, spec, max_sends))
     best = best_point(res.points, spec)
     if best is not None:
         again = ev.point(fam, best.value, spec, fresh=True)  # the reported point, run once more
@@ -430,6 +456,7 @@ def tune(
     refine: int = REFINE,
     mixed_rel: float = MIXED_REL,
     cache: dict[Any, Outcome] | None = None,
+    max_sends: int | None = None,
 ) -> TuneResult:
     """Search every law of ``laws`` for the fewest transmissions meeting ``spec`` on ``scenario``.
 
@@ -450,6 +477,8 @@ def tune(
         The ``mixed`` law's fixed relative half-width.
     cache : dict, optional
         Outcomes by design id, shared between calls (a benchmark's several accuracy levels).
+    max_sends : int, optional
+        Stop a law's descent past a point with more transmissions than this.
 
     Returns
     -------
@@ -470,7 +499,7 @@ def tune(
         raise InputError(f"the search needs coarse >= 2 and refine >= 0, got {coarse}, {refine}")
     say = progress or (lambda _msg: None)
     ev = _Evaluator(design, scenario, mixed_rel, {} if cache is None else cache)
-    results = {k: _search(ev, FAMILIES[k], spec, coarse, refine, say) for k in kinds}
+    results = {k: _search(ev, FAMILIES[k], spec, coarse, refine, say, max_sends) for k in kinds}
     ranking = sorted((r.best for r in results.values() if r.best is not None), key=lambda p: _key(p, spec))
     tuned = law_design(design, ranking[0].kind, ranking[0].value, mixed_rel=mixed_rel) if ranking else None
     return TuneResult(spec, scenario.label, results, ranking, tuned)

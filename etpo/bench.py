@@ -16,6 +16,8 @@ Offline, in this process (no transport):
 - ``design``: design time against plant size, LMI and LP (:mod:`etpo.benchmarks.design_scaling`).
 - ``simulate``: wall time of one offline simulation run (:mod:`etpo.benchmarks.simulate_speed`).
 - ``telemetry``: what dense Rerun logging costs the caller (:mod:`etpo.benchmarks.telemetry_cost`).
+- ``accuracy``: transmissions per event law at equal guaranteed accuracy, with wire bytes through the
+  ``packets`` lab (:mod:`etpo.benchmarks.equal_accuracy`).
 
 Every subcommand prints a Markdown report on stdout (``--json``: the full report as JSON instead),
 progress on stderr, and with ``--report FILE.md`` also writes the Markdown to a file. ``--quick``
@@ -151,6 +153,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     _add_soak(sub, common)
     _add_offline(sub, offline)
+    _add_accuracy(sub, offline)
+
+
+def _add_accuracy(sub: Any, offline: argparse.ArgumentParser) -> None:
+    ac = sub.add_parser(
+        "accuracy", parents=[offline], help="transmissions and wire bytes per law at equal guaranteed accuracy"
+    )
+    ac.add_argument(
+        "--plot-dir", default="runs/bench", metavar="DIR", help="where the PNG curves go (default runs/bench)"
+    )
+    ac.add_argument("--no-plot", action="store_true", help="skip the PNG curves")
+    ac.add_argument(
+        "--wire",
+        # packets.WIRE_MODES and off, spelled out (importing packets here would load numpy for every command).
+        choices=("auto", "netns", "loopback", "off"),
+        help="measure bytes through the packets lab (default auto; --quick: off)",
+    )
 
 
 def _add_soak(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -324,6 +343,19 @@ def _telemetry(args: argparse.Namespace, report: dict[str, Any]) -> str:
     return tables.telemetry_cost_text(report)
 
 
+def _accuracy(args: argparse.Namespace, report: dict[str, Any]) -> str:
+    from etpo.benchmarks import equal_accuracy, equal_accuracy_report
+
+    wire = args.wire or ("off" if args.quick else "auto")
+    report.update(
+        equal_accuracy.run_equal_accuracy(quick=args.quick, progress=_progress, wire=None if wire == "off" else wire)
+    )
+    if not args.no_plot:
+        base = Path(args.report).parent if args.report else Path.cwd()
+        report["plots"] = equal_accuracy_report.plot_scenarios(report, Path(args.plot_dir), base)
+    return equal_accuracy_report.accuracy_text(report)
+
+
 #: subcommand -> the function that runs it, fills the report and returns its Markdown.
 _RUNNERS = {
     "packets": _packets,
@@ -333,6 +365,7 @@ _RUNNERS = {
     "design": _design,
     "simulate": _simulate,
     "telemetry": _telemetry,
+    "accuracy": _accuracy,
 }
 
 

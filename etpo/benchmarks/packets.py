@@ -285,11 +285,15 @@ class _CaseObservers:
         self.work = lab.workdir / case.name
         self.work.mkdir(exist_ok=True)
         self.paths = {"positive": self.work / "design.toml", "paper": self.work / "design-literal.toml"}
+        # Only the designs the plan's runs load (the idle session loads the default one): a law of
+        # another kind than relative has no literal rule (etpo bench accuracy runs such plans).
+        rules = {"positive", *(run.rule for run in plan.runs)}
         save_design(case.design, self.paths["positive"])
-        save_design(case.literal, self.paths["paper"])
+        if "paper" in rules:
+            save_design(case.literal, self.paths["paper"])
         rate = GRID_POINTS / case.horizon
         self.children: dict[str, Child] = {}
-        for rule, tag in _RULE_TAGS:
+        for rule, tag in (rt for rt in _RULE_TAGS if rt[0] in rules):
             self.children[rule] = lab.spawn(
                 f"{case.name}-observer-{tag}",
                 "observer",
@@ -311,7 +315,9 @@ class _CaseObservers:
         for child in self.children.values():
             child.proc.send_signal(signal.SIGTERM)
         for rule, tag in _RULE_TAGS:
-            child = self.children[rule]
+            child = self.children.get(rule)
+            if child is None:
+                continue
             try:
                 child.proc.wait(timeout=_STOP)
             except subprocess.TimeoutExpired:
