@@ -123,9 +123,12 @@ def _wire_text(wire: dict[str, Any]) -> list[str]:
     lines = ["## Bytes on the wire (one level per scenario)", "", f"Measured: {wire['wire_method']}.", ""]
     lines += ["| scenario | law | level | tuned sends | lab samples | wire bytes | bytes at tuned sends |"]
     lines += ["|---|---|---|---|---|---|---|"]
+    notes: dict[str, str] = {}
     for name, s in wire["scenarios"].items():
         for r in s["sessions"]:
-            lab = r.get("samples_sent", "-")
+            if "not_in_lab" in r:
+                notes[r["law"]] = r["not_in_lab"]
+            lab = r.get("samples_sent", "not run (note)" if "not_in_lab" in r else "-")
             measured = r.get("wire_bytes", "-")
             priced = r.get("bytes_at_tuned_sends", r.get("estimated_wire_bytes"))
             priced_s = "-" if priced is None else f"{priced:.0f}"
@@ -142,4 +145,5 @@ def _wire_text(wire: dict[str, Any]) -> list[str]:
                 f"| {name} | (estimated) | | | | {s['estimated_from']}'s intercept + "
                 f"{s['overhead_per_sample']:.1f} B/sample overhead + own payload | |"
             )
+    lines += [f"- {law} not run in the lab: {why}; priced by the fitted line." for law, why in notes.items()]
     return [*lines, ""]

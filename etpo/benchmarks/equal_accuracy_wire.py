@@ -7,7 +7,8 @@ lab's sensor simulates the *linear* plant, so for the three tanks (whose tuned c
 nonlinear plant) the table prices the tuned count with that line. The record cannot be replayed by
 the lab's sensor: its bytes are the three tanks' fitted intercept and per-sample overhead (slope
 minus the mean payload per sample) plus the exact payload of the record's own samples, encoded
-with :func:`etpo.shared.wire.encode_sample` (they carry the input too).
+with :func:`etpo.shared.wire.encode_sample` (they carry the input too). A law the lab's sensor
+cannot run (:data:`LAB_SKIP`, with the reason) is priced by its scenario's line as well.
 """
 
 from __future__ import annotations
@@ -20,10 +21,16 @@ import numpy as np
 from etpo.benchmarks.equal_accuracy import AccuracyScenario
 from etpo.design_tool.tune import FAMILIES, law_design
 
-__all__ = ["WALL", "measure_wire"]
+__all__ = ["LAB_SKIP", "WALL", "measure_wire"]
 
 #: Wall seconds per sensor session.
 WALL = 2.0
+#: Laws the lab's sensor service cannot run today, and why: priced by the scenario's fitted line
+#: (a sample's encoding does not depend on the law).
+LAB_SKIP = {
+    "predictive": "etpo sensor exits when it logs the band of a predictive law "
+    "(sensor_service/service.py, _publish_events: event_law.band refuses a prediction-centred band)",
+}
 
 
 def measure_wire(
@@ -41,19 +48,26 @@ def measure_wire(
     from etpo.benchmarks.stats import fit_line
 
     plans, where = [], []
+    skipped: dict[str, list[tuple[str, float, int]]] = {}
     for scn, res in zip(scenarios, results, strict=True):
         if scn.example is None or not res["rows"]:
             continue
-        row = res["rows"][min(row_index, len(res["rows"]) - 1)]
-        for kind in FAMILIES:
-            cell = row["laws"].get(kind)
-            if cell is None:
-                continue
-            d = law_design(scn.design, kind, cell["value"])
-            case = Case(f"acc-{scn.name}-{kind}", scn.example, d)
-            run = PolicyRun("tuned", f"{kind} {cell['param']} {cell['value']:.4g}", "event")
-            plans.append(packets.CasePlan(case, cell["sends"], DeadbandTuning(0.0, 0, 0, 0, (0.0, 0.0)), (run,)))
-            where.append((scn.name, kind, row["level"], cell["sends"]))
+        k_wire = min(row_index, len(res["rows"]) - 1)
+        for k, row in enumerate(res["rows"]):
+            # Every law at the wire level; the periodic law at the other levels too (more points for the line).
+            for kind in FAMILIES if k == k_wire else ("periodic",):
+                cell = row["laws"].get(kind)
+                if cell is None:
+                    continue
+                if kind in LAB_SKIP:
+                    skipped.setdefault(scn.name, []).append((kind, row["level"], cell["sends"]))
+                    continue
+                d = law_design(scn.design, kind, cell["value"])
+                case = Case(f"acc-{scn.name}-{kind}-{k}", scn.example, d)
+                run = PolicyRun("tuned", f"{kind} {cell['param']} {cell['value']:.4g}", "event")
+                tuning = DeadbandTuning(0.0, 0, 0, 0, (0.0, 0.0))  # no deadband baseline in these plans
+                plans.append(packets.CasePlan(case, cell["sends"], tuning, (run,)))
+                where.append((scn.name, kind, row["level"], cell["sends"]))
     if not plans:
         return {}
     settings = packets.PacketSettings(wall=WALL, idle_seconds=1.0, wire=wire)
@@ -74,14 +88,25 @@ def measure_wire(
                 "violations": None if r["accuracy"] is None else r["accuracy"]["violations"],
             }
         )
-    out: dict[str, Any] = {"wire_mode": lab["wire_mode"], "wire_method": lab["wire_method"], "scenarios": {}}
+    every = [r for rows in sessions.values() for r in rows]
+    pooled = fit_line([r["samples_sent"] for r in every], [r["wire_bytes"] for r in every])
+    out: dict[str, Any] = {
+        "wire_mode": lab["wire_mode"],
+        "wire_method": lab["wire_method"],
+        "pooled_fit": None if pooled is None else pooled.to_dict(),
+        "scenarios": {},
+    }
     for name, rows in sessions.items():
-        fit = fit_line([r["samples_sent"] for r in rows], [r["wire_bytes"] for r in rows])
+        own = fit_line([r["samples_sent"] for r in rows], [r["wire_bytes"] for r in rows])
+        fit = own or pooled  # one session (or one count) only: the line through every session of the run
         payload = float(np.mean([r["payload_bytes"] / max(r["samples_sent"], 1) for r in rows]))
+        for kind, level, tuned in skipped.get(name, []):
+            rows.append({"law": kind, "level": level, "tuned_sends": tuned, "not_in_lab": LAB_SKIP[kind]})
         for r in rows:  # the tuned run's sends (nonlinear plant for the tanks) priced by the fitted line
             r["bytes_at_tuned_sends"] = None if fit is None else fit.intercept + fit.slope * r["tuned_sends"]
         out["scenarios"][name] = {
             "fit": None if fit is None else fit.to_dict(),
+            "fit_over": "this scenario's sessions" if own is not None else "every session of the run",
             "payload_per_sample": payload,
             "sessions": rows,
         }
