@@ -105,3 +105,40 @@ def test_the_target_check_fails_where_it_must() -> None:
     assert all(t["ok"] for t in tie)  # a handful each: a tie is allowed
     worse = _targets(_row(relative=None, mixed=None, predictive=None, absolute=4, periodic=3), record=False)
     assert [t["ok"] for t in worse] == [False]
+
+
+def test_wire_bytes_come_from_the_lab_sessions_and_a_fitted_line(
+    quick: tuple[dict[str, Any], Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The lab is replaced by a fake with a known cost (1000 B + 200 B per sample): the plans it gets (every law
+    at the level but the ones the lab cannot run), the fitted line and the record's estimate follow from it."""
+    from etpo.benchmarks import equal_accuracy_wire, packets
+
+    rep, out = quick
+    seen: list[packets.CasePlan] = []
+
+    def fake(plans: list[packets.CasePlan], settings: packets.PacketSettings, **_: Any) -> dict[str, Any]:
+        seen.extend(plans)
+        rows = [{"offline": {"transmissions": p.budget}, "samples_sent": p.budget, "samples_received": p.budget,
+                 "payload_bytes": 60 * p.budget, "wire": {"bytes": 1000 + 200 * p.budget}, "accuracy": None}
+                for p in plans]  # fmt: skip
+        return {"wire_mode": "fake", "wire_method": "fake", "cases": [{"rows": [r]} for r in rows]}
+
+    monkeypatch.setattr(packets, "run_packets", fake)
+    scenarios = equal_accuracy.make_scenarios(out)
+    wire = equal_accuracy_wire.measure_wire(scenarios, rep["scenarios"], wire="loopback", progress=lambda _m: None,
+                                            row_index=0)  # fmt: skip
+    ex1 = rep["scenarios"][0]["rows"][0]["laws"]
+    expected = {k for k, v in ex1.items() if v is not None and k != ZOH and k not in equal_accuracy_wire.LAB_SKIP}
+    assert {p.case.design.law.kind for p in seen if p.case.example == "academic"} == expected
+    assert all(p.case.design.law.kind not in equal_accuracy_wire.LAB_SKIP for p in seen)
+    fit = wire["scenarios"]["example1"]["fit"]
+    assert fit["intercept"] == pytest.approx(1000) and fit["slope"] == pytest.approx(200)
+    for r in wire["scenarios"]["example1"]["sessions"]:
+        assert r["bytes_at_tuned_sends"] == pytest.approx(1000 + 200 * r["tuned_sends"])
+    assert any("not_in_lab" in r for r in wire["scenarios"]["example1"]["sessions"]) == (ex1["predictive"] is not None)
+    rec = wire["scenarios"]["record"]
+    assert rec["overhead_per_sample"] == pytest.approx(140)  # 200 B per sample on the wire, 60 B of it payload
+    for r in rec["sessions"]:
+        assert r["estimated_wire_bytes"] == pytest.approx(1000 + 140 * r["tuned_sends"] + r["payload_bytes"])
+        assert 40 * r["tuned_sends"] < r["payload_bytes"] < 200 * r["tuned_sends"]
