@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from etpo.shared.errors import InputError
+from etpo.shared.model import PositiveSystem
 
 __all__ = ["AccuracySpec", "Requirement"]
 
@@ -128,6 +129,11 @@ class AccuracySpec:
             if key in seen[:k]:
                 raise InputError(f"--accuracy names {reqs[k].label} twice; give one requirement per state or output")
         return cls(tuple(reqs))
+
+    @classmethod
+    def for_system(cls, text: str, system: PositiveSystem) -> AccuracySpec:
+        """:meth:`parse` for a :class:`~etpo.shared.model.PositiveSystem` (its sizes and names)."""
+        return cls.parse(text, n=system.n, r=system.r, state_names=system.state_names, output_names=system.output_names)
 
     def with_bound(self, bound: float) -> AccuracySpec:
         """The same requirements, every bound set to ``bound`` (one accuracy level of a benchmark)."""

@@ -98,10 +98,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.mixed_rel > 0 or args.mixed_rel == float("inf"):
         raise InputError(f"--mixed-rel must be a positive number, got {args.mixed_rel}")
     design = load_design(args.design)
-    sysm = design.system
-    spec = AccuracySpec.parse(
-        args.accuracy, n=sysm.n, r=sysm.r, state_names=sysm.state_names, output_names=sysm.output_names
-    )
+    spec = AccuracySpec.for_system(args.accuracy, design.system)
     design, scenario = _scenario(design, args)
 
     def progress(msg: str) -> None:

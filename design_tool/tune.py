@@ -378,8 +378,9 @@ def search_scalar(
     """Every point the search of the module docstring evaluates over ``[lo, hi]`` (steps 1 and 2).
 
     ``visit(value)`` runs one value; a larger value is cheaper. The descent also stops when
-    :data:`PLATEAU` points in a row improved the worst requirement by less than 2 % in all (more
-    transmissions no longer buy accuracy: the bound is set by something else), or past a point
+    :data:`PLATEAU` points in a row, each sending more than the initial sample, improved the worst
+    requirement by less than 2 % in all (more transmissions no longer buy accuracy: the bound is
+    set by something else), or past a point
     with more than ``max_sends`` transmissions. The caller picks the best point.
     """
     grid = np.geomspace(hi, lo, coarse)
@@ -408,8 +409,10 @@ def search_scalar(
 
 
 def _stalled(last: list[Point], spec: AccuracySpec) -> bool:
-    """The last points are all valid and their worst ratio improved by less than 2 % over the run."""
-    if not all(p.valid for p in last):
+    """The last points are all valid, each sent more than the initial sample, and their worst ratio
+    improved by less than 2 % over the run (with only the initial sample the band has not yet
+    been reached: a smaller value will make the law send)."""
+    if not all(p.valid and p.sends > 1 for p in last):
         return False
     ratios = [spec.worst_ratio(p.achieved) for p in last]
     return min(ratios[1:]) >= 0.98 * ratios[0]

@@ -170,3 +170,26 @@ def test_tune_on_the_record_replays_it_and_exits_1_when_nothing_meets(
 def test_unknown_law_in_the_api_is_an_input_error(ex1: Design) -> None:
     with pytest.raises(InputError, match="unknown law 'bogus'"):
         tune(ex1, AccuracySpec.parse(SPEC, n=2, r=1), Simulated(), ["bogus"])
+
+
+def test_the_descent_stops_on_a_plateau_but_not_before_the_law_sends() -> None:
+    """A law whose accuracy no longer improves (mixed's relative floor) stops; one that has sent only its initial
+    sample so far (the band not reached yet) goes on down the grid."""
+    from etpo.design_tool.tune import PLATEAU, search_scalar
+
+    spec = AccuracySpec.parse("x1<=0.01", n=1, r=1)
+
+    def run(curve: Any) -> list[Point]:
+        return search_scalar(lambda v: Point("mixed", "delta", v, *curve(v)), 1e-4, 1.0, 12, 0, spec)
+
+    def point(sends: int, acc: float) -> tuple[int, tuple[float, ...], bool, int, bool, str]:
+        return sends, (acc,), True, 0, acc <= 0.01, "id"
+
+    def plateau(v: float) -> Any:
+        return point(12, 0.05) if v < 0.3 else point(1, 1.0)
+
+    def cheap_end(v: float) -> Any:
+        return point(1, 1.0) if v > 1e-3 else point(500, 0.005)
+
+    assert len(run(plateau)) == 2 + PLATEAU + 1  # 2 one-sample points, then PLATEAU + 1 at 12 sends: stop
+    assert run(cheap_end)[-1].meets  # ten one-sample points in a row did not stop it
