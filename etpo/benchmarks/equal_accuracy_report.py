@@ -120,6 +120,8 @@ def accuracy_text(report: dict[str, Any]) -> str:
 def _wire_text(wire: dict[str, Any]) -> list[str]:
     if not wire:
         return ["Wire bytes: not measured in this run (`--quick` or `--wire off`).", ""]
+    if "error" in wire:
+        return [f"Wire bytes: the lab failed in this run ({wire['error']}).", ""]
     lines = ["## Bytes on the wire (one level per scenario)", "", f"Measured: {wire['wire_method']}.", ""]
     lines += ["| scenario | law | level | tuned sends | lab samples | wire bytes | bytes at tuned sends |"]
     lines += ["|---|---|---|---|---|---|---|"]

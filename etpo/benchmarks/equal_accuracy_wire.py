@@ -20,6 +20,7 @@ import numpy as np
 
 from etpo.benchmarks.equal_accuracy import AccuracyScenario
 from etpo.design_tool.tune import FAMILIES, law_design
+from etpo.processes import ChildError
 
 __all__ = ["LAB_SKIP", "WALL", "measure_wire"]
 
@@ -53,7 +54,9 @@ def measure_wire(
         if scn.example is None or not res["rows"]:
             continue
         k_wire = min(row_index, len(res["rows"]) - 1)
-        for k, row in enumerate(res["rows"]):
+        order = [k_wire, *(k for k in range(len(res["rows"])) if k != k_wire)]  # the wire level's laws first
+        for k in order:
+            row = res["rows"][k]
             # Every law at the wire level; the periodic law at the other levels too (more points for the line).
             for kind in FAMILIES if k == k_wire else ("periodic",):
                 cell = row["laws"].get(kind)
@@ -71,7 +74,11 @@ def measure_wire(
     if not plans:
         return {}
     settings = packets.PacketSettings(wall=WALL, idle_seconds=1.0, wire=wire)
-    lab = packets.run_packets(plans, settings, progress=progress)
+    try:
+        lab = packets.run_packets(plans, settings, progress=progress)
+    except ChildError as exc:  # the offline tables stand; the report says why there are no bytes
+        progress(f"the lab failed, no wire bytes in this run: {exc}")
+        return {"error": str(exc)}
     sessions: dict[str, list[dict[str, Any]]] = {}
     for (name, kind, level, tuned), case in zip(where, lab["cases"], strict=True):
         r = case["rows"][0]
