@@ -67,8 +67,12 @@ class Requirement:
 
     @property
     def text(self) -> str:
+        return self.render(f"{self.bound:g}")
+
+    def render(self, bound: str) -> str:
+        """The requirement as SPEC text with ``bound`` written for its bound (``x1<=B@T/2``)."""
         at = ("T" if self.settle == 1 else f"T/{1 / self.settle:g}") if self.of_horizon else f"{self.settle:g}"
-        return f"{'mean:' if self.mean else ''}{self.label}<={self.bound:g}" + (f"@{at}" if self.settle else "")
+        return f"{'mean:' if self.mean else ''}{self.label}<={bound}" + (f"@{at}" if self.settle else "")
 
     def statistic(self, t: np.ndarray, values: np.ndarray, horizon: float) -> float:
         """Worst (or mean) of ``values`` (one per time ``t``) over ``t >= settle``."""
@@ -93,6 +97,10 @@ class AccuracySpec:
     @property
     def text(self) -> str:
         return ",".join(r.text for r in self.requirements)
+
+    def template(self, bound: str = "B") -> str:
+        """The SPEC with every bound written as ``bound`` (a benchmark's levels fill it in)."""
+        return ",".join(r.render(bound) for r in self.requirements)
 
     @classmethod
     def parse(

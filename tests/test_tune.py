@@ -102,6 +102,8 @@ def test_the_spec_parses_names_settling_times_and_the_mean_form() -> None:
     vals = spec.achieved(t, up, lo, np.array([[1.0, 0.0]]), 4.0)
     assert vals == pytest.approx((1.0, 1.0, 0.625))
     assert not spec.met(vals) and spec.with_bound(1.0).met(vals)
+    assert spec.template() == "x1<=B@T/4,H2<=B@T/4,mean:y1<=B@T/4"
+    assert spec.text == "x1<=0.01@T/4,H2<=0.02@T/4,mean:y1<=3@T/4"
     assert AccuracySpec.parse("y1<=1.5@100", n=2, r=1).requirements[0].settle_time(400.0) == 100.0
 
 

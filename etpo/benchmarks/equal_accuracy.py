@@ -373,7 +373,7 @@ def run_scenario(scn: AccuracyScenario, *, quick: bool, progress: Progress) -> d
         "scenario": scn.name,
         "title": scn.title,
         "design_id": scn.design.design_id,
-        "spec": scn.spec.text,
+        "spec": scn.spec.template(),
         "unit": scn.unit,
         "note": scn.note,
         "rows": rows,

@@ -54,7 +54,7 @@ def plot_scenarios(report: dict[str, Any], plot_dir: Path, base: Path) -> dict[s
         }
         unit = f" [{res['unit']}]" if res["unit"] else ""
         fig = levels_figure(
-            levels, sends, title=res["title"], xlabel=f"guaranteed accuracy level ({res['spec']}){unit}"
+            levels, sends, title=res["title"], xlabel=f"guaranteed accuracy level B ({res['spec']}){unit}"
         )
         path = save_figure(fig, plot_dir / f"equal_accuracy_{res['scenario']}.png")
         out[res["scenario"]] = os.path.relpath(path, base)
@@ -76,7 +76,7 @@ def accuracy_text(report: dict[str, Any]) -> str:
     heads = [_HEAD[k] for k in [*FAMILIES, ZOH]]
     for res in report["scenarios"]:
         unit = f" [{res['unit']}]" if res["unit"] else ""
-        lines += [f"## {res['title']}", "", f"Accuracy: `{res['spec']}` with the bound set to each level{unit}."]
+        lines += [f"## {res['title']}", "", f"Accuracy: `{res['spec']}`, B = each level{unit}."]
         if res["note"]:
             lines.append(f"Note: {res['note']}.")
         lines.append("")
