@@ -134,18 +134,9 @@ def _scenario(design: Design, args: argparse.Namespace) -> tuple[Design, Scenari
     for dest, default in _SIMULATOR_FLAGS:
         if getattr(args, dest) != default:
             raise InputError(f"--{dest} is for the simulator: a --replay runs the record's readings")
-    from etpo.shared.readings import record_readings
     from etpo.shared.readings_cli import record_setup
 
-    setup = record_setup(args.replay, args, design)
-    unc = setup.plant_file.uncertainty if setup.plant_file is not None else None
-    readings = tuple(record_readings(setup.record))
-    if len(readings) < 2:
-        raise InputError(f"--replay {args.replay!r}: the record needs at least two readings")
-    rec = Recorded(
-        readings, setup.record.period, unc, setup.input_band, setup.covered_band, label=f"record {args.replay}"
-    )
-    return design, rec
+    return design, Recorded.from_setup(record_setup(args.replay, args, design), f"record {args.replay}")
 
 
 def _scenario_table(design: Design, path: str) -> PlantScenario:

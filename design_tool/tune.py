@@ -22,8 +22,10 @@ Pure: no printing, no files (``progress`` is the caller's callback).
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -34,6 +36,7 @@ from etpo.shared.errors import InputError
 from etpo.shared.laws import KINDS
 from etpo.shared.observer import bracket_tolerance
 from etpo.shared.readings import Reading
+from etpo.shared.readings_cli import RecordSetup
 from etpo.shared.sensor_core import ZenoError
 from etpo.shared.uncertainty import Uncertainty
 
@@ -170,6 +173,35 @@ class Recorded:
     input_band: float = 0.0
     covered_band: float | None = None
     label: str = "record"
+
+    @classmethod
+    def from_files(cls, record: str | Path, design: Design, plant_file: str | Path | None = None) -> Recorded:
+        """The record at ``record`` with the column mapping and bounds of ``plant_file``'s ``[record]``
+        table (what ``etpo tune --replay RECORD --plant-file PLANT`` reads).
+
+        Raises
+        ------
+        InputError
+            A bad record, plant file or column, bounds other than the design's, or under two readings.
+        """
+        from etpo.shared.readings_cli import record_setup
+
+        flags = argparse.Namespace(
+            plant_file=None if plant_file is None else str(plant_file), time_column=None, output_columns=None,
+            input_columns=None, input_band=None,
+        )  # fmt: skip
+        return cls.from_setup(record_setup(str(record), flags, design), f"record {record}")
+
+    @classmethod
+    def from_setup(cls, setup: RecordSetup, label: str) -> Recorded:
+        """A loaded record (:func:`etpo.shared.readings_cli.record_setup`: readings, bounds, input band)."""
+        from etpo.shared.readings import record_readings
+
+        readings = tuple(record_readings(setup.record))
+        if len(readings) < 2:
+            raise InputError(f"{label}: at least two readings are needed")
+        unc = setup.plant_file.uncertainty if setup.plant_file is not None else None
+        return cls(readings, setup.record.period, unc, setup.input_band, setup.covered_band, label=label)
 
     def run(self, design: Design) -> Outcome:
         from etpo.design_tool.replay import replay

@@ -195,3 +195,21 @@ def test_the_descent_stops_on_a_plateau_but_not_before_the_law_sends() -> None:
 
     assert len(run(plateau)) == 2 + PLATEAU + 1  # 2 one-sample points, then PLATEAU + 1 at 12 sends: stop
     assert run(cheap_end)[-1].meets  # ten one-sample points in a row did not stop it
+
+
+def test_scenario_takes_another_files_scenario_table(tmp_path: Path, capsys: Any, ex1: Design) -> None:
+    path, out = tmp_path / "d.toml", tmp_path / "t.toml"
+    save_design(ex1, path)
+    other = tmp_path / "s.toml"
+    other.write_text("[scenario]\nx0 = [1.0, 1.0]\nhorizon = 20.0\n")
+    argv = ["tune", str(path), "--accuracy", "x1<=0.05@T/2", "--laws", "periodic", "--quiet", "--out", str(out)]
+    assert main([*argv, "--scenario", str(other), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    tuned = load_design(out)
+    assert tuned.scenario.horizon == 20.0 and list(tuned.scenario.x0) == [1.0, 1.0]
+    np.testing.assert_array_equal(tuned.scenario.xhat0, ex1.scenario.xhat0)  # the design's own initial bracket
+    assert s["winner"]["sends"] == simulate(tuned).metrics.transmissions
+    other.write_text("[plant]\nA = [[-1.0]]\n")
+    assert main([*argv, "--scenario", str(other)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no [scenario] table" in err[0]

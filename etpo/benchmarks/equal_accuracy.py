@@ -32,7 +32,7 @@ import sys
 import tempfile
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -164,13 +164,9 @@ def _three_tanks() -> AccuracyScenario:
 
 
 def _record(workdir: Path) -> AccuracyScenario:
-    import argparse
-
     from etpo.cli import main as etpo_main
     from etpo.resources import example_record
     from etpo.shared.design_file import load_design
-    from etpo.shared.readings import record_readings
-    from etpo.shared.readings_cli import record_setup
 
     record = example_record("cascaded_tanks") / "estimation.csv"
     plant, design = workdir / "tanks.toml", workdir / "tanks-design.toml"
@@ -182,19 +178,7 @@ def _record(workdir: Path) -> AccuracyScenario:
             if etpo_main(argv) != 0:
                 raise RuntimeError(f"etpo {' '.join(argv)} failed")
     d = load_design(design)
-    ns = argparse.Namespace(
-        plant_file=str(plant), time_column=None, output_columns=None, input_columns=None, input_band=None
-    )
-    setup = record_setup(str(record), ns, d)
-    unc = setup.plant_file.uncertainty if setup.plant_file is not None else None
-    runner = Recorded(
-        tuple(record_readings(setup.record)),
-        setup.record.period,
-        unc,
-        setup.input_band,
-        setup.covered_band,
-        label="cascaded-tanks record",
-    )
+    runner = replace(Recorded.from_files(record, d, plant), label="cascaded-tanks record")
     spec = AccuracySpec.parse("mean:y1<=1@T/2", n=d.system.n, r=d.system.r)
     note = "time-averaged output half-width: saturated readings (y = 10 V) prove only y >= 10"
     return AccuracyScenario(
