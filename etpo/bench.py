@@ -10,19 +10,20 @@
   (:mod:`etpo.benchmarks.throughput`).
 - ``soak``: many plants for a long plant time through one router, checked plant by plant against
   offline runs, with memory growth per process (:mod:`etpo.benchmarks.soak`).
+- ``accuracy``: transmissions per event law at equal guaranteed accuracy (searched offline), with wire
+  bytes of one level per scenario through the ``packets`` lab (:mod:`etpo.benchmarks.equal_accuracy`).
 
 Offline, in this process (no transport):
 
 - ``design``: design time against plant size, LMI and LP (:mod:`etpo.benchmarks.design_scaling`).
 - ``simulate``: wall time of one offline simulation run (:mod:`etpo.benchmarks.simulate_speed`).
 - ``telemetry``: what dense Rerun logging costs the caller (:mod:`etpo.benchmarks.telemetry_cost`).
-- ``accuracy``: transmissions per event law at equal guaranteed accuracy, with wire bytes through the
-  ``packets`` lab (:mod:`etpo.benchmarks.equal_accuracy`).
 
 Every subcommand prints a Markdown report on stdout (``--json``: the full report as JSON instead),
 progress on stderr, and with ``--report FILE.md`` also writes the Markdown to a file. ``--quick``
 is the smoke version CI runs (under a minute each). The exit code is 1 when a benchmark's own
-checks fail (soak checks, simulation targets, uncertified designs, dropped telemetry).
+checks fail (soak checks, simulation targets, uncertified designs, dropped telemetry, a bracket
+violation or a reading outside the bracket at equal accuracy).
 """
 
 from __future__ import annotations
@@ -43,8 +44,9 @@ __all__ = ["DESCRIPTION", "add_arguments", "run"]
 
 DESCRIPTION = (
     "Benchmarks on the real transport: packets and bytes on the wire per sampling policy (with accuracy), "
-    "publish-to-estimate latency against a raw Zenoh ping-pong, observer throughput for many plants and a "
-    "soak run checked plant by plant; offline: design time against plant size, simulation speed and the "
+    "publish-to-estimate latency against a raw Zenoh ping-pong, observer throughput for many plants, a "
+    "soak run checked plant by plant, and transmissions and bytes per event law at equal guaranteed accuracy; "
+    "offline: design time against plant size, simulation speed and the "
     "cost of telemetry."
 )
 

@@ -142,3 +142,24 @@ def test_wire_bytes_come_from_the_lab_sessions_and_a_fitted_line(
     for r in rec["sessions"]:
         assert r["estimated_wire_bytes"] == pytest.approx(1000 + 140 * r["tuned_sends"] + r["payload_bytes"])
         assert 40 * r["tuned_sends"] < r["payload_bytes"] < 200 * r["tuned_sends"]
+
+
+def test_a_failed_lab_keeps_the_offline_tables_and_says_why(
+    quick: tuple[dict[str, Any], Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from etpo.benchmarks import equal_accuracy_wire, packets
+    from etpo.benchmarks.equal_accuracy_report import accuracy_text
+    from etpo.processes import ChildError
+
+    rep, out = quick
+
+    def broken(*_a: Any, **_k: Any) -> dict[str, Any]:
+        raise ChildError("recorder was not ready within 62 s")
+
+    monkeypatch.setattr(packets, "run_packets", broken)
+    wire = equal_accuracy_wire.measure_wire(
+        equal_accuracy.make_scenarios(out), rep["scenarios"], wire="loopback", progress=lambda _m: None
+    )
+    assert wire == {"error": "recorder was not ready within 62 s"}
+    text = accuracy_text({**rep, "wire": wire})
+    assert "the lab failed in this run (recorder was not ready within 62 s)" in text and "| level |" in text
