@@ -26,7 +26,7 @@ import argparse
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -39,6 +39,9 @@ from etpo.shared.readings import Reading
 from etpo.shared.readings_cli import RecordSetup
 from etpo.shared.sensor_core import ZenoError
 from etpo.shared.uncertainty import Uncertainty
+
+if TYPE_CHECKING:
+    from etpo.design_tool.replay import ReplayResult
 
 __all__ = [
     "COARSE",
@@ -55,6 +58,7 @@ __all__ = [
     "Simulated",
     "TuneResult",
     "best_point",
+    "cache_key",
     "describe",
     "law_design",
     "search_scalar",
@@ -203,13 +207,17 @@ class Recorded:
         unc = setup.plant_file.uncertainty if setup.plant_file is not None else None
         return cls(readings, setup.record.period, unc, setup.input_band, setup.covered_band, label=label)
 
-    def run(self, design: Design) -> Outcome:
+    def replay(self, design: Design) -> ReplayResult:
+        """:func:`~etpo.design_tool.replay.replay` of the record under ``design``'s law."""
         from etpo.design_tool.replay import replay
 
-        r = replay(
+        return replay(
             design, list(self.readings), period=self.period, uncertainty=self.uncertainty,
             input_band=self.input_band, covered_band=self.covered_band,
         )  # fmt: skip
+
+    def run(self, design: Design) -> Outcome:
+        r = self.replay(design)
         bad = int(np.count_nonzero(~r.covered))
         notes = [*r.notes, *(f"assumption failed: {f['name']}" for f in r.failed_assumptions())]
         valid = r.guaranteed and r.output_coverage == 1.0
@@ -369,6 +377,11 @@ class TuneResult:
         }
 
 
+def cache_key(design: Design, scenario: Scenario) -> tuple[str, int]:
+    """The key of one run in :func:`tune`'s ``cache``: the law's design id on one scenario object."""
+    return design.design_id, id(scenario)
+
+
 class _Evaluator:
     """Runs points and remembers them (a point's outcome does not depend on the SPEC's bounds)."""
 
@@ -377,7 +390,7 @@ class _Evaluator:
 
     def outcome(self, kind: str, value: float, *, fresh: bool = False) -> tuple[Design, Outcome]:
         d = law_design(self.design, kind, value, mixed_rel=self.mixed_rel)
-        key = (d.design_id, id(self.scenario))
+        key = cache_key(d, self.scenario)
         if fresh or key not in self.cache:
             self.cache[key] = self.scenario.run(d)
         return d, self.cache[key]

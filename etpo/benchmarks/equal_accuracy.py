@@ -46,6 +46,7 @@ from etpo.design_tool.tune import (
     Recorded,
     Simulated,
     best_point,
+    cache_key,
     law_design,
     search_scalar,
     tune,
@@ -222,17 +223,7 @@ def _zoh_outcome(scn: AccuracyScenario, period: float, spec: AccuracySpec, cache
     key = ("zoh", d.design_id)
     if key not in cache:
         if isinstance(scn.runner, Recorded):
-            from etpo.design_tool.replay import replay
-
-            r = scn.runner
-            rep = replay(
-                d,
-                list(r.readings),
-                period=r.period,
-                uncertainty=r.uncertainty,
-                input_band=r.input_band,
-                covered_band=r.covered_band,
-            )
+            rep = scn.runner.replay(d)
             held = InputSchedule(np.array([ev.t for ev in rep.events]), np.array([ev.u for ev in rep.events]))
             sc = scn.design.scenario
             dz = scn.design.with_scenario(type(sc)(sc.x0, sc.xhat0, sc.xlow0, sc.horizon, held))
@@ -347,7 +338,7 @@ def run_scenario(scn: AccuracyScenario, *, quick: bool, progress: Progress) -> d
             "best_etpo": min(band)[1] if band else None,
             "violations": sum(p.violations for p in every if p.valid),
             "evaluated": len(every) + len(zoh_pts),
-            "unmeasured": _unmeasured(scn, res.laws),
+            "unmeasured": _unmeasured(scn, res.laws, cache),
         }
         row["targets"] = _targets(row, isinstance(scn.runner, Recorded))
         cells = ", ".join(f"{k} {v['sends']}" if v else f"{k} -" for k, v in laws.items())
@@ -364,7 +355,7 @@ def run_scenario(scn: AccuracyScenario, *, quick: bool, progress: Progress) -> d
     }
 
 
-def _unmeasured(scn: AccuracyScenario, laws: dict[str, Any]) -> dict[str, list[float]] | None:
+def _unmeasured(scn: AccuracyScenario, laws: dict[str, Any], cache: dict[Any, Any]) -> dict[str, list[float]] | None:
     """For the tanks: the half-width range after ``T/2`` of each unmeasured state over every law's best point."""
     if scn.name != "three_tanks":
         return None
@@ -373,7 +364,8 @@ def _unmeasured(scn: AccuracyScenario, laws: dict[str, Any]) -> dict[str, list[f
         if lr.best is None:
             continue
         d = law_design(scn.design, lr.kind, lr.best.value)
-        o = scn.runner.run(d)
+        key = cache_key(d, scn.runner)  # the search's own run of this point
+        o = cache[key] if key in cache else scn.runner.run(d)
         half = 0.5 * (o.upper - o.lower)[o.t >= 0.5 * scn.runner.horizon(d)]
         for i, name in ((0, "H1"), (2, "H3")):
             vals.setdefault(name, []).append(float(np.max(half[:, i])))

@@ -127,7 +127,6 @@ def measure_wire(
 
 def _record_estimate(scn: AccuracyScenario, row: dict[str, Any], tanks: dict[str, Any]) -> dict[str, Any]:
     """The record's bytes per law: the three tanks' intercept and per-sample overhead, plus its own payload."""
-    from etpo.design_tool.replay import replay
     from etpo.design_tool.tune import Recorded
     from etpo.shared.wire import encode_sample
 
@@ -141,10 +140,7 @@ def _record_estimate(scn: AccuracyScenario, row: dict[str, Any], tanks: dict[str
         if cell is None:
             continue
         d = law_design(scn.design, kind, cell["value"])
-        rep = replay(
-            d, list(r.readings), period=r.period, uncertainty=r.uncertainty, input_band=r.input_band,
-            covered_band=r.covered_band,
-        )  # fmt: skip
+        rep = r.replay(d)
         payload = sum(len(encode_sample(d.design_id, 1, ev)) for ev in rep.events)
         est.append(
             {
