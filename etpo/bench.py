@@ -10,6 +10,8 @@
   (:mod:`etpo.benchmarks.throughput`).
 - ``soak``: many plants for a long plant time through one router, checked plant by plant against
   offline runs, with memory growth per process (:mod:`etpo.benchmarks.soak`).
+- ``accuracy``: transmissions per event law at equal guaranteed accuracy (searched offline), with wire
+  bytes of one level per scenario through the ``packets`` lab (:mod:`etpo.benchmarks.equal_accuracy`).
 
 Offline, in this process (no transport):
 
@@ -20,7 +22,8 @@ Offline, in this process (no transport):
 Every subcommand prints a Markdown report on stdout (``--json``: the full report as JSON instead),
 progress on stderr, and with ``--report FILE.md`` also writes the Markdown to a file. ``--quick``
 is the smoke version CI runs (under a minute each). The exit code is 1 when a benchmark's own
-checks fail (soak checks, simulation targets, uncertified designs, dropped telemetry).
+checks fail (soak checks, simulation targets, uncertified designs, dropped telemetry, a bracket
+violation or a reading outside the bracket at equal accuracy).
 """
 
 from __future__ import annotations
@@ -41,8 +44,9 @@ __all__ = ["DESCRIPTION", "add_arguments", "run"]
 
 DESCRIPTION = (
     "Benchmarks on the real transport: packets and bytes on the wire per sampling policy (with accuracy), "
-    "publish-to-estimate latency against a raw Zenoh ping-pong, observer throughput for many plants and a "
-    "soak run checked plant by plant; offline: design time against plant size, simulation speed and the "
+    "publish-to-estimate latency against a raw Zenoh ping-pong, observer throughput for many plants, a "
+    "soak run checked plant by plant, and transmissions and bytes per event law at equal guaranteed accuracy; "
+    "offline: design time against plant size, simulation speed and the "
     "cost of telemetry."
 )
 
@@ -151,6 +155,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     _add_soak(sub, common)
     _add_offline(sub, offline)
+    _add_accuracy(sub, offline)
+
+
+def _add_accuracy(sub: Any, offline: argparse.ArgumentParser) -> None:
+    ac = sub.add_parser(
+        "accuracy", parents=[offline], help="transmissions and wire bytes per law at equal guaranteed accuracy"
+    )
+    ac.add_argument(
+        "--plot-dir", default="runs/bench", metavar="DIR", help="where the PNG curves go (default runs/bench)"
+    )
+    ac.add_argument("--no-plot", action="store_true", help="skip the PNG curves")
+    ac.add_argument(
+        "--wire",
+        # packets.WIRE_MODES and off, spelled out (importing packets here would load numpy for every command).
+        choices=("auto", "netns", "loopback", "off"),
+        help="measure bytes through the packets lab (default auto; --quick: off)",
+    )
 
 
 def _add_soak(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -324,6 +345,19 @@ def _telemetry(args: argparse.Namespace, report: dict[str, Any]) -> str:
     return tables.telemetry_cost_text(report)
 
 
+def _accuracy(args: argparse.Namespace, report: dict[str, Any]) -> str:
+    from etpo.benchmarks import equal_accuracy, equal_accuracy_report
+
+    wire = args.wire or ("off" if args.quick else "auto")
+    report.update(
+        equal_accuracy.run_equal_accuracy(quick=args.quick, progress=_progress, wire=None if wire == "off" else wire)
+    )
+    if not args.no_plot:
+        base = Path(args.report).parent if args.report else Path.cwd()
+        report["plots"] = equal_accuracy_report.plot_scenarios(report, Path(args.plot_dir), base)
+    return equal_accuracy_report.accuracy_text(report)
+
+
 #: subcommand -> the function that runs it, fills the report and returns its Markdown.
 _RUNNERS = {
     "packets": _packets,
@@ -333,6 +367,7 @@ _RUNNERS = {
     "design": _design,
     "simulate": _simulate,
     "telemetry": _telemetry,
+    "accuracy": _accuracy,
 }
 
 
