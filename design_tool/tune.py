@@ -61,6 +61,7 @@ __all__ = [
     "cache_key",
     "describe",
     "law_design",
+    "search_counts",
     "search_scalar",
     "tune",
 ]
@@ -250,7 +251,7 @@ class LawFamily:
         The searched parameter's name in reports (``alpha``, ``delta``, ``period``).
     scale : {"alpha", "output", "period"}
         What the search range is relative to: fixed ``[1e-3, 10]``, the output's magnitude, or
-        the scenario's time span.
+        the scenario's time span (periods up to twice the horizon: one sample).
     """
 
     kind: str
@@ -264,7 +265,8 @@ class LawFamily:
         if self.scale == "output":
             ys = scenario.output_scale(design)
             return 1e-4 * ys, 2.0 * ys
-        return scenario.min_period(design), 0.5 * scenario.horizon(design)
+        # Up to twice the horizon: the best periodic sensor may need only t0 (or t0 and T).
+        return scenario.min_period(design), 2.0 * scenario.horizon(design)
 
 
 #: The laws ``etpo tune`` searches, in report order.
@@ -453,6 +455,44 @@ def search_scalar(
     return points
 
 
+def search_counts(
+    visit: Callable[[float], Point], horizon: float, min_period: float, max_sends: int | None = None
+) -> list[Point]:
+    """Every point the periodic search evaluates: sample counts, not a grid of periods.
+
+    ``N`` samples over ``[0, T]`` at the longest period that gives them, ``T / (N - 1)`` (``N = 1``:
+    a period beyond the horizon), the last sample at ``T``. ``N = 1, 2, 3, 5, 9, ...`` until one
+    meets the SPEC (or the period falls below ``min_period``, or past ``max_sends``), then a
+    bisection on ``N`` between it and the last count that failed, so the answer is the fewest
+    samples at which an aligned periodic sensor meets it (the best version of the baseline: a
+    log grid of periods lands between the few periods that work when only a handful of samples
+    are needed).
+    """
+
+    def period(n: int) -> float:
+        return 2.0 * horizon if n == 1 else horizon / (n - 1)
+
+    points: list[Point] = []
+    bad, good, n = 0, None, 1
+    while period(n) >= min_period:
+        points.append(visit(period(n)))
+        if points[-1].meets:
+            good = n
+            break
+        bad = n
+        if max_sends is not None and points[-1].sends > max_sends:
+            break
+        n = 2 if n == 1 else 2 * n - 1
+    while good is not None and good - bad > 1:
+        mid = (good + bad) // 2
+        points.append(visit(period(mid)))
+        if points[-1].meets:
+            good = mid
+        else:
+            bad = mid
+    return points
+
+
 def _stalled(last: list[Point], spec: AccuracySpec) -> bool:
     """The last points are all valid, each sent more than the initial sample, and their worst ratio
     improved by less than 2 % over the run (with only the initial sample the band has not yet
@@ -478,7 +518,11 @@ def _search(ev: _Evaluator, fam: LawFamily, spec: AccuracySpec, coarse: int, ref
         progress(describe(p, spec))
         return p
 
-    res = LawResult(fam.kind, fam.param, search_scalar(visit, lo, hi, coarse, refine, spec, max_sends))
+    if fam.scale == "period":
+        points = search_counts(visit, ev.scenario.horizon(ev.design), lo, max_sends)
+    else:
+        points = search_scalar(visit, lo, hi, coarse, refine, spec, max_sends)
+    res = LawResult(fam.kind, fam.param, points)
     best = best_point(res.points, spec)
     if best is not None:
         again = ev.point(fam, best.value, spec, fresh=True)  # the reported point, run once more

@@ -40,6 +40,7 @@ from typing import Any, TextIO
 import numpy as np
 import zenoh
 
+from etpo.demo_baseline import LAW_CHOICES, compare, law_for
 from etpo.demo_progress import Progress, is_warning
 from etpo.demo_report import build_report, format_report, latest_per_time
 from etpo.log_tail import LogTail
@@ -123,6 +124,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help=f"plant seconds per wall second (default: horizon / {_DEFAULT_WALL:g}, a {_DEFAULT_WALL:g} s run; "
         "0 = as fast as possible)",
+    )
+    p.add_argument(
+        "--law",
+        choices=LAW_CHOICES,
+        default="best",
+        help="event law: the example's best for its declared accuracy (default; tuned by etpo tune), "
+        "relative (the paper's, Table 1), or another law at its tuned parameter",
     )
     p.add_argument(
         "--gain",
@@ -350,7 +358,8 @@ def run(args: argparse.Namespace) -> int:
     validate_plant_id(run_id, "run id")  # it names a directory: the same one-chunk rule
     rerun_values = list(args.rerun or ["save", str(Path(args.runs_dir) / f"{run_id}.rrd")])
     target = parse_rerun_target(rerun_values, bind=args.rerun_bind, web_port=args.rerun_web_port)
-    design = example_design(args.example, args.gain)
+    paper = example_design(args.example, args.gain)
+    design = law_for(args.example, args.law, paper)
     horizon = design.scenario.horizon
     speed = horizon / _DEFAULT_WALL if args.speed is None else float(args.speed)
     run_dir = Path(args.runs_dir) / run_id
@@ -379,7 +388,9 @@ def run(args: argparse.Namespace) -> int:
         return 130
     sensor_summary = _read_json(run_dir / "sensor.json", "sensor")
     observer_summary = _read_json(run_dir / "observer.json", "observer")
-    report = build_report(design, args.example, speed, sensor_summary, observer_summary, estimates.messages)
+    console.say("etpo demo: the periodic baseline at the same guaranteed accuracy, and the paper's law (offline)")
+    comparison = compare(args.example, design, paper, estimates.messages) if estimates.messages else None
+    report = build_report(design, args.example, speed, sensor_summary, observer_summary, estimates.messages, comparison)
     recording = None
     if target.mode == "save" and target.path is not None:
         parts = [run_dir / f"{role}.rrd" for role in ("sensor", "observer")]

@@ -24,6 +24,7 @@ __all__ = ["REPORT_KEYS", "RUN_KEYS", "bracket_check", "build_report", "format_r
 REPORT_KEYS = (
     "example",
     "design_id",
+    "law",
     "alpha",
     "beta",
     "horizon",
@@ -34,9 +35,18 @@ REPORT_KEYS = (
     "bytes_per_sample",
     "status_messages",
     "status_bytes",
+    "accuracy",
+    "accuracy_reached",
+    "accuracy_met",
+    "baseline_accuracy",
     "periodic_equivalent",
     "period",
+    "periodic_bytes",
     "saving_percent",
+    "byte_saving_percent",
+    "paper_law_samples",
+    "paper_law_accuracy",
+    "paper_law_met",
     "estimation_error",
     "relative_error",
     "bracket_held",
@@ -86,9 +96,13 @@ def build_report(
     sensor: dict[str, Any],
     observer: dict[str, Any],
     estimates: list[EstimateMessage],
+    comparison: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The demo's numbers from the sensor's and the observer's ``--summary`` files and the estimates.
 
+    ``comparison`` holds the equal-accuracy keys (:func:`etpo.demo_baseline.compare`): the
+    periodic baseline that guarantees the same accuracy, and the paper's law; without it the
+    periodic baseline is the sensor's (one sample per second, whatever accuracy that gives).
     ``ok`` is true when the counts are equal, the observer saw the session end with a final
     estimate, and the bracket held at every estimate time.
     """
@@ -106,6 +120,7 @@ def build_report(
     report: dict[str, Any] = {
         "example": example,
         "design_id": design.design_id,
+        "law": law_text(design),
         "alpha": float(design.law.alpha),
         "beta": float(design.law.beta),
         "horizon": float(sensor["horizon"]),
@@ -116,9 +131,7 @@ def build_report(
         "bytes_per_sample": float(sensor["bytes_per_sample"]),
         "status_messages": int(sensor["status_messages"]),
         "status_bytes": int(sensor["status_bytes"]),
-        "periodic_equivalent": int(sensor["periodic_equivalent"]),
-        "period": float(sensor["period"]),
-        "saving_percent": float(sensor["saving_percent"]),
+        **_baseline(sensor, comparison),
         "estimation_error": err,
         "relative_error": rel,
         "bracket_held": held,
@@ -129,21 +142,74 @@ def build_report(
         "not_guaranteed_because": [*sensor.get("not_certified_because", []), *reasons],
         "ok": bool(sent == received and final is not None and plant.get("ended", False) and held),
     }
-    return report
+    return {k: report[k] for k in REPORT_KEYS}
+
+
+def law_text(design: Design) -> str:
+    """The design's event law in a few words (``relative alpha 0.3, beta 1.5``, ``predictive delta 0.0037``)."""
+    law = design.law
+    if law.kind == "relative":
+        return f"relative alpha {law.alpha:g}, beta {law.beta:g} (the paper's)"
+    if law.kind == "periodic":
+        return f"periodic, every {law.period:g} s"
+    if law.kind == "mixed":
+        return f"mixed delta {law.abs_threshold:.4g}, rel {law.rel:g}"
+    if law.kind == "predictive":
+        return f"predictive ({law.predictor} predictor) delta {law.abs_threshold:.4g}"
+    return f"{law.kind} delta {law.abs_threshold:.4g}"
+
+
+def _baseline(sensor: dict[str, Any], comparison: dict[str, Any] | None) -> dict[str, Any]:
+    """The periodic baseline and the savings: at the same guaranteed accuracy (``comparison``), or the sensor's."""
+    sent = int(sensor["samples_sent"])
+    c = dict.fromkeys(("accuracy", "accuracy_reached", "accuracy_met", "baseline_accuracy", "paper_law_samples",
+                       "paper_law_accuracy", "paper_law_met"))  # fmt: skip
+    if comparison is None:
+        c.update(periodic_equivalent=int(sensor["periodic_equivalent"]), period=float(sensor["period"]))
+    else:
+        c.update(comparison)
+    periodic = c["periodic_equivalent"]
+    status = int(sensor["status_bytes"]) / max(int(sensor["status_messages"]), 1)
+    # A periodic sensor sends its samples, START and END (no attestations: its silence proves nothing).
+    c["periodic_bytes"] = None if periodic is None else round(periodic * float(sensor["bytes_per_sample"]) + 2 * status)
+    ours = int(sensor["payload_bytes"]) + int(sensor["status_bytes"])
+    c["saving_percent"] = None if not periodic else 100.0 * (1.0 - sent / periodic)
+    c["byte_saving_percent"] = None if not c["periodic_bytes"] else 100.0 * (1.0 - ours / c["periodic_bytes"])
+    return c
 
 
 def format_report(r: dict[str, Any]) -> str:
     """The report as the demo prints it (one header line, then aligned ``name  value`` lines)."""
     equal = "equal" if r["samples_sent"] == r["samples_received"] else "DIFFERENT"
     lines = [
-        f"etpo demo: {r['example']} (design {r['design_id']}, alpha {r['alpha']:g}, beta {r['beta']:g}), "
+        f"etpo demo: {r['example']} (design {r['design_id']}, law {r['law']}), "
         f"horizon {r['horizon']:g} s at speed {r['speed']:g}",
         f"  samples sent / received   {r['samples_sent']} / {r['samples_received']}  ({equal})",
         f"  payload bytes             {r['payload_bytes']} ({r['bytes_per_sample']:.1f} per sample); "
         f"{r['status_messages']} status messages, {r['status_bytes']} bytes",
-        f"  periodic baseline         {r['periodic_equivalent']} samples (one every {r['period']:g} s)",
-        f"  saving                    {r['saving_percent']:.1f} %",
     ]
+    if r["accuracy"] is not None:
+        met = "met" if r["accuracy_met"] else "NOT met"
+        lines += [
+            f"  accuracy asked            {r['accuracy']} (guaranteed half-width of the bracket)",
+            f"  accuracy reached          {r['accuracy_reached']} ({met}; from the published estimates)",
+        ]
+    same = "" if r["accuracy"] is None else f" for the same guaranteed accuracy ({r['baseline_accuracy']})"
+    if r["periodic_equivalent"] is None:
+        lines.append(f"  periodic baseline         no period tried guarantees it{same}")
+    else:
+        lines += [
+            f"  periodic baseline         {r['periodic_equivalent']} samples (one every {r['period']:g} s), "
+            f"{r['periodic_bytes']} bytes{same}",
+            f"  saving                    {r['saving_percent']:.1f} % of the samples, "
+            f"{r['byte_saving_percent']:.1f} % of the bytes (status and attestations included)",
+        ]
+    if r["paper_law_samples"] is not None:
+        verdict = "meets it" if r["paper_law_met"] else "does not meet it"
+        lines.append(
+            f"  the paper's law           {r['paper_law_samples']} samples, reaches {r['paper_law_accuracy']} "
+            f"({verdict}; simulated on the same scenario)"
+        )
     if r["estimation_error"] is not None:
         lines.append(
             f"  estimation error at T     |midpoint - x| = {r['estimation_error']:.3e} "
