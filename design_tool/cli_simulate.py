@@ -69,8 +69,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--predictor",
         choices=PREDICTORS,
-        help="centre of the --law predictive band: model (a point state running the nominal model, the default) "
-        "or midpoint (the bracket's midpoint)",
+        help="centre of the --law predictive band: nominal (a point state running the nominal model, the default), "
+        "model (the same with the disturbance bounds' midpoint) or midpoint (the bracket's midpoint)",
     )
     p.add_argument(
         "--open-loop",
@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
             "rel": 0.0,
             "width": "absolute",
             "period": 0.0,
-            "predictor": "model",
+            "predictor": "nominal",
             "open_loop": None,
             **overrides,
         }

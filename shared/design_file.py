@@ -80,9 +80,10 @@ class EventLawConfig:
         The ``predictive`` law's width around the prediction (``relative`` uses ``alpha``, ``beta``).
     period : float
         The ``periodic`` law's period in seconds, ``> 0`` there (0 otherwise).
-    predictor : {"model", "midpoint"}
+    predictor : {"nominal", "model", "midpoint"}
         The ``predictive`` law's predictor (:data:`etpo.shared.laws.PREDICTORS`): a point state running
-        the nominal model, corrected by each sample (default), or the bracket's midpoint.
+        the nominal model, corrected by each sample (default), the same point state under the nominal model
+        and the disturbance bounds' midpoint, or the bracket's midpoint.
     open_loop : bool or None
         Carry the open-loop interval bracket alongside the driven one and meet them at every sample
         and check; ``None``: the law's default (on for every law but ``relative``; not a parameter of
@@ -103,7 +104,7 @@ class EventLawConfig:
     rel: float = 0.0
     width: str = "absolute"
     period: float = 0.0
-    predictor: str = "model"
+    predictor: str = "nominal"
     open_loop: bool | None = None
 
     def __post_init__(self) -> None:
@@ -213,7 +214,7 @@ class EventLawConfig:
 
 
 #: Defaults of the kind-specific parameters (left out of :meth:`EventLawConfig.to_dict` when unchanged).
-_LAW_DEFAULTS: dict[str, Any] = {"rel": 0.0, "width": "absolute", "period": 0.0, "predictor": "model"}
+_LAW_DEFAULTS: dict[str, Any] = {"rel": 0.0, "width": "absolute", "period": 0.0, "predictor": "nominal"}
 
 
 @dataclass(frozen=True, eq=False)

@@ -78,11 +78,12 @@ class EventLawTable(StrictTable):
     period: NonNegFloat = key(
         "`periodic`: seconds between transmissions", unit="s", default=0.0, example="period = 1.0"
     )
-    predictor: Literal["model", "midpoint"] = key(
-        "`predictive`: the band's centre, a point state running the nominal model, moved onto each sample "
-        "(`model`) or the bracket's midpoint (`midpoint`)",
-        default="model",
-        example='predictor = "model"',
+    predictor: Literal["nominal", "model", "midpoint"] = key(
+        "`predictive`: the band's centre, a point state corrected at each sample running the nominal model "
+        "(`nominal`) or the nominal model and the midpoint of the disturbance bounds (`model`), or the "
+        "bracket's midpoint (`midpoint`)",
+        default="nominal",
+        example='predictor = "nominal"',
     )
     open_loop: bool | None = key(
         "Meet the driven bracket with the open-loop interval bracket at every sample and check "

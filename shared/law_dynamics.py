@@ -140,13 +140,13 @@ def dynamics_for(design: Design) -> BracketDynamics:
 
 
 def point_model(design: Design) -> PointModel:
-    """The ``model`` predictor's point state: the nominal model ``zeta' = A zeta + B u + w_mid`` (the design's
-    ``A``, ``B``; ``w_mid = (w_lo + w_hi) / 2`` of declared disturbance bounds), driving the halves with
-    ``L A'_hi C zeta`` and ``L A'_lo C zeta`` (the proven band's slopes, :meth:`ProvenBand.affine`) under the
-    exact monitor; checked every ``sample_period`` the band is held from check to check, so the point state
-    runs alone (zero drive)."""
+    """The point predictor's state: the nominal model ``zeta' = A zeta + B u + w_mid`` (the design's ``A``, ``B``;
+    ``w_mid = (w_lo + w_hi) / 2`` of declared disturbance bounds for ``predictor = "model"``, 0 for the default
+    ``nominal``, whose one-sided bounds would make it a bias), driving the halves with ``L A'_hi C zeta`` and
+    ``L A'_lo C zeta`` (the proven band's slopes, :meth:`ProvenBand.affine`) under the exact monitor; checked
+    every ``sample_period`` the band is held from check to check, so the point state runs alone (zero drive)."""
     sysm, b = design.system, design.uncertainty
-    w = np.zeros(sysm.n) if b is None else 0.5 * (b.w_lo + b.w_hi)
+    w = np.zeros(sysm.n) if b is None or design.law.predictor == "nominal" else 0.5 * (b.w_lo + b.w_hi)
     drive = np.zeros((2 * sysm.n, sysm.n))
     if not check_period(design):
         p = proven_band(design).affine()

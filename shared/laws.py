@@ -13,8 +13,9 @@ drives its bracket with exactly the same edges (turned into bounds on the true o
     ``ref = y_k``: ``[y_k - w, y_k + w]`` with ``w = max(delta, rel |y_k|)``.
 ``predictive``
     ``ref = yhat(t)``, a prediction the sensor computes with a replica observer fed what it sent:
-    ``predictor = "model"`` (default) ``yhat = C zeta(t) + e_k``, a point state running the nominal
-    model, corrected at each sample by the innovation (its unmeasured directions too) and moved onto ``y_k``;
+    ``predictor = "nominal"`` (default) ``yhat = C zeta(t) + e_k``, a point state running the nominal
+    model, corrected at each sample by the innovation (its unmeasured directions too) and moved onto ``y_k``
+    (``predictor = "model"``: the same with the disturbance bounds' midpoint as a forcing);
     ``predictor = "midpoint"``, ``yhat = C (upper(t) + lower(t)) / 2 + e_k``. The width is
     ``absolute`` (``yhat -/+ delta``) or ``relative`` (``[yhat / (1 + alpha) - delta, beta yhat + delta]``).
     Both are affine in ``yhat`` (:func:`affine`), which keeps the observer linear: the prediction
@@ -36,6 +37,7 @@ import numpy as np
 
 __all__ = [
     "KINDS",
+    "POINT_PREDICTORS",
     "PREDICTORS",
     "STATIC_KINDS",
     "WIDTHS",
@@ -55,9 +57,13 @@ KINDS = ("relative", "absolute", "mixed", "predictive", "periodic")
 STATIC_KINDS = ("relative", "absolute", "mixed")
 #: Widths of the predictive band (both affine in the prediction).
 WIDTHS = ("absolute", "relative")
-#: The predictive law's predictors: ``model``, a point state running the nominal model, restarted at
-#: each sample from a point consistent with it (default); ``midpoint``, the bracket's own midpoint.
-PREDICTORS = ("model", "midpoint")
+#: The predictive law's predictors: ``nominal``, a point state running the nominal model, corrected at each
+#: sample (default); ``model``, the same point state under the nominal model and the midpoint of declared
+#: disturbance bounds (a bias where the bounds are wide on one side only, such as a fitted record's
+#: overflow); ``midpoint``, the bracket's own midpoint.
+PREDICTORS = ("nominal", "model", "midpoint")
+#: The predictors with a point state of their own.
+POINT_PREDICTORS = ("nominal", "model")
 
 
 class LawParams(Protocol):
@@ -95,8 +101,8 @@ def predictive(law: LawParams) -> bool:
 
 
 def point_predictor(law: LawParams) -> bool:
-    """Whether a predictive band is centred on a point state of its own (``predictor = "model"``)."""
-    return predictive(law) and getattr(law, "predictor", "model") == "model"
+    """Whether a predictive band is centred on a point state of its own (``predictor = "model"`` or ``"nominal"``)."""
+    return predictive(law) and getattr(law, "predictor", "nominal") in POINT_PREDICTORS
 
 
 def encloses(law: LawParams) -> bool:

@@ -123,7 +123,7 @@ def test_an_observer_driven_by_a_narrower_band_than_the_sensor_keeps_breaks(sens
     assert _drive_with(events, BracketObserver(assumed), source, step) > 0  # another band: broken
 
 
-@pytest.mark.parametrize("predictor", ["model", "midpoint"])
+@pytest.mark.parametrize("predictor", ["nominal", "model", "midpoint"])
 @pytest.mark.parametrize("period", [0.0, 0.01], ids=["continuous", "held-at-checks"])
 def test_the_replica_and_the_observer_predict_the_same_at_every_sample(period: float, predictor: str) -> None:
     """The sensor's replica, fed what it sent, and the observer, fed what it received over the wire

@@ -141,3 +141,56 @@ def test_the_relative_law_keeps_the_paper_s_observer_unless_asked() -> None:
     opted = d.with_law(open_loop=True)
     assert intersects(opted) and opted.design_id != d.design_id
     assert "open_loop" in opted.law.to_dict() and "open_loop" not in d.law.to_dict()
+
+
+def _record_sends(tanks, capsys, *law: str) -> dict:
+    """``etpo simulate --replay --json`` of the cascaded-tanks record under ``law`` (the session's fit and design)."""
+    import json
+
+    from etpo.cli import main as etpo_main
+    from etpo.resources import example_record
+
+    plant, design = tanks
+    record = example_record("cascaded_tanks") / "estimation.csv"
+    capsys.readouterr()
+    args = ["simulate", str(design), "--replay", str(record), "--plant-file", str(plant), "--json", *law]
+    assert etpo_main(args) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_the_nominal_predictor_beats_send_on_delta_on_the_record_where_the_disturbance_midpoint_does_not(
+    tanks, capsys
+) -> None:
+    """The fitted record's disturbance bounds are one-sided (the overflow may divert the whole pump flow), so
+    their midpoint is a bias: the point state run under it (``model``) sends more than send-on-delta at the same
+    median output bracket; under the nominal model alone (``nominal``, the default) it sends fewer. Both guaranteed."""
+    runs = {
+        name: _record_sends(tanks, capsys, "--law", kind, "--abs-threshold", "1", *extra)
+        for name, kind, extra in [
+            ("absolute", "absolute", ()),
+            ("model", "predictive", ("--predictor", "model")),
+            ("nominal", "predictive", ()),
+        ]
+    }
+    for s in runs.values():
+        assert s["guaranteed"] and s["output_coverage"] == 1.0, s
+    widths = {name: s["output_bracket_width"]["median"] for name, s in runs.items()}
+    assert widths["nominal"] == pytest.approx(widths["absolute"], rel=1e-6)
+    sends = {name: s["transmissions"] for name, s in runs.items()}
+    assert runs["nominal"]["law"]["summary"].startswith("predictive (nominal predictor")
+    assert sends["nominal"] < sends["absolute"] < sends["model"], sends
+
+
+def test_the_nominal_point_state_runs_without_the_disturbance_midpoint() -> None:
+    """``predictor = "nominal"``: ``zeta' = A zeta + B u``; ``model`` adds ``(w_lo + w_hi) / 2`` (here one-sided)."""
+    from etpo.shared.law_dynamics import point_model
+    from etpo.shared.uncertainty import Uncertainty
+
+    base = _summed().with_law(kind="predictive", abs_threshold=0.05)
+    exact = Uncertainty.exact(base.system)
+    bounds = replace(exact, w_lo=np.array([-0.4, 0.0]), w_hi=np.array([0.0, 0.2]))
+    d = replace(base, uncertainty=bounds)
+    assert d.law.predictor == "nominal"
+    assert not point_model(d).w.any()
+    np.testing.assert_array_equal(point_model(d.with_law(predictor="model")).w, [-0.2, 0.1])
+    assert d.design_id != d.with_law(predictor="model").design_id
