@@ -181,6 +181,10 @@ class BracketObserver:
         self._predictive = laws.predictive(self.law)
         self._offset = np.zeros(sysm.r)
         self._robust = intersects(design)
+        #: The declared state box ``(x_min, x_max)`` the bracket is met with (docs/design.md, "Laws"), if declared.
+        unc = design.uncertainty
+        declared = unc is not None and (unc.x_min is not None or unc.x_max is not None) and self._robust
+        self._box = (unc.state_min, unc.state_max) if declared else None
         #: What this observer has seen of the declared assumptions (checks nothing for an exact plant).
         self.assumptions = AssumptionMonitor(bounds if self._robust else None)
         if self._robust:
@@ -221,16 +225,22 @@ class BracketObserver:
         """The bracket ``[upper; lower]`` at :attr:`t`, ``2 n`` floats (met with the open-loop one, if carried)."""
         return self._met(self._q, self._qo)[0]
 
-    def _met(self, q: list[Any], qo: list[Any]) -> tuple[list[float], bool]:
+    def _met(self, q: list[Any], qo: list[Any], *, box: bool = True) -> tuple[list[float], bool]:
         """``([upper; lower], crossed)``: the driven bracket of ``q``, met with the open-loop one of ``qo``
-        (if carried): ``min`` of the upper, ``max`` of the lower halves, both valid enclosures. Where the
-        two do not overlap (an assumption failed; ``crossed``) the driven bracket's entries are kept."""
+        (if carried) and (``box``) with the declared state box ``[x_min, x_max]`` (if declared): ``min`` of
+        the upper, ``max`` of the lower edges, all valid enclosures while the declared assumptions hold.
+        Where they do not overlap (an assumption failed; ``crossed``) the driven bracket's entries are kept."""
         z = self.dynamics.bracket(q)
         n = self.n
-        if self._open is None:
+        boxed = box and self._box is not None
+        if self._open is None and not boxed:
             return z[: 2 * n], False
-        zo = self._open.bracket(qo)
-        up, lo = np.minimum(z[:n], zo[:n]), np.maximum(z[n : 2 * n], zo[n:])
+        up, lo = np.array(z[:n]), np.array(z[n : 2 * n])
+        if self._open is not None:
+            zo = self._open.bracket(qo)
+            up, lo = np.minimum(up, zo[:n]), np.maximum(lo, zo[n:])
+        if boxed:
+            up, lo = np.minimum(up, self._box[1]), np.maximum(lo, self._box[0])
         crossed = lo > up
         if crossed.any():
             up, lo = np.where(crossed, z[:n], up), np.where(crossed, z[n : 2 * n], lo)
@@ -243,11 +253,11 @@ class BracketObserver:
         q = self.dynamics.coords(np.concatenate([z, rest]) if self.dynamics.p else z)
         return q, ([] if self._open is None else self._open.coords(z))
 
-    def _meet(self, q: list[Any], qo: list[Any]) -> tuple[list[Any], list[Any]]:
-        """Both brackets restarted at their meet (:meth:`_met`); unchanged without an open-loop one."""
-        if self._open is None:
+    def _meet(self, q: list[Any], qo: list[Any], *, box: bool = True) -> tuple[list[Any], list[Any]]:
+        """Both brackets restarted at their meet (:meth:`_met`); unchanged without an open-loop one or a box."""
+        if self._open is None and (not box or self._box is None):
             return q, qo
-        z, _ = self._met(q, qo)
+        z, _ = self._met(q, qo, box=box)
         n = self.n
         return self._restarted(q, np.array(z[:n]), np.array(z[n:]))
 
@@ -525,12 +535,15 @@ class BracketObserver:
         if self.design.uncertainty is None:  # an exact plant here for its law: allow the bracket's round-off
             slack = BRACKET_RTOL * np.maximum(1.0, np.abs(y))
             lo, hi = np.maximum(lo - slack, 0.0), hi + slack
-        self._q, self._qo = self._meet(self._q, self._qo)
-        cut = intersect(self.lower, self.upper, self.design.system.C, lo, hi)
+        self._q, self._qo = self._meet(self._q, self._qo, box=False)
+        z, _ = self._met(self._q, self._qo, box=False)
+        n = self.n
+        cut = intersect(np.array(z[n:]), np.array(z[:n]), self.design.system.C, lo, hi)
         mon.check_intersection(t, cut.empty)
         if not cut.empty:
             self._q, self._qo = self._restarted(self._q, cut.upper, cut.lower)
-        mon.check_bracket(t, cut.lower, cut.upper)
+        mon.check_bracket(t, cut.lower, cut.upper)  # before the box: an edge beyond it is unverified there
+        self._q, self._qo = self._meet(self._q, self._qo)
 
     def take(self, t: float, q: list[Any], y_k: list[float], c: list[Any], count: int) -> None:
         """Take the result of ``count`` samples applied in bulk with this observer's own
@@ -657,6 +670,10 @@ class BracketObserver:
             )
             Zo = self._open.flow.march(np.array(self._open.bracket(self._qo)), h, k, go)
             up, lo = np.minimum(U, Zo[:, :n]), np.maximum(Lo, Zo[:, n:])
+            crossed = lo > up
+            U, Lo = np.where(crossed, U, up), np.where(crossed, Lo, lo)
+        if self._box is not None:
+            up, lo = np.minimum(U, self._box[1]), np.maximum(Lo, self._box[0])
             crossed = lo > up
             U, Lo = np.where(crossed, U, up), np.where(crossed, Lo, lo)
         if self._band is not None:

@@ -128,7 +128,8 @@ def test_the_exact_monitor_cuts_on_its_own_grid_and_tightens_the_unmeasured_tank
     """The nonlinear three tanks under send-on-delta with the exact monitor: every instant is a silent
     check, so the observer cuts on the design's own grid (``cut_period``) and the published bracket of the
     measured tank is the band; the cuts feed the unmeasured tanks through the dynamics, so their bracket
-    is tighter than the periodic law's with 40 times more samples, and the truth stays inside."""
+    is nowhere wider than the periodic law's with 16 times more samples (both met with the declared state box),
+    and the truth stays inside."""
     from etpo.design_tool.design import design_for_plant, make_design
     from etpo.design_tool.simulation import simulate
     from etpo.resources import example_plant
@@ -145,5 +146,8 @@ def test_the_exact_monitor_cuts_on_its_own_grid_and_tightens_the_unmeasured_tank
     late = sod.t >= sod.settings.horizon / 2
     half = lambda r: ((r.upper - r.lower)[late] / 2).max(axis=0)  # noqa: E731
     assert half(sod)[1] <= 0.002 + 1e-9  # the measured middle tank: the band itself
-    assert half(sod).max() < half(per).max()
+    # the box [x_min, x_max] bounds both laws' unmeasured tanks; send-on-delta is nowhere wider than periodic
+    box_half = (design.uncertainty.state_max - design.uncertainty.state_min) / 2
+    assert np.all(half(sod) <= half(per) + 1e-12) and half(sod).sum() < half(per).sum()
+    assert np.all(half(per) <= box_half + 1e-12)
     assert sod.metrics.transmissions * 10 < per.metrics.transmissions
