@@ -92,6 +92,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--grid", type=float, metavar="DT", help="step of the dense trace [s] (default horizon/2000)")
     p.add_argument("--max-events", type=int, default=100_000, metavar="N", help="stop a run with more events")
+    p.add_argument(
+        "--settle",
+        type=float,
+        metavar="T",
+        help="settling time of late_half_width, the largest half-width per state from T on [s] (default: half the run)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     p.add_argument("--plot", metavar="FILE.png", help="write states, estimates and inter-event times to FILE.png")
     g = p.add_argument_group("replay of a measured record (instead of the simulator)")
@@ -137,6 +143,7 @@ def run(args: argparse.Namespace) -> int:
         grid=args.grid,
         max_events=args.max_events,
         clip_noise=args.clip_noise,
+        settle=args.settle,
     )
     if plot_path is not None:
         from etpo.design_tool.plots import save_figure, simulation_figure
@@ -186,6 +193,8 @@ def format_report(result: SimulationResult) -> str:
         f"midpoint error: final {m.final_error:.3e}, max {m.max_error:.3e}, IAE {m.iae:.3e}; "
         f"final bracket width {m.final_width:.3e}"
     )
+    late = ", ".join(f"{v:.3e}" for v in m.late_half_width)
+    lines.append(f"late:     largest half-width per state from t = {m.late_from:g} s: [{late}]")
     return "\n".join(lines)
 
 
@@ -211,7 +220,7 @@ def _run_replay(design: Design, args: argparse.Namespace, plot_path: object) -> 
         from etpo.design_tool.replay_plot import replay_figure
 
         save_figure(replay_figure(result), plot_path)  # type: ignore[arg-type]
-    summary = result.summary()
+    summary = result.summary(settle=args.settle)
     if args.json:
         print(json.dumps(json_safe(summary), indent=None))
     else:
@@ -235,6 +244,9 @@ def format_replay_report(s: dict) -> str:
         f"({s['uncovered']} outside, {s['saturated']} saturated)",
         f"width:    output bracket median {s['output_bracket_width']['median']:.4g}, "
         f"max {s['output_bracket_width']['max']:.4g}",
+        f"late:     largest half-width from t = {s['late_from']:g} s: outputs "
+        f"[{', '.join(f'{v:.4g}' for v in s['late_output_half_width'])}], states "
+        f"[{', '.join(f'{v:.4g}' for v in s['late_half_width'])}]",
         "bracket:  " + ("[guaranteed]" if s["guaranteed"] else "[not guaranteed]"),
     ]
     lines += [f"  - {note}" for note in s["not_guaranteed_because"]]

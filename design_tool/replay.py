@@ -130,9 +130,12 @@ class ReplayResult:
     def guaranteed(self) -> bool:
         return not self.notes and not any(f["name"] != "saturated_reading" for f in self.failed_assumptions())
 
-    def summary(self) -> dict[str, Any]:
-        """The ``--json`` report."""
+    def summary(self, settle: float | None = None) -> dict[str, Any]:
+        """The ``--json`` report (``settle``: the settling time of ``late_half_width``, default half the record)."""
+        from etpo.design_tool.simulation import late_half_width
+
         width = self.out_upper - self.out_lower
+        late_from = float(0.5 * (self.t[0] + self.t[-1])) if settle is None else float(settle)
         law = self.design.law
         return {
             "design_id": self.design.design_id,
@@ -160,6 +163,9 @@ class ReplayResult:
                 "max": float(np.max(width)),
                 "final": [float(v) for v in width[-1]],
             },
+            "late_half_width": list(late_half_width(self.t, self.upper, self.lower, late_from)),
+            "late_output_half_width": list(late_half_width(self.t, self.out_upper, self.out_lower, late_from)),
+            "late_from": late_from,
             "final": {"t": float(self.t[-1]), "upper": self.upper[-1].tolist(), "lower": self.lower[-1].tolist()},
             "readings": self.stats.to_dict(),
         }

@@ -116,6 +116,11 @@ class SimulationMetrics:
         ``max_t ||mid - x||_2`` on the dense grid and at the event times.
     final_width : float
         ``max_i (upper_i - lower_i)`` at the horizon: how tight the bracket has become.
+    late_half_width : tuple of float
+        Per state, ``max (upper_i - lower_i) / 2`` over the dense grid for ``t >= late_from``: the accuracy
+        the bracket keeps once settled (guaranteed when :attr:`guaranteed` is).
+    late_from : float
+        The settling time those maxima start at (default half the horizon).
     bracket_held : bool
         Both margins ``>= -tol`` with ``tol = 1e-9 max(1, max |x|, max |upper|)`` (round-off).
     guaranteed : bool
@@ -147,6 +152,8 @@ class SimulationMetrics:
     guaranteed: bool
     guarantee_notes: tuple[str, ...]
     reasons: dict[str, int] = field(default_factory=dict)
+    late_half_width: tuple[float, ...] = ()
+    late_from: float = 0.0
     failed_assumptions: tuple[Failure, ...] = ()
     unverified_assumptions: tuple[Failure, ...] = ()
 
@@ -163,6 +170,8 @@ class SimulationMetrics:
             "iae": self.iae,
             "max_error": self.max_error,
             "final_width": self.final_width,
+            "late_half_width": list(self.late_half_width),
+            "late_from": self.late_from,
             "bracket_held": self.bracket_held,
             "guaranteed": self.guaranteed,
             "guarantee_notes": list(self.guarantee_notes),
@@ -228,6 +237,22 @@ class SimulationResult:
         }
 
 
+def late_half_width(t: np.ndarray, upper: np.ndarray, lower: np.ndarray, settle: float) -> tuple[float, ...]:
+    """Per column, ``max (upper - lower) / 2`` over the rows with ``t >= settle`` (the last row if none is).
+
+    Raises
+    ------
+    InputError
+        If ``settle`` is not a finite number.
+    """
+    if not np.isfinite(settle):
+        raise InputError(f"the settling time must be a finite number of seconds, got {settle}")
+    late = t >= settle
+    if not late.any():
+        late = t == t[-1]
+    return tuple(float(v) for v in (0.5 * (upper[late] - lower[late])).max(axis=0))
+
+
 def zeno_bound(design: Design) -> float:
     """Theorem 2's lower bound on the inter-event time, ``alpha / ((alpha + 1) ||A||_2)``."""
     a = design.law.alpha
@@ -264,6 +289,7 @@ def simulate(
     grid: float | None = None,
     max_events: int = 100_000,
     clip_noise: bool = False,
+    settle: float | None = None,
 ) -> SimulationResult:
     """Run the sensor and the observer of ``design`` together and measure the bracket.
 
@@ -282,6 +308,8 @@ def simulate(
         A run with more transmissions stops with :class:`~etpo.shared.sensor_core.ZenoError`.
     clip_noise : bool
         Clip the noise to the design's declared bound (see :class:`~etpo.shared.sensor_core.SampleSource`).
+    settle : float, optional
+        The settling time of :attr:`SimulationMetrics.late_half_width` (default half the horizon).
 
     Returns
     -------
@@ -348,6 +376,7 @@ def simulate(
     lo_margin = min(float(np.min(X - Lo)), float(np.min(ev_x - ev_lo)), float(np.min(x_end - end.lower)))
     tol = float(bracket_tolerance(np.stack([X, U])))
 
+    late_from = 0.5 * T if settle is None else float(settle)
     times = np.array([e.t for e in events])
     triggered = [e for e in events if e.reason != TRIGGER_INITIAL]
     notes = bracket_guarantee(
@@ -372,6 +401,8 @@ def simulate(
         iae=float(np.trapezoid(err, ts) + 0.5 * (err[-1] + np.linalg.norm(end.midpoint - x_end)) * (T - ts[-1])),
         max_error=float(max(np.max(err), np.max(ev_err))),
         final_width=float(np.max(end.upper - end.lower)),
+        late_half_width=late_half_width(ts, U, Lo, late_from),
+        late_from=late_from,
         bracket_held=bool(up_margin >= -tol and lo_margin >= -tol),
         guaranteed=not notes and seen.guaranteed,
         guarantee_notes=tuple(notes),

@@ -194,3 +194,17 @@ def test_the_nominal_point_state_runs_without_the_disturbance_midpoint() -> None
     assert not point_model(d).w.any()
     np.testing.assert_array_equal(point_model(d.with_law(predictor="model")).w, [-0.2, 0.1])
     assert d.design_id != d.with_law(predictor="model").design_id
+
+
+def test_the_record_s_replay_reports_the_late_half_width_within_the_state_box(tanks, capsys) -> None:
+    """``--replay --json``: ``late_half_width`` per state and ``late_output_half_width`` per output from ``--settle``
+    on; met with the declared box, the unmeasured upper tank's is at most half its declared range."""
+    s = _record_sends(tanks, capsys, "--law", "absolute", "--abs-threshold", "1", "--settle", "2000")
+    assert s["late_from"] == 2000.0 and len(s["late_half_width"]) == 2 and len(s["late_output_half_width"]) == 1
+    assert s["late_half_width"][1] == pytest.approx(s["late_output_half_width"][0])  # y = x2
+    import tomllib
+
+    x_max = tomllib.loads(tanks[0].read_text())["uncertainty"]["x_max"]
+    assert 0 < s["late_half_width"][0] <= x_max[0] / 2 + 1e-9  # the box [x_min = 0, x_max]
+    early = _record_sends(tanks, capsys, "--law", "absolute", "--abs-threshold", "1", "--settle", "0")
+    assert early["late_half_width"][1] >= s["late_half_width"][1]

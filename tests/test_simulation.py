@@ -194,3 +194,30 @@ def test_event_columns_for_the_sweep() -> None:
     rows = sweep_rows(pf, [0.3, 1.0], 1.5, "lmi", "feasible", extra=event_columns)
     assert [r["events"] for r in rows] == [26, 10]
     assert all(r["bracket_held"] and r["min_iet"] > r["zeno_bound"] for r in rows)
+
+
+def test_late_half_width_is_the_largest_half_width_per_state_after_the_settling_time(tmp_path, capsys) -> None:
+    """``late_half_width``: per state, the largest ``(upper - lower) / 2`` on the dense grid from ``late_from``
+    on (default half the horizon); an earlier settling time sees the wider start; ``--json`` carries both."""
+    import json
+
+    from etpo.cli import main as etpo_main
+    from etpo.shared.design_file import save_design
+
+    design = example1().with_law(kind="absolute", abs_threshold=0.05)
+    res = simulate(design)
+    m = res.metrics
+    late = res.t >= 0.5 * res.settings.horizon
+    assert m.late_from == 0.5 * res.settings.horizon
+    np.testing.assert_array_equal(m.late_half_width, ((res.upper - res.lower)[late] / 2).max(axis=0))
+    early = simulate(design, settle=0.0).metrics
+    assert np.all(np.array(early.late_half_width) >= m.late_half_width) and early.late_half_width != m.late_half_width
+    with pytest.raises(InputError, match="settling time"):
+        simulate(design, settle=float("nan"))
+    path = tmp_path / "d.toml"
+    save_design(design, path)
+    capsys.readouterr()
+    etpo_main(["simulate", str(path), "--json", "--settle", "1.5"])
+    s = json.loads(capsys.readouterr().out)
+    assert s["late_from"] == 1.5 and len(s["late_half_width"]) == design.system.n
+    assert s["late_half_width"] == list(simulate(design, settle=1.5).metrics.late_half_width)
