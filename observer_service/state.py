@@ -70,6 +70,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, NamedTuple
 
 from etpo.observer_service.validation import AUTH, CONFLICT, HORIZON, SESSION, SampleStream, StreamError
+from etpo.shared import laws
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import (
     REASON_NAMES,
@@ -103,6 +104,7 @@ __all__ = [
     "PlantState",
     "SessionSwitch",
     "Verdict",
+    "uncertified_reasons",
 ]
 
 log = logging.getLogger("etpo.observer")
@@ -113,10 +115,22 @@ REALTIME_LAG = 0.1
 #: periodic and deadband policies do not keep the event law's band, and LATE means y left it
 #: during the minimum inter-event time.
 UNCERTIFIED_REASONS = frozenset({TRIGGER_PERIODIC, TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_ASSUMPTION})
+#: What a sample can leave uncertified under a law without a band (``periodic``): its observer assumes
+#: nothing between samples (the open-loop interval model), so only a failed declared assumption does.
+_BANDLESS_UNCERTIFIED = frozenset({TRIGGER_ASSUMPTION})
+
 #: Listed in ``not_guaranteed_because`` when the sensor's status says its settings are not certified.
 _NOT_CERTIFIED = "sensor not certified"
 #: Listed in ``not_guaranteed_because`` when the propagated bracket stopped being finite.
 _NONFINITE = "non-finite estimate"
+
+
+def uncertified_reasons(design: Design) -> frozenset[int]:
+    """The trigger reasons whose sample withdraws the guarantee under ``design``'s law
+    (:data:`UNCERTIFIED_REASONS`; under the ``periodic`` law, only a failed assumption)."""
+    return UNCERTIFIED_REASONS if laws.has_band(design.law) else _BANDLESS_UNCERTIFIED
+
+
 #: Statuses an attestation limits (later estimates are UNPROVEN instead).
 _PROVEN = (EstimateStatus.GUARANTEED, EstimateStatus.ENDED)
 #: Plant-time round-off allowed between an estimate's time and the attested time.
@@ -166,13 +180,15 @@ class InOrder(NamedTuple):
     t: float
     q: list[Any]
     c: list[Any]
+    #: The plant's :func:`uncertified_reasons`.
+    uncertifying: frozenset[int]
 
     def takes(self, seq: int, t: float, reason: int) -> bool:
         """Sample ``seq`` at ``t`` may be applied in bulk (given the samples before it were)."""
         return (
             seq == self.next_seq
             and self.t_from <= t <= self.t_max
-            and not (reason in UNCERTIFIED_REASONS and REASON_NAMES.get(reason) not in self.uncertified)
+            and not (reason in self.uncertifying and REASON_NAMES.get(reason) not in self.uncertified)
         )
 
 
@@ -287,6 +303,7 @@ class PlantState:
         self._conflicts_logged: set[str] = set()
         self.design = design
         self.design_id = design.design_id
+        self.uncertifying = uncertified_reasons(design)
         self.r = design.system.r
         self.grid_step = 1.0 / publish_rate if publish_rate > 0 else None
         self.gap_timeout = gap_timeout
@@ -674,7 +691,7 @@ class PlantState:
         last_t = stream.last_t
         # tuple.__new__ is what InOrder(...) calls, without its Python-level __new__ (a lone sample's path).
         return _tuple_new(InOrder, (s.id, stream.next_seq, t if t > last_t else last_t, t_max, status,
-                                    tuple(s.uncertified), t, q, c))  # fmt: skip
+                                    tuple(s.uncertified), t, q, c, self.uncertifying))  # fmt: skip
 
     def take_in_order(
         self,
@@ -819,7 +836,7 @@ class PlantState:
                 if s.unproven_grid is not None and s.unproven_grid >= s.next_grid:
                     s.unproven_grid = None  # published again from here anyway
             s.applied_seq = ev.seq
-            if ev.reason in UNCERTIFIED_REASONS and ev.reason_name not in s.uncertified:
+            if ev.reason in self.uncertifying and ev.reason_name not in s.uncertified:
                 s.uncertified.append(ev.reason_name)
             # Checked after every step: a bound that overflowed is no bound.
             if _NONFINITE not in s.uncertified and not s.observer.finite:
@@ -888,6 +905,7 @@ class PlantState:
             "gap_log": [] if s is None else [g.to_dict() for g in s.stream.gap_log],
             "switches": [asdict(w) for w in self.switches],
             "final": None if est is None else est.to_dict(),
+            "prediction": None if s is None else _prediction(s.observer),
         }
 
     # -- checkpoints ------------------------------------------------------------------------
@@ -978,6 +996,14 @@ class PlantState:
             ses.stream.gap_timeout = gap_timeout
             p._s = ses
         return p
+
+
+def _prediction(observer: BracketObserver) -> list[float] | None:
+    """A predictive law's ``yhat`` at the observer's time, the centre of the sensor's band (the sensor's
+    summary reports its replica's, which must be the same); ``None`` for other laws or before a sample."""
+    if not laws.predictive(observer.design.law) or not observer.samples_applied:
+        return None
+    return [float(v) for v in observer.prediction()]
 
 
 def _status_dict(st: SensorStatus) -> dict[str, Any]:

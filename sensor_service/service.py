@@ -45,8 +45,9 @@ import numpy as np
 import zenoh
 
 from etpo.sensor_service.range_flag import exit_note, flag_range_exit
+from etpo.sensor_service.sent_band import Band, SentBand
 from etpo.shared.design_file import Design
-from etpo.shared.event_law import REASON_NAMES, TRIGGER_ASSUMPTION, Event, band
+from etpo.shared.event_law import REASON_NAMES, TRIGGER_ASSUMPTION, Event
 from etpo.shared.keys import PlantKeys
 from etpo.shared.plant_hazards import hazard_warnings
 from etpo.shared.qos import HEARTBEAT_PERIOD, stream_publisher
@@ -90,6 +91,8 @@ _DRAIN_SECONDS = 0.2
 #: Finest step of the truth trace sent to telemetry [s]; coarser for very long horizons.
 _TRUTH_STEP = 1e-3
 _TRUTH_MAX_POINTS = 500_000
+#: Grid points of a predictive band over the horizon on the dashboard (a static band is held between samples).
+_BAND_POINTS = 2000
 
 
 def new_session_id() -> int:
@@ -150,6 +153,9 @@ class SensorSummary:
     not_certified_because: list[str] = field(default_factory=list)
     #: A measured source's readings: seen, used, skipped by reason, clipped (empty for the simulator).
     readings: dict[str, Any] = field(default_factory=dict)
+    #: A predictive law's ``yhat(last_t)`` by the sensor's replica of the observer (``None`` for other laws):
+    #: the observer's summary reports its own, which must be the same.
+    prediction: list[float] | None = None
 
     @property
     def saving_percent(self) -> float:
@@ -279,6 +285,8 @@ class _Channel:
             authenticated=self._key is not None,
         )
         self.reasons: Counter[str] = Counter()
+        #: The band the law keeps after each published event (a predictive law's replica runs here).
+        self.band = SentBand(run.design, spec.source.policy, step=spec.source.horizon / _BAND_POINTS)
         # A simulated truth leaving the declared state range is flagged when its time comes (range_flag).
         self.range_exit = spec.source.range_exit() if isinstance(spec.source, SampleSource) else None
         self.wall0 = 0.0
@@ -338,7 +346,8 @@ class _Channel:
             return flag_range_exit(self.source, self.source, self.range_exit)
         return self.source
 
-    def publish(self, ev: Event) -> None:
+    def publish(self, ev: Event) -> Band | None:
+        """Publish ``ev``; the band the law keeps from ``ev.t`` on (``None``: none, :class:`SentBand`)."""
         s = self.summary
         if ev.reason == TRIGGER_ASSUMPTION and self.range_exit is not None:
             # From here on the run is not certified: the END status says so, and the summary names it.
@@ -353,6 +362,7 @@ class _Channel:
         s.payload_bytes += len(payload)
         s.last_seq, s.last_t = ev.seq, ev.t
         self.reasons[REASON_NAMES.get(ev.reason, str(ev.reason))] += 1
+        return self.band.sent(ev)
 
     def undeclare(self) -> None:
         """Tokens first (an observer must see END before the sensor goes), then the publishers."""
@@ -454,6 +464,8 @@ class SensorRun:
         self.horizon = specs[0].source.horizon
         notes = source_notes(design, specs[0].source, plant)
         self.channels = [_Channel(self, spec, notes) for spec in specs]
+        #: One plant and a dashboard: the truth and the band are sent to it.
+        self._dashboard = len(self.channels) == 1 and not isinstance(telemetry, NullTelemetry)
         self._wall0 = 0.0
         self._mono0 = 0.0
         self._last_t = 0.0
@@ -596,14 +608,20 @@ class SensorRun:
             s.last_t, s.ended = (self.horizon if state == SensorState.END else max(t_stop, s.last_t)), ended
             c.put_status(state, s.last_t)
             s.final_state = [float(v) for v in c.source.state_at(s.last_t)]
+            s.prediction = c.band.prediction(s.last_t) if s.samples_sent else None
         self._send_truth_until(self.summary.last_t)
+        if self._dashboard:
+            self._send_band(self.channels[0].band.until(self.summary.last_t))
         # Held series (band, packet counters) are step plots that end at their last point: extend
         # them to where the run stopped, or the dashboard shows them ending at the last event.
         self.telemetry.finish(self.summary.last_t, periodic_count(self.horizon, self.period, self.summary.last_t))
 
+    def _send_band(self, kept: Band | None) -> None:
+        if kept is not None:
+            self.telemetry.band(*kept)
+
     def _publish_events(self, events: Lookahead) -> bool:
         """Publish every event when due; ``False`` if stopped before the last one."""
-        law = self.design.law
         single = len(self.channels) == 1
         for k, ev in events:
             if not self._wait_until(ev.t):
@@ -612,12 +630,12 @@ class SensorRun:
             c = self.channels[k]
             if single:
                 self._send_truth_until(ev.t)
-            c.publish(ev)
+            if self._dashboard:  # a predictive band's grid is computed only to be shown
+                self._send_band(c.band.until(ev.t))
+            kept = c.publish(ev)
             self._last_t = ev.t
             if single:
-                if c.source.policy == "event":
-                    lo, hi = band(law, ev.y)
-                    self.telemetry.band(ev.t, lo, hi)
+                self._send_band(kept)
                 self.telemetry.event(ev, periodic_count(self.horizon, self.period, ev.t))
         return True
 
