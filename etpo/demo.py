@@ -449,7 +449,7 @@ def _run_services(
     if args.secure:
         from etpo.shared.secure import secure_configs
 
-        cfg.update(secure_configs(run_dir / "pki", plant=design.system.name))
+        cfg.update(secure_configs(run_dir / "pki", plants=[design.system.name]))
     common = ["--run-id", run_dir.name]  # the run directory is named for the run id
     children: list[Child] = []
     watch = _Watch(console, estimates, time.monotonic())

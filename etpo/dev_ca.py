@@ -2,8 +2,9 @@
 
 A thin command over :func:`etpo.shared.secure.make_dev_ca` (which documents every file); it
 needs nothing but the installed package, so it works from a wheel and in the Docker image.
-``--plant`` is required: the sensor credential opens the keys of the plant named, and every plant
-(``--plant '*'``) only when asked (issue 17: any holder of a ``*`` credential could write any plant).
+``--plant`` is required, and repeatable: the sensor credential opens the keys of the plants named and
+no other, and every plant (``--plant '*'``) only when asked (issue 17: any holder of a ``*`` credential
+could write any plant).
 """
 
 from __future__ import annotations
@@ -41,16 +42,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--plant",
         required=True,
+        action="append",
         metavar="ID",
-        help="the plant whose keys the sensor credential may write under router-secure (required: a credential "
-        "for every plant only when asked, with --plant '*'; each plant's streams are also signed with its own "
-        "stream key, etpo keys new)",
+        help="a plant whose keys the sensor credential may write under router-secure; repeat it for several "
+        "(required: a credential for every plant only when asked, with --plant '*' alone; each plant's streams "
+        "are also signed with its own stream key, etpo keys new)",
     )
 
 
 def run(args: argparse.Namespace) -> int:
-    out = make_dev_ca(args.outdir, sans=args.sans, plant=args.plant, config_certs_dir=args.config_certs_dir)
+    out = make_dev_ca(args.outdir, sans=args.sans, plants=args.plant, config_certs_dir=args.config_certs_dir)
     extra = f" (extra SANs: {', '.join(args.sans)})" if args.sans else ""
-    print(f"etpo dev-ca: development CA and certificates in {out}{extra}")
+    plants = "every plant" if args.plant == ["*"] else ", ".join(dict.fromkeys(args.plant))
+    print(f"etpo dev-ca: development CA and certificates in {out}{extra}; the sensor credential writes {plants}")
     print(f"etpo dev-ca: configurations in {out / 'zenoh'}; keys, usrpwd.txt and zenoh/*.json5 are secrets")
     return 0

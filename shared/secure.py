@@ -75,7 +75,7 @@ def make_dev_ca(
     directory: str | Path,
     *,
     sans: Sequence[str] = (),
-    plant: str = "*",
+    plants: Sequence[str] = ("*",),
     config_certs_dir: str | Path | None = None,
 ) -> Path:
     """Write the development CA, certificates, passwords and rendered configurations; return ``directory``.
@@ -94,9 +94,9 @@ def make_dev_ca(
         Output directory (created).
     sans : sequence of str
         Extra subject alternative names (``IP:198.18.0.1``, ``DNS:host``) for every certificate.
-    plant : str
-        The plant id whose keys the access-control policy opens to the sensor and observer,
-        or ``"*"`` for every plant.
+    plants : sequence of str
+        The plant ids whose keys the access-control policy opens to the sensor and observer
+        credentials (and no other), or ``("*",)`` for every plant.
     config_certs_dir : str or Path, optional
         The certificate directory written into the configurations (default: ``directory`` as an
         absolute path), e.g. ``/etc/etpo/certs`` where docker-compose mounts it.
@@ -112,11 +112,7 @@ def make_dev_ca(
         For a bad SAN or plant id (before anything is written), an unusable existing CA, or a
         directory that cannot be written.
     """
-    if plant != "*":
-        try:
-            validate_plant_id(plant)
-        except InputError as exc:
-            raise InputError(f"{exc}, or * for every plant") from None
+    plants = _plant_list(plants)
     names = {role: role_sans(role, sans) for role in ROLES}
     try:
         templates = sorted(zenoh_templates().glob("*.json5"))
@@ -124,14 +120,36 @@ def make_dev_ca(
         raise InputError(str(exc)) from None
     out = Path(directory).resolve()
     try:
-        return _write_dev_ca(out, names, templates, plant, str(out if config_certs_dir is None else config_certs_dir))
+        return _write_dev_ca(out, names, templates, plants, str(out if config_certs_dir is None else config_certs_dir))
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
         raise InputError(f"cannot write the development CA to {out}: {exc.strerror or exc}{where}") from None
 
 
+def _plant_list(plants: Sequence[str]) -> list[str]:
+    """The distinct plant ids of a credential, in order; ``*`` (every plant) only alone.
+
+    Raises
+    ------
+    InputError
+        For an invalid plant id, none at all, or ``*`` beside named plants.
+    """
+    listed = [plants] if isinstance(plants, str) else list(plants)
+    if not listed:
+        raise InputError("name the plants of the credential (--plant ID, repeated; --plant '*' for every plant)")
+    if "*" in listed and len(set(listed)) > 1:
+        raise InputError("--plant '*' (every plant) stands alone: drop it, or the plants named beside it")
+    for plant in listed:
+        if plant != "*":
+            try:
+                validate_plant_id(plant)
+            except InputError as exc:
+                raise InputError(f"{exc}, or * for every plant") from None
+    return list(dict.fromkeys(listed))
+
+
 def _write_dev_ca(
-    out: Path, names: dict[str, list[x509.GeneralName]], templates: list[Path], plant: str, certs_dir: str
+    out: Path, names: dict[str, list[x509.GeneralName]], templates: list[Path], plants: list[str], certs_dir: str
 ) -> Path:
     """The writing half of :func:`make_dev_ca`, on validated arguments (``names``: each role's SANs)."""
     (out / "zenoh").mkdir(parents=True, exist_ok=True)
@@ -163,7 +181,7 @@ def _write_dev_ca(
 
     values = {
         "ETPO_CERTS_DIR": certs_dir,
-        "ETPO_PLANT": plant,
+        "ETPO_PLANT": plants,
         "ETPO_SENSOR_PASSWORD": passwords["sensor"],
         "ETPO_OBSERVER_PASSWORD": passwords["observer"],
     }
@@ -177,7 +195,7 @@ def secure_configs(
     directory: str | Path,
     *,
     level: Level = "secure",
-    plant: str = "*",
+    plants: Sequence[str] = ("*",),
     sans: Sequence[str] = (),
 ) -> dict[str, Path]:
     """Make certificates and configurations in ``directory``; return each role's ``--cfg`` file.
@@ -189,7 +207,7 @@ def secure_configs(
         temporary directory the caller removes).
     level : {"tls", "mtls", "secure"}
         Security level (see the module docstring); ``secure`` by default.
-    plant, sans
+    plants, sans
         As in :func:`make_dev_ca`.
 
     Returns
@@ -204,7 +222,7 @@ def secure_configs(
     """
     if level not in LEVELS:
         raise InputError(f"unknown security level {level!r}: choose one of {', '.join(LEVELS)}")
-    zenoh_dir = make_dev_ca(directory, sans=sans, plant=plant) / "zenoh"
+    zenoh_dir = make_dev_ca(directory, sans=sans, plants=plants) / "zenoh"
     client_suffix = "-secure" if level == "secure" else ""
     files = {
         "router": zenoh_dir / f"router-{level}.json5",

@@ -2,7 +2,10 @@
 
 The templates carry ``${ETPO_CERTS_DIR}``, ``${ETPO_PLANT}``, ``${ETPO_SENSOR_PASSWORD}`` and
 ``${ETPO_OBSERVER_PASSWORD}`` inside JSON5 strings; values are escaped as JSON string contents,
-so any path renders to a configuration that still parses. The dictionary is the router's
+so any path renders to a configuration that still parses. A placeholder given several values
+(the plants of one credential) renders each line that holds it once per value, in order: the
+templates keep such a placeholder to one array element per line (JSON5 allows the trailing
+comma), so one plant renders as ``envsubst`` would. The dictionary is the router's
 ``transport/auth/usrpwd/dictionary_file``: one ``user:password`` line per user.
 """
 
@@ -11,7 +14,7 @@ from __future__ import annotations
 import json
 import re
 import secrets
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 from etpo.shared.errors import InputError
 
@@ -24,18 +27,37 @@ USERS = ("sensor", "observer")
 _PLACEHOLDER = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
 
 
-def render_template(text: str, values: Mapping[str, str], name: str = "template") -> str:
-    """``text`` with every ``${NAME}`` replaced by ``values[NAME]`` escaped for a JSON5 string.
+def render_template(text: str, values: Mapping[str, str | Sequence[str]], name: str = "template") -> str:
+    """``text`` with every ``${NAME}`` replaced by ``values[NAME]`` escaped for a JSON5 string; a line
+    holding a placeholder with a sequence of values is repeated once per value (module docstring).
 
     Raises
     ------
     InputError
-        If the template uses a placeholder that ``values`` does not give (``name`` identifies it).
+        If the template uses a placeholder that ``values`` does not give, or a line holds two
+        placeholders with several values (``name`` identifies the template).
     """
     unknown = sorted({m.group(1) for m in _PLACEHOLDER.finditer(text)} - set(values))
     if unknown:
         raise InputError(f"{name} uses unknown placeholder(s) {', '.join('${' + u + '}' for u in unknown)}")
-    return _PLACEHOLDER.sub(lambda m: json.dumps(values[m.group(1)])[1:-1], text)
+    return "".join(_render_line(line, values, name) for line in text.splitlines(keepends=True))
+
+
+def _render_line(line: str, values: Mapping[str, str | Sequence[str]], name: str) -> str:
+    repeated = sorted(
+        {m.group(1) for m in _PLACEHOLDER.finditer(line)} - {k for k, v in values.items() if isinstance(v, str)}
+    )
+    if len(repeated) > 1:
+        raise InputError(f"{name}: one line repeats for both {' and '.join('${' + u + '}' for u in repeated)}")
+    if not repeated:
+        return _substituted(line, values)
+    key = repeated[0]
+    return "".join(_substituted(line, {**values, key: v}) for v in values[key])
+
+
+def _substituted(line: str, values: Mapping[str, str | Sequence[str]]) -> str:
+    """``line`` with each placeholder replaced by its (single) value, escaped for a JSON5 string."""
+    return _PLACEHOLDER.sub(lambda m: json.dumps(values[m.group(1)])[1:-1], line)
 
 
 def new_password() -> str:

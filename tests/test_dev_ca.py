@@ -171,7 +171,7 @@ def test_the_ca_and_the_passwords_are_kept_across_runs_and_new_sans_added(tmp_pa
     assert users["sensor"] != users["observer"]
     router_before = (out / "router.pem").read_bytes()
 
-    make_dev_ca(out, sans=["IP:198.18.0.1"], plant="tank-1")
+    make_dev_ca(out, sans=["IP:198.18.0.1"], plants=["tank-1"])
     assert (out / "ca.pem").read_bytes() == ca_before
     assert (out / "usrpwd.txt").read_text() == pw_before
     assert (out / "router.pem").read_bytes() != router_before  # issued anew, by the same CA
@@ -215,8 +215,8 @@ def test_config_certs_dir_is_written_into_the_configurations_escaped(tmp_path: P
         ({"sans": ["IP:198.18.0.300"]}, "is not an IPv4 or IPv6 address"),
         ({"sans": ["DNS:bad name"]}, "is not a host name"),
         ({"sans": ["DNS:-x.example"]}, "is not a host name"),
-        ({"plant": "a/b"}, "invalid plant id"),
-        ({"plant": ""}, "invalid plant id"),
+        ({"plants": ["a/b"]}, "invalid plant id"),
+        ({"plants": [""]}, "invalid plant id"),
     ],
 )
 def test_bad_arguments_are_one_line_errors_before_anything_is_written(
@@ -232,6 +232,8 @@ def test_bad_arguments_are_one_line_errors_before_anything_is_written(
     [
         (["dev-ca", "--plant", "tank-1", "OUT", "198.18.0.1"], "SAN '198.18.0.1' must start with IP: or DNS:"),
         (["dev-ca", "--plant", "a/b", "OUT"], "invalid plant id 'a/b'"),
+        (["dev-ca", "--plant", "tank-1", "--plant", "a/b", "OUT"], "invalid plant id 'a/b'"),
+        (["dev-ca", "--plant", "tank-1", "--plant", "*", "OUT"], "--plant '*' (every plant) stands alone"),
     ],
 )
 def test_the_command_reports_bad_arguments_in_one_line_with_exit_2(
@@ -320,3 +322,30 @@ def test_a_credential_for_every_plant_only_when_asked(tmp_path: Path, capsys: py
     assert main(["dev-ca", "--plant", "tank-1", str(tmp_path / "one")]) == 0
     rendered = (tmp_path / "one" / "zenoh" / "router-secure.json5").read_text()
     assert '"etpo/tank-1/y"' in rendered and '"etpo/*/y"' not in rendered
+
+
+def test_a_credential_for_several_plants_names_each_and_no_other(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--plant A --plant B``: every key expression of the plant is rendered once per plant, in order (a
+    repeated --plant once), in a configuration Zenoh parses; the router's own test is in test_security.py."""
+    out = tmp_path / "two"
+    assert main(["dev-ca", "--plant", "tank-a", "--plant", "tank-b", "--plant", "tank-a", str(out)]) == 0
+    assert "the sensor credential writes tank-a, tank-b" in capsys.readouterr().out
+    conf = zenoh.Config.from_file(str(out / "zenoh" / "router-secure.json5"))
+    rules = {r["id"]: r["key_exprs"] for r in json.loads(conf.get_json("access_control/rules"))}
+    suffixes = ["y", "y/@adv/**", "sensor/**", "sensor/status/@adv/**"]
+    assert rules["sensor-writes"] == [f"etpo/{p}/{s}" for s in suffixes for p in ("tank-a", "tank-b")]
+    assert rules["observer-writes"] == [
+        f"etpo/{p}/{s}" for s in ("estimate", "estimate/@adv/**") for p in ("tank-a", "tank-b")
+    ]
+    assert rules["read-etpo"] == ["etpo/**", "etpo/**/@adv/**"]  # lines without the plant are not repeated
+
+
+def test_a_placeholder_with_several_values_repeats_its_lines() -> None:
+    text = 'a: "${ETPO_CERTS_DIR}",\nk: [\n  "${ETPO_PLANT}/${ETPO_CERTS_DIR}",\n],\n'
+    values = {"ETPO_CERTS_DIR": "d", "ETPO_PLANT": ["p", 'q"']}
+    assert render_template(text, values) == 'a: "d",\nk: [\n  "p/d",\n  "q\\"/d",\n],\n'
+    assert render_template(text, {**values, "ETPO_PLANT": "p"}) == 'a: "d",\nk: [\n  "p/d",\n],\n'
+    with pytest.raises(InputError, match=r"x\.json5: one line repeats for both"):
+        render_template('"${ETPO_PLANT}${ETPO_CERTS_DIR}"', {"ETPO_PLANT": ["a"], "ETPO_CERTS_DIR": ["b"]}, "x.json5")

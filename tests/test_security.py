@@ -37,7 +37,10 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """The etpo development CA and an unrelated CA, each with certificates and configurations."""
     base = tmp_path_factory.mktemp("pki")
     # The sensor credential is issued for the plant named (issue 17: never every plant unless asked).
-    return {"ca": make_dev_ca(base / "ca", plant="tank-1"), "other": make_dev_ca(base / "other-ca", plant="tank-1")}
+    return {
+        "ca": make_dev_ca(base / "ca", plants=["tank-1"]),
+        "other": make_dev_ca(base / "other-ca", plants=["tank-1"]),
+    }
 
 
 def client_config(path: Path, endpoint: str, **overrides: object) -> zenoh.Config:
@@ -300,6 +303,53 @@ def test_acl_lets_only_the_sensor_publish_samples_and_only_the_observer_estimate
             entity.undeclare()
         for session in (sensor, observer, watcher):
             session.close()
+
+
+@pytest.mark.parametrize("plants", [["tank-a", "tank-b"], ["*"]], ids=["a-and-b", "every-plant"])
+def test_a_credential_for_several_plants_writes_those_and_no_other(tmp_path: Path, plants: list[str]) -> None:
+    """``etpo dev-ca --plant tank-a --plant tank-b``: its sensor credential publishes tank-a's and tank-b's
+    samples, status and liveliness through the secure router, and nothing of tank-c (nor tank-a's estimates).
+    The control, ``--plant '*'``, lets tank-c's through too."""
+    a, b, c = (PlantKeys.for_plant(p) for p in ("tank-a", "tank-b", "tank-c"))
+    written = (a, b) if plants != ["*"] else (a, b, c)
+    zdir = make_dev_ca(tmp_path / "ca", plants=plants) / "zenoh"
+    port = free_port()
+    router = ServiceProcess(
+        etpo_command("router", "--cfg", str(zdir / "router-secure.json5"), "-l", f"tls/127.0.0.1:{port}"), "router"
+    )
+    endpoint = f"tls/127.0.0.1:{port}"
+    entities: list = []
+    sessions: list[zenoh.Session] = []
+    try:
+        router.wait_for_line(r"listening on", timeout=30)
+        sensor, watcher = (
+            zenoh.open(client_config(zdir / f"{r}-secure.json5", endpoint)) for r in ("sensor", "observer")
+        )
+        sessions += [sensor, watcher]
+        seen, alive = Collector(), Collector()
+        entities.append(watcher.declare_subscriber("etpo/**", seen))
+        entities.append(watcher.liveliness().declare_subscriber("etpo/*/sensor/alive", alive, history=True))
+        time.sleep(0.3)  # the subscriptions reach the router
+        for keys in (c, a, b):  # the refused plant first: once a and b arrived, c had time to
+            entities.append(sensor.liveliness().declare_token(keys.alive))
+            sensor.put(keys.status, f"status {keys.plant}".encode())
+            sensor.put(keys.samples, f"sample {keys.plant}".encode())
+        sensor.put(a.estimate, b"a sensor writing an estimate")
+        assert alive.wait_for(lambda col: {a.alive, b.alive} <= set(col.key_list())), alive.items
+        assert seen.wait_for(lambda col: len(col.items) >= 4), seen.items
+        time.sleep(0.5)
+        assert sorted(seen.items) == sorted(
+            [(k.status, f"status {k.plant}".encode()) for k in written]
+            + [(k.samples, f"sample {k.plant}".encode()) for k in written]
+        )
+        assert sorted(alive.key_list()) == sorted(k.alive for k in written)
+    finally:
+        for entity in reversed(entities):
+            entity.undeclare()
+        for session in sessions:
+            session.close()
+        # Not its exit code: a router stopped right after its clients left sometimes needs its 5 s guard.
+        router.stop()
 
 
 def test_peer_to_peer_over_mutual_tls_without_a_router(pki: dict[str, Path]) -> None:
