@@ -4,7 +4,7 @@
 #
 # Before the first `docker compose up` (docs/deploy.md):
 #   export ETPO_UID=$(id -u)    # the services read your key files as you
-#   etpo dev-ca --config-certs-dir /etc/etpo/certs deploy/certs/dev
+#   etpo dev-ca --plant ${ETPO_PLANT_ID:-plant-1} --config-certs-dir /etc/etpo/certs deploy/certs/dev
 #   mkdir -p designs && etpo design examples/academic.toml -o designs/academic.design.toml
 #   ETPO_DESIGN=academic.design.toml docker compose up --build
 #
