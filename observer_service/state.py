@@ -612,6 +612,10 @@ class PlantState:
             return s.attested
         return (math.floor(s.attested / h + 1e-9) + 1) * h
 
+    def _unattested(self, s: _Session, t: float) -> bool:
+        """``t`` is past what the sensor's attestations prove (:meth:`_proven_until`)."""
+        return t > self._proven_until(s) + _ATTEST_TOL * max(1.0, abs(t))
+
     def _reprove(self, s: _Session, t_until: float, *, inclusive: bool) -> list[EstimateMessage]:
         """Publish again, with the status they now have, the grid estimates published ``unproven``
         up to ``t_until`` (the latest attestation now covers them)."""
@@ -797,7 +801,7 @@ class PlantState:
     def _message(self, s: _Session, est: Estimate) -> EstimateMessage:
         self.estimates_published += 1
         status = self._last_status = self.status
-        if status in _PROVEN and est.t > self._proven_until(s) + _ATTEST_TOL * max(1.0, abs(est.t)):
+        if status in _PROVEN and self._unattested(s, est.t) and not s.observer.guaranteed_without_attestation:
             status = EstimateStatus.UNPROVEN  # silence after the last attestation proves nothing
         return EstimateMessage(
             s.id, s.applied_seq, est.t, status, est.upper, est.lower, est.midpoint, self.authenticated
@@ -815,7 +819,13 @@ class PlantState:
             s.next_grid += 1
             if g >= obs.t:
                 out.append(m := self._message(s, obs.estimate(g)))
-                if m.status == EstimateStatus.UNPROVEN and s.unproven_grid is None:
+                if (
+                    m.status in (EstimateStatus.UNPROVEN, *_PROVEN)
+                    and self._unattested(s, g)
+                    and (s.unproven_grid is None)
+                ):
+                    # Unproven, or guaranteed by the open-loop bracket alone: published again, tighter,
+                    # once an attestation covers it.
                     s.unproven_grid = s.next_grid - 1
         return out
 

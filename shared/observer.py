@@ -621,14 +621,34 @@ class BracketObserver:
         """The bracket at ``t >= self.t`` (default: now), without changing the state."""
         t = self.t if t is None else float(t)
         q, qo = self._propagated(t)
-        z, _ = self._met(q, qo)
         n = self.n
+        if self.beyond_attestation(t):
+            # Past the last attestation the driven bracket rests on a silence nobody checked; the
+            # open-loop bracket (met with the driven one only at attested times) needs no silence.
+            zo = np.array(self._open.bracket(qo))  # type: ignore[union-attr]
+            up, lo = zo[:n], zo[n:]
+            if self._box is not None:
+                up, lo = np.minimum(up, self._box[1]), np.maximum(lo, self._box[0])
+            if self._band is not None:
+                lo = np.maximum(lo, 0.0)
+            return Estimate(t, up, lo, 0.5 * (up + lo))
+        z, _ = self._met(q, qo)
         up, lo = np.array(z[:n]), np.array(z[n:])
         if self._band is not None:  # a disturbance bound below 0 may pull the lower half under x >= 0
             lo = np.maximum(lo, 0.0)
         if self._publish_cuts and self.samples_applied and t <= self.checked_until:  # an attested instant
             up, lo = self._silence_cut(q, up, lo)
         return Estimate(t, up, lo, 0.5 * (up + lo))
+
+    @property
+    def guaranteed_without_attestation(self) -> bool:
+        """Estimates past the last attestation are still guaranteed: the open-loop bracket is carried
+        (:meth:`estimate` publishes it there), so only its width, not its validity, rests on silence."""
+        return self._open is not None
+
+    def beyond_attestation(self, t: float) -> bool:
+        """``t`` is past the last attested check and the open-loop bracket stands in for the driven one."""
+        return self._open is not None and self.samples_applied > 0 and t > self.checked_until
 
     def _silence_cut(self, q: list[Any], up: np.ndarray, lo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The published bracket cut to what the silence since the last sample proves now: under the exact
@@ -661,7 +681,9 @@ class BracketObserver:
             return np.empty(0), np.empty((0, n)), np.empty((0, n))
         k = int(np.floor((t_end - self.t) / h + 1e-9))
         ts = self.t + h * np.arange(k + 1)
-        checks = (self.check_period > 0 or self._publish_cuts) and self.samples_applied > 0
+        checks = (self.check_period > 0 or self._publish_cuts or self.beyond_attestation(t_end)) and (
+            self.samples_applied > 0
+        )
         if self.inputs.switch_times(self.t, t_end) or checks:
             ests = [self.estimate(float(t)) for t in ts]
             return ts, np.array([e.upper for e in ests]), np.array([e.lower for e in ests])
