@@ -24,10 +24,14 @@ A design file is TOML written by ``etpo design -o DESIGN.toml``::
     [uncertainty]               # optional: the declared bounds the robust observer runs (explicit)
 
 Every key is declared in :mod:`etpo.shared.design_schema` (reference: docs/plant_file.md).
-The design id hashes the plant matrices, the gain, the event law and, for an uncertain plant, the
-declared bounds: two services that hold
-designs with different ids would disagree about what a sample means, so they refuse to talk.
-Scenario values (initial conditions, horizon) are not part of the id: they differ per run.
+The design id hashes everything the observer's guarantee depends on: the plant matrices, the gain,
+the event law with its kind and parameters, the initial bracket ``xlow0 <= x(0) <= xhat0`` (for an
+uncertain plant the prior box, which it equals), the declared bounds and, for a plant with inputs,
+the input schedule. Two services that hold designs with different ids would disagree about what a
+sample means, so they refuse to talk. The true initial state ``x0`` and the horizon are not part of
+the id: they are the sensor's, per run (the observer takes the horizon from the sensor's START).
+A design file must carry its id: a file without one is refused, as is a file whose id does not
+match its content (edited after it was made).
 """
 
 from __future__ import annotations
@@ -235,9 +239,9 @@ class Design:
 
     @property
     def design_id(self) -> str:
-        """First 16 hex digits of the SHA-256 of the plant, gain, event law, declared bounds and, for a
-        plant with inputs, the scenario's input schedule (canonical JSON; with a sampled margin also the
-        largest input it covers)."""
+        """First 16 hex digits of the SHA-256 of the plant, gain, event law, initial bracket, declared
+        bounds and, for a plant with inputs, the scenario's input schedule (canonical JSON; with a sampled
+        margin also the largest input it covers)."""
         sysd = self.system.to_dict()
         payload = {
             "A": sysd["A"],
@@ -245,6 +249,10 @@ class Design:
             "C": sysd["C"],
             "L": self.L.tolist(),
             "law": self.law.to_dict(),
+            # The observer starts every session at this bracket: a copy started elsewhere (xhat0 below the
+            # state) would publish broken estimates marked guaranteed, so it must not share the id.
+            "xhat0": self.scenario.xhat0.tolist(),
+            "xlow0": self.scenario.xlow0.tolist(),
         }
         if self.system.m:
             # The observer assumes the scenario's input schedule: a sensor driving another input must not
@@ -328,7 +336,11 @@ def load_design(path: str | Path) -> Design:
         uncertainty,
     )
     stored = doc.design.id
-    if stored is not None and stored != design.design_id:
+    if stored is None:
+        raise DesignError(
+            f"{src}: no design id (design.id): the file cannot be checked against its content; run `etpo design` again"
+        )
+    if stored != design.design_id:
         raise DesignError(
             f"{src}: design id {stored} does not match its content ({design.design_id}); the file was edited "
             "after it was made: run `etpo design` again"

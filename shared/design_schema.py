@@ -20,9 +20,10 @@ class DesignTable(StrictTable):
     """``[design]``: the observer gain and the record of how it was obtained."""
 
     id: str | None = key(
-        "Content hash of plant, gain and event law; checked on load (an edited file is refused)",
+        "Content hash of plant, gain, event law and initial bracket; checked on load (a file without it, "
+        "or edited after it was made, is refused)",
         default=None,
-        default_text="not checked",
+        default_text="required (a file without it is refused)",
         example='id = "3f2a9c0d1e4b5a6f"',
     )
     method: str = key(

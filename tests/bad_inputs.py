@@ -83,6 +83,11 @@ def _set(table: str, key: str, value: Any) -> Callable[[dict[str, Any]], None]:
 _DELETE = object()
 
 
+def _low_start(d: dict[str, Any]) -> None:
+    """The initial bracket moved below the true state (x0 lowered too, so the file is consistent)."""
+    d["scenario"].update(x0=[0.4, 0.4], xhat0=[0.5, 0.5])
+
+
 @dataclass(frozen=True)
 class BadFile:
     """One bad input: what it is, the file's content (``None``: no file), the command, the expected text."""
@@ -137,6 +142,10 @@ CASES: tuple[BadFile, ...] = (
             "scenario.horizon must be a number"),
     BadFile("edited after it was made", _design(_set("event_law", "alpha", 0.31), keep_id=True), _OBSERVER,
             "does not match its content"),
+    BadFile("initial bracket edited (xhat0 = [0.5, 0.5], x0 lowered to fit; id kept)",
+            _design(_low_start, keep_id=True), _OBSERVER, "does not match its content"),
+    BadFile("no design id", _design(lambda d: None), _OBSERVER, "no design id (design.id)"),
+    BadFile("initial bracket edited and id deleted", _design(_low_start), _OBSERVER, "no design id (design.id)"),
     BadFile("unknown plant model", _design(_set("plant", "model", "quantum")), _OBSERVER,
             "unknown plant.model 'quantum'"),
     # -- plant files (etpo design; etpo simulate and etpo check read them the same way) --

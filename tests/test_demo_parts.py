@@ -39,7 +39,7 @@ def test_warnings_and_errors_of_the_children_are_picked_out(line: str) -> None:
 @pytest.mark.parametrize(
     "line",
     [
-        "etpo observer: following academic (design 4d1e52c3762df34d), estimates on etpo/academic/estimate",
+        "etpo observer: following academic (design 045cc60ae223739b), estimates on etpo/academic/estimate",
         "  estimation error at T     |midpoint - x| = 6.771e-04",  # the word, not a level
         "etpo sensor: publishing on etpo/academic/y; a warning about nothing",
         "rerun: joining the web viewer already listening on 127.0.0.1:9876",

@@ -169,7 +169,8 @@ def test_the_relative_law_keeps_its_table_and_id(tmp_path) -> None:
     round-trips through a design file, and an edited kind is refused by the id check."""
     d = example1()
     assert list(d.law.to_dict()) == ["alpha", "beta", "rule", "abs_threshold", "min_inter_event"]
-    assert d.design_id == "f5c715ffed5f71da"  # the id main gave this design before laws had kinds
+    # The id this design has had since the id covers the initial bracket (issue 17); laws with kinds left it alone.
+    assert d.design_id == "c98657e4f79ead48"
     for kw in LAWS.values():
         dk = d.with_law(**kw)
         save_design(dk, tmp_path / "d.toml")

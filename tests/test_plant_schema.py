@@ -121,7 +121,7 @@ def test_a_misspelt_design_file_key_is_refused_by_every_reader(
     for command in ("simulate", "observer", "sensor"):
         code, _, err = _cli(capsys, command, str(path))
         assert code == 2 and len(err) == 1 and message in err[0], (command, err)
-    assert load_design(good).design_id == "f5c715ffed5f71da"  # ids of existing designs are unchanged
+    assert load_design(good).design_id == "c98657e4f79ead48"  # the id of Example 1 (issue 17: covers xhat0, xlow0)
 
 
 def test_nearest_key_prefers_a_case_insensitive_match_then_difflib() -> None:
