@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -95,7 +96,12 @@ def check_rerun_one_plant(args: argparse.Namespace, many: bool, hint: str) -> No
 
 
 def check_output_path(path: str | None, flag: str) -> Path | None:
-    """Fail before the run, not after it, if the file named by ``flag`` cannot be written there."""
+    """Fail before the run, not after it, if the file named by ``flag`` cannot be written there.
+
+    The file is written atomically (beside it, then renamed), so what must work is creating a file
+    in its directory: a probe file is created there and removed at once. This catches what a look
+    at permission bits cannot, e.g. a read-only file system, where even root cannot write.
+    """
     if path is None:
         return None
     p = Path(path)
@@ -103,6 +109,12 @@ def check_output_path(path: str | None, flag: str) -> Path | None:
         raise InputError(f"{flag} {path!r} is a directory")
     if not p.parent.is_dir():
         raise InputError(f"{flag} {path!r}: directory {str(p.parent)!r} does not exist")
+    probe = p.with_name(f".{p.name}.{os.getpid()}.probe")
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        probe.unlink()
+    except OSError as exc:
+        raise InputError(f"{flag} {path!r}: cannot write in {str(p.parent)!r}: {exc.strerror}") from None
     return p
 
 
