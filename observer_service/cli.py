@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
+from etpo.observer_service.exits import EXIT_OK
 from etpo.observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
 from etpo.shared import service_cli
 from etpo.shared.design_file import load_design
+from etpo.shared.errors import InputError
 from etpo.shared.keys import PlantKeys
 from etpo.shared.logs import set_plant
 from etpo.shared.zenoh_session import config_from_args
 
-__all__ = ["DESCRIPTION", "add_arguments", "format_report", "run"]
+__all__ = ["DESCRIPTION", "add_arguments", "format_report", "grace_from_args", "run"]
 
 DESCRIPTION = (
     "Subscribe to the samples of one plant (or of every plant matching a pattern), validate every message, "
@@ -38,14 +41,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 _MAX = DEFAULT_MAX_PLANTS
+#: ``--grace`` defaults to this many Zenoh leases (``--lease``, default :data:`_LEASE` s): a sensor
+#: frozen or cut off for less than that comes back, one gone for longer is declared stale.
+_GRACE_LEASES, _LEASE = 3, 10.0
 #: The observer's own options: flag, then ``add_argument``'s keywords.
 _OPTIONS: tuple[tuple[str, dict], ...] = (
     ("--publish-rate", dict(type=float, default=10.0, metavar="HZ", help="estimates per plant second between samples "
                             "(default 10; 0 = only on samples and status changes)")),
     ("--gap-timeout", dict(type=float, default=2.0, metavar="SEC", help="wall seconds to wait for missing samples "
                            "before declaring them lost (default 2)")),
-    ("--until-end", dict(action="store_true", help="exit once every plant followed has ended its session (or its "
-                         "sensor vanished)")),
+    ("--until-end", dict(action="store_true", help="exit once every plant followed has ended its session, or its "
+                         "sensor vanished for --grace: 0 only if every sample up to the END was applied, else 4 "
+                         "(incomplete) or 5 (stale); see docs/deploy.md")),
+    ("--grace", dict(type=float, default=None, metavar="SEC", help="with --until-end: wall seconds a vanished sensor "
+                     f"may take to come back (default {_GRACE_LEASES} x --lease, i.e. {_GRACE_LEASES * _LEASE:g})")),
     ("--max-plants", dict(type=int, default=_MAX, metavar="N", help=f"follow at most N plants; messages of more are "
                           f"counted under 'capacity' (default {_MAX})")),
     ("--checkpoint", dict(metavar="FILE.json", help="save every plant's state to FILE (atomically) and restore it "
@@ -76,12 +85,22 @@ def format_report(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def grace_from_args(args: argparse.Namespace) -> float:
+    """``--grace``, checked, or its default: :data:`_GRACE_LEASES` leases."""
+    if args.grace is None:
+        return _GRACE_LEASES * (args.lease if args.lease is not None else _LEASE)
+    if not args.until_end:
+        raise InputError("--grace needs --until-end")
+    return service_cli.non_negative(args.grace, "--grace")
+
+
 def run(args: argparse.Namespace) -> int:
     service_cli.setup_logging("observer", args)
     rate = service_cli.non_negative(args.publish_rate, "--publish-rate")
     gap_timeout = service_cli.non_negative(args.gap_timeout, "--gap-timeout")
     every = service_cli.non_negative(args.checkpoint_every, "--checkpoint-every")
     max_plants = service_cli.at_least_one(args.max_plants, "--max-plants")
+    grace = grace_from_args(args)
     summary_path = service_cli.check_summary_path(args.summary)
     checkpoint = service_cli.check_output_path(args.checkpoint, "--checkpoint")
     design = load_design(args.design)
@@ -101,10 +120,16 @@ def run(args: argparse.Namespace) -> int:
 
         service = ObserverService(
             svc.session, design, keys, publish_rate=rate, gap_timeout=gap_timeout, telemetry=svc.telemetry,
-            stop=svc.stop, until_end=args.until_end, max_plants=max_plants, checkpoint=checkpoint,
+            stop=svc.stop, until_end=args.until_end, grace=grace, max_plants=max_plants, checkpoint=checkpoint,
             checkpoint_every=every, on_finish=finish, batched=ENGINES[args.engine],
         )  # fmt: skip
         summary = service.run()
     svc.save_summary(summary)
     print(format_report(summary), flush=True)
-    return 0
+    outcome = summary["until_end"]
+    if outcome is None or outcome["code"] == EXIT_OK:
+        return EXIT_OK
+    why = outcome["why"]
+    more = f" (+{len(why) - 1} more)" if len(why) > 1 else ""
+    print(f"etpo observer: exit {outcome['code']}: {why[0]}{more}", file=sys.stderr, flush=True)
+    return int(outcome["code"])

@@ -21,6 +21,11 @@ and for a prompt stop (a signal's Python handler runs once ``recv`` returns). Su
 - the per-session liveliness tokens of the sensors (``history=True``), so the observer knows
   which session's sensor is alive.
 
+With ``until_end`` the service returns once every plant's session is over: ended (END or STOP), or
+its sensor gone for ``grace`` wall seconds without coming back (a router restart or a short freeze is
+waited out), and no sample has arrived for :data:`_GONE_GRACE`. How it ended is in the summary's
+``until_end`` (:func:`~etpo.observer_service.exits.until_end_exit`: the exit code of the command).
+
 With a checkpoint file the observer saves every plant's state every ``checkpoint_every`` wall
 seconds (and when it stops) and restores it when it starts, so a restarted observer continues
 exactly where it was even when the sensor's cache no longer holds the early samples.
@@ -42,6 +47,7 @@ import zenoh
 from zenoh import ext
 
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
+from etpo.observer_service.exits import until_end_exit
 from etpo.observer_service.items import (
     CAPACITY,
     DEFAULT_MAX_PLANTS,
@@ -63,6 +69,7 @@ from etpo.shared.telemetry import NullTelemetry, Telemetry
 
 __all__ = [
     "CAPACITY",
+    "DEFAULT_GRACE",
     "DEFAULT_MAX_PLANTS",
     "ITEM_ALIVE",
     "ITEM_MISS",
@@ -81,8 +88,12 @@ _PROGRESS_TIMEOUT = 2.0
 _TICK = 0.02
 #: Items handled between two looks at the timers, so a flood cannot starve them.
 _BATCH = 1000
-#: With ``until_end``, wall seconds a vanished sensor's END or STOP may still be on its way.
+#: With ``until_end``, wall seconds without any sample before the service returns: a vanished sensor's
+#: END or STOP may still be on its way, and a sample contradicting an END just taken may follow it.
 _GONE_GRACE = 0.5
+#: With ``until_end``, wall seconds a vanished sensor has to come back before its plant counts as stale
+#: (the command line's default is three of its ``--lease``).
+DEFAULT_GRACE = 30.0
 #: Samples the channel holds at most before Zenoh's receive thread waits (backpressure, not loss:
 #: the router and then the sensors' publishers, ``CongestionControl.BLOCK``, slow down).
 QUEUE_MAX = 65_536
@@ -109,7 +120,9 @@ class ObserverService:
         A dashboard shows one plant: pass NullTelemetry when ``keys`` is a pattern.
     stop : StopFlag
     until_end : bool
-        Return once every plant seen has ended its session (or its sensor vanished).
+        Return once every plant seen has ended its session (or its sensor vanished for ``grace``).
+    grace : float
+        With ``until_end``, wall seconds to wait for a vanished sensor to come back.
     max_plants : int
         Plants followed at most; messages of further plants are counted under ``capacity``.
     checkpoint : Path, optional
@@ -135,6 +148,7 @@ class ObserverService:
         telemetry: Telemetry | NullTelemetry,
         stop: StopFlag,
         until_end: bool = False,
+        grace: float = DEFAULT_GRACE,
         max_plants: int = DEFAULT_MAX_PLANTS,
         checkpoint: Path | None = None,
         checkpoint_every: float = 1.0,
@@ -146,6 +160,9 @@ class ObserverService:
         self.keys = keys
         self.stop = stop
         self.until_end = until_end
+        self.grace = float(grace)
+        #: The main loop returned by itself (``until_end`` and every plant over), not on a stop.
+        self.finished = False
         self.checkpoint = checkpoint
         self.checkpoint_every = float(checkpoint_every)
         self.on_finish = on_finish
@@ -255,25 +272,25 @@ class ObserverService:
         return pub
 
     def _done(self, now: float) -> bool:
-        """Every plant ended, or its sensor is gone and nothing has come in for a while.
+        """Every plant ended, or its sensor is gone for :attr:`grace`, and nothing has come in for a while.
 
-        A vanished sensor's samples can still be on their way long after its token went:
-        Zenoh sends the token's undeclaration ahead of queued data (control traffic has priority),
-        so under a backlog the observer learns of the departure first. It stops only once no
-        sample has arrived for :data:`_GONE_GRACE` and its queue is empty.
+        A sensor gone for less than the grace may come back (a router restarted, a link restored):
+        its plant is waited for. A vanished sensor's samples can still be on their way long after its
+        token went: Zenoh sends the token's undeclaration ahead of queued data (control traffic has
+        priority), so under a backlog the observer learns of the departure first; and a sample of an
+        ended session that contradicts its END withdraws the final estimate. So the service stops only
+        once no sample has arrived for :data:`_GONE_GRACE` and its queue is empty.
         """
-        gone_any = False
+        if not self.plants:
+            return False
         for p in self.plants.values():
             if p.finalized:
                 continue
             gone = p.gone_at
-            if gone is None or now - gone < _GONE_GRACE:
+            if gone is None or now - gone < self.grace:
                 return False
-            gone_any = True
-        if not self.plants:
-            return False
         idle = self._idle and not self._side
-        return not gone_any or (idle and time.monotonic() - self._last_sample >= _GONE_GRACE)
+        return idle and time.monotonic() - self._last_sample >= _GONE_GRACE
 
     def _save(self) -> None:
         if self.checkpoint is None:
@@ -314,6 +331,7 @@ class ObserverService:
             while not self.stop.is_set():
                 # Blocks with the GIL released until a sample or a wake comes (at most _TICK).
                 if self._step(samples, samples.recv() if self._idle else None):
+                    self.finished = True
                     break
             self._serving = False
             self.items.flush()
@@ -375,9 +393,18 @@ class ObserverService:
             self._next_save = time.monotonic() + self.checkpoint_every
         return self.until_end and self._done(now)
 
+    def outcome(self) -> dict[str, Any] | None:
+        """How an ``until_end`` run ended: ``{"code": exit code, "why": [one line per plant not 0]}``;
+        ``None`` without ``until_end`` or when stopped (a requested stop exits 0)."""
+        if not (self.until_end and self.finished):
+            return None
+        code, why = until_end_exit({pid: p.summary() for pid, p in self.plants.items()})
+        return {"code": code, "why": why}
+
     def summary(self) -> dict[str, Any]:
         """Everything the observer saw, per plant (written as JSON by ``--summary``)."""
         return {
+            "until_end": self.outcome(),
             "role": "observer",
             "design_id": self.design.design_id,
             "following": self.keys.samples,

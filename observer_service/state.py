@@ -54,6 +54,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any, NamedTuple
 
+from etpo.observer_service.exits import WITHDRAWN
 from etpo.observer_service.validation import HORIZON, SESSION, SampleStream, StreamError
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import (
@@ -399,6 +400,8 @@ class PlantState:
         try:
             ws = decode_sample(payload, design_id=self.design_id, n_outputs=self.r)
             s = self._session_for_sample(ws, now)
+            if s.end is not None and ws.event.seq > s.end.last_seq:
+                self._withdraw(s, f"sample {ws.event.seq} came after the END (last_seq {s.end.last_seq})")
             replays = s.stream.replayed
             released = s.stream.offer(ws.event, now)
         except WireError as exc:
@@ -467,10 +470,22 @@ class PlantState:
             released += s.stream.expect_at_least(st.last_seq, now)
             s.resync = False
         else:
+            if s.end is not None and st.last_seq != s.end.last_seq:
+                self._withdraw(s, f"a second end with last_seq {st.last_seq}, not {s.end.last_seq}")
             s.end = st
             released += s.stream.expect_last(st.last_seq, now)
             s.resync = False
         return self._finish(s, self._apply_only(s, released))
+
+    def _withdraw(self, s: _Session, why: str) -> None:
+        """The session's END did not match its stream: its guarantee (and a final estimate already
+        published as ``ended``) is withdrawn. The caller's status change publishes the correction, an
+        estimate at the session's time with status ``unguaranteed``; the reason is kept, once, in
+        ``not_guaranteed_because`` as ``withdrawn: ...`` (:data:`~etpo.observer_service.exits.WITHDRAWN`)."""
+        if any(w.startswith(WITHDRAWN) for w in s.uncertified):
+            return
+        s.uncertified.append(f"{WITHDRAWN}: {why}")
+        log.warning("plant %s: %s: the final estimate is withdrawn (not guaranteed)", self.plant_id, why)
 
     def on_alive(self, alive: bool, session: int | None = None, now: float = 0.0) -> list[EstimateMessage]:
         """A sensor's liveliness token appeared (``True``) or disappeared.

@@ -25,6 +25,7 @@ from fault_lab import GUARANTEED, Lab, Offline, offline, prewarmed, release, sta
 from service_procs import free_port
 from sim_helpers import example1
 
+from etpo.observer_service.exits import EXIT_INCOMPLETE
 from etpo.shared.design_file import Design, save_design
 from etpo.shared.keys import PlantKeys
 from etpo.shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sample, encode_sensor_status
@@ -217,8 +218,9 @@ def test_observer_sigkill_then_restart_ends_as_the_uninterrupted_one(lab: Lab, d
     time.sleep(0.5)
     release(again_ck)
     release(again)
-    for p in (sensor, steady, again_ck, again):
+    for p in (sensor, steady, again_ck):
         assert p.wait(60) == 0, p.output
+    assert again.wait(60) == EXIT_INCOMPLETE, again.output  # --until-end: the stream it followed is incomplete
     sent = lab.summary("sensor")
     n = sent["samples_sent"]
     ok, ck_run, lossy = (lab.summary(k)["plants"]["k3"] for k in ("steady", "again-ck", "again"))

@@ -217,7 +217,7 @@ def test_the_main_loop_blocked_in_recv_stops_promptly(design) -> None:
 
 
 def test_until_end_waits_for_a_vanished_sensors_samples_still_arriving(design, events: list[Event]) -> None:
-    svc = _service(design, until_end=True)
+    svc = _service(design, until_end=True, grace=1.0)  # gone 5 s ago: past the grace (tests/test_honest_exits.py)
     now = time.time()
     svc.items.handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(design, SensorState.START, SID), now, None))
     svc.items.handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[0]), now, None))
