@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from etpo.observer_service.exits import EXIT_OK
+from etpo.observer_service.plant_table import DEFAULT_IDLE
 from etpo.observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
 from etpo.shared import service_cli
 from etpo.shared.design_file import load_design
@@ -55,8 +56,11 @@ _OPTIONS: tuple[tuple[str, dict], ...] = (
                          "(incomplete) or 5 (stale); see docs/deploy.md")),
     ("--grace", dict(type=float, default=None, metavar="SEC", help="with --until-end: wall seconds a vanished sensor "
                      f"may take to come back (default {_GRACE_LEASES} x --lease, i.e. {_GRACE_LEASES * _LEASE:g})")),
-    ("--max-plants", dict(type=int, default=_MAX, metavar="N", help=f"follow at most N plants; messages of more are "
-                          f"counted under 'capacity' (default {_MAX})")),
+    ("--max-plants", dict(type=int, default=_MAX, metavar="N", help=f"follow at most N plants (default {_MAX}); a new "
+                          "plant takes the slot of one that sent nothing valid for 2 s, else its messages are counted "
+                          "under 'capacity'")),
+    ("--plant-idle", dict(type=float, default=DEFAULT_IDLE, metavar="SEC", help="forget a plant that sent nothing "
+                          f"valid for SEC wall seconds and whose sensor is not alive (default {DEFAULT_IDLE:g})")),
     ("--checkpoint", dict(metavar="FILE.json", help="save every plant's state to FILE (atomically) and restore it "
                           "from there at start")),
     ("--checkpoint-every", dict(type=float, default=1.0, metavar="SEC", help="wall seconds between checkpoint writes "
@@ -101,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
     every = service_cli.non_negative(args.checkpoint_every, "--checkpoint-every")
     max_plants = service_cli.at_least_one(args.max_plants, "--max-plants")
     grace = grace_from_args(args)
+    plant_idle = service_cli.non_negative(args.plant_idle, "--plant-idle")
     summary_path = service_cli.check_summary_path(args.summary)
     checkpoint = service_cli.check_output_path(args.checkpoint, "--checkpoint")
     design = load_design(args.design)
@@ -120,8 +125,8 @@ def run(args: argparse.Namespace) -> int:
 
         service = ObserverService(
             svc.session, design, keys, publish_rate=rate, gap_timeout=gap_timeout, telemetry=svc.telemetry,
-            stop=svc.stop, until_end=args.until_end, grace=grace, max_plants=max_plants, checkpoint=checkpoint,
-            checkpoint_every=every, on_finish=finish, batched=ENGINES[args.engine],
+            stop=svc.stop, until_end=args.until_end, grace=grace, max_plants=max_plants, plant_idle=plant_idle,
+            checkpoint=checkpoint, checkpoint_every=every, on_finish=finish, batched=ENGINES[args.engine],
         )  # fmt: skip
         summary = service.run()
     svc.save_summary(summary)

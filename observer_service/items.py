@@ -2,7 +2,8 @@
 
 The service's Zenoh callbacks turn what arrives into items ``(kind, key, data, arrival wall
 time, source)``; :class:`ItemHandler` routes each to the :class:`~etpo.observer_service.state.PlantState`
-of its plant (made on first contact, up to ``max_plants``), hands runs of samples to the batch
+of its plant (made on its first valid message; :class:`~etpo.observer_service.plant_table.PlantTable`
+decides who gets a slot of ``max_plants``, who is forgotten and who gets timer work), hands runs of samples to the batch
 engine (:class:`~etpo.observer_service.batch.BatchEngine`, when there is one), maps Zenoh's
 publishers to plants for its miss reports, keeps the plants' timers (a heap of due times), and
 gives the estimates to an :class:`Outlet` (the service's publishers; a recording one in tests).
@@ -15,15 +16,17 @@ import heapq
 import logging
 import math
 from collections import Counter
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from etpo.observer_service.batch import MAX_BATCH, BatchEngine
+from etpo.observer_service.plant_table import DEFAULT_IDLE, DORMANT_AFTER, PlantTable
 from etpo.observer_service.state import PlantState
 from etpo.observer_service.validation import KEY, RejectLog
 from etpo.shared.design_file import Design
 from etpo.shared.keys import plant_id_from_key, session_from_alive_key
 from etpo.shared.telemetry import NullTelemetry, Telemetry
-from etpo.shared.wire import EstimateMessage, encode_estimate
+from etpo.shared.wire import EstimateMessage, WireError, decode_sample, decode_sensor_status, encode_estimate
 
 __all__ = [
     "CAPACITY",
@@ -74,6 +77,13 @@ class ItemHandler:
         sample, and for designs beyond the engine's layouts).
     plants : dict, optional
         Plant states to continue (a checkpoint).
+    plant_idle : float
+        Wall seconds without a valid message after which an unverified plant whose sensor is not
+        alive is forgotten (:class:`~etpo.observer_service.plant_table.PlantTable`).
+    on_forget : callable, optional
+        Called with the id of a plant evicted or forgotten (the service undeclares its publisher).
+    now : float
+        Wall time the restored ``plants`` count as last heard from.
     """
 
     def __init__(
@@ -87,6 +97,9 @@ class ItemHandler:
         max_plants: int = DEFAULT_MAX_PLANTS,
         batched: bool = True,
         plants: dict[str, PlantState] | None = None,
+        plant_idle: float = DEFAULT_IDLE,
+        on_forget: Callable[[str], None] | None = None,
+        now: float = 0.0,
     ) -> None:
         self.design = design
         self.outlet = outlet
@@ -97,6 +110,14 @@ class ItemHandler:
         #: The batch engine (``None``: every sample takes the full path).
         self.batch = BatchEngine.for_design(design) if batched and isinstance(telemetry, NullTelemetry) else None
         self.plants: dict[str, PlantState] = {} if plants is None else plants
+        self.table = PlantTable(
+            self.max_plants, self._sensor_alive, idle=plant_idle, dormant=gap_timeout + DORMANT_AFTER
+        )
+        for pid in self.plants:
+            self.table.add(pid, now)
+        self.on_forget = on_forget
+        #: Timer turns skipped for dormant plants (no valid message lately, sensor not alive).
+        self.dormant_skips = 0
         self.unrouted: Counter[str] = Counter()
         self.zenoh_misses = 0
         self.unmapped_misses = 0
@@ -108,6 +129,8 @@ class ItemHandler:
         #: Something changed since :meth:`saved` (the checkpoint's cue).
         self.changed = False
         self._pending: list[Item] = []
+        #: Arrival time of the batch the engine is applying (what its samples touch the table with).
+        self._pending_now: float | None = None
         self._sources: dict[tuple[str, int], str] = {}
         self._pids: dict[str, str | None] = {}
         # Timers: a heap of (wall time, plant id) with the latest due time per plant; an entry
@@ -143,6 +166,7 @@ class ItemHandler:
         if not self._pending:
             return
         items, self._pending = self._pending, []
+        self._pending_now = items[-1][3]
         self.changed = True
         try:
             self.batch.apply(items, self.followed, self._full_path, self)  # type: ignore[union-attr]
@@ -161,10 +185,11 @@ class ItemHandler:
                 self.unrouted[KEY] += 1
                 self._rejects.note(KEY, key, "not a per-session liveliness key")
                 return
-        state = self._plant(key)
+        state = self._plant(kind, key, data, now)
         if state is None:
             return
         before = (state.sessions, state.gaps)
+        rejected = sum(state.status_rejected.values())
         if kind in (ITEM_SAMPLE, ITEM_RECOVERED):
             taken = state.on_sample(data, now) if kind == ITEM_SAMPLE else state.on_recovered(data, now)
             if taken is None:
@@ -174,17 +199,22 @@ class ItemHandler:
             if verdict.reason is not None:
                 self._rejects.note(verdict.reason, key, verdict.detail)
             else:
+                self.table.touch(state.plant_id, now)
                 self.remember_source(state, source)
             for ev in verdict.released:
                 accepted = state.counts["accepted"]
                 self.telemetry.received(ev, accepted, sum(state.counts.values()) - accepted)
         elif kind in (ITEM_STATUS, ITEM_PROGRESS):
             out = state.on_status(data, now)
+            if sum(state.status_rejected.values()) == rejected:
+                self.table.touch(state.plant_id, now)
             if kind == ITEM_PROGRESS:
                 self.progress_replies += 1
         else:
             current = session == state.session_id
             out = state.on_alive(bool(data), session, now)
+            if data:
+                self.table.touch(state.plant_id, now)
             log.info("sensor of %s (session %08x%s) %s", state.plant_id, session,
                      "" if current else ", not the one followed", "is alive" if data else "disappeared")  # fmt: skip
         if (state.sessions, state.gaps) != before:
@@ -218,8 +248,10 @@ class ItemHandler:
         pid = self.plant_id_of(key)
         return None if pid is None else self.plants.get(pid)
 
-    def _plant(self, key: str) -> PlantState | None:
-        """The state of the plant ``key`` belongs to (made on first contact), ``None`` if refused."""
+    def _plant(self, kind: int, key: str, data: Any, now: float) -> PlantState | None:
+        """The state of the plant ``key`` belongs to, ``None`` if refused. A plant is made only for a
+        valid message (an invalid one of an unknown plant is counted under ``unrouted``), taking the
+        slot of a quiet plant when the table is full (:meth:`PlantTable.victim`)."""
         pid = self.plant_id_of(key)
         if pid is None:
             self.unrouted[KEY] += 1
@@ -227,14 +259,68 @@ class ItemHandler:
             return None
         state = self.plants.get(pid)
         if state is None:
-            if len(self.plants) >= self.max_plants:
-                self.unrouted[CAPACITY] += 1
-                self._rejects.note(CAPACITY, key, f"already following {self.max_plants} plants (--max-plants)")
+            if not self._valid_first(kind, key, data):
                 return None
+            if self.table.full():
+                victim = self.table.victim(now)
+                if victim is None:
+                    self.unrouted[CAPACITY] += 1
+                    self._rejects.note(CAPACITY, key, f"already following {self.max_plants} plants (--max-plants)")
+                    return None
+                self.table.evicted += 1
+                self.forget(victim)
+                if self.table.evicted == 1:
+                    log.warning("plant table full (--max-plants %d): %s, quiet longest, makes room for %s "
+                                "(further evictions counted)", self.max_plants, victim, pid)  # fmt: skip
             state = PlantState(pid, self.design, publish_rate=self.publish_rate, gap_timeout=self.gap_timeout)
             self.plants[pid] = state
+            self.table.add(pid, now)
             log.info("now following plant %s", pid)
         return state
+
+    def _valid_first(self, kind: int, key: str, data: Any) -> bool:
+        """Whether the first message of an unknown plant is worth a plant: it decodes for this design
+        (a sample or status) or is its sensor's token appearing. Counted under ``unrouted`` if not."""
+        if kind == ITEM_ALIVE:
+            return bool(data)
+        if kind == ITEM_MISS:
+            return False
+        try:
+            if kind in (ITEM_SAMPLE, ITEM_RECOVERED):
+                decode_sample(data, design_id=self.design.design_id, n_outputs=self.design.system.r)
+            else:
+                decode_sensor_status(data, design_id=self.design.design_id)
+        except WireError as exc:
+            if kind != ITEM_RECOVERED:
+                self.unrouted[exc.reason] += 1
+                self._rejects.note(exc.reason, key, exc.detail)
+            return False
+        return True
+
+    def _sensor_alive(self, pid: str) -> bool:
+        state = self.plants.get(pid)
+        return state is not None and state.alive is True
+
+    def forget(self, pid: str) -> None:
+        """Drop plant ``pid`` altogether: its state, timers and (``on_forget``) its publisher."""
+        if self.plants.pop(pid, None) is None:
+            return
+        self.table.remove(pid)
+        self._due.pop(pid, None)
+        self._history.pop(pid, None)
+        if self.on_forget is not None:
+            self.on_forget(pid)
+
+    def sweep(self, now: float) -> list[str]:
+        """Forget the plants :meth:`PlantTable.to_forget` names at ``now``; returns their ids."""
+        gone = self.table.to_forget(now)
+        for pid in gone:
+            self.forget(pid)
+        self.table.forgotten += len(gone)
+        if gone:
+            log.info("forgot %d plant(s) with nothing valid for %g s and no live sensor (%s%s)", len(gone),
+                     self.table.idle, gone[0], ", ..." if len(gone) > 1 else "")  # fmt: skip
+        return gone
 
     def _handle_miss(self, count: int, now: float, source: Any) -> None:
         self.zenoh_misses += count
@@ -263,8 +349,10 @@ class ItemHandler:
 
     # -- estimates (also the batch engine's outlet) -----------------------------------------
     def put_encoded(self, state: PlantState, payloads: list[bytes], source: Any) -> None:
-        """Put estimates of ``state`` encoded elsewhere (the batch engine), and map the publisher
-        of the samples they answer."""
+        """Put estimates of ``state`` encoded elsewhere (the batch engine, one per sample applied), and
+        map the publisher of the samples they answer."""
+        if self._pending_now is not None:
+            self.table.touch(state.plant_id, self._pending_now)
         self.outlet.put(state, payloads)
         self.remember_source(state, source)
 
@@ -295,12 +383,17 @@ class ItemHandler:
                 heapq.heapify(self._timers)
 
     def due_plants(self, now: float) -> list[PlantState]:
-        """The plants whose tick is due at wall time ``now``, taken off the heap."""
+        """The plants whose tick is due at wall time ``now``, taken off the heap. A dormant plant
+        (:meth:`PlantTable.dormant_now`) is taken off without a tick: its next message schedules it."""
         out = []
         while self._timers and self._timers[0][0] <= now:
             due, pid = heapq.heappop(self._timers)
             if self._due.get(pid) == due:
                 del self._due[pid]
+                if self.table.dormant_now(pid, now):
+                    self._due[pid] = math.inf  # as if nothing were due until its next message
+                    self.dormant_skips += 1
+                    continue
                 out.append(self.plants[pid])
         return out
 
@@ -308,6 +401,7 @@ class ItemHandler:
         """Run the due plants' timers; returns those whose sensor's progress should be asked now
         (ask, then call :meth:`PlantState.progress_asked` and :meth:`schedule`)."""
         ask = []
+        self.sweep(now)
         for state in self.due_plants(now):
             self.publish(state, state.tick(now))
             if state.progress_query_due(now):
@@ -320,6 +414,8 @@ class ItemHandler:
             "plants": {pid: st.summary() for pid, st in sorted(self.plants.items())},
             "unrouted": dict(self.unrouted),
             "max_plants": self.max_plants,
+            **self.table.summary(),
+            "dormant_skips": self.dormant_skips,
             "zenoh_misses": self.zenoh_misses,
             "unmapped_misses": self.unmapped_misses,
             "internal_errors": self.internal_errors,

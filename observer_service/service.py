@@ -60,6 +60,7 @@ from etpo.observer_service.items import (
     Item,
     ItemHandler,
 )
+from etpo.observer_service.plant_table import DEFAULT_IDLE
 from etpo.observer_service.state import PlantState
 from etpo.shared.design_file import Design
 from etpo.shared.keys import PlantKeys
@@ -70,6 +71,7 @@ from etpo.shared.telemetry import NullTelemetry, Telemetry
 __all__ = [
     "CAPACITY",
     "DEFAULT_GRACE",
+    "DEFAULT_IDLE",
     "DEFAULT_MAX_PLANTS",
     "ITEM_ALIVE",
     "ITEM_MISS",
@@ -124,7 +126,11 @@ class ObserverService:
     grace : float
         With ``until_end``, wall seconds to wait for a vanished sensor to come back.
     max_plants : int
-        Plants followed at most; messages of further plants are counted under ``capacity``.
+        Plants followed at most; a new plant takes the slot of one quiet for a while
+        (:mod:`~etpo.observer_service.plant_table`), else its messages are counted under ``capacity``.
+    plant_idle : float
+        Wall seconds without a valid message after which a plant whose sensor is not alive (and not
+        verified) is forgotten.
     checkpoint : Path, optional
         Checkpoint file: restored at start if it exists, written every ``checkpoint_every``
         wall seconds while something changed, and at the end.
@@ -150,6 +156,7 @@ class ObserverService:
         until_end: bool = False,
         grace: float = DEFAULT_GRACE,
         max_plants: int = DEFAULT_MAX_PLANTS,
+        plant_idle: float = DEFAULT_IDLE,
         checkpoint: Path | None = None,
         checkpoint_every: float = 1.0,
         on_finish: Callable[[dict[str, Any]], None] | None = None,
@@ -180,7 +187,8 @@ class ObserverService:
         #: The item handling, pure (no Zenoh): this service is its outlet.
         self.items = ItemHandler(
             design, self, publish_rate=publish_rate, gap_timeout=gap_timeout, telemetry=telemetry,
-            max_plants=max_plants, batched=batched, plants=plants,
+            max_plants=max_plants, batched=batched, plants=plants, plant_idle=plant_idle,
+            on_forget=self._drop_plant, now=time.time(),
         )  # fmt: skip
         self.plants = self.items.plants
         # Items of the callbacks, each announced by a wake in the sample channel (see the module
@@ -191,7 +199,7 @@ class ObserverService:
         #: Marks this process's wakes (an attachment), so that no remote message is taken for one.
         self._token = os.urandom(8)
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._anchors: list[zenoh.Subscriber] = []
+        self._anchors: dict[str, zenoh.Subscriber] = {}
         self._started = 0.0
         self._next_tick = 0.0
         self._next_save = 0.0
@@ -268,8 +276,16 @@ class ObserverService:
             keys = PlantKeys.for_plant(state.plant_id)
             pub = self._publishers[state.plant_id] = estimate_publisher(self.session, keys.estimate)
             if self.keys.is_pattern:
-                self._anchors.append(route_anchor(self.session, keys.samples))
+                self._anchors[state.plant_id] = route_anchor(self.session, keys.samples)
         return pub
+
+    def _drop_plant(self, plant_id: str) -> None:
+        """Undeclare the publisher and route anchor of a plant the item handler forgot."""
+        for entities in (self._publishers, self._anchors):
+            e = entities.pop(plant_id, None)
+            if e is not None:
+                with contextlib.suppress(zenoh.ZError):  # the session is closing
+                    e.undeclare()
 
     def _done(self, now: float) -> bool:
         """Every plant ended, or its sensor is gone for :attr:`grace`, and nothing has come in for a while.
@@ -350,7 +366,7 @@ class ObserverService:
             samples.undeclare()
             status.undeclare()
             alive.undeclare()
-            for pub in [wake, *self._publishers.values(), *self._anchors]:
+            for pub in [wake, *self._publishers.values(), *self._anchors.values()]:
                 pub.undeclare()
         return self.summary()
 

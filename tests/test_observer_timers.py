@@ -179,7 +179,8 @@ def test_a_message_that_only_looks_like_a_wake_is_a_sample(design) -> None:
     ch.items.append(CallbackSample("etpo/a/y", b"\x00", attachment=CallbackSample("", b"not the token")))
     ch.items.append(CallbackSample("etpo/a/y", b""))  # no attachment
     _drain(svc, ch)
-    assert not svc._side and svc.plants["a"].summary()["rejected_total"] == 2
+    # Rejected as samples; an unknown plant whose messages are all invalid is not made (issue 17: floods).
+    assert not svc._side and sum(svc.items.unrouted.values()) == 2 and "a" not in svc.plants
 
 
 def test_wake_keys_are_matched_by_their_pattern() -> None:

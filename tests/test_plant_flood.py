@@ -1,0 +1,160 @@
+"""Plant-id floods cannot lock real plants out, keep memory, or keep a core busy (issue 17, part 6).
+
+Driven without a network, the way the service's callbacks and main loop drive the item handler (a
+stand-in session records what is published). The same flood against a real observer process, with
+its CPU and memory measured, is in tests/test_plant_flood_net.py.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import pytest
+from stream_helpers import design_fixture, events_fixture, sample_message, status_message
+
+from etpo.benchmarks.inproc import RecordingSession
+from etpo.observer_service.plant_table import EVICT_QUIET, PlantTable
+from etpo.observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
+from etpo.shared.keys import PlantKeys
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.telemetry import NullTelemetry
+from etpo.shared.wire import SensorState, SensorStatus, encode_sensor_status
+
+SID = 0x80000001
+SHARED_FIXTURES = (design_fixture, events_fixture)
+FLOOD = 10_000
+
+
+def _service(design, **kw: Any) -> ObserverService:
+    svc = ObserverService(
+        RecordingSession(),  # type: ignore[arg-type]
+        design,
+        PlantKeys.for_pattern("etpo/*/y"),
+        publish_rate=kw.pop("publish_rate", 0.0),
+        gap_timeout=1.0,
+        telemetry=NullTelemetry(),
+        stop=StopFlag(),
+        batched=kw.pop("batched", True),
+        **kw,
+    )
+    svc._serving = True
+    return svc
+
+
+def _flood(svc: ObserverService, payload: bytes, now: float, count: int = FLOOD, prefix: str = "flood") -> None:
+    """``count`` invented plant ids, one message each, as one burst (a bounded loop)."""
+    for i in range(count):
+        svc.items.handle((ITEM_SAMPLE, f"etpo/{prefix}-{i}/y", payload, now, None), more=True)
+    svc.items.flush()
+
+
+def _real_plant(svc: ObserverService, design, events, now: float, pid: str = "real") -> dict[str, Any]:
+    start = status_message(design, SensorState.START, SID)
+    svc.items.handle((ITEM_STATUS, f"etpo/{pid}/sensor/status", start, now, None))
+    svc.items.handle((ITEM_ALIVE, f"etpo/{pid}/sensor/alive/{SID:08x}", True, now, None))
+    for ev in events:
+        svc.items.handle((ITEM_SAMPLE, f"etpo/{pid}/y", sample_message(design, SID, ev), now, None))
+    end = status_message(design, SensorState.END, SID, events[-1].seq, design.scenario.horizon)
+    svc.items.handle((ITEM_STATUS, f"etpo/{pid}/sensor/status", end, now, None))
+    return svc.plants[pid].summary()
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_a_real_plant_is_followed_after_a_flood_of_forged_samples(design, events, batched: bool) -> None:
+    """10,000 invented ids, each with a sample that decodes (the design id is no secret), against
+    ``max_plants = 100``: the table fills, and the flood cannot take the slot of a plant heard from
+    lately. A real plant that starts a few seconds later takes a quiet flood plant's slot."""
+    svc = _service(design, max_plants=100, batched=batched)
+    now = time.time()
+    forged = sample_message(design, 0x1234, events[0])
+    _flood(svc, forged, now)
+    assert len(svc.plants) == 100 and svc.items.unrouted["capacity"] == FLOOD - 100
+    plant = _real_plant(svc, design, events, now + EVICT_QUIET + 0.5)
+    assert (plant["status"], plant["applied"], plant["lost"]) == ("ended", len(events), 0)
+    summary = svc.items.summary()
+    assert summary["evicted"] == 1 and len(svc.plants) == 100
+    assert not any(k.startswith("etpo/flood-0/") for k in svc._publishers)  # the evicted one's publisher went
+
+
+def test_without_quiet_plants_the_table_stays_full(design, events) -> None:
+    """The break case: a plant heard from within the last 2 s keeps its slot; the newcomer is refused."""
+    svc = _service(design, max_plants=100)
+    now = time.time()
+    _flood(svc, sample_message(design, 0x1234, events[0]), now)
+    svc.items.handle((ITEM_SAMPLE, "etpo/real/y", sample_message(design, SID, events[0]), now + 1.0, None))
+    assert "real" not in svc.plants and svc.items.summary()["evicted"] == 0
+
+
+def test_a_garbage_flood_makes_no_plant(design, events) -> None:
+    svc = _service(design, max_plants=100)
+    now = time.time()
+    _flood(svc, b"\x93\x01\x02\x03", now)  # not a sample
+    _flood(svc, sample_message(design.with_law(alpha=0.31), SID, events[0]), now, prefix="other")  # another design
+    assert svc.plants == {} and sum(svc.items.unrouted.values()) == 2 * FLOOD
+    plant = _real_plant(svc, design, events, now)  # followed at once: no slot was taken
+    assert plant["status"] == "ended"
+
+
+def test_flooded_plants_are_forgotten_and_their_memory_returned(design, events) -> None:
+    svc = _service(design, plant_idle=10.0, max_plants=FLOOD + 1)
+    now = time.time()
+    _real_plant(svc, design, events, now, pid="kept")  # its sensor's token stays: never forgotten
+    _flood(svc, sample_message(design, 0x1234, events[0]), now)
+    assert len(svc.plants) == FLOOD + 1 and len(svc._publishers) == FLOOD + 1
+    svc.items.tick(now + 5.0)
+    assert len(svc.plants) == FLOOD + 1  # not yet idle
+    svc.items.tick(now + 10.5)
+    assert list(svc.plants) == ["kept"] and list(svc._publishers) == ["kept"] and not svc._anchors.keys() - {"kept"}
+    assert svc.items.summary()["forgotten"] == FLOOD
+    assert len(svc.items._due) <= 1 and len(svc.items.table) == 1
+
+
+def test_forged_starts_get_no_timer_work_once_quiet(design, events) -> None:
+    """1,000 invented plants, each with a forged START (real-time, horizon 1e9) and a sample: their
+    real-time grid runs while they are fresh, then stops; a plant whose sensor is alive keeps it."""
+    svc = _service(design, publish_rate=10.0)
+    now = time.time()
+    st = SensorStatus(0x1234, SensorState.START, -1, 0.0, 1e9, 1.0, now, True)
+    start = encode_sensor_status(design.design_id, st)
+    for i in range(1000):
+        svc.items.handle((ITEM_STATUS, f"etpo/fake-{i}/sensor/status", start, now, None))
+        svc.items.handle((ITEM_SAMPLE, f"etpo/fake-{i}/y", sample_message(design, 0x1234, events[0]), now, None))
+    real = SensorStatus(SID, SensorState.START, -1, 0.0, 1e9, 1.0, now, True)
+    svc.items.handle((ITEM_STATUS, "etpo/real/sensor/status", encode_sensor_status(design.design_id, real), now, None))
+    svc.items.handle((ITEM_ALIVE, f"etpo/real/sensor/alive/{SID:08x}", True, now, None))
+    svc.items.handle((ITEM_SAMPLE, "etpo/real/y", sample_message(design, SID, events[0]), now, None))
+
+    def published(pid: str) -> int:
+        return len(svc.session.sent.get(f"etpo/{pid}/estimate", []))  # type: ignore[attr-defined]
+
+    def run(t0: float, t1: float) -> None:
+        t = t0
+        while t < t1:  # the service's timer turns, 50 per second
+            svc.items.tick(t)
+            t += 0.02
+
+    run(now, now + 3.0)
+    assert published("fake-7") > 20  # fresh: the grid runs (a forged START looks like a real one)
+    before = {pid: published(pid) for pid in ("fake-7", "real")}
+    run(now + 6.5, now + 16.5)  # quiet beyond gap timeout + 5 s: dormant
+    assert published("fake-7") <= before["fake-7"] + 1
+    assert published("real") >= before["real"] + 90  # alive: its grid goes on (10 per second)
+    assert svc.items.summary()["dormant_skips"] >= 1000
+
+
+def test_the_eviction_order_is_unverified_then_not_alive_then_quietest() -> None:
+    alive = {"a": False, "b": True, "c": False, "d": False}
+    t = PlantTable(4, lambda p: alive[p])
+    for pid, last in (("a", 10.0), ("b", 0.0), ("c", 5.0), ("d", 0.0)):
+        t.add(pid, last)
+    t.set_verified("d")
+    assert t.victim(20.0) == "c"  # unverified, not alive, quiet longest of those (a: since 10, c: since 5)
+    t.remove("c")
+    t.remove("a")
+    assert t.victim(20.0) == "b"  # alive but unverified goes before verified
+    t.remove("b")
+    assert t.victim(20.0) == "d"  # verified: last
+    t.touch("d", 19.0)
+    assert t.victim(20.0) is None and t.victim(20.5) is None  # heard from within EVICT_QUIET
+    assert t.victim(19.0 + EVICT_QUIET) == "d"
