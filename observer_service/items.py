@@ -126,6 +126,8 @@ class ItemHandler:
         #: Samples a history query brought that the plant still needed.
         self.recovered = 0
         self._history: dict[str, None] = {}
+        #: Plants whose cache query waits for them to be established.
+        self._history_later: dict[str, None] = {}
         #: Something changed since :meth:`saved` (the checkpoint's cue).
         self.changed = False
         self._pending: list[Item] = []
@@ -218,8 +220,15 @@ class ItemHandler:
             log.info("sensor of %s (session %08x%s) %s", state.plant_id, session,
                      "" if current else ", not the one followed", "is alive" if data else "disappeared")  # fmt: skip
         if (state.sessions, state.gaps) != before:
-            self._history[state.plant_id] = None
+            self._history_later[state.plant_id] = None
+        self._history_if_established(state.plant_id)
         self.publish(state, out)
+
+    def _history_if_established(self, pid: str) -> None:
+        """A plant's cache query waits until it is established (:meth:`PlantTable.established`)."""
+        if pid in self._history_later and self.table.established(pid):
+            del self._history_later[pid]
+            self._history[pid] = None
 
     def take_history_wanted(self) -> list[PlantState]:
         """The plants with a new session or gap since the last call, whose sensor's cache the service
@@ -308,6 +317,7 @@ class ItemHandler:
         self.table.remove(pid)
         self._due.pop(pid, None)
         self._history.pop(pid, None)
+        self._history_later.pop(pid, None)
         if self.on_forget is not None:
             self.on_forget(pid)
 
@@ -353,6 +363,7 @@ class ItemHandler:
         map the publisher of the samples they answer."""
         if self._pending_now is not None:
             self.table.touch(state.plant_id, self._pending_now)
+            self._history_if_established(state.plant_id)
         self.outlet.put(state, payloads)
         self.remember_source(state, source)
 

@@ -14,7 +14,12 @@ else is counted unrouted), and this table remembers when each plant last sent on
   ``idle`` seconds is dropped altogether (its publisher undeclared), so a flood's memory is returned;
 - **timers**: a plant whose sensor is not alive and that has sent nothing valid for ``dormant``
   seconds gets no timer work (real-time grid, progress queries) until its next message, so a
-  thousand forged STARTs cannot keep a core busy.
+  thousand forged STARTs cannot keep a core busy;
+- **network work**: a plant is *established* once verified, or its sensor is alive, or it has sent
+  :data:`ESTABLISHED_AFTER` valid messages. Until then its sensor's cache is not queried and no Zenoh
+  publisher or route anchor is declared for it (its estimates are put on the session): ten thousand
+  one-message plants would otherwise mean ten thousand queries and declarations, each costlier than
+  the last (measured: a minute of CPU, and a SIGTERM stuck in them).
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-__all__ = ["DEFAULT_IDLE", "DORMANT_AFTER", "EVICT_QUIET", "PlantTable", "Tenancy"]
+__all__ = ["DEFAULT_IDLE", "DORMANT_AFTER", "ESTABLISHED_AFTER", "EVICT_QUIET", "PlantTable", "Tenancy"]
 
 #: Wall seconds without a valid message after which a plant may give its slot to a new plant.
 EVICT_QUIET = 2.0
@@ -33,6 +38,8 @@ DORMANT_AFTER = 5.0
 #: Wall seconds without a valid message after which an unverified plant whose sensor is not alive is
 #: forgotten (``--plant-idle``).
 DEFAULT_IDLE = 60.0
+#: Valid messages after which a plant is established (a real sensor sends START and samples at once).
+ESTABLISHED_AFTER = 3
 #: Wall seconds between two sweeps for plants to forget.
 _SWEEP_EVERY = 1.0
 
@@ -48,10 +55,13 @@ class Tenancy:
     verified : bool
         Its messages passed authentication (set by the authentication layer; ``False`` for every
         plant until streams are authenticated): evicted last, never forgotten for being idle.
+    valid : int
+        Valid messages so far (a run of samples applied in bulk counts once).
     """
 
     last_valid: float
     verified: bool = False
+    valid: int = 1
 
 
 class PlantTable:
@@ -99,8 +109,15 @@ class PlantTable:
     def touch(self, pid: str, now: float) -> None:
         """``pid`` sent a valid message at ``now``."""
         t = self.tenants.get(pid)
-        if t is not None and now > t.last_valid:
-            t.last_valid = now
+        if t is not None:
+            t.valid += 1
+            if now > t.last_valid:
+                t.last_valid = now
+
+    def established(self, pid: str) -> bool:
+        """Worth network work (see the module notes): verified, its sensor alive, or talking."""
+        t = self.tenants.get(pid)
+        return t is not None and (t.verified or t.valid >= ESTABLISHED_AFTER or self._alive(pid))
 
     def set_verified(self, pid: str, verified: bool = True) -> None:
         """Mark a plant whose messages passed authentication (the authentication layer calls it)."""

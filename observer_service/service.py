@@ -261,9 +261,16 @@ class ObserverService:
             log.info("cannot query the sample cache of %s: %s", state.plant_id, exc)
 
     def put(self, state: PlantState, payloads: list[bytes]) -> None:
-        """Put estimates of ``state`` on its publisher (the item handler's outlet)."""
+        """Put estimates of ``state`` on its publisher (the item handler's outlet); a plant not yet
+        established (:meth:`~etpo.observer_service.plant_table.PlantTable.established`) has none
+        declared: its estimates are put on the session, with the publisher's QoS."""
         pub = self._publishers.get(state.plant_id)
         if pub is None:
+            if not self.items.table.established(state.plant_id):
+                key = PlantKeys.for_plant(state.plant_id).estimate
+                for p in payloads:
+                    self.session.put(key, p, congestion_control=zenoh.CongestionControl.DROP)
+                return
             pub = self.publisher(state)
         for p in payloads:
             pub.put(p)

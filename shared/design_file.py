@@ -39,6 +39,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -237,11 +238,12 @@ class Design:
             L = L.reshape(n, r)  # a flat gain list for a single-output plant
         object.__setattr__(self, "L", as_matrix(L, "L", rows=n, cols=r))
 
-    @property
+    @cached_property
     def design_id(self) -> str:
         """First 16 hex digits of the SHA-256 of the plant, gain, event law, initial bracket, declared
         bounds and, for a plant with inputs, the scenario's input schedule (canonical JSON; with a sampled
-        margin also the largest input it covers)."""
+        margin also the largest input it covers). Computed once per design (the design is frozen; every new
+        plant of an observer asks)."""
         sysd = self.system.to_dict()
         payload = {
             "A": sysd["A"],

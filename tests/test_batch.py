@@ -18,10 +18,11 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+from recording_session import RecordingSession
 from sim_helpers import example1, three_tank
 
 from etpo.benchmarks.feed import encode_events, status_payload, synthetic_events
-from etpo.benchmarks.inproc import RecordingChannel, RecordingSession
+from etpo.benchmarks.inproc import RecordingChannel
 from etpo.observer_service import service as service_module
 from etpo.observer_service.service import ObserverService
 from etpo.shared.design_file import Design

@@ -22,7 +22,7 @@ from service_procs import ServiceProcess, free_port
 from stream_helpers import design_fixture, events_fixture, offline_estimate, sample_message, status_message
 from zenoh import ext
 
-from etpo.observer_service.items import ITEM_RECOVERED, ITEM_SAMPLE, ITEM_STATUS, ItemHandler
+from etpo.observer_service.items import ITEM_ALIVE, ITEM_RECOVERED, ITEM_SAMPLE, ITEM_STATUS, ItemHandler
 from etpo.shared.design_file import save_design
 from etpo.shared.keys import PlantKeys
 from etpo.shared.qos import stream_publisher
@@ -53,6 +53,8 @@ def _handler(design, *, batched: bool) -> ItemHandler:
 @pytest.mark.parametrize("batched", [True, False])
 def test_a_gap_asks_for_history_and_the_replies_fill_it_without_counting_twice(design, events, batched) -> None:
     items = _handler(design, batched=batched)
+    # The sensor's token: a plant whose sensor is alive is established at once (issue 17: floods).
+    items.handle((ITEM_ALIVE, KEY.alive_session(SID), True, 0.0, None))
     items.handle((ITEM_STATUS, KEY.status, status_message(design, SensorState.START, SID), 0.0, None))
     assert [s.plant_id for s in items.take_history_wanted()] == ["academic"]  # a new session
     assert items.take_history_wanted() == []  # once per event, not per message

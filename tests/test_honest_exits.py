@@ -14,10 +14,10 @@ from typing import Any
 
 import msgpack
 import pytest
+from recording_session import RecordingSession
 from stream_helpers import design_fixture, events_fixture, sample_message, status_message
 
 import etpo.observer_service.service as service_module
-from etpo.benchmarks.inproc import RecordingSession
 from etpo.cli import main as etpo_main
 from etpo.observer_service.cli import grace_from_args
 from etpo.observer_service.exits import EXIT_INCOMPLETE, EXIT_OK, EXIT_STALE, EXIT_STUCK, until_end_exit

@@ -17,10 +17,11 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from recording_session import RecordingSession
 from stream_helpers import design_fixture, events_fixture, sample_message, status_message
 
 import etpo.observer_service.service as service_module
-from etpo.benchmarks.inproc import CallbackSample, RecordingChannel, RecordingSession
+from etpo.benchmarks.inproc import CallbackSample, RecordingChannel
 from etpo.observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
 from etpo.observer_service.state import REALTIME_LAG, PlantState
 from etpo.shared.event_law import TRIGGER_LOWER, Event

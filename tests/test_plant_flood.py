@@ -11,9 +11,9 @@ import time
 from typing import Any
 
 import pytest
+from recording_session import RecordingSession
 from stream_helpers import design_fixture, events_fixture, sample_message, status_message
 
-from etpo.benchmarks.inproc import RecordingSession
 from etpo.observer_service.plant_table import EVICT_QUIET, PlantTable
 from etpo.observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
 from etpo.shared.keys import PlantKeys
@@ -101,7 +101,10 @@ def test_flooded_plants_are_forgotten_and_their_memory_returned(design, events) 
     now = time.time()
     _real_plant(svc, design, events, now, pid="kept")  # its sensor's token stays: never forgotten
     _flood(svc, sample_message(design, 0x1234, events[0]), now)
-    assert len(svc.plants) == FLOOD + 1 and len(svc._publishers) == FLOOD + 1
+    assert len(svc.plants) == FLOOD + 1
+    # One message each: not established, so no publisher or route anchor declared for them (their
+    # estimates went out on the session); the plant with a live sensor has both.
+    assert list(svc._publishers) == ["kept"] and len(svc.session.sent) == FLOOD + 1  # type: ignore[attr-defined]
     svc.items.tick(now + 5.0)
     assert len(svc.plants) == FLOOD + 1  # not yet idle
     svc.items.tick(now + 10.5)

@@ -1,0 +1,143 @@
+"""A plant-id flood against a real observer process on loopback (issue 17, part 6).
+
+10,000 invented plant ids, each with one forged sample that decodes (the design id is on the wire,
+no secret), are published through the router in a bounded loop. The observer's CPU time and resident
+memory are read from ``/proc/PID/{stat,status}`` before and after; the numbers printed are the ones in
+docs/benchmarks.md ("Plant-id flood"). A real plant started after the flood is followed and ends;
+SIGTERM then exits 0 with the summary written.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+from fault_lab import Lab
+from sim_helpers import example1
+
+from etpo.shared.design_file import Design, save_design
+from etpo.shared.sensor_core import SampleSource
+from etpo.shared.wire import EstimateStatus, encode_sample
+
+pytestmark = [pytest.mark.network]
+
+FLOOD = 10_000
+#: ``--plant-idle`` of these runs: the flood's plants are forgotten this long after it.
+IDLE = 3.0
+
+
+@pytest.fixture(scope="module")
+def design() -> Design:
+    return example1(0.3)
+
+
+@pytest.fixture
+def lab(tmp_path: Path, design: Design) -> Iterator[Lab]:
+    save_design(design, tmp_path / "design.toml")
+    lab = Lab(tmp_path)
+    try:
+        yield lab
+    finally:
+        lab.close()
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far (``/proc/PID/stat``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of process ``pid`` in MB (``VmRSS`` of ``/proc/PID/status``)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+def _settle(pid: int, idle_cpu: float = 0.05, timeout: float = 60.0) -> float:
+    """Wait until the process uses less than ``idle_cpu`` s of CPU per 0.5 s; returns its CPU time."""
+    deadline = time.monotonic() + timeout
+    last = cpu_seconds(pid)
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        now = cpu_seconds(pid)
+        if now - last < idle_cpu:
+            return now
+        last = now
+    raise AssertionError(f"process {pid} still busy after {timeout} s")
+
+
+def _flood(session: zenoh.Session, design: Design, count: int = FLOOD) -> float:
+    """Put one forged sample on each of ``count`` invented plant ids; returns the wall seconds it took."""
+    payload = encode_sample(design.design_id, 0x1234, next(iter(SampleSource(design))))
+    t0 = time.monotonic()
+    for i in range(count):  # bounded
+        session.put(f"etpo/flood-{i}/y", payload)
+    return time.monotonic() - t0
+
+
+def _flood_then_a_real_plant(lab: Lab, design: Design, *flags: str) -> dict:
+    d = lab.tmp / "design.toml"
+    obs = lab.observer("observer", d, "--plants", "etpo/*/y", "--plant-idle", str(IDLE), *flags)
+    pid = obs.proc.pid
+    cpu0 = _settle(pid)
+    rss0 = rss_mb(pid)
+    took = _flood(lab.session, design)
+    cpu_flood = _settle(pid) - cpu0
+    rss_peak = rss_mb(pid)
+    started = time.monotonic()
+    sensor = lab.sensor("sensor", d, "--plant-id", "real", "--speed", "4")
+    lab.recorder.wait_for("real", design, lambda m: m.status == EstimateStatus.ENDED, 30)
+    followed_in = time.monotonic() - started
+    assert sensor.wait(30) == 0, sensor.output
+    time.sleep(IDLE + 2.0)  # the flood's plants are forgotten
+    cpu1 = _settle(pid)
+    rss1 = rss_mb(pid)
+    assert obs.stop() == 0, obs.output  # SIGTERM after the flood: 0, summary written
+    summary = lab.summary("observer")
+    real = summary["plants"]["real"]
+    sent = lab.summary("sensor")["samples_sent"]
+    assert (real["status"], real["lost"], real["received"]["accepted"]) == ("ended", 0, sent)
+    numbers = {
+        "flood_put_s": took,
+        "cpu_flood_s": cpu_flood,
+        "cpu_total_s": cpu1 - cpu0,
+        "rss_before_mb": rss0,
+        "rss_peak_mb": rss_peak,
+        "rss_after_mb": rss1,
+        "real_ended_after_s": followed_in,
+        "summary": summary,
+    }
+    print(
+        f"\nflood of {FLOOD} ids {' '.join(flags) or '(default --max-plants)'}: put in {took:.2f} s; observer CPU "
+        f"{cpu_flood:.2f} s for the flood, {cpu1 - cpu0:.2f} s in all; RSS {rss0:.1f} MB before, {rss_peak:.1f} MB "
+        f"after the flood, {rss1:.1f} MB once forgotten ({100 * (rss1 / rss0 - 1):+.1f} %); real plant ended "
+        f"{followed_in:.2f} s after its sensor started; evicted {summary['evicted']}, "
+        f"forgotten {summary['forgotten']}, capacity {summary['unrouted'].get('capacity', 0)}"
+    )
+    return numbers
+
+
+def test_a_flood_against_max_plants_100_then_a_real_plant_is_followed_and_ended(lab: Lab, design: Design) -> None:
+    n = _flood_then_a_real_plant(lab, design, "--max-plants", "100")
+    s = n["summary"]
+    assert s["evicted"] >= 1 and s["unrouted"]["capacity"] >= FLOOD - 100 - s["evicted"]
+    assert n["real_ended_after_s"] < 15.0  # its 10 s horizon at speed 4, then the END: within seconds
+    assert set(s["plants"]) == {"real"}  # the flood's plants were forgotten
+    assert n["cpu_flood_s"] < 5.0
+    assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]
+
+
+def test_a_flood_against_the_default_table_is_absorbed_and_forgotten(lab: Lab, design: Design) -> None:
+    """The default ``--max-plants`` (10,000): every invented id gets a plant, and each is forgotten
+    ``--plant-idle`` later; CPU stays at a few seconds and memory returns within 10 %."""
+    n = _flood_then_a_real_plant(lab, design)
+    s = n["summary"]
+    assert s["forgotten"] >= FLOOD - 1 and set(s["plants"]) == {"real"}
+    assert n["cpu_flood_s"] < 10.0
+    assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]
