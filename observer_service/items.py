@@ -20,10 +20,11 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 from etpo.observer_service.batch import MAX_BATCH, BatchEngine
-from etpo.observer_service.plant_table import DEFAULT_IDLE, DORMANT_AFTER, PlantTable
+from etpo.observer_service.plant_table import DEFAULT_IDLE, DORMANT_AFTER, ESTABLISHED_AFTER, PlantTable
 from etpo.observer_service.state import PlantState
 from etpo.observer_service.validation import KEY, RejectLog
 from etpo.shared.design_file import Design
+from etpo.shared.heap import return_free_memory
 from etpo.shared.keys import plant_id_from_key, session_from_alive_key
 from etpo.shared.telemetry import NullTelemetry, Telemetry
 from etpo.shared.wire import EstimateMessage, WireError, decode_sample, decode_sensor_status, encode_estimate
@@ -53,6 +54,8 @@ CAPACITY = "capacity"
 DEFAULT_MAX_PLANTS = 10_000
 #: Publishers remembered for mapping Zenoh's miss reports to plants (a sensor restart adds one).
 _SOURCES_MAX = 4 * DEFAULT_MAX_PLANTS
+#: Plants forgotten (or dropped from probation) in one sweep from which freed memory is returned to the OS.
+_TRIM_AFTER = 1000
 
 
 class Outlet(Protocol):
@@ -126,15 +129,17 @@ class ItemHandler:
         #: Samples a history query brought that the plant still needed.
         self.recovered = 0
         self._history: dict[str, None] = {}
-        #: Plants whose cache query waits for them to be established.
-        self._history_later: dict[str, None] = {}
+        #: Plants on probation: the valid messages of a plant not yet made, oldest plant first.
+        self._probation: dict[str, list[Item]] = {}
+        #: Plants dropped from probation: pushed out by newer ones, or idle.
+        self.probation_dropped = 0
         #: Something changed since :meth:`saved` (the checkpoint's cue).
         self.changed = False
         self._pending: list[Item] = []
         #: Arrival time of the batch the engine is applying (what its samples touch the table with).
         self._pending_now: float | None = None
         self._sources: dict[tuple[str, int], str] = {}
-        self._pids: dict[str, str | None] = {}
+        self._pids: dict[str, str] = {}
         # Timers: a heap of (wall time, plant id) with the latest due time per plant; an entry
         # that no longer matches its plant's due time is stale and skipped when popped.
         self._timers: list[tuple[float, str]] = []
@@ -187,7 +192,7 @@ class ItemHandler:
                 self.unrouted[KEY] += 1
                 self._rejects.note(KEY, key, "not a per-session liveliness key")
                 return
-        state = self._plant(kind, key, data, now)
+        state = self._plant(item)
         if state is None:
             return
         before = (state.sessions, state.gaps)
@@ -220,15 +225,8 @@ class ItemHandler:
             log.info("sensor of %s (session %08x%s) %s", state.plant_id, session,
                      "" if current else ", not the one followed", "is alive" if data else "disappeared")  # fmt: skip
         if (state.sessions, state.gaps) != before:
-            self._history_later[state.plant_id] = None
-        self._history_if_established(state.plant_id)
+            self._history[state.plant_id] = None
         self.publish(state, out)
-
-    def _history_if_established(self, pid: str) -> None:
-        """A plant's cache query waits until it is established (:meth:`PlantTable.established`)."""
-        if pid in self._history_later and self.table.established(pid):
-            del self._history_later[pid]
-            self._history[pid] = None
 
     def take_history_wanted(self) -> list[PlantState]:
         """The plants with a new session or gap since the last call, whose sensor's cache the service
@@ -244,12 +242,15 @@ class ItemHandler:
 
     # -- plants -----------------------------------------------------------------------------
     def plant_id_of(self, key: str) -> str | None:
-        """:func:`~etpo.shared.keys.plant_id_from_key`, remembered (every sample asks; the parse is a regex)."""
+        """:func:`~etpo.shared.keys.plant_id_from_key`, remembered for the keys of followed plants (every
+        sample asks; the parse is a regex). The keys of a flood of invented ids are parsed, not kept."""
         pid = self._pids.get(key)
-        if pid is None and key not in self._pids:
-            if len(self._pids) >= 4 * self.max_plants:
-                self._pids.clear()  # invented keys must not grow it without bound
-            pid = self._pids[key] = plant_id_from_key(key)
+        if pid is None:
+            pid = plant_id_from_key(key)
+            if pid is not None and pid in self.plants:
+                if len(self._pids) >= 4 * self.max_plants:
+                    self._pids.clear()  # a plant's keys are few; forgotten plants' must not pile up
+                self._pids[key] = pid
         return pid
 
     def followed(self, key: str) -> PlantState | None:
@@ -257,34 +258,62 @@ class ItemHandler:
         pid = self.plant_id_of(key)
         return None if pid is None else self.plants.get(pid)
 
-    def _plant(self, kind: int, key: str, data: Any, now: float) -> PlantState | None:
-        """The state of the plant ``key`` belongs to, ``None`` if refused. A plant is made only for a
-        valid message (an invalid one of an unknown plant is counted under ``unrouted``), taking the
-        slot of a quiet plant when the table is full (:meth:`PlantTable.victim`)."""
+    def _plant(self, item: Item) -> PlantState | None:
+        """The state of the plant ``item`` belongs to; ``None`` if there is none (yet).
+
+        A plant is made only once it is established: its sensor's token appeared, or it sent
+        :data:`ESTABLISHED_AFTER` valid messages (an invalid message of an unknown plant is counted
+        under ``unrouted``). Until then its valid messages are held on probation (a few hundred
+        bytes, no timers, no Zenoh declarations, no cache query), then handled in order when it is
+        made, so nothing is lost; a one-message flood of invented ids costs little and leaves
+        nothing. A full table makes room by evicting a quiet plant (:meth:`PlantTable.victim`).
+        """
+        kind, key, data, now, _ = item
         pid = self.plant_id_of(key)
         if pid is None:
             self.unrouted[KEY] += 1
             self._rejects.note(KEY, key, "the key names no valid plant id")
             return None
         state = self.plants.get(pid)
-        if state is None:
-            if not self._valid_first(kind, key, data):
+        if state is not None:
+            return state
+        if not self._valid_first(kind, key, data):
+            return None
+        held = self._probation.pop(pid, None)
+        if held is None:
+            if len(self._probation) >= self.max_plants:
+                del self._probation[next(iter(self._probation))]  # the oldest newcomer goes
+                self.probation_dropped += 1
+            held = []
+        held.append(item)
+        if not (kind == ITEM_ALIVE or len(held) >= ESTABLISHED_AFTER):
+            self._probation[pid] = held  # reinserted: the table is ordered by the latest message
+            return None
+        if self._admit(pid, key, now) is not None:
+            for it in held:  # the plant exists now: the normal path, in arrival order
+                try:
+                    self._full_path(it)
+                except Exception:
+                    self._internal_error(it[1])
+        return None
+
+    def _admit(self, pid: str, key: str, now: float) -> PlantState | None:
+        """Make the state of plant ``pid`` (established), evicting a quiet plant if the table is full."""
+        if self.table.full():
+            victim = self.table.victim(now)
+            if victim is None:
+                self.unrouted[CAPACITY] += 1
+                self._rejects.note(CAPACITY, key, f"already following {self.max_plants} plants (--max-plants)")
                 return None
-            if self.table.full():
-                victim = self.table.victim(now)
-                if victim is None:
-                    self.unrouted[CAPACITY] += 1
-                    self._rejects.note(CAPACITY, key, f"already following {self.max_plants} plants (--max-plants)")
-                    return None
-                self.table.evicted += 1
-                self.forget(victim)
-                if self.table.evicted == 1:
-                    log.warning("plant table full (--max-plants %d): %s, quiet longest, makes room for %s "
-                                "(further evictions counted)", self.max_plants, victim, pid)  # fmt: skip
-            state = PlantState(pid, self.design, publish_rate=self.publish_rate, gap_timeout=self.gap_timeout)
-            self.plants[pid] = state
-            self.table.add(pid, now)
-            log.info("now following plant %s", pid)
+            self.table.evicted += 1
+            self.forget(victim)
+            if self.table.evicted == 1:
+                log.warning("plant table full (--max-plants %d): %s, quiet longest, makes room for %s "
+                            "(further evictions counted)", self.max_plants, victim, pid)  # fmt: skip
+        state = PlantState(pid, self.design, publish_rate=self.publish_rate, gap_timeout=self.gap_timeout)
+        self.plants[pid] = state
+        self.table.add(pid, now)
+        log.info("now following plant %s", pid)
         return state
 
     def _valid_first(self, kind: int, key: str, data: Any) -> bool:
@@ -317,13 +346,20 @@ class ItemHandler:
         self.table.remove(pid)
         self._due.pop(pid, None)
         self._history.pop(pid, None)
-        self._history_later.pop(pid, None)
         if self.on_forget is not None:
             self.on_forget(pid)
 
     def sweep(self, now: float) -> list[str]:
-        """Forget the plants :meth:`PlantTable.to_forget` names at ``now``; returns their ids."""
+        """Forget the plants :meth:`PlantTable.to_forget` names at ``now``, and drop plants on probation
+        idle as long; returns the ids of the plants forgotten."""
         gone = self.table.to_forget(now)
+        if gone or self._probation:
+            idle = [p for p, held in self._probation.items() if now - held[-1][3] >= self.table.idle]
+            for p in idle:
+                del self._probation[p]
+            self.probation_dropped += len(idle)
+            if len(gone) + len(idle) >= _TRIM_AFTER:
+                return_free_memory()  # a flood's worth freed at once: give the pages back
         for pid in gone:
             self.forget(pid)
         self.table.forgotten += len(gone)
@@ -363,7 +399,6 @@ class ItemHandler:
         map the publisher of the samples they answer."""
         if self._pending_now is not None:
             self.table.touch(state.plant_id, self._pending_now)
-            self._history_if_established(state.plant_id)
         self.outlet.put(state, payloads)
         self.remember_source(state, source)
 
@@ -426,6 +461,8 @@ class ItemHandler:
             "unrouted": dict(self.unrouted),
             "max_plants": self.max_plants,
             **self.table.summary(),
+            "on_probation": len(self._probation),
+            "probation_dropped": self.probation_dropped,
             "dormant_skips": self.dormant_skips,
             "zenoh_misses": self.zenoh_misses,
             "unmapped_misses": self.unmapped_misses,

@@ -15,11 +15,14 @@ else is counted unrouted), and this table remembers when each plant last sent on
 - **timers**: a plant whose sensor is not alive and that has sent nothing valid for ``dormant``
   seconds gets no timer work (real-time grid, progress queries) until its next message, so a
   thousand forged STARTs cannot keep a core busy;
-- **network work**: a plant is *established* once verified, or its sensor is alive, or it has sent
-  :data:`ESTABLISHED_AFTER` valid messages. Until then its sensor's cache is not queried and no Zenoh
-  publisher or route anchor is declared for it (its estimates are put on the session): ten thousand
-  one-message plants would otherwise mean ten thousand queries and declarations, each costlier than
-  the last (measured: a minute of CPU, and a SIGTERM stuck in them).
+- **probation** (the item handler's): a plant enters the table only once established, its sensor's
+  token present or :data:`ESTABLISHED_AFTER` valid messages sent; until then its messages are held,
+  a few hundred bytes each. Ten thousand one-message plants would otherwise mean ten thousand plant
+  states (about 6 kB each, memory the allocator keeps), cache queries and Zenoh declarations, each
+  costlier than the last (measured: over a minute of CPU, and a SIGTERM stuck in them);
+- **declarations** (the service's): only a :meth:`PlantTable.vouched` plant, verified or with its
+  sensor's token present, gets a Zenoh publisher and route anchor; the others' estimates are put on
+  the session, so forged plants that pass probation do not make every declaration dearer.
 """
 
 from __future__ import annotations
@@ -38,8 +41,9 @@ DORMANT_AFTER = 5.0
 #: Wall seconds without a valid message after which an unverified plant whose sensor is not alive is
 #: forgotten (``--plant-idle``).
 DEFAULT_IDLE = 60.0
-#: Valid messages after which a plant is established (a real sensor sends START and samples at once).
-ESTABLISHED_AFTER = 3
+#: Valid messages after which a plant is established (a real sensor sends START and samples at once,
+#: and its liveliness token establishes it before that).
+ESTABLISHED_AFTER = 2
 #: Wall seconds between two sweeps for plants to forget.
 _SWEEP_EVERY = 1.0
 
@@ -55,13 +59,10 @@ class Tenancy:
     verified : bool
         Its messages passed authentication (set by the authentication layer; ``False`` for every
         plant until streams are authenticated): evicted last, never forgotten for being idle.
-    valid : int
-        Valid messages so far (a run of samples applied in bulk counts once).
     """
 
     last_valid: float
     verified: bool = False
-    valid: int = 1
 
 
 class PlantTable:
@@ -109,21 +110,20 @@ class PlantTable:
     def touch(self, pid: str, now: float) -> None:
         """``pid`` sent a valid message at ``now``."""
         t = self.tenants.get(pid)
-        if t is not None:
-            t.valid += 1
-            if now > t.last_valid:
-                t.last_valid = now
-
-    def established(self, pid: str) -> bool:
-        """Worth network work (see the module notes): verified, its sensor alive, or talking."""
-        t = self.tenants.get(pid)
-        return t is not None and (t.verified or t.valid >= ESTABLISHED_AFTER or self._alive(pid))
+        if t is not None and now > t.last_valid:
+            t.last_valid = now
 
     def set_verified(self, pid: str, verified: bool = True) -> None:
         """Mark a plant whose messages passed authentication (the authentication layer calls it)."""
         t = self.tenants.get(pid)
         if t is not None:
             t.verified = verified
+
+    def vouched(self, pid: str) -> bool:
+        """Whether something beyond its messages speaks for ``pid``: verified, or its sensor's token present
+        (worth a Zenoh publisher and route anchor of its own)."""
+        t = self.tenants.get(pid)
+        return t is not None and (t.verified or self._alive(pid))
 
     def full(self) -> bool:
         return len(self.tenants) >= self.max_plants

@@ -261,12 +261,14 @@ class ObserverService:
             log.info("cannot query the sample cache of %s: %s", state.plant_id, exc)
 
     def put(self, state: PlantState, payloads: list[bytes]) -> None:
-        """Put estimates of ``state`` on its publisher (the item handler's outlet); a plant not yet
-        established (:meth:`~etpo.observer_service.plant_table.PlantTable.established`) has none
-        declared: its estimates are put on the session, with the publisher's QoS."""
+        """Put estimates of ``state`` on its publisher (the item handler's outlet). A plant whose sensor's
+        token was never seen (and not verified, :meth:`~etpo.observer_service.plant_table.PlantTable.vouched`)
+        gets no publisher or route anchor: its estimates are put on the session, with the publisher's
+        QoS. Each declaration costs more the more the session holds, so ten thousand forged plants
+        would otherwise cost half a minute of CPU."""
         pub = self._publishers.get(state.plant_id)
         if pub is None:
-            if not self.items.table.established(state.plant_id):
+            if not self.items.table.vouched(state.plant_id):
                 key = PlantKeys.for_plant(state.plant_id).estimate
                 for p in payloads:
                     self.session.put(key, p, congestion_control=zenoh.CongestionControl.DROP)

@@ -1,7 +1,7 @@
 """The in-process stand-in session of :mod:`etpo.benchmarks.inproc`, with ``Session.put`` too.
 
-The observer puts the estimates of a plant that is not yet established (issue 17: floods) on the
-session instead of declaring a publisher for it; this records them under their key, as a
+The observer puts the estimates of a plant whose sensor's token it has not seen (issue 17: floods)
+on the session instead of declaring a publisher for it; this records them under their key, as a
 publisher's puts are. (To be folded into ``etpo.benchmarks.inproc.RecordingSession``.)
 """
 

@@ -42,11 +42,17 @@ def _service(design, **kw: Any) -> ObserverService:
     return svc
 
 
-def _flood(svc: ObserverService, payload: bytes, now: float, count: int = FLOOD, prefix: str = "flood") -> None:
-    """``count`` invented plant ids, one message each, as one burst (a bounded loop)."""
+def _flood(svc: ObserverService, payloads: list[bytes], now: float, count: int = FLOOD, prefix: str = "flood") -> None:
+    """``count`` invented plant ids, each sending ``payloads``, as one burst (a bounded loop)."""
     for i in range(count):
-        svc.items.handle((ITEM_SAMPLE, f"etpo/{prefix}-{i}/y", payload, now, None), more=True)
+        for payload in payloads:
+            svc.items.handle((ITEM_SAMPLE, f"etpo/{prefix}-{i}/y", payload, now, None), more=True)
     svc.items.flush()
+
+
+def _forged(design, events, n: int) -> list[bytes]:
+    """The first ``n`` samples of a session: they decode (the design id is no secret)."""
+    return [sample_message(design, 0x1234, ev) for ev in events[:n]]
 
 
 def _real_plant(svc: ObserverService, design, events, now: float, pid: str = "real") -> dict[str, Any]:
@@ -61,55 +67,71 @@ def _real_plant(svc: ObserverService, design, events, now: float, pid: str = "re
 
 
 @pytest.mark.parametrize("batched", [False, True])
-def test_a_real_plant_is_followed_after_a_flood_of_forged_samples(design, events, batched: bool) -> None:
-    """10,000 invented ids, each with a sample that decodes (the design id is no secret), against
-    ``max_plants = 100``: the table fills, and the flood cannot take the slot of a plant heard from
-    lately. A real plant that starts a few seconds later takes a quiet flood plant's slot."""
+def test_a_one_message_flood_makes_no_plant_and_a_real_plant_is_followed_at_once(design, events, batched) -> None:
+    """10,000 invented ids, one forged sample each, against ``max_plants = 100``: held on probation
+    (at most 100 at a time), no plant is made; a real plant is followed at once."""
     svc = _service(design, max_plants=100, batched=batched)
     now = time.time()
-    forged = sample_message(design, 0x1234, events[0])
-    _flood(svc, forged, now)
+    _flood(svc, _forged(design, events, 1), now)
+    summary = svc.items.summary()
+    assert svc.plants == {} and summary["on_probation"] == 100 and summary["probation_dropped"] == FLOOD - 100
+    plant = _real_plant(svc, design, events, now)
+    assert (plant["status"], plant["applied"], plant["lost"]) == ("ended", len(events), 0)
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_a_real_plant_is_followed_after_a_flood_that_fills_the_table(design, events, batched: bool) -> None:
+    """10,000 invented ids with two forged samples each (enough to be made) against ``max_plants =
+    100``: the table fills, and the flood cannot take the slot of a plant heard from lately. A real
+    plant that starts a few seconds later takes a quiet flood plant's slot."""
+    svc = _service(design, max_plants=100, batched=batched)
+    now = time.time()
+    _flood(svc, _forged(design, events, 2), now)
     assert len(svc.plants) == 100 and svc.items.unrouted["capacity"] == FLOOD - 100
     plant = _real_plant(svc, design, events, now + EVICT_QUIET + 0.5)
     assert (plant["status"], plant["applied"], plant["lost"]) == ("ended", len(events), 0)
     summary = svc.items.summary()
     assert summary["evicted"] == 1 and len(svc.plants) == 100
-    assert not any(k.startswith("etpo/flood-0/") for k in svc._publishers)  # the evicted one's publisher went
+    assert list(svc._publishers) == ["real"]  # only the plant whose sensor's token was seen has a publisher
 
 
 def test_without_quiet_plants_the_table_stays_full(design, events) -> None:
     """The break case: a plant heard from within the last 2 s keeps its slot; the newcomer is refused."""
     svc = _service(design, max_plants=100)
     now = time.time()
-    _flood(svc, sample_message(design, 0x1234, events[0]), now)
-    svc.items.handle((ITEM_SAMPLE, "etpo/real/y", sample_message(design, SID, events[0]), now + 1.0, None))
+    _flood(svc, _forged(design, events, 2), now)
+    for ev in events[:2]:
+        svc.items.handle((ITEM_SAMPLE, "etpo/real/y", sample_message(design, SID, ev), now + 1.0, None))
     assert "real" not in svc.plants and svc.items.summary()["evicted"] == 0
 
 
 def test_a_garbage_flood_makes_no_plant(design, events) -> None:
     svc = _service(design, max_plants=100)
     now = time.time()
-    _flood(svc, b"\x93\x01\x02\x03", now)  # not a sample
-    _flood(svc, sample_message(design.with_law(alpha=0.31), SID, events[0]), now, prefix="other")  # another design
+    _flood(svc, [b"\x93\x01\x02\x03"], now)  # not a sample
+    _flood(svc, [sample_message(design.with_law(alpha=0.31), SID, events[0])], now, prefix="other")  # another design
     assert svc.plants == {} and sum(svc.items.unrouted.values()) == 2 * FLOOD
+    assert svc.items.summary()["on_probation"] == 0
     plant = _real_plant(svc, design, events, now)  # followed at once: no slot was taken
     assert plant["status"] == "ended"
 
 
-def test_flooded_plants_are_forgotten_and_their_memory_returned(design, events) -> None:
+def test_flooded_plants_are_forgotten(design, events) -> None:
     svc = _service(design, plant_idle=10.0, max_plants=FLOOD + 1)
     now = time.time()
     _real_plant(svc, design, events, now, pid="kept")  # its sensor's token stays: never forgotten
-    _flood(svc, sample_message(design, 0x1234, events[0]), now)
-    assert len(svc.plants) == FLOOD + 1
-    # One message each: not established, so no publisher or route anchor declared for them (their
-    # estimates went out on the session); the plant with a live sensor has both.
-    assert list(svc._publishers) == ["kept"] and len(svc.session.sent) == FLOOD + 1  # type: ignore[attr-defined]
+    _flood(svc, _forged(design, events, 2), now)
+    _flood(svc, _forged(design, events, 1), now, prefix="once")
+    # No token: no publisher or route anchor declared for them (their estimates went out on the session).
+    assert len(svc.plants) == FLOOD + 1 and list(svc._publishers) == ["kept"]
+    assert len(svc.session.sent) == FLOOD + 1  # type: ignore[attr-defined]
+    assert svc.items.summary()["on_probation"] == FLOOD
     svc.items.tick(now + 5.0)
     assert len(svc.plants) == FLOOD + 1  # not yet idle
     svc.items.tick(now + 10.5)
     assert list(svc.plants) == ["kept"] and list(svc._publishers) == ["kept"] and not svc._anchors.keys() - {"kept"}
-    assert svc.items.summary()["forgotten"] == FLOOD
+    summary = svc.items.summary()
+    assert summary["forgotten"] == FLOOD and summary["on_probation"] == 0
     assert len(svc.items._due) <= 1 and len(svc.items.table) == 1
 
 

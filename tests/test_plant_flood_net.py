@@ -72,72 +72,82 @@ def _settle(pid: int, idle_cpu: float = 0.05, timeout: float = 60.0) -> float:
     raise AssertionError(f"process {pid} still busy after {timeout} s")
 
 
-def _flood(session: zenoh.Session, design: Design, count: int = FLOOD) -> float:
-    """Put one forged sample on each of ``count`` invented plant ids; returns the wall seconds it took."""
-    payload = encode_sample(design.design_id, 0x1234, next(iter(SampleSource(design))))
+def _flood(session: zenoh.Session, design: Design, per_id: int, count: int = FLOOD) -> float:
+    """Put the first ``per_id`` samples of a forged session on each of ``count`` invented plant ids;
+    returns the wall seconds it took."""
+    payloads = [encode_sample(design.design_id, 0x1234, ev) for ev in list(SampleSource(design))[:per_id]]
     t0 = time.monotonic()
     for i in range(count):  # bounded
-        session.put(f"etpo/flood-{i}/y", payload)
+        for payload in payloads:
+            session.put(f"etpo/flood-{i}/y", payload)
     return time.monotonic() - t0
 
 
-def _flood_then_a_real_plant(lab: Lab, design: Design, *flags: str) -> dict:
+def _flood_then_a_real_plant(lab: Lab, design: Design, per_id: int, *flags: str) -> dict:
     d = lab.tmp / "design.toml"
     obs = lab.observer("observer", d, "--plants", "etpo/*/y", "--plant-idle", str(IDLE), *flags)
     pid = obs.proc.pid
     cpu0 = _settle(pid)
     rss0 = rss_mb(pid)
-    took = _flood(lab.session, design)
+    took = _flood(lab.session, design, per_id)
     cpu_flood = _settle(pid) - cpu0
     rss_peak = rss_mb(pid)
     started = time.monotonic()
-    sensor = lab.sensor("sensor", d, "--plant-id", "real", "--speed", "4")
+    # --linger: its token stays while the flood's plants are forgotten, so the real one is kept.
+    sensor = lab.sensor("sensor", d, "--plant-id", "real", "--speed", "4", "--linger", "30")
     lab.recorder.wait_for("real", design, lambda m: m.status == EstimateStatus.ENDED, 30)
     followed_in = time.monotonic() - started
-    assert sensor.wait(30) == 0, sensor.output
     time.sleep(IDLE + 2.0)  # the flood's plants are forgotten
     cpu1 = _settle(pid)
     rss1 = rss_mb(pid)
     assert obs.stop() == 0, obs.output  # SIGTERM after the flood: 0, summary written
+    assert sensor.stop() == 0, sensor.output
     summary = lab.summary("observer")
     real = summary["plants"]["real"]
     sent = lab.summary("sensor")["samples_sent"]
     assert (real["status"], real["lost"], real["received"]["accepted"]) == ("ended", 0, sent)
-    numbers = {
-        "flood_put_s": took,
+    print(
+        f"\nflood of {FLOOD} ids x {per_id} sample(s) {' '.join(flags) or '(default --max-plants)'}: put in "
+        f"{took:.2f} s; observer CPU {cpu_flood:.2f} s for the flood, {cpu1 - cpu0:.2f} s in all; RSS {rss0:.1f} MB "
+        f"before, {rss_peak:.1f} MB after the flood, {rss1:.1f} MB once forgotten ({100 * (rss1 / rss0 - 1):+.1f} %); "
+        f"real plant ended {followed_in:.2f} s after its sensor started; made {summary['forgotten']} flood plants "
+        f"(forgotten), evicted {summary['evicted']}, capacity {summary['unrouted'].get('capacity', 0)}, dropped "
+        f"from probation {summary['probation_dropped']}"
+    )
+    return {
         "cpu_flood_s": cpu_flood,
-        "cpu_total_s": cpu1 - cpu0,
         "rss_before_mb": rss0,
-        "rss_peak_mb": rss_peak,
         "rss_after_mb": rss1,
         "real_ended_after_s": followed_in,
         "summary": summary,
     }
-    print(
-        f"\nflood of {FLOOD} ids {' '.join(flags) or '(default --max-plants)'}: put in {took:.2f} s; observer CPU "
-        f"{cpu_flood:.2f} s for the flood, {cpu1 - cpu0:.2f} s in all; RSS {rss0:.1f} MB before, {rss_peak:.1f} MB "
-        f"after the flood, {rss1:.1f} MB once forgotten ({100 * (rss1 / rss0 - 1):+.1f} %); real plant ended "
-        f"{followed_in:.2f} s after its sensor started; evicted {summary['evicted']}, "
-        f"forgotten {summary['forgotten']}, capacity {summary['unrouted'].get('capacity', 0)}"
-    )
-    return numbers
 
 
-def test_a_flood_against_max_plants_100_then_a_real_plant_is_followed_and_ended(lab: Lab, design: Design) -> None:
-    n = _flood_then_a_real_plant(lab, design, "--max-plants", "100")
+@pytest.mark.parametrize("per_id", [1, 2])
+def test_a_flood_against_max_plants_100_then_a_real_plant_is_followed_and_ended(
+    lab: Lab, design: Design, per_id: int
+) -> None:
+    """One sample per id: held on probation, no plant made. Two: 100 plants fill the table, the rest
+    are refused, and the real plant takes a quiet one's slot."""
+    n = _flood_then_a_real_plant(lab, design, per_id, "--max-plants", "100")
     s = n["summary"]
-    assert s["evicted"] >= 1 and s["unrouted"]["capacity"] >= FLOOD - 100 - s["evicted"]
+    if per_id == 2:
+        assert s["evicted"] >= 1 and s["unrouted"]["capacity"] >= FLOOD - 100 - s["evicted"]
+    else:
+        assert s["evicted"] == 0 and s["forgotten"] == 0 and s["probation_dropped"] == FLOOD
     assert n["real_ended_after_s"] < 15.0  # its 10 s horizon at speed 4, then the END: within seconds
     assert set(s["plants"]) == {"real"}  # the flood's plants were forgotten
     assert n["cpu_flood_s"] < 5.0
     assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]
 
 
-def test_a_flood_against_the_default_table_is_absorbed_and_forgotten(lab: Lab, design: Design) -> None:
-    """The default ``--max-plants`` (10,000): every invented id gets a plant, and each is forgotten
-    ``--plant-idle`` later; CPU stays at a few seconds and memory returns within 10 %."""
-    n = _flood_then_a_real_plant(lab, design)
+@pytest.mark.parametrize("per_id", [1, 2])
+def test_a_flood_against_the_default_table_is_absorbed_and_forgotten(lab: Lab, design: Design, per_id: int) -> None:
+    """The default ``--max-plants`` (10,000). Two samples per id: every invented id gets a plant, each
+    forgotten ``--plant-idle`` later. CPU stays at a few seconds and memory returns within 10 %."""
+    n = _flood_then_a_real_plant(lab, design, per_id)
     s = n["summary"]
-    assert s["forgotten"] >= FLOOD - 1 and set(s["plants"]) == {"real"}
+    assert set(s["plants"]) == {"real"}
+    assert s["forgotten"] >= (FLOOD - 1 if per_id == 2 else 0)
     assert n["cpu_flood_s"] < 10.0
     assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]

@@ -290,14 +290,14 @@ def test_a_pattern_observer_follows_at_most_max_plants(design, events) -> None:
         stop=StopFlag(),
         max_plants=3,
     )
-    payload = sample_message(design, A, events[0])
-    for k in range(10):
-        svc.items.handle((0, f"etpo/plant-{k}/y", payload, 0.0, None))
+    for k in range(10):  # two valid messages each: a plant is made (issue 17: one message is held on probation)
+        for ev in events[:2]:
+            svc.items.handle((0, f"etpo/plant-{k}/y", sample_message(design, A, ev), 0.0, None))
     assert sorted(svc.plants) == ["plant-0", "plant-1", "plant-2"]
     assert svc.items.unrouted[CAPACITY] == 7
     # Plants already followed keep working.
-    svc.items.handle((0, "etpo/plant-1/y", sample_message(design, A, events[1]), 0.0, None))
-    assert svc.plants["plant-1"].counts["accepted"] == 2
+    svc.items.handle((0, "etpo/plant-1/y", sample_message(design, A, events[2]), 0.0, None))
+    assert svc.plants["plant-1"].counts["accepted"] == 3
     assert svc.summary()["unrouted"] == {CAPACITY: 7}
 
 
