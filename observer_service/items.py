@@ -224,7 +224,9 @@ class ItemHandler:
                 self.table.touch(state.plant_id, now)
             log.info("sensor of %s (session %08x%s) %s", state.plant_id, session,
                      "" if current else ", not the one followed", "is alive" if data else "disappeared")  # fmt: skip
-        if (state.sessions, state.gaps) != before:
+        if (state.sessions, state.gaps) != before and self.table.vouched(state.plant_id):
+            # Only a plant something speaks for (its sensor's token, or verified) is worth a query of
+            # its sensor's cache: forged plants would mean a query (and a thread) each.
             self._history[state.plant_id] = None
         self.publish(state, out)
 

@@ -63,6 +63,7 @@ from etpo.observer_service.items import (
 from etpo.observer_service.plant_table import DEFAULT_IDLE
 from etpo.observer_service.state import PlantState
 from etpo.shared.design_file import Design
+from etpo.shared.heap import return_free_memory
 from etpo.shared.keys import PlantKeys
 from etpo.shared.qos import estimate_publisher, query_history, route_anchor, stream_subscriber, wake_publisher
 from etpo.shared.shutdown import StopFlag
@@ -88,6 +89,9 @@ log = logging.getLogger("etpo.observer")
 _PROGRESS_TIMEOUT = 2.0
 #: Longest the main loop waits without looking at timers (gap timeouts, real-time grid): the ticker's period.
 _TICK = 0.02
+#: Items taken without the channel running empty after which freed memory is returned to the OS
+#: (the channel's backlog and what handling it allocated: a flood's, not a steady stream's).
+_BURST_TRIM = 10_000
 #: Items handled between two looks at the timers, so a flood cannot starve them.
 _BATCH = 1000
 #: With ``until_end``, wall seconds without any sample before the service returns: a vanished sensor's
@@ -206,6 +210,7 @@ class ObserverService:
         self._serving = False
         self._idle = True  # the channel was empty when the main loop last looked
         self._last_sample = 0.0
+        self._burst = 0  # items taken since the channel was last empty
 
     # -- callbacks (Zenoh threads): the rarer messages, copied into side items ------------------
     def _on_status(self, sample: zenoh.Sample) -> None:
@@ -403,6 +408,11 @@ class ObserverService:
             elif payload == _ITEM_WAKE:
                 handle(self._side.popleft(), more=True)
             s = None
+        self._burst += taken
+        if self._idle:
+            if self._burst >= _BURST_TRIM:
+                return_free_memory()  # a backlog this large is gone: give its pages back
+            self._burst = 0
         self.items.flush()
         for state in self.items.take_history_wanted():
             self._ask_history(state)

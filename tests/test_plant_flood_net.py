@@ -141,13 +141,38 @@ def test_a_flood_against_max_plants_100_then_a_real_plant_is_followed_and_ended(
     assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]
 
 
-@pytest.mark.parametrize("per_id", [1, 2])
-def test_a_flood_against_the_default_table_is_absorbed_and_forgotten(lab: Lab, design: Design, per_id: int) -> None:
-    """The default ``--max-plants`` (10,000). Two samples per id: every invented id gets a plant, each
-    forgotten ``--plant-idle`` later. CPU stays at a few seconds and memory returns within 10 %."""
-    n = _flood_then_a_real_plant(lab, design, per_id)
+def test_a_one_message_flood_against_the_default_table_leaves_nothing(lab: Lab, design: Design) -> None:
+    """The default ``--max-plants`` (10,000), one forged sample per id (the issue's flood): held on
+    probation and dropped; CPU a fraction of a second, memory back within 10 %."""
+    n = _flood_then_a_real_plant(lab, design, 1)
     s = n["summary"]
-    assert set(s["plants"]) == {"real"}
-    assert s["forgotten"] >= (FLOOD - 1 if per_id == 2 else 0)
-    assert n["cpu_flood_s"] < 10.0
+    assert set(s["plants"]) == {"real"} and s["forgotten"] == 0 and s["probation_dropped"] == FLOOD
+    assert n["cpu_flood_s"] < 2.0
     assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]
+
+
+def test_forged_plants_that_pass_probation_fill_the_default_table_once(lab: Lab, design: Design) -> None:
+    """Two forged samples per id make 10,000 plants at the default ``--max-plants``: a few seconds of
+    CPU, and each is forgotten ``--plant-idle`` later. Their memory goes back to Python's allocator,
+    not to the OS (about 6 kB of plant state each, fragmented): a second flood reuses it."""
+    d = lab.tmp / "design.toml"
+    obs = lab.observer("observer", d, "--plants", "etpo/*/y", "--plant-idle", str(IDLE))
+    pid = obs.proc.pid
+    cpu0, rss0 = _settle(pid), rss_mb(pid)
+    rounds = []
+    for _ in range(2):
+        _flood(lab.session, design, 2)
+        cpu = _settle(pid)
+        time.sleep(IDLE + 2.0)
+        rounds.append((cpu - (rounds[-1][2] if rounds else cpu0), rss_mb(pid), _settle(pid)))
+    assert obs.stop() == 0, obs.output
+    s = lab.summary("observer")
+    assert s["forgotten"] == 2 * FLOOD and s["plants"] == {}
+    (cpu1, rss1, _), (cpu2, rss2, _) = rounds
+    print(
+        f"\nflood of {FLOOD} ids x 2 samples (default --max-plants), twice: observer CPU {cpu1:.2f} s and "
+        f"{cpu2:.2f} s; RSS {rss0:.1f} MB before, {rss1:.1f} MB after the first (forgotten), {rss2:.1f} MB after "
+        f"the second ({100 * (rss2 / rss1 - 1):+.1f} %)"
+    )
+    assert cpu1 < 10.0 and cpu2 < 10.0
+    assert rss2 <= 1.10 * rss1  # the second flood reuses the first's memory
