@@ -27,7 +27,7 @@ from etpo.shared.design_file import Design
 from etpo.shared.heap import return_free_memory
 from etpo.shared.keys import plant_id_from_key, session_from_alive_key
 from etpo.shared.telemetry import NullTelemetry, Telemetry
-from etpo.shared.wire import EstimateMessage, WireError, decode_sample, decode_sensor_status, encode_estimate
+from etpo.shared.wire import DESIGN, EstimateMessage, WireError, decode_sample, decode_sensor_status, encode_estimate
 
 __all__ = [
     "CAPACITY",
@@ -87,6 +87,9 @@ class ItemHandler:
         Called with the id of a plant evicted or forgotten (the service undeclares its publisher).
     now : float
         Wall time the restored ``plants`` count as last heard from.
+    on_design_refused : callable, optional
+        Called with the plant id and wall time of a sample refused for its design id (the service
+        tells the sensor, :mod:`etpo.sensor_service.design_watch`).
     """
 
     def __init__(
@@ -103,6 +106,7 @@ class ItemHandler:
         plant_idle: float = DEFAULT_IDLE,
         on_forget: Callable[[str], None] | None = None,
         now: float = 0.0,
+        on_design_refused: Callable[[str, float], None] | None = None,
     ) -> None:
         self.design = design
         self.outlet = outlet
@@ -119,6 +123,7 @@ class ItemHandler:
         for pid in self.plants:
             self.table.add(pid, now)
         self.on_forget = on_forget
+        self.on_design_refused = on_design_refused
         #: Timer turns skipped for dormant plants (no valid message lately, sensor not alive).
         self.dormant_skips = 0
         self.unrouted: Counter[str] = Counter()
@@ -205,6 +210,8 @@ class ItemHandler:
             verdict, out = taken
             if verdict.reason is not None:
                 self._rejects.note(verdict.reason, key, verdict.detail)
+                if verdict.reason == DESIGN and self.on_design_refused is not None:
+                    self.on_design_refused(state.plant_id, now)
             else:
                 self.table.touch(state.plant_id, now)
                 self.remember_source(state, source)
@@ -279,7 +286,7 @@ class ItemHandler:
         state = self.plants.get(pid)
         if state is not None:
             return state
-        if not self._valid_first(kind, key, data):
+        if not self._valid_first(kind, key, data, now):
             return None
         held = self._probation.pop(pid, None)
         if held is None:
@@ -318,7 +325,7 @@ class ItemHandler:
         log.info("now following plant %s", pid)
         return state
 
-    def _valid_first(self, kind: int, key: str, data: Any) -> bool:
+    def _valid_first(self, kind: int, key: str, data: Any, item_now: float) -> bool:
         """Whether the first message of an unknown plant is worth a plant: it decodes for this design
         (a sample or status) or is its sensor's token appearing. Counted under ``unrouted`` if not."""
         if kind == ITEM_ALIVE:
@@ -334,6 +341,9 @@ class ItemHandler:
             if kind != ITEM_RECOVERED:
                 self.unrouted[exc.reason] += 1
                 self._rejects.note(exc.reason, key, exc.detail)
+                pid = plant_id_from_key(key)
+                if exc.reason == DESIGN and self.on_design_refused is not None and pid is not None:
+                    self.on_design_refused(pid, item_now)
             return False
         return True
 

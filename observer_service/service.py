@@ -68,6 +68,7 @@ from etpo.shared.keys import PlantKeys
 from etpo.shared.qos import estimate_publisher, query_history, route_anchor, stream_subscriber, wake_publisher
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry, Telemetry
+from etpo.shared.wire import EstimateMessage, EstimateStatus, encode_estimate
 
 __all__ = [
     "CAPACITY",
@@ -89,6 +90,10 @@ log = logging.getLogger("etpo.observer")
 _PROGRESS_TIMEOUT = 2.0
 #: Longest the main loop waits without looking at timers (gap timeouts, real-time grid): the ticker's period.
 _TICK = 0.02
+#: A sensor whose samples are refused for their design id is told at most this often [s] ...
+_NOTICE_EVERY = 5.0
+#: ... and all of them at most this many times per second.
+_NOTICES_PER_S = 10
 #: Items taken without the channel running empty after which freed memory is returned to the OS
 #: (the channel's backlog and what handling it allocated: a flood's, not a steady stream's).
 _BURST_TRIM = 10_000
@@ -192,7 +197,7 @@ class ObserverService:
         self.items = ItemHandler(
             design, self, publish_rate=publish_rate, gap_timeout=gap_timeout, telemetry=telemetry,
             max_plants=max_plants, batched=batched, plants=plants, plant_idle=plant_idle,
-            on_forget=self._drop_plant, now=time.time(),
+            on_forget=self._drop_plant, now=time.time(), on_design_refused=self._design_notice,
         )  # fmt: skip
         self.plants = self.items.plants
         # Items of the callbacks, each announced by a wake in the sample channel (see the module
@@ -211,6 +216,9 @@ class ObserverService:
         self._idle = True  # the channel was empty when the main loop last looked
         self._last_sample = 0.0
         self._burst = 0  # items taken since the channel was last empty
+        self._notices: dict[str, float] = {}  # plant id -> wall time of its last design notice
+        self._notice_budget = (0.0, 0)  # (second, notices put in it)
+        self.design_notices = 0
 
     # -- callbacks (Zenoh threads): the rarer messages, copied into side items ------------------
     def _on_status(self, sample: zenoh.Sample) -> None:
@@ -292,6 +300,33 @@ class ObserverService:
             if self.keys.is_pattern:
                 self._anchors[state.plant_id] = route_anchor(self.session, keys.samples)
         return pub
+
+    def _design_notice(self, plant_id: str, now: float) -> None:
+        """Tell the sensor of ``plant_id`` that its samples are refused for their design id: one estimate
+        of status ``waiting`` (nothing applied: the initial bracket at t = 0) with this observer's design
+        id, on the plant's estimate key (what :class:`~etpo.sensor_service.design_watch.DesignWatch`
+        reads). At most once per plant per :data:`_NOTICE_EVERY`, :data:`_NOTICES_PER_S` in all."""
+        last = self._notices.get(plant_id)
+        if last is not None and now - last < _NOTICE_EVERY:
+            return
+        second, used = self._notice_budget
+        if int(now) != second:
+            second, used = int(now), 0
+        if used >= _NOTICES_PER_S:
+            return
+        self._notice_budget = (second, used + 1)
+        if len(self._notices) >= 4096:
+            self._notices.clear()
+        self._notices[plant_id] = now
+        sc = self.design.scenario
+        msg = EstimateMessage(0, -1, 0.0, EstimateStatus.WAITING, sc.xhat0, sc.xlow0, (sc.xhat0 + sc.xlow0) / 2)
+        with contextlib.suppress(zenoh.ZError):
+            self.session.put(
+                PlantKeys.for_plant(plant_id).estimate,
+                encode_estimate(self.design.design_id, msg),
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+            self.design_notices += 1
 
     def _drop_plant(self, plant_id: str) -> None:
         """Undeclare the publisher and route anchor of a plant the item handler forgot."""
@@ -449,6 +484,7 @@ class ObserverService:
             "checkpoint_errors": self.checkpoint_errors,
             "progress_queries": self.progress_queries,
             "history_queries": self.history_queries,
+            "design_notices": self.design_notices,
             "queue_max": QUEUE_MAX,
             "wall_seconds": time.monotonic() - self._started,
         }

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from etpo.sensor_service.design_watch import DesignWatch
 from etpo.sensor_service.fleet import fleet_specs
 from etpo.sensor_service.service import PlantSpec, SensorRun, fleet_summary, start_warnings
 from etpo.shared import service_cli
@@ -270,12 +271,16 @@ def run(args: argparse.Namespace) -> int:
             stop=svc.stop,
             plant=args.plant,
         )
+        # One plant: say so if its observer refuses the samples for their design id (the observer's side).
+        watch = None if fleet else DesignWatch(svc.session, PlantKeys.for_plant(plant_id).estimate, design.design_id)
         try:
             summary = sensor.run()
         finally:
             if live is not None:
                 live.close()
-        data = fleet_summary(sensor.summaries) if fleet else summary.to_dict()
+            if watch is not None:
+                watch.close()
+        data = fleet_summary(sensor.summaries) if watch is None else {**summary.to_dict(), **watch.summary()}
         # Before the session closes: the summary is safe even if closing gets stuck.
         svc.save_summary(data, then="closing the Zenoh session")
     if fleet:
