@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from recording_session import RecordingSession
 from stream_helpers import design_fixture, events_fixture, offline_estimate, sample_message, status_message
 
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
@@ -260,28 +261,9 @@ def test_a_damaged_plant_entry_is_refused(design, events, tmp_path: Path) -> Non
 # -- bounded plants ---------------------------------------------------------------------------------
 
 
-class _FakeSession:
-    """Enough of a zenoh.Session for ObserverService._handle: publishers that keep what is put."""
-
-    def __init__(self) -> None:
-        self.put: list[bytes] = []
-
-    def declare_publisher(self, key: str, **kw):
-        outer = self
-
-        class _Pub:
-            def put(self, payload: bytes) -> None:
-                outer.put.append(payload)
-
-            def undeclare(self) -> None:
-                pass
-
-        return _Pub()
-
-
 def test_a_pattern_observer_follows_at_most_max_plants(design, events) -> None:
     svc = ObserverService(
-        _FakeSession(),  # type: ignore[arg-type]
+        RecordingSession(),  # type: ignore[arg-type]
         design,
         PlantKeys.for_pattern("etpo/*/y"),
         publish_rate=0.0,
