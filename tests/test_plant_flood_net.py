@@ -21,7 +21,7 @@ from sim_helpers import example1
 
 from etpo.shared.design_file import Design, save_design
 from etpo.shared.sensor_core import SampleSource
-from etpo.shared.wire import EstimateStatus, encode_sample
+from etpo.shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sample, encode_sensor_status
 
 pytestmark = [pytest.mark.network]
 
@@ -176,3 +176,30 @@ def test_forged_plants_that_pass_probation_fill_the_default_table_once(lab: Lab,
     )
     assert cpu1 < 10.0 and cpu2 < 10.0
     assert rss2 <= 1.10 * rss1  # the second flood reuses the first's memory
+
+
+def test_forged_real_time_starts_stop_costing_cpu_once_quiet(lab: Lab, design: Design) -> None:
+    """1,000 invented plants, each with a forged START (speed 1, horizon 1e9) and a sample: their
+    real-time grid runs while they are fresh (they look like real plants), then stops once they
+    have been quiet for --gap-timeout + 5 s without a live sensor. Before: half a core, forever."""
+    d = lab.tmp / "design.toml"
+    obs = lab.observer("observer", d, "--plants", "etpo/*/y", "--gap-timeout", "1")
+    pid = obs.proc.pid
+    _settle(pid)
+    now = time.time()
+    start = encode_sensor_status(
+        design.design_id, SensorStatus(0x1234, SensorState.START, -1, 0.0, 1e9, 1.0, now, True)
+    )
+    sample = encode_sample(design.design_id, 0x1234, next(iter(SampleSource(design))))
+    for i in range(1000):  # bounded
+        lab.session.put(f"etpo/fake-{i}/sensor/status", start)
+        lab.session.put(f"etpo/fake-{i}/y", sample)
+    time.sleep(1.0 + 5.0 + 2.0)  # gap timeout + 5 s: dormant
+    c0 = cpu_seconds(pid)
+    time.sleep(5.0)
+    busy = (cpu_seconds(pid) - c0) / 5.0
+    assert obs.stop() == 0, obs.output
+    s = lab.summary("observer")
+    assert len(s["plants"]) == 1000 and s["dormant_skips"] >= 1000
+    print(f"\n1,000 forged real-time STARTs: observer busy {100 * busy:.1f} % of a core once they are quiet")
+    assert busy < 0.05
