@@ -38,6 +38,7 @@ __all__ = [
     "ITEM_RECOVERED",
     "ITEM_SAMPLE",
     "ITEM_STATUS",
+    "PROBATION",
     "Item",
     "ItemHandler",
     "Outlet",
@@ -51,6 +52,8 @@ ITEM_SAMPLE, ITEM_STATUS, ITEM_ALIVE, ITEM_MISS, ITEM_PROGRESS, ITEM_RECOVERED =
 Item = tuple[int, str, Any, float, Any]
 #: Messages of a plant beyond ``max_plants`` are counted under this reason and dropped.
 CAPACITY = "capacity"
+#: Valid messages of a plant not yet made (held on probation, or dropped from it) are counted under this.
+PROBATION = "probation"
 DEFAULT_MAX_PLANTS = 10_000
 #: Publishers remembered for mapping Zenoh's miss reports to plants (a sensor restart adds one).
 _SOURCES_MAX = 4 * DEFAULT_MAX_PLANTS
@@ -291,14 +294,15 @@ class ItemHandler:
         held = self._probation.pop(pid, None)
         if held is None:
             if len(self._probation) >= self.max_plants:
-                del self._probation[next(iter(self._probation))]  # the oldest newcomer goes
-                self.probation_dropped += 1
+                self._drop_from_probation(next(iter(self._probation)))  # the oldest newcomer goes
             held = []
         held.append(item)
         if not (kind == ITEM_ALIVE or len(held) >= ESTABLISHED_AFTER):
             self._probation[pid] = held  # reinserted: the table is ordered by the latest message
             return None
-        if self._admit(pid, key, now) is not None:
+        if self._admit(pid, key, now) is None:
+            self.unrouted[CAPACITY] += len(held)
+        else:
             for it in held:  # the plant exists now: the normal path, in arrival order
                 try:
                     self._full_path(it)
@@ -311,7 +315,6 @@ class ItemHandler:
         if self.table.full():
             victim = self.table.victim(now)
             if victim is None:
-                self.unrouted[CAPACITY] += 1
                 self._rejects.note(CAPACITY, key, f"already following {self.max_plants} plants (--max-plants)")
                 return None
             self.table.evicted += 1
@@ -361,6 +364,11 @@ class ItemHandler:
         if self.on_forget is not None:
             self.on_forget(pid)
 
+    def _drop_from_probation(self, pid: str) -> None:
+        """Drop a plant on probation; its held messages are counted under :data:`PROBATION`."""
+        self.unrouted[PROBATION] += len(self._probation.pop(pid))
+        self.probation_dropped += 1
+
     def sweep(self, now: float) -> list[str]:
         """Forget the plants :meth:`PlantTable.to_forget` names at ``now``, and drop plants on probation
         idle as long; returns the ids of the plants forgotten."""
@@ -368,8 +376,7 @@ class ItemHandler:
         if gone or self._probation:
             idle = [p for p, held in self._probation.items() if now - held[-1][3] >= self.table.idle]
             for p in idle:
-                del self._probation[p]
-            self.probation_dropped += len(idle)
+                self._drop_from_probation(p)
             if len(gone) + len(idle) >= _TRIM_AFTER:
                 return_free_memory()  # a flood's worth freed at once: give the pages back
         for pid in gone:
@@ -466,11 +473,17 @@ class ItemHandler:
                 ask.append(state)
         return ask
 
+    def _unrouted_now(self) -> dict[str, int]:
+        """Messages no plant counts, by reason; those still held on probation under :data:`PROBATION`."""
+        out = Counter(self.unrouted)
+        out[PROBATION] += sum(len(held) for held in self._probation.values())
+        return {k: v for k, v in out.items() if v}
+
     def summary(self) -> dict[str, Any]:
         """The plants' part of the observer's summary."""
         return {
             "plants": {pid: st.summary() for pid, st in sorted(self.plants.items())},
-            "unrouted": dict(self.unrouted),
+            "unrouted": self._unrouted_now(),
             "max_plants": self.max_plants,
             **self.table.summary(),
             "on_probation": len(self._probation),

@@ -75,6 +75,7 @@ def test_a_one_message_flood_makes_no_plant_and_a_real_plant_is_followed_at_once
     _flood(svc, _forged(design, events, 1), now)
     summary = svc.items.summary()
     assert svc.plants == {} and summary["on_probation"] == 100 and summary["probation_dropped"] == FLOOD - 100
+    assert summary["unrouted"] == {"probation": FLOOD}  # every message counted: held or dropped
     plant = _real_plant(svc, design, events, now)
     assert (plant["status"], plant["applied"], plant["lost"]) == ("ended", len(events), 0)
 
@@ -87,7 +88,7 @@ def test_a_real_plant_is_followed_after_a_flood_that_fills_the_table(design, eve
     svc = _service(design, max_plants=100, batched=batched)
     now = time.time()
     _flood(svc, _forged(design, events, 2), now)
-    assert len(svc.plants) == 100 and svc.items.unrouted["capacity"] == FLOOD - 100
+    assert len(svc.plants) == 100 and svc.items.unrouted["capacity"] == 2 * (FLOOD - 100)  # every message counted
     plant = _real_plant(svc, design, events, now + EVICT_QUIET + 0.5)
     assert (plant["status"], plant["applied"], plant["lost"]) == ("ended", len(events), 0)
     summary = svc.items.summary()

@@ -132,7 +132,7 @@ def test_a_flood_against_max_plants_100_then_a_real_plant_is_followed_and_ended(
     n = _flood_then_a_real_plant(lab, design, per_id, "--max-plants", "100")
     s = n["summary"]
     if per_id == 2:
-        assert s["evicted"] >= 1 and s["unrouted"]["capacity"] >= FLOOD - 100 - s["evicted"]
+        assert s["evicted"] >= 1 and s["unrouted"]["capacity"] >= 2 * (FLOOD - 100 - s["evicted"])
     else:
         assert s["evicted"] == 0 and s["forgotten"] == 0 and s["probation_dropped"] == FLOOD
     assert n["real_ended_after_s"] < 15.0  # its 10 s horizon at speed 4, then the END: within seconds
