@@ -57,7 +57,7 @@ PROBATION = "probation"
 DEFAULT_MAX_PLANTS = 10_000
 #: Publishers remembered for mapping Zenoh's miss reports to plants (a sensor restart adds one).
 _SOURCES_MAX = 4 * DEFAULT_MAX_PLANTS
-#: Plants forgotten (or dropped from probation) in one sweep from which freed memory is returned to the OS.
+#: Plants forgotten or dropped from probation after which a sweep returns freed memory to the OS.
 _TRIM_AFTER = 1000
 
 
@@ -141,6 +141,8 @@ class ItemHandler:
         self._probation: dict[str, list[Item]] = {}
         #: Plants dropped from probation: pushed out by newer ones, or idle.
         self.probation_dropped = 0
+        #: Plants forgotten or dropped from probation since freed memory was last returned to the OS.
+        self._freed = 0
         #: Something changed since :meth:`saved` (the checkpoint's cue).
         self.changed = False
         self._pending: list[Item] = []
@@ -368,20 +370,24 @@ class ItemHandler:
         """Drop a plant on probation; its held messages are counted under :data:`PROBATION`."""
         self.unrouted[PROBATION] += len(self._probation.pop(pid))
         self.probation_dropped += 1
+        self._freed += 1
 
     def sweep(self, now: float) -> list[str]:
-        """Forget the plants :meth:`PlantTable.to_forget` names at ``now``, and drop plants on probation
-        idle as long; returns the ids of the plants forgotten."""
+        """At most every second (:meth:`PlantTable.to_forget`): forget the idle plants, drop the plants
+        on probation idle as long, and return freed memory to the OS after a flood's worth; returns
+        the ids of the plants forgotten."""
         gone = self.table.to_forget(now)
-        if gone or self._probation:
-            idle = [p for p, held in self._probation.items() if now - held[-1][3] >= self.table.idle]
-            for p in idle:
-                self._drop_from_probation(p)
-            if len(gone) + len(idle) >= _TRIM_AFTER:
-                return_free_memory()  # a flood's worth freed at once: give the pages back
+        if gone is None:
+            return []
+        for p in [p for p, held in self._probation.items() if now - held[-1][3] >= self.table.idle]:
+            self._drop_from_probation(p)
         for pid in gone:
             self.forget(pid)
         self.table.forgotten += len(gone)
+        self._freed += len(gone)
+        if self._freed >= _TRIM_AFTER:
+            self._freed = 0
+            return_free_memory()  # a flood's worth freed: give the pages back
         if gone:
             log.info("forgot %d plant(s) with nothing valid for %g s and no live sensor (%s%s)", len(gone),
                      self.table.idle, gone[0], ", ..." if len(gone) > 1 else "")  # fmt: skip

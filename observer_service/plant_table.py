@@ -151,10 +151,10 @@ class PlantTable:
         t = self.tenants.get(pid)
         return t is not None and now - t.last_valid >= self.dormant and not self._alive(pid)
 
-    def to_forget(self, now: float) -> list[str]:
-        """The plants to forget at ``now`` (looked for at most every :data:`_SWEEP_EVERY`)."""
+    def to_forget(self, now: float) -> list[str] | None:
+        """The plants to forget at ``now``; ``None`` until :data:`_SWEEP_EVERY` after the last sweep."""
         if now < self._next_sweep:
-            return []
+            return None
         self._next_sweep = now + _SWEEP_EVERY
         return [
             p
