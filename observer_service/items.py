@@ -57,6 +57,8 @@ PROBATION = "probation"
 DEFAULT_MAX_PLANTS = 10_000
 #: Publishers remembered for mapping Zenoh's miss reports to plants (a sensor restart adds one).
 _SOURCES_MAX = 4 * DEFAULT_MAX_PLANTS
+#: Messages held at most for a plant on probation refused for want of room (the oldest are dropped).
+_HELD_MAX = 256
 #: Plants forgotten or dropped from probation after which a sweep returns freed memory to the OS.
 _TRIM_AFTER = 1000
 
@@ -139,6 +141,8 @@ class ItemHandler:
         self._history: dict[str, None] = {}
         #: Plants on probation: the valid messages of a plant not yet made, oldest plant first.
         self._probation: dict[str, list[Item]] = {}
+        #: Plants on probation that were established but found the table full (retried at each message).
+        self._refused: set[str] = set()
         #: Plants dropped from probation: pushed out by newer ones, or idle.
         self.probation_dropped = 0
         #: Plants forgotten or dropped from probation since freed memory was last returned to the OS.
@@ -303,8 +307,15 @@ class ItemHandler:
             self._probation[pid] = held  # reinserted: the table is ordered by the latest message
             return None
         if self._admit(pid, key, now) is None:
-            self.unrouted[CAPACITY] += len(held)
+            # No room yet: kept (bounded), retried at its next message, so a real plant that arrives
+            # right after a flood is followed from its first message once a slot frees up.
+            self._refused.add(pid)
+            if len(held) > _HELD_MAX:
+                self.unrouted[CAPACITY] += len(held) - _HELD_MAX
+                held = held[-_HELD_MAX:]
+            self._probation[pid] = held
         else:
+            self._refused.discard(pid)
             for it in held:  # the plant exists now: the normal path, in arrival order
                 try:
                     self._full_path(it)
@@ -367,8 +378,10 @@ class ItemHandler:
             self.on_forget(pid)
 
     def _drop_from_probation(self, pid: str) -> None:
-        """Drop a plant on probation; its held messages are counted under :data:`PROBATION`."""
-        self.unrouted[PROBATION] += len(self._probation.pop(pid))
+        """Drop a plant on probation; its held messages are counted under :data:`PROBATION` (or
+        :data:`CAPACITY` if it was refused for want of room)."""
+        self.unrouted[CAPACITY if pid in self._refused else PROBATION] += len(self._probation.pop(pid))
+        self._refused.discard(pid)
         self.probation_dropped += 1
         self._freed += 1
 
@@ -480,9 +493,11 @@ class ItemHandler:
         return ask
 
     def _unrouted_now(self) -> dict[str, int]:
-        """Messages no plant counts, by reason; those still held on probation under :data:`PROBATION`."""
+        """Messages no plant counts, by reason; those still held on probation under :data:`PROBATION`, or
+        :data:`CAPACITY` for a plant refused for want of room."""
         out = Counter(self.unrouted)
-        out[PROBATION] += sum(len(held) for held in self._probation.values())
+        for pid, held in self._probation.items():
+            out[CAPACITY if pid in self._refused else PROBATION] += len(held)
         return {k: v for k, v in out.items() if v}
 
     def summary(self) -> dict[str, Any]:

@@ -88,7 +88,7 @@ def test_a_real_plant_is_followed_after_a_flood_that_fills_the_table(design, eve
     svc = _service(design, max_plants=100, batched=batched)
     now = time.time()
     _flood(svc, _forged(design, events, 2), now)
-    assert len(svc.plants) == 100 and svc.items.unrouted["capacity"] == 2 * (FLOOD - 100)  # every message counted
+    assert len(svc.plants) == 100 and svc.items.summary()["unrouted"]["capacity"] == 2 * (FLOOD - 100)
     plant = _real_plant(svc, design, events, now + EVICT_QUIET + 0.5)
     assert (plant["status"], plant["applied"], plant["lost"]) == ("ended", len(events), 0)
     summary = svc.items.summary()
@@ -184,3 +184,25 @@ def test_the_eviction_order_is_unverified_then_not_alive_then_quietest() -> None
     t.touch("d", 19.0)
     assert t.victim(20.0) is None and t.victim(20.5) is None  # heard from within EVICT_QUIET
     assert t.victim(19.0 + EVICT_QUIET) == "d"
+
+
+def test_a_plant_refused_for_room_is_followed_from_its_first_message_once_a_slot_frees(design, events) -> None:
+    """A real plant that starts right after the flood filled the table is refused (every flood plant
+    was heard from within 2 s) but kept on probation; at its first message after that, a quiet flood
+    plant's slot is free, and all it sent is applied in order: nothing lost."""
+    svc = _service(design, max_plants=100)
+    now = time.time()
+    _flood(svc, _forged(design, events, 2), now)
+    start = status_message(design, SensorState.START, SID)
+    svc.items.handle((ITEM_STATUS, "etpo/real/sensor/status", start, now + 0.5, None))
+    svc.items.handle((ITEM_ALIVE, f"etpo/real/sensor/alive/{SID:08x}", True, now + 0.5, None))
+    for ev in events[:5]:
+        svc.items.handle((ITEM_SAMPLE, "etpo/real/y", sample_message(design, SID, ev), now + 1.0, None))
+    assert "real" not in svc.plants and svc.items.summary()["unrouted"]["capacity"] >= 7  # held, refused
+    for ev in events[5:]:
+        svc.items.handle((ITEM_SAMPLE, "etpo/real/y", sample_message(design, SID, ev), now + EVICT_QUIET + 0.5, None))
+    end = status_message(design, SensorState.END, SID, events[-1].seq, design.scenario.horizon)
+    svc.items.handle((ITEM_STATUS, "etpo/real/sensor/status", end, now + EVICT_QUIET + 0.5, None))
+    plant = svc.plants["real"].summary()
+    assert (plant["status"], plant["applied"], plant["lost"]) == ("ended", len(events), 0)
+    assert plant["received"] == {"accepted": len(events)}

@@ -111,7 +111,7 @@ def _flood_then_a_real_plant(lab: Lab, design: Design, per_id: int, *flags: str)
         f"{took:.2f} s; observer CPU {cpu_flood:.2f} s for the flood, {cpu1 - cpu0:.2f} s in all; RSS {rss0:.1f} MB "
         f"before, {rss_peak:.1f} MB after the flood, {rss1:.1f} MB once forgotten ({100 * (rss1 / rss0 - 1):+.1f} %); "
         f"real plant ended {followed_in:.2f} s after its sensor started; made {summary['forgotten']} flood plants "
-        f"(forgotten), evicted {summary['evicted']}, capacity {summary['unrouted'].get('capacity', 0)}, dropped "
+        f"(forgotten), evicted {summary['evicted']}, unrouted {summary['unrouted']}, dropped "
         f"from probation {summary['probation_dropped']}"
     )
     return {
@@ -132,7 +132,8 @@ def test_a_flood_against_max_plants_100_then_a_real_plant_is_followed_and_ended(
     n = _flood_then_a_real_plant(lab, design, per_id, "--max-plants", "100")
     s = n["summary"]
     if per_id == 2:
-        assert s["evicted"] >= 1 and s["unrouted"]["capacity"] >= 2 * (FLOOD - 100 - s["evicted"])
+        # Most of the flood refused, by the message (the exact count is tests/test_plant_flood.py's).
+        assert s["evicted"] >= 1 and s["unrouted"]["capacity"] >= FLOOD
     else:
         assert s["evicted"] == 0 and s["forgotten"] == 0 and s["probation_dropped"] == FLOOD
     assert n["real_ended_after_s"] < 15.0  # its 10 s horizon at speed 4, then the END: within seconds

@@ -276,7 +276,7 @@ def test_a_pattern_observer_follows_at_most_max_plants(design, events) -> None:
         for ev in events[:2]:
             svc.items.handle((0, f"etpo/plant-{k}/y", sample_message(design, A, ev), 0.0, None))
     assert sorted(svc.plants) == ["plant-0", "plant-1", "plant-2"]
-    assert svc.items.unrouted[CAPACITY] == 14  # both messages of each of the 7 refused
+    assert svc.items.summary()["unrouted"][CAPACITY] == 14  # both messages of each of the 7 refused (held or dropped)
     # Plants already followed keep working.
     svc.items.handle((0, "etpo/plant-1/y", sample_message(design, A, events[2]), 0.0, None))
     assert svc.plants["plant-1"].counts["accepted"] == 3
