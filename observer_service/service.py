@@ -21,6 +21,11 @@ and for a prompt stop (a signal's Python handler runs once ``recv`` returns). Su
 - the per-session liveliness tokens of the sensors (``history=True``), so the observer knows
   which session's sensor is alive.
 
+With ``until_end`` the service returns once every plant's session is over: ended (END or STOP), or
+its sensor gone for ``grace`` wall seconds without coming back (a router restart or a short freeze is
+waited out), and no sample has arrived for :data:`_GONE_GRACE`. How it ended is in the summary's
+``until_end`` (:func:`~etpo.observer_service.exits.until_end_exit`: the exit code of the command).
+
 With a checkpoint file the observer saves every plant's state every ``checkpoint_every`` wall
 seconds (and when it stops) and restores it when it starts, so a restarted observer continues
 exactly where it was even when the sensor's cache no longer holds the early samples.
@@ -42,6 +47,7 @@ import zenoh
 from zenoh import ext
 
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
+from etpo.observer_service.exits import until_end_exit
 from etpo.observer_service.items import (
     CAPACITY,
     DEFAULT_MAX_PLANTS,
@@ -54,16 +60,21 @@ from etpo.observer_service.items import (
     Item,
     ItemHandler,
 )
+from etpo.observer_service.plant_table import DEFAULT_IDLE
 from etpo.observer_service.state import PlantState
 from etpo.shared.design_file import Design
+from etpo.shared.heap import return_free_memory
 from etpo.shared.keys import PlantKeys
 from etpo.shared.qos import estimate_publisher, query_history, route_anchor, stream_subscriber, wake_publisher
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.stream_auth import KeyRing
 from etpo.shared.telemetry import NullTelemetry, Telemetry
+from etpo.shared.wire import EstimateMessage, EstimateStatus, encode_estimate
 
 __all__ = [
     "CAPACITY",
+    "DEFAULT_GRACE",
+    "DEFAULT_IDLE",
     "DEFAULT_MAX_PLANTS",
     "ITEM_ALIVE",
     "ITEM_MISS",
@@ -80,10 +91,21 @@ log = logging.getLogger("etpo.observer")
 _PROGRESS_TIMEOUT = 2.0
 #: Longest the main loop waits without looking at timers (gap timeouts, real-time grid): the ticker's period.
 _TICK = 0.02
+#: A sensor whose samples are refused for their design id is told at most this often [s] ...
+_NOTICE_EVERY = 5.0
+#: ... and all of them at most this many times per second.
+_NOTICES_PER_S = 10
+#: Items taken without the channel running empty after which freed memory is returned to the OS
+#: (the channel's backlog and what handling it allocated: a flood's, not a steady stream's).
+_BURST_TRIM = 10_000
 #: Items handled between two looks at the timers, so a flood cannot starve them.
 _BATCH = 1000
-#: With ``until_end``, wall seconds a vanished sensor's END or STOP may still be on its way.
+#: With ``until_end``, wall seconds without any sample before the service returns: a vanished sensor's
+#: END or STOP may still be on its way, and a sample contradicting an END just taken may follow it.
 _GONE_GRACE = 0.5
+#: With ``until_end``, wall seconds a vanished sensor has to come back before its plant counts as stale
+#: (the command line's default is three of its ``--lease``).
+DEFAULT_GRACE = 30.0
 #: Samples the channel holds at most before Zenoh's receive thread waits (backpressure, not loss:
 #: the router and then the sensors' publishers, ``CongestionControl.BLOCK``, slow down).
 QUEUE_MAX = 65_536
@@ -110,9 +132,15 @@ class ObserverService:
         A dashboard shows one plant: pass NullTelemetry when ``keys`` is a pattern.
     stop : StopFlag
     until_end : bool
-        Return once every plant seen has ended its session (or its sensor vanished).
+        Return once every plant seen has ended its session (or its sensor vanished for ``grace``).
+    grace : float
+        With ``until_end``, wall seconds to wait for a vanished sensor to come back.
     max_plants : int
-        Plants followed at most; messages of further plants are counted under ``capacity``.
+        Plants followed at most; a new plant takes the slot of one quiet for a while
+        (:mod:`~etpo.observer_service.plant_table`), else its messages are counted under ``capacity``.
+    plant_idle : float
+        Wall seconds without a valid message after which a plant whose sensor is not alive (and not
+        verified) is forgotten.
     checkpoint : Path, optional
         Checkpoint file: restored at start if it exists, written every ``checkpoint_every``
         wall seconds while something changed, and at the end.
@@ -138,7 +166,9 @@ class ObserverService:
         telemetry: Telemetry | NullTelemetry,
         stop: StopFlag,
         until_end: bool = False,
+        grace: float = DEFAULT_GRACE,
         max_plants: int = DEFAULT_MAX_PLANTS,
+        plant_idle: float = DEFAULT_IDLE,
         checkpoint: Path | None = None,
         checkpoint_every: float = 1.0,
         on_finish: Callable[[dict[str, Any]], None] | None = None,
@@ -150,6 +180,9 @@ class ObserverService:
         self.keys = keys
         self.stop = stop
         self.until_end = until_end
+        self.grace = float(grace)
+        #: The main loop returned by itself (``until_end`` and every plant over), not on a stop.
+        self.finished = False
         self.checkpoint = checkpoint
         self.checkpoint_every = float(checkpoint_every)
         self.on_finish = on_finish
@@ -167,7 +200,8 @@ class ObserverService:
         #: The item handling, pure (no Zenoh): this service is its outlet.
         self.items = ItemHandler(
             design, self, publish_rate=publish_rate, gap_timeout=gap_timeout, telemetry=telemetry,
-            max_plants=max_plants, batched=batched, plants=plants, keys=stream_keys,
+            max_plants=max_plants, batched=batched, plants=plants, keys=stream_keys, plant_idle=plant_idle,
+            on_forget=self._drop_plant, now=time.time(), on_design_refused=self._design_notice,
         )  # fmt: skip
         self.plants = self.items.plants
         # Items of the callbacks, each announced by a wake in the sample channel (see the module
@@ -178,13 +212,17 @@ class ObserverService:
         #: Marks this process's wakes (an attachment), so that no remote message is taken for one.
         self._token = os.urandom(8)
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._anchors: list[zenoh.Subscriber] = []
+        self._anchors: dict[str, zenoh.Subscriber] = {}
         self._started = 0.0
         self._next_tick = 0.0
         self._next_save = 0.0
         self._serving = False
         self._idle = True  # the channel was empty when the main loop last looked
         self._last_sample = 0.0
+        self._burst = 0  # items taken since the channel was last empty
+        self._notices: dict[str, float] = {}  # plant id -> wall time of its last design notice
+        self._notice_budget = (0.0, 0)  # (second, notices put in it)
+        self.design_notices = 0
 
     # -- callbacks (Zenoh threads): the rarer messages, copied into side items ------------------
     def _on_status(self, sample: zenoh.Sample) -> None:
@@ -240,9 +278,18 @@ class ObserverService:
             log.info("cannot query the sample cache of %s: %s", state.plant_id, exc)
 
     def put(self, state: PlantState, payloads: list[bytes]) -> None:
-        """Put estimates of ``state`` on its publisher (the item handler's outlet)."""
+        """Put estimates of ``state`` on its publisher (the item handler's outlet). A plant whose sensor's
+        token was never seen (and not verified, :meth:`~etpo.observer_service.plant_table.PlantTable.vouched`)
+        gets no publisher or route anchor: its estimates are put on the session, with the publisher's
+        QoS. Each declaration costs more the more the session holds, so ten thousand forged plants
+        would otherwise cost half a minute of CPU."""
         pub = self._publishers.get(state.plant_id)
         if pub is None:
+            if not self.items.table.vouched(state.plant_id):
+                key = PlantKeys.for_plant(state.plant_id).estimate
+                for p in payloads:
+                    self.session.put(key, p, congestion_control=zenoh.CongestionControl.DROP)
+                return
             pub = self.publisher(state)
         for p in payloads:
             pub.put(p)
@@ -255,31 +302,66 @@ class ObserverService:
             keys = PlantKeys.for_plant(state.plant_id)
             pub = self._publishers[state.plant_id] = estimate_publisher(self.session, keys.estimate)
             if self.keys.is_pattern:
-                self._anchors.append(route_anchor(self.session, keys.samples))
+                self._anchors[state.plant_id] = route_anchor(self.session, keys.samples)
         return pub
 
-    def _done(self, now: float) -> bool:
-        """Every plant ended, or its sensor is gone and nothing has come in for a while.
+    def _design_notice(self, plant_id: str, now: float) -> None:
+        """Tell the sensor of ``plant_id`` that its samples are refused for their design id: one estimate
+        of status ``waiting`` (nothing applied: the initial bracket at t = 0) with this observer's design
+        id, on the plant's estimate key (what :class:`~etpo.sensor_service.design_watch.DesignWatch`
+        reads). At most once per plant per :data:`_NOTICE_EVERY`, :data:`_NOTICES_PER_S` in all."""
+        last = self._notices.get(plant_id)
+        if last is not None and now - last < _NOTICE_EVERY:
+            return
+        second, used = self._notice_budget
+        if int(now) != second:
+            second, used = int(now), 0
+        if used >= _NOTICES_PER_S:
+            return
+        self._notice_budget = (second, used + 1)
+        if len(self._notices) >= 4096:
+            self._notices.clear()
+        self._notices[plant_id] = now
+        sc = self.design.scenario
+        msg = EstimateMessage(0, -1, 0.0, EstimateStatus.WAITING, sc.xhat0, sc.xlow0, (sc.xhat0 + sc.xlow0) / 2)
+        with contextlib.suppress(zenoh.ZError):
+            self.session.put(
+                PlantKeys.for_plant(plant_id).estimate,
+                encode_estimate(self.design.design_id, msg),
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+            self.design_notices += 1
 
-        A vanished sensor's samples can still be on their way long after its token went:
-        Zenoh sends the token's undeclaration ahead of queued data (control traffic has priority),
-        so under a backlog the observer learns of the departure first. It stops only once no
-        sample has arrived for :data:`_GONE_GRACE` and its queue is empty.
+    def _drop_plant(self, plant_id: str) -> None:
+        """Undeclare the publisher and route anchor of a plant the item handler forgot."""
+        for entities in (self._publishers, self._anchors):
+            e = entities.pop(plant_id, None)
+            if e is not None:
+                with contextlib.suppress(zenoh.ZError):  # the session is closing
+                    e.undeclare()
+
+    def _done(self, now: float) -> bool:
+        """Every plant ended, or its sensor is gone for :attr:`grace`, and nothing has come in for a while.
+
+        A sensor gone for less than the grace may come back (a router restarted, a link restored):
+        its plant is waited for. A vanished sensor's samples can still be on their way long after its
+        token went: Zenoh sends the token's undeclaration ahead of queued data (control traffic has
+        priority), so under a backlog the observer learns of the departure first; and a sample of an
+        ended session that contradicts its END withdraws the final estimate. So the service stops only
+        once no sample has arrived for :data:`_GONE_GRACE` and its queue is empty.
         """
-        gone_any = False
+        if not self.plants:
+            return False
         for p in self.plants.values():
             if p.settled:
                 continue
             if p.finalized:
                 return False  # an unauthenticated END counts once its sensor left (a forged END must not end the run)
             gone = p.gone_at
-            if gone is None or now - gone < _GONE_GRACE:
+            if gone is None or now - gone < self.grace:
                 return False
-            gone_any = True
-        if not self.plants:
-            return False
         idle = self._idle and not self._side
-        return not gone_any or (idle and time.monotonic() - self._last_sample >= _GONE_GRACE)
+        return idle and time.monotonic() - self._last_sample >= _GONE_GRACE
 
     def _save(self) -> None:
         if self.checkpoint is None:
@@ -320,6 +402,7 @@ class ObserverService:
             while not self.stop.is_set():
                 # Blocks with the GIL released until a sample or a wake comes (at most _TICK).
                 if self._step(samples, samples.recv() if self._idle else None):
+                    self.finished = True
                     break
             self._serving = False
             self.items.flush()
@@ -338,7 +421,7 @@ class ObserverService:
             samples.undeclare()
             status.undeclare()
             alive.undeclare()
-            for pub in [wake, *self._publishers.values(), *self._anchors]:
+            for pub in [wake, *self._publishers.values(), *self._anchors.values()]:
                 pub.undeclare()
         return self.summary()
 
@@ -366,6 +449,11 @@ class ObserverService:
             elif payload == _ITEM_WAKE:
                 handle(self._side.popleft(), more=True)
             s = None
+        self._burst += taken
+        if self._idle:
+            if self._burst >= _BURST_TRIM:
+                return_free_memory()  # a backlog this large is gone: give its pages back
+            self._burst = 0
         self.items.flush()
         for state in self.items.take_history_wanted():
             self._ask_history(state)
@@ -381,9 +469,18 @@ class ObserverService:
             self._next_save = time.monotonic() + self.checkpoint_every
         return self.until_end and self._done(now)
 
+    def outcome(self) -> dict[str, Any] | None:
+        """How an ``until_end`` run ended: ``{"code": exit code, "why": [one line per plant not 0]}``;
+        ``None`` without ``until_end`` or when stopped (a requested stop exits 0)."""
+        if not (self.until_end and self.finished):
+            return None
+        code, why = until_end_exit({pid: p.summary() for pid, p in self.plants.items()})
+        return {"code": code, "why": why}
+
     def summary(self) -> dict[str, Any]:
         """Everything the observer saw, per plant (written as JSON by ``--summary``)."""
         return {
+            "until_end": self.outcome(),
             "role": "observer",
             "design_id": self.design.design_id,
             "following": self.keys.samples,
@@ -393,6 +490,7 @@ class ObserverService:
             "checkpoint_errors": self.checkpoint_errors,
             "progress_queries": self.progress_queries,
             "history_queries": self.history_queries,
+            "design_notices": self.design_notices,
             "queue_max": QUEUE_MAX,
             "wall_seconds": time.monotonic() - self._started,
         }

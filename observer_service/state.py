@@ -69,6 +69,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any, NamedTuple
 
+from etpo.observer_service.exits import WITHDRAWN
 from etpo.observer_service.validation import AUTH, CONFLICT, HORIZON, SESSION, SampleStream, StreamError
 from etpo.shared import laws
 from etpo.shared.design_file import Design
@@ -496,6 +497,8 @@ class PlantState:
             self.conflict = note
         if s is not None and not any(u.startswith("conflict:") for u in s.uncertified):
             s.uncertified.append(note)
+        if s is not None and s.end is not None:
+            self._withdraw(s, note)  # a final estimate already published does not stand either
 
     # -- inputs -----------------------------------------------------------------------------
     def on_sample(self, payload: bytes, now: float) -> tuple[Verdict, list[EstimateMessage]]:
@@ -504,6 +507,8 @@ class PlantState:
             self._check_tag(payload, "sample")
             ws = decode_sample(payload, design_id=self.design_id, n_outputs=self.r)
             s = self._session_for_sample(ws, now)
+            if s.end is not None and ws.event.seq > s.end.last_seq:
+                self._withdraw(s, f"sample {ws.event.seq} came after the END (last_seq {s.end.last_seq})")
             replays = s.stream.replayed
             released = s.stream.offer(ws.event, now, hash(payload))
         except WireError as exc:
@@ -630,6 +635,16 @@ class PlantState:
             s.unproven_grid = s.next_grid  # still beyond the attestation
         s.next_grid = resume
         return out
+
+    def _withdraw(self, s: _Session, why: str) -> None:
+        """The session's END did not match its stream: its guarantee (and a final estimate already
+        published as ``ended``) is withdrawn. The caller's status change publishes the correction, an
+        estimate at the session's time with status ``unguaranteed``; the reason is kept, once, in
+        ``not_guaranteed_because`` as ``withdrawn: ...`` (:data:`~etpo.observer_service.exits.WITHDRAWN`)."""
+        if any(w.startswith(WITHDRAWN) for w in s.uncertified):
+            return
+        s.uncertified.append(f"{WITHDRAWN}: {why}")
+        log.warning("plant %s: %s: the final estimate is withdrawn (not guaranteed)", self.plant_id, why)
 
     def on_alive(self, alive: bool, session: int | None = None, now: float = 0.0) -> list[EstimateMessage]:
         """A sensor's liveliness token appeared (``True``) or disappeared.

@@ -179,7 +179,8 @@ def test_a_message_that_only_looks_like_a_wake_is_a_sample(design) -> None:
     ch.items.append(CallbackSample("etpo/a/y", b"\x00", attachment=CallbackSample("", b"not the token")))
     ch.items.append(CallbackSample("etpo/a/y", b""))  # no attachment
     _drain(svc, ch)
-    assert not svc._side and svc.plants["a"].summary()["rejected_total"] == 2
+    # Rejected as samples; an unknown plant whose messages are all invalid is not made (issue 17: floods).
+    assert not svc._side and sum(svc.items.unrouted.values()) == 2 and "a" not in svc.plants
 
 
 def test_wake_keys_are_matched_by_their_pattern() -> None:
@@ -217,7 +218,7 @@ def test_the_main_loop_blocked_in_recv_stops_promptly(design) -> None:
 
 
 def test_until_end_waits_for_a_vanished_sensors_samples_still_arriving(design, events: list[Event]) -> None:
-    svc = _service(design, until_end=True)
+    svc = _service(design, until_end=True, grace=1.0)  # gone 5 s ago: past the grace (tests/test_honest_exits.py)
     now = time.time()
     svc.items.handle((ITEM_STATUS, "etpo/a/sensor/status", status_message(design, SensorState.START, SID), now, None))
     svc.items.handle((ITEM_SAMPLE, "etpo/a/y", sample_message(design, SID, events[0]), now, None))

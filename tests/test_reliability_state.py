@@ -18,6 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from stream_helpers import design_fixture, events_fixture, offline_estimate, sample_message, status_message
 
+from etpo.benchmarks.inproc import RecordingSession
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
 from etpo.observer_service.service import CAPACITY, ObserverService
 from etpo.observer_service.state import PARKED_MAX, PlantState
@@ -262,28 +263,9 @@ def test_a_damaged_plant_entry_is_refused(design, events, tmp_path: Path) -> Non
 # -- bounded plants ---------------------------------------------------------------------------------
 
 
-class _FakeSession:
-    """Enough of a zenoh.Session for ObserverService._handle: publishers that keep what is put."""
-
-    def __init__(self) -> None:
-        self.put: list[bytes] = []
-
-    def declare_publisher(self, key: str, **kw):
-        outer = self
-
-        class _Pub:
-            def put(self, payload: bytes) -> None:
-                outer.put.append(payload)
-
-            def undeclare(self) -> None:
-                pass
-
-        return _Pub()
-
-
 def test_a_pattern_observer_follows_at_most_max_plants(design, events) -> None:
     svc = ObserverService(
-        _FakeSession(),  # type: ignore[arg-type]
+        RecordingSession(),  # type: ignore[arg-type]
         design,
         PlantKeys.for_pattern("etpo/*/y"),
         publish_rate=0.0,
@@ -292,15 +274,15 @@ def test_a_pattern_observer_follows_at_most_max_plants(design, events) -> None:
         stop=StopFlag(),
         max_plants=3,
     )
-    payload = sample_message(design, A, events[0])
-    for k in range(10):
-        svc.items.handle((0, f"etpo/plant-{k}/y", payload, 0.0, None))
+    for k in range(10):  # two valid messages each: a plant is made (issue 17: one message is held on probation)
+        for ev in events[:2]:
+            svc.items.handle((0, f"etpo/plant-{k}/y", sample_message(design, A, ev), 0.0, None))
     assert sorted(svc.plants) == ["plant-0", "plant-1", "plant-2"]
-    assert svc.items.unrouted[CAPACITY] == 7
+    assert svc.items.summary()["unrouted"][CAPACITY] == 14  # both messages of each of the 7 refused (held or dropped)
     # Plants already followed keep working.
-    svc.items.handle((0, "etpo/plant-1/y", sample_message(design, A, events[1]), 0.0, None))
-    assert svc.plants["plant-1"].counts["accepted"] == 2
-    assert svc.summary()["unrouted"] == {CAPACITY: 7}
+    svc.items.handle((0, "etpo/plant-1/y", sample_message(design, A, events[2]), 0.0, None))
+    assert svc.plants["plant-1"].counts["accepted"] == 3
+    assert svc.summary()["unrouted"] == {CAPACITY: 14}
 
 
 # -- reconnections ------------------------------------------------------------------------------

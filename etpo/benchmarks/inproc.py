@@ -58,6 +58,10 @@ class RecordingSession:
     def get(self, selector: str, handler: Any, **_: Any) -> None:
         self.queries.append(selector)
 
+    def put(self, key: str, payload: bytes, **_: Any) -> None:
+        """A plant not yet vouched for gets no publisher: its estimates are put on the session."""
+        self.sent.setdefault(str(key), []).append(bytes(payload))
+
 
 @dataclass
 class CallbackSample:
