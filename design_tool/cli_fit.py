@@ -5,7 +5,8 @@ Fits the two-tank mass-balance model and the unknown initial levels
 sensor's saturation), calibrates the bounds (:func:`~etpo.design_tool.fit.calibrate`: sector
 intervals over the operating range, disturbance and noise bounds from the residuals times
 ``--safety``) and writes them as a plant file: ``[plant]`` (the nominal model at the operating
-point), ``[scenario]``, ``[uncertainty]`` and ``[record]`` (the column mapping). Prints the fit
+point), ``[scenario]``, ``[uncertainty]``, ``[predictor]`` (the tangent model at the operating point, the
+``predictive`` law's centre under ``predictor = "declared"``) and ``[record]`` (the column mapping). Prints the fit
 (RMS of the simulated output, largest residual) and progress lines while the solver runs.
 """
 
@@ -101,6 +102,8 @@ def plant_document(
         # scenario's (every replayed sample carries its own input, held from its time on).
         "scenario": {"x0": x0.tolist(), "horizon": span, "input": [float(np.max(record.u[:, 0]))]},
         "uncertainty": unc,
+        # The tangent model at the operating point: the predictive law's centre under predictor = "declared".
+        "predictor": {"J": bounds.J.tolist(), "B": bounds.B.tolist(), "c": bounds.c.tolist()},
         "record": {
             "time": record.columns.time,
             "outputs": list(record.columns.outputs),
@@ -123,6 +126,8 @@ def _header(fit: TwoTankFit, bounds: TwoTankBounds, record: Record) -> str:
             f"# Nominal A: the sector matrix at the operating point x = [{bounds.x_op[0]:.4g}, {bounds.x_op[1]:.4g}]; "
             f"A_lo/A_hi over levels [{bounds.x_lo[0]:.4g}, {bounds.x_hi[0]:.4g}] x [{bounds.x_lo[1]:.4g}, "
             f"{bounds.x_hi[1]:.4g}]",
+            "# [predictor]: the tangent x' = J x + B u + c at the same point (the predictive law's centre under "
+            'predictor = "declared")',
             f"# Bounds = safety {bounds.safety:g} x residuals: lower-tank equation error in "
             f"[{bounds.w2_raw[0]:.4g}, {bounds.w2_raw[1]:.4g}], noise {bounds.noise_raw:.4g} "
             "(docs/real_data.md: they hold on data like this record's, nothing more)",

@@ -513,4 +513,5 @@ def make_design(plant_file: PlantFile, law: EventLawConfig, result: DesignResult
         record,
         physical,
         robust,
+        plant_file.predictor,
     )

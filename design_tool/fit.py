@@ -225,6 +225,8 @@ class TwoTankBounds:
     x_op, u_op : the operating point (mean simulated levels, mean input)
     A, B, C : the nominal model ``x' = A x + B u``, ``y = x2``; ``A`` is the sector matrix at the
         operating point (see :func:`calibrate`)
+    J, c : the tangent (affine) model ``x' = J x + B u + c`` at the operating point, the declared
+        ``[predictor]`` of the ``predictive`` law (see :func:`calibrate`)
     A_lo, A_hi : sector bounds over the level range ``[x_lo, x_hi]``
     x_lo, x_hi : the level range (also the state range ``x_max = x_hi``)
     w_lo, w_hi : disturbance bounds
@@ -241,6 +243,8 @@ class TwoTankBounds:
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
+    J: np.ndarray
+    c: np.ndarray
     A_lo: np.ndarray
     A_hi: np.ndarray
     x_lo: np.ndarray
@@ -270,6 +274,11 @@ def calibrate(fit: TwoTankFit, record: Record, *, safety: float = SAFETY, input_
       levels). It is the secant linearisation: at an equilibrium ``x*`` it gives ``x*' = 0``
       exactly, with no offset, so the model stays a positive system in absolute levels (the
       tangent linearisation needs an affine term that ``x' = A x + B u`` does not have).
+    - **Predictor model.** The tangent ``x' = J x + B u + c`` at the same operating point ``(x_op, u_op)``:
+      ``J = [[-k1 s1 / 2, 0], [k2 s1 / 2, -k3 s2 / 2]]`` with ``s_i = 1 / sqrt(x_op_i)`` (the outflow's slope,
+      half the secant's) and ``c = f(x_op, u_op) - J x_op - B u_op`` (so it agrees with the fitted model at
+      the operating point to first order). It only centres the ``predictive`` law's band (``predictor =
+      "declared"``): validity does not depend on it, so it need not lie in the interval model.
     - **Model interval.** The sector bounds over the simulated level range widened by 20 % each
       way (kept above 0, where the sector is unbounded).
     - **Disturbance.** Lower tank: the equation error ``w2 = dy/dt - k2 sqrt(x1) + k3 sqrt(y)`` on
@@ -299,6 +308,10 @@ def calibrate(fit: TwoTankFit, record: Record, *, safety: float = SAFETY, input_
     s1, s2 = 1.0 / math.sqrt(x_op[0]), 1.0 / math.sqrt(x_op[1])
     A = np.array([[-k1 * s1, 0.0], [k2 * s1, -k3 * s2]])
     B = np.array([[k4], [0.0]])
+    J = 0.5 * A
+    u_op = float(np.mean(u))
+    f_op = np.array([k4 * u_op - k1 * math.sqrt(x_op[0]), k2 * math.sqrt(x_op[0]) - k3 * math.sqrt(x_op[1])])
+    c = f_op - J @ x_op - B[:, 0] * u_op
     kernel = np.ones(_NOISE_WINDOW) / _NOISE_WINDOW
     smooth = np.convolve(y, kernel, mode="same")
     half = _NOISE_WINDOW // 2
@@ -315,10 +328,12 @@ def calibrate(fit: TwoTankFit, record: Record, *, safety: float = SAFETY, input_
     w_hi = np.array([safety * max(abs(w2_raw[0]), abs(w2_raw[1])), safety * max(w2_raw[1], 0.0)]) + band
     return TwoTankBounds(
         x_op=x_op,
-        u_op=float(np.mean(u)),
+        u_op=u_op,
         A=A,
         B=B,
         C=np.array([[0.0, 1.0]]),
+        J=J,
+        c=c,
         A_lo=A_lo,
         A_hi=A_hi,
         x_lo=x_lo,

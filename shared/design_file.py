@@ -22,6 +22,7 @@ A design file is TOML written by ``etpo design -o DESIGN.toml``::
     [scenario]                  # x0, xhat0, xlow0, horizon, input
     [physical.three_tank]       # optional: the physical parameters a three-tank plant came from
     [uncertainty]               # optional: the declared bounds the robust observer runs (explicit)
+    [predictor]                 # optional: the predictive law's declared model J, B, c
 
 Every key is declared in :mod:`etpo.shared.design_schema` (reference: docs/plant_file.md).
 The design id hashes the plant matrices, the gain, the event law and, for an uncertain plant, the
@@ -46,6 +47,7 @@ from etpo.shared.errors import DesignError, InputError
 from etpo.shared.laws import KINDS, PREDICTORS, WIDTHS
 from etpo.shared.model import PositiveSystem, as_matrix
 from etpo.shared.plant_file import Scenario, build_system, read_toml
+from etpo.shared.predictor_model import PredictorModel
 from etpo.shared.schema_base import validate_document, with_path
 from etpo.shared.uncertainty import Uncertainty
 
@@ -80,7 +82,7 @@ class EventLawConfig:
         The ``predictive`` law's width around the prediction (``relative`` uses ``alpha``, ``beta``).
     period : float
         The ``periodic`` law's period in seconds, ``> 0`` there (0 otherwise).
-    predictor : {"nominal", "model", "midpoint"}
+    predictor : {"nominal", "model", "declared", "midpoint"}
         The ``predictive`` law's predictor (:data:`etpo.shared.laws.PREDICTORS`): a point state running
         the nominal model, corrected by each sample (default), the same point state under the nominal model
         and the disturbance bounds' midpoint, or the bracket's midpoint.
@@ -238,6 +240,9 @@ class Design:
     uncertainty : Uncertainty or None
         The declared bounds when the plant needs the robust observer (``None``: exactly known);
         part of the design id.
+    predictor : PredictorModel or None
+        The declared ``[predictor]`` model a ``predictive`` law runs under ``predictor = "declared"``
+        (``None``: not declared, ``declared`` is refused); part of the design id.
     """
 
     system: PositiveSystem
@@ -249,6 +254,7 @@ class Design:
     certificate: dict[str, Any] = field(default_factory=dict)
     physical: dict[str, Any] = field(default_factory=dict)
     uncertainty: Uncertainty | None = None
+    predictor: PredictorModel | None = None
 
     def __post_init__(self) -> None:
         n, r = self.system.n, self.system.r
@@ -256,11 +262,16 @@ class Design:
         if L.ndim != 2 and L.size == n * r:
             L = L.reshape(n, r)  # a flat gain list for a single-output plant
         object.__setattr__(self, "L", as_matrix(L, "L", rows=n, cols=r))
+        if self.law.kind == "predictive" and self.law.predictor == "declared" and self.predictor is None:
+            raise DesignError(
+                'event_law.predictor = "declared" needs a [predictor] table (J, B, c) in the plant file '
+                "(`etpo fit` writes one)"
+            )
 
     @property
     def design_id(self) -> str:
-        """First 16 hex digits of the SHA-256 of the plant, gain, event law, declared bounds and, for a
-        plant with inputs, the scenario's input schedule (canonical JSON; with a sampled margin also the
+        """First 16 hex digits of the SHA-256 of the plant, gain, event law, declared bounds, declared
+        predictor model and, for a plant with inputs, the scenario's input schedule (canonical JSON; with a sampled margin also the
         largest input it covers)."""
         sysd = self.system.to_dict()
         payload = {
@@ -274,6 +285,8 @@ class Design:
             # The observer assumes the scenario's input schedule: a sensor driving another input must not
             # share its id (an autonomous plant declares no input and keeps the id it always had).
             payload["input"] = self.scenario.input.to_dict()
+        if self.predictor is not None:
+            payload["predictor"] = self.predictor.to_dict()
         if self.uncertainty is not None:
             payload["uncertainty"] = self.uncertainty.to_dict()
             if self.uncertainty.sample_period > 0:
@@ -303,6 +316,7 @@ class Design:
             "scenario": self.scenario.to_dict(),
             **({"physical": _tomlable(self.physical)} if self.physical else {}),
             **({"uncertainty": self.uncertainty.to_dict()} if self.uncertainty is not None else {}),
+            **({"predictor": self.predictor.to_dict()} if self.predictor is not None else {}),
         }
 
 
@@ -338,6 +352,7 @@ def load_design(path: str | Path) -> Design:
     physical = raw.get("physical", {})
     try:
         uncertainty = None if doc.uncertainty is None else Uncertainty.declare(system, doc.uncertainty.table())
+        predictor = None if doc.predictor is None else PredictorModel.declare(system, doc.predictor.model_dump())
     except InputError as exc:
         raise type(exc)(f"{src}: {exc}") from None
     design = Design(
@@ -350,6 +365,7 @@ def load_design(path: str | Path) -> Design:
         dict(doc.design.certificate),
         dict(physical),
         uncertainty,
+        predictor,
     )
     stored = doc.design.id
     if stored is not None and stored != design.design_id:

@@ -10,7 +10,15 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from etpo.shared.plant_schema import MATRIX_TEXT, Matrix, PlantTable, ScenarioTable, ThreeTankTable, UncertaintyTable
+from etpo.shared.plant_schema import (
+    MATRIX_TEXT,
+    Matrix,
+    PlantTable,
+    PredictorTable,
+    ScenarioTable,
+    ThreeTankTable,
+    UncertaintyTable,
+)
 from etpo.shared.schema_base import FiniteFloat, NonNegFloat, StrictTable, key
 
 __all__ = ["DESIGN_TABLES", "DesignDocument", "DesignTable", "EventLawTable", "PhysicalTable"]
@@ -78,10 +86,10 @@ class EventLawTable(StrictTable):
     period: NonNegFloat = key(
         "`periodic`: seconds between transmissions", unit="s", default=0.0, example="period = 1.0"
     )
-    predictor: Literal["nominal", "model", "midpoint"] = key(
+    predictor: Literal["nominal", "model", "declared", "midpoint"] = key(
         "`predictive`: the band's centre, a point state corrected at each sample running the nominal model "
-        "(`nominal`) or the nominal model and the midpoint of the disturbance bounds (`model`), or the "
-        "bracket's midpoint (`midpoint`)",
+        "(`nominal`), the nominal model and the midpoint of the disturbance bounds (`model`) or the plant "
+        "file's `[predictor]` model (`declared`), or the bracket's midpoint (`midpoint`)",
         default="nominal",
         example='predictor = "nominal"',
     )
@@ -112,6 +120,11 @@ class DesignDocument(StrictTable):
         "The declared bounds of an uncertain plant, explicit (the robust observer runs them)",
         default=None,
         default_text="none: the plant is exactly known",
+    )
+    predictor: PredictorTable | None = key(
+        'The `predictive` law\'s declared model (`predictor = "declared"`), part of the design id',
+        default=None,
+        default_text="none",
     )
 
 

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from etpo.shared import laws
+from etpo.shared.errors import DesignError
 from etpo.shared.propagation import BracketDynamics, PointModel
 from etpo.shared.proven_band import ProvenBand
 from etpo.shared.uncertainty import Uncertainty
@@ -142,16 +143,23 @@ def dynamics_for(design: Design) -> BracketDynamics:
 def point_model(design: Design) -> PointModel:
     """The point predictor's state: the nominal model ``zeta' = A zeta + B u + w_mid`` (the design's ``A``, ``B``;
     ``w_mid = (w_lo + w_hi) / 2`` of declared disturbance bounds for ``predictor = "model"``, 0 for the default
-    ``nominal``, whose one-sided bounds would make it a bias), driving the halves with ``L A'_hi C zeta`` and
-    ``L A'_lo C zeta`` (the proven band's slopes, :meth:`ProvenBand.affine`) under the exact monitor; checked
-    every ``sample_period`` the band is held from check to check, so the point state runs alone (zero drive)."""
+    ``nominal``, whose one-sided bounds would make it a bias), or for ``predictor = "declared"`` the design's
+    declared model ``zeta' = J zeta + B u + c`` (:class:`~etpo.shared.predictor_model.PredictorModel`), driving
+    the halves with ``L A'_hi C zeta`` and ``L A'_lo C zeta`` (the proven band's slopes,
+    :meth:`ProvenBand.affine`) under the exact monitor; checked every ``sample_period`` the band is held from
+    check to check, so the point state runs alone (zero drive)."""
     sysm, b = design.system, design.uncertainty
-    w = np.zeros(sysm.n) if b is None or design.law.predictor == "nominal" else 0.5 * (b.w_lo + b.w_hi)
     drive = np.zeros((2 * sysm.n, sysm.n))
     if not check_period(design):
         p = proven_band(design).affine()
         L, C = design.L, sysm.C
         drive = np.vstack([L @ (p.a_hi[:, None] * C), L @ (p.a_lo[:, None] * C)])
+    if design.law.predictor == "declared":
+        if design.predictor is None:  # Design refuses this; a hand-built law must not fall back silently
+            raise DesignError('predictor = "declared" but the design declares no [predictor] model')
+        pm = design.predictor
+        return PointModel(pm.J, pm.B, pm.c, drive)
+    w = np.zeros(sysm.n) if b is None or design.law.predictor == "nominal" else 0.5 * (b.w_lo + b.w_hi)
     return PointModel(sysm.dense_A(), np.asarray(sysm.B, dtype=float).reshape(sysm.n, -1), w, drive)
 
 

@@ -15,7 +15,8 @@ drives its bracket with exactly the same edges (turned into bounds on the true o
     ``ref = yhat(t)``, a prediction the sensor computes with a replica observer fed what it sent:
     ``predictor = "nominal"`` (default) ``yhat = C zeta(t) + e_k``, a point state running the nominal
     model, corrected at each sample by the innovation (its unmeasured directions too) and moved onto ``y_k``
-    (``predictor = "model"``: the same with the disturbance bounds' midpoint as a forcing);
+    (``predictor = "model"``: the same with the disturbance bounds' midpoint as a forcing; ``"declared"``:
+    the same under the design's declared ``[predictor]`` model ``J, B, c``);
     ``predictor = "midpoint"``, ``yhat = C (upper(t) + lower(t)) / 2 + e_k``. The width is
     ``absolute`` (``yhat -/+ delta``) or ``relative`` (``[yhat / (1 + alpha) - delta, beta yhat + delta]``).
     Both are affine in ``yhat`` (:func:`affine`), which keeps the observer linear: the prediction
@@ -60,10 +61,11 @@ WIDTHS = ("absolute", "relative")
 #: The predictive law's predictors: ``nominal``, a point state running the nominal model, corrected at each
 #: sample (default); ``model``, the same point state under the nominal model and the midpoint of declared
 #: disturbance bounds (a bias where the bounds are wide on one side only, such as a fitted record's
-#: overflow); ``midpoint``, the bracket's own midpoint.
-PREDICTORS = ("nominal", "model", "midpoint")
+#: overflow); ``declared``, the same point state under the design's declared ``[predictor]`` model
+#: ``J, B, c`` (a tangent linearisation from ``etpo fit``); ``midpoint``, the bracket's own midpoint.
+PREDICTORS = ("nominal", "model", "declared", "midpoint")
 #: The predictors with a point state of their own.
-POINT_PREDICTORS = ("nominal", "model")
+POINT_PREDICTORS = ("nominal", "model", "declared")
 
 
 class LawParams(Protocol):
@@ -101,7 +103,7 @@ def predictive(law: LawParams) -> bool:
 
 
 def point_predictor(law: LawParams) -> bool:
-    """Whether a predictive band is centred on a point state of its own (``predictor = "model"`` or ``"nominal"``)."""
+    """Whether a predictive band is centred on a point state of its own (``nominal``, ``model``, ``declared``)."""
     return predictive(law) and getattr(law, "predictor", "nominal") in POINT_PREDICTORS
 
 

@@ -33,6 +33,7 @@ from etpo.shared.errors import InputError, ModelError
 from etpo.shared.keys import validate_plant_id
 from etpo.shared.model import PositiveSystem
 from etpo.shared.plant_schema import InputTable, PlantDocument, PlantTable, ScenarioTable
+from etpo.shared.predictor_model import PredictorModel
 from etpo.shared.schema_base import validate_document, with_path
 from etpo.shared.three_tank import TankParameters, sector_bounds, tank_model
 from etpo.shared.uncertainty import Uncertainty
@@ -172,6 +173,8 @@ class PlantFile:
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
     #: The declared ``[uncertainty]``; ``None`` when the plant is exactly known and noise-free.
     uncertainty: Uncertainty | None = None
+    #: The declared ``[predictor]`` model (``predictor = "declared"``); ``None`` when not given.
+    predictor: PredictorModel | None = None
 
 
 def read_toml(path: str | Path, what: str = "file") -> dict[str, Any]:
@@ -226,9 +229,10 @@ def parse_plant(raw: dict[str, Any], source: str = "<memory>", *, warn: bool = T
             # A real plant's x0 is unknown: the prior box, not a guess, is where the bracket starts.
             scenario_table = _start_from_box(scenario_table, uncertainty.x0_lo, uncertainty.x0_hi)
         scenario = Scenario.parse(scenario_table, system, default_input)
+        predictor = None if doc.predictor is None else PredictorModel.declare(system, doc.predictor.model_dump())
     except InputError as exc:
         raise type(exc)(f"{source}: {exc}") from None
-    return PlantFile(system, scenario, source, tank, raw, uncertainty)
+    return PlantFile(system, scenario, source, tank, raw, uncertainty, predictor)
 
 
 def _tank_box(doc: PlantDocument) -> tuple[np.ndarray, np.ndarray] | None:

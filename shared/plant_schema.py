@@ -22,6 +22,7 @@ __all__ = [
     "InputTable",
     "PlantDocument",
     "PlantTable",
+    "PredictorTable",
     "RecordTable",
     "ScenarioTable",
     "ThreeTankTable",
@@ -394,6 +395,34 @@ class UncertaintyTable(StrictTable):
         return self.model_dump(exclude_none=True)
 
 
+class PredictorTable(StrictTable):
+    """``[predictor]``: the model a ``predictive`` law's point state runs under ``predictor = "declared"``,
+    ``zeta' = J zeta + B u + c``. It only centres the band (validity never depends on it), so it need not
+    lie inside the interval model; it is part of the design id."""
+
+    J: Matrix = key(
+        "State matrix of the prediction, n x n (any real matrix, e.g. a tangent linearisation)",
+        unit="1/s",
+        type_text=MATRIX_TEXT,
+        example="J = [[-0.02, 0.0], [0.02, -0.03]]",
+    )
+    B: Matrix = key(
+        "Input matrix of the prediction, n x m",
+        unit="state unit / (input unit s)",
+        default=None,
+        default_text="`plant.B`",
+        type_text=MATRIX_TEXT,
+        example="B = [[0.05], [0.0]]",
+    )
+    c: list[FiniteFloat] | None = key(
+        "Constant term of the prediction, n numbers (a tangent model's offset)",
+        unit="state unit / s",
+        default=None,
+        default_text="zeros",
+        example="c = [-0.01, 0.004]",
+    )
+
+
 class RecordTable(StrictTable):
     """``[record]``: which columns of a measurement record (CSV or Parquet) feed the plant, and how
     the sensor sends the input."""
@@ -436,6 +465,12 @@ class PlantDocument(StrictTable):
         default_text="none: the plant is exactly known and noise-free",
         example="[uncertainty]",
     )
+    predictor: PredictorTable | None = key(
+        'The model of the `predictive` law\'s point state under `predictor = "declared"` (written by `etpo fit`)',
+        default=None,
+        default_text="none: `declared` is refused",
+        example="[predictor]",
+    )
     record: RecordTable | None = key(
         "Column mapping of a measurement record of this plant (`etpo sensor --source replay`, "
         "`etpo simulate --replay`)",
@@ -461,5 +496,6 @@ PLANT_TABLES: tuple[tuple[str, type[StrictTable]], ...] = (
     ("[three_tank]", ThreeTankTable),
     ("three_tank.units", UnitsTable),
     ("[uncertainty]", UncertaintyTable),
+    ("[predictor]", PredictorTable),
     ("[record]", RecordTable),
 )
