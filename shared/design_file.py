@@ -271,8 +271,8 @@ class Design:
     @property
     def design_id(self) -> str:
         """First 16 hex digits of the SHA-256 of the plant, gain, event law, declared bounds, declared
-        predictor model and, for a plant with inputs, the scenario's input schedule (canonical JSON; with a sampled margin also the
-        largest input it covers)."""
+        predictor model and, for a plant with inputs, the scenario's input schedule (canonical JSON; with a
+        sampled margin also the largest input it covers)."""
         sysd = self.system.to_dict()
         payload = {
             "A": sysd["A"],
