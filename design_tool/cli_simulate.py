@@ -70,7 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--predictor",
         choices=PREDICTORS,
         help="centre of the --law predictive band: nominal (a point state running the nominal model, the default), "
-        "model (the same with the disturbance bounds' midpoint) or midpoint (the bracket's midpoint)",
+        "model (the same with the disturbance bounds' midpoint), declared (the same running the design's "
+        "[predictor] model, e.g. etpo fit's tangent) or midpoint (the bracket's midpoint)",
     )
     p.add_argument(
         "--open-loop",
