@@ -1,12 +1,17 @@
 """``etpo demo``: router, sensor and observer as three OS processes on loopback, and a report.
 
-The demo writes a design for the chosen example into ``runs/<run-id>/``, starts ``etpo router``
+The default example is the three tanks as a real plant (nonlinear, inflow steps, a bounded
+disturbance) under the best law for its declared accuracy (``--law best``); ``--example academic
+--law relative`` is the paper's Example 1 with its own law (Table 1). The demo writes a design for
+the chosen example into ``runs/<run-id>/``, starts ``etpo router``
 on a free loopback port, then ``etpo observer --until-end`` (and waits until it is
 subscribed), then ``etpo sensor``; it listens to the observer's estimates itself, waits for
 both services to finish, stops the router and prints the report:
 
 - samples sent by the sensor and accepted by the observer (they must be equal),
-- payload bytes, the periodic baseline's count for the same horizon and the saving,
+- payload bytes, the guaranteed accuracy the published estimates reached against the example's
+  declared one, and the periodic sensor that guarantees the same accuracy (searched offline,
+  :mod:`etpo.demo_baseline`) with the savings in samples and bytes, next to the paper's law,
 - the estimation error ``|midpoint(T) - x(T)|`` at the horizon,
 - whether ``lower <= x(t) <= upper`` held at every estimate the observer published, with the
   true state ``x(t)`` recomputed here from the same design and initial state.
@@ -40,7 +45,7 @@ from typing import Any, TextIO
 import numpy as np
 import zenoh
 
-from etpo.demo_baseline import LAW_CHOICES, compare, law_for
+from etpo.demo_baseline import LAW_CHOICES, TUNED, compare, law_for
 from etpo.demo_progress import Progress, is_warning
 from etpo.demo_report import build_report, format_report, latest_per_time
 from etpo.log_tail import LogTail
@@ -99,13 +104,29 @@ EXAMPLES: dict[str, DemoExample] = {
 GAINS = ("designed", "paper")
 
 
+#: Examples beyond the paper: the three tanks as a real plant (nonlinear, inflow steps, a bounded
+#: disturbance), with the robust interval design of issue 15 (:mod:`etpo.design_tool.robust_example`).
+ROBUST_EXAMPLES = ("three-tank-robust",)
+
+
 def example_design(name: str, gain: str = "designed") -> Design:
-    """The design the demo runs for example ``name``.
+    """The design the demo runs for example ``name`` (with the paper's event law).
 
     ``gain="designed"`` solves Theorem 1 with etpo's design tool and certifies the result;
     ``gain="paper"`` uses the paper's published gain as it is (for Example 2 it fails the
     Metzler condition, so the observer reports its estimate as not guaranteed).
+
+    Raises
+    ------
+    InputError
+        ``gain="paper"`` for an example the paper has no gain for.
     """
+    if name in ROBUST_EXAMPLES:
+        if gain == "paper":
+            raise InputError(f"--gain paper: the paper publishes no gain for {name}; use --gain designed")
+        from etpo.design_tool.robust_example import robust_three_tanks
+
+        return robust_three_tanks()
     ex = EXAMPLES[name]
     pf = load_plant_file(_EXAMPLES_DIR / ex.plant_file, warn=False)
     if gain == "paper":
@@ -116,7 +137,12 @@ def example_design(name: str, gain: str = "designed") -> Design:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--example", choices=sorted(EXAMPLES), default="academic", help="which paper example to run")
+    p.add_argument(
+        "--example",
+        choices=sorted([*EXAMPLES, *ROBUST_EXAMPLES]),
+        default="three-tank-robust",
+        help="which example to run: the paper's two, or the three tanks as a nonlinear plant with disturbances",
+    )
     p.add_argument(
         "--speed",
         type=float,
@@ -327,14 +353,14 @@ def _start_viewer(target: RerunTarget, console: _Console, *, keep: bool) -> Reru
     return viewer
 
 
-def _plot(design: Design, estimates: list[EstimateMessage], path: Path, title: str) -> Path:
+def _plot(design: Design, estimates: list[EstimateMessage], path: Path, title: str, plant: str) -> Path:
     """The demo's figure: true state, the published bracket and the sample instants."""
     from etpo.design_tool.plots import demo_figure, save_figure
 
     latest = latest_per_time(estimates)
     if not latest:
         raise ChildError("no estimates arrived, nothing to plot")
-    source = SampleSource(design)
+    source = SampleSource(design, plant=plant)
     t_x, X, _ = source.trajectory(source.horizon / 2000)
     bracket = (
         np.array([m.t for m in latest]),
@@ -342,7 +368,7 @@ def _plot(design: Design, estimates: list[EstimateMessage], path: Path, title: s
         np.vstack([m.upper for m in latest]),
         np.vstack([m.midpoint for m in latest]),
     )
-    samples = np.array([ev.t for ev in SampleSource(design)])
+    samples = np.array([ev.t for ev in SampleSource(design, plant=plant)])
     return save_figure(demo_figure(design, (t_x, X), bracket, samples, title=title), path)
 
 
@@ -390,14 +416,17 @@ def run(args: argparse.Namespace) -> int:
     observer_summary = _read_json(run_dir / "observer.json", "observer")
     console.say("etpo demo: the periodic baseline at the same guaranteed accuracy, and the paper's law (offline)")
     comparison = compare(args.example, design, paper, estimates.messages) if estimates.messages else None
-    report = build_report(design, args.example, speed, sensor_summary, observer_summary, estimates.messages, comparison)
+    report = build_report(
+        design, args.example, speed, sensor_summary, observer_summary, estimates.messages, comparison,
+        simulated=TUNED[args.example].plant,
+    )  # fmt: skip
     recording = None
     if target.mode == "save" and target.path is not None:
         parts = [run_dir / f"{role}.rrd" for role in ("sensor", "observer")]
         recording = merge_recordings([p for p in parts if p.is_file()], target.path)
     if plot_path is not None:
         title = f"etpo demo: {args.example} (design {design.design_id}), {report['samples_sent']} samples sent"
-        _plot(design, estimates.messages, plot_path, title)
+        _plot(design, estimates.messages, plot_path, title, TUNED[args.example].plant)
     report.update(
         router=endpoint,
         recording=None if recording is None else str(recording),
@@ -504,6 +533,8 @@ def _run_services(
             *common,
             "--speed",
             repr(speed),
+            "--plant",
+            TUNED[args.example].plant,
             "--summary",
             str(run_dir / "sensor.json"),
             *_rerun_args(args, rerun_values, run_dir, "sensor"),

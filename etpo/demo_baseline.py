@@ -28,6 +28,8 @@ class Tuned:
     accuracy: str
     params: dict[str, float]
     best: str
+    #: The plant the sensor simulates (``etpo sensor --plant``) and the baseline is searched on.
+    plant: str = "linear"
 
 
 #: From ``etpo tune DESIGN --accuracy SPEC --laws KIND`` on each example's designed gain (2026-12-17).
@@ -41,6 +43,12 @@ TUNED: dict[str, Tuned] = {
         "y1<=0.01@T/2",
         {"predictive": 0.2004, "absolute": 0.2004, "mixed": 0.2004, "periodic": 800.0},
         "predictive",
+    ),
+    "three-tank-robust": Tuned(
+        "y1<=0.01@T/2",
+        {"predictive": 0.009502, "absolute": 0.00849, "mixed": 0.00849, "periodic": 0.8457},
+        "predictive",
+        "nonlinear",
     ),
 }
 #: ``etpo demo --law``: ``best`` (the example's tuned winner) or a law kind; ``relative`` is the paper's.
@@ -89,7 +97,7 @@ def compare(example: str, run: Design, paper: Design, estimates: list[EstimateMe
     # The baseline must guarantee what the run did: the declared accuracy if met, else what it reached.
     relaxed = (replace(q, bound=max(v, q.bound)) for q, v in zip(spec.requirements, values, strict=True))
     target = spec if met else AccuracySpec(tuple(relaxed))
-    scenario = Simulated()
+    scenario = Simulated(plant=TUNED[example].plant)
     periodic = tune(run, target, scenario, ["periodic"]).winner
     paper_run = scenario.run(paper)
     paper_values = spec.achieved(paper_run.t, paper_run.upper, paper_run.lower, paper.system.C,

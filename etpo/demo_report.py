@@ -72,12 +72,13 @@ def latest_per_time(estimates: list[EstimateMessage]) -> list[EstimateMessage]:
     return [latest[t] for t in sorted(latest)]
 
 
-def bracket_check(design: Design, estimates: list[EstimateMessage]) -> tuple[bool, float, int]:
-    """``(held, min margin, count)`` of ``lower <= x(t) <= upper`` over the estimates (last per time)."""
+def bracket_check(design: Design, estimates: list[EstimateMessage], plant: str = "linear") -> tuple[bool, float, int]:
+    """``(held, min margin, count)`` of ``lower <= x(t) <= upper`` over the estimates (last per time),
+    against the true state of the ``plant`` the sensor ran."""
     latest = latest_per_time(estimates)
     if not latest:
         return False, math.nan, 0
-    truth = SampleSource(design)
+    truth = SampleSource(design, plant=plant)
     worst = math.inf
     held = True
     for m in latest:
@@ -97,12 +98,15 @@ def build_report(
     observer: dict[str, Any],
     estimates: list[EstimateMessage],
     comparison: dict[str, Any] | None = None,
+    *,
+    simulated: str = "linear",
 ) -> dict[str, Any]:
     """The demo's numbers from the sensor's and the observer's ``--summary`` files and the estimates.
 
     ``comparison`` holds the equal-accuracy keys (:func:`etpo.demo_baseline.compare`): the
     periodic baseline that guarantees the same accuracy, and the paper's law; without it the
     periodic baseline is the sensor's (one sample per second, whatever accuracy that gives).
+    ``simulated`` is the plant the sensor ran (``linear`` or ``nonlinear``): the true state's.
     ``ok`` is true when the counts are equal, the observer saw the session end with a final
     estimate, and the bracket held at every estimate time.
     """
@@ -110,7 +114,7 @@ def build_report(
     sent = int(sensor["samples_sent"])
     received = int(plant.get("received", {}).get("accepted", 0))
     final = plant.get("final")
-    held, margin, count = bracket_check(design, estimates)
+    held, margin, count = bracket_check(design, estimates, simulated)
     err = rel = None
     if final is not None:
         x_T = np.array(sensor["final_state"], dtype=float)

@@ -27,9 +27,14 @@ from etpo.shared.telemetry_read import read_recording
 pytestmark = pytest.mark.network
 
 
+def _example(extra: tuple[str, ...]) -> list[str]:
+    """These tests look at Example 1's run (two states, 10 s) unless they name an example."""
+    return [] if "--example" in extra else ["--example", "academic"]
+
+
 def _demo(tmp_path: Path, run_id: str, *extra: str) -> subprocess.CompletedProcess[str]:
     res = subprocess.run(
-        etpo_command("demo", "--speed", "0", "--runs-dir", str(tmp_path), "--run-id", run_id, *extra),
+        etpo_command("demo", "--speed", "0", "--runs-dir", str(tmp_path), "--run-id", run_id, *_example(extra), *extra),
         capture_output=True,
         text=True,
         timeout=150,
@@ -115,7 +120,7 @@ def _timed_demo(
 ) -> TimedRun:
     """Run the demo, timestamping each stderr line as it arrives (``on_line`` sees each one at once)."""
     proc = subprocess.Popen(
-        etpo_command("demo", "--runs-dir", str(tmp_path), "--run-id", run_id, *extra),
+        etpo_command("demo", "--runs-dir", str(tmp_path), "--run-id", run_id, *_example(extra), *extra),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -303,3 +308,21 @@ def test_a_port_held_by_something_else_than_rerun_is_refused_with_one_line(tmp_p
         "choose another port"
     )
     assert not (tmp_path / "taken" / "router.log").exists()  # refused before any service started
+
+
+def test_the_default_demo_is_the_nonlinear_three_tanks_and_beats_periodic_at_the_same_guaranteed_accuracy(
+    tmp_path: Path,
+) -> None:
+    """``etpo demo`` with no options: the best law on the three tanks as a real plant, against the periodic
+    sensor that guarantees the same accuracy (searched offline), with the bracket held at every estimate."""
+    res = subprocess.run(
+        etpo_command("demo", "--speed", "0", "--runs-dir", str(tmp_path), "--run-id", "dflt", "--json",
+                     "--rerun", "off"),
+        capture_output=True, text=True, timeout=150,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    r = json.loads(res.stdout)
+    assert r["example"] == "three-tank-robust" and r["law"].startswith("predictive")
+    assert r["ok"] and r["bracket_held"] and r["accuracy_met"] and r["observer_status"] == "ended"
+    assert r["samples_sent"] == r["samples_received"] and r["samples_sent"] * 10 < r["periodic_equivalent"]
+    assert r["byte_saving_percent"] > 90 and not r["paper_law_met"]

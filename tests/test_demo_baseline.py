@@ -18,21 +18,22 @@ from etpo.shared.wire import EstimateMessage, EstimateStatus
 def test_the_stored_best_law_meets_the_declared_accuracy_with_no_more_samples_than_periodic(example: str) -> None:
     paper = example_design(example)
     spec = AccuracySpec.for_system(TUNED[example].accuracy, paper.system)
+    sim = Simulated(plant=TUNED[example].plant)
     best = law_for(example, "best", paper)
     assert best.law.kind == TUNED[example].best
-    out = Simulated().run(best)
+    out = sim.run(best)
     assert out.valid and out.violations == 0
     assert spec.met(spec.achieved(out.t, out.upper, out.lower, best.system.C, best.scenario.horizon))
     # The periodic baseline the demo searches: the fewest samples that guarantee the same accuracy.
-    periodic = tune(paper, spec, Simulated(), ["periodic"]).winner
+    periodic = tune(paper, spec, sim, ["periodic"]).winner
     assert periodic is not None and periodic.meets
     assert out.sends <= periodic.sends
     # The stored periodic parameter is that winner, and one sample fewer does not make it.
-    assert periodic.sends == Simulated().run(law_for(example, "periodic", paper)).sends
+    assert periodic.sends == sim.run(law_for(example, "periodic", paper)).sends
     horizon = paper.scenario.horizon
     if periodic.sends > 1:
         fewer = 2 * horizon if periodic.sends == 2 else horizon / (periodic.sends - 2)
-        out = Simulated().run(law_for(example, "periodic", paper).with_law(period=fewer))
+        out = sim.run(law_for(example, "periodic", paper).with_law(period=fewer))
         assert out.sends == periodic.sends - 1
         assert not (out.valid and spec.met(spec.achieved(out.t, out.upper, out.lower, paper.system.C, horizon)))
 

@@ -30,7 +30,6 @@ from __future__ import annotations
 import contextlib
 import sys
 import tempfile
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -134,21 +133,9 @@ def _example1() -> AccuracyScenario:
 
 
 def _three_tanks() -> AccuracyScenario:
-    from etpo.design_tool.design import design_for_plant, make_design
-    from etpo.resources import example_plant
-    from etpo.shared.design_file import EventLawConfig
-    from etpo.shared.plant_file import parse_plant
+    from etpo.design_tool.robust_example import robust_three_tanks
 
-    path = example_plant("three_tank_interval.toml")
-    raw = tomllib.loads(path.read_text())
-    raw["uncertainty"].update(w_lo=[-2e-5] * 3, w_hi=[2e-5] * 3)
-    pf = parse_plant(raw, str(path), warn=False)
-    law = EventLawConfig(0.1, 1.1)
-    d = make_design(pf, law, design_for_plant(pf, law))
-    q0 = float(d.scenario.input.at(0.0)[0])
-    steps = InputSchedule(np.array([0.0, 100.0, 250.0]), np.array([[q0], [1.15 * q0], [0.9 * q0]]))
-    sc = d.scenario
-    d = d.with_scenario(type(sc)(sc.x0, sc.xhat0, sc.xlow0, sc.horizon, steps))
+    d = robust_three_tanks()
     spec = AccuracySpec.parse("y1<=1@T/2", n=3, r=1)
     note = "H1 and H3 are unmeasured: their half-widths after T/2 are set by the interval model, not by the law"
     return AccuracyScenario(
