@@ -46,7 +46,7 @@ TUNED: dict[str, Tuned] = {
     ),
     "three-tank-robust": Tuned(
         "y1<=0.01@T/2",
-        {"predictive": 0.009502, "absolute": 0.00849, "mixed": 0.00849, "periodic": 0.8457},
+        {"predictive": 0.009502, "absolute": 0.00849, "mixed": 0.00849, "periodic": 400 / 473},
         "predictive",
         "nonlinear",
     ),
