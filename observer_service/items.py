@@ -58,7 +58,10 @@ Item = tuple[int, str, Any, float, Any]
 CAPACITY = "capacity"
 #: Valid messages of a plant not yet made (held on probation, or dropped from it) are counted under this.
 PROBATION = "probation"
-DEFAULT_MAX_PLANTS = 10_000
+#: The plant table's default size: a fleet's, not an attacker's. Forged plants that pass probation
+#: (2 valid messages each, without stream keys) fill at most this many slots, about 6 kB each, and
+#: are then refused (``capacity``) or take the slot of the quietest; ``--max-plants`` raises it.
+DEFAULT_MAX_PLANTS = 1_000
 #: Publishers remembered for mapping Zenoh's miss reports to plants (a sensor restart adds one).
 _SOURCES_MAX = 4 * DEFAULT_MAX_PLANTS
 #: Messages held at most for a plant on probation refused for want of room (the oldest are dropped).

@@ -143,7 +143,7 @@ def test_a_flood_against_max_plants_100_then_a_real_plant_is_followed_and_ended(
 
 
 def test_a_one_message_flood_against_the_default_table_leaves_nothing(lab: Lab, design: Design) -> None:
-    """The default ``--max-plants`` (10,000), one forged sample per id (the issue's flood): held on
+    """The default ``--max-plants`` (1,000), one forged sample per id (the issue's flood): held on
     probation and dropped; CPU a fraction of a second, memory back within 10 %."""
     n = _flood_then_a_real_plant(lab, design, 1)
     s = n["summary"]
@@ -152,12 +152,24 @@ def test_a_one_message_flood_against_the_default_table_leaves_nothing(lab: Lab, 
     assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]
 
 
-def test_forged_plants_that_pass_probation_fill_the_default_table_once(lab: Lab, design: Design) -> None:
-    """Two forged samples per id make 10,000 plants at the default ``--max-plants``: a few seconds of
-    CPU, and each is forgotten ``--plant-idle`` later. Their memory goes back to Python's allocator,
-    not to the OS (about 6 kB of plant state each, fragmented): a second flood reuses it."""
+def test_two_message_floods_against_the_default_table_then_a_real_plant(lab: Lab, design: Design) -> None:
+    """Two forged samples per id pass probation: the default table (1,000) fills, the rest is refused,
+    the real plant takes a quiet one's slot; CPU a few seconds at most, memory back within 10 %."""
+    n = _flood_then_a_real_plant(lab, design, 2)
+    s = n["summary"]
+    assert s["unrouted"]["capacity"] >= FLOOD - 1_000 and s["evicted"] >= 1
+    assert n["real_ended_after_s"] < 15.0 and set(s["plants"]) == {"real"}
+    assert n["cpu_flood_s"] < 5.0
+    assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]
+
+
+def test_forged_plants_that_pass_probation_fill_a_table_of_10000_once(lab: Lab, design: Design) -> None:
+    """Two forged samples per id make 10,000 plants at ``--max-plants 10000`` (a table sized beyond the
+    fleet): a few seconds of CPU, and each is forgotten ``--plant-idle`` later. Their memory goes back
+    to Python's allocator, not to the OS (about 6 kB of plant state each, fragmented): a second flood
+    reuses it. This is why the default table is a fleet's size."""
     d = lab.tmp / "design.toml"
-    obs = lab.observer("observer", d, "--plants", "etpo/*/y", "--plant-idle", str(IDLE))
+    obs = lab.observer("observer", d, "--plants", "etpo/*/y", "--plant-idle", str(IDLE), "--max-plants", "10000")
     pid = obs.proc.pid
     cpu0, rss0 = _settle(pid), rss_mb(pid)
     rounds = []
@@ -171,7 +183,7 @@ def test_forged_plants_that_pass_probation_fill_the_default_table_once(lab: Lab,
     assert s["forgotten"] + len(s["plants"]) == 2 * FLOOD and s["forgotten"] >= FLOOD
     (cpu1, rss1, _), (cpu2, rss2, _) = rounds
     print(
-        f"\nflood of {FLOOD} ids x 2 samples (default --max-plants), twice: observer CPU {cpu1:.2f} s and "
+        f"\nflood of {FLOOD} ids x 2 samples (--max-plants 10000), twice: observer CPU {cpu1:.2f} s and "
         f"{cpu2:.2f} s; RSS {rss0:.1f} MB before, {rss1:.1f} MB after the first (forgotten), {rss2:.1f} MB after "
         f"the second ({100 * (rss2 / rss1 - 1):+.1f} %)"
     )

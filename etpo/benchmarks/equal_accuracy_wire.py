@@ -26,12 +26,10 @@ __all__ = ["LAB_SKIP", "WALL", "measure_wire"]
 
 #: Wall seconds per sensor session.
 WALL = 2.0
-#: Laws the lab's sensor service cannot run today, and why: priced by the scenario's fitted line
-#: (a sample's encoding does not depend on the law).
-LAB_SKIP = {
-    "predictive": "etpo sensor exits when it logs the band of a predictive law "
-    "(sensor_service/service.py, _publish_events: event_law.band refuses a prediction-centred band)",
-}
+#: Laws the lab's sensor service cannot run, and why: priced by the scenario's fitted line (a sample's
+#: encoding does not depend on the law). Empty: since the live sensor runs every law (the predictive
+#: law's band from its replica, sensor_service/sent_band.py), every law is measured on the wire.
+LAB_SKIP: dict[str, str] = {}
 
 
 def measure_wire(
