@@ -205,7 +205,7 @@ def test_dev_ca_runs_from_the_wheel_without_the_source_tree(
     installed: Path, foreign_env: dict[str, str], tmp_path: Path
 ) -> None:
     proc = subprocess.run(
-        [str(installed / "bin" / "etpo"), "dev-ca", "pki", "IP:192.0.2.10"],
+        [str(installed / "bin" / "etpo"), "dev-ca", "--plant", "plant-1", "pki", "IP:192.0.2.10"],
         cwd=tmp_path,
         env=foreign_env,
         capture_output=True,
