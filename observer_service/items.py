@@ -60,8 +60,9 @@ CAPACITY = "capacity"
 PROBATION = "probation"
 #: The plant table's default size: a fleet's, not an attacker's. Forged plants that pass probation
 #: (2 valid messages each, without stream keys) fill at most this many slots, about 6 kB each, and
-#: are then refused (``capacity``) or take the slot of the quietest; ``--max-plants`` raises it.
-DEFAULT_MAX_PLANTS = 1_000
+#: are then refused (``capacity``) or take the slot of the quietest; ``--max-plants`` raises it (a
+#: table of 1,000 kept +13 % of memory after such a flood, 10,000 +39-56 %: docs/benchmarks.md).
+DEFAULT_MAX_PLANTS = 100
 #: Publishers remembered for mapping Zenoh's miss reports to plants (a sensor restart adds one).
 _SOURCES_MAX = 4 * DEFAULT_MAX_PLANTS
 #: Messages held at most for a plant on probation refused for want of room (the oldest are dropped).

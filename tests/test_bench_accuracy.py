@@ -136,7 +136,8 @@ def test_wire_bytes_come_from_the_lab_sessions_and_a_fitted_line(
     assert fit["intercept"] == pytest.approx(1000) and fit["slope"] == pytest.approx(200)
     for r in wire["scenarios"]["example1"]["sessions"]:
         assert r["bytes_at_tuned_sends"] == pytest.approx(1000 + 200 * r["tuned_sends"])
-    assert any("not_in_lab" in r for r in wire["scenarios"]["example1"]["sessions"]) == (ex1["predictive"] is not None)
+    assert not any("not_in_lab" in r for r in wire["scenarios"]["example1"]["sessions"])  # every law runs live now
+    assert "predictive" in expected  # the law the lab's sensor could not run before sensor_service/sent_band.py
     rec = wire["scenarios"]["record"]
     assert rec["overhead_per_sample"] == pytest.approx(140)  # 200 B per sample on the wire, 60 B of it payload
     for r in rec["sessions"]:

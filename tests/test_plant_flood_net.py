@@ -124,12 +124,12 @@ def _flood_then_a_real_plant(lab: Lab, design: Design, per_id: int, *flags: str)
 
 
 @pytest.mark.parametrize("per_id", [1, 2])
-def test_a_flood_against_max_plants_100_then_a_real_plant_is_followed_and_ended(
+def test_a_flood_against_the_default_table_then_a_real_plant_is_followed_and_ended(
     lab: Lab, design: Design, per_id: int
 ) -> None:
-    """One sample per id: held on probation, no plant made. Two: 100 plants fill the table, the rest
-    are refused, and the real plant takes a quiet one's slot."""
-    n = _flood_then_a_real_plant(lab, design, per_id, "--max-plants", "100")
+    """The default ``--max-plants`` (100). One sample per id: held on probation, no plant made. Two:
+    100 plants fill the table, the rest are refused, and the real plant takes a quiet one's slot."""
+    n = _flood_then_a_real_plant(lab, design, per_id)
     s = n["summary"]
     if per_id == 2:
         # Most of the flood refused, by the message (the exact count is tests/test_plant_flood.py's).
@@ -138,27 +138,6 @@ def test_a_flood_against_max_plants_100_then_a_real_plant_is_followed_and_ended(
         assert s["evicted"] == 0 and s["forgotten"] == 0 and s["probation_dropped"] == FLOOD
     assert n["real_ended_after_s"] < 15.0  # its 10 s horizon at speed 4, then the END: within seconds
     assert set(s["plants"]) == {"real"}  # the flood's plants were forgotten
-    assert n["cpu_flood_s"] < 5.0
-    assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]
-
-
-def test_a_one_message_flood_against_the_default_table_leaves_nothing(lab: Lab, design: Design) -> None:
-    """The default ``--max-plants`` (1,000), one forged sample per id (the issue's flood): held on
-    probation and dropped; CPU a fraction of a second, memory back within 10 %."""
-    n = _flood_then_a_real_plant(lab, design, 1)
-    s = n["summary"]
-    assert set(s["plants"]) == {"real"} and s["forgotten"] == 0 and s["probation_dropped"] == FLOOD
-    assert n["cpu_flood_s"] < 2.0
-    assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]
-
-
-def test_two_message_floods_against_the_default_table_then_a_real_plant(lab: Lab, design: Design) -> None:
-    """Two forged samples per id pass probation: the default table (1,000) fills, the rest is refused,
-    the real plant takes a quiet one's slot; CPU a few seconds at most, memory back within 10 %."""
-    n = _flood_then_a_real_plant(lab, design, 2)
-    s = n["summary"]
-    assert s["unrouted"]["capacity"] >= FLOOD - 1_000 and s["evicted"] >= 1
-    assert n["real_ended_after_s"] < 15.0 and set(s["plants"]) == {"real"}
     assert n["cpu_flood_s"] < 5.0
     assert n["rss_after_mb"] <= 1.10 * n["rss_before_mb"]
 

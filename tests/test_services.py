@@ -107,8 +107,19 @@ def _load(path: Path) -> dict:
 def test_demo_end_to_end_matches_offline(design: Design, tmp_path: Path) -> None:
     count, ref = _offline(design)
     res = subprocess.run(
-        etpo_command("demo", "--example", "academic", "--law", "relative", "--speed", "5", "--runs-dir", str(tmp_path),
-                     "--run-id", "e2e"),  # fmt: skip
+        etpo_command(
+            "demo",
+            "--example",
+            "academic",
+            "--law",
+            "relative",
+            "--speed",
+            "5",
+            "--runs-dir",
+            str(tmp_path),
+            "--run-id",
+            "e2e",
+        ),
         capture_output=True,
         text=True,
         timeout=90,
