@@ -39,14 +39,25 @@ def _half_width_after(design: Design, kind: str, value: float, settle: float) ->
     return r.metrics.transmissions, float(np.max(half[r.t >= settle])), ok
 
 
-def _cheaper_on_grid(design: Design, kind: str, best: Point, grid: np.ndarray) -> list[tuple[float, int, float]]:
-    """Grid values that meet x1 <= 0.05 after T/2 with fewer transmissions than ``best``."""
+def _cheaper_on_grid(
+    design: Design, kind: str, best: Point, grid: np.ndarray, *, first: bool = False
+) -> list[tuple[float, int, float]]:
+    """Grid values that meet x1 <= 0.05 after T/2 with fewer transmissions than ``best`` (``first``: the
+    cheapest end first, stopping at the first found)."""
     out = []
-    for v in grid:
+    for v in grid[::-1] if first else grid:
         sends, half, ok = _half_width_after(design, kind, float(v), 5.0)
         if ok and half <= 0.05 and sends < best.sends:
             out.append((float(v), sends, half))
+            if first:
+                break
     return out
+
+
+def _point(design: Design, spec: AccuracySpec, value: float) -> Point:
+    """One evaluated ``absolute`` point, as the search makes it."""
+    sends, half, ok = _half_width_after(design, "absolute", value, 5.0)
+    return Point("absolute", "delta", value, sends, (half,), ok, 0, ok and half <= 0.05, "")
 
 
 @pytest.mark.parametrize("kind", ["absolute", "periodic"])
@@ -66,10 +77,12 @@ def test_tune_finds_a_parameter_meeting_the_accuracy_and_no_cheaper_one_on_a_gri
 def test_a_crippled_search_is_caught_by_the_grid_check(ex1: Design) -> None:
     """Two coarse points and no bisection land far from the cheapest parameter: the same check finds cheaper."""
     spec = AccuracySpec.parse(SPEC, n=2, r=1)
-    best = tune(ex1, spec, Simulated(), ["absolute"], coarse=2, refine=0).laws["absolute"].best
-    assert best is not None
     lo, hi = FAMILIES["absolute"].range(ex1, Simulated())
-    assert _cheaper_on_grid(ex1, "absolute", best, np.geomspace(lo, hi, 14)[6:]) != []
+    grid = np.geomspace(lo, hi, 14)[6:]
+    # What a search with two coarse points and no bisection reports: the first of hi, ..., lo that meets.
+    crippled = np.geomspace(hi, lo, 2 + 3)[1:]
+    best = next(p for v in crippled if (p := _point(ex1, spec, float(v))).meets)
+    assert _cheaper_on_grid(ex1, "absolute", best, grid, first=True) != []
 
 
 def test_no_law_meets_an_accuracy_below_what_the_dynamics_allow(ex1: Design) -> None:
@@ -135,13 +148,13 @@ def test_the_cli_reports_winner_and_runner_up_writes_the_design_and_the_plot(
 ) -> None:
     path, out, png = tmp_path / "d.toml", tmp_path / "t.toml", tmp_path / "t.png"
     save_design(ex1, path)
-    argv = ["tune", str(path), "--accuracy", SPEC, "--laws", "absolute,predictive", "--out", str(out)]
+    argv = ["tune", str(path), "--accuracy", SPEC, "--laws", "periodic,relative", "--out", str(out)]
     assert main([*argv, "--plot", str(png)]) == 0
     cap = capsys.readouterr()
     assert "winner:" in cap.out and "runner-up:" in cap.out and f"written to {out}" in cap.out
-    assert "etpo tune: absolute delta" in cap.err  # progress on stderr
+    assert "etpo tune: periodic period" in cap.err  # progress on stderr
     tuned = load_design(out)
-    assert tuned.law.kind in ("absolute", "predictive") and tuned.design_id != ex1.design_id
+    assert tuned.law.kind in ("periodic", "relative") and tuned.design_id != ex1.design_id
     assert png.stat().st_size > 10_000
     assert main([*argv, "--json", "--quiet"]) == 0
     s = json.loads(capsys.readouterr().out)

@@ -124,7 +124,7 @@ def _one(
         observer = start(
             "observer",
             [*pre, "observer", str(design_path), "--engine", variant, "--plants", f"etpo/{PREFIX}-$*/y",
-             "--publish-rate", "0", "--gap-timeout", "60", "--until-end",
+             "--publish-rate", "0", "--gap-timeout", "60", "--until-end", "--max-plants", str(max(plants, 1)),
              "--summary", str(workdir / f"{tag}-observer.json"), "--cfg", str(cfg), *client],
             "^warm",
         )  # fmt: skip
