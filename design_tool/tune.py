@@ -283,7 +283,8 @@ def law_design(design: Design, kind: str, value: float, *, mixed_rel: float = MI
     """``design`` with law ``kind`` at parameter ``value`` (the other laws' parameters at their defaults).
 
     ``relative``: ``alpha = value, beta = 1 + value`` (the design's ``delta`` kept as its guard);
-    ``absolute``, ``predictive`` (absolute width): ``delta = value``; ``mixed``: ``delta = value``
+    ``absolute``, ``predictive`` (absolute width; the declared predictor model when the design has one):
+    ``delta = value``; ``mixed``: ``delta = value``
     with ``rel = mixed_rel``; ``periodic``: ``period = value``. The gain ``L`` is the design's.
     """
     base: dict[str, Any] = {"kind": kind, "rule": "positive", "rel": 0.0, "width": "absolute", "period": 0.0}
@@ -291,7 +292,11 @@ def law_design(design: Design, kind: str, value: float, *, mixed_rel: float = MI
     if kind == "relative":
         guard = design.law.abs_threshold if design.law.kind == "relative" else 0.0
         return design.with_law(**base, alpha=v, beta=1.0 + v, abs_threshold=guard)
-    if kind in ("absolute", "predictive"):
+    if kind == "predictive":
+        # A design that declares its own predictor model (``etpo fit`` writes the tangent) predicts with it.
+        predictor = "declared" if design.predictor is not None else "nominal"
+        return design.with_law(**base, abs_threshold=v, predictor=predictor)
+    if kind == "absolute":
         return design.with_law(**base, abs_threshold=v)
     if kind == "mixed":
         return design.with_law(**{**base, "rel": float(mixed_rel)}, abs_threshold=v)
