@@ -478,16 +478,18 @@ def search_counts(
         return 2.0 * horizon if n == 1 else horizon / (n - 1)
 
     points: list[Point] = []
+    # The most samples a period of at least min_period gives (round-off: a record's own reading period).
+    n_max = max(1, int(np.floor(horizon / min_period * (1 + 1e-9))) + 1)
     bad, good, n = 0, None, 1
-    while period(n) >= min_period:
+    while n <= n_max:
         points.append(visit(period(n)))
         if points[-1].meets:
             good = n
             break
         bad = n
-        if max_sends is not None and points[-1].sends > max_sends:
+        if n == n_max or (max_sends is not None and points[-1].sends > max_sends):
             break
-        n = 2 if n == 1 else 2 * n - 1
+        n = min(2 if n == 1 else 2 * n - 1, n_max)
     while good is not None and good - bad > 1:
         mid = (good + bad) // 2
         points.append(visit(period(mid)))
