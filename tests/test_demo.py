@@ -313,10 +313,11 @@ def test_a_port_held_by_something_else_than_rerun_is_refused_with_one_line(tmp_p
 def test_the_default_demo_is_the_nonlinear_three_tanks_and_beats_periodic_at_the_same_guaranteed_accuracy(
     tmp_path: Path,
 ) -> None:
-    """``etpo demo`` with no options: the best law on the three tanks as a real plant, against the periodic
-    sensor that guarantees the same accuracy (searched offline), with the bracket held at every estimate."""
+    """``etpo demo``: the best law on the three tanks as a real plant, against the periodic sensor that
+    guarantees the same accuracy (searched offline), with the bracket held at every estimate (real time,
+    4 s: at --speed 0 the END may overtake samples and the estimates meanwhile are not guaranteed)."""
     res = subprocess.run(
-        etpo_command("demo", "--speed", "0", "--runs-dir", str(tmp_path), "--run-id", "dflt", "--json",
+        etpo_command("demo", "--speed", "100", "--runs-dir", str(tmp_path), "--run-id", "dflt", "--json",
                      "--rerun", "off"),
         capture_output=True, text=True, timeout=150,
     )  # fmt: skip

@@ -138,8 +138,9 @@ def test_flooded_plants_are_forgotten(design, events) -> None:
 
 def test_forged_starts_get_no_timer_work_once_quiet(design, events) -> None:
     """1,000 invented plants, each with a forged START (real-time, horizon 1e9) and a sample: their
-    real-time grid runs while they are fresh, then stops; a plant whose sensor is alive keeps it."""
-    svc = _service(design, publish_rate=10.0)
+    real-time grid runs while they are fresh, then stops; a plant whose sensor is alive keeps it (a table
+    larger than the default, so that all 1,000 are made)."""
+    svc = _service(design, publish_rate=10.0, max_plants=2_000)
     now = time.time()
     st = SensorStatus(0x1234, SensorState.START, -1, 0.0, 1e9, 1.0, now, True)
     start = encode_sensor_status(design.design_id, st)

@@ -175,7 +175,7 @@ def test_forged_real_time_starts_stop_costing_cpu_once_quiet(lab: Lab, design: D
     real-time grid runs while they are fresh (they look like real plants), then stops once they
     have been quiet for --gap-timeout + 5 s without a live sensor. Before: half a core, forever."""
     d = lab.tmp / "design.toml"
-    obs = lab.observer("observer", d, "--plants", "etpo/*/y", "--gap-timeout", "1")
+    obs = lab.observer("observer", d, "--plants", "etpo/*/y", "--gap-timeout", "1", "--max-plants", "2000")
     pid = obs.proc.pid
     _settle(pid)
     now = time.time()
