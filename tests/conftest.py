@@ -7,8 +7,10 @@ import socket
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
+from fault_lab import Lab
 from service_procs import ServiceProcess, etpo_command
 
 # Pins BLAS threads (etpo/__init__.py, the one place) before any test module loads numpy.
@@ -67,3 +69,17 @@ def tanks(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     assert etpo_main(["fit", str(record), "-o", str(plant), "--input-band", "1.0"]) == 0
     assert etpo_main(["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(d / "design.toml")]) == 0
     return plant, d / "design.toml"
+
+
+@pytest.fixture
+def lab(tmp_path: Path, design: Any) -> Iterator[Lab]:
+    """A fault lab (tests/fault_lab.py) in ``tmp_path`` with the requesting module's ``design`` saved as
+    ``design.toml``; closed after the test (a module with a lab of its own defines ``lab`` itself)."""
+    from etpo.shared.design_file import save_design
+
+    save_design(design, tmp_path / "design.toml")
+    lab = Lab(tmp_path)
+    try:
+        yield lab
+    finally:
+        lab.close()

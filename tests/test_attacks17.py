@@ -14,15 +14,13 @@ from __future__ import annotations
 
 import signal
 import time
-from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
 from fault_lab import GUARANTEED, Lab
 
 from etpo.demo import example_design
-from etpo.shared.design_file import Design, save_design
+from etpo.shared.design_file import Design
 from etpo.shared.event_law import Event
 from etpo.shared.keys import PlantKeys
 from etpo.shared.sensor_core import SampleSource
@@ -42,16 +40,6 @@ def design() -> Design:
 @pytest.fixture(scope="module")
 def events(design: Design) -> list[Event]:
     return list(SampleSource(design))
-
-
-@pytest.fixture
-def lab(tmp_path: Path, design: Design) -> Iterator[Lab]:
-    save_design(design, tmp_path / "design.toml")
-    lab = Lab(tmp_path)
-    try:
-        yield lab
-    finally:
-        lab.close()
 
 
 def _key_args(lab: Lab, plant: str, keyed: bool) -> list[str]:

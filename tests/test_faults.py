@@ -15,7 +15,6 @@ import random
 import signal
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +25,7 @@ from service_procs import free_port
 from sim_helpers import example1
 
 from etpo.observer_service.exits import EXIT_INCOMPLETE
-from etpo.shared.design_file import Design, save_design
+from etpo.shared.design_file import Design
 from etpo.shared.keys import PlantKeys
 from etpo.shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sample, encode_sensor_status
 
@@ -44,16 +43,6 @@ def design() -> Design:
 @pytest.fixture(scope="module")
 def ref(design: Design) -> Offline:
     return offline(design)
-
-
-@pytest.fixture
-def lab(tmp_path: Path, design: Design) -> Iterator[Lab]:
-    save_design(design, tmp_path / "design.toml")
-    lab = Lab(tmp_path)
-    try:
-        yield lab
-    finally:
-        lab.close()
 
 
 def _design_path(lab: Lab) -> Path:

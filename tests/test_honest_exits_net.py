@@ -10,15 +10,13 @@ from __future__ import annotations
 
 import signal
 import time
-from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 from fault_lab import GUARANTEED, Lab, offline
 from sim_helpers import example1
 
 from etpo.observer_service.exits import EXIT_OK, EXIT_STALE
-from etpo.shared.design_file import Design, save_design
+from etpo.shared.design_file import Design
 from etpo.shared.wire import EstimateStatus
 
 pytestmark = [pytest.mark.network]
@@ -29,16 +27,6 @@ TOL = 1e-9
 @pytest.fixture(scope="module")
 def design() -> Design:
     return example1(0.3)
-
-
-@pytest.fixture
-def lab(tmp_path: Path, design: Design) -> Iterator[Lab]:
-    save_design(design, tmp_path / "design.toml")
-    lab = Lab(tmp_path)
-    try:
-        yield lab
-    finally:
-        lab.close()
 
 
 def _guaranteed_estimates_contain_the_truth(lab: Lab, plant: str, design: Design) -> int:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -19,7 +18,7 @@ import zenoh
 from fault_lab import Lab
 from sim_helpers import example1
 
-from etpo.shared.design_file import Design, save_design
+from etpo.shared.design_file import Design
 from etpo.shared.sensor_core import SampleSource
 from etpo.shared.wire import EstimateStatus, SensorState, SensorStatus, encode_sample, encode_sensor_status
 
@@ -33,16 +32,6 @@ IDLE = 3.0
 @pytest.fixture(scope="module")
 def design() -> Design:
     return example1(0.3)
-
-
-@pytest.fixture
-def lab(tmp_path: Path, design: Design) -> Iterator[Lab]:
-    save_design(design, tmp_path / "design.toml")
-    lab = Lab(tmp_path)
-    try:
-        yield lab
-    finally:
-        lab.close()
 
 
 def cpu_seconds(pid: int) -> float:
