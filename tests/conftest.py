@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+# Pins BLAS threads (etpo/__init__.py, the one place) before any module here loads numpy:
+# fault_lab below imports numpy, so etpo comes first, in a block of its own.
+import etpo  # noqa: F401
+
+# isort: split
+
 import contextlib
 import socket
 import threading
@@ -12,9 +18,6 @@ from typing import Any
 import pytest
 from fault_lab import Lab
 from service_procs import ServiceProcess, etpo_command
-
-# Pins BLAS threads (etpo/__init__.py, the one place) before any test module loads numpy.
-import etpo  # noqa: F401
 
 
 @pytest.fixture
