@@ -86,6 +86,9 @@ def plant_document(
         unc["sample_period"] = record.period
     if "x_max" in fields:
         unc["x_max"] = bounds.x_hi.tolist()
+    # The held input's band w covers is part of the bounds (and of the design id): the sensor holds the
+    # input within it, `etpo tune --replay` re-declares w for other bands (etpo.shared.input_band).
+    unc["input_band"] = float(input_band)
     span = float(record.t[-1] - record.t[0])
     x0 = np.clip(np.array(fit.x0), bounds.x0_lo, bounds.x0_hi)
     return {

@@ -6,7 +6,10 @@ scenario (simulated; ``--scenario FILE`` takes another file's ``[scenario]`` tab
 the record flags of ``etpo simulate``). It prints the winner and the runner-up (law, parameter,
 transmissions, achieved guaranteed accuracy), one progress line per evaluated point on stderr,
 writes the winner's design to ``--out`` (default ``DESIGN-tuned.toml``; a new design id) and with
-``--plot FILE.png`` draws transmissions against accuracy per law.
+``--plot FILE.png`` draws transmissions against accuracy per law. On a record whose design declares
+the input band its bounds cover, the band is searched too (``--input-bands``, default the declared band
+times 1, 2, 4, 8 and the input's whole range), for every law; the report names the band each law chose,
+and the tuned design carries its bounds re-declared for it.
 
 Exit status: 0 a law meets SPEC, 1 none does, 2 bad input.
 """
@@ -20,7 +23,17 @@ import tomllib
 from pathlib import Path
 
 from etpo.design_tool.accuracy_spec import AccuracySpec
-from etpo.design_tool.tune import FAMILIES, MIXED_REL, Point, Recorded, Scenario, Simulated, TuneResult, tune
+from etpo.design_tool.tune import (
+    FAMILIES,
+    MIXED_REL,
+    Point,
+    Recorded,
+    Scenario,
+    Simulated,
+    TuneResult,
+    default_bands,
+    tune,
+)
 from etpo.shared.cli_values import json_safe
 from etpo.shared.design_file import Design, load_design, save_design
 from etpo.shared.errors import InputError
@@ -85,6 +98,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--h", type=float, default=1e-3, metavar="H", help="check interval of --monitor sampled [s]")
     r = p.add_argument_group("replay of a measured record (instead of the simulator)")
     r.add_argument("--replay", metavar="FILE", help="tune on this record (.csv or .parquet)")
+    r.add_argument(
+        "--input-bands",
+        metavar="auto|declared|B1,B2",
+        default="auto",
+        help="held-input bands searched with each law's parameter: auto (the declared band x 1, 2, 4, 8 and the "
+        "input's whole range), declared (the design's own), or a list (default auto)",
+    )
     add_record_arguments(r)
 
 
@@ -105,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"etpo tune: {msg}", file=sys.stderr, flush=True)
 
-    result = tune(design, spec, scenario, args.laws, progress, mixed_rel=args.mixed_rel)
+    bands = _bands(design, scenario, args)
+    result = tune(design, spec, scenario, args.laws, progress, mixed_rel=args.mixed_rel, bands=bands)
     if result.tuned is not None:
         save_design(result.tuned, out)
     if plot_path is not None:
@@ -139,6 +160,34 @@ def _scenario(design: Design, args: argparse.Namespace) -> tuple[Design, Scenari
     return design, Recorded.from_setup(record_setup(args.replay, args, design), f"record {args.replay}")
 
 
+def _bands(design: Design, scenario: Scenario, args: argparse.Namespace) -> tuple[float, ...] | None:
+    """``--input-bands`` as the bands to search (``None``: the design's own)."""
+    text = args.input_bands.strip()
+    if not isinstance(scenario, Recorded):
+        if text != "auto":
+            raise InputError("--input-bands is for a record: it needs --replay FILE")
+        return None
+    held = None if design.uncertainty is None else design.uncertainty.input_band
+    if held is not None and args.input_band is not None:
+        raise InputError(
+            f"--input-band: the design's bounds cover an input band of {held:g} (its id), the sensor keeps that one; "
+            "to try others use --input-bands"
+        )
+    if text == "declared":
+        return None
+    if text == "auto":
+        return default_bands(design, scenario)
+    try:
+        bands = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise InputError(f"--input-bands: expected auto, declared or numbers B1,B2, got {text!r}") from None
+    if not bands or not all(b >= 0 and b != float("inf") for b in bands):
+        raise InputError(f"--input-bands: every band must be a finite number >= 0, got {text!r}")
+    if design.uncertainty is None:
+        raise InputError("--input-bands: the design declares no [uncertainty] bounds to hold the input in")
+    return bands
+
+
 def _scenario_table(design: Design, path: str) -> PlantScenario:
     try:
         raw = tomllib.loads(Path(path).read_text())
@@ -159,10 +208,11 @@ def _scenario_table(design: Design, path: str) -> PlantScenario:
 
 
 def format_point(p: Point, result: TuneResult) -> str:
-    """``predictive delta 0.0088: 183 sends, x1 0.01999 (<= 0.02), x2 ...``."""
+    """``predictive delta 0.0088, input band 2: 183 sends, x1 0.01999 (<= 0.02), x2 ...``."""
     reqs = result.spec.requirements
     ach = ", ".join(f"{q.label} {a:.4g} (<= {q.bound:g})" for q, a in zip(reqs, p.achieved, strict=True))
-    return f"{p.kind} {p.param} {p.value:.4g}: {p.sends} sends, {ach}"
+    band = "" if p.input_band is None else f", input band {p.input_band:.4g}"
+    return f"{p.kind} {p.param} {p.value:.4g}{band}: {p.sends} sends, {ach}"
 
 
 def format_report(result: TuneResult, out: Path | None, plot: Path | None) -> str:
@@ -172,6 +222,8 @@ def format_report(result: TuneResult, out: Path | None, plot: Path | None) -> st
         if label is not None:
             lines.append(f"{name + ':':<11}{format_point(label, result)}")
     for kind, lr in result.laws.items():
+        if lr.best is not None and lr.best.input_band is not None:
+            lines.append(f"{'':<11}{kind}: {lr.best.sends} sends at input band {lr.best.input_band:.4g}")
         if lr.best is None:
             closest = min(lr.points, key=lambda p: result.spec.worst_ratio(p.achieved), default=None)
             extra = "" if closest is None else f"; closest {format_point(closest, result)}"

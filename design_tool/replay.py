@@ -177,7 +177,7 @@ def replay(
     *,
     period: float,
     uncertainty: Uncertainty | None = None,
-    input_band: float = 0.0,
+    input_band: float | None = None,
     covered_band: float | None = None,
 ) -> ReplayResult:
     """Run the event law and the observer over ``readings`` (see the module docstring).
@@ -194,8 +194,9 @@ def replay(
     uncertainty : Uncertainty, optional
         The declared noise bound and sensor range the coverage is judged with (default: the
         design's own, else exactly known).
-    input_band : float
-        Band of the transmitted input (:class:`~etpo.shared.readings.ReadingTrigger`).
+    input_band : float, optional
+        Band of the transmitted input (:class:`~etpo.shared.readings.ReadingTrigger`); default the
+        band the design's bounds cover (``[uncertainty] input_band``), else 0.
     covered_band : float, optional
         The input band the declared disturbance bound covers (the plant file's ``[record]``).
 
@@ -214,6 +215,9 @@ def replay(
             f"the readings carry {np.asarray(with_u[0].u).size} input(s), the design's plant has {sysm.m}: "
             "map the record's input columns to the plant's inputs"
         )
+    if input_band is None:
+        held = None if design.uncertainty is None else design.uncertainty.input_band
+        input_band = 0.0 if held is None else held
     trigger = ReadingTrigger(design.law, sysm.r, sysm.m, input_band=input_band, predictor=replica_for(design))
     used: list[Reading] = []
     sent: list[Event | None] = []

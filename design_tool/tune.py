@@ -11,6 +11,12 @@ parameter only roughly (an event moved in time changes the ones after it), so th
 3. the answer is the *evaluated* point meeting the SPEC with the fewest transmissions (ties: the
    better accuracy), run once more to check that it reproduces (``verified``).
 
+With ``bands`` (``etpo tune --replay``: the declared input band times :data:`~etpo.shared.input_band.BAND_FACTORS`
+and the input's whole range) the search runs once per held-input band, on the design with its
+disturbance bound re-declared for that band (:func:`~etpo.shared.input_band.with_input_band`), and
+the answer is the best point over every band: the band is searched jointly with the law's
+parameter, for every law alike (the baselines too).
+
 A point meets the SPEC only when its run is guaranteed (the declared assumptions hold, the bracket
 held on the simulation's grid or covered every reading of a record) and every requirement's
 guaranteed half-width is within its bound (:class:`~etpo.design_tool.accuracy_spec.AccuracySpec`).
@@ -33,6 +39,7 @@ import numpy as np
 from etpo.design_tool.accuracy_spec import AccuracySpec
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
+from etpo.shared.input_band import band_grid, input_range, reband, with_input_band
 from etpo.shared.laws import KINDS
 from etpo.shared.observer import bracket_tolerance
 from etpo.shared.readings import Reading
@@ -59,6 +66,7 @@ __all__ = [
     "TuneResult",
     "best_point",
     "cache_key",
+    "default_bands",
     "describe",
     "law_design",
     "search_counts",
@@ -209,13 +217,29 @@ class Recorded:
         return cls(readings, setup.record.period, unc, setup.input_band, setup.covered_band, label=label)
 
     def replay(self, design: Design) -> ReplayResult:
-        """:func:`~etpo.design_tool.replay.replay` of the record under ``design``'s law."""
+        """:func:`~etpo.design_tool.replay.replay` of the record under ``design``'s law; the sensor holds
+        the input within the band the design's bounds cover when it declares one (its id), else within
+        :attr:`input_band`."""
         from etpo.design_tool.replay import replay
 
+        held = None if design.uncertainty is None else design.uncertainty.input_band
+        band = self.input_band if held is None else held
         return replay(
-            design, list(self.readings), period=self.period, uncertainty=self.uncertainty,
-            input_band=self.input_band, covered_band=self.covered_band,
+            design, list(self.readings), period=self.period, uncertainty=self._judge(design),
+            input_band=band, covered_band=self.covered_band,
         )  # fmt: skip
+
+    def _judge(self, design: Design) -> Uncertainty | None:
+        """The bounds the coverage is judged with: the plant file's, re-declared for the design's input band
+        (only the noise bound and the sensor's range enter the coverage; the band moves ``w`` alone)."""
+        held = None if design.uncertainty is None else design.uncertainty.input_band
+        if self.uncertainty is None or held is None or self.uncertainty.input_band == held:
+            return self.uncertainty
+        return reband(self.uncertainty, held)
+
+    def input_range(self) -> float:
+        """The input's whole range over the record (a band at least this sends the input once)."""
+        return input_range(rd.u for rd in self.readings)
 
     def run(self, design: Design) -> Outcome:
         r = self.replay(design)
@@ -319,12 +343,15 @@ class Point:
     meets: bool
     design_id: str
     note: str = ""
+    #: The held input's band the point's design covers (``None``: the design declares none).
+    input_band: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "law": self.kind,
             "param": self.param,
             "value": self.value,
+            **({"input_band": self.input_band} if self.input_band is not None else {}),
             "sends": self.sends,
             "achieved": list(self.achieved),
             "valid": self.valid,
@@ -410,8 +437,9 @@ class _Evaluator:
         else:
             achieved = tuple(np.inf for _ in spec.requirements)
         meets = o.valid and spec.met(achieved)
+        band = None if d.uncertainty is None else d.uncertainty.input_band
         return Point(fam.kind, fam.param, float(value), o.sends, achieved, o.valid, o.violations, meets,
-                     d.design_id, o.note)  # fmt: skip
+                     d.design_id, o.note, band)  # fmt: skip
 
 
 def _key(p: Point, spec: AccuracySpec) -> tuple[int, float]:
@@ -516,32 +544,48 @@ def best_point(points: Iterable[Point], spec: AccuracySpec) -> Point | None:
     return min(meeting, key=lambda p: _key(p, spec)) if meeting else None
 
 
-def _search(ev: _Evaluator, fam: LawFamily, spec: AccuracySpec, coarse: int, refine: int,
+def _search(evs: dict[float | None, _Evaluator], fam: LawFamily, spec: AccuracySpec, coarse: int, refine: int,
             progress: Progress, max_sends: int | None) -> LawResult:  # fmt: skip
-    lo, hi = fam.range(ev.design, ev.scenario)
+    """One law's search on every band's evaluator (``evs``: band -> evaluator); the best point over all."""
+    points: list[Point] = []
+    for ev in evs.values():
+        lo, hi = fam.range(ev.design, ev.scenario)
 
-    def visit(v: float) -> Point:
-        p = ev.point(fam, v, spec)
-        progress(describe(p, spec))
-        return p
+        def visit(v: float, ev: _Evaluator = ev) -> Point:
+            p = ev.point(fam, v, spec)
+            progress(describe(p, spec))
+            return p
 
-    if fam.scale == "period":
-        points = search_counts(visit, ev.scenario.horizon(ev.design), lo, max_sends)
-    else:
-        points = search_scalar(visit, lo, hi, coarse, refine, spec, max_sends)
+        if fam.scale == "period":
+            points += search_counts(visit, ev.scenario.horizon(ev.design), lo, max_sends)
+        else:
+            points += search_scalar(visit, lo, hi, coarse, refine, spec, max_sends)
     res = LawResult(fam.kind, fam.param, points)
     best = best_point(res.points, spec)
     if best is not None:
+        ev = evs[best.input_band] if best.input_band in evs else next(iter(evs.values()))
         again = ev.point(fam, best.value, spec, fresh=True)  # the reported point, run once more
         res.best, res.verified = best, (again.sends, again.achieved, again.meets) == (best.sends, best.achieved, True)
     return res
 
 
 def describe(p: Point, spec: AccuracySpec) -> str:
-    """One progress line: ``absolute delta 0.01: 74 sends, x1 0.0093, x2 0.0084 (meets)``."""
+    """One progress line: ``absolute delta 0.01 (input band 2): 74 sends, x1 0.0093, x2 0.0084 (meets)``."""
     ach = ", ".join(f"{q.label} {a:.4g}" for q, a in zip(spec.requirements, p.achieved, strict=True))
     status = "meets" if p.meets else ("fails" if p.valid else f"not guaranteed: {p.note}")
-    return f"{p.kind} {p.param} {p.value:.4g}: {p.sends} sends, {ach} ({status})"
+    band = "" if p.input_band is None else f" (input band {p.input_band:.4g})"
+    return f"{p.kind} {p.param} {p.value:.4g}{band}: {p.sends} sends, {ach} ({status})"
+
+
+def default_bands(design: Design, scenario: Scenario) -> tuple[float, ...] | None:
+    """The held-input bands ``etpo tune`` searches by default: on a record with inputs, for a design whose
+    bounds declare the band they cover, that band times :data:`~etpo.shared.input_band.BAND_FACTORS` and the
+    input's whole range (:func:`~etpo.shared.input_band.band_grid`); otherwise ``None`` (the design's own)."""
+    held = None if design.uncertainty is None else design.uncertainty.input_band
+    if not isinstance(scenario, Recorded) or held is None or not design.system.m:
+        return None
+    whole = scenario.input_range()
+    return band_grid(held, whole) if whole > 0 else None
 
 
 def tune(
@@ -556,6 +600,7 @@ def tune(
     mixed_rel: float = MIXED_REL,
     cache: dict[Any, Outcome] | None = None,
     max_sends: int | None = None,
+    bands: Iterable[float] | None = None,
 ) -> TuneResult:
     """Search every law of ``laws`` for the fewest transmissions meeting ``spec`` on ``scenario``.
 
@@ -578,6 +623,9 @@ def tune(
         Outcomes by design id, shared between calls (a benchmark's several accuracy levels).
     max_sends : int, optional
         Stop a law's descent past a point with more transmissions than this.
+    bands : iterable of float, optional
+        Held-input bands to search jointly with each law's parameter (:func:`default_bands`); each
+        band's runs use the design with its bounds re-declared for it. ``None``: the design's own.
 
     Returns
     -------
@@ -588,7 +636,7 @@ def tune(
     Raises
     ------
     InputError
-        An unknown law, ``coarse < 2`` or ``refine < 0``.
+        An unknown law, ``coarse < 2`` or ``refine < 0``, a bad band, or bands for a design without bounds.
     """
     kinds = list(dict.fromkeys(laws))
     bad = [k for k in kinds if k not in FAMILIES]
@@ -597,8 +645,17 @@ def tune(
     if coarse < 2 or refine < 0:
         raise InputError(f"the search needs coarse >= 2 and refine >= 0, got {coarse}, {refine}")
     say = progress or (lambda _msg: None)
-    ev = _Evaluator(design, scenario, mixed_rel, {} if cache is None else cache)
-    results = {k: _search(ev, FAMILIES[k], spec, coarse, refine, say, max_sends) for k in kinds}
+    shared = {} if cache is None else cache
+    held = None if design.uncertainty is None else design.uncertainty.input_band
+    grid = [held] if bands is None else sorted(dict.fromkeys(float(b) for b in bands))
+    if not grid:
+        raise InputError("the input band search needs at least one band")
+    evs = {b: _Evaluator(design if b is None else with_input_band(design, b), scenario, mixed_rel, shared)
+           for b in grid}  # fmt: skip
+    results = {k: _search(evs, FAMILIES[k], spec, coarse, refine, say, max_sends) for k in kinds}
     ranking = sorted((r.best for r in results.values() if r.best is not None), key=lambda p: _key(p, spec))
-    tuned = law_design(design, ranking[0].kind, ranking[0].value, mixed_rel=mixed_rel) if ranking else None
+    tuned = None
+    if ranking:
+        win = ranking[0]
+        tuned = law_design(evs[win.input_band].design, win.kind, win.value, mixed_rel=mixed_rel)
     return TuneResult(spec, scenario.label, results, ranking, tuned)

@@ -389,6 +389,15 @@ class UncertaintyTable(StrictTable):
         type_text=BOUND_TEXT,
         example="x_max = [0.3, 0.3, 0.3]",
     )
+    input_band: NonNegFloat | None = key(
+        "The held input's band the disturbance bound covers: `w_lo`/`w_hi` include `-/+ B_hi input_band`, so the "
+        "sensor may hold the transmitted input up to this far from the true one (hashed into the design id; "
+        "`etpo fit --input-band` writes it, `etpo tune --replay` searches it)",
+        unit="input unit",
+        default=None,
+        default_text="none (the plant file's `[record] input_band`, if any, is the covered band)",
+        example="input_band = 1.0",
+    )
 
     def table(self) -> dict[str, Any]:
         """The given keys, as :meth:`etpo.shared.uncertainty.Uncertainty.declare` reads them."""

@@ -89,7 +89,10 @@ def reading_guarantee(
         The readings carry the plant's input (else the observer assumes the scenario's).
     input_band, covered_band : float
         The band the transmitted input is held within, and the band the plant file's disturbance
-        bound was calibrated for (``etpo fit --input-band``; ``None``: not known).
+        bound was calibrated for (``etpo fit --input-band``; ``None``: not known). A design that
+        declares its own covered band (``[uncertainty] input_band``, part of its id) is checked
+        against that one instead: a sensor holding the input wider than the observer's bounds assume
+        is not guaranteed.
     """
     from etpo.shared.observer import intersects
 
@@ -121,10 +124,12 @@ def reading_guarantee(
             notes.append(
                 f"no reading at t = {off[0]:g} s: the design assumes a check at every multiple of {declared:g} s"
             )
-    if covered_band is not None and input_band > covered_band * (1 + 1e-12):
+    held = design.uncertainty.input_band if design.uncertainty is not None else None
+    covered, whose = (covered_band, "the plant file's") if held is None else (held, "the design's")
+    if covered is not None and input_band > covered * (1 + 1e-12):
         notes.append(
-            f"the input is held up to {input_band:g} off, the plant file's disturbance bound covers {covered_band:g} "
-            "(etpo fit --input-band)"
+            f"the input is held up to {input_band:g} off, {whose} disturbance bound covers {covered:g} "
+            "(etpo fit --input-band; etpo tune --replay re-declares it)"
         )
     if design.system.m and not has_inputs:
         notes.append("the readings carry no input: the observer assumes the design's scenario input")

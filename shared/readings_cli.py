@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from etpo.shared.errors import InputError
+from etpo.shared.input_band import reband
 from etpo.shared.plant_file import PlantFile, load_plant_file
 from etpo.shared.plant_schema import RecordTable
 from etpo.shared.record import Record, RecordColumns, load_record
@@ -89,7 +90,9 @@ def check_same_bounds(design: Design, plant_file: PlantFile) -> None:
     """Refuse a ``--plant-file`` whose declared bounds are not the ones hashed into ``design``.
 
     The guarantee, and the coverage judged with the noise bound, are the design's: a plant file
-    with other bounds would judge the run by assumptions the observer does not make.
+    with other bounds would judge the run by assumptions the observer does not make. A design whose
+    bounds were re-declared for another input band (``etpo tune --replay``) is compared with the
+    plant file's bounds re-declared for the same band (:func:`etpo.shared.input_band.reband`).
 
     Raises
     ------
@@ -97,7 +100,11 @@ def check_same_bounds(design: Design, plant_file: PlantFile) -> None:
         Naming the first ``[uncertainty]`` key that differs (one line).
     """
     ours = {} if design.uncertainty is None else design.uncertainty.to_dict()
-    theirs = {} if plant_file.uncertainty is None else plant_file.uncertainty.to_dict()
+    bounds = plant_file.uncertainty
+    held = None if design.uncertainty is None else design.uncertainty.input_band
+    if bounds is not None and held is not None and bounds.input_band != held:
+        bounds = reband(bounds, held)  # a design tuned to another input band: the same bounds re-declared for it
+    theirs = {} if bounds is None else bounds.to_dict()
     for key in [*ours, *(k for k in theirs if k not in ours)]:
         a, b = ours.get(key), theirs.get(key)
         same = a is not None and b is not None and np.shape(a) == np.shape(b)
@@ -111,7 +118,9 @@ def check_same_bounds(design: Design, plant_file: PlantFile) -> None:
 
 def record_setup(path: str, args: argparse.Namespace, design: Design | None = None) -> RecordSetup:
     """Load the record at ``path`` with the mapping of ``args`` (see the module docstring); with
-    ``design``, a ``--plant-file`` must declare the design's bounds (:func:`check_same_bounds`).
+    ``design``, a ``--plant-file`` must declare the design's bounds (:func:`check_same_bounds`), and
+    without ``--input-band`` the input band is the one the design's bounds cover
+    (``[uncertainty] input_band``), if it declares one.
 
     Raises
     ------
@@ -129,4 +138,8 @@ def record_setup(path: str, args: argparse.Namespace, design: Design | None = No
         inputs if inputs is not None else tuple(table.inputs),
     )
     covered = table.input_band if plant_file is not None and "record" in plant_file.raw else None
-    return RecordSetup(load_record(path, columns), input_band(args, table), plant_file, covered)
+    band = input_band(args, table)
+    held = None if design is None or design.uncertainty is None else design.uncertainty.input_band
+    if args.input_band is None and held is not None:
+        band = held  # the band the design's bounds cover (its id): the sensor keeps what the observer assumes
+    return RecordSetup(load_record(path, columns), band, plant_file, covered)

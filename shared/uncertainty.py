@@ -51,6 +51,10 @@ class Uncertainty:
     x_min, x_max : (n,) ndarray or None
         The declared operating range of the state (``None``: ``0`` and ``inf``). The interval model
         is claimed only inside it; a finite ``x_max`` bounds the sampled monitor's margin.
+    input_band : float or None
+        The band of the held input that ``w_lo``/``w_hi`` cover (they include ``-/+ B_hi input_band``):
+        the sensor may hold the transmitted input up to this far from the true one
+        (:mod:`etpo.shared.input_band` moves it); ``None``: not declared.
     """
 
     A_lo: np.ndarray
@@ -68,6 +72,7 @@ class Uncertainty:
     sample_period: float = 0.0
     x_min: np.ndarray | None = None
     x_max: np.ndarray | None = None
+    input_band: float | None = None
     source: str = field(default="", compare=False)
 
     @classmethod
@@ -160,6 +165,7 @@ class Uncertainty:
             sample_period=float(table.get("sample_period") or 0.0),
             x_min=x_min,
             x_max=x_max,
+            input_band=None if table.get("input_band") is None else float(table["input_band"]),
             source=where,
         )
         u.check(system)
@@ -218,6 +224,8 @@ class Uncertainty:
         if self.x_min is not None and np.any(self.x_min < 0):
             i = int(np.flatnonzero(self.x_min < 0)[0])
             raise ModelError(f"{w}.x_min[{i}] = {self.x_min[i]:g} < 0: a positive system's state is >= 0")
+        if self.input_band is not None and not (np.isfinite(self.input_band) and self.input_band >= 0):
+            raise ModelError(f"{w}.input_band must be a finite number >= 0, got {self.input_band}")
         if not (np.isfinite(self.sample_period) and self.sample_period >= 0):
             raise ModelError(f"{w}.sample_period must be a finite number of seconds >= 0, got {self.sample_period}")
         if self.sample_period > 0 and not np.all(np.isfinite(self.state_max)):
@@ -313,4 +321,6 @@ class Uncertainty:
             v = getattr(self, name)
             if v is not None:
                 out[name] = v.tolist()  # TOML writes inf
+        if self.input_band is not None:
+            out["input_band"] = float(self.input_band)
         return out

@@ -1,0 +1,114 @@
+"""The held input's band: re-declaring the disturbance bound for another band (pure math, no I/O).
+
+The sensor transmits the input only when it moved more than a band ``b`` from the last sent one
+(:class:`~etpo.shared.readings.ReadingTrigger`), and the observer holds the sent input ``u_h``. The
+true plant ``x' = A x + B u + w`` is then ``x' = A x + B u_h + (B (u - u_h) + w)`` with
+``|u - u_h| <= b`` entrywise, and ``B >= 0`` in ``[B_lo, B_hi]``: the held input's error adds at most
+``-/+ B_hi 1 b`` to ``w``. So a declaration whose ``[w_lo, w_hi]`` covers band ``b0``
+(:attr:`~etpo.shared.uncertainty.Uncertainty.input_band`) covers band ``b`` once ``w`` is widened by
+``B_hi 1 (b - b0)`` each way (``b > b0``), or narrowed by ``B_lo 1 (b0 - b)`` (``b < b0``: the part of
+``w`` the declared band provably added is at least ``B_lo 1 b0``, so ``w`` never drops below what the
+declaration's own ``w`` minus that gives). Everything else (model interval, noise, range, prior
+box) is unchanged; the design id hashes the bounds, so another band is another design.
+
+A band at least the input's whole range (:func:`input_range`) means the input is sent once.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from etpo.shared.errors import InputError
+from etpo.shared.uncertainty import Uncertainty
+
+if TYPE_CHECKING:
+    from etpo.shared.design_file import Design
+
+__all__ = ["BAND_FACTORS", "band_grid", "covered_band", "input_range", "reband", "with_input_band"]
+
+#: The factors of the declared band ``etpo tune --replay`` tries (plus the input's whole range).
+BAND_FACTORS = (1.0, 2.0, 4.0, 8.0)
+
+
+def covered_band(bounds: Uncertainty | None) -> float | None:
+    """The held input's band the declared disturbance bound covers (``None``: not declared)."""
+    return None if bounds is None else bounds.input_band
+
+
+def reband(bounds: Uncertainty, band: float) -> Uncertainty:
+    """``bounds`` re-declared for a held input within ``band`` (module docstring).
+
+    Parameters
+    ----------
+    bounds : Uncertainty
+        A declaration; its ``input_band`` (``None``: 0, a ``w`` that covers no held-input error)
+        is the band its ``w_lo``/``w_hi`` cover.
+    band : float
+        The new band, finite and ``>= 0``.
+
+    Returns
+    -------
+    Uncertainty
+        ``w`` widened by ``B_hi 1 (band - b0)`` each way (or narrowed by ``B_lo 1 (b0 - band)``),
+        ``input_band = band``; every other bound is the same.
+
+    Raises
+    ------
+    InputError
+        A negative or non-finite band.
+    """
+    if not (isinstance(band, int | float) and math.isfinite(band) and band >= 0):
+        raise InputError(f"the input band must be a finite number >= 0, got {band!r}")
+    b0 = bounds.input_band or 0.0
+    step = float(band) - b0
+    gain = bounds.B_hi if step >= 0 else bounds.B_lo
+    shift = gain.sum(axis=1) * step
+    return replace(
+        bounds, w_lo=bounds.w_lo - shift, w_hi=bounds.w_hi + shift, input_band=float(band), source=bounds.source
+    )
+
+
+def with_input_band(design: Design, band: float) -> Design:
+    """``design`` with its declared bounds re-declared for ``band`` (:func:`reband`): a new design id.
+
+    The gain's certificate does not involve ``w`` (the observer's error dynamics are ``A - L C``
+    on the interval model), so the gain is kept.
+
+    Raises
+    ------
+    InputError
+        The design declares no bounds (an exactly known plant's ``w`` is 0, it holds no input error),
+        or a bad band.
+    """
+    if design.uncertainty is None:
+        raise InputError("the design declares no [uncertainty] bounds: there is no disturbance bound to hold the input")
+    if design.uncertainty.input_band == band:
+        return design
+    return replace(design, uncertainty=reband(design.uncertainty, band))
+
+
+def input_range(inputs: Iterable[np.ndarray | None]) -> float:
+    """The input's whole range over ``inputs``: the largest ``max - min`` of an entry (0 without inputs).
+
+    A sensor whose band is at least this sends the input once (every later input is within it of the first).
+    """
+    rows = [np.asarray(u, dtype=float).ravel() for u in inputs if u is not None]
+    if not rows:
+        return 0.0
+    U = np.vstack(rows)
+    return float(np.max(U.max(axis=0) - U.min(axis=0)))
+
+
+def band_grid(declared: float, whole: float, factors: Sequence[float] = BAND_FACTORS) -> tuple[float, ...]:
+    """The bands to search: ``declared`` times each factor, then the whole range, sorted, none above ``whole``.
+
+    A band above the whole range sends exactly what the whole range sends, so those are left out;
+    a declared band of 0 gives only ``0`` and the whole range.
+    """
+    cand = {float(declared) * float(f) for f in factors} | ({float(whole)} if whole > 0 else set())
+    return tuple(sorted(b for b in cand if b <= whole or b == float(declared)))
