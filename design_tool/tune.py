@@ -303,14 +303,19 @@ FAMILIES: dict[str, LawFamily] = {
 }
 
 
-def law_design(design: Design, kind: str, value: float, *, mixed_rel: float = MIXED_REL) -> Design:
-    """``design`` with law ``kind`` at parameter ``value`` (the other laws' parameters at their defaults).
+def law_design(
+    design: Design, kind: str, value: float, *, mixed_rel: float = MIXED_REL, input_band: float | None = None
+) -> Design:
+    """``design`` with law ``kind`` at parameter ``value`` (the other laws' parameters at their defaults),
+    its bounds re-declared for ``input_band`` when given (:func:`~etpo.shared.input_band.with_input_band`).
 
     ``relative``: ``alpha = value, beta = 1 + value`` (the design's ``delta`` kept as its guard);
     ``absolute``, ``predictive`` (absolute width; the declared predictor model when the design has one):
     ``delta = value``; ``mixed``: ``delta = value``
     with ``rel = mixed_rel``; ``periodic``: ``period = value``. The gain ``L`` is the design's.
     """
+    if input_band is not None:
+        design = with_input_band(design, input_band)
     base: dict[str, Any] = {"kind": kind, "rule": "positive", "rel": 0.0, "width": "absolute", "period": 0.0}
     v = float(value)
     if kind == "relative":

@@ -21,6 +21,11 @@ transmissions meeting it; the zero-order-hold Luenberger estimate fed periodic s
 (:func:`etpo.benchmarks.accuracy.zoh_luenberger`) is searched the same way on its *error* against
 the truth (the record: against the readings) -- a point estimate, not a guarantee, and labelled so.
 
+On the record every law, the baselines alike, is also searched over the held input's band
+(:func:`etpo.design_tool.tune.default_bands`: the declared 1 V times 1, 2, 4, 8 and the input's whole
+range), each band with the disturbance bound re-declared for it (:mod:`etpo.shared.input_band`); the
+ZOH reference keeps the declared band.
+
 Wire bytes: :mod:`etpo.benchmarks.equal_accuracy_wire` runs the best designs through the packet
 benchmark's lab.
 """
@@ -46,6 +51,7 @@ from etpo.design_tool.tune import (
     Simulated,
     best_point,
     cache_key,
+    default_bands,
     law_design,
     search_scalar,
     tune,
@@ -239,6 +245,8 @@ def _row_law(p: Point | None, verified: bool, outcome_n: int | None) -> dict[str
         "verified": verified,
         "design_id": p.design_id,
     }
+    if p.input_band is not None:
+        row["input_band"] = p.input_band
     if outcome_n:
         row["output_coverage"] = 1.0 - p.violations / outcome_n
     return row
@@ -304,12 +312,16 @@ def run_scenario(scn: AccuracyScenario, *, quick: bool, progress: Progress) -> d
     lo, hi = FAMILIES["periodic"].range(scn.design, scn.runner)
     cap = int(2 * scn.runner.horizon(scn.design) / lo)  # twice what the shortest period sends: beyond, stop
     rows = []
+    bands = default_bands(scn.design, scn.runner)  # the record: every law searched over the same input bands
+    if bands is not None:
+        progress(f"  input bands searched with every law: {', '.join(f'{b:.4g}' for b in bands)}")
     for level in levels:
         spec = scn.spec.with_bound(level)
         progress(f"  level {level:.4g} {scn.unit} ({spec.text})")
         res = tune(
-            scn.design, spec, scn.runner, list(FAMILIES), None, coarse=coarse, refine=refine, cache=cache, max_sends=cap
-        )
+            scn.design, spec, scn.runner, list(FAMILIES), None, coarse=coarse, refine=refine, cache=cache,
+            max_sends=cap, bands=bands,
+        )  # fmt: skip
         zoh_pts = search_scalar(lambda v, s=spec: _zoh_outcome(scn, v, s, cache), lo, hi, coarse, refine, spec, cap)
         zoh_best = best_point(zoh_pts, spec)
         laws = {k: _row_law(lr.best, lr.verified, n_readings) for k, lr in res.laws.items()}
@@ -336,6 +348,7 @@ def run_scenario(scn: AccuracyScenario, *, quick: bool, progress: Progress) -> d
         "title": scn.title,
         "design_id": scn.design.design_id,
         "spec": scn.spec.template(),
+        **({"input_bands": list(bands)} if bands is not None else {}),
         "unit": scn.unit,
         "note": scn.note,
         "rows": rows,
@@ -350,7 +363,7 @@ def _unmeasured(scn: AccuracyScenario, laws: dict[str, Any], cache: dict[Any, An
     for lr in laws.values():
         if lr.best is None:
             continue
-        d = law_design(scn.design, lr.kind, lr.best.value)
+        d = law_design(scn.design, lr.kind, lr.best.value, input_band=lr.best.input_band)
         key = cache_key(d, scn.runner)  # the search's own run of this point
         o = cache[key] if key in cache else scn.runner.run(d)
         half = 0.5 * (o.upper - o.lower)[o.t >= 0.5 * scn.runner.horizon(d)]

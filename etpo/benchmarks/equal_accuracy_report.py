@@ -28,7 +28,8 @@ _HEAD = {
 def _cell(cell: dict[str, Any] | None) -> str:
     if cell is None:
         return "-"
-    return f"{cell['sends']} ({cell['param']} {cell['value']:.3g})"
+    band = f", band {cell['input_band']:.3g}" if "input_band" in cell else ""
+    return f"{cell['sends']} ({cell['param']} {cell['value']:.3g}{band})"
 
 
 def _ratio(row: dict[str, Any], base: str) -> str:
@@ -79,6 +80,13 @@ def accuracy_text(report: dict[str, Any]) -> str:
         lines += [f"## {res['title']}", "", f"Accuracy: `{res['spec']}`, B = each level{unit}."]
         if res["note"]:
             lines.append(f"Note: {res['note']}.")
+        if res.get("input_bands"):
+            bands = ", ".join(f"{b:.3g}" for b in res["input_bands"])
+            lines.append(
+                f"Every law (the baselines too) is searched jointly over the held input's band {{{bands}}}{unit} "
+                "(the declared band x 1, 2, 4, 8 and the input's whole range, where it is sent once); `band`: "
+                "the one each cell chose."
+            )
         lines.append("")
         lines.append("| level | " + " | ".join(heads) + " | best etpo | vs send-on-delta | vs periodic | violations |")
         lines.append("|---" * (len(heads) + 5) + "|")

@@ -63,7 +63,7 @@ def measure_wire(
                 if kind in LAB_SKIP:
                     skipped.setdefault(scn.name, []).append((kind, row["level"], cell["sends"]))
                     continue
-                d = law_design(scn.design, kind, cell["value"])
+                d = law_design(scn.design, kind, cell["value"], input_band=cell.get("input_band"))
                 case = Case(f"acc-{scn.name}-{kind}-{k}", scn.example, d)
                 run = PolicyRun("tuned", f"{kind} {cell['param']} {cell['value']:.4g}", "event")
                 tuning = DeadbandTuning(0.0, 0, 0, 0, (0.0, 0.0))  # no deadband baseline in these plans
@@ -137,7 +137,7 @@ def _record_estimate(scn: AccuracyScenario, row: dict[str, Any], tanks: dict[str
         cell = row["laws"].get(kind)
         if cell is None:
             continue
-        d = law_design(scn.design, kind, cell["value"])
+        d = law_design(scn.design, kind, cell["value"], input_band=cell.get("input_band"))
         rep = r.replay(d)
         payload = sum(len(encode_sample(d.design_id, 1, ev)) for ev in rep.events)
         est.append(
