@@ -71,6 +71,31 @@ def test_reported_counts_are_what_an_independent_run_gives(quick: tuple[dict[str
         assert list(half) == pytest.approx(cell["achieved"], rel=1e-12)
 
 
+def test_record_cells_search_the_input_band_and_replay_to_their_counts(
+    quick: tuple[dict[str, Any], Path], tmp_path: Path
+) -> None:
+    """Every law on the record (the baselines too) was searched over the same input bands; each cell's count
+    and accuracy are what an independent replay of its law, parameter and band gives, with full coverage."""
+    rep, _ = quick
+    res = rep["scenarios"][2]
+    bands = res["input_bands"]
+    assert bands[0] == 1.0 and len(bands) >= 3 and bands == sorted(bands)
+    scn = equal_accuracy._record(tmp_path)
+    row = res["rows"][0]
+    spec = scn.spec.with_bound(row["level"])
+    for kind in FAMILIES:
+        cell = row["laws"][kind]
+        if cell is None:
+            continue
+        assert cell["input_band"] in bands
+        d = law_design(scn.design, kind, cell["value"], input_band=cell["input_band"])
+        assert d.design_id == cell["design_id"]
+        o = scn.runner.run(d)
+        assert o.valid and o.violations == 0 and o.sends == cell["sends"]
+        got = spec.achieved(o.t - o.t[0], o.upper, o.lower, d.system.C, scn.runner.horizon(d))
+        assert list(got) == pytest.approx(cell["achieved"], rel=1e-12) and spec.met(got)
+
+
 def test_the_targets_are_what_the_counts_imply(quick: tuple[dict[str, Any], Path]) -> None:
     rep, _ = quick
     for s in rep["scenarios"]:
