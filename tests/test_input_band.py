@@ -35,7 +35,8 @@ H, BAND, STEP_AT, T_END = 0.1, 0.5, 5.0, 20.0
 
 def _one_tank(band: float = BAND) -> Design:
     """``x' = -x + u + w`` with ``w`` covering exactly a held input within ``band`` (no other disturbance),
-    noise 0.01, no gain, and send-on-delta with a delta so wide that only the input makes it send."""
+    inputs up to 2 (the scenario's, which the sampled margin covers), noise 0.01, no gain, and send-on-delta
+    with a delta so wide that only the input makes it send."""
     bounds = Uncertainty(
         A_lo=np.array([[-1.0]]), A_hi=np.array([[-1.0]]), B_lo=np.array([[1.0]]), B_hi=np.array([[1.0]]),
         w_lo=np.array([-band]), w_hi=np.array([band]), v_abs=np.array([0.01]), v_rel=np.zeros(1),
@@ -43,7 +44,9 @@ def _one_tank(band: float = BAND) -> Design:
         sample_period=H, x_max=np.array([10.0]), input_band=band,
     )  # fmt: skip
     system = PositiveSystem(np.array([[-1.0]]), np.array([[1.0]]), np.array([[1.0]]), name="one")
-    scenario = Scenario(np.array([1.0]), np.array([5.0]), np.array([0.0]), T_END, InputSchedule.constant(np.ones(1), 1))
+    scenario = Scenario(
+        np.array([1.0]), np.array([5.0]), np.array([0.0]), T_END, InputSchedule.constant(np.array([2.0]), 1)
+    )
     law = EventLawConfig(alpha=0.1, beta=1.1, kind="absolute", abs_threshold=100.0)
     bounds.check(system)
     return Design(system, scenario, law, np.zeros((1, 1)), method="lp", uncertainty=bounds)
@@ -216,3 +219,17 @@ def test_tune_cli_reports_the_band_per_law_and_refuses_bad_bands(
     ):
         assert main([*base, "--accuracy", "mean:y1<=3@T/2", "--out", str(out), *extra]) == 2
         assert msg in capsys.readouterr().err
+
+
+def test_a_design_without_a_declared_band_falls_back_to_the_plant_files() -> None:
+    """A design whose bounds do not say which band they cover is checked against the plant file's [record] band."""
+    from dataclasses import replace
+
+    d = _one_tank()
+    legacy = replace(d, uncertainty=replace(d.uncertainty, input_band=None))
+    r = replay(legacy, _one_tank_readings(0.0), period=H, input_band=1.0, covered_band=0.5)
+    assert r.notes == [
+        "the input is held up to 1 off, the plant file's disturbance bound covers 0.5 (etpo fit --input-band; "
+        "etpo tune --replay re-declares it)"
+    ]
+    assert replay(legacy, _one_tank_readings(0.0), period=H, input_band=0.5, covered_band=0.5).notes == []

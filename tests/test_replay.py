@@ -455,15 +455,16 @@ def test_readings_off_the_design_s_check_grid_are_not_guaranteed(tanks, times: l
 
 
 def test_an_input_band_wider_than_the_fitted_one_is_not_covered(tanks, capsys) -> None:
-    """The plant file's disturbance bound covers a held input up to its [record] input_band (1 V):
-    a narrower band is covered, a wider one is named and not guaranteed."""
+    """The design's disturbance bound covers a held input up to its [uncertainty] input_band (1 V, from
+    etpo fit): a narrower band is covered, a wider one is named and not guaranteed."""
     plant, design = tanks
     code, narrow = _replay_json(design, plant, capsys, "--input-band", "0.5")
     assert code == 0 and narrow["guaranteed"] and narrow["not_guaranteed_because"] == []
     code, wide = _replay_json(design, plant, capsys, "--input-band", "2")
     assert code == 1 and not wide["guaranteed"]
     assert wide["not_guaranteed_because"] == [
-        "the input is held up to 2 off, the plant file's disturbance bound covers 1 (etpo fit --input-band)"
+        "the input is held up to 2 off, the design's disturbance bound covers 1 (etpo fit --input-band; "
+        "etpo tune --replay re-declares it)"
     ]
 
 
