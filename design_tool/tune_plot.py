@@ -18,17 +18,26 @@ __all__ = ["levels_figure", "tune_figure"]
 
 
 def tune_figure(result: TuneResult) -> Figure:
-    """Transmissions against ``achieved / bound`` (the worst requirement) of every guaranteed point, per law."""
+    """Transmissions against ``achieved / bound`` (the worst requirement) of every guaranteed point, per law;
+    with an input band search one curve per band, the band each law chose drawn solid, the others faint."""
     fig = Figure(figsize=(7, 4.5))
     ax = fig.add_subplot()
     spec = result.spec
-    for kind, lr in result.laws.items():
-        pts = sorted((p for p in lr.points if p.valid and np.all(np.isfinite(p.achieved))), key=lambda p: p.value)
-        if not pts:
-            continue
-        (line,) = ax.plot([spec.worst_ratio(p.achieved) for p in pts], [p.sends for p in pts], "o-", ms=3, label=kind)
+    for i, (kind, lr) in enumerate(result.laws.items()):
+        color = f"C{i % 10}"
+        pts = [p for p in lr.points if p.valid and np.all(np.isfinite(p.achieved))]
+        bands = list(dict.fromkeys(p.input_band for p in pts))
+        chosen = lr.best.input_band if lr.best is not None else None
+        for band in bands:
+            curve = sorted((p for p in pts if p.input_band == band), key=lambda p: p.value)
+            mine = band == chosen or len(bands) == 1
+            label = kind if band is None or len(bands) == 1 else f"{kind} (input band {band:.3g})"
+            ax.plot(
+                [spec.worst_ratio(p.achieved) for p in curve], [p.sends for p in curve], "o-" if mine else "o:",
+                ms=3, color=color, alpha=1.0 if mine else 0.3, label=label if mine else None,
+            )  # fmt: skip
         if lr.best is not None:
-            ax.plot([spec.worst_ratio(lr.best.achieved)], [lr.best.sends], "*", ms=12, color=line.get_color())
+            ax.plot([spec.worst_ratio(lr.best.achieved)], [lr.best.sends], "*", ms=12, color=color)
     ax.axvline(1.0, color="k", lw=0.8, ls="--")
     ax.set_xscale("log")
     ax.set_yscale("log")

@@ -203,9 +203,18 @@ def test_tune_cli_reports_the_band_per_law_and_refuses_bad_bands(
     rec = example_record("cascaded_tanks") / "estimation.csv"
     base = ["tune", str(design), "--replay", str(rec), "--plant-file", str(plant), "--laws", "absolute", "--quiet"]
     out = tmp_path / "t.toml"
-    assert main([*base, "--accuracy", "mean:y1<=3@T/2", "--out", str(out), "--input-bands", "1,4"]) == 0
+    png = tmp_path / "t.png"
+    argv = [*base, "--accuracy", "mean:y1<=3@T/2", "--out", str(out), "--input-bands", "1,4", "--plot", str(png)]
+    assert main(argv) == 0
     text = capsys.readouterr().out
     assert "absolute: " in text and "at input band 4" in text and "input band 4:" in text
+    assert png.stat().st_size > 10_000
+    assert main([*argv, "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["winner"]["input_band"] == 4.0 and {p["input_band"] for p in s["laws"]["absolute"]["evaluated"]} == {
+        1.0,
+        4.0,
+    }
     tuned = load_design(out)
     assert tuned.uncertainty is not None and tuned.uncertainty.input_band == 4.0
     # The tuned design replays against the plant file it came from (its bounds re-declared for the band).
