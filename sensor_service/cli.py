@@ -170,7 +170,7 @@ def _live_plan(design: Design, plant_id: str, key: str | None, args: argparse.Na
     return _LivePlan(
         validate_key(key or keys.raw_readings, "--source zenoh"),
         None if input_key is None else validate_key(input_key, "--input-key"),
-        input_band(args),
+        input_band(args, design=design),
     )
 
 

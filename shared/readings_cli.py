@@ -70,14 +70,18 @@ def _plant_and_table(args: argparse.Namespace) -> tuple[PlantFile | None, Record
     return plant_file, table
 
 
-def input_band(args: argparse.Namespace, table: RecordTable | None = None) -> float:
-    """``--input-band``, else the ``[record]`` table's (of ``--plant-file``), else 0.
+def input_band(args: argparse.Namespace, table: RecordTable | None = None, design: Design | None = None) -> float:
+    """``--input-band``, else the band ``design``'s bounds cover (``[uncertainty] input_band``: the
+    sensor keeps what the observer assumes), else the ``[record]`` table's (of ``--plant-file``), else 0.
 
     Raises
     ------
     InputError
         If the band is negative or not finite.
     """
+    held = None if design is None or design.uncertainty is None else design.uncertainty.input_band
+    if args.input_band is None and held is not None:
+        return float(held)
     if table is None:
         table = _plant_and_table(args)[1]
     band = table.input_band if args.input_band is None else float(args.input_band)
@@ -138,8 +142,4 @@ def record_setup(path: str, args: argparse.Namespace, design: Design | None = No
         inputs if inputs is not None else tuple(table.inputs),
     )
     covered = table.input_band if plant_file is not None and "record" in plant_file.raw else None
-    band = input_band(args, table)
-    held = None if design is None or design.uncertainty is None else design.uncertainty.input_band
-    if args.input_band is None and held is not None:
-        band = held  # the band the design's bounds cover (its id): the sensor keeps what the observer assumes
-    return RecordSetup(load_record(path, columns), band, plant_file, covered)
+    return RecordSetup(load_record(path, columns), input_band(args, table, design), plant_file, covered)

@@ -242,3 +242,20 @@ def test_a_design_without_a_declared_band_falls_back_to_the_plant_files() -> Non
         "etpo tune --replay re-declares it)"
     ]
     assert replay(legacy, _one_tank_readings(0.0), period=H, input_band=0.5, covered_band=0.5).notes == []
+
+
+def test_every_sensor_source_holds_the_input_to_the_design_band_unless_told(tanks: tuple[Path, Path]) -> None:
+    """The live source and the record replay take their band from one place: the flag, else the design's, else the
+    plant file's [record] band, else 0 (a design without a declared band: today's behaviour)."""
+    import argparse
+
+    from etpo.shared.readings_cli import input_band
+
+    d = load_design(tanks[1])
+    wide = with_input_band(d, 4.0)
+    no_flag = argparse.Namespace(input_band=None, plant_file=None)
+    assert input_band(no_flag, design=wide) == 4.0 and input_band(no_flag, design=d) == 1.0
+    assert input_band(argparse.Namespace(input_band=0.5, plant_file=None), design=wide) == 0.5  # the flag wins
+    assert input_band(no_flag) == 0.0  # no design, no plant file
+    with pytest.raises(InputError, match="--input-band"):
+        input_band(argparse.Namespace(input_band=-1.0, plant_file=None), design=wide)
