@@ -46,6 +46,7 @@ from typing import Any
 import zenoh
 from zenoh import ext
 
+from etpo.observer_service.batch import MAX_BATCH
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
 from etpo.observer_service.exits import until_end_exit
 from etpo.observer_service.items import (
@@ -98,8 +99,10 @@ _NOTICES_PER_S = 10
 #: Items taken without the channel running empty after which freed memory is returned to the OS
 #: (the channel's backlog and what handling it allocated: a flood's, not a steady stream's).
 _BURST_TRIM = 10_000
-#: Items handled between two looks at the timers, so a flood cannot starve them.
-_BATCH = 1000
+#: Items handled between two looks at the timers, so a flood cannot starve them: one batch of the
+#: batch engine. A turn of 1,000 held about one sample per plant at 1,000 plants, so the per-plant
+#: work (its window, its bookkeeping) was paid once per sample (docs/benchmarks.md).
+_BATCH = MAX_BATCH
 #: With ``until_end``, wall seconds without any sample before the service returns: a vanished sensor's
 #: END or STOP may still be on its way, and a sample contradicting an END just taken may follow it.
 _GONE_GRACE = 0.5

@@ -49,6 +49,9 @@ def silent_endpoint() -> Iterator[str]:
     thread = threading.Thread(target=accept, daemon=True)
     thread.start()
     yield f"tcp/127.0.0.1:{server.getsockname()[1]}"
+    # close() alone does not wake a thread blocked in accept() (Linux): each teardown waited the 5 s join.
+    with contextlib.suppress(OSError):
+        server.shutdown(socket.SHUT_RDWR)
     server.close()
     for conn in held:
         conn.close()
