@@ -63,8 +63,9 @@ PROBATION = "probation"
 #: are then refused (``capacity``) or take the slot of the quietest; ``--max-plants`` raises it (a
 #: table of 1,000 kept +13 % of memory after such a flood, 10,000 +39-56 %: docs/benchmarks.md).
 DEFAULT_MAX_PLANTS = 100
-#: Publishers remembered for mapping Zenoh's miss reports to plants (a sensor restart adds one).
-_SOURCES_MAX = 4 * DEFAULT_MAX_PLANTS
+#: Publishers remembered for mapping Zenoh's miss reports to plants, per plant the table holds (a
+#: sensor restart adds one).
+_SOURCES_PER_PLANT = 4
 #: Messages held at most for a plant on probation refused for want of room (the oldest are dropped).
 _HELD_MAX = 256
 #: Plants forgotten or dropped from probation after which a sweep returns freed memory to the OS.
@@ -169,6 +170,9 @@ class ItemHandler:
         #: Arrival time of the batch the engine is applying (what its samples touch the table with).
         self._pending_now: float | None = None
         self._sources: dict[tuple[str, int], str] = {}
+        #: Per plant, the session and publisher last mapped by the batch engine's samples: the publisher
+        #: of one session's in-order samples is mapped once, not read out of every sample again.
+        self._mapped: dict[str, tuple[int | None, tuple[str, int]]] = {}
         self._pids: dict[str, str] = {}
         # Timers: a heap of (wall time, plant id) with the latest due time per plant; an entry
         # that no longer matches its plant's due time is stale and skipped when popped.
@@ -411,6 +415,7 @@ class ItemHandler:
         self.table.remove(pid)
         self._due.pop(pid, None)
         self._history.pop(pid, None)
+        self._mapped.pop(pid, None)
         if self.on_forget is not None:
             self.on_forget(pid)
 
@@ -461,10 +466,11 @@ class ItemHandler:
         returns the publisher's id, ``None`` if the sample carries none."""
         if source is None or source.source_id is None:
             return None
-        sid = (str(source.source_id.zid), int(source.source_id.eid))
+        gid = source.source_id
+        sid = (str(gid.zid), int(gid.eid))
         if sid not in self._sources:
             self._sources[sid] = state.plant_id
-            if len(self._sources) > _SOURCES_MAX:
+            if len(self._sources) > _SOURCES_PER_PLANT * self.max_plants:
                 del self._sources[next(iter(self._sources))]
         return sid
 
@@ -475,7 +481,11 @@ class ItemHandler:
         if self._pending_now is not None:
             self.table.touch(state.plant_id, self._pending_now)
         self.outlet.put(state, payloads)
-        self.remember_source(state, source)
+        mapped = self._mapped.get(state.plant_id)
+        if mapped is None or mapped[0] != state.session_id or mapped[1] not in self._sources:
+            sid = self.remember_source(state, source)
+            if sid is not None:
+                self._mapped[state.plant_id] = (state.session_id, sid)
 
     def publish(self, state: PlantState, messages: list[EstimateMessage]) -> None:
         """Encode and put ``messages`` of ``state`` and reschedule its timers (after anything
