@@ -5,8 +5,10 @@ no Zenoh); this module moves messages between Zenoh and it. Samples are not hand
 callback: the sample subscriber delivers into a Rust-side FIFO channel (``FifoChannel``), so
 Zenoh's receive thread never takes the GIL for a sample, and the main loop, the only thread that
 touches the plants, drains that channel in bulk (one batch for the batch engine) and blocks in its
-``recv`` (GIL released) when it is empty, so a lone sample is handled at once. The rarer messages
-(status, liveliness, miss reports, query replies) still arrive by callback: each appends its item
+``recv`` (GIL released) when it is empty, so a lone sample is handled at once. The replies of a
+history query go into a channel of their own, which the main loop drains after each turn's samples
+(a cache can answer with thousands of samples: no Python runs on Zenoh's threads for them). The
+rarer messages (status, liveliness, miss reports, progress replies) arrive by callback: each appends its item
 to a side queue and puts a *wake* into the same channel (a session-local publisher on a key of the
 sample subscription, :func:`~etpo.shared.qos.wake_publisher`), so the main loop takes it exactly
 where it arrived among the samples. A ticker thread puts a wake every :data:`_TICK` for the timers
@@ -214,6 +216,9 @@ class ObserverService:
         self._wake: Any = None
         #: Marks this process's wakes (an attachment), so that no remote message is taken for one.
         self._token = os.urandom(8)
+        #: The reply channels of the history queries still open (drained by the main loop, see
+        #: :meth:`_take_histories`).
+        self._histories: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._anchors: dict[str, zenoh.Subscriber] = {}
         self._started = 0.0
@@ -240,11 +245,6 @@ class ObserverService:
     def _on_progress(self, reply: zenoh.Reply) -> None:
         if reply.ok is not None:
             self._enqueue((ITEM_PROGRESS, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time(), None))
-
-    def _on_history(self, reply: zenoh.Reply) -> None:
-        if reply.ok is not None:
-            s = reply.ok
-            self._enqueue((ITEM_RECOVERED, str(s.key_expr), s.payload.to_bytes(), time.time(), s.source_info))
 
     def _enqueue(self, item: tuple[int, str, Any, float, Any]) -> None:
         """Append a side item and announce it in the sample channel (it may wait while the channel is full)."""
@@ -276,7 +276,7 @@ class ObserverService:
         """Query the sensor's sample cache of ``state`` (see the module notes); never blocks."""
         self.history_queries += 1
         try:
-            query_history(self.session, PlantKeys.for_plant(state.plant_id).samples, self._on_history)
+            self._histories.append(query_history(self.session, PlantKeys.for_plant(state.plant_id).samples))
         except zenoh.ZError as exc:  # the session is closing; Zenoh's own recovery still runs
             log.info("cannot query the sample cache of %s: %s", state.plant_id, exc)
 
@@ -452,6 +452,8 @@ class ObserverService:
             elif payload == _ITEM_WAKE:
                 handle(self._side.popleft(), more=True)
             s = None
+        if self._histories:
+            taken += self._take_histories(handle, _BATCH - taken, now)
         self._burst += taken
         if self._idle:
             if self._burst >= _BURST_TRIM:
@@ -471,6 +473,27 @@ class ObserverService:
             self._save()
             self._next_save = time.monotonic() + self.checkpoint_every
         return self.until_end and self._done(now)
+
+    def _take_histories(self, handle: Callable[..., None], budget: int, now: float) -> int:
+        """Hand the history replies waiting in the open queries' channels to ``handle`` (at most
+        ``budget``, at least one per query so none starves), after the turn's samples: a reply
+        fills the gap those samples opened, or is dropped as one the plant has. Closed queries
+        are let go. Returns the replies taken."""
+        taken, still = 0, []
+        for replies in self._histories:
+            try:
+                while (reply := replies.try_recv()) is not None:
+                    if reply.ok is not None:
+                        s = reply.ok
+                        handle((ITEM_RECOVERED, str(s.key_expr), s.payload.to_bytes(), now, s.source_info), more=True)
+                    taken += 1
+                    if taken >= budget:
+                        break
+            except zenoh.ZError:  # the query is over and its channel empty
+                continue
+            still.append(replies)
+        self._histories = still
+        return taken
 
     def outcome(self) -> dict[str, Any] | None:
         """How an ``until_end`` run ended: ``{"code": exit code, "why": [one line per plant not 0]}``;

@@ -11,7 +11,8 @@ so that what is measured is what runs:
 - subscribers: ``AdvancedSubscriber`` with history (a late or restarted observer gets the cache)
   and recovery by heartbeat. Not ``detect_late_publishers``, whose cost is per sample (about
   100 us in a bare receiver at 1,000 publishers, docs/benchmarks.md): instead the observer
-  queries one plant's sample cache (:func:`query_history`) when the plant has a new session or gap;
+  queries one plant's sample cache (:func:`query_history`, replies into a channel its main loop
+  drains) when the plant has a new session or gap;
 - the observer's estimate publisher: a plain publisher, reliable, congestion control DROP (an
   estimate is superseded by the next one; a slow consumer must not stall the observer);
 - for an observer of a pattern, a route anchor per plant (:func:`route_anchor`);
@@ -28,6 +29,7 @@ from zenoh import ext
 
 __all__ = [
     "HEARTBEAT_PERIOD",
+    "HISTORY_REPLIES",
     "HISTORY_TIMEOUT",
     "estimate_publisher",
     "query_history",
@@ -42,6 +44,8 @@ __all__ = [
 HEARTBEAT_PERIOD = 0.5
 #: Seconds a history query waits for the caches' replies.
 HISTORY_TIMEOUT = 5.0
+#: Replies a history query's channel holds before the caches' replies wait (the main loop drains it).
+HISTORY_REPLIES = 4096
 
 
 def stream_publisher(session: zenoh.Session, key: str, *, cache: int) -> Any:
@@ -76,15 +80,18 @@ def estimate_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     )
 
 
-def query_history(session: zenoh.Session, key: str, callback: Callable[[zenoh.Reply], None]) -> None:
-    """Ask every AdvancedPublisher cache on ``key`` for what it holds; returns at once.
+def query_history(session: zenoh.Session, key: str) -> Any:
+    """Ask every AdvancedPublisher cache on ``key`` for what it holds; returns at once with the
+    replies' channel (Rust-side, :data:`HISTORY_REPLIES` deep: no Python runs on Zenoh's threads
+    for a reply). Its ``try_recv`` gives a reply, ``None`` while the query is open and nothing
+    is waiting, and raises ``zenoh.ZError`` once the query is over and every reply was taken.
 
     A cache answers on ``<key>/@adv/...`` with replies on ``key`` (carrying their source info), so
     the query accepts replies on any key, from every cache, unconsolidated.
     """
-    session.get(
+    return session.get(
         f"{key}/@adv/**",
-        callback,
+        zenoh.handlers.FifoChannel(HISTORY_REPLIES),
         target=zenoh.QueryTarget.ALL,
         consolidation=zenoh.ConsolidationMode.NONE,
         accept_replies=zenoh.ReplyKeyExpr.ANY,

@@ -14,6 +14,7 @@ import argparse
 import json
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -22,10 +23,14 @@ from service_procs import ServiceProcess, free_port
 from stream_helpers import design_fixture, events_fixture, offline_estimate, sample_message, status_message
 from zenoh import ext
 
+import etpo.observer_service.service as service_module
+from etpo.benchmarks.inproc import CallbackSample, RecordingChannel, RecordingSession
 from etpo.observer_service.items import ITEM_ALIVE, ITEM_RECOVERED, ITEM_SAMPLE, ITEM_STATUS, ItemHandler
+from etpo.observer_service.service import ObserverService
 from etpo.shared.design_file import save_design
 from etpo.shared.keys import PlantKeys
 from etpo.shared.qos import stream_publisher
+from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry
 from etpo.shared.wire import SensorState
 from etpo.shared.zenoh_session import config_from_args, open_session
@@ -105,6 +110,72 @@ def test_replies_of_a_replaced_session_or_garbage_are_dropped_unseen(design, eve
     items.handle((ITEM_RECOVERED, KEY.samples, b"\x93garbage", 0.0, None))
     s = items.plants["academic"].summary()
     assert s["received"] == {"accepted": 0} and items.recovered == 0
+
+
+class _Replies:
+    """A history query's reply channel as Zenoh's: replies, ``None`` while open and empty, then closed."""
+
+    def __init__(self, payloads: list[bytes]) -> None:
+        self.waiting = [_Reply(CallbackSample(KEY.samples, p)) for p in payloads]
+        self.open = True
+
+    def try_recv(self) -> _Reply | None:
+        if self.waiting:
+            return self.waiting.pop(0)
+        if self.open:
+            return None
+        raise zenoh.ZError("channel is empty and closed")
+
+
+@dataclass
+class _Reply:
+    ok: CallbackSample | None
+
+
+class _AnsweringSession(RecordingSession):
+    """A session whose history queries are answered by the channels in ``answers``, in order."""
+
+    def __init__(self, answers: list[_Replies]) -> None:
+        super().__init__()
+        self.answers = answers
+
+    def get(self, selector: str, handler: object, **_: object) -> _Replies:
+        self.queries.append(selector)
+        return self.answers.pop(0)
+
+
+@pytest.mark.parametrize("batched", [True, False])
+def test_the_main_loop_drains_the_replies_channel_after_its_samples_and_lets_it_go_when_over(
+    design, events, batched, monkeypatch
+) -> None:
+    """No callback: the turn after the query takes the replies from their channel; a closed, empty
+    channel is let go; a turn takes at most its batch of replies (at least one per open query)."""
+    early, live = events[:5], events[5:]
+    replies = _Replies([sample_message(design, SID, ev) for ev in early[:2]])
+    svc = ObserverService(
+        _AnsweringSession([replies]), design, PlantKeys.for_pattern("etpo/*/y"), publish_rate=0.0,  # type: ignore[arg-type]
+        gap_timeout=30.0, telemetry=NullTelemetry(), stop=StopFlag(), batched=batched,
+    )  # fmt: skip
+    channel = RecordingChannel().attach(svc)
+    svc.items.handle((ITEM_ALIVE, KEY.alive_session(SID), True, 0.0, None))
+    svc.items.handle((ITEM_STATUS, KEY.status, status_message(design, SensorState.START, SID), 0.0, None))
+    for ev in live[:3]:
+        channel.sample(KEY.samples, sample_message(design, SID, ev))
+    svc._step(channel, None)  # the samples open a gap; the turn asks the sensor's cache
+    plant = svc.plants["academic"]
+    assert svc.history_queries == 1 and len(svc._histories) == 1 and plant.summary()["applied"] == 0
+    monkeypatch.setattr(service_module, "_BATCH", 1)
+    svc._step(channel, None)  # one reply per turn at this batch size
+    assert len(replies.waiting) == 1 and plant.summary()["received"] == {"accepted": 4}
+    replies.waiting += [_Reply(CallbackSample(KEY.samples, sample_message(design, SID, ev))) for ev in early[2:]]
+    replies.open = False
+    for _ in range(4):  # the four replies waiting, one per turn
+        svc._step(channel, None)
+    assert len(svc._histories) == 1  # not seen closed yet
+    svc._step(channel, None)
+    assert svc._histories == []  # over and empty: let go
+    s = plant.summary()
+    assert (s["applied"], s["gaps"], s["lost"]) == (8, 1, 0) and svc.items.recovered == len(early)
 
 
 # -- through a router ------------------------------------------------------------------------------

@@ -14,6 +14,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+import zenoh
+
 __all__ = ["CallbackSample", "RecordingChannel", "RecordingPublisher", "RecordingSession"]
 
 
@@ -31,6 +33,13 @@ class RecordingPublisher:
 
     def undeclare(self) -> None:
         pass
+
+
+class _NoReplies:
+    """The reply channel of a query that is over with no reply (``try_recv`` raises as Zenoh's does)."""
+
+    def try_recv(self) -> None:
+        raise zenoh.ZError("channel is empty and closed")
 
 
 @dataclass
@@ -55,8 +64,10 @@ class RecordingSession:
     def declare_publisher(self, key: str, **_: Any) -> RecordingPublisher:
         return RecordingPublisher(self.sent.setdefault(key, []), self.stamps)
 
-    def get(self, selector: str, handler: Any, **_: Any) -> None:
+    def get(self, selector: str, handler: Any, **_: Any) -> _NoReplies:
+        """A query nobody answers: its reply channel is over at once."""
         self.queries.append(selector)
+        return _NoReplies()
 
     def put(self, key: str, payload: bytes, **_: Any) -> None:
         """A plant not yet vouched for gets no publisher: its estimates are put on the session."""
