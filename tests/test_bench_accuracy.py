@@ -79,7 +79,7 @@ def test_record_cells_search_the_input_band_and_replay_to_their_counts(
     rep, _ = quick
     res = rep["scenarios"][2]
     bands = res["input_bands"]
-    assert bands[0] == 1.0 and len(bands) >= 3 and bands == sorted(bands)
+    assert bands[0] == 1.0 and len(bands) == 2 and bands == sorted(bands)  # --quick: declared band, whole range
     scn = equal_accuracy._record(tmp_path)
     row = res["rows"][0]
     spec = scn.spec.with_bound(row["level"])

@@ -15,10 +15,10 @@ Scenarios (:func:`make_scenarios`):
 Accuracy levels are fixed per scenario in its own unit, from loose to a little above the tightest
 any law can reach there (Example 1: x2's half-width after ``T/2`` is 0.0084 whatever is sent; the
 record: 1.47 V with every reading sent periodically, the noise bound being 0.54 V); ``--quick``
-runs the second level only (:data:`QUICK_LEVEL`). At each level every law
-is searched with :func:`etpo.design_tool.tune.tune` (one run cache per scenario) for the fewest
-transmissions meeting it; the zero-order-hold Luenberger estimate fed periodic samples
-(:func:`etpo.benchmarks.accuracy.zoh_luenberger`) is searched the same way on its *error* against
+runs the second level only (:data:`QUICK_LEVEL`; on the record, the declared band and the whole
+range only). At each level every law is searched with :func:`etpo.design_tool.tune.tune` (one run
+cache per scenario) for the fewest transmissions meeting it; the zero-order-hold Luenberger estimate
+fed periodic samples (:func:`etpo.benchmarks.accuracy.zoh_luenberger`) is searched the same way on its *error* against
 the truth (the record: against the readings) -- a point estimate, not a guarantee, and labelled so.
 
 On the record every law, the baselines alike, is also searched over the held input's band
@@ -313,6 +313,8 @@ def run_scenario(scn: AccuracyScenario, *, quick: bool, progress: Progress) -> d
     cap = int(2 * scn.runner.horizon(scn.design) / lo)  # twice what the shortest period sends: beyond, stop
     rows = []
     bands = default_bands(scn.design, scn.runner)  # the record: every law searched over the same input bands
+    if bands is not None and quick:
+        bands = tuple(sorted({bands[0], bands[-1]}))  # the smoke test: the declared band and the whole range
     if bands is not None:
         progress(f"  input bands searched with every law: {', '.join(f'{b:.4g}' for b in bands)}")
     for level in levels:
