@@ -6,9 +6,10 @@ true plant ``x' = A x + B u + w`` is then ``x' = A x + B u_h + (B (u - u_h) + w)
 ``|u - u_h| <= b`` entrywise, and ``B >= 0`` in ``[B_lo, B_hi]``: the held input's error adds at most
 ``-/+ B_hi 1 b`` to ``w``. So a declaration whose ``[w_lo, w_hi]`` covers band ``b0``
 (:attr:`~etpo.shared.uncertainty.Uncertainty.input_band`) covers band ``b`` once ``w`` is widened by
-``B_hi 1 (b - b0)`` each way (``b > b0``), or narrowed by ``B_lo 1 (b0 - b)`` (``b < b0``: the part of
-``w`` the declared band provably added is at least ``B_lo 1 b0``, so ``w`` never drops below what the
-declaration's own ``w`` minus that gives). Everything else (model interval, noise, range, prior
+``B_hi 1 (b - b0)`` each way (``b > b0``), or narrowed by ``B_lo 1 (b0 - b)`` (``b < b0``: a ``w`` that
+covers band ``b0`` holds ``-/+ B_lo 1 b0`` at least -- :meth:`Uncertainty.check
+<etpo.shared.uncertainty.Uncertainty.check>` refuses a thinner one -- so what is left still covers the
+rest of the disturbance and the smaller band). Everything else (model interval, noise, range, prior
 box) is unchanged; the design id hashes the bounds, so another band is another design.
 
 A band at least the input's whole range (:func:`input_range`) means the input is sent once.
@@ -68,9 +69,16 @@ def reband(bounds: Uncertainty, band: float) -> Uncertainty:
     step = float(band) - b0
     gain = bounds.B_hi if step >= 0 else bounds.B_lo
     shift = gain.sum(axis=1) * step
-    return replace(
+    out = replace(
         bounds, w_lo=bounds.w_lo - shift, w_hi=bounds.w_hi + shift, input_band=float(band), source=bounds.source
     )
+    if np.any(out.w_lo > out.w_hi):  # a declaration too thin for its own band (Uncertainty.check refuses it)
+        i = int(np.flatnonzero(out.w_lo > out.w_hi)[0])
+        raise InputError(
+            f"cannot re-declare the bounds for input band {band:g}: w[{i}] would be "
+            f"[{out.w_lo[i]:g}, {out.w_hi[i]:g}]; the declared w is narrower than its band {b0:g} allows"
+        )
+    return out
 
 
 def with_input_band(design: Design, band: float) -> Design:

@@ -87,7 +87,10 @@ def query_history(session: zenoh.Session, key: str) -> Any:
     is waiting, and raises ``zenoh.ZError`` once the query is over and every reply was taken.
 
     A cache answers on ``<key>/@adv/...`` with replies on ``key`` (carrying their source info), so
-    the query accepts replies on any key, from every cache, unconsolidated.
+    the query accepts replies on any key, from every cache, unconsolidated. A full channel makes
+    the caches' replies wait: a cache in another session waits for the main loop to drain it, but
+    one held by ``session`` itself answers inside this call, which then blocks for good beyond
+    :data:`HISTORY_REPLIES` samples (no etpo service shares its session with a sensor's cache).
     """
     return session.get(
         f"{key}/@adv/**",

@@ -226,6 +226,18 @@ class Uncertainty:
             raise ModelError(f"{w}.x_min[{i}] = {self.x_min[i]:g} < 0: a positive system's state is >= 0")
         if self.input_band is not None and not (np.isfinite(self.input_band) and self.input_band >= 0):
             raise ModelError(f"{w}.input_band must be a finite number >= 0, got {self.input_band}")
+        if self.input_band:
+            # A w that covers the held input's error up to input_band holds -/+ B 1 input_band at least:
+            # narrower, it contradicts its own declaration (and re-declaring it for a smaller band would cross it).
+            held = self.B_lo.sum(axis=1) * self.input_band
+            thin = self.w_hi - self.w_lo < 2.0 * held - _TOL * (1.0 + np.abs(self.w_hi) + np.abs(self.w_lo))
+            if np.any(thin):
+                i = int(np.flatnonzero(thin)[0])
+                raise ModelError(
+                    f"{w}: w_lo[{i}] = {self.w_lo[i]:g} .. w_hi[{i}] = {self.w_hi[i]:g} is narrower than the held "
+                    f"input alone moves x{i + 1}' (-/+ {held[i]:g}: B_lo 1 input_band = {self.input_band:g}); "
+                    "a w that covers the input band includes it"
+                )
         if not (np.isfinite(self.sample_period) and self.sample_period >= 0):
             raise ModelError(f"{w}.sample_period must be a finite number of seconds >= 0, got {self.sample_period}")
         if self.sample_period > 0 and not np.all(np.isfinite(self.state_max)):

@@ -259,3 +259,22 @@ def test_every_sensor_source_holds_the_input_to_the_design_band_unless_told(tank
     assert input_band(no_flag) == 0.0  # no design, no plant file
     with pytest.raises(InputError, match="--input-band"):
         input_band(argparse.Namespace(input_band=-1.0, plant_file=None), design=wide)
+
+
+def test_a_w_thinner_than_its_own_input_band_is_refused_and_never_re_declared() -> None:
+    """A declaration saying its w covers a held input within 0.5 (B = 1) must hold -/+ 0.5 at least: w = +-0.1
+    contradicts it (found by an outside review: narrowing it for band 0 gave w = [0.4, -0.4], an empty set)."""
+    from dataclasses import replace
+
+    from etpo.shared.errors import ModelError
+
+    d = _one_tank()
+    thin = replace(d.uncertainty, w_lo=np.array([-0.1]), w_hi=np.array([0.1]))
+    with pytest.raises(ModelError, match=r"narrower than the held input alone .*input_band = 0\.5"):
+        thin.check(d.system)
+    with pytest.raises(InputError, match=r"narrower than its band 0\.5 allows"):
+        with_input_band(replace(d, uncertainty=thin), 0.0)  # not checked (made in code): refused all the same
+    exact = replace(d.uncertainty, w_lo=np.array([-0.5]), w_hi=np.array([0.5]))  # just wide enough: accepted
+    exact.check(d.system)
+    narrowed = reband(exact, 0.0)
+    assert narrowed.w_lo[0] == pytest.approx(0.0) and narrowed.w_hi[0] == pytest.approx(0.0)
