@@ -32,6 +32,7 @@ from etpo.shared.design_file import save_design
 from etpo.shared.sensor_core import SampleSource
 from etpo.shared.wire import (
     PROTOCOL_VERSION,
+    EstimateStatus,
     SensorState,
     SensorStatus,
     WireError,
@@ -173,6 +174,10 @@ def test_thousands_of_bad_payloads_through_a_running_observer(design, tmp_path: 
         observer = lab.observer("o", design_path, "--plants", "etpo/*/y", "--max-plants", "4")
         sensor = lab.sensor("s", design_path, "--plant-id", "fz", "--speed", "2")
         sensor.wait_for_line("publishing", 30)
+        # The observer follows the sensor's session before the flood: without a key, a forged sample of an
+        # invented session that came first would be followed instead, and the real START then raise the
+        # conflict alarm (tests/test_attacks17.py); this test is about surviving garbage, not that race.
+        lab.recorder.wait_for("fz", design, lambda m: m.status == EstimateStatus.GUARANTEED, 30)
         session = lab.session
         rng = random.Random(4)
         did = design_id_bytes(design.design_id)
