@@ -78,6 +78,17 @@ def tanks(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 
 @pytest.fixture
+def tune_record(tanks: tuple[Path, Path]) -> list[str]:
+    """``etpo tune`` of the ``tanks`` design on the shipped record with its plant file, send-on-delta only,
+    quiet: the command line the tune tests add their accuracy and outputs to."""
+    from etpo.resources import example_record
+
+    plant, design = tanks
+    record = example_record("cascaded_tanks") / TANKS_RECORD_NAME
+    return ["tune", str(design), "--replay", str(record), "--plant-file", str(plant), "--laws", "absolute", "--quiet"]
+
+
+@pytest.fixture
 def lab(tmp_path: Path, design: Any) -> Iterator[Lab]:
     """A fault lab (tests/fault_lab.py) in ``tmp_path`` with the requesting module's ``design`` saved as
     ``design.toml``; closed after the test (a module with a lab of its own defines ``lab`` itself)."""

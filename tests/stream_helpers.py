@@ -10,11 +10,16 @@ from __future__ import annotations
 
 import pytest
 
+from etpo.benchmarks.inproc import RecordingSession
 from etpo.demo import example_design
+from etpo.observer_service.service import ObserverService
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import Event
+from etpo.shared.keys import PlantKeys
 from etpo.shared.observer import BracketObserver, Estimate
 from etpo.shared.sensor_core import SampleSource
+from etpo.shared.shutdown import StopFlag
+from etpo.shared.telemetry import NullTelemetry
 from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
 
 __all__ = ["design_fixture", "events_fixture", "offline_estimate", "sample_message", "status_message"]
@@ -51,3 +56,17 @@ def offline_estimate(design: Design, events: list[Event], t_end: float) -> Estim
     for ev in events:
         obs.apply(ev.t, ev.y)
     return obs.estimate(t_end)
+
+
+def recorded_observer(design: Design, session: RecordingSession | None = None, **kw: object) -> ObserverService:
+    """An observer service of ``etpo/*/y`` on a recording session (no network), no telemetry; ``kw``
+    overrides the service's settings (default ``publish_rate=0``, ``gap_timeout=30``)."""
+    settings: dict[str, object] = {"publish_rate": 0.0, "gap_timeout": 30.0, **kw}
+    return ObserverService(
+        RecordingSession() if session is None else session,  # type: ignore[arg-type]
+        design,
+        PlantKeys.for_pattern("etpo/*/y"),
+        telemetry=NullTelemetry(),
+        stop=StopFlag(),
+        **settings,  # type: ignore[arg-type]
+    )

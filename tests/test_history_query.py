@@ -20,17 +20,22 @@ import numpy as np
 import pytest
 import zenoh
 from service_procs import ServiceProcess, free_port
-from stream_helpers import design_fixture, events_fixture, offline_estimate, sample_message, status_message
+from stream_helpers import (
+    design_fixture,
+    events_fixture,
+    offline_estimate,
+    recorded_observer,
+    sample_message,
+    status_message,
+)
 from zenoh import ext
 
 import etpo.observer_service.service as service_module
 from etpo.benchmarks.inproc import CallbackSample, RecordingChannel, RecordingSession
 from etpo.observer_service.items import ITEM_ALIVE, ITEM_RECOVERED, ITEM_SAMPLE, ITEM_STATUS, ItemHandler
-from etpo.observer_service.service import ObserverService
 from etpo.shared.design_file import save_design
 from etpo.shared.keys import PlantKeys
 from etpo.shared.qos import stream_publisher
-from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry
 from etpo.shared.wire import SensorState
 from etpo.shared.zenoh_session import config_from_args, open_session
@@ -152,10 +157,7 @@ def test_the_main_loop_drains_the_replies_channel_after_its_samples_and_lets_it_
     channel is let go; a turn takes at most its batch of replies (at least one per open query)."""
     early, live = events[:5], events[5:]
     replies = _Replies([sample_message(design, SID, ev) for ev in early[:2]])
-    svc = ObserverService(
-        _AnsweringSession([replies]), design, PlantKeys.for_pattern("etpo/*/y"), publish_rate=0.0,  # type: ignore[arg-type]
-        gap_timeout=30.0, telemetry=NullTelemetry(), stop=StopFlag(), batched=batched,
-    )  # fmt: skip
+    svc = recorded_observer(design, _AnsweringSession([replies]), batched=batched)
     channel = RecordingChannel().attach(svc)
     svc.items.handle((ITEM_ALIVE, KEY.alive_session(SID), True, 0.0, None))
     svc.items.handle((ITEM_STATUS, KEY.status, status_message(design, SensorState.START, SID), 0.0, None))

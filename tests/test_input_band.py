@@ -195,13 +195,10 @@ def test_the_tuner_picks_a_wider_band_when_cheaper_and_no_grid_point_is_cheaper(
 
 
 def test_tune_cli_reports_the_band_per_law_and_refuses_bad_bands(
-    tmp_path: Path, capsys: Any, tanks: tuple[Path, Path]
+    tmp_path: Path, capsys: Any, tune_record: list[str]
 ) -> None:
-    from etpo.resources import example_record
-
-    plant, design = tanks
-    rec = example_record("cascaded_tanks") / "estimation.csv"
-    base = ["tune", str(design), "--replay", str(rec), "--plant-file", str(plant), "--laws", "absolute", "--quiet"]
+    base = tune_record
+    rec, plant = base[base.index("--replay") + 1], base[base.index("--plant-file") + 1]
     out = tmp_path / "t.toml"
     png = tmp_path / "t.png"
     argv = [*base, "--accuracy", "mean:y1<=3@T/2", "--out", str(out), "--input-bands", "1,4", "--plot", str(png)]

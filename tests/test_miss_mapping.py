@@ -9,14 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from stream_helpers import design_fixture, events_fixture, sample_message, status_message
+from stream_helpers import design_fixture, events_fixture, recorded_observer, sample_message, status_message
 
-from etpo.benchmarks.inproc import RecordingSession
 from etpo.observer_service.service import ITEM_MISS, ITEM_SAMPLE, ITEM_STATUS, ObserverService
 from etpo.shared.event_law import Event
-from etpo.shared.keys import PlantKeys
-from etpo.shared.shutdown import StopFlag
-from etpo.shared.telemetry import NullTelemetry
 from etpo.shared.wire import SensorState
 
 SHARED_FIXTURES = (design_fixture, events_fixture)
@@ -37,17 +33,7 @@ class _SourceInfo:
 
 
 def _service(design: Any, plants: int) -> ObserverService:
-    return ObserverService(
-        RecordingSession(),  # type: ignore[arg-type]
-        design,
-        PlantKeys.for_pattern("etpo/*/y"),
-        publish_rate=0.0,
-        gap_timeout=30.0,
-        telemetry=NullTelemetry(),
-        stop=StopFlag(),
-        batched=True,
-        max_plants=plants,
-    )
+    return recorded_observer(design, batched=True, max_plants=plants)
 
 
 def _feed(svc: ObserverService, design: Any, events: list[Event], plants: int, session: int, eid0: int) -> None:

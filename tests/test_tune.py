@@ -163,13 +163,9 @@ def test_the_cli_reports_winner_and_runner_up_writes_the_design_and_the_plot(
 
 
 def test_tune_on_the_record_replays_it_and_exits_1_when_nothing_meets(
-    tmp_path: Path, capsys: Any, tanks: tuple[Path, Path]
+    tmp_path: Path, capsys: Any, tune_record: list[str]
 ) -> None:
-    from etpo.resources import example_record
-
-    plant, design = tanks
-    record = example_record("cascaded_tanks") / "estimation.csv"
-    base = ["tune", str(design), "--replay", str(record), "--plant-file", str(plant), "--laws", "absolute", "--quiet"]
+    base = tune_record
     out = tmp_path / "t.toml"
     assert main([*base, "--accuracy", "mean:y1<=3@T/2", "--out", str(out), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
