@@ -61,15 +61,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="B",
         help="the sensor sends the input when it moves more than B; its error enters the disturbance bound",
     )
+    p.add_argument(
+        "--input-program",
+        action="store_true",
+        help="the record's input is a program the observer knows too (a designed excitation): the plant file's "
+        'scenario input is the record\'s, and the input band is kept around it (input_reference = "program")',
+    )
     p.add_argument("--y-max", type=float, metavar="V", help="the sensor's upper limit (default: detected)")
     p.add_argument("--name", metavar="ID", help="plant id (default: the output file's name)")
 
 
 def plant_document(
-    fit: TwoTankFit, bounds: TwoTankBounds, record: Record, *, name: str, input_band: float
+    fit: TwoTankFit, bounds: TwoTankBounds, record: Record, *, name: str, input_band: float, program: bool = False
 ) -> dict[str, Any]:
     """The plant file of a fit, as a TOML-ready dict (keys the robust observer reads are added when
-    the schema has them: ``sample_period``, ``x_max``)."""
+    the schema has them: ``sample_period``, ``x_max``); with ``program`` the scenario's input is the
+    record's own (times from its first reading), the program the input band is kept around."""
     unc: dict[str, Any] = {
         "A_lo": bounds.A_lo.tolist(),
         "A_hi": bounds.A_hi.tolist(),
@@ -89,6 +96,8 @@ def plant_document(
     # The held input's band w covers is part of the bounds (and of the design id): the sensor holds the
     # input within it, `etpo tune --replay` re-declares w for other bands (etpo.shared.input_band).
     unc["input_band"] = float(input_band)
+    if program:
+        unc["input_reference"] = "program"
     span = float(record.t[-1] - record.t[0])
     x0 = np.clip(np.array(fit.x0), bounds.x0_lo, bounds.x0_hi)
     return {
@@ -103,7 +112,14 @@ def plant_document(
         },
         # The largest input of the record: the observer's sampled margin covers inputs up to the
         # scenario's (every replayed sample carries its own input, held from its time on).
-        "scenario": {"x0": x0.tolist(), "horizon": span, "input": [float(np.max(record.u[:, 0]))]},
+        # With a program, the record's input itself (zero-order hold between readings, as recorded).
+        "scenario": {
+            "x0": x0.tolist(),
+            "horizon": span,
+            "input": {"times": (record.t - record.t[0]).tolist(), "values": record.u[:, :1].tolist()}
+            if program
+            else [float(np.max(record.u[:, 0]))],
+        },
         "uncertainty": unc,
         # The tangent model at the operating point: the predictive law's centre under predictor = "declared".
         "predictor": {"J": bounds.J.tolist(), "B": bounds.B.tolist(), "c": bounds.c.tolist()},
@@ -160,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
 
     fit = fit_two_tank(record, y_max=args.y_max, progress=progress)
     bounds = calibrate(fit, record, safety=args.safety, input_band=args.input_band)
-    doc = plant_document(fit, bounds, record, name=name, input_band=args.input_band)
+    doc = plant_document(fit, bounds, record, name=name, input_band=args.input_band, program=args.input_program)
     parse_plant(doc, str(out), warn=False)  # what is written must load: never a file that `etpo design` refuses
     tmp = out.with_name(out.name + ".tmp")
     try:

@@ -26,6 +26,7 @@ import numpy as np
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import TRIGGER_LATE, Event
+from etpo.shared.input_band import sensor_program
 from etpo.shared.measurement import reading_interval
 from etpo.shared.observer import BracketObserver
 from etpo.shared.predictive import replica_for
@@ -218,7 +219,10 @@ def replay(
     if input_band is None:
         held = None if design.uncertainty is None else design.uncertainty.input_band
         input_band = 0.0 if held is None else held
-    trigger = ReadingTrigger(design.law, sysm.r, sysm.m, input_band=input_band, predictor=replica_for(design))
+    trigger = ReadingTrigger(
+        design.law, sysm.r, sysm.m, input_band=input_band, predictor=replica_for(design),
+        program=sensor_program(design, input_band),
+    )  # fmt: skip
     used: list[Reading] = []
     sent: list[Event | None] = []
     for rd in readings:

@@ -20,6 +20,7 @@ import numpy as np
 
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import Event
+from etpo.shared.input_band import sensor_program
 from etpo.shared.predictive import replica_for
 from etpo.shared.readings import Reading, ReadingTrigger, reading_guarantee
 
@@ -78,7 +79,10 @@ class ReadingSource:
         self.design = design
         self.horizon = float(horizon)
         self.kind = kind
-        self.trigger = ReadingTrigger(design.law, sysm.r, sysm.m, input_band=input_band, predictor=replica_for(design))
+        self.trigger = ReadingTrigger(
+            design.law, sysm.r, sysm.m, input_band=input_band, predictor=replica_for(design),
+            program=sensor_program(design, input_band),
+        )  # fmt: skip
         self._readings = readings
         self._extra = extra_counts
         self._last_y: np.ndarray | None = None

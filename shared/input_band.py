@@ -13,6 +13,12 @@ rest of the disturbance and the smaller band). Everything else (model interval, 
 box) is unchanged; the design id hashes the bounds, so another band is another design.
 
 A band at least the input's whole range (:func:`input_range`) means the input is sent once.
+
+**A known program** (``[uncertainty] input_reference = "program"``): the band is kept around the
+scenario's input schedule ``u_p(t)``, which both sides know, instead of the last sent input: the same
+argument with ``u_h = u_p(t)``. The sensor sends when ``|u - u_p(t)| > b``; a sample whose input is off
+the program by more than ``b`` (:func:`off_program`, the one rule both sides apply to the transmitted
+values) ends it, and the input is held from then on (:func:`program_of` is ``None`` for a held band).
 """
 
 from __future__ import annotations
@@ -29,8 +35,19 @@ from etpo.shared.uncertainty import Uncertainty
 
 if TYPE_CHECKING:
     from etpo.shared.design_file import Design
+    from etpo.shared.plant_file import InputSchedule
 
-__all__ = ["BAND_FACTORS", "band_grid", "covered_band", "input_range", "reband", "with_input_band"]
+__all__ = [
+    "BAND_FACTORS",
+    "band_grid",
+    "covered_band",
+    "input_range",
+    "off_program",
+    "program_of",
+    "reband",
+    "sensor_program",
+    "with_input_band",
+]
 
 #: The factors of the declared band ``etpo tune --replay`` tries (plus the input's whole range).
 BAND_FACTORS = (1.0, 2.0, 4.0, 8.0)
@@ -120,3 +137,40 @@ def band_grid(declared: float, whole: float, factors: Sequence[float] = BAND_FAC
     """
     cand = {float(declared) * float(f) for f in factors} | ({float(whole)} if whole > 0 else set())
     return tuple(sorted(b for b in cand if b <= whole or b == float(declared)))
+
+
+def program_of(design: Design) -> InputSchedule | None:
+    """The input program ``design``'s band is kept around (its scenario's input schedule), or ``None``
+    for a band around the held input (the default, ``input_reference = "held"``)."""
+    bounds = design.uncertainty
+    if bounds is None or bounds.input_reference != "program" or not design.system.m:
+        return None
+    return design.scenario.input
+
+
+def off_program(program: InputSchedule, band: float, t: float, u: np.ndarray) -> bool:
+    """``u``, read at ``t``, is more than ``band`` from the program's ``u_p(t)`` in some entry.
+
+    The sensor's trigger and the observer apply this to the same transmitted ``(t, u)``, so both leave
+    the program at the same sample.
+    """
+    return bool(np.any(np.abs(np.asarray(u, dtype=float).ravel() - program.at(t)) > band))
+
+
+def sensor_program(design: Design, band: float) -> InputSchedule | None:
+    """:func:`program_of` for a sensor that keeps the input within ``band``: under a program the band
+    must be the design's own, since both sides end the program at the first sample off it by that band.
+
+    Raises
+    ------
+    InputError
+        A program with another band.
+    """
+    program = program_of(design)
+    held = None if design.uncertainty is None else design.uncertainty.input_band
+    if program is not None and float(band) != held:
+        raise InputError(
+            f"input band {band:g}: the design keeps its input band around its input program, so the sensor "
+            f"must keep the design's own ({held:g})"
+        )
+    return program

@@ -42,6 +42,7 @@ import numpy as np
 from etpo.shared import laws
 from etpo.shared.assumptions import AssumptionMonitor
 from etpo.shared.event_law import drive_edges
+from etpo.shared.input_band import off_program, program_of
 from etpo.shared.law_dynamics import (
     bounds_of,
     check_period,
@@ -176,6 +177,10 @@ class BracketObserver:
         self._c: list[Any] = self._holding([0.0] * (2 * n + p))  # no drive before the first sample
         self.samples_applied = 0
         self._input_held = False
+        # The input program the sensor keeps its input band around (None: the held input; ended by a
+        # sample off it, as on the sensor: etpo.shared.input_band).
+        self._program = program_of(design)
+        self._input_band = 0.0 if design.uncertainty is None else float(design.uncertainty.input_band or 0.0)
         bounds = bounds_of(design)
         self._bounds = bounds
         self._predictive = laws.predictive(self.law)
@@ -503,17 +508,30 @@ class BracketObserver:
         """
         self.advance(t_k, check_at_t=False)
         if u_k is not None:
-            self._hold_input(u_k)
+            u = self._checked_input(u_k)
+            if self._program is None or off_program(self._program, self._input_band, t_k, u):
+                self._hold_input(u)
         if self._robust:
             self._intersect(y_k)
         self.hold(y_k)
         self.samples_applied += 1
 
-    def _hold_input(self, u_k: np.ndarray) -> None:
+    def _checked_input(self, u_k: np.ndarray) -> np.ndarray:
         m = self.inputs.m
         u = np.asarray(u_k, dtype=float).ravel()
         if u.shape != (m,) or not np.all(np.isfinite(u)) or np.any(u < 0):
             raise ValueError(f"a transmitted input must be {m} finite numbers >= 0, got {np.asarray(u_k).tolist()}")
+        return u
+
+    @property
+    def on_program(self) -> bool:
+        """The input band is still kept around the design's input program (``input_reference = "program"``)."""
+        return self._program is not None
+
+    def _hold_input(self, u: np.ndarray) -> None:
+        """Hold the checked input ``u`` from :attr:`t` on (a program, if any, ends)."""
+        m = self.inputs.m
+        self._program = None
         if self._band is not None and self._band.margin.any():
             for i in np.flatnonzero(u > self._band.u_max):  # the sampled margin was proven for u <= u_max
                 self.assumptions.record(
@@ -576,6 +594,7 @@ class BracketObserver:
             **({"qo": [[complex(v).real, complex(v).imag] for v in self._qo]} if self._open is not None else {}),
             "y_held": list(self._y),
             "samples_applied": self.samples_applied,
+            **({"u_held": self.inputs.values[0].tolist()} if self._input_held else {}),
             **({"offset": self._offset.tolist()} if self._predictive else {}),
             **({"t_sample": self._t_sample} if self.dynamics.p else {}),
             **({"c": [[complex(v).real, complex(v).imag] for v in self._c]} if self._holds_checks else {}),
@@ -595,6 +614,8 @@ class BracketObserver:
         """
         n, r = design.system.n, design.system.r
         obs = cls(design, xhat0=_finite(data["upper"], n), xlow0=_finite(data["lower"], n), t0=float(data["t"]))
+        if "u_held" in data:  # a transmitted input held (older snapshots: the scenario's, as they were)
+            obs._hold_input(obs._checked_input(np.asarray(data["u_held"], dtype=float)))
         if int(data["samples_applied"]) > 0:
             if obs._predictive:  # the offset belongs to the last sample's time, not the snapshot's
                 obs._offset = np.array(data["offset"], dtype=float).reshape(r)

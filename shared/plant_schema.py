@@ -398,6 +398,14 @@ class UncertaintyTable(StrictTable):
         default_text="none (the plant file's `[record] input_band`, if any, is the covered band)",
         example="input_band = 1.0",
     )
+    input_reference: Literal["held", "program"] | None = key(
+        "What the input band is kept around: `held`, the last transmitted input; `program`, the `[scenario] "
+        "input` schedule, a program both the sensor and the observer know (a designed excitation, a recipe), "
+        "until a sample's input leaves it by more than `input_band` (then the held input). Hashed into the design id",
+        default=None,
+        default_text='"held"',
+        example='input_reference = "program"',
+    )
 
     def table(self) -> dict[str, Any]:
         """The given keys, as :meth:`etpo.shared.uncertainty.Uncertainty.declare` reads them."""

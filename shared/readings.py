@@ -10,7 +10,8 @@ implementation the sensor service and ``etpo simulate --replay`` share:
 - a reading outside the band of the last *sent* one (:func:`etpo.shared.event_law.band`) is sent
   (``lower``/``upper``; ``late`` if the minimum inter-event time held it back);
 - a reading whose input moved more than ``input_band`` from the last sent input is sent
-  (``input``), so the observer never assumes an input it has not received.
+  (``input``), so the observer never assumes an input it has not received; under a known input
+  program, one more than ``input_band`` off the program instead (:mod:`etpo.shared.input_band`).
 
 A live source can deliver anything: a reading with a non-finite value, the wrong number of
 outputs or inputs, or a time that does not increase is counted in :class:`ReadingStats` by
@@ -41,10 +42,12 @@ from etpo.shared.event_law import (
     band,
     violation,
 )
+from etpo.shared.input_band import off_program
 from etpo.shared.record import Record
 
 if TYPE_CHECKING:
     from etpo.shared.design_file import Design
+    from etpo.shared.plant_file import InputSchedule
     from etpo.shared.uncertainty import Uncertainty
 
 __all__ = [
@@ -243,6 +246,12 @@ class ReadingTrigger:
     deadband : float, optional
         The deadband policy instead of the law's band: ``y_k -/+ deadband``, reason ``deadband``, no
         minimum inter-event time (the simulator's ``--policy deadband``).
+    predictor : BandPredictor, optional
+        A predictive law's replica of the observer (its band at a time).
+    program : InputSchedule, optional
+        The input program the input band is kept around (:func:`~etpo.shared.input_band.program_of`):
+        an input is sent when it is more than ``input_band`` off the program; a sent input that is off
+        it ends the program, and the band is kept around the last sent input from then on.
     """
 
     def __init__(
@@ -254,6 +263,7 @@ class ReadingTrigger:
         input_band: float = 0.0,
         deadband: float | None = None,
         predictor: BandPredictor | None = None,
+        program: InputSchedule | None = None,
     ) -> None:
         if not math.isfinite(input_band) or input_band < 0:
             raise ValueError(f"input_band must be finite and >= 0, got {input_band}")
@@ -273,6 +283,8 @@ class ReadingTrigger:
         self._t_sent = -math.inf
         self._band: tuple[np.ndarray, np.ndarray] | None = None
         self._u_sent: np.ndarray | None = None
+        #: The input program the band is kept around; ``None``: the last sent input (or the program ended).
+        self.program = program
         self._late = False
 
     @property
@@ -330,6 +342,8 @@ class ReadingTrigger:
             self._band = band(self.law, rd.y) if self.predictor is None else (rd.y, rd.y)
         if rd.u is not None:
             self._u_sent = rd.u
+            if self.program is not None and off_program(self.program, self.input_band, rd.t, rd.u):
+                self.program = None  # the observer holds this input from here on: so does the band
         self._late = False
         self.stats.sent[REASON_NAMES[reason]] += 1
         event = Event(self._seq, rd.t, rd.y, reason, output, rd.u)
@@ -344,7 +358,9 @@ class ReadingTrigger:
         if not laws.has_band(self.law) and rd.t - self._t_sent >= self.law.period * (1 - 1e-9):
             crossed = TRIGGER_PERIODIC, -1
         moved = rd.u is not None and (
-            self._u_sent is None or bool(np.any(np.abs(rd.u - self._u_sent) > self.input_band))
+            off_program(self.program, self.input_band, rd.t, rd.u)
+            if self.program is not None
+            else self._u_sent is None or bool(np.any(np.abs(rd.u - self._u_sent) > self.input_band))
         )
         if crossed is None and not moved and not self._late:
             return None, -1

@@ -112,7 +112,11 @@ def check_same_bounds(design: Design, plant_file: PlantFile) -> None:
     for key in [*ours, *(k for k in theirs if k not in ours)]:
         a, b = ours.get(key), theirs.get(key)
         same = a is not None and b is not None and np.shape(a) == np.shape(b)
-        if not (same and np.allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=0, equal_nan=True)):
+        if same and (isinstance(a, str) or isinstance(b, str)):
+            same = a == b  # input_reference
+        elif same:
+            same = np.allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=0, equal_nan=True)
+        if not same:
             raise InputError(
                 f"--plant-file {plant_file.source}: uncertainty.{key} differs from the design's "
                 f"({b if b is not None else 'absent'} vs {a if a is not None else 'absent'}): make the design from "

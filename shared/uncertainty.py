@@ -21,7 +21,10 @@ import numpy as np
 from etpo.shared.errors import ModelError
 from etpo.shared.model import PositiveSystem, metzler_violations
 
-__all__ = ["Uncertainty"]
+__all__ = ["INPUT_REFERENCES", "Uncertainty"]
+
+#: What the held input's band is kept around (``[uncertainty] input_reference``).
+INPUT_REFERENCES = ("held", "program")
 
 #: Round-off allowed when the nominal matrix is compared with its declared bounds.
 _TOL = 1e-12
@@ -55,6 +58,10 @@ class Uncertainty:
         The band of the held input that ``w_lo``/``w_hi`` cover (they include ``-/+ B_hi input_band``):
         the sensor may hold the transmitted input up to this far from the true one
         (:mod:`etpo.shared.input_band` moves it); ``None``: not declared.
+    input_reference : {"held", "program"}
+        What the input band is kept around: ``"held"`` (default), the last transmitted input;
+        ``"program"``, the scenario's input schedule, a program both sides know, until a sample's
+        input leaves it (then the held input, as ``"held"``; :mod:`etpo.shared.input_band`).
     """
 
     A_lo: np.ndarray
@@ -73,6 +80,7 @@ class Uncertainty:
     x_min: np.ndarray | None = None
     x_max: np.ndarray | None = None
     input_band: float | None = None
+    input_reference: str = "held"
     source: str = field(default="", compare=False)
 
     @classmethod
@@ -166,6 +174,7 @@ class Uncertainty:
             x_min=x_min,
             x_max=x_max,
             input_band=None if table.get("input_band") is None else float(table["input_band"]),
+            input_reference=str(table.get("input_reference") or "held"),
             source=where,
         )
         u.check(system)
@@ -226,6 +235,12 @@ class Uncertainty:
             raise ModelError(f"{w}.x_min[{i}] = {self.x_min[i]:g} < 0: a positive system's state is >= 0")
         if self.input_band is not None and not (np.isfinite(self.input_band) and self.input_band >= 0):
             raise ModelError(f"{w}.input_band must be a finite number >= 0, got {self.input_band}")
+        if self.input_reference not in INPUT_REFERENCES:
+            raise ModelError(
+                f"{w}.input_reference must be one of {', '.join(INPUT_REFERENCES)}, got {self.input_reference!r}"
+            )
+        if self.input_reference == "program" and self.input_band is None:
+            raise ModelError(f'{w}.input_reference = "program" needs the band kept around it: declare input_band')
         if self.input_band:
             # A w that covers the held input's error up to input_band holds -/+ B 1 input_band at least:
             # narrower, it contradicts its own declaration (and re-declaring it for a smaller band would cross it).
@@ -335,4 +350,6 @@ class Uncertainty:
                 out[name] = v.tolist()  # TOML writes inf
         if self.input_band is not None:
             out["input_band"] = float(self.input_band)
+        if self.input_reference != "held":  # the default is not written: every design id made before stays
+            out["input_reference"] = self.input_reference
         return out

@@ -150,7 +150,7 @@ def test_wire_bytes_come_from_the_lab_sessions_and_a_fitted_line(
         return {"wire_mode": "fake", "wire_method": "fake", "cases": [{"rows": [r]} for r in rows]}
 
     monkeypatch.setattr(packets, "run_packets", fake)
-    scenarios = equal_accuracy.make_scenarios(out)
+    scenarios = equal_accuracy.make_scenarios(out, quick=True)
     wire = equal_accuracy_wire.measure_wire(scenarios, rep["scenarios"], wire="loopback", progress=lambda _m: None,
                                             row_index=0)  # fmt: skip
     ex1 = rep["scenarios"][0]["rows"][0]["laws"]
@@ -184,7 +184,7 @@ def test_a_failed_lab_keeps_the_offline_tables_and_says_why(
 
     monkeypatch.setattr(packets, "run_packets", broken)
     wire = equal_accuracy_wire.measure_wire(
-        equal_accuracy.make_scenarios(out), rep["scenarios"], wire="loopback", progress=lambda _m: None
+        equal_accuracy.make_scenarios(out, quick=True), rep["scenarios"], wire="loopback", progress=lambda _m: None
     )
     assert wire == {"error": "recorder was not ready within 62 s"}
     text = accuracy_text({**rep, "wire": wire})

@@ -10,7 +10,10 @@ Scenarios (:func:`make_scenarios`):
   (the unmeasured tanks' half-widths are fixed by the interval model whatever is sent: reported);
 - the cascaded-tanks record (``etpo fit`` then ``etpo design``, as ``tests/conftest.py``'s ``tanks``),
   replayed: the time-averaged half-width of the output bracket after ``T/2`` (the record saturates
-  at 10 V; a saturated reading proves only ``y >= 10``, so no law has a small *worst* width there).
+  at 10 V; a saturated reading proves only ``y >= 10``, so no law has a small *worst* width there);
+- not in ``--quick``: the same record with the pump's input as a program the observer knows
+  (``etpo fit --input-program --input-band 0``, :mod:`etpo.shared.input_band`): the sensor sends the
+  output alone, which is what event-based estimation assumes when the estimator sits with the controller.
 
 Accuracy levels are fixed per scenario in its own unit, from loose to a little above the tightest
 any law can reach there (Example 1: x2's half-width after ``T/2`` is 0.0084 whatever is sent; the
@@ -57,6 +60,7 @@ from etpo.design_tool.tune import (
     tune,
 )
 from etpo.shared.design_file import Design
+from etpo.shared.input_band import program_of
 from etpo.shared.plant_file import InputSchedule
 
 __all__ = [
@@ -157,27 +161,39 @@ def _three_tanks() -> AccuracyScenario:
     )
 
 
-def _record(workdir: Path) -> AccuracyScenario:
+def _record(workdir: Path, *, program: bool = False) -> AccuracyScenario:
+    """The record as the sensor carries its input (held within a band), or with ``program`` as a known
+    input program (``etpo fit --input-program --input-band 0``: the observer knows the pump's input)."""
     from etpo.cli import main as etpo_main
     from etpo.resources import example_record
     from etpo.shared.design_file import load_design
 
     record = example_record("cascaded_tanks") / "estimation.csv"
-    plant, design = workdir / "tanks.toml", workdir / "tanks-design.toml"
+    stem = "tanks-program" if program else "tanks"
+    plant, design = workdir / f"{stem}.toml", workdir / f"{stem}-design.toml"
+    fit_flags = ["--input-band", "0", "--input-program"] if program else ["--input-band", "1.0"]
     with contextlib.redirect_stdout(sys.stderr):  # their reports are progress here; stdout is the bench's
         for argv in (
-            ["fit", str(record), "-o", str(plant), "--input-band", "1.0"],
+            ["fit", str(record), "-o", str(plant), *fit_flags],
             ["design", str(plant), "--alpha", "0.1", "--beta", "1.1", "-o", str(design)],
         ):
             if etpo_main(argv) != 0:
                 raise RuntimeError(f"etpo {' '.join(argv)} failed")
     d = load_design(design)
-    runner = replace(Recorded.from_files(record, d, plant), label="cascaded-tanks record")
+    label = "cascaded-tanks record, input program known" if program else "cascaded-tanks record"
+    runner = replace(Recorded.from_files(record, d, plant), label=label)
     spec = AccuracySpec.parse("mean:y1<=1@T/2", n=d.system.n, r=d.system.r)
     note = "time-averaged output half-width: saturated readings (y = 10 V) prove only y >= 10"
+    if program:
+        note += (
+            "; the pump's input is the record's, known to the observer as a program (input_reference = program, "
+            "band 0): the sensor never sends it"
+        )
     return AccuracyScenario(
-        "record",
-        "cascaded-tanks record (etpo fit + etpo design)",
+        "record_program" if program else "record",
+        "cascaded-tanks record, input program known to the observer (etpo fit --input-program)"
+        if program
+        else "cascaded-tanks record (etpo fit + etpo design)",
         d,
         runner,
         spec,
@@ -188,9 +204,10 @@ def _record(workdir: Path) -> AccuracyScenario:
     )
 
 
-def make_scenarios(workdir: Path) -> list[AccuracyScenario]:
-    """Example 1, the three tanks and the cascaded-tanks record (its fit and design written to ``workdir``)."""
-    return [_example1(), _three_tanks(), _record(workdir)]
+def make_scenarios(workdir: Path, *, quick: bool = False) -> list[AccuracyScenario]:
+    """Example 1, the three tanks and the cascaded-tanks record (its fit and design written to ``workdir``),
+    and, unless ``quick``, the record with its input as a known program."""
+    return [_example1(), _three_tanks(), _record(workdir), *([] if quick else [_record(workdir, program=True)])]
 
 
 def _point_from(
@@ -219,7 +236,11 @@ def _zoh_outcome(scn: AccuracyScenario, period: float, spec: AccuracySpec, cache
             rep = scn.runner.replay(d)
             held = InputSchedule(np.array([ev.t for ev in rep.events]), np.array([ev.u for ev in rep.events]))
             sc = scn.design.scenario
-            dz = scn.design.with_scenario(type(sc)(sc.x0, sc.xhat0, sc.xlow0, sc.horizon, held))
+            dz = (  # the input it knows: the sampled one held, or the program
+                scn.design
+                if program_of(scn.design) is not None
+                else scn.design.with_scenario(type(sc)(sc.x0, sc.xhat0, sc.xlow0, sc.horizon, held))
+            )
             z = zoh_luenberger(dz, rep.events, rep.t)
             cache[key] = (len(rep.events), rep.t, z, None, rep.y)
         else:
@@ -384,7 +405,7 @@ def run_equal_accuracy(
         workdir = Path(tmp.name)
     try:
         progress("building the scenarios (the record: etpo fit + etpo design)")
-        scenarios = make_scenarios(workdir)
+        scenarios = make_scenarios(workdir, quick=quick)
         results = [run_scenario(s, quick=quick, progress=progress) for s in scenarios]
         wire_report = {}
         if wire:

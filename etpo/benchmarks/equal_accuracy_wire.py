@@ -117,9 +117,9 @@ def measure_wire(
         }
     tanks = out["scenarios"].get("three_tanks")
     for scn, res in zip(scenarios, results, strict=True):
-        if scn.name == "record" and res["rows"] and tanks is not None and tanks["fit"] is not None:
+        if scn.name.startswith("record") and res["rows"] and tanks is not None and tanks["fit"] is not None:
             row = res["rows"][min(row_index, len(res["rows"]) - 1)]
-            out["scenarios"]["record"] = _record_estimate(scn, row, tanks)
+            out["scenarios"][scn.name] = _record_estimate(scn, row, tanks)
     return out
 
 
