@@ -126,6 +126,9 @@ def test_the_target_check_fails_where_it_must() -> None:
         not by[">= 2x fewer than absolute"]["ok"]
         and "short of 2x by a factor 2.00" in by[">= 2x fewer than absolute"]["detail"]
     )
+    few = {t["target"]: t for t in _targets(_row(relative=5, mixed=None, predictive=9, absolute=5, periodic=205), True)}
+    assert few[">= 2x fewer than absolute"]["ok"] is None  # send-on-delta needs a handful: listed, not counted
+    assert few[">= 10x fewer than periodic"]["ok"] is True and few["best etpo law <= absolute"]["ok"]
     tie = _targets(_row(relative=3, mixed=None, predictive=None, absolute=3, periodic=3), record=False)
     assert all(t["ok"] for t in tie)  # a handful each: a tie is allowed
     worse = _targets(_row(relative=None, mixed=None, predictive=None, absolute=4, periodic=3), record=False)

@@ -312,6 +312,12 @@ def _targets(row: dict[str, Any], record: bool) -> list[dict[str, Any]]:
         for base, need in (("absolute", 2.0), ("periodic", 10.0)):
             cell = laws.get(base)
             ratio = None if cell is None else cell["sends"] / b
+            if cell is not None and cell["sends"] <= HANDFUL:
+                # ok None: not applicable. Fewer than a handful by a factor is no saving anyone measures (at
+                # 8 V every law meets the level with its first sample): listed as such, not counted.
+                detail = f"{best} {b} vs {base} {cell['sends']}: {base} needs a handful, no ratio is asked"
+                out.append({"target": f">= {need:g}x fewer than {base}", "ok": None, "ratio": ratio, "detail": detail})
+                continue
             ok = cell is None or ratio >= need
             detail = (
                 f"{base} never met the level"
@@ -429,7 +435,8 @@ def run_equal_accuracy(
         "wire": wire_report,
         "violations": violations,
         "coverage_ok": coverage_ok,
-        "targets_met": sum(t["ok"] for t in targets),
-        "targets": len(targets),
+        "targets_met": sum(t["ok"] is True for t in targets),
+        "targets": sum(t["ok"] is not None for t in targets),
+        "targets_not_applicable": sum(t["ok"] is None for t in targets),
         "ok": violations == 0 and coverage_ok,
     }

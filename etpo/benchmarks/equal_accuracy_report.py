@@ -109,10 +109,14 @@ def accuracy_text(report: dict[str, Any]) -> str:
             if r.get("unmeasured"):
                 span = ", ".join(f"{k} {lo:.4g}-{hi:.4g}" for k, (lo, hi) in r["unmeasured"].items())
                 lines.append(f"- level {r['level']:g}: unmeasured tanks' half-widths after T/2 (best points): {span}")
-        missed = [(r["level"], t) for r in res["rows"] for t in r["targets"] if not t["ok"]]
-        passed = sum(t["ok"] for r in res["rows"] for t in r["targets"])
-        lines.append(f"- targets: {passed} of {passed + len(missed)} met")
+        missed = [(r["level"], t) for r in res["rows"] for t in r["targets"] if t["ok"] is False]
+        na = [(r["level"], t) for r in res["rows"] for t in r["targets"] if t["ok"] is None]
+        passed = sum(t["ok"] is True for r in res["rows"] for t in r["targets"])
+        lines.append(
+            f"- targets: {passed} of {passed + len(missed)} met" + (f", {len(na)} not applicable" if na else "")
+        )
         lines += [f"  - MISSED at level {lv:g}: {t['target']} ({t['detail']})" for lv, t in missed]
+        lines += [f"  - not applicable at level {lv:g}: {t['target']} ({t['detail']})" for lv, t in na]
         if res["scenario"] in report.get("plots", {}):
             lines += ["", f"![{res['title']}]({report['plots'][res['scenario']]})"]
         lines.append("")
@@ -120,7 +124,8 @@ def accuracy_text(report: dict[str, Any]) -> str:
     lines.append(
         f"Checks: {report['violations']} bracket violations over every guaranteed run, "
         f"output coverage {'1.0' if report['coverage_ok'] else 'BELOW 1.0'} on the record; "
-        f"targets met {report['targets_met']} of {report['targets']}."
+        f"targets met {report['targets_met']} of {report['targets']}"
+        + (f" ({report['targets_not_applicable']} not applicable)." if report.get("targets_not_applicable") else ".")
     )
     return "\n".join(lines)
 
