@@ -103,7 +103,7 @@ def test_a_sensor_that_ignores_a_departure_breaks_the_bracket_of_an_observer_on_
         lo, hi = reading_interval(rd.y[None, :], d.uncertainty.v_abs, d.uncertainty.v_rel, d.uncertainty.y_min,
                                   d.uncertainty.y_max)  # fmt: skip
         bad += int(est.upper[0] < lo[0, 0] or est.lower[0] > hi[0, 0])
-    assert trigger.stats.sent.get("input", 0) == 0 and bad > 50
+    assert trigger.stats.sent.get("input", 0) == 0 and bad > 100  # 149 of 201 (2026-12-17)
 
 
 def test_a_sensor_under_a_program_must_keep_the_designs_band() -> None:
