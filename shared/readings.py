@@ -10,8 +10,9 @@ implementation the sensor service and ``etpo simulate --replay`` share:
 - a reading outside the band of the last *sent* one (:func:`etpo.shared.event_law.band`) is sent
   (``lower``/``upper``; ``late`` if the minimum inter-event time held it back);
 - a reading whose input moved more than ``input_band`` from the last sent input is sent
-  (``input``), so the observer never assumes an input it has not received; under a known input
-  program, one more than ``input_band`` off the program instead (:mod:`etpo.shared.input_band`).
+  (``input``; ``late`` if the minimum inter-event time held it back, since the observer assumed the
+  old input meanwhile), so the observer never assumes an input it has not received; under a known
+  input program, one more than ``input_band`` off the program instead (:mod:`etpo.shared.input_band`).
 
 A live source can deliver anything: a reading with a non-finite value, the wrong number of
 outputs or inputs, or a time that does not increase is counted in :class:`ReadingStats` by
@@ -42,7 +43,7 @@ from etpo.shared.event_law import (
     band,
     violation,
 )
-from etpo.shared.input_band import off_program
+from etpo.shared.input_band import off_program, program_of
 from etpo.shared.record import Record
 
 if TYPE_CHECKING:
@@ -136,6 +137,20 @@ def reading_guarantee(
         )
     if design.system.m and not has_inputs:
         notes.append("the readings carry no input: the observer assumes the design's scenario input")
+    program = program_of(design)
+    if program is not None and times is not None and np.size(times):
+        # The sensor checks the input against the program at the readings only, and a record's input is held
+        # from one reading to the next: a switch between two readings is an error the sensor never sees.
+        t = np.asarray(times, dtype=float)
+        inside = program.times[(program.times > t[0]) & (program.times <= t[-1])]
+        k = np.searchsorted(t, inside)  # the nearest reading is at k or k - 1
+        near = np.minimum(np.abs(t[np.minimum(k, t.size - 1)] - inside), np.abs(t[np.maximum(k - 1, 0)] - inside))
+        between = inside[near > 1e-9 * np.maximum(1.0, np.abs(inside))]
+        if between.size:
+            notes.append(
+                f"the input program switches at t = {between[0]:g} s, between two readings: the sensor checks the "
+                "input against it at the readings only (give the program's switch times on readings)"
+            )
     return notes
 
 
@@ -365,8 +380,9 @@ class ReadingTrigger:
         if crossed is None and not moved and not self._late:
             return None, -1
         if rd.t - self._t_sent < self.tau:
-            # Held back by the minimum inter-event time: sent at the first reading after it, as "late".
-            self._late = self._late or crossed is not None
+            # Held back by the minimum inter-event time: sent at the first reading after it, as "late" (an
+            # input off its band too: the observer assumed the old input meanwhile, even if it came back).
+            self._late = self._late or crossed is not None or moved
             return None, -1
         if self._late:
             return TRIGGER_LATE, -1 if crossed is None else crossed[1]
