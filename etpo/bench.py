@@ -135,6 +135,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     la = sub.add_parser("latency", parents=[common], help="publish-to-estimate latency against a raw ping-pong")
     la.add_argument("--samples", type=_count, metavar="N", help="round trips per path (default 3000, quick 300)")
+    la.add_argument(
+        "--cfg",
+        metavar="FILE.json5",
+        help="a Zenoh configuration every process of the run loads (router, observers, echo, this driver), e.g. "
+        "Zenoh's low-latency transport; the floors are measured under it too (default: none, the services' own)",
+    )
 
     th = sub.add_parser("throughput", parents=[common], help="samples per second through one observer process")
     th.add_argument(
@@ -284,7 +290,7 @@ def _latency(args: argparse.Namespace, report: dict[str, Any]) -> str:
     from etpo.benchmarks import latency, tables
 
     n = args.samples or (300 if args.quick else 3000)
-    report.update(latency.run_latency(samples=n, progress=_progress, workdir=_workdir(args)))
+    report.update(latency.run_latency(samples=n, progress=_progress, workdir=_workdir(args), cfg=args.cfg))
     return tables.latency_text(report)
 
 

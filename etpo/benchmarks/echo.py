@@ -40,8 +40,11 @@ PONG = "bench/pong/"
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("-e", "--connect", required=True, help="router endpoint")
+    p.add_argument("--cfg", default=None, help="Zenoh configuration file (JSON5), as the services' --cfg")
     args = p.parse_args(argv)
-    flags = argparse.Namespace(mode="client", connect=[args.connect], listen=[], cfg=None, no_multicast_scouting=True)
+    flags = argparse.Namespace(
+        mode="client", connect=[args.connect], listen=[], cfg=args.cfg, no_multicast_scouting=True
+    )
     session = open_session(config_from_args(flags), "echo's Zenoh session")
     handoff: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
     try:

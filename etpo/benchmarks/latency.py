@@ -59,6 +59,7 @@ from etpo.observer_service.items import ITEM_SAMPLE, ITEM_STATUS, ItemHandler
 from etpo.observer_service.state import PlantState
 from etpo.processes import Child, ChildError, etpo_argv, free_port
 from etpo.shared.design_file import Design, save_design
+from etpo.shared.errors import InputError
 from etpo.shared.keys import PlantKeys
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry
@@ -163,8 +164,14 @@ def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> 
     return to_put, total
 
 
-def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None) -> dict[str, Any]:
-    """Measure the three paths ``samples`` times each (plus warm-up) and return the report."""
+def run_latency(
+    *, samples: int, progress: Progress, workdir: Path | None = None, cfg: str | None = None
+) -> dict[str, Any]:
+    """Measure the three paths ``samples`` times each (plus warm-up) and return the report; ``cfg``: a Zenoh
+    configuration file every process loads (``--cfg``; the floors run under it too)."""
+    if cfg is not None and not Path(cfg).is_file():
+        raise InputError(f"--cfg {cfg!r}: no such file")
+    zcfg = [] if cfg is None else ["--cfg", str(Path(cfg).resolve())]
     case = make_case("three_tank", 0.5)
     design = case.design
     tmp = None
@@ -179,7 +186,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
     payloads = encode_events(design, session_id, events)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting"]
+    client = ["-m", "client", "-e", endpoint, "--no-multicast-scouting", *zcfg]
     children: list[Child] = []
     lat: dict[str, list[float]] = {}
     try:
@@ -193,7 +200,7 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
                 return c
 
             progress("starting router, observer and raw echo on loopback")
-            child("router", etpo_argv("router", "-l", endpoint, "--no-multicast-scouting"), "listening on")
+            child("router", etpo_argv("router", "-l", endpoint, "--no-multicast-scouting", *zcfg), "listening on")
             for plant, flags in _OBSERVERS:
                 pre = [sys.executable, "-m", "etpo.benchmarks.prewarm"]
                 obs = child(
@@ -205,9 +212,9 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
                 os.kill(obs.pid, signal.SIGUSR1)
                 if obs.wait_for_line("following ", 60.0, stop) is None:
                     raise KeyboardInterrupt
-            child("echo", [sys.executable, "-m", "etpo.benchmarks.echo", "-e", endpoint], "^ready")
+            child("echo", [sys.executable, "-m", "etpo.benchmarks.echo", "-e", endpoint, *zcfg], "^ready")
             flags = argparse.Namespace(
-                mode="client", connect=[endpoint], listen=[], cfg=None, no_multicast_scouting=True
+                mode="client", connect=[endpoint], listen=[], cfg=zcfg[1] if zcfg else None, no_multicast_scouting=True
             )
             session = open_session(config_from_args(flags), "latency driver's Zenoh session")
             try:
@@ -281,6 +288,8 @@ def run_latency(*, samples: int, progress: Progress, workdir: Path | None = None
         "overhead_lines": lines,
         # How the default observer handled the samples (in bulk or by the full path).
         "observer_paths": paths_taken,
+        # The Zenoh configuration every process loaded (None: the services' own): its text, for the record.
+        "zenoh_cfg": None if cfg is None else {"path": str(cfg), "text": Path(cfg).read_text()},
     }
     return out
 
