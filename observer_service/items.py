@@ -478,9 +478,9 @@ class ItemHandler:
     def put_encoded(self, state: PlantState, payloads: list[bytes], source: Any) -> None:
         """Put estimates of ``state`` encoded elsewhere (the batch engine, one per sample applied), and
         map the publisher of the samples they answer."""
+        self.outlet.put(state, payloads)
         if self._pending_now is not None:
             self.table.touch(state.plant_id, self._pending_now)
-        self.outlet.put(state, payloads)
         mapped = self._mapped.get(state.plant_id)
         if mapped is None or mapped[0] != state.session_id or mapped[1] not in self._sources:
             sid = self.remember_source(state, source)

@@ -436,7 +436,7 @@ class ObserverService:
         """
         now = time.time()
         handle, token = self.items.handle, self._token
-        s, taken = first, 0
+        s, taken, sampled = first, 0, False
         self._idle = False
         while taken < _BATCH:
             if s is None:
@@ -447,19 +447,22 @@ class ObserverService:
             payload = s.payload.to_bytes()
             taken += 1
             if len(payload) > 1 or s.attachment is None or s.attachment.to_bytes() != token:
-                self._last_sample = time.monotonic()
+                sampled = True
                 handle((ITEM_SAMPLE, str(s.key_expr), payload, now, s.source_info), more=True)
             elif payload == _ITEM_WAKE:
                 handle(self._side.popleft(), more=True)
             s = None
         if self._histories:
             taken += self._take_histories(handle, _BATCH - taken, now)
+        self.items.flush()
+        # The turn's bookkeeping after its estimates are out (a lone sample's latency: docs/benchmarks.md).
+        if sampled:
+            self._last_sample = time.monotonic()
         self._burst += taken
         if self._idle:
             if self._burst >= _BURST_TRIM:
                 return_free_memory()  # a backlog this large is gone: give its pages back
             self._burst = 0
-        self.items.flush()
         for state in self.items.take_history_wanted():
             self._ask_history(state)
         # Timers at most every _TICK, however fast messages arrive, and only for the plants whose
