@@ -22,7 +22,6 @@ from __future__ import annotations
 import cmath
 import itertools
 import math
-import operator
 from collections import OrderedDict
 from typing import Any, NamedTuple
 
@@ -491,9 +490,8 @@ class BracketDynamics:
         """``z = [upper; lower]`` of the state ``q`` (plain floats; ``[upper; lower; zeta]`` with a point state)."""
         if self._m is None:
             return [float(v) for v in q]
-        if self._real:
-            return [sum(map(operator.mul, cs, map(q.__getitem__, idx))) for idx, cs in self._V_rows]
-        return [sum(map(operator.mul, cs, map(q.__getitem__, idx))).real for idx, cs in self._V_rows]
+        z = _sparse_dot(self._V_rows, q)
+        return z if self._real else [v.real for v in z]
 
     def brackets(self, Q: np.ndarray) -> np.ndarray:
         """``z`` of every row of ``Q`` (``(M, N)``), real."""
@@ -518,7 +516,7 @@ class BracketDynamics:
         """:meth:`drive_forcing` of ``d = [d_u; d_l]`` (``2 r`` floats), in plain floats."""
         if self._m is None:
             return (self._Kq @ np.array(d)).tolist()
-        return [sum(map(operator.mul, cs, map(d.__getitem__, idx))) for idx, cs in self._Kq_rows]
+        return _sparse_dot(self._Kq_rows, d)
 
     # -- propagation ------------------------------------------------------------------------
     def step(self, q: list[Any], c: list[Any], s: float) -> list[Any]:
@@ -554,10 +552,23 @@ class BracketDynamics:
         return self._m.recurrence(q0, c0, steps, c_prev, first)
 
 
-def _sparse_rows(M: np.ndarray, cplx: bool) -> tuple[tuple[tuple[int, ...], tuple[Any, ...]], ...]:
-    """The nonzero entries of each row of ``M`` (block-diagonal matrices are half zeros)."""
+def _sparse_rows(M: np.ndarray, cplx: bool) -> tuple[tuple[tuple[int, Any], ...], ...]:
+    """The nonzero entries ``(column, value)`` of each row of ``M`` (block-diagonal matrices are half zeros)."""
     M = M if cplx else M.real
-    return tuple((tuple(j for j, v in enumerate(row) if v != 0), tuple(v for v in row if v != 0)) for row in M.tolist())
+    return tuple(tuple((j, v) for j, v in enumerate(row) if v != 0) for row in M.tolist())
+
+
+def _sparse_dot(rows: tuple[tuple[tuple[int, Any], ...], ...], v: list[Any]) -> list[Any]:
+    """``M v`` for the :func:`_sparse_rows` of ``M``, each entry summed in column order from 0 as
+    ``sum`` does. Plain loops: for these few entries (a lone sample's bracket) they cost a third of
+    ``sum(map(...))`` per row, which builds two iterators and a bound method for each."""
+    out = []
+    for row in rows:
+        acc = 0
+        for j, m in row:
+            acc += m * v[j]
+        out.append(acc)
+    return out
 
 
 def _cexpm1(x: complex) -> complex:

@@ -50,9 +50,7 @@ from __future__ import annotations
 
 import enum
 import functools
-import itertools
 import math
-import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -436,6 +434,15 @@ def _expected_id(design_id: str | None) -> bytes | None:
     return None if design_id is None else design_id_bytes(design_id)
 
 
+def _bounded_floats(values: list[Any]) -> bool:
+    """Every entry a float in ``[0, MAX_MAGNITUDE]`` (NaN fails). A loop, not ``all()`` of a generator,
+    which costs three times as much for the one or two entries of a sample."""
+    for v in values:  # noqa: SIM110 (the generator is what this avoids)
+        if not (type(v) is float and 0.0 <= v <= MAX_MAGNITUDE):
+            return False
+    return True
+
+
 def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int, m: int | None = None) -> bool:
     """All of :func:`decode_sample`'s checks at once, for the usual case of a valid sample.
 
@@ -455,14 +462,14 @@ def _plainly_valid_sample(f: list[Any], expected: bytes | None, n: int, m: int |
         and 0.0 <= t < math.inf  # NaN fails every comparison
         and type(y) is list
         and len(y) == n
-        and all(type(v) is float and 0.0 <= v <= MAX_MAGNITUDE for v in y)
+        and _bounded_floats(y)
         and type(reason) is int
         and reason in REASON_NAMES
         and type(output) is int
         and -1 <= output < n
         and type(u) is list  # empty (the scenario's input), or m entries (any count <= 15 if m is None)
         and (not u or (len(u) == m if m is not None else len(u) <= FIXARRAY_MAX))
-        and all(type(v) is float and 0.0 <= v <= MAX_MAGNITUDE for v in u)
+        and _bounded_floats(u)
         and type(mac) is bytes
         and len(mac) in MAC_LENGTHS
     )
@@ -797,7 +804,9 @@ class EstimateBatchEncoder:
         (``[upper; lower]``, ``2 n`` floats) as :func:`encode_estimate` writes it."""
         n = self.n
         upper, lower = bracket[:n], bracket[n:]
-        mid = list(map(operator.mul, itertools.repeat(0.5), map(operator.add, upper, lower)))  # 0.5 (u + l)
+        mid = []  # a plain loop: for n floats it costs half of list(map(...)) (a lone sample's path)
+        for a, b in zip(upper, lower, strict=False):  # as map() did: the shorter sets the length
+            mid.append(0.5 * (a + b))
         return _estimate_message(self._design, session, seq, t, int(status), int(authenticated), upper, lower, mid)
 
     def encode(
