@@ -472,6 +472,10 @@ class BracketDynamics:
             self._modes = tuple(
                 (v, 0.0 if sm else 1.0 / v, sm) for v, sm in zip(m.lam.tolist(), m.small.tolist(), strict=True)
             )
+            # The upper and lower blocks share their eigenvalues: each distinct mode's step is computed once.
+            distinct = list(dict.fromkeys(self._modes))
+            self._distinct_modes = tuple(distinct)
+            self._mode_of = tuple(distinct.index(md) for md in self._modes)
             self._V_rows = _sparse_rows(m.V, cplx)
             self._Kq_rows = _sparse_rows(self._Kq, cplx)
             self._real = not cplx
@@ -525,13 +529,17 @@ class BracketDynamics:
             Phi, Gamma = self.flow.matrices(s)
             return (Phi @ np.array(q) + Gamma @ np.array(c)).tolist()
         exp, expm1 = self._exp, self._expm1
-        out = []
+        flows = []  # per distinct mode: e^(lam s) and the forcing's factor (e^(lam s) - 1) / lam
         try:
-            for (lam, inv, small), qi, ci in zip(self._modes, q, c, strict=True):
+            for lam, inv, small in self._distinct_modes:
                 x = lam * s
-                out.append(exp(x) * qi + (s if small else expm1(x) * inv) * ci)
+                flows.append((exp(x), s if small else expm1(x) * inv))
         except OverflowError:  # math raises where numpy gives inf: the same step through the batch kernel
             return self.scan(np.array([q]), np.array([c]), np.array([float(s)]))[0].tolist()
+        out = []
+        for k, qi, ci in zip(self._mode_of, q, c, strict=True):
+            e, phi = flows[k]
+            out.append(e * qi + phi * ci)
         return out
 
     def scan(
