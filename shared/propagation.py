@@ -473,9 +473,10 @@ class BracketDynamics:
                 (v, 0.0 if sm else 1.0 / v, sm) for v, sm in zip(m.lam.tolist(), m.small.tolist(), strict=True)
             )
             # The upper and lower blocks share their eigenvalues: each distinct mode's step is computed once.
-            distinct = list(dict.fromkeys(self._modes))
-            self._distinct_modes = tuple(distinct)
-            self._mode_of = tuple(distinct.index(md) for md in self._modes)
+            # Modes are the same when their reprs are (0.0 and -0.0, or 1+0j and 1-0j, stay apart).
+            first: dict[str, int] = {}
+            self._mode_of = tuple(first.setdefault(repr(md), len(first)) for md in self._modes)
+            self._distinct_modes = tuple(self._modes[self._mode_of.index(k)] for k in range(len(first)))
             self._V_rows = _sparse_rows(m.V, cplx)
             self._Kq_rows = _sparse_rows(self._Kq, cplx)
             self._real = not cplx
