@@ -464,7 +464,14 @@ class BracketObserver:
         n = self.n
         Phi = self.dynamics.flow.matrices(dt)[0][2 * n :, 2 * n :]
         G = Phi @ self._P_unseen
-        return G @ (np.linalg.pinv(self.design.system.C @ G) @ innovation)
+        C = self.design.system.C
+        # (C G)^+ as numpy's pinv computes it, but a singular value below 1e-9 |C| |G| counts as 0: an unmeasured
+        # direction the output barely sees over dt (a subnormal entry of the model makes one) explains nothing,
+        # where pinv's cut relative to C G's own largest value would divide by it (inf, then NaN bands).
+        u, sv, vt = np.linalg.svd(C @ G, full_matrices=False)
+        keep = sv > 1e-9 * np.linalg.norm(C) * np.linalg.norm(G)
+        inv = vt.T @ (np.divide(1.0, sv, out=np.zeros_like(sv), where=keep)[:, None] * u.T)
+        return G @ (inv @ innovation)
 
     def prediction(self, t: float | None = None) -> np.ndarray:
         """The predictive law's ``yhat(t) = C zeta(t) + e_k`` (``zeta``: the point state, or the midpoint of

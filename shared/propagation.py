@@ -344,7 +344,8 @@ def _modal_form(F: np.ndarray, reference, blocks: tuple[int, ...] | None = None)
     if max(blocks or F.shape[:1]) > 64 or not np.all(np.isfinite(F)):
         return None
     lam, V = _eig_blocks(F, blocks)
-    if np.linalg.cond(V) > 1e6:
+    # Written as "not (ok)" so that a NaN (a subnormal entry can make one) refuses the form, never passes.
+    if not np.all(np.isfinite(lam)) or not np.linalg.cond(V) <= 1e6:
         return None
     Vinv = np.linalg.inv(V)
     rate = max(float(np.max(np.abs(lam))), 1e-9)
@@ -353,7 +354,7 @@ def _modal_form(F: np.ndarray, reference, blocks: tuple[int, ...] | None = None)
         Phi, Gamma = modal.blocks(s)
         Phi_ref, Gamma_ref = reference(s)
         scale = 1.0 + np.abs(Phi_ref).max() + np.abs(Gamma_ref).max()
-        if max(np.abs(Phi - Phi_ref).max(), np.abs(Gamma - Gamma_ref).max()) > 1e-12 * scale:
+        if not max(np.abs(Phi - Phi_ref).max(), np.abs(Gamma - Gamma_ref).max()) <= 1e-12 * scale:
             return None
     return modal
 

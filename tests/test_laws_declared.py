@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from scipy.linalg import expm
 from sim_helpers import example1
@@ -101,6 +101,9 @@ def test_the_replica_and_the_observer_predict_the_same_with_the_declared_model(p
     delta=st.floats(0.01, 0.3),
     summed=st.booleans(),
 )
+# Found by hypothesis: a subnormal entry made the unseen correction divide by ~1e-309 (NaN bands, the root
+# finder raised); a direction the output barely sees now explains nothing.
+@example(entries=[0.0, 2.2e-309, 0.0, 1.0], c=[0.0, 0.0], delta=0.1, summed=False)
 def test_the_bracket_holds_whatever_the_declared_model(entries: list, c: list, delta: float, summed: bool) -> None:
     """Validity does not depend on the prediction model: any ``J`` (shifted to a spectral abscissa <= 0.3, so the
     point state stays representable over the run), any ``c``, the bracket holds the truth at every grid point."""
