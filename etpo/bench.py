@@ -141,6 +141,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="a Zenoh configuration every process of the run loads (router, observers, echo, this driver), e.g. "
         "Zenoh's low-latency transport; the floors are measured under it too (default: none, the services' own)",
     )
+    la.add_argument(
+        "--idle-spin",
+        type=float,
+        default=0.0,
+        metavar="US",
+        help="run the observers with --idle-spin US (poll before blocking; default 0, the observer's default)",
+    )
 
     th = sub.add_parser("throughput", parents=[common], help="samples per second through one observer process")
     th.add_argument(
@@ -290,7 +297,13 @@ def _latency(args: argparse.Namespace, report: dict[str, Any]) -> str:
     from etpo.benchmarks import latency, tables
 
     n = args.samples or (300 if args.quick else 3000)
-    report.update(latency.run_latency(samples=n, progress=_progress, workdir=_workdir(args), cfg=args.cfg))
+    if not (0 <= args.idle_spin <= 1e6):
+        raise InputError(f"--idle-spin must be between 0 and 1000000 us, got {args.idle_spin:g}")
+    report.update(
+        latency.run_latency(
+            samples=n, progress=_progress, workdir=_workdir(args), cfg=args.cfg, idle_spin_us=args.idle_spin
+        )
+    )
     return tables.latency_text(report)
 
 

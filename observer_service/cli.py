@@ -67,6 +67,9 @@ _OPTIONS: tuple[tuple[str, dict], ...] = (
                           "from there at start")),
     ("--checkpoint-every", dict(type=float, default=1.0, metavar="SEC", help="wall seconds between checkpoint writes "
                                 "while something changes (default 1)")),
+    ("--idle-spin", dict(type=float, default=0.0, metavar="US", help="poll for the next sample for US microseconds "
+                         "before blocking (default 0: block at once); lowers a lone sample's latency where idle CPUs "
+                         "are slow to wake (VMs), at the cost of up to one core while samples come that close")),
     ("--engine", dict(choices=ENGINES, default="batched", help="batched (default): samples that arrive together are "
                       "decoded, propagated and encoded together (observer_service/batch.py); sequential: one at a "
                       "time (the reference path)")),
@@ -109,6 +112,9 @@ def run(args: argparse.Namespace) -> int:
     max_plants = service_cli.at_least_one(args.max_plants, "--max-plants")
     grace = grace_from_args(args)
     plant_idle = service_cli.non_negative(args.plant_idle, "--plant-idle")
+    idle_spin = service_cli.non_negative(args.idle_spin, "--idle-spin")
+    if idle_spin > 1e6:
+        raise InputError(f"--idle-spin {args.idle_spin:g}: at most 1000000 us (1 s) of polling")
     summary_path = service_cli.check_summary_path(args.summary)
     checkpoint = service_cli.check_output_path(args.checkpoint, "--checkpoint")
     design = load_design(args.design)
@@ -131,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
             svc.session, design, keys, publish_rate=rate, gap_timeout=gap_timeout, telemetry=svc.telemetry,
             stop=svc.stop, until_end=args.until_end, grace=grace, max_plants=max_plants, plant_idle=plant_idle,
             checkpoint=checkpoint, checkpoint_every=every, on_finish=finish, batched=ENGINES[args.engine],
-            stream_keys=stream_keys,
+            stream_keys=stream_keys, idle_spin=idle_spin * 1e-6,
         )  # fmt: skip
         summary = service.run()
     svc.save_summary(summary)

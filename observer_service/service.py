@@ -51,6 +51,7 @@ from zenoh import ext
 from etpo.observer_service.batch import MAX_BATCH
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
 from etpo.observer_service.exits import until_end_exit
+from etpo.observer_service.idle_wait import next_sample
 from etpo.observer_service.items import (
     CAPACITY,
     DEFAULT_MAX_PLANTS,
@@ -158,6 +159,9 @@ class ObserverService:
         telemetry (the dashboard wants every sample) and for designs beyond its layouts.
     stream_keys : KeyRing, optional
         The plants' stream keys (``--key`` / ``--key-dir``); none: unauthenticated (development).
+    idle_spin : float
+        Seconds the main loop polls the sample channel before it blocks on it (``--idle-spin``;
+        :mod:`~etpo.observer_service.idle_wait`; 0, the default: it blocks at once).
     """
 
     def __init__(
@@ -179,7 +183,11 @@ class ObserverService:
         on_finish: Callable[[dict[str, Any]], None] | None = None,
         batched: bool = True,
         stream_keys: KeyRing | None = None,
+        idle_spin: float = 0.0,
     ) -> None:
+        if not (idle_spin >= 0 and idle_spin < float("inf")):
+            raise ValueError(f"idle_spin must be a finite number of seconds >= 0, got {idle_spin}")
+        self.idle_spin = float(idle_spin)
         self.session = session
         self.design = design
         self.keys = keys
@@ -404,7 +412,7 @@ class ObserverService:
             ticker.start()
             while not self.stop.is_set():
                 # Blocks with the GIL released until a sample or a wake comes (at most _TICK).
-                if self._step(samples, samples.recv() if self._idle else None):
+                if self._step(samples, next_sample(samples, self.idle_spin) if self._idle else None):
                     self.finished = True
                     break
             self._serving = False

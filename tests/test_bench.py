@@ -21,6 +21,7 @@ import pytest
 from etpo.benchmarks import packets as packets_module
 from etpo.benchmarks.netlab import netns_unavailable_reason
 from etpo.benchmarks.tcp_meter import CountingRelay, LoopbackLab
+from etpo.resources import zenoh_templates
 from etpo.shared.errors import InputError
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
@@ -195,8 +196,15 @@ def test_auto_falls_back_to_the_loopback_relay_and_netns_says_why_not(monkeypatc
         packets_module._open_wire("netns", said.append)
 
 
-def test_latency_quick_reports_every_path() -> None:
-    report = _json("latency", "--quick", "--samples", "60")
+@pytest.mark.parametrize("cfg", [None, "lowlatency.json5"])
+def test_latency_quick_reports_every_path(cfg: str | None) -> None:
+    """Also under the shipped low-latency Zenoh configuration, which every process of the run loads: the
+    services work on that transport, and the report records the configuration."""
+    extra = () if cfg is None else ("--cfg", str(zenoh_templates() / cfg))
+    report = _json("latency", "--quick", "--samples", "60", *extra)
+    assert (report["zenoh_cfg"] is None) == (cfg is None)
+    if cfg is not None:
+        assert "lowlatency: true" in report["zenoh_cfg"]["text"]
     paths = {p["path"]: p for p in report["paths"]}
     assert set(paths) == {"callback", "thread", "advanced", "same_qos", "etpo", "queued"}
     for p in paths.values():
@@ -231,6 +239,7 @@ def test_throughput_quick_processes_every_sample_of_every_plant() -> None:
         ("packets", "--wire", "nosuch"),
         ("throughput", "--plants", "0"),
         ("latency", "--samples", "x"),
+        ("latency", "--cfg", "/nonexistent/zenoh.json5"),
         ("nosuch",),
     ],
 )

@@ -165,10 +165,16 @@ def callback_cost_us(design: Design, session_id: int, payloads: list[bytes]) -> 
 
 
 def run_latency(
-    *, samples: int, progress: Progress, workdir: Path | None = None, cfg: str | None = None
+    *,
+    samples: int,
+    progress: Progress,
+    workdir: Path | None = None,
+    cfg: str | None = None,
+    idle_spin_us: float = 0.0,
 ) -> dict[str, Any]:
     """Measure the three paths ``samples`` times each (plus warm-up) and return the report; ``cfg``: a Zenoh
-    configuration file every process loads (``--cfg``; the floors run under it too)."""
+    configuration file every process loads (``--cfg``; the floors run under it too); ``idle_spin_us``: the
+    observers' ``--idle-spin`` (the floors' echo does not spin)."""
     if cfg is not None and not Path(cfg).is_file():
         raise InputError(f"--cfg {cfg!r}: no such file")
     zcfg = [] if cfg is None else ["--cfg", str(Path(cfg).resolve())]
@@ -206,7 +212,8 @@ def run_latency(
                 obs = child(
                     f"observer-{plant}",
                     [*pre, "observer", str(design_path), "--plant-id", plant, "--publish-rate", "0",
-                     "--gap-timeout", "30", "--summary", str(workdir / f"observer-{plant}.json"), *flags, *client],
+                     "--gap-timeout", "30", "--summary", str(workdir / f"observer-{plant}.json"), *flags, *client,
+                     *(["--idle-spin", f"{idle_spin_us:g}"] if idle_spin_us else [])],
                     "^warm",
                 )  # fmt: skip
                 os.kill(obs.pid, signal.SIGUSR1)
@@ -290,6 +297,7 @@ def run_latency(
         "observer_paths": paths_taken,
         # The Zenoh configuration every process loaded (None: the services' own): its text, for the record.
         "zenoh_cfg": None if cfg is None else {"path": str(cfg), "text": Path(cfg).read_text()},
+        "observer_idle_spin_us": float(idle_spin_us),
     }
     return out
 

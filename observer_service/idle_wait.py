@@ -1,0 +1,32 @@
+"""How the observer's main loop waits for its next sample: block at once, or poll the channel first.
+
+Blocking (``recv``) costs nothing while nothing comes, but on a machine whose idle CPUs are slow to wake
+(a VM whose vCPUs halt at once: docs/benchmarks.md, "Latency") the wake dominates a lone sample's latency.
+Polling (``try_recv``) for up to a spin time first keeps the thread running through short gaps, at the
+price of up to one core while samples come closer together than the spin. Pure: any channel with
+``try_recv`` and ``recv`` (Zenoh's ``FifoChannel`` handler, or a test's stand-in).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Protocol
+
+__all__ = ["SampleChannel", "next_sample"]
+
+
+class SampleChannel(Protocol):
+    def try_recv(self) -> Any: ...
+
+    def recv(self) -> Any: ...
+
+
+def next_sample(channel: SampleChannel, spin_s: float) -> Any:
+    """The channel's next item: polled for up to ``spin_s`` seconds (0: not at all), then waited for."""
+    if spin_s > 0:
+        end = time.perf_counter() + spin_s
+        while time.perf_counter() < end:
+            item = channel.try_recv()
+            if item is not None:
+                return item
+    return channel.recv()
