@@ -41,6 +41,11 @@ def example_record(name: str) -> Path:
     return _on_disk(files("etpo.examples").joinpath(name), f"example record {name!r}")
 
 
+def deploy_config(name: str) -> Path:
+    """A shipped Zenoh configuration that is not a TLS template (``lowlatency.json5``): ``--cfg`` takes it as is."""
+    return _on_disk(files("etpo.deploy").joinpath(name), f"Zenoh configuration {name!r}")
+
+
 def zenoh_templates() -> Path:
     """The directory of the Zenoh JSON5 templates (``router-tls.json5``, ``sensor-secure.json5``, ...)."""
     return _on_disk(files("etpo.deploy").joinpath("zenoh"), "Zenoh deploy templates")

@@ -21,7 +21,7 @@ import pytest
 from etpo.benchmarks import packets as packets_module
 from etpo.benchmarks.netlab import netns_unavailable_reason
 from etpo.benchmarks.tcp_meter import CountingRelay, LoopbackLab
-from etpo.resources import zenoh_templates
+from etpo.resources import deploy_config
 from etpo.shared.errors import InputError
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
@@ -200,7 +200,7 @@ def test_auto_falls_back_to_the_loopback_relay_and_netns_says_why_not(monkeypatc
 def test_latency_quick_reports_every_path(cfg: str | None) -> None:
     """Also under the shipped low-latency Zenoh configuration, which every process of the run loads: the
     services work on that transport, and the report records the configuration."""
-    extra = () if cfg is None else ("--cfg", str(zenoh_templates() / cfg))
+    extra = () if cfg is None else ("--cfg", str(deploy_config(cfg)))
     report = _json("latency", "--quick", "--samples", "60", *extra)
     assert (report["zenoh_cfg"] is None) == (cfg is None)
     if cfg is not None:

@@ -33,8 +33,8 @@ def expected_files() -> dict[str, set[str]]:
     """What the wheel must hold: every module of the packages pyproject.toml maps, and the data files.
 
     The data files are taken from the source tree (``examples/*.toml``, every file of
-    ``examples/cascaded_tanks/``, the record with its README of source and licence, ``deploy/zenoh/*.json5``),
-    not from pyproject.toml's package-data, so dropping them there is caught. Returns
+    ``examples/cascaded_tanks/``, the record with its README of source and licence, ``deploy/zenoh/*.json5``,
+    ``deploy/*.json5``), not from pyproject.toml's package-data, so dropping them there is caught. Returns
     ``{"modules": {"etpo/shared/keys.py", ...}, "data": {"etpo/examples/academic.toml", ...}}``.
     """
     tool = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
@@ -45,6 +45,7 @@ def expected_files() -> dict[str, set[str]]:
     data = {f"etpo/examples/{p.name}" for p in (REPO / "examples").glob("*.toml")}
     data |= {f"etpo/examples/cascaded_tanks/{p.name}" for p in (REPO / "examples" / "cascaded_tanks").iterdir()}
     data |= {f"etpo/deploy/zenoh/{p.name}" for p in (REPO / "deploy" / "zenoh").glob("*.json5")}
+    data |= {f"etpo/deploy/{p.name}" for p in (REPO / "deploy").glob("*.json5")}
     return {"modules": modules, "data": data}
 
 
