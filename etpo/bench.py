@@ -295,10 +295,10 @@ def _packets(args: argparse.Namespace, report: dict[str, Any]) -> str:
 
 def _latency(args: argparse.Namespace, report: dict[str, Any]) -> str:
     from etpo.benchmarks import latency, tables
+    from etpo.observer_service.idle_wait import spin_seconds
 
     n = args.samples or (300 if args.quick else 3000)
-    if not (0 <= args.idle_spin <= 1e6):
-        raise InputError(f"--idle-spin must be between 0 and 1000000 us, got {args.idle_spin:g}")
+    spin_seconds(args.idle_spin)  # refused here in one line, not in the observers' logs
     report.update(
         latency.run_latency(
             samples=n, progress=_progress, workdir=_workdir(args), cfg=args.cfg, idle_spin_us=args.idle_spin

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from etpo.observer_service.exits import EXIT_OK
+from etpo.observer_service.idle_wait import spin_seconds
 from etpo.observer_service.plant_table import DEFAULT_IDLE
 from etpo.observer_service.service import DEFAULT_MAX_PLANTS, ObserverService
 from etpo.shared import service_cli
@@ -112,9 +113,7 @@ def run(args: argparse.Namespace) -> int:
     max_plants = service_cli.at_least_one(args.max_plants, "--max-plants")
     grace = grace_from_args(args)
     plant_idle = service_cli.non_negative(args.plant_idle, "--plant-idle")
-    idle_spin = service_cli.non_negative(args.idle_spin, "--idle-spin")
-    if idle_spin > 1e6:
-        raise InputError(f"--idle-spin {args.idle_spin:g}: at most 1000000 us (1 s) of polling")
+    idle_spin = spin_seconds(args.idle_spin)
     summary_path = service_cli.check_summary_path(args.summary)
     checkpoint = service_cli.check_output_path(args.checkpoint, "--checkpoint")
     design = load_design(args.design)
@@ -137,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
             svc.session, design, keys, publish_rate=rate, gap_timeout=gap_timeout, telemetry=svc.telemetry,
             stop=svc.stop, until_end=args.until_end, grace=grace, max_plants=max_plants, plant_idle=plant_idle,
             checkpoint=checkpoint, checkpoint_every=every, on_finish=finish, batched=ENGINES[args.engine],
-            stream_keys=stream_keys, idle_spin=idle_spin * 1e-6,
+            stream_keys=stream_keys, idle_spin=idle_spin,
         )  # fmt: skip
         summary = service.run()
     svc.save_summary(summary)

@@ -9,10 +9,23 @@ price of up to one core while samples come closer together than the spin. Pure: 
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any, Protocol
 
-__all__ = ["SampleChannel", "next_sample"]
+from etpo.shared.errors import InputError
+
+__all__ = ["MAX_SPIN_US", "SampleChannel", "next_sample", "spin_seconds"]
+
+#: The longest ``--idle-spin`` accepted (1 s of polling).
+MAX_SPIN_US = 1e6
+
+
+def spin_seconds(us: float, flag: str = "--idle-spin") -> float:
+    """``us`` microseconds of spin as seconds, or an :class:`InputError` naming ``flag``."""
+    if not (math.isfinite(us) and 0 <= us <= MAX_SPIN_US):
+        raise InputError(f"{flag} must be between 0 and {MAX_SPIN_US:.0f} us, got {us:g}")
+    return us * 1e-6
 
 
 class SampleChannel(Protocol):

@@ -185,8 +185,6 @@ class ObserverService:
         stream_keys: KeyRing | None = None,
         idle_spin: float = 0.0,
     ) -> None:
-        if not (idle_spin >= 0 and idle_spin < float("inf")):
-            raise ValueError(f"idle_spin must be a finite number of seconds >= 0, got {idle_spin}")
         self.idle_spin = float(idle_spin)
         self.session = session
         self.design = design

@@ -90,7 +90,9 @@ class InputSchedule:
 
     def switch_times(self, t0: float, t1: float) -> list[float]:
         """Instants in ``(t0, t1)`` where ``u`` changes: propagation splits its steps there."""
-        return [float(t) for t in self.times if t0 < t < t1]
+        lo = int(np.searchsorted(self.times, t0, side="right"))  # the first time > t0
+        hi = int(np.searchsorted(self.times, t1, side="left"))  # the first time >= t1
+        return [float(t) for t in self.times[lo:hi]]
 
     def to_dict(self) -> dict[str, Any]:
         return {"times": self.times.tolist(), "values": self.values.tolist()}

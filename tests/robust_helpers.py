@@ -25,7 +25,33 @@ from etpo.shared.observer import BracketObserver, bracket_tolerance
 from etpo.shared.plant_file import InputSchedule, Scenario
 from etpo.shared.uncertainty import Uncertainty
 
-__all__ = ["Piece", "RunResult", "flow", "interval_design", "linear_pieces", "piece_between", "run_switched"]
+__all__ = [
+    "Piece",
+    "RunResult",
+    "flow",
+    "interval_design",
+    "linear_pieces",
+    "one_tank_design",
+    "piece_between",
+    "run_switched",
+]
+
+
+def one_tank_design(band: float, h: float, t_end: float, inputs: InputSchedule, *, reference: str = "held") -> Design:
+    """``x' = -x + u + w``, ``y = x`` checked every ``h``: ``w`` covers exactly an input within ``band`` of its
+    reference (no other disturbance), noise 0.01, no gain, the scenario's input ``inputs`` (the sampled margin
+    covers inputs up to its largest), and send-on-delta with a delta so wide that only the input makes it send."""
+    bounds = Uncertainty(
+        A_lo=np.array([[-1.0]]), A_hi=np.array([[-1.0]]), B_lo=np.array([[1.0]]), B_hi=np.array([[1.0]]),
+        w_lo=np.array([-band]), w_hi=np.array([band]), v_abs=np.array([0.01]), v_rel=np.zeros(1),
+        y_min=np.array([-np.inf]), y_max=np.array([np.inf]), x0_lo=np.array([0.0]), x0_hi=np.array([5.0]),
+        sample_period=h, x_max=np.array([10.0]), input_band=band, input_reference=reference,
+    )  # fmt: skip
+    system = PositiveSystem(np.array([[-1.0]]), np.array([[1.0]]), np.array([[1.0]]), name="one")
+    scenario = Scenario(np.array([1.0]), np.array([5.0]), np.array([0.0]), t_end, inputs)
+    law = EventLawConfig(alpha=0.1, beta=1.1, kind="absolute", abs_threshold=100.0)
+    bounds.check(system)
+    return Design(system, scenario, law, np.zeros((1, 1)), method="lp", uncertainty=bounds)
 
 
 @dataclass(frozen=True)

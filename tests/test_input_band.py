@@ -15,16 +15,16 @@ from typing import Any
 
 import numpy as np
 import pytest
+from robust_helpers import one_tank_design
 
 from etpo.cli import main
 from etpo.design_tool.accuracy_spec import AccuracySpec
 from etpo.design_tool.replay import replay
 from etpo.design_tool.tune import Recorded, default_bands, law_design, tune
-from etpo.shared.design_file import Design, EventLawConfig, load_design, save_design
+from etpo.shared.design_file import Design, load_design, save_design
 from etpo.shared.errors import InputError
 from etpo.shared.input_band import band_grid, input_range, reband, with_input_band
-from etpo.shared.model import PositiveSystem
-from etpo.shared.plant_file import InputSchedule, Scenario, load_plant_file
+from etpo.shared.plant_file import InputSchedule, load_plant_file
 from etpo.shared.readings import Reading
 from etpo.shared.uncertainty import Uncertainty
 from etpo.shared.wire import WireError, decode_sample, encode_sample
@@ -37,19 +37,7 @@ def _one_tank(band: float = BAND) -> Design:
     """``x' = -x + u + w`` with ``w`` covering exactly a held input within ``band`` (no other disturbance),
     inputs up to 2 (the scenario's, which the sampled margin covers), noise 0.01, no gain, and send-on-delta
     with a delta so wide that only the input makes it send."""
-    bounds = Uncertainty(
-        A_lo=np.array([[-1.0]]), A_hi=np.array([[-1.0]]), B_lo=np.array([[1.0]]), B_hi=np.array([[1.0]]),
-        w_lo=np.array([-band]), w_hi=np.array([band]), v_abs=np.array([0.01]), v_rel=np.zeros(1),
-        y_min=np.array([-np.inf]), y_max=np.array([np.inf]), x0_lo=np.array([0.0]), x0_hi=np.array([5.0]),
-        sample_period=H, x_max=np.array([10.0]), input_band=band,
-    )  # fmt: skip
-    system = PositiveSystem(np.array([[-1.0]]), np.array([[1.0]]), np.array([[1.0]]), name="one")
-    scenario = Scenario(
-        np.array([1.0]), np.array([5.0]), np.array([0.0]), T_END, InputSchedule.constant(np.array([2.0]), 1)
-    )
-    law = EventLawConfig(alpha=0.1, beta=1.1, kind="absolute", abs_threshold=100.0)
-    bounds.check(system)
-    return Design(system, scenario, law, np.zeros((1, 1)), method="lp", uncertainty=bounds)
+    return one_tank_design(band, H, T_END, InputSchedule.constant(np.array([2.0]), 1))
 
 
 def _one_tank_readings(jump: float) -> list[Reading]:

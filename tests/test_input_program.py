@@ -14,19 +14,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from robust_helpers import one_tank_design
 
 from etpo.cli import main
 from etpo.design_tool.replay import replay
 from etpo.resources import example_record
-from etpo.shared.design_file import Design, EventLawConfig, load_design
+from etpo.shared.design_file import Design, load_design
 from etpo.shared.errors import InputError
 from etpo.shared.input_band import off_program, program_of, sensor_program
 from etpo.shared.measurement import reading_interval
-from etpo.shared.model import PositiveSystem
 from etpo.shared.observer import BracketObserver
-from etpo.shared.plant_file import InputSchedule, Scenario
+from etpo.shared.plant_file import InputSchedule
 from etpo.shared.readings import Reading, ReadingTrigger
-from etpo.shared.uncertainty import Uncertainty
 
 #: x' = -x + u + w, y = x, readings every H s; the program moves the input at every reading.
 H, BAND, LEAVE_AT, T_END = 0.1, 0.05, 5.0, 20.0
@@ -37,17 +36,7 @@ PROGRAM = 1.0 + 0.4 * np.sin(0.5 * GRID)
 def _design(reference: str = "program") -> Design:
     """``x' = -x + u + w``, ``w`` covering exactly an input within BAND of its reference; send-on-delta with a
     delta so wide that only the input makes it send; the scenario's input is the program."""
-    bounds = Uncertainty(
-        A_lo=np.array([[-1.0]]), A_hi=np.array([[-1.0]]), B_lo=np.array([[1.0]]), B_hi=np.array([[1.0]]),
-        w_lo=np.array([-BAND]), w_hi=np.array([BAND]), v_abs=np.array([0.01]), v_rel=np.zeros(1),
-        y_min=np.array([-np.inf]), y_max=np.array([np.inf]), x0_lo=np.array([0.0]), x0_hi=np.array([5.0]),
-        sample_period=H, x_max=np.array([10.0]), input_band=BAND, input_reference=reference,
-    )  # fmt: skip
-    system = PositiveSystem(np.array([[-1.0]]), np.array([[1.0]]), np.array([[1.0]]), name="one")
-    scenario = Scenario(np.array([1.0]), np.array([5.0]), np.array([0.0]), T_END, InputSchedule(GRID, PROGRAM[:, None]))
-    law = EventLawConfig(alpha=0.1, beta=1.1, kind="absolute", abs_threshold=100.0)
-    bounds.check(system)
-    return Design(system, scenario, law, np.zeros((1, 1)), method="lp", uncertainty=bounds)
+    return one_tank_design(BAND, H, T_END, InputSchedule(GRID, PROGRAM[:, None]), reference=reference)
 
 
 def _readings(jump: float) -> list[Reading]:

@@ -16,17 +16,14 @@ import random
 from typing import Any
 
 import pytest
-from stream_helpers import design_fixture, events_fixture, sample_message, status_message
+from stream_helpers import design_fixture, events_fixture, recorded_observer, sample_message, status_message
 
 import etpo.observer_service.service as service_module
 from etpo.benchmarks.cases import make_case
-from etpo.benchmarks.inproc import CallbackSample, RecordingChannel, RecordingSession
+from etpo.benchmarks.inproc import CallbackSample, RecordingChannel
 from etpo.observer_service.service import ObserverService
 from etpo.shared.event_law import Event
-from etpo.shared.keys import PlantKeys
 from etpo.shared.observer import dynamics_for
-from etpo.shared.shutdown import StopFlag
-from etpo.shared.telemetry import NullTelemetry
 from etpo.shared.wire import SensorState
 
 SID = 0x80000001
@@ -49,16 +46,7 @@ class _Watch:
 def _watched_service(design, batched: bool, monkeypatch) -> tuple[ObserverService, _Watch, RecordingChannel]:
     wall = itertools.count(1000.0)  # every turn at a later wall time
     monkeypatch.setattr(service_module.time, "time", lambda: float(next(wall)))
-    svc = ObserverService(
-        RecordingSession(),  # type: ignore[arg-type]
-        design,
-        PlantKeys.for_pattern("etpo/*/y"),
-        publish_rate=0.0,
-        gap_timeout=30.0,
-        telemetry=NullTelemetry(),
-        stop=StopFlag(),
-        batched=batched,
-    )
+    svc = recorded_observer(design, batched=batched)
     svc._serving = True
     watch = _Watch(svc)
     svc.items.outlet = watch

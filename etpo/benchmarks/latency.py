@@ -177,7 +177,8 @@ def run_latency(
     observers' ``--idle-spin`` (the floors' echo does not spin)."""
     if cfg is not None and not Path(cfg).is_file():
         raise InputError(f"--cfg {cfg!r}: no such file")
-    zcfg = [] if cfg is None else ["--cfg", str(Path(cfg).resolve())]
+    cfg_path = None if cfg is None else str(Path(cfg).resolve())
+    zcfg = [] if cfg_path is None else ["--cfg", cfg_path]
     case = make_case("three_tank", 0.5)
     design = case.design
     tmp = None
@@ -221,7 +222,7 @@ def run_latency(
                     raise KeyboardInterrupt
             child("echo", [sys.executable, "-m", "etpo.benchmarks.echo", "-e", endpoint, *zcfg], "^ready")
             flags = argparse.Namespace(
-                mode="client", connect=[endpoint], listen=[], cfg=zcfg[1] if zcfg else None, no_multicast_scouting=True
+                mode="client", connect=[endpoint], listen=[], cfg=cfg_path, no_multicast_scouting=True
             )
             session = open_session(config_from_args(flags), "latency driver's Zenoh session")
             try:
