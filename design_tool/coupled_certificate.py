@@ -1,7 +1,7 @@
 """The checks a predictive law's coupled bracket dynamics need (docs/design.md, "Laws").
 
 A predictive band couples the two halves of the bracket through its midpoint: the bracket runs
-``F = blockdiag(A_hi - L C, A_lo - L C) + coupling`` (:func:`etpo.shared.observer.dynamics_for`).
+``F = blockdiag(A_hi - L C, A_lo - L C) + coupling`` (:func:`etpo.shared.law_dynamics.dynamics_for`).
 Validity needs only what the gain's certificate already proves (``L >= 0``, ``A_lo - L C``
 Metzler); what the coupling adds is whether the bracket stays bounded, i.e. whether ``F`` is Hurwitz,
 and whether it is Metzler (non-negative estimates from a non-negative start). This module reports

@@ -32,7 +32,7 @@ from etpo.observer_service.state import InOrder, PlantState
 from etpo.observer_service.validation import FINGERPRINTS
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import drive_values
-from etpo.shared.observer import dynamics_for, intersects
+from etpo.shared.law_dynamics import dynamics_for, intersects
 from etpo.shared.wire import (
     FIXARRAY_MAX,
     DecodedBatch,

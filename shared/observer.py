@@ -50,8 +50,6 @@ from etpo.shared.law_dynamics import (
     dynamics_for,
     intersects,
     open_loop_dynamics,
-    point_model,
-    prediction_coupling,
     proven_band,
 )
 from etpo.shared.measurement import intersect, reading_interval
@@ -61,20 +59,7 @@ from etpo.shared.proven_band import ProvenBand
 if TYPE_CHECKING:
     from etpo.shared.design_file import Design
 
-__all__ = [
-    "BRACKET_RTOL",
-    "BracketObserver",
-    "Estimate",
-    "bracket_tolerance",
-    "check_period",
-    "cut_period",
-    "dynamics_for",
-    "intersects",
-    "open_loop_dynamics",
-    "point_model",
-    "prediction_coupling",
-    "proven_band",
-]
+__all__ = ["BRACKET_RTOL", "BracketObserver", "Estimate", "bracket_tolerance"]
 
 
 #: Relative round-off allowance of a bracket check: the margins ``upper - x`` and ``x - lower`` are

@@ -98,7 +98,7 @@ def reading_guarantee(
         against that one instead: a sensor holding the input wider than the observer's bounds assume
         is not guaranteed.
     """
-    from etpo.shared.observer import intersects
+    from etpo.shared.law_dynamics import intersects
 
     notes = []
     robust = intersects(design)

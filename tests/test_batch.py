@@ -27,7 +27,7 @@ from etpo.observer_service.service import ObserverService
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import TRIGGER_PERIODIC, Event
 from etpo.shared.keys import PlantKeys
-from etpo.shared.observer import dynamics_for
+from etpo.shared.law_dynamics import dynamics_for
 from etpo.shared.shutdown import StopFlag
 from etpo.shared.telemetry import NullTelemetry
 from etpo.shared.wire import SensorState, decode_estimate, encode_sample

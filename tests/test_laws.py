@@ -18,7 +18,8 @@ from etpo.shared import laws
 from etpo.shared.design_file import EventLawConfig, load_design, save_design
 from etpo.shared.errors import DesignError, InputError
 from etpo.shared.event_law import band
-from etpo.shared.observer import BracketObserver, bracket_tolerance, dynamics_for, intersects
+from etpo.shared.law_dynamics import dynamics_for, intersects
+from etpo.shared.observer import BracketObserver, bracket_tolerance
 from etpo.shared.predictive import Replica, predictive_events
 from etpo.shared.sensor_core import SampleSource
 from etpo.shared.wire import WireError, decode_sample, encode_sample

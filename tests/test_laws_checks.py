@@ -10,7 +10,8 @@ from robust_helpers import interval_design
 from scipy.linalg import expm
 
 from etpo.shared.design_file import EventLawConfig
-from etpo.shared.observer import BracketObserver, check_period
+from etpo.shared.law_dynamics import check_period
+from etpo.shared.observer import BracketObserver
 from etpo.shared.predictive import replica_for
 from etpo.shared.readings import Reading, ReadingTrigger
 from etpo.shared.uncertainty import Uncertainty
@@ -133,7 +134,7 @@ def test_the_exact_monitor_cuts_on_its_own_grid_and_tightens_the_unmeasured_tank
     from etpo.design_tool.design import design_for_plant, make_design
     from etpo.design_tool.simulation import simulate
     from etpo.resources import example_plant
-    from etpo.shared.observer import cut_period
+    from etpo.shared.law_dynamics import cut_period
     from etpo.shared.plant_file import load_plant_file
 
     pf = load_plant_file(example_plant("three_tank_interval.toml"), warn=False)

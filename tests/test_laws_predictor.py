@@ -13,8 +13,9 @@ from scipy.linalg import expm
 from sim_helpers import example1
 from test_laws import _drive_with
 
+from etpo.shared.law_dynamics import dynamics_for, intersects
 from etpo.shared.model import PositiveSystem
-from etpo.shared.observer import BracketObserver, bracket_tolerance, dynamics_for, intersects
+from etpo.shared.observer import BracketObserver, bracket_tolerance
 from etpo.shared.predictive import Replica, predictive_events
 from etpo.shared.sensor_core import SampleSource
 from etpo.shared.wire import WireError, decode_sample, encode_sample

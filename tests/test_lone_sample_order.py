@@ -23,7 +23,7 @@ from etpo.benchmarks.cases import make_case
 from etpo.benchmarks.inproc import CallbackSample, RecordingChannel
 from etpo.observer_service.service import ObserverService
 from etpo.shared.event_law import Event
-from etpo.shared.observer import dynamics_for
+from etpo.shared.law_dynamics import dynamics_for
 from etpo.shared.wire import SensorState
 
 SID = 0x80000001

@@ -9,7 +9,7 @@ import pytest
 from scipy.linalg import expm
 from sim_helpers import three_tank
 
-from etpo.shared.observer import dynamics_for
+from etpo.shared.law_dynamics import dynamics_for
 from etpo.shared.propagation import AffineFlow, BracketDynamics
 
 

@@ -14,7 +14,8 @@ from robust_helpers import Piece, interval_design, piece_between, run_switched
 from etpo.design_tool.interval_design import design_interval_gain
 from etpo.shared.design_file import EventLawConfig
 from etpo.shared.errors import DesignError
-from etpo.shared.observer import BracketObserver, dynamics_for, intersects
+from etpo.shared.law_dynamics import dynamics_for, intersects
+from etpo.shared.observer import BracketObserver
 from etpo.shared.proven_band import ProvenBand
 from etpo.shared.uncertainty import Uncertainty
 

@@ -93,7 +93,7 @@ def test_a_declared_disturbance_becomes_a_robust_design_that_carries_it(tmp_path
     """A declared disturbance must never become a design that claims the nominal guarantee: the
     design carries the bounds (and hashes them), and its observer runs them."""
     from etpo.shared.design_file import load_design
-    from etpo.shared.observer import dynamics_for, intersects
+    from etpo.shared.law_dynamics import dynamics_for, intersects
 
     plant = tmp_path / "p.toml"
     plant.write_text(tomli_w.dumps(_with(w_hi=0.01)))
