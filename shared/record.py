@@ -62,14 +62,27 @@ class Record:
         return float(np.median(np.diff(self.t))) if self.t.size > 1 else 0.0
 
 
+def _unique(names: Sequence[str], path: Path) -> None:
+    """Refuse a header that names a column twice: which of the two is meant is not knowable."""
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            raise InputError(f"record {str(path)!r} names column {name!r} more than once in its header")
+        seen.add(name)
+
+
 def _read_table(path: Path) -> dict[str, list[object]]:
     if path.suffix.lower() in {".parquet", ".pq"}:
         import pyarrow.parquet as pq
 
         try:
+            _unique(pq.read_schema(path).names, path)
             table = pq.read_table(path)
+        except InputError:
+            raise
         except Exception as exc:  # pyarrow raises several unrelated types for a bad file
-            raise InputError(f"record {str(path)!r} is not a readable Parquet file: {exc}") from None
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise InputError(f"record {str(path)!r} is not a readable Parquet file: {first}") from None
         return {name: table.column(name).to_pylist() for name in table.column_names}
     try:
         with path.open(newline="", encoding="utf-8") as fh:
@@ -82,6 +95,7 @@ def _read_table(path: Path) -> dict[str, list[object]]:
     if not rows:
         raise InputError(f"record {str(path)!r} is empty")
     header = [h.strip() for h in rows[0]]
+    _unique(header, path)
     data: dict[str, list[object]] = {h: [] for h in header}
     for i, row in enumerate(rows[1:], start=2):
         if len(row) != len(header):

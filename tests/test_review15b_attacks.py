@@ -1,0 +1,79 @@
+"""Defects found by the second outsider review of issue 15 (real data in, a guaranteed bracket out),
+each with the control case that must keep passing. Offline and in-process: the whole file runs in
+a few seconds."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from etpo.resources import example_record
+from etpo.shared.errors import InputError
+from etpo.shared.record import RecordColumns, load_record
+
+RECORD = example_record("cascaded_tanks") / "estimation.csv"
+TANKS = RecordColumns("t_s", ("y_V",), ("u_V",))
+
+
+def _rows() -> tuple[list[str], list[list[str]]]:
+    rows = list(csv.reader(RECORD.open(newline="")))
+    return rows[0], rows[1:]
+
+
+# -- a record whose header names a column twice ---------------------------------------------------------------
+
+
+def test_the_shipped_record_loads_its_1024_readings() -> None:
+    """Control for the duplicate-column tests: one reading per row, the columns as the file has them."""
+    rec = load_record(RECORD, TANKS)
+    assert rec.t.shape == (1024,) and rec.y.shape == (1024, 1) and rec.u.shape == (1024, 1)
+    assert rec.y[1, 0] == 5.2154
+
+
+def test_a_csv_header_that_names_a_column_twice_is_a_one_line_error(tmp_path: Path) -> None:
+    """Before: both columns were appended to one list, so ``y_V`` held 2048 values interleaved row by row
+    (reading k was row k // 2's) and `etpo simulate --replay` reported a different run, exit 0."""
+    header, body = _rows()
+    path = tmp_path / "dup.csv"
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow([*header, "y_V"])
+        w.writerows([[*r, r[2]] for r in body])
+    with pytest.raises(InputError, match=r"column 'y_V' more than once") as err:
+        load_record(path, TANKS)
+    assert "\n" not in str(err.value)
+
+
+def test_a_parquet_record_that_names_a_column_twice_is_a_one_line_error(tmp_path: Path) -> None:
+    """Before: pyarrow's eight-line 'Multiple matches for FieldRef' message was the error text."""
+    rec = load_record(RECORD, TANKS)
+    path = tmp_path / "dup.parquet"
+    y = rec.y[:, 0].tolist()
+    pq.write_table(pa.table([rec.t.tolist(), rec.u[:, 0].tolist(), y, y], names=["t_s", "u_V", "y_V", "y_V"]), path)
+    with pytest.raises(InputError, match=r"column 'y_V' more than once") as err:
+        load_record(path, TANKS)
+    assert "\n" not in str(err.value)
+
+
+def test_an_unreadable_parquet_file_is_one_line(tmp_path: Path) -> None:
+    """Whatever pyarrow says about a broken file, the error is one line."""
+    path = tmp_path / "broken.parquet"
+    path.write_bytes(b"PAR1" + b"\x00" * 64 + b"\nnot\nparquet\n" + b"PAR1")
+    with pytest.raises(InputError, match="not a readable Parquet file") as err:
+        load_record(path, TANKS)
+    assert "\n" not in str(err.value)
+
+
+def test_a_parquet_record_with_distinct_columns_loads_as_the_csv(tmp_path: Path) -> None:
+    """Control: the same columns once each read back as the CSV's."""
+    rec = load_record(RECORD, TANKS)
+    path = tmp_path / "ok.parquet"
+    pq.write_table(pa.table([rec.t, rec.u[:, 0], rec.y[:, 0]], names=["t_s", "u_V", "y_V"]), path)
+    back = load_record(path, TANKS)
+    np.testing.assert_array_equal(back.y, rec.y)
+    np.testing.assert_array_equal(back.u, rec.u)
