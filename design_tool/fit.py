@@ -162,7 +162,8 @@ def fit_two_tank(
     Raises
     ------
     InputError
-        If the record does not have exactly one output and one input column.
+        If the record does not have exactly one output and one input column, ``y_max`` is not a
+        number > 0, every reading is saturated, or no unsaturated reading is positive.
     """
     if record.y.shape[1] != 1 or record.u.shape[1] != 1:
         raise InputError(
@@ -171,10 +172,21 @@ def fit_two_tank(
         )
     y = record.y[:, 0]
     u = record.u[:, 0]
+    detected = y_max is None
     if y_max is None:
         top = float(np.max(y))
         y_max = top if np.mean(y >= top) >= 0.01 else math.inf
+    elif not y_max > 0:  # NaN too
+        raise InputError(f"the sensor's top y_max must be a number > 0, got {y_max}")
     sat = y >= y_max
+    if np.all(sat):
+        how = " (detected as the largest reading: pass --y-max)" if detected else ""
+        raise InputError(
+            f"every reading is at or above the sensor's top y_max = {y_max:g}{how}: a saturated reading proves "
+            "only a lower bound, so there is nothing to fit"
+        )
+    if not np.max(y[~sat]) > 0:
+        raise InputError("every unsaturated reading is <= 0: the two-tank model needs a positive level to fit")
     calls = [0]
 
     def residuals(p: np.ndarray) -> np.ndarray:
@@ -292,7 +304,8 @@ def calibrate(fit: TwoTankFit, record: Record, *, safety: float = SAFETY, input_
     Raises
     ------
     InputError
-        If ``safety < 1`` or ``input_band < 0``.
+        If ``safety < 1`` or ``input_band < 0``, or no unsaturated reading has the moving average's
+        window around it (a record too short, or saturated nearly everywhere).
     """
     check_safety(safety)
     if not math.isfinite(input_band) or input_band < 0:
@@ -318,6 +331,11 @@ def calibrate(fit: TwoTankFit, record: Record, *, safety: float = SAFETY, input_
     inner = np.zeros(y.size, bool)
     inner[half : y.size - half] = True
     ok = inner & ~fit.saturated
+    if y.size < _NOISE_WINDOW or not np.any(ok):
+        raise InputError(
+            f"calibrating the noise bound needs an unsaturated reading with {half} readings on each side; the record "
+            f"has {y.size} readings, {int(fit.saturated.sum())} of them saturated"
+        )
     noise_raw = float(np.max(np.abs(y - smooth)[ok]))
     dy = np.gradient(smooth, t)
     w2 = dy - (k2 * np.sqrt(np.maximum(X[:, 0], 0.0)) - k3 * np.sqrt(np.maximum(smooth, 0.0)))

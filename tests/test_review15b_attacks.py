@@ -77,3 +77,58 @@ def test_a_parquet_record_with_distinct_columns_loads_as_the_csv(tmp_path: Path)
     back = load_record(path, TANKS)
     np.testing.assert_array_equal(back.y, rec.y)
     np.testing.assert_array_equal(back.u, rec.u)
+
+
+# -- `etpo fit` on records it cannot fit --------------------------------------------------------------------
+
+
+def _write_record(path: Path, rows: list[list[str]]) -> Path:
+    header, _ = _rows()
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        w.writerows(rows)
+    return path
+
+
+def _fit(record: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], *extra: str) -> tuple[int, list[str]]:
+    from etpo.cli import main as etpo_main
+
+    code = etpo_main(["fit", str(record), "--model", "two-tank", "-o", str(tmp_path / "p.toml"), *extra])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return code, [ln for ln in err.splitlines() if "simulations, RMS" not in ln]  # progress lines go to stderr
+
+
+_, _BODY = _rows()
+
+
+@pytest.mark.parametrize(
+    ("rows", "extra", "message"),
+    [
+        # Before: a ValueError traceback from the noise calibration's moving average (broadcast / empty max).
+        (_BODY[:2], [], "calibrating the noise bound needs an unsaturated reading with 2 readings on each side"),
+        (_BODY[:5], [], "calibrating the noise bound needs an unsaturated reading"),
+        # Before: a constant record was "saturated" at its only value, every reading: an empty max.
+        ([[r[0], "3.0", "5.0"] for r in _BODY[:40]], [], "every reading is at or above the sensor's top y_max = 5"),
+        ([[r[0], r[1], "10"] for r in _BODY[:40]], [], "detected as the largest reading: pass --y-max"),
+        # Before: least_squares' "Each lower bound must be strictly less than each upper bound".
+        ([[r[0], r[1], "0"] for r in _BODY[:40]], ["--y-max", "10"], "every unsaturated reading is <= 0"),
+        # Before: --y-max 0 / -1 was an empty max, --y-max nan was silently "no saturation".
+        (_BODY[:40], ["--y-max", "0"], "y_max must be a number > 0, got 0.0"),
+        (_BODY[:40], ["--y-max", "-1"], "y_max must be a number > 0, got -1.0"),
+        (_BODY[:40], ["--y-max", "nan"], "y_max must be a number > 0, got nan"),
+    ],
+)
+def test_a_record_the_fit_cannot_use_is_one_line_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], rows: list[list[str]], extra: list[str], message: str
+) -> None:
+    code, lines = _fit(_write_record(tmp_path / "r.csv", rows), tmp_path, capsys, *extra)
+    assert code == 2 and len(lines) == 1 and message in lines[0], lines
+
+
+def test_a_short_record_with_unsaturated_readings_is_fitted(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Control for the cases above: the first 40 readings of the record (their largest taken as the top) fit."""
+    code, lines = _fit(_write_record(tmp_path / "r.csv", _BODY[:40]), tmp_path, capsys)
+    assert code == 0, lines
+    assert (tmp_path / "p.toml").exists()
