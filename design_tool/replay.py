@@ -26,6 +26,7 @@ import numpy as np
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import TRIGGER_LATE, Event
+from etpo.shared.first_reading import check_first_reading
 from etpo.shared.input_band import sensor_program
 from etpo.shared.measurement import reading_interval
 from etpo.shared.observer import BracketObserver
@@ -246,7 +247,7 @@ def replay(
     y = np.array([rd.y for rd in used])
     u = np.array([design.scenario.input.at(rd.t) if rd.u is None else rd.u for rd in used]).reshape(N, sysm.m)
     y_lo, y_hi = reading_interval(y, unc.v_abs, unc.v_rel, unc.y_min, unc.y_max)
-    _check_start(design, unc, t[0], y[0], y_lo[0], y_hi[0])
+    check_first_reading(design, unc, float(t[0]), y[0])
     notes = reading_guarantee(
         design, np.array([rd.t for rd in used]), bounds=unc, has_inputs=bool(with_u), input_band=input_band,
         covered_band=covered_band,
@@ -256,26 +257,3 @@ def replay(
     return ReplayResult(
         design, t, y, u, upper, lower, y_lo, y_hi, events, trigger.stats, unc, notes, failed, unverified, period
     )
-
-
-def _check_start(design: Design, unc: Uncertainty, t0: float, y0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
-    """The first reading must be possible for a state in the initial bracket and inside the sensor's
-    declared range: bounds that contradict the data at the start are a bad declaration, refused
-    before anything runs."""
-    C, sc = design.system.C, design.scenario
-    outside = np.flatnonzero((y0 > unc.y_max) | (y0 < unc.y_min))
-    if outside.size:
-        i = int(outside[0])
-        raise InputError(
-            f"the first reading (t = {t0:g} s) y[{i}] = {y0[i]:g} is outside the sensor's declared range "
-            f"[{unc.y_min[i]:g}, {unc.y_max[i]:g}]: the sensor range contradicts the data"
-        )
-    out_lo, out_hi = C @ sc.xlow0, C @ sc.xhat0
-    bad = np.flatnonzero((hi < out_lo) | (lo > out_hi))
-    if bad.size:
-        i = int(bad[0])
-        raise InputError(
-            f"the first reading (t = {t0:g} s) y[{i}] = {y0[i]:g} (true output in [{lo[i]:g}, {hi[i]:g}] by the noise "
-            f"bound) is outside what the initial bracket allows, C x0 in [{out_lo[i]:g}, {out_hi[i]:g}]: the prior box "
-            "or the noise bound contradicts the data"
-        )

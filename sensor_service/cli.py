@@ -21,6 +21,7 @@ from etpo.shared import service_cli
 from etpo.shared.cli_values import source_options
 from etpo.shared.design_file import Design, load_design
 from etpo.shared.errors import InputError
+from etpo.shared.first_reading import check_first_reading
 from etpo.shared.keys import PlantKeys
 from etpo.shared.logs import set_plant
 from etpo.shared.readings import record_readings
@@ -214,6 +215,8 @@ def _replay_spec(design: Design, plant_id: str, path: str, args: argparse.Namesp
         raise InputError(
             f"the record has {setup.record.u.shape[1]} input column(s), the design's plant has {design.system.m}"
         )
+    first = readings[0]
+    check_first_reading(design, None, first.t, first.y)  # the record `etpo simulate --replay` refuses, refused
     horizon = args.horizon if args.horizon is not None else readings[-1].t
     if args.period is None:
         args.period = setup.record.period

@@ -132,3 +132,37 @@ def test_a_short_record_with_unsaturated_readings_is_fitted(tmp_path: Path, caps
     code, lines = _fit(_write_record(tmp_path / "r.csv", _BODY[:40]), tmp_path, capsys)
     assert code == 0, lines
     assert (tmp_path / "p.toml").exists()
+
+
+# -- a record whose first reading contradicts the bounds: the sensor refuses what the offline replay refuses --
+
+
+def _first_reading(tmp_path: Path, y0: str) -> Path:
+    _, body = _rows()
+    return _write_record(tmp_path / f"first_{y0}.csv", [[body[0][0], body[0][1], y0], *body[1:]])
+
+
+@pytest.mark.parametrize(
+    ("y0", "message"),
+    [
+        ("40", "y[0] = 40 is outside the sensor's declared range [-inf, 10]"),
+        ("0", "y[0] = 0 (true output in [0, 0.54076] by the noise bound) is outside what the initial bracket allows"),
+    ],
+)
+def test_the_sensor_refuses_a_record_whose_first_reading_contradicts_the_bounds(
+    tanks: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], y0: str, message: str
+) -> None:
+    """Before: `etpo simulate --replay` refused the record (exit 2), while `etpo sensor --source replay`
+    published it, 93 samples, and its summary said ``certified: yes``."""
+    from etpo.cli import main as etpo_main
+
+    plant, design = tanks
+    record = _first_reading(tmp_path, y0)
+    assert etpo_main(["simulate", str(design), "--replay", str(record), "--plant-file", str(plant)]) == 2
+    assert message in capsys.readouterr().err
+    code = etpo_main([
+        "sensor", str(design), "-m", "peer", "--no-multicast-scouting", "-l", "tcp/127.0.0.1:0",
+        "--source", "replay", str(record), "--plant-file", str(plant), "--speed", "0",
+    ])  # fmt: skip
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(err) == 1 and message in err[0], err
