@@ -270,7 +270,7 @@ class SampleSource:
         t_k, y_k, seq = 0.0, y0, 0
         tau = self.design.law.min_inter_event if self.policy == "event" else 0.0
         while True:
-            lo, hi = self._band(y_k)
+            lo, hi = self._visible(*self._band(y_k))
             found = None
             if tau > 0:
                 t_free = min(t_k + tau, self.horizon)
@@ -335,6 +335,16 @@ class SampleSource:
         if self.policy == "deadband":
             return y_k - self.deadband, y_k + self.deadband
         return band(self.design.law, y_k)
+
+    def _visible(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The band edges a sensor with the declared range ``[y_min, y_max]`` can see crossed: it reads
+        ``y_max`` for every ``y >= y_max``, so an edge ``hi >= y_max`` is never crossed (``inf``), nor
+        ``lo <= y_min`` (``-inf``). The exact monitor watches the true output, so it needs this; the
+        sampled one compares saturated readings, which is the same."""
+        b = self.design.uncertainty
+        if b is None:
+            return lo, hi
+        return np.where(lo <= b.y_min, -np.inf, lo), np.where(hi >= b.y_max, np.inf, hi)
 
     def _measure(self, x: np.ndarray) -> np.ndarray:
         return self._noisy(self.C @ x)

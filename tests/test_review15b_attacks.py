@@ -166,3 +166,50 @@ def test_the_sensor_refuses_a_record_whose_first_reading_contradicts_the_bounds(
     ])  # fmt: skip
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert code == 2 and len(err) == 1 and message in err[0], err
+
+
+# -- the exact monitor on a sensor that saturates ----------------------------------------------------------
+
+
+def _saturating_tanks(**overrides: object):
+    """The nonlinear three tanks, a general row ``C = [0.2, 0, 1]`` (0.168 at the start) read by a sensor
+    whose range is [0.06, 0.15]: the output starts above the sensor's top."""
+    import tomllib
+
+    from etpo.design_tool.design import design_for_plant, make_design
+    from etpo.resources import example_plant
+    from etpo.shared.design_file import EventLawConfig
+    from etpo.shared.plant_file import parse_plant
+
+    raw = tomllib.loads(example_plant("three_tank_interval.toml").read_text())
+    raw["plant"]["C"] = [[0.2, 0.0, 1.0]]
+    raw["uncertainty"].update(y_max=[0.15], y_min=[0.06], **overrides)
+    law = EventLawConfig(0.1, 1.1)
+    pf = parse_plant(raw, "tanks.toml", warn=False)
+    return make_design(pf, law, design_for_plant(pf, law))
+
+
+def test_the_exact_monitor_sees_only_the_band_edges_inside_the_sensor_range() -> None:
+    """Before: the exact monitor compared the true output (0.168) with the band of the saturated reading
+    (0.15 * 1.1 = 0.165) and re-fired at once, forever: ``ZenoError`` (`etpo simulate` exit 2, "more than
+    100000 events before t = 1e-07 s"). A sensor reading 0.15 for every y >= 0.15 sends nothing there."""
+    from etpo.design_tool.simulation import simulate
+
+    m = simulate(_saturating_tanks(), plant="nonlinear").metrics
+    assert m.guaranteed and m.bracket_held and m.failed_assumptions == ()
+    assert m.min_upper_margin >= 0 and m.min_lower_margin >= 0
+
+
+def test_the_saturating_sensor_s_guarantee_breaks_when_the_levels_leave_the_box() -> None:
+    """The must-break case for the test above: twice the inflow from t = 100 s fills the tanks above the
+    declared level box, which the run names (the saturated sensor does not hide it)."""
+    from etpo.design_tool.simulation import simulate
+    from etpo.shared.plant_file import InputSchedule
+
+    d = _saturating_tanks()
+    q0 = float(d.scenario.input.at(0.0)[0])
+    sc = d.scenario
+    step = InputSchedule(np.array([0.0, 100.0]), np.array([[q0], [2.0 * q0]]))
+    m = simulate(d.with_scenario(type(sc)(sc.x0, sc.xhat0, sc.xlow0, sc.horizon, step)), plant="nonlinear").metrics
+    assert not m.guaranteed
+    assert any(f.name.startswith("state range x_max[") and f.t > 100.0 for f in m.failed_assumptions)
