@@ -14,18 +14,30 @@ from typing import Any
 from etpo.shared.errors import EtpoError
 from etpo.shared.shutdown import EXIT_STUCK
 
-__all__ = ["EXIT_BAD_INPUT", "EXIT_INCOMPLETE", "EXIT_OK", "EXIT_STALE", "EXIT_STUCK", "WITHDRAWN", "until_end_exit"]
+__all__ = [
+    "CONFLICTED",
+    "EXIT_BAD_INPUT",
+    "EXIT_INCOMPLETE",
+    "EXIT_OK",
+    "EXIT_STALE",
+    "EXIT_STUCK",
+    "WITHDRAWN",
+    "until_end_exit",
+]
 
 EXIT_OK = 0
 #: A flag or file was refused (one line on stderr).
 EXIT_BAD_INPUT = EtpoError.exit_code
 #: A session ended, but not every sample was applied (lost ones), or its end was contradicted and the
-#: final estimate withdrawn.
+#: final estimate withdrawn, or it met a conflict (a forged or replayed message).
 EXIT_INCOMPLETE = 4
 #: A plant's sensor vanished without its END and did not come back within ``--grace``.
 EXIT_STALE = 5
 #: Prefix of the ``not_guaranteed_because`` entry of a plant whose published final estimate was withdrawn.
 WITHDRAWN = "withdrawn"
+#: Prefix of the ``not_guaranteed_because`` entry of a session that met a conflict (a forged or second
+#: sensor: docs/protocol.md, "Conflicts"); such a session's END does not end the run with 0.
+CONFLICTED = "conflict"
 
 
 def _plant_exit(p: dict[str, Any]) -> tuple[int, str | None]:
@@ -34,9 +46,9 @@ def _plant_exit(p: dict[str, Any]) -> tuple[int, str | None]:
         if p["sensor_alive"] is False:
             return EXIT_STALE, f"sensor gone past the grace without its END ({p['applied']} sample(s) applied)"
         return EXIT_STALE, f"session not over ({p['status']}, {p['applied']} sample(s) applied)"
-    withdrawn = [w for w in p["not_guaranteed_because"] if w.startswith(WITHDRAWN)]
-    if withdrawn:
-        return EXIT_INCOMPLETE, withdrawn[0]
+    contradicted = [w for w in p["not_guaranteed_because"] if w.startswith((WITHDRAWN, f"{CONFLICTED}:"))]
+    if contradicted:
+        return EXIT_INCOMPLETE, contradicted[0]
     if p["lost"]:
         return EXIT_INCOMPLETE, f"ended with {p['lost']} sample(s) lost ({p['applied']} applied)"
     return EXIT_OK, None

@@ -43,11 +43,12 @@ sample and status must carry a valid tag (:mod:`etpo.shared.stream_auth`), or it
 under ``auth`` and dropped; without one the plant runs unauthenticated (development), and
 every estimate says so in its own field. A *conflict* -- a sequence number received again with
 other content, a sample after the announced last one, an END below what was received, a START
-of another session while the current one is live and unverified -- is counted, logged once, and
-withdraws the plant's guarantee (``not_guaranteed_because``) until a new session starts whose
-START verified under the key; the status change is published at once, so a final estimate a
-forged END made is withdrawn when the real stream contradicts it (``--until-end`` waits, without a
-key, for the ended sensor's token to go: :attr:`PlantState.settled`). Silence is
+of another session while the current one is live (verified or not: a replayed START verifies) --
+is counted, logged once, and withdraws the plant's guarantee (``not_guaranteed_because``) until a
+new session starts whose START verified under the key and interrupted no live session; the status
+change is published at once, so a final estimate a forged END made is withdrawn when the real
+stream contradicts it (``--until-end`` waits, without a key, for the ended sensor's token to go:
+:attr:`PlantState.settled`, and exits 4 for a session that ended after a conflict). Silence is
 evidence only up to what the sensor attests: every sample, ATTEST (sent every
 ``--attest-period`` while nothing else goes out), RUNNING, END and STOP says the sensor checked
 its law up to its plant time; estimates later than that plus the law's check period are
@@ -69,7 +70,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any, NamedTuple
 
-from etpo.observer_service.exits import WITHDRAWN
+from etpo.observer_service.exits import CONFLICTED, WITHDRAWN
 from etpo.observer_service.validation import AUTH, CONFLICT, HORIZON, SESSION, SampleStream, StreamError
 from etpo.shared import laws
 from etpo.shared.design_file import Design
@@ -333,7 +334,7 @@ class PlantState:
         """The session will send nothing more: it ended, or its sensor is gone."""
         return self._is_finished(s) or s.alive is False
 
-    def _new_session(self, session: int, why: str, now: float) -> _Session:
+    def _new_session(self, session: int, why: str, now: float, *, fresh: bool = True) -> _Session:
         old = self._s
         record = SessionSwitch(None, session, why, now)
         if old is not None:
@@ -350,8 +351,10 @@ class PlantState:
                 old_live=old.alive is True and not self._is_over(old),
             )
         new = self._s = _Session(session, BracketObserver(self.design), SampleStream(self.gap_timeout))
-        if self.authenticated and why == "start":
-            self.conflict = None  # a new session whose START verified under the key
+        if self.authenticated and why == "start" and fresh:
+            # A new session whose START verified under the key, while no live session contradicts it
+            # (a verified START is not a fresh one: an earlier session's, replayed, verifies too).
+            self.conflict = None
         if self.conflict is not None:
             new.uncertified.append(self.conflict)
         if self.attest_limit:
@@ -483,7 +486,7 @@ class PlantState:
     def _alarm(self, s: _Session | None, why: str) -> None:
         """A conflict: count it, log it once, withdraw the guarantee until an authenticated START."""
         self.counts[CONFLICT] += 1
-        note = f"conflict: {why}"
+        note = f"{CONFLICTED}: {why}"
         kind = why.split(" ", 1)[0]
         if kind not in self._conflicts_logged:
             self._conflicts_logged.add(kind)
@@ -495,7 +498,7 @@ class PlantState:
             )
         if self.conflict is None:
             self.conflict = note
-        if s is not None and not any(u.startswith("conflict:") for u in s.uncertified):
+        if s is not None and not any(u.startswith(f"{CONFLICTED}:") for u in s.uncertified):
             s.uncertified.append(note)
         if s is not None and s.end is not None:
             self._withdraw(s, note)  # a final estimate already published does not stand either
@@ -530,14 +533,20 @@ class PlantState:
 
     def on_recovered(self, payload: bytes, now: float) -> tuple[Verdict, list[EstimateMessage]] | None:
         """A sample a history query fetched: taken as a live one unless the plant has it, or it is
-        malformed or of a replaced session (``None``: dropped unseen, as its live copy was counted)."""
+        malformed or of a replaced session (``None``: dropped unseen, as its live copy was counted).
+        A reply of a sample the plant has with other content that verifies is a conflict, as its live copy
+        would be: anyone may answer a query."""
         try:
             ws = decode_sample(payload, design_id=self.design_id, n_outputs=self.r)
         except WireError:
             return None
         s = self._s
-        if ws.session in self._retired or (s is not None and ws.session == s.id and s.stream.has(ws.event.seq)):
+        if ws.session in self._retired:
             return None
+        if s is not None and ws.session == s.id and s.stream.has(ws.event.seq):
+            contradicts = self.verifies(payload) and s.stream.conflicts(ws.event.seq, hash(payload))
+            if not contradicts:
+                return None
         verdict, out = self.on_sample(payload, now)
         if verdict.reason is None and self._s is not None:
             recovered = self._s.stream.recovered
@@ -566,9 +575,12 @@ class PlantState:
             s = self._new_session(st.session, "first contact", now)
         elif st.session != s.id:
             if st.state == SensorState.START:
-                if not self.authenticated and s.alive is True and not self._is_over(s) and s.observer.samples_applied:
+                # With a key as without: a tag proves who made a START, not when (a recorded START of an
+                # earlier session verifies), so one that interrupts a live session is an alarm either way.
+                live = s.alive is True and not self._is_over(s) and bool(s.observer.samples_applied)
+                if live:
                     self._alarm(s, f"START of session {st.session:08x} while session {s.id:08x} is live")
-                s = self._new_session(st.session, "start", now)
+                s = self._new_session(st.session, "start", now, fresh=not live)
             elif s.observer.samples_applied == 0:
                 s = self._new_session(st.session, "status", now)
             else:

@@ -283,6 +283,11 @@ class SampleStream:
         self._print_seq[i] = seq
         self._print_hash[i] = fingerprint  # type: ignore[index]
 
+    def conflicts(self, seq: int, fingerprint: int) -> bool:
+        """Sample ``seq``, which the stream :meth:`has`, was received with another payload than the one
+        fingerprinted ``fingerprint`` (a history reply that contradicts the stream)."""
+        return self.has(seq) and self._differs(seq, fingerprint)
+
     def _differs(self, seq: int, fingerprint: int | None) -> bool:
         """Sample ``seq`` was received before with another payload (``False`` if it cannot be told)."""
         if fingerprint is None or self._print_seq is None:
