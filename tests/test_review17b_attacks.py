@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 from fault_lab import GUARANTEED, Lab
 from stream_helpers import design_fixture, events_fixture
 
@@ -24,7 +25,7 @@ from etpo.shared.design_file import Design
 from etpo.shared.event_law import Event
 from etpo.shared.keys import PlantKeys
 from etpo.shared.stream_auth import StreamKey, sign, write_key
-from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
+from etpo.shared.wire import SensorState, SensorStatus, decode_sample, encode_sample, encode_sensor_status
 
 _FIXTURES = (design_fixture, events_fixture)
 
@@ -143,7 +144,7 @@ class _Tape:
         self.keys = (k.samples, k.status)
         self.subs = [lab.session.declare_subscriber(key, self._keep) for key in self.keys]
 
-    def _keep(self, sample) -> None:  # noqa: ANN001 (a zenoh.Sample)
+    def _keep(self, sample: zenoh.Sample) -> None:
         with self.lock:
             self.items.append((str(sample.key_expr), sample.payload.to_bytes()))
 
@@ -186,5 +187,6 @@ def test_a_recorded_earlier_session_replayed_under_until_end_does_not_exit_0(
     assert still_sending, "the live sensor ended before the replay could matter"
     assert rc != 0, f"--until-end exited 0 on a replayed session: {p['status']}, guaranteed {p['guaranteed']}"
     assert rc == EXIT_INCOMPLETE and p["conflict"].startswith("conflict: START"), (rc, p)
-    late = [m for w, m in lab.recorder.estimates_of(plant, design) if w > replayed_at + 0.3]
-    assert late and not any(m.status in GUARANTEED for m in late)
+    old = decode_sample(next(b for k, b in recorded if k != status_key), design_id=design.design_id, n_outputs=1)
+    of_replay = [m for w, m in lab.recorder.estimates_of(plant, design) if w > replayed_at and m.session == old.session]
+    assert of_replay and not any(m.status in GUARANTEED for m in of_replay)
