@@ -260,7 +260,9 @@ def test_an_end_below_what_was_received_and_a_second_end_are_conflicts(design, e
     assert fresh.counts[CONFLICT] == 2
 
 
-def test_a_start_over_a_live_unauthenticated_session_is_a_conflict_and_with_a_key_it_is_not(design, events) -> None:
+def test_a_start_over_a_live_session_is_a_conflict_with_a_key_too(design, events) -> None:
+    """A tag proves who made a START, not when: a recorded START of an earlier session verifies
+    (tests/test_review17b_attacks.py replays one end to end)."""
     plain = PlantState("p", design, publish_rate=0.0, gap_timeout=1.0)
     keyed = _keyed(design)
     for plant in (plain, keyed):
@@ -270,7 +272,7 @@ def test_a_start_over_a_live_unauthenticated_session_is_a_conflict_and_with_a_ke
             plant.on_sample(_signed(design, ev), 0.0)
         plant.on_status(_signed_status(design, SensorState.START, sid=SID + 1), 1.0)
     assert plain.counts[CONFLICT] == 1 and plain.conflict is not None
-    assert keyed.counts[CONFLICT] == 0 and keyed.conflict is None
+    assert keyed.counts[CONFLICT] == 1 and keyed.conflict is not None and not keyed.summary()["guaranteed"]
 
 
 # -- attestations ----------------------------------------------------------------------------------
