@@ -3,7 +3,11 @@
 The file is JSON (floats written with ``repr``, so they read back bit-exact)::
 
     {"format": "etpo-observer-checkpoint", "version": 1, "design_id": "...", "written": UNIX_TIME,
-     "plants": {"<plant-id>": <PlantState.snapshot()>, ...}}
+     "plants": {"<plant-id>": <PlantState.snapshot()>, ...}, "seals": {"<plant-id>": "<hex>", ...}}
+
+A plant with a stream key has its snapshot sealed under that key (:func:`etpo.shared.stream_auth.seal`
+over the snapshot's canonical JSON): a keyed observer refuses a checkpoint whose keyed plant's state
+does not verify, so an edited file cannot bring back ``guaranteed`` or clear a withdrawal.
 
 It is replaced atomically (written beside it, then renamed), so a reader -- the observer
 restarted after ``SIGKILL`` -- never sees half a file. A checkpoint of another design, or a
@@ -24,6 +28,7 @@ from etpo.observer_service.state import PlantState
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.keys import PlantKeys
+from etpo.shared.stream_auth import KeyRing, seal, unseal
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "load_checkpoint", "save_checkpoint"]
 
@@ -31,8 +36,14 @@ CHECKPOINT_FORMAT = "etpo-observer-checkpoint"
 CHECKPOINT_VERSION = 1
 
 
+def _canonical(snapshot: dict[str, object]) -> bytes:
+    """The bytes a seal covers: the snapshot as JSON with sorted keys (floats by ``repr``, so a
+    snapshot read back from the file gives the same bytes)."""
+    return json.dumps(snapshot, allow_nan=False, sort_keys=True, separators=(",", ":")).encode()
+
+
 def save_checkpoint(path: Path, design: Design, plants: dict[str, PlantState]) -> None:
-    """Write every plant's state to ``path`` atomically.
+    """Write every plant's state to ``path`` atomically, each keyed plant's sealed under its key.
 
     Raises
     ------
@@ -46,6 +57,9 @@ def save_checkpoint(path: Path, design: Design, plants: dict[str, PlantState]) -
         "written": time.time(),
         "plants": {pid: p.snapshot() for pid, p in plants.items()},
     }
+    data["seals"] = {
+        pid: seal(p.key, pid, _canonical(data["plants"][pid])) for pid, p in plants.items() if p.key is not None
+    }
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         tmp.write_text(json.dumps(data, allow_nan=False, separators=(",", ":")))
@@ -55,14 +69,24 @@ def save_checkpoint(path: Path, design: Design, plants: dict[str, PlantState]) -
 
 
 def load_checkpoint(
-    path: Path, design: Design, keys: PlantKeys, *, publish_rate: float, gap_timeout: float, now: float
+    path: Path,
+    design: Design,
+    keys: PlantKeys,
+    *,
+    publish_rate: float,
+    gap_timeout: float,
+    now: float,
+    stream_keys: KeyRing | None = None,
 ) -> dict[str, PlantState]:
     """The plants saved in ``path`` that ``keys`` selects (none if the file does not exist yet).
+
+    A plant that has a key in ``stream_keys`` is restored only if its state's seal verifies under it.
 
     Raises
     ------
     InputError
-        If the file is unreadable, not a checkpoint, of another design or damaged.
+        If the file is unreadable, not a checkpoint, of another design or damaged, or a keyed plant's
+        state is not sealed under its key (edited, or written without it).
     """
     if not path.exists():
         return {}
@@ -82,11 +106,22 @@ def load_checkpoint(
             "use another --checkpoint file"
         )
     selected = zenoh.KeyExpr(keys.samples)
+    ring = KeyRing() if stream_keys is None else stream_keys
+    try:
+        snaps = {pid: v for pid, v in data["plants"].items() if selected.intersects(PlantKeys.for_plant(pid).samples)}
+        seals = dict(data.get("seals", {}))
+    except (KeyError, TypeError, ValueError, AttributeError, InputError) as exc:
+        raise InputError(f"checkpoint {str(path)!r} is damaged ({type(exc).__name__}: {exc})") from None
+    for pid, snap in snaps.items():
+        key = ring.key_for(pid)
+        if key is not None and not unseal(key, pid, _canonical(snap), seals.get(pid)):
+            raise InputError(
+                f"checkpoint {str(path)!r}: the state of plant {pid} is not sealed under its stream key "
+                "(edited, or written without the key); delete the file to start afresh"
+            )
     plants: dict[str, PlantState] = {}
     try:
-        for pid, snap in data["plants"].items():
-            if not selected.intersects(PlantKeys.for_plant(pid).samples):
-                continue
+        for pid, snap in snaps.items():
             plants[pid] = PlantState.restore(snap, design, publish_rate=publish_rate, gap_timeout=gap_timeout, now=now)
     except (KeyError, TypeError, ValueError, AttributeError, InputError) as exc:
         raise InputError(f"checkpoint {str(path)!r} is damaged ({type(exc).__name__}: {exc})") from None

@@ -205,8 +205,9 @@ class ObserverService:
         plants = None
         if checkpoint is not None:
             plants = load_checkpoint(
-                checkpoint, design, keys, publish_rate=publish_rate, gap_timeout=gap_timeout, now=time.time()
-            )
+                checkpoint, design, keys, publish_rate=publish_rate, gap_timeout=gap_timeout, now=time.time(),
+                stream_keys=stream_keys,
+            )  # fmt: skip
             self.restored = sorted(plants)
         #: The item handling, pure (no Zenoh): this service is its outlet.
         self.items = ItemHandler(

@@ -575,12 +575,16 @@ class PlantState:
             s = self._new_session(st.session, "first contact", now)
         elif st.session != s.id:
             if st.state == SensorState.START:
-                # With a key as without: a tag proves who made a START, not when (a recorded START of an
-                # earlier session verifies), so one that interrupts a live session is an alarm either way.
+                # A tag proves who made a START, not when: a recorded START of an earlier session verifies.
+                # Over a live session only a verified START that began after it (its signed ``wall0``) is a
+                # restart; any other is an alarm, and a verified one does not displace the live session.
                 live = s.alive is True and not self._is_over(s) and bool(s.observer.samples_applied)
-                if live:
+                restart = self.authenticated and s.start is not None and st.wall0 > s.start.wall0
+                if live and not restart:
                     self._alarm(s, f"START of session {st.session:08x} while session {s.id:08x} is live")
-                s = self._new_session(st.session, "start", now, fresh=not live)
+                    if self.authenticated:
+                        return self._status_change()
+                s = self._new_session(st.session, "start", now, fresh=not live or restart)
             elif s.observer.samples_applied == 0:
                 s = self._new_session(st.session, "status", now)
             else:

@@ -37,7 +37,9 @@ __all__ = [
     "add_key_arguments",
     "key_path",
     "load_key",
+    "seal",
     "sign",
+    "unseal",
     "verify",
     "write_key",
 ]
@@ -53,6 +55,8 @@ KEY_SUFFIX = ".key"
 _BIN8 = 0xC4
 #: Domain separation: an etpo v3 stream tag, never valid for anything else made with the key.
 _DOMAIN = b"etpo-stream-v3\x00"
+#: ... and a seal of a plant's saved state (the observer's checkpoint), never valid as a stream tag.
+_SEAL_DOMAIN = b"etpo-checkpoint-v1\x00"
 
 
 @dataclass(frozen=True)
@@ -70,8 +74,8 @@ class StreamKey:
         return f"stream key from {self.source}"
 
 
-def _tag(key: StreamKey, plant_id: str, signed: bytes | memoryview) -> bytes:
-    msg = b"".join((_DOMAIN, plant_id.encode(), b"\x00", signed))
+def _tag(key: StreamKey, plant_id: str, signed: bytes | memoryview, domain: bytes = _DOMAIN) -> bytes:
+    msg = b"".join((domain, plant_id.encode(), b"\x00", signed))
     return hmac.digest(key.secret, msg, "sha256")[:MAC_BYTES]
 
 
@@ -91,6 +95,23 @@ def verify(key: StreamKey, plant_id: str, payload: bytes) -> bool:
         return False
     body = memoryview(payload)[: n - MAC_FIELD_BYTES]
     return hmac.compare_digest(_tag(key, plant_id, body), payload[n - MAC_BYTES :])
+
+
+def seal(key: StreamKey, plant_id: str, data: bytes) -> str:
+    """A hex tag of ``data``, a plant's saved state, under its stream key (another domain than the
+    stream's: a seal is never a valid message tag, nor the reverse)."""
+    return _tag(key, plant_id, data, _SEAL_DOMAIN).hex()
+
+
+def unseal(key: StreamKey, plant_id: str, data: bytes, tag: object) -> bool:
+    """Whether ``tag`` is :func:`seal`'s tag of ``data`` under ``key`` (constant time)."""
+    if not isinstance(tag, str):
+        return False
+    try:
+        given = bytes.fromhex(tag)
+    except ValueError:
+        return False
+    return hmac.compare_digest(_tag(key, plant_id, data, _SEAL_DOMAIN), given)
 
 
 # --- key files -----------------------------------------------------------------------------------
