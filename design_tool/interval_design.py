@@ -91,7 +91,7 @@ def design_interval_gain(
 
     best = attempt(0.0)
     if best is None:
-        raise DesignError(f"no gain for the interval model: {last}")
+        raise DesignError(f"no gain for the interval model: {last}{_why_none(A_lo, A_hi, C, structure.size)}")
     if objective == "decay":
         lo, hi = 0.0, float(np.max(np.abs(np.diag(A_hi)))) * 10 + 1.0
         for _ in range(steps):
@@ -102,3 +102,16 @@ def design_interval_gain(
             else:
                 best, lo = found, mid
     return IntervalDesign(best.L, best.sigma, best.certificate, solves, best.status)
+
+
+def _why_none(A_lo: np.ndarray, A_hi: np.ndarray, C: np.ndarray, free: int) -> str:
+    """What an infeasible solve leaves unsaid: the matrix and the check that fail with no gain at all
+    (``L = 0`` is Metzler-safe, so a failure there is the Hurwitz check of ``A_hi``), and how many gain
+    entries the Metzler rows of ``A_lo - L C`` leave free to fix it."""
+    zero = certify_interval(A_lo, A_hi, C, np.zeros((A_lo.shape[0], C.shape[0])), sigma=0.0)
+    if zero.ok:
+        return ""
+    return (
+        f"; with L = 0: {'; '.join(zero.failures)}, and none of the {free} gain entries that keep "
+        "A_lo - L C Metzler makes it Hurwitz"
+    )

@@ -9,12 +9,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 import tomli_w
 
 from etpo.cli import main
 from etpo.design_tool.design import design_for_plant, make_design
+from etpo.design_tool.interval_design import design_interval_gain
 from etpo.design_tool.simulation import simulate
 from etpo.shared.design_file import EventLawConfig, load_design, save_design
+from etpo.shared.errors import DesignError
 from etpo.shared.observer import BracketObserver
 from etpo.shared.plant_file import InputSchedule, parse_plant
 from etpo.shared.sensor_core import bracket_guarantee
@@ -165,3 +168,15 @@ def test_the_observer_drives_with_the_band_the_sensor_checks() -> None:
         np.testing.assert_array_equal(b_lo, np.maximum(lo, 0.0))
         up, down = band.edges([y])
         assert up >= hi[0] + 0.05 and down <= max(lo[0] - 0.05, 0.0)
+
+
+def test_an_infeasible_interval_design_names_the_matrix_and_the_check_that_fail() -> None:
+    """No gain exists when ``A_hi``'s unstable state is not measured: the error says which matrix fails
+    which check with no gain, beyond the solver's status; a measured unstable state gets a gain."""
+    A_lo = np.array([[-1.0, 0.0], [0.5, 0.1]])
+    A_hi = np.array([[-0.9, 0.0], [0.6, 0.2]])
+    for method in ("lp", "lmi"):
+        with pytest.raises(DesignError, match=r"with L = 0: A_hi - L C is not Hurwitz .*spectral abscissa 0\.2"):
+            design_interval_gain(A_lo, A_hi, np.array([[1.0, 0.0]]), method=method, gamma=0.1)
+    d = design_interval_gain(A_lo, A_hi, np.array([[0.0, 1.0]]))  # the unstable state measured
+    assert d.certificate.ok and d.L[1, 0] > 0.2
