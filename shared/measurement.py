@@ -24,14 +24,15 @@ __all__ = ["Intersection", "intersect", "reading_interval"]
 
 #: Relative outward rounding of every computed edge: round-off must never cut the true state out.
 _OUTWARD = 8 * np.finfo(float).eps
+_TINY = float(np.finfo(float).tiny)
 
 
 def _out_up(v: np.ndarray) -> np.ndarray:
-    return v + _OUTWARD * np.abs(v) + np.finfo(float).tiny
+    return v + _OUTWARD * np.abs(v) + _TINY
 
 
 def _out_down(v: np.ndarray) -> np.ndarray:
-    return v - _OUTWARD * np.abs(v) - np.finfo(float).tiny
+    return v - _OUTWARD * np.abs(v) - _TINY
 
 
 def reading_interval(
@@ -53,12 +54,11 @@ def reading_interval(
         If some ``v_rel >= 1`` (such a reading proves no upper bound at all).
     """
     y_meas = np.asarray(y_meas, dtype=float)
-    if np.any(np.asarray(v_rel) >= 1):
+    if (np.asarray(v_rel) >= 1).any():
         raise ValueError("a relative noise bound v_rel >= 1 proves no upper bound on the output")
-    top = y_meas >= y_max
-    bottom = y_meas <= y_min
-    lo = np.where(bottom, 0.0, np.maximum(_out_down((np.where(top, y_max, y_meas) - v_abs) / (1.0 + v_rel)), 0.0))
-    hi = np.where(top, np.inf, _out_up((np.where(bottom, y_min, y_meas) + v_abs) / (1.0 - v_rel)))
+    # min(y, y_max) is y_max exactly where the reading is saturated at the top, max(y, y_min) likewise.
+    lo = np.where(y_meas <= y_min, 0.0, np.maximum(_out_down((np.minimum(y_meas, y_max) - v_abs) / (1.0 + v_rel)), 0.0))
+    hi = np.where(y_meas >= y_max, np.inf, _out_up((np.maximum(y_meas, y_min) + v_abs) / (1.0 - v_rel)))
     return lo, hi
 
 
@@ -96,7 +96,7 @@ def intersect(
         for i in range(C.shape[0]):
             c = C[i]
             seen = c > 0
-            if not np.any(seen):
+            if not seen.any():
                 continue
             cs = c[seen]
             s_lo = float(cs @ lo[seen])
@@ -108,6 +108,6 @@ def intersect(
                 floor = _out_down((y_lo[i] - s_up + cs * up[seen]) / cs)
                 lo[seen] = np.maximum(lo[seen], floor)
     lo = np.maximum(lo, 0.0)
-    if np.any(lo > up):
+    if (lo > up).any():
         return Intersection(np.array(lower, dtype=float), np.array(upper, dtype=float), True)
     return Intersection(lo, up, False)

@@ -86,9 +86,12 @@ def test_a_crippled_search_is_caught_by_the_grid_check(ex1: Design) -> None:
 
 
 def test_no_law_meets_an_accuracy_below_what_the_dynamics_allow(ex1: Design) -> None:
-    """x2 is unmeasured: its half-width after T/2 is fixed near 0.0084 by the dynamics, whatever is sent."""
+    """x2 is unmeasured: its half-width after T/2 is fixed near 0.0084 by the dynamics, whatever is sent
+    (periodic down to a sample every 5 ms, 2001 samples; the absolute law's grid reaches 15,153 events
+    at its finest threshold, which costs 15 s and shows nothing more)."""
     spec = AccuracySpec.parse("x2<=0.004@T/2", n=2, r=1)
-    res = tune(ex1, spec, Simulated(), ["absolute", "periodic"], coarse=4, refine=0)
+    res = tune(ex1, spec, Simulated(), ["periodic"], coarse=4, refine=0)
+    assert max(p.sends for lr in res.laws.values() for p in lr.points) >= 2000
     assert res.winner is None and res.tuned is None
     assert all(p.achieved[0] > 0.008 for lr in res.laws.values() for p in lr.points)
 
@@ -165,7 +168,7 @@ def test_the_cli_reports_winner_and_runner_up_writes_the_design_and_the_plot(
 def test_tune_on_the_record_replays_it_and_exits_1_when_nothing_meets(
     tmp_path: Path, capsys: Any, tune_record: list[str]
 ) -> None:
-    base = tune_record
+    base = [*tune_record, "--input-bands", "declared"]  # the band search is test_input_band's
     out = tmp_path / "t.toml"
     assert main([*base, "--accuracy", "mean:y1<=3@T/2", "--out", str(out), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
