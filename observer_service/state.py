@@ -303,6 +303,10 @@ class PlantState:
         #: authenticated session start); logged once per conflict kind.
         self.conflict: str | None = None
         self._conflicts_logged: set[str] = set()
+        #: The start time (``wall0``) of the latest session followed, signed under the key: there, a session that
+        #: began no later is a replay (or its sensor's clock stepped back) and never replaces the one followed.
+        self._wall0_floor = -math.inf
+        self._older_logged = False
         self.design = design
         self.design_id = design.design_id
         self.uncertifying = uncertified_reasons(design)
@@ -420,7 +424,10 @@ class PlantState:
         if s is None:
             return self._new_session(ws.session, "first contact", now)
         if ws.session != s.id:
-            if ws.event.seq == 0 and (self._is_over(s) or s.observer.samples_applied == 0):
+            # With the key and a followed session's start known, only a verified status of a session that began
+            # later replaces it (samples carry no start time): the sample waits for one, parked.
+            dated = self.authenticated and math.isfinite(self._wall0_floor)
+            if ws.event.seq == 0 and (self._is_over(s) or s.observer.samples_applied == 0) and not dated:
                 return self._new_session(ws.session, "seq 0", now)
             self._park(ws)
             raise StreamError(
@@ -574,22 +581,32 @@ class PlantState:
         if s is None:
             s = self._new_session(st.session, "first contact", now)
         elif st.session != s.id:
+            # A tag proves who made a status, not when: a recorded one of an earlier session verifies. With the
+            # key, a session whose sensor started (signed ``wall0``) no later than the latest session followed
+            # never replaces the one followed, live or not (a replay, or a sensor clock stepped back).
+            older = self.authenticated and st.wall0 <= self._wall0_floor
+            newer = self.authenticated and not older and math.isfinite(self._wall0_floor)
             if st.state == SensorState.START:
-                # A tag proves who made a START, not when: a recorded START of an earlier session verifies.
-                # Over a live session only a verified START that began after it (its signed ``wall0``) is a
-                # restart; any other is an alarm, and a verified one does not displace the live session.
+                # Over a live session only a verified START that began after it is a restart; any other is an
+                # alarm, and a verified one does not displace the live session.
                 live = s.alive is True and not self._is_over(s) and bool(s.observer.samples_applied)
-                restart = self.authenticated and s.start is not None and st.wall0 > s.start.wall0
+                restart = self.authenticated and s.start is not None and not older
                 if live and not restart:
                     self._alarm(s, f"START of session {st.session:08x} while session {s.id:08x} is live")
                     if self.authenticated:
                         return self._status_change()
+                elif older:
+                    return self._refuse_older(st, s)
                 s = self._new_session(st.session, "start", now, fresh=not live or restart)
-            elif s.observer.samples_applied == 0:
+            elif (s.observer.samples_applied == 0 and not older) or newer:
+                # (a restarted sensor's START may be gone from its cache after a partition: its later statuses
+                # carry the same signed start time)
                 s = self._new_session(st.session, "status", now)
             else:
                 self.status_rejected[SESSION] += 1
                 return []
+        if st.wall0 > self._wall0_floor:
+            self._wall0_floor = st.wall0  # the followed session's start time (proof of it only under the key)
         if not st.certified and _NOT_CERTIFIED not in s.uncertified:
             s.uncertified.append(_NOT_CERTIFIED)
         released = self._take_backlog()
@@ -614,6 +631,21 @@ class PlantState:
             s.resync = False
         out = self._apply_only(s, released)
         return self._finish(s, out + self._reprove(s, self._proven_until(s), inclusive=True))
+
+    def _refuse_older(self, st: SensorStatus, s: _Session) -> list[EstimateMessage]:
+        """A verified START of a session that began no later than the latest followed: refused, logged once."""
+        self.status_rejected[SESSION] += 1
+        if not self._older_logged:
+            self._older_logged = True
+            log.warning(
+                "plant %s: START of session %08x began (wall0 %.6f) no later than the session followed (%08x): a "
+                "replayed earlier session, or a sensor clock stepped back; not followed (further ones counted)",
+                self.plant_id,
+                st.session,
+                st.wall0,
+                s.id,
+            )
+        return []
 
     # -- attestations -------------------------------------------------------------------------
     def _attest(self, s: _Session, t: float) -> None:
@@ -984,6 +1016,7 @@ class PlantState:
             "switches": [asdict(w) for w in self.switches],
             "retired": list(self._retired),
             "conflict": self.conflict,
+            "wall0_floor": self._wall0_floor if math.isfinite(self._wall0_floor) else None,
             "session": session,
         }
 
@@ -1014,6 +1047,8 @@ class PlantState:
         p._retired = dict.fromkeys(int(v) for v in data["retired"])
         conflict = data.get("conflict")  # a withdrawal survives a restart (absent in older snapshots)
         p.conflict = None if conflict is None else str(conflict)
+        floor = data.get("wall0_floor")  # absent in older snapshots: the restored session's start, below
+        p._wall0_floor = -math.inf if floor is None else float(floor)
         d = data["session"]
         if d is not None:
             obs = BracketObserver.restored(design, d["observer"])
@@ -1021,6 +1056,9 @@ class PlantState:
             ses = _Session(int(d["id"]), obs, SampleStream.restore(d["stream"], now))
             ses.start = None if d["start"] is None else _status(d["start"])
             ses.end = None if d["end"] is None else _status(d["end"])
+            for st in (ses.start, ses.end):
+                if st is not None and floor is None:
+                    p._wall0_floor = max(p._wall0_floor, st.wall0)
             ses.uncertified = [str(v) for v in d["uncertified"]]
             ses.applied_seq = int(d["applied_seq"])
             ses.finalized = bool(d["finalized"])

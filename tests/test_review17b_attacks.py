@@ -125,10 +125,10 @@ def test_a_verified_start_after_the_live_session_is_over_is_a_clean_new_session(
     p = _live_plant(design, events)
     p.on_alive(False, LIVE, 2.0)  # the old sensor is gone
     p.on_alive(True, OLD, 2.5)
-    p.on_status(_status(design, OLD, SensorState.START), 3.0)
+    p.on_status(_status(design, OLD, SensorState.START, wall0=1100.0), 3.0)  # it started after the old one
     for ev in events:
         p.on_sample(_sample(design, OLD, ev), 3.0)
-    p.on_status(_status(design, OLD, SensorState.END, len(events) - 1, design.scenario.horizon), 3.0)
+    p.on_status(_status(design, OLD, SensorState.END, len(events) - 1, design.scenario.horizon, wall0=1100.0), 3.0)
     s = p.summary()
     assert (s["status"], s["guaranteed"], s["conflict"], s["session"]) == ("ended", True, None, OLD), s
     assert until_end_exit({PLANT: s}) == (EXIT_OK, [])

@@ -135,18 +135,38 @@ def test_a_replayed_running_before_the_first_sample_of_a_new_session_does_not_re
     assert p.summary()["status"] == "guaranteed"
 
 
-def test_a_session_taken_up_by_a_replayed_seq_0_sample_is_not_guaranteed(design: Design, events: list[Event]) -> None:
-    """A ``seq 0`` sample of another session replaces a session that has applied nothing (it may have been a
-    stale announcement). A recorded one did, and the recorded session's START and END then made it ``ended`` and
-    settled: samples carry no start time, but its statuses do, and it began before the session it replaced."""
+def test_a_replayed_seq_0_sample_before_the_first_sample_of_a_new_session_does_not_replace_it(
+    design: Design, events: list[Event]
+) -> None:
+    """A ``seq 0`` sample of another session replaced a session that had applied nothing (it may have been a stale
+    announcement); a recorded one did, and the recorded session's START and END then made it ``ended`` and settled.
+    Samples carry no start time: with the key it waits (parked) for a status of its session that began later."""
     p = PlantState(PLANT, design, publish_rate=0.0, gap_timeout=30.0, key=KEY)
     p.on_alive(True, NEW, 1.0)
     p.on_status(_status(design, NEW, SensorState.START), 1.0)
-    p.on_sample(_sample(design, OLD, events[0]), 1.0)
+    verdict, _ = p.on_sample(_sample(design, OLD, events[0]), 1.0)
+    assert verdict.reason == "session" and p.session_id == NEW
     _replay(p, design, events)
+    _not_following_the_replay(p)
+    assert p.session_id == NEW
+    for ev in events[:4]:
+        verdict, _ = p.on_sample(_sample(design, NEW, ev), 1.1)
+        assert verdict.reason is None, verdict
+    assert p.summary()["status"] == "guaranteed"
+
+
+def test_a_restart_whose_start_is_gone_is_taken_up_by_its_later_status(design: Design, events: list[Event]) -> None:
+    """The counterpart: across a partition a restarted sensor's START may be gone from its cache (it keeps the
+    latest status). Its first samples wait, parked; its later status (same signed start time) takes the session up
+    and gives them back, guaranteed."""
+    p = _live_plant(design, events)
+    p.on_alive(False, LIVE, 1.5)
+    for ev in events[:3]:
+        verdict, _ = p.on_sample(_sample(design, NEW, ev), 2.0)
+        assert verdict.reason == "session"
+    p.on_status(_status(design, NEW, SensorState.ATTEST, 2, events[2].t), 2.1)
     s = p.summary()
-    assert s["status"] not in GUARANTEED and s["conflict"] is not None, s
-    assert until_end_exit({PLANT: s})[0] != EXIT_OK
+    assert (s["session"], s["status"], s["applied"], s["unparked"]) == (NEW, "guaranteed", 3, 3), s
 
 
 def test_a_restart_that_began_later_is_followed_in_every_case(design: Design, events: list[Event]) -> None:
