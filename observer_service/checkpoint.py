@@ -7,7 +7,8 @@ The file is JSON (floats written with ``repr``, so they read back bit-exact)::
 
 A plant with a stream key has its snapshot sealed under that key (:func:`etpo.shared.stream_auth.seal`
 over the snapshot's canonical JSON): a keyed observer refuses a checkpoint whose keyed plant's state
-does not verify, so an edited file cannot bring back ``guaranteed`` or clear a withdrawal.
+does not verify, so an edited file cannot bring back ``guaranteed`` or clear a withdrawal, and leaves out a
+plant it holds no key for. A seal proves who wrote a state, not when: an older file put back restores an older state.
 
 It is replaced atomically (written beside it, then renamed), so a reader -- the observer
 restarted after ``SIGKILL`` -- never sees half a file. A checkpoint of another design, or a
@@ -18,6 +19,7 @@ worse than restoring none.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from pathlib import Path
@@ -31,6 +33,8 @@ from etpo.shared.keys import PlantKeys
 from etpo.shared.stream_auth import KeyRing, seal, unseal
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "load_checkpoint", "save_checkpoint"]
+
+log = logging.getLogger("etpo.observer")
 
 CHECKPOINT_FORMAT = "etpo-observer-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -80,7 +84,8 @@ def load_checkpoint(
 ) -> dict[str, PlantState]:
     """The plants saved in ``path`` that ``keys`` selects (none if the file does not exist yet).
 
-    A plant that has a key in ``stream_keys`` is restored only if its state's seal verifies under it.
+    A plant that has a key in ``stream_keys`` is restored only if its state's seal verifies under it; with keys,
+    a plant without one is left out (logged).
 
     Raises
     ------
@@ -112,6 +117,12 @@ def load_checkpoint(
         seals = dict(data.get("seals", {}))
     except (KeyError, TypeError, ValueError, AttributeError, InputError) as exc:
         raise InputError(f"checkpoint {str(path)!r} is damaged ({type(exc).__name__}: {exc})") from None
+    if ring.enabled:
+        # A keyed observer follows no plant it holds no key for (its plant table refuses one): nor from the file,
+        # where a keyless plant's state needs no seal.
+        for pid in [pid for pid in snaps if ring.key_for(pid) is None]:
+            del snaps[pid]
+            log.warning("checkpoint %s: plant %s is not restored (no stream key for it)", path, pid)
     for pid, snap in snaps.items():
         key = ring.key_for(pid)
         if key is not None and not unseal(key, pid, _canonical(snap), seals.get(pid)):

@@ -18,14 +18,18 @@ from pathlib import Path
 import pytest
 from stream_helpers import design_fixture, events_fixture
 
+from etpo.benchmarks.inproc import RecordingSession
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
 from etpo.observer_service.exits import EXIT_OK, until_end_exit
+from etpo.observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
 from etpo.observer_service.state import PlantState
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
 from etpo.shared.event_law import Event
 from etpo.shared.keys import PlantKeys
+from etpo.shared.shutdown import StopFlag
 from etpo.shared.stream_auth import KeyRing, StreamKey, sign
+from etpo.shared.telemetry import NullTelemetry
 from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
 
 _FIXTURES = (design_fixture, events_fixture)
@@ -222,3 +226,69 @@ def test_a_sealed_state_spliced_under_another_plant_id_is_refused(
     path.write_text(json.dumps(data))
     with pytest.raises(InputError, match="the state of plant p2 is not sealed"):
         load_checkpoint(path, design, keys, stream_keys=ring, **kw)
+
+
+def test_a_key_dir_observer_does_not_restore_a_plant_it_holds_no_key_for(
+    design: Design, events: list[Event], tmp_path: Path
+) -> None:
+    """With ``--key-dir`` a plant without a key file is never followed (it takes no slot); a keyless plant's state
+    needs no seal, so one added to the checkpoint file was restored and followed, unauthenticated, from whatever
+    the file said. It is left out now; the keyed plant beside it restores."""
+    p = _live_plant(design, events)
+    intruder = PlantState("px", design, publish_rate=0.0, gap_timeout=30.0)
+    intruder.on_status(sign_free_status(design), 1.0)
+    for ev in events[:6]:
+        intruder.on_sample(encode_sample(design.design_id, LIVE, ev), 1.0)
+    path = tmp_path / "ck.json"
+    save_checkpoint(path, design, {PLANT: p, "px": intruder})
+    kw = {"publish_rate": 0.0, "gap_timeout": 30.0, "now": 2.0}
+    ring = KeyRing(by_plant={PLANT: KEY}, directory=str(tmp_path))
+    restored = load_checkpoint(path, design, PlantKeys.for_pattern("etpo/*/y"), stream_keys=ring, **kw)
+    assert sorted(restored) == [PLANT]
+    # Without keys at all (development) every plant is restored, unauthenticated.
+    assert sorted(load_checkpoint(path, design, PlantKeys.for_pattern("etpo/*/y"), **kw)) == [PLANT, "px"]
+
+
+def sign_free_status(design: Design) -> bytes:
+    """An unsigned START of ``LIVE`` (a keyless plant's)."""
+    st = SensorStatus(LIVE, SensorState.START, -1, 0.0, design.scenario.horizon, 0.0, WALL0[LIVE], True)
+    return encode_sensor_status(design.design_id, st)
+
+
+# -- the batch engine takes the same rule ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("engine", ["batched", "sequential"])
+def test_the_service_with_either_engine_refuses_a_replayed_session(
+    design: Design, events: list[Event], engine: str
+) -> None:
+    """Through the observer service's item handler (no network), samples handed in bursts as the main loop does:
+    a new session's START, a replayed RUNNING and ``seq 0`` sample of an earlier session, the replay's samples and
+    END, then the new session's samples. The new session is followed and guaranteed; the replay is not."""
+    svc = ObserverService(
+        RecordingSession(),  # type: ignore[arg-type]
+        design,
+        PlantKeys.for_plant(PLANT),
+        publish_rate=0.0,
+        gap_timeout=30.0,
+        telemetry=NullTelemetry(),
+        stop=StopFlag(),
+        batched=engine == "batched",
+        stream_keys=KeyRing(default=KEY),
+    )
+    svc._serving = True
+    status, ys = f"etpo/{PLANT}/sensor/status", f"etpo/{PLANT}/y"
+    items = svc.items
+    items.handle((ITEM_ALIVE, PlantKeys.for_plant(PLANT).alive_session(NEW), True, 1.0, None))
+    items.handle((ITEM_STATUS, status, _status(design, NEW, SensorState.START), 1.0, None))
+    items.handle((ITEM_STATUS, status, _status(design, OLD, SensorState.RUNNING, 3, events[3].t), 1.0, None))
+    for ev in events:
+        items.handle((ITEM_SAMPLE, ys, _sample(design, OLD, ev), 1.0, None), more=True)
+    items.flush()
+    items.handle((ITEM_STATUS, status, _end(design, OLD, events), 1.0, None))
+    for ev in events:
+        items.handle((ITEM_SAMPLE, ys, _sample(design, NEW, ev), 1.1, None), more=True)
+    items.flush()
+    items.handle((ITEM_STATUS, status, _end(design, NEW, events), 1.2, None))
+    s = svc.plants[PLANT].summary()
+    assert (s["session"], s["status"], s["applied"], s["conflict"]) == (NEW, "ended", len(events), None), s
