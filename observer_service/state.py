@@ -30,6 +30,11 @@ session replaces the current one only
   observer gets it too), or any status when the current session has applied nothing,
 - on its ``seq = 0`` sample once the current session is over: ended, or its sensor gone.
 
+With the plant's key a session is dated: every status carries its sensor's start time ``wall0`` under the
+tag, and a session that began no later than the latest one followed (a recorded earlier session, or a sensor
+clock stepped back) replaces nothing, live or not; a session that began later replaces the one followed by any
+of its statuses, and its samples wait (parked) for one.
+
 A sample of an unannounced session while the current one is live is refused (``session``)
 but held (at most :data:`PARKED_MAX`): if that session's START follows -- it travels on
 another key and can be overtaken -- the held samples are taken back and applied. Each switch
@@ -45,7 +50,7 @@ every estimate says so in its own field. A *conflict* -- a sequence number recei
 other content, a sample after the announced last one, an END below what was received, a START
 of another session while the current one is live (verified or not: a replayed START verifies) --
 is counted, logged once, and withdraws the plant's guarantee (``not_guaranteed_because``) until a
-new session starts whose START verified under the key and interrupted no live session; the status
+new session starts whose START verified under the key and began after the latest session followed; the status
 change is published at once, so a final estimate a forged END made is withdrawn when the real
 stream contradicts it (``--until-end`` waits, without a key, for the ended sensor's token to go:
 :attr:`PlantState.settled`, and exits 4 for a session that ended after a conflict). Silence is
@@ -584,8 +589,9 @@ class PlantState:
             # A tag proves who made a status, not when: a recorded one of an earlier session verifies. With the
             # key, a session whose sensor started (signed ``wall0``) no later than the latest session followed
             # never replaces the one followed, live or not (a replay, or a sensor clock stepped back).
-            older = self.authenticated and st.wall0 <= self._wall0_floor
-            newer = self.authenticated and not older and math.isfinite(self._wall0_floor)
+            later = st.wall0 > self._wall0_floor  # (a NaN start time is not later)
+            older = self.authenticated and not later
+            newer = self.authenticated and later and math.isfinite(self._wall0_floor)
             if st.state == SensorState.START:
                 # Over a live session only a verified START that began after it is a restart; any other is an
                 # alarm, and a verified one does not displace the live session.
