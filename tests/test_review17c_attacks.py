@@ -20,7 +20,7 @@ from stream_helpers import design_fixture, events_fixture
 
 from etpo.benchmarks.inproc import RecordingSession
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
-from etpo.observer_service.exits import EXIT_OK, until_end_exit
+from etpo.observer_service.exits import EXIT_OK, EXIT_STALE, until_end_exit
 from etpo.observer_service.service import ITEM_ALIVE, ITEM_SAMPLE, ITEM_STATUS, ObserverService
 from etpo.observer_service.state import PlantState
 from etpo.shared.design_file import Design
@@ -204,6 +204,7 @@ def test_a_sensor_clock_stepped_back_on_a_restart_is_never_a_false_guarantee(
     _replay(p, design, events)
     s = p.summary()
     assert (s["session"], s["status"], s["guaranteed"]) == (LIVE, "stale", False), s
+    assert until_end_exit({PLANT: s})[0] == EXIT_STALE
 
 
 # -- the sealed checkpoint -----------------------------------------------------------------------------
