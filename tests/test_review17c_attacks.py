@@ -5,9 +5,10 @@ the live session's. Everywhere else a session could still be replaced by a verif
 session: a START while the live session's sensor was briefly gone (a router restart) or after it ended, a
 RUNNING before the new session's first sample, a ``seq 0`` sample before it. The replayed session then
 cleared the alarm and was followed as ``guaranteed``/``ended``, its recorded END ending ``--until-end`` with 0.
-The plant now keeps the start time of the latest session it followed under the key (``wall0_floor``): a
-verified status that began no later never replaces the followed session, and one of the followed session
-that began earlier (a session taken up by its ``seq 0`` sample) is a conflict.
+The plant now keeps the signed start time of the latest session it followed: with the key, a session that
+began no later never replaces the followed one, and a sample of another session waits (parked) for a status of
+its session that began later. Also here: the checkpoint's seal binds the plant id, and a keyed observer restores
+no plant it holds no key for.
 """
 
 from __future__ import annotations
