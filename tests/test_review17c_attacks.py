@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from stream_helpers import design_fixture, events_fixture
+from test_review17b_attacks import KEY, LIVE, OLD, PLANT, _live_plant, _sample
 
 from etpo.benchmarks.inproc import RecordingSession
 from etpo.observer_service.checkpoint import load_checkpoint, save_checkpoint
@@ -29,22 +30,16 @@ from etpo.shared.errors import InputError
 from etpo.shared.event_law import Event
 from etpo.shared.keys import PlantKeys
 from etpo.shared.shutdown import StopFlag
-from etpo.shared.stream_auth import KeyRing, StreamKey, sign
+from etpo.shared.stream_auth import KeyRing, sign
 from etpo.shared.telemetry import NullTelemetry
 from etpo.shared.wire import SensorState, SensorStatus, encode_sample, encode_sensor_status
 
 _FIXTURES = (design_fixture, events_fixture)
 
-PLANT = "p1"
-#: A session recorded earlier (its sensor started at wall 900), the live one (1000), a later restart (1100).
-OLD, LIVE, NEW = 0x80000001, 0x80000002, 0x80000003
+#: A session recorded earlier (its sensor started at wall 900), the live one (1000: test_review17b's), a restart.
+NEW = 0x80000003
 WALL0 = {OLD: 900.0, LIVE: 1000.0, NEW: 1100.0}
-KEY = StreamKey(b"\x07" * 32, "test")
 GUARANTEED = ("guaranteed", "ended")
-
-
-def _sample(design: Design, sid: int, ev: Event) -> bytes:
-    return sign(KEY, PLANT, encode_sample(design.design_id, sid, ev))
 
 
 def _status(design: Design, sid: int, state: SensorState, last: int = -1, t: float = 0.0) -> bytes:
@@ -55,17 +50,6 @@ def _status(design: Design, sid: int, state: SensorState, last: int = -1, t: flo
 
 def _end(design: Design, sid: int, events: list[Event]) -> bytes:
     return _status(design, sid, SensorState.END, len(events) - 1, design.scenario.horizon)
-
-
-def _live_plant(design: Design, events: list[Event], applied: int = 6) -> PlantState:
-    """A keyed plant following ``LIVE`` (its token present), ``applied`` samples in, guaranteed."""
-    p = PlantState(PLANT, design, publish_rate=0.0, gap_timeout=30.0, key=KEY)
-    p.on_alive(True, LIVE, 1.0)
-    p.on_status(_status(design, LIVE, SensorState.START), 1.0)
-    for ev in events[:applied]:
-        p.on_sample(_sample(design, LIVE, ev), 1.0)
-    assert (p.summary()["status"], p.session_id) == ("guaranteed", LIVE)
-    return p
 
 
 def _replay(p: PlantState, design: Design, events: list[Event], sid: int = OLD, *, start: bool = True) -> None:
