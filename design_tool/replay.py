@@ -123,6 +123,9 @@ class ReplayResult:
         for name, mask in (("output_coverage", ~self.covered), ("saturated_reading", self.saturated)):
             if np.any(mask):
                 out.append({"name": name, "t": float(self.t[np.argmax(mask)]), "count": int(mask.sum())})
+        if self.stats.below_noise:  # (sent as `assumption`: the observer service withdraws it there too)
+            out.append({"name": "noise bound v_abs (a reading below -v_abs)", "t": self.stats.first_below_noise_at,
+                        "count": self.stats.below_noise})  # fmt: skip
         late = [ev.t for ev in self.events if ev.reason == TRIGGER_LATE]
         if late:
             out.append({"name": "min_inter_event", "t": float(late[0]), "count": len(late)})
@@ -222,7 +225,7 @@ def replay(
         input_band = 0.0 if held is None else held
     trigger = ReadingTrigger(
         design.law, sysm.r, sysm.m, input_band=input_band, predictor=replica_for(design),
-        program=sensor_program(design, input_band),
+        program=sensor_program(design, input_band), noise=unc,
     )  # fmt: skip
     used: list[Reading] = []
     sent: list[Event | None] = []

@@ -122,9 +122,10 @@ REALTIME_LAG = 0.1
 #: periodic and deadband policies do not keep the event law's band, and LATE means y left it
 #: during the minimum inter-event time.
 UNCERTIFIED_REASONS = frozenset({TRIGGER_PERIODIC, TRIGGER_DEADBAND, TRIGGER_LATE, TRIGGER_ASSUMPTION})
-#: What a sample can leave uncertified under a law without a band (``periodic``): its observer assumes
-#: nothing between samples (the open-loop interval model), so only a failed declared assumption does.
-_BANDLESS_UNCERTIFIED = frozenset({TRIGGER_ASSUMPTION})
+#: What a sample can leave uncertified under a law without a band (``periodic``): its observer assumes no band
+#: between samples (the open-loop interval model), only the held input within its input band, so a failed
+#: declared assumption does, and a ``late`` sample (an input departure the minimum inter-event time held back).
+_BANDLESS_UNCERTIFIED = frozenset({TRIGGER_LATE, TRIGGER_ASSUMPTION})
 
 #: Listed in ``not_guaranteed_because`` when the sensor's status says its settings are not certified.
 _NOT_CERTIFIED = "sensor not certified"
@@ -134,7 +135,7 @@ _NONFINITE = "non-finite estimate"
 
 def uncertified_reasons(design: Design) -> frozenset[int]:
     """The trigger reasons whose sample withdraws the guarantee under ``design``'s law
-    (:data:`UNCERTIFIED_REASONS`; under the ``periodic`` law, only a failed assumption)."""
+    (:data:`UNCERTIFIED_REASONS`; under the ``periodic`` law, a failed assumption or a late sample)."""
     return UNCERTIFIED_REASONS if laws.has_band(design.law) else _BANDLESS_UNCERTIFIED
 
 

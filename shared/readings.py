@@ -17,7 +17,11 @@ implementation the sensor service and ``etpo simulate --replay`` share:
 A live source can deliver anything: a reading with a non-finite value, the wrong number of
 outputs or inputs, or a time that does not increase is counted in :class:`ReadingStats` by
 reason and skipped, never fatal; a negative output (noise around zero) is clipped to 0 and
-counted (clipping keeps ``|y_meas - y| <= v`` for a true ``y >= 0``).
+counted (clipping keeps ``|y_meas - y| <= v`` for a true ``y >= 0``). A reading below what the
+declared noise allows (``y_meas >= -v_abs`` for a true ``y >= 0``; one *at* the sensor's ``y_min`` is
+a saturated reading) proves the noise bound wrong, which clipping would hide: it is sent at once,
+reason ``assumption``, so the observer withdraws the guarantee at that reading
+(:attr:`ReadingStats.below_noise`).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import numpy as np
 from etpo.shared import laws
 from etpo.shared.event_law import (
     REASON_NAMES,
+    TRIGGER_ASSUMPTION,
     TRIGGER_DEADBAND,
     TRIGGER_INITIAL,
     TRIGGER_INPUT,
@@ -228,6 +233,9 @@ class ReadingStats:
     sent: Counter[str] = field(default_factory=Counter)
     #: Plant time of the first skipped reading per reason (for the report).
     first_skipped_at: dict[str, float] = field(default_factory=dict)
+    #: Readings below what the declared noise allows (sent as ``assumption``), and the first one's time.
+    below_noise: int = 0
+    first_below_noise_at: float | None = None
 
     @property
     def transmissions(self) -> int:
@@ -238,6 +246,7 @@ class ReadingStats:
             "readings": self.readings,
             "used": self.used,
             "clipped_negative": self.clipped,
+            "below_noise": self.below_noise,
             "skipped": dict(self.skipped),
             "first_skipped_at": dict(self.first_skipped_at),
             "transmissions": self.transmissions,
@@ -267,6 +276,9 @@ class ReadingTrigger:
         The input program the input band is kept around (:func:`~etpo.shared.input_band.program_of`):
         an input is sent when it is more than ``input_band`` off the program; a sent input that is off
         it ends the program, and the band is kept around the last sent input from then on.
+    noise : Uncertainty, optional
+        The declared noise and sensor range: a reading below ``-v_abs`` (and not at ``y_min``) is sent
+        at once as ``assumption`` (module docstring). ``None``: readings are not checked against it.
     """
 
     def __init__(
@@ -279,6 +291,7 @@ class ReadingTrigger:
         deadband: float | None = None,
         predictor: BandPredictor | None = None,
         program: InputSchedule | None = None,
+        noise: Uncertainty | None = None,
     ) -> None:
         if not math.isfinite(input_band) or input_band < 0:
             raise ValueError(f"input_band must be finite and >= 0, got {input_band}")
@@ -301,6 +314,9 @@ class ReadingTrigger:
         #: The input program the band is kept around; ``None``: the last sent input (or the program ended).
         self.program = program
         self._late = False
+        #: The lowest reading the declared noise allows, and the sensor's bottom (a reading at it is saturated).
+        self._floor = None if noise is None else (-np.asarray(noise.v_abs, dtype=float), np.asarray(noise.y_min))
+        self._below_noise = False
 
     @property
     def band(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -333,6 +349,13 @@ class ReadingTrigger:
             self._skip("negative_input", t)
             return None
         self._t_last = t
+        if self._floor is not None:
+            floor, bottom = self._floor
+            if np.any((y < floor - 1e-12 * np.maximum(1.0, np.abs(floor))) & (y != bottom)):
+                self.stats.below_noise += 1
+                if self.stats.first_below_noise_at is None:
+                    self.stats.first_below_noise_at = t
+                self._below_noise = True  # sent by send(), whatever the band says
         if np.any(y < 0):
             self.stats.clipped += 1
             y = np.maximum(y, 0.0)
@@ -367,6 +390,9 @@ class ReadingTrigger:
         return event
 
     def _decide(self, rd: Reading) -> tuple[int | None, int]:
+        if self._below_noise:
+            self._below_noise = False
+            return TRIGGER_ASSUMPTION, -1
         if self._band is None:
             return TRIGGER_INITIAL, -1
         crossed = violation(rd.y, *(self._band if self.predictor is None else self.predictor.band(rd.t)))
