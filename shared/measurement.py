@@ -20,10 +20,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Intersection", "intersect", "reading_interval"]
+__all__ = ["EMPTY_RTOL", "Intersection", "intersect", "reading_interval"]
 
 #: Relative outward rounding of every computed edge: round-off must never cut the true state out.
 _OUTWARD = 8 * np.finfo(float).eps
+#: How far (relative to ``max(1, |edge|)``) the cut edges may cross before the reading counts as excluding the
+#: bracket: the bracket itself carries the propagation's round-off (a state on its edge, a reading on the band's
+#: edge), which the outward rounding of the cut does not cover; closer edges are kept, in order, not taken as proof.
+EMPTY_RTOL = 1e-9
 _TINY = float(np.finfo(float).tiny)
 
 
@@ -108,6 +112,9 @@ def intersect(
                 floor = _out_down((y_lo[i] - s_up + cs * up[seen]) / cs)
                 lo[seen] = np.maximum(lo[seen], floor)
     lo = np.maximum(lo, 0.0)
-    if (lo > up).any():
-        return Intersection(np.array(lower, dtype=float), np.array(upper, dtype=float), True)
+    crossed = lo - up
+    if (crossed > 0).any():
+        if (crossed > EMPTY_RTOL * np.maximum(1.0, np.maximum(np.abs(lo), np.abs(up)))).any():
+            return Intersection(np.array(lower, dtype=float), np.array(upper, dtype=float), True)
+        lo, up = np.minimum(lo, up), np.maximum(lo, up)  # crossed by round-off only: the state is there
     return Intersection(lo, up, False)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 from robust_helpers import Piece, interval_design, linear_pieces, piece_between, run_switched
 
@@ -139,6 +139,9 @@ def test_every_law_holds_under_noise_disturbance_and_the_sampled_margin(seed: in
     which=st.sampled_from(["relative", "absolute", "mixed"]),
     open_loop=st.sampled_from([None, False]),
 )
+# Found by hypothesis: the state on the bracket's edge and the reading on the band's, the cut edges crossed by
+# round-off (1e-14) and were taken as an empty intersection, a false "noise, disturbance or model bound".
+@example(seed=2_684_912_390, n=2, r=2, which="absolute", open_loop=None)
 def test_every_static_law_holds_under_the_exact_monitor_with_its_grid_cuts(
     seed: int, n: int, r: int, which: str, open_loop: bool | None
 ) -> None:

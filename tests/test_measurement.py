@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from etpo.shared.measurement import intersect, reading_interval
+from etpo.shared.measurement import EMPTY_RTOL, intersect, reading_interval
 
 INF = np.array([np.inf])
 NO_MIN = np.array([-np.inf])
@@ -88,3 +88,14 @@ def test_a_relative_bound_of_one_proves_nothing_and_is_refused() -> None:
 
     with pytest.raises(ValueError, match="v_rel >= 1"):
         reading_interval(np.array([1.0]), np.zeros(1), np.ones(1), NO_MIN, INF)
+
+
+def test_edges_crossed_by_round_off_are_kept_and_a_real_gap_is_empty() -> None:
+    """A state on the bracket's edge read on the band's edge: the cut edges may cross by the propagation's
+    round-off, which proves nothing (kept, in order); a gap beyond ``EMPTY_RTOL`` is evidence (empty)."""
+    C = np.array([[1.0, 0.0]])
+    lower, upper = np.array([0.5, 0.0]), np.array([1.0, 2.0])
+    near = intersect(lower, upper, C, np.array([1.0 + 1e-14]), np.array([2.0]))
+    assert not near.empty and near.lower[0] <= near.upper[0] and near.lower[0] <= 1.0 <= near.upper[0] + 1e-13
+    far = intersect(lower, upper, C, np.array([1.0 + 100 * EMPTY_RTOL]), np.array([2.0]))
+    assert far.empty and np.array_equal(far.upper, upper)
