@@ -21,9 +21,9 @@ import numpy as np
 from etpo.shared.design_file import Design
 from etpo.shared.event_law import Event
 from etpo.shared.input_band import sensor_program
+from etpo.shared.law_dynamics import bounds_of
 from etpo.shared.predictive import replica_for
 from etpo.shared.readings import Reading, ReadingTrigger, reading_guarantee
-from etpo.shared.uncertainty import Uncertainty
 
 __all__ = ["ReadingSource"]
 
@@ -82,7 +82,7 @@ class ReadingSource:
         self.kind = kind
         self.trigger = ReadingTrigger(
             design.law, sysm.r, sysm.m, input_band=input_band, predictor=replica_for(design),
-            program=sensor_program(design, input_band), noise=design.uncertainty or Uncertainty.exact(sysm),
+            program=sensor_program(design, input_band), noise=bounds_of(design),
         )  # fmt: skip
         self._readings = readings
         self._extra = extra_counts

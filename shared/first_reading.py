@@ -13,6 +13,7 @@ import numpy as np
 
 from etpo.shared.design_file import Design
 from etpo.shared.errors import InputError
+from etpo.shared.law_dynamics import bounds_of
 from etpo.shared.measurement import reading_interval
 from etpo.shared.uncertainty import Uncertainty
 
@@ -29,7 +30,7 @@ def check_first_reading(design: Design, bounds: Uncertainty | None, t0: float, y
     InputError
         Naming the output, the reading and the declared range or bracket it contradicts (one line).
     """
-    unc = bounds or design.uncertainty or Uncertainty.exact(design.system)
+    unc = bounds or bounds_of(design)
     y0 = np.maximum(np.asarray(y0, dtype=float).ravel(), 0.0)
     outside = np.flatnonzero((y0 > unc.y_max) | (y0 < unc.y_min))
     if outside.size:

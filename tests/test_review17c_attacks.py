@@ -70,6 +70,16 @@ def _not_following_the_replay(p: PlantState) -> None:
 # -- a replayed START where the live session is not "live" -------------------------------------------
 
 
+def _new_session_followed_on(p: PlantState, design: Design, events: list[Event]) -> None:
+    """The replay changed nothing: ``NEW`` is followed, its samples applied, guaranteed."""
+    _not_following_the_replay(p)
+    assert p.session_id == NEW
+    for ev in events[:4]:
+        verdict, _ = p.on_sample(_sample(design, NEW, ev), 1.1)
+        assert verdict.reason is None, verdict
+    assert p.summary()["status"] == "guaranteed"
+
+
 def test_a_replayed_start_while_the_live_sensor_is_briefly_gone_displaces_nothing(
     design: Design, events: list[Event]
 ) -> None:
@@ -116,12 +126,7 @@ def test_a_replayed_running_before_the_first_sample_of_a_new_session_does_not_re
     p.on_status(_status(design, NEW, SensorState.START), 1.0)
     p.on_status(_status(design, OLD, SensorState.RUNNING, 3, events[3].t), 1.0)
     _replay(p, design, events, start=False)
-    _not_following_the_replay(p)
-    assert p.session_id == NEW
-    for ev in events[:4]:
-        verdict, _ = p.on_sample(_sample(design, NEW, ev), 1.1)
-        assert verdict.reason is None, verdict
-    assert p.summary()["status"] == "guaranteed"
+    _new_session_followed_on(p, design, events)
 
 
 def test_a_replayed_seq_0_sample_before_the_first_sample_of_a_new_session_does_not_replace_it(
@@ -136,12 +141,7 @@ def test_a_replayed_seq_0_sample_before_the_first_sample_of_a_new_session_does_n
     verdict, _ = p.on_sample(_sample(design, OLD, events[0]), 1.0)
     assert verdict.reason == "session" and p.session_id == NEW
     _replay(p, design, events)
-    _not_following_the_replay(p)
-    assert p.session_id == NEW
-    for ev in events[:4]:
-        verdict, _ = p.on_sample(_sample(design, NEW, ev), 1.1)
-        assert verdict.reason is None, verdict
-    assert p.summary()["status"] == "guaranteed"
+    _new_session_followed_on(p, design, events)
 
 
 def test_a_restart_whose_start_is_gone_is_taken_up_by_its_later_status(design: Design, events: list[Event]) -> None:
